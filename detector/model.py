@@ -1,0 +1,195 @@
+"""Rigid-body model of the arm (Pinocchio): M, C, g and Jacobians at a configuration.
+
+Conventions: joint order is the URDF's (Pinocchio's), angles in [rad], torques in [Nm].
+Jacobians are 6 x n, world-aligned at the frame origin (Pinocchio LOCAL_WORLD_ALIGNED),
+linear rows first. M q̈ + C q̇ + g = τ_m + τ_ext with Ṁ = C + Cᵀ.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InputError, ModelError
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+class Terms(NamedTuple):
+    """Dynamics at one sample, computed in one pass (the detector's hot path).
+
+    M: (n, n) mass matrix [kg m²]; C: (n, n) Coriolis matrix; g: (n,) gravity torque [Nm];
+    J: (6, n) end-effector Jacobian, world-aligned, linear rows first.
+    """
+
+    M: np.ndarray
+    C: np.ndarray
+    g: np.ndarray
+    J: np.ndarray
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+class RobotModel:
+    """A fixed-base arm with revolute joints, loaded from a URDF with Pinocchio."""
+
+    def __init__(self, model: pin.Model, ee_frame: str, urdf_path: Path | None = None,
+                 name: str | None = None, massless_links: tuple[str, ...] = ()):
+        for j in range(1, model.njoints):
+            if model.joints[j].nq != 1 or model.joints[j].nv != 1:
+                raise ModelError(
+                    f"joint {model.names[j]!r} ({model.joints[j].shortname()}) is not a 1-DOF "
+                    "revolute/prismatic joint; lock it with locked_joints=")
+        self.model = model
+        self.data = model.createData()
+        self.urdf_path = urdf_path
+        self.name = name or model.name
+        self.n = int(model.nv)
+        self.joint_names: tuple[str, ...] = tuple(model.names[j] for j in range(1, model.njoints))
+        self.lower = _readonly(model.lowerPositionLimit)
+        self.upper = _readonly(model.upperPositionLimit)
+        self.velocity_limit = _readonly(model.velocityLimit)
+        self.effort_limit = _readonly(model.effortLimit)
+        self.link_names: tuple[str, ...] = tuple(
+            f.name for f in model.frames if f.type == pin.FrameType.BODY)
+        self.massless_links = massless_links
+        self.ee_frame = ee_frame
+        self._ee_id = self.frame_id(ee_frame)
+
+    # construction -------------------------------------------------------------------------
+    @classmethod
+    def from_urdf(cls, path: str | Path, ee_frame: str, locked_joints: tuple[str, ...] = (),
+                  locked_positions: dict[str, float] | None = None) -> RobotModel:
+        """Load `path`; joints in `locked_joints` are fixed at `locked_positions` (default 0)."""
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"URDF not found: {path}")
+        try:
+            full = pin.buildModelFromUrdf(str(path))
+        except Exception as exc:  # Pinocchio raises bare RuntimeError / ValueError
+            raise ModelError(f"cannot parse URDF {path}: {exc}") from exc
+        locked_positions = locked_positions or {}
+        if locked_joints:
+            unknown = [j for j in locked_joints if not full.existJointName(j)]
+            if unknown:
+                raise ModelError(f"locked joints not in {path.name}: {unknown}; "
+                                 f"joints are {list(full.names)[1:]}")
+            q_ref = pin.neutral(full)
+            for j in locked_joints:
+                q_ref[full.joints[full.getJointId(j)].idx_q] = locked_positions.get(j, 0.0)
+            ids = [full.getJointId(j) for j in locked_joints]
+            model = pin.buildReducedModel(full, ids, q_ref)
+        else:
+            model = full
+        # Bodies that the URDF gives no <inertial>: Pinocchio makes them massless while
+        # PyBullet gives them 1 kg; a simulator must reconcile them (see sim/).
+        massless = tuple(model.names[j] for j in range(1, model.njoints)
+                         if model.inertias[j].mass <= 0.0)
+        return cls(model, ee_frame, urdf_path=path.resolve(), name=path.stem,
+                   massless_links=massless)
+
+    @classmethod
+    def preset(cls, name: str = "iiwa") -> RobotModel:
+        """A robot shipped by pybullet_data: 'iiwa' (KUKA LBR iiwa) or 'panda' (fingers locked)."""
+        from .robots import robot_spec
+
+        spec = robot_spec(name)
+        model = cls.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
+        model.name = spec.name
+        return model
+
+    # validation ---------------------------------------------------------------------------
+    def frame_id(self, frame: str) -> int:
+        if not self.model.existFrame(frame):
+            raise ModelError(f"unknown frame {frame!r}; links are {list(self.link_names)}")
+        return int(self.model.getFrameId(frame))
+
+    def check(self, x: object, name: str = "q") -> np.ndarray:
+        """`x` as a float vector of length n, or InputError naming what is wrong."""
+        a = np.asarray(x, dtype=float)
+        if a.shape != (self.n,):
+            raise InputError(f"{name} must have shape ({self.n},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"{name} contains NaN or inf: {a}")
+        return a
+
+    # dynamics -----------------------------------------------------------------------------
+    def mass_matrix(self, q: object) -> np.ndarray:
+        """M(q), (n, n), symmetric positive definite."""
+        q = self.check(q)
+        M = pin.crba(self.model, self.data, q)
+        return np.triu(M) + np.triu(M, 1).T
+
+    def coriolis_matrix(self, q: object, dq: object) -> np.ndarray:
+        """C(q, q̇), (n, n), the Christoffel-symbol choice, so that Ṁ = C + Cᵀ."""
+        return pin.computeCoriolisMatrix(self.model, self.data, self.check(q),
+                                         self.check(dq, "dq")).copy()
+
+    def gravity(self, q: object) -> np.ndarray:
+        """g(q), (n,) [Nm]."""
+        return pin.computeGeneralizedGravity(self.model, self.data, self.check(q)).copy()
+
+    def inverse_dynamics(self, q: object, dq: object, ddq: object) -> np.ndarray:
+        """τ = M q̈ + C q̇ + g, (n,) [Nm] (RNEA)."""
+        return pin.rnea(self.model, self.data, self.check(q), self.check(dq, "dq"),
+                        self.check(ddq, "ddq")).copy()
+
+    def frame_jacobian(self, q: object, frame: str | None = None) -> np.ndarray:
+        """(6, n) Jacobian of `frame` (default: end-effector), world-aligned, linear rows first."""
+        fid = self._ee_id if frame is None else self.frame_id(frame)
+        return pin.computeFrameJacobian(self.model, self.data, self.check(q), fid, _LWA).copy()
+
+    def frame_pose(self, q: object, frame: str | None = None) -> np.ndarray:
+        """T_world_frame, (4, 4) homogeneous transform."""
+        fid = self._ee_id if frame is None else self.frame_id(frame)
+        pin.framesForwardKinematics(self.model, self.data, self.check(q))
+        return self.data.oMf[fid].homogeneous.copy()
+
+    def point_jacobian(self, q: object, link: str, point_link: object) -> np.ndarray:
+        """(3, n) Jacobian of the world velocity of a point fixed in `link`.
+
+        `point_link` is the point's position [m] in the link frame; v_point = J q̇.
+        """
+        p = np.asarray(point_link, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise InputError(f"point_link must be 3 finite numbers, got {point_link!r}")
+        J6 = self.frame_jacobian(q, link)
+        R = self.data.oMf[self.frame_id(link)].rotation
+        r = R @ p
+        skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+        return J6[:3] - skew @ J6[3:]
+
+    def point_position(self, q: object, link: str, point_link: object) -> np.ndarray:
+        """World position [m] of a point given in `link`'s frame."""
+        T = self.frame_pose(q, link)
+        return T[:3, :3] @ np.asarray(point_link, dtype=float) + T[:3, 3]
+
+    def terms(self, q: np.ndarray, dq: np.ndarray) -> Terms:
+        """M, C, g and the end-effector Jacobian in one pass; no input checks (hot path).
+
+        The returned arrays are views into Pinocchio's data and are overwritten by the next
+        call; copy what you keep.
+        """
+        model, data = self.model, self.data
+        pin.computeCoriolisMatrix(model, data, q, dq)
+        pin.crba(model, data, q)
+        pin.computeGeneralizedGravity(model, data, q)
+        J = pin.getFrameJacobian(model, data, self._ee_id, _LWA)
+        M = data.M
+        return Terms(M, data.C, data.g, J)
+
+    def random_configuration(self, rng: np.random.Generator, margin: float = 0.05) -> np.ndarray:
+        """A configuration uniform within the joint limits shrunk by `margin` of the range."""
+        lo, hi = self.lower, self.upper
+        span = hi - lo
+        return rng.uniform(lo + margin * span, hi - margin * span)
+
+    def __repr__(self) -> str:
+        return f"RobotModel({self.name!r}, n={self.n}, ee_frame={self.ee_frame!r})"
