@@ -1,0 +1,113 @@
+"""The dashboard's FastAPI application: lifespan wiring of Zenoh, the stream, the 3D view, the page.
+
+`create_app(options)` builds an app whose lifespan opens the Zenoh session, subscribes to
+every robot under `<prefix>/robot/*/...`, starts the WebSocket ticker and (optionally) the
+Viser scene, and closes all of it at shutdown (unclosed sessions hang the process at exit).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, WebSocket
+from fastapi.staticfiles import StaticFiles
+
+from .api import controls, ensure_info, router
+from .hub import ZenohHub
+from .security import check_bind
+from .stream import Broadcaster
+
+log = logging.getLogger(__name__)
+
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+@dataclass(frozen=True)
+class DashboardOptions:
+    """Everything the app needs; `open_session` returns an open `zenoh.Session`."""
+
+    open_session: Callable[[], Any]
+    prefix: str = "nullguard"
+    host: str = "127.0.0.1"
+    token: str | None = None
+    viser_port: int | None = 8081  # None: no 3D view
+    stream_rate_hz: float = 40.0
+    web_dir: Path = WEB_DIR
+    #: inject a push when a link is clicked in the 3D view (only without a token)
+    click_to_push: bool = True
+
+
+async def _fetch_infos(app: FastAPI) -> None:
+    """Ask each newly seen robot for its `info` until it answers (worker threads)."""
+    hub: ZenohHub = app.state.hub
+    while True:
+        for feed in list(hub.robots().values()):
+            if feed.info is None or feed.detector_info is None:
+                try:
+                    await ensure_info(hub, feed, timeout_s=1.0)
+                except Exception:
+                    log.exception("info query for %s failed", feed.robot_id)
+            scene = app.state.scene
+            if scene is not None and feed.info is not None:
+                await asyncio.to_thread(scene.offer, feed.robot_id, feed.info)
+        await asyncio.sleep(1.0)
+
+
+def create_app(options: DashboardOptions) -> FastAPI:
+    check_bind(options.host, options.token)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        session = await asyncio.to_thread(options.open_session)
+        hub = ZenohHub(session, options.prefix)
+        app.state.hub = hub
+        app.state.broadcaster = Broadcaster(hub, options.stream_rate_hz)
+        app.state.scene = None
+        scene = None
+        infos: asyncio.Task[None] | None = None
+        try:
+            if options.viser_port is not None:
+                from .scene import ArmScene  # viser is heavy: import only when used
+
+                scene = ArmScene(hub, host=options.host, port=options.viser_port,
+                                 click_to_push=options.click_to_push and not options.token)
+                await asyncio.to_thread(scene.start)
+                app.state.scene = scene
+            hub.start()
+            app.state.broadcaster.start()
+            infos = asyncio.get_running_loop().create_task(_fetch_infos(app))
+            yield
+        finally:
+            if infos is not None:
+                infos.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await infos
+            await app.state.broadcaster.stop()
+            if scene is not None:
+                await asyncio.to_thread(scene.stop)
+            hub.stop()
+            await asyncio.to_thread(session.close)
+            log.info("dashboard stopped; Zenoh session closed")
+
+    app = FastAPI(title="nullguard dashboard", lifespan=lifespan,
+                  description="Live body-collision detection: robots, traces, alerts and "
+                              "simulator controls over Zenoh.")
+    app.state.token = options.token
+    app.state.viser_port = options.viser_port
+    app.include_router(router)
+    app.include_router(controls)
+
+    @app.websocket("/ws")
+    async def ws_endpoint(websocket: WebSocket) -> None:
+        await app.state.broadcaster.serve(websocket)
+
+    if options.web_dir.is_dir():
+        app.mount("/", StaticFiles(directory=options.web_dir, html=True), name="web")
+    return app

@@ -1,0 +1,155 @@
+"""`nullguard serve` (the dashboard alone) and `nullguard demo` (sim + detector + dashboard).
+
+`demo` runs the three services as separate processes on the embedded default (Zenoh peers on
+loopback with fixed ports, no router), prints one URL, and on Ctrl-C / SIGTERM stops the
+children in reverse order (SIGTERM, then SIGKILL after a grace period). Settings reach the
+children through `NULLGUARD_*` environment variables, so a token never shows up in `ps`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+#: settings each dashboard command accepts as flags
+DASHBOARD_FIELDS = ("host", "port", "viser_port", "token", "zenoh_mode", "zenoh_connect",
+                    "zenoh_listen", "zenoh_config", "zenoh_multicast", "prefix")
+DEMO_FIELDS = (*DASHBOARD_FIELDS, "robot", "robot_id", "scenario", "rate")
+STOP_GRACE_S = 5.0
+
+
+def register(subparsers: Any) -> None:
+    from detector.settings import add_arguments
+
+    p = subparsers.add_parser("serve", help="live dashboard against an existing Zenoh network",
+                              description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--no-3d", action="store_true", help="do not start the Viser 3D view")
+    add_arguments(p, DASHBOARD_FIELDS)
+    p.set_defaults(func=_serve)
+
+    p = subparsers.add_parser("demo", help="simulator + detector + dashboard, one URL",
+                              description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--no-3d", action="store_true", help="do not start the Viser 3D view")
+    add_arguments(p, DEMO_FIELDS)
+    p.set_defaults(func=_demo)
+
+
+def dashboard_url(host: str, port: int) -> str:
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    return f"http://{shown}:{port}/"
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from detector import transport
+    from detector.settings import from_args
+
+    from .app import DashboardOptions, create_app
+
+    settings = from_args(args)
+    options = DashboardOptions(
+        open_session=lambda: transport.open_session(settings, "dashboard"),
+        prefix=settings.prefix, host=settings.host, token=settings.token,
+        viser_port=None if args.no_3d else settings.viser_port)
+    app = create_app(options)
+    log.info("dashboard on %s", dashboard_url(settings.host, settings.port))
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning",
+                timeout_graceful_shutdown=3)
+    return 0
+
+
+def _child_env(settings: Any) -> dict[str, str]:
+    env = dict(os.environ)
+    for name in settings.model_fields_set:
+        value = getattr(settings, name)
+        if value is not None:
+            env[f"NULLGUARD_{name.upper()}"] = str(value)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def _wait_http(url: str, timeout_s: float, children: list[subprocess.Popen]) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(c.poll() is not None for c in children):
+            return False
+        try:
+            with urllib.request.urlopen(url, timeout=1.0) as resp:
+                if resp.status == 200:
+                    return True
+        except (urllib.error.URLError, OSError):
+            pass
+        time.sleep(0.2)
+    return False
+
+
+def stop_children(children: list[tuple[str, subprocess.Popen]]) -> None:
+    """SIGTERM each child (newest first), SIGKILL what is still alive after the grace."""
+    for _, proc in reversed(children):
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + STOP_GRACE_S
+    for name, proc in reversed(children):
+        try:
+            proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop within %.0f s: killing it", name, STOP_GRACE_S)
+            proc.kill()
+            proc.wait()
+
+
+class _Terminate(Exception):
+    pass
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from detector.settings import from_args
+
+    from .security import check_bind
+
+    settings = from_args(args)
+    check_bind(settings.host, settings.token)
+    env = _child_env(settings)
+    cli = [sys.executable, "-m", "server.cli"]
+    plan = [("sim", [*cli, "sim", "serve"]), ("detector", [*cli, "detect"]),
+            ("dashboard", [*cli, "serve", *(["--no-3d"] if args.no_3d else [])])]
+
+    def on_term(signum: int, _frame: Any) -> None:
+        raise _Terminate(signum)
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    children: list[tuple[str, subprocess.Popen]] = []
+    try:
+        for name, argv in plan:
+            # own session: Ctrl-C reaches only us, and we stop the children in order
+            children.append((name, subprocess.Popen(argv, env=env, start_new_session=True)))
+        url = dashboard_url(settings.host, settings.port)
+        if not _wait_http(url + "api/health", 60.0, [p for _, p in children]):
+            dead = [f"{n} (exit {p.returncode})" for n, p in children if p.poll() is not None]
+            print(f"nullguard demo: services failed to start: {', '.join(dead) or 'timeout'}",
+                  file=sys.stderr)
+            return 1
+        print(url, flush=True)
+        while True:
+            for name, proc in children:
+                if proc.poll() is not None:
+                    print(f"nullguard demo: {name} exited with {proc.returncode}; stopping",
+                          file=sys.stderr)
+                    return 1
+            time.sleep(0.5)
+    except (KeyboardInterrupt, _Terminate):
+        return 0
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        stop_children(children)

@@ -1,0 +1,134 @@
+"""The dashboard's Zenoh side: subscribe to every robot's telemetry, query `info`, publish `cmd/*`.
+
+Callbacks run on Zenoh's threads. They only decode JSON and copy into the robot's `RobotFeed`
+under its lock; they never call Zenoh (which would deadlock) and never touch the asyncio loop.
+Queries and publications happen from the event loop or worker threads, never from a callback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import re
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from detector import wire
+from detector.errors import WireError
+
+from .buffers import DEFAULT_CAPACITY, RobotFeed
+
+log = logging.getLogger(__name__)
+
+#: topics the dashboard listens to, per robot
+TOPICS = ("state", "truth", "index", "alert", "status")
+#: the only command verbs the dashboard publishes (`<prefix>/robot/<id>/cmd/<verb>`)
+COMMAND_VERBS = ("inject", "wrench", "error", "scenario", "pause", "reset", "thresholds",
+                 "clear")
+#: a robot id is one key-expression chunk: no '/', no wildcards, no '$'
+ROBOT_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+def _decode(kind: str, payload: bytes) -> dict[str, Any]:
+    """Parse and validate one message with detector.wire; keep the plain JSON object."""
+    obj = wire.loads(payload, kind)
+    wire.MESSAGES[kind].from_obj(obj)  # raises WireError naming the bad field
+    return obj
+
+
+class ZenohHub:
+    """Owns the subscriptions of one open Zenoh session (the caller owns the session)."""
+
+    def __init__(self, session: zenoh.Session, prefix: str = "nullguard",
+                 capacity: int = DEFAULT_CAPACITY) -> None:
+        self.session = session
+        self.prefix = prefix.rstrip("/")
+        self.capacity = capacity
+        self._robots: dict[str, RobotFeed] = {}
+        self._robots_lock = threading.Lock()
+        self._subscribers: list[Any] = []
+        self.decode_errors = 0
+        self.on_new_robot: Callable[[str], None] | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        for topic in TOPICS:
+            key = f"{self.prefix}/robot/*/{topic}"
+            self._subscribers.append(
+                self.session.declare_subscriber(key, self._make_callback(topic)))
+        log.info("subscribed to %s/robot/*/{%s}", self.prefix, ",".join(TOPICS))
+
+    def stop(self) -> None:
+        for sub in self._subscribers:
+            with contextlib.suppress(zenoh.ZError):  # session already closed
+                sub.undeclare()
+        self._subscribers.clear()
+
+    # -- robots ------------------------------------------------------------------------------
+    def robots(self) -> dict[str, RobotFeed]:
+        with self._robots_lock:
+            return dict(self._robots)
+
+    def feed(self, robot_id: str) -> RobotFeed | None:
+        with self._robots_lock:
+            return self._robots.get(robot_id)
+
+    def _feed_for(self, robot_id: str) -> RobotFeed:
+        with self._robots_lock:
+            feed = self._robots.get(robot_id)
+            if feed is None:
+                feed = self._robots[robot_id] = RobotFeed(robot_id, self.capacity)
+                created = True
+            else:
+                created = False
+        if created and self.on_new_robot is not None:
+            self.on_new_robot(robot_id)  # must be cheap and must not call Zenoh
+        return feed
+
+    def _make_callback(self, topic: str) -> Callable[[zenoh.Sample], None]:
+        base = len(self.prefix) + len("/robot/")
+
+        def callback(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            robot_id = key[base:].split("/", 1)[0]
+            if not ROBOT_ID.match(robot_id):
+                return
+            try:
+                msg = _decode(topic, sample.payload.to_bytes())
+            except WireError as exc:
+                self.decode_errors += 1
+                log.debug("dropping %s: %s", key, exc)
+                return
+            feed = self._feed_for(robot_id)
+            getattr(feed, f"on_{topic}")(msg)
+
+        return callback
+
+    # -- queries and commands (never from a Zenoh callback) ---------------------------------
+    def query_info(self, robot_id: str, timeout_s: float = 2.0,
+                   detector: bool = False) -> dict[str, Any] | None:
+        """Ask `<prefix>/robot/<id>/info` (or `info/detector`); blocking: use a worker thread."""
+        key = f"{self.prefix}/robot/{robot_id}/info" + ("/detector" if detector else "")
+        kind = "detector_info" if detector else "info"
+        for reply in self.session.get(key, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                return _decode(kind, reply.ok.payload.to_bytes())
+            except WireError as exc:
+                log.warning("bad info reply on %s: %s", key, exc)
+        return None
+
+    def publish_command(self, robot_id: str, verb: str, body: dict[str, Any]) -> str:
+        """Encode one command with detector.wire and publish it; returns its key expression."""
+        if verb not in COMMAND_VERBS:
+            raise ValueError(f"unknown command verb {verb!r}")
+        if not ROBOT_ID.match(robot_id):
+            raise ValueError(f"bad robot id {robot_id!r}")
+        payload = wire.COMMANDS[verb].from_obj(body).to_json()
+        key = f"{self.prefix}/robot/{robot_id}/cmd/{verb}"
+        self.session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        return key

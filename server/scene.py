@@ -1,0 +1,266 @@
+"""The 3D view (Viser): the arm from its URDF, task-wrench and collision arrows, the hit link.
+
+Viser runs its own server thread and port; the page embeds it in an iframe. A display thread
+redraws at ~30 Hz from the newest `state` / `truth` / alert of the selected robot
+(`ViserUrdf.update_cfg` costs 4–7 ms, so never per sample). Meshes come from pybullet_data;
+`package://` URIs resolve against the URDF's folder. Arrows point INTO the robot: they end at
+the point of application, since F_e and F_c are forces the world applies on the robot.
+Viser is wxyz; nothing here converts quaternions (only rotation matrices and positions).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import threading
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+import yourdfpy
+from viser.extras import ViserUrdf
+
+from detector.errors import ModelError
+from detector.robots import PRESETS, robot_spec
+
+from .hub import ZenohHub
+
+log = logging.getLogger(__name__)
+
+DISPLAY_HZ = 30.0
+#: arrow length per newton [m/N] (50 N -> 0.2 m)
+ARROW_M_PER_N = 0.004
+#: pushes injected by clicking a link
+CLICK_FORCE_N = 60.0
+CLICK_DURATION_S = 0.2
+COLOR_FE = (40, 120, 255)
+COLOR_FC = (255, 150, 0)
+COLOR_HIT = (235, 40, 40)
+
+
+def _filename_handler(urdf_dir: Path, fname: str) -> str:
+    """`package://x/y.obj` -> <urdf dir>/x/y.obj (pybullet_data's convention), else yourdfpy's."""
+    if fname.startswith("package://"):
+        candidate = urdf_dir / fname[len("package://"):]
+        if candidate.exists():
+            return str(candidate)
+    return yourdfpy.filename_handler_magic(fname, dir=str(urdf_dir))
+
+
+def load_urdf(path: Path) -> yourdfpy.URDF:
+    if not path.is_file():
+        raise ModelError(f"URDF not found: {path}")
+    return yourdfpy.URDF.load(path, build_scene_graph=True, load_meshes=True,
+                              filename_handler=partial(_filename_handler, path.parent))
+
+
+def urdf_path_from_info(robot_id: str, info: dict[str, Any] | None) -> tuple[Path, str | None]:
+    """The URDF and end-effector frame a robot's `info` names (or its preset's)."""
+    info = info or {}
+    if info.get("urdf"):
+        return Path(info["urdf"]), info.get("ee_frame")
+    name = info.get("robot") or robot_id
+    if name not in PRESETS:
+        raise ModelError(f"robot {robot_id!r} gives no URDF and is not a preset")
+    spec = robot_spec(name)
+    return spec.urdf_path(), spec.ee_frame
+
+
+class _Arm:
+    """One loaded arm in the scene: URDF meshes plus a hidden red copy of every link."""
+
+    def __init__(self, server: viser.ViserServer, robot_id: str, path: Path,
+                 ee_frame: str | None) -> None:
+        self.robot_id = robot_id
+        self.urdf = load_urdf(path)
+        self.viser_urdf = ViserUrdf(server, self.urdf, root_node_name="/arm")
+        self.ee_frame = ee_frame if ee_frame in self.urdf.link_map else None
+        self.joint_names = list(self.viser_urdf.get_actuated_joint_names())
+        self.cfg = np.zeros(len(self.joint_names))
+        self.highlights: dict[str, list[Any]] = {}
+        self.mesh_links: list[tuple[Any, str]] = []
+        scene = self.urdf.scene
+        handles = list(self.viser_urdf._meshes)  # same order as scene.geometry (viser 1.1)
+        for handle, (geom, mesh) in zip(handles, scene.geometry.items(), strict=False):
+            link = scene.graph.transforms.parents[geom]
+            T = self.urdf.get_transform(geom, link)
+            m = mesh.copy()
+            m.apply_transform(T)
+            hl = server.scene.add_mesh_simple(
+                f"{handle.name}_hit", m.vertices, m.faces, color=COLOR_HIT, opacity=0.85,
+                visible=False)
+            self.highlights.setdefault(link, []).append(hl)
+            self.mesh_links.append((handle, link))
+
+    def set_q(self, names: list[str], q: list[float]) -> None:
+        index = {n: i for i, n in enumerate(names)}
+        for j, name in enumerate(self.joint_names):
+            if name in index and index[name] < len(q):
+                self.cfg[j] = q[index[name]]
+        self.viser_urdf.update_cfg(self.cfg)
+
+    def ee_position(self) -> np.ndarray | None:
+        if self.ee_frame is None:
+            return None
+        return np.asarray(self.urdf.get_transform(self.ee_frame, self.urdf.base_link))[:3, 3]
+
+    def highlight(self, link: str | None) -> None:
+        for name, handles in self.highlights.items():
+            for h in handles:
+                visible = name == link
+                if h.visible != visible:
+                    h.visible = visible
+
+    def remove(self) -> None:
+        for handles in self.highlights.values():
+            for h in handles:
+                h.remove()
+        self.viser_urdf.remove()
+
+
+class ArmScene:
+    """Viser server plus the display thread; thread-safe `select` / `offer`."""
+
+    def __init__(self, hub: ZenohHub, host: str = "127.0.0.1", port: int = 8081,
+                 click_to_push: bool = True) -> None:
+        self.hub = hub
+        self.host = host
+        self.port = port
+        self.click_to_push = click_to_push
+        self.server: viser.ViserServer | None = None
+        self.robot_id: str | None = None
+        self._arm: _Arm | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_seq: Any = None
+        self.frames = 0
+        self.update_seconds = 0.0
+
+    def start(self) -> None:
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner with its URL
+            server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        server.gui.configure_theme(control_layout="collapsible", show_logo=False,
+                                   dark_mode=False, brand_color=(40, 90, 200))
+        server.scene.set_up_direction("+z")
+        server.scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1,
+                              section_size=0.5, plane="xy")
+        server.initial_camera.position = (1.6, -1.3, 1.1)
+        server.initial_camera.look_at = (0.0, 0.0, 0.45)
+        self._fe = server.scene.add_arrows("/forces/F_e", np.zeros((1, 2, 3)), COLOR_FE,
+                                           shaft_radius=0.008, head_radius=0.02,
+                                           head_length=0.04, visible=False)
+        self._fc = server.scene.add_arrows("/forces/F_c", np.zeros((1, 2, 3)), COLOR_FC,
+                                           shaft_radius=0.01, head_radius=0.025,
+                                           head_length=0.05, visible=False)
+        self.server = server
+        self._thread = threading.Thread(target=self._run, name="viser-display", daemon=True)
+        self._thread.start()
+        log.debug("3D view on http://%s:%d", self.host, self.port)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self.server is not None:
+            self.server.stop()
+
+    # -- robot choice ------------------------------------------------------------------------
+    def offer(self, robot_id: str, info: dict[str, Any] | None) -> None:
+        """Show this robot if nothing is shown yet."""
+        if self.robot_id is None:
+            self.select(robot_id, info)
+
+    def select(self, robot_id: str, info: dict[str, Any] | None = None) -> None:
+        if robot_id == self.robot_id or self.server is None:
+            return
+        feed = self.hub.feed(robot_id)
+        if info is None and feed is not None:
+            info = feed.info
+        path, ee = urdf_path_from_info(robot_id, info)
+        t0 = time.perf_counter()
+        with self._lock:
+            if self._arm is not None:
+                self._arm.remove()
+                self._arm = None
+            arm = _Arm(self.server, robot_id, path, ee)
+            if self.click_to_push:
+                for handle, link in arm.mesh_links:
+                    handle.on_click(partial(self._on_click, robot_id, link))
+            self._arm = arm
+            self.robot_id = robot_id
+        log.info("3D view shows %s (%s), loaded in %.2f s", robot_id, path.name,
+                 time.perf_counter() - t0)
+
+    def _on_click(self, robot_id: str, link: str, event: Any) -> None:
+        direction = np.asarray(event.ray_direction, dtype=float)
+        direction /= max(np.linalg.norm(direction), 1e-9)
+        force = (CLICK_FORCE_N * direction).tolist()
+        key = self.hub.publish_command(robot_id, "inject", {
+            "link": link, "point": [0.0, 0.0, 0.0], "force": force,
+            "duration": CLICK_DURATION_S, "shape": "rect"})
+        event.client.add_notification("Push injected", f"{CLICK_FORCE_N:.0f} N on {link} "
+                                      f"({key})", auto_close_seconds=2.0)
+
+    # -- display thread ----------------------------------------------------------------------
+    def _run(self) -> None:
+        period = 1.0 / DISPLAY_HZ
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            next_t += period
+            try:
+                self._draw()
+            except Exception:
+                log.exception("3D view update failed")
+            delay = next_t - time.monotonic()
+            if delay < 0:
+                next_t = time.monotonic()
+            self._stop.wait(max(delay, 0.0))
+
+    def _draw(self) -> None:
+        robot_id = self.robot_id
+        feed = self.hub.feed(robot_id) if robot_id else None
+        if feed is None:
+            return
+        with feed.lock:
+            state = feed.last_state
+            truth = feed.last_truth
+            alert = feed.active_alert
+        t0 = time.perf_counter()
+        with self._lock:
+            arm = self._arm
+            if arm is None or arm.robot_id != robot_id:
+                return
+            if state is not None and state.get("seq", state.get("stamp")) != self._last_seq:
+                self._last_seq = state.get("seq", state.get("stamp"))
+                arm.set_q(list(state.get("name") or []), list(state.get("position") or []))
+            self._draw_forces(arm, truth)
+            hit = None
+            if alert is not None:
+                hit = alert.get("link") or ((truth or {}).get("collision") or {}).get("link")
+            arm.highlight(hit)
+        self.frames += 1
+        self.update_seconds += time.perf_counter() - t0
+
+    def _draw_forces(self, arm: _Arm, truth: dict[str, Any] | None) -> None:
+        truth = truth or {}
+        fe = truth.get("F_e")
+        ee = arm.ee_position()
+        if fe and ee is not None and np.linalg.norm(fe[:3]) > 0.5:
+            f = np.asarray(fe[:3], dtype=float)
+            self._fe.points = np.array([[ee - ARROW_M_PER_N * f, ee]], dtype=np.float32)
+            self._fe.visible = True
+        elif self._fe.visible:
+            self._fe.visible = False
+        col = truth.get("collision")
+        if col and col.get("point_world") and col.get("force_world"):
+            p = np.asarray(col["point_world"], dtype=float)
+            f = np.asarray(col["force_world"], dtype=float)
+            self._fc.points = np.array([[p - ARROW_M_PER_N * f, p]], dtype=np.float32)
+            self._fc.visible = True
+        elif self._fc.visible:
+            self._fc.visible = False

@@ -1,0 +1,54 @@
+"""Who may send commands: anyone on loopback, only token holders when bound elsewhere.
+
+The dashboard binds 127.0.0.1 by default. Binding any other address without a configured
+token is refused at start-up (`check_bind`); with a token, every control endpoint requires
+`Authorization: Bearer <token>` (or the `X-Nullguard-Token` header). There is no default
+token. A configured token is enforced on loopback too.
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+
+from fastapi import HTTPException, Request, status
+
+from detector.errors import ConfigError
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", "ip6-localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind(host: str, token: str | None) -> None:
+    """Refuse to expose the control endpoints beyond this machine without a token."""
+    if not is_loopback(host) and not token:
+        raise ConfigError(
+            f"binding the dashboard to {host!r} exposes its control endpoints: configure a "
+            "token (--token or NULLGUARD_TOKEN), or bind 127.0.0.1")
+    if token is not None and len(token) < 8:
+        raise ConfigError("the dashboard token must be at least 8 characters long")
+
+
+def token_required(request: Request) -> bool:
+    return bool(getattr(request.app.state, "token", None))
+
+
+def require_token(request: Request) -> None:
+    """FastAPI dependency of every control endpoint."""
+    expected: str | None = getattr(request.app.state, "token", None)
+    if not expected:
+        return
+    given = request.headers.get("x-nullguard-token")
+    auth = request.headers.get("authorization", "")
+    if given is None and auth.lower().startswith("bearer "):
+        given = auth[7:].strip()
+    if given is None or not hmac.compare_digest(given.encode(), expected.encode()):
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED,
+                            detail="control endpoints need the dashboard token",
+                            headers={"WWW-Authenticate": "Bearer"})
