@@ -62,6 +62,9 @@ class RobotModel:
         self.massless_links = massless_links
         self.ee_frame = ee_frame
         self._ee_id = self.frame_id(ee_frame)
+        # Views onto Pinocchio's own buffers (stable for the life of `data`): reading them
+        # once saves a NumPy wrapper per access on the hot path.
+        self._M, self._C, self._g = self.data.M, self.data.C, self.data.g
 
     # construction -------------------------------------------------------------------------
     @classmethod
@@ -179,11 +182,10 @@ class RobotModel:
         """
         model, data = self.model, self.data
         pin.computeCoriolisMatrix(model, data, q, dq)
-        pin.crba(model, data, q)
+        pin.crba(model, data, q)  # fills M fully (both triangles) in Pinocchio ≥ 3
         pin.computeGeneralizedGravity(model, data, q)
         J = pin.getFrameJacobian(model, data, self._ee_id, _LWA)
-        M = data.M
-        return Terms(M, data.C, data.g, J)
+        return Terms(self._M, self._C, self._g, J)
 
     def random_configuration(self, rng: np.random.Generator, margin: float = 0.05) -> np.ndarray:
         """A configuration uniform within the joint limits shrunk by `margin` of the range."""

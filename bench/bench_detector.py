@@ -1,0 +1,77 @@
+"""µs per `Detector.step` (iiwa and Panda) next to the straightforward implementation.
+
+Both run on the same seeded random-walk trajectory in one process, interleaved in blocks
+so that machine noise hits both alike; their τ_ext and N are asserted identical.
+Run: python -m bench.bench_detector [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from bench.baseline import NaiveDetector
+from bench.common import percentiles, time_each
+from detector import Detector, DetectorConfig, RobotModel
+
+
+def _trajectory(model: RobotModel, n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(seed)
+    q0 = model.random_configuration(rng, margin=0.3)
+    t = np.arange(n) * 1e-3
+    w = rng.uniform(0.3, 1.0, model.n)
+    q = q0 + 0.2 * np.sin(np.outer(t, w))
+    dq = 0.2 * w * np.cos(np.outer(t, w))
+    tau = np.array([model.gravity(qk) for qk in q[: min(n, 50)]])
+    tau = np.resize(tau, (n, model.n)) + rng.normal(0, 0.5, (n, model.n))
+    return t, q, dq, tau
+
+
+def bench_robot(name: str, n: int, blocks: int = 5) -> dict[str, object]:
+    model = RobotModel.preset(name)
+    cfg = DetectorConfig()
+    t, q, dq, tau = _trajectory(model, n)
+    fast, naive = Detector(model, cfg), NaiveDetector(model, float(np.max(cfg.gain)), cfg.dt)
+    # identical outputs on the whole trajectory (fresh instances, same samples)
+    for k in range(n):
+        a = fast.step(t[k], q[k], dq[k], tau[k])
+        r, N = naive.step(q[k], dq[k], tau[k])
+        np.testing.assert_allclose(a.tau_ext, r, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(a.N, N, rtol=1e-7, atol=1e-8)
+    times: dict[str, list[np.ndarray]] = {"detector": [], "baseline": []}
+    per = n // blocks
+    for b in range(blocks):
+        fast.reset()
+        naive.__init__(model, float(np.max(cfg.gain)), cfg.dt)  # type: ignore[misc]
+        sl = range(b * per, (b + 1) * per)
+        times["detector"].append(time_each(
+            lambda i, sl=sl: fast.step(t[sl[i]], q[sl[i]], dq[sl[i]], tau[sl[i]]), per, 200))
+        times["baseline"].append(time_each(
+            lambda i, sl=sl: naive.step(q[sl[i]], dq[sl[i]], tau[sl[i]]), per, 200))
+    det = percentiles(np.concatenate(times["detector"]))
+    base = percentiles(np.concatenate(times["baseline"]))
+    return {"robot": name, "samples": n, "detector_us": det, "baseline_us": base,
+            "speedup_p50": base["p50"] / det["p50"], "outputs_identical": True}
+
+
+def run(quick: bool = False) -> dict[str, object]:
+    n = 2000 if quick else 20000
+    return {"detector_step": [bench_robot(r, n) for r in ("iiwa", "panda")]}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--quick", action="store_true")
+    res = run(p.parse_args().quick)
+    for r in res["detector_step"]:  # type: ignore[union-attr]
+        d, b = r["detector_us"], r["baseline_us"]
+        print(f"{r['robot']:6s} Detector.step p50 {d['p50']:6.1f} µs p99 {d['p99']:6.1f} µs | "
+              f"baseline p50 {b['p50']:6.1f} µs p99 {b['p99']:6.1f} µs | "
+              f"speed-up {r['speedup_p50']:.1f}x")
+    print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,285 @@
+"""Decisions: observer + null-space index per sample, rules, thresholds and two alert levels.
+
+Rules (each reduces a sample to a ratio ρ = statistic / threshold; it fires when ρ > 1):
+
+- ``rows``: the paper's rule, max_i |N_i| / thr_i (thresholds on the rows of N, [Nm]).
+- ``score``: the normalized null-space score √(sᵀ Σ_s⁻¹ s) / thr (dimensionless).
+- ``residual``: the plain residual rule, max_i |τ_ext,i| / thr_i ([Nm]); blind to the
+  difference between a collision and the task wrench (the paper's method for free motion).
+- ``switching``: the paper's suggestion: ``residual`` while no contact task is expected,
+  ``score`` while one is (tell the detector with `set_contact_task` or per sample).
+
+Two levels, as industrial arms use them: ``contact`` (soft: ρ above `contact_ratio`, with
+hysteresis, never latched) and ``collision`` (hard: ρ > 1 for `debounce` samples; latched
+until `reset()`/`clear_latch()`, or released after `auto_reset_s` below threshold).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ._kernels import all_finite, detector_step
+from .errors import ConfigError, InputError
+from .model import RobotModel
+from .nullspace import task_rows
+from .observer import MomentumObserver
+
+RULES = ("score", "rows", "residual", "switching")
+BASE_RULES = ("score", "rows", "residual")
+
+Scalar = float | tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Everything that decides what the detector reports. Units: s, 1/s, Nm.
+
+    Thresholds given as one number apply to every joint / row; a tuple gives one per joint.
+    `noise_std` is the per-joint standard deviation of the τ_ext estimate's error, used to
+    normalize the score; `calibrate()` fits it and the thresholds from a recording.
+    """
+
+    dt: float = 1e-3
+    gain: Scalar = 800.0
+    rule: str = "score"
+    task_dims: str | tuple[int, ...] | None = None
+    rcond: float = 1e-6
+    noise_std: Scalar = 0.05
+    score_threshold: float = 5.0
+    row_threshold: Scalar = 0.15
+    residual_threshold: Scalar = 2.0
+    contact_ratio: float = 0.6
+    release_ratio: float = 0.8
+    debounce: int = 2
+    auto_reset_s: float | None = None
+    max_gap_s: float = 0.05
+    contact_task: bool = True
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise ConfigError(f"rule must be one of {RULES}, got {self.rule!r}")
+        for name in ("dt", "rcond", "score_threshold", "max_gap_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a positive number, got {v!r}")
+        for name in ("gain", "noise_std", "row_threshold", "residual_threshold"):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.ndim > 1 or v.size == 0 or not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise ConfigError(f"{name} must be positive (one value or one per joint), "
+                                  f"got {getattr(self, name)!r}")
+            if v.ndim == 1:  # normalize lists to tuples so the config stays hashable
+                object.__setattr__(self, name, tuple(float(x) for x in v))
+        if not 0 < self.contact_ratio <= 1:
+            raise ConfigError(f"contact_ratio must be in (0, 1], got {self.contact_ratio!r}")
+        if not 0 < self.release_ratio <= 1:
+            raise ConfigError(f"release_ratio must be in (0, 1], got {self.release_ratio!r}")
+        if not (isinstance(self.debounce, int) and self.debounce >= 1):
+            raise ConfigError(f"debounce must be an integer ≥ 1, got {self.debounce!r}")
+        if self.auto_reset_s is not None and not self.auto_reset_s > 0:
+            raise ConfigError(f"auto_reset_s must be positive or None, got {self.auto_reset_s!r}")
+        if np.max(np.asarray(self.gain)) * self.dt >= 1.0:
+            raise ConfigError(f"gain × dt must stay below 1 (gain {self.gain!r} 1/s, dt "
+                              f"{self.dt} s): the discrete observer would overshoot")
+        if isinstance(self.task_dims, list):
+            object.__setattr__(self, "task_dims", tuple(self.task_dims))
+        try:
+            task_rows(self.task_dims)
+        except InputError as exc:
+            raise ConfigError(f"task_dims: {exc}") from exc
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DetectorConfig:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown detector config fields: {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+class Event(NamedTuple):
+    """An alert edge: `level` 'contact' | 'collision', `edge` 'start' | 'end', at `stamp` [s];
+    `rule` that fired; peak score and peak ratio (statistic / threshold) over the episode."""
+
+    level: str
+    edge: str
+    stamp: float
+    rule: str
+    peak_score: float
+    peak_ratio: float
+
+
+class DetectionResult(NamedTuple):
+    """One sample's output. tau_ext, N: (n,) [Nm]; s: (k,) [Nm] null-space coordinates;
+    score: normalized score; ratios: statistic / threshold per base rule (score, rows,
+    residual); ratio / rule: those of the rule in charge of this sample."""
+
+    stamp: float
+    tau_ext: np.ndarray
+    N: np.ndarray
+    s: np.ndarray
+    score: float
+    threshold: float
+    ratios: tuple[float, float, float]
+    ratio: float
+    rule: str
+    contact: bool
+    collision: bool
+    cond: float
+    null_dim: int
+    events: tuple[Event, ...] = ()
+
+    @property
+    def fired(self) -> str | None:
+        """The rule that fired on this sample, or None."""
+        return self.rule if self.ratio > 1.0 else None
+
+
+def _vec(x: Any) -> np.ndarray:
+    return x if isinstance(x, np.ndarray) and x.dtype == np.float64 else np.asarray(x, float)
+
+
+def _per_joint(v: Scalar, n: int, name: str) -> np.ndarray:
+    a = np.broadcast_to(np.asarray(v, dtype=float), (n,)) if np.ndim(v) == 0 \
+        else np.asarray(v, dtype=float)
+    if a.shape != (n,):
+        raise ConfigError(f"{name} has {a.size} values for a {n}-joint robot")
+    return np.array(a)
+
+
+class Detector:
+    """Observer + null-space index + decision for one robot, one sample at a time."""
+
+    def __init__(self, model: RobotModel, config: DetectorConfig | None = None):
+        self.model = model
+        self.configure(config or DetectorConfig())
+        self._contact_task = self.config.contact_task
+        self.reset()
+
+    def configure(self, config: DetectorConfig) -> None:
+        """Apply a new configuration; thresholds change at once, the observer keeps running
+        unless its gain or step changed."""
+        n = self.model.n
+        old = getattr(self, "config", None)
+        self.config = config
+        self._rows = list(task_rows(config.task_dims))
+        if len(self._rows) >= n:
+            raise ConfigError(f"a {len(self._rows)}-D task leaves no null space on a {n}-DOF arm")
+        self._all_rows = self._rows == list(range(6))
+        self._no_basis = np.zeros((0, 0))
+        if old is None or old.gain != config.gain or old.dt != config.dt:
+            self.observer = MomentumObserver(self.model, np.asarray(config.gain), config.dt)
+        self._params = np.vstack([
+            self.observer.K,
+            _per_joint(config.noise_std, n, "noise_std") ** 2,
+            _per_joint(config.row_threshold, n, "row_threshold"),
+            _per_joint(config.residual_threshold, n, "residual_threshold")])
+
+    def set_contact_task(self, expected: bool) -> None:
+        """Tell the `switching` rule whether a contact task is expected now."""
+        self._contact_task = bool(expected)
+
+    def reset(self) -> None:
+        """Restart the observer at the next sample and clear every alert state."""
+        self.observer.reset()
+        self._last_stamp: float | None = None
+        self._contact = False
+        self._collision = False
+        self._above = 0
+        self._below_since: float | None = None
+        self._peak = {"contact": (0.0, 0.0), "collision": (0.0, 0.0)}
+        self._basis_prev: np.ndarray | None = None
+
+    def clear_latch(self, stamp: float | None = None) -> Event | None:
+        """Release a latched collision; returns its end event (None if none was latched)."""
+        if not self._collision:
+            return None
+        self._collision = False
+        self._above = 0
+        ps, pr = self._peak["collision"]
+        t = self._last_stamp if stamp is None else stamp
+        return Event("collision", "end", float(t or 0.0), self._active_rule(), ps, pr)
+
+    def _active_rule(self) -> str:
+        if self.config.rule != "switching":
+            return self.config.rule
+        return "score" if self._contact_task else "residual"
+
+    def step(self, stamp: float, q: Any, dq: Any, tau_m: Any,
+             contact_task: bool | None = None) -> DetectionResult:
+        """Process one sample: stamp [s], q [rad], q̇ [rad/s], τ_m [Nm] (applied from this
+        sample to the next). Raises InputError on malformed input without changing state."""
+        model, cfg, obs = self.model, self.config, self.observer
+        q, dq, tau_m = _vec(q), _vec(dq), _vec(tau_m)
+        n = model.n
+        if q.shape != (n,) or dq.shape != (n,) or tau_m.shape != (n,) \
+                or not all_finite(q, dq, tau_m) or not math.isfinite(stamp):
+            for name, a in (("q", q), ("dq", dq), ("tau_m", tau_m)):
+                model.check(a, name)
+            raise InputError(f"stamp must be finite, got {stamp!r}")
+        stamp = float(stamp)
+        if contact_task is not None:
+            self._contact_task = bool(contact_task)
+        h, init = 0.0, not obs.initialized
+        if self._last_stamp is not None:
+            h = stamp - self._last_stamp
+            if not 0.0 < h <= cfg.max_gap_s:  # time went back or a gap: physics restarts
+                init = True
+        self._last_stamp = stamp
+
+        t = model.terms(q, dq)
+        prev = self._basis_prev
+        basis, s, N, score, rows, res, _rank, cond = detector_step(
+            t.M, t.C, t.g, t.J if self._all_rows else t.J[self._rows], dq, tau_m, h, init,
+            self._no_basis if prev is None else prev, cfg.rcond, obs.state, self._params)
+        self._basis_prev = basis
+        obs.initialized = True
+        r = obs.r.copy()
+        ratios = (score / cfg.score_threshold, rows, res)
+        rule = self._active_rule()
+        ratio = ratios[BASE_RULES.index(rule)]
+        events = self._decide(stamp, ratio, score, rule)
+        r.flags.writeable = False
+        N.flags.writeable = False
+        return DetectionResult(stamp, r, N, s, score, cfg.score_threshold, ratios, ratio, rule,
+                               self._contact, self._collision, cond, basis.shape[1], events)
+
+    def _decide(self, stamp: float, ratio: float, score: float, rule: str) -> tuple[Event, ...]:
+        cfg = self.config
+        if not (self._contact or self._collision or self._above) \
+                and ratio <= cfg.contact_ratio and ratio <= 1.0:
+            return ()  # the common quiet sample
+        events: list[Event] = []
+        for level in ("contact", "collision"):
+            ps, pr = self._peak[level]
+            self._peak[level] = (max(ps, score), max(pr, ratio))
+        on, off = cfg.contact_ratio, cfg.contact_ratio * cfg.release_ratio
+        if not self._contact and ratio > on:
+            self._contact = True
+            self._peak["contact"] = (score, ratio)
+            events.append(Event("contact", "start", stamp, rule, score, ratio))
+        elif self._contact and ratio < off:
+            self._contact = False
+            ps, pr = self._peak["contact"]
+            events.append(Event("contact", "end", stamp, rule, ps, pr))
+        self._above = self._above + 1 if ratio > 1.0 else 0
+        if not self._collision and self._above >= cfg.debounce:
+            self._collision = True
+            self._below_since = None
+            self._peak["collision"] = (score, ratio)
+            events.append(Event("collision", "start", stamp, rule, score, ratio))
+        elif self._collision and cfg.auto_reset_s is not None:
+            if ratio < cfg.release_ratio:
+                self._below_since = stamp if self._below_since is None else self._below_since
+                if stamp - self._below_since >= cfg.auto_reset_s:
+                    end = self.clear_latch(stamp)
+                    if end is not None:
+                        events.append(end)
+            else:
+                self._below_since = None
+        return tuple(events)
