@@ -1,0 +1,598 @@
+"""`nullguard detect`: the detector as a Zenoh service, one `Detector` per robot.
+
+Thin adapter; the numerics stay in `detector.decision`. Data flow:
+
+    <prefix>/robot/*/state ──RingChannel──▶ worker thread ──▶ Detector.step ──▶ index, alert
+    cmd/thresholds, cmd/clear, info/detector ──channels──▶ control thread ──▶ status (1 Hz)
+
+Zenoh callbacks never call Zenoh: every subscriber / queryable uses a channel handler and our
+own threads publish. The ring channel drops the oldest samples if the worker falls behind;
+such losses show up as gaps in `seq` (`dropped`), and the latency above the lowest latency
+seen (`lag`) raises the `lagging` flag, logged and on the status topic.
+
+Clock assumption: `state.stamp` is the wall clock (Unix time) of the publishing machine;
+`e2e_s = time.time() at publish − stamp` is only meaningful when both clocks agree (same
+machine, or NTP/PTP); `lagging` uses latency minus its minimum, so a constant offset between
+clocks does not raise it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import wire
+from .decision import DetectionResult, Detector, DetectorConfig, Event
+from .errors import ConfigError, ModelError, NullguardError, WireError
+from .model import RobotModel
+from .robots import PRESETS, robot_spec
+from .settings import Settings
+from .transport import Keys, open_session
+
+log = logging.getLogger("nullguard.detect")
+
+RING_CAPACITY = 20000  # samples buffered between Zenoh and the worker (2 s of 10 robots)
+PENDING_CAPACITY = 5000  # samples kept per robot while its model is being resolved
+RETRY_INFO_S = 5.0
+
+
+class _RateLog:
+    """Log the first occurrence of each (robot, reason), then at most one line per `period`."""
+
+    def __init__(self, period: float = 5.0):
+        self.period = period
+        self._last: dict[tuple[str, str], tuple[float, int]] = {}
+
+    def __call__(self, robot: str, reason: str, msg: str, level: int = logging.WARNING) -> None:
+        now = time.monotonic()
+        last, skipped = self._last.get((robot, reason), (-1e9, 0))
+        if now - last >= self.period:
+            more = f" (+{skipped} more since last report)" if skipped else ""
+            log.log(level, "robot %s: %s: %s%s", robot, reason, msg, more)
+            self._last[(robot, reason)] = (now, 0)
+        else:
+            self._last[(robot, reason)] = (last, skipped + 1)
+
+
+@dataclass
+class RobotStream:
+    """Bookkeeping of one robot's sample stream (no I/O)."""
+
+    robot_id: str
+    detector: Detector | None = None
+    model: RobotModel | None = None
+    source: str = "none"
+    samples: int = 0
+    invalid: int = 0
+    dropped: int = 0
+    late: int = 0
+    out_of_order: int = 0
+    duplicates: int = 0
+    restarts: int = 0
+    gaps: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+    lagging: bool = False
+    last_error: str | None = None
+    last_seq: int | None = None
+    last_stamp: float | None = None
+    min_e2e: float = float("inf")
+    contact: bool = False
+    collision: bool = False
+    # window since the last status message
+    e2e: list[float] = field(default_factory=list)
+    compute: list[float] = field(default_factory=list)
+    # model resolution
+    pending: deque = field(default_factory=lambda: deque(maxlen=PENDING_CAPACITY))
+    resolving: bool = False
+    failed_at: float | None = None
+    perms: dict[tuple[str, ...], np.ndarray | None] = field(default_factory=dict)
+    threshold: wire.Threshold | None = None
+
+    def count_invalid(self, reason: str, msg: str) -> None:
+        self.invalid += 1
+        self.errors[reason] = self.errors.get(reason, 0) + 1
+        self.last_error = msg
+
+
+class DetectorService:
+    """Subscribes to every robot's state, publishes index / alert / status per robot."""
+
+    def __init__(self, settings: Settings, session: Any = None,
+                 config: DetectorConfig | None = None):
+        import zenoh
+
+        self._zenoh = zenoh
+        self.settings = settings
+        self.keys = Keys(settings.prefix)
+        self._own_session = session is None
+        self.session = session if session is not None else open_session(settings, "detector")
+        try:
+            self.config = config or DetectorConfig.from_dict(settings.detector_config_dict())
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"detector_config: {exc}") from exc
+        self.streams: dict[str, RobotStream] = {}
+        self._resolved: queue.SimpleQueue = queue.SimpleQueue()
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._ratelog = _RateLog()
+        self._pubs: dict[tuple[str, str], Any] = {}
+        self._lock = threading.Lock()  # guards self.streams' dict and the publisher cache
+        self._threads: list[threading.Thread] = []
+        self._state_sub = None
+        self._cmd_sub = None
+        self._queryable = None
+
+    # lifecycle ----------------------------------------------------------------------------
+    def start(self) -> DetectorService:
+        zenoh = self._zenoh
+        _warm_up(None, self.config)
+        self._state_sub = self.session.declare_subscriber(
+            self.keys.state("*"), zenoh.handlers.RingChannel(RING_CAPACITY))
+        self._cmd_sub = self.session.declare_subscriber(
+            self.keys.cmd("*", "*"), zenoh.handlers.FifoChannel(256))
+        self._queryable = self.session.declare_queryable(
+            self.keys.detector_info("*"), zenoh.handlers.FifoChannel(64))
+        for target, name in ((self._work, "detect-worker"), (self._control, "detect-control")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("detector listening on %s", self.keys.state("*"))
+        return self
+
+    def stop(self) -> None:
+        """Undeclare everything, join the threads and close the session (if we opened it)."""
+        self._stop.set()
+        for ent in (self._state_sub, self._cmd_sub, self._queryable):
+            if ent is not None:
+                with contextlib.suppress(Exception):  # already undeclared / session closed
+                    ent.undeclare()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        with self._lock:
+            pubs, self._pubs = list(self._pubs.values()), {}
+        for p in pubs:
+            with contextlib.suppress(Exception):
+                p.undeclare()
+        if self._own_session:
+            self.session.close()
+
+    def run(self, stop: threading.Event) -> None:
+        """Start, wait until `stop` is set, then stop."""
+        self.start()
+        try:
+            while not stop.wait(0.2):
+                if not all(t.is_alive() for t in self._threads):
+                    raise NullguardError("a detector thread died; see the log")
+        finally:
+            self.stop()
+
+    # publishing ---------------------------------------------------------------------------
+    def _pub(self, robot_id: str, topic: str):
+        key = (robot_id, topic)
+        pub = self._pubs.get(key)
+        if pub is None:
+            zenoh = self._zenoh
+            reliable = topic in ("alert", "status")
+            with self._lock:
+                pub = self._pubs.get(key)
+                if pub is None:
+                    pub = self.session.declare_publisher(
+                        self.keys.robot(robot_id, topic),
+                        encoding=zenoh.Encoding.APPLICATION_JSON,
+                        congestion_control=(zenoh.CongestionControl.BLOCK if reliable
+                                            else zenoh.CongestionControl.DROP),
+                        express=not reliable)
+                    self._pubs[key] = pub
+        return pub
+
+    # worker: the hot path -------------------------------------------------------------------
+    def _work(self) -> None:
+        try:
+            for sample in self._state_sub:  # ends when the subscriber is undeclared
+                t_recv = time.time()
+                try:
+                    robot_id, _ = self.keys.parse(sample.key_expr)
+                except ValueError:
+                    continue
+                self._drain_control()
+                self._on_state(robot_id, sample.payload.to_bytes(), t_recv)
+                if self._stop.is_set():
+                    break
+        except Exception:
+            if not self._stop.is_set():
+                log.exception("detector worker crashed")
+                raise
+
+    def _drain_control(self) -> None:
+        while True:
+            try:
+                robot_id, result = self._resolved.get_nowait()
+            except queue.Empty:
+                break
+            self._install(robot_id, result)
+        while True:
+            try:
+                robot_id, msg = self._commands.get_nowait()
+            except queue.Empty:
+                break
+            self._apply_command(robot_id, msg)
+
+    def _stream(self, robot_id: str) -> RobotStream:
+        st = self.streams.get(robot_id)
+        if st is None:
+            with self._lock:
+                st = self.streams[robot_id] = RobotStream(robot_id)
+            log.info("robot %s: first sample", robot_id)
+        return st
+
+    def _on_state(self, robot_id: str, payload: bytes, t_recv: float) -> None:
+        st = self._stream(robot_id)
+        try:
+            msg = wire.State.from_json(payload)
+        except WireError as exc:
+            reason = wire.error_reason(exc)
+            st.count_invalid(reason, str(exc))
+            self._ratelog(robot_id, reason, str(exc))
+            return
+        if st.detector is None:
+            st.pending.append((msg, t_recv))
+            now = time.monotonic()
+            if not st.resolving and (st.failed_at is None or now - st.failed_at > RETRY_INFO_S):
+                st.resolving = True
+                threading.Thread(target=self._resolve, args=(robot_id, msg.name),
+                                 name=f"resolve-{robot_id}", daemon=True).start()
+            return
+        self._process(st, msg, t_recv)
+
+    def _process(self, st: RobotStream, msg: wire.State, t_recv: float) -> None:
+        det = st.detector
+        assert det is not None and st.model is not None
+        rid = st.robot_id
+        # joint names: any order, but exactly the model's joints
+        perm = st.perms.get(msg.name, False)
+        if perm is False:
+            perm = _permutation(msg.name, st.model.joint_names)
+            if len(st.perms) < 16:
+                st.perms[msg.name] = perm
+        if perm is None:
+            unknown = sorted(set(msg.name) - set(st.model.joint_names))
+            missing = sorted(set(st.model.joint_names) - set(msg.name))
+            text = f"joint names do not match the model: unknown {unknown}, missing {missing}"
+            st.count_invalid("unknown_joints", text)
+            self._ratelog(rid, "unknown_joints", text)
+            return
+        q, dq, tau = msg.position, msg.velocity, msg.effort
+        if perm is not True:
+            q, dq, tau = q[perm], dq[perm], tau[perm]
+        # sequence and time
+        events: list[Event] = []
+        if st.last_seq is not None:
+            if msg.seq == st.last_seq:
+                st.duplicates += 1
+                self._ratelog(rid, "duplicate", f"seq {msg.seq} received twice; dropped",
+                              logging.INFO)
+                return
+            if msg.seq < st.last_seq:
+                if msg.seq == 0 or msg.stamp > st.last_stamp:
+                    st.restarts += 1
+                    self._ratelog(rid, "restart", f"seq went back {st.last_seq} → {msg.seq}: "
+                                  "robot restarted, observer re-initialized", logging.INFO)
+                    events.extend(self._end_events(st, msg.stamp, "restart"))
+                    det.reset()
+                    st.min_e2e = float("inf")
+                else:
+                    st.out_of_order += 1
+                    self._ratelog(rid, "out_of_order", f"seq {msg.seq} after {st.last_seq}; "
+                                  "dropped")
+                    return
+            else:
+                if msg.stamp <= st.last_stamp:
+                    text = f"stamp {msg.stamp!r} not after {st.last_stamp!r} at seq {msg.seq}"
+                    st.count_invalid("stamp", text)
+                    self._ratelog(rid, "stamp", text)
+                    return
+                if msg.seq > st.last_seq + 1:
+                    st.dropped += msg.seq - st.last_seq - 1
+                    self._ratelog(rid, "dropped", f"{msg.seq - st.last_seq - 1} samples "
+                                  f"missing before seq {msg.seq}")
+                if msg.stamp - st.last_stamp > det.config.max_gap_s:
+                    st.gaps += 1  # Detector.step re-initializes its observer on this gap
+                    self._ratelog(rid, "gap", f"{msg.stamp - st.last_stamp:.3f} s without "
+                                  f"samples before seq {msg.seq}: observer re-initialized",
+                                  logging.INFO)
+        t0 = time.perf_counter()
+        try:
+            res = det.step(msg.stamp, q, dq, tau)
+        except NullguardError as exc:
+            st.count_invalid("model", str(exc))
+            self._ratelog(rid, "model", str(exc))
+            return
+        compute = time.perf_counter() - t0
+        st.last_seq, st.last_stamp = msg.seq, msg.stamp
+        st.samples += 1
+        if t_recv - msg.stamp > self.settings.late_after:
+            st.late += 1
+        events.extend(res.events)
+        self._publish(st, msg, res, compute, events)
+
+    def _publish(self, st: RobotStream, msg: wire.State, res: DetectionResult, compute: float,
+                 events: list[Event]) -> None:
+        st.contact, st.collision = res.contact, res.collision
+        thr = st.threshold or _threshold(st.detector)
+        st.threshold = thr
+        flags = wire.Flags(bool(res.contact), bool(res.collision), res.fired,
+                           float(res.cond) if np.isfinite(res.cond) else None, int(res.null_dim))
+        e2e = time.time() - msg.stamp
+        index = wire.Index(msg.stamp, msg.seq, res.tau_ext, res.N, res.s, float(res.score), thr,
+                           flags, wire.Latency(compute, e2e))
+        self._pub(st.robot_id, "index").put(index.to_json())
+        for ev in events:
+            alert = wire.Alert(ev.stamp, msg.seq, ev.level, ev.edge, ev.rule,
+                               float(ev.peak_score), None)
+            self._pub(st.robot_id, "alert").put(alert.to_json())
+            log.info("robot %s: %s %s at %.3f (rule %s, peak score %.2f)", st.robot_id,
+                     ev.level, ev.edge, ev.stamp, ev.rule, ev.peak_score)
+        st.e2e.append(e2e)
+        st.compute.append(compute)
+        st.min_e2e = min(st.min_e2e, e2e)
+        lag = e2e - st.min_e2e
+        if not st.lagging and lag > self.settings.lag_after:
+            st.lagging = True
+            st.last_error = f"lagging: {lag * 1e3:.0f} ms behind the stream"
+            log.warning("robot %s: LAGGING, %.0f ms behind (latency %.1f ms)", st.robot_id,
+                        lag * 1e3, e2e * 1e3)
+        elif st.lagging and lag < 0.5 * self.settings.lag_after:
+            st.lagging = False
+            log.warning("robot %s: caught up (latency %.1f ms)", st.robot_id, e2e * 1e3)
+
+    def _end_events(self, st: RobotStream, stamp: float, rule: str) -> list[Event]:
+        out = []
+        for level, active in (("contact", st.contact), ("collision", st.collision)):
+            if active:
+                out.append(Event(level, "end", stamp, rule, 0.0, 0.0))
+        st.contact = st.collision = False
+        return out
+
+    # model resolution (own thread per new robot; may call Zenoh: not a callback) ------------
+    def _resolve(self, robot_id: str, names: tuple[str, ...]) -> None:
+        try:
+            result: Any = self._model_checked(robot_id, names)
+        except Exception as exc:  # reported on the worker thread
+            result = exc
+        self._resolved.put((robot_id, result))
+
+    def _model_for(self, robot_id: str, names: tuple[str, ...]) -> tuple[RobotModel, str]:
+        info, why = None, "no reply"
+        try:
+            replies = self.session.get(self.keys.info(robot_id),
+                                       timeout=self.settings.info_timeout)
+            for reply in replies:
+                if reply.ok is None:
+                    why = f"error reply: {reply.err.payload.to_string()}"
+                    continue
+                try:
+                    info = wire.Info.from_json(reply.ok.payload.to_bytes())
+                    break
+                except WireError as exc:
+                    why = str(exc)
+        except Exception as exc:
+            why = f"query failed: {exc}"
+        errors = []
+        if info is not None:
+            try:
+                model = RobotModel.from_urdf(info.urdf, info.ee_frame, info.locked_joints)
+                model.name = info.robot
+                return model, "info"
+            except ModelError as exc:
+                errors.append(f"info's URDF: {exc}")
+            if info.robot in PRESETS:
+                return RobotModel.preset(info.robot), "preset"
+        else:
+            errors.append(f"info query {self.keys.info(robot_id)}: {why}")
+        s = self.settings
+        if s.robot:
+            spec = robot_spec(s.robot, s.ee_frame, s.locked_joint_tuple())
+            model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
+            model.name = spec.name
+            return model, "preset"
+        for name in PRESETS:  # a preset whose joints are exactly the sample's
+            model = RobotModel.preset(name)
+            if set(model.joint_names) == set(names):
+                return model, "preset"
+        raise ModelError("; ".join(errors) + "; no --robot given and no preset has joints "
+                         f"{list(names)}")
+
+    def _model_checked(self, robot_id: str, names: tuple[str, ...]):
+        model, source = self._model_for(robot_id, names)
+        _warm_up(model, self.config)
+        return model, source
+
+    def _install(self, robot_id: str, result: Any) -> None:
+        st = self._stream(robot_id)
+        st.resolving = False
+        if isinstance(result, Exception):
+            st.failed_at = time.monotonic()
+            n = len(st.pending)
+            st.pending.clear()
+            text = f"no model ({result}); {n} samples discarded, retrying in {RETRY_INFO_S:g} s"
+            st.errors["model"] = st.errors.get("model", 0) + n
+            st.invalid += n
+            st.last_error = text
+            log.error("robot %s: %s", robot_id, text)
+            return
+        model, source = result
+        st.model, st.source = model, source
+        try:
+            st.detector = Detector(model, self.config)
+        except NullguardError as exc:
+            st.failed_at = time.monotonic()
+            st.last_error = f"detector config does not fit {model.name}: {exc}"
+            log.error("robot %s: %s", robot_id, st.last_error)
+            st.pending.clear()
+            return
+        log.info("robot %s: detector ready (%s from %s, %d joints, ee %s); %d buffered samples",
+                 robot_id, model.name, source, model.n, model.ee_frame, len(st.pending))
+        pending = list(st.pending)
+        st.pending.clear()
+        for msg, t_recv in pending:
+            self._process(st, msg, t_recv)
+
+    # commands (applied on the worker thread, between samples) -------------------------------
+    def _apply_command(self, robot_id: str, msg: wire.Message) -> None:
+        st = self.streams.get(robot_id)
+        if st is None or st.detector is None:
+            log.warning("robot %s: %s ignored: no detector for this robot yet", robot_id,
+                        msg.KIND)
+            return
+        det = st.detector
+        if isinstance(msg, wire.Thresholds):
+            changes: dict[str, Any] = {}
+            if msg.score is not None:
+                changes["score_threshold"] = float(msg.score)
+            for field_name, v in (("row_threshold", msg.rows),
+                                  ("residual_threshold", msg.residual)):
+                if v is not None:
+                    changes[field_name] = float(v[0]) if len(v) == 1 else tuple(map(float, v))
+            try:
+                det.configure(dataclasses.replace(det.config, **changes))
+            except NullguardError as exc:
+                st.last_error = f"cmd/thresholds rejected: {exc}"
+                log.warning("robot %s: %s", robot_id, st.last_error)
+                return
+            st.threshold = None
+            log.info("robot %s: thresholds changed: %s", robot_id, changes)
+        elif isinstance(msg, wire.Clear):
+            ev = det.clear_latch()
+            if ev is not None and st.last_seq is not None:
+                st.collision = False
+                alert = wire.Alert(ev.stamp, st.last_seq, ev.level, ev.edge, "clear",
+                                   float(ev.peak_score), None)
+                self._pub(robot_id, "alert").put(alert.to_json())
+
+    # control thread: commands, queries, status ----------------------------------------------
+    def _control(self) -> None:
+        next_status = time.monotonic() + self.settings.status_period
+        while not self._stop.is_set():
+            busy = False
+            sample = self._cmd_sub.try_recv() if self._cmd_sub is not None else None
+            if sample is not None:
+                busy = True
+                self._on_command(sample)
+            query = self._queryable.try_recv() if self._queryable is not None else None
+            if query is not None:
+                busy = True
+                self._on_query(query)
+            now = time.monotonic()
+            if now >= next_status:
+                next_status = now + self.settings.status_period
+                self.publish_status()
+            if not busy:
+                self._stop.wait(0.01)
+
+    def _on_command(self, sample: Any) -> None:
+        try:
+            robot_id, topic = self.keys.parse(sample.key_expr)
+        except ValueError:
+            return
+        verb = topic.removeprefix("cmd/")
+        if verb not in ("thresholds", "clear"):
+            return  # commands for the simulator
+        try:
+            msg = wire.decode_command(verb, sample.payload.to_bytes())
+        except WireError as exc:
+            log.warning("robot %s: bad cmd/%s: %s", robot_id, verb, exc)
+            return
+        self._commands.put((robot_id, msg))
+
+    def _on_query(self, query: Any) -> None:
+        zenoh = self._zenoh
+        selector = zenoh.KeyExpr(str(query.key_expr))
+        with self._lock:
+            streams = list(self.streams.values())
+        for st in streams:
+            if st.detector is None or st.model is None:
+                continue
+            key = self.keys.detector_info(st.robot_id)
+            if not selector.intersects(zenoh.KeyExpr(key)):
+                continue
+            info = wire.DetectorInfo(st.model.name, st.model.joint_names, st.model.ee_frame,
+                                     st.source, st.detector.config.to_dict(),
+                                     _threshold(st.detector))
+            query.reply(key, info.to_json(), encoding=zenoh.Encoding.APPLICATION_JSON)
+        query.drop()
+
+    def status_of(self, st: RobotStream) -> wire.Status:
+        e2e, comp = np.array(st.e2e), np.array(st.compute)
+        st.e2e, st.compute = [], []  # swap the window (the worker appends to the new lists)
+
+        def pct(a: np.ndarray, p: float) -> float | None:
+            return float(np.percentile(a, p)) if a.size else None
+
+        return wire.Status(
+            time.time(), st.samples, st.invalid, st.dropped, st.late, st.out_of_order,
+            st.duplicates, st.restarts, st.lagging, pct(e2e, 50), pct(e2e, 99), pct(comp, 99),
+            st.last_error, gaps=st.gaps, compute_p50_s=pct(comp, 50),
+            latency_max_s=float(e2e.max()) if e2e.size else None, errors=dict(st.errors),
+            ready=st.detector is not None)
+
+    def publish_status(self) -> None:
+        with self._lock:
+            streams = list(self.streams.values())
+        for st in streams:
+            status = self.status_of(st)
+            self._pub(st.robot_id, "status").put(status.to_json())
+            if status.lagging or (status.latency_p99_s and status.latency_p99_s > 0.01):
+                log.warning("robot %s: %d samples, latency p99 %.1f ms, lagging=%s",
+                            st.robot_id, status.samples, (status.latency_p99_s or 0) * 1e3,
+                            status.lagging)
+
+
+def _warm_up(model: RobotModel | None, config: DetectorConfig) -> None:
+    """Run a throwaway Detector for two samples so that Numba compiles (or loads its cache)
+    before real samples arrive, not on the worker's first sample."""
+    try:
+        model = model or RobotModel.preset("iiwa")
+        det = Detector(model, config)
+    except NullguardError:
+        return
+    q = 0.5 * (model.lower + model.upper)
+    tau = model.gravity(q)
+    for k in range(2):
+        det.step(k * config.dt, q, np.zeros(model.n), tau)
+
+
+def _permutation(names: tuple[str, ...], model_names: tuple[str, ...]):
+    """True if `names` is the model's order, an index array reordering to it, None if the
+    sets differ."""
+    if names == model_names:
+        return True
+    if set(names) != set(model_names) or len(names) != len(model_names):
+        return None
+    where = {n: i for i, n in enumerate(names)}
+    return np.array([where[n] for n in model_names])
+
+
+def _threshold(det: Detector | None) -> wire.Threshold:
+    if det is None:
+        return wire.Threshold()
+    cfg, n = det.config, det.model.n
+
+    def vec(v: Any) -> np.ndarray:
+        return np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy()
+
+    return wire.Threshold(float(cfg.score_threshold), vec(cfg.row_threshold),
+                          vec(cfg.residual_threshold))
+
+
+def serve(settings: Settings, stop: threading.Event) -> None:
+    """Run the detector until `stop` is set (the CLI sets it on SIGINT / SIGTERM)."""
+    DetectorService(settings).run(stop)
