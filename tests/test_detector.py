@@ -1,0 +1,259 @@
+"""Detector: equals its references, rules, alert levels, bad input, calibration, replay."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from detector import (
+    ConfigError,
+    Detector,
+    DetectorConfig,
+    InputError,
+    MomentumObserver,
+    RobotModel,
+    calibrate,
+    collision_index,
+    detectability,
+    null_space,
+    replay,
+)
+
+
+def _moving(model: RobotModel, n: int, seed: int = 0, noise: float = 0.0):
+    """A smooth trajectory with exact inverse-dynamics torques minus a known τ_ext."""
+    rng = np.random.default_rng(seed)
+    q0 = model.random_configuration(rng, margin=0.3)
+    w = rng.uniform(0.5, 1.5, model.n)
+    t = np.arange(n) * 1e-3
+    q = q0 + 0.3 * np.sin(np.outer(t, w))
+    dq = 0.3 * w * np.cos(np.outer(t, w))
+    ddq = -0.3 * w**2 * np.sin(np.outer(t, w))
+    tau = np.array([model.inverse_dynamics(*x) for x in zip(q, dq, ddq, strict=True)])
+    return t, q, dq, tau + rng.normal(0, noise, tau.shape) if noise else tau
+
+
+def test_step_equals_reference_observer_and_index(robot: RobotModel) -> None:
+    t, q, dq, tau = _moving(robot, 400, noise=0.3)
+    det, obs = Detector(robot), MomentumObserver(robot, 800.0, 1e-3)
+    for k in range(len(t)):
+        res = det.step(t[k], q[k], dq[k], tau[k])
+        r = obs.update(q[k], dq[k], tau[k])
+        np.testing.assert_allclose(res.tau_ext, r, rtol=1e-10, atol=1e-10)
+        ref = collision_index(robot.frame_jacobian(q[k]), r)
+        np.testing.assert_allclose(res.N, ref.N, atol=1e-9)
+        assert res.null_dim == 1 and res.cond == pytest.approx(ref.cond, rel=1e-9)
+    assert not res.tau_ext.flags.writeable and not res.N.flags.writeable
+
+
+def test_s_keeps_its_sign_along_a_trajectory(iiwa: RobotModel) -> None:
+    """The QR's sign is arbitrary; the detector orients the basis continuously."""
+    t, q, dq, tau = _moving(iiwa, 1500)
+    det = Detector(iiwa)
+    F_c = np.array([0.0, 30.0, 0.0])
+    s = []
+    for k in range(len(t)):
+        tau_c = iiwa.point_jacobian(q[k], "lbr_iiwa_link_3", [0, 0, 0.1]).T @ F_c
+        s.append(det.step(t[k], q[k], dq[k], tau[k] - tau_c).s[0])
+    s = np.asarray(s[100:])
+    assert np.all(np.abs(np.diff(s)) < 0.2 * np.abs(s).max())
+
+
+def _static(model: RobotModel, seed: int = 5) -> np.ndarray:
+    return model.random_configuration(np.random.default_rng(seed), margin=0.2)
+
+
+def _hold(det: Detector, q: np.ndarray, tau_ext: np.ndarray, n: int, t0: float = 0.0):
+    """Hold the arm still at q while τ_ext acts: τ_m = g − τ_ext keeps it at rest."""
+    g = det.model.gravity(q)
+    return [det.step(t0 + k * 1e-3, q, np.zeros(det.model.n), g - tau_ext) for k in range(n)]
+
+
+def _collision_torque(model: RobotModel, q: np.ndarray, F: float, link: str | None = None):
+    """τ_c of a force of F newtons along the most visible direction at a link's point."""
+    link = link or model.link_names[3]
+    d = detectability(model, q, link, [0.0, 0.0, 0.05])
+    return model.point_jacobian(q, link, [0.0, 0.0, 0.05]).T @ (F * d.best_direction)
+
+
+def test_rules_tell_task_wrench_from_collision(robot: RobotModel) -> None:
+    q = _static(robot)
+    wrench = robot.frame_jacobian(q).T @ np.array([40.0, -30.0, 50.0, 5.0, -4.0, 3.0])
+    cfg = DetectorConfig(rule="score", noise_std=0.05, score_threshold=5.0,
+                         residual_threshold=2.0, row_threshold=0.2)
+    # a large end-effector wrench: invisible to the null-space rules, not to the residual
+    res = _hold(Detector(robot, cfg), q, wrench, 100)[-1]
+    assert res.ratios[0] < 1e-6 and res.ratios[1] < 1e-6 and res.ratios[2] > 1
+    assert not res.collision and not res.contact
+    res_r = _hold(Detector(robot, dataclasses.replace(cfg, rule="residual")), q, wrench, 100)
+    assert res_r[-1].collision and res_r[-1].fired == "residual"
+    # a body collision on top of the wrench: seen by the null-space rules
+    tau_c = _collision_torque(robot, q, 20.0)
+    for rule in ("score", "rows"):
+        out = _hold(Detector(robot, dataclasses.replace(cfg, rule=rule)), q, wrench + tau_c, 100)
+        assert out[-1].collision and out[-1].rule == rule
+        assert [e.level for e in out[-1].events] == [] and any(
+            e.level == "collision" and e.edge == "start" for r in out for e in r.events)
+
+
+def test_switching_rule_follows_the_contact_task_flag(iiwa: RobotModel) -> None:
+    q = _static(iiwa)
+    wrench = iiwa.frame_jacobian(q).T @ np.array([40.0, 0, 0, 0, 0, 0])
+    cfg = DetectorConfig(rule="switching", residual_threshold=2.0)
+    det = Detector(iiwa, cfg)
+    det.set_contact_task(True)
+    assert not _hold(det, q, wrench, 100)[-1].collision
+    assert _hold(det, q, wrench, 1)[-1].rule == "score"
+    det2 = Detector(iiwa, cfg)
+    out = [det2.step(k * 1e-3, q, np.zeros(7), iiwa.gravity(q) - wrench, contact_task=False)
+           for k in range(100)]
+    assert out[-1].rule == "residual" and out[-1].collision
+
+
+def test_contact_hysteresis_and_collision_latch(iiwa: RobotModel) -> None:
+    q = _static(iiwa)
+    cfg = DetectorConfig(noise_std=0.05, score_threshold=5.0, contact_ratio=0.5,
+                         release_ratio=0.8, debounce=3)
+    unit = _collision_torque(iiwa, q, 1.0)
+    s_unit = Detector(iiwa, cfg)
+    level = _hold(s_unit, q, unit, 300)[-1].ratio  # ratio per newton
+    det = Detector(iiwa, cfg)
+    quiet = _hold(det, q, 0 * unit, 50)
+    soft = _hold(det, q, unit * (0.7 / level), 300, 0.05)  # above the contact level only
+    assert soft[-1].contact and not soft[-1].collision
+    hard = _hold(det, q, unit * (2.0 / level), 100, 0.35)
+    assert hard[-1].collision
+    starts = [e for r in soft + hard for e in r.events if e.edge == "start"]
+    assert [e.level for e in starts] == ["contact", "collision"]
+    release = _hold(det, q, 0 * unit, 300, 0.45)
+    assert not release[-1].contact and release[-1].collision  # latched
+    ends = [e for r in release for e in r.events]
+    assert [(e.level, e.edge) for e in ends] == [("contact", "end")]
+    assert ends[0].peak_ratio >= 1.9
+    end = det.clear_latch()
+    assert end is not None and end.level == "collision" and end.edge == "end"
+    assert det.clear_latch() is None
+    assert not any(r.contact for r in quiet)
+
+
+def test_auto_reset_releases_collision(iiwa: RobotModel) -> None:
+    q = _static(iiwa)
+    cfg = DetectorConfig(auto_reset_s=0.1)
+    tau_c = _collision_torque(iiwa, q, 30.0)
+    det = Detector(iiwa, cfg)
+    on = _hold(det, q, tau_c, 100)
+    off = _hold(det, q, 0 * tau_c, 300, 0.1)
+    assert on[-1].collision and not off[-1].collision
+    edges = [(e.level, e.edge) for r in on + off for e in r.events if e.level == "collision"]
+    assert edges == [("collision", "start"), ("collision", "end")]
+
+
+def test_bad_input_raises_and_leaves_state_alone(iiwa: RobotModel) -> None:
+    t, q, dq, tau = _moving(iiwa, 300, noise=0.2)
+    a, b = Detector(iiwa), Detector(iiwa)
+    bad = [(np.zeros(6), dq[0], tau[0]), (q[0], np.full(7, np.nan), tau[0]),
+           (q[0], dq[0], np.full(7, np.inf)), (q[0], dq[0], tau[0][:3])]
+    for k in range(len(t)):
+        ra = a.step(t[k], q[k], dq[k], tau[k])
+        if k % 50 == 10:
+            for args in bad:
+                with pytest.raises(InputError):
+                    b.step(t[k], *args)
+            with pytest.raises(InputError, match="stamp"):
+                b.step(float("nan"), q[k], dq[k], tau[k])
+        rb = b.step(t[k], q[k], dq[k], tau[k])
+        np.testing.assert_array_equal(ra.tau_ext, rb.tau_ext)
+
+
+def test_time_gap_or_restart_reinitializes_observer(iiwa: RobotModel) -> None:
+    q = _static(iiwa)
+    det = Detector(iiwa)
+    tau_c = _collision_torque(iiwa, q, 10.0)
+    r = _hold(det, q, tau_c, 50)[-1]
+    assert np.linalg.norm(r.tau_ext) > 1
+    # time goes back (a restarted robot): the observer starts again from zero
+    again = _hold(det, q, tau_c, 1, t0=0.0)[-1]
+    np.testing.assert_allclose(again.tau_ext, 0.0)
+    gap = _hold(det, q, tau_c, 1, t0=10.0)[-1]
+    np.testing.assert_allclose(gap.tau_ext, 0.0)
+
+
+def test_config_validation(iiwa: RobotModel) -> None:
+    with pytest.raises(ConfigError, match="rule"):
+        DetectorConfig(rule="magic")
+    with pytest.raises(ConfigError, match="gain"):
+        DetectorConfig(gain=2000.0)
+    with pytest.raises(ConfigError, match="row_threshold"):
+        DetectorConfig(row_threshold=-1.0)
+    with pytest.raises(ConfigError, match="task_dims"):
+        DetectorConfig(task_dims="torque")
+    with pytest.raises(ConfigError, match="debounce"):
+        DetectorConfig(debounce=0)
+    with pytest.raises(ConfigError, match="3 values"):
+        Detector(iiwa, DetectorConfig(residual_threshold=(1.0, 2.0, 3.0)))
+    with pytest.raises(ConfigError, match="unknown"):
+        DetectorConfig.from_dict({"gain": 100.0, "colour": "red"})
+    cfg = DetectorConfig(noise_std=[0.1] * 7, task_dims=[0, 1, 2])
+    assert DetectorConfig.from_dict(cfg.to_dict()) == cfg
+    assert hash(cfg)
+
+
+def test_force_only_task_gives_larger_null_space(iiwa: RobotModel) -> None:
+    t, q, dq, tau = _moving(iiwa, 50)
+    res = Detector(iiwa, DetectorConfig(task_dims="force")).step(t[0], q[0], dq[0], tau[0])
+    assert res.null_dim == 4 and res.s.shape == (4,)
+
+
+def test_replay_equals_step_loop(iiwa: RobotModel) -> None:
+    t, q, dq, tau = _moving(iiwa, 500, noise=0.5)
+    tau[250:300] -= np.array([_collision_torque(iiwa, qk, 40.0) for qk in q[250:300]])
+    cfg = DetectorConfig(noise_std=0.3, score_threshold=4.0)
+    rep = replay(iiwa, t, q, dq, tau, cfg)
+    det = Detector(iiwa, cfg)
+    events = []
+    for k in range(len(t)):
+        res = det.step(t[k], q[k], dq[k], tau[k])
+        np.testing.assert_array_equal(rep.N[k], res.N)
+        assert rep.score[k] == res.score and rep.collision[k] == res.collision
+        events.extend(res.events)
+    assert tuple(events) == rep.events
+    assert rep.ratio_of("score").shape == (500,)
+    with pytest.raises(InputError, match="shape"):
+        replay(iiwa, t, q[:10], dq, tau)
+
+
+def test_calibrate_fits_noise_and_sets_thresholds(iiwa: RobotModel) -> None:
+    sigma_m = np.array([0.4, 0.4, 0.3, 0.3, 0.2, 0.1, 0.1])
+    t, q, dq, tau = _moving(iiwa, 4000, seed=3)
+    rng = np.random.default_rng(9)
+    # a slowly varying torque error (passes the observer unfiltered) plus white noise
+    slow = np.cumsum(rng.normal(0, 1, tau.shape), axis=0)
+    slow = (slow - slow.mean(0)) / slow.std(0) * sigma_m
+    noisy = tau + slow
+    cfg = calibrate(iiwa, t, q, dq, noisy, false_alarm_rate=0.0, margin=1.2)
+    rep = replay(iiwa, t, q, dq, noisy, cfg)
+    settle = t >= 0.05
+    assert rep.ratio_of("score")[settle].max() <= 1 / 1.2 + 1e-9
+    assert rep.ratio_of("rows")[settle].max() <= 1 / 1.2 + 1e-9
+    assert rep.ratio_of("residual")[settle].max() <= 1 / 1.2 + 1e-9
+    assert not rep.collision.any()
+    # the fitted σ explains the null-space noise: the score's RMS is about 1
+    assert np.sqrt(np.mean(rep.score[settle] ** 2)) == pytest.approx(1.0, rel=0.35)
+    # a target false-alarm rate lowers the thresholds and lets that share through
+    cfg2 = calibrate(iiwa, t, q, dq, noisy, false_alarm_rate=0.05, margin=1.0)
+    rep2 = replay(iiwa, t, q, dq, noisy, cfg2)
+    share = np.mean(rep2.ratio_of("score")[settle] > 1.0)
+    assert 0.03 <= share <= 0.07
+    with pytest.raises(InputError):
+        calibrate(iiwa, t, q, dq, noisy, false_alarm_rate=1.5)
+
+
+def test_null_space_of_result_matches_model(iiwa: RobotModel) -> None:
+    """`cond` reported per sample is the conditioning of the task Jacobian there."""
+    q = np.zeros(iiwa.n)
+    q[1] = 0.02
+    res = _hold(Detector(iiwa), q, np.zeros(iiwa.n), 2)[-1]
+    assert res.cond == pytest.approx(null_space(iiwa.frame_jacobian(q)).cond, rel=1e-9)
+    assert res.cond > 100

@@ -1,0 +1,35 @@
+"""Package hygiene: public names resolve, the core imports no adapter library, CLI works."""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+
+import pytest
+
+PACKAGES = ["detector", "sim", "server", "evaluation", "bench"]
+
+
+@pytest.mark.parametrize("name", PACKAGES)
+def test_every_public_name_resolves(name: str) -> None:
+    module = importlib.import_module(name)
+    for attr in getattr(module, "__all__", []):
+        assert getattr(module, attr) is not None, f"{name}.{attr}"
+
+
+def test_detector_core_imports_no_adapter_library() -> None:
+    code = ("import sys, detector, detector.replay, detector.calibration; "
+            "bad = [m for m in ('pybullet', 'pybullet_data', 'fastapi', 'uvicorn', 'viser') "
+            "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_cli_help_and_version() -> None:
+    out = subprocess.run([sys.executable, "-m", "server.cli", "--help"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "version" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "server.cli", "version"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip()[0].isdigit()
