@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import functools
 import io
 import math
 import time
 from typing import Any
+from xml.etree import ElementTree
 
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
@@ -89,7 +91,8 @@ def config(request: Request) -> dict[str, Any]:
     st = request.app.state
     return {"prefix": st.hub.prefix, "viser_port": st.viser_port,
             "auth_required": bool(st.token), "stream_rate_hz": st.broadcaster.rate_hz,
-            "scene_robot": st.scene.robot_id if st.scene is not None else None}
+            "scene_robot": st.scene.robot_id if st.scene is not None else None,
+            "click_to_push": bool(st.scene is not None and st.scene.click_to_push)}
 
 
 @router.get("/robots", tags=["robots"])
@@ -103,12 +106,24 @@ async def robot_info(request: Request, robot_id: str) -> dict[str, Any]:
     feed = _feed(request, robot_id)
     await ensure_info(_hub(request), feed)
     with feed.lock:
-        return {**_summary_unlocked(feed), "info": feed.info, "detector": feed.detector_info}
+        info, det = feed.info, feed.detector_info
+    return {**_summary(feed), "info": info, "detector": det,
+            "links": urdf_links((info or {}).get("urdf") or "")}
 
 
-def _summary_unlocked(feed: RobotFeed) -> dict[str, Any]:
-    return {"id": feed.robot_id, "joint_names": list(feed.joint_names),
-            "received": dict(feed.received), "alerts": feed.alert_count}
+@functools.lru_cache(maxsize=16)
+def urdf_links(path: str) -> list[str]:
+    """Links moved by a joint, in URDF order (where a collision can be injected)."""
+    try:
+        root = ElementTree.parse(path).getroot()
+    except (OSError, ElementTree.ParseError):
+        return []
+    moving = set()
+    for joint in root.iter("joint"):
+        child = joint.find("child")
+        if child is not None and joint.get("type") != "fixed":
+            moving.add(child.get("link"))
+    return [link.get("name") for link in root.iter("link") if link.get("name") in moving]
 
 
 @router.get("/robots/{robot_id}/status", tags=["robots"])

@@ -40,6 +40,7 @@ CLICK_DURATION_S = 0.2
 COLOR_FE = (40, 120, 255)
 COLOR_FC = (255, 150, 0)
 COLOR_HIT = (235, 40, 40)
+ARM_COLOR = (0.86, 0.87, 0.9)  # pybullet_data's iiwa meshes carry no material
 
 
 def _filename_handler(urdf_dir: Path, fname: str) -> str:
@@ -77,7 +78,8 @@ class _Arm:
                  ee_frame: str | None) -> None:
         self.robot_id = robot_id
         self.urdf = load_urdf(path)
-        self.viser_urdf = ViserUrdf(server, self.urdf, root_node_name="/arm")
+        self.viser_urdf = ViserUrdf(server, self.urdf, root_node_name="/arm",
+                                    mesh_color_override=ARM_COLOR)
         self.ee_frame = ee_frame if ee_frame in self.urdf.link_map else None
         self.joint_names = list(self.viser_urdf.get_actuated_joint_names())
         self.cfg = np.zeros(len(self.joint_names))
@@ -144,13 +146,14 @@ class ArmScene:
     def start(self) -> None:
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner with its URL
             server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
-        server.gui.configure_theme(control_layout="collapsible", show_logo=False,
-                                   dark_mode=False, brand_color=(40, 90, 200))
+        server.gui.configure_theme(show_logo=False, dark_mode=True, brand_color=(40, 90, 200))
+        server.gui.main_panel.minimize()  # the page holds the controls
         server.scene.set_up_direction("+z")
         server.scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1,
                               section_size=0.5, plane="xy")
-        server.initial_camera.position = (1.6, -1.3, 1.1)
+        server.initial_camera.position = (1.25, -1.0, 0.95)
         server.initial_camera.look_at = (0.0, 0.0, 0.45)
+        server.scene.add_light_directional("/light", intensity=1.5, position=(1.5, -1.0, 2.5))
         self._fe = server.scene.add_arrows("/forces/F_e", np.zeros((1, 2, 3)), COLOR_FE,
                                            shaft_radius=0.008, head_radius=0.02,
                                            head_length=0.04, visible=False)
