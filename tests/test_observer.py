@@ -14,7 +14,7 @@ def _trajectory(model: RobotModel, seconds: float, dt: float, seed: int = 0):
     q0 = model.random_configuration(rng, margin=0.3)
     w = rng.uniform(0.5, 1.5, model.n)
     a = rng.uniform(0.1, 0.3, model.n)
-    t = np.arange(int(round(seconds / dt))) * dt
+    t = np.arange(round(seconds / dt)) * dt
     q = q0 + a * np.sin(np.outer(t, w))
     dq = a * w * np.cos(np.outer(t, w))
     ddq = -a * w**2 * np.sin(np.outer(t, w))
@@ -26,7 +26,7 @@ def test_converges_to_constant_wrench_with_time_constant(robot: RobotModel, gain
     """τ_m = ID(q, q̇, q̈) − Jᵀ F for a constant wrench F on a moving arm: r → Jᵀ F, first
     order with time constant 1/K."""
     dt = 1e-3
-    t, q, dq, ddq = _trajectory(robot, 1.0, dt)
+    _t, q, dq, ddq = _trajectory(robot, 1.0, dt)
     F = np.array([20.0, -10.0, 30.0, 2.0, -1.0, 1.5])
     # the torque applied over [t_k, t_k+1] is the mean of its ends (trapezoid)
     tau_ext = np.array([robot.frame_jacobian(qk).T @ F for qk in q])
@@ -38,11 +38,11 @@ def test_converges_to_constant_wrench_with_time_constant(robot: RobotModel, gain
     r = np.array([obs.update(*x) for x in zip(q, dq, tau_m_step, strict=True)])
     # first order: after k steps the response covers 1 − (1 − K dt)^k of the way, the
     # discrete form of 1 − e^(−K t); at t = 1/K that is ≈ 1 − e⁻¹
-    for k in (1, 2, 5, int(round(1.0 / gain / dt))):
+    for k in (1, 2, 5, round(1.0 / gain / dt)):
         frac = (r[k] @ tau_ext[k]) / (tau_ext[k] @ tau_ext[k])
         assert frac == pytest.approx(1 - (1 - gain * dt) ** k, abs=0.02)
     if gain * dt <= 0.1:
-        k = int(round(1.0 / gain / dt))
+        k = round(1.0 / gain / dt)
         frac = (r[k] @ tau_ext[k]) / (tau_ext[k] @ tau_ext[k])
         assert frac == pytest.approx(1 - np.exp(-1), abs=0.03)
     # steady state: tracks τ_ext up to the lag (≈ τ̇_ext / K) and the O(dt) integration
