@@ -130,6 +130,7 @@ class DetectorService:
         self._state_sub = None
         self._cmd_sub = None
         self._queryable = None
+        self._token = None
 
     # lifecycle ----------------------------------------------------------------------------
     def start(self) -> DetectorService:
@@ -141,6 +142,7 @@ class DetectorService:
             self.keys.cmd("*", "*"), zenoh.handlers.FifoChannel(256))
         self._queryable = self.session.declare_queryable(
             self.keys.detector_info("*"), zenoh.handlers.FifoChannel(64))
+        self._token = self.session.liveliness().declare_token(self.keys.service("detector"))
         for target, name in ((self._work, "detect-worker"), (self._control, "detect-control")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -151,7 +153,7 @@ class DetectorService:
     def stop(self) -> None:
         """Undeclare everything, join the threads and close the session (if we opened it)."""
         self._stop.set()
-        for ent in (self._state_sub, self._cmd_sub, self._queryable):
+        for ent in (self._token, self._state_sub, self._cmd_sub, self._queryable):
             if ent is not None:
                 with contextlib.suppress(Exception):  # already undeclared / session closed
                     ent.undeclare()

@@ -55,6 +55,10 @@ class Keys:
     def cmd(self, robot_id: str = "*", verb: str = "*") -> str:
         return self.robot(robot_id, f"cmd/{verb}")
 
+    def service(self, name: str) -> str:
+        """Liveliness token of a running service: `<prefix>/service/<name>` (detector, sim)."""
+        return f"{self.prefix}/service/{name}"
+
     def parse(self, key_expr: object) -> tuple[str, str]:
         """(robot_id, topic) of a concrete key `<prefix>/robot/<id>/<topic...>`."""
         key = str(key_expr)
@@ -117,6 +121,14 @@ def explicit_config(listen: Sequence[str] = (), connect: Sequence[str] = (),
     conf.insert_json5("mode", json.dumps(mode))
     _apply(conf, listen, connect, False)
     return conf
+
+
+def alive(session, key: str, timeout: float = 0.5) -> bool:
+    """Whether a liveliness token matching `key` exists (e.g. `Keys().service("detector")`).
+    A service declares its token after its subscribers, so once it is seen the service's
+    subscriptions are known to this session too."""
+    replies = session.liveliness().get(key, timeout=timeout)
+    return any(r.ok is not None for r in replies)
 
 
 def open_session(settings: Settings, service: str | None = None):

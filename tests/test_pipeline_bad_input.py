@@ -1,0 +1,203 @@
+"""A running `nullguard detect` process fed every kind of bad input on one robot keeps giving
+exactly the offline replay's output for a second, healthy robot, and counts each problem on
+the status topic. Real Zenoh on loopback (explicit endpoints, no multicast), no mocks."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+from test_pipeline_support import (
+    Service,
+    Trajectory,
+    detector_args,
+    drain,
+    endpoint,
+    free_port,
+    pace,
+    wait_until,
+)
+
+from detector import DetectorConfig, RobotModel, replay, wire
+from detector.transport import Keys, alive, explicit_config
+
+zenoh = pytest.importorskip("zenoh")
+
+CONFIG = {"auto_reset_s": 0.2}
+KEYS = Keys("nullguard")
+
+
+@pytest.fixture
+def detector(tmp_path):
+    port = free_port()
+    svc = Service(detector_args(port, (), "--status-period", "0.25", "--info-timeout", "1.0",
+                                "--detector-config", json.dumps(CONFIG)),
+                  tmp_path / "detect.log")
+    yield port, svc
+    rc = svc.stop()
+    print(svc.log()[-4000:])
+    assert rc == 0, f"detector did not shut down cleanly on SIGTERM (exit {rc})"
+
+
+@pytest.fixture
+def session(detector):
+    port, _svc = detector
+    s = zenoh.open(explicit_config(connect=[endpoint(port)]))
+    yield s
+    s.close()
+
+
+class InfoServer:
+    """The robot side's `info` queryable, answered from our own thread (never a callback)."""
+
+    def __init__(self, session, robot_id: str, model: RobotModel):
+        self.info = wire.Info(model.name, model.joint_names, model.lower, model.upper,
+                              model.effort_limit, str(model.urdf_path), model.ee_frame)
+        self.key = KEYS.info(robot_id)
+        self.queryable = session.declare_queryable(self.key, zenoh.handlers.FifoChannel(16))
+        self.stop = threading.Event()
+        self.answered = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self.stop.is_set():
+            q = self.queryable.try_recv()
+            if q is None:
+                time.sleep(0.005)
+                continue
+            q.reply(self.key, self.info.to_json())
+            q.drop()
+            self.answered += 1
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(2)
+        self.queryable.undeclare()
+
+
+def _bad_stream(model: RobotModel, stamp0: float):
+    """Payloads for the misbehaving robot, in order, and the counts they must produce."""
+    names = model.joint_names
+    q0 = 0.5 * (model.lower + model.upper)
+    g = model.gravity(q0)
+
+    def good(seq, stamp):
+        return wire.State(stamp, seq, names, q0, np.zeros(model.n), g).to_json()
+
+    def obj(seq, stamp, **changes):
+        d = json.loads(good(seq, stamp))
+        d.update(changes)
+        return d
+
+    out = [good(k, stamp0 + k * 1e-3) for k in range(100)]
+    t = stamp0 + 0.1
+    out += [
+        b"\x00\xff\xfe garbage bytes \x81",                              # garbage
+        b'{"schema_version": 1, "stamp": 1.0, "seq": ',                  # json
+        json.dumps(obj(100, t, position=list(q0[:6]))).encode(),        # length
+        json.dumps(obj(100, t, effort=[float("nan")] * model.n)).encode(),  # nonfinite (NaN)
+        json.dumps(obj(100, t)).replace('"stamp":', '"stamp":1e999,"x":').encode(),  # inf
+        json.dumps({k: v for k, v in obj(100, t).items() if k != "velocity"}).encode(),  # schema
+        json.dumps(obj(100, t, name=["elbow", *names[1:]])).encode(),    # unknown joints
+        good(99, stamp0 + 99e-3),                                        # duplicate
+        good(97, stamp0 + 97e-3),                                        # out of order
+    ]
+    out += [good(k, stamp0 + k * 1e-3) for k in range(100, 150)]
+    t_gap = stamp0 + 0.149 + 0.5                                         # time gap
+    out += [good(150 + k, t_gap + k * 1e-3) for k in range(50)]
+    t_drop = t_gap + 0.049 + 6e-3                                        # seq 200..204 lost
+    out += [good(205 + k, t_drop + k * 1e-3) for k in range(45)]
+    t_restart = t_drop + 0.2                                             # robot restarts
+    out += [good(k, t_restart + k * 1e-3) for k in range(100)]
+    expected = {"samples": 100 + 50 + 50 + 45 + 100, "invalid": 7, "duplicates": 1,
+                "out_of_order": 1, "gaps": 1, "dropped": 5, "restarts": 1,
+                "errors": {"garbage": 1, "json": 1, "length": 1, "nonfinite": 2, "schema": 1,
+                           "unknown_joints": 1}}
+    return out, expected
+
+
+def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session):
+    _port, _svc = detector
+    iiwa = RobotModel.preset("iiwa")
+    T = 2000
+    traj = Trajectory(iiwa, T, collisions=[(0.8, 1.0, "lbr_iiwa_link_4", (0, 80, 0)),
+                                           (1.4, 1.6, "lbr_iiwa_link_3", (80, 0, 80))])
+    subs = {t: session.declare_subscriber(KEYS.robot("*", t), zenoh.handlers.FifoChannel(50000))
+            for t in ("index", "alert", "status")}
+    info = InfoServer(session, "good", iiwa)
+    pubs = {r: session.declare_publisher(KEYS.state(r)) for r in ("good", "bad", "ghost")}
+    try:
+        wait_until(lambda: alive(session, KEYS.service("detector")), 30, 0.1,
+                   what="the detector's liveliness token")
+        stamp0 = time.time() + 0.05
+        bad, expected = _bad_stream(iiwa, stamp0)
+        ghost = wire.State(stamp0, 0, ("a", "b"), np.zeros(2), np.zeros(2), np.zeros(2))
+        t_start = time.perf_counter() + 0.05
+        sent = []
+        for k in range(T):
+            pace(t_start, k)
+            state = traj.state(k, stamp0)
+            pubs["good"].put(state.to_json())
+            sent.append(state)
+            if k < len(bad):
+                pubs["bad"].put(bad[k])
+            if k % 100 == 0:
+                pubs["ghost"].put(ghost.to_json())
+
+        def statuses():
+            out = {}
+            for s in drain(subs["status"]):
+                out[KEYS.parse(s.key_expr)[0]] = wire.Status.from_json(s.payload.to_bytes())
+            return out
+
+        latest: dict[str, wire.Status] = {}
+
+        def done():
+            latest.update(statuses())
+            return ("good" in latest and latest["good"].samples == T and "bad" in latest
+                    and latest["bad"].samples == expected["samples"])
+
+        try:
+            wait_until(done, 15, 0.1, what="status counting every sample")
+        except TimeoutError as exc:
+            raise AssertionError(f"{exc}; last statuses: {latest}") from None
+    finally:
+        info.close()
+
+    # the misbehaving robot: every problem counted, by cause
+    st = latest["bad"]
+    for name, value in expected.items():
+        assert getattr(st, name) == value, (name, getattr(st, name), value)
+    assert st.ready and st.last_error
+    # the robot nobody can model is reported, not silently ignored
+    assert latest["ghost"].ready is False and latest["ghost"].errors.get("model", 0) >= 1
+    # the healthy robot: nothing lost, nothing invalid
+    good = latest["good"]
+    assert (good.invalid, good.dropped, good.out_of_order, good.duplicates, good.restarts,
+            good.gaps) == (0, 0, 0, 0, 0, 0)
+    assert info.answered >= 1  # its model came from its info queryable
+
+    # ... and exactly the offline replay's output on the same samples
+    index = [wire.Index.from_json(s.payload.to_bytes()) for s in drain(subs["index"])
+             if KEYS.parse(s.key_expr)[0] == "good"]
+    alerts = [wire.Alert.from_json(s.payload.to_bytes()) for s in drain(subs["alert"])
+              if KEYS.parse(s.key_expr)[0] == "good"]
+    assert [m.seq for m in index] == list(range(T))
+    ref = replay(iiwa, np.array([s.stamp for s in sent]), np.array([s.position for s in sent]),
+                 np.array([s.velocity for s in sent]), np.array([s.effort for s in sent]),
+                 DetectorConfig(**CONFIG))
+    np.testing.assert_allclose([m.score for m in index], ref.score, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.array([m.N for m in index]), ref.N, rtol=1e-9, atol=1e-12)
+    assert sum(e.level == "collision" and e.edge == "start" for e in ref.events) == 2
+    assert [(a.level, a.edge, a.stamp) for a in alerts] == \
+        [(e.level, e.edge, e.stamp) for e in ref.events]
+    lat = np.array([m.latency.e2e_s for m in index])
+    assert np.all(lat > 0) and np.all(np.array([m.latency.compute_s for m in index]) > 0)
+    for sub in subs.values():
+        sub.undeclare()
+    for p in pubs.values():
+        p.undeclare()
