@@ -1,0 +1,79 @@
+"""`nullguard sim run` and `nullguard sim list` (registered by server.cli).
+
+The `serve` subcommand (the live loop over Zenoh) belongs to `sim/serve.py`, written by the
+pipeline owner: if that module exists and defines `add_serve(sim_sub)`, it is called here with
+the `sim` group's subparsers and adds `sim serve` itself. PyBullet is imported only when a
+command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+
+def _run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .runner import run_scenario
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    bar = tqdm(total=round(sc.duration_s / sc.dt), unit="step", desc=sc.name, mininterval=0.3,
+               disable=args.quiet)
+
+    def progress(k: int, _total: int) -> None:
+        bar.update(k - bar.n)
+
+    try:
+        rec = run_scenario(sc, seed=args.seed, robot=args.robot, error_percent=args.error,
+                           progress=progress)
+    finally:
+        bar.close()
+    path = rec.save(args.out)
+    err = rec.tracking_error().max(axis=0) * 180.0 / 3.141592653589793
+    print(f"wrote {path}: {rec.n_samples} samples, robot {rec.metadata['robot']}, "
+          f"{len(rec.collisions)} collisions, max tracking error {err.max():.3f} deg")
+    return 0
+
+
+def _list(args: argparse.Namespace) -> int:
+    from .scenario import list_scenarios, load_scenario
+
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        print(f"{name:14s} {sc.duration_s:6.1f} s  {sc.robot.name:6s} "
+              f"{len(sc.collisions)} collisions  {sc.description}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse._SubParsersAction:
+    """Add the `sim` group (run, list, and serve if sim.serve provides it); return its
+    subparsers so that other packages can add more."""
+    p = subparsers.add_parser("sim", help="headless PyBullet simulator")
+    sim_sub = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
+    p.set_defaults(func=lambda _a: p.print_help() or 0)
+
+    r = sim_sub.add_parser("run", help="run a scenario offline and save a .npz recording")
+    r.add_argument("--scenario", default="paper", help="shipped name or a .toml/.yaml path")
+    r.add_argument("--out", required=True, help="output .npz path")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--robot", default=None, help="override the robot (preset or URDF path)")
+    r.add_argument("--error", type=float, default=None,
+                   help="override sensors.error_percent (the paper's X %% of range)")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_run)
+
+    ls = sim_sub.add_parser("list", help="list the shipped scenarios")
+    ls.set_defaults(func=_list)
+
+    # Hook for the pipeline owner: `sim serve` lives in sim/serve.py (Zenoh), which defines
+    # add_serve(sim_sub). Only a missing module is tolerated; errors inside it propagate.
+    try:
+        serve = importlib.import_module(f"{__package__}.serve")
+    except ModuleNotFoundError as exc:
+        if exc.name != f"{__package__}.serve":
+            raise
+    else:
+        serve.add_serve(sim_sub)
+    return sim_sub

@@ -1,0 +1,218 @@
+"""The simulation loop shared by the offline runner and the live loop: one `Simulation.step()`
+reads the state, commands the tracker's torque, applies F_e and the collisions, steps PyBullet
+and returns the sample (sensor readings + ground truth).
+
+Timing convention: sample k has stamp t_k = k·dt and the state (q_k, q̇_k) at t_k; `tau_cmd[k]`,
+`tau_m[k]`, the forces and τ_ext of sample k are those applied over the step t_k → t_{k+1}
+(the momentum observer integrates τ_m[k] with the state at k to predict the momentum at k+1).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from detector.errors import ConfigError, ModelError
+from detector.model import RobotModel
+
+from .controller import JointTracker, TrackerGains
+from .forces import Collision, WrenchProfile
+from .robot import Mismatch, SimRobot, load_robot
+from .scenario import Scenario
+from .sensors import SensorModel
+from .trajectory import QuinticTrajectory, cartesian_waypoints
+
+NAN3 = np.full(3, np.nan)
+NAN3.setflags(write=False)
+ZERO3 = np.zeros(3)
+ZERO3.setflags(write=False)
+
+
+class Sample(NamedTuple):
+    """One simulated step. Sensor readings: q [rad], dq [rad/s], tau_m [Nm] (n,).
+
+    Truth: tau_cmd (applied), tau_ext = tau_e + tau_c [Nm] (n,); F_e (6,) [N, Nm];
+    F_c (3,) [N] of the `active` collision (index into `Simulation.collisions`, -1 = none;
+    if several overlap, the earliest in the list; tau_c sums all of them); contact_point (3,)
+    world [m] (NaN when none); q_true, dq_true, q_des (n,); tau_friction (n,) mismatch.
+    """
+
+    seq: int
+    t: float
+    q: np.ndarray
+    dq: np.ndarray
+    tau_m: np.ndarray
+    tau_cmd: np.ndarray
+    tau_ext: np.ndarray
+    tau_e: np.ndarray
+    tau_c: np.ndarray
+    F_e: np.ndarray
+    F_c: np.ndarray
+    active: int
+    contact_point: np.ndarray
+    q_true: np.ndarray
+    dq_true: np.ndarray
+    q_des: np.ndarray
+    tau_friction: np.ndarray
+
+
+def build_wrench(cfg, base_dir: str | None) -> WrenchProfile:
+    from pathlib import Path
+
+    if cfg.kind == "none":
+        return WrenchProfile.zero()
+    if cfg.kind == "constant":
+        return WrenchProfile.constant(cfg.wrench)
+    if cfg.kind == "sinusoid":
+        return WrenchProfile.sinusoid(cfg.amplitude, cfg.period, cfg.phase, cfg.offset)
+    if cfg.kind == "piecewise":
+        return WrenchProfile.piecewise(cfg.times, cfg.values, cfg.interp)
+    path = Path(cfg.file)
+    if not path.is_absolute() and base_dir:
+        path = Path(base_dir) / path
+    return WrenchProfile.table(path, cfg.interp)
+
+
+def build_trajectory(sc: Scenario, model: RobotModel) -> QuinticTrajectory:
+    tr = sc.trajectory
+    scale = np.pi / 180.0 if tr.units == "deg" else 1.0
+    if tr.kind == "joint":
+        W = np.asarray(tr.waypoints, dtype=float) * scale
+    else:
+        W = cartesian_waypoints(model, np.asarray(tr.start) * scale, tr.waypoints,
+                                tr.orientation)
+    if W.shape[1] != model.n:
+        raise ConfigError(f"scenario {sc.name}: trajectory.waypoints have {W.shape[1]} joints, "
+                          f"robot {model.name} has {model.n}")
+    lo, hi = model.lower - 1e-9, model.upper + 1e-9
+    bad = np.argwhere((lo > W) | (hi < W))
+    if bad.size:
+        k, j = bad[0]
+        raise ConfigError(f"scenario {sc.name}: trajectory.waypoints[{k}][{j}] = {W[k, j]:.3f} rad "
+                          f"is outside the limits of {model.joint_names[j]}")
+    times = np.asarray(tr.times, float) if tr.times is not None else \
+        tr.segment_s * np.arange(W.shape[0])
+    return QuinticTrajectory(times, W, tr.via)
+
+
+class Simulation:
+    """A scenario instantiated on a PyBullet arm; `step()` advances it by one dt."""
+
+    def __init__(self, scenario: Scenario, seed: int = 0):
+        self.scenario = scenario
+        self.seed = int(seed)
+        rc = scenario.robot
+        self.spec, self.model = load_robot(rc.urdf or rc.name, rc.ee_frame, rc.locked_joints)
+        self.dt = scenario.dt
+        mm = scenario.mismatch
+        self.mismatch = Mismatch(mm.mass_scale, _tup(mm.friction_viscous),
+                                 _tup(mm.friction_coulomb))
+        self.robot = SimRobot(self.spec, self.model, self.dt, self.mismatch)
+        if self.model.ee_frame not in self.robot.link_index:
+            raise ModelError(f"end-effector frame {self.model.ee_frame!r} is not a PyBullet link "
+                             f"of {self.spec.urdf_path().name}")
+        self.trajectory = build_trajectory(scenario, self.model)
+        self.wrench = build_wrench(scenario.wrench, scenario.base_dir)
+        self.collisions: list[Collision] = []
+        for i, c in enumerate(scenario.collisions):
+            if c.link not in self.robot.link_index or c.link not in self.model.link_names:
+                raise ConfigError(f"scenario {scenario.name}: collisions.{i}.link: unknown link "
+                                  f"{c.link!r}; links are {list(self.model.link_names)}")
+            self.collisions.append(Collision(c.link, c.point, c.force, c.start, c.duration,
+                                             c.shape))
+        s = scenario.sensors
+        rng_range = self.model.effort_limit if s.torque_range is None else s.torque_range
+        if len(rng_range) != self.model.n:
+            raise ConfigError(f"scenario {scenario.name}: sensors.torque_range needs "
+                              f"{self.model.n} values, got {len(rng_range)}")
+        self.sensors = SensorModel(np.asarray(rng_range, float), s.error_percent, s.error_dist,
+                                   np.asarray(s.tau_bias, float),
+                                   np.asarray(s.tau_noise_std, float), s.tau_quantum,
+                                   s.encoder_quantum, s.velocity_noise_std)
+        cc = scenario.controller
+        q0 = self.trajectory.sample(0.0)[0]
+        self.tracker = JointTracker(self.model, q0, self.dt,
+                                    TrackerGains(_tup(cc.omega), cc.integral))
+        self.wrench_override: np.ndarray | None = None
+        self._ee_id = self.model.frame_id(self.model.ee_frame)
+        self._zeros = np.zeros(self.model.n)
+        self._zeros.setflags(write=False)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to t = 0 at the trajectory's start, at rest, with the noise re-seeded."""
+        self.k = 0
+        self.rngs = tuple(np.random.default_rng(s)
+                          for s in np.random.SeedSequence(self.seed).spawn(3))
+        self.tracker.reset()
+        self.robot.reset(self.trajectory.sample(0.0)[0])
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    def wrench_at(self, t: float) -> np.ndarray:
+        return self.wrench_override.copy() if self.wrench_override is not None \
+            else self.wrench(t)
+
+    def step(self, t_traj: float | None = None) -> Sample:
+        """Advance one dt; `t_traj` is the time on the trajectory (default: the sample time)."""
+        model, robot = self.model, self.robot
+        t = self.t
+        tt = t if t_traj is None else t_traj
+        q, dq = robot.state()
+        q_d, dq_d, ddq_d = self.trajectory.sample(tt)
+        tau_cmd = self.tracker(q, dq, q_d, dq_d, ddq_d)
+        # Forces ON the robot over the step t -> t + dt (re-applied every step).
+        F_e = self.wrench_at(t)
+        tau_e = self._zeros
+        if F_e.any():
+            pos, _ = robot.link_pose(model.ee_frame)
+            robot.apply_force(model.ee_frame, pos, F_e[:3])
+            robot.apply_torque(model.ee_frame, F_e[3:])
+            tau_e = pin.computeFrameJacobian(model.model, model.data, q, self._ee_id,
+                                             pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).T @ F_e
+        tau_c = self._zeros
+        F_c, point, active = ZERO3, NAN3, -1
+        for i, col in enumerate(self.collisions):
+            if not col.active(t):
+                continue
+            f = col.factor(t)
+            force = f * np.asarray(col.force)
+            p_link = np.asarray(col.point)
+            pos, R = robot.link_pose(col.link)
+            p_world = pos + R @ p_link
+            if f > 0.0:
+                robot.apply_force(col.link, p_world, force)
+                tau_c = tau_c + model.point_jacobian(q, col.link, p_link).T @ force
+            if active < 0:
+                active, F_c, point = i, force, p_world
+        tau_f = robot.friction(dq)
+        q_m, dq_m, tau_m = self.sensors.measure(self.rngs, q, dq, tau_cmd)
+        robot.step(tau_cmd - tau_f)
+        sample = Sample(self.k, t, q_m, dq_m, tau_m, tau_cmd, tau_e + tau_c, tau_e, tau_c, F_e,
+                        F_c, active, point, q, dq, q_d, tau_f)
+        self.k += 1
+        return sample
+
+    def metadata(self) -> dict:
+        m = self.model
+        return {
+            "robot": m.name, "urdf": str(self.spec.urdf_path()), "ee_frame": m.ee_frame,
+            "joint_names": list(m.joint_names), "locked_joints": list(self.spec.locked_joints),
+            "lower": m.lower.tolist(), "upper": m.upper.tolist(),
+            "effort": m.effort_limit.tolist(), "torque_range": self.sensors.torque_range.tolist(),
+            "scenario": self.scenario.model_dump(mode="json"), "seed": self.seed, "dt": self.dt,
+            "collisions": [c.to_dict() for c in self.collisions],
+            "links_without_inertial": list(self.robot.links_without_inertial),
+            "controller_omega": self.tracker.omega.tolist(),
+        }
+
+    def close(self) -> None:
+        self.robot.close()
+
+
+def _tup(x):
+    return tuple(x) if isinstance(x, list | tuple) else x

@@ -1,0 +1,74 @@
+"""Randomized scenarios for evaluation campaigns: `random_scenario(seed, ...) -> Scenario`.
+
+Everything is drawn from `numpy.random.default_rng(seed)`, so a seed gives the same scenario:
+
+- waypoints: a start uniform within the joint limits shrunk by `margin`, then each next
+  waypoint a uniform step of at most `max_step` [rad] per joint, clipped to the limits;
+  one segment every `segment_s` [s], rest at each waypoint;
+- wrench: per-axis sinusoids with amplitudes uniform in [0, max_force] N / [0, max_moment]
+  Nm, periods uniform in [1.5, 6] s, random phases;
+- collisions: `n_collisions` that do not overlap (at least `gap_s` apart), each on a random
+  moving link except the end-effector's, at a random point within `point_radius` [m] of the
+  link frame origin, with a force of magnitude uniform in `force_range` [N] along a uniformly
+  random direction, duration uniform in `duration_range` [s] and a random shape.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .robot import load_robot
+from .scenario import Scenario, parse_scenario
+
+
+def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
+                    segment_s: float = 2.0, n_collisions: int = 3,
+                    max_force: float = 50.0, max_moment: float = 10.0,
+                    force_range: tuple[float, float] = (30.0, 80.0),
+                    duration_range: tuple[float, float] = (0.1, 0.4), gap_s: float = 0.5,
+                    point_radius: float = 0.05, max_step: float = 0.5, margin: float = 0.15,
+                    error_percent: float = 0.0, torque_range: list[float] | None = None,
+                    ) -> Scenario:
+    """A valid random scenario (see the module docstring); `seed` reproduces it."""
+    rng = np.random.default_rng(seed)
+    _spec, model = load_robot(robot)
+    lo, hi = np.asarray(model.lower), np.asarray(model.upper)
+    span = hi - lo
+    lo_m, hi_m = lo + margin * span, hi - margin * span
+    K = max(int(duration_s // segment_s), 1)
+    W = [rng.uniform(lo_m, hi_m)]
+    for _ in range(K):
+        W.append(np.clip(W[-1] + rng.uniform(-max_step, max_step, model.n), lo_m, hi_m))
+    amp = np.concatenate([rng.uniform(0, max_force, 3), rng.uniform(0, max_moment, 3)])
+    wrench = {"kind": "sinusoid", "amplitude": amp.tolist(),
+              "period": rng.uniform(1.5, 6.0, 6).tolist(),
+              "phase": rng.uniform(0, 2 * np.pi, 6).tolist()}
+    # Links that move with the arm and are not the end-effector itself.
+    base = model.link_names[0]
+    links = [name for name in model.link_names if name not in (base, model.ee_frame)
+             and not np.allclose(model.frame_jacobian(W[0], name), 0.0)]
+    collisions = []
+    t = 0.5 + rng.uniform(0, 1.0)
+    for _ in range(n_collisions):
+        dur = float(rng.uniform(*duration_range))
+        if t + dur > duration_s - 0.2:
+            break
+        d = rng.standard_normal(3)
+        d /= np.linalg.norm(d)
+        p = rng.standard_normal(3)
+        p *= point_radius * rng.uniform() ** (1 / 3) / np.linalg.norm(p)
+        collisions.append({
+            "link": links[int(rng.integers(len(links)))], "point": p.tolist(),
+            "force": (d * rng.uniform(*force_range)).tolist(), "start": round(float(t), 3),
+            "duration": round(dur, 3),
+            "shape": ("rect", "ramp", "half_sine")[int(rng.integers(3))]})
+        t += dur + gap_s + rng.uniform(0, (duration_s - t) / max(n_collisions, 1))
+    data = {
+        "name": f"random_{seed}", "description": f"random_scenario(seed={seed}, robot={robot!r})",
+        "duration_s": duration_s, "robot": {"name": robot},
+        "trajectory": {"kind": "joint", "units": "rad", "segment_s": segment_s,
+                       "waypoints": [w.tolist() for w in W]},
+        "wrench": wrench, "collisions": collisions,
+        "sensors": {"error_percent": error_percent, "torque_range": torque_range},
+    }
+    return parse_scenario(data, source=f"random_{seed}")

@@ -1,0 +1,252 @@
+"""The simulated arm: a fixed-base URDF in a headless PyBullet (DIRECT) world under torque control.
+
+This is the only module of nullguard that imports PyBullet. Conventions:
+
+- Joint order is the detector model's (`RobotModel.joint_names`, the URDF's); PyBullet
+  indices are looked up by joint name, never assumed.
+- Every joint that the detector model locks (e.g. the Panda's fingers) is *held* here by a
+  stiff position motor at the locked position (0, as `RobotModel.from_urdf` locks them), so
+  that the 7-DOF dynamics of the simulated arm are those of the reduced model.
+- PyBullet's link damping (default 0.04) and the URDF joint damping are zeroed: the detector
+  model has neither. Unmodelled effects are added back on purpose via `Mismatch`.
+- Links whose URDF has no ``<inertial>`` get 1 kg and unit inertia in PyBullet but 0 in
+  Pinocchio; they are set massless here (fixed-joint links) so both sides agree. A moving
+  body that is massless in the model cannot be simulated consistently: ModelError.
+- External forces are applied in the WORLD frame at a WORLD point, and must be re-applied at
+  every step (PyBullet clears them after `stepSimulation`).
+- `calculateMassMatrix` / `calculateInverseDynamics` / `calculateJacobian` segfault on
+  numpy arrays: every call below passes Python lists.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+
+from detector.errors import ConfigError, ModelError
+from detector.model import RobotModel
+from detector.robots import RobotSpec, robot_spec
+
+GRAVITY = (0.0, 0.0, -9.81)  # [m/s²], world z up, as Pinocchio's default
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """Deliberate differences between the simulated arm and the detector's model (0 = none).
+
+    mass_scale: every moving link's mass and inertia are multiplied by (1 + mass_scale) in
+    the simulation (e.g. 0.05 = the real arm is 5 % heavier than the model).
+    friction_viscous [Nm s/rad] and friction_coulomb [Nm]: per-joint friction on the link
+    side of the torque sensor (the sensor does not see it; the detector sees it as τ_ext):
+    τ_f = viscous · q̇ + coulomb · tanh(q̇ / 0.01).  Scalars or one value per joint.
+    """
+
+    mass_scale: float = 0.0
+    friction_viscous: float | tuple[float, ...] = 0.0
+    friction_coulomb: float | tuple[float, ...] = 0.0
+
+    def is_zero(self) -> bool:
+        return (self.mass_scale == 0.0 and not np.any(self.friction_viscous)
+                and not np.any(self.friction_coulomb))
+
+
+def _links_without_inertial(urdf: Path) -> set[str]:
+    root = ET.parse(urdf).getroot()
+    return {link.get("name", "") for link in root.iter("link") if link.find("inertial") is None}
+
+
+@dataclass
+class _Links:
+    index: dict[str, int] = field(default_factory=dict)  # link name -> PyBullet link index
+
+
+class SimRobot:
+    """One arm in its own PyBullet DIRECT client, stepped at `dt` [s].
+
+    `model` is the detector's model of the same URDF (joint order, locked joints, ranges).
+    """
+
+    def __init__(self, spec: RobotSpec, model: RobotModel, dt: float = 1e-3,
+                 mismatch: Mismatch | None = None):
+        self.spec, self.model, self.dt = spec, model, float(dt)
+        self.mismatch = mismatch or Mismatch()
+        if model.massless_links:
+            raise ModelError(f"moving bodies without mass in {spec.urdf_path()}: "
+                             f"{list(model.massless_links)}; give them an <inertial>")
+        self.client = pb.connect(pb.DIRECT)
+        c = self.client
+        try:
+            pb.setGravity(*GRAVITY, physicsClientId=c)
+            pb.setTimeStep(self.dt, physicsClientId=c)
+            self.body = pb.loadURDF(str(spec.urdf_path()), useFixedBase=True,
+                                    flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        except pb.error as exc:
+            pb.disconnect(c)
+            raise ModelError(f"PyBullet cannot load {spec.urdf_path()}: {exc}") from exc
+        self._map_joints()
+        self._reconcile_dynamics(spec.urdf_path())
+        self._enable_torque_control()
+        n = model.n
+        self._viscous = np.broadcast_to(np.asarray(self.mismatch.friction_viscous, float), (n,))
+        self._coulomb = np.broadcast_to(np.asarray(self.mismatch.friction_coulomb, float), (n,))
+        self._has_friction = bool(np.any(self._viscous) or np.any(self._coulomb))
+
+    # setup ----------------------------------------------------------------------------------
+    def _map_joints(self) -> None:
+        c, b = self.client, self.body
+        by_name: dict[str, int] = {}
+        self.link_index: dict[str, int] = {}
+        base = pb.getBodyInfo(b, physicsClientId=c)[0].decode()
+        self.link_index[base] = -1
+        self._pb_types: dict[int, int] = {}
+        for j in range(pb.getNumJoints(b, physicsClientId=c)):
+            info = pb.getJointInfo(b, j, physicsClientId=c)
+            by_name[info[1].decode()] = j
+            self.link_index[info[12].decode()] = j
+            self._pb_types[j] = info[2]
+        missing = [name for name in self.model.joint_names if name not in by_name]
+        if missing:
+            raise ModelError(f"joints {missing} of the model are not in PyBullet's "
+                             f"{self.spec.urdf_path().name}")
+        self.joint_index = [by_name[name] for name in self.model.joint_names]
+        self.held_index = [by_name[name] for name in self.spec.locked_joints]
+        moving = {j for j, t in self._pb_types.items() if t != pb.JOINT_FIXED}
+        free = moving - set(self.joint_index) - set(self.held_index)
+        if free:
+            names = [pb.getJointInfo(b, j, physicsClientId=c)[1].decode() for j in sorted(free)]
+            raise ModelError(f"joints {names} are neither in the model nor locked; pass them as "
+                             "locked joints")
+        # PyBullet's calculate* functions want every non-fixed joint, in index order.
+        self._dof_index = sorted(moving)
+        self._arm_in_dof = [self._dof_index.index(j) for j in self.joint_index]
+
+    def _reconcile_dynamics(self, urdf: Path) -> None:
+        c, b = self.client, self.body
+        no_inertial = _links_without_inertial(urdf)
+        scale = 1.0 + self.mismatch.mass_scale
+        if scale <= 0.0:
+            raise ConfigError(f"mismatch.mass_scale must be > -1, got {self.mismatch.mass_scale}")
+        for name, j in self.link_index.items():
+            pb.changeDynamics(b, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                              physicsClientId=c)
+            if j < 0:
+                continue
+            if name in no_inertial:  # PyBullet's 1 kg default vs Pinocchio's 0
+                pb.changeDynamics(b, j, mass=0.0, localInertiaDiagonal=[0.0, 0.0, 0.0],
+                                  physicsClientId=c)
+            elif scale != 1.0 and self._moves(j):
+                info = pb.getDynamicsInfo(b, j, physicsClientId=c)
+                pb.changeDynamics(b, j, mass=info[0] * scale,
+                                  localInertiaDiagonal=[x * scale for x in info[2]],
+                                  physicsClientId=c)
+        self.links_without_inertial = tuple(sorted(no_inertial))
+
+    def _moves(self, j: int) -> bool:
+        """True if link j is carried by an arm joint (i.e. not welded to the base)."""
+        while j >= 0:
+            if j in self.joint_index:
+                return True
+            j = pb.getJointInfo(self.body, j, physicsClientId=self.client)[16]
+        return False
+
+    def _enable_torque_control(self) -> None:
+        c, b = self.client, self.body
+        # Velocity motors are on by default and would fight the commanded torques.
+        pb.setJointMotorControlArray(b, self.joint_index, pb.VELOCITY_CONTROL,
+                                     forces=[0.0] * len(self.joint_index), physicsClientId=c)
+        if self.held_index:  # locked joints: a stiff position motor at 0 (the model's lock)
+            pb.setJointMotorControlArray(b, self.held_index, pb.POSITION_CONTROL,
+                                         targetPositions=[0.0] * len(self.held_index),
+                                         forces=[1e4] * len(self.held_index),
+                                         positionGains=[1.0] * len(self.held_index),
+                                         physicsClientId=c)
+
+    # state ------------------------------------------------------------------------------------
+    def reset(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
+        """Teleport to (q, q̇) [rad, rad/s]; held joints to 0 at rest."""
+        dq = np.zeros(self.model.n) if dq is None else dq
+        for j, qi, vi in zip(self.joint_index, q, dq, strict=True):
+            pb.resetJointState(self.body, j, float(qi), float(vi), physicsClientId=self.client)
+        for j in self.held_index:
+            pb.resetJointState(self.body, j, 0.0, 0.0, physicsClientId=self.client)
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """True (q, q̇) of the arm joints, (n,) each [rad, rad/s]."""
+        states = pb.getJointStates(self.body, self.joint_index, physicsClientId=self.client)
+        return (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+
+    def friction(self, dq: np.ndarray) -> np.ndarray:
+        """Unmodelled link-side joint friction τ_f(q̇) [Nm] that opposes motion (0 by default)."""
+        if not self._has_friction:
+            return np.zeros_like(dq)
+        return self._viscous * dq + self._coulomb * np.tanh(dq / 0.01)
+
+    # one step ---------------------------------------------------------------------------------
+    def link_pose(self, link: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position (3,) and rotation matrix (3, 3) of `link`'s URDF frame (not its CoM)."""
+        j = self.link_index[link]
+        if j < 0:
+            pos, orn = pb.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
+        else:
+            ls = pb.getLinkState(self.body, j, computeForwardKinematics=True,
+                                 physicsClientId=self.client)
+            pos, orn = ls[4], ls[5]  # worldLinkFrame (URDF frame); [0], [1] are the CoM frame
+        R = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)  # quaternion xyzw
+        return np.array(pos), R
+
+    def apply_force(self, link: str, point_world: np.ndarray, force_world: np.ndarray) -> None:
+        """Force [N] ON the robot at a world point [m] of `link`, for the next step only."""
+        pb.applyExternalForce(self.body, self.link_index[link], force_world.tolist(),
+                              point_world.tolist(), pb.WORLD_FRAME, physicsClientId=self.client)
+
+    def apply_torque(self, link: str, torque_world: np.ndarray) -> None:
+        """Pure moment [Nm] ON `link`, world axes, for the next step only."""
+        pb.applyExternalTorque(self.body, self.link_index[link], torque_world.tolist(),
+                               pb.WORLD_FRAME, physicsClientId=self.client)
+
+    def step(self, tau: np.ndarray) -> None:
+        """Apply joint torques `tau` (n,) [Nm] (minus the mismatch friction) for one step dt."""
+        pb.setJointMotorControlArray(self.body, self.joint_index, pb.TORQUE_CONTROL,
+                                     forces=tau.tolist(), physicsClientId=self.client)
+        pb.stepSimulation(physicsClientId=self.client)
+
+    # PyBullet's own dynamics (the independent reference in tests) --------------------------------
+    def _full(self, x: np.ndarray) -> list[float]:
+        full = [0.0] * len(self._dof_index)
+        for k, i in enumerate(self._arm_in_dof):
+            full[i] = float(x[k])
+        return full
+
+    def pb_mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """PyBullet's M(q) restricted to the arm joints, (n, n)."""
+        M = np.array(pb.calculateMassMatrix(self.body, self._full(q), physicsClientId=self.client))
+        return M[np.ix_(self._arm_in_dof, self._arm_in_dof)]
+
+    def pb_inverse_dynamics(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
+        """PyBullet's τ = M q̈ + C q̇ + g for the arm joints (held joints at rest), (n,)."""
+        tau = pb.calculateInverseDynamics(self.body, self._full(q), self._full(dq),
+                                          self._full(ddq), physicsClientId=self.client)
+        return np.asarray(tau)[self._arm_in_dof]
+
+    def close(self) -> None:
+        if self.client is not None and pb.isConnected(self.client):
+            pb.disconnect(self.client)
+        self.client = None  # type: ignore[assignment]
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
+
+
+def load_robot(name_or_urdf: str = "iiwa", ee_frame: str | None = None,
+               locked_joints: tuple[str, ...] = ()) -> tuple[RobotSpec, RobotModel]:
+    """Spec and detector model of a preset ('iiwa', 'panda') or of a URDF path + ee frame."""
+    spec = robot_spec(name_or_urdf, ee_frame, locked_joints)
+    model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
+    model.name = spec.name
+    return spec, model

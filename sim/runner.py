@@ -1,0 +1,40 @@
+"""Offline runs: `run_scenario(scenario, seed=...) -> Recording`, as fast as PyBullet goes."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from .engine import Simulation
+from .recording import Recording
+from .scenario import Scenario, load_scenario
+
+
+def run_scenario(scenario: Scenario | str | Path, seed: int = 0, robot: str | None = None,
+                 error_percent: float | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> Recording:
+    """Simulate `scenario` (a Scenario, a shipped name or a file) from t = 0 to its duration.
+
+    robot: replace the scenario's robot by a preset name or URDF path (its ee frame then
+    comes from the preset; collisions must name links of that robot).
+    error_percent: override `sensors.error_percent`.
+    progress(k, total) is called every 100 samples (for a progress bar).
+    The same scenario and seed give the same recording, bit for bit.
+    """
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if robot is not None:
+        sc = sc.with_changes(robot={"name": robot})
+    if error_percent is not None:
+        sc = sc.with_changes(sensors=sc.sensors.model_copy(update={"error_percent":
+                                                                     float(error_percent)}))
+    sim = Simulation(sc, seed=seed)
+    try:
+        total = round(sc.duration_s / sc.dt)
+        samples = []
+        for k in range(total):
+            samples.append(sim.step())
+            if progress is not None and (k % 100 == 99 or k == total - 1):
+                progress(k + 1, total)
+        return Recording.from_samples(samples, sim.metadata())
+    finally:
+        sim.close()

@@ -1,0 +1,238 @@
+"""Scenarios as data: a TOML (or YAML) file validated by the pydantic schema below.
+
+Shipped scenarios live in `sim/scenarios/<name>.toml` (`list_scenarios()`); any other file is
+loaded by path. Unknown or malformed fields raise ConfigError naming the field, e.g.
+``scenario paper.toml: trajectory.segment_s: Input should be greater than 0``.
+
+File format (every table but `trajectory` is optional; units SI, angles per `units`)::
+
+    name = "paper"              # identifier
+    description = "..."
+    duration_s = 12.0           # simulated time [s]
+    dt = 0.001                  # step [s]
+
+    [robot]                     # a preset ('iiwa', 'panda') or a URDF path + ee_frame
+    name = "iiwa"               # urdf = "/abs/arm.urdf"; ee_frame = "tool0"; locked_joints = []
+
+    [trajectory]
+    kind = "joint"              # or "cartesian"
+    units = "deg"               # joint angles in 'deg' or 'rad'
+    waypoints = [[...7...], ...]# joint: (K, n); cartesian: (K, 3) world EE positions [m]
+    start = [...]               # cartesian only: the joint configuration at t = 0
+    orientation = "keep"        # cartesian only: 'keep' the start orientation or 'free'
+    segment_s = 2.0             # time per segment [s] (or `times = [...]`, (K,), from 0)
+    via = "stop"                # 'stop' at each waypoint or 'smooth'
+
+    [wrench]                    # F_e ON the robot at the EE frame origin, world axes
+    kind = "sinusoid"           # none | constant | sinusoid | piecewise | table
+    amplitude = [50, 50, 50, 10, 10, 10]; period = [5, 3, 2, 5, 3, 2]; phase = 0; offset = 0
+    # constant: wrench = [6]; piecewise: times = [K], values = [[6]...], interp = "linear";
+    # table: file = "wrench.csv" (relative to the scenario file), interp = "linear"
+
+    [[collisions]]              # any number
+    link = "lbr_iiwa_link_3"; point = [0, 0, 0.1]; force = [50, 0, 0]
+    start = 6.0; duration = 0.2; shape = "rect"   # rect | ramp | half_sine
+
+    [sensors]                   # see sim.sensors for the exact error model
+    error_percent = 0.0; error_dist = "uniform"; torque_range = [176, 176, 110, 110, 110, 40, 40]
+    tau_bias = 0.0; tau_noise_std = 0.0; tau_quantum = 0.0
+    encoder_quantum = 0.0; velocity_noise_std = 0.0
+
+    [mismatch]                  # simulated arm vs the detector's model; zero by default
+    mass_scale = 0.0; friction_viscous = 0.0; friction_coulomb = 0.0
+
+    [controller]
+    omega = 250.0; integral = true   # see sim.controller
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from detector.errors import ConfigError
+
+PosFloat = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+Vec3 = tuple[float, float, float]
+Vec6 = tuple[float, float, float, float, float, float]
+Scalar6 = float | Vec6
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RobotConfig(_Strict):
+    name: str = "iiwa"
+    urdf: str | None = None
+    ee_frame: str | None = None
+    locked_joints: tuple[str, ...] = ()
+
+
+class TrajectoryConfig(_Strict):
+    kind: Literal["joint", "cartesian"] = "joint"
+    units: Literal["deg", "rad"] = "deg"
+    waypoints: list[list[float]] = Field(min_length=1)
+    start: list[float] | None = None
+    orientation: Literal["keep", "free"] = "keep"
+    segment_s: PosFloat | None = 2.0
+    times: list[float] | None = None
+    via: Literal["stop", "smooth"] = "stop"
+
+    @model_validator(mode="after")
+    def _check(self) -> TrajectoryConfig:
+        if self.kind == "cartesian":
+            if self.start is None:
+                raise ValueError("a cartesian trajectory needs `start` (joint configuration)")
+            if any(len(w) != 3 for w in self.waypoints):
+                raise ValueError("cartesian waypoints are [x, y, z] positions")
+        elif len({len(w) for w in self.waypoints}) != 1:
+            raise ValueError("joint waypoints must all have the same length")
+        if self.times is not None:
+            expected = len(self.waypoints) + (self.kind == "cartesian")
+            if len(self.times) != expected:
+                raise ValueError(f"times needs {expected} entries, one per waypoint")
+        return self
+
+
+class WrenchConfig(_Strict):
+    kind: Literal["none", "constant", "sinusoid", "piecewise", "table"] = "none"
+    wrench: Vec6 | None = None
+    amplitude: Scalar6 = 0.0
+    period: Scalar6 = 0.0
+    phase: Scalar6 = 0.0
+    offset: Scalar6 = 0.0
+    times: list[float] | None = None
+    values: list[Vec6] | None = None
+    interp: Literal["linear", "hold"] = "linear"
+    file: str | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> WrenchConfig:
+        need = {"constant": ("wrench",), "piecewise": ("times", "values"), "table": ("file",)}
+        for name in need.get(self.kind, ()):
+            if getattr(self, name) is None:
+                raise ValueError(f"kind = {self.kind!r} needs `{name}`")
+        return self
+
+
+class CollisionConfig(_Strict):
+    link: str
+    point: Vec3 = (0.0, 0.0, 0.0)
+    force: Vec3
+    start: NonNeg
+    duration: PosFloat
+    shape: Literal["rect", "ramp", "half_sine"] = "rect"
+
+
+class SensorConfig(_Strict):
+    error_percent: NonNeg = 0.0
+    error_dist: Literal["uniform", "gaussian"] = "uniform"
+    torque_range: list[PosFloat] | None = None
+    tau_bias: float | list[float] = 0.0
+    tau_noise_std: NonNeg | list[NonNeg] = 0.0
+    tau_quantum: NonNeg = 0.0
+    encoder_quantum: NonNeg = 0.0
+    velocity_noise_std: NonNeg = 0.0
+
+
+class MismatchConfig(_Strict):
+    mass_scale: Annotated[float, Field(gt=-1)] = 0.0
+    friction_viscous: NonNeg | list[NonNeg] = 0.0
+    friction_coulomb: NonNeg | list[NonNeg] = 0.0
+
+
+class ControllerConfig(_Strict):
+    omega: PosFloat | list[PosFloat] = 250.0
+    integral: bool = True
+
+
+class Scenario(_Strict):
+    """A complete, validated simulation scenario (see the module docstring for the format)."""
+
+    name: str = "custom"
+    description: str = ""
+    duration_s: PosFloat
+    dt: Annotated[float, Field(gt=0, le=0.01)] = 0.001
+    robot: RobotConfig = RobotConfig()
+    trajectory: TrajectoryConfig
+    wrench: WrenchConfig = WrenchConfig()
+    collisions: list[CollisionConfig] = []
+    sensors: SensorConfig = SensorConfig()
+    mismatch: MismatchConfig = MismatchConfig()
+    controller: ControllerConfig = ControllerConfig()
+    base_dir: str | None = Field(default=None, exclude=True)  # for relative `wrench.file`
+
+    def with_changes(self, **fields: object) -> Scenario:
+        """A validated copy with top-level fields replaced (nested: pass whole dicts/models)."""
+        data = self.model_dump()
+        data.update({k: (v.model_dump() if isinstance(v, BaseModel) else v)
+                     for k, v in fields.items()})
+        return parse_scenario(data, source=self.name, base_dir=self.base_dir)
+
+
+_TYPE_PARTS = ("float", "int", "str", "bool", "list", "tuple", "function-after", "literal")
+
+
+def _format(exc: ValidationError, source: str) -> str:
+    """One `field.path: message` per wrong field; pydantic's union-member parts
+    (e.g. `float`, `tuple[float, ...]`) are dropped from the path."""
+    lines: dict[str, str] = {}
+    for err in exc.errors():
+        parts = [str(x) for x in err["loc"]
+                 if not (isinstance(x, str) and (x.startswith(_TYPE_PARTS) or "[" in x))]
+        loc = ".".join(parts) or "(top level)"
+        msg = "unknown field" if err["type"] == "extra_forbidden" else err["msg"]
+        lines.setdefault(loc, msg)
+    return f"scenario {source}: " + "; ".join(f"{k}: {v}" for k, v in lines.items())
+
+
+def parse_scenario(data: dict, source: str = "<dict>", base_dir: str | None = None) -> Scenario:
+    """Validate a scenario dict; ConfigError names every wrong field."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"scenario {source}: expected a table of fields, got {type(data)}")
+    data = dict(data)
+    data.pop("base_dir", None)
+    try:
+        sc = Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format(exc, source)) from None
+    return sc.model_copy(update={"base_dir": base_dir})
+
+
+def scenario_dir() -> Path:
+    return Path(str(resources.files("sim") / "scenarios"))
+
+
+def list_scenarios() -> list[str]:
+    """Names of the scenarios shipped in sim/scenarios/."""
+    return sorted(p.stem for p in scenario_dir().glob("*.toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A shipped scenario by name ('paper', 'free_motion') or a .toml / .yaml file by path."""
+    path = Path(name_or_path)
+    if not path.suffix and not path.exists():
+        path = scenario_dir() / f"{name_or_path}.toml"
+        if not path.is_file():
+            raise ConfigError(f"unknown scenario {name_or_path!r}; shipped: {list_scenarios()}")
+    if not path.is_file():
+        raise ConfigError(f"scenario file not found: {path}")
+    text = path.read_text()
+    try:
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, ValueError) as exc:
+        raise ConfigError(f"scenario {path.name}: cannot parse: {exc}") from exc
+    except Exception as exc:  # yaml.YAMLError
+        raise ConfigError(f"scenario {path.name}: cannot parse: {exc}") from exc
+    return parse_scenario(data, source=path.name, base_dir=str(path.parent.resolve()))

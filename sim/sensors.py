@@ -1,0 +1,93 @@
+"""What the arm's sensors report: joint torques τ_m, encoder angles q and velocities q̇.
+
+Torque sensor, per joint i and sample k (all terms optional, zero by default):
+
+    τ_m[k, i] = Q_τ( τ_cmd[k, i] + b_i + w[k, i] + e[k, i] )
+
+- e, the paper's error: e[k, i] = (X / 100) · R_i · u[k, i], X = `error_percent`, R_i the
+  sensor's range [Nm] (`torque_range`, default the URDF effort limits) and u i.i.d. per joint
+  and sample, uniform on [−1, 1] (`error_dist='uniform'`, so |e| ≤ X % of the range), or
+  standard normal (`error_dist='gaussian'`, so X % of the range is the standard deviation).
+  The paper adds its error to τ_ext; τ̂_ext = … − τ_m, so an error on τ_m is the same error
+  on the estimated τ_ext with the sign flipped, and both distributions are symmetric.
+- b: constant bias [Nm] per joint (`tau_bias`); w: white Gaussian noise with standard
+  deviation `tau_noise_std` [Nm]; Q_τ: rounding to multiples of `tau_quantum` [Nm].
+
+Encoders: q_m = Q_q(q) rounded to multiples of `encoder_quantum` [rad];
+q̇_m = q̇ + white Gaussian noise of standard deviation `velocity_noise_std` [rad/s].
+
+Noise comes from numpy Generators spawned from the run's seed (one per error source), so
+a seed reproduces a run bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from detector.errors import ConfigError
+
+
+def _per_joint(x: object, n: int, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        a = np.full(n, float(a))
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ConfigError(f"sensors.{name} must be a number or {n} numbers, got {x!r}")
+    return a
+
+
+@dataclass
+class SensorModel:
+    """Sensor error models of one arm; `error_percent` may be changed between samples."""
+
+    torque_range: np.ndarray  # (n,) [Nm]
+    error_percent: float = 0.0
+    error_dist: str = "uniform"
+    tau_bias: np.ndarray | float = 0.0
+    tau_noise_std: np.ndarray | float = 0.0
+    tau_quantum: float = 0.0
+    encoder_quantum: float = 0.0
+    velocity_noise_std: float = 0.0
+
+    def __post_init__(self) -> None:
+        n = len(np.atleast_1d(self.torque_range))
+        self.torque_range = _per_joint(self.torque_range, n, "torque_range")
+        if np.any(self.torque_range <= 0):
+            raise ConfigError(f"sensors.torque_range must be > 0, got {self.torque_range}")
+        self.tau_bias = _per_joint(self.tau_bias, n, "tau_bias")
+        self.tau_noise_std = _per_joint(self.tau_noise_std, n, "tau_noise_std")
+        if self.error_dist not in ("uniform", "gaussian"):
+            raise ConfigError(f"sensors.error_dist must be 'uniform' or 'gaussian', "
+                              f"got {self.error_dist!r}")
+        for name in ("error_percent", "tau_quantum", "encoder_quantum", "velocity_noise_std"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"sensors.{name} must be >= 0, got {getattr(self, name)}")
+        self.n = n
+        self._has_white = bool(np.any(self.tau_noise_std > 0))
+
+    def measure(self, rngs: tuple[np.random.Generator, ...], q: np.ndarray, dq: np.ndarray,
+                tau_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_m, q̇_m, τ_m) from the true q, q̇ and the applied torque, each (n,).
+
+        `rngs`: three independent generators (paper error, torque white noise, velocity
+        noise), so that switching one error source on or off never shifts the others'
+        random numbers. A stream is drawn from only while its level is non-zero.
+        """
+        n = self.n
+        rng_e, rng_w, rng_v = rngs
+        tau = tau_cmd + self.tau_bias
+        if self._has_white:
+            tau = tau + self.tau_noise_std * rng_w.standard_normal(n)
+        if self.error_percent > 0:
+            u = rng_e.uniform(-1.0, 1.0, n) if self.error_dist == "uniform" else \
+                rng_e.standard_normal(n)
+            tau = tau + (self.error_percent / 100.0) * self.torque_range * u
+        if self.tau_quantum > 0:
+            tau = np.round(tau / self.tau_quantum) * self.tau_quantum
+        q_m = np.round(q / self.encoder_quantum) * self.encoder_quantum \
+            if self.encoder_quantum > 0 else q
+        dq_m = dq + self.velocity_noise_std * rng_v.standard_normal(n) \
+            if self.velocity_noise_std > 0 else dq
+        return q_m, dq_m, tau

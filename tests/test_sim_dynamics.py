@@ -1,0 +1,179 @@
+"""The simulated arm against the detector's Pinocchio model, on real PyBullet.
+
+Independent references: PyBullet's own mass matrix / inverse dynamics, and the motion PyBullet
+produces in one step (semi-implicit Euler: q̇₁ = q̇₀ + dt·q̈₀, so q̈₀ = (q̇₁ − q̇₀)/dt exactly).
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from detector.errors import ConfigError
+from detector.model import RobotModel
+from sim.robot import Mismatch, SimRobot, load_robot
+
+ROBOTS = ("iiwa", "panda")
+
+
+@pytest.fixture(scope="module", params=ROBOTS)
+def arm(request):
+    spec, model = load_robot(request.param)
+    robot = SimRobot(spec, model)
+    yield spec, model, robot
+    robot.close()
+
+
+def _accel_from_one_step(robot: SimRobot, q, dq, tau) -> np.ndarray:
+    robot.step(tau)
+    _, dq1 = robot.state()
+    return (dq1 - dq) / robot.dt
+
+
+def test_mass_matrix_gravity_inverse_dynamics_match(arm):
+    _spec, model, robot = arm
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        q = model.random_configuration(rng)
+        dq, ddq = rng.normal(size=model.n), rng.normal(size=model.n)
+        np.testing.assert_allclose(robot.pb_mass_matrix(q), model.mass_matrix(q), atol=1e-9)
+        np.testing.assert_allclose(robot.pb_inverse_dynamics(q, 0 * dq, 0 * ddq),
+                                   model.gravity(q), atol=1e-9)
+        np.testing.assert_allclose(robot.pb_inverse_dynamics(q, dq, ddq),
+                                   model.inverse_dynamics(q, dq, ddq), atol=1e-8)
+
+
+def test_forward_dynamics_in_motion_match(arm):
+    """PyBullet's acceleration under torque, with velocity, equals M⁻¹(τ − C q̇ − g)."""
+    _spec, model, robot = arm
+    rng = np.random.default_rng(3)
+    tol = 1e-6 if model.name == "iiwa" else 2e-3  # Panda: the held fingers' motor impulse
+    for _ in range(5):
+        q = model.random_configuration(rng)
+        dq = rng.uniform(-0.5, 0.5, model.n)
+        tau = rng.uniform(-0.2, 0.2, model.n) * model.effort_limit
+        robot.reset(q, dq)
+        ddq = _accel_from_one_step(robot, q, dq, tau)
+        expected = np.linalg.solve(model.mass_matrix(q),
+                                   tau - model.coriolis_matrix(q, dq) @ dq - model.gravity(q))
+        np.testing.assert_allclose(model.mass_matrix(q) @ ddq,
+                                   model.mass_matrix(q) @ expected, atol=tol)
+
+
+def test_collision_force_gives_Jc_transpose_Fc(arm):
+    """A force at a point of a link (link frame) produces τ = J_cᵀ F_c from the model."""
+    _spec, model, robot = arm
+    rng = np.random.default_rng(11)
+    tol = 1e-5 if model.name == "iiwa" else 2e-3
+    links = [name for name in model.link_names[1:] if name in robot.link_index][:8]
+    for link in links:
+        q = model.random_configuration(rng)
+        robot.reset(q)
+        p_link = rng.uniform(-0.08, 0.08, 3)
+        F = rng.uniform(-40, 40, 3)
+        pos, R = robot.link_pose(link)
+        p_world = pos + R @ p_link
+        np.testing.assert_allclose(p_world, model.point_position(q, link, p_link), atol=1e-6)
+        g = model.gravity(q)
+        robot.apply_force(link, p_world, F)
+        ddq = _accel_from_one_step(robot, q, np.zeros(model.n), g)
+        tau_meas = model.mass_matrix(q) @ ddq  # = τ_ext at rest with τ = g
+        np.testing.assert_allclose(tau_meas, model.point_jacobian(q, link, p_link).T @ F,
+                                   atol=tol, err_msg=link)
+
+
+def test_end_effector_wrench_gives_Je_transpose_Fe(arm):
+    """Force at the EE frame origin + world moment produce J_eᵀ F_e (force, then moment)."""
+    _spec, model, robot = arm
+    rng = np.random.default_rng(5)
+    tol = 1e-5 if model.name == "iiwa" else 2e-3
+    for _ in range(4):
+        q = model.random_configuration(rng)
+        robot.reset(q)
+        F_e = np.concatenate([rng.uniform(-50, 50, 3), rng.uniform(-5, 5, 3)])
+        pos, _ = robot.link_pose(model.ee_frame)
+        robot.apply_force(model.ee_frame, pos, F_e[:3])
+        robot.apply_torque(model.ee_frame, F_e[3:])
+        ddq = _accel_from_one_step(robot, q, np.zeros(model.n), model.gravity(q))
+        np.testing.assert_allclose(model.mass_matrix(q) @ ddq,
+                                   model.frame_jacobian(q).T @ F_e, atol=tol)
+
+
+def test_external_forces_are_cleared_after_a_step(arm):
+    _spec, model, robot = arm
+    q = model.random_configuration(np.random.default_rng(1))
+    robot.reset(q)
+    link = model.link_names[3]
+    pos, _ = robot.link_pose(link)
+    robot.apply_force(link, pos, np.array([0.0, 50.0, 0.0]))
+    robot.step(model.gravity(q))
+    q1, _dq1 = robot.state()
+    robot.reset(q1, np.zeros(model.n))
+    ddq = _accel_from_one_step(robot, q1, np.zeros(model.n), model.gravity(q1))
+    assert np.abs(model.mass_matrix(q1) @ ddq).max() < 2e-3
+
+
+def test_panda_fingers_are_held():
+    spec, model = load_robot("panda")
+    robot = SimRobot(spec, model)
+    import pybullet as pb
+
+    q = model.random_configuration(np.random.default_rng(2))
+    robot.reset(q)
+    for _ in range(300):
+        robot.step(model.gravity(robot.state()[0]))
+    fingers = [pb.getJointState(robot.body, j, physicsClientId=robot.client)[0]
+               for j in robot.held_index]
+    robot.close()
+    assert len(fingers) == 2
+    np.testing.assert_allclose(fingers, 0.0, atol=1e-4)
+
+
+def test_links_without_inertial_are_reconciled(tmp_path):
+    """A tool link with no <inertial> (PyBullet would give it 1 kg) is massless on both sides."""
+    spec, _ = load_robot("iiwa")
+    src = spec.urdf_path()
+    text = src.read_text()
+    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', text)
+    tool = ('<link name="tool"/>\n<joint name="tool_joint" type="fixed">'
+            '<parent link="lbr_iiwa_link_7"/><child link="tool"/>'
+            '<origin xyz="0 0 0.15"/></joint>\n</robot>')
+    text = text.replace("</robot>", tool)
+    urdf = tmp_path / "iiwa_tool.urdf"
+    urdf.write_text(text)
+    spec2, model = load_robot(str(urdf), ee_frame="tool")
+    robot = SimRobot(spec2, model)
+    assert "tool" in robot.links_without_inertial
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        q = model.random_configuration(rng)
+        np.testing.assert_allclose(robot.pb_mass_matrix(q), model.mass_matrix(q), atol=1e-9)
+        np.testing.assert_allclose(robot.pb_inverse_dynamics(q, 0 * q, 0 * q),
+                                   model.gravity(q), atol=1e-9)
+    robot.close()
+
+
+def test_mass_mismatch_changes_the_simulated_arm():
+    spec, model = load_robot("iiwa")
+    robot = SimRobot(spec, model, mismatch=Mismatch(mass_scale=0.1))
+    q = model.random_configuration(np.random.default_rng(4))
+    np.testing.assert_allclose(robot.pb_mass_matrix(q), 1.1 * model.mass_matrix(q), rtol=1e-9,
+                               atol=1e-12)
+    np.testing.assert_allclose(robot.pb_inverse_dynamics(q, 0 * q, 0 * q),
+                               1.1 * model.gravity(q), rtol=1e-9, atol=1e-9)
+    robot.close()
+    with pytest.raises(ConfigError, match="mass_scale"):
+        SimRobot(spec, model, mismatch=Mismatch(mass_scale=-1.0))
+
+
+def test_model_preset_matches_sim_model():
+    """The detector's preset and the sim's model of the same robot are the same dynamics."""
+    rng = np.random.default_rng(9)
+    for name in ROBOTS:
+        preset = RobotModel.preset(name)
+        _spec, model = load_robot(name)
+        q = preset.random_configuration(rng)
+        assert preset.joint_names == model.joint_names
+        np.testing.assert_allclose(preset.mass_matrix(q), model.mass_matrix(q), atol=1e-12)

@@ -1,0 +1,234 @@
+"""Scenario files, force profiles, sensors, trajectories, recordings, seeds and the CLI."""
+
+from __future__ import annotations
+
+import importlib
+import itertools
+
+import numpy as np
+import pytest
+
+import sim
+from detector.errors import ConfigError
+from detector.model import RobotModel
+from sim.forces import Collision, WrenchProfile
+from sim.generator import random_scenario
+from sim.recording import ARRAYS, Recording
+from sim.runner import run_scenario
+from sim.scenario import list_scenarios, load_scenario, parse_scenario
+from sim.sensors import SensorModel
+from sim.trajectory import QuinticTrajectory, cartesian_waypoints
+
+
+def test_every_exported_name_resolves():
+    for name in sim.__all__:
+        assert getattr(sim, name) is not None, name
+
+
+def test_shipped_scenarios_load_and_paper_matches_the_paper():
+    assert {"paper", "free_motion"} <= set(list_scenarios())
+    sc = load_scenario("paper")
+    assert sc.duration_s == 12.0 and sc.dt == 0.001 and sc.robot.name == "iiwa"
+    assert len(sc.trajectory.waypoints) == 6 and sc.trajectory.segment_s == 2.0
+    assert sc.trajectory.waypoints[3] == [1.2, 6.9, -20.1, 72.9, -1.9, -58.9, 6.27]
+    assert sc.wrench.amplitude == (50, 50, 50, 10, 10, 10)
+    assert sc.wrench.period == (5, 3, 2, 5, 3, 2)
+    assert [(c.start, c.duration, c.force) for c in sc.collisions] == [
+        (6.0, 0.2, (50, 0, 0)), (6.9, 0.2, (0, 50, 0)), (7.8, 0.2, (0, 0, 50))]
+    assert {c.link for c in sc.collisions} == {"lbr_iiwa_link_3"}
+    assert sc.sensors.torque_range == [176, 176, 110, 110, 110, 40, 40]
+    assert load_scenario("free_motion").wrench.kind == "none"
+
+
+@pytest.mark.parametrize(("patch", "field"), [
+    ({"trajectroy": {}}, "trajectroy"),
+    ({"trajectory": {"waypoints": [[0.0] * 7], "segment_s": -1.0}}, "trajectory.segment_s"),
+    ({"collisions": [{"link": "l", "force": [1, 0, 0], "start": 1, "duration": 0.1,
+                      "shape": "square"}]}, "collisions.0.shape"),
+    ({"sensors": {"eror_percent": 5}}, "sensors.eror_percent"),
+    ({"wrench": {"kind": "sinusoid", "amplitude": [1, 2, 3]}}, "wrench.amplitude"),
+])
+def test_wrong_field_is_named(patch, field):
+    data = {"duration_s": 1.0, "trajectory": {"waypoints": [[0.0] * 7]}}
+    data.update(patch)
+    import re
+
+    with pytest.raises(ConfigError, match=r"scenario <dict>: .*" + re.escape(field + ":")):
+        parse_scenario(data)
+
+
+def test_wrong_field_in_a_file_names_file_and_field(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('duration_s = 1.0\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n'
+                    '[[collisions]]\nlink = "lbr_iiwa_link_3"\nforce = [1, 0, 0]\n'
+                    'start = 0.5\nduration = 0.0\n')
+    with pytest.raises(ConfigError, match=r"bad\.toml: collisions\.0\.duration"):
+        load_scenario(path)
+    with pytest.raises(ConfigError, match="unknown scenario"):
+        load_scenario("no_such_scenario")
+
+
+def test_unknown_link_is_named():
+    sc = parse_scenario({"duration_s": 0.01, "trajectory": {"waypoints": [[0.0] * 7]},
+                         "collisions": [{"link": "elbow", "force": [1, 0, 0], "start": 0,
+                                         "duration": 0.1}]})
+    with pytest.raises(ConfigError, match=r"collisions\.0\.link.*elbow"):
+        run_scenario(sc)
+
+
+def test_wrench_profiles(tmp_path):
+    w = WrenchProfile.sinusoid([50, 50, 50, 10, 10, 10], [5, 3, 2, 5, 3, 2])
+    t = 0.7
+    expected = np.array([50, 50, 50, 10, 10, 10]) * np.sin(2 * np.pi * t / np.array([5, 3, 2,
+                                                                                     5, 3, 2]))
+    np.testing.assert_allclose(w(t), expected)
+    np.testing.assert_allclose(WrenchProfile.constant([1, 2, 3, 4, 5, 6])(3.0), [1, 2, 3, 4, 5, 6])
+    vals = [[0.0] * 6, [10.0] * 6]
+    np.testing.assert_allclose(WrenchProfile.piecewise([0, 1], vals)(0.25), [2.5] * 6)
+    np.testing.assert_allclose(WrenchProfile.piecewise([0, 1], vals, "hold")(0.99), [0] * 6)
+    np.testing.assert_allclose(WrenchProfile.piecewise([0, 1], vals, "hold")(1.5), [10] * 6)
+    csv = tmp_path / "w.csv"
+    csv.write_text("t,fx,fy,fz,mx,my,mz\n0,0,0,0,0,0,0\n2,2,4,6,8,10,12\n")
+    np.testing.assert_allclose(WrenchProfile.table(csv)(1.0), [1, 2, 3, 4, 5, 6])
+    with pytest.raises(ConfigError, match=r"wrench\.amplitude"):
+        WrenchProfile.sinusoid([1, 2], 1.0)
+
+
+def test_collision_shapes():
+    rect = Collision("l", (0, 0, 0), (1, 0, 0), 1.0, 0.2, "rect")
+    ramp = Collision("l", (0, 0, 0), (1, 0, 0), 1.0, 0.2, "ramp")
+    sine = Collision("l", (0, 0, 0), (1, 0, 0), 1.0, 0.2, "half_sine")
+    assert rect.factor(0.999) == 0.0 and rect.factor(1.0) == 1.0 and rect.factor(1.2) == 0.0
+    assert ramp.factor(1.1) == pytest.approx(0.5)
+    assert sine.factor(1.1) == pytest.approx(1.0) and sine.factor(1.05) == pytest.approx(
+        np.sin(np.pi / 4))
+    with pytest.raises(ConfigError, match="shape"):
+        Collision("l", (0, 0, 0), (1, 0, 0), 1.0, 0.2, "square")
+
+
+def test_paper_error_model_is_x_percent_of_range():
+    R = np.array([176, 176, 110, 110, 110, 40, 40.0])
+    rngs = tuple(np.random.default_rng(s) for s in range(3))
+    s = SensorModel(R, error_percent=5.0)
+    z = np.zeros(7)
+    e = np.array([s.measure(rngs, z, z, z)[2] for _ in range(4000)])
+    assert np.all(np.abs(e) <= 0.05 * R)  # uniform on ±5 % of each range
+    np.testing.assert_allclose(e.std(axis=0), 0.05 * R / np.sqrt(3), rtol=0.05)
+    g = SensorModel(R, error_percent=5.0, error_dist="gaussian")
+    e = np.array([g.measure(rngs, z, z, z)[2] for _ in range(4000)])
+    np.testing.assert_allclose(e.std(axis=0), 0.05 * R, rtol=0.05)
+    qz = SensorModel(R, tau_quantum=0.1, encoder_quantum=1e-3, tau_bias=1.0)
+    q_m, _dq_m, tau_m = qz.measure(rngs, np.full(7, 0.12345), z, np.full(7, 0.33))
+    np.testing.assert_allclose(q_m, 0.123)
+    np.testing.assert_allclose(tau_m, 1.3)
+
+
+def test_quintic_trajectory_passes_waypoints_and_is_smooth():
+    W = np.array([[0.0, 1.0], [1.0, -1.0], [2.0, 0.5]])
+    for via in ("stop", "smooth"):
+        tr = QuinticTrajectory([0, 1, 3], W, via)
+        for k, t in enumerate([0, 1, 3]):
+            np.testing.assert_allclose(tr.sample(t)[0], W[k], atol=1e-12)
+        h = 1e-6
+        for t in (0.3, 1.7, 2.4):
+            q0, dq0, ddq0 = tr.sample(t)
+            q1, dq1, _ = tr.sample(t + h)
+            np.testing.assert_allclose((q1 - q0) / h, dq0, atol=1e-4)
+            np.testing.assert_allclose((dq1 - dq0) / h, ddq0, atol=1e-3)
+        np.testing.assert_allclose(tr.sample(5.0)[1], 0.0)
+    np.testing.assert_allclose(QuinticTrajectory([0, 1, 3], W, "stop").sample(1.0)[1], 0.0)
+
+
+def test_cartesian_waypoints_reach_the_positions():
+    model = RobotModel.preset("iiwa")
+    q0 = np.radians([0, 45, 0, -90, 0, 45, 0])
+    p0 = model.frame_pose(q0)[:3, 3]
+    targets = p0 + np.array([[0.0, -0.2, 0.0], [0.1, -0.2, 0.0], [0.1, 0.0, 0.0],
+                             [-0.1, 0.0, 0.1]])
+    W = cartesian_waypoints(model, q0, targets)
+    for w, p in zip(W[1:], targets, strict=True):
+        T = model.frame_pose(w)
+        np.testing.assert_allclose(T[:3, 3], p, atol=1e-5)
+        np.testing.assert_allclose(T[:3, :3], model.frame_pose(q0)[:3, :3], atol=1e-5)
+
+
+SHORT = {"duration_s": 0.3, "trajectory": {"waypoints": [[5, 5, -5, 5, -5, 5, -5],
+                                                         [10, 10, -10, 20, 0, -10, 0]],
+                                           "segment_s": 0.3},
+         "wrench": {"kind": "constant", "wrench": [5, 0, -5, 0, 0.5, 0]},
+         "collisions": [{"link": "lbr_iiwa_link_4", "point": [0, 0, 0.05],
+                         "force": [0, 30, 0], "start": 0.1, "duration": 0.1}],
+         "sensors": {"error_percent": 5.0, "tau_noise_std": 0.1, "velocity_noise_std": 1e-3}}
+
+
+def test_seed_reproduces_bit_for_bit_and_save_load_round_trips(tmp_path):
+    sc = parse_scenario(SHORT)
+    a, b = run_scenario(sc, seed=42), run_scenario(sc, seed=42)
+    c = run_scenario(sc, seed=43)
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert not np.array_equal(a.tau_m, c.tau_m)
+    np.testing.assert_array_equal(a.tau_cmd[0], c.tau_cmd[0])  # same physics at t = 0
+    path = a.save(tmp_path / "rec.npz")
+    r = Recording.load(path)
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(r, name), getattr(a, name), err_msg=name)
+        assert getattr(r, name).dtype == getattr(a, name).dtype
+    assert r.metadata == a.metadata
+    assert r.metadata["seed"] == 42 and r.metadata["robot"] == "iiwa"
+    assert r.metadata["joint_names"][0] == "lbr_iiwa_joint_1"
+    assert r.metadata["scenario"]["sensors"]["error_percent"] == 5.0
+
+
+def test_recording_ground_truth_is_consistent():
+    rec = run_scenario(parse_scenario(SHORT), seed=0)
+    model = RobotModel.preset("iiwa")
+    T, n = rec.n_samples, model.n
+    assert rec.t.shape == (T,) and rec.q.shape == (T, n) and rec.F_e.shape == (T, 6)
+    assert rec.F_c.shape == (T, 3) and rec.contact_point.shape == (T, 3)
+    np.testing.assert_allclose(rec.t, np.arange(T) * 1e-3)
+    on = rec.active >= 0
+    np.testing.assert_array_equal(on, (rec.t >= 0.1 - 1e-9) & (rec.t < 0.2 - 1e-9))
+    assert np.all(np.isnan(rec.contact_point[~on])) and np.all(np.isfinite(rec.contact_point[on]))
+    np.testing.assert_array_equal(rec.F_c[on], np.tile([0.0, 30.0, 0.0], (on.sum(), 1)))
+    np.testing.assert_allclose(rec.tau_ext, rec.tau_e + rec.tau_c)
+    for k in (0, 150, 299):
+        q = rec.q_true[k]
+        np.testing.assert_allclose(rec.tau_e[k], model.frame_jacobian(q).T @ rec.F_e[k])
+        if on[k]:
+            np.testing.assert_allclose(rec.contact_point[k],
+                                       model.point_position(q, "lbr_iiwa_link_4", [0, 0, 0.05]),
+                                       atol=1e-6)
+            np.testing.assert_allclose(rec.tau_c[k], model.point_jacobian(
+                q, "lbr_iiwa_link_4", [0, 0, 0.05]).T @ rec.F_c[k])
+    # the paper's error: τ_m − τ_cmd within ±5 % of the range (+ the white noise)
+    err = rec.tau_m - rec.tau_cmd
+    assert np.all(np.abs(err) <= 0.05 * np.asarray(rec.metadata["torque_range"]) + 1.0)
+
+
+def test_random_scenarios_are_valid_and_seeded():
+    a, b, c = random_scenario(5), random_scenario(5), random_scenario(6)
+    assert a == b and a != c
+    assert len(a.collisions) >= 1
+    model = RobotModel.preset("iiwa")
+    W = np.array(a.trajectory.waypoints)
+    assert np.all(model.lower <= W) and np.all(model.upper >= W)
+    ends = [(k.start, k.start + k.duration) for k in a.collisions]
+    assert all(e0 <= s1 for (_, e0), (s1, _) in itertools.pairwise(ends))
+    rec = run_scenario(a.with_changes(duration_s=0.5), seed=1)
+    assert np.all(np.isfinite(rec.q))
+
+
+def test_cli_list_and_run(tmp_path, capsys):
+    cli = importlib.import_module("server.cli")
+    assert cli.main(["sim", "list"]) == 0
+    out = capsys.readouterr().out
+    assert "paper" in out and "free_motion" in out
+    path = tmp_path / "short.toml"
+    path.write_text('duration_s = 0.05\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n')
+    out_npz = tmp_path / "r.npz"
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q",
+                     "--seed", "3"]) == 0
+    rec = Recording.load(out_npz)
+    assert rec.n_samples == 50 and rec.metadata["seed"] == 3
+    assert cli.main(["sim", "run", "--scenario", "nope", "--out", str(out_npz), "-q"]) == 2
