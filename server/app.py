@@ -10,13 +10,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fastapi import FastAPI, WebSocket
+from fastapi import FastAPI, Request, WebSocket
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from .api import controls, ensure_info, router
@@ -60,6 +64,24 @@ async def _fetch_infos(app: FastAPI) -> None:
         await asyncio.sleep(1.0)
 
 
+def _finite(value: Any) -> Any:
+    """Replace NaN / inf (which JSON cannot carry) by their names, recursively."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
+    """FastAPI's 422, but one that can echo a NaN the client sent."""
+    assert isinstance(exc, RequestValidationError)
+    return JSONResponse(status_code=422,
+                        content={"detail": _finite(jsonable_encoder(exc.errors()))})
+
+
 def create_app(options: DashboardOptions) -> FastAPI:
     check_bind(options.host, options.token)
 
@@ -99,6 +121,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
     app = FastAPI(title="nullguard dashboard", lifespan=lifespan,
                   description="Live body-collision detection: robots, traces, alerts and "
                               "simulator controls over Zenoh.")
+    app.add_exception_handler(RequestValidationError, _validation_error)
     app.state.token = options.token
     app.state.viser_port = options.viser_port
     app.include_router(router)

@@ -1,0 +1,191 @@
+"""Test and benchmark helpers: a dashboard in a thread, a synthetic robot on real Zenoh.
+
+`SyntheticRobot` publishes hand-built telemetry that follows docs/contracts.md (state, index,
+truth, alert) at a fixed rate and answers the robot's `info` query, so the dashboard can be
+exercised without the simulator. Run it in its own process for load tests (a 1 kHz loop in
+the dashboard's process would starve it of the GIL):
+
+    python -m server.testing --connect tcp/127.0.0.1:7453 --seconds 10 --rate 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import socket
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from detector.robots import PRESETS
+from detector.transport import explicit_config
+
+IIWA_JOINTS = [f"lbr_iiwa_joint_{i}" for i in range(1, 8)]
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def info_message(robot: str = "iiwa") -> dict[str, Any]:
+    spec = PRESETS[robot]
+    return {"schema_version": 1, "robot": robot, "joint_names": IIWA_JOINTS,
+            "lower": [-2.9] * 7, "upper": [2.9] * 7, "effort": [320.0] * 7,
+            "urdf": str(spec.urdf_path()), "ee_frame": spec.ee_frame, "locked_joints": []}
+
+
+def state_message(seq: int, stamp: float) -> dict[str, Any]:
+    return {"schema_version": 1, "stamp": stamp, "seq": seq, "name": IIWA_JOINTS,
+            "position": [0.4 * math.sin(0.5 * stamp + i) for i in range(7)],
+            "velocity": [0.2 * math.cos(0.5 * stamp + i) for i in range(7)],
+            "effort": [0.0] * 7}
+
+
+def index_message(seq: int, stamp: float, spike: float = 0.0, score_threshold: float = 3.0,
+                  collision: bool = False) -> dict[str, Any]:
+    """A plausible index sample; `spike` [Nm] is added to N and the score of this one sample."""
+    score = abs(math.sin(stamp)) + spike
+    return {"schema_version": 1, "stamp": stamp, "seq": seq,
+            "tau_ext": [math.sin(stamp + i) for i in range(7)],
+            "N": [0.1 * math.sin(3 * stamp + i) + spike for i in range(7)], "s": [score],
+            "score": score,
+            "threshold": {"score": score_threshold, "rows": [1.0] * 7, "residual": None},
+            "flags": {"contact": True, "collision": collision,
+                      "rule": "score" if collision else None, "cond": 12.5, "null_dim": 1},
+            "latency": {"compute_s": 1e-4, "e2e_s": 3e-4}}
+
+
+def alert_message(seq: int, stamp: float, edge: str = "start",
+                  link: str | None = "lbr_iiwa_link_3") -> dict[str, Any]:
+    return {"schema_version": 1, "stamp": stamp, "seq": seq, "level": "collision",
+            "edge": edge, "rule": "score", "peak_score": 5.0, "link": link}
+
+
+class SyntheticRobot:
+    """Publishes one robot's telemetry on an open session (the caller closes the session)."""
+
+    def __init__(self, session: zenoh.Session, robot_id: str = "arm0",
+                 prefix: str = "nullguard") -> None:
+        self.base = f"{prefix}/robot/{robot_id}"
+        self.session = session
+        self.info = info_message()
+        self._info_json = json.dumps(self.info)
+        self.pubs = {t: session.declare_publisher(f"{self.base}/{t}")
+                     for t in ("state", "index", "alert", "truth", "status")}
+        # a queryable's reply is the one Zenoh call allowed in its own callback
+        self.queryable = session.declare_queryable(
+            f"{self.base}/info",
+            lambda query: query.reply(f"{self.base}/info", self._info_json))
+        self.seq = 0
+
+    def put(self, topic: str, msg: dict[str, Any]) -> None:
+        self.pubs[topic].put(json.dumps(msg))
+
+    def sample(self, stamp: float | None = None, spike: float = 0.0,
+               collision: bool = False) -> int:
+        """Publish one state + index pair; returns its seq."""
+        self.seq += 1
+        stamp = time.time() if stamp is None else stamp
+        self.put("state", state_message(self.seq, stamp))
+        self.put("index", index_message(self.seq, stamp, spike, collision=collision))
+        return self.seq
+
+    def alert(self, edge: str = "start", stamp: float | None = None) -> None:
+        self.put("alert", alert_message(self.seq, time.time() if stamp is None else stamp, edge))
+
+    def close(self) -> None:
+        self.queryable.undeclare()
+        for p in self.pubs.values():
+            p.undeclare()
+
+
+def run(connect: str, seconds: float, rate: float = 1000.0, alert_every: float = 0.0,
+        robot_id: str = "arm0") -> dict[str, int]:
+    """Publish at `rate` Hz for `seconds`, a collision start+end alert every `alert_every` s,
+    each with a one-sample spike of 5 Nm in N. Paced with sleeps, not a busy loop."""
+    session = zenoh.open(explicit_config(connect=[connect]))
+    robot = SyntheticRobot(session, robot_id)
+    alerts = 0
+    try:
+        time.sleep(0.5)  # let the link come up before counting samples
+        t0 = time.monotonic()
+        next_alert = t0 + alert_every if alert_every > 0 else math.inf
+        k = 0
+        while (now := time.monotonic()) - t0 < seconds:
+            spike = 0.0
+            if now >= next_alert:
+                next_alert += alert_every
+                spike = 5.0
+            robot.sample(spike=spike)
+            if spike:
+                robot.alert("start")
+                robot.alert("end")
+                alerts += 2
+            k += 1
+            delay = t0 + k / rate - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        time.sleep(0.3)
+        return {"samples": robot.seq, "alerts": alerts}
+    finally:
+        robot.close()
+        session.close()
+
+
+class ThreadedServer:
+    """A real uvicorn server for `app` on 127.0.0.1:`port`, in a thread (tests)."""
+
+    def __init__(self, app: Any, port: int) -> None:
+        import uvicorn
+
+        self.port = port
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port,
+                                                    log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> ThreadedServer:
+        self.thread.start()
+        deadline = time.monotonic() + 20
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.05)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=15)
+
+
+def wait_until(predicate: Any, timeout_s: float = 5.0, every_s: float = 0.05) -> None:
+    """Return once `predicate()` is true; TimeoutError after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"condition not met within {timeout_s} s")
+        time.sleep(every_s)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--connect", required=True, help="Zenoh endpoint of the dashboard")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--rate", type=float, default=1000.0, help="samples per second")
+    p.add_argument("--alert-every", type=float, default=0.5, help="seconds between alerts")
+    p.add_argument("--robot-id", default="arm0")
+    a = p.parse_args()
+    print(json.dumps(run(a.connect, a.seconds, a.rate, a.alert_every, a.robot_id)), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,261 @@
+"""Dashboard REST API against a real uvicorn server and a real Zenoh session (no mocks).
+
+The dashboard listens on a free loopback Zenoh port; the test's own session connects to it,
+publishes a synthetic robot's telemetry and answers its `info` query, and subscribes to the
+robot's `cmd/**` to check what the control endpoints put on the wire.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import threading
+import time
+
+import httpx
+import pytest
+import zenoh
+
+from detector import wire
+from detector.errors import ConfigError
+from detector.transport import explicit_config
+from server.app import DashboardOptions, create_app
+from server.security import check_bind
+from server.testing import SyntheticRobot, ThreadedServer, free_port, wait_until
+
+TOKEN = "s3cret-token-for-tests"
+
+
+@pytest.fixture(scope="module")
+def zenoh_port() -> int:
+    return free_port()
+
+
+def _dashboard(zport: int, token: str | None = None) -> ThreadedServer:
+    listen = f"tcp/127.0.0.1:{zport}"
+    app = create_app(DashboardOptions(
+        open_session=lambda: zenoh.open(explicit_config(listen=[listen])),
+        token=token, viser_port=None))
+    return ThreadedServer(app, free_port())
+
+
+@pytest.fixture(scope="module")
+def stack(zenoh_port):
+    """(base url, synthetic robot, received commands) with one robot already streaming."""
+    with _dashboard(zenoh_port) as server:
+        session = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{zenoh_port}"]))
+        robot = SyntheticRobot(session)
+        commands: list[tuple[str, bytes]] = []
+        lock = threading.Lock()
+
+        def on_cmd(sample: zenoh.Sample) -> None:
+            with lock:
+                commands.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+        sub = session.declare_subscriber("nullguard/robot/arm0/cmd/**", on_cmd)
+        try:
+            t0 = time.time() - 2.0
+            wait_until(lambda: _robots(server.url) == ["arm0"] or robot.sample(t0) < 0, 10)
+            for k in range(2000):  # 2 s of 1 kHz history, one spike at 1.5 s
+                robot.sample(t0 + k * 1e-3, spike=5.0 if k == 1500 else 0.0)
+            robot.alert("start", t0 + 1.5)
+            robot.alert("end", t0 + 1.7)
+            wait_until(lambda: _received(server.url, "alert") == 2, 10)
+            yield server.url, robot, commands
+        finally:
+            sub.undeclare()
+            robot.close()
+            session.close()
+
+
+def _robots(url: str) -> list[str]:
+    return [r["id"] for r in httpx.get(f"{url}/api/robots").json()]
+
+
+def _received(url: str, kind: str) -> int:
+    robots = httpx.get(f"{url}/api/robots").json()
+    return robots[0]["received"].get(kind, 0) if robots else 0
+
+
+def test_openapi_lists_reads_and_controls(stack):
+    url, _, _ = stack
+    spec = httpx.get(f"{url}/openapi.json").json()
+    paths = set(spec["paths"])
+    for verb in ("inject", "wrench", "error", "scenario", "pause", "reset", "thresholds"):
+        assert f"/api/robots/{{robot_id}}/cmd/{verb}" in paths
+    assert {"/api/robots", "/api/robots/{robot_id}/traces", "/api/robots/{robot_id}/alerts",
+            "/api/robots/{robot_id}/traces.csv", "/api/robots/{robot_id}/status"} <= paths
+    assert httpx.get(f"{url}/docs").status_code == 200
+    page = httpx.get(f"{url}/")
+    assert page.status_code == 200 and "uPlot" in page.text
+    assert httpx.get(f"{url}/vendor/uPlot.iife.min.js").status_code == 200
+
+
+def test_robot_discovered_with_info_from_its_queryable(stack):
+    url, robot, _ = stack
+    body = httpx.get(f"{url}/api/robots/arm0", timeout=10).json()
+    assert body["info"]["robot"] == "iiwa"
+    assert body["info"]["urdf"] == robot.info["urdf"]
+    assert body["joint_names"] == robot.info["joint_names"]
+    assert "lbr_iiwa_link_3" in body["links"] and "lbr_iiwa_link_0" not in body["links"]
+    assert httpx.get(f"{url}/api/robots/nope").status_code == 404
+    assert httpx.get(f"{url}/api/health").json()["decode_errors"] == 0
+
+
+def test_status_alerts_and_trace_window(stack):
+    url, _, _ = stack
+    status = httpx.get(f"{url}/api/robots/arm0/status").json()
+    assert status["flags"]["cond"] == 12.5 and status["threshold"]["score"] == 3.0
+    alerts = httpx.get(f"{url}/api/robots/arm0/alerts").json()
+    assert [(a["edge"], a["n"]) for a in alerts][:2] == [("start", 1), ("end", 2)]
+    assert httpx.get(f"{url}/api/robots/arm0/alerts", params={"after": 1}).json()[0]["n"] == 2
+
+    tr = httpx.get(f"{url}/api/robots/arm0/traces", params={"seconds": 30}).json()
+    cols = tr["columns"]
+    rows = tr["rows"]
+    assert cols[:3] == ["stamp", "score", "threshold"] and "N_7" in cols and "tau_ext_1" in cols
+    assert len(rows) >= 2000  # full rate, nothing decimated
+    stamps = [r[0] for r in rows]
+    assert stamps == sorted(stamps)
+    n1 = cols.index("N_1")
+    assert max(r[n1] for r in rows) > 4.9  # the single-sample spike is there
+    short = httpx.get(f"{url}/api/robots/arm0/traces",
+                      params={"seconds": 30, "max_points": 100}).json()
+    assert len(short["rows"]) == 100
+
+
+def test_csv_export(stack):
+    url, _, _ = stack
+    r = httpx.get(f"{url}/api/robots/arm0/traces.csv", params={"seconds": 30})
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    table = list(csv.reader(io.StringIO(r.text)))
+    assert table[0][0] == "stamp" and len(table) >= 2001
+    assert all(math.isfinite(float(x)) for x in table[1][:3])
+
+
+def _last_command(commands, verb: str, timeout_s: float = 5.0):
+    wait_until(lambda: any(k.endswith(f"/cmd/{verb}") for k, _ in commands), timeout_s)
+    key, payload = [c for c in commands if c[0].endswith(f"/cmd/{verb}")][-1]
+    return key, wire.decode_command(verb, payload)
+
+
+def test_inject_publishes_the_agreed_wire_message(stack):
+    url, _, commands = stack
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/inject", json={
+        "link": "lbr_iiwa_link_3", "point": [0.0, 0.0, 0.05], "direction": [0, 3, 4],
+        "magnitude": 50, "duration": 0.2, "shape": "half_sine"})
+    assert r.status_code == 200, r.text
+    assert r.json()["key"] == "nullguard/robot/arm0/cmd/inject"
+    key, msg = _last_command(commands, "inject")
+    assert key == "nullguard/robot/arm0/cmd/inject"
+    assert msg.link == "lbr_iiwa_link_3" and msg.shape == "half_sine"
+    assert list(msg.force) == pytest.approx([0.0, 30.0, 40.0])  # 50 N along (0, .6, .8)
+    assert list(msg.point) == [0.0, 0.0, 0.05] and msg.duration == 0.2
+
+
+@pytest.mark.parametrize(("verb", "body", "check"), [
+    ("wrench", {"wrench": [0, 0, -20, 0, 1, 0]}, lambda m: list(m.wrench)[2] == -20),
+    ("error", {"percent": 5}, lambda m: m.percent == 5),
+    ("scenario", {"name": "paper", "loop": False}, lambda m: m.name == "paper" and not m.loop),
+    ("pause", {"paused": True}, lambda m: m.paused is True),
+    ("reset", {}, lambda m: m.schema_version == 1),
+    ("thresholds", {"score": 4.5}, lambda m: m.score == 4.5 and m.rows is None),
+    ("clear", {}, lambda m: m.schema_version == 1),
+])
+def test_other_controls(stack, verb, body, check):
+    url, _, commands = stack
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/{verb}", json=body)
+    assert r.status_code == 200, r.text
+    _, msg = _last_command(commands, verb)
+    assert check(msg)
+
+
+@pytest.mark.parametrize(("verb", "body", "field"), [
+    ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 900}, "magnitude"),
+    ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 0, 0], "magnitude": 50}, "direction"),
+    ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1], "magnitude": 50}, "direction"),
+    ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50,
+                "duration": 60}, "duration"),
+    ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50,
+                "shape": "square"}, "shape"),
+    ("inject", {"link": "a/b", "direction": [0, 1, 0], "magnitude": 50}, "link"),
+    ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50,
+                "point": [2, 0, 0]}, "point"),
+    ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50,
+                "colour": "red"}, "colour"),
+    ("wrench", {"wrench": [0, 0, 0, 0, 0, 500]}, "wrench"),
+    ("wrench", {"wrench": [0, 0, 0]}, "wrench"),
+    ("error", {"percent": 150}, "percent"),
+    ("error", {"percent": -1}, "percent"),
+    ("thresholds", {}, "body"),
+    ("thresholds", {"score": -1}, "score"),
+    ("pause", {"paused": "maybe"}, "paused"),
+])
+def test_out_of_bounds_bodies_get_a_clear_422(stack, verb, body, field):
+    url, _, commands = stack
+    before = len(commands)
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/{verb}", json=body)
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert any(field in [str(x) for x in e["loc"]] for e in detail), detail
+    assert all(e["msg"] for e in detail)
+    time.sleep(0.05)
+    assert len(commands) == before  # nothing reached Zenoh
+
+
+def test_nan_is_rejected(stack):
+    url, _, _ = stack
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/error", content=b'{"percent": NaN}',
+                   headers={"content-type": "application/json"})
+    assert r.status_code == 422
+
+
+def test_commands_to_unknown_robots_are_refused(stack):
+    url, _, _ = stack
+    r = httpx.post(f"{url}/api/robots/ghost/cmd/reset", json={})
+    assert r.status_code == 404 and "ghost" in r.json()["detail"]
+
+
+def test_token_is_enforced_on_controls_only():
+    zport = free_port()
+    with _dashboard(zport, token=TOKEN) as server:
+        session = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{zport}"]))
+        robot = SyntheticRobot(session)
+        try:
+            wait_until(lambda: robot.sample() > 0 and _robots(server.url) == ["arm0"], 10)
+            url = f"{server.url}/api/robots/arm0/cmd/error"
+            assert httpx.post(url, json={"percent": 1}).status_code == 401
+            assert httpx.post(url, json={"percent": 1},
+                              headers={"Authorization": "Bearer wrong-token"}).status_code == 401
+            ok = httpx.post(url, json={"percent": 1}, headers={"Authorization": f"Bearer {TOKEN}"})
+            assert ok.status_code == 200
+            ok = httpx.post(url, json={"percent": 1}, headers={"X-Nullguard-Token": TOKEN})
+            assert ok.status_code == 200
+            # reads stay open, and the page learns that controls need the token
+            assert httpx.get(f"{server.url}/api/robots").status_code == 200
+            assert httpx.get(f"{server.url}/api/config").json()["auth_required"] is True
+        finally:
+            robot.close()
+            session.close()
+
+
+def test_binding_beyond_loopback_needs_a_token():
+    with pytest.raises(ConfigError, match="token"):
+        check_bind("0.0.0.0", None)
+    with pytest.raises(ConfigError, match="token"):
+        create_app(DashboardOptions(open_session=lambda: None, host="192.168.1.20"))
+    with pytest.raises(ConfigError, match="8 characters"):
+        check_bind("0.0.0.0", "short")
+    check_bind("0.0.0.0", TOKEN)
+    check_bind("127.0.0.1", None)
+    check_bind("::1", None)
+
+
+def test_settings_have_no_default_token():
+    from detector.settings import Settings
+
+    s = Settings()
+    assert s.token is None and s.host == "127.0.0.1" and s.port == 8000
+    assert json.loads(Settings(viser_port=9001).model_dump_json())["viser_port"] == 9001
