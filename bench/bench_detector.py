@@ -30,10 +30,12 @@ def _trajectory(model: RobotModel, n: int, seed: int = 0) -> tuple[np.ndarray, .
 
 
 def bench_robot(name: str, n: int, blocks: int = 5) -> dict[str, object]:
+    """Time both implementations on robot `name` over n samples in `blocks` alternations."""
     model = RobotModel.preset(name)
     cfg = DetectorConfig()
     t, q, dq, tau = _trajectory(model, n)
-    fast, naive = Detector(model, cfg), NaiveDetector(model, float(np.max(cfg.gain)), cfg.dt)
+    gain = float(np.max(cfg.gain))
+    fast, naive = Detector(model, cfg), NaiveDetector(model, gain, cfg.dt)
     # identical outputs on the whole trajectory (fresh instances, same samples)
     for k in range(n):
         a = fast.step(t[k], q[k], dq[k], tau[k])
@@ -44,19 +46,24 @@ def bench_robot(name: str, n: int, blocks: int = 5) -> dict[str, object]:
     per = n // blocks
     for b in range(blocks):
         fast.reset()
-        naive.__init__(model, float(np.max(cfg.gain)), cfg.dt)  # type: ignore[misc]
-        sl = range(b * per, (b + 1) * per)
-        times["detector"].append(time_each(
-            lambda i, sl=sl: fast.step(t[sl[i]], q[sl[i]], dq[sl[i]], tau[sl[i]]), per, 200))
-        times["baseline"].append(time_each(
-            lambda i, sl=sl: naive.step(q[sl[i]], dq[sl[i]], tau[sl[i]]), per, 200))
+        naive = NaiveDetector(model, gain, cfg.dt)
+        k0 = b * per
+
+        def step_fast(i: int, k0: int = k0) -> None:
+            fast.step(t[k0 + i], q[k0 + i], dq[k0 + i], tau[k0 + i])
+
+        def step_naive(i: int, k0: int = k0, naive: NaiveDetector = naive) -> None:
+            naive.step(q[k0 + i], dq[k0 + i], tau[k0 + i])
+
+        times["detector"].append(time_each(step_fast, per, 200))
+        times["baseline"].append(time_each(step_naive, per, 200))
     det = percentiles(np.concatenate(times["detector"]))
     base = percentiles(np.concatenate(times["baseline"]))
     return {"robot": name, "samples": n, "detector_us": det, "baseline_us": base,
             "speedup_p50": base["p50"] / det["p50"], "outputs_identical": True}
 
 
-def run(quick: bool = False) -> dict[str, object]:
+def run(quick: bool = False) -> dict[str, list[dict[str, object]]]:
     n = 2000 if quick else 20000
     return {"detector_step": [bench_robot(r, n) for r in ("iiwa", "panda")]}
 
@@ -65,8 +72,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--quick", action="store_true")
     res = run(p.parse_args().quick)
-    for r in res["detector_step"]:  # type: ignore[union-attr]
+    for r in res["detector_step"]:
         d, b = r["detector_us"], r["baseline_us"]
+        assert isinstance(d, dict) and isinstance(b, dict)
         print(f"{r['robot']:6s} Detector.step p50 {d['p50']:6.1f} µs p99 {d['p99']:6.1f} µs | "
               f"baseline p50 {b['p50']:6.1f} µs p99 {b['p99']:6.1f} µs | "
               f"speed-up {r['speedup_p50']:.1f}x")

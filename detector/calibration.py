@@ -19,7 +19,7 @@ from .decision import DetectorConfig
 from .errors import InputError
 from .model import RobotModel
 from .nullspace import null_basis, task_rows
-from .replay import Replay, replay
+from .replay import replay
 
 SIGMA_FLOOR = 1e-3  # [Nm]: below what a torque sensor or a model can promise
 
@@ -69,11 +69,3 @@ def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
         row_threshold=tuple(thr(rep.N[keep])),
         residual_threshold=tuple(thr(rep.tau_ext[keep])),
     )
-
-
-def calibrated_replay(model: RobotModel, calib: tuple[np.ndarray, ...],
-                      test: tuple[np.ndarray, ...], config: DetectorConfig | None = None,
-                      **kw: float) -> tuple[DetectorConfig, Replay]:
-    """Calibrate on `calib` = (t, q, dq, tau_m) and replay `test` with the result."""
-    cfg = calibrate(model, *calib, config=config, **kw)  # type: ignore[arg-type]
-    return cfg, replay(model, *test, config=cfg)
