@@ -37,6 +37,18 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _check_point(point_link: object) -> np.ndarray:
+    """`point_link` as a (3,) float array [m], or InputError."""
+    message = f"point_link must be 3 finite numbers, got {point_link!r}"
+    try:
+        p = np.asarray(point_link, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(message) from exc
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise InputError(message)
+    return p
+
+
 class RobotModel:
     """A fixed-base arm with revolute joints, loaded from a URDF with Pinocchio."""
 
@@ -45,8 +57,9 @@ class RobotModel:
         for j in range(1, model.njoints):
             if model.joints[j].nq != 1 or model.joints[j].nv != 1:
                 raise ModelError(
-                    f"joint {model.names[j]!r} ({model.joints[j].shortname()}) is not a 1-DOF "
-                    "revolute/prismatic joint; lock it with locked_joints=")
+                    f"joint {model.names[j]!r} ({model.joints[j].shortname()}, "
+                    f"nq={model.joints[j].nq}, nv={model.joints[j].nv}) is not a 1-DOF "
+                    "revolute/prismatic joint with one angle; lock it with locked_joints=")
         self.model = model
         self.data = model.createData()
         self.urdf_path = urdf_path
@@ -116,7 +129,10 @@ class RobotModel:
 
     def check(self, x: object, name: str = "q") -> np.ndarray:
         """`x` as a float vector of length n, or InputError naming what is wrong."""
-        a = np.asarray(x, dtype=float)
+        try:
+            a = np.asarray(x, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"{name} must be a vector of {self.n} numbers, got {x!r}") from exc
         if a.shape != (self.n,):
             raise InputError(f"{name} must have shape ({self.n},), got {a.shape}")
         if not np.all(np.isfinite(a)):
@@ -160,9 +176,7 @@ class RobotModel:
 
         `point_link` is the point's position [m] in the link frame; v_point = J q̇.
         """
-        p = np.asarray(point_link, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise InputError(f"point_link must be 3 finite numbers, got {point_link!r}")
+        p = _check_point(point_link)
         J6 = self.frame_jacobian(q, link)
         R = self.data.oMf[self.frame_id(link)].rotation
         r = R @ p
@@ -171,8 +185,9 @@ class RobotModel:
 
     def point_position(self, q: object, link: str, point_link: object) -> np.ndarray:
         """World position [m] of a point given in `link`'s frame."""
+        p = _check_point(point_link)
         T = self.frame_pose(q, link)
-        return T[:3, :3] @ np.asarray(point_link, dtype=float) + T[:3, 3]
+        return T[:3, :3] @ p + T[:3, 3]
 
     def terms(self, q: np.ndarray, dq: np.ndarray) -> Terms:
         """M, C, g and the end-effector Jacobian in one pass; no input checks (hot path).
