@@ -157,3 +157,20 @@ def test_invalid_settings_are_config_errors():
         load(robot_id="a/b")
     with pytest.raises(ConfigError, match="not valid JSON"):
         load(detector_config="{oops").detector_config_dict()
+
+
+def _doc_examples():
+    import re
+
+    text = (wire.SCHEMA_DIR.parents[1] / "docs" / "wire.md").read_text(encoding="utf-8")
+    return re.findall(r"<!-- message: (\S+) -->\s*```json\n(.*?)```", text, re.S)
+
+
+def test_docs_examples_are_valid_messages():
+    examples = _doc_examples()
+    kinds = {k for k, _ in examples}
+    assert {"state", "truth", "index", "alert", "status", "info", "detector_info"} <= kinds
+    for kind, body in examples:
+        wire.MESSAGES[kind].from_json(body)
+        schema = json.loads((wire.SCHEMA_DIR / wire.schema_filename(kind)).read_text())
+        jsonschema.validate(json.loads(body), schema)
