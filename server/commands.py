@@ -64,6 +64,10 @@ def _serve(args: argparse.Namespace) -> int:
         viser_port=None if args.no_3d else settings.viser_port)
     app = create_app(options)
     log.info("dashboard on %s", dashboard_url(settings.host, settings.port))
+    # uvicorn shuts down gracefully on SIGINT/SIGTERM, then re-raises the signal with the
+    # previous handler: make that one a no-op so a requested stop exits with status 0
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: None)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning",
                 timeout_graceful_shutdown=3)
     return 0

@@ -1,0 +1,179 @@
+"""The `/ws` stream, the 3D scene and `nullguard serve`, with real uvicorn, Zenoh and Viser.
+
+A synthetic robot publishes 1 kHz telemetry from a separate process (a 1 kHz loop in the
+server's process would starve it of the GIL); WebSocket clients check the batch rate, that
+every sample is accounted for in the envelopes, that a one-sample spike survives
+decimation and that no alert is lost.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+import websockets
+import zenoh
+
+from detector.transport import explicit_config
+from server.app import DashboardOptions, create_app
+from server.testing import SyntheticRobot, ThreadedServer, free_port, wait_until
+
+
+async def _collect(url: str, seconds: float) -> list[dict]:
+    out = []
+    async with websockets.connect(url, max_size=None) as ws:
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            try:
+                out.append(json.loads(await asyncio.wait_for(ws.recv(), left)))
+            except TimeoutError:
+                break
+    return out
+
+
+def test_stream_rate_envelopes_and_every_alert():
+    zport, vport = free_port(), free_port()
+    listen = f"tcp/127.0.0.1:{zport}"
+    app = create_app(DashboardOptions(
+        open_session=lambda: zenoh.open(explicit_config(listen=[listen])), viser_port=vport))
+    with ThreadedServer(app, free_port()) as server:
+        publisher = subprocess.Popen(
+            [sys.executable, "-m", "server.testing", "--connect", listen, "--seconds", "4",
+             "--rate", "1000", "--alert-every", "0.25"], stdout=subprocess.PIPE, text=True)
+        try:
+            wait_until(lambda: httpx.get(f"{server.url}/api/robots").json(), 15)
+            ws_url = server.url.replace("http", "ws") + "/ws?robot=arm0"
+
+            async def two_clients():
+                return await asyncio.gather(_collect(ws_url, 3.0), _collect(ws_url, 3.0))
+
+            streams = asyncio.run(two_clients())
+            out, _ = publisher.communicate(timeout=20)
+        finally:
+            if publisher.poll() is None:
+                publisher.kill()
+        sent = json.loads(out.strip().splitlines()[-1])
+
+        for msgs in streams:
+            assert msgs[0]["type"] == "hello" and msgs[0]["robot"] == "arm0"
+            batches = [m for m in msgs if m["type"] == "batch"]
+            frames = [m["frame"] for m in batches if m["frame"]]
+            rate = len(frames) / 3.0
+            assert 30 <= rate <= 60, rate
+            samples = sum(f["samples"] for f in frames)
+            assert 2500 <= samples <= 3200, samples  # ~1 kHz, every sample in one frame
+            stamps = [f["t"] for f in frames]
+            assert stamps == sorted(stamps)
+            # each alert comes with a one-sample 5 Nm spike: the max envelope keeps it
+            spikes = sum(1 for f in frames if f["N"][0][1] > 4.9)
+            assert spikes >= 8, spikes
+            assert all(f["N"][0][0] < 1.0 for f in frames)  # and the min does not lie
+            alerts = [a for m in batches for a in m["alerts"]]
+            ns = [a["n"] for a in alerts]
+            assert ns == sorted(ns) and len(ns) == len(set(ns))
+            assert ns == list(range(ns[0], ns[0] + len(ns)))  # no gap: nothing lost
+            assert len(alerts) >= 20
+            frame = frames[-1]
+            assert len(frame["tau_ext"]) == 7 and len(frame["tau_ext"][0]) == 3
+            assert frame["threshold"] == 3.0 and frame["cond"] == 12.5
+
+        # the dashboard received every alert the robot sent
+        hist = httpx.get(f"{server.url}/api/robots/arm0/alerts", params={"limit": 2000}).json()
+        assert len(hist) == sent["alerts"]
+        stats = httpx.get(f"{server.url}/api/stream/stats").json()
+        assert stats["ticks"] > 0
+
+        # the 3D view: Viser serves its client and the scene loaded this robot's URDF
+        assert httpx.get(f"http://127.0.0.1:{vport}/").status_code == 200
+        assert httpx.get(f"{server.url}/api/config").json()["scene_robot"] == "arm0"
+        scene = app.state.scene
+        wait_until(lambda: scene.frames > 10, 5)
+        assert scene._arm is not None and "lbr_iiwa_link_3" in scene._arm.highlights
+
+
+def test_robot_selection_over_the_socket():
+    zport = free_port()
+    listen = f"tcp/127.0.0.1:{zport}"
+    app = create_app(DashboardOptions(
+        open_session=lambda: zenoh.open(explicit_config(listen=[listen])), viser_port=None))
+    with ThreadedServer(app, free_port()) as server:
+        session = zenoh.open(explicit_config(connect=[listen]))
+        a, b = SyntheticRobot(session, "arm_a"), SyntheticRobot(session, "arm_b")
+        try:
+            wait_until(lambda: a.sample() and b.sample() and len(
+                httpx.get(f"{server.url}/api/robots").json()) == 2, 10)
+
+            async def talk():
+                async with websockets.connect(server.url.replace("http", "ws") + "/ws") as ws:
+                    hello = json.loads(await ws.recv())
+                    await ws.send(json.dumps({"type": "select", "robot": "arm_b"}))
+                    seen = set()
+                    end = time.monotonic() + 2
+                    while time.monotonic() < end:
+                        a.sample()
+                        b.sample()
+                        try:
+                            m = json.loads(await asyncio.wait_for(ws.recv(), 0.05))
+                        except TimeoutError:
+                            continue
+                        if m["type"] == "batch":
+                            seen.add(m["robot"])
+                    return hello, seen
+
+            hello, seen = asyncio.run(talk())
+            assert hello["robots"] == ["arm_a", "arm_b"] and hello["robot"] == "arm_a"
+            assert "arm_b" in seen
+        finally:
+            a.close()
+            b.close()
+            session.close()
+
+
+def test_nullguard_serve_stops_cleanly_on_sigterm(tmp_path):
+    port, zport = free_port(), free_port()
+    env = {**os.environ, "NULLGUARD_ZENOH_CONNECT": "", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--no-3d",
+         "--zenoh-listen", f"tcp/127.0.0.1:{zport}"], env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_until(lambda: _up(f"http://127.0.0.1:{port}/api/health") or proc.poll() is not None,
+                   30)
+        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=15)
+        out = proc.stdout.read() if proc.stdout else ""
+        assert code == 0 and time.monotonic() - t0 < 10, out
+        assert "Zenoh session closed" in out  # the lifespan ran its shutdown
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_serve_refuses_a_public_bind_without_token():
+    proc = subprocess.run(
+        [sys.executable, "-m", "server.cli", "serve", "--host", "0.0.0.0", "--no-3d"],
+        env={k: v for k, v in os.environ.items() if k != "NULLGUARD_TOKEN"},
+        capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "token" in proc.stderr
+
+
+def _up(url: str) -> bool:
+    try:
+        return httpx.get(url, timeout=1).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+@pytest.fixture(autouse=True)
+def _no_token_env(monkeypatch):
+    monkeypatch.delenv("NULLGUARD_TOKEN", raising=False)
