@@ -1,0 +1,321 @@
+"""`nullguard bench` / `python -m bench`: every benchmark module, one JSON each, a table, the
+README's "Performance" section.
+
+Each module `bench.bench_<name>` exposes `run(quick: bool) -> dict`. Modules run one after the
+other, each in its own process (a fresh interpreter: no Zenoh session, PyBullet client or
+thread left over from the previous one, and a hung benchmark can be killed with everything it
+started). A module that is missing, fails or times out is recorded with its error in the JSON
+and printed; the others still run.
+
+Output in DIR (default `bench/results/`): `bench_<name>.json` per module, `bench.json`
+(all of them plus the machine), `PERFORMANCE.md` (Markdown generated from the figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Iterator
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+#: benchmark modules in run order: bench.bench_<name>
+MODULES = ("detector", "sim", "pipeline", "dashboard")
+DEFAULT_OUT = Path(__file__).resolve().parent / "results"
+#: per-module wall-clock limit [s]; the quick run must finish in < 2 min in total
+TIMEOUT_S = {True: 75.0, False: 900.0}
+PCT_KEYS = ("p50", "p95", "p99")
+
+
+# --- running -----------------------------------------------------------------------------------
+
+def run_module(name: str, quick: bool) -> dict[str, Any]:
+    """Import `bench.bench_<name>` and call its run(quick); the error instead when it fails."""
+    import importlib
+
+    t0 = time.perf_counter()
+    try:
+        module = importlib.import_module(f"bench.bench_{name}")
+        result = module.run(quick=quick)
+        if not isinstance(result, dict):
+            raise TypeError(f"bench_{name}.run() returned {type(result).__name__}, not a dict")
+        return {"ok": True, "wall_s": time.perf_counter() - t0, "result": result}
+    except ModuleNotFoundError as exc:
+        missing = exc.name == f"bench.bench_{name}"
+        return {"ok": False, "wall_s": time.perf_counter() - t0, "result": None,
+                "error": (f"bench/bench_{name}.py does not exist" if missing
+                          else f"{type(exc).__name__}: {exc}"),
+                "traceback": None if missing else traceback.format_exc()}
+    except Exception as exc:
+        return {"ok": False, "wall_s": time.perf_counter() - t0, "result": None,
+                "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
+
+
+def run_isolated(name: str, quick: bool, timeout_s: float) -> dict[str, Any]:
+    """run_module in a child interpreter (own process group, killed as a whole on timeout)."""
+    with tempfile.TemporaryDirectory(prefix="nullguard-bench-") as tmp:
+        out = Path(tmp) / "result.json"
+        argv = [sys.executable, "-m", "bench", "--child", name, "--child-out", str(out)]
+        argv += ["--quick"] if quick else []
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                start_new_session=True, cwd=Path(__file__).resolve().parent.parent)
+        try:
+            log, _ = proc.communicate(timeout=timeout_s)
+            timed_out = False
+        except subprocess.TimeoutExpired:
+            _kill_group(proc)
+            log, _ = proc.communicate()
+            timed_out = True
+        wall = time.perf_counter() - t0
+        text = log.decode(errors="replace")
+        if out.is_file() and not timed_out:
+            rec = json.loads(out.read_text())
+        else:
+            why = (f"timed out after {timeout_s:.0f} s" if timed_out
+                   else f"child process exited with {proc.returncode} without a result")
+            rec = {"ok": False, "result": None, "error": why, "traceback": None}
+        rec["wall_s"] = wall
+        if not rec["ok"]:
+            rec["log_tail"] = text.splitlines()[-40:]
+        return rec
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    """SIGTERM the child's process group (it and whatever it started), SIGKILL after 5 s."""
+    for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def run_all(names: tuple[str, ...], quick: bool, out_dir: Path, isolate: bool = True,
+            timeout_s: float | None = None) -> dict[str, Any]:
+    """Run the benchmarks, save one JSON each plus bench.json and PERFORMANCE.md into out_dir."""
+    from bench.common import machine, save
+
+    timeout = timeout_s if timeout_s is not None else TIMEOUT_S[quick]
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    mach = machine()
+    t0 = time.perf_counter()
+    benchmarks: dict[str, Any] = {}
+    for name in names:
+        print(f"[bench] {name} ({'quick' if quick else 'full'}) ...", flush=True)
+        rec = run_isolated(name, quick, timeout) if isolate else run_module(name, quick)
+        rec = {"benchmark": name, "quick": quick, **rec,
+               "load_avg_after": _loadavg()}
+        benchmarks[name] = rec
+        if rec["ok"]:
+            print(f"[bench] {name}: done in {rec['wall_s']:.1f} s", flush=True)
+        else:
+            print(f"[bench] {name}: FAILED after {rec['wall_s']:.1f} s: {rec['error']}",
+                  file=sys.stderr, flush=True)
+            for line in (rec.get("traceback") or "").splitlines()[-6:]:
+                print(f"[bench]   {line}", file=sys.stderr)
+        save({"machine": mach, **rec}, out_dir / f"bench_{name}.json")
+    combined = {"started": started, "quick": quick, "wall_s": time.perf_counter() - t0,
+                "command": "python -m bench" + (" --quick" if quick else ""),
+                "machine": {**mach, "load_avg_end": _loadavg()},
+                "ok": all(b["ok"] for b in benchmarks.values()), "benchmarks": benchmarks}
+    save(combined, out_dir / "bench.json")
+    (out_dir / "PERFORMANCE.md").write_text(markdown(combined))
+    return combined
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+# --- reading the figures back ------------------------------------------------------------------
+
+def _label(item: Any, i: int) -> str:
+    if isinstance(item, dict):
+        for key in ("name", "robot", "case", "label", "clients", "robots"):
+            if key in item and isinstance(item[key], str | int):
+                return f"{key}={item[key]}" if key in ("clients", "robots") else str(item[key])
+    return str(i)
+
+
+def walk(obj: Any, path: str = "") -> Iterator[tuple[str, Any]]:
+    """(path, leaf) of every percentile dict (as a whole) and every other scalar in obj."""
+    if isinstance(obj, dict):
+        if all(k in obj for k in PCT_KEYS):
+            yield path, obj
+            return
+        for k, v in obj.items():
+            yield from walk(v, f"{path}.{k}" if path else str(k))
+    elif isinstance(obj, list | tuple):
+        if all(isinstance(v, int | float) and not isinstance(v, bool) for v in obj):
+            return  # raw samples / vectors are not figures
+        for i, v in enumerate(obj):
+            yield from walk(v, f"{path}[{_label(v, i)}]")
+    else:
+        yield path, obj
+
+
+def unit_of(path: str) -> str:
+    leaf = path.rsplit(".", 1)[-1].split("[", 1)[0]
+    for suffix, unit in (("_us", "µs"), ("_ms", "ms"), ("_ns", "ns"), ("_hz", "Hz"),
+                         ("_s", "s"), ("_pct", "%"), ("_percent", "%")):
+        if leaf.endswith(suffix):
+            return unit
+    return ""
+
+
+def figures(result: dict[str, Any]) -> tuple[list[tuple[str, dict]], list[tuple[str, Any]]]:
+    """(percentile rows, scalar figures) of one benchmark result."""
+    pct, scalars = [], []
+    for path, leaf in walk(result):
+        if isinstance(leaf, dict):
+            pct.append((path, leaf))
+        elif isinstance(leaf, int | float | bool | str) or leaf is None:
+            scalars.append((path, leaf))
+    return pct, scalars
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if v != v:  # NaN
+            return "nan"
+        a = abs(v)
+        if a == 0 or 0.01 <= a < 1e5:
+            return f"{v:.3g}" if a < 10 else f"{v:.1f}"
+        return f"{v:.3e}"
+    return str(v)
+
+
+def table(combined: dict[str, Any]) -> str:
+    """Plain-text table of every benchmark's percentiles and other figures."""
+    lines = []
+    for name, rec in combined["benchmarks"].items():
+        lines.append(f"== {name}: " + (f"ok ({rec['wall_s']:.1f} s)" if rec["ok"]
+                                        else f"FAILED: {rec['error']}"))
+        if not rec["ok"]:
+            continue
+        pct, scalars = figures(rec["result"])
+        if pct:
+            w = max(len(p) for p, _ in pct)
+            lines.append(f"  {'':{w}s} {'p50':>10s} {'p95':>10s} {'p99':>10s} {'max':>10s}")
+            for path, d in pct:
+                u = unit_of(path)
+                lines.append(f"  {path:{w}s} " + " ".join(
+                    f"{_fmt(d.get(k)):>10s}" for k in ("p50", "p95", "p99", "max")) + f"  {u}")
+        for path, v in scalars:
+            lines.append(f"  {path} = {_fmt(v)} {unit_of(path)}".rstrip())
+    m = combined["machine"]
+    lines.append(f"machine: {m.get('cpu', '?')}, {m.get('cpus')} cores, Python {m.get('python')}, "
+                 f"load average {_fmt_load(m.get('load_avg') or [])} -> "
+                 f"{_fmt_load(m.get('load_avg_end') or [])}")
+    return "\n".join(lines)
+
+
+def markdown(combined: dict[str, Any]) -> str:
+    """The README's "Performance" section, generated from bench.json."""
+    m = combined["machine"]
+    la = m.get("load_avg") or []
+    le = m.get("load_avg_end") or []
+    out = ["## Performance", "",
+           f"Generated by `{combined['command']}` on {combined['started']} "
+           f"({combined['wall_s']:.0f} s). Every ratio compares against a baseline measured "
+           "in the same run.", "",
+           f"Machine: {m.get('cpu', 'unknown CPU')}, {m.get('cpus')} logical cores "
+           f"({m.get('machine')}, {m.get('system')}), Python {m.get('python')}; "
+           f"load average (1/5/15 min) {_fmt_load(la)} at start, {_fmt_load(le)} at the end "
+           "(the machine was shared: absolute figures are noisy, ratios less so).", ""]
+    if combined.get("quick"):
+        out += ["*Quick run (`--quick`): short measurements, for CI; not the reference "
+                "figures.*", ""]
+    for name, rec in combined["benchmarks"].items():
+        out += [f"### {name}", ""]
+        if not rec["ok"]:
+            out += [f"Not measured: {rec['error']}", ""]
+            continue
+        pct, scalars = figures(rec["result"])
+        if pct:
+            out += ["| measurement | p50 | p95 | p99 | max | unit |",
+                    "|---|---:|---:|---:|---:|---|"]
+            out += [f"| `{p}` | {_fmt(d.get('p50'))} | {_fmt(d.get('p95'))} | "
+                    f"{_fmt(d.get('p99'))} | {_fmt(d.get('max'))} | {unit_of(p)} |"
+                    for p, d in pct]
+            out.append("")
+        if scalars:
+            out += ["| figure | value | unit |", "|---|---:|---|"]
+            out += [f"| `{p}` | {_fmt(v)} | {unit_of(p)} |" for p, v in scalars]
+            out.append("")
+    return "\n".join(out).rstrip() + "\n"
+
+
+def _fmt_load(la: list[float] | tuple[float, ...]) -> str:
+    return " / ".join(f"{x:.2f}" for x in la) if la else "n/a"
+
+
+# --- command line ------------------------------------------------------------------------------
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true",
+                   help="short measurements (the whole run < 2 min; for CI)")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                   help=f"output directory [default: {DEFAULT_OUT}]")
+    p.add_argument("--only", default=",".join(MODULES),
+                   help=f"comma-separated subset of {','.join(MODULES)}")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="wall-clock limit per benchmark [s] (default: 75 quick, 900 full)")
+    p.add_argument("--in-process", action="store_true",
+                   help="run the modules in this process instead of one child each")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    p.add_argument("--child-out", type=Path, help=argparse.SUPPRESS)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    if args.child:  # inside run_isolated's child process
+        from bench.common import save
+
+        save(run_module(args.child, args.quick), args.child_out)
+        return 0
+    names = tuple(n.strip() for n in args.only.split(",") if n.strip())
+    unknown = [n for n in names if n not in MODULES]
+    if unknown:
+        print(f"nullguard bench: unknown benchmark(s) {unknown}; choose from {MODULES}",
+              file=sys.stderr)
+        return 2
+    combined = run_all(names, args.quick, args.out, isolate=not args.in_process,
+                       timeout_s=args.timeout)
+    print(table(combined))
+    print(f"[bench] wrote {args.out}/bench.json, bench_<name>.json, PERFORMANCE.md")
+    return 0 if combined["ok"] else 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("bench", help="run the benchmarks, save JSON, print a table",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    p.set_defaults(func=run_command)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    return run_command(p.parse_args(argv))
