@@ -50,24 +50,43 @@ def _check_point(point_link: object) -> np.ndarray:
 
 
 class RobotModel:
-    """A fixed-base arm with revolute joints, loaded from a URDF with Pinocchio."""
+    """A fixed-base arm with 1-DOF joints (revolute, continuous, prismatic), from a URDF.
+
+    Every joint has one coordinate θ in q (n,), also continuous ones; `to_pinocchio` maps q
+    to Pinocchio's configuration vector where they differ.
+    """
 
     def __init__(self, model: pin.Model, ee_frame: str, urdf_path: Path | None = None,
                  name: str | None = None, massless_links: tuple[str, ...] = ()):
+        # 1-DOF joints only: revolute / prismatic (nq = 1) and continuous revolute joints,
+        # which Pinocchio stores as (cos θ, sin θ) (nq = 2); we expose θ for every joint.
+        lower, upper = [], []
+        self._unbounded: list[tuple[int, int]] = []  # (idx_q, idx_v) of continuous joints
         for j in range(1, model.njoints):
-            if model.joints[j].nq != 1 or model.joints[j].nv != 1:
+            jm = model.joints[j]
+            if jm.nv != 1 or jm.nq not in (1, 2):
                 raise ModelError(
-                    f"joint {model.names[j]!r} ({model.joints[j].shortname()}, "
-                    f"nq={model.joints[j].nq}, nv={model.joints[j].nv}) is not a 1-DOF "
-                    "revolute/prismatic joint with one angle; lock it with locked_joints=")
+                    f"joint {model.names[j]!r} ({jm.shortname()}, nq={jm.nq}, nv={jm.nv}) "
+                    "is not a 1-DOF revolute/prismatic joint; lock it with locked_joints=")
+            if jm.nq == 2:
+                self._unbounded.append((jm.idx_q, jm.idx_v))
+                lower.append(-np.inf)
+                upper.append(np.inf)
+            else:
+                lower.append(model.lowerPositionLimit[jm.idx_q])
+                upper.append(model.upperPositionLimit[jm.idx_q])
         self.model = model
         self.data = model.createData()
         self.urdf_path = urdf_path
         self.name = name or model.name
         self.n = int(model.nv)
         self.joint_names: tuple[str, ...] = tuple(model.names[j] for j in range(1, model.njoints))
-        self.lower = _readonly(model.lowerPositionLimit)
-        self.upper = _readonly(model.upperPositionLimit)
+        self.lower = _readonly(lower)  # [rad] or [m]; ±inf for continuous joints
+        self.upper = _readonly(upper)
+        self._nq_idx = np.array([model.joints[j].idx_q for j in range(1, model.njoints)
+                                 if model.joints[j].nq == 1], dtype=int)
+        self._nv_idx = np.array([model.joints[j].idx_v for j in range(1, model.njoints)
+                                 if model.joints[j].nq == 1], dtype=int)
         self.velocity_limit = _readonly(model.velocityLimit)
         self.effort_limit = _readonly(model.effortLimit)
         self.link_names: tuple[str, ...] = tuple(
@@ -99,7 +118,12 @@ class RobotModel:
                                  f"joints are {list(full.names)[1:]}")
             q_ref = pin.neutral(full)
             for j in locked_joints:
-                q_ref[full.joints[full.getJointId(j)].idx_q] = locked_positions.get(j, 0.0)
+                jm = full.joints[full.getJointId(j)]
+                value = locked_positions.get(j, 0.0)
+                if jm.nq == 2:  # continuous joint: (cos θ, sin θ)
+                    q_ref[jm.idx_q], q_ref[jm.idx_q + 1] = np.cos(value), np.sin(value)
+                elif jm.nq == 1:
+                    q_ref[jm.idx_q] = value
             ids = [full.getJointId(j) for j in locked_joints]
             model = pin.buildReducedModel(full, ids, q_ref)
         else:
@@ -139,36 +163,50 @@ class RobotModel:
             raise InputError(f"{name} contains NaN or inf: {a}")
         return a
 
+    def to_pinocchio(self, q: np.ndarray) -> np.ndarray:
+        """Joint positions (n,) as Pinocchio's configuration vector (nq,): the same array
+        unless the arm has continuous joints, which Pinocchio stores as (cos θ, sin θ)."""
+        if not self._unbounded:
+            return q
+        q_pin = np.empty(self.model.nq)
+        q_pin[self._nq_idx] = q[self._nv_idx]
+        for iq, iv in self._unbounded:
+            q_pin[iq], q_pin[iq + 1] = np.cos(q[iv]), np.sin(q[iv])
+        return q_pin
+
+    def _q(self, q: object) -> np.ndarray:
+        return self.to_pinocchio(self.check(q))
+
     # dynamics -----------------------------------------------------------------------------
     def mass_matrix(self, q: object) -> np.ndarray:
         """M(q), (n, n), symmetric positive definite."""
-        q = self.check(q)
+        q = self._q(q)
         M = pin.crba(self.model, self.data, q)
         return np.triu(M) + np.triu(M, 1).T
 
     def coriolis_matrix(self, q: object, dq: object) -> np.ndarray:
         """C(q, q̇), (n, n), the Christoffel-symbol choice, so that Ṁ = C + Cᵀ."""
-        return pin.computeCoriolisMatrix(self.model, self.data, self.check(q),
+        return pin.computeCoriolisMatrix(self.model, self.data, self._q(q),
                                          self.check(dq, "dq")).copy()
 
     def gravity(self, q: object) -> np.ndarray:
         """g(q), (n,) [Nm]."""
-        return pin.computeGeneralizedGravity(self.model, self.data, self.check(q)).copy()
+        return pin.computeGeneralizedGravity(self.model, self.data, self._q(q)).copy()
 
     def inverse_dynamics(self, q: object, dq: object, ddq: object) -> np.ndarray:
         """τ = M q̈ + C q̇ + g, (n,) [Nm] (RNEA)."""
-        return pin.rnea(self.model, self.data, self.check(q), self.check(dq, "dq"),
+        return pin.rnea(self.model, self.data, self._q(q), self.check(dq, "dq"),
                         self.check(ddq, "ddq")).copy()
 
     def frame_jacobian(self, q: object, frame: str | None = None) -> np.ndarray:
         """(6, n) Jacobian of `frame` (default: end-effector), world-aligned, linear rows first."""
         fid = self._ee_id if frame is None else self.frame_id(frame)
-        return pin.computeFrameJacobian(self.model, self.data, self.check(q), fid, _LWA).copy()
+        return pin.computeFrameJacobian(self.model, self.data, self._q(q), fid, _LWA).copy()
 
     def frame_pose(self, q: object, frame: str | None = None) -> np.ndarray:
         """T_world_frame, (4, 4) homogeneous transform."""
         fid = self._ee_id if frame is None else self.frame_id(frame)
-        pin.framesForwardKinematics(self.model, self.data, self.check(q))
+        pin.framesForwardKinematics(self.model, self.data, self._q(q))
         return self.data.oMf[fid].homogeneous.copy()
 
     def point_jacobian(self, q: object, link: str, point_link: object) -> np.ndarray:
@@ -196,6 +234,8 @@ class RobotModel:
         call; copy what you keep.
         """
         model, data = self.model, self.data
+        if self._unbounded:
+            q = self.to_pinocchio(q)
         pin.computeCoriolisMatrix(model, data, q, dq)
         pin.crba(model, data, q)  # fills M fully (both triangles) in Pinocchio ≥ 3
         pin.computeGeneralizedGravity(model, data, q)
@@ -203,8 +243,10 @@ class RobotModel:
         return Terms(self._M, self._C, self._g, J)
 
     def random_configuration(self, rng: np.random.Generator, margin: float = 0.05) -> np.ndarray:
-        """A configuration uniform within the joint limits shrunk by `margin` of the range."""
-        lo, hi = self.lower, self.upper
+        """A configuration uniform within the joint limits shrunk by `margin` of the range
+        (continuous joints: within ±π)."""
+        lo = np.where(np.isfinite(self.lower), self.lower, -np.pi)
+        hi = np.where(np.isfinite(self.upper), self.upper, np.pi)
         span = hi - lo
         return rng.uniform(lo + margin * span, hi - margin * span)
 

@@ -368,12 +368,14 @@ _MASS = (2.0, 1.5, 0.7)
 _IYY = (0.03, 0.02, 0.005)
 
 
-def _planar_urdf() -> str:
+def _planar_urdf(continuous: tuple[int, ...] = ()) -> str:
+    """The planar arm; joints listed in `continuous` are URDF continuous joints."""
     parts = ['<robot name="planar3">', '<link name="base"/>']
     parent, x = "base", 0.0
     for i in range(3):
+        kind = "continuous" if i in continuous else "revolute"
         parts.append(
-            f'<joint name="q{i + 1}" type="revolute"><parent link="{parent}"/>'
+            f'<joint name="q{i + 1}" type="{kind}"><parent link="{parent}"/>'
             f'<child link="link{i + 1}"/><origin xyz="{x} 0 0" rpy="0 0 0"/>'
             '<axis xyz="0 1 0"/><limit lower="-2.5" upper="2.5" effort="50" velocity="3"/>'
             '</joint>')
@@ -512,8 +514,6 @@ def test_unparsable_urdf(tmp_path: Path, text: str) -> None:
 @pytest.mark.parametrize("joint_type, extra, dims", [
     ("floating", "", "nq=7, nv=6"),
     ("planar", "<axis xyz='0 0 1'/>", "nq=4, nv=3"),
-    # Pinocchio stores an unbounded revolute joint as (cos θ, sin θ); q would not be angles.
-    ("continuous", "<axis xyz='0 0 1'/>", "nq=2, nv=1"),
 ])
 def test_non_1dof_joint_is_rejected(tmp_path: Path, joint_type: str, extra: str,
                                     dims: str) -> None:
@@ -532,3 +532,22 @@ def test_non_1dof_joint_is_rejected(tmp_path: Path, joint_type: str, extra: str,
 def test_input_vectors_are_accepted_as_lists(iiwa: RobotModel) -> None:
     q = [0.1] * 7
     np.testing.assert_allclose(iiwa.mass_matrix(q), iiwa.mass_matrix(np.array(q)), atol=0)
+
+
+def test_continuous_joints_are_angles(tmp_path: Path) -> None:
+    """A URDF continuous joint (Pinocchio: cos θ, sin θ) is exposed as one angle θ, with
+    infinite limits, and the dynamics equal the hand-derived planar arm's."""
+    path = tmp_path / "planar3c.urdf"
+    path.write_text(_planar_urdf(continuous=(0, 2)))
+    m = RobotModel.from_urdf(path, "tip")
+    assert m.n == 3 and m.model.nq == 5
+    assert np.isinf(m.lower[0]) and np.isinf(m.upper[2]) and m.upper[1] == pytest.approx(2.5)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        q = m.random_configuration(rng) + np.array([4.0, 0.0, -5.0])  # beyond ±π is fine
+        M_ref, g_ref = _planar_reference(q)
+        np.testing.assert_allclose(m.mass_matrix(q), M_ref, atol=1e-12)
+        np.testing.assert_allclose(m.gravity(q), g_ref, atol=1e-12)
+        t = m.terms(q, np.ones(3))
+        np.testing.assert_allclose(t.M, M_ref, atol=1e-12)
+        np.testing.assert_allclose(t.J, m.frame_jacobian(q), atol=1e-12)
