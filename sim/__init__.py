@@ -16,6 +16,8 @@ from typing import Any
 _EXPORTS = {
     "Collision": "forces",
     "JointTracker": "controller",
+    "LiveSim": "live",
+    "LiveStats": "live",
     "Mismatch": "robot",
     "QuinticTrajectory": "trajectory",
     "Recording": "recording",

@@ -34,8 +34,8 @@ class Sample(NamedTuple):
     """One simulated step. Sensor readings: q [rad], dq [rad/s], tau_m [Nm] (n,).
 
     Truth: tau_cmd (applied), tau_ext = tau_e + tau_c [Nm] (n,); F_e (6,) [N, Nm];
-    F_c (3,) [N] of the `active` collision (index into `Simulation.collisions`, -1 = none;
-    if several overlap, the earliest in the list; tau_c sums all of them); contact_point (3,)
+    F_c (3,) [N] of the `active` collision (its id in `Simulation.collisions`, -1 = none;
+    if several overlap, the lowest id; tau_c sums all of them); contact_point (3,)
     world [m] (NaN when none); q_true, dq_true, q_des (n,); tau_friction (n,) mismatch.
     """
 
@@ -113,15 +113,14 @@ class Simulation:
         if self.model.ee_frame not in self.robot.link_index:
             raise ModelError(f"end-effector frame {self.model.ee_frame!r} is not a PyBullet link "
                              f"of {self.spec.urdf_path().name}")
-        self.trajectory = build_trajectory(scenario, self.model)
+        self.scenario_trajectory = build_trajectory(scenario, self.model)
+        self.trajectory = self.scenario_trajectory
         self.wrench = build_wrench(scenario.wrench, scenario.base_dir)
-        self.collisions: list[Collision] = []
+        self._scenario_collisions: list[Collision] = []
         for i, c in enumerate(scenario.collisions):
-            if c.link not in self.robot.link_index or c.link not in self.model.link_names:
-                raise ConfigError(f"scenario {scenario.name}: collisions.{i}.link: unknown link "
-                                  f"{c.link!r}; links are {list(self.model.link_names)}")
-            self.collisions.append(Collision(c.link, c.point, c.force, c.start, c.duration,
-                                             c.shape))
+            self.check_link(c.link, f"collisions.{i}.link")
+            self._scenario_collisions.append(Collision(c.link, c.point, c.force, c.start,
+                                                       c.duration, c.shape))
         s = scenario.sensors
         rng_range = self.model.effort_limit if s.torque_range is None else s.torque_range
         if len(rng_range) != self.model.n:
@@ -141,32 +140,66 @@ class Simulation:
         self._zeros.setflags(write=False)
         self.reset()
 
+    def check_link(self, link: str, field: str = "link") -> None:
+        if link not in self.robot.link_index or link not in self.model.link_names:
+            raise ConfigError(f"scenario {self.scenario.name}: {field}: unknown link {link!r}; "
+                              f"links are {list(self.model.link_names)}")
+
     def reset(self) -> None:
-        """Back to t = 0 at the trajectory's start, at rest, with the noise re-seeded."""
+        """Back to t = 0 at the trajectory's start, at rest, with the noise re-seeded and the
+        scenario's collisions scheduled again (ids 0, 1, ... in file order)."""
         self.k = 0
         self.rngs = tuple(np.random.default_rng(s)
                           for s in np.random.SeedSequence(self.seed).spawn(3))
         self.tracker.reset()
         self.robot.reset(self.trajectory.sample(0.0)[0])
+        self.collisions: dict[int, Collision] = {}
+        self._next_id = 0
+        self.restart_scenario()
+
+    def restart_scenario(self) -> None:
+        """Start the scenario's timeline (trajectory, wrench, collisions) again at the current
+        time t, without moving the arm (the live loop first brings it back to the start)."""
+        self.t0 = self.t
+        self.trajectory = self.scenario_trajectory
+        for cid in [i for i, c in self.collisions.items() if c.start + c.duration <= self.t]:
+            del self.collisions[cid]
+        for c in self._scenario_collisions:
+            self.add_collision(Collision(c.link, c.point, c.force, c.start + self.t0,
+                                         c.duration, c.shape))
+
+    def add_collision(self, collision: Collision) -> int:
+        """Schedule a collision (its `start` on this simulation's clock t); returns its id."""
+        self.check_link(collision.link)
+        cid = self._next_id
+        self._next_id += 1
+        self.collisions[cid] = collision
+        return cid
 
     @property
     def t(self) -> float:
+        """Simulation time [s] of the next sample: k · dt."""
         return self.k * self.dt
 
-    def wrench_at(self, t: float) -> np.ndarray:
-        return self.wrench_override.copy() if self.wrench_override is not None \
-            else self.wrench(t)
+    @property
+    def t_scenario(self) -> float:
+        """Time on the scenario's timeline [s] (t minus the start of the current pass)."""
+        return self.t - self.t0
 
-    def step(self, t_traj: float | None = None) -> Sample:
-        """Advance one dt; `t_traj` is the time on the trajectory (default: the sample time)."""
+    def wrench_at(self, t_scenario: float) -> np.ndarray:
+        return self.wrench_override.copy() if self.wrench_override is not None \
+            else self.wrench(t_scenario)
+
+    def step(self) -> Sample:
+        """Advance one dt and return the sample of the step just taken."""
         model, robot = self.model, self.robot
         t = self.t
-        tt = t if t_traj is None else t_traj
+        tt = t - self.t0
         q, dq = robot.state()
         q_d, dq_d, ddq_d = self.trajectory.sample(tt)
         tau_cmd = self.tracker(q, dq, q_d, dq_d, ddq_d)
         # Forces ON the robot over the step t -> t + dt (re-applied every step).
-        F_e = self.wrench_at(t)
+        F_e = self.wrench_at(tt)
         tau_e = self._zeros
         if F_e.any():
             pos, _ = robot.link_pose(model.ee_frame)
@@ -176,7 +209,7 @@ class Simulation:
                                              pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).T @ F_e
         tau_c = self._zeros
         F_c, point, active = ZERO3, NAN3, -1
-        for i, col in enumerate(self.collisions):
+        for i, col in self.collisions.items():
             if not col.active(t):
                 continue
             f = col.factor(t)
@@ -205,7 +238,7 @@ class Simulation:
             "lower": m.lower.tolist(), "upper": m.upper.tolist(),
             "effort": m.effort_limit.tolist(), "torque_range": self.sensors.torque_range.tolist(),
             "scenario": self.scenario.model_dump(mode="json"), "seed": self.seed, "dt": self.dt,
-            "collisions": [c.to_dict() for c in self.collisions],
+            "collisions": [{"id": i, **c.to_dict()} for i, c in self.collisions.items()],
             "links_without_inertial": list(self.robot.links_without_inertial),
             "controller_omega": self.tracker.omega.tolist(),
         }

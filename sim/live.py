@@ -1,0 +1,377 @@
+"""The live loop: the simulation stepped at 1 kHz paced to real time (or `rate` × real time),
+with commands applied between steps and a callback per sample.
+
+    sim = LiveSim("paper", seed=0, on_sample=print_it)   # builds PyBullet, does not step
+    sim.start()                                          # background thread; or sim.run()
+    sim.inject("lbr_iiwa_link_3", [0, 0, 0.1], [0, 50, 0], duration=0.2)
+    sim.set_wrench([0, 0, -20, 0, 0, 0]); sim.set_error(5.0); sim.pause(); sim.resume()
+    print(sim.stats())
+    sim.stop()
+
+Threading: PyBullet is only touched by the thread that runs `run()`. Every command method is
+thread-safe: it enqueues the command, which is applied before the next step (so within one
+dt, or at once while paused). `on_sample(sample)` runs in the loop thread, must return fast
+and must not call back into blocking work; it gets a `sim.engine.Sample` (sensor readings +
+ground truth) whose `seq` and `t` are continuous across loops, resets and scenario changes.
+
+Pacing: absolute deadlines t_next += dt / rate, `time.sleep` for the slack (never a
+busy-wait: the detector's and Zenoh's threads share the cores). A step that ends after its
+deadline is late, one whose compute alone takes longer than dt / rate an overrun; more
+than `max_lag_s` behind, the loop drops the backlog and
+re-anchors (counted in `LiveStats.lag_resets`). rate = 0 or inf: as fast as possible.
+
+Timeline: the stamp `t` starts at 0 and only grows. With `loop=True` (default) a finished
+scenario is followed by a `return_s` [s] quintic return of the arm to its start pose (no F_e,
+no collisions), then the scenario starts again; without loop, the arm holds its final pose
+(commands still work). `reset()` and `load()` teleport the arm: the stamp then jumps by
+`RESET_GAP_S`, longer than the detector's `max_gap_s`, so a detector restarts its observer.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from detector.errors import ConfigError, InputError
+
+from .engine import Sample, Simulation
+from .forces import SHAPES, Collision
+from .scenario import Scenario, load_scenario
+from .trajectory import QuinticTrajectory
+
+log = logging.getLogger(__name__)
+
+RESET_GAP_S = 0.1  # [s] stamp jump after a teleport (detector max_gap_s default: 0.05 s)
+
+
+@dataclass(frozen=True)
+class LiveStats:
+    """Timing of the live loop. Times in [s]; percentiles over the last `window` steps.
+
+    slack = deadline − end of step; `late` counts steps with slack < 0 (behind schedule, e.g.
+    after an oversleep or a descheduling: the loop then catches up without sleeping);
+    `overruns` counts steps whose own compute time (step + callback) exceeded the period,
+    i.e. the loop cannot keep the rate; `lag_resets` counts re-anchorings after falling more
+    than `max_lag_s` behind."""
+
+    steps: int
+    sim_time_s: float
+    wall_time_s: float
+    rate: float
+    paused: bool
+    overruns: int
+    late: int
+    lag_resets: int
+    slack_p50_s: float
+    slack_p1_s: float
+    step_p50_s: float
+    step_p99_s: float
+    scenario: str
+    loops: int
+
+
+class LiveSim:
+    """A `Simulation` driven in real time; see the module docstring for the semantics.
+
+    scenario: a Scenario, a shipped name or a file; seed: noise seed; rate: real-time factor
+    (1 = real time); loop: restart the scenario when it ends; on_sample: callback per step;
+    robot / error_percent: overrides as in `run_scenario`.
+    """
+
+    def __init__(self, scenario: Scenario | str | Path = "paper", seed: int = 0,
+                 rate: float = 1.0, loop: bool = True,
+                 on_sample: Callable[[Sample], Any] | None = None,
+                 robot: str | None = None, error_percent: float | None = None,
+                 return_s: float = 2.0, max_lag_s: float = 0.1, window: int = 2000):
+        self.seed, self.on_sample = int(seed), on_sample
+        self.return_s, self.max_lag_s = float(return_s), float(max_lag_s)
+        self._robot_override, self._error_override = robot, error_percent
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self.error: BaseException | None = None
+        self._slack: deque[float] = deque(maxlen=window)
+        self._step_time: deque[float] = deque(maxlen=window)
+        self._overruns = self._late = self._lag_resets = self._loops = 0
+        self._seq = 0
+        self._stamp_offset = 0.0
+        self._last_stamp = -RESET_GAP_S
+        self._wall0: float | None = None
+        self._paused = False
+        self._returning = False
+        self._user_wrench: np.ndarray | None = None
+        self.set_rate(rate)
+        self.loop = bool(loop)
+        self.sim = self._build(scenario)
+
+    # construction ---------------------------------------------------------------------------------
+    def _build(self, scenario: Scenario | str | Path) -> Simulation:
+        sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        if self._robot_override is not None:
+            sc = sc.with_changes(robot={"name": self._robot_override})
+        if self._error_override is not None:
+            sc = sc.with_changes(sensors=sc.sensors.model_copy(
+                update={"error_percent": float(self._error_override)}))
+        return Simulation(sc, seed=self.seed)
+
+    # read-only views (safe from any thread) -------------------------------------------------------
+    @property
+    def model(self):
+        """The detector's RobotModel of the simulated arm."""
+        return self.sim.model
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.sim.scenario
+
+    @property
+    def paused(self) -> bool:
+        return self._paused
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def info(self) -> dict:
+        """Static description of the arm (the wire's `info` fields, without schema_version)."""
+        m, spec = self.sim.model, self.sim.spec
+        return {"robot": m.name, "joint_names": list(m.joint_names), "lower": m.lower.tolist(),
+                "upper": m.upper.tolist(), "effort": m.effort_limit.tolist(),
+                "urdf": str(spec.urdf_path()), "ee_frame": m.ee_frame,
+                "locked_joints": list(spec.locked_joints),
+                "torque_range": self.sim.sensors.torque_range.tolist(), "dt": self.sim.dt,
+                "scenario": self.sim.scenario.name, "links": list(m.link_names)}
+
+    def stats(self) -> LiveStats:
+        with self._lock:
+            slack = np.array(self._slack) if self._slack else np.zeros(1)
+            step = np.array(self._step_time) if self._step_time else np.zeros(1)
+            wall = 0.0 if self._wall0 is None else time.perf_counter() - self._wall0
+            return LiveStats(self._seq, self._last_stamp if self._seq else 0.0, wall,
+                             self.rate, self._paused, self._overruns, self._late,
+                             self._lag_resets,
+                             float(np.percentile(slack, 50)), float(np.percentile(slack, 1)),
+                             float(np.percentile(step, 50)), float(np.percentile(step, 99)),
+                             self.sim.scenario.name, self._loops)
+
+    # commands (thread-safe, applied between steps) --------------------------------------------
+    def inject(self, link: str, point: Any = (0.0, 0.0, 0.0), force: Any = (0.0, 0.0, 50.0),
+               duration: float = 0.2, shape: str = "rect") -> None:
+        """A collision starting at the next step: `force` (3,) [N] world, ON the robot, at
+        `point` (3,) [m] in `link`'s frame, for `duration` [s], shape rect | ramp | half_sine.
+        Bad arguments raise ConfigError / InputError here, in the caller's thread."""
+        p = _vec3(point, "point")
+        f = _vec3(force, "force")
+        if shape not in SHAPES:
+            raise ConfigError(f"inject: shape must be one of {SHAPES}, got {shape!r}")
+        if not (isinstance(duration, int | float) and 0 < duration <= 60):
+            raise ConfigError(f"inject: duration must be in (0, 60] s, got {duration!r}")
+        if link not in self.sim.model.link_names:
+            raise ConfigError(f"inject: unknown link {link!r}; links are "
+                              f"{list(self.sim.model.link_names)}")
+        self._commands.put(("inject", (link, p, f, float(duration), shape)))
+
+    def set_wrench(self, wrench: Any | None) -> None:
+        """Replace F_e by a constant wrench (6,) [N, Nm] (world, at the EE frame origin);
+        None returns to the scenario's profile."""
+        w = None
+        if wrench is not None:
+            w = np.asarray(wrench, dtype=float)
+            if w.shape != (6,) or not np.all(np.isfinite(w)):
+                raise InputError(f"wrench must be 6 finite numbers, got {wrench!r}")
+        self._commands.put(("wrench", w))
+
+    def set_error(self, percent: float) -> None:
+        """Set the paper's sensor error level X [% of each torque sensor's range]."""
+        if not (isinstance(percent, int | float) and 0 <= percent <= 100):
+            raise ConfigError(f"error percent must be in [0, 100], got {percent!r}")
+        self._commands.put(("error", float(percent)))
+
+    def pause(self, paused: bool = True) -> None:
+        """Stop (or, with False, resume) stepping; simulated time stands still meanwhile."""
+        self._commands.put(("pause", bool(paused)))
+
+    def resume(self) -> None:
+        self.pause(False)
+
+    def reset(self) -> None:
+        """Back to the scenario's start (teleport, noise re-seeded); the stamp jumps forward."""
+        self._commands.put(("reset", None))
+
+    def load(self, scenario: Scenario | str | Path, loop: bool = True) -> None:
+        """Switch to another scenario (validated here; the PyBullet world is rebuilt in the
+        loop thread before the next step)."""
+        sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        self._commands.put(("load", (sc, bool(loop))))
+
+    def set_rate(self, rate: float) -> None:
+        """Real-time factor: 1 = real time, 2 = twice as fast; 0 or inf = unpaced."""
+        if not (isinstance(rate, int | float) and rate >= 0 and not math.isnan(rate)):
+            raise ConfigError(f"rate must be >= 0, got {rate!r}")
+        self.rate = float(rate)
+
+    # running --------------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Run the loop in a daemon thread (see `run`); `stop()` ends it."""
+        if self.running:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run_guarded, name="nullguard-sim",
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the loop (thread or `run`) and wait for the thread; PyBullet stays open."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        self.sim.close()
+
+    def __enter__(self) -> LiveSim:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _run_guarded(self) -> None:
+        try:
+            self.run()
+        except BaseException as exc:  # stored for the owner of the thread, and logged
+            self.error = exc
+            log.exception("live simulation stopped")
+
+    def run(self, max_steps: int | None = None, stop: threading.Event | None = None) -> int:
+        """Step until `stop()` (or `stop` is set, or `max_steps` steps); returns the number of
+        steps taken. Exceptions of `on_sample` propagate and end the loop."""
+        stop_ev = stop or self._stop
+        period = self._period()
+        next_t = time.perf_counter()
+        if self._wall0 is None:
+            self._wall0 = next_t
+        steps = 0
+        while not (stop_ev.is_set() or self._stop.is_set()):
+            if max_steps is not None and steps >= max_steps:
+                break
+            self._apply_commands()
+            if self._paused:
+                self._wait_command(0.05)
+                next_t = time.perf_counter()
+                continue
+            t_begin = time.perf_counter()
+            sample = self._step()
+            if self.on_sample is not None:
+                self.on_sample(sample)
+            steps += 1
+            period = self._period()
+            end = time.perf_counter()
+            next_t += period
+            slack = next_t - end
+            with self._lock:
+                self._step_time.append(end - t_begin)
+                self._slack.append(slack)
+                if period > 0:
+                    self._late += slack < 0
+                    self._overruns += (end - t_begin) > period
+            if period == 0.0:
+                next_t = end
+            elif slack > 0:
+                time.sleep(slack)
+            elif slack < -self.max_lag_s:
+                with self._lock:
+                    self._lag_resets += 1
+                next_t = time.perf_counter()
+        return steps
+
+    def _period(self) -> float:
+        r = self.rate
+        return 0.0 if r == 0 or math.isinf(r) else self.sim.dt / r
+
+    # loop thread internals ----------------------------------------------------------------------
+    def _step(self) -> Sample:
+        sim = self.sim
+        if not self._returning and sim.t_scenario >= sim.scenario.duration_s and self.loop:
+            q_end = sim.trajectory.sample(sim.t_scenario)[0]
+            q_start = sim.scenario_trajectory.sample(0.0)[0]
+            t_now = sim.t_scenario
+            sim.trajectory = QuinticTrajectory([t_now, t_now + self.return_s], [q_end, q_start])
+            sim.wrench_override = np.zeros(6) if self._user_wrench is None else self._user_wrench
+            self._returning = True
+        elif self._returning and sim.t_scenario >= sim.trajectory.duration:
+            sim.restart_scenario()
+            sim.wrench_override = self._user_wrench
+            self._returning = False
+            self._loops += 1
+        s = sim.step()
+        self._seq += 1
+        stamp = self._stamp_offset + s.t
+        self._last_stamp = stamp
+        return s._replace(seq=self._seq - 1, t=stamp)
+
+    def _teleported(self) -> None:
+        self._stamp_offset = self._last_stamp + RESET_GAP_S
+        self._returning = False
+
+    def _wait_command(self, timeout: float) -> None:
+        try:
+            cmd = self._commands.get(timeout=timeout)
+        except queue.Empty:
+            return
+        self._apply(cmd)
+
+    def _apply_commands(self) -> None:
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            self._apply(cmd)
+
+    def _apply(self, cmd: tuple[str, Any]) -> None:
+        verb, arg = cmd
+        sim = self.sim
+        if verb == "inject":
+            link, p, f, duration, shape = arg
+            sim.add_collision(Collision(link, tuple(p), tuple(f), sim.t, duration, shape))
+        elif verb == "wrench":
+            self._user_wrench = arg
+            if not self._returning:
+                sim.wrench_override = arg
+        elif verb == "error":
+            sim.sensors.error_percent = arg
+        elif verb == "pause":
+            self._paused = arg
+        elif verb == "reset":
+            sim.reset()
+            self._teleported()
+            sim.wrench_override = self._user_wrench
+        elif verb == "load":
+            sc, loop = arg
+            old = self.sim
+            self.sim = self._build(sc)
+            old.close()
+            self.loop = loop
+            self._user_wrench = None
+            self._teleported()
+            self._loops = 0
+
+
+def _vec3(x: Any, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise InputError(f"inject: {name} must be 3 finite numbers, got {x!r}")
+    return a

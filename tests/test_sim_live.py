@@ -1,0 +1,119 @@
+"""The live loop: commands between steps, looping, resets, pacing (real PyBullet)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from detector.errors import ConfigError, InputError
+from sim.live import RESET_GAP_S, LiveSim
+from sim.scenario import parse_scenario
+
+SHORT = parse_scenario({
+    "name": "short", "duration_s": 0.2,
+    "trajectory": {"waypoints": [[5, 5, -5, 5, -5, 5, -5], [10, 10, -10, 20, 0, -10, 0]],
+                   "segment_s": 0.2},
+    "wrench": {"kind": "constant", "wrench": [0, 0, -10, 0, 0, 0]},
+})
+
+
+def test_commands_apply_between_steps_and_loop_continues():
+    samples = []
+    script = {}
+
+    def on_sample(s):
+        samples.append(s)
+        action = script.get(s.seq)
+        if action:
+            action()
+
+    with LiveSim(SHORT, rate=0, on_sample=on_sample, return_s=0.1) as sim:
+        script[49] = lambda: sim.inject("lbr_iiwa_link_4", [0, 0, 0.05], [0, 30, 0], 0.02)
+        script[99] = lambda: sim.set_wrench([1, 2, 3, 0.1, 0.2, 0.3])
+        script[149] = lambda: sim.set_error(5.0)
+        script[179] = lambda: sim.set_wrench(None)
+        assert sim.run(max_steps=700) == 700
+        st = sim.stats()
+    t = np.array([s.t for s in samples])
+    np.testing.assert_allclose(np.diff(t), 1e-3, atol=1e-12)  # one clock across the loop
+    assert [s.seq for s in samples] == list(range(700))
+    active = np.array([s.active for s in samples])
+    np.testing.assert_array_equal(np.flatnonzero(active >= 0), np.arange(50, 70))
+    assert samples[50].F_c.tolist() == [0, 30, 0] and np.isfinite(samples[50].contact_point).all()
+    assert samples[99].F_e.tolist() == [0, 0, -10, 0, 0, 0]
+    assert samples[100].F_e.tolist() == [1, 2, 3, 0.1, 0.2, 0.3]
+    np.testing.assert_array_equal(samples[149].tau_m, samples[149].tau_cmd)
+    assert np.abs(samples[150].tau_m - samples[150].tau_cmd).max() > 0
+    assert samples[180].F_e.tolist() == [0, 0, -10, 0, 0, 0]  # profile back (inside the pass)
+    assert samples[250].F_e.tolist() == [0] * 6  # the return to the start: no F_e
+    # after 0.2 s scenario + 0.1 s return, the scenario restarted without a jump in q
+    assert st.loops == 2 and st.steps == 700
+    q = np.array([s.q_true for s in samples])
+    assert np.abs(np.diff(q, axis=0)).max() < 1e-2  # fast (≈ 5 rad/s) but no teleport
+    np.testing.assert_allclose(samples[300].q_des, samples[0].q_des, atol=1e-12)
+    assert samples[350].F_e.tolist() == [0, 0, -10, 0, 0, 0]
+
+
+def test_pause_reset_and_load():
+    samples = []
+    with LiveSim(SHORT, rate=0, on_sample=samples.append) as sim:
+        sim.run(max_steps=100)
+        sim.reset()
+        sim.run(max_steps=10)
+        assert samples[100].t == pytest.approx(samples[99].t + RESET_GAP_S)
+        np.testing.assert_array_equal(samples[100].q_true, samples[0].q_true)
+        np.testing.assert_array_equal(samples[100].tau_m, samples[0].tau_m)
+        sim.load("free_motion", loop=False)
+        sim.run(max_steps=5)
+        assert sim.scenario.name == "free_motion" and sim.loop is False
+        assert samples[-1].F_e.tolist() == [0] * 6 and samples[-5].t > samples[109].t
+        info = sim.info()
+        assert info["robot"] == "iiwa" and len(info["joint_names"]) == 7
+        with pytest.raises(ConfigError, match="unknown link"):
+            sim.inject("no_link", [0, 0, 0], [1, 0, 0])
+        with pytest.raises(InputError, match="force"):
+            sim.inject("lbr_iiwa_link_3", [0, 0, 0], [1, 0])
+        with pytest.raises(ConfigError, match="shape"):
+            sim.inject("lbr_iiwa_link_3", [0, 0, 0], [1, 0, 0], shape="square")
+        with pytest.raises(InputError, match="wrench"):
+            sim.set_wrench([1, 2, 3])
+
+
+def test_real_time_pacing_in_a_thread_with_pause():
+    got = []
+    with LiveSim(SHORT, rate=1.0, on_sample=got.append) as sim:
+        t0 = time.perf_counter()
+        sim.start()
+        time.sleep(0.4)
+        sim.pause()
+        time.sleep(0.1)
+        n_paused = len(got)
+        time.sleep(0.2)
+        assert len(got) - n_paused <= 2 and sim.paused
+        sim.resume()
+        time.sleep(0.2)
+        sim.stop()
+        wall = time.perf_counter() - t0
+        st = sim.stats()
+    assert sim.error is None
+    # ≈ 0.6 s of unpaused wall time at real time → ≈ 600 samples (loose: shared CI cores)
+    assert 400 <= len(got) <= 650, len(got)
+    assert st.steps == len(got) and wall > 0.9
+    assert st.step_p50_s < 1e-3 and st.overruns < 0.05 * st.steps and st.late <= st.steps
+    assert st.slack_p50_s > 0  # the loop sleeps, it does not spin
+    assert got[-1].t == pytest.approx((len(got) - 1) * 1e-3)
+
+
+def test_callback_error_stops_the_thread():
+    def boom(_s):
+        raise RuntimeError("callback failed")
+
+    with LiveSim(SHORT, rate=0, on_sample=boom) as sim:
+        sim.start()
+        for _ in range(100):
+            if not sim.running:
+                break
+            time.sleep(0.01)
+        assert not sim.running and isinstance(sim.error, RuntimeError)
