@@ -6,6 +6,7 @@ Pure numerics (Pinocchio + NumPy); no PyBullet, FastAPI, uvicorn or Viser. The Z
 
 from .calibration import calibrate
 from .decision import BASE_RULES, RULES, DetectionResult, Detector, DetectorConfig, Event
+from .detectability import DetectabilityMap, detectability_along, detectability_map
 from .errors import ConfigError, InputError, ModelError, NullguardError, WireError
 from .model import RobotModel, Terms
 from .nullspace import (
@@ -28,6 +29,7 @@ __all__ = [
     "RULES",
     "ConfigError",
     "Detectability",
+    "DetectabilityMap",
     "DetectionResult",
     "Detector",
     "DetectorConfig",
@@ -46,6 +48,8 @@ __all__ = [
     "calibrate",
     "collision_index",
     "detectability",
+    "detectability_along",
+    "detectability_map",
     "normalized_score",
     "null_space",
     "replay",
