@@ -1,0 +1,327 @@
+"""End-to-end latency of the live pipeline, and how many 1 kHz robots one detector sustains.
+
+Real processes on loopback, explicit endpoints, no multicast:
+
+- latency: this process publishes one robot's `state` at 1 kHz (paced with sleeps) to a
+  `nullguard detect` process and timestamps each `index` coming back (same clock, so no
+  clock assumption): p50 / p99 / max over ≥ 10 s (quick: 3 s).
+- baseline, same run: the same topology with an echo process instead of the detector (it
+  receives a state-sized payload through a channel handler and republishes an index-sized
+  payload from its own thread): the raw Zenoh + Python round trip.
+- capacity: N robots at 1 kHz each, N = 1, 2, 5, 10, 15, 20 ...; a level is sustained when
+  every index arrives, the detector never reports `lagging` or `dropped`, and p99 stays
+  below 20 ms. Reports the largest sustained N.
+
+Run: python -m bench.bench_pipeline [--quick] [--out bench/results/pipeline.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import machine, percentiles, save
+
+ROOT = Path(__file__).resolve().parents[1]
+_SEQ = re.compile(rb'"seq":(\d+)')
+SUSTAIN_P99_S = 0.020
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config(listen=(), connect=()):
+    from detector.transport import explicit_config
+
+    return explicit_config(listen=listen, connect=connect)
+
+
+class _Payloads:
+    """Valid iiwa `state` payloads, formatted from a template (cheap enough for 20 kHz)."""
+
+    def __init__(self, n_steps: int = 1000, seed: int = 0):
+        from detector import RobotModel
+
+        model = RobotModel.preset("iiwa")
+        rng = np.random.default_rng(seed)
+        q0 = 0.5 * (model.lower + model.upper) + 0.3
+        names = json.dumps(list(model.joint_names), separators=(",", ":"))
+        self.head = '{"schema_version":1,"stamp":%.6f,"seq":%d,"name":' + names
+        self.tails = []
+        g = model.gravity(q0)
+        for _ in range(n_steps):  # at rest, with sensor noise well below the thresholds
+            q = q0
+            tau = g + rng.normal(0, 0.002, model.n)
+            self.tails.append(f',"position":{json.dumps(q.tolist())},"velocity":{json.dumps(rng.normal(0, 1e-3, model.n).tolist())},"effort":{json.dumps(tau.tolist())}}}')
+
+    def state(self, stamp: float, seq: int) -> bytes:
+        return ((self.head % (stamp, seq)) + self.tails[seq % len(self.tails)]).encode()
+
+
+class _Receiver:
+    """Own thread reading a channel: receipt time (perf_counter) per (robot, seq)."""
+
+    def __init__(self, session, key: str, robots: dict[str, int], n_steps: int):
+        import zenoh
+
+        self.t = np.full((len(robots), n_steps), np.nan)
+        self.robots = robots
+        self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(100_000))
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        clock = time.perf_counter
+        for sample in self.sub:
+            now = clock()
+            payload = sample.payload.to_bytes()
+            m = _SEQ.search(payload, 0, 200)
+            robot = str(sample.key_expr).split("/")[-2]
+            i = self.robots.get(robot)
+            if m is None or i is None:
+                continue
+            seq = int(m.group(1))
+            if seq < self.t.shape[1]:
+                self.t[i, seq] = now
+
+    def close(self):
+        self.sub.undeclare()
+        self.thread.join(5)
+
+
+def _run_stream(session, robots: list[str], seconds: float,
+                payloads: _Payloads, recv_key: str, publish_key, seq0: int = 0
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Publish every robot's state at 1 kHz for `seconds`; returns (t_pub, t_recv)
+    (robots, steps) in perf_counter seconds."""
+    import zenoh
+
+    n_steps = int(seconds * 1000)
+    index = {r: i for i, r in enumerate(robots)}
+    rec = _Receiver(session, recv_key, index, seq0 + n_steps)
+    # BLOCK: a robot-side publisher that waits rather than dropping; a slow detector then
+    # shows up as latency, never as silently missing samples
+    pubs = [session.declare_publisher(publish_key(r), express=True,
+                                      congestion_control=zenoh.CongestionControl.BLOCK)
+            for r in robots]
+    t_pub = np.full((len(robots), seq0 + n_steps), np.nan)
+    clock = time.perf_counter
+    t_start = clock() + 0.01
+    stamp0 = time.time() + 0.01
+    try:
+        for k in range(n_steps):
+            delay = t_start + k * 1e-3 - clock()
+            if delay > 0:
+                time.sleep(delay)
+            seq = seq0 + k
+            stamp = stamp0 + k * 1e-3
+            for i, pub in enumerate(pubs):
+                payload = payloads.state(stamp, seq)
+                t_pub[i, seq] = clock()
+                pub.put(payload)
+        deadline = clock() + 2.0
+        while clock() < deadline and np.isnan(rec.t[:, -1]).any():
+            time.sleep(0.01)
+        time.sleep(0.05)
+    finally:
+        for p in pubs:
+            p.undeclare()
+        rec.close()
+    return t_pub[:, seq0:], rec.t[:, seq0:]
+
+
+def _echo(port: int) -> None:
+    """Baseline peer: state-sized payload in (channel) → index-sized payload out (own thread)."""
+    import zenoh
+
+    session = zenoh.open(_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    sub = session.declare_subscriber("echo/robot/*/state", zenoh.handlers.RingChannel(20000))
+    pubs: dict[str, object] = {}
+    pad = b" " * 400  # an index message is ~400 bytes longer than the seq prefix we keep
+    token = session.liveliness().declare_token("echo/service/echo")
+    def work():
+        for sample in sub:
+            key = str(sample.key_expr)
+            robot = key.split("/")[-2]
+            pub = pubs.get(robot)
+            if pub is None:
+                pub = pubs[robot] = session.declare_publisher(
+                    f"echo/robot/{robot}/index", express=True)
+            payload = sample.payload.to_bytes()
+            m = _SEQ.search(payload, 0, 200)
+            pub.put(b'{"seq":' + (m.group(1) if m else b"0") + b"," + pad + b"}")
+
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
+    try:
+        sys.stdin.read()  # until the parent closes our stdin
+    finally:
+        token.undeclare()
+        sub.undeclare()
+        t.join(5)
+        for p in pubs.values():
+            p.undeclare()  # type: ignore[attr-defined]
+        session.close()
+
+
+def _start(args: list[str], log) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, stdin=subprocess.PIPE,
+                            stdout=log, stderr=subprocess.STDOUT)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    import signal
+
+    if proc.poll() is None:
+        if proc.stdin:
+            proc.stdin.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def _wait_alive(session, key: str, timeout: float = 60.0) -> None:
+    from detector.transport import alive
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if alive(session, key):
+            return
+        time.sleep(0.1)
+    raise TimeoutError(f"{key} did not come up in {timeout:g} s")
+
+
+def _latency(t_pub: np.ndarray, t_recv: np.ndarray, skip: int) -> dict:
+    d = (t_recv - t_pub)[:, skip:].ravel()
+    lost = int(np.isnan(d).sum())
+    out = percentiles(d[~np.isnan(d)], scale=1e3) if (~np.isnan(d)).any() else {}
+    out = {f"{k}_ms" if k not in ("n",) else k: v for k, v in out.items()}
+    out["lost"] = lost
+    return out
+
+
+def _statuses(session, prefix: str):
+    import zenoh
+
+    return session.declare_subscriber(f"{prefix}/robot/*/status",
+                                      zenoh.handlers.FifoChannel(10000))
+
+
+def run(quick: bool = False, log_path: Path | None = None) -> dict:
+    import zenoh
+
+    from detector import wire
+
+    seconds = 3.0 if quick else 12.0
+    skip = 1000  # first second: model resolution, JIT load, connection warm-up
+    levels = [1, 5, 10] if quick else [1, 2, 5, 10, 15, 20, 30]
+    level_s = 2.0 if quick else 4.0
+    log_path = log_path or Path("/tmp/nullguard_bench_pipeline.log")
+    payloads = _Payloads()
+    result: dict = {"machine": machine(), "quick": quick, "rate_hz": 1000}
+    det_port, echo_port = _free_port(), _free_port()
+    with open(log_path, "w") as log:
+        det = _start(["-m", "server.cli", "detect", "--zenoh-listen",
+                      f"tcp/127.0.0.1:{det_port}", "--zenoh-connect", "", "--prefix", "bench",
+                      "--no-zenoh-multicast", "--status-period", "0.5"], log)
+        echo = _start(["-m", "bench.bench_pipeline", "--echo", str(echo_port)], log)
+        session = zenoh.open(_config(connect=[f"tcp/127.0.0.1:{det_port}",
+                                              f"tcp/127.0.0.1:{echo_port}"]))
+        try:
+            _wait_alive(session, "bench/service/detector")
+            _wait_alive(session, "echo/service/echo")
+            # 1. end-to-end latency through the detector, one robot
+            t_pub, t_recv = _run_stream(session, ["lat0"], seconds, payloads,
+                                        "bench/robot/lat0/index",
+                                        lambda r: f"bench/robot/{r}/state")
+            result["e2e_state_to_index"] = _latency(t_pub, t_recv, skip)
+            result["e2e_seconds"] = seconds - skip / 1000
+            # 2. baseline: the same round trip through the echo process
+            t_pub, t_recv = _run_stream(session, ["echo0"], seconds, payloads,
+                                        "echo/robot/echo0/index",
+                                        lambda r: f"echo/robot/{r}/state")
+            result["baseline_zenoh_round_trip"] = _latency(t_pub, t_recv, skip)
+            e, b = result["e2e_state_to_index"], result["baseline_zenoh_round_trip"]
+            if e.get("p50_ms") and b.get("p50_ms"):
+                result["e2e_over_baseline_p50"] = e["p50_ms"] / b["p50_ms"]
+            # 3. capacity: N robots at 1 kHz
+            status_sub = _statuses(session, "bench")
+            capacity = []
+            for n in levels:
+                robots = [f"cap{i}" for i in range(n)]
+                while status_sub.try_recv() is not None:
+                    pass
+                t_pub, t_recv = _run_stream(session, robots, level_s, payloads,
+                                            "bench/robot/*/index",
+                                            lambda r: f"bench/robot/{r}/state")
+                time.sleep(0.6)
+                lagging, dropped = False, 0
+                for s in iter(status_sub.try_recv, None):
+                    robot = str(s.key_expr).split("/")[-2]
+                    if robot not in robots:
+                        continue
+                    st = wire.Status.from_json(s.payload.to_bytes())
+                    lagging |= st.lagging
+                    dropped = max(dropped, st.dropped)
+                lat = _latency(t_pub, t_recv, 500)
+                ok = (lat["lost"] == 0 and not lagging and dropped == 0
+                      and lat.get("p99_ms", 1e9) < SUSTAIN_P99_S * 1e3)
+                capacity.append({"robots": n, "sustained": ok, "lagging": lagging,
+                                 "dropped_total": dropped, **lat})
+                print(f"  {n:3d} robots: p50 {lat.get('p50_ms', float('nan')):.2f} ms, p99 "
+                      f"{lat.get('p99_ms', float('nan')):.2f} ms, lost {lat['lost']}, "
+                      f"lagging {lagging} -> {'ok' if ok else 'NOT sustained'}", flush=True)
+                if not ok:
+                    break
+                time.sleep(0.5)
+            status_sub.undeclare()
+            result["capacity"] = capacity
+            ok_levels = [c["robots"] for c in capacity if c["sustained"]]
+            result["robots_sustained"] = max(ok_levels) if ok_levels else 0
+        finally:
+            session.close()
+            _stop(echo)
+            _stop(det)
+    result["detector_exit_code"] = det.returncode
+    return result
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", type=Path, default=None, help="save the result as JSON here")
+    p.add_argument("--echo", type=int, default=None, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.echo is not None:
+        _echo(args.echo)
+        return
+    res = run(args.quick)
+    e, b = res["e2e_state_to_index"], res["baseline_zenoh_round_trip"]
+    print(f"state → index  p50 {e['p50_ms']:.3f} ms  p99 {e['p99_ms']:.3f} ms  "
+          f"max {e['max_ms']:.3f} ms  ({e['n']} samples, lost {e['lost']})")
+    print(f"raw round trip p50 {b['p50_ms']:.3f} ms  p99 {b['p99_ms']:.3f} ms  "
+          f"max {b['max_ms']:.3f} ms")
+    print(f"robots at 1 kHz sustained by one detector: {res['robots_sustained']}")
+    if args.out:
+        save(res, args.out)
+    print(json.dumps(res, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
