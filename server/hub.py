@@ -32,10 +32,20 @@ COMMAND_VERBS = ("inject", "wrench", "error", "scenario", "pause", "reset", "thr
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
-def _decode(kind: str, payload: bytes) -> dict[str, Any]:
-    """Parse and validate one message with detector.wire; keep the plain JSON object."""
+#: 1 kHz topics are fully schema-checked on their first sample and every VALIDATE_EVERY-th
+#: after (detector.wire costs ~100 µs per index message); the others on every message. The
+#: unchecked samples still go through strict JSON parsing and numeric conversion.
+FAST_TOPICS = ("state", "index", "truth")
+VALIDATE_EVERY = 100
+
+
+def _decode(kind: str, payload: bytes, validate: bool = True) -> dict[str, Any]:
+    """Parse (and validate) one message with detector.wire; keep the plain JSON object."""
     obj = wire.loads(payload, kind)
-    wire.MESSAGES[kind].from_obj(obj)  # raises WireError naming the bad field
+    if validate:
+        wire.MESSAGES[kind].from_obj(obj)  # raises WireError naming the bad field
+    elif not isinstance(obj, dict):
+        raise WireError(f"{kind}: expected a JSON object")
     return obj
 
 
@@ -52,6 +62,7 @@ class ZenohHub:
         self._subscribers: list[Any] = []
         self.decode_errors = 0
         self.on_new_robot: Callable[[str], None] | None = None
+        self.on_alert: Callable[[str], None] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -90,20 +101,26 @@ class ZenohHub:
 
     def _make_callback(self, topic: str) -> Callable[[zenoh.Sample], None]:
         base = len(self.prefix) + len("/robot/")
+        fast = topic in FAST_TOPICS
+        seen = [0]
 
         def callback(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             robot_id = key[base:].split("/", 1)[0]
             if not ROBOT_ID.match(robot_id):
                 return
+            validate = not fast or seen[0] % VALIDATE_EVERY == 0
+            seen[0] += 1
             try:
-                msg = _decode(topic, sample.payload.to_bytes())
-            except WireError as exc:
+                msg = _decode(topic, sample.payload.to_bytes(), validate)
+                feed = self._feed_for(robot_id)
+                getattr(feed, f"on_{topic}")(msg)
+            except (WireError, ValueError, TypeError, KeyError) as exc:
                 self.decode_errors += 1
                 log.debug("dropping %s: %s", key, exc)
                 return
-            feed = self._feed_for(robot_id)
-            getattr(feed, f"on_{topic}")(msg)
+            if topic == "alert" and self.on_alert is not None:
+                self.on_alert(robot_id)  # must be thread-safe and must not call Zenoh
 
         return callback
 

@@ -96,9 +96,23 @@ class Broadcaster:
         self.tick_seconds = 0.0  # cumulated time spent building frames
 
     def start(self) -> None:
-        self._task = asyncio.get_running_loop().create_task(self._run(), name="ws-ticker")
+        loop = asyncio.get_running_loop()
+        self._task = loop.create_task(self._run(), name="ws-ticker")
+
+        def on_alert(robot_id: str) -> None:
+            # alerts do not wait for the next tick: the Zenoh thread only schedules a wake-up
+            with contextlib.suppress(RuntimeError):  # loop already closed at shutdown
+                loop.call_soon_threadsafe(self._wake_alert, robot_id)
+
+        self.hub.on_alert = on_alert
+
+    def _wake_alert(self, robot_id: str) -> None:
+        for client in self.clients:
+            if client.robot == robot_id:
+                client.wake.set()
 
     async def stop(self) -> None:
+        self.hub.on_alert = None
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
