@@ -553,9 +553,10 @@ class DetectorService:
             status = self.status_of(st)
             self._pub(st.robot_id, "status").put(status.to_json())
             if status.lagging or (status.latency_p99_s and status.latency_p99_s > 0.01):
-                log.warning("robot %s: %d samples, latency p99 %.1f ms, lagging=%s",
-                            st.robot_id, status.samples, (status.latency_p99_s or 0) * 1e3,
-                            status.lagging)
+                self._ratelog(st.robot_id, "latency",
+                              f"{status.samples} samples, latency p99 "
+                              f"{(status.latency_p99_s or 0) * 1e3:.1f} ms, "
+                              f"lagging={status.lagging}")
 
 
 def _warm_up(model: RobotModel | None, config: DetectorConfig) -> None:

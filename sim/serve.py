@@ -1,0 +1,235 @@
+"""`nullguard sim serve`: the live simulator as a Zenoh service (thin adapter on `LiveSim`).
+
+Publishes `state` and `truth` for every 1 kHz step (from the LiveSim loop thread, which is
+not a Zenoh callback), serves the `info` queryable and maps `cmd/*` onto the simulator. The
+queryable and the command subscriber use channel handlers read by our own thread.
+
+Stamps: `stamp = epoch + t_sim`, with `epoch` the wall clock at the first step, so stamps
+advance by exactly dt per sample (the detector integrates over stamp differences) and stay
+close to the wall clock at rate 1. If the simulation falls behind the wall clock by more
+than `REANCHOR_S` (pause, an overloaded machine), the epoch is moved forward: the stamps
+jump, which the detector sees as a time gap (observer re-initialized). At a rate other than
+1 the stamps follow simulated time and the detector's latency figures do not apply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from detector import wire
+from detector.errors import NullguardError, WireError
+from detector.settings import Settings, add_arguments, from_args
+from detector.transport import Keys, alive, open_session
+
+log = logging.getLogger("nullguard.sim.serve")
+
+REANCHOR_S = 0.5
+SIM_VERBS = ("inject", "wrench", "error", "scenario", "pause", "reset")
+
+
+def _scenario(settings: Settings):
+    from .scenario import load_scenario
+
+    sc = load_scenario(settings.scenario or "paper")
+    if settings.robot:
+        from pathlib import Path
+
+        if settings.robot.endswith(".urdf") or Path(settings.robot).is_file():
+            robot = {"name": Path(settings.robot).stem, "urdf": str(Path(settings.robot)
+                                                                     .resolve()),
+                     "ee_frame": settings.ee_frame,
+                     "locked_joints": list(settings.locked_joint_tuple())}
+        else:
+            robot = {"name": settings.robot, "ee_frame": settings.ee_frame,
+                     "locked_joints": list(settings.locked_joint_tuple())}
+        sc = sc.with_changes(robot=robot)
+    return sc
+
+
+class SimServer:
+    """A LiveSim publishing on `<prefix>/robot/<robot_id>/...`; `run(stop)` blocks."""
+
+    def __init__(self, settings: Settings, seed: int = 0, error_percent: float | None = None):
+        import zenoh
+
+        from .live import LiveSim
+
+        self._zenoh = zenoh
+        self.settings = settings
+        self.keys = Keys(settings.prefix)
+        self.robot_id = settings.robot_id
+        self.live = LiveSim(_scenario(settings), seed=seed, rate=settings.rate,
+                            loop=settings.loop, on_sample=self._on_sample,
+                            error_percent=error_percent)
+        self.session = None
+        self._epoch: float | None = None
+        self._names: tuple[str, ...] = ()
+        self.published = 0
+
+    # per step (LiveSim loop thread) ---------------------------------------------------------
+    def _on_sample(self, s: Any) -> None:
+        now = time.time()
+        if self._epoch is None:
+            self._epoch = now - s.t
+        elif self.live.rate == 1.0 and now - (self._epoch + s.t) > REANCHOR_S:
+            log.warning("simulation %.0f ms behind the wall clock (pause or overload): stamps "
+                        "re-anchored", (now - self._epoch - s.t) * 1e3)
+            self._epoch = now - s.t
+        stamp = self._epoch + s.t
+        names = self.live.model.joint_names
+        state = wire.State(stamp, s.seq, names, s.q, s.dq, s.tau_m)
+        self._state_pub.put(state.to_json())
+        collision = None
+        if s.active >= 0:
+            col = self.live.sim.collisions.get(s.active)
+            point = s.contact_point if np.all(np.isfinite(s.contact_point)) else np.zeros(3)
+            collision = wire.Collision(int(s.active), col.link if col else "?", point, s.F_c)
+        truth = wire.Truth(stamp, s.seq, s.tau_ext, s.tau_e, s.tau_c, s.F_e, s.F_c, collision)
+        self._truth_pub.put(truth.to_json())
+        self.published += 1
+
+    # info queries and commands (our own thread) ----------------------------------------------
+    def _info(self) -> wire.Info:
+        d = self.live.info()
+        return wire.Info(d["robot"], tuple(d["joint_names"]), np.asarray(d["lower"]),
+                         np.asarray(d["upper"]), np.asarray(d["effort"]), d["urdf"],
+                         d["ee_frame"], tuple(d["locked_joints"]))
+
+    def _serve_requests(self, stop: threading.Event) -> None:
+        zenoh = self._zenoh
+        info_key = self.keys.info(self.robot_id)
+        last_stats = time.monotonic()
+        while not stop.is_set():
+            busy = False
+            query = self._queryable.try_recv()
+            if query is not None:
+                busy = True
+                try:
+                    query.reply(info_key, self._info().to_json(),
+                                encoding=zenoh.Encoding.APPLICATION_JSON)
+                finally:
+                    query.drop()
+            sample = self._cmd_sub.try_recv()
+            if sample is not None:
+                busy = True
+                self._on_command(sample)
+            if time.monotonic() - last_stats > 10.0:
+                last_stats = time.monotonic()
+                st = self.live.stats()
+                log.info("sim: %d steps, late %d, overruns %d, lag resets %d, step p99 %.2f ms, "
+                         "loops %d", st.steps, st.late, st.overruns, st.lag_resets,
+                         st.step_p99_s * 1e3, st.loops)
+            if not busy:
+                stop.wait(0.01)
+
+    def _on_command(self, sample: Any) -> None:
+        _rid, topic = self.keys.parse(sample.key_expr)
+        verb = topic.removeprefix("cmd/")
+        if verb not in SIM_VERBS:
+            return  # the detector's (thresholds, clear)
+        try:
+            msg = wire.decode_command(verb, sample.payload.to_bytes())
+            self._apply(msg)
+        except (WireError, NullguardError, ValueError) as exc:
+            log.warning("cmd/%s rejected: %s", verb, exc)
+            return
+        log.info("cmd/%s applied", verb)
+
+    def _apply(self, msg: wire.Message) -> None:
+        live = self.live
+        if isinstance(msg, wire.Inject):
+            live.inject(msg.link, msg.point, msg.force, msg.duration, msg.shape)
+        elif isinstance(msg, wire.Wrench):
+            live.set_wrench(msg.wrench)
+        elif isinstance(msg, wire.ErrorLevel):
+            live.set_error(msg.percent)
+        elif isinstance(msg, wire.Scenario):
+            live.load(msg.name, msg.loop)
+        elif isinstance(msg, wire.Pause):
+            live.pause(msg.paused)
+        elif isinstance(msg, wire.Reset):
+            live.reset()
+
+    # lifecycle ------------------------------------------------------------------------------
+    def run(self, stop: threading.Event, wait_detector: float = 0.0,
+            max_steps: int | None = None) -> None:
+        zenoh = self._zenoh
+        self.session = session = open_session(self.settings, "sim")
+        rid = self.robot_id
+        self._state_pub = session.declare_publisher(
+            self.keys.state(rid), encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
+            congestion_control=zenoh.CongestionControl.BLOCK)
+        self._truth_pub = session.declare_publisher(
+            self.keys.truth(rid), encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
+            congestion_control=zenoh.CongestionControl.DROP)
+        self._queryable = session.declare_queryable(self.keys.info(rid),
+                                                    zenoh.handlers.FifoChannel(64))
+        self._cmd_sub = session.declare_subscriber(self.keys.cmd(rid, "*"),
+                                                   zenoh.handlers.FifoChannel(256))
+        token = session.liveliness().declare_token(self.keys.service(f"sim/{rid}"))
+        requests = threading.Thread(target=self._serve_requests, args=(stop,),
+                                    name="sim-requests", daemon=True)
+        requests.start()
+        try:
+            if wait_detector > 0:
+                deadline = time.monotonic() + wait_detector
+                while not stop.is_set() and time.monotonic() < deadline:
+                    if alive(session, self.keys.service("detector")):
+                        break
+                    time.sleep(0.1)
+                else:
+                    log.warning("no detector seen after %.0f s; starting anyway", wait_detector)
+            sc = self.live.scenario
+            log.info("sim: %s on %s (%d joints) as robot %r, rate %g, loop %s", sc.name,
+                     self.live.model.name, self.live.model.n, rid, self.live.rate,
+                     self.live.loop)
+            self.live.run(max_steps=max_steps, stop=stop)
+        finally:
+            stop.set()
+            requests.join(5)
+            for ent in (token, self._cmd_sub, self._queryable, self._state_pub,
+                        self._truth_pub):
+                try:
+                    ent.undeclare()
+                except Exception:
+                    log.debug("undeclare failed", exc_info=True)
+            session.close()
+            self.live.close()
+            st = self.live.stats()
+            log.info("sim stopped: %d steps published, late %d, overruns %d, lag resets %d",
+                     self.published, st.late, st.overruns, st.lag_resets)
+        if self.live.error is not None:
+            raise self.live.error
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from detector.cli import stop_on_signals
+
+    settings = from_args(args)
+    server = SimServer(settings, seed=args.seed, error_percent=args.error)
+    with stop_on_signals() as stop:
+        server.run(stop, wait_detector=args.wait_detector,
+                   max_steps=args.max_steps or None)
+    return 0
+
+
+def add_serve(sim_sub: argparse._SubParsersAction) -> None:
+    """Add `sim serve` to the `sim` group (called by sim.cli)."""
+    p = sim_sub.add_parser(
+        "serve", help="run the simulator live at 1 kHz over Zenoh (state, truth, info, cmd)",
+        description="Play a scenario in real time, publish state and truth every step on "
+        "<prefix>/robot/<robot-id>/, serve info and obey cmd/* (see docs/wire.md).")
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p.add_argument("--error", type=float, default=None,
+                   help="torque-sensor error level [%% of range] (default: the scenario's)")
+    p.add_argument("--wait-detector", type=float, default=0.0, metavar="S",
+                   help="wait up to S seconds for a running detector before starting")
+    p.add_argument("--max-steps", type=int, default=0, help="stop after this many steps")
+    add_arguments(p)
+    p.set_defaults(func=_serve)
