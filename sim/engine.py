@@ -26,6 +26,7 @@ from .trajectory import QuinticTrajectory, cartesian_waypoints
 
 NAN3 = np.full(3, np.nan)
 NAN3.setflags(write=False)
+TABLE_MAX_S = 120.0  # [s]
 ZERO3 = np.zeros(3)
 ZERO3.setflags(write=False)
 
@@ -138,6 +139,14 @@ class Simulation:
         self._ee_id = self.model.frame_id(self.model.ee_frame)
         self._zeros = np.zeros(self.model.n)
         self._zeros.setflags(write=False)
+        # Per-step lookup tables of the scenario's trajectory and wrench (the first
+        # TABLE_MAX_S of each pass; beyond, both are evaluated directly).
+        self._n_table = round(min(scenario.duration_s, TABLE_MAX_S) / self.dt) + 1
+        self._tab_q, self._tab_dq, self._tab_ddq = self.scenario_trajectory.tabulate(
+            self.dt, self._n_table)
+        self._tab_F = np.array([self.wrench(i * self.dt) for i in range(self._n_table)])
+        self._tab_F.setflags(write=False)
+        self._tab_has_F = self._tab_F.any(axis=1).tolist()
         self.reset()
 
     def check_link(self, link: str, field: str = "link") -> None:
@@ -160,7 +169,8 @@ class Simulation:
     def restart_scenario(self) -> None:
         """Start the scenario's timeline (trajectory, wrench, collisions) again at the current
         time t, without moving the arm (the live loop first brings it back to the start)."""
-        self.t0 = self.t
+        self.k0 = self.k
+        self.t0 = self.k0 * self.dt
         self.trajectory = self.scenario_trajectory
         for cid in [i for i, c in self.collisions.items() if c.start + c.duration <= self.t]:
             del self.collisions[cid]
@@ -184,7 +194,7 @@ class Simulation:
     @property
     def t_scenario(self) -> float:
         """Time on the scenario's timeline [s] (t minus the start of the current pass)."""
-        return self.t - self.t0
+        return (self.k - self.k0) * self.dt
 
     def wrench_at(self, t_scenario: float) -> np.ndarray:
         return self.wrench_override.copy() if self.wrench_override is not None \
@@ -194,19 +204,30 @@ class Simulation:
         """Advance one dt and return the sample of the step just taken."""
         model, robot = self.model, self.robot
         t = self.t
-        tt = t - self.t0
+        i = self.k - self.k0
+        tt = i * self.dt
         q, dq = robot.state()
-        q_d, dq_d, ddq_d = self.trajectory.sample(tt)
+        if i < self._n_table and self.trajectory is self.scenario_trajectory:
+            q_d, dq_d, ddq_d = self._tab_q[i], self._tab_dq[i], self._tab_ddq[i]
+        else:
+            q_d, dq_d, ddq_d = self.trajectory.sample(tt)
         tau_cmd = self.tracker(q, dq, q_d, dq_d, ddq_d)
         # Forces ON the robot over the step t -> t + dt (re-applied every step).
-        F_e = self.wrench_at(tt)
+        if self.wrench_override is None and i < self._n_table:
+            F_e, has_F = self._tab_F[i], self._tab_has_F[i]
+        else:
+            F_e = self.wrench_at(tt)
+            has_F = F_e.any()
         tau_e = self._zeros
-        if F_e.any():
-            pos, _ = robot.link_pose(model.ee_frame)
+        if has_F:
+            J_e = pin.computeFrameJacobian(model.model, model.data, q, self._ee_id,
+                                           pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            # the EE frame origin from the model's kinematics (the same as PyBullet's link
+            # frame to ~1e-8 m, see tests; saves a getLinkState per step)
+            pos = model.data.oMf[self._ee_id].translation
             robot.apply_force(model.ee_frame, pos, F_e[:3])
             robot.apply_torque(model.ee_frame, F_e[3:])
-            tau_e = pin.computeFrameJacobian(model.model, model.data, q, self._ee_id,
-                                             pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).T @ F_e
+            tau_e = J_e.T @ F_e
         tau_c = self._zeros
         F_c, point, active = ZERO3, NAN3, -1
         for i, col in self.collisions.items():
@@ -224,7 +245,7 @@ class Simulation:
                 active, F_c, point = i, force, p_world
         tau_f = robot.friction(dq)
         q_m, dq_m, tau_m = self.sensors.measure(self.rngs, q, dq, tau_cmd)
-        robot.step(tau_cmd - tau_f)
+        robot.step(tau_cmd - tau_f if robot.has_friction else tau_cmd)
         sample = Sample(self.k, t, q_m, dq_m, tau_m, tau_cmd, tau_e + tau_c, tau_e, tau_c, F_e,
                         F_c, active, point, q, dq, q_d, tau_f)
         self.k += 1

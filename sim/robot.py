@@ -95,6 +95,8 @@ class SimRobot:
         self._viscous = np.broadcast_to(np.asarray(self.mismatch.friction_viscous, float), (n,))
         self._coulomb = np.broadcast_to(np.asarray(self.mismatch.friction_coulomb, float), (n,))
         self._has_friction = bool(np.any(self._viscous) or np.any(self._coulomb))
+        self._no_friction = np.zeros(n)
+        self._no_friction.setflags(write=False)
 
     # setup ----------------------------------------------------------------------------------
     def _map_joints(self) -> None:
@@ -178,12 +180,16 @@ class SimRobot:
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """True (q, q̇) of the arm joints, (n,) each [rad, rad/s]."""
         states = pb.getJointStates(self.body, self.joint_index, physicsClientId=self.client)
-        return (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+    @property
+    def has_friction(self) -> bool:
+        return self._has_friction
 
     def friction(self, dq: np.ndarray) -> np.ndarray:
         """Unmodelled link-side joint friction τ_f(q̇) [Nm] that opposes motion (0 by default)."""
         if not self._has_friction:
-            return np.zeros_like(dq)
+            return self._no_friction
         return self._viscous * dq + self._coulomb * np.tanh(dq / 0.01)
 
     # one step ---------------------------------------------------------------------------------

@@ -56,6 +56,34 @@ class QuinticTrajectory:
     def duration(self) -> float:
         return float(self.times[-1])
 
+    def tabulate(self, dt: float, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, q̇_d, q̈_d) at t = i·dt for i < count, each (count, n), read-only: the
+        simulator's per-step lookup (same values as `sample`, to rounding)."""
+        t = np.arange(count) * dt
+        n = self.waypoints.shape[1]
+        q = np.empty((count, n))
+        dq = np.zeros((count, n))
+        ddq = np.zeros((count, n))
+        times = self.times
+        before, after = t <= times[0], t >= times[-1]
+        q[before] = self.waypoints[0]
+        q[after] = self.waypoints[-1]
+        inside = ~(before | after)
+        if len(times) > 1 and inside.any():
+            seg = np.searchsorted(times, t[inside], side="right") - 1
+            s = (t[inside] - times[seg])[:, None]
+            C = np.stack(self._coef)[seg]  # (m, 6, n)
+            P = s ** np.arange(6)  # (m, 6)
+            k = np.arange(6)
+            dP = np.where(k >= 1, k * s ** np.maximum(k - 1, 0), 0.0)
+            ddP = np.where(k >= 2, k * (k - 1) * s ** np.maximum(k - 2, 0), 0.0)
+            q[inside] = np.einsum("mk,mkn->mn", P, C)
+            dq[inside] = np.einsum("mk,mkn->mn", dP, C)
+            ddq[inside] = np.einsum("mk,mkn->mn", ddP, C)
+        for a in (q, dq, ddq):
+            a.setflags(write=False)
+        return q, dq, ddq
+
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, q̇_d, q̈_d) at time t [s], each (n,)."""
         times = self.times
@@ -68,9 +96,10 @@ class QuinticTrajectory:
         c = self._coef[i]
         s = t - times[i]
         s2, s3 = s * s, s * s * s
-        q = np.array((1.0, s, s2, s3, s3 * s, s3 * s2)) @ c
-        dq = np.array((0.0, 1.0, 2 * s, 3 * s2, 4 * s3, 5 * s3 * s)) @ c
-        ddq = np.array((0.0, 0.0, 2.0, 6 * s, 12 * s2, 20 * s3)) @ c
+        basis = np.array(((1.0, s, s2, s3, s3 * s, s3 * s2),
+                          (0.0, 1.0, 2 * s, 3 * s2, 4 * s3, 5 * s3 * s),
+                          (0.0, 0.0, 2.0, 6 * s, 12 * s2, 20 * s3)))
+        q, dq, ddq = basis @ c
         return q, dq, ddq
 
 

@@ -232,3 +232,14 @@ def test_cli_list_and_run(tmp_path, capsys):
     rec = Recording.load(out_npz)
     assert rec.n_samples == 50 and rec.metadata["seed"] == 3
     assert cli.main(["sim", "run", "--scenario", "nope", "--out", str(out_npz), "-q"]) == 2
+
+
+def test_tabulated_trajectory_equals_sampled():
+    W = np.radians([[5, 5, -5, 5, -5, 5, -5], [11.3, 11.7, -18.9, 38.3, 12.1, -32.8, -6.3],
+                    [11.5, 1.7, -20.9, 38.2, -5.1, -35.9, 9.3]])
+    for via in ("stop", "smooth"):
+        tr = QuinticTrajectory([0.0, 2.0, 4.0], W, via)
+        q, dq, ddq = tr.tabulate(1e-3, 5000)
+        for i in (0, 1, 999, 2000, 2001, 3999, 4000, 4999):
+            for a, b in zip((q[i], dq[i], ddq[i]), tr.sample(i * 1e-3), strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
