@@ -183,16 +183,16 @@ class DetectorService:
         pub = self._pubs.get(key)
         if pub is None:
             zenoh = self._zenoh
-            reliable = topic in ("alert", "status")
+            # BLOCK everywhere: a subscriber that cannot keep up makes the detector lag
+            # (reported), it never makes index samples or alerts vanish silently.
             with self._lock:
                 pub = self._pubs.get(key)
                 if pub is None:
                     pub = self.session.declare_publisher(
                         self.keys.robot(robot_id, topic),
                         encoding=zenoh.Encoding.APPLICATION_JSON,
-                        congestion_control=(zenoh.CongestionControl.BLOCK if reliable
-                                            else zenoh.CongestionControl.DROP),
-                        express=not reliable)
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        express=topic == "index")
                     self._pubs[key] = pub
         return pub
 

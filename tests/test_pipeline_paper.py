@@ -1,0 +1,125 @@
+"""The real `nullguard sim serve` and `nullguard detect`, as separate processes talking only
+through Zenoh on loopback (explicit endpoints, no multicast), play the paper scenario; the
+alerts received are exactly those of `detector.replay` run offline on the same received
+state samples (same collisions, same sample), and both services exit cleanly."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_pipeline_support import (
+    Service,
+    detector_args,
+    drain,
+    endpoint,
+    free_port,
+    wait_until,
+)
+
+from detector import DetectorConfig, RobotModel, replay, wire
+from detector.transport import Keys, alive, explicit_config
+
+zenoh = pytest.importorskip("zenoh")
+pytest.importorskip("pybullet")
+
+CONFIG = {"auto_reset_s": 0.3}
+STEPS = 9000  # the paper's three collisions are at 6.0, 6.9 and 7.8 s
+KEYS = Keys("nullguard")
+
+
+@pytest.fixture
+def ports():
+    return {"detector": free_port(), "sim": free_port(), "test": free_port()}
+
+
+@pytest.fixture
+def session(ports):
+    s = zenoh.open(explicit_config(listen=[endpoint(ports["test"])],
+                                   connect=[endpoint(ports["detector"])]))
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def services(tmp_path, ports):
+    started: list[Service] = []
+    yield started, tmp_path
+    for svc in reversed(started):
+        svc.stop()
+        print(f"--- {svc.log_path.name}\n{svc.log()[-3000:]}")
+
+
+@pytest.mark.slow
+def test_paper_scenario_live_alerts_match_offline_replay(session, services, ports):
+    started, tmp = services
+    subs = {t: session.declare_subscriber(KEYS.robot("arm0", t),
+                                          zenoh.handlers.FifoChannel(200_000))
+            for t in ("state", "truth", "index", "alert")}
+    det = Service(detector_args(ports["detector"], (), "--detector-config", json.dumps(CONFIG)),
+                  tmp / "detect.log")
+    started.append(det)
+    wait_until(lambda: alive(session, KEYS.service("detector")), 60, 0.1, what="detector")
+    sim = Service(["sim", "serve", "--scenario", "paper", "--no-loop", "--robot-id", "arm0",
+                   "--zenoh-listen", endpoint(ports["sim"]),
+                   "--zenoh-connect", f"{endpoint(ports['detector'])},{endpoint(ports['test'])}",
+                   "--no-zenoh-multicast", "--wait-detector", "30",
+                   "--max-steps", str(STEPS)], tmp / "sim.log")
+    started.append(sim)
+    wait_until(lambda: not sim.alive(), 120, 0.2, what="the sim to play the scenario")
+    assert sim.proc.returncode == 0, sim.log()[-3000:]
+
+    states: dict[int, wire.State] = {}
+    index: dict[int, wire.Index] = {}
+    alerts: list[wire.Alert] = []
+    truth: list[wire.Truth] = []
+
+    def collect():
+        for s in drain(subs["state"]):
+            m = wire.State.from_json(s.payload.to_bytes())
+            states[m.seq] = m
+        for s in drain(subs["index"]):
+            m = wire.Index.from_json(s.payload.to_bytes())
+            index[m.seq] = m
+        alerts.extend(wire.Alert.from_json(s.payload.to_bytes()) for s in drain(subs["alert"]))
+        truth.extend(wire.Truth.from_json(s.payload.to_bytes()) for s in drain(subs["truth"]))
+        return STEPS - 1 in index
+
+    wait_until(collect, 30, 0.1, what="the index of the last sample")
+    collect()
+    assert det.stop() == 0, "detector did not exit cleanly on SIGTERM"
+
+    # the samples the detector processed, which this test also received
+    seqs = sorted(index)
+    assert len(seqs) > 0.9 * STEPS, f"detector processed only {len(seqs)} of {STEPS} samples"
+    missing = [k for k in seqs if k not in states]
+    assert not missing, f"test missed {len(missing)} state samples the detector processed"
+    used = [states[k] for k in seqs]
+    ref = replay(RobotModel.preset("iiwa"), np.array([s.stamp for s in used]),
+                 np.array([s.position for s in used]), np.array([s.velocity for s in used]),
+                 np.array([s.effort for s in used]), DetectorConfig(**CONFIG))
+    np.testing.assert_allclose([index[k].score for k in seqs], ref.score, rtol=1e-9,
+                               atol=1e-12)
+    seq_of = {s.stamp: s.seq for s in used}
+    live = [(a.level, a.edge, a.seq) for a in alerts]
+    offline = [(e.level, e.edge, seq_of[e.stamp]) for e in ref.events]
+    assert live == offline
+    assert [a.stamp for a in alerts] == [e.stamp for e in ref.events]
+
+    # and the collisions are the scenario's: each detected start lies in a true collision
+    windows: list[list[int]] = []
+    for tr in truth:
+        if tr.collision is not None:
+            if windows and windows[-1][1] == tr.seq - 1:
+                windows[-1][1] = tr.seq
+            else:
+                windows.append([tr.seq, tr.seq])
+    assert len(windows) == 3, windows
+    starts = [a.seq for a in alerts if a.level == "collision" and a.edge == "start"]
+    hits = [w for w in windows if any(w[0] <= s <= w[1] + 50 for s in starts)]
+    assert len(hits) >= 2, (windows, starts)
+    assert all(any(w[0] <= s <= w[1] + 50 for w in windows) for s in starts), \
+        "a collision alert outside every true collision (false alarm)"
+    for sub in subs.values():
+        sub.undeclare()
