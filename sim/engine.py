@@ -82,8 +82,11 @@ def build_trajectory(sc: Scenario, model: RobotModel) -> QuinticTrajectory:
     if tr.kind == "joint":
         W = np.asarray(tr.waypoints, dtype=float) * scale
     else:
-        W = cartesian_waypoints(model, np.asarray(tr.start) * scale, tr.waypoints,
-                                tr.orientation)
+        q_start = np.asarray(tr.start, dtype=float) * scale
+        P = np.asarray(tr.waypoints, dtype=float)
+        if tr.relative:
+            P = P + model.frame_pose(q_start)[:3, 3]
+        W = cartesian_waypoints(model, q_start, P, tr.orientation)
     if W.shape[1] != model.n:
         raise ConfigError(f"scenario {sc.name}: trajectory.waypoints have {W.shape[1]} joints, "
                           f"robot {model.name} has {model.n}")
@@ -133,6 +136,15 @@ class Simulation:
                                    s.encoder_quantum, s.velocity_noise_std)
         cc = scenario.controller
         q0 = self.trajectory.sample(0.0)[0]
+        visc = np.broadcast_to(np.asarray(mm.friction_viscous, float), (self.model.n,))
+        inertia = 1.0 / np.diag(np.linalg.inv(self.model.mass_matrix(q0)))
+        bad = np.flatnonzero(visc * self.dt / inertia > 0.5)
+        if bad.size:
+            j = int(bad[0])
+            raise ConfigError(
+                f"scenario {scenario.name}: mismatch.friction_viscous = {visc[j]} on "
+                f"{self.model.joint_names[j]} is too large for an explicit step of {self.dt} s "
+                f"(inertia {inertia[j]:.2e} kg m²; keep it below {0.5 * inertia[j] / self.dt:.2f})")
         self.tracker = JointTracker(self.model, q0, self.dt,
                                     TrackerGains(_tup(cc.omega), cc.integral))
         self.wrench_override: np.ndarray | None = None
@@ -243,9 +255,14 @@ class Simulation:
                 tau_c = tau_c + model.point_jacobian(q, col.link, p_link).T @ force
             if active < 0:
                 active, F_c, point = i, force, p_world
-        tau_f = robot.friction(dq)
         q_m, dq_m, tau_m = self.sensors.measure(self.rngs, q, dq, tau_cmd)
-        robot.step(tau_cmd - tau_f if robot.has_friction else tau_cmd)
+        if robot.has_friction:
+            tau_v = robot.viscous_friction(dq)
+            robot.step(tau_cmd - tau_v)
+            tau_f = tau_v + robot.coulomb_friction()
+        else:
+            robot.step(tau_cmd)
+            tau_f = self._zeros
         sample = Sample(self.k, t, q_m, dq_m, tau_m, tau_cmd, tau_e + tau_c, tau_e, tau_c, F_e,
                         F_c, active, point, q, dq, q_d, tau_f)
         self.k += 1

@@ -41,11 +41,15 @@ class Mismatch:
 
     mass_scale: every moving link's mass and inertia are multiplied by (1 + mass_scale) in
     the simulation (e.g. 0.05 = the real arm is 5 % heavier than the model).
-    friction_viscous [Nm s/rad] and friction_coulomb [Nm]: per-joint friction on the link
-    side of the torque sensor (the sensor does not see it; the detector sees it as τ_ext):
-    τ_f = viscous · q̇ + coulomb · tanh(q̇ / 0.01).  Scalars or one value per joint.
+    Joint friction on the link side of the torque sensor (the sensor does not see it; the
+    detector sees it as part of τ_ext), scalars or one value per joint:
+    friction_coulomb [Nm]: dry friction, simulated by PyBullet's velocity motor with target
+    velocity 0 and this maximum force (a constraint, so it sticks and slips without the
+    stiffness problems of a tanh model); friction_viscous [Nm s/rad]: −b q̇, applied
+    explicitly, so b·dt must stay well below each joint's inertia (checked by the simulator).
+    The friction torque that acted over each step is reported as `tau_friction` (the arm
+    received τ_cmd − τ_friction).
     """
-
     mass_scale: float = 0.0
     friction_viscous: float | tuple[float, ...] = 0.0
     friction_coulomb: float | tuple[float, ...] = 0.0
@@ -94,7 +98,8 @@ class SimRobot:
         n = model.n
         self._viscous = np.broadcast_to(np.asarray(self.mismatch.friction_viscous, float), (n,))
         self._coulomb = np.broadcast_to(np.asarray(self.mismatch.friction_coulomb, float), (n,))
-        self._has_friction = bool(np.any(self._viscous) or np.any(self._coulomb))
+        self._has_coulomb = bool(np.any(self._coulomb))
+        self._has_friction = bool(np.any(self._viscous) or self._has_coulomb)
         self._no_friction = np.zeros(n)
         self._no_friction.setflags(write=False)
 
@@ -158,9 +163,15 @@ class SimRobot:
 
     def _enable_torque_control(self) -> None:
         c, b = self.client, self.body
-        # Velocity motors are on by default and would fight the commanded torques.
+        coulomb = np.broadcast_to(np.asarray(self.mismatch.friction_coulomb, float),
+                                  (len(self.joint_index),))
+        if np.any(coulomb < 0):
+            raise ConfigError(f"mismatch.friction_coulomb must be >= 0, got {coulomb}")
+        # Velocity motors are on by default and would fight the commanded torques: off, or,
+        # for dry friction, a velocity motor at 0 rad/s limited to the Coulomb torque.
         pb.setJointMotorControlArray(b, self.joint_index, pb.VELOCITY_CONTROL,
-                                     forces=[0.0] * len(self.joint_index), physicsClientId=c)
+                                     targetVelocities=[0.0] * len(self.joint_index),
+                                     forces=coulomb.tolist(), physicsClientId=c)
         if self.held_index:  # locked joints: a stiff position motor at 0 (the model's lock)
             pb.setJointMotorControlArray(b, self.held_index, pb.POSITION_CONTROL,
                                          targetPositions=[0.0] * len(self.held_index),
@@ -186,11 +197,17 @@ class SimRobot:
     def has_friction(self) -> bool:
         return self._has_friction
 
-    def friction(self, dq: np.ndarray) -> np.ndarray:
-        """Unmodelled link-side joint friction τ_f(q̇) [Nm] that opposes motion (0 by default)."""
-        if not self._has_friction:
+    def viscous_friction(self, dq: np.ndarray) -> np.ndarray:
+        """The explicit part of the friction torque, b q̇ [Nm] (opposes motion when subtracted)."""
+        return self._viscous * dq
+
+    def coulomb_friction(self) -> np.ndarray:
+        """The dry friction torque [Nm] that opposed motion during the last step (PyBullet's
+        velocity-motor torque, sign flipped: the arm received −this)."""
+        if not self._has_coulomb:
             return self._no_friction
-        return self._viscous * dq + self._coulomb * np.tanh(dq / 0.01)
+        states = pb.getJointStates(self.body, self.joint_index, physicsClientId=self.client)
+        return -np.array([s[3] for s in states])
 
     # one step ---------------------------------------------------------------------------------
     def link_pose(self, link: str) -> tuple[np.ndarray, np.ndarray]:
@@ -216,7 +233,8 @@ class SimRobot:
                                pb.WORLD_FRAME, physicsClientId=self.client)
 
     def step(self, tau: np.ndarray) -> None:
-        """Apply joint torques `tau` (n,) [Nm] (minus the mismatch friction) for one step dt."""
+        """Apply joint torques `tau` (n,) [Nm] for one step dt (dry friction, if any, acts
+        on top through the velocity motors)."""
         pb.setJointMotorControlArray(self.body, self.joint_index, pb.TORQUE_CONTROL,
                                      forces=tau.tolist(), physicsClientId=self.client)
         pb.stepSimulation(physicsClientId=self.client)

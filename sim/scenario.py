@@ -20,6 +20,7 @@ File format (every table but `trajectory` is optional; units SI, angles per `uni
     waypoints = [[...7...], ...]# joint: (K, n); cartesian: (K, 3) world EE positions [m]
     start = [...]               # cartesian only: the joint configuration at t = 0
     orientation = "keep"        # cartesian only: 'keep' the start orientation or 'free'
+    relative = false            # cartesian only: positions relative to the start EE position
     segment_s = 2.0             # time per segment [s] (or `times = [...]`, (K,), from 0)
     via = "stop"                # 'stop' at each waypoint or 'smooth'
 
@@ -80,6 +81,7 @@ class TrajectoryConfig(_Strict):
     waypoints: list[list[float]] = Field(min_length=1)
     start: list[float] | None = None
     orientation: Literal["keep", "free"] = "keep"
+    relative: bool = False
     segment_s: PosFloat | None = 2.0
     times: list[float] | None = None
     via: Literal["stop", "smooth"] = "stop"

@@ -100,3 +100,19 @@ def _panda_scenario():
         "collisions": [{"link": "panda_link4", "point": [0, 0, 0.05], "force": [0, 0, 40],
                         "start": 1.0, "duration": 0.2}],
     })
+
+
+def test_unmodelled_friction_shows_up_as_external_torque():
+    """Mismatch friction is felt by the arm, not by the torque sensor: the observer sees
+    τ_ext − τ_f (the detector's model has no friction)."""
+    from sim.scenario import load_scenario
+
+    sc = load_scenario("free_motion").with_changes(
+        duration_s=2.0, mismatch={"friction_viscous": 0.2, "friction_coulomb": 0.5})
+    rec = run_scenario(sc, seed=0)
+    assert np.abs(rec.tau_friction).max() > 0.5
+    assert np.degrees(rec.tracking_error()).max() < 2.0
+    rp = replay(RobotModel.preset("iiwa"), rec.t, rec.q, rec.dq, rec.tau_m)
+    settled = rec.t > 0.05
+    np.testing.assert_allclose(rp.tau_ext[settled], (rec.tau_ext - rec.tau_friction)[settled],
+                               atol=0.1)

@@ -243,3 +243,13 @@ def test_tabulated_trajectory_equals_sampled():
         for i in (0, 1, 999, 2000, 2001, 3999, 4000, 4999):
             for a, b in zip((q[i], dq[i], ddq[i]), tr.sample(i * 1e-3), strict=True):
                 np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_cartesian_scenario_follows_the_square():
+    from sim.engine import build_trajectory
+
+    sc = load_scenario("cartesian_square")
+    model = RobotModel.preset("iiwa")
+    tr = build_trajectory(sc, model)
+    p = np.array([model.frame_pose(tr.sample(2.0 * k)[0])[:3, 3] for k in range(6)])
+    np.testing.assert_allclose(p[1:] - p[0], np.array(sc.trajectory.waypoints), atol=1e-5)
