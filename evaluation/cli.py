@@ -1,0 +1,73 @@
+"""`nullguard reproduce` and `nullguard evaluate` (registered by server.cli)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def _levels(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"levels must be comma-separated numbers: {text}") \
+            from exc
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from .reproduce import reproduce
+
+    t0 = time.perf_counter()
+    summary = reproduce(args.out, levels=args.levels, scenario=args.scenario, seed=args.seed,
+                        jobs=args.jobs, duration_s=args.duration, gain=args.gain)
+    print((Path(args.out) / "results.md").read_text())
+    print(f"wrote {summary['out']} in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from .campaign import evaluate
+
+    t0 = time.perf_counter()
+    summary = evaluate(args.out, runs=args.runs, seed=args.seed, jobs=args.jobs,
+                       resume=args.resume, duration_s=args.duration)
+    print(json.dumps({k: summary[k] for k in ("runs", "collisions", "auc", "p_d_at_fa",
+                                               "delay_ms_at_operating_point")}, indent=1))
+    print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s "
+          f"(campaign wall time {summary['wall_time_s']:.0f} s)")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from .reproduce import LEVELS, default_jobs
+
+    p = subparsers.add_parser(
+        "reproduce", help="re-run the paper's scenario: Fig. 3-7 and the results table",
+        description="Simulate the paper scenario at each error level, calibrate every rule "
+        "on collision-free runs and write PNG figures, results.md and results.json.")
+    p.add_argument("--out", default="reproduce_out", help="output directory")
+    p.add_argument("--levels", type=_levels, default=LEVELS,
+                   help="error levels in %% of the sensor range, comma-separated (0,5,10)")
+    p.add_argument("--scenario", default="paper", help="scenario name or .toml path")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the test runs")
+    p.add_argument("--jobs", type=int, default=default_jobs(), help="worker processes")
+    p.add_argument("--duration", type=float, default=None,
+                   help="crop the scenario to this many seconds")
+    p.add_argument("--gain", type=float, default=None,
+                   help="observer gain K [1/s] (default: the detector's)")
+    p.set_defaults(func=_reproduce)
+
+    p = subparsers.add_parser(
+        "evaluate", help="seeded campaign of random scenarios: ROC, AUC, delays, P_D vs SNR",
+        description="Run randomized scenarios (both robots) in parallel processes, one JSON "
+        "per run (resumable), then aggregate into campaign.json and PNG figures.")
+    p.add_argument("--out", default="evaluate_out", help="output directory")
+    p.add_argument("--runs", type=int, default=240, help="number of random scenarios")
+    p.add_argument("--seed", type=int, default=0, help="campaign seed")
+    p.add_argument("--jobs", type=int, default=default_jobs(), help="worker processes")
+    p.add_argument("--duration", type=float, default=4.0, help="seconds per scenario")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the runs already in --out and run only the missing ones")
+    p.set_defaults(func=_evaluate)

@@ -1,0 +1,108 @@
+"""What reproduce and evaluate share: the rules compared, scenario variants, calibration.
+
+Rules (each is a ratio trace statistic / threshold from `detector.replay`):
+
+- ``rows``: the paper's per-row rule on N (full 6-D task wrench);
+- ``score``: nullguard's normalized null-space score (full 6-D task wrench);
+- ``residual``: the plain residual threshold on τ_ext (the method for free motion);
+- ``force``: the normalized score in the null space of a force-only task
+  (`task_dims='force'`, 4-D on a 7-DOF arm); it is immune only to end-effector *forces*,
+  so it applies where the task wrench has no moments.
+
+Calibration, the same for every rule (`detector.calibrate`, documented there): on a
+collision-free recording, per-joint noise σ is fitted from N and each rule's threshold is
+the maximum of its statistic over that recording (`false_alarm_rate` = 0, after the first
+50 ms) times `MARGIN` = 1.25. Which collision-free recording is a choice we always state:
+``task`` = the same scenario with the collisions removed (same F_e), another noise seed;
+``free`` = the same trajectory with the collisions AND the end-effector wrench removed
+(free motion), another noise seed, same error level.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import cache
+
+import numpy as np
+
+from detector import DetectorConfig, Replay, RobotModel, calibrate, replay
+
+RULES = ("rows", "score", "residual", "force")
+RULE_LABELS = {
+    "rows": "paper per-row rule on N",
+    "score": "normalized null-space score",
+    "residual": "plain residual |τ_ext|",
+    "force": "force-only null-space score",
+}
+RULE_COLORS = {"rows": "tab:blue", "score": "tab:green", "residual": "tab:red",
+               "force": "tab:purple"}
+TASK_DIMS = {"rows": None, "score": None, "residual": None, "force": "force"}
+BASE_RULE = {"rows": "rows", "score": "score", "residual": "residual", "force": "score"}
+MARGIN = 1.25
+FALSE_ALARM_RATE = 0.0
+CAL_SEED_OFFSET = 1000
+
+
+@cache
+def model_for(robot: str) -> RobotModel:
+    """The detector's model of a preset robot (cached per process)."""
+    return RobotModel.preset(robot)
+
+
+def arrays(rec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(t, q, dq, tau_m) of a `sim.Recording`: what the detector sees."""
+    return rec.t, rec.q, rec.dq, rec.tau_m
+
+
+def intervals(rec) -> list[tuple[float, float]]:
+    return [(float(a), float(b)) for a, b in rec.collision_intervals()]
+
+
+def without_collisions(sc):
+    """The same `sim.Scenario` with every collision removed."""
+    return sc.with_changes(collisions=[])
+
+
+def free_motion(sc):
+    """The same trajectory with no collisions and no end-effector wrench."""
+    return sc.with_changes(collisions=[], wrench={"kind": "none"})
+
+
+def force_only_wrench(sc):
+    """The same scenario with the end-effector moments of a sinusoid wrench set to zero."""
+    w = sc.wrench.model_dump()
+    amp = np.broadcast_to(np.asarray(w["amplitude"], float), (6,)).copy()
+    off = np.broadcast_to(np.asarray(w["offset"], float), (6,)).copy()
+    amp[3:], off[3:] = 0.0, 0.0
+    w.update(amplitude=amp.tolist(), offset=off.tolist())
+    if w["kind"] == "constant" and w["wrench"] is not None:
+        w["wrench"] = [*w["wrench"][:3], 0.0, 0.0, 0.0]
+    return sc.with_changes(wrench=w, name=f"{sc.name}_force_only")
+
+
+def calibrated_config(model: RobotModel, cal_rec, task_dims=None,
+                      gain: float | None = None) -> DetectorConfig:
+    """Thresholds of every base rule calibrated on `cal_rec` (see the module docstring);
+    `gain`: observer gain [1/s] (default: DetectorConfig's)."""
+    base = DetectorConfig(task_dims=task_dims) if gain is None else \
+        DetectorConfig(task_dims=task_dims, gain=float(gain))
+    return calibrate(model, *arrays(cal_rec), config=base, false_alarm_rate=FALSE_ALARM_RATE,
+                     margin=MARGIN)
+
+
+def thresholds(cfg: DetectorConfig) -> dict:
+    """The calibrated thresholds and noise levels of a config, JSON-ready."""
+    d = dataclasses.asdict(cfg)
+    return {k: d[k] for k in ("noise_std", "score_threshold", "row_threshold",
+                              "residual_threshold", "task_dims", "gain")}
+
+
+def rule_ratio(rule: str, replays: dict[str | None, Replay]) -> np.ndarray:
+    """The ratio trace of an evaluation rule from replays keyed by task_dims."""
+    return replays[TASK_DIMS[rule]].ratio_of(BASE_RULE[rule])
+
+
+def replays_for(model: RobotModel, rec, configs: dict[str | None, DetectorConfig]
+                ) -> dict[str | None, Replay]:
+    """One replay of `rec` per task_dims config."""
+    return {k: replay(model, *arrays(rec), config=c) for k, c in configs.items()}

@@ -1,0 +1,181 @@
+"""Scoring a rule's ratio trace (statistic / threshold, from `detector.replay`) against truth.
+
+Conventions, the same for every rule and every table / figure:
+
+- Alarms are the detector's `collision` level run on the ratio trace: it fires when ρ > 1
+  for `debounce` consecutive samples (the detector's default, 2), and, so that one run can
+  count several collisions, the latch releases after ρ stays below `release_ratio` (0.8)
+  for `HOLD_S` = 0.1 s (`DetectorConfig.auto_reset_s`). `alarm_onsets` reproduces
+  `Detector` exactly (tests check it against `replay` with `auto_reset_s = HOLD_S`).
+- A collision [start, end] is *detected* when an alarm starts in [start, end + GRACE_S];
+  the delay is onset − start. GRACE_S = 50 ms covers the observer's lag (1/K = 1.25 ms at
+  K = 800 1/s) and the debounce with a wide margin, and no more.
+- A *false alarm* is an alarm that starts outside every [start, end + GRACE_S] window (the
+  observer's tail right after a collision is thus not counted). A collision that starts
+  while an earlier alarm is still active and raises no alarm of its own is *masked*
+  (counted as missed: the rule cannot tell it apart). We also report the share of
+  collision-free time spent in alarm.
+- For ROC curves the threshold is scaled by c (alarm when ρ > c): a collision's peak is the
+  largest debounced ρ (min over `debounce` consecutive samples) within its window; the
+  collision-free time is cut into `SEGMENT_S` = 1 s segments, each one negative with the
+  peak of its debounced ρ. P_D(c) = share of collisions with peak > c, P_FA(c) = share of
+  1-s segments with peak > c (≈ false alarms per second at low rates); the first `SKIP_S`
+  (the observer's start-up, as in `detector.calibration`) are left out of the segments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import rankdata
+
+GRACE_S = 0.05
+HOLD_S = 0.1
+SKIP_S = 0.05
+SEGMENT_S = 1.0
+
+
+def alarm_trace(t: np.ndarray, ratio: np.ndarray, scale: float = 1.0, debounce: int = 2,
+                release_ratio: float = 0.8, hold_s: float = HOLD_S
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(onsets [s], active (T,) bool): the detector's collision alarm on ratio / scale."""
+    r = np.asarray(ratio, dtype=float) / scale
+    onsets = []
+    active = np.zeros(len(r), bool)
+    latched, above, below_since = False, 0, None
+    for k in range(len(r)):
+        above = above + 1 if r[k] > 1.0 else 0
+        if not latched and above >= debounce:
+            latched, below_since = True, None
+            onsets.append(t[k])
+        elif latched:
+            if r[k] < release_ratio:
+                below_since = t[k] if below_since is None else below_since
+                if t[k] - below_since >= hold_s:
+                    latched, above = False, 0
+            else:
+                below_since = None
+        active[k] = latched
+    return np.asarray(onsets, dtype=float), active
+
+
+def alarm_onsets(t: np.ndarray, ratio: np.ndarray, scale: float = 1.0, debounce: int = 2,
+                 release_ratio: float = 0.8, hold_s: float = HOLD_S) -> np.ndarray:
+    """Stamps [s] where the detector's collision alarm starts for ratio trace (T,) / scale."""
+    return alarm_trace(t, ratio, scale, debounce, release_ratio, hold_s)[0]
+
+
+def windows(intervals: list[tuple[float, float]], grace_s: float = GRACE_S) -> np.ndarray:
+    """(C, 2) [start, end + grace] of each collision."""
+    return np.array([(a, b + grace_s) for a, b in intervals], dtype=float).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """A rule on one recording at one threshold scale, per collision: detected, delay [ms]
+    (None if missed), masked (missed because an earlier alarm was still active when the
+    collision started: the rule cannot tell it apart); the false alarms (stamps [s]) and
+    the share of collision-free time spent in alarm."""
+
+    detected: tuple[bool, ...]
+    delay_ms: tuple[float | None, ...]
+    masked: tuple[bool, ...]
+    false_alarms: tuple[float, ...]
+    alarm_time_share: float
+
+    def to_dict(self) -> dict:
+        return {"detected": list(self.detected), "delay_ms": list(self.delay_ms),
+                "masked": list(self.masked), "false_alarms": len(self.false_alarms),
+                "false_alarm_stamps": [round(x, 4) for x in self.false_alarms[:50]],
+                "alarm_time_share": round(self.alarm_time_share, 4)}
+
+
+def outcome(t: np.ndarray, ratio: np.ndarray, intervals: list[tuple[float, float]],
+            scale: float = 1.0, debounce: int = 2) -> Outcome:
+    """Score a ratio trace against the collision `intervals` (see the module docstring)."""
+    t = np.asarray(t, dtype=float)
+    on, active = alarm_trace(t, ratio, scale, debounce)
+    w = windows(intervals)
+    det, delay, masked = [], [], []
+    inside = np.zeros(on.shape, bool)
+    free = np.ones(t.shape, bool)
+    for a, b in w:
+        hit = on[(on >= a) & (on <= b)]
+        det.append(bool(hit.size))
+        delay.append(round(float(hit[0] - a) * 1e3, 3) if hit.size else None)
+        k = int(np.searchsorted(t, a))
+        masked.append(not hit.size and k > 0 and bool(active[k - 1]))
+        inside |= (on >= a) & (on <= b)
+        free &= ~((t >= a) & (t <= b))
+    fa = on[~inside]
+    share = float(active[free].mean()) if free.any() else 0.0
+    return Outcome(tuple(det), tuple(delay), tuple(masked), tuple(float(x) for x in fa), share)
+
+
+def debounced(ratio: np.ndarray, debounce: int = 2) -> np.ndarray:
+    """ρ_d[k] = min(ρ[k − debounce + 1 .. k]): an alarm at scale c fires iff ρ_d > c."""
+    r = np.asarray(ratio, dtype=float)
+    if debounce <= 1:
+        return r
+    out = r.copy()
+    for j in range(1, debounce):
+        out[j:] = np.minimum(out[j:], r[:-j])
+        out[:j] = -np.inf
+    return out
+
+
+def peaks(t: np.ndarray, ratio: np.ndarray, intervals: list[tuple[float, float]],
+          debounce: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(positives (C,), negatives (S,)): the debounced peak ρ in each collision window and in
+    each `SEGMENT_S` segment of collision-free time (see the module docstring)."""
+    t = np.asarray(t, dtype=float)
+    rd = debounced(ratio, debounce)
+    w = windows(intervals)
+    pos = np.array([rd[(t >= a) & (t <= b)].max(initial=-np.inf) for a, b in w])
+    free = t >= t[0] + SKIP_S
+    for a, b in w:
+        free &= ~((t >= a) & (t <= b))
+    seg = np.floor((t - t[0]) / SEGMENT_S).astype(int)
+    neg = []
+    for s in np.unique(seg[free]):
+        m = free & (seg == s)
+        if np.count_nonzero(m) >= 0.5 * SEGMENT_S / max(t[1] - t[0], 1e-9):
+            neg.append(rd[m].max())
+    return pos, np.asarray(neg, dtype=float)
+
+
+def roc(pos: np.ndarray, neg: np.ndarray, n: int = 400) -> dict:
+    """ROC from positive / negative peaks: threshold scales c (descending), P_FA, P_D, AUC.
+
+    AUC is the Mann-Whitney probability that a collision's peak exceeds a collision-free
+    segment's peak (ties count one half)."""
+    pos, neg = np.asarray(pos, float), np.asarray(neg, float)
+    allv = np.concatenate([pos, neg])
+    allv = allv[np.isfinite(allv) & (allv > 0)]
+    if allv.size == 0:
+        return {"scale": [], "p_fa": [], "p_d": [], "auc": float("nan")}
+    c = np.unique(np.concatenate([[np.inf], np.geomspace(allv.min() * 0.99, allv.max() * 1.01,
+                                                         n), [0.0]]))[::-1]
+    p_d = np.array([(pos > x).mean() if pos.size else np.nan for x in c])
+    p_fa = np.array([(neg > x).mean() if neg.size else np.nan for x in c])
+    return {"scale": c.tolist(), "p_fa": p_fa.tolist(), "p_d": p_d.tolist(),
+            "auc": auc(pos, neg)}
+
+
+def auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    pos, neg = np.asarray(pos, float), np.asarray(neg, float)
+    if pos.size == 0 or neg.size == 0:
+        return float("nan")
+    ranks = rankdata(np.concatenate([pos, neg]))  # ties get their average rank
+    r_pos = ranks[: pos.size].sum()
+    return float((r_pos - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))
+
+
+def scale_at_fa(neg: np.ndarray, p_fa: float) -> float:
+    """The smallest threshold scale c whose P_FA over the negatives is ≤ p_fa."""
+    neg = np.sort(np.asarray(neg, float))[::-1]
+    if neg.size == 0:
+        return 1.0
+    k = int(np.floor(p_fa * neg.size))  # at most k negatives may exceed c
+    return float(neg[k]) if k < neg.size else 0.0
