@@ -18,7 +18,19 @@ def _run(args: argparse.Namespace) -> int:
     from .runner import run_scenario
     from .scenario import load_scenario
 
-    sc = load_scenario(args.scenario)
+    if args.scenario.startswith("random:"):
+        from .generator import random_scenario
+
+        try:
+            seed = int(args.scenario.split(":", 1)[1])
+        except ValueError:
+            from detector.errors import ConfigError
+
+            raise ConfigError(f"--scenario random:SEED needs an integer seed, got "
+                              f"{args.scenario!r}") from None
+        sc = random_scenario(seed, robot=args.robot or "iiwa")
+    else:
+        sc = load_scenario(args.scenario)
     bar = tqdm(total=round(sc.duration_s / sc.dt), unit="step", desc=sc.name, mininterval=0.3,
                disable=args.quiet)
 
@@ -55,7 +67,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse._SubParsersActi
     p.set_defaults(func=lambda _a: p.print_help() or 0)
 
     r = sim_sub.add_parser("run", help="run a scenario offline and save a .npz recording")
-    r.add_argument("--scenario", default="paper", help="shipped name or a .toml/.yaml path")
+    r.add_argument("--scenario", default="paper",
+                   help="shipped name, a .toml/.yaml path, or random:SEED (sim.generator)")
     r.add_argument("--out", required=True, help="output .npz path")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--robot", default=None, help="override the robot (preset or URDF path)")

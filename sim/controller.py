@@ -54,6 +54,9 @@ class JointTracker:
         self._i_max = self.kp * 0.1  # anti-windup: like a 0.1 rad proportional error
         self.effort_limit = np.asarray(model.effort_limit if effort_limit is None
                                        else effort_limit, dtype=float)
+        self._neg_limit = -self.effort_limit
+        self._ki_dt = self.ki * self.dt
+        self._neg_i_max = -self._i_max
         self._m, self._d = model.model, model.data
         self.reset()
 
@@ -67,10 +70,13 @@ class JointTracker:
     def __call__(self, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: np.ndarray,
                  ddq_d: np.ndarray) -> np.ndarray:
         e = q_d - q
-        i_max = self._i_max
-        self._integral = np.minimum(np.maximum(self._integral + self.ki * e * self.dt,
-                                               -i_max), i_max)
-        a = ddq_d + self.kp * e + self.kd * (dq_d - dq) + self._integral
+        integ = self._integral
+        integ += self._ki_dt * e
+        np.minimum(integ, self._i_max, out=integ)
+        np.maximum(integ, self._neg_i_max, out=integ)
+        a = self.kp * e
+        a += self.kd * (dq_d - dq)
+        a += integ
+        a += ddq_d
         tau = pin.rnea(self._m, self._d, q, dq, a)
-        lim = self.effort_limit
-        return np.minimum(np.maximum(tau, -lim), lim)
+        return np.maximum(np.minimum(tau, self.effort_limit), self._neg_limit)

@@ -131,6 +131,7 @@ class Simulation:
             raise ConfigError(f"scenario {scenario.name}: sensors.torque_range needs "
                               f"{self.model.n} values, got {len(rng_range)}")
         self.sensors = SensorModel(np.asarray(rng_range, float), s.error_percent, s.error_dist,
+                                   s.error_bandwidth_hz, self.dt,
                                    np.asarray(s.tau_bias, float),
                                    np.asarray(s.tau_noise_std, float), s.tau_quantum,
                                    s.encoder_quantum, s.velocity_noise_std)
@@ -173,6 +174,7 @@ class Simulation:
         self.rngs = tuple(np.random.default_rng(s)
                           for s in np.random.SeedSequence(self.seed).spawn(3))
         self.tracker.reset()
+        self.sensors.reset()
         self.robot.reset(self.trajectory.sample(0.0)[0])
         self.collisions: dict[int, Collision] = {}
         self._next_id = 0
@@ -242,7 +244,7 @@ class Simulation:
             tau_e = J_e.T @ F_e
         tau_c = self._zeros
         F_c, point, active = ZERO3, NAN3, -1
-        for i, col in self.collisions.items():
+        for cid, col in self.collisions.items():
             if not col.active(t):
                 continue
             f = col.factor(t)
@@ -254,7 +256,7 @@ class Simulation:
                 robot.apply_force(col.link, p_world, force)
                 tau_c = tau_c + model.point_jacobian(q, col.link, p_link).T @ force
             if active < 0:
-                active, F_c, point = i, force, p_world
+                active, F_c, point = cid, force, p_world
         q_m, dq_m, tau_m = self.sensors.measure(self.rngs, q, dq, tau_cmd)
         if robot.has_friction:
             tau_v = robot.viscous_friction(dq)

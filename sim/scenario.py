@@ -35,7 +35,8 @@ File format (every table but `trajectory` is optional; units SI, angles per `uni
     start = 6.0; duration = 0.2; shape = "rect"   # rect | ramp | half_sine
 
     [sensors]                   # see sim.sensors for the exact error model
-    error_percent = 0.0; error_dist = "uniform"; torque_range = [176, 176, 110, 110, 110, 40, 40]
+    error_percent = 0.0; error_dist = "uniform"; error_bandwidth_hz = 0.0  # 0 = white
+    torque_range = [176, 176, 110, 110, 110, 40, 40]
     tau_bias = 0.0; tau_noise_std = 0.0; tau_quantum = 0.0
     encoder_quantum = 0.0; velocity_noise_std = 0.0
 
@@ -135,6 +136,7 @@ class CollisionConfig(_Strict):
 class SensorConfig(_Strict):
     error_percent: NonNeg = 0.0
     error_dist: Literal["uniform", "gaussian"] = "uniform"
+    error_bandwidth_hz: NonNeg = 0.0
     torque_range: list[PosFloat] | None = None
     tau_bias: float | list[float] = 0.0
     tau_noise_std: NonNeg | list[NonNeg] = 0.0

@@ -10,6 +10,12 @@ Torque sensor, per joint i and sample k (all terms optional, zero by default):
   standard normal (`error_dist='gaussian'`, so X % of the range is the standard deviation).
   The paper adds its error to τ_ext; τ̂_ext = … − τ_m, so an error on τ_m is the same error
   on the estimated τ_ext with the sign flipped, and both distributions are symmetric.
+  `error_bandwidth_hz` = f_c > 0 makes u band-limited instead of white, with the same
+  marginal distribution: z is a unit-variance Gaussian AR(1) process,
+  z[k] = a z[k−1] + √(1 − a²) ν[k], a = exp(−2π f_c dt), z[0] ~ N(0, 1), and u = z
+  (gaussian) or u = erf(z / √2) (uniform on [−1, 1], still |e| ≤ X % of the range).
+  White noise at 1 kHz passes the momentum observer almost unfiltered (K dt ≈ 1), while
+  model and calibration errors of a real arm are slow; the paper does not say which it used.
 - b: constant bias [Nm] per joint (`tau_bias`); w: white Gaussian noise with standard
   deviation `tau_noise_std` [Nm]; Q_τ: rounding to multiples of `tau_quantum` [Nm].
 
@@ -25,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import erf
 
 from detector.errors import ConfigError
 
@@ -45,6 +52,8 @@ class SensorModel:
     torque_range: np.ndarray  # (n,) [Nm]
     error_percent: float = 0.0
     error_dist: str = "uniform"
+    error_bandwidth_hz: float = 0.0
+    dt: float = 1e-3
     tau_bias: np.ndarray | float = 0.0
     tau_noise_std: np.ndarray | float = 0.0
     tau_quantum: float = 0.0
@@ -61,11 +70,18 @@ class SensorModel:
         if self.error_dist not in ("uniform", "gaussian"):
             raise ConfigError(f"sensors.error_dist must be 'uniform' or 'gaussian', "
                               f"got {self.error_dist!r}")
-        for name in ("error_percent", "tau_quantum", "encoder_quantum", "velocity_noise_std"):
+        for name in ("error_percent", "tau_quantum", "encoder_quantum", "velocity_noise_std",
+                     "error_bandwidth_hz"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"sensors.{name} must be >= 0, got {getattr(self, name)}")
         self.n = n
         self._has_white = bool(np.any(self.tau_noise_std > 0))
+        self._ar = float(np.exp(-2 * np.pi * self.error_bandwidth_hz * self.dt))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the band-limited error's state (it restarts from its stationary law)."""
+        self._z: np.ndarray | None = None
 
     def measure(self, rngs: tuple[np.random.Generator, ...], q: np.ndarray, dq: np.ndarray,
                 tau_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -81,8 +97,14 @@ class SensorModel:
         if self._has_white:
             tau = tau + self.tau_noise_std * rng_w.standard_normal(n)
         if self.error_percent > 0:
-            u = rng_e.uniform(-1.0, 1.0, n) if self.error_dist == "uniform" else \
-                rng_e.standard_normal(n)
+            if self.error_bandwidth_hz > 0:
+                nu = rng_e.standard_normal(n)
+                a = self._ar
+                self._z = nu if self._z is None else a * self._z + np.sqrt(1 - a * a) * nu
+                u = erf(self._z / np.sqrt(2.0)) if self.error_dist == "uniform" else self._z
+            else:
+                u = rng_e.uniform(-1.0, 1.0, n) if self.error_dist == "uniform" else \
+                    rng_e.standard_normal(n)
             tau = tau + (self.error_percent / 100.0) * self.torque_range * u
         if self.tau_quantum > 0:
             tau = np.round(tau / self.tau_quantum) * self.tau_quantum

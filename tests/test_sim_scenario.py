@@ -232,6 +232,7 @@ def test_cli_list_and_run(tmp_path, capsys):
     rec = Recording.load(out_npz)
     assert rec.n_samples == 50 and rec.metadata["seed"] == 3
     assert cli.main(["sim", "run", "--scenario", "nope", "--out", str(out_npz), "-q"]) == 2
+    assert cli.main(["sim", "run", "--scenario", "random:x", "--out", str(out_npz), "-q"]) == 2
 
 
 def test_tabulated_trajectory_equals_sampled():
@@ -253,3 +254,17 @@ def test_cartesian_scenario_follows_the_square():
     tr = build_trajectory(sc, model)
     p = np.array([model.frame_pose(tr.sample(2.0 * k)[0])[:3, 3] for k in range(6)])
     np.testing.assert_allclose(p[1:] - p[0], np.array(sc.trajectory.waypoints), atol=1e-5)
+
+
+def test_band_limited_paper_error_keeps_its_marginal_and_is_correlated():
+    R = np.full(7, 100.0)
+    rngs = tuple(np.random.default_rng(s) for s in range(3))
+    s = SensorModel(R, error_percent=10.0, error_bandwidth_hz=2.0, dt=1e-3)
+    z = np.zeros(7)
+    e = np.array([s.measure(rngs, z, z, z)[2] for _ in range(20000)])
+    assert np.all(np.abs(e) <= 10.0)
+    lag1 = np.corrcoef(e[:-1, 0], e[1:, 0])[0, 1]
+    assert lag1 > 0.95  # a = exp(−2π·2·1e-3) ≈ 0.9875 for the Gaussian before erf
+    g = SensorModel(R, error_percent=10.0, error_dist="gaussian", error_bandwidth_hz=50.0)
+    e = np.array([g.measure(rngs, z, z, z)[2] for _ in range(20000)])
+    np.testing.assert_allclose(e.std(axis=0), 10.0, rtol=0.1)
