@@ -154,6 +154,9 @@ class _Opt(_Conv):
         return {"anyOf": [self.inner.schema(), {"type": "null"}]}
 
 
+_NUMBER_TYPES = frozenset((float, int))
+
+
 class _Vec(_Conv):
     """A float vector, decoded to a read-only numpy array; `length` fixed or free."""
 
@@ -161,15 +164,20 @@ class _Vec(_Conv):
         self.length = length
 
     def decode(self, v, path):
-        if not isinstance(v, list):
+        if type(v) is not list:
             raise WireError(f"{path}: expected an array of numbers, got {_type_name(v)}")
         if self.length is not None and len(v) != self.length:
             raise _werr(f"{path}: expected {self.length} numbers, got {len(v)}", "length")
-        for i, x in enumerate(v):
-            if isinstance(x, bool) or not isinstance(x, int | float):
-                raise WireError(f"{path}[{i}]: expected a number, got {_type_name(x)}")
-        a = np.array(v, dtype=float)
-        if not np.all(np.isfinite(a)):
+        if not _NUMBER_TYPES.issuperset(map(type, v)):  # the hot path: no per-item Python
+            for i, x in enumerate(v):
+                if type(x) not in _NUMBER_TYPES:
+                    raise WireError(f"{path}[{i}]: expected a number, got {_type_name(x)}")
+        try:
+            total = sum(v)
+            a = np.array(v, dtype=float)
+        except OverflowError:  # an integer beyond float range
+            raise _werr(f"{path}: number out of range", "nonfinite") from None
+        if total - total != 0.0 and not np.all(np.isfinite(a)):  # NaN / inf make total NaN
             raise _werr(f"{path}: contains NaN / inf", "nonfinite")
         a.setflags(write=False)
         return a
@@ -187,13 +195,22 @@ class _Vec(_Conv):
 class _Strs(_Conv):
     def __init__(self, unique: bool = True):
         self.unique = unique
+        self._valid: set[tuple[str, ...]] = set()  # name lists already checked (a robot
+        # sends the same joint names in every sample)
 
     def decode(self, v, path):
-        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        if type(v) is not list:
+            raise WireError(f"{path}: expected an array of strings, got {_type_name(v)}")
+        t = tuple(v)
+        if t in self._valid:
+            return t
+        if not all(isinstance(x, str) for x in v):
             raise WireError(f"{path}: expected an array of strings")
         if self.unique and len(set(v)) != len(v):
             raise WireError(f"{path}: names must be unique, got {v}")
-        return tuple(v)
+        if len(self._valid) < 256:
+            self._valid.add(t)
+        return t
 
     def encode(self, v):
         return list(v)
@@ -279,23 +296,44 @@ class Message:
         return cached
 
     @classmethod
+    def _defaults(cls) -> dict[str, Any]:
+        """Field defaults (default_factory fields are rebuilt per message)."""
+        d = {}
+        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+            if f.default is not _MISSING:
+                d[f.name] = f.default
+        return d
+
+    @classmethod
     def from_obj(cls: type[M], obj: Any, path: str | None = None) -> M:
         """Validate a decoded JSON value and build the message, or raise WireError."""
         path = path or cls.KIND or cls.__name__
-        if not isinstance(obj, dict):
+        if type(obj) is not dict:
             raise WireError(f"{path}: expected a JSON object, got {_type_name(obj)}")
-        kw = {}
-        for name, conv, required in cls._wire_fields():
+        fields = cls._wire_fields()
+        values = dict(cls.__dict__.get("_defaults_cache") or cls._cache_defaults())
+        for name, conv, required in fields:
             if name in obj:
-                kw[name] = conv.decode(obj[name], f"{path}.{name}")
+                values[name] = conv.decode(obj[name], f"{path}.{name}")
             elif required:
                 raise WireError(f"{path}: missing field {name!r}")
-        if kw.get("schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
-            raise _werr(f"{path}: unsupported schema_version {kw['schema_version']} "
+            elif name not in values:  # a default_factory field
+                values[name] = cls.__dataclass_fields__[name].default_factory()  # type: ignore
+        if values.get("schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
+            raise _werr(f"{path}: unsupported schema_version {values['schema_version']} "
                         f"(this nullguard speaks {SCHEMA_VERSION})", "version")
-        msg = cls(**kw)
+        # Build the frozen instance without its __init__ (every field is set just above;
+        # __init__'s object.__setattr__ per field would double the cost of a state sample).
+        msg = object.__new__(cls)
+        msg.__dict__.update(values)
         msg._check(path)
         return msg
+
+    @classmethod
+    def _cache_defaults(cls) -> dict[str, Any]:
+        d = cls._defaults()
+        cls._defaults_cache = d  # type: ignore[attr-defined]
+        return d
 
     def _check(self, path: str) -> None:
         """Cross-field checks (equal lengths, ...); raise WireError."""
@@ -450,6 +488,29 @@ class Index(Message):
 
     def _check(self, path):
         _same_len(path, "tau_ext", len(self.tau_ext), N=self.N)
+
+    def to_json(self) -> bytes:
+        # The hot path of the detector (one per sample per robot): the thresholds rarely
+        # change, so their JSON is computed once per Threshold instance and spliced in.
+        thr = self.threshold.__dict__.get("_json")
+        if thr is None:
+            thr = json.dumps(self.threshold.to_obj(), allow_nan=False, separators=(",", ":"))
+            object.__setattr__(self.threshold, "_json", thr)
+        f, lat = self.flags, self.latency
+        obj = {"stamp": float(self.stamp), "seq": int(self.seq),
+               "tau_ext": self.tau_ext.tolist(), "N": self.N.tolist(), "s": self.s.tolist(),
+               "score": float(self.score),
+               "flags": {"contact": bool(f.contact), "collision": bool(f.collision),
+                         "rule": f.rule, "cond": None if f.cond is None else float(f.cond),
+                         "null_dim": int(f.null_dim)},
+               "latency": {"compute_s": float(lat.compute_s), "e2e_s": float(lat.e2e_s)},
+               "schema_version": int(self.schema_version), "threshold": None}
+        try:
+            text = json.dumps(obj, allow_nan=False, separators=(",", ":"))
+        except ValueError as exc:
+            raise _werr(f"{self.KIND}: cannot encode: {exc}", "nonfinite") from exc
+        tail = '"threshold":null}'
+        return (text[: -len(tail)] + '"threshold":' + thr + "}").encode()
 
 
 @_frozen
