@@ -61,6 +61,11 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
                   tmp / "detect.log")
     started.append(det)
     wait_until(lambda: alive(session, KEYS.service("detector")), 60, 0.1, what="detector")
+    # the example subscriber for other tools, as a user would run it
+    listen = Service(["listen", "--zenoh-connect", endpoint(ports["detector"]),
+                      "--no-zenoh-multicast", "--count", "6", "--duration", "120"],
+                     tmp / "listen.log")
+    started.append(listen)
     sim = Service(["sim", "serve", "--scenario", "paper", "--no-loop", "--robot-id", "arm0",
                    "--zenoh-listen", endpoint(ports["sim"]),
                    "--zenoh-connect", f"{endpoint(ports['detector'])},{endpoint(ports['test'])}",
@@ -108,18 +113,21 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
     assert [a.stamp for a in alerts] == [e.stamp for e in ref.events]
 
     # and the collisions are the scenario's: each detected start lies in a true collision
-    windows: list[list[int]] = []
+    by_id: dict[int, list[int]] = {}  # truth is published with congestion DROP: group by id
     for tr in truth:
         if tr.collision is not None:
-            if windows and windows[-1][1] == tr.seq - 1:
-                windows[-1][1] = tr.seq
-            else:
-                windows.append([tr.seq, tr.seq])
+            w = by_id.setdefault(tr.collision.id, [tr.seq, tr.seq])
+            w[0], w[1] = min(w[0], tr.seq), max(w[1], tr.seq)
+    windows = sorted(by_id.values())
     assert len(windows) == 3, windows
     starts = [a.seq for a in alerts if a.level == "collision" and a.edge == "start"]
     hits = [w for w in windows if any(w[0] <= s <= w[1] + 50 for s in starts)]
     assert len(hits) >= 2, (windows, starts)
     assert all(any(w[0] <= s <= w[1] + 50 for w in windows) for s in starts), \
         "a collision alert outside every true collision (false alarm)"
+    wait_until(lambda: not listen.alive(), 20, 0.1, what="nullguard listen to print 6 alerts")
+    printed = [line for line in listen.log().splitlines() if " ALERT " in line]
+    assert printed[:6] == [f"arm0 ALERT {a.level} {a.edge} stamp={a.stamp:.3f} seq={a.seq} "
+                           f"rule={a.rule} peak_score={a.peak_score:.2f}" for a in alerts[:6]]
     for sub in subs.values():
         sub.undeclare()
