@@ -34,6 +34,45 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "results"
 TIMEOUT_S = {True: 75.0, False: 900.0}
 PCT_KEYS = ("p50", "p95", "p99")
 
+#: the figures the issues name, per benchmark: (path in the result, what it is). A run checks
+#: that each is present and finite and lists the missing ones in the JSON ("figures_missing").
+REQUIRED: dict[str, tuple[tuple[str, str], ...]] = {
+    "detector": tuple(
+        pair for robot in ("iiwa", "panda") for pair in (
+            (f"detector_step[{robot}].detector_us.p50", f"{robot}: Detector.step p50 [µs]"),
+            (f"detector_step[{robot}].detector_us.p99", f"{robot}: Detector.step p99 [µs]"),
+            (f"detector_step[{robot}].baseline_us.p50", f"{robot}: textbook baseline p50 [µs]"),
+            (f"detector_step[{robot}].baseline_us.p99", f"{robot}: textbook baseline p99 [µs]"),
+            (f"detector_step[{robot}].speedup_p50", f"{robot}: speed-up over the baseline (p50)"),
+            (f"detector_step[{robot}].outputs_identical", f"{robot}: outputs identical"))),
+    "sim": (
+        ("sim.realtime_factor", "sim alone: simulated s per wall s"),
+        ("sim_detector.realtime_factor", "sim + detector: simulated s per wall s"),
+        ("pybullet_only.realtime_factor", "PyBullet-only baseline: simulated s per wall s"),
+        ("sim_vs_pybullet_slowdown", "sim alone vs PyBullet-only (slow-down)"),
+        ("sim_detector_vs_pybullet_slowdown", "sim + detector vs PyBullet-only (slow-down)"),
+        ("sim.step_us.p50", "sim step p50 [µs]"),
+        ("sim.step_us.p99", "sim step p99 [µs]"),
+    ),
+    "pipeline": (
+        ("e2e_state_to_index.p50_ms", "state → index latency p50 [ms]"),
+        ("e2e_state_to_index.p99_ms", "state → index latency p99 [ms]"),
+        ("e2e_state_to_index.max_ms", "state → index latency max [ms]"),
+        ("baseline_zenoh_round_trip.p50_ms", "raw Zenoh round trip p50 [ms]"),
+        ("baseline_zenoh_round_trip.p99_ms", "raw Zenoh round trip p99 [ms]"),
+        ("e2e_over_baseline_p50", "pipeline vs raw Zenoh round trip (p50 ratio)"),
+        ("robots_sustained", "robots at 1 kHz one detector sustains"),
+    ),
+    "dashboard": (
+        ("clients", "WebSocket clients"),
+        ("server_cpu_percent_of_one_core", "server CPU [% of one core]"),
+        ("delivered_update_hz.mean", "delivered update rate per client [Hz]"),
+        ("delivered_samples_hz_mean", "delivered samples per client [Hz]"),
+        ("alerts_lost_total", "dropped alerts (all clients)"),
+        ("alert_latency_ms.p99", "alert latency publish → client p99 [ms]"),
+    ),
+}
+
 
 # --- running -----------------------------------------------------------------------------------
 
@@ -126,6 +165,9 @@ def run_all(names: tuple[str, ...], quick: bool, out_dir: Path, isolate: bool = 
                   file=sys.stderr, flush=True)
             for line in (rec.get("traceback") or "").splitlines()[-6:]:
                 print(f"[bench]   {line}", file=sys.stderr)
+        if rec.get("figures_missing"):
+            print(f"[bench] {name}: figures missing from its result: {rec['figures_missing']}",
+                  file=sys.stderr, flush=True)
         save({"machine": mach, **rec}, out_dir / f"bench_{name}.json")
     combined = {"started": started, "quick": quick, "wall_s": time.perf_counter() - t0,
                 "command": "python -m bench" + (" --quick" if quick else ""),
@@ -153,13 +195,60 @@ def _label(item: Any, i: int) -> str:
     return str(i)
 
 
-def walk(obj: Any, path: str = "") -> Iterator[tuple[str, Any]]:
-    """(path, leaf) of every percentile dict (as a whole) and every other scalar in obj."""
+def flatten(obj: Any, path: str = "") -> Iterator[tuple[str, Any]]:
+    """(dotted path, scalar) of every leaf; list items labelled as in `walk`."""
     if isinstance(obj, dict):
-        if all(k in obj for k in PCT_KEYS):
-            yield path, obj
+        for k, v in obj.items():
+            yield from flatten(v, f"{path}.{k}" if path else str(k))
+    elif isinstance(obj, list | tuple):
+        for i, v in enumerate(obj):
+            yield from flatten(v, f"{path}[{_label(v, i)}]")
+    else:
+        yield path, obj
+
+
+def missing_figures(name: str, result: dict[str, Any]) -> list[str]:
+    """The REQUIRED figures of benchmark `name` that are absent or not finite in result."""
+    import math
+
+    leaves = dict(flatten(result))
+    missing = []
+    for path, _what in REQUIRED.get(name, ()):
+        v = leaves.get(path)
+        if isinstance(v, bool) or (isinstance(v, int | float) and math.isfinite(v)):
+            continue
+        missing.append(path)
+    return missing
+
+
+def percentile_dict(obj: Any) -> tuple[dict[str, Any], str] | None:
+    """{p50, p95, p99, max} and the unit suffix when obj holds percentiles (`p50` or
+    `p50_<unit>` keys), else None."""
+    if not isinstance(obj, dict):
+        return None
+    if all(k in obj for k in PCT_KEYS):
+        return {k: obj.get(k) for k in (*PCT_KEYS, "max")}, ""
+    for key in obj:
+        if key.startswith("p50_"):
+            suffix = key[3:]
+            if all(f"{k}{suffix}" in obj for k in PCT_KEYS):
+                return {k: obj.get(f"{k}{suffix}") for k in (*PCT_KEYS, "max")}, suffix
+    return None
+
+
+def walk(obj: Any, path: str = "") -> Iterator[tuple[str, Any]]:
+    """(path, leaf) of every percentile dict (normalized, see `percentile_dict`) and every
+    other scalar in obj (the machine description is left out: it is reported once)."""
+    if isinstance(obj, dict):
+        pct = percentile_dict(obj)
+        if pct is not None:
+            values, suffix = pct
+            values["unit"] = unit_of(path + suffix)
+            yield path, values
             return
         for k, v in obj.items():
+            if k == "machine":
+                continue
             yield from walk(v, f"{path}.{k}" if path else str(k))
     elif isinstance(obj, list | tuple):
         if all(isinstance(v, int | float) and not isinstance(v, bool) for v in obj):
@@ -171,7 +260,9 @@ def walk(obj: Any, path: str = "") -> Iterator[tuple[str, Any]]:
 
 
 def unit_of(path: str) -> str:
-    leaf = path.rsplit(".", 1)[-1].split("[", 1)[0]
+    import re
+
+    leaf = re.sub(r"\[[^\]]*\]", "", path).rsplit(".", 1)[-1]
     for suffix, unit in (("_us", "µs"), ("_ms", "ms"), ("_ns", "ns"), ("_hz", "Hz"),
                          ("_s", "s"), ("_pct", "%"), ("_percent", "%")):
         if leaf.endswith(suffix):
@@ -218,11 +309,14 @@ def table(combined: dict[str, Any]) -> str:
             w = max(len(p) for p, _ in pct)
             lines.append(f"  {'':{w}s} {'p50':>10s} {'p95':>10s} {'p99':>10s} {'max':>10s}")
             for path, d in pct:
-                u = unit_of(path)
+                u = d['unit']
                 lines.append(f"  {path:{w}s} " + " ".join(
                     f"{_fmt(d.get(k)):>10s}" for k in ("p50", "p95", "p99", "max")) + f"  {u}")
         for path, v in scalars:
             lines.append(f"  {path} = {_fmt(v)} {unit_of(path)}".rstrip())
+    lines.append("== headline figures (named in the issues)")
+    for name, _path, what, value in headline(combined):
+        lines.append(f"  {name:10s} {what:55s} {_fmt(value):>10s}")
     m = combined["machine"]
     lines.append(f"machine: {m.get('cpu', '?')}, {m.get('cpus')} cores, Python {m.get('python')}, "
                  f"load average {_fmt_load(m.get('load_avg') or [])} -> "
@@ -246,6 +340,11 @@ def markdown(combined: dict[str, Any]) -> str:
     if combined.get("quick"):
         out += ["*Quick run (`--quick`): short measurements, for CI; not the reference "
                 "figures.*", ""]
+    heads = headline(combined)
+    if heads:
+        out += ["| benchmark | figure | value |", "|---|---|---:|"]
+        out += [f"| {name} | {what} | {_fmt(value)} |" for name, _p, what, value in heads]
+        out += ["", "All figures, per benchmark:", ""]
     for name, rec in combined["benchmarks"].items():
         out += [f"### {name}", ""]
         if not rec["ok"]:
@@ -256,7 +355,7 @@ def markdown(combined: dict[str, Any]) -> str:
             out += ["| measurement | p50 | p95 | p99 | max | unit |",
                     "|---|---:|---:|---:|---:|---|"]
             out += [f"| `{p}` | {_fmt(d.get('p50'))} | {_fmt(d.get('p95'))} | "
-                    f"{_fmt(d.get('p99'))} | {_fmt(d.get('max'))} | {unit_of(p)} |"
+                    f"{_fmt(d.get('p99'))} | {_fmt(d.get('max'))} | {d['unit']} |"
                     for p, d in pct]
             out.append("")
         if scalars:
@@ -264,6 +363,17 @@ def markdown(combined: dict[str, Any]) -> str:
             out += [f"| `{p}` | {_fmt(v)} | {unit_of(p)} |" for p, v in scalars]
             out.append("")
     return "\n".join(out).rstrip() + "\n"
+
+
+def headline(combined: dict[str, Any]) -> list[tuple[str, str, str, Any]]:
+    """(benchmark, path, description, value) of the REQUIRED figures that were measured."""
+    rows = []
+    for name, rec in combined["benchmarks"].items():
+        if not rec["ok"]:
+            continue
+        leaves = dict(flatten(rec["result"]))
+        rows += [(name, p, what, leaves[p]) for p, what in REQUIRED.get(name, ()) if p in leaves]
+    return rows
 
 
 def _fmt_load(la: list[float] | tuple[float, ...]) -> str:
