@@ -189,3 +189,65 @@ def reproduce_figures(levels, out: Path) -> list[Path]:
                                f"rows 1–3 of N, {lv:g} % error", thr=tr["row_threshold"]))
     paths.append(fig_ratios(levels, out / "fig_ratios.png"))
     return paths
+
+
+def campaign_figures(summary: dict, out: Path) -> list[Path]:
+    """ROC curves, P_D versus predicted SNR, and delays, from `campaign.aggregate`."""
+    out = Path(out)
+    paths = []
+    fig, ax = plt.subplots(figsize=(7, 5.5), constrained_layout=True)
+    for rule in RULES:
+        r = summary["roc"][rule]
+        fa, pd = np.asarray(r["p_fa"], float), np.asarray(r["p_d"], float)
+        ax.plot(np.maximum(fa, 1e-4), pd, color=RULE_COLORS[rule], drawstyle="steps-post",
+                label=f"{RULE_LABELS[rule]} (AUC {summary['auc'][rule]:.3f})")
+    ax.axvline(0.01, color="gray", ls=":", lw=1, label="operating point, P_FA = 0.01")
+    ax.set_xscale("log")
+    ax.set_xlim(1e-4, 1.0)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("P_FA: share of 1-s collision-free segments with an alarm (1e-4 = none)")
+    ax.set_ylabel("P_D: share of collisions detected")
+    ax.set_title(f"ROC, {summary['runs']} random runs (iiwa + panda), "
+                 f"{summary['collisions']} collisions\n(force-only rule: the "
+                 f"{summary['force_task_runs']} runs with a force-only task)", fontsize=10)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(alpha=0.3, which="both")
+    paths.append(_save(fig, out / "campaign_roc.png"))
+
+    fig, ax = plt.subplots(figsize=(7, 5), constrained_layout=True)
+    for rule in RULES:
+        bins = summary["p_d_vs_snr"][rule]
+        x = [np.sqrt(max(b["snr_lo"], 0.25) * (b["snr_hi"] or b["snr_lo"] * 4)) for b in bins]
+        y = [np.nan if b["p_d"] is None else b["p_d"] for b in bins]
+        ax.plot(x, y, "o-", color=RULE_COLORS[rule], label=RULE_LABELS[rule])
+    for b, xi in zip(summary["p_d_vs_snr"]["score"], x, strict=True):
+        ax.annotate(f"n={b['n']}", (xi, 0.02), ha="center", fontsize=7, color="gray")
+    ax.axvline(5.0, color="gray", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_ylim(-0.02, 1.05)
+    ax.set_xlabel("predicted null-space SNR of the collision (gain × |F| / noise σ of s)")
+    ax.set_ylabel("P_D at P_FA = 0.01 per s")
+    ax.set_title("Detection vs the physics: below SNR ≈ 5 a miss is the projection's, above "
+                 "it the rule's\n(SNR from the 6-D null space; force-only rule: from its "
+                 "4-D null space; n = collisions per bin)", fontsize=9)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(alpha=0.3, which="both")
+    paths.append(_save(fig, out / "campaign_pd_vs_snr.png"))
+
+    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    labels, p50, p90 = [], [], []
+    for rule in RULES:
+        d = summary["delay_ms_at_operating_point"][rule]
+        labels.append(f"{RULE_LABELS[rule]}\n{d['detected']}/{d['of']} detected")
+        p50.append(d.get("p50", np.nan))
+        p90.append(d.get("p90", np.nan))
+    xs = np.arange(len(labels))
+    ax.bar(xs - 0.2, p50, 0.4, label="median", color="tab:blue")
+    ax.bar(xs + 0.2, p90, 0.4, label="90th percentile", color="tab:orange")
+    ax.set_xticks(xs, labels, fontsize=7)
+    ax.set_ylabel("detection delay [ms]")
+    ax.set_title("Detection delay at the operating point P_FA = 0.01 per s", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    paths.append(_save(fig, out / "campaign_delays.png"))
+    return paths

@@ -1,0 +1,276 @@
+"""`nullguard evaluate`: a seeded, resumable campaign of randomized scenarios.
+
+Run i of a campaign with seed S draws everything from `numpy.random.default_rng([S, i])`:
+the robot alternates iiwa / panda; the error level is one of `LEVELS` [% of each torque
+sensor's range: the iiwa's real ratings, the panda's URDF effort limits]; half of the runs
+have a force-only task wrench (moments zero), half a full 6-D wrench; the scenario is
+`sim.random_scenario` (random waypoints, sinusoid wrench up to 50 N / 10 Nm, 2 collisions on
+random links / points / directions, 30-80 N, 0.1-0.4 s, random shapes).
+
+Per run: the scenario, plus the same scenario without collisions (F_e kept, another noise
+seed) for calibration (`evaluation.common`, the ``task`` calibration, the same for every
+rule). Each rule's trace is scored with `evaluation.metrics` (peaks for the ROC, outcome at
+the calibrated threshold, and the rise of the debounced statistic in each collision window
+for delays at any threshold). Each collision's predicted null-space SNR comes from
+`detector.detectability.snr` with the true F_c and the calibrated noise σ.
+
+Runs are written one JSON per run to ``OUT/runs/`` as they finish; ``--resume`` skips
+those present. `aggregate` pools them into ``campaign.json`` and figures.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from detector.errors import ConfigError
+
+from .common import (
+    CAL_SEED_OFFSET,
+    RULE_LABELS,
+    RULES,
+    calibrated_config,
+    intervals,
+    model_for,
+    replays_for,
+    rule_ratio,
+    without_collisions,
+)
+from .metrics import GRACE_S, auc, debounced, outcome, peaks, roc, scale_at_fa, windows
+
+ROBOTS = ("iiwa", "panda")
+LEVELS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)
+TORQUE_RANGE = {"iiwa": [176.0, 176.0, 110.0, 110.0, 110.0, 40.0, 40.0], "panda": None}
+FA_RATES = (0.001, 0.01, 0.1)  # per 1-s collision-free segment
+OPERATING_FA = 0.01
+SNR_BINS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, np.inf)
+VERSION = 1
+
+
+def draw(index: int, seed: int, duration_s: float):
+    """(scenario, sim seed, description) of run `index` (see the module docstring)."""
+    import sim
+
+    rng = np.random.default_rng([seed, index])
+    robot = ROBOTS[index % len(ROBOTS)]
+    level = float(rng.choice(LEVELS))
+    force_task = bool(rng.random() < 0.5)
+    sc = sim.random_scenario(int(rng.integers(2**31)), robot=robot, duration_s=duration_s,
+                             n_collisions=2, max_moment=0.0 if force_task else 10.0,
+                             error_percent=level, torque_range=TORQUE_RANGE[robot])
+    info = {"index": index, "robot": robot, "error_percent": level, "force_task": force_task}
+    return sc, int(rng.integers(2**31)), info
+
+
+def _rise(t, rd, a, b) -> list[list[float]]:
+    """[[delay_ms, value], ...]: the record highs of the debounced ratio rd in [a, b]: the
+    delay at threshold c is the first entry with value > c."""
+    m = (t >= a) & (t <= b)
+    tt, vv = t[m], rd[m]
+    out, best = [], -np.inf
+    for x, v in zip(tt, vv, strict=True):
+        if v > best and np.isfinite(v):
+            best = v
+            out.append([round(float(x - a) * 1e3, 3), float(f"{v:.5g}")])
+    return out
+
+
+def _snr(model, rec, coll: dict, a: float, b: float, noise, task_dims) -> float:
+    from detector.detectability import snr
+
+    ks = np.flatnonzero((rec.t >= a) & (rec.t < b))[::5]
+    vals = [snr(model, rec.q[k], coll["link"], coll["point"], rec.F_c[k], noise, task_dims)
+            for k in ks if np.any(rec.F_c[k] != 0)]
+    return float(max(vals)) if vals else 0.0
+
+
+def run_one(index: int, seed: int, duration_s: float) -> dict:
+    """Simulate, calibrate, replay and score run `index` (in a worker process)."""
+    import sim
+
+    t0 = time.perf_counter()
+    sc, sim_seed, info = draw(index, seed, duration_s)
+    rec = sim.run_scenario(sc, seed=sim_seed)
+    cal = sim.run_scenario(without_collisions(sc), seed=sim_seed + CAL_SEED_OFFSET)
+    model = model_for(sc.robot.name)
+    # the force-only rule is scored on force-only-task runs only: skip it elsewhere
+    dims = (None, "force") if info["force_task"] else (None,)
+    configs = {td: calibrated_config(model, cal, td) for td in dims}
+    reps = replays_for(model, rec, configs)
+    iv = intervals(rec)
+    w = windows(iv)
+    colls = []
+    for c, (a, b) in zip(rec.collisions, iv, strict=True):
+        colls.append({"link": c["link"], "point": c["point"], "force": c["force"],
+                      "magnitude_n": float(np.linalg.norm(c["force"])), "start": c["start"],
+                      "duration": c["duration"], "shape": c.get("shape", "rect"),
+                      "snr": {td or "full": _snr(model, rec, c, a, b, configs[td].noise_std, td)
+                              for td in dims}})
+    rules = {}
+    for rule in RULES:
+        if rule == "force" and not info["force_task"]:
+            continue
+        r = rule_ratio(rule, reps)
+        pos, neg = peaks(rec.t, r, iv)
+        rd = debounced(r)
+        rules[rule] = {"pos": [float(f"{x:.5g}") for x in pos],
+                       "neg": [float(f"{x:.5g}") for x in neg],
+                       "outcome": outcome(rec.t, r, iv).to_dict(),
+                       "rise": [_rise(rec.t, rd, a, b) for a, b in w]}
+    return {**info, "seed": seed, "sim_seed": sim_seed, "duration_s": duration_s,
+            "scenario": sc.model_dump(mode="json"), "collisions": colls, "rules": rules,
+            "noise_std": {td or "full": list(configs[td].noise_std) for td in dims},
+            "wall_s": round(time.perf_counter() - t0, 3), "version": VERSION}
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data))
+    tmp.replace(path)
+
+
+def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, jobs: int = 2,
+             resume: bool = False, duration_s: float = 4.0, progress: bool = True,
+             figures: bool = True) -> dict:
+    """Run the missing runs of the campaign in `jobs` processes, then `aggregate`."""
+    out = Path(out)
+    rdir = out / "runs"
+    rdir.mkdir(parents=True, exist_ok=True)
+    manifest = {"seed": seed, "duration_s": duration_s, "version": VERSION}
+    mpath = out / "manifest.json"
+    existing = sorted(rdir.glob("run_*.json"))
+    if existing and not resume:
+        raise ConfigError(f"{rdir} already holds {len(existing)} runs: pass --resume to "
+                          "continue that campaign or choose another --out")
+    if mpath.exists():
+        old = json.loads(mpath.read_text())
+        if resume and old != manifest:
+            raise ConfigError(f"cannot resume: {mpath} was written for {old}, now {manifest}")
+    _write_json(mpath, manifest)
+    done = {int(p.stem.split("_")[1]) for p in existing}
+    todo = [i for i in range(runs) if i not in done]
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=runs, initial=runs - len(todo), desc="evaluate (runs)", unit="run")
+
+    def save(res: dict) -> None:
+        _write_json(rdir / f"run_{res['index']:05d}.json", res)
+        if bar is not None:
+            bar.update()
+
+    if jobs <= 1:
+        for i in todo:
+            save(run_one(i, seed, duration_s))
+    elif todo:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+            futs = [ex.submit(run_one, i, seed, duration_s) for i in todo]
+            for f in as_completed(futs):
+                save(f.result())
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t0
+    summary = aggregate(out, runs=runs, figures=figures)
+    summary["wall_time_s"] = round(wall, 1)
+    summary["runs_this_call"] = len(todo)
+    summary["jobs"] = jobs
+    _write_json(out / "campaign.json", summary)
+    return summary
+
+
+def _delay(rise: list, c: float) -> float | None:
+    for d, v in rise:
+        if v > c:
+            return d
+    return None
+
+
+def _pool(results: list[dict], rule: str, robot: str | None = None):
+    pos, neg, snr, rises = [], [], [], []
+    key = "force" if rule == "force" else "full"
+    for r in results:
+        if rule == "force" and not r["force_task"]:
+            continue  # the force-only null space is immune to forces only
+        if robot is not None and r["robot"] != robot:
+            continue
+        rr = r["rules"][rule]
+        pos += rr["pos"]
+        neg += rr["neg"]
+        rises += rr["rise"]
+        snr += [c["snr"][key] for c in r["collisions"]]
+    return np.array(pos), np.array(neg), np.array(snr), rises
+
+
+def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) -> dict:
+    """Pool the per-run JSONs of `out` into per-rule statistics (and figures)."""
+    out = Path(out)
+    paths = sorted((out / "runs").glob("run_*.json"))
+    results = [json.loads(p.read_text()) for p in paths]
+    if runs is not None:
+        results = [r for r in results if r["index"] < runs]
+    if not results:
+        raise ConfigError(f"no runs in {out / 'runs'}")
+    summary: dict = {
+        "runs": len(results), "collisions": int(sum(len(r["collisions"]) for r in results)),
+        "collision_free_segments_s": int(sum(len(r["rules"]["score"]["neg"])
+                                             for r in results)),
+        "robots": {rb: sum(r["robot"] == rb for r in results) for rb in ROBOTS},
+        "force_task_runs": sum(r["force_task"] for r in results),
+        "conventions": {
+            "grace_s": GRACE_S, "false_alarm_unit": "share of 1-s collision-free segments "
+            "with an alarm", "operating_point_fa": OPERATING_FA,
+            "force_rule": "scored on the force-only-task runs only",
+            "calibration": "per run: same scenario, collisions removed, F_e kept, other "
+                           "noise seed; max × 1.25"},
+        "rules": RULE_LABELS, "auc": {}, "auc_by_robot": {}, "auc_force_task_runs": {},
+        "p_d_at_fa": {}, "delay_ms_at_operating_point": {}, "p_d_vs_snr": {},
+        "as_calibrated": {}, "roc": {}, "run_wall_s": {}}
+    walls = np.array([r["wall_s"] for r in results])
+    summary["run_wall_s"] = {"median": float(np.median(walls)), "sum": float(walls.sum())}
+    force_runs = [r for r in results if r["force_task"]]
+    for rule in RULES:
+        pos, neg, snr, rises = _pool(results, rule)
+        cur = roc(pos, neg)
+        summary["roc"][rule] = {k: cur[k] for k in ("p_fa", "p_d")}
+        summary["auc"][rule] = cur["auc"]
+        summary["auc_by_robot"][rule] = {rb: auc(*_pool(results, rule, rb)[:2]) for rb in ROBOTS}
+        summary["auc_force_task_runs"][rule] = auc(*_pool(force_runs, rule)[:2])
+        summary["p_d_at_fa"][rule] = {
+            str(fa): float(np.mean(pos > scale_at_fa(neg, fa))) if pos.size else None
+            for fa in FA_RATES}
+        c = scale_at_fa(neg, OPERATING_FA)
+        delays = [d for d in (_delay(x, c) for x in rises) if d is not None]
+        summary["delay_ms_at_operating_point"][rule] = {
+            "threshold_scale": c, "detected": len(delays), "of": len(rises),
+            **({f"p{p}": float(np.percentile(delays, p)) for p in (50, 90, 99)} if delays
+               else {})}
+        hit = pos > c
+        bins = []
+        for lo, hi in itertools.pairwise(SNR_BINS):
+            m = (snr >= lo) & (snr < hi)
+            bins.append({"snr_lo": lo, "snr_hi": None if np.isinf(hi) else hi,
+                         "n": int(m.sum()), "p_d": float(hit[m].mean()) if m.any() else None})
+        summary["p_d_vs_snr"][rule] = bins
+        det = fa = segs = 0
+        for r in results:
+            if rule == "force" and not r["force_task"]:
+                continue
+            o = r["rules"][rule]["outcome"]
+            det += sum(o["detected"])
+            fa += o["false_alarms"]
+            segs += len(r["rules"][rule]["neg"])
+        summary["as_calibrated"][rule] = {"p_d": det / max(len(rises), 1),
+                                          "false_alarms_per_s": fa / max(segs, 1)}
+    if figures:
+        from . import figures as fig
+
+        fig.campaign_figures(summary, out)
+    return summary

@@ -1,0 +1,132 @@
+"""A reduced `reproduce` / `evaluate`: outputs exist and agree with `detector.replay`; at zero
+error the null-space rules catch the paper's 3 collisions with no false alarm while the plain
+residual (calibrated on free motion) false-alarms on F_e."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from detector import DetectorConfig, replay
+from detector.errors import ConfigError
+from evaluation import metrics
+from evaluation.common import model_for
+
+pytestmark = pytest.mark.timeout(240)
+
+DURATION_S = 9.0  # the paper scenario cropped after its last collision (7.8-8.0 s)
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    from evaluation.reproduce import reproduce
+
+    out = tmp_path_factory.mktemp("reproduce")
+    summary = reproduce(out, levels=(0.0,), jobs=1, duration_s=DURATION_S, progress=False)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    import sim
+
+    sc = sim.load_scenario("paper").with_changes(duration_s=DURATION_S)
+    return sim.run_scenario(sc, seed=0, error_percent=0.0)
+
+
+def test_reproduce_writes_figures_and_tables(reproduced) -> None:
+    out, summary = reproduced
+    for name in ("fig3_forces.png", "fig4_tau_ext.png", "fig5_N_0pct.png",
+                 "fig_detectability.png", "fig_ratios.png", "results.md", "results.json"):
+        assert (out / name).stat().st_size > 1000, name
+    data = json.loads((out / "results.json").read_text())
+    assert data["levels"] == json.loads(json.dumps(summary["levels"]))
+    md = (out / "results.md").read_text()
+    assert "paper per-row rule on N" in md and "plain residual" in md
+
+
+def test_zero_error_null_space_rules_catch_all_residual_false_alarms(reproduced) -> None:
+    _, summary = reproduced
+    lv = summary["levels"][0]
+    assert lv["error_percent"] == 0.0
+    task = lv["calibrations"]["task"]["rules"]
+    for rule in ("rows", "score", "force"):
+        assert task[rule]["detected"] == [True, True, True], rule
+        assert task[rule]["false_alarms"] == 0, rule
+        assert all(0 <= d <= 1e3 * metrics.GRACE_S for d in task[rule]["delay_ms"])
+    free_residual = lv["calibrations"]["free"]["rules"]["residual"]
+    assert free_residual["false_alarms"] >= 1  # F_e alone trips it
+    assert free_residual["alarm_time_share"] > 0.5
+
+
+def test_reproduce_agrees_with_detector_replay(reproduced, paper_run) -> None:
+    out, summary = reproduced
+    thr = summary["levels"][0]["calibrations"]["task"]["thresholds"]["full"]
+    cfg = DetectorConfig.from_dict(thr)
+    model = model_for("iiwa")
+    rep = replay(model, paper_run.t, paper_run.q, paper_run.dq, paper_run.tau_m, cfg)
+    with np.load(out / "traces.npz") as z:
+        np.testing.assert_allclose(z["L0_N"], rep.N, atol=1e-9)
+        np.testing.assert_allclose(z["L0_score_ratio"], rep.ratio_of("score"), rtol=1e-9)
+    iv = [(float(a), float(b)) for a, b in paper_run.collision_intervals()]
+    for rule in ("rows", "score", "residual"):
+        o = metrics.outcome(paper_run.t, rep.ratio_of(rule), iv).to_dict()
+        got = summary["levels"][0]["calibrations"]["task"]["rules"][rule]
+        assert o["detected"] == got["detected"] and o["delay_ms"] == got["delay_ms"], rule
+
+
+def test_alarm_emulation_matches_the_detector(paper_run) -> None:
+    """`metrics.alarm_onsets` is the Detector's collision latch with auto-reset."""
+    model = model_for("iiwa")
+    arrays = (paper_run.t, paper_run.q, paper_run.dq, paper_run.tau_m)
+    for rule, thr in (("rows", {"row_threshold": 0.05}), ("score", {"score_threshold": 3.0}),
+                      ("residual", {"residual_threshold": 20.0})):
+        cfg = DetectorConfig(rule=rule, auto_reset_s=metrics.HOLD_S, **thr)
+        rep = replay(model, *arrays, cfg)
+        starts = [e.stamp for e in rep.events if e.level == "collision" and e.edge == "start"]
+        assert starts, rule
+        np.testing.assert_allclose(metrics.alarm_onsets(paper_run.t, rep.ratio_of(rule)),
+                                   starts, atol=1e-12)
+
+
+def test_roc_and_auc_basics() -> None:
+    pos, neg = np.array([3.0, 4.0, 0.5]), np.array([0.1, 0.2, 1.0, 0.3])
+    assert metrics.auc(pos, neg) == pytest.approx((4 + 4 + 3) / 12)
+    r = metrics.roc(pos, neg)
+    assert r["p_d"][0] == 0.0 and r["p_d"][-1] == 1.0 and r["p_fa"][-1] == 1.0
+    c = metrics.scale_at_fa(neg, 0.25)
+    assert np.mean(neg > c) <= 0.25 and np.mean(pos > c) == pytest.approx(2 / 3)
+
+
+def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
+    import sim
+    from evaluation.campaign import aggregate, draw, evaluate
+    from evaluation.common import calibrated_config, without_collisions
+
+    s = evaluate(tmp_path, runs=2, seed=3, jobs=1, duration_s=3.0, progress=False)
+    assert s["runs"] == 2 and s["runs_this_call"] == 2
+    for name in ("campaign.json", "campaign_roc.png", "campaign_pd_vs_snr.png",
+                 "campaign_delays.png", "runs/run_00000.json"):
+        assert (tmp_path / name).exists(), name
+    assert set(s["auc"]) == {"rows", "score", "residual", "force"}
+    with pytest.raises(ConfigError):
+        evaluate(tmp_path, runs=2, seed=3, jobs=1, duration_s=3.0, progress=False)
+    s = evaluate(tmp_path, runs=3, seed=3, jobs=1, duration_s=3.0, progress=False,
+                 resume=True, figures=False)
+    assert s["runs"] == 3 and s["runs_this_call"] == 1
+    assert aggregate(tmp_path, figures=False)["collisions"] == s["collisions"]
+
+    # run 0 re-done by hand with detector.calibrate + detector.replay gives the same peaks
+    stored = json.loads((tmp_path / "runs" / "run_00000.json").read_text())
+    sc, sim_seed, _ = draw(0, 3, 3.0)
+    rec = sim.run_scenario(sc, seed=sim_seed)
+    cal = sim.run_scenario(without_collisions(sc), seed=sim_seed + 1000)
+    model = model_for(sc.robot.name)
+    cfg = calibrated_config(model, cal)
+    rep = replay(model, rec.t, rec.q, rec.dq, rec.tau_m, cfg)
+    iv = [(float(a), float(b)) for a, b in rec.collision_intervals()]
+    pos, neg = metrics.peaks(rec.t, rep.ratio_of("score"), iv)
+    np.testing.assert_allclose(stored["rules"]["score"]["pos"], pos, rtol=1e-4)
+    np.testing.assert_allclose(stored["rules"]["score"]["neg"], neg, rtol=1e-4)
