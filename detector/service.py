@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import math
 import queue
 import threading
 import time
@@ -331,11 +332,14 @@ class DetectorService:
         st.contact, st.collision = res.contact, res.collision
         thr = st.threshold or _threshold(st.detector)
         st.threshold = thr
-        flags = wire.Flags(bool(res.contact), bool(res.collision), res.fired,
-                           float(res.cond) if np.isfinite(res.cond) else None, int(res.null_dim))
+        cond = float(res.cond)
+        flags = wire.Flags.make(contact=bool(res.contact), collision=bool(res.collision),
+                                rule=res.fired, cond=cond if math.isfinite(cond) else None,
+                                null_dim=int(res.null_dim))
         e2e = time.time() - msg.stamp
-        index = wire.Index(msg.stamp, msg.seq, res.tau_ext, res.N, res.s, float(res.score), thr,
-                           flags, wire.Latency(compute, e2e))
+        index = wire.Index.make(stamp=msg.stamp, seq=msg.seq, tau_ext=res.tau_ext, N=res.N,
+                                s=res.s, score=float(res.score), threshold=thr, flags=flags,
+                                latency=wire.Latency.make(compute_s=compute, e2e_s=e2e))
         self._pub(st.robot_id, "index").put(index.to_json())
         for ev in events:
             alert = wire.Alert(ev.stamp, msg.seq, ev.level, ev.edge, ev.rule,

@@ -330,6 +330,17 @@ class Message:
         return msg
 
     @classmethod
+    def make(cls: type[M], **values: Any) -> M:
+        """Build a message from trusted values without dataclass __init__ (hot path of the
+        services: a frozen __init__ sets each field through object.__setattr__). Missing
+        fields take their defaults; no validation (encoding still rejects NaN / inf)."""
+        d = dict(cls.__dict__.get("_defaults_cache") or cls._cache_defaults())
+        d.update(values)
+        msg = object.__new__(cls)
+        msg.__dict__.update(d)
+        return msg
+
+    @classmethod
     def _cache_defaults(cls) -> dict[str, Any]:
         d = cls._defaults()
         cls._defaults_cache = d  # type: ignore[attr-defined]
