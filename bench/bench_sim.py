@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -44,6 +45,7 @@ def _summary(timing: tuple[np.ndarray, float, float], sim_s: float) -> dict[str,
     # realtime_factor: simulated s per wall s (what a user sees, hurt by other processes on
     # shared cores); cpu_realtime_factor: per CPU second of this process (machine-load proof)
     return {"realtime_factor": sim_s / wall, "cpu_realtime_factor": sim_s / cpu,
+            "p50_realtime_factor": float(sim_s / len(per_step) / np.percentile(per_step, 50)),
             "wall_s": wall, "cpu_s": cpu, "sim_s": sim_s, "step_us": percentiles(per_step)}
 
 
@@ -125,6 +127,7 @@ def run(quick: bool = False) -> dict[str, object]:
         "sim_detector_vs_pybullet_slowdown": rb / sd["realtime_factor"],
         "target_sim_realtime_factor": 5.0,
         "meets_target": sim["realtime_factor"] >= 5.0,
+        "meets_target_cpu": sim["cpu_realtime_factor"] >= 5.0,
     }
 
 
@@ -139,7 +142,8 @@ def main() -> None:
         print(f"{key:14s} {r['realtime_factor']:6.1f}x real time (wall), "
               f"{r['cpu_realtime_factor']:6.1f}x per CPU s | step p50 {st['p50']:6.1f} µs "
               f"p95 {st['p95']:6.1f} µs p99 {st['p99']:6.1f} µs")
-    print(f"sim alone meets the 5x target: {res['meets_target']}")
+    print(f"sim alone meets the 5x target: wall {res['meets_target']}, per CPU s "
+          f"{res['meets_target_cpu']} (load average {os.getloadavg()[0]:.1f})")
     if p.parse_known_args()[0].json:
         print(json.dumps(res, indent=2, default=float))
 

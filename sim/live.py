@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from detector.errors import ConfigError, InputError
+from detector.errors import ConfigError, InputError, NullguardError
 
 from .engine import Sample, Simulation
 from .forces import SHAPES, Collision
@@ -111,6 +111,8 @@ class LiveSim:
         self._paused = False
         self._returning = False
         self._user_wrench: np.ndarray | None = None
+        self._reanchor = False
+        self.last_command_error: str | None = None
         self.set_rate(rate)
         self.loop = bool(loop)
         self.sim = self._build(scenario)
@@ -177,7 +179,7 @@ class LiveSim:
             raise ConfigError(f"inject: shape must be one of {SHAPES}, got {shape!r}")
         if not (isinstance(duration, int | float) and 0 < duration <= 60):
             raise ConfigError(f"inject: duration must be in (0, 60] s, got {duration!r}")
-        if link not in self.sim.model.link_names:
+        if link not in self.sim.model.link_names or link not in self.sim.robot.link_index:
             raise ConfigError(f"inject: unknown link {link!r}; links are "
                               f"{list(self.sim.model.link_names)}")
         self._commands.put(("inject", (link, p, f, float(duration), shape)))
@@ -268,6 +270,9 @@ class LiveSim:
             if max_steps is not None and steps >= max_steps:
                 break
             self._apply_commands()
+            if self._reanchor:
+                self._reanchor = False
+                next_t = time.perf_counter()
             if self._paused:
                 self._wait_command(0.05)
                 next_t = time.perf_counter()
@@ -342,6 +347,15 @@ class LiveSim:
             self._apply(cmd)
 
     def _apply(self, cmd: tuple[str, Any]) -> None:
+        """Apply one command; a command that fails (e.g. a scenario whose robot cannot be
+        loaded) is logged and recorded in `last_command_error`, and the loop goes on."""
+        try:
+            self._apply_one(cmd)
+        except NullguardError as exc:
+            self.last_command_error = f"{cmd[0]}: {exc}"
+            log.error("live simulation: command %s failed: %s", cmd[0], exc)
+
+    def _apply_one(self, cmd: tuple[str, Any]) -> None:
         verb, arg = cmd
         sim = self.sim
         if verb == "inject":
@@ -358,6 +372,7 @@ class LiveSim:
         elif verb == "reset":
             sim.reset()
             self._teleported()
+            self._reanchor = True
             sim.wrench_override = self._user_wrench
         elif verb == "load":
             sc, loop = arg
@@ -368,6 +383,7 @@ class LiveSim:
             self._user_wrench = None
             self._teleported()
             self._loops = 0
+            self._reanchor = True  # building PyBullet took time: do not catch up on it
 
 
 def _vec3(x: Any, name: str) -> np.ndarray:

@@ -49,7 +49,7 @@ def test_forward_dynamics_in_motion_match(arm):
     """PyBullet's acceleration under torque, with velocity, equals M⁻¹(τ − C q̇ − g)."""
     _spec, model, robot = arm
     rng = np.random.default_rng(3)
-    tol = 1e-6 if model.name == "iiwa" else 2e-3  # Panda: the held fingers' motor impulse
+    tol = 1e-6 if model.name == "iiwa" else 1e-3  # Panda: the held fingers' motor (≈1.5e-4)
     for _ in range(5):
         q = model.random_configuration(rng)
         dq = rng.uniform(-0.5, 0.5, model.n)
@@ -66,7 +66,7 @@ def test_collision_force_gives_Jc_transpose_Fc(arm):
     """A force at a point of a link (link frame) produces τ = J_cᵀ F_c from the model."""
     _spec, model, robot = arm
     rng = np.random.default_rng(11)
-    tol = 1e-5 if model.name == "iiwa" else 2e-3
+    tol = 1e-5 if model.name == "iiwa" else 1e-3
     links = [name for name in model.link_names[1:] if name in robot.link_index][:8]
     for link in links:
         q = model.random_configuration(rng)
@@ -88,7 +88,7 @@ def test_end_effector_wrench_gives_Je_transpose_Fe(arm):
     """Force at the EE frame origin + world moment produce J_eᵀ F_e (force, then moment)."""
     _spec, model, robot = arm
     rng = np.random.default_rng(5)
-    tol = 1e-5 if model.name == "iiwa" else 2e-3
+    tol = 1e-5 if model.name == "iiwa" else 1e-3
     for _ in range(4):
         q = model.random_configuration(rng)
         robot.reset(q)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -79,6 +80,13 @@ def test_pause_reset_and_load():
             sim.inject("lbr_iiwa_link_3", [0, 0, 0], [1, 0, 0], shape="square")
         with pytest.raises(InputError, match="wrench"):
             sim.set_wrench([1, 2, 3])
+        # a scenario that fails to build in the loop thread is reported, the loop goes on
+        bad = SHORT.with_changes(robot={"name": "no_such_robot"})
+        sim.load(bad)
+        n = len(samples)
+        sim.run(max_steps=3)
+        assert len(samples) == n + 3 and "no_such_robot" in sim.last_command_error
+        assert sim.scenario.name == "free_motion"
 
 
 def test_real_time_pacing_in_a_thread_with_pause():
@@ -98,13 +106,15 @@ def test_real_time_pacing_in_a_thread_with_pause():
         wall = time.perf_counter() - t0
         st = sim.stats()
     assert sim.error is None
-    # ≈ 0.6 s of unpaused wall time at real time → ≈ 600 samples (loose: shared CI cores)
-    assert 400 <= len(got) <= 650, len(got)
     assert st.steps == len(got) and wall > 0.9
-    # loose bounds: the CI machine is shared (2 cores, other suites running alongside)
-    assert st.step_p50_s < 1e-3 and st.overruns < 0.3 * st.steps and st.late <= st.steps
-    assert st.slack_p50_s > 0  # the loop sleeps, it does not spin
     assert got[-1].t == pytest.approx((len(got) - 1) * 1e-3)
+    # ≈ 0.6 s of unpaused wall time at real time → ≈ 600 samples, never more
+    assert len(got) <= 650, len(got)
+    if os.getloadavg()[0] < (os.cpu_count() or 1):
+        # timing bounds only mean something when the machine is not oversubscribed
+        assert len(got) >= 500, (len(got), st)
+        assert st.step_p50_s < 1e-3 and st.overruns < 0.1 * st.steps
+        assert st.slack_p50_s > 0  # the loop sleeps between steps, it does not spin
 
 
 def test_callback_error_stops_the_thread():
