@@ -201,7 +201,7 @@ def _wait_alive(session, key: str, timeout: float = 60.0) -> None:
 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if alive(session, key):
+        if alive(session, key, 2.0):
             return
         time.sleep(0.1)
     raise TimeoutError(f"{key} did not come up in {timeout:g} s")

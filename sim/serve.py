@@ -180,7 +180,7 @@ class SimServer:
             if wait_detector > 0:
                 deadline = time.monotonic() + wait_detector
                 while not stop.is_set() and time.monotonic() < deadline:
-                    if alive(session, self.keys.service("detector")):
+                    if alive(session, self.keys.service("detector"), 2.0):
                         break
                     time.sleep(0.1)
                 else:

@@ -31,23 +31,30 @@ KEYS = Keys("nullguard")
 
 
 @pytest.fixture
-def detector(tmp_path):
-    port = free_port()
-    svc = Service(detector_args(port, (), "--status-period", "0.25", "--info-timeout", "1.0",
-                                "--detector-config", json.dumps(CONFIG)),
-                  tmp_path / "detect.log")
-    yield port, svc
-    rc = svc.stop()
-    print(svc.log()[-4000:])
-    assert rc == 0, f"detector did not shut down cleanly on SIGTERM (exit {rc})"
+def ports():
+    return {"detector": free_port(), "test": free_port()}
 
 
 @pytest.fixture
-def session(detector):
-    port, _svc = detector
-    s = zenoh.open(explicit_config(connect=[endpoint(port)]))
+def session(ports):
+    # The test listens and the detector connects to it: the link exists as soon as the
+    # detector's session is open (no waiting for a connect retry).
+    s = zenoh.open(explicit_config(listen=[endpoint(ports["test"])],
+                                   connect=[endpoint(ports["detector"])]))
     yield s
     s.close()
+
+
+@pytest.fixture
+def detector(tmp_path, ports, session):
+    svc = Service(detector_args(ports["detector"], [endpoint(ports["test"])],
+                                "--status-period", "0.25", "--info-timeout", "1.0",
+                                "--detector-config", json.dumps(CONFIG)),
+                  tmp_path / "detect.log")
+    yield ports["detector"], svc
+    rc = svc.stop()
+    print(svc.log()[-4000:])
+    assert rc == 0, f"detector did not shut down cleanly on SIGTERM (exit {rc})"
 
 
 class InfoServer:
@@ -131,7 +138,7 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
     info = InfoServer(session, "good", iiwa)
     pubs = {r: session.declare_publisher(KEYS.state(r)) for r in ("good", "bad", "ghost")}
     try:
-        wait_until(lambda: alive(session, KEYS.service("detector")), 30, 0.1,
+        wait_until(lambda: alive(session, KEYS.service("detector"), 2.0), 60, 0.1,
                    what="the detector's liveliness token")
         stamp0 = time.time() + 0.05
         bad, expected = _bad_stream(iiwa, stamp0)

@@ -57,10 +57,12 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
     subs = {t: session.declare_subscriber(KEYS.robot("arm0", t),
                                           zenoh.handlers.FifoChannel(200_000))
             for t in ("state", "truth", "index", "alert")}
-    det = Service(detector_args(ports["detector"], (), "--detector-config", json.dumps(CONFIG)),
+    det = Service(detector_args(ports["detector"], [endpoint(ports["test"])],
+                                "--detector-config", json.dumps(CONFIG)),
                   tmp / "detect.log")
     started.append(det)
-    wait_until(lambda: alive(session, KEYS.service("detector")), 60, 0.1, what="detector")
+    wait_until(lambda: alive(session, KEYS.service("detector"), 2.0), 60, 0.1,
+               what="detector")
     # the example subscriber for other tools, as a user would run it
     listen = Service(["listen", "--zenoh-connect", endpoint(ports["detector"]),
                       "--no-zenoh-multicast", "--count", "6", "--duration", "120"],
