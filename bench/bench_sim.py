@@ -88,13 +88,11 @@ def bench_sim(n: int, with_detector: bool) -> dict[str, object]:
     sim.reset()
     if det is not None:
         det.reset()
-    alerts = []
+    alerts: list = []
 
-    if det is None:
-        step = sim.step
-    else:
-        def step() -> None:
-            s = sim.step()
+    def step() -> None:
+        s = sim.step()
+        if det is not None:
             alerts.extend(det.step(s.t, s.q, s.dq, s.tau_m).events)
 
     timing = _timed(step, n)
@@ -137,7 +135,7 @@ def main() -> None:
     p.add_argument("--json", action="store_true", help="print the whole result as JSON")
     res = run(p.parse_args().quick)
     for key in ("pybullet_only", "sim", "sim_detector"):
-        r = res[key]
+        r: dict = res[key]  # type: ignore[assignment]
         st = r["step_us"]
         print(f"{key:14s} {r['realtime_factor']:6.1f}x real time (wall), "
               f"{r['cpu_realtime_factor']:6.1f}x per CPU s | step p50 {st['p50']:6.1f} µs "

@@ -96,8 +96,11 @@ def build_trajectory(sc: Scenario, model: RobotModel) -> QuinticTrajectory:
         k, j = bad[0]
         raise ConfigError(f"scenario {sc.name}: trajectory.waypoints[{k}][{j}] = {W[k, j]:.3f} rad "
                           f"is outside the limits of {model.joint_names[j]}")
-    times = np.asarray(tr.times, float) if tr.times is not None else \
-        tr.segment_s * np.arange(W.shape[0])
+    if tr.times is not None:
+        times = np.asarray(tr.times, float)
+    else:
+        assert tr.segment_s is not None  # guaranteed by TrajectoryConfig
+        times = tr.segment_s * np.arange(W.shape[0])
     return QuinticTrajectory(times, W, tr.via)
 
 
@@ -159,7 +162,7 @@ class Simulation:
             self.dt, self._n_table)
         self._tab_F = np.array([self.wrench(i * self.dt) for i in range(self._n_table)])
         self._tab_F.setflags(write=False)
-        self._tab_has_F = self._tab_F.any(axis=1).tolist()
+        self._tab_has_F: list[bool] = [bool(np.any(row)) for row in self._tab_F]
         self.reset()
 
     def check_link(self, link: str, field: str = "link") -> None:
@@ -231,7 +234,7 @@ class Simulation:
             F_e, has_F = self._tab_F[i], self._tab_has_F[i]
         else:
             F_e = self.wrench_at(tt)
-            has_F = F_e.any()
+            has_F = bool(F_e.any())
         tau_e = self._zeros
         if has_F:
             J_e = pin.computeFrameJacobian(model.model, model.data, q, self._ee_id,

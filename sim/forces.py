@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -95,7 +96,7 @@ class WrenchProfile:
         return prof
 
 
-def _six(x: object, name: str) -> np.ndarray:
+def _six(x: Any, name: str) -> np.ndarray:
     a = np.broadcast_to(np.asarray(x, dtype=float), (6,)).copy() if np.ndim(x) == 0 else \
         np.asarray(x, dtype=float)
     if a.shape != (6,) or not np.all(np.isfinite(a)):

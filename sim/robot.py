@@ -82,7 +82,7 @@ class SimRobot:
         if model.massless_links:
             raise ModelError(f"moving bodies without mass in {spec.urdf_path()}: "
                              f"{list(model.massless_links)}; give them an <inertial>")
-        self.client = pb.connect(pb.DIRECT)
+        self.client: int | None = pb.connect(pb.DIRECT)
         c = self.client
         try:
             pb.setGravity(*GRAVITY, physicsClientId=c)
@@ -260,7 +260,7 @@ class SimRobot:
     def close(self) -> None:
         if self.client is not None and pb.isConnected(self.client):
             pb.disconnect(self.client)
-        self.client = None  # type: ignore[assignment]
+        self.client = None
 
     def __del__(self) -> None:
         with contextlib.suppress(Exception):

@@ -96,6 +96,8 @@ class TrajectoryConfig(_Strict):
                 raise ValueError("cartesian waypoints are [x, y, z] positions")
         elif len({len(w) for w in self.waypoints}) != 1:
             raise ValueError("joint waypoints must all have the same length")
+        if self.times is None and self.segment_s is None:
+            raise ValueError("give `segment_s` or `times`")
         if self.times is not None:
             expected = len(self.waypoints) + (self.kind == "cartesian")
             if len(self.times) != expected:
