@@ -82,7 +82,9 @@ async def ensure_info(hub: ZenohHub, feed: RobotFeed, timeout_s: float = 2.0) ->
 @router.get("/health", tags=["meta"])
 def health(request: Request) -> dict[str, Any]:
     hub = _hub(request)
-    return {"ok": True, "robots": sorted(hub.robots()), "decode_errors": hub.decode_errors}
+    robots = hub.robots()
+    errors = hub.decode_errors + sum(f.decode_errors for f in robots.values())
+    return {"ok": True, "robots": sorted(robots), "decode_errors": errors}
 
 
 @router.get("/config", tags=["meta"])
@@ -186,6 +188,17 @@ def robot_traces_csv(request: Request, robot_id: str,
 @router.get("/stream/stats", tags=["meta"])
 def stream_stats(request: Request) -> dict[str, Any]:
     return request.app.state.broadcaster.stats()
+
+
+@router.get("/scene", tags=["meta"])
+def scene_stats(request: Request) -> dict[str, Any]:
+    """What the 3D view shows and how much its redraws cost."""
+    scene = request.app.state.scene
+    if scene is None:
+        return {"enabled": False}
+    return {"enabled": True, "robot": scene.robot_id, "frames": scene.frames,
+            "viewers": len(scene.server.get_clients()) if scene.server else 0,
+            "update_ms_mean": round(1e3 * scene.update_seconds / max(scene.frames, 1), 3)}
 
 
 @router.put("/scene", tags=["meta"])

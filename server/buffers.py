@@ -3,8 +3,9 @@
 A `TraceRing` is a fixed-capacity numpy ring with a monotonically increasing write counter:
 readers remember the counter they saw and ask for everything written since (`since`), which
 is how the WebSocket stream builds min/max envelopes that lose no spike to decimation.
-A `RobotFeed` holds one robot's rings, latest messages and alert history behind one lock, so
-Zenoh callbacks only parse and copy (they never call Zenoh and never touch the event loop).
+A `RobotFeed` holds one robot's index ring, latest messages and alert history behind one lock,
+so Zenoh callbacks only parse and copy (they never call Zenoh and never touch the event loop);
+1 kHz `state` / `truth` payloads are only stored, and parsed when somebody reads them.
 """
 
 from __future__ import annotations
@@ -16,6 +17,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from detector import wire
+from detector.errors import WireError
 
 #: seconds of 1 kHz history kept per robot
 DEFAULT_CAPACITY = 60_000
@@ -91,12 +95,13 @@ class RobotFeed:
     robot_id: str
     capacity: int = DEFAULT_CAPACITY
     lock: threading.Lock = field(default_factory=threading.Lock)
-    joint_names: list[str] = field(default_factory=list)
-    state: TraceRing | None = None  # stamp, position[n]
     index: TraceRing | None = None
     layout: IndexLayout | None = None
-    last_state: dict[str, Any] | None = None
-    last_truth: dict[str, Any] | None = None
+    # state and truth arrive at 1 kHz but only their newest sample is shown (3D view, ~30 Hz):
+    # keep the raw payload and parse it when read
+    _raw: dict[str, bytes] = field(default_factory=dict)
+    _parsed: dict[str, dict[str, Any] | None] = field(default_factory=dict)
+    decode_errors: int = 0
     last_index: dict[str, Any] | None = None
     status: dict[str, Any] | None = None
     info: dict[str, Any] | None = None
@@ -111,20 +116,36 @@ class RobotFeed:
         self.received[kind] = self.received.get(kind, 0) + 1
         self.last_seen = time.monotonic()
 
-    def on_state(self, msg: dict[str, Any]) -> None:
-        pos = msg.get("position") or []
+    def on_raw(self, kind: str, payload: bytes) -> None:
+        """Keep the newest payload of a lazily parsed topic ('state', 'truth')."""
         with self.lock:
-            if self.state is None or self.state.width != len(pos) + 1:
-                self.state = TraceRing(len(pos) + 1, self.capacity)
-            self.joint_names = list(msg.get("name") or self.joint_names)
-            self.state.append(np.concatenate(([_num(msg.get("stamp"))], _floats(pos, len(pos)))))
-            self.last_state = msg
-            self._touch("state")
+            self._raw[kind] = payload
+            self._touch(kind)
 
-    def on_truth(self, msg: dict[str, Any]) -> None:
-        with self.lock:
-            self.last_truth = msg
-            self._touch("truth")
+    def latest(self, kind: str) -> dict[str, Any] | None:
+        """The newest valid message of a lazily parsed topic (caller holds the lock)."""
+        raw = self._raw.pop(kind, None)
+        if raw is not None:
+            try:
+                obj = wire.loads(raw, kind)
+                wire.MESSAGES[kind].from_obj(obj)
+                self._parsed[kind] = obj
+            except WireError:
+                self.decode_errors += 1
+        return self._parsed.get(kind)
+
+    @property
+    def last_state(self) -> dict[str, Any] | None:
+        return self.latest("state")
+
+    @property
+    def last_truth(self) -> dict[str, Any] | None:
+        return self.latest("truth")
+
+    @property
+    def joint_names(self) -> list[str]:
+        state = self.latest("state")
+        return list(state["name"]) if state else []
 
     def on_index(self, msg: dict[str, Any]) -> None:
         n = len(msg.get("tau_ext") or [])

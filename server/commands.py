@@ -24,7 +24,9 @@ log = logging.getLogger(__name__)
 #: settings each dashboard command accepts as flags
 DASHBOARD_FIELDS = ("host", "port", "viser_port", "token", "zenoh_mode", "zenoh_connect",
                     "zenoh_listen", "zenoh_config", "zenoh_multicast", "prefix")
-DEMO_FIELDS = (*DASHBOARD_FIELDS, "robot", "robot_id", "scenario", "rate")
+# no zenoh_listen: each demo service listens on its own fixed port (settings.SERVICE_PORTS)
+DEMO_FIELDS = (*(f for f in DASHBOARD_FIELDS if f != "zenoh_listen"), "robot", "robot_id",
+               "scenario", "rate")
 STOP_GRACE_S = 5.0
 
 

@@ -32,10 +32,12 @@ COMMAND_VERBS = ("inject", "wrench", "error", "scenario", "pause", "reset", "thr
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
-#: 1 kHz topics are fully schema-checked on their first sample and every VALIDATE_EVERY-th
-#: after (detector.wire costs ~100 µs per index message); the others on every message. The
-#: unchecked samples still go through strict JSON parsing and numeric conversion.
-FAST_TOPICS = ("state", "index", "truth")
+#: 1 kHz topics whose newest payload is kept raw and parsed (and validated) only when read
+LAZY_TOPICS = ("state", "truth")
+#: `index` is parsed on every sample but schema-checked on its first and every
+#: VALIDATE_EVERY-th (detector.wire costs ~100 µs per index message); the others on every
+#: message. Unchecked samples still go through strict JSON parsing and numeric conversion.
+FAST_TOPICS = ("index",)
 VALIDATE_EVERY = 100
 
 
@@ -102,12 +104,16 @@ class ZenohHub:
     def _make_callback(self, topic: str) -> Callable[[zenoh.Sample], None]:
         base = len(self.prefix) + len("/robot/")
         fast = topic in FAST_TOPICS
+        lazy = topic in LAZY_TOPICS
         seen = [0]
 
         def callback(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             robot_id = key[base:].split("/", 1)[0]
             if not ROBOT_ID.match(robot_id):
+                return
+            if lazy:
+                self._feed_for(robot_id).on_raw(topic, sample.payload.to_bytes())
                 return
             validate = not fast or seen[0] % VALIDATE_EVERY == 0
             seen[0] += 1

@@ -225,6 +225,8 @@ class ArmScene:
             self._stop.wait(max(delay, 0.0))
 
     def _draw(self) -> None:
+        if self.server is None or not self.server.get_clients():
+            return  # nobody is looking: skip the 4-7 ms of update_cfg
         robot_id = self.robot_id
         feed = self.hub.feed(robot_id) if robot_id else None
         if feed is None:

@@ -94,8 +94,8 @@ def test_stream_rate_envelopes_and_every_alert():
         assert httpx.get(f"http://127.0.0.1:{vport}/").status_code == 200
         assert httpx.get(f"{server.url}/api/config").json()["scene_robot"] == "arm0"
         scene = app.state.scene
-        wait_until(lambda: scene.frames > 10, 5)
         assert scene._arm is not None and "lbr_iiwa_link_3" in scene._arm.highlights
+        assert scene.frames == 0  # nobody watches the 3D view: no redraws (see the e2e test)
 
 
 def test_robot_selection_over_the_socket():

@@ -16,7 +16,10 @@ const S = {
   rateWindow: [], alerts: [],
   data: null,
 };
-window.ngStats = { frames: 0, alerts: 0, renders: 0, lastFrameT: null };
+// counters for tests and the curious: frames received, alerts logged, chart redraws, and the
+// time from the last "Inject" click to the first collision alert logged after it [ms]
+window.ngStats = { frames: 0, alerts: 0, renders: 0, lastFrameT: null, injectToAlertMs: null };
+let injectClickedAt = null;
 
 const $ = (id) => document.getElementById(id);
 
@@ -191,6 +194,10 @@ function addAlerts(alerts) {
     for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
     tbody.insertBefore(tr, tbody.firstChild);
     window.ngStats.alerts++;
+    if (injectClickedAt !== null && a.level === "collision" && a.edge === "start") {
+      window.ngStats.injectToAlertMs = performance.now() - injectClickedAt;
+      injectClickedAt = null;
+    }
   }
   while (tbody.children.length > 300) tbody.removeChild(tbody.lastChild);
   if (S.alerts.length > 1000) S.alerts.splice(0, S.alerts.length - 1000);
@@ -306,6 +313,8 @@ function wireControls() {
   err.onchange = () => command("error", { percent: num("err") });
   $("inject-form").onsubmit = (ev) => {
     ev.preventDefault();
+    injectClickedAt = performance.now();
+    window.ngStats.injectToAlertMs = null;
     command("inject", {
       link: $("inj-link").value, shape: $("inj-shape").value,
       direction: [num("inj-dx"), num("inj-dy"), num("inj-dz")],
@@ -364,7 +373,9 @@ async function main() {
   S.cfg = await fetch("/api/config").then((r) => r.json());
   const frame = $("viser-frame");
   if (S.cfg.viser_port) {
-    frame.src = `${location.protocol}//${location.hostname}:${S.cfg.viser_port}/?hideViserLogo&darkMode`;
+    // ?dpr=0.5 on this page renders the 3D view at a fixed, lower resolution (weak machines)
+    const dpr = params.get("dpr") ? `&fixedDpr=${encodeURIComponent(params.get("dpr"))}` : "";
+    frame.src = `${location.protocol}//${location.hostname}:${S.cfg.viser_port}/?hideViserLogo&darkMode${dpr}`;
   } else { frame.hidden = true; $("viser-off").hidden = false; }
   $("click-hint").hidden = !S.cfg.click_to_push;
   $("auth-hint").textContent = S.cfg.auth_required ? "token required" : "loopback: no token needed";
