@@ -114,7 +114,7 @@ class Simulation:
         self.spec, self.model = load_robot(rc.urdf or rc.name, rc.ee_frame, rc.locked_joints)
         self.dt = scenario.dt
         mm = scenario.mismatch
-        self.mismatch = Mismatch(mm.mass_scale, _tup(mm.friction_viscous),
+        self.mismatch = Mismatch(mm.mass_scale, mm.inertia_scale, _tup(mm.friction_viscous),
                                  _tup(mm.friction_coulomb))
         self.robot = SimRobot(self.spec, self.model, self.dt, self.mismatch)
         if self.model.ee_frame not in self.robot.link_index:

@@ -40,7 +40,9 @@ class Mismatch:
     """Deliberate differences between the simulated arm and the detector's model (0 = none).
 
     mass_scale: every moving link's mass and inertia are multiplied by (1 + mass_scale) in
-    the simulation (e.g. 0.05 = the real arm is 5 % heavier than the model).
+    the simulation (e.g. 0.05 = the real arm is 5 % heavier than the model);
+    inertia_scale: the rotational inertias (about each link's CoM) are further multiplied by
+    (1 + inertia_scale).
     Joint friction on the link side of the torque sensor (the sensor does not see it; the
     detector sees it as part of τ_ext), scalars or one value per joint:
     friction_coulomb [Nm]: dry friction, simulated by PyBullet's velocity motor with target
@@ -51,11 +53,13 @@ class Mismatch:
     received τ_cmd − τ_friction).
     """
     mass_scale: float = 0.0
+    inertia_scale: float = 0.0
     friction_viscous: float | tuple[float, ...] = 0.0
     friction_coulomb: float | tuple[float, ...] = 0.0
 
     def is_zero(self) -> bool:
-        return (self.mass_scale == 0.0 and not np.any(self.friction_viscous)
+        return (self.mass_scale == 0.0 and self.inertia_scale == 0.0
+                and not np.any(self.friction_viscous)
                 and not np.any(self.friction_coulomb))
 
 
@@ -136,8 +140,12 @@ class SimRobot:
         c, b = self.client, self.body
         no_inertial = _links_without_inertial(urdf)
         scale = 1.0 + self.mismatch.mass_scale
+        i_scale = scale * (1.0 + self.mismatch.inertia_scale)
         if scale <= 0.0:
             raise ConfigError(f"mismatch.mass_scale must be > -1, got {self.mismatch.mass_scale}")
+        if i_scale <= 0.0:
+            raise ConfigError("mismatch.inertia_scale must be > -1, got "
+                              f"{self.mismatch.inertia_scale}")
         for name, j in self.link_index.items():
             pb.changeDynamics(b, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
                               physicsClientId=c)
@@ -146,10 +154,10 @@ class SimRobot:
             if name in no_inertial:  # PyBullet's 1 kg default vs Pinocchio's 0
                 pb.changeDynamics(b, j, mass=0.0, localInertiaDiagonal=[0.0, 0.0, 0.0],
                                   physicsClientId=c)
-            elif scale != 1.0 and self._moves(j):
+            elif (scale != 1.0 or i_scale != 1.0) and self._moves(j):
                 info = pb.getDynamicsInfo(b, j, physicsClientId=c)
                 pb.changeDynamics(b, j, mass=info[0] * scale,
-                                  localInertiaDiagonal=[x * scale for x in info[2]],
+                                  localInertiaDiagonal=[x * i_scale for x in info[2]],
                                   physicsClientId=c)
         self.links_without_inertial = tuple(sorted(no_inertial))
 

@@ -41,7 +41,7 @@ File format (every table but `trajectory` is optional; units SI, angles per `uni
     encoder_quantum = 0.0; velocity_noise_std = 0.0
 
     [mismatch]                  # simulated arm vs the detector's model; zero by default
-    mass_scale = 0.0; friction_viscous = 0.0; friction_coulomb = 0.0
+    mass_scale = 0.0; inertia_scale = 0.0; friction_viscous = 0.0; friction_coulomb = 0.0
 
     [controller]
     omega = 250.0; integral = true   # see sim.controller
@@ -149,6 +149,7 @@ class SensorConfig(_Strict):
 
 class MismatchConfig(_Strict):
     mass_scale: Annotated[float, Field(gt=-1)] = 0.0
+    inertia_scale: Annotated[float, Field(gt=-1)] = 0.0
     friction_viscous: NonNeg | list[NonNeg] = 0.0
     friction_coulomb: NonNeg | list[NonNeg] = 0.0
 

@@ -166,6 +166,12 @@ def test_mass_mismatch_changes_the_simulated_arm():
     robot.close()
     with pytest.raises(ConfigError, match="mass_scale"):
         SimRobot(spec, model, mismatch=Mismatch(mass_scale=-1.0))
+    # inertia only: gravity unchanged, M changed
+    robot = SimRobot(spec, model, mismatch=Mismatch(inertia_scale=0.5))
+    np.testing.assert_allclose(robot.pb_inverse_dynamics(q, 0 * q, 0 * q), model.gravity(q),
+                               atol=1e-9)
+    assert np.abs(robot.pb_mass_matrix(q) - model.mass_matrix(q)).max() > 1e-3
+    robot.close()
 
 
 def test_model_preset_matches_sim_model():

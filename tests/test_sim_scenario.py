@@ -66,6 +66,13 @@ def test_wrong_field_in_a_file_names_file_and_field(tmp_path):
         load_scenario(path)
     with pytest.raises(ConfigError, match="unknown scenario"):
         load_scenario("no_such_scenario")
+    yml = tmp_path / "bad.yaml"
+    yml.write_text("duration_s: 1.0\ntrajectory:\n  waypoints: [[0, 0, 0, 0, 0, 0, 0]]\n"
+                   "mismatch:\n  mass_scael: 0.1\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: mismatch\.mass_scael: unknown field"):
+        load_scenario(yml)
+    yml.write_text("duration_s: 1.0\ntrajectory:\n  waypoints: [[0, 0, 0, 0, 0, 0, 0]]\n")
+    assert load_scenario(yml).duration_s == 1.0
 
 
 def test_unknown_link_is_named():
