@@ -193,7 +193,9 @@ def router():
 def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path):
     session, endpoint = router
     doc = load_compose()
-    exe = Path(sys.executable).parent / entrypoint()[0]
+    # COMPOSE_TEST_BIN: another install's bin/ (e.g. a non-editable wheel install laid out
+    # like the image) to run the entrypoint from; default: this interpreter's venv
+    exe = Path(os.environ.get("COMPOSE_TEST_BIN") or Path(sys.executable).parent) / entrypoint()[0]
     assert exe.is_file(), f"{exe}: the console script of the installed package"
     http_port, viser_port = free_port(), free_port()
     base_env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
