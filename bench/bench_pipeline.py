@@ -147,7 +147,7 @@ def _echo(port: int) -> None:
     """Baseline peer: state-sized payload in (channel) → index-sized payload out (own thread)."""
     import zenoh
 
-    session = zenoh.open(_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    session = zenoh.open(_config(connect=[f"tcp/127.0.0.1:{port}"]))
     sub = session.declare_subscriber("echo/robot/*/state", zenoh.handlers.RingChannel(20000))
     pubs: dict[str, object] = {}
     pad = b" " * 400  # an index message is ~400 bytes longer than the seq prefix we keep
@@ -235,14 +235,15 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
     log_path = log_path or Path("/tmp/nullguard_bench_pipeline.log")
     payloads = _Payloads()
     result: dict = {"machine": machine(), "quick": quick, "rate_hz": 1000}
-    det_port, echo_port = _free_port(), _free_port()
+    det_port, bench_port = _free_port(), _free_port()
     with open(log_path, "w") as log:
+        # this process listens; the detector and the echo connect to it
+        session = zenoh.open(_config(listen=[f"tcp/127.0.0.1:{bench_port}"]))
         det = _start(["-m", "server.cli", "detect", "--zenoh-listen",
-                      f"tcp/127.0.0.1:{det_port}", "--zenoh-connect", "", "--prefix", "bench",
+                      f"tcp/127.0.0.1:{det_port}", "--zenoh-connect",
+                      f"tcp/127.0.0.1:{bench_port}", "--prefix", "bench",
                       "--no-zenoh-multicast", "--status-period", "0.5"], log)
-        echo = _start(["-m", "bench.bench_pipeline", "--echo", str(echo_port)], log)
-        session = zenoh.open(_config(connect=[f"tcp/127.0.0.1:{det_port}",
-                                              f"tcp/127.0.0.1:{echo_port}"]))
+        echo = _start(["-m", "bench.bench_pipeline", "--echo", str(bench_port)], log)
         try:
             _wait_alive(session, "bench/service/detector")
             _wait_alive(session, "echo/service/echo")
@@ -267,9 +268,16 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
                 robots = [f"cap{i}" for i in range(n)]
                 while status_sub.try_recv() is not None:
                     pass
+                # warm-up: 50 samples each, so that every robot has its detector (model
+                # resolution buffers the first samples) before the timed run
+                _run_stream(session, robots, 0.05, payloads, "bench/robot/*/index",
+                            lambda r: f"bench/robot/{r}/state")
+                time.sleep(1.0)
+                while status_sub.try_recv() is not None:
+                    pass
                 t_pub, t_recv = _run_stream(session, robots, level_s, payloads,
                                             "bench/robot/*/index",
-                                            lambda r: f"bench/robot/{r}/state")
+                                            lambda r: f"bench/robot/{r}/state", seq0=50)
                 time.sleep(0.6)
                 lagging, dropped = False, 0
                 for s in iter(status_sub.try_recv, None):
@@ -278,7 +286,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
                         continue
                     st = wire.Status.from_json(s.payload.to_bytes())
                     lagging |= st.lagging
-                    dropped = max(dropped, st.dropped)
+                    dropped = max(dropped, st.dropped)  # totals; the warm-up drops none
                 lat = _latency(t_pub, t_recv, 500)
                 ok = (lat["lost"] == 0 and not lagging and dropped == 0
                       and lat.get("p99_ms", 1e9) < SUSTAIN_P99_S * 1e3)
