@@ -247,12 +247,18 @@ class DetectorService:
             self._ratelog(robot_id, reason, str(exc))
             return
         if st.detector is None:
-            st.pending.append((msg, t_recv))
             now = time.monotonic()
-            if not st.resolving and (st.failed_at is None or now - st.failed_at > RETRY_INFO_S):
+            if not st.resolving and st.failed_at is not None \
+                    and now - st.failed_at < RETRY_INFO_S:
+                st.count_invalid("model", st.last_error or "no model for this robot")
+                return
+            if not st.resolving:
                 st.resolving = True
                 threading.Thread(target=self._resolve, args=(robot_id, msg.name),
                                  name=f"resolve-{robot_id}", daemon=True).start()
+            if len(st.pending) == PENDING_CAPACITY:  # the oldest is pushed out: say so
+                st.count_invalid("model", "sample buffer full while the model is resolved")
+            st.pending.append((msg, t_recv))
             return
         self._process(st, msg, t_recv)
 
