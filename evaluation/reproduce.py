@@ -79,7 +79,11 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
     recs["cal_task_f"] = sim.run_scenario(without_collisions(scf), seed=cal_seed,
                                           error_percent=level)
     if level == 0.0:  # Fig. 5's dotted line: the same run without collisions, same seed
-        recs["nocoll"] = sim.run_scenario(without_collisions(sc), seed=seed, error_percent=0.0)
+        s = sc.sensors
+        noise_free = s.velocity_noise_std == 0 and not np.any(np.asarray(s.tau_noise_std))
+        # the seed only drives sensor noise: a noise-free run is the same for every seed
+        recs["nocoll"] = recs["cal_task"] if noise_free else sim.run_scenario(
+            without_collisions(sc), seed=seed, error_percent=0.0)
     model = model_for(sc.robot.name)
     iv = intervals(recs["test"])
 

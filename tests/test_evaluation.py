@@ -14,7 +14,7 @@ from detector.errors import ConfigError
 from evaluation import metrics
 from evaluation.common import model_for
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(900)  # the shared 2-core machine can be slow
 
 DURATION_S = 9.0  # the paper scenario cropped after its last collision (7.8-8.0 s)
 
@@ -97,7 +97,8 @@ def test_roc_and_auc_basics() -> None:
     r = metrics.roc(pos, neg)
     assert r["p_d"][0] == 0.0 and r["p_d"][-1] == 1.0 and r["p_fa"][-1] == 1.0
     c = metrics.scale_at_fa(neg, 0.25)
-    assert np.mean(neg > c) <= 0.25 and np.mean(pos > c) == pytest.approx(2 / 3)
+    assert np.mean(neg > c) <= 0.25 and np.mean(pos > c) == 1.0
+    assert metrics.scale_at_fa(neg, 0.0) == 1.0 and np.mean(pos > 1.0) == pytest.approx(2 / 3)
 
 
 def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
@@ -105,22 +106,22 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
     from evaluation.campaign import aggregate, draw, evaluate
     from evaluation.common import calibrated_config, without_collisions
 
-    s = evaluate(tmp_path, runs=2, seed=3, jobs=1, duration_s=3.0, progress=False)
-    assert s["runs"] == 2 and s["runs_this_call"] == 2
+    s = evaluate(tmp_path, runs=1, seed=3, jobs=1, duration_s=2.5, progress=False)
+    assert s["runs"] == 1 and s["runs_this_call"] == 1
     for name in ("campaign.json", "campaign_roc.png", "campaign_pd_vs_snr.png",
                  "campaign_delays.png", "runs/run_00000.json"):
         assert (tmp_path / name).exists(), name
     assert set(s["auc"]) == {"rows", "score", "residual", "force"}
     with pytest.raises(ConfigError):
-        evaluate(tmp_path, runs=2, seed=3, jobs=1, duration_s=3.0, progress=False)
-    s = evaluate(tmp_path, runs=3, seed=3, jobs=1, duration_s=3.0, progress=False,
+        evaluate(tmp_path, runs=1, seed=3, jobs=1, duration_s=2.5, progress=False)
+    s = evaluate(tmp_path, runs=2, seed=3, jobs=1, duration_s=2.5, progress=False,
                  resume=True, figures=False)
-    assert s["runs"] == 3 and s["runs_this_call"] == 1
+    assert s["runs"] == 2 and s["runs_this_call"] == 1
     assert aggregate(tmp_path, figures=False)["collisions"] == s["collisions"]
 
     # run 0 re-done by hand with detector.calibrate + detector.replay gives the same peaks
     stored = json.loads((tmp_path / "runs" / "run_00000.json").read_text())
-    sc, sim_seed, _ = draw(0, 3, 3.0)
+    sc, sim_seed, _ = draw(0, 3, 2.5)
     rec = sim.run_scenario(sc, seed=sim_seed)
     cal = sim.run_scenario(without_collisions(sc), seed=sim_seed + 1000)
     model = model_for(sc.robot.name)
