@@ -4,6 +4,7 @@ the status topic. Real Zenoh on loopback (explicit endpoints, no multicast), no 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -204,6 +205,30 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
         [(e.level, e.edge, e.stamp) for e in ref.events]
     lat = np.array([m.latency.e2e_s for m in index])
     assert np.all(lat > 0) and np.all(np.array([m.latency.compute_s for m in index]) > 0)
+
+    # commands and the detector's own queryable: thresholds change at once, info/detector
+    # reports them
+    session.put(KEYS.cmd("good", "thresholds"), b'{"score": 7.5, "rows": [0.3]}')
+    session.put(KEYS.cmd("good", "thresholds"), b'{"score": "high"}')  # rejected, logged
+    q_end = traj.q[-1]
+    rest = wire.State(0.0, 0, traj.names, q_end, np.zeros(iiwa.n), iiwa.gravity(q_end))
+    t_start = time.perf_counter() + 0.2
+    for k in range(T, T + 300):  # the arm now holds its last pose
+        pace(t_start, k - T)
+        pubs["good"].put(dataclasses.replace(rest, stamp=stamp0 + k * 1e-3, seq=k).to_json())
+    more = wait_until(lambda: [m for m in (wire.Index.from_json(x.payload.to_bytes())
+                                           for x in drain(subs["index"])) if m.seq >= T + 250],
+                      10, what="index after the thresholds command")
+    assert more[-1].threshold.score == 7.5
+    np.testing.assert_array_equal(more[-1].threshold.rows, np.full(iiwa.n, 0.3))
+    replies = list(session.get(KEYS.detector_info("*"), timeout=5.0))
+    infos = {KEYS.parse(r.ok.key_expr)[0]: wire.DetectorInfo.from_json(r.ok.payload.to_bytes())
+             for r in replies if r.ok is not None}
+    assert set(infos) == {"good", "bad"}  # the ghost has no detector
+    assert infos["good"].source == "info" and infos["bad"].source == "preset"
+    assert infos["good"].config["score_threshold"] == 7.5
+    assert infos["good"].config["auto_reset_s"] == CONFIG["auto_reset_s"]
+    assert infos["bad"].config["score_threshold"] == DetectorConfig().score_threshold
     for sub in subs.values():
         sub.undeclare()
     for p in pubs.values():
