@@ -140,6 +140,7 @@ class ArmScene:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._last_seq: Any = None
+        self._hit_link: str | None = None
         self.frames = 0
         self.update_seconds = 0.0
 
@@ -244,10 +245,14 @@ class ArmScene:
                 self._last_seq = state.get("seq", state.get("stamp"))
                 arm.set_q(list(state.get("name") or []), list(state.get("position") or []))
             self._draw_forces(arm, truth)
-            hit = None
-            if alert is not None:
-                hit = alert.get("link") or ((truth or {}).get("collision") or {}).get("link")
-            arm.highlight(hit)
+            # the detector may not know the link (alert.link null): in simulation the truth
+            # names it; remember it for as long as the (possibly latched) alert lasts
+            if alert is None:
+                self._hit_link = None
+            else:
+                truth_link = ((truth or {}).get("collision") or {}).get("link")
+                self._hit_link = alert.get("link") or truth_link or self._hit_link
+            arm.highlight(self._hit_link)
         self.frames += 1
         self.update_seconds += time.perf_counter() - t0
 

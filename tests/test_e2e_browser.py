@@ -169,7 +169,12 @@ def _drive(page) -> None:
     assert rows.count() > n0
     row = rows.first.inner_text()
     assert "collision" in row and "start" in row
-    page.wait_for_timeout(400)  # let the 3D view and the traces show the event
+    page.wait_for_timeout(600)  # let the 3D view and the traces show the event
+    page.click("#pause-view")  # freeze the charts on it (and check pause / scroll back)
+    assert page.locator("#scrollback").is_visible()
+    frozen = page.evaluate("window.ngStats.renders")
+    page.wait_for_timeout(300)
+    assert page.evaluate("window.ngStats.renders") <= frozen + 1
     page.screenshot(path=str(ARTIFACTS / "e2e_dashboard.png"), timeout=60_000)
     print(f"inject -> alert in the log: {elapsed_ms:.0f} ms")
     assert elapsed_ms < 1000, f"alert took {elapsed_ms:.0f} ms to reach the log"

@@ -259,3 +259,18 @@ def test_settings_have_no_default_token():
     s = Settings()
     assert s.token is None and s.host == "127.0.0.1" and s.port == 8000
     assert json.loads(Settings(viser_port=9001).model_dump_json())["viser_port"] == 9001
+
+
+def test_garbage_on_the_wire_is_counted_and_dropped(stack):
+    url, robot, _ = stack
+    before = httpx.get(f"{url}/api/health").json()["decode_errors"]
+    n_before = httpx.get(f"{url}/api/robots/arm0/alerts").json()
+    for topic, payload in [("index", b"{not json"), ("index", b'{"tau_ext": "x", "s": []}'),
+                           ("alert", b'{"schema_version": 1, "level": "boom"}'),
+                           ("state", b"NaN"), ("status", b"[]")]:
+        robot.pubs[topic].put(payload)
+    robot.sample()  # a good sample after the bad state: the lazy state parse keeps it
+    wait_until(lambda: httpx.get(f"{url}/api/health").json()["decode_errors"] >= before + 4, 5)
+    assert httpx.get(f"{url}/api/robots/arm0/alerts").json() == n_before
+    status = httpx.get(f"{url}/api/robots/arm0/status")
+    assert status.status_code == 200 and status.json()["score"] is not None

@@ -173,9 +173,13 @@ function pushFrame(f) {
   const a = f.active_alert;
   const alarm = $("alarm");
   if (a) {
+    // the detector may not name the link; in simulation the ground truth does
+    const truthLink = f.truth_collision && f.truth_collision.link;
+    S.hitLink = a.link || truthLink || S.hitLink;
+    const where = a.link ? ` · ${a.link}` : S.hitLink ? ` · ${S.hitLink} (sim truth)` : "";
     alarm.hidden = false;
-    alarm.textContent = `COLLISION${a.link ? " · " + a.link : ""}${a.rule ? " · " + a.rule : ""}`;
-  } else alarm.hidden = true;
+    alarm.textContent = `COLLISION${where}${a.rule ? " · rule " + a.rule : ""}`;
+  } else { alarm.hidden = true; S.hitLink = null; }
   if (!S.thresholdsFilled && (f.threshold != null || f.rows_threshold)) {
     if (f.threshold != null) $("thr-score").value = (+f.threshold).toFixed(2);
     if (f.rows_threshold && f.rows_threshold.length) $("thr-rows").value = (+f.rows_threshold[0]).toFixed(2);
