@@ -74,8 +74,6 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
                    "--no-zenoh-multicast", "--wait-detector", "30",
                    "--max-steps", str(STEPS)], tmp / "sim.log")
     started.append(sim)
-    wait_until(lambda: not sim.alive(), 120, 0.2, what="the sim to play the scenario")
-    assert sim.proc.returncode == 0, sim.log()[-3000:]
 
     states: dict[int, wire.State] = {}
     index: dict[int, wire.Index] = {}
@@ -93,6 +91,16 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
         truth.extend(wire.Truth.from_json(s.payload.to_bytes()) for s in drain(subs["truth"]))
         return STEPS - 1 in index
 
+    # a command through Zenoh, mapped onto the live simulator: one more collision, at ~2 s
+    wait_until(lambda: collect() or max(states, default=0) >= 2000, 60, 0.05,
+               what="2 s of the scenario")
+    session.put(KEYS.cmd("arm0", "inject"), wire.Inject(
+        "lbr_iiwa_link_4", np.zeros(3), np.array([0.0, 80.0, 0.0]), 0.2).to_json())
+    session.put(KEYS.cmd("arm0", "inject"), b'{"link": "no_such_link", "point": [0, 0, 0], '
+                b'"force": [1, 0, 0], "duration": 0.1}')  # rejected by the sim, logged
+    wait_until(lambda: not sim.alive(), 120, 0.2, what="the sim to play the scenario")
+    assert sim.proc.returncode == 0, sim.log()[-3000:]
+    assert "cmd/inject rejected" in sim.log()
     wait_until(collect, 30, 0.1, what="the index of the last sample")
     collect()
     assert det.stop() == 0, "detector did not exit cleanly on SIGTERM"
@@ -121,11 +129,16 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
             w = by_id.setdefault(tr.collision.id, [tr.seq, tr.seq])
             w[0], w[1] = min(w[0], tr.seq), max(w[1], tr.seq)
     windows = sorted(by_id.values())
+    injected = by_id.pop(3, None)  # ids 0-2: the scenario's; 3: the injected one
+    assert injected is not None and 2000 < injected[0] < 5000, by_id
+    assert {tr.collision.link for tr in truth if tr.collision and tr.collision.id == 3} == \
+        {"lbr_iiwa_link_4"}
+    windows = sorted(by_id.values())
     assert len(windows) == 3, windows
     starts = [a.seq for a in alerts if a.level == "collision" and a.edge == "start"]
     hits = [w for w in windows if any(w[0] <= s <= w[1] + 50 for s in starts)]
     assert len(hits) >= 2, (windows, starts)
-    assert all(any(w[0] <= s <= w[1] + 50 for w in windows) for s in starts), \
+    assert all(any(w[0] <= s <= w[1] + 50 for w in [*windows, injected]) for s in starts), \
         "a collision alert outside every true collision (false alarm)"
     wait_until(lambda: not listen.alive(), 20, 0.1, what="nullguard listen to print 6 alerts")
     printed = [line for line in listen.log().splitlines() if " ALERT " in line]
