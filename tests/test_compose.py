@@ -286,5 +286,5 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path)
         for sub in (alerts, index, truth):
             sub.undeclare()
     for name, p in procs.items():  # clean exit on SIGTERM, as `docker stop` sends it
-        assert p.returncode in (0, -signal.SIGTERM), (
+        assert p.returncode == 0, (
             f"{name} exit code {p.returncode}:\n{(tmp_path / f'{name}.log').read_text()[-2000:]}")
