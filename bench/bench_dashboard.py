@@ -43,7 +43,7 @@ async def _client(url: str, start: float, stop: float) -> dict[str, Any]:
     frames = 0
     samples = 0
     ordinals: list[int] = []
-    latencies: list[float] = []
+    latencies: list[tuple[float, float]] = []  # (from publish, from server receipt) [s]
     async with websockets.connect(url, max_size=None) as ws:
         while (now := time.time()) < stop:
             try:
@@ -96,7 +96,8 @@ def run(quick: bool = False, clients: int = CLIENTS, seconds: float | None = Non
 
         wait_until(up, 30)
         if server.poll() is not None:
-            raise RuntimeError(f"dashboard did not start: {server.stderr.read()}")
+            err = server.stderr.read() if server.stderr else ""
+            raise RuntimeError(f"dashboard did not start: {err}")
         robot = subprocess.Popen(
             [sys.executable, "-m", "server.testing", "--connect", listen, "--seconds",
              str(WARMUP_S + seconds + 1.0), "--rate", str(INPUT_HZ), "--alert-every",

@@ -125,7 +125,8 @@ def urdf_links(path: str) -> list[str]:
         child = joint.find("child")
         if child is not None and joint.get("type") != "fixed":
             moving.add(child.get("link"))
-    return [link.get("name") for link in root.iter("link") if link.get("name") in moving]
+    return [name for link in root.iter("link")
+            if (name := link.get("name")) is not None and name in moving]
 
 
 @router.get("/robots/{robot_id}/status", tags=["robots"])

@@ -274,3 +274,10 @@ def test_garbage_on_the_wire_is_counted_and_dropped(stack):
     assert httpx.get(f"{url}/api/robots/arm0/alerts").json() == n_before
     status = httpx.get(f"{url}/api/robots/arm0/status")
     assert status.status_code == 200 and status.json()["score"] is not None
+
+
+def test_public_names_resolve():
+    import server
+
+    for name in server.__all__:
+        assert getattr(server, name) is not None, name
