@@ -8,9 +8,16 @@ Everything is drawn from `numpy.random.default_rng(seed)`, so a seed gives the s
 - wrench: per-axis sinusoids with amplitudes uniform in [0, max_force] N / [0, max_moment]
   Nm, periods uniform in [1.5, 6] s, random phases;
 - collisions: `n_collisions` that do not overlap (at least `gap_s` apart), each on a random
-  moving link except the end-effector's, at a random point within `point_radius` [m] of the
-  link frame origin, with a force of magnitude uniform in `force_range` [N] along a uniformly
-  random direction, duration uniform in `duration_range` [s] and a random shape.
+  link that moves and is not carried by the end-effector's joint (a push on the hand or the
+  fingers is an end-effector contact, invisible to the null-space index by construction), at
+  a random point within `point_radius` [m] of the link frame origin, with a force of
+  magnitude uniform in `force_range` [N] along a uniformly random direction, duration uniform
+  in `duration_range` [s] and a random shape.
+
+Feasibility (so that the arm can keep tracking, e.g. the Panda's wrist is rated 12 Nm): along
+the planned trajectory the wrench amplitudes are scaled down until Σ_j |J_eᵀ|_ij A_j stays
+within `wrench_effort_fraction` of each joint's effort limit, and each collision force until
+|J_cᵀ F_c| stays within `collision_effort_fraction` of it at the collision's start and end.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import numpy as np
 
 from .robot import load_robot
 from .scenario import Scenario, parse_scenario
+from .trajectory import QuinticTrajectory
 
 
 def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
@@ -28,6 +36,7 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
                     duration_range: tuple[float, float] = (0.1, 0.4), gap_s: float = 0.5,
                     point_radius: float = 0.05, max_step: float = 0.5, margin: float = 0.15,
                     error_percent: float = 0.0, torque_range: list[float] | None = None,
+                    wrench_effort_fraction: float = 0.3, collision_effort_fraction: float = 0.4,
                     ) -> Scenario:
     """A valid random scenario (see the module docstring); `seed` reproduces it."""
     rng = np.random.default_rng(seed)
@@ -39,14 +48,21 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
     W = [rng.uniform(lo_m, hi_m)]
     for _ in range(K):
         W.append(np.clip(W[-1] + rng.uniform(-max_step, max_step, model.n), lo_m, hi_m))
+    traj = QuinticTrajectory(segment_s * np.arange(len(W)), np.array(W))
+    effort = np.asarray(model.effort_limit)
     amp = np.concatenate([rng.uniform(0, max_force, 3), rng.uniform(0, max_moment, 3)])
+    worst = max(float(np.max(np.abs(model.frame_jacobian(traj.sample(t)[0]).T) @ amp / effort))
+                for t in np.arange(0.0, duration_s, 0.1))
+    if worst > wrench_effort_fraction:
+        amp *= wrench_effort_fraction / worst
     wrench = {"kind": "sinusoid", "amplitude": amp.tolist(),
               "period": rng.uniform(1.5, 6.0, 6).tolist(),
               "phase": rng.uniform(0, 2 * np.pi, 6).tolist()}
-    # Links that move with the arm and are not the end-effector itself.
-    base = model.link_names[0]
-    links = [name for name in model.link_names if name not in (base, model.ee_frame)
-             and not np.allclose(model.frame_jacobian(W[0], name), 0.0)]
+    # Links that move with the arm and are not carried by the end-effector's joint.
+    frames = model.model.frames
+    ee_joint = frames[model.frame_id(model.ee_frame)].parentJoint
+    links = [name for name in model.link_names
+             if frames[model.frame_id(name)].parentJoint not in (0, ee_joint)]
     collisions = []
     t = 0.5 + rng.uniform(0, 1.0)
     for _ in range(n_collisions):
@@ -57,10 +73,15 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
         d /= np.linalg.norm(d)
         p = rng.standard_normal(3)
         p *= point_radius * rng.uniform() ** (1 / 3) / np.linalg.norm(p)
+        link = links[int(rng.integers(len(links)))]
+        force = d * rng.uniform(*force_range)
+        worst = max(float(np.max(np.abs(model.point_jacobian(traj.sample(tc)[0], link, p).T
+                                        @ force) / effort)) for tc in (t, t + dur))
+        if worst > collision_effort_fraction:
+            force *= collision_effort_fraction / worst
         collisions.append({
-            "link": links[int(rng.integers(len(links)))], "point": p.tolist(),
-            "force": (d * rng.uniform(*force_range)).tolist(), "start": round(float(t), 3),
-            "duration": round(dur, 3),
+            "link": link, "point": p.tolist(), "force": force.tolist(),
+            "start": round(float(t), 3), "duration": round(dur, 3),
             "shape": ("rect", "ramp", "half_sine")[int(rng.integers(3))]})
         t += dur + gap_s + rng.uniform(0, (duration_s - t) / max(n_collisions, 1))
     data = {

@@ -275,3 +275,13 @@ def test_band_limited_paper_error_keeps_its_marginal_and_is_correlated():
     g = SensorModel(R, error_percent=10.0, error_dist="gaussian", error_bandwidth_hz=50.0)
     e = np.array([g.measure(rngs, z, z, z)[2] for _ in range(20000)])
     np.testing.assert_allclose(e.std(axis=0), 10.0, rtol=0.1)
+
+
+def test_random_panda_scenario_is_feasible_and_avoids_the_hand():
+    sc = random_scenario(3, robot="panda", duration_s=6.0)
+    hand = {"panda_link7", "panda_link8", "panda_hand", "panda_leftfinger",
+            "panda_rightfinger", "panda_grasptarget"}
+    assert sc.collisions and not {c.link for c in sc.collisions} & hand
+    rec = run_scenario(sc, seed=0)
+    assert np.degrees(rec.tracking_error()).max() < 2.0
+    assert np.all(np.abs(rec.tau_cmd) < np.asarray(rec.metadata["effort"]))
