@@ -14,7 +14,8 @@ Conventions, the same for every rule and every table / figure:
   observer's tail right after a collision is thus not counted). A collision that starts
   while an earlier alarm is still active and raises no alarm of its own is *masked*
   (counted as missed: the rule cannot tell it apart). We also report the share of
-  collision-free time spent in alarm.
+  collision-free time spent in alarm (leaving out each window plus `HOLD_S`, during which
+  a true alarm is still held).
 - For ROC curves the threshold is scaled by c (alarm when ρ > c): a collision's peak is the
   largest debounced ρ (min over `debounce` consecutive samples) within its window; the
   collision-free time is cut into `SEGMENT_S` = 1 s segments, each one negative with the
@@ -107,7 +108,7 @@ def outcome(t: np.ndarray, ratio: np.ndarray, intervals: list[tuple[float, float
         k = int(np.searchsorted(t, a))
         masked.append(not hit.size and k > 0 and bool(active[k - 1]))
         inside |= (on >= a) & (on <= b)
-        free &= ~((t >= a) & (t <= b))
+        free &= ~((t >= a) & (t <= b + HOLD_S))  # an alarm of the collision holds HOLD_S
     fa = on[~inside]
     share = float(active[free].mean()) if free.any() else 0.0
     return Outcome(tuple(det), tuple(delay), tuple(masked), tuple(float(x) for x in fa), share)
