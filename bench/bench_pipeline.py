@@ -62,10 +62,13 @@ class _Payloads:
         self.head = '{"schema_version":1,"stamp":%.6f,"seq":%d,"name":' + names
         self.tails = []
         g = model.gravity(q0)
+        zero = [0.0] * model.n
         for _ in range(n_steps):  # at rest, with sensor noise well below the thresholds
             q = q0
             tau = g + rng.normal(0, 0.002, model.n)
-            self.tails.append(f',"position":{json.dumps(q.tolist())},"velocity":{json.dumps(rng.normal(0, 1e-3, model.n).tolist())},"effort":{json.dumps(tau.tolist())}}}')
+            self.tails.append(
+                f',"position":{json.dumps(q.tolist())},"velocity":{json.dumps(zero)},'
+                f'"effort":{json.dumps(tau.tolist())}}}')
 
     def state(self, stamp: float, seq: int) -> bytes:
         return ((self.head % (stamp, seq)) + self.tails[seq % len(self.tails)]).encode()
@@ -223,6 +226,40 @@ def _statuses(session, prefix: str):
                                       zenoh.handlers.FifoChannel(10000))
 
 
+def service_throughput(n: int = 5000) -> dict:
+    """Samples/s through the detector service's whole per-sample path (decode, checks,
+    Detector.step, encode, Zenoh put) in this process, one robot, no pacing: the CPU bound on
+    how many 1 kHz robots one detector process can serve (scheduling noise aside)."""
+    import zenoh
+
+    from detector.service import DetectorService
+    from detector.settings import load
+
+    payloads = _Payloads()
+    session = zenoh.open(_config())
+    try:
+        svc = DetectorService(load(robot="iiwa", lag_after=1e9, prefix="tp"), session=session)
+        stamp0 = time.time()
+        svc._on_state("tp0", payloads.state(stamp0, 0), time.time())
+        deadline = time.monotonic() + 30
+        while svc.streams["tp0"].detector is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+            svc._drain_control()
+        data = [payloads.state(stamp0 + k * 1e-3, k) for k in range(1, n + 1)]
+        clock = time.perf_counter
+        per = np.empty(n)
+        for k, p in enumerate(data):
+            t0 = clock()
+            svc._on_state("tp0", p, time.time())
+            per[k] = clock() - t0
+        svc.stop()
+    finally:
+        session.close()
+    total = float(per.sum())
+    return {"samples": n, "samples_per_s": n / total, "per_sample_us": percentiles(per),
+            "robots_at_1khz_bound": int(n / total // 1000)}
+
+
 def run(quick: bool = False, log_path: Path | None = None) -> dict:
     import zenoh
 
@@ -307,6 +344,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
             _stop(echo)
             _stop(det)
     result["detector_exit_code"] = det.returncode
+    result["service_throughput"] = service_throughput(2000 if quick else 10000)
     return result
 
 
@@ -326,6 +364,9 @@ def main() -> None:
     print(f"raw round trip p50 {b['p50_ms']:.3f} ms  p99 {b['p99_ms']:.3f} ms  "
           f"max {b['max_ms']:.3f} ms")
     print(f"robots at 1 kHz sustained by one detector: {res['robots_sustained']}")
+    tp = res["service_throughput"]
+    print(f"service per-sample path: {tp['per_sample_us']['p50']:.0f} µs p50, "
+          f"{tp['samples_per_s']:.0f} samples/s → CPU bound {tp['robots_at_1khz_bound']} robots")
     if args.out:
         save(res, args.out)
     print(json.dumps(res, indent=1, default=float))

@@ -311,7 +311,8 @@ class Message:
         if type(obj) is not dict:
             raise WireError(f"{path}: expected a JSON object, got {_type_name(obj)}")
         fields = cls._wire_fields()
-        values = dict(cls.__dict__.get("_defaults_cache") or cls._cache_defaults())
+        cached = cls.__dict__.get("_defaults_cache")
+        values = dict(cls._cache_defaults() if cached is None else cached)
         for name, conv, required in fields:
             if name in obj:
                 values[name] = conv.decode(obj[name], f"{path}.{name}")
@@ -334,7 +335,8 @@ class Message:
         """Build a message from trusted values without dataclass __init__ (hot path of the
         services: a frozen __init__ sets each field through object.__setattr__). Missing
         fields take their defaults; no validation (encoding still rejects NaN / inf)."""
-        d = dict(cls.__dict__.get("_defaults_cache") or cls._cache_defaults())
+        cached = cls.__dict__.get("_defaults_cache")
+        d = dict(cls._cache_defaults() if cached is None else cached)
         d.update(values)
         msg = object.__new__(cls)
         msg.__dict__.update(d)
