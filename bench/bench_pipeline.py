@@ -260,6 +260,19 @@ def service_throughput(n: int = 5000) -> dict:
             "robots_at_1khz_bound": int(n / total // 1000)}
 
 
+def cpu_reference_ms(repeats: int = 5) -> float:
+    """Best-of wall time [ms] of a fixed pure-Python loop: how much CPU this process got
+    (≈ 25–40 ms on an idle core of this class; higher when the machine is shared)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        acc = 0
+        for i in range(1_000_000):
+            acc += i & 7
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
+
+
 def run(quick: bool = False, log_path: Path | None = None) -> dict:
     import zenoh
 
@@ -271,7 +284,8 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
     level_s = 2.0 if quick else 4.0
     log_path = log_path or Path("/tmp/nullguard_bench_pipeline.log")
     payloads = _Payloads()
-    result: dict = {"machine": machine(), "quick": quick, "rate_hz": 1000}
+    result: dict = {"machine": machine(), "quick": quick, "rate_hz": 1000,
+                    "cpu_reference_ms_before": cpu_reference_ms()}
     det_port, bench_port = _free_port(), _free_port()
     with open(log_path, "w") as log:
         # this process listens; the detector and the echo connect to it
@@ -345,6 +359,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
             _stop(det)
     result["detector_exit_code"] = det.returncode
     result["service_throughput"] = service_throughput(2000 if quick else 10000)
+    result["cpu_reference_ms_after"] = cpu_reference_ms()
     return result
 
 
