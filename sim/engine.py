@@ -153,6 +153,7 @@ class Simulation:
                                     TrackerGains(_tup(cc.omega), cc.integral))
         self.wrench_override: np.ndarray | None = None
         self._ee_id = self.model.frame_id(self.model.ee_frame)
+        self._frame_ids: dict[str, int] = {}
         self._zeros = np.zeros(self.model.n)
         self._zeros.setflags(write=False)
         # Per-step lookup tables of the scenario's trajectory and wrench (the first
@@ -162,7 +163,7 @@ class Simulation:
             self.dt, self._n_table)
         self._tab_F = np.array([self.wrench(i * self.dt) for i in range(self._n_table)])
         self._tab_F.setflags(write=False)
-        self._tab_has_F: list[bool] = [bool(np.any(row)) for row in self._tab_F]
+        self._tab_has_F: list[bool] = np.asarray(self._tab_F.any(axis=1)).tolist()
         self.reset()
 
     def check_link(self, link: str, field: str = "link") -> None:
@@ -257,7 +258,7 @@ class Simulation:
             p_world = pos + R @ p_link
             if f > 0.0:
                 robot.apply_force(col.link, p_world, force)
-                tau_c = tau_c + model.point_jacobian(q, col.link, p_link).T @ force
+                tau_c = tau_c + self._point_jacobian(q, col.link, p_link).T @ force
             if active < 0:
                 active, F_c, point = cid, force, p_world
         q_m, dq_m, tau_m = self.sensors.measure(self.rngs, q, dq, tau_cmd)
@@ -272,6 +273,18 @@ class Simulation:
                         F_c, active, point, q, dq, q_d, tau_f)
         self.k += 1
         return sample
+
+    def _point_jacobian(self, q: np.ndarray, link: str, p_link: np.ndarray) -> np.ndarray:
+        """`RobotModel.point_jacobian` without its input checks (hot path, inputs known)."""
+        model = self.model
+        fid = self._frame_ids.get(link)
+        if fid is None:
+            fid = self._frame_ids[link] = model.frame_id(link)
+        J6 = pin.computeFrameJacobian(model.model, model.data, q, fid,
+                                      pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        r = model.data.oMf[fid].rotation @ p_link
+        skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+        return J6[:3] - skew @ J6[3:]
 
     def metadata(self) -> dict:
         m = self.model
