@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -152,7 +153,7 @@ def _echo(port: int) -> None:
 
     session = zenoh.open(_config(connect=[f"tcp/127.0.0.1:{port}"]))
     sub = session.declare_subscriber("echo/robot/*/state", zenoh.handlers.RingChannel(20000))
-    pubs: dict[str, object] = {}
+    pubs: dict[str, Any] = {}
     pad = b" " * 400  # an index message is ~400 bytes longer than the seq prefix we keep
     token = session.liveliness().declare_token("echo/service/echo")
     def work():
@@ -176,7 +177,7 @@ def _echo(port: int) -> None:
         sub.undeclare()
         t.join(5)
         for p in pubs.values():
-            p.undeclare()  # type: ignore[attr-defined]
+            p.undeclare()
         session.close()
 
 

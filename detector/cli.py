@@ -55,7 +55,8 @@ def _listen(args: argparse.Namespace) -> int:
     keys = Keys(s.prefix)
     robot = args.robot_filter or "*"
     topics = ["alert"] + (["index"] if args.index else []) + (["status"] if args.status else [])
-    decoders = {"alert": wire.Alert, "index": wire.Index, "status": wire.Status}
+    decoders: dict[str, type[wire.Message]] = {"alert": wire.Alert, "index": wire.Index,
+                                               "status": wire.Status}
     deadline = time.monotonic() + args.duration if args.duration else None
     count = 0
     with stop_on_signals() as stop:

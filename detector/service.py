@@ -128,10 +128,10 @@ class DetectorService:
         self._pubs: dict[tuple[str, str], Any] = {}
         self._lock = threading.Lock()  # guards self.streams' dict and the publisher cache
         self._threads: list[threading.Thread] = []
-        self._state_sub = None
-        self._cmd_sub = None
-        self._queryable = None
-        self._token = None
+        self._state_sub: Any = None
+        self._cmd_sub: Any = None
+        self._queryable: Any = None
+        self._token: Any = None
 
     # lifecycle ----------------------------------------------------------------------------
     def start(self) -> DetectorService:
@@ -284,6 +284,7 @@ class DetectorService:
             q, dq, tau = q[perm], dq[perm], tau[perm]
         # sequence and time
         events: list[Event] = []
+        last_stamp = st.last_stamp if st.last_stamp is not None else -np.inf
         if st.last_seq is not None:
             if msg.seq == st.last_seq:
                 st.duplicates += 1
@@ -291,7 +292,7 @@ class DetectorService:
                               logging.INFO)
                 return
             if msg.seq < st.last_seq:
-                if msg.seq == 0 or msg.stamp > st.last_stamp:
+                if msg.seq == 0 or msg.stamp > last_stamp:
                     st.restarts += 1
                     self._ratelog(rid, "restart", f"seq went back {st.last_seq} → {msg.seq}: "
                                   "robot restarted, observer re-initialized", logging.INFO)
@@ -304,7 +305,7 @@ class DetectorService:
                                   "dropped")
                     return
             else:
-                if msg.stamp <= st.last_stamp:
+                if msg.stamp <= last_stamp:
                     text = f"stamp {msg.stamp!r} not after {st.last_stamp!r} at seq {msg.seq}"
                     st.count_invalid("stamp", text)
                     self._ratelog(rid, "stamp", text)
@@ -313,9 +314,9 @@ class DetectorService:
                     st.dropped += msg.seq - st.last_seq - 1
                     self._ratelog(rid, "dropped", f"{msg.seq - st.last_seq - 1} samples "
                                   f"missing before seq {msg.seq}")
-                if msg.stamp - st.last_stamp > det.config.max_gap_s:
+                if msg.stamp - last_stamp > det.config.max_gap_s:
                     st.gaps += 1  # Detector.step re-initializes its observer on this gap
-                    self._ratelog(rid, "gap", f"{msg.stamp - st.last_stamp:.3f} s without "
+                    self._ratelog(rid, "gap", f"{msg.stamp - last_stamp:.3f} s without "
                                   f"samples before seq {msg.seq}: observer re-initialized",
                                   logging.INFO)
         t0 = time.perf_counter()

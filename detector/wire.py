@@ -12,6 +12,7 @@ token for them and we reject Python's `NaN` / `Infinity` extensions). Unknown fi
 ignored so that producers can add fields without breaking consumers.
 """
 
+# ruff: noqa: RUF009 - message fields are declared with `_f`, a wrapper of dataclasses.field
 from __future__ import annotations
 
 import dataclasses
@@ -401,10 +402,9 @@ def _same_len(path: str, ref_name: str, n: int, **vectors: Any) -> None:
 # --------------------------------------------------------------------------------------------
 # telemetry
 
-_frozen = dataclass(frozen=True, eq=False)
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class State(Message):
     KIND = "state"
     DOC = ("Joint state of one robot at one sample (ROS 2 sensor_msgs/JointState names). "
@@ -422,7 +422,7 @@ class State(Message):
                   velocity=self.velocity, effort=self.effort)
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Collision(Message):
     KIND = "collision"
     DOC = "A collision force being applied in simulation."
@@ -432,7 +432,7 @@ class Collision(Message):
     force_world: np.ndarray = _f(_Vec(3), "force ON the robot [N], world frame")
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Truth(Message):
     KIND = "truth"
     DOC = ("Ground truth of the simulator (sim only) for the sample with the same seq, on "
@@ -452,7 +452,7 @@ class Truth(Message):
         _same_len(path, "tau_ext", len(self.tau_ext), tau_e=self.tau_e, tau_c=self.tau_c)
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Threshold(Message):
     KIND = "threshold"
     DOC = "Thresholds in force: on the score, per row of N [Nm], per row of τ_ext [Nm]."
@@ -464,7 +464,7 @@ class Threshold(Message):
                                      default=None)
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Flags(Message):
     KIND = "flags"
     DOC = "Decision state after this sample."
@@ -475,7 +475,7 @@ class Flags(Message):
     null_dim: int = _f(_Int(), "dimension of the null space used", default=0)
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Latency(Message):
     KIND = "latency"
     DOC = "Detector timing of this sample."
@@ -483,7 +483,7 @@ class Latency(Message):
     e2e_s: float = _f(_Num(), "publish time minus the state's stamp [s] (same clock assumed)")
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Index(Message):
     KIND = "index"
     DOC = ("Detector output for one state sample, on <prefix>/robot/<id>/index; same stamp and "
@@ -526,7 +526,7 @@ class Index(Message):
         return (text[: -len(tail)] + '"threshold":' + thr + "}").encode()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Alert(Message):
     KIND = "alert"
     DOC = ("A detection event (start or end of a contact or a collision), on "
@@ -541,7 +541,7 @@ class Alert(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Status(Message):
     KIND = "status"
     DOC = ("Health of the detector for one robot, about once a second on "
@@ -573,7 +573,7 @@ class Status(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Info(Message):
     KIND = "info"
     DOC = ("Robot description, answered by the robot / simulator's queryable "
@@ -594,7 +594,7 @@ class Info(Message):
                   upper=self.upper, effort=self.effort)
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class DetectorInfo(Message):
     KIND = "detector_info"
     DOC = ("The detector's configuration for one robot, answered by the detector's queryable "
@@ -612,7 +612,7 @@ class DetectorInfo(Message):
 # commands: <prefix>/robot/<id>/cmd/<verb>
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Inject(Message):
     KIND = "cmd/inject"
     DOC = "Apply a collision force to a link of the simulated robot."
@@ -626,7 +626,7 @@ class Inject(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Wrench(Message):
     KIND = "cmd/wrench"
     DOC = "Set the end-effector wrench (the deliberate contact)."
@@ -636,7 +636,7 @@ class Wrench(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class ErrorLevel(Message):
     KIND = "cmd/error"
     DOC = "Set the torque-sensor error level."
@@ -645,7 +645,7 @@ class ErrorLevel(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Scenario(Message):
     KIND = "cmd/scenario"
     DOC = "Load and play a named scenario."
@@ -655,7 +655,7 @@ class Scenario(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Pause(Message):
     KIND = "cmd/pause"
     DOC = "Pause or resume the simulation (no state is published while paused)."
@@ -664,7 +664,7 @@ class Pause(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Reset(Message):
     KIND = "cmd/reset"
     DOC = "Restart the current scenario from t = 0 (seq restarts at 0)."
@@ -672,7 +672,7 @@ class Reset(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Thresholds(Message):
     KIND = "cmd/thresholds"
     DOC = "Change the detector's thresholds for this robot (omitted fields are unchanged)."
@@ -685,7 +685,7 @@ class Thresholds(Message):
     schema_version: int = _version_field()
 
 
-@_frozen
+@dataclass(frozen=True, eq=False)
 class Clear(Message):
     KIND = "cmd/clear"
     DOC = ("Release a latched collision alert of this robot (to the detector); the detector "
