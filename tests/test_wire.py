@@ -174,3 +174,18 @@ def test_docs_examples_are_valid_messages():
         wire.MESSAGES[kind].from_json(body)
         schema = json.loads((wire.SCHEMA_DIR / wire.schema_filename(kind)).read_text())
         jsonschema.validate(json.loads(body), schema)
+
+
+def test_zenoh_config_file_with_overrides(tmp_path, monkeypatch):
+    for k in ("NULLGUARD_ZENOH_MODE", "NULLGUARD_ZENOH_CONNECT", "NULLGUARD_ZENOH_LISTEN"):
+        monkeypatch.delenv(k, raising=False)
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{mode: "client", connect: {endpoints: ["tcp/10.1.1.1:7447"]}, '
+                    'scouting: {multicast: {enabled: false}}}')
+    conf = zenoh_config(load(zenoh_config=path), "detector")
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.1.1.1:7447"]
+    conf = zenoh_config(load(zenoh_config=path, zenoh_connect="tcp/10.2.2.2:7447"), "detector")
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.2.2.2:7447"]
+    with pytest.raises(ConfigError, match="cannot load Zenoh config"):
+        zenoh_config(load(zenoh_config=tmp_path / "missing.json5"))
