@@ -221,6 +221,18 @@ def missing_figures(name: str, result: dict[str, Any]) -> list[str]:
     return missing
 
 
+#: targets the issues set: path → (comparison, bound, issue); shown next to the figure
+TARGETS: dict[str, tuple[str, float, str]] = {
+    "detector_step[iiwa].detector_us.p50": ("<", 30.0, "issue 2"),
+    "detector_step[iiwa].speedup_p50": (">=", 4.0, "issue 2"),
+    "sim.realtime_factor": (">=", 5.0, "issue 3"),
+    "e2e_state_to_index.p99_ms": ("<", 2.0, "issue 4"),
+    "robots_sustained": (">=", 10, "issue 4"),
+    "clients": (">=", 20, "issue 5"),
+    "alerts_lost_total": ("<=", 0, "issue 5"),
+}
+
+
 def percentile_dict(obj: Any) -> tuple[dict[str, Any], str] | None:
     """{p50, p95, p99, max} and the unit suffix when obj holds percentiles (`p50` or
     `p50_<unit>` keys), else None."""
@@ -315,8 +327,8 @@ def table(combined: dict[str, Any]) -> str:
         for path, v in scalars:
             lines.append(f"  {path} = {_fmt(v)} {unit_of(path)}".rstrip())
     lines.append("== headline figures (named in the issues)")
-    for name, _path, what, value in headline(combined):
-        lines.append(f"  {name:10s} {what:55s} {_fmt(value):>10s}")
+    for name, path, what, value in headline(combined):
+        lines.append(f"  {name:10s} {what:50s} {_fmt(value):>10s}  {target_text(path, value)}")
     m = combined["machine"]
     lines.append(f"machine: {m.get('cpu', '?')}, {m.get('cpus')} cores, Python {m.get('python')}, "
                  f"load average {_fmt_load(m.get('load_avg') or [])} -> "
@@ -342,8 +354,9 @@ def markdown(combined: dict[str, Any]) -> str:
                 "figures.*", ""]
     heads = headline(combined)
     if heads:
-        out += ["| benchmark | figure | value |", "|---|---|---:|"]
-        out += [f"| {name} | {what} | {_fmt(value)} |" for name, _p, what, value in heads]
+        out += ["| benchmark | figure | value | target |", "|---|---|---:|---|"]
+        out += [f"| {name} | {what} | {_fmt(value)} | {target_text(p, value)} |"
+                for name, p, what, value in heads]
         out += ["", "All figures, per benchmark:", ""]
     for name, rec in combined["benchmarks"].items():
         out += [f"### {name}", ""]
@@ -374,6 +387,16 @@ def headline(combined: dict[str, Any]) -> list[tuple[str, str, str, Any]]:
         leaves = dict(flatten(rec["result"]))
         rows += [(name, p, what, leaves[p]) for p, what in REQUIRED.get(name, ()) if p in leaves]
     return rows
+
+
+def target_text(path: str, value: Any) -> str:
+    """'≥ 4 (issue 2): met' for a figure with a target in TARGETS, else ''."""
+    if path not in TARGETS or isinstance(value, bool) or not isinstance(value, int | float):
+        return ""
+    op, bound, issue = TARGETS[path]
+    ok = {">=": value >= bound, "<": value < bound, "<=": value <= bound}[op]
+    sym = {">=": "≥", "<": "<", "<=": "≤"}[op]
+    return f"{sym} {_fmt(bound)} ({issue}): {'met' if ok else 'NOT met'}"
 
 
 def _fmt_load(la: list[float] | tuple[float, ...]) -> str:
