@@ -9,6 +9,7 @@ Timing convention: sample k has stamp t_k = k·dt and the state (q_k, q̇_k) at 
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -60,8 +61,6 @@ class Sample(NamedTuple):
 
 
 def build_wrench(cfg, base_dir: str | None) -> WrenchProfile:
-    from pathlib import Path
-
     if cfg.kind == "none":
         return WrenchProfile.zero()
     if cfg.kind == "constant":
@@ -111,7 +110,10 @@ class Simulation:
         self.scenario = scenario
         self.seed = int(seed)
         rc = scenario.robot
-        self.spec, self.model = load_robot(rc.urdf or rc.name, rc.ee_frame, rc.locked_joints)
+        urdf = rc.urdf
+        if urdf is not None and not Path(urdf).is_absolute() and scenario.base_dir:
+            urdf = str(Path(scenario.base_dir) / urdf)  # relative to the scenario file
+        self.spec, self.model = load_robot(urdf or rc.name, rc.ee_frame, rc.locked_joints)
         self.dt = scenario.dt
         mm = scenario.mismatch
         self.mismatch = Mismatch(mm.mass_scale, mm.inertia_scale, _tup(mm.friction_viscous),

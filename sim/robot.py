@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -66,11 +66,6 @@ class Mismatch:
 def _links_without_inertial(urdf: Path) -> set[str]:
     root = ET.parse(urdf).getroot()
     return {link.get("name", "") for link in root.iter("link") if link.find("inertial") is None}
-
-
-@dataclass
-class _Links:
-    index: dict[str, int] = field(default_factory=dict)  # link name -> PyBullet link index
 
 
 class SimRobot:

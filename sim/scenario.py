@@ -12,7 +12,8 @@ File format (every table but `trajectory` is optional; units SI, angles per `uni
     dt = 0.001                  # step [s]
 
     [robot]                     # a preset ('iiwa', 'panda') or a URDF path + ee_frame
-    name = "iiwa"               # urdf = "/abs/arm.urdf"; ee_frame = "tool0"; locked_joints = []
+    name = "iiwa"               # or urdf = "arm.urdf" (relative to this file); ee_frame = "tool0";
+                                # locked_joints = ["finger_joint"] (held at 0)
 
     [trajectory]
     kind = "joint"              # or "cartesian"

@@ -153,6 +153,19 @@ def test_links_without_inertial_are_reconciled(tmp_path):
         np.testing.assert_allclose(robot.pb_inverse_dynamics(q, 0 * q, 0 * q),
                                    model.gravity(q), atol=1e-9)
     robot.close()
+    # the same URDF from a scenario file, by a path relative to that file
+    from sim.runner import run_scenario
+    from sim.scenario import load_scenario
+
+    sc_file = tmp_path / "tool.toml"
+    sc_file.write_text('duration_s = 0.05\n[robot]\nurdf = "iiwa_tool.urdf"\nee_frame = "tool"\n'
+                       '[trajectory]\nwaypoints = [[0, 10, 0, -30, 0, 20, 0]]\n'
+                       '[wrench]\nkind = "constant"\nwrench = [0, 0, -10, 0, 0, 0]\n')
+    rec = run_scenario(load_scenario(sc_file))
+    assert rec.metadata["ee_frame"] == "tool" and rec.metadata["robot"] == "iiwa_tool"
+    assert "tool" in rec.metadata["links_without_inertial"]
+    np.testing.assert_allclose(rec.tau_e[10], model.frame_jacobian(rec.q_true[10]).T
+                               @ rec.F_e[10])
 
 
 def test_mass_mismatch_changes_the_simulated_arm():
