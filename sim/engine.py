@@ -5,6 +5,9 @@ and returns the sample (sensor readings + ground truth).
 Timing convention: sample k has stamp t_k = k·dt and the state (q_k, q̇_k) at t_k; `tau_cmd[k]`,
 `tau_m[k]`, the forces and τ_ext of sample k are those applied over the step t_k → t_{k+1}
 (the momentum observer integrates τ_m[k] with the state at k to predict the momentum at k+1).
+
+The tracker is fed the true state (a noise-free inner loop, as a joint controller at a much
+higher rate would be); the sensor error models change only what is reported (q, dq, tau_m).
 """
 
 from __future__ import annotations
