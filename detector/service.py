@@ -97,6 +97,7 @@ class RobotStream:
     failed_at: float | None = None
     perms: dict[tuple[str, ...], np.ndarray | None] = field(default_factory=dict)
     threshold: wire.Threshold | None = None
+    ignored: frozenset[str] = frozenset()  # locked joints that samples may carry
 
     def count_invalid(self, reason: str, msg: str) -> None:
         self.invalid += 1
@@ -266,14 +267,15 @@ class DetectorService:
         det = st.detector
         assert det is not None and st.model is not None
         rid = st.robot_id
-        # joint names: any order, but exactly the model's joints
+        # joint names: any order, exactly the model's joints (plus its locked joints, e.g. a
+        # gripper's fingers, which are ignored)
         perm = st.perms.get(msg.name, False)
         if perm is False:
-            perm = _permutation(msg.name, st.model.joint_names)
+            perm = _permutation(msg.name, st.model.joint_names, st.ignored)
             if len(st.perms) < 16:
                 st.perms[msg.name] = perm
         if perm is None:
-            unknown = sorted(set(msg.name) - set(st.model.joint_names))
+            unknown = sorted(set(msg.name) - set(st.model.joint_names) - st.ignored)
             missing = sorted(set(st.model.joint_names) - set(msg.name))
             text = f"joint names do not match the model: unknown {unknown}, missing {missing}"
             st.count_invalid("unknown_joints", text)
@@ -383,7 +385,10 @@ class DetectorService:
             result = exc
         self._resolved.put((robot_id, result))
 
-    def _model_for(self, robot_id: str, names: tuple[str, ...]) -> tuple[RobotModel, str]:
+    def _model_for(self, robot_id: str, names: tuple[str, ...]
+                   ) -> tuple[RobotModel, str, tuple[str, ...]]:
+        """(model, source, locked joints) for a new robot: from its info queryable, else the
+        --robot setting, else the preset whose joints are the sample's."""
         info, why = None, "no reply"
         try:
             replies = self.session.get(self.keys.info(robot_id),
@@ -404,11 +409,12 @@ class DetectorService:
             try:
                 model = RobotModel.from_urdf(info.urdf, info.ee_frame, info.locked_joints)
                 model.name = info.robot
-                return model, "info"
+                return model, "info", tuple(info.locked_joints)
             except ModelError as exc:
                 errors.append(f"info's URDF: {exc}")
             if info.robot in PRESETS:
-                return RobotModel.preset(info.robot), "preset"
+                return (RobotModel.preset(info.robot), "preset",
+                        PRESETS[info.robot].locked_joints)
         else:
             errors.append(f"info query {self.keys.info(robot_id)}: {why}")
         s = self.settings
@@ -416,18 +422,19 @@ class DetectorService:
             spec = robot_spec(s.robot, s.ee_frame, s.locked_joint_tuple())
             model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
             model.name = spec.name
-            return model, "preset"
+            return model, "preset", spec.locked_joints
         for name in PRESETS:  # a preset whose joints are exactly the sample's
             model = RobotModel.preset(name)
-            if set(model.joint_names) == set(names):
-                return model, "preset"
+            locked = PRESETS[name].locked_joints
+            if set(model.joint_names) == set(names) - set(locked):
+                return model, "preset", locked
         raise ModelError("; ".join(errors) + "; no --robot given and no preset has joints "
                          f"{list(names)}")
 
     def _model_checked(self, robot_id: str, names: tuple[str, ...]):
-        model, source = self._model_for(robot_id, names)
+        model, source, locked = self._model_for(robot_id, names)
         _warm_up(model, self.config)
-        return model, source
+        return model, source, locked
 
     def _install(self, robot_id: str, result: Any) -> None:
         st = self._stream(robot_id)
@@ -442,8 +449,8 @@ class DetectorService:
             st.last_error = text
             log.error("robot %s: %s", robot_id, text)
             return
-        model, source = result
-        st.model, st.source = model, source
+        model, source, locked = result
+        st.model, st.source, st.ignored = model, source, frozenset(locked)
         try:
             st.detector = Detector(model, self.config)
         except NullguardError as exc:
@@ -584,12 +591,14 @@ def _warm_up(model: RobotModel | None, config: DetectorConfig) -> None:
         det.step(k * config.dt, q, np.zeros(model.n), tau)
 
 
-def _permutation(names: tuple[str, ...], model_names: tuple[str, ...]):
-    """True if `names` is the model's order, an index array reordering to it, None if the
-    sets differ."""
+def _permutation(names: tuple[str, ...], model_names: tuple[str, ...],
+                 ignored: frozenset[str] = frozenset()):
+    """True if `names` is the model's order, else an index array picking the model's joints
+    out of `names` in model order; None if some model joint is missing or a name is neither
+    a model joint nor an ignored (locked) one."""
     if names == model_names:
         return True
-    if set(names) != set(model_names) or len(names) != len(model_names):
+    if set(names) - ignored != set(model_names):
         return None
     where = {n: i for i, n in enumerate(names)}
     return np.array([where[n] for n in model_names])

@@ -137,7 +137,14 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
     subs = {t: session.declare_subscriber(KEYS.robot("*", t), zenoh.handlers.FifoChannel(50000))
             for t in ("index", "alert", "status")}
     info = InfoServer(session, "good", iiwa)
-    pubs = {r: session.declare_publisher(KEYS.state(r)) for r in ("good", "bad", "ghost")}
+    pubs = {r: session.declare_publisher(KEYS.state(r))
+            for r in ("good", "bad", "ghost", "panda")}
+    # a Panda bridge sending its finger joints too (locked in the model: ignored)
+    panda = RobotModel.preset("panda")
+    qp = 0.5 * (panda.lower + panda.upper)
+    fingers = ("panda_finger_joint1", "panda_finger_joint2")
+    panda_state = wire.State(0.0, 0, (*fingers, *panda.joint_names), np.r_[0.02, 0.02, qp],
+                             np.zeros(panda.n + 2), np.r_[0.0, 0.0, panda.gravity(qp)])
     try:
         wait_until(lambda: alive(session, KEYS.service("detector"), 2.0), 60, 0.1,
                    what="the detector's liveliness token")
@@ -155,6 +162,9 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
                 pubs["bad"].put(bad[k])
             if k % 100 == 0:
                 pubs["ghost"].put(ghost.to_json())
+            if k % 10 == 0:  # 100 Hz
+                pubs["panda"].put(dataclasses.replace(panda_state, stamp=stamp0 + k * 1e-3,
+                                                      seq=k // 10).to_json())
 
         def statuses():
             out = {}
@@ -167,7 +177,8 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
         def done():
             latest.update(statuses())
             return ("good" in latest and latest["good"].samples == T and "bad" in latest
-                    and latest["bad"].samples == expected["samples"])
+                    and latest["bad"].samples == expected["samples"] and "panda" in latest
+                    and latest["panda"].samples == T // 10)
 
         try:
             wait_until(done, 15, 0.1, what="status counting every sample")
@@ -188,6 +199,7 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
     assert (good.invalid, good.dropped, good.out_of_order, good.duplicates, good.restarts,
             good.gaps) == (0, 0, 0, 0, 0, 0)
     assert info.answered >= 1  # its model came from its info queryable
+    assert (latest["panda"].invalid, latest["panda"].gaps) == (0, 0)
 
     # ... and exactly the offline replay's output on the same samples
     index = [wire.Index.from_json(s.payload.to_bytes()) for s in drain(subs["index"])
@@ -224,7 +236,8 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
     replies = list(session.get(KEYS.detector_info("*"), timeout=5.0))
     infos = {KEYS.parse(r.ok.key_expr)[0]: wire.DetectorInfo.from_json(r.ok.payload.to_bytes())
              for r in replies if r.ok is not None}
-    assert set(infos) == {"good", "bad"}  # the ghost has no detector
+    assert set(infos) == {"good", "bad", "panda"}  # the ghost has no detector
+    assert infos["panda"].joint_names == panda.joint_names
     assert infos["good"].source == "info" and infos["bad"].source == "preset"
     assert infos["good"].config["score_threshold"] == 7.5
     assert infos["good"].config["auto_reset_s"] == CONFIG["auto_reset_s"]
