@@ -228,9 +228,9 @@ def campaign_figures(summary: dict, out: Path) -> list[Path]:
     ax.set_ylim(-0.02, 1.05)
     ax.set_xlabel("predicted null-space SNR of the collision (gain × |F| / noise σ of s)")
     ax.set_ylabel("P_D at P_FA = 0.01 per s")
-    ax.set_title("Detection vs the physics: below SNR ≈ 5 a miss is the projection's, above "
-                 "it the rule's\n(SNR from the 6-D null space; force-only rule: from its "
-                 "4-D null space; n = collisions per bin)", fontsize=9)
+    ax.set_title("Detection vs the physics: at low predicted SNR a miss is the projection's "
+                 "(and the noise's),\nat high SNR it is the rule's (SNR in the 6-D null space; "
+                 "force-only rule: its 4-D one; n = collisions per bin)", fontsize=9)
     ax.legend(fontsize=8, loc="upper left")
     ax.grid(alpha=0.3, which="both")
     paths.append(_save(fig, out / "campaign_pd_vs_snr.png"))
