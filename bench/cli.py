@@ -157,6 +157,8 @@ def run_all(names: tuple[str, ...], quick: bool, out_dir: Path, isolate: bool = 
         rec = run_isolated(name, quick, timeout) if isolate else run_module(name, quick)
         rec = {"benchmark": name, "quick": quick, **rec,
                "load_avg_after": _loadavg()}
+        if rec["ok"]:
+            rec["figures_missing"] = missing_figures(name, rec["result"])
         benchmarks[name] = rec
         if rec["ok"]:
             print(f"[bench] {name}: done in {rec['wall_s']:.1f} s", flush=True)
