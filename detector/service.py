@@ -217,6 +217,8 @@ class DetectorService:
                 raise
 
     def _drain_control(self) -> None:
+        if self._resolved.empty() and self._commands.empty():  # the usual case, per sample
+            return
         while True:
             try:
                 robot_id, result = self._resolved.get_nowait()
