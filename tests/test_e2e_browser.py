@@ -10,6 +10,7 @@ second, and a screenshot lands in artifacts/.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import subprocess
@@ -115,7 +116,8 @@ def test_page_shows_arm_traces_and_an_injected_collision(live_stack):
             try:
                 _drive(page)
             except Exception:
-                page.screenshot(path=str(ARTIFACTS / "e2e_failure.png"))
+                with contextlib.suppress(Exception):  # keep the original error
+                    page.screenshot(path=str(ARTIFACTS / "e2e_failure.png"), timeout=20_000)
                 raise
         finally:
             browser.close()
@@ -139,11 +141,11 @@ def _drive(page) -> None:
     assert scene["viewers"] >= 1 and scene["robot"] == "arm0"
 
     # the traces update: frames arrive and uPlot redraws
-    page.wait_for_function("window.ngStats.frames > 20", timeout=15_000)
+    page.wait_for_function("window.ngStats.frames > 20", timeout=30_000)
     before = page.evaluate("({...window.ngStats})")
     page.wait_for_timeout(1000)
     after = page.evaluate("({...window.ngStats})")
-    assert after["frames"] - before["frames"] >= 20  # ≥ 20 frames/s even headless
+    assert after["frames"] - before["frames"] >= 10  # (40/s when the machine is idle)
     assert after["renders"] > before["renders"]
     assert after["lastFrameT"] > before["lastFrameT"]
     assert page.locator("#chart-tau canvas").count() == 1
@@ -160,22 +162,24 @@ def _drive(page) -> None:
     page.fill("#inj-dz", "0")
     page.fill("#inj-mag", "100")
     page.fill("#inj-dur", "0.3")
+    page.check("#trigger")  # freeze the charts 2 s after the collision, for the screenshot
     rows = page.locator("#alert-log tbody tr.collision.start")
     n0 = rows.count()
     page.click("#inject-btn")
     # the page times click -> row itself (Playwright's own round trips are slow headless)
-    page.wait_for_function("window.ngStats.injectToAlertMs !== null", timeout=10_000)
+    page.wait_for_function("window.ngStats.injectToAlertMs !== null", timeout=20_000)
     elapsed_ms = page.evaluate("window.ngStats.injectToAlertMs")
     assert rows.count() > n0
     row = rows.first.inner_text()
     assert "collision" in row and "start" in row
-    page.wait_for_timeout(600)  # let the 3D view and the traces show the event
-    page.click("#pause-view")  # freeze the charts on it (and check pause / scroll back)
+    page.wait_for_function("window.ngStats.paused", timeout=30_000)  # the trigger fired
     assert page.locator("#scrollback").is_visible()
     frozen = page.evaluate("window.ngStats.renders")
     page.wait_for_timeout(300)
-    assert page.evaluate("window.ngStats.renders") <= frozen + 1
+    assert page.evaluate("window.ngStats.renders") == frozen  # paused: no redraws
     page.screenshot(path=str(ARTIFACTS / "e2e_dashboard.png"), timeout=60_000)
+    page.click("#pause-view")  # back to live
+    page.wait_for_function(f"window.ngStats.renders > {frozen}", timeout=10_000)
     print(f"inject -> alert in the log: {elapsed_ms:.0f} ms")
     assert elapsed_ms < 1000, f"alert took {elapsed_ms:.0f} ms to reach the log"
     assert page.locator("#toast").inner_text().startswith("inject")

@@ -11,14 +11,16 @@ const params = new URLSearchParams(location.search);
 const S = {
   cfg: null, robot: params.get("robot"), robots: [], ws: null,
   token: params.get("token") || localStorage.getItem("nullguard.token") || "",
-  paused: false, windowS: 10, scrollFrac: 1, dirty: false,
+  paused: false, windowS: 10, scrollFrac: 1, dirty: false, triggerAt: null,
   thresholdsFilled: false, simPaused: false, clickHint: true,
   rateWindow: [], alerts: [],
   data: null,
 };
 // counters for tests and the curious: frames received, alerts logged, chart redraws, and the
 // time from the last "Inject" click to the first collision alert logged after it [ms]
-window.ngStats = { frames: 0, alerts: 0, renders: 0, lastFrameT: null, injectToAlertMs: null };
+window.ngStats = {
+  frames: 0, alerts: 0, renders: 0, lastFrameT: null, injectToAlertMs: null, paused: false,
+};
 let injectClickedAt = null;
 
 const $ = (id) => document.getElementById(id);
@@ -158,6 +160,11 @@ function pushFrame(f) {
   const cap = Math.ceil(HISTORY_S * (S.cfg ? S.cfg.stream_rate_hz : 40));
   if (d.x.length > cap + 200) for (const k in d) d[k].splice(0, 200);
   S.dirty = true;
+  if (S.triggerAt !== null && f.t >= S.triggerAt) {
+    S.triggerAt = null;
+    render();
+    setPaused(true);
+  }
   window.ngStats.frames++;
   window.ngStats.lastFrameT = f.t;
 
@@ -198,6 +205,10 @@ function addAlerts(alerts) {
     for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
     tbody.insertBefore(tr, tbody.firstChild);
     window.ngStats.alerts++;
+    if (a.level === "collision" && a.edge === "start" && $("trigger").checked && !S.paused) {
+      S.triggerAt = a.stamp + 2.0;  // freeze with the event inside the window
+      $("trigger").checked = false;
+    }
     if (injectClickedAt !== null && a.level === "collision" && a.edge === "start") {
       window.ngStats.injectToAlertMs = performance.now() - injectClickedAt;
       injectClickedAt = null;
@@ -347,14 +358,7 @@ function wireControls() {
   };
   $("reset-sim").onclick = () => command("reset", {});
   $("clear-latch").onclick = () => command("clear", {});
-  $("pause-view").onclick = () => {
-    S.paused = !S.paused;
-    $("pause-view").textContent = S.paused ? "Live" : "Pause view";
-    $("pause-view").classList.toggle("active", S.paused);
-    $("scrollback").hidden = !S.paused;
-    S.scrollFrac = 1; $("scroll-range").value = 1000;
-    render();
-  };
+  $("pause-view").onclick = () => setPaused(!S.paused);
   $("scroll-range").oninput = () => { S.scrollFrac = $("scroll-range").value / 1000; render(); };
   $("window-select").onchange = () => { S.windowS = +$("window-select").value; render(); };
   $("robot-select").onchange = () => {
@@ -365,6 +369,16 @@ function wireControls() {
     loadRobot();
     fetch("/api/scene", { method: "PUT", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ robot: r }) });
   };
+}
+
+function setPaused(paused) {
+  S.paused = paused;
+  window.ngStats.paused = paused;
+  $("pause-view").textContent = paused ? "Live" : "Pause view";
+  $("pause-view").classList.toggle("active", paused);
+  $("scrollback").hidden = !paused;
+  S.scrollFrac = 1; $("scroll-range").value = 1000;
+  render();
 }
 
 function fmtTime(stamp) {
