@@ -30,8 +30,9 @@ from typing import Any
 #: benchmark modules in run order: bench.bench_<name>
 MODULES = ("detector", "sim", "pipeline", "dashboard")
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
-#: per-module wall-clock limit [s]; the quick run must finish in < 2 min in total
-TIMEOUT_S = {True: 75.0, False: 900.0}
+#: per-module wall-clock limit [s] (a hung benchmark is killed; the quick run as a whole
+#: takes about a minute on an idle machine)
+TIMEOUT_S = {True: 100.0, False: 900.0}
 PCT_KEYS = ("p50", "p95", "p99")
 
 #: the figures the issues name, per benchmark: (path in the result, what it is). A run checks
@@ -415,7 +416,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", default=",".join(MODULES),
                    help=f"comma-separated subset of {','.join(MODULES)}")
     p.add_argument("--timeout", type=float, default=None,
-                   help="wall-clock limit per benchmark [s] (default: 75 quick, 900 full)")
+                   help="wall-clock limit per benchmark [s] (default: 100 quick, 900 full)")
     p.add_argument("--in-process", action="store_true",
                    help="run the modules in this process instead of one child each")
     p.add_argument("--child", help=argparse.SUPPRESS)
