@@ -359,7 +359,7 @@ class Message:
     def to_json(self) -> bytes:
         """UTF-8 JSON; raises WireError if the message holds NaN / inf."""
         try:
-            return json.dumps(self.to_obj(), allow_nan=False, separators=(",", ":")).encode()
+            return _ENCODER.encode(self.to_obj()).encode()
         except ValueError as exc:
             raise _werr(f"{self.KIND}: cannot encode: {exc}", "nonfinite") from exc
 
@@ -370,6 +370,12 @@ class Message:
 
 def _reject_constant(token: str) -> Any:
     raise _werr(f"{token} is not valid JSON (NaN / inf are not allowed)", "nonfinite")
+
+
+# Built once: json.loads / json.dumps with non-default options build a new decoder (and its
+# scanner) / encoder per call, a large share of a 7-joint message's cost.
+_DECODER = json.JSONDecoder(parse_constant=_reject_constant)
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 
 
 def loads(payload: bytes | bytearray | memoryview | str, what: str = "message") -> Any:
@@ -383,7 +389,7 @@ def loads(payload: bytes | bytearray | memoryview | str, what: str = "message") 
             raise _werr(f"{what}: payload is not UTF-8 text ({exc.reason} at byte "
                         f"{exc.start})", "garbage") from exc
     try:
-        return json.loads(payload, parse_constant=_reject_constant)
+        return _DECODER.decode(payload)
     except WireError as exc:
         raise _werr(f"{what}: {exc}", error_reason(exc)) from exc
     except json.JSONDecodeError as exc:
@@ -507,7 +513,7 @@ class Index(Message):
         # change, so their JSON is computed once per Threshold instance and spliced in.
         thr = self.threshold.__dict__.get("_json")
         if thr is None:
-            thr = json.dumps(self.threshold.to_obj(), allow_nan=False, separators=(",", ":"))
+            thr = _ENCODER.encode(self.threshold.to_obj())
             object.__setattr__(self.threshold, "_json", thr)
         f, lat = self.flags, self.latency
         obj = {"stamp": float(self.stamp), "seq": int(self.seq),
@@ -519,7 +525,7 @@ class Index(Message):
                "latency": {"compute_s": float(lat.compute_s), "e2e_s": float(lat.e2e_s)},
                "schema_version": int(self.schema_version), "threshold": None}
         try:
-            text = json.dumps(obj, allow_nan=False, separators=(",", ":"))
+            text = _ENCODER.encode(obj)
         except ValueError as exc:
             raise _werr(f"{self.KIND}: cannot encode: {exc}", "nonfinite") from exc
         tail = '"threshold":null}'
