@@ -31,7 +31,7 @@ RULES = ("rows", "score", "residual", "force")
 RULE_LABELS = {
     "rows": "paper per-row rule on N",
     "score": "normalized null-space score",
-    "residual": "plain residual |τ_ext|",
+    "residual": "plain residual on τ_ext",
     "force": "force-only null-space score",
 }
 RULE_COLORS = {"rows": "tab:blue", "score": "tab:green", "residual": "tab:red",
