@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import logging
 import math
 import queue
@@ -138,6 +139,10 @@ class DetectorService:
     def start(self) -> DetectorService:
         zenoh = self._zenoh
         _warm_up(None, self.config)
+        # Everything loaded so far (numpy, Pinocchio, Numba...) is long-lived: keep it out of
+        # the cyclic GC's full collections, which would otherwise cost milliseconds of p99.
+        gc.collect()
+        gc.freeze()
         self._state_sub = self.session.declare_subscriber(
             self.keys.state("*"), zenoh.handlers.RingChannel(RING_CAPACITY))
         self._cmd_sub = self.session.declare_subscriber(
