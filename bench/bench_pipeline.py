@@ -340,13 +340,19 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
                     lagging |= st.lagging
                     dropped = max(dropped, st.dropped)  # totals; the warm-up drops none
                 lat = _latency(t_pub, t_recv, 500)
+                span = float(np.nanmax(t_pub[0]) - np.nanmin(t_pub[0]))
+                rate = (t_pub.shape[1] - 1) / span if span > 0 else float("nan")
+                lat["publish_rate_hz"] = rate  # per robot, as achieved by this process
                 ok = (lat["lost"] == 0 and not lagging and dropped == 0
                       and lat.get("p99_ms", 1e9) < SUSTAIN_P99_S * 1e3)
+                if rate < 950:  # this process could not publish at 1 kHz: not a verdict
+                    lat["publisher_limited"] = True
                 capacity.append({"robots": n, "sustained": ok, "lagging": lagging,
                                  "dropped_total": dropped, **lat})
                 print(f"  {n:3d} robots: p50 {lat.get('p50_ms', float('nan')):.2f} ms, p99 "
                       f"{lat.get('p99_ms', float('nan')):.2f} ms, lost {lat['lost']}, "
-                      f"lagging {lagging} -> {'ok' if ok else 'NOT sustained'}", flush=True)
+                      f"lagging {lagging}, published at {rate:.0f} Hz -> "
+                      f"{'ok' if ok else 'NOT sustained'}", flush=True)
                 if not ok:
                     break
                 time.sleep(0.5)
