@@ -67,7 +67,7 @@ def moving_links(model: RobotModel, q: np.ndarray | None = None) -> tuple[str, .
     return tuple(out)
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
+def _readonly(a: object) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
     return a

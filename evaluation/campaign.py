@@ -125,7 +125,8 @@ def run_one(index: int, seed: int, duration_s: float) -> dict:
                        "rise": [_rise(rec.t, rd, a, b) for a, b in w]}
     return {**info, "seed": seed, "sim_seed": sim_seed, "duration_s": duration_s,
             "scenario": sc.model_dump(mode="json"), "collisions": colls, "rules": rules,
-            "noise_std": {td or "full": list(configs[td].noise_std) for td in dims},
+            "noise_std": {td or "full": np.atleast_1d(configs[td].noise_std).tolist()
+                          for td in dims},
             "wall_s": round(time.perf_counter() - t0, 3), "version": VERSION}
 
 

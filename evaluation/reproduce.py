@@ -191,9 +191,10 @@ def reproduce(out: str | Path = "reproduce_out", levels=LEVELS, scenario: str = 
         from . import figures as fig
 
         fig.reproduce_figures(ordered, out)
-    np.savez_compressed(out / "traces.npz", **{
-        f"L{int(lr.level)}_{k}": v for lr in ordered for k, v in lr.traces.items()
-        if isinstance(v, np.ndarray)})
+    arrays: dict[str, np.ndarray] = {
+        f"L{lr.level:g}_{k}": v for lr in ordered for k, v in lr.traces.items()
+        if isinstance(v, np.ndarray)}
+    np.savez_compressed(out / "traces.npz", **arrays)  # type: ignore[arg-type]
     summary["out"] = str(out)
     return summary
 
