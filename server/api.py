@@ -129,6 +129,18 @@ def urdf_links(path: str) -> list[str]:
             if (name := link.get("name")) is not None and name in moving]
 
 
+@router.get("/robots/{robot_id}/detectability", tags=["robots"])
+async def robot_detectability(request: Request, robot_id: str) -> dict[str, Any]:
+    """Per moving link and world axis x, y, z at the newest state: the share of a collision's
+    joint torque that survives the null-space projection (`fractions`, 0..1), the null-space
+    signal per newton (`gains_nm_per_n`) and the most visible direction."""
+    _feed(request, robot_id)
+    out = await asyncio.to_thread(request.app.state.detectability.current, robot_id)
+    if out is None:
+        raise HTTPException(503, detail=f"no model or no state for {robot_id!r} yet")
+    return out
+
+
 @router.get("/robots/{robot_id}/status", tags=["robots"])
 def robot_status(request: Request, robot_id: str) -> dict[str, Any]:
     """Detector health (its `status` message) and the newest index flags and thresholds."""

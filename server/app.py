@@ -24,6 +24,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from .api import controls, ensure_info, router
+from .detectability import LiveDetectability
 from .hub import ZenohHub
 from .security import check_bind
 from .stream import Broadcaster
@@ -92,6 +93,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
         app.state.hub = hub
         app.state.broadcaster = Broadcaster(hub, options.stream_rate_hz)
         app.state.scene = None
+        app.state.detectability = LiveDetectability(hub)
         scene = None
         infos: asyncio.Task[None] | None = None
         try:
@@ -99,7 +101,8 @@ def create_app(options: DashboardOptions) -> FastAPI:
                 from .scene import ArmScene  # viser is heavy: import only when used
 
                 scene = ArmScene(hub, host=options.host, port=options.viser_port,
-                                 click_to_push=options.click_to_push and not options.token)
+                                 click_to_push=options.click_to_push and not options.token,
+                                 detectability=app.state.detectability)
                 await asyncio.to_thread(scene.start)
                 app.state.scene = scene
             hub.start()

@@ -40,6 +40,10 @@ CLICK_DURATION_S = 0.2
 COLOR_FE = (40, 120, 255)
 COLOR_FC = (255, 150, 0)
 COLOR_HIT = (235, 40, 40)
+COLOR_DET = (60, 200, 120)
+#: detectability arrows: base length + length at the best link's gain [m]
+DET_ARROW_M = (0.04, 0.22)
+DET_PERIOD_S = 0.5
 ARM_COLOR = (0.86, 0.87, 0.9)  # pybullet_data's iiwa meshes carry no material
 
 
@@ -128,8 +132,10 @@ class ArmScene:
     """Viser server plus the display thread; thread-safe `select` / `offer`."""
 
     def __init__(self, hub: ZenohHub, host: str = "127.0.0.1", port: int = 8081,
-                 click_to_push: bool = True) -> None:
+                 click_to_push: bool = True, detectability: Any = None) -> None:
         self.hub = hub
+        self.detectability = detectability  # a LiveDetectability, or None
+        self._next_detect = 0.0
         self.host = host
         self.port = port
         self.click_to_push = click_to_push
@@ -161,6 +167,9 @@ class ArmScene:
         self._fc = server.scene.add_arrows("/forces/F_c", np.zeros((1, 2, 3)), COLOR_FC,
                                            shaft_radius=0.01, head_radius=0.025,
                                            head_length=0.05, visible=False)
+        self._det = server.scene.add_arrows("/detectability", np.zeros((1, 2, 3)), COLOR_DET,
+                                            shaft_radius=0.005, head_radius=0.013,
+                                            head_length=0.025, visible=False)
         self.server = server
         self._thread = threading.Thread(target=self._run, name="viser-display", daemon=True)
         self._thread.start()
@@ -253,8 +262,33 @@ class ArmScene:
                 truth_link = ((truth or {}).get("collision") or {}).get("link")
                 self._hit_link = alert.get("link") or truth_link or self._hit_link
             arm.highlight(self._hit_link)
+        if self.detectability is not None and time.monotonic() >= self._next_detect:
+            self._next_detect = time.monotonic() + DET_PERIOD_S
+            self._draw_detectability(robot_id)
         self.frames += 1
         self.update_seconds += time.perf_counter() - t0
+
+    def _draw_detectability(self, robot_id: str) -> None:
+        """Green arrows at each moving link's origin along its most visible force direction,
+        longer where a newton there moves the null-space signal more."""
+        dmap = self.detectability.current(robot_id)
+        if not dmap:
+            self._det.visible = False
+            return
+        gains = np.asarray(dmap["best_gains_nm_per_n"], dtype=float)
+        rel = gains / max(float(gains.max()), 1e-9)
+        shown = rel >= 0.05  # links a collision barely reaches get no arrow
+        if not shown.any():
+            self._det.visible = False
+            return
+        rel = rel[shown]
+        starts = np.asarray(dmap["link_origins_world"], dtype=float)[shown]
+        dirs = np.asarray(dmap["best_directions"], dtype=float)[shown]
+        ends = starts + dirs * (DET_ARROW_M[0] + DET_ARROW_M[1] * rel)[:, None]
+        colors = np.stack([60 + 0 * rel, 90 + 130 * rel, 90 + 30 * rel], axis=1).astype(np.uint8)
+        self._det.points = np.stack([starts, ends], axis=1).astype(np.float32)
+        self._det.colors = colors
+        self._det.visible = True
 
     def _draw_forces(self, arm: _Arm, truth: dict[str, Any] | None) -> None:
         truth = truth or {}

@@ -152,6 +152,9 @@ def _drive(page) -> None:
     assert page.locator("#robot-select").input_value() == "arm0"
     assert re.match(r"\d+ Hz", page.locator("#rate").inner_text())
     assert page.locator("#cond").inner_text().startswith("cond ")
+    # which links / directions a collision would be visible in, right now
+    page.wait_for_function("document.querySelectorAll('#det-table tbody tr').length >= 7",
+                           timeout=20_000)
 
     # inject a 100 N push on link 3 along world y from the page's controls
     page.wait_for_function(

@@ -281,3 +281,19 @@ def test_public_names_resolve():
 
     for name in server.__all__:
         assert getattr(server, name) is not None, name
+
+
+def test_detectability_now(stack):
+    """Per link and world axis at the newest state, from the robot's own URDF (Pinocchio)."""
+    url, _, _ = stack
+    r = httpx.get(f"{url}/api/robots/arm0/detectability", timeout=30)
+    assert r.status_code == 200, r.text
+    d = r.json()
+    assert d["links"][0] == "lbr_iiwa_link_1" and d["axes"] == ["x", "y", "z"]
+    fr = d["fractions"]
+    assert len(fr) == len(d["links"]) and all(0.0 <= x <= 1.0 + 1e-9 for row in fr for x in row)
+    assert d["null_dim"] == 1  # 7 joints, full 6-D task wrench
+    # the base joint's link cannot be seen (its torque is all task-space), the elbow can
+    assert max(d["gains_nm_per_n"][0]) < 1e-6 < max(d["gains_nm_per_n"][3])
+    assert len(d["link_origins_world"]) == len(d["links"])
+    assert httpx.get(f"{url}/api/robots/ghost/detectability").status_code == 404

@@ -39,10 +39,14 @@ S.data = emptyData();
 function axisStyle() {
   return { stroke: "#8593a3", grid: { stroke: "#242b35", width: 1 }, ticks: { stroke: "#2a323d" } };
 }
-const clock = (u, splits) => splits.map((v) => {
-  const d = new Date(v * 1000);
-  return d.toLocaleTimeString([], { hour12: false });
-});
+const clock = (u, splits) => {
+  const fine = splits.length > 1 && splits[1] - splits[0] < 1;  // sub-second ticks
+  return splits.map((v) => {
+    const d = new Date(v * 1000);
+    const hms = d.toLocaleTimeString([], { hour12: false });
+    return fine ? `${hms}.${Math.floor(d.getMilliseconds() / 100)}` : hms;
+  });
+};
 
 function makeChart(el, series, bands, extraHooks) {
   const opts = {
@@ -60,12 +64,14 @@ function makeChart(el, series, bands, extraHooks) {
 function envelopeSeries(prefix) {
   const out = [];
   for (let j = 0; j < 3; j++) {
-    out.push({ label: `${prefix}${j + 1} max`, stroke: COLORS[j], width: 1.2 });
-    out.push({ label: `${prefix}${j + 1} min`, stroke: COLORS[j], width: 1.2 });
+    out.push({ label: `${prefix}${j + 1} max`, stroke: COLORS[j], width: 1.3 });
+    out.push({ label: `${prefix}${j + 1} min`, stroke: BANDS[j].replace("0.28", "0.9"), width: 1 });
   }
   return out;
 }
-const envBands = [0, 1, 2].map((j) => ({ series: [1 + 2 * j, 2 + 2 * j], fill: BANDS[j] }));
+// envelopes are drawn as two lines per channel (max solid, min thinner); uPlot band fills
+// left artifacts where frames arrive in bursts
+const envBands = [];
 
 function alertMarkers(u) {
   const ctx = u.ctx;
@@ -386,6 +392,41 @@ function fmtTime(stamp) {
   return d.toLocaleTimeString([], { hour12: false }) + "." + String(d.getMilliseconds()).padStart(3, "0");
 }
 
+// -------------------------------------------------------------------------- detectability
+async function pollDetectability() {
+  if (S.robot && !document.hidden) {
+    try {
+      const r = await fetch(`/api/robots/${encodeURIComponent(S.robot)}/detectability`);
+      if (r.ok) showDetectability(await r.json());
+    } catch (e) { /* next time */ }
+  }
+  setTimeout(pollDetectability, 1000);
+}
+
+function showDetectability(d) {
+  const force = num("inj-mag") || 50;
+  $("det-unit").textContent = `[Nm for ${force} N]`;
+  const gains = d.gains_nm_per_n;
+  const top = Math.max(1e-9, ...gains.flat());
+  const tbody = $("det-table").querySelector("tbody");
+  tbody.innerHTML = "";
+  d.links.forEach((link, i) => {
+    const tr = document.createElement("tr");
+    const name = document.createElement("td");
+    name.textContent = link.replace(/^.*?link_?/, "link ");
+    name.title = link;
+    tr.appendChild(name);
+    for (const g of gains[i]) {
+      const td = document.createElement("td");
+      td.textContent = (g * force).toFixed(2);
+      const a = Math.min(1, g / top);
+      td.style.background = `rgba(60, 200, 120, ${(0.08 + 0.6 * a).toFixed(2)})`;
+      tr.appendChild(td);
+    }
+    tbody.appendChild(tr);
+  });
+}
+
 // --------------------------------------------------------------------------------- start
 async function main() {
   S.cfg = await fetch("/api/config").then((r) => r.json());
@@ -400,6 +441,7 @@ async function main() {
   buildCharts();
   wireControls();
   connect();
+  pollDetectability();
   requestAnimationFrame(loop);
 }
 main();
