@@ -184,6 +184,7 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
     summary["runs_this_call"] = len(todo)
     summary["jobs"] = jobs
     _write_json(out / "campaign.json", summary)
+    (out / "campaign.md").write_text(markdown_summary(summary))
     return summary
 
 
@@ -275,3 +276,28 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
 
         fig.campaign_figures(summary, out)
     return summary
+
+
+def markdown_summary(summary: dict) -> str:
+    """The campaign's per-rule numbers as a Markdown table."""
+    fas = [str(x) for x in FA_RATES]
+    head = ("| rule | AUC | AUC iiwa | AUC panda | AUC force-task runs | "
+            + " | ".join(f"P_D @ P_FA {fa}" for fa in fas)
+            + " | delay p50 / p90 [ms] | as calibrated: P_D, FA/s |")
+    lines = [head, "|---" * (7 + len(fas)) + "|"]
+
+    def f(x) -> str:
+        return "–" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.3f}"
+
+    for rule in RULES:
+        d = summary["delay_ms_at_operating_point"][rule]
+        ac = summary["as_calibrated"][rule]
+        cells = [RULE_LABELS[rule], f(summary["auc"][rule]),
+                 f(summary["auc_by_robot"][rule]["iiwa"]),
+                 f(summary["auc_by_robot"][rule]["panda"]),
+                 f(summary["auc_force_task_runs"][rule]),
+                 *(f(summary["p_d_at_fa"][rule][fa]) for fa in fas),
+                 f"{d.get('p50', float('nan')):.0f} / {d.get('p90', float('nan')):.0f}",
+                 f"{ac['p_d']:.2f}, {ac['false_alarms_per_s']:.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
