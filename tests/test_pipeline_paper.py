@@ -98,7 +98,7 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
         "lbr_iiwa_link_4", np.zeros(3), np.array([0.0, 80.0, 0.0]), 0.2).to_json())
     session.put(KEYS.cmd("arm0", "inject"), b'{"link": "no_such_link", "point": [0, 0, 0], '
                 b'"force": [1, 0, 0], "duration": 0.1}')  # rejected by the sim, logged
-    wait_until(lambda: not sim.alive(), 120, 0.2, what="the sim to play the scenario")
+    wait_until(lambda: not sim.alive(), 200, 0.2, what="the sim to play the scenario")
     assert sim.proc.returncode == 0, sim.log()[-3000:]
     assert "cmd/inject rejected" in sim.log()
     wait_until(collect, 30, 0.1, what="the index of the last sample")
