@@ -288,3 +288,31 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path)
     for name, p in procs.items():  # clean exit on SIGTERM, as `docker stop` sends it
         assert p.returncode == 0, (
             f"{name} exit code {p.returncode}:\n{(tmp_path / f'{name}.log').read_text()[-2000:]}")
+
+
+def test_services_exit_non_zero_while_the_router_is_unreachable(tmp_path):
+    """compose's `restart: on-failure` relies on it: a client that starts before the router
+    listens exits with an error (rather than hanging), and Docker starts it again. The sim
+    opens its session exactly as the detector does (`transport.open_session`), so the
+    detector and the dashboard (whose session opens in the app's lifespan) cover the cases."""
+    doc = load_compose()
+    exe = Path(os.environ.get("COMPOSE_TEST_BIN") or Path(sys.executable).parent) / entrypoint()[0]
+    base_env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
+    dead = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    procs = {}
+    for name in ("detector", "dashboard"):
+        svc = doc["services"][name]
+        env = {**service_env(svc), "NULLGUARD_ZENOH_CONNECT": dead}
+        if name == "dashboard":
+            env.update(NULLGUARD_HOST="127.0.0.1", NULLGUARD_PORT=str(free_port()),
+                       NULLGUARD_VISER_PORT=str(free_port()))
+        procs[name] = subprocess.Popen([str(exe), *svc["command"]], env={**base_env, **env},
+                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                       cwd=tmp_path, start_new_session=True)
+    try:
+        for name, p in procs.items():
+            out, _ = p.communicate(timeout=60)
+            assert p.returncode not in (0, None), (name, out[-2000:])
+    finally:
+        for p in procs.values():
+            _kill(p)
