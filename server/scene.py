@@ -15,6 +15,7 @@ import io
 import logging
 import threading
 import time
+import warnings
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -125,7 +126,9 @@ class _Arm:
         for handles in self.highlights.values():
             for h in handles:
                 h.remove()
-        self.viser_urdf.remove()
+        with warnings.catch_warnings():  # ViserUrdf.remove() removes children twice
+            warnings.simplefilter("ignore", UserWarning)
+            self.viser_urdf.remove()
 
 
 class ArmScene:

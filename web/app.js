@@ -53,7 +53,7 @@ function makeChart(el, series, bands, extraHooks) {
     width: el.clientWidth || 600, height: el.clientHeight || 150,
     legend: { show: false }, cursor: { drag: { x: false, y: false } },
     scales: { x: { time: true } },
-    axes: [{ ...axisStyle(), values: clock, size: 28 }, { ...axisStyle(), size: 48 }],
+    axes: [{ ...axisStyle(), values: clock, size: 28, space: 80 }, { ...axisStyle(), size: 48 }],
     series: [{}, ...series], bands, hooks: extraHooks || {},
   };
   const u = new uPlot(opts, [[], ...series.map(() => [])], el);
@@ -105,7 +105,7 @@ function buildCharts() {
     { label: "score", stroke: "#e6e6e6", width: 1.4, fill: "rgba(230,230,230,0.06)" },
     { label: "threshold", stroke: "#ff4d4f", width: 1.5, dash: [6, 4] },
   ], [], { draw: [alertMarkers] });
-  $("legend-tau").innerHTML = COLORS.map((c, j) => `<span><i style="background:${c}"></i>joint ${j + 1}</span>`).join("");
+  $("legend-tau").innerHTML = COLORS.map((c, j) => `<span title="joint ${j + 1}"><i style="background:${c}"></i>j${j + 1}</span>`).join("");
 }
 
 function windowSlice() {
