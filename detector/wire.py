@@ -59,6 +59,11 @@ class _Conv:
     def encode(self, v: Any) -> Any:
         return v
 
+    def text(self, v: Any) -> str:
+        """JSON text of `v` (the encoder's hot path; must equal json.dumps(encode(v)) up to
+        vector precision). NaN / inf raise ValueError."""
+        return _ENCODER.encode(self.encode(v))
+
     def schema(self) -> dict[str, Any]:
         raise NotImplementedError
 
@@ -84,6 +89,12 @@ class _Num(_Conv):
     def encode(self, v):
         return float(v)
 
+    def text(self, v):
+        v = float(v)
+        if v - v != 0.0:
+            raise ValueError(f"{v!r} is not JSON compliant")
+        return repr(v)
+
     def schema(self):
         s: dict[str, Any] = {"type": "number"}
         if self.minimum is not None:
@@ -108,6 +119,9 @@ class _Int(_Conv):
     def encode(self, v):
         return int(v)
 
+    def text(self, v):
+        return str(int(v))
+
     def schema(self):
         s: dict[str, Any] = {"type": "integer"}
         if self.minimum is not None:
@@ -120,6 +134,9 @@ class _Bool(_Conv):
         if not isinstance(v, bool):
             raise WireError(f"{path}: expected true or false, got {_type_name(v)}")
         return v
+
+    def text(self, v):
+        return "true" if v else "false"
 
     def schema(self):
         return {"type": "boolean"}
@@ -151,6 +168,9 @@ class _Opt(_Conv):
     def encode(self, v):
         return None if v is None else self.inner.encode(v)
 
+    def text(self, v):
+        return "null" if v is None else self.inner.text(v)
+
     def schema(self):
         return {"anyOf": [self.inner.schema(), {"type": "null"}]}
 
@@ -161,8 +181,12 @@ _NUMBER_TYPES = frozenset((float, int))
 class _Vec(_Conv):
     """A float vector, decoded to a read-only numpy array; `length` fixed or free."""
 
-    def __init__(self, length: int | None = None):
+    def __init__(self, length: int | None = None, digits: int | None = None):
+        """`digits`: significant digits when encoding (None: exact round trip). Inputs
+        (state) stay exact so that a recording replays bit for bit; outputs (index, truth)
+        use 12 digits, about twice as cheap to format and far below any sensor's noise."""
         self.length = length
+        self._fmt = float.__repr__ if digits is None else ("{:.%dg}" % digits).format  # noqa: UP031
 
     def decode(self, v, path):
         if type(v) is not list:
@@ -185,6 +209,13 @@ class _Vec(_Conv):
 
     def encode(self, v):
         return np.asarray(v, dtype=float).tolist()
+
+    def text(self, v):
+        items = np.asarray(v, dtype=float).tolist()
+        total = sum(items)
+        if total - total != 0.0:
+            raise ValueError("NaN / inf is not JSON compliant")
+        return "[" + ",".join(map(self._fmt, items)) + "]"
 
     def schema(self):
         s: dict[str, Any] = {"type": "array", "items": {"type": "number"}}
@@ -232,6 +263,9 @@ class _Nested(_Conv):
 
     def encode(self, v):
         return v.to_obj()
+
+    def text(self, v):
+        return v.to_text()
 
     def schema(self):
         return _object_schema(self.cls)
@@ -356,10 +390,16 @@ class Message:
         return {name: conv.encode(getattr(self, name))
                 for name, conv, _ in self._wire_fields()}
 
+    def to_text(self) -> str:
+        """JSON text; raises ValueError on NaN / inf. Vectors carry 12 significant digits,
+        scalars (stamps!) full precision."""
+        return "{" + ",".join([f'"{name}":{conv.text(getattr(self, name))}'
+                               for name, conv, _ in self._wire_fields()]) + "}"
+
     def to_json(self) -> bytes:
         """UTF-8 JSON; raises WireError if the message holds NaN / inf."""
         try:
-            return _ENCODER.encode(self.to_obj()).encode()
+            return self.to_text().encode()
         except ValueError as exc:
             raise _werr(f"{self.KIND}: cannot encode: {exc}", "nonfinite") from exc
 
@@ -445,9 +485,9 @@ class Truth(Message):
            "<prefix>/robot/<id>/truth. τ_ext = τ_e + τ_c = J_eᵀ F_e + J_cᵀ F_c.")
     stamp: float = _f(_Num(), "time of the state sample [s]")
     seq: int = _f(_Int(), "seq of the matching state sample")
-    tau_ext: np.ndarray = _f(_Vec(), "true external joint torque [Nm]")
-    tau_e: np.ndarray = _f(_Vec(), "part of tau_ext due to the end-effector wrench [Nm]")
-    tau_c: np.ndarray = _f(_Vec(), "part of tau_ext due to the collision force [Nm]")
+    tau_ext: np.ndarray = _f(_Vec(digits=12), "true external joint torque [Nm]")
+    tau_e: np.ndarray = _f(_Vec(digits=12), "part of tau_ext due to the end-effector wrench [Nm]")
+    tau_c: np.ndarray = _f(_Vec(digits=12), "part of tau_ext due to the collision force [Nm]")
     F_e: np.ndarray = _f(_Vec(6), "end-effector wrench ON the robot, force [N] then moment "
                                   "[Nm], world-aligned at the end-effector frame origin")
     F_c: np.ndarray = _f(_Vec(3), "collision force ON the robot [N], world frame (0 if none)")
@@ -468,6 +508,14 @@ class Threshold(Message):
                                  default=None)
     residual: np.ndarray | None = _f(_Opt(_Vec()), "per-joint thresholds on |τ_ext| [Nm]",
                                      default=None)
+
+    def to_text(self) -> str:
+        # Sent with every index sample and rarely changed: computed once per instance.
+        text = self.__dict__.get("_text")
+        if text is None:
+            text = super().to_text()
+            object.__setattr__(self, "_text", text)
+        return text
 
 
 @dataclass(frozen=True, eq=False)
@@ -496,9 +544,9 @@ class Index(Message):
            "seq as the state sample it was computed from.")
     stamp: float = _f(_Num(), "stamp of the state sample [s]")
     seq: int = _f(_Int(), "seq of the state sample")
-    tau_ext: np.ndarray = _f(_Vec(), "estimated external torque (observer residual r) [Nm]")
-    N: np.ndarray = _f(_Vec(), "null-space collision index N = P r [Nm]")
-    s: np.ndarray = _f(_Vec(), "null-space coordinates s = Bᵀ r [Nm], one per null dimension")
+    tau_ext: np.ndarray = _f(_Vec(digits=12), "estimated external torque (observer residual r) [Nm]")
+    N: np.ndarray = _f(_Vec(digits=12), "null-space collision index N = P r [Nm]")
+    s: np.ndarray = _f(_Vec(digits=12), "null-space coordinates s = Bᵀ r [Nm], one per null dimension")
     score: float = _f(_Num(), "test statistic (|s| over its noise level)")
     threshold: Threshold = _f(_Nested(Threshold), "thresholds in force")
     flags: Flags = _f(_Nested(Flags), "decision state")
@@ -508,28 +556,6 @@ class Index(Message):
     def _check(self, path):
         _same_len(path, "tau_ext", len(self.tau_ext), N=self.N)
 
-    def to_json(self) -> bytes:
-        # The hot path of the detector (one per sample per robot): the thresholds rarely
-        # change, so their JSON is computed once per Threshold instance and spliced in.
-        thr = self.threshold.__dict__.get("_json")
-        if thr is None:
-            thr = _ENCODER.encode(self.threshold.to_obj())
-            object.__setattr__(self.threshold, "_json", thr)
-        f, lat = self.flags, self.latency
-        obj = {"stamp": float(self.stamp), "seq": int(self.seq),
-               "tau_ext": self.tau_ext.tolist(), "N": self.N.tolist(), "s": self.s.tolist(),
-               "score": float(self.score),
-               "flags": {"contact": bool(f.contact), "collision": bool(f.collision),
-                         "rule": f.rule, "cond": None if f.cond is None else float(f.cond),
-                         "null_dim": int(f.null_dim)},
-               "latency": {"compute_s": float(lat.compute_s), "e2e_s": float(lat.e2e_s)},
-               "schema_version": int(self.schema_version), "threshold": None}
-        try:
-            text = _ENCODER.encode(obj)
-        except ValueError as exc:
-            raise _werr(f"{self.KIND}: cannot encode: {exc}", "nonfinite") from exc
-        tail = '"threshold":null}'
-        return (text[: -len(tail)] + '"threshold":' + thr + "}").encode()
 
 
 @dataclass(frozen=True, eq=False)
