@@ -75,8 +75,10 @@ class SyntheticRobot:
         self.session = session
         self.info = info_message()
         self._info_json = json.dumps(self.info)
-        self.pubs = {t: session.declare_publisher(f"{self.base}/{t}")
-                     for t in ("state", "index", "alert", "truth", "status")}
+        # BLOCK, not Zenoh's default DROP: a test that bursts samples must not lose any
+        self.pubs = {t: session.declare_publisher(
+            f"{self.base}/{t}", congestion_control=zenoh.CongestionControl.BLOCK)
+            for t in ("state", "index", "alert", "truth", "status")}
         # a queryable's reply is the one Zenoh call allowed in its own callback
         self.queryable = session.declare_queryable(
             f"{self.base}/info",

@@ -133,7 +133,7 @@ def _drive(page) -> None:
     viser = page.frame_locator("#viser-frame").locator("body")
     viser.wait_for(state="attached", timeout=30_000)
     frame = next(f for f in page.frames if f.parent_frame is not None)
-    frame.wait_for_function(big_canvas, timeout=30_000)
+    frame.wait_for_function(big_canvas, timeout=30_000, polling=250)
     assert frame.evaluate("!!document.querySelector('canvas')")
     base = page.url.split("/?")[0]
     wait_until(lambda: httpx.get(f"{base}/api/scene").json()["frames"] > 10, 20)
@@ -141,7 +141,7 @@ def _drive(page) -> None:
     assert scene["viewers"] >= 1 and scene["robot"] == "arm0"
 
     # the traces update: frames arrive and uPlot redraws
-    page.wait_for_function("window.ngStats.frames > 20", timeout=30_000)
+    page.wait_for_function("window.ngStats.frames > 20", timeout=30_000, polling=250)
     before = page.evaluate("({...window.ngStats})")
     page.wait_for_timeout(1000)
     after = page.evaluate("({...window.ngStats})")
@@ -154,11 +154,11 @@ def _drive(page) -> None:
     assert page.locator("#cond").inner_text().startswith("cond ")
     # which links / directions a collision would be visible in, right now
     page.wait_for_function("document.querySelectorAll('#det-table tbody tr').length >= 7",
-                           timeout=20_000)
+                           timeout=20_000, polling=250)
 
     # inject a 100 N push on link 3 along world y from the page's controls
     page.wait_for_function(
-        "document.querySelectorAll('#inj-link option').length > 3", timeout=10_000)
+        "document.querySelectorAll('#inj-link option').length > 3", timeout=10_000, polling=250)
     page.select_option("#inj-link", "lbr_iiwa_link_3")
     page.fill("#inj-dx", "0")
     page.fill("#inj-dy", "1")
@@ -170,19 +170,20 @@ def _drive(page) -> None:
     n0 = rows.count()
     page.click("#inject-btn")
     # the page times click -> row itself (Playwright's own round trips are slow headless)
-    page.wait_for_function("window.ngStats.injectToAlertMs !== null", timeout=20_000)
+    page.wait_for_function("window.ngStats.injectToAlertMs !== null", timeout=20_000, polling=250)
     elapsed_ms = page.evaluate("window.ngStats.injectToAlertMs")
     assert rows.count() > n0
     row = rows.first.inner_text()
     assert "collision" in row and "start" in row
-    page.wait_for_function("window.ngStats.paused", timeout=30_000)  # the trigger fired
+    # the trigger fired
+    page.wait_for_function("window.ngStats.paused", timeout=30_000, polling=250)
     assert page.locator("#scrollback").is_visible()
     frozen = page.evaluate("window.ngStats.renders")
     page.wait_for_timeout(300)
     assert page.evaluate("window.ngStats.renders") == frozen  # paused: no redraws
     page.screenshot(path=str(ARTIFACTS / "e2e_dashboard.png"), timeout=60_000)
     page.click("#pause-view")  # back to live
-    page.wait_for_function(f"window.ngStats.renders > {frozen}", timeout=10_000)
+    page.wait_for_function(f"window.ngStats.renders > {frozen}", timeout=10_000, polling=250)
     print(f"inject -> alert in the log: {elapsed_ms:.0f} ms")
     assert elapsed_ms < 1000, f"alert took {elapsed_ms:.0f} ms to reach the log"
     assert page.locator("#toast").inner_text().startswith("inject")

@@ -52,7 +52,11 @@ function makeChart(el, series, bands, extraHooks) {
   const opts = {
     width: el.clientWidth || 600, height: el.clientHeight || 150,
     legend: { show: false }, cursor: { drag: { x: false, y: false } },
-    scales: { x: { time: true } },
+    // a flat trace (e.g. no contact yet) gets ±1 around its value, not uPlot's 0..100
+    scales: {
+      x: { time: true },
+      y: { range: (u, lo, hi) => (hi - lo < 1e-9 ? [lo - 1, hi + 1] : uPlot.rangeNum(lo, hi, 0.1, true)) },
+    },
     axes: [{ ...axisStyle(), values: clock, size: 28, space: 80 }, { ...axisStyle(), size: 48 }],
     series: [{}, ...series], bands, hooks: extraHooks || {},
   };
