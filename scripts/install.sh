@@ -14,6 +14,10 @@ if ! command -v chromium >/dev/null 2>&1 && [ ! -x /usr/bin/chromium ]; then
   fi
 fi
 
+if ! command -v pgrep >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q procps >/dev/null  # pgrep, for the demo test
+fi
+
 PY=${PYTHON:-}
 if [ -z "$PY" ]; then
   for cand in python3.11 python3; do
