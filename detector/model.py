@@ -39,13 +39,16 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 def _check_point(point_link: object) -> np.ndarray:
     """`point_link` as a (3,) float array [m], or InputError."""
-    message = f"point_link must be 3 finite numbers, got {point_link!r}"
     try:
         p = np.asarray(point_link, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise InputError(message) from exc
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise InputError(message)
+        p = None
+        cause: Exception | None = exc
+    else:
+        cause = None
+    if p is None or p.shape != (3,) or not np.all(np.isfinite(p)):
+        # the message (an array repr) is built only when raising: this is on the sim's path
+        raise InputError(f"point_link must be 3 finite numbers, got {point_link!r}") from cause
     return p
 
 
