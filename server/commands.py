@@ -26,7 +26,12 @@ DASHBOARD_FIELDS = ("host", "port", "viser_port", "token", "zenoh_mode", "zenoh_
                     "zenoh_listen", "zenoh_config", "zenoh_multicast", "prefix")
 # no zenoh_listen: each demo service listens on its own fixed port (settings.SERVICE_PORTS)
 DEMO_FIELDS = (*(f for f in DASHBOARD_FIELDS if f != "zenoh_listen"), "robot", "robot_id",
-               "scenario", "rate")
+               "scenario", "rate", "detector_config")
+# The demo loops its scenario for a person watching: a collision alert releases itself 1 s
+# after the index falls back, so every collision of every loop shows up (the library's and
+# `nullguard detect`'s default stays latched until reset, as on an industrial arm).
+DEMO_DETECTOR_CONFIG = '{"auto_reset_s": 1.0}'
+
 STOP_GRACE_S = 5.0
 
 
@@ -127,6 +132,7 @@ def _demo(args: argparse.Namespace) -> int:
     settings = from_args(args)
     check_bind(settings.host, settings.token)
     env = _child_env(settings)
+    env.setdefault("NULLGUARD_DETECTOR_CONFIG", DEMO_DETECTOR_CONFIG)
     cli = [sys.executable, "-m", "server.cli"]
     plan = [("sim", [*cli, "sim", "serve"]), ("detector", [*cli, "detect"]),
             ("dashboard", [*cli, "serve", *(["--no-3d"] if args.no_3d else [])])]
