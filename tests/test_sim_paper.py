@@ -116,3 +116,22 @@ def test_unmodelled_friction_shows_up_as_external_torque():
     settled = rec.t > 0.05
     np.testing.assert_allclose(rp.tau_ext[settled], (rec.tau_ext - rec.tau_friction)[settled],
                                atol=0.1)
+
+
+def test_paper_zero_error_with_the_library_defaults(paper):
+    """`DetectorConfig()` as shipped: the rule fires in each of the three collision windows
+    and nowhere else; the first collision latches the hard level (until reset), and each
+    collision still raises its own soft `contact` alert."""
+    model = RobotModel.preset("iiwa")
+    rp = replay(model, paper.t, paper.q, paper.dq, paper.tau_m)
+    fired = rp.ratio > 1.0
+    assert not fired[_quiet(paper)].any()
+    contact_starts = [e.stamp for e in rp.events if e.level == "contact" and e.edge == "start"]
+    collision_starts = [e.stamp for e in rp.events
+                        if e.level == "collision" and e.edge == "start"]
+    intervals = paper.collision_intervals()
+    assert len(contact_starts) == 3 and len(collision_starts) == 1
+    for (start, end), stamp in zip(intervals, contact_starts, strict=True):
+        assert fired[(paper.t >= start) & (paper.t < end)].any()
+        assert start <= stamp <= start + 0.01  # within 10 ms of contact
+    assert intervals[0][0] <= collision_starts[0] <= intervals[0][0] + 0.01
