@@ -223,14 +223,13 @@ def campaign_figures(summary: dict, out: Path) -> list[Path]:
         ax.plot(x, y, "o-", color=RULE_COLORS[rule], label=RULE_LABELS[rule])
     for b, xi in zip(summary["p_d_vs_snr"]["score"], x, strict=True):
         ax.annotate(f"n={b['n']}", (xi, 0.02), ha="center", fontsize=7, color="gray")
-    ax.axvline(5.0, color="gray", ls=":", lw=1)
     ax.set_xscale("log")
     ax.set_ylim(-0.02, 1.05)
     ax.set_xlabel("predicted null-space SNR of the collision (gain × |F| / noise σ of s)")
     ax.set_ylabel("P_D at P_FA = 0.01 per s")
-    ax.set_title("Detection vs the physics: at low predicted SNR a miss is the projection's "
-                 "(and the noise's),\nat high SNR it is the rule's (SNR in the 6-D null space; "
-                 "force-only rule: its 4-D one; n = collisions per bin)", fontsize=9)
+    ax.set_title("P_D versus the collision's predicted null-space SNR (n = collisions per "
+                 "bin)\nlow SNR: the miss is the physics' (projection + noise); high SNR: "
+                 "the rule's", fontsize=9)
     ax.legend(fontsize=8, loc="upper left")
     ax.grid(alpha=0.3, which="both")
     paths.append(_save(fig, out / "campaign_pd_vs_snr.png"))
