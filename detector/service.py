@@ -173,6 +173,10 @@ class DetectorService:
                 p.undeclare()
         if self._own_session:
             self.session.close()
+        for st in list(self.streams.values()):
+            log.info("robot %s: %d samples, %d invalid, %d dropped, %d restarts, %d gaps",
+                     st.robot_id, st.samples, st.invalid, st.dropped, st.restarts, st.gaps)
+        log.info("detector stopped")
 
     def run(self, stop: threading.Event) -> None:
         """Start, wait until `stop` is set, then stop."""
