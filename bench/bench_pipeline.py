@@ -8,7 +8,7 @@ Real processes on loopback, explicit endpoints, no multicast:
 - baseline, same run: the same topology with an echo process instead of the detector (it
   receives a state-sized payload through a channel handler and republishes an index-sized
   payload from its own thread): the raw Zenoh + Python round trip.
-- capacity: N robots at 1 kHz each, N = 1, 2, 5, 10, 15, 20 ...; a level is sustained when
+- capacity: N robots at 1 kHz each, N = 1, 2, 3, 5, 8, 10, 15, 20, 30; a level is sustained when
   every index arrives, the detector never reports `lagging` or `dropped`, and p99 stays
   below 20 ms. Reports the largest sustained N.
 
@@ -281,7 +281,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
 
     seconds = 3.0 if quick else 12.0
     skip = 1000  # first second: model resolution, JIT load, connection warm-up
-    levels = [1, 5, 10] if quick else [1, 2, 5, 10, 15, 20, 30]
+    levels = [1, 2, 3, 5, 10] if quick else [1, 2, 3, 5, 8, 10, 15, 20, 30]
     level_s = 2.0 if quick else 4.0
     log_path = log_path or Path("/tmp/nullguard_bench_pipeline.log")
     payloads = _Payloads()
