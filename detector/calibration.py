@@ -34,8 +34,16 @@ def fit_noise_std(model: RobotModel, q: np.ndarray, N: np.ndarray,
         P = basis @ basis.T
         A.append(P**2)
         y.append(N[k] ** 2)
-    var, _ = nnls(np.vstack(A), np.concatenate(y))
-    return np.maximum(np.sqrt(var), SIGMA_FLOOR)
+    A_all = np.vstack(A)
+    # A joint the null space never moves (n_4 ≡ 0 on an S-R-S arm like the iiwa) leaves its σ
+    # undetermined: NNLS may return anything there. Fit the others, give it their largest σ.
+    weight = A_all.sum(axis=0)
+    seen = weight > 1e-9 * weight.max()
+    var = np.zeros(A_all.shape[1])
+    var[seen], _ = nnls(A_all[:, seen], np.concatenate(y))
+    sigma = np.maximum(np.sqrt(var), SIGMA_FLOOR)
+    sigma[~seen] = sigma[seen].max()
+    return sigma
 
 
 def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,

@@ -257,3 +257,14 @@ def test_null_space_of_result_matches_model(iiwa: RobotModel) -> None:
     res = _hold(Detector(iiwa), q, np.zeros(iiwa.n), 2)[-1]
     assert res.cond == pytest.approx(null_space(iiwa.frame_jacobian(q)).cond, rel=1e-9)
     assert res.cond > 100
+
+
+def test_calibrated_noise_of_a_joint_the_null_space_never_moves(iiwa: RobotModel) -> None:
+    """On the iiwa n_4 ≡ 0: joint 4's σ is undetermined by N; it gets the others' largest."""
+    t, q, dq, tau = _moving(iiwa, 1500, seed=4, noise=0.0)
+    rng = np.random.default_rng(2)
+    slow = np.cumsum(rng.normal(0, 1, tau.shape), axis=0)
+    noisy = tau + (slow - slow.mean(0)) / slow.std(0) * 0.2
+    cfg = calibrate(iiwa, t, q, dq, noisy)
+    sigma = np.asarray(cfg.noise_std)
+    assert np.all(np.isfinite(sigma)) and sigma[3] == pytest.approx(np.delete(sigma, 3).max())
