@@ -8,7 +8,7 @@ linear rows first. M q̈ + C q̇ + g = τ_m + τ_ext with Ṁ = C + Cᵀ.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -31,7 +31,7 @@ class Terms(NamedTuple):
     J: np.ndarray
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
+def _readonly(a: Any) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
     return a
