@@ -18,15 +18,17 @@ from detector import Detector, DetectorConfig, RobotModel
 
 
 def _trajectory(model: RobotModel, n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """A smooth joint trajectory with the torques that drive it (inverse dynamics) plus
+    0.05 Nm of sensor noise: the detector's everyday, collision-free path."""
     rng = np.random.default_rng(seed)
     q0 = model.random_configuration(rng, margin=0.3)
     t = np.arange(n) * 1e-3
     w = rng.uniform(0.3, 1.0, model.n)
     q = q0 + 0.2 * np.sin(np.outer(t, w))
     dq = 0.2 * w * np.cos(np.outer(t, w))
-    tau = np.array([model.gravity(qk) for qk in q[: min(n, 50)]])
-    tau = np.resize(tau, (n, model.n)) + rng.normal(0, 0.5, (n, model.n))
-    return t, q, dq, tau
+    ddq = -0.2 * w**2 * np.sin(np.outer(t, w))
+    tau = np.array([model.inverse_dynamics(*x) for x in zip(q, dq, ddq, strict=True)])
+    return t, q, dq, tau + rng.normal(0, 0.05, tau.shape)
 
 
 def bench_robot(name: str, n: int, blocks: int = 5) -> dict[str, object]:
@@ -42,6 +44,9 @@ def bench_robot(name: str, n: int, blocks: int = 5) -> dict[str, object]:
         r, N = naive.step(q[k], dq[k], tau[k])
         np.testing.assert_allclose(a.tau_ext, r, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(a.N, N, rtol=1e-7, atol=1e-8)
+    # samples as they arrive from a robot: a stamp and three vectors each (no 2-D indexing
+    # inside the timed call)
+    samples = list(zip(t.tolist(), list(q), list(dq), list(tau), strict=True))
     times: dict[str, list[np.ndarray]] = {"detector": [], "baseline": []}
     per = n // blocks
     for b in range(blocks):
@@ -50,10 +55,10 @@ def bench_robot(name: str, n: int, blocks: int = 5) -> dict[str, object]:
         k0 = b * per
 
         def step_fast(i: int, k0: int = k0) -> None:
-            fast.step(t[k0 + i], q[k0 + i], dq[k0 + i], tau[k0 + i])
+            fast.step(*samples[k0 + i])
 
         def step_naive(i: int, k0: int = k0, naive: NaiveDetector = naive) -> None:
-            naive.step(q[k0 + i], dq[k0 + i], tau[k0 + i])
+            naive.step(*samples[k0 + i][1:])
 
         times["detector"].append(time_each(step_fast, per, 200))
         times["baseline"].append(time_each(step_naive, per, 200))

@@ -99,7 +99,7 @@ def detector_step(M, C, g, J_task, dq, tau_m, h, init, basis_prev, rcond, state,
     restarts the observer at this sample. params (4, n) = gain K [1/s], σ² [Nm²], row
     thresholds [Nm], residual thresholds [Nm]. A one-dimensional basis is oriented like `basis_prev` so
     that s stays continuous along a trajectory (the QR's sign is arbitrary).
-    Returns (basis, s = Bᵀ r, N = B s, score, max_i |N_i|/thr_rows_i,
+    Returns (basis, s = Bᵀ r, N = B s, a copy of r, score, max_i |N_i|/thr_rows_i,
     max_i |r_i|/thr_res_i, rank, cond), score² = sᵀ (Bᵀ diag(σ²) B)⁻¹ s.
     """
     n = dq.shape[0]
@@ -166,4 +166,4 @@ def detector_step(M, C, g, J_task, dq, tau_m, h, init, basis_prev, rcond, state,
                     acc += basis[i, a] * basis[i, b] * sigma2[i]
                 cov[a, b] = acc
         score = np.sqrt(max(0.0, s @ np.linalg.solve(cov, s)))
-    return basis, s, N, score, rows, res, rank, cond
+    return basis, s, N, r.copy(), score, rows, res, rank, cond

@@ -173,6 +173,7 @@ class Detector:
         if len(self._rows) >= n:
             raise ConfigError(f"a {len(self._rows)}-D task leaves no null space on a {n}-DOF arm")
         self._all_rows = self._rows == list(range(6))
+        self._shape = (n,)
         self._no_basis = np.zeros((0, 0))
         if old is None or old.gain != config.gain or old.dt != config.dt:
             self.observer = MomentumObserver(self.model, np.asarray(config.gain), config.dt)
@@ -181,10 +182,22 @@ class Detector:
             _per_joint(config.noise_std, n, "noise_std") ** 2,
             _per_joint(config.row_threshold, n, "row_threshold"),
             _per_joint(config.residual_threshold, n, "residual_threshold")])
+        self._contact_task = self.__dict__.get("_Detector__contact_task", config.contact_task)
 
     def set_contact_task(self, expected: bool) -> None:
         """Tell the `switching` rule whether a contact task is expected now."""
         self._contact_task = bool(expected)
+
+    @property
+    def _contact_task(self) -> bool:
+        return self.__contact_task
+
+    @_contact_task.setter
+    def _contact_task(self, expected: bool) -> None:
+        # the rule in charge only changes here or in configure(): resolve it once
+        self.__contact_task = expected
+        self._rule = self._active_rule()
+        self._rule_index = BASE_RULES.index(self._rule)
 
     def reset(self) -> None:
         """Restart the observer at the next sample and clear every alert state."""
@@ -210,44 +223,51 @@ class Detector:
     def _active_rule(self) -> str:
         if self.config.rule != "switching":
             return self.config.rule
-        return "score" if self._contact_task else "residual"
+        return "score" if self.__contact_task else "residual"
 
     def step(self, stamp: float, q: Any, dq: Any, tau_m: Any,
              contact_task: bool | None = None) -> DetectionResult:
         """Process one sample: stamp [s], q [rad], q̇ [rad/s], τ_m [Nm] (applied from this
         sample to the next). Raises InputError on malformed input without changing state."""
+        # The hot path: every line here runs at 1 kHz per robot (see bench/bench_detector.py).
         model, cfg, obs = self.model, self.config, self.observer
-        q, dq, tau_m = _vec(q), _vec(dq), _vec(tau_m)
-        n = model.n
-        if q.shape != (n,) or dq.shape != (n,) or tau_m.shape != (n,) \
+        if type(q) is not np.ndarray or type(dq) is not np.ndarray \
+                or type(tau_m) is not np.ndarray:
+            q, dq, tau_m = _vec(q), _vec(dq), _vec(tau_m)
+        shape = self._shape
+        if q.shape != shape or dq.shape != shape or tau_m.shape != shape \
+                or q.dtype != np.float64 or dq.dtype != np.float64 \
+                or tau_m.dtype != np.float64 \
                 or not all_finite(q, dq, tau_m) or not math.isfinite(stamp):
+            q, dq, tau_m = _vec(q), _vec(dq), _vec(tau_m)
             for name, a in (("q", q), ("dq", dq), ("tau_m", tau_m)):
                 model.check(a, name)
-            raise InputError(f"stamp must be finite, got {stamp!r}")
+            if not math.isfinite(stamp):
+                raise InputError(f"stamp must be finite, got {stamp!r}")
         stamp = float(stamp)
         if contact_task is not None:
             self._contact_task = bool(contact_task)
         h, init = 0.0, not obs.initialized
-        if self._last_stamp is not None:
-            h = stamp - self._last_stamp
+        last = self._last_stamp
+        if last is not None:
+            h = stamp - last
             if not 0.0 < h <= cfg.max_gap_s:  # time went back or a gap: physics restarts
                 init = True
         self._last_stamp = stamp
 
-        t = model.terms(q, dq)
+        M, C, g, J = model.terms(q, dq)
         prev = self._basis_prev
-        basis, s, N, score, rows, res, _rank, cond = detector_step(
-            t.M, t.C, t.g, t.J if self._all_rows else t.J[self._rows], dq, tau_m, h, init,
+        basis, s, N, r, score, rows, res, _rank, cond = detector_step(
+            M, C, g, J if self._all_rows else J[self._rows], dq, tau_m, h, init,
             self._no_basis if prev is None else prev, cfg.rcond, obs.state, self._params)
         self._basis_prev = basis
         obs.initialized = True
-        r = obs.r.copy()
         ratios = (score / cfg.score_threshold, rows, res)
-        rule = self._active_rule()
-        ratio = ratios[BASE_RULES.index(rule)]
+        rule = self._rule
+        ratio = ratios[self._rule_index]
         events = self._decide(stamp, ratio, score, rule)
-        r.flags.writeable = False
-        N.flags.writeable = False
+        r.setflags(write=False)
+        N.setflags(write=False)
         return DetectionResult(stamp, r, N, s, score, cfg.score_threshold, ratios, ratio, rule,
                                self._contact, self._collision, cond, basis.shape[1], events)
 

@@ -16,6 +16,9 @@ import pinocchio as pin
 from .errors import InputError, ModelError
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+# bound once: module attribute lookups add up at 1 kHz per robot
+_coriolis, _crba = pin.computeCoriolisMatrix, pin.crba
+_gravity, _frame_jacobian = pin.computeGeneralizedGravity, pin.getFrameJacobian
 
 
 class Terms(NamedTuple):
@@ -239,11 +242,10 @@ class RobotModel:
         model, data = self.model, self.data
         if self._unbounded:
             q = self.to_pinocchio(q)
-        pin.computeCoriolisMatrix(model, data, q, dq)
-        pin.crba(model, data, q)  # fills M fully (both triangles) in Pinocchio ≥ 3
-        pin.computeGeneralizedGravity(model, data, q)
-        J = pin.getFrameJacobian(model, data, self._ee_id, _LWA)
-        return Terms(self._M, self._C, self._g, J)
+        _coriolis(model, data, q, dq)
+        _crba(model, data, q)  # fills M fully (both triangles) in Pinocchio ≥ 3
+        _gravity(model, data, q)
+        return Terms(self._M, self._C, self._g, _frame_jacobian(model, data, self._ee_id, _LWA))
 
     def random_configuration(self, rng: np.random.Generator, margin: float = 0.05) -> np.ndarray:
         """A configuration uniform within the joint limits shrunk by `margin` of the range

@@ -268,3 +268,16 @@ def test_calibrated_noise_of_a_joint_the_null_space_never_moves(iiwa: RobotModel
     cfg = calibrate(iiwa, t, q, dq, noisy)
     sigma = np.asarray(cfg.noise_std)
     assert np.all(np.isfinite(sigma)) and sigma[3] == pytest.approx(np.delete(sigma, 3).max())
+
+
+def test_configure_switches_rule_and_thresholds_live(iiwa: RobotModel) -> None:
+    q = _static(iiwa)
+    wrench = iiwa.frame_jacobian(q).T @ np.array([40.0, 0, 0, 0, 0, 0])
+    det = Detector(iiwa)
+    assert _hold(det, q, wrench, 50)[-1].rule == "score"
+    det.configure(dataclasses.replace(det.config, rule="residual"))
+    res = _hold(det, q, wrench, 5, t0=0.05)[-1]
+    assert res.rule == "residual" and res.collision  # the observer kept running
+    det.configure(dataclasses.replace(det.config, rule="switching"))
+    det.set_contact_task(True)
+    assert _hold(det, q, wrench, 1, t0=0.06)[-1].rule == "score"
