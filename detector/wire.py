@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
+import orjson
 
 from .errors import WireError
 
@@ -68,6 +69,7 @@ class _Conv:
         raise NotImplementedError
 
 
+
 def _type_name(v: Any) -> str:
     return "null" if v is None else type(v).__name__
 
@@ -95,6 +97,7 @@ class _Num(_Conv):
             raise ValueError(f"{v!r} is not JSON compliant")
         return repr(v)
 
+
     def schema(self):
         s: dict[str, Any] = {"type": "number"}
         if self.minimum is not None:
@@ -121,6 +124,7 @@ class _Int(_Conv):
 
     def text(self, v):
         return str(int(v))
+
 
     def schema(self):
         s: dict[str, Any] = {"type": "integer"}
@@ -158,6 +162,7 @@ class _Str(_Conv):
             "type": "string"}
 
 
+
 class _Opt(_Conv):
     def __init__(self, inner: _Conv):
         self.inner = inner
@@ -170,6 +175,7 @@ class _Opt(_Conv):
 
     def text(self, v):
         return "null" if v is None else self.inner.text(v)
+
 
     def schema(self):
         return {"anyOf": [self.inner.schema(), {"type": "null"}]}
@@ -217,6 +223,7 @@ class _Vec(_Conv):
             raise ValueError("NaN / inf is not JSON compliant")
         return "[" + ",".join(map(self._fmt, items)) + "]"
 
+
     def schema(self):
         s: dict[str, Any] = {"type": "array", "items": {"type": "number"}}
         if self.length is not None:
@@ -247,6 +254,7 @@ class _Strs(_Conv):
     def encode(self, v):
         return list(v)
 
+
     def schema(self):
         s: dict[str, Any] = {"type": "array", "items": {"type": "string"}}
         if self.unique:
@@ -267,6 +275,7 @@ class _Nested(_Conv):
     def text(self, v):
         return v.to_text()
 
+
     def schema(self):
         return _object_schema(self.cls)
 
@@ -283,7 +292,9 @@ class _Any(_Conv):
         return {"type": "object"}
 
 
+
 _MISSING = dataclasses.MISSING
+_UNSET: Any = object()  # a field without a default, in a message's template
 
 
 def _f(conv: _Conv, doc: str, default: Any = _MISSING, default_factory: Any = _MISSING) -> Any:
@@ -333,11 +344,10 @@ class Message:
     @classmethod
     def _defaults(cls) -> dict[str, Any]:
         """Field defaults (default_factory fields are rebuilt per message)."""
-        d = {}
-        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-            if f.default is not _MISSING:
-                d[f.name] = f.default
-        return d
+        # Every field, in declaration order (a template: the messages' __dict__ keep this
+        # order, which is the key order orjson writes); _UNSET where there is no default.
+        return {f.name: _UNSET if f.default is _MISSING else f.default
+                for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
 
     @classmethod
     def from_obj(cls: type[M], obj: Any, path: str | None = None) -> M:
@@ -353,7 +363,7 @@ class Message:
                 values[name] = conv.decode(obj[name], f"{path}.{name}")
             elif required:
                 raise WireError(f"{path}: missing field {name!r}")
-            elif name not in values:  # a default_factory field
+            elif values[name] is _UNSET:  # a default_factory field
                 values[name] = cls.__dataclass_fields__[name].default_factory()  # type: ignore
         if values.get("schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
             raise _werr(f"{path}: unsupported schema_version {values['schema_version']} "
@@ -373,6 +383,12 @@ class Message:
         cached = cls.__dict__.get("_defaults_cache")
         d = dict(cls._cache_defaults() if cached is None else cached)
         d.update(values)
+        for name, v in d.items():
+            if v is _UNSET:
+                factory = cls.__dataclass_fields__[name].default_factory  # type: ignore
+                if factory is _MISSING:
+                    raise TypeError(f"{cls.__name__}.make: missing field {name!r}")
+                d[name] = factory()
         msg = object.__new__(cls)
         msg.__dict__.update(d)
         return msg
@@ -396,8 +412,62 @@ class Message:
         return "{" + ",".join([f'"{name}":{conv.text(getattr(self, name))}'
                                for name, conv, _ in self._wire_fields()]) + "}"
 
+    @classmethod
+    def _null_plan(cls) -> tuple[tuple[str, ...], ...] | None:
+        """Attribute paths of the optional fields, nested ones included (None: a free-form
+        field makes the orjson fast path unsafe for this class)."""
+        cached = cls.__dict__.get("_null_plan_cache", False)
+        if cached is not False:
+            return cached
+        paths: list[tuple[str, ...]] = []
+        safe = True
+
+        def walk(c: type[Message], prefix: tuple[str, ...]) -> None:
+            nonlocal safe
+            for name, conv, _ in c._wire_fields():
+                inner = conv.inner if isinstance(conv, _Opt) else conv
+                if isinstance(conv, _Opt):
+                    paths.append((*prefix, name))
+                if isinstance(inner, _Any):
+                    safe = False
+                elif isinstance(inner, _Nested):
+                    walk(inner.cls, (*prefix, name))
+
+        walk(cls, ())
+        plan = tuple(paths) if safe else None
+        cls._null_plan_cache = plan  # type: ignore[attr-defined]
+        return plan
+
+    def _expected_nulls(self, plan: tuple[tuple[str, ...], ...]) -> int:
+        count = 0
+        for path in plan:
+            obj: Any = self
+            for i, attr in enumerate(path):
+                obj = getattr(obj, attr)
+                if obj is None:
+                    count += i == len(path) - 1  # a None further up is its own path
+                    break
+        return count
+
     def to_json(self) -> bytes:
-        """UTF-8 JSON; raises WireError if the message holds NaN / inf."""
+        """UTF-8 JSON; raises WireError if the message holds NaN / inf.
+
+        Fast path (the services' 1 kHz messages): orjson writes the dataclass directly (keys
+        in declaration order, full float precision). orjson writes NaN / inf as null, so the output is kept
+        only if it holds exactly as many nulls as the message has None fields; otherwise
+        (NaN, or a string that contains "null") `to_text` encodes it, rejecting NaN / inf."""
+        plan = self._null_plan()
+        if plan is not None:
+            try:
+                out = _orjson_dumps(self, option=_ORJSON_OPTIONS)
+            except (_OrjsonEncodeError, TypeError):
+                pass
+            else:
+                # a null value follows ':' (in an object) or '[' / ',' (in an array); keys
+                # such as "null_dim" do not count
+                nulls = out.count(b":null") + out.count(b"[null") + out.count(b",null")
+                if nulls == self._expected_nulls(plan):
+                    return out
         try:
             return self.to_text().encode()
         except ValueError as exc:
@@ -415,11 +485,23 @@ def _reject_constant(token: str) -> Any:
 # Built once: json.loads / json.dumps with non-default options build a new decoder (and its
 # scanner) / encoder per call, a large share of a 7-joint message's cost.
 _DECODER = json.JSONDecoder(parse_constant=_reject_constant)
+_orjson_loads, _OrjsonError = orjson.loads, orjson.JSONDecodeError
+_orjson_dumps, _OrjsonEncodeError = orjson.dumps, orjson.JSONEncodeError
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
 
 
 def loads(payload: bytes | bytearray | memoryview | str, what: str = "message") -> Any:
-    """Parse JSON bytes strictly (UTF-8, no NaN / Infinity), or raise WireError."""
+    """Parse JSON bytes strictly (UTF-8, no NaN / Infinity), or raise WireError.
+
+    orjson (strict RFC 8259: it rejects NaN / Infinity and invalid UTF-8) parses the common
+    valid message about 5× faster than the standard library; anything it rejects is parsed
+    again by the standard decoder below, whose errors say precisely what is wrong.
+    """
+    try:
+        return _orjson_loads(payload)
+    except (_OrjsonError, TypeError):
+        pass
     if isinstance(payload, memoryview | bytearray):
         payload = bytes(payload)
     if isinstance(payload, bytes):
