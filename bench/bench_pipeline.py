@@ -299,10 +299,15 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
         try:
             _wait_alive(session, "bench/service/detector")
             _wait_alive(session, "echo/service/echo")
-            # 1. end-to-end latency through the detector, one robot
+            # 1. end-to-end latency through the detector, one robot, after a warm-up stream
+            # (model resolution, Numba's cache or JIT, connection set-up)
+            warm = 300
+            _run_stream(session, ["lat0"], warm / 1000, payloads, "bench/robot/lat0/index",
+                        lambda r: f"bench/robot/{r}/state")
+            time.sleep(1.0)
             t_pub, t_recv = _run_stream(session, ["lat0"], seconds, payloads,
                                         "bench/robot/lat0/index",
-                                        lambda r: f"bench/robot/{r}/state")
+                                        lambda r: f"bench/robot/{r}/state", seq0=warm)
             result["e2e_state_to_index"] = _latency(t_pub, t_recv, skip)
             result["e2e_seconds"] = seconds - skip / 1000
             # 2. baseline: the same round trip through the echo process

@@ -36,4 +36,15 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --disable-pip-version-check -e '.[test,dev]'
   touch "$stamp"
 fi
+# Compile the detector's Numba kernels once (cached next to the sources), so that the first
+# service or test to start does not spend seconds in the JIT.
+.venv/bin/python - <<'PY'
+import numpy as np
+from detector import Detector, RobotModel, null_space
+model = RobotModel.preset("iiwa")
+det, q = Detector(model), np.full(model.n, 0.3)
+for k in range(2):
+    det.step(k * 1e-3, q, np.zeros(model.n), model.gravity(q))
+null_space(model.frame_jacobian(q))
+PY
 echo "[install] ok: $(.venv/bin/nullguard version)"
