@@ -143,9 +143,12 @@ def _drive(page) -> None:
     # the traces update: frames arrive and uPlot redraws
     page.wait_for_function("window.ngStats.frames > 20", timeout=30_000, polling=250)
     before = page.evaluate("({...window.ngStats})")
-    page.wait_for_timeout(1000)
+    # 10 more frames: 0.25 s at the idle rate of 40/s; allow a loaded 2-core machine (the
+    # browser, three services and pytest share it) up to 10 s
+    page.wait_for_function(f"window.ngStats.frames >= {before['frames'] + 10}",
+                           timeout=10_000, polling=100)
     after = page.evaluate("({...window.ngStats})")
-    assert after["frames"] - before["frames"] >= 10  # (40/s when the machine is idle)
+    assert after["frames"] - before["frames"] >= 10
     assert after["renders"] > before["renders"]
     assert after["lastFrameT"] > before["lastFrameT"]
     assert page.locator("#chart-tau canvas").count() == 1
