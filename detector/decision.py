@@ -159,8 +159,9 @@ class Detector:
 
     def __init__(self, model: RobotModel, config: DetectorConfig | None = None):
         self.model = model
+        self._shape = (model.n,)
+        self._no_basis = np.zeros((0, 0))  # "no previous basis" for the compiled step
         self.configure(config or DetectorConfig())
-        self._contact_task = self.config.contact_task
         self.reset()
 
     def configure(self, config: DetectorConfig) -> None:
@@ -173,8 +174,6 @@ class Detector:
         if len(self._rows) >= n:
             raise ConfigError(f"a {len(self._rows)}-D task leaves no null space on a {n}-DOF arm")
         self._all_rows = self._rows == list(range(6))
-        self._shape = (n,)
-        self._no_basis = np.zeros((0, 0))
         if old is None or old.gain != config.gain or old.dt != config.dt:
             self.observer = MomentumObserver(self.model, np.asarray(config.gain), config.dt)
         self._params = np.vstack([
@@ -182,22 +181,21 @@ class Detector:
             _per_joint(config.noise_std, n, "noise_std") ** 2,
             _per_joint(config.row_threshold, n, "row_threshold"),
             _per_joint(config.residual_threshold, n, "residual_threshold")])
-        self._contact_task = self.__dict__.get("_Detector__contact_task", config.contact_task)
+        self._task_expected = getattr(self, "_task_expected", config.contact_task)
+        self._resolve_rule()
 
     def set_contact_task(self, expected: bool) -> None:
         """Tell the `switching` rule whether a contact task is expected now."""
-        self._contact_task = bool(expected)
+        self._task_expected = bool(expected)
+        self._resolve_rule()
 
-    @property
-    def _contact_task(self) -> bool:
-        return self.__contact_task
-
-    @_contact_task.setter
-    def _contact_task(self, expected: bool) -> None:
-        # the rule in charge only changes here or in configure(): resolve it once
-        self.__contact_task = expected
-        self._rule = self._active_rule()
-        self._rule_index = BASE_RULES.index(self._rule)
+    def _resolve_rule(self) -> None:
+        """The base rule in charge; it only changes with the config or the task flag, so
+        it is resolved there, not per sample."""
+        rule = self.config.rule
+        if rule == "switching":
+            rule = "score" if self._task_expected else "residual"
+        self._rule, self._rule_index = rule, BASE_RULES.index(rule)
 
     def reset(self) -> None:
         """Restart the observer at the next sample and clear every alert state."""
@@ -218,12 +216,7 @@ class Detector:
         self._above = 0
         ps, pr = self._peak["collision"]
         t = self._last_stamp if stamp is None else stamp
-        return Event("collision", "end", float(t or 0.0), self._active_rule(), ps, pr)
-
-    def _active_rule(self) -> str:
-        if self.config.rule != "switching":
-            return self.config.rule
-        return "score" if self.__contact_task else "residual"
+        return Event("collision", "end", float(t or 0.0), self._rule, ps, pr)
 
     def step(self, stamp: float, q: Any, dq: Any, tau_m: Any,
              contact_task: bool | None = None) -> DetectionResult:
@@ -245,8 +238,8 @@ class Detector:
             if not math.isfinite(stamp):
                 raise InputError(f"stamp must be finite, got {stamp!r}")
         stamp = float(stamp)
-        if contact_task is not None:
-            self._contact_task = bool(contact_task)
+        if contact_task is not None and bool(contact_task) != self._task_expected:
+            self.set_contact_task(contact_task)
         h, init = 0.0, not obs.initialized
         last = self._last_stamp
         if last is not None:

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
-from .model import RobotModel
-from .nullspace import TaskDims, detectability_from_jacobians, null_space
+from .model import RobotModel, _readonly
+from .nullspace import TaskDims, detectability_in, normalized_score, null_space
 
 
 @dataclass(frozen=True)
@@ -67,12 +67,6 @@ def moving_links(model: RobotModel, q: np.ndarray | None = None) -> tuple[str, .
     return tuple(out)
 
 
-def _readonly(a: object) -> np.ndarray:
-    a = np.array(a, dtype=float)
-    a.setflags(write=False)
-    return a
-
-
 def detectability_map(model: RobotModel, q: np.ndarray, links: Sequence[str] | None = None,
                       point: Sequence[float] = (0.0, 0.0, 0.0),
                       task_dims: TaskDims = None) -> DetectabilityMap:
@@ -82,17 +76,16 @@ def detectability_map(model: RobotModel, q: np.ndarray, links: Sequence[str] | N
     links = moving_links(model, q) if links is None else tuple(links)
     if not links:
         raise InputError("detectability_map needs at least one link")
-    J_ee = model.frame_jacobian(q)
+    basis = null_space(model.frame_jacobian(q), task_dims).basis  # one for every link
     fr, ga, bd, bg = [], [], [], []
     for link in links:
-        d = detectability_from_jacobians(J_ee, model.point_jacobian(q, link, point), task_dims)
+        d = detectability_in(basis, model.point_jacobian(q, link, point))
         fr.append(d.fraction)
         ga.append(d.gain)
         bd.append(d.best_direction)
         bg.append(d.best_gain)
-    k = null_space(J_ee, task_dims).basis.shape[1]
     return DetectabilityMap(tuple(links), _readonly(point), _readonly(fr), _readonly(ga),
-                            _readonly(bd), _readonly(bg), int(k), task_dims)
+                            _readonly(bd), _readonly(bg), int(basis.shape[1]), task_dims)
 
 
 def detectability_along(model: RobotModel, q: np.ndarray, links: Sequence[str] | None = None,
@@ -119,6 +112,4 @@ def snr(model: RobotModel, q: np.ndarray, link: str, point: Sequence[float],
     B = null_space(model.frame_jacobian(q), task_dims).basis
     g = B.T @ (model.point_jacobian(q, link, point).T @ np.asarray(force_world, dtype=float))
     sigma = np.broadcast_to(np.asarray(noise_std, dtype=float), (model.n,))
-    Bs = B * sigma[:, None]
-    cov = Bs.T @ Bs
-    return float(np.sqrt(g @ np.linalg.solve(cov, g)))
+    return normalized_score(g, B, sigma)

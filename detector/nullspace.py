@@ -142,7 +142,12 @@ class Detectability(NamedTuple):
 def detectability_from_jacobians(J_ee: np.ndarray, J_point: np.ndarray,
                                  task_dims: TaskDims = None) -> Detectability:
     """Detectability of forces at a point with linear Jacobian `J_point` (3 × n)."""
-    basis = null_space(J_ee, task_dims).basis
+    return detectability_in(null_space(J_ee, task_dims).basis, J_point)
+
+
+def detectability_in(basis: np.ndarray, J_point: np.ndarray) -> Detectability:
+    """Detectability of forces at a point with linear Jacobian `J_point` (3 × n) in the
+    null space spanned by `basis` (n × k), e.g. one basis shared by every link of a map."""
     G = basis.T @ J_point.T  # (k, 3): null-space signal per unit force along x, y, z
     tau = np.linalg.norm(J_point, axis=1)  # |J_cᵀ e_i|
     gain = np.linalg.norm(G, axis=0)
