@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,7 +57,7 @@ def replay(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_
     contact, collision = np.zeros(T, bool), np.zeros(T, bool)
     null_dim = np.zeros(T, int)
     events: list[Event] = []
-    it = range(T)
+    it: Iterable[int] = range(T)
     if progress:
         from tqdm import tqdm
 
