@@ -30,18 +30,11 @@ from typing import Any
 import numpy as np
 
 from bench.common import machine, percentiles, save
+from server.testing import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 _SEQ = re.compile(rb'"seq":(\d+)')
 SUSTAIN_P99_S = 0.020
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _config(listen=(), connect=()):
@@ -287,7 +280,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
     payloads = _Payloads()
     result: dict = {"machine": machine(), "quick": quick, "rate_hz": 1000,
                     "cpu_reference_ms_before": cpu_reference_ms()}
-    det_port, bench_port = _free_port(), _free_port()
+    det_port, bench_port = free_port(), free_port()
     with open(log_path, "w") as log:
         # this process listens; the detector and the echo connect to it
         session = zenoh.open(_config(listen=[f"tcp/127.0.0.1:{bench_port}"]))
