@@ -19,6 +19,7 @@ _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 # bound once: module attribute lookups add up at 1 kHz per robot
 _coriolis, _crba = pin.computeCoriolisMatrix, pin.crba
 _gravity, _frame_jacobian = pin.computeGeneralizedGravity, pin.getFrameJacobian
+_compute_frame_jacobian = pin.computeFrameJacobian
 
 
 class Terms(NamedTuple):
@@ -207,7 +208,7 @@ class RobotModel:
     def frame_jacobian(self, q: object, frame: str | None = None) -> np.ndarray:
         """(6, n) Jacobian of `frame` (default: end-effector), world-aligned, linear rows first."""
         fid = self._ee_id if frame is None else self.frame_id(frame)
-        return pin.computeFrameJacobian(self.model, self.data, self._q(q), fid, _LWA).copy()
+        return self.frame_jacobian_at(self.check(q), fid).copy()
 
     def frame_pose(self, q: object, frame: str | None = None) -> np.ndarray:
         """T_world_frame, (4, 4) homogeneous transform."""
@@ -221,9 +222,20 @@ class RobotModel:
         `point_link` is the point's position [m] in the link frame; v_point = J q̇.
         """
         p = _check_point(point_link)
-        J6 = self.frame_jacobian(q, link)
-        R = self.data.oMf[self.frame_id(link)].rotation
-        r = R @ p
+        return self.point_jacobian_at(self.check(q), self.frame_id(link), p)
+
+    # unchecked variants for hot paths (a simulator step): q (n,) float, a frame id -------
+    def frame_jacobian_at(self, q: np.ndarray, frame_id: int) -> np.ndarray:
+        """`frame_jacobian` without input checks; a view into Pinocchio's data (copy it to
+        keep it). Also leaves the frame's placement in `data.oMf[frame_id]`."""
+        return _compute_frame_jacobian(self.model, self.data, self.to_pinocchio(q),
+                                       frame_id, _LWA)
+
+    def point_jacobian_at(self, q: np.ndarray, frame_id: int,
+                          point_link: np.ndarray) -> np.ndarray:
+        """`point_jacobian` without input checks: J_v − [R p]× J_ω of the frame's Jacobian."""
+        J6 = self.frame_jacobian_at(q, frame_id)
+        r = self.data.oMf[frame_id].rotation @ point_link
         skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
         return J6[:3] - skew @ J6[3:]
 

@@ -18,9 +18,6 @@ from .settings import Settings
 
 log = logging.getLogger(__name__)
 
-TOPICS = ("state", "truth", "index", "alert", "status", "info")
-
-
 @dataclass(frozen=True)
 class Keys:
     """Key-expression helpers under one prefix."""

@@ -39,7 +39,7 @@ class TrackerGains:
 class JointTracker:
     """τ(q, q̇, q_d, q̇_d, q̈_d) -> (n,) [Nm]; stateful (the integral), `reset()` on restart."""
 
-    def __init__(self, model: RobotModel, q_ref: np.ndarray, dt: float,
+    def __init__(self, model: RobotModel, dt: float,
                  gains: TrackerGains | None = None, effort_limit: np.ndarray | None = None):
         g = gains or TrackerGains()
         w = np.broadcast_to(np.asarray(g.omega, dtype=float), (model.n,)).copy()
@@ -78,5 +78,5 @@ class JointTracker:
         a += self.kd * (dq_d - dq)
         a += integ
         a += ddq_d
-        tau = pin.rnea(self._m, self._d, q, dq, a)
+        tau = pin.rnea(self._m, self._d, self.model.to_pinocchio(q), dq, a)
         return np.maximum(np.minimum(tau, self.effort_limit), self._neg_limit)

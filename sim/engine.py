@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import pinocchio as pin
 
 from detector.errors import ConfigError, ModelError
 from detector.model import RobotModel
@@ -154,7 +153,7 @@ class Simulation:
                 f"scenario {scenario.name}: mismatch.friction_viscous = {visc[j]} on "
                 f"{self.model.joint_names[j]} is too large for an explicit step of {self.dt} s "
                 f"(inertia {inertia[j]:.2e} kg m²; keep it below {0.5 * inertia[j] / self.dt:.2f})")
-        self.tracker = JointTracker(self.model, q0, self.dt,
+        self.tracker = JointTracker(self.model, self.dt,
                                     TrackerGains(_tup(cc.omega), cc.integral))
         self.wrench_override: np.ndarray | None = None
         self._ee_id = self.model.frame_id(self.model.ee_frame)
@@ -243,8 +242,7 @@ class Simulation:
             has_F = bool(F_e.any())
         tau_e = self._zeros
         if has_F:
-            J_e = pin.computeFrameJacobian(model.model, model.data, q, self._ee_id,
-                                           pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            J_e = model.frame_jacobian_at(q, self._ee_id)
             # the EE frame origin from the model's kinematics (the same as PyBullet's link
             # frame to ~1e-8 m, see tests; saves a getLinkState per step)
             pos = model.data.oMf[self._ee_id].translation
@@ -281,15 +279,10 @@ class Simulation:
 
     def _point_jacobian(self, q: np.ndarray, link: str, p_link: np.ndarray) -> np.ndarray:
         """`RobotModel.point_jacobian` without its input checks (hot path, inputs known)."""
-        model = self.model
         fid = self._frame_ids.get(link)
         if fid is None:
-            fid = self._frame_ids[link] = model.frame_id(link)
-        J6 = pin.computeFrameJacobian(model.model, model.data, q, fid,
-                                      pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        r = model.data.oMf[fid].rotation @ p_link
-        skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-        return J6[:3] - skew @ J6[3:]
+            fid = self._frame_ids[link] = self.model.frame_id(link)
+        return self.model.point_jacobian_at(q, fid, p_link)
 
     def metadata(self) -> dict:
         m = self.model

@@ -57,11 +57,6 @@ class Mismatch:
     friction_viscous: float | tuple[float, ...] = 0.0
     friction_coulomb: float | tuple[float, ...] = 0.0
 
-    def is_zero(self) -> bool:
-        return (self.mass_scale == 0.0 and self.inertia_scale == 0.0
-                and not np.any(self.friction_viscous)
-                and not np.any(self.friction_coulomb))
-
 
 def _links_without_inertial(urdf: Path) -> set[str]:
     root = ET.parse(urdf).getroot()
