@@ -111,7 +111,7 @@ def _run_stream(session, robots: list[str], seconds: float,
     rec = _Receiver(session, recv_key, index, seq0 + n_steps)
     # BLOCK: a robot-side publisher that waits rather than dropping; a slow detector then
     # shows up as latency, never as silently missing samples
-    pubs = [session.declare_publisher(publish_key(r), express=True,
+    pubs = [session.declare_publisher(publish_key(r), express=False,
                                       congestion_control=zenoh.CongestionControl.BLOCK)
             for r in robots]
     t_pub = np.full((len(robots), seq0 + n_steps), np.nan)

@@ -45,6 +45,7 @@ log = logging.getLogger("nullguard.detect")
 RING_CAPACITY = 20000  # samples buffered between Zenoh and the worker (2 s of 10 robots)
 PENDING_CAPACITY = 5000  # samples kept per robot while its model is being resolved
 RETRY_INFO_S = 5.0
+BATCH_MAX = 256  # samples taken from the ring per worker wake-up
 
 
 class _RateLog:
@@ -97,13 +98,17 @@ class RobotStream:
     resolving: bool = False
     failed_at: float | None = None
     perms: dict[tuple[str, ...], np.ndarray | None] = field(default_factory=dict)
-    threshold: wire.Threshold | None = None
+    writer: wire.IndexWriter | None = None  # None: rebuilt from the detector's thresholds
+    index_pub: Any = None  # this robot's index publisher (declared with its detector)
     ignored: frozenset[str] = frozenset()  # locked joints that samples may carry
 
     def count_invalid(self, reason: str, msg: str) -> None:
         self.invalid += 1
         self.errors[reason] = self.errors.get(reason, 0) + 1
         self.last_error = msg
+
+
+_Output = tuple[RobotStream, wire.State, DetectionResult, float, list[Event]]
 
 
 class DetectorService:
@@ -203,27 +208,53 @@ class DetectorService:
                         self.keys.robot(robot_id, topic),
                         encoding=zenoh.Encoding.APPLICATION_JSON,
                         congestion_control=zenoh.CongestionControl.BLOCK,
-                        express=topic == "index")
+                        express=False)
                     self._pubs[key] = pub
         return pub
 
     # worker: the hot path -------------------------------------------------------------------
     def _work(self) -> None:
+        sub = self._state_sub
         try:
-            for sample in self._state_sub:  # ends when the subscriber is undeclared
-                t_recv = time.time()
-                try:
-                    robot_id, _ = self.keys.parse(sample.key_expr)
-                except ValueError:
-                    continue
+            robots: dict[str, str] = {}  # key expression → robot id
+            for first in sub:  # ends when the subscriber is undeclared
+                batch = [first]
+                while len(batch) < BATCH_MAX:  # whatever else is already waiting
+                    more = sub.try_recv()
+                    if more is None:
+                        break
+                    batch.append(more)
                 self._drain_control()
-                self._on_state(robot_id, sample.payload.to_bytes(), t_recv)
+                self._on_batch(batch, robots)
                 if self._stop.is_set():
                     break
         except Exception:
             if not self._stop.is_set():
                 log.exception("detector worker crashed")
                 raise
+
+    def _on_batch(self, samples: list[Any], robots: dict[str, str]) -> None:
+        """The samples waiting at one wake-up, stage by stage (decode all, step all, publish
+        all): with many robots each stage's code stays in the CPU's caches, which halves the
+        per-sample cost compared with one sample at a time (bench/bench_pipeline.py)."""
+        t_recv = time.time()
+        ready = []
+        for sample in samples:
+            key = str(sample.key_expr)
+            robot_id = robots.get(key)
+            if robot_id is None:
+                try:
+                    robot_id, _ = self.keys.parse(key)
+                except ValueError:
+                    continue
+                if len(robots) < 100_000:
+                    robots[key] = robot_id
+            item = self._decode(robot_id, sample.payload.to_bytes(), t_recv)
+            if item is not None:
+                ready.append(item)
+        outputs = [out for st, msg in ready if (out := self._process(st, msg, t_recv))]
+        for out in outputs:
+            self._publish(*out)
 
     def _drain_control(self) -> None:
         if self._resolved.empty() and self._commands.empty():  # the usual case, per sample
@@ -250,6 +281,16 @@ class DetectorService:
         return st
 
     def _on_state(self, robot_id: str, payload: bytes, t_recv: float) -> None:
+        """One sample, start to end (benchmarks; the worker goes through `_on_batch`)."""
+        item = self._decode(robot_id, payload, t_recv)
+        out = self._process(*item, t_recv) if item is not None else None
+        if out is not None:
+            self._publish(*out)
+
+    def _decode(self, robot_id: str, payload: bytes, t_recv: float
+                ) -> tuple[RobotStream, wire.State] | None:
+        """(stream, message) ready to process; None if invalid (counted) or kept until the
+        robot's model is resolved."""
         st = self._stream(robot_id)
         try:
             msg = wire.State.from_json(payload)
@@ -257,24 +298,25 @@ class DetectorService:
             reason = wire.error_reason(exc)
             st.count_invalid(reason, str(exc))
             self._ratelog(robot_id, reason, str(exc))
-            return
-        if st.detector is None:
-            now = time.monotonic()
-            if not st.resolving and st.failed_at is not None \
-                    and now - st.failed_at < RETRY_INFO_S:
-                st.count_invalid("model", st.last_error or "no model for this robot")
-                return
-            if not st.resolving:
-                st.resolving = True
-                threading.Thread(target=self._resolve, args=(robot_id, msg.name),
-                                 name=f"resolve-{robot_id}", daemon=True).start()
-            if len(st.pending) == PENDING_CAPACITY:  # the oldest is pushed out: say so
-                st.count_invalid("model", "sample buffer full while the model is resolved")
-            st.pending.append((msg, t_recv))
-            return
-        self._process(st, msg, t_recv)
+            return None
+        if st.detector is not None:
+            return st, msg
+        now = time.monotonic()
+        if not st.resolving and st.failed_at is not None and now - st.failed_at < RETRY_INFO_S:
+            st.count_invalid("model", st.last_error or "no model for this robot")
+            return None
+        if not st.resolving:
+            st.resolving = True
+            threading.Thread(target=self._resolve, args=(robot_id, msg.name),
+                             name=f"resolve-{robot_id}", daemon=True).start()
+        if len(st.pending) == PENDING_CAPACITY:  # the oldest is pushed out: say so
+            st.count_invalid("model", "sample buffer full while the model is resolved")
+        st.pending.append((msg, t_recv))
+        return None
 
-    def _process(self, st: RobotStream, msg: wire.State, t_recv: float) -> None:
+    def _process(self, st: RobotStream, msg: wire.State, t_recv: float) -> _Output | None:
+        """Sequence and time checks, then Detector.step; what `_publish` sends (None: the
+        sample is dropped, and counted)."""
         det = st.detector
         assert det is not None and st.model is not None
         rid = st.robot_id
@@ -291,7 +333,7 @@ class DetectorService:
             text = f"joint names do not match the model: unknown {unknown}, missing {missing}"
             st.count_invalid("unknown_joints", text)
             self._ratelog(rid, "unknown_joints", text)
-            return
+            return None
         q, dq, tau = msg.position, msg.velocity, msg.effort
         if perm is not True:
             q, dq, tau = q[perm], dq[perm], tau[perm]
@@ -303,7 +345,7 @@ class DetectorService:
                 st.duplicates += 1
                 self._ratelog(rid, "duplicate", f"seq {msg.seq} received twice; dropped",
                               logging.INFO)
-                return
+                return None
             if msg.seq < st.last_seq:
                 if msg.seq == 0 or msg.stamp > last_stamp:
                     st.restarts += 1
@@ -316,13 +358,13 @@ class DetectorService:
                     st.out_of_order += 1
                     self._ratelog(rid, "out_of_order", f"seq {msg.seq} after {st.last_seq}; "
                                   "dropped")
-                    return
+                    return None
             else:
                 if msg.stamp <= last_stamp:
                     text = f"stamp {msg.stamp!r} not after {st.last_stamp!r} at seq {msg.seq}"
                     st.count_invalid("stamp", text)
                     self._ratelog(rid, "stamp", text)
-                    return
+                    return None
                 if msg.seq > st.last_seq + 1:
                     st.dropped += msg.seq - st.last_seq - 1
                     self._ratelog(rid, "dropped", f"{msg.seq - st.last_seq - 1} samples "
@@ -338,29 +380,27 @@ class DetectorService:
         except NullguardError as exc:
             st.count_invalid("model", str(exc))
             self._ratelog(rid, "model", str(exc))
-            return
+            return None
         compute = time.perf_counter() - t0
         st.last_seq, st.last_stamp = msg.seq, msg.stamp
         st.samples += 1
         if t_recv - msg.stamp > self.settings.late_after:
             st.late += 1
         events.extend(res.events)
-        self._publish(st, msg, res, compute, events)
+        return st, msg, res, compute, events
 
     def _publish(self, st: RobotStream, msg: wire.State, res: DetectionResult, compute: float,
                  events: list[Event]) -> None:
         st.contact, st.collision = res.contact, res.collision
-        thr = st.threshold or _threshold(st.detector)
-        st.threshold = thr
+        writer = st.writer
+        if writer is None:  # first sample, or the thresholds changed
+            writer = st.writer = wire.IndexWriter(_threshold(st.detector))
         cond = float(res.cond)
-        flags = wire.Flags.make(contact=bool(res.contact), collision=bool(res.collision),
-                                rule=res.fired, cond=cond if math.isfinite(cond) else None,
-                                null_dim=int(res.null_dim))
         e2e = time.time() - msg.stamp
-        index = wire.Index.make(stamp=msg.stamp, seq=msg.seq, tau_ext=res.tau_ext, N=res.N,
-                                s=res.s, score=float(res.score), threshold=thr, flags=flags,
-                                latency=wire.Latency.make(compute_s=compute, e2e_s=e2e))
-        self._pub(st.robot_id, "index").put(index.to_json())
+        st.index_pub.put(writer.encode(
+            msg.stamp, msg.seq, res.tau_ext, res.N, res.s, float(res.score), bool(res.contact),
+            bool(res.collision), res.fired, cond if math.isfinite(cond) else None,
+            int(res.null_dim), compute, e2e))
         for ev in events:
             alert = wire.Alert(ev.stamp, msg.seq, ev.level, ev.edge, ev.rule,
                                float(ev.peak_score), None)
@@ -470,12 +510,15 @@ class DetectorService:
             log.error("robot %s: %s", robot_id, st.last_error)
             st.pending.clear()
             return
+        st.index_pub = self._pub(robot_id, "index")
         log.info("robot %s: detector ready (%s from %s, %d joints, ee %s); %d buffered samples",
                  robot_id, model.name, source, model.n, model.ee_frame, len(st.pending))
         pending = list(st.pending)
         st.pending.clear()
         for msg, t_recv in pending:
-            self._process(st, msg, t_recv)
+            out = self._process(st, msg, t_recv)
+            if out is not None:
+                self._publish(*out)
 
     # commands (applied on the worker thread, between samples) -------------------------------
     def _apply_command(self, robot_id: str, msg: wire.Message) -> None:
@@ -499,7 +542,7 @@ class DetectorService:
                 st.last_error = f"cmd/thresholds rejected: {exc}"
                 log.warning("robot %s: %s", robot_id, st.last_error)
                 return
-            st.threshold = None
+            st.writer = None
             log.info("robot %s: thresholds changed: %s", robot_id, changes)
         elif isinstance(msg, wire.Clear):
             ev = det.clear_latch()

@@ -15,6 +15,7 @@ ignored so that producers can add fields without breaking consumers.
 # ruff: noqa: RUF009 - message fields are declared with `_f`, a wrapper of dataclasses.field
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -463,10 +464,7 @@ class Message:
             except (_OrjsonEncodeError, TypeError):
                 pass
             else:
-                # a null value follows ':' (in an object) or '[' / ',' (in an array); keys
-                # such as "null_dim" do not count
-                nulls = out.count(b":null") + out.count(b"[null") + out.count(b",null")
-                if nulls == self._expected_nulls(plan):
+                if _nulls(out) == self._expected_nulls(plan):
                     return out
         try:
             return self.to_text().encode()
@@ -476,6 +474,12 @@ class Message:
     @classmethod
     def from_json(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
         return cls.from_obj(loads(payload, cls.KIND or cls.__name__))
+
+
+def _nulls(text: bytes) -> int:
+    """How many JSON null values `text` holds: a null follows ':' (in an object) or '[' / ','
+    (in an array); keys such as "null_dim" do not count."""
+    return text.count(b":null") + text.count(b"[null") + text.count(b",null")
 
 
 def _reject_constant(token: str) -> Any:
@@ -532,6 +536,9 @@ def _same_len(path: str, ref_name: str, n: int, **vectors: Any) -> None:
 
 
 
+_STATE_NAMES = _Strs()  # State.name's converter; its cache of valid name lists feeds the fast path
+
+
 @dataclass(frozen=True, eq=False)
 class State(Message):
     KIND = "state"
@@ -539,7 +546,7 @@ class State(Message):
            "Published by the robot or simulator on <prefix>/robot/<id>/state.")
     stamp: float = _f(_Num(), "measurement time [s], Unix epoch (wall clock)")
     seq: int = _f(_Int(), "sample counter, +1 per sample; going back means the robot restarted")
-    name: tuple[str, ...] = _f(_Strs(), "joint names, any order; vectors follow this order")
+    name: tuple[str, ...] = _f(_STATE_NAMES, "joint names, any order; vectors follow this order")
     position: np.ndarray = _f(_Vec(), "joint positions q [rad]")
     velocity: np.ndarray = _f(_Vec(), "joint velocities q̇ [rad/s]")
     effort: np.ndarray = _f(_Vec(), "measured joint torques τ_m [Nm] (torque sensors)")
@@ -548,6 +555,43 @@ class State(Message):
     def _check(self, path):
         _same_len(path, "name", len(self.name), position=self.position,
                   velocity=self.velocity, effort=self.effort)
+
+    @classmethod
+    def from_json(cls, payload: bytes | bytearray | memoryview | str) -> State:
+        """Decode and validate one state sample (the detector's 1 kHz-per-robot input).
+
+        Fast path for the common valid sample: exact JSON types, equal lengths, joint names
+        seen before, finite numbers; the three vectors become rows of one read-only array.
+        Anything else goes through the generic validation (`from_obj`), whose errors name
+        the field; both paths accept exactly the same messages (tests/test_wire.py)."""
+        try:
+            obj = _orjson_loads(payload)
+        except (_OrjsonError, TypeError):
+            obj = None
+        if type(obj) is dict:
+            get = obj.get
+            stamp, seq, names = get("stamp"), get("seq"), get("name")
+            pos, vel, eff = get("position"), get("velocity"), get("effort")
+            if type(stamp) is float and type(seq) is int and seq >= 0 \
+                    and type(names) is list and type(pos) is list and type(vel) is list \
+                    and type(eff) is list and get("schema_version") == SCHEMA_VERSION \
+                    and len(pos) == len(vel) == len(eff) == len(names) \
+                    and _NUMBER_TYPES.issuperset(map(type, pos)) \
+                    and _NUMBER_TYPES.issuperset(map(type, vel)) \
+                    and _NUMBER_TYPES.issuperset(map(type, eff)):
+                name = tuple(names)
+                total = stamp + sum(pos) + sum(vel) + sum(eff)
+                if name in _STATE_NAMES._valid and total - total == 0.0:  # finite (NaN and
+                    # inf make it NaN); an int beyond float range raises OverflowError
+                    with contextlib.suppress(OverflowError):
+                        a = np.array((pos, vel, eff), dtype=float)
+                        a.setflags(write=False)
+                        msg = object.__new__(cls)
+                        msg.__dict__.update(stamp=stamp, seq=seq, name=name, position=a[0],
+                                            velocity=a[1], effort=a[2],
+                                            schema_version=SCHEMA_VERSION)
+                        return msg
+        return cls.from_obj(obj if obj is not None else loads(payload, cls.KIND))
 
 
 @dataclass(frozen=True, eq=False)
@@ -637,6 +681,39 @@ class Index(Message):
 
     def _check(self, path):
         _same_len(path, "tau_ext", len(self.tau_ext), N=self.N)
+
+
+class IndexWriter:
+    """Encodes one robot's index messages, the detector's 1 kHz output: one orjson call per
+    sample, with the thresholds (changed only by cmd/thresholds) encoded once. The JSON is
+    that of `Index.make(...).to_json()` (tests/test_wire_fast.py), NaN / inf rejected alike.
+    """
+
+    def __init__(self, threshold: Threshold):
+        self.threshold = threshold
+        text = threshold.to_json()
+        self._fragment = orjson.Fragment(text)
+        self._nulls = _nulls(text)
+
+    def encode(self, stamp: float, seq: int, tau_ext: np.ndarray, N: np.ndarray,
+               s: np.ndarray, score: float, contact: bool, collision: bool, rule: str | None,
+               cond: float | None, null_dim: int, compute_s: float, e2e_s: float) -> bytes:
+        flags = {"contact": contact, "collision": collision, "rule": rule, "cond": cond,
+                 "null_dim": null_dim}
+        latency = {"compute_s": compute_s, "e2e_s": e2e_s}
+        try:
+            out = _orjson_dumps({"stamp": stamp, "seq": seq, "tau_ext": tau_ext, "N": N, "s": s,
+                                 "score": score, "threshold": self._fragment, "flags": flags,
+                                 "latency": latency, "schema_version": SCHEMA_VERSION},
+                                option=_ORJSON_OPTIONS)
+        except (_OrjsonEncodeError, TypeError):  # e.g. a non-contiguous array
+            out = b""
+        if out and _nulls(out) == self._nulls + (rule is None) + (cond is None):
+            return out
+        # orjson wrote NaN / inf as null, or a string holds "null": the exact encoder decides
+        return Index.make(stamp=stamp, seq=seq, tau_ext=tau_ext, N=N, s=s, score=score,
+                          threshold=self.threshold, flags=Flags.make(**flags),
+                          latency=Latency.make(**latency)).to_json()
 
 
 
