@@ -220,10 +220,12 @@ def _statuses(session, prefix: str):
                                       zenoh.handlers.FifoChannel(10000))
 
 
-def service_throughput(n: int = 5000) -> dict:
+def service_throughput(n: int = 5000, robots: int = 10) -> dict:
     """Samples/s through the detector service's whole per-sample path (decode, checks,
-    Detector.step, encode, Zenoh put) in this process, one robot, no pacing: the CPU bound on
-    how many 1 kHz robots one detector process can serve (scheduling noise aside)."""
+    Detector.step, encode, Zenoh put) in this process, no pacing: the CPU bound on how many
+    1 kHz robots one detector process can serve (scheduling noise aside). Two ways: one
+    sample at a time (one robot), and as the worker takes them when `robots` robots publish
+    at the same rate (one batch of `robots` samples per tick, stage by stage)."""
     import zenoh
 
     from detector.service import DetectorService
@@ -231,12 +233,16 @@ def service_throughput(n: int = 5000) -> dict:
 
     payloads = _Payloads()
     session = zenoh.open(_config())
+    solo, ids = "tp", [f"tp{i}" for i in range(robots)]
+    keys = [f"tp/robot/{r}/state" for r in ids]
     try:
         svc = DetectorService(load(robot="iiwa", lag_after=1e9, prefix="tp"), session=session)
         stamp0 = time.time()
-        svc._on_state("tp0", payloads.state(stamp0, 0), time.time())
-        deadline = time.monotonic() + 30
-        while svc.streams["tp0"].detector is None and time.monotonic() < deadline:
+        for r in (solo, *ids):
+            svc._on_state(r, payloads.state(stamp0, 0), time.time())
+        deadline = time.monotonic() + 60
+        while any(svc.streams[r].detector is None for r in (solo, *ids)) \
+                and time.monotonic() < deadline:
             time.sleep(0.05)
             svc._drain_control()
         data = [payloads.state(stamp0 + k * 1e-3, k) for k in range(1, n + 1)]
@@ -244,14 +250,24 @@ def service_throughput(n: int = 5000) -> dict:
         per = np.empty(n)
         for k, p in enumerate(data):
             t0 = clock()
-            svc._on_state("tp0", p, time.time())
+            svc._on_state(solo, p, time.time())
             per[k] = clock() - t0
+        ticks = max(1, n // robots)
+        cache: dict[str, str] = {}
+        batched = np.empty(ticks)
+        for k in range(ticks):
+            batch = [(key, data[k]) for key in keys]
+            t0 = clock()
+            svc._on_batch(batch, cache)
+            batched[k] = (clock() - t0) / robots
         svc.stop()
     finally:
         session.close()
     total = float(per.sum())
     return {"samples": n, "samples_per_s": n / total, "per_sample_us": percentiles(per),
-            "robots_at_1khz_bound": int(n / total // 1000)}
+            "robots_at_1khz_bound": int(n / total // 1000), "batch_robots": robots,
+            "batched_per_sample_us": percentiles(batched),
+            "batched_robots_at_1khz_bound": int(1e-3 / float(batched.mean()))}
 
 
 def cpu_reference_ms(repeats: int = 5) -> float:
@@ -385,8 +401,9 @@ def main() -> None:
           f"max {b['max_ms']:.3f} ms")
     print(f"robots at 1 kHz sustained by one detector: {res['robots_sustained']}")
     tp = res["service_throughput"]
-    print(f"service per-sample path: {tp['per_sample_us']['p50']:.0f} µs p50, "
-          f"{tp['samples_per_s']:.0f} samples/s → CPU bound {tp['robots_at_1khz_bound']} robots")
+    print(f"service per-sample path: {tp['per_sample_us']['p50']:.0f} µs p50 one at a time, "
+          f"{tp['batched_per_sample_us']['p50']:.0f} µs in batches of {tp['batch_robots']} → "
+          f"CPU bound {tp['batched_robots_at_1khz_bound']} robots")
     if args.out:
         save(res, args.out)
     print(json.dumps(res, indent=1, default=float))

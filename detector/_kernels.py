@@ -91,18 +91,25 @@ def null_basis_qr(J_task, rcond):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def detector_step(M, C, g, J_task, dq, tau_m, h, init, basis_prev, rcond, state,
-                  params):  # pragma: no cover - compiled
+def detector_step(M, C, g, J_task, q, dq, tau_m, h, init, prev, prev_k, rcond, state, params,
+                  out):  # pragma: no cover - compiled
     """One sample of the detector: null-space basis, observer step, index statistics.
 
     state (3, n) = observer z, beta, r, updated in place (see detector.observer); `init`
     restarts the observer at this sample. params (4, n) = gain K [1/s], σ² [Nm²], row
-    thresholds [Nm], residual thresholds [Nm]. A one-dimensional basis is oriented like `basis_prev` so
-    that s stays continuous along a trajectory (the QR's sign is arbitrary).
-    Returns (basis, s = Bᵀ r, N = B s, a copy of r, score, max_i |N_i|/thr_rows_i,
-    max_i |r_i|/thr_res_i, rank, cond), score² = sᵀ (Bᵀ diag(σ²) B)⁻¹ s.
+    thresholds [Nm], residual thresholds [Nm]. prev (n, n) holds the last sample's basis in
+    its first prev_k columns and receives this one's: a one-dimensional basis is oriented like
+    the previous one so that s stays continuous along a trajectory (the QR's sign is
+    arbitrary). out (3n,) receives r, N = B s and s = Bᵀ r (its first k entries).
+    Returns (k, score, max_i |N_i|/thr_rows_i, max_i |r_i|/thr_res_i, rank, cond) with
+    score² = sᵀ (Bᵀ diag(σ²) B)⁻¹ s; k = −1, and nothing changed, if q, q̇, τ_m or g holds
+    NaN / inf.
     """
     n = dq.shape[0]
+    for i in range(n):
+        if not (np.isfinite(q[i]) and np.isfinite(dq[i]) and np.isfinite(tau_m[i])
+                and np.isfinite(g[i])):
+            return -1, 0.0, 0.0, 0.0, 0, 0.0
     z, beta, r = state[0], state[1], state[2]
     K, sigma2, thr_rows, thr_res = params[0], params[1], params[2], params[3]
     basis, rank, cond = null_basis_qr(J_task, rcond)
@@ -127,37 +134,39 @@ def detector_step(M, C, g, J_task, dq, tau_m, h, init, basis_prev, rcond, state,
         for j in range(n):
             acc += C[j, i] * dq[j]
         beta[i] = tau_m[i] + acc - g[i]
-    if k == 1 and basis_prev.shape[0] == n and basis_prev.shape[1] == 1:
+    if k == 1 and prev_k == 1:
         acc = 0.0
         for i in range(n):
-            acc += basis[i, 0] * basis_prev[i, 0]
+            acc += basis[i, 0] * prev[i, 0]
         if acc < 0.0:
             for i in range(n):
                 basis[i, 0] = -basis[i, 0]
-    s = np.zeros(k)
+    for i in range(n):
+        for a in range(k):
+            prev[i, a] = basis[i, a]
+    s = out[2 * n:2 * n + k]
     for a in range(k):
         acc = 0.0
         for i in range(n):
             acc += basis[i, a] * r[i]
         s[a] = acc
-    N = np.zeros(n)
     rows = 0.0
     res = 0.0
     for i in range(n):
+        out[i] = r[i]
         acc = 0.0
         for a in range(k):
             acc += basis[i, a] * s[a]
-        N[i] = acc
+        out[n + i] = acc
         rows = max(rows, abs(acc) / thr_rows[i])
         res = max(res, abs(r[i]) / thr_res[i])
+    score = 0.0
     if k == 1:
         var = 0.0
         for i in range(n):
             var += basis[i, 0] * basis[i, 0] * sigma2[i]
         score = abs(s[0]) / np.sqrt(var) if var > 0.0 else 0.0
-    elif k == 0:
-        score = 0.0
-    else:
+    elif k > 1:
         cov = np.zeros((k, k))
         for a in range(k):
             for b in range(k):
@@ -166,4 +175,4 @@ def detector_step(M, C, g, J_task, dq, tau_m, h, init, basis_prev, rcond, state,
                     acc += basis[i, a] * basis[i, b] * sigma2[i]
                 cov[a, b] = acc
         score = np.sqrt(max(0.0, s @ np.linalg.solve(cov, s)))
-    return basis, s, N, r.copy(), score, rows, res, rank, cond
+    return k, score, rows, res, rank, cond

@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ._kernels import all_finite, detector_step
+from ._kernels import detector_step
 from .errors import ConfigError, InputError
 from .model import RobotModel
 from .nullspace import task_rows
@@ -160,7 +160,8 @@ class Detector:
     def __init__(self, model: RobotModel, config: DetectorConfig | None = None):
         self.model = model
         self._shape = (model.n,)
-        self._no_basis = np.zeros((0, 0))  # "no previous basis" for the compiled step
+        self._out_size = 3 * model.n  # r, N, s (≤ n entries) of one sample
+        self._basis = np.zeros((model.n, model.n))  # the last null-space basis (columns)
         self.configure(config or DetectorConfig())
         self.reset()
 
@@ -206,7 +207,7 @@ class Detector:
         self._above = 0
         self._below_since: float | None = None
         self._peak = {"contact": (0.0, 0.0), "collision": (0.0, 0.0)}
-        self._basis_prev: np.ndarray | None = None
+        self._basis_k = 0  # columns of self._basis in use (0: no previous basis)
 
     def clear_latch(self, stamp: float | None = None) -> Event | None:
         """Release a latched collision; returns its end event (None if none was latched)."""
@@ -223,46 +224,53 @@ class Detector:
         """Process one sample: stamp [s], q [rad], q̇ [rad/s], τ_m [Nm] (applied from this
         sample to the next). Raises InputError on malformed input without changing state."""
         # The hot path: every line here runs at 1 kHz per robot (see bench/bench_detector.py).
+        # NaN / inf are caught by the compiled step, which then changes nothing.
         model, cfg, obs = self.model, self.config, self.observer
-        if type(q) is not np.ndarray or type(dq) is not np.ndarray \
-                or type(tau_m) is not np.ndarray:
-            q, dq, tau_m = _vec(q), _vec(dq), _vec(tau_m)
         shape = self._shape
-        if q.shape != shape or dq.shape != shape or tau_m.shape != shape \
-                or q.dtype != np.float64 or dq.dtype != np.float64 \
-                or tau_m.dtype != np.float64 \
-                or not all_finite(q, dq, tau_m) or not math.isfinite(stamp):
-            q, dq, tau_m = _vec(q), _vec(dq), _vec(tau_m)
-            for name, a in (("q", q), ("dq", dq), ("tau_m", tau_m)):
-                model.check(a, name)
-            if not math.isfinite(stamp):
-                raise InputError(f"stamp must be finite, got {stamp!r}")
+        if type(q) is not np.ndarray or type(dq) is not np.ndarray \
+                or type(tau_m) is not np.ndarray or q.shape != shape or dq.shape != shape \
+                or tau_m.shape != shape or q.dtype != np.float64 or dq.dtype != np.float64 \
+                or tau_m.dtype != np.float64 or not math.isfinite(stamp):
+            q, dq, tau_m = self._checked(stamp, q, dq, tau_m)
         stamp = float(stamp)
-        if contact_task is not None and bool(contact_task) != self._task_expected:
-            self.set_contact_task(contact_task)
         h, init = 0.0, not obs.initialized
         last = self._last_stamp
         if last is not None:
             h = stamp - last
             if not 0.0 < h <= cfg.max_gap_s:  # time went back or a gap: physics restarts
                 init = True
-        self._last_stamp = stamp
-
         M, C, g, J = model.terms(q, dq)
-        prev = self._basis_prev
-        basis, s, N, r, score, rows, res, _rank, cond = detector_step(
-            M, C, g, J if self._all_rows else J[self._rows], dq, tau_m, h, init,
-            self._no_basis if prev is None else prev, cfg.rcond, obs.state, self._params)
-        self._basis_prev = basis
+        out = np.empty(self._out_size)
+        k, score, rows, res, _rank, cond = detector_step(
+            M, C, g, J if self._all_rows else J[self._rows], q, dq, tau_m, h, init,
+            self._basis, self._basis_k, cfg.rcond, obs.state, self._params, out)
+        if k < 0:
+            self._checked(stamp, q, dq, tau_m)  # raises on NaN / inf in the input
+            raise InputError(f"the dynamics of {model.name} are not finite at q = {q}")
+        self._basis_k = k
+        self._last_stamp = stamp
         obs.initialized = True
+        if contact_task is not None and bool(contact_task) != self._task_expected:
+            self.set_contact_task(contact_task)
         ratios = (score / cfg.score_threshold, rows, res)
         rule = self._rule
         ratio = ratios[self._rule_index]
         events = self._decide(stamp, ratio, score, rule)
-        r.setflags(write=False)
-        N.setflags(write=False)
-        return DetectionResult(stamp, r, N, s, score, cfg.score_threshold, ratios, ratio, rule,
-                               self._contact, self._collision, cond, basis.shape[1], events)
+        out.setflags(write=False)
+        n = shape[0]
+        return DetectionResult(stamp, out[:n], out[n:2 * n], out[2 * n:2 * n + k], score,
+                               cfg.score_threshold, ratios, ratio, rule, self._contact,
+                               self._collision, cond, k, events)
+
+    def _checked(self, stamp: float, q: Any, dq: Any, tau_m: Any
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The inputs as float vectors of the model's size, or InputError naming the bad one."""
+        q, dq, tau_m = _vec(q), _vec(dq), _vec(tau_m)
+        for name, a in (("q", q), ("dq", dq), ("tau_m", tau_m)):
+            self.model.check(a, name)
+        if not math.isfinite(stamp):
+            raise InputError(f"stamp must be finite, got {stamp!r}")
+        return q, dq, tau_m
 
     def _decide(self, stamp: float, ratio: float, score: float, rule: str) -> tuple[Event, ...]:
         cfg = self.config

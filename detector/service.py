@@ -218,12 +218,12 @@ class DetectorService:
         try:
             robots: dict[str, str] = {}  # key expression → robot id
             for first in sub:  # ends when the subscriber is undeclared
-                batch = [first]
+                batch = [(str(first.key_expr), first.payload.to_bytes())]
                 while len(batch) < BATCH_MAX:  # whatever else is already waiting
                     more = sub.try_recv()
                     if more is None:
                         break
-                    batch.append(more)
+                    batch.append((str(more.key_expr), more.payload.to_bytes()))
                 self._drain_control()
                 self._on_batch(batch, robots)
                 if self._stop.is_set():
@@ -233,14 +233,14 @@ class DetectorService:
                 log.exception("detector worker crashed")
                 raise
 
-    def _on_batch(self, samples: list[Any], robots: dict[str, str]) -> None:
-        """The samples waiting at one wake-up, stage by stage (decode all, step all, publish
-        all): with many robots each stage's code stays in the CPU's caches, which halves the
-        per-sample cost compared with one sample at a time (bench/bench_pipeline.py)."""
+    def _on_batch(self, samples: list[tuple[str, bytes]], robots: dict[str, str]) -> None:
+        """The (key, payload) samples waiting at one wake-up, stage by stage (decode all,
+        step all, publish all): with many robots each stage's code stays in the CPU's caches,
+        which nearly halves the per-sample cost compared with one sample at a time
+        (bench/bench_pipeline.py). `robots` caches key → robot id."""
         t_recv = time.time()
         ready = []
-        for sample in samples:
-            key = str(sample.key_expr)
+        for key, payload in samples:
             robot_id = robots.get(key)
             if robot_id is None:
                 try:
@@ -249,7 +249,7 @@ class DetectorService:
                     continue
                 if len(robots) < 100_000:
                     robots[key] = robot_id
-            item = self._decode(robot_id, sample.payload.to_bytes(), t_recv)
+            item = self._decode(robot_id, payload, t_recv)
             if item is not None:
                 ready.append(item)
         outputs = [out for st, msg in ready if (out := self._process(st, msg, t_recv))]

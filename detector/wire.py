@@ -82,7 +82,10 @@ class _Num(_Conv):
     def decode(self, v, path):
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise WireError(f"{path}: expected a number, got {_type_name(v)}")
-        v = float(v)
+        try:
+            v = float(v)
+        except OverflowError:  # an integer beyond float range
+            raise _werr(f"{path}: number out of range", "nonfinite") from None
         if not math.isfinite(v):
             raise _werr(f"{path}: NaN / inf is not a valid number", "nonfinite")
         if self.minimum is not None and v < self.minimum:
@@ -572,9 +575,11 @@ class State(Message):
             get = obj.get
             stamp, seq, names = get("stamp"), get("seq"), get("name")
             pos, vel, eff = get("position"), get("velocity"), get("effort")
+            version = get("schema_version")
             if type(stamp) is float and type(seq) is int and seq >= 0 \
                     and type(names) is list and type(pos) is list and type(vel) is list \
-                    and type(eff) is list and get("schema_version") == SCHEMA_VERSION \
+                    and type(eff) is list and type(version) is int \
+                    and version == SCHEMA_VERSION \
                     and len(pos) == len(vel) == len(eff) == len(names) \
                     and _NUMBER_TYPES.issuperset(map(type, pos)) \
                     and _NUMBER_TYPES.issuperset(map(type, vel)) \

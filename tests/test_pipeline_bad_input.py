@@ -109,6 +109,7 @@ def _bad_stream(model: RobotModel, stamp0: float):
         json.dumps(obj(100, t, position=list(q0[:6]))).encode(),        # length
         json.dumps(obj(100, t, effort=[float("nan")] * model.n)).encode(),  # nonfinite (NaN)
         json.dumps(obj(100, t)).replace('"stamp":', '"stamp":1e999,"x":').encode(),  # inf
+        json.dumps({**obj(100, t), "stamp": 10**400}).encode(),  # nonfinite (beyond float)
         json.dumps({k: v for k, v in obj(100, t).items() if k != "velocity"}).encode(),  # schema
         json.dumps(obj(100, t, name=["elbow", *names[1:]])).encode(),    # unknown joints
         good(99, stamp0 + 99e-3),                                        # duplicate
@@ -121,9 +122,9 @@ def _bad_stream(model: RobotModel, stamp0: float):
     out += [good(205 + k, t_drop + k * 1e-3) for k in range(45)]
     t_restart = t_drop + 0.2                                             # robot restarts
     out += [good(k, t_restart + k * 1e-3) for k in range(100)]
-    expected = {"samples": 100 + 50 + 50 + 45 + 100, "invalid": 7, "duplicates": 1,
+    expected = {"samples": 100 + 50 + 50 + 45 + 100, "invalid": 8, "duplicates": 1,
                 "out_of_order": 1, "gaps": 1, "dropped": 5, "restarts": 1,
-                "errors": {"garbage": 1, "json": 1, "length": 1, "nonfinite": 2, "schema": 1,
+                "errors": {"garbage": 1, "json": 1, "length": 1, "nonfinite": 3, "schema": 1,
                            "unknown_joints": 1}}
     return out, expected
 
