@@ -32,6 +32,7 @@ RULES = ("score", "rows", "residual", "switching")
 BASE_RULES = ("score", "rows", "residual")
 
 Scalar = float | tuple[float, ...]
+_F64 = np.dtype(np.float64)  # NumPy's float64 dtype is a singleton; others take the slow path
 
 
 @dataclass(frozen=True)
@@ -229,8 +230,8 @@ class Detector:
         shape = self._shape
         if type(q) is not np.ndarray or type(dq) is not np.ndarray \
                 or type(tau_m) is not np.ndarray or q.shape != shape or dq.shape != shape \
-                or tau_m.shape != shape or q.dtype != np.float64 or dq.dtype != np.float64 \
-                or tau_m.dtype != np.float64 or not math.isfinite(stamp):
+                or tau_m.shape != shape or q.dtype is not _F64 or dq.dtype is not _F64 \
+                or tau_m.dtype is not _F64 or not math.isfinite(stamp):
             q, dq, tau_m = self._checked(stamp, q, dq, tau_m)
         stamp = float(stamp)
         h, init = 0.0, not obs.initialized

@@ -15,7 +15,6 @@ ignored so that producers can add fields without breaking consumers.
 # ruff: noqa: RUF009 - message fields are declared with `_f`, a wrapper of dataclasses.field
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -24,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
+import msgspec
 import numpy as np
 import orjson
 
@@ -542,6 +542,22 @@ def _same_len(path: str, ref_name: str, n: int, **vectors: Any) -> None:
 _STATE_NAMES = _Strs()  # State.name's converter; its cache of valid name lists feeds the fast path
 
 
+class _StateFast(msgspec.Struct):
+    """The shape of a valid state message, for msgspec's one-call parse and type check
+    (strict: no bool for a number, no float for an int; unknown fields ignored)."""
+
+    stamp: float
+    seq: int
+    name: list[str]
+    position: list[float]
+    velocity: list[float]
+    effort: list[float]
+    schema_version: int
+
+
+_STATE_FAST = msgspec.json.Decoder(_StateFast)
+
+
 @dataclass(frozen=True, eq=False)
 class State(Message):
     KIND = "state"
@@ -563,40 +579,28 @@ class State(Message):
     def from_json(cls, payload: bytes | bytearray | memoryview | str) -> State:
         """Decode and validate one state sample (the detector's 1 kHz-per-robot input).
 
-        Fast path for the common valid sample: exact JSON types, equal lengths, joint names
-        seen before, finite numbers; the three vectors become rows of one read-only array.
-        Anything else goes through the generic validation (`from_obj`), whose errors name
-        the field; both paths accept exactly the same messages (tests/test_wire.py)."""
+        Fast path for the common valid sample: msgspec parses and type-checks it in one
+        call, then lengths, joint names already seen and finite numbers are checked; the
+        three vectors become rows of one read-only array. Anything else goes through the
+        generic validation (`from_obj`), whose errors name the field; both paths accept
+        exactly the same messages (tests/test_wire_fast.py)."""
         try:
-            obj = _orjson_loads(payload)
-        except (_OrjsonError, TypeError):
-            obj = None
-        if type(obj) is dict:
-            get = obj.get
-            stamp, seq, names = get("stamp"), get("seq"), get("name")
-            pos, vel, eff = get("position"), get("velocity"), get("effort")
-            version = get("schema_version")
-            if type(stamp) is float and type(seq) is int and seq >= 0 \
-                    and type(names) is list and type(pos) is list and type(vel) is list \
-                    and type(eff) is list and type(version) is int \
-                    and version == SCHEMA_VERSION \
-                    and len(pos) == len(vel) == len(eff) == len(names) \
-                    and _NUMBER_TYPES.issuperset(map(type, pos)) \
-                    and _NUMBER_TYPES.issuperset(map(type, vel)) \
-                    and _NUMBER_TYPES.issuperset(map(type, eff)):
-                name = tuple(names)
-                total = stamp + sum(pos) + sum(vel) + sum(eff)
-                if name in _STATE_NAMES._valid and total - total == 0.0:  # finite (NaN and
-                    # inf make it NaN); an int beyond float range raises OverflowError
-                    with contextlib.suppress(OverflowError):
-                        a = np.array((pos, vel, eff), dtype=float)
-                        a.setflags(write=False)
-                        msg = object.__new__(cls)
-                        msg.__dict__.update(stamp=stamp, seq=seq, name=name, position=a[0],
-                                            velocity=a[1], effort=a[2],
-                                            schema_version=SCHEMA_VERSION)
-                        return msg
-        return cls.from_obj(obj if obj is not None else loads(payload, cls.KIND))
+            m = _STATE_FAST.decode(payload)
+        except (msgspec.ValidationError, msgspec.DecodeError, TypeError):
+            m = None
+        if m is not None and m.seq >= 0 and m.schema_version == SCHEMA_VERSION:
+            name, pos, vel, eff = tuple(m.name), m.position, m.velocity, m.effort
+            stamp = m.stamp
+            total = stamp + sum(pos) + sum(vel) + sum(eff)
+            if len(pos) == len(vel) == len(eff) == len(name) and total - total == 0.0 \
+                    and name in _STATE_NAMES._valid:  # finite: NaN / inf make total NaN
+                a = np.array((pos, vel, eff), dtype=float)
+                a.setflags(write=False)
+                msg = object.__new__(cls)
+                msg.__dict__.update(stamp=stamp, seq=m.seq, name=name, position=a[0],
+                                    velocity=a[1], effort=a[2], schema_version=SCHEMA_VERSION)
+                return msg
+        return cls.from_obj(loads(payload, cls.KIND))
 
 
 @dataclass(frozen=True, eq=False)

@@ -114,7 +114,7 @@ def test_state_fast_path_agrees_with_validation(data) -> None:
     for f in ("position", "velocity", "effort"):
         obj[f] = data.draw(st.lists(st.floats(-1e3, 1e3), min_size=n, max_size=n), label=f)
     mutation = data.draw(st.sampled_from(
-        ["none", "value", "length", "missing", "field", "version", "names", "extra"]))
+        ["none", "value", "length", "missing", "field", "version", "names", "extra", "twice"]))
     if mutation == "value":  # an odd value in a vector or a scalar field
         where = data.draw(st.sampled_from(["position", "velocity", "effort", "stamp", "seq"]))
         odd = data.draw(st.sampled_from(_ODD_VALUES))
@@ -135,6 +135,10 @@ def test_state_fast_path_agrees_with_validation(data) -> None:
     elif mutation == "extra":
         obj["comment"] = "producers may add fields"
     payload = json.dumps(obj).encode()
+    if mutation == "twice":  # a key given twice: the last one counts, on both paths
+        key = data.draw(st.sampled_from(sorted(obj)))
+        odd = json.dumps(data.draw(st.sampled_from([*_ODD_VALUES, [0.0] * n])))
+        payload = payload.replace(b"{", b'{"%s": %s, ' % (key.encode(), odd.encode()), 1)
     for _ in range(2):  # the second time the joint names are known (the fast path's case)
         _same(_fast(payload), _slow(payload))
 
