@@ -8,9 +8,13 @@ Real processes on loopback, explicit endpoints, no multicast:
 - baseline, same run: the same topology with an echo process instead of the detector (it
   receives a state-sized payload through a channel handler and republishes an index-sized
   payload from its own thread): the raw Zenoh + Python round trip.
-- capacity: N robots at 1 kHz each, N = 1, 2, 3, 5, 8, 10, 15, 20, 30; a level is sustained when
-  every index arrives, the detector never reports `lagging` or `dropped`, and p99 stays
-  below 20 ms. Reports the largest sustained N.
+- capacity: N robots at 1 kHz each, N = 1, 2, 3, 5, 8, 10, 12, 15, 20, 30; a level is
+  sustained when every index arrives, the detector never reports `lagging` or `dropped`,
+  and p99 stays below 20 ms. Reports the largest sustained N, and the CPU (in cores) of the
+  detector process and of this process (the robots' publishers and the index subscriber)
+  at each level: both share the machine's cores.
+- service throughput: the detector service's per-sample path in-process, one sample at a
+  time and in batches as the worker takes them when many robots publish.
 
 Run: python -m bench.bench_pipeline [--quick] [--out bench/results/pipeline.json]
 """
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import subprocess
 import sys
@@ -270,6 +275,14 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
             "batched_robots_at_1khz_bound": int(1e-3 / float(batched.mean()))}
 
 
+def _cpu_s(pid: int | None = None) -> float:
+    """CPU time [s] (user + system, all threads) of process `pid` (None: this one)."""
+    if pid is None:
+        return time.process_time()
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def cpu_reference_ms(repeats: int = 5) -> float:
     """Best-of wall time [ms] of a fixed pure-Python loop: how much CPU this process got
     (≈ 25–40 ms on an idle core of this class; higher when the machine is shared)."""
@@ -290,7 +303,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
 
     seconds = 3.0 if quick else 12.0
     skip = 1000  # first second: model resolution, JIT load, connection warm-up
-    levels = [1, 2, 3, 5, 10] if quick else [1, 2, 3, 5, 8, 10, 15, 20, 30]
+    levels = [1, 2, 3, 5, 10] if quick else [1, 2, 3, 5, 8, 10, 12, 15, 20, 30]
     level_s = 2.0 if quick else 4.0
     log_path = log_path or Path("/tmp/nullguard_bench_pipeline.log")
     payloads = _Payloads()
@@ -341,9 +354,13 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
                 time.sleep(1.0)
                 while status_sub.try_recv() is not None:
                     pass
+                cpu0, det_cpu0, wall0 = _cpu_s(), _cpu_s(det.pid), time.perf_counter()
                 t_pub, t_recv = _run_stream(session, robots, level_s, payloads,
                                             "bench/robot/*/index",
                                             lambda r: f"bench/robot/{r}/state", seq0=50)
+                wall = time.perf_counter() - wall0
+                cpu = {"detector_cores": (_cpu_s(det.pid) - det_cpu0) / wall,
+                       "bench_cores": (_cpu_s() - cpu0) / wall}
                 time.sleep(0.6)
                 lagging, dropped = False, 0
                 for s in iter(status_sub.try_recv, None):
@@ -362,10 +379,11 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
                 if rate < 950:  # this process could not publish at 1 kHz: not a verdict
                     lat["publisher_limited"] = True
                 capacity.append({"robots": n, "sustained": ok, "lagging": lagging,
-                                 "dropped_total": dropped, **lat})
+                                 "dropped_total": dropped, **lat, **cpu})
                 print(f"  {n:3d} robots: p50 {lat.get('p50_ms', float('nan')):.2f} ms, p99 "
                       f"{lat.get('p99_ms', float('nan')):.2f} ms, lost {lat['lost']}, "
-                      f"lagging {lagging}, published at {rate:.0f} Hz -> "
+                      f"lagging {lagging}, published at {rate:.0f} Hz, CPU: detector "
+                      f"{cpu['detector_cores']:.2f} cores, bench {cpu['bench_cores']:.2f} -> "
                       f"{'ok' if ok else 'NOT sustained'}", flush=True)
                 if not ok:
                     break

@@ -5,6 +5,12 @@ Thin adapter; the numerics stay in `detector.decision`. Data flow:
     <prefix>/robot/*/state ──RingChannel──▶ worker thread ──▶ Detector.step ──▶ index, alert
     cmd/thresholds, cmd/clear, info/detector ──channels──▶ control thread ──▶ status (1 Hz)
 
+The worker takes every sample waiting at each wake-up (up to BATCH_MAX) and handles them
+stage by stage: decode all, step all, publish all. With many robots that keeps each stage's
+code hot in the CPU caches (per-sample cost ≈ 0.7× that of one sample at a time) and lets
+Zenoh put the index messages that leave together into one batch (`index` is not `express`;
+on an idle link Zenoh still sends at once). One robot alone sees batches of one.
+
 Zenoh callbacks never call Zenoh: every subscriber / queryable uses a channel handler and our
 own threads publish. The ring channel drops the oldest samples if the worker falls behind;
 such losses show up as gaps in `seq` (`dropped`), and the latency above the lowest latency
