@@ -63,6 +63,10 @@ REQUIRED: dict[str, tuple[tuple[str, str], ...]] = {
         ("baseline_zenoh_round_trip.p99_ms", "raw Zenoh round trip p99 [ms]"),
         ("e2e_over_baseline_p50", "pipeline vs raw Zenoh round trip (p50 ratio)"),
         ("robots_sustained", "robots at 1 kHz one detector sustains"),
+        ("service_throughput.per_sample_us.p50",
+         "detector service per sample, one at a time, p50 [µs]"),
+        ("service_throughput.batched_per_sample_us.p50",
+         "detector service per sample, batches of 10 robots, p50 [µs]"),
     ),
     "dashboard": (
         ("clients", "WebSocket clients"),

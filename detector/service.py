@@ -30,6 +30,7 @@ import gc
 import logging
 import math
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -52,6 +53,7 @@ RING_CAPACITY = 20000  # samples buffered between Zenoh and the worker (2 s of 1
 PENDING_CAPACITY = 5000  # samples kept per robot while its model is being resolved
 RETRY_INFO_S = 5.0
 BATCH_MAX = 256  # samples taken from the ring per worker wake-up
+SWITCH_INTERVAL_S = 5e-4  # GIL switch interval of the `nullguard detect` process
 
 
 class _RateLog:
@@ -611,23 +613,27 @@ class DetectorService:
         query.drop()
 
     def status_of(self, st: RobotStream) -> wire.Status:
-        e2e, comp = np.array(st.e2e), np.array(st.compute)
-        st.e2e, st.compute = [], []  # swap the window (the worker appends to the new lists)
-
-        def pct(a: np.ndarray, p: float) -> float | None:
-            return float(np.percentile(a, p)) if a.size else None
-
+        # swap the windows first (the worker appends to the new lists), then summarize them
+        # with one percentile call each: this runs on the control thread and holds the GIL
+        # that the worker needs
+        e2e_window, st.e2e = st.e2e, []
+        compute_window, st.compute = st.compute, []
+        e50 = e99 = emax = c50 = c99 = None
+        if e2e_window:
+            e50, e99, emax = map(float, np.percentile(e2e_window, (50, 99, 100)))
+        if compute_window:
+            c50, c99 = map(float, np.percentile(compute_window, (50, 99)))
         return wire.Status(
             time.time(), st.samples, st.invalid, st.dropped, st.late, st.out_of_order,
-            st.duplicates, st.restarts, st.lagging, pct(e2e, 50), pct(e2e, 99), pct(comp, 99),
-            st.last_error, gaps=st.gaps, compute_p50_s=pct(comp, 50),
-            latency_max_s=float(e2e.max()) if e2e.size else None, errors=dict(st.errors),
+            st.duplicates, st.restarts, st.lagging, e50, e99, c99, st.last_error,
+            gaps=st.gaps, compute_p50_s=c50, latency_max_s=emax, errors=dict(st.errors),
             ready=st.detector is not None)
 
     def publish_status(self) -> None:
         with self._lock:
             streams = list(self.streams.values())
         for st in streams:
+            time.sleep(0)  # let the worker have the GIL between robots
             status = self.status_of(st)
             self._pub(st.robot_id, "status").put(status.to_json())
             if status.lagging or (status.latency_p99_s and status.latency_p99_s > 0.01):
@@ -677,5 +683,10 @@ def _threshold(det: Detector | None) -> wire.Threshold:
 
 
 def serve(settings: Settings, stop: threading.Event) -> None:
-    """Run the detector until `stop` is set (the CLI sets it on SIGINT / SIGTERM)."""
+    """Run the detector until `stop` is set (the CLI sets it on SIGINT / SIGTERM).
+
+    This process is the detector's alone, so it also shortens the interpreter's GIL switch
+    interval (5 → 0.5 ms): another thread (status, commands, Zenoh queries) then holds up
+    the worker for at most that long, which keeps the latency tail of many robots short."""
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     DetectorService(settings).run(stop)
