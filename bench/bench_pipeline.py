@@ -308,6 +308,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
     log_path = log_path or Path("/tmp/nullguard_bench_pipeline.log")
     payloads = _Payloads()
     result: dict = {"machine": machine(), "quick": quick, "rate_hz": 1000,
+                    "sustain_p99_ms": SUSTAIN_P99_S * 1e3,
                     "cpu_reference_ms_before": cpu_reference_ms()}
     det_port, bench_port = free_port(), free_port()
     with open(log_path, "w") as log:

@@ -364,7 +364,13 @@ def markdown(combined: dict[str, Any]) -> str:
         out += ["| benchmark | figure | value | target |", "|---|---|---:|---|"]
         out += [f"| {name} | {what} | {_fmt(value)} | {target_text(p, value)} |"
                 for name, p, what, value in heads]
-        out += ["", "All figures, per benchmark:", ""]
+        out.append("")
+    pipeline = combined["benchmarks"].get("pipeline", {})
+    if pipeline.get("ok") and pipeline["result"].get("capacity"):
+        out += capacity_table(pipeline["result"]["capacity"],
+                              pipeline["result"].get("sustain_p99_ms", 20.0))
+    if heads:
+        out += ["All figures, per benchmark:", ""]
     for name, rec in combined["benchmarks"].items():
         out += [f"### {name}", ""]
         if not rec["ok"]:
@@ -383,6 +389,28 @@ def markdown(combined: dict[str, Any]) -> str:
             out += [f"| `{p}` | {_fmt(v)} | {unit_of(p)} |" for p, v in scalars]
             out.append("")
     return "\n".join(out).rstrip() + "\n"
+
+
+def capacity_table(levels: list[dict[str, Any]], p99_limit_ms: float) -> list[str]:
+    """Markdown lines: one row per capacity level of the pipeline benchmark."""
+    out = ["One detector process, N robots at 1 kHz each: state → index latency over the "
+           "level, index messages lost, CPU in cores of the detector process and of the "
+           "benchmark process that plays the robots and the subscriber (they share the "
+           "machine). Sustained: every index arrives, the detector never reports `lagging` "
+           f"or `dropped`, and p99 < {p99_limit_ms:g} ms.", "",
+           "| robots | sustained | p50 [ms] | p99 [ms] | max [ms] | lost | detector CPU | "
+           "load generator CPU |", "|---:|---|---:|---:|---:|---:|---:|---:|"]
+    for c in levels:
+        why = [w for w, bad in (("lost", c.get("lost")), ("lagging", c.get("lagging")),
+                                ("dropped", c.get("dropped_total")),
+                                (f"p99 ≥ {p99_limit_ms:g} ms",
+                                 (c.get("p99_ms") or 0) >= p99_limit_ms),
+                                ("publisher below 1 kHz", c.get("publisher_limited"))) if bad]
+        verdict = "yes" if c.get("sustained") else "no: " + ", ".join(why or ["see JSON"])
+        out.append(f"| {c['robots']} | {verdict} | {_fmt(c.get('p50_ms'))} | "
+                   f"{_fmt(c.get('p99_ms'))} | {_fmt(c.get('max_ms'))} | {c.get('lost')} | "
+                   f"{_fmt(c.get('detector_cores'))} | {_fmt(c.get('bench_cores'))} |")
+    return [*out, ""]
 
 
 def headline(combined: dict[str, Any]) -> list[tuple[str, str, str, Any]]:
