@@ -36,7 +36,8 @@ class TraceRing:
         self._data = np.full((capacity, width), np.nan)
         self.count = 0  # rows ever written
 
-    def append(self, row: np.ndarray) -> None:
+    def append(self, row: np.ndarray | list[float]) -> None:
+        """One row (NumPy converts a list of numbers; None becomes NaN)."""
         self._data[self.count % self.capacity] = row
         self.count += 1
 
@@ -74,14 +75,6 @@ class IndexLayout:
                 + [f"tau_ext_{i + 1}" for i in range(self.n)]
                 + [f"N_{i + 1}" for i in range(self.n)]
                 + [f"s_{i + 1}" for i in range(self.k)])
-
-
-def _floats(values: Any, n: int) -> np.ndarray:
-    out = np.full(n, np.nan)
-    if values:
-        arr = np.asarray(values, dtype=float).ravel()[:n]
-        out[: arr.shape[0]] = arr
-    return out
 
 
 def _num(value: Any) -> float:
@@ -148,20 +141,24 @@ class RobotFeed:
         return list(state["name"]) if state else []
 
     def on_index(self, msg: dict[str, Any]) -> None:
-        n = len(msg.get("tau_ext") or [])
-        k = len(msg.get("s") or [])
+        """One index message into the ring (1 kHz per robot: one row built as a list, which
+        NumPy converts on assignment; a row of the wrong length raises ValueError)."""
+        tau, N, s = msg.get("tau_ext") or [], msg.get("N") or [], msg.get("s") or []
         flags = msg.get("flags") or {}
         thr = msg.get("threshold") or {}
+        n, k = len(tau), len(s)
+        if len(N) != n:
+            raise ValueError(f"index: {len(N)} values of N for {n} of tau_ext")
+        row = [_num(msg.get("stamp")), _num(msg.get("score")), _num(thr.get("score")),
+               _num(flags.get("cond")), _num(flags.get("null_dim")),
+               float(bool(flags.get("contact"))), float(bool(flags.get("collision"))),
+               *tau, *N, *s]
         with self.lock:
             if self.layout is None or (self.layout.n, self.layout.k) != (n, k):
                 self.layout = IndexLayout(n, k)
                 self.index = TraceRing(self.layout.width, self.capacity)
-            head = [_num(msg.get("stamp")), _num(msg.get("score")), _num(thr.get("score")),
-                    _num(flags.get("cond")), _num(flags.get("null_dim")),
-                    float(bool(flags.get("contact"))), float(bool(flags.get("collision")))]
             assert self.index is not None
-            self.index.append(np.concatenate((head, _floats(msg.get("tau_ext"), n),
-                                              _floats(msg.get("N"), n), _floats(msg.get("s"), k))))
+            self.index.append(row)
             self.last_index = msg
             self._touch("index")
 
