@@ -912,6 +912,18 @@ def decode_command(verb: str, payload: bytes | str) -> Message:
     return cls.from_json(payload)
 
 
+def decode_obj(kind: str, payload: bytes | str, validate: bool = True) -> dict[str, Any]:
+    """The plain JSON object of a `kind` message (a key of MESSAGES), validated as that
+    message unless `validate` is False (then only parsed strictly); or WireError. For
+    consumers that keep JSON (the dashboard) rather than message objects."""
+    obj = loads(payload, kind)
+    if validate:
+        MESSAGES[kind].from_obj(obj)  # raises WireError naming the bad field
+    elif type(obj) is not dict:
+        raise WireError(f"{kind}: expected a JSON object, got {_type_name(obj)}")
+    return obj
+
+
 # --------------------------------------------------------------------------------------------
 # JSON Schema (generated from the same field converters)
 

@@ -120,9 +120,7 @@ class RobotFeed:
         raw = self._raw.pop(kind, None)
         if raw is not None:
             try:
-                obj = wire.loads(raw, kind)
-                wire.MESSAGES[kind].from_obj(obj)
-                self._parsed[kind] = obj
+                self._parsed[kind] = wire.decode_obj(kind, raw)
             except WireError:
                 self.decode_errors += 1
         return self._parsed.get(kind)

@@ -18,6 +18,7 @@ import zenoh
 
 from detector import wire
 from detector.errors import WireError
+from detector.transport import Keys
 
 from .buffers import DEFAULT_CAPACITY, RobotFeed
 
@@ -41,16 +42,6 @@ FAST_TOPICS = ("index",)
 VALIDATE_EVERY = 100
 
 
-def _decode(kind: str, payload: bytes, validate: bool = True) -> dict[str, Any]:
-    """Parse (and validate) one message with detector.wire; keep the plain JSON object."""
-    obj = wire.loads(payload, kind)
-    if validate:
-        wire.MESSAGES[kind].from_obj(obj)  # raises WireError naming the bad field
-    elif not isinstance(obj, dict):
-        raise WireError(f"{kind}: expected a JSON object")
-    return obj
-
-
 class ZenohHub:
     """Owns the subscriptions of one open Zenoh session (the caller owns the session)."""
 
@@ -58,6 +49,7 @@ class ZenohHub:
                  capacity: int = DEFAULT_CAPACITY) -> None:
         self.session = session
         self.prefix = prefix.rstrip("/")
+        self.keys = Keys(self.prefix)
         self.capacity = capacity
         self._robots: dict[str, RobotFeed] = {}
         self._robots_lock = threading.Lock()
@@ -69,7 +61,7 @@ class ZenohHub:
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
         for topic in TOPICS:
-            key = f"{self.prefix}/robot/*/{topic}"
+            key = self.keys.robot("*", topic)
             self._subscribers.append(
                 self.session.declare_subscriber(key, self._make_callback(topic)))
         log.info("subscribed to %s/robot/*/{%s}", self.prefix, ",".join(TOPICS))
@@ -102,7 +94,7 @@ class ZenohHub:
         return feed
 
     def _make_callback(self, topic: str) -> Callable[[zenoh.Sample], None]:
-        base = len(self.prefix) + len("/robot/")
+        base = len(self.prefix) + len("/robot/")  # robot ids start here (Keys.robot's layout)
         fast = topic in FAST_TOPICS
         lazy = topic in LAZY_TOPICS
         seen = [0]
@@ -118,7 +110,7 @@ class ZenohHub:
             validate = not fast or seen[0] % VALIDATE_EVERY == 0
             seen[0] += 1
             try:
-                msg = _decode(topic, sample.payload.to_bytes(), validate)
+                msg = wire.decode_obj(topic, sample.payload.to_bytes(), validate)
                 feed = self._feed_for(robot_id)
                 getattr(feed, f"on_{topic}")(msg)
             except (WireError, ValueError, TypeError, KeyError) as exc:
@@ -134,13 +126,13 @@ class ZenohHub:
     def query_info(self, robot_id: str, timeout_s: float = 2.0,
                    detector: bool = False) -> dict[str, Any] | None:
         """Ask `<prefix>/robot/<id>/info` (or `info/detector`); blocking: use a worker thread."""
-        key = f"{self.prefix}/robot/{robot_id}/info" + ("/detector" if detector else "")
+        key = self.keys.detector_info(robot_id) if detector else self.keys.info(robot_id)
         kind = "detector_info" if detector else "info"
         for reply in self.session.get(key, timeout=timeout_s):
             if reply.ok is None:
                 continue
             try:
-                return _decode(kind, reply.ok.payload.to_bytes())
+                return wire.decode_obj(kind, reply.ok.payload.to_bytes())
             except WireError as exc:
                 log.warning("bad info reply on %s: %s", key, exc)
         return None
@@ -152,6 +144,6 @@ class ZenohHub:
         if not ROBOT_ID.match(robot_id):
             raise ValueError(f"bad robot id {robot_id!r}")
         payload = wire.COMMANDS[verb].from_obj(body).to_json()
-        key = f"{self.prefix}/robot/{robot_id}/cmd/{verb}"
+        key = self.keys.cmd(robot_id, verb)
         self.session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
         return key

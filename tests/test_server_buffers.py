@@ -9,7 +9,6 @@ import pytest
 
 from detector import wire
 from server.buffers import RobotFeed
-from server.hub import _decode
 
 
 def _index_payload(rng: np.random.Generator, n: int = 7, k: int = 1, seq: int = 1) -> bytes:
@@ -25,7 +24,7 @@ def test_index_rows_hold_every_field_in_layout_order(n: int, k: int) -> None:
     feed = RobotFeed("r", capacity=16)
     payloads = [_index_payload(rng, n, k, seq) for seq in range(20)]  # wraps the ring
     for p in payloads:
-        feed.on_index(_decode("index", p, validate=True))
+        feed.on_index(wire.decode_obj("index", p, validate=True))
     rows, count = feed.index.since(0)
     assert count == 20 and rows.shape == (16, 7 + 2 * n + k)
     last = json.loads(payloads[-1])
@@ -41,7 +40,7 @@ def test_index_rows_hold_every_field_in_layout_order(n: int, k: int) -> None:
 def test_malformed_index_is_rejected_without_touching_the_ring() -> None:
     rng = np.random.default_rng(0)
     feed = RobotFeed("r", capacity=8)
-    good = _decode("index", _index_payload(rng), validate=False)
+    good = wire.decode_obj("index", _index_payload(rng), validate=False)
     feed.on_index(good)
     for bad in ({**good, "N": good["N"][:-1]}, {**good, "tau_ext": ["x"] * 7}):
         with pytest.raises(ValueError):
