@@ -49,12 +49,12 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
                     nxt[r] += 1
             svc._drain_control()  # as the worker does between batches (models get installed)
             svc._on_batch(batch, cache)
-            if nxt["a"] == 1:  # let the first models resolve while samples are buffered
-                deadline = time.monotonic() + 60
-                while len(svc.streams) < len(robots) or any(
-                        st.resolving for st in svc.streams.values()):
-                    assert time.monotonic() < deadline, "models not resolved"
-                    time.sleep(0.05)
+        deadline = time.monotonic() + 60  # models resolved meanwhile or not: wait, install
+        while len(svc.streams) < len(robots) or any(
+                st.detector is None for st in svc.streams.values()):
+            assert time.monotonic() < deadline, "models not resolved"
+            time.sleep(0.05)
+            svc._drain_control()
         deadline = time.monotonic() + 10
         got: dict[str, list] = {r: [] for r in robots}
         alerts: dict[str, list] = {r: [] for r in robots}
