@@ -7,7 +7,7 @@ Thin adapter; the numerics stay in `detector.decision`. Data flow:
 
 The worker takes every sample waiting at each wake-up (up to BATCH_MAX) and handles them
 stage by stage: decode all, step all, publish all. With many robots that keeps each stage's
-code hot in the CPU caches (per-sample cost ≈ 0.7× that of one sample at a time) and lets
+code hot in the CPU caches (per-sample cost ≈ 0.8× that of one sample at a time) and lets
 Zenoh put the index messages that leave together into one batch (`index` is not `express`;
 on an idle link Zenoh still sends at once). One robot alone sees batches of one.
 
@@ -244,8 +244,8 @@ class DetectorService:
     def _on_batch(self, samples: list[tuple[str, bytes]], robots: dict[str, str]) -> None:
         """The (key, payload) samples waiting at one wake-up, stage by stage (decode all,
         step all, publish all): with many robots each stage's code stays in the CPU's caches,
-        which nearly halves the per-sample cost compared with one sample at a time
-        (bench/bench_pipeline.py). `robots` caches key → robot id."""
+        which lowers the per-sample cost below that of one sample at a time (service
+        throughput in bench/bench_pipeline.py). `robots` caches key → robot id."""
         t_recv = time.time()
         ready = []
         for key, payload in samples:
