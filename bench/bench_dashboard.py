@@ -24,17 +24,13 @@ from typing import Any
 
 import numpy as np
 
+from bench.common import cpu_seconds
 from server.testing import free_port, wait_until
 
 CLIENTS = 20
 INPUT_HZ = 1000.0
 ALERT_EVERY_S = 0.5
 WARMUP_S = 2.0
-
-
-def _cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 async def _client(url: str, start: float, stop: float) -> dict[str, Any]:
@@ -110,9 +106,9 @@ def run(quick: bool = False, clients: int = CLIENTS, seconds: float | None = Non
         async def measure() -> tuple[list[dict[str, Any]], float]:
             task = asyncio.ensure_future(_clients(ws_url, clients, start, stop))
             await asyncio.sleep(max(start - time.time(), 0))
-            cpu0, w0 = _cpu_seconds(server.pid), time.monotonic()
+            cpu0, w0 = cpu_seconds(server.pid), time.monotonic()
             results = await task
-            return results, (_cpu_seconds(server.pid) - cpu0) / (time.monotonic() - w0)
+            return results, (cpu_seconds(server.pid) - cpu0) / (time.monotonic() - w0)
 
         results, cpu = asyncio.run(measure())
         stats = httpx.get(f"{base}/api/stream/stats").json()

@@ -15,6 +15,8 @@ Real processes on loopback, explicit endpoints, no multicast:
   at each level: both share the machine's cores.
 - service throughput: the detector service's per-sample path in-process, one sample at a
   time and in batches as the worker takes them when many robots publish.
+- codec: per-message cost of the wire fast paths (state decode, index encode, dashboard
+  ingest) against the generic validating paths they stand in for.
 
 Run: python -m bench.bench_pipeline [--quick] [--out bench/results/pipeline.json]
 """
@@ -23,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import subprocess
 import sys
@@ -34,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import machine, percentiles, save
+from bench.common import cpu_seconds, machine, percentiles, save, time_each
 from server.testing import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -275,12 +276,46 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
             "batched_robots_at_1khz_bound": int(1e-3 / float(batched.mean()))}
 
 
-def _cpu_s(pid: int | None = None) -> float:
-    """CPU time [s] (user + system, all threads) of process `pid` (None: this one)."""
-    if pid is None:
-        return time.process_time()
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+def codec(n: int = 20000) -> dict:
+    """Per-message cost [µs] of the wire paths on the 1 kHz topics, each fast path against
+    the generic one it stands in for (same inputs, same results: tests/test_wire_fast.py):
+    state decode (msgspec fast path vs field-by-field validation), index encode (IndexWriter
+    vs the Index message), and the dashboard's ingest of an index sample (parse + ring)."""
+    from detector import wire
+    from server.buffers import RobotFeed
+
+    payloads = _Payloads()
+    states = [payloads.state(1.7e9 + k * 1e-3, k) for k in range(1000)]
+    wire.State.from_json(states[0])  # the joint names are now known
+    msgs = [wire.State.from_json(p) for p in states]
+    thr = wire.Threshold.make(score=5.0, rows=np.full(7, 0.15), residual=np.full(7, 2.0))
+    writer = wire.IndexWriter(thr)
+
+    def index_fields(i: int) -> tuple:
+        m = msgs[i % 1000]
+        return (m.stamp, m.seq, m.effort, m.position, m.velocity[:1], 0.5, False, False,
+                None, 12.0, 1, 2e-5, 3e-4)
+
+    def index_message(i: int) -> bytes:
+        f = index_fields(i)
+        return wire.Index.make(
+            stamp=f[0], seq=f[1], tau_ext=f[2], N=f[3], s=f[4], score=f[5], threshold=thr,
+            flags=wire.Flags.make(contact=f[6], collision=f[7], rule=f[8], cond=f[9],
+                                  null_dim=f[10]),
+            latency=wire.Latency.make(compute_s=f[11], e2e_s=f[12])).to_json()
+
+    index_payloads = [writer.encode(*index_fields(i)) for i in range(1000)]
+    feed = RobotFeed("bench")
+    cases = {
+        "state_decode_fast_us": lambda i: wire.State.from_json(states[i % 1000]),
+        "state_decode_validating_us":
+            lambda i: wire.State.from_obj(wire.loads(states[i % 1000], "state")),
+        "index_encode_writer_us": lambda i: writer.encode(*index_fields(i)),
+        "index_encode_message_us": index_message,
+        "dashboard_index_ingest_us":
+            lambda i: feed.on_index(wire.decode_obj("index", index_payloads[i % 1000], False)),
+    }
+    return {name: percentiles(time_each(fn, n, 1000)) for name, fn in cases.items()}
 
 
 def cpu_reference_ms(repeats: int = 5) -> float:
@@ -355,13 +390,13 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
                 time.sleep(1.0)
                 while status_sub.try_recv() is not None:
                     pass
-                cpu0, det_cpu0, wall0 = _cpu_s(), _cpu_s(det.pid), time.perf_counter()
+                cpu0, det_cpu0, wall0 = cpu_seconds(), cpu_seconds(det.pid), time.perf_counter()
                 t_pub, t_recv = _run_stream(session, robots, level_s, payloads,
                                             "bench/robot/*/index",
                                             lambda r: f"bench/robot/{r}/state", seq0=50)
                 wall = time.perf_counter() - wall0
-                cpu = {"detector_cores": (_cpu_s(det.pid) - det_cpu0) / wall,
-                       "bench_cores": (_cpu_s() - cpu0) / wall}
+                cpu = {"detector_cores": (cpu_seconds(det.pid) - det_cpu0) / wall,
+                       "bench_cores": (cpu_seconds() - cpu0) / wall}
                 time.sleep(0.6)
                 lagging, dropped = False, 0
                 for s in iter(status_sub.try_recv, None):
@@ -399,6 +434,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
             _stop(det)
     result["detector_exit_code"] = det.returncode
     result["service_throughput"] = service_throughput(2000 if quick else 10000)
+    result["codec"] = codec(2000 if quick else 20000)
     result["cpu_reference_ms_after"] = cpu_reference_ms()
     return result
 

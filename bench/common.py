@@ -35,6 +35,14 @@ def time_each(fn: Callable[[int], Any], n: int, warmup: int) -> np.ndarray:
     return out
 
 
+def cpu_seconds(pid: int | None = None) -> float:
+    """CPU time [s] (user + system, all threads) of process `pid` (None: this one; Linux)."""
+    if pid is None:
+        return time.process_time()
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def machine() -> dict[str, Any]:
     """What the figures were measured on."""
     info: dict[str, Any] = {"python": platform.python_version(), "cpus": os.cpu_count(),
