@@ -581,7 +581,7 @@ class State(Message):
 
         Fast path for the common valid sample: msgspec parses and type-checks it in one
         call, then lengths, joint names already seen and finite numbers are checked; the
-        three vectors become rows of one read-only array. Anything else goes through the
+        three vectors become parts of one read-only array. Anything else goes through the
         generic validation (`from_obj`), whose errors name the field; both paths accept
         exactly the same messages (tests/test_wire_fast.py)."""
         try:
@@ -594,11 +594,13 @@ class State(Message):
             total = stamp + sum(pos) + sum(vel) + sum(eff)
             if len(pos) == len(vel) == len(eff) == len(name) and total - total == 0.0 \
                     and name in _STATE_NAMES._valid:  # finite: NaN / inf make total NaN
-                a = np.array((pos, vel, eff), dtype=float)
+                a = np.array(pos + vel + eff, dtype=float)  # flat: cheaper than 2-D
                 a.setflags(write=False)
+                n = len(pos)
                 msg = object.__new__(cls)
-                msg.__dict__.update(stamp=stamp, seq=m.seq, name=name, position=a[0],
-                                    velocity=a[1], effort=a[2], schema_version=SCHEMA_VERSION)
+                msg.__dict__.update(stamp=stamp, seq=m.seq, name=name, position=a[:n],
+                                    velocity=a[n:2 * n], effort=a[2 * n:],
+                                    schema_version=SCHEMA_VERSION)
                 return msg
         return cls.from_obj(loads(payload, cls.KIND))
 

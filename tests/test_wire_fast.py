@@ -152,7 +152,7 @@ def test_state_fast_path_is_taken_for_a_valid_sample(monkeypatch) -> None:
 
     monkeypatch.setattr(wire.State, "from_obj", classmethod(fail))
     msg = wire.State.from_json(payload)
-    assert msg.position.base is msg.effort.base  # one array, three rows
+    assert msg.position.base is msg.effort.base  # one array for the three vectors
 
 
 # --- the index writer writes what the Index message encodes -----------------------------
