@@ -161,8 +161,9 @@ def _echo(port: int) -> None:
             robot = key.split("/")[-2]
             pub = pubs.get(robot)
             if pub is None:
-                pub = pubs[robot] = session.declare_publisher(
-                    f"echo/robot/{robot}/index", express=True)
+                pub = pubs[robot] = session.declare_publisher(  # the detector's index QoS
+                    f"echo/robot/{robot}/index", express=False,
+                    congestion_control=zenoh.CongestionControl.BLOCK)
             payload = sample.payload.to_bytes()
             m = _SEQ.search(payload, 0, 200)
             pub.put(b'{"seq":' + (m.group(1) if m else b"0") + b"," + pad + b"}")
@@ -259,12 +260,11 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
             svc._on_state(solo, p, time.time())
             per[k] = clock() - t0
         ticks = max(1, n // robots)
-        cache: dict[str, str] = {}
         batched = np.empty(ticks)
         for k in range(ticks):
             batch = [(key, data[k]) for key in keys]
             t0 = clock()
-            svc._on_batch(batch, cache)
+            svc._on_batch(batch, time.time())
             batched[k] = (clock() - t0) / robots
         svc.stop()
     finally:

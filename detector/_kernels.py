@@ -16,16 +16,6 @@ from numba import njit
 
 
 @njit(cache=True)
-def all_finite(a, b, c):  # pragma: no cover - compiled
-    """True when the three vectors contain no NaN or inf."""
-    for x in (a, b, c):
-        for v in x:
-            if not np.isfinite(v):
-                return False
-    return True
-
-
-@njit(cache=True)
 def null_basis_qr(J_task, rcond):  # pragma: no cover - compiled
     """(basis (n, k), rank, cond) of the null space of J_task (m × n), m < n.
 
@@ -103,37 +93,39 @@ def detector_step(M, C, g, J_task, q, dq, tau_m, h, init, prev, prev_k, rcond, s
     arbitrary). out (3n,) receives r, N = B s and s = Bᵀ r (its first k entries).
     Returns (k, score, max_i |N_i|/thr_rows_i, max_i |r_i|/thr_res_i, rank, cond) with
     score² = sᵀ (Bᵀ diag(σ²) B)⁻¹ s; k = −1, and nothing changed, if q, q̇, τ_m or g holds
-    NaN / inf.
+    NaN / inf or the observer's next state would (overflow).
     """
     n = dq.shape[0]
     for i in range(n):
         if not (np.isfinite(q[i]) and np.isfinite(dq[i]) and np.isfinite(tau_m[i])
                 and np.isfinite(g[i])):
             return -1, 0.0, 0.0, 0.0, 0, 0.0
-    z, beta, r = state[0], state[1], state[2]
     K, sigma2, thr_rows, thr_res = params[0], params[1], params[2], params[3]
-    basis, rank, cond = null_basis_qr(J_task, rcond)
-    k = basis.shape[1]
-    if init:
-        for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc += M[i, j] * dq[j]
+    # the observer's next state, committed only if finite (finite inputs can still overflow)
+    new = np.empty((3, n))
+    z, beta, r = new[0], new[1], new[2]
+    z_old, beta_old, r_old = state[0], state[1], state[2]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += M[i, j] * dq[j]
+        if init:
             z[i] = acc
             r[i] = 0.0
-    else:
-        for i in range(n):
-            z[i] += h * (beta[i] + r[i])
-        for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc += M[i, j] * dq[j]
+        else:
+            z[i] = z_old[i] + h * (beta_old[i] + r_old[i])
             r[i] = K[i] * (acc - z[i])
     for i in range(n):
         acc = 0.0
         for j in range(n):
             acc += C[j, i] * dq[j]
         beta[i] = tau_m[i] + acc - g[i]
+    for i in range(n):
+        if not (np.isfinite(z[i]) and np.isfinite(beta[i]) and np.isfinite(r[i])):
+            return -1, 0.0, 0.0, 0.0, 0, 0.0
+    state[:, :] = new
+    basis, rank, cond = null_basis_qr(J_task, rcond)
+    k = basis.shape[1]
     if k == 1 and prev_k == 1:
         acc = 0.0
         for i in range(n):

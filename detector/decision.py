@@ -234,6 +234,7 @@ class Detector:
                 or tau_m.dtype is not _F64 or not math.isfinite(stamp):
             q, dq, tau_m = self._checked(stamp, q, dq, tau_m)
         stamp = float(stamp)
+        task = None if contact_task is None else bool(contact_task)  # may raise: do it first
         h, init = 0.0, not obs.initialized
         last = self._last_stamp
         if last is not None:
@@ -247,12 +248,13 @@ class Detector:
             self._basis, self._basis_k, cfg.rcond, obs.state, self._params, out)
         if k < 0:
             self._checked(stamp, q, dq, tau_m)  # raises on NaN / inf in the input
-            raise InputError(f"the dynamics of {model.name} are not finite at q = {q}")
+            raise InputError(f"the dynamics or the observer of {model.name} overflow at "
+                             f"q = {q}, q̇ = {dq}, τ_m = {tau_m}; sample ignored")
         self._basis_k = k
         self._last_stamp = stamp
         obs.initialized = True
-        if contact_task is not None and bool(contact_task) != self._task_expected:
-            self.set_contact_task(contact_task)
+        if task is not None and task != self._task_expected:
+            self.set_contact_task(task)
         ratios = (score / cfg.score_threshold, rows, res)
         rule = self._rule
         ratio = ratios[self._rule_index]

@@ -9,7 +9,7 @@ The worker takes every sample waiting at each wake-up (up to BATCH_MAX) and hand
 stage by stage: decode all, step all, publish all. With many robots that keeps each stage's
 code hot in the CPU caches (per-sample cost ≈ 0.8× that of one sample at a time) and lets
 Zenoh put the index messages that leave together into one batch (`index` is not `express`;
-on an idle link Zenoh still sends at once). One robot alone sees batches of one.
+on an idle link Zenoh still sends at once). One robot alone mostly sees batches of one.
 
 Zenoh callbacks never call Zenoh: every subscriber / queryable uses a channel handler and our
 own threads publish. The ring channel drops the oldest samples if the worker falls behind;
@@ -116,7 +116,8 @@ class RobotStream:
         self.last_error = msg
 
 
-_Output = tuple[RobotStream, wire.State, DetectionResult, float, list[Event]]
+#: what `_process` hands to `_publish`: stream, sample, result, compute [s], events, restarted
+_Output = tuple[RobotStream, wire.State, DetectionResult, float, list[Event], bool]
 
 
 class DetectorService:
@@ -143,6 +144,7 @@ class DetectorService:
         self._pubs: dict[tuple[str, str], Any] = {}
         self._lock = threading.Lock()  # guards self.streams' dict and the publisher cache
         self._threads: list[threading.Thread] = []
+        self._robot_of_key: dict[str, str] = {}  # state key expression → robot id (worker)
         self._state_sub: Any = None
         self._cmd_sub: Any = None
         self._queryable: Any = None
@@ -224,8 +226,8 @@ class DetectorService:
     def _work(self) -> None:
         sub = self._state_sub
         try:
-            robots: dict[str, str] = {}  # key expression → robot id
             for first in sub:  # ends when the subscriber is undeclared
+                t_recv = time.time()
                 batch = [(str(first.key_expr), first.payload.to_bytes())]
                 while len(batch) < BATCH_MAX:  # whatever else is already waiting
                     more = sub.try_recv()
@@ -233,7 +235,7 @@ class DetectorService:
                         break
                     batch.append((str(more.key_expr), more.payload.to_bytes()))
                 self._drain_control()
-                self._on_batch(batch, robots)
+                self._on_batch(batch, t_recv)
                 if self._stop.is_set():
                     break
         except Exception:
@@ -241,12 +243,12 @@ class DetectorService:
                 log.exception("detector worker crashed")
                 raise
 
-    def _on_batch(self, samples: list[tuple[str, bytes]], robots: dict[str, str]) -> None:
+    def _on_batch(self, samples: list[tuple[str, bytes]], t_recv: float) -> None:
         """The (key, payload) samples waiting at one wake-up, stage by stage (decode all,
         step all, publish all): with many robots each stage's code stays in the CPU's caches,
         which lowers the per-sample cost below that of one sample at a time (service
-        throughput in bench/bench_pipeline.py). `robots` caches key → robot id."""
-        t_recv = time.time()
+        throughput in bench/bench_pipeline.py). `t_recv`: when the first was received."""
+        robots = self._robot_of_key
         ready = []
         for key, payload in samples:
             robot_id = robots.get(key)
@@ -347,6 +349,7 @@ class DetectorService:
             q, dq, tau = q[perm], dq[perm], tau[perm]
         # sequence and time
         events: list[Event] = []
+        restarted = False
         last_stamp = st.last_stamp if st.last_stamp is not None else -np.inf
         if st.last_seq is not None:
             if msg.seq == st.last_seq:
@@ -361,7 +364,7 @@ class DetectorService:
                                   "robot restarted, observer re-initialized", logging.INFO)
                     events.extend(self._end_events(st, msg.stamp, "restart"))
                     det.reset()
-                    st.min_e2e = float("inf")
+                    restarted = True
                 else:
                     st.out_of_order += 1
                     self._ratelog(rid, "out_of_order", f"seq {msg.seq} after {st.last_seq}; "
@@ -391,24 +394,31 @@ class DetectorService:
             return None
         compute = time.perf_counter() - t0
         st.last_seq, st.last_stamp = msg.seq, msg.stamp
+        # set here, not at publish: a restart later in the same batch reads them
+        st.contact, st.collision = res.contact, res.collision
         st.samples += 1
         if t_recv - msg.stamp > self.settings.late_after:
             st.late += 1
         events.extend(res.events)
-        return st, msg, res, compute, events
+        return st, msg, res, compute, events, restarted
 
     def _publish(self, st: RobotStream, msg: wire.State, res: DetectionResult, compute: float,
-                 events: list[Event]) -> None:
-        st.contact, st.collision = res.contact, res.collision
+                 events: list[Event], restarted: bool) -> None:
         writer = st.writer
         if writer is None:  # first sample, or the thresholds changed
             writer = st.writer = wire.IndexWriter(_threshold(st.detector))
-        cond = float(res.cond)
+        cond = res.cond
         e2e = time.time() - msg.stamp
-        st.index_pub.put(writer.encode(
-            msg.stamp, msg.seq, res.tau_ext, res.N, res.s, float(res.score), bool(res.contact),
-            bool(res.collision), res.fired, cond if math.isfinite(cond) else None,
-            int(res.null_dim), compute, e2e))
+        try:
+            payload = writer.encode(msg.stamp, msg.seq, res.tau_ext, res.N, res.s, res.score,
+                                    res.contact, res.collision, res.fired,
+                                    cond if math.isfinite(cond) else None, res.null_dim,
+                                    compute, e2e)
+        except WireError as exc:  # not expected: Detector.step keeps its outputs finite
+            st.count_invalid("nonfinite", f"index of seq {msg.seq} not sent: {exc}")
+            self._ratelog(st.robot_id, "nonfinite", str(exc))
+            return
+        st.index_pub.put(payload)
         for ev in events:
             alert = wire.Alert(ev.stamp, msg.seq, ev.level, ev.edge, ev.rule,
                                float(ev.peak_score), None)
@@ -417,6 +427,8 @@ class DetectorService:
                      ev.level, ev.edge, ev.stamp, ev.rule, ev.peak_score)
         st.e2e.append(e2e)
         st.compute.append(compute)
+        if restarted:  # the robot's clock may differ now: latency is measured afresh
+            st.min_e2e = float("inf")
         st.min_e2e = min(st.min_e2e, e2e)
         lag = e2e - st.min_e2e
         if not st.lagging and lag > self.settings.lag_after:

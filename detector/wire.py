@@ -241,6 +241,10 @@ class _Strs(_Conv):
         self._valid: set[tuple[str, ...]] = set()  # name lists already checked (a robot
         # sends the same joint names in every sample)
 
+    def known(self, names: tuple[str, ...]) -> bool:
+        """Whether `names` was decoded and found valid before (decoders' fast paths)."""
+        return names in self._valid
+
     def decode(self, v, path):
         if type(v) is not list:
             raise WireError(f"{path}: expected an array of strings, got {_type_name(v)}")
@@ -251,7 +255,7 @@ class _Strs(_Conv):
             raise WireError(f"{path}: expected an array of strings")
         if self.unique and len(set(v)) != len(v):
             raise WireError(f"{path}: names must be unique, got {v}")
-        if len(self._valid) < 256:
+        if len(self._valid) < 4096:  # bounded: a stream of ever new names takes the slow path
             self._valid.add(t)
         return t
 
@@ -593,7 +597,7 @@ class State(Message):
             stamp = m.stamp
             total = stamp + sum(pos) + sum(vel) + sum(eff)
             if len(pos) == len(vel) == len(eff) == len(name) and total - total == 0.0 \
-                    and name in _STATE_NAMES._valid:  # finite: NaN / inf make total NaN
+                    and _STATE_NAMES.known(name):  # finite: NaN / inf make total NaN
                 a = np.array(pos + vel + eff, dtype=float)  # flat: cheaper than 2-D
                 a.setflags(write=False)
                 n = len(pos)

@@ -154,7 +154,8 @@ def test_bad_input_raises_and_leaves_state_alone(iiwa: RobotModel) -> None:
     t, q, dq, tau = _moving(iiwa, 300, noise=0.2)
     a, b = Detector(iiwa), Detector(iiwa)
     bad = [(np.zeros(6), dq[0], tau[0]), (q[0], np.full(7, np.nan), tau[0]),
-           (q[0], dq[0], np.full(7, np.inf)), (q[0], dq[0], tau[0][:3])]
+           (q[0], dq[0], np.full(7, np.inf)), (q[0], dq[0], tau[0][:3]),
+           (q[0], np.full(7, 1e200), tau[0])]  # finite, but Cᵀq̇ overflows
     for k in range(len(t)):
         ra = a.step(t[k], q[k], dq[k], tau[k])
         if k % 50 == 10:
@@ -163,6 +164,8 @@ def test_bad_input_raises_and_leaves_state_alone(iiwa: RobotModel) -> None:
                     b.step(t[k], *args)
             with pytest.raises(InputError, match="stamp"):
                 b.step(float("nan"), q[k], dq[k], tau[k])
+            with pytest.raises(ValueError):  # a flag whose truth value is ambiguous
+                b.step(t[k], q[k], dq[k], tau[k], contact_task=np.array([True, False]))
         rb = b.step(t[k], q[k], dq[k], tau[k])
         np.testing.assert_array_equal(ra.tau_ext, rb.tau_ext)
 

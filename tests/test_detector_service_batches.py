@@ -37,7 +37,6 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
         subs = {topic: session.declare_subscriber(f"tb/robot/*/{topic}",
                                                   zenoh.handlers.FifoChannel(100_000))
                 for topic in ("index", "alert")}
-        cache: dict[str, str] = {}
         rng = np.random.default_rng(0)
         nxt = dict.fromkeys(robots, 0)
         while any(k < T for k in nxt.values()):
@@ -48,7 +47,7 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
                     batch.append((f"tb/robot/{r}/state", payloads[r][nxt[r]]))
                     nxt[r] += 1
             svc._drain_control()  # as the worker does between batches (models get installed)
-            svc._on_batch(batch, cache)
+            svc._on_batch(batch, time.time())
         deadline = time.monotonic() + 60  # models resolved meanwhile or not: wait, install
         while len(svc.streams) < len(robots) or any(
                 st.detector is None for st in svc.streams.values()):
@@ -85,3 +84,40 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
             expected_alerts += [(e.level, e.edge, e.stamp) for e in res.events]
         assert [(a.level, a.edge, a.stamp) for a in alerts[r]] == expected_alerts, r
     assert any(alerts[r] for r in ("a", "b"))  # the collisions were seen
+
+
+def test_a_restart_in_the_same_batch_ends_what_the_sample_before_started() -> None:
+    model = RobotModel.preset("iiwa")
+    tr = Trajectory(model, 600, seed=4, collisions=[(0.2, 0.5, "lbr_iiwa_link_4", (0, 80, 0))])
+    stamp0 = 1.7e9
+    payloads = [tr.state(k, stamp0).to_json() for k in range(600)]
+    session = zenoh.open(explicit_config())
+    try:
+        svc = DetectorService(load(prefix="tr", info_timeout=0.2), session=session)
+        det = Detector(model, svc.config)  # offline: where the collision starts
+        onset = next(k for k in range(600) if any(
+            e.level == "collision" and e.edge == "start"
+            for e in det.step(*(lambda m: (m.stamp, m.position, m.velocity, m.effort))(
+                wire.State.from_json(payloads[k]))).events))
+        active = {"contact": det._contact, "collision": det._collision}
+        sub = session.declare_subscriber("tr/robot/*/alert", zenoh.handlers.FifoChannel(1000))
+        key = "tr/robot/a/state"
+        svc._on_batch([(key, payloads[0])], time.time())
+        deadline = time.monotonic() + 60
+        while svc.streams["a"].detector is None:
+            assert time.monotonic() < deadline, "model not resolved"
+            time.sleep(0.05)
+            svc._drain_control()
+        for k in range(1, onset):
+            svc._on_batch([(key, payloads[k])], time.time())
+        restart = tr.state(0, stamp0 + 10.0)  # seq 0 again, later: the robot restarted
+        svc._on_batch([(key, payloads[onset]), (key, restart.to_json())], time.time())
+        time.sleep(0.2)
+        alerts = [wire.Alert.from_json(s.payload.to_bytes()) for s in iter(sub.try_recv, None)]
+        sub.undeclare()
+        svc.stop()
+    finally:
+        session.close()
+    ends = {a.level for a in alerts if a.edge == "end" and a.rule == "restart"}
+    assert active["collision"] and ends == {lvl for lvl, on in active.items() if on}
+    assert all(a.stamp == restart.stamp for a in alerts if a.rule == "restart")
