@@ -43,7 +43,7 @@ WORKDIR /home/nullguard
 # numba kernels once (cached in NUMBA_CACHE_DIR) so that a container starts without the JIT.
 RUN nullguard version \
  && python -c "from server.app import WEB_DIR; assert (WEB_DIR / 'index.html').is_file(), WEB_DIR" \
- && python -c "import numpy as np; from detector import Detector, RobotModel; m = RobotModel.preset('iiwa'); d = Detector(m); z = np.zeros(m.n); [d.step(k * 1e-3, z, z, m.gravity(z)) for k in range(3)]"
+ && python -c "from detector import RobotModel, compile_kernels; [compile_kernels(RobotModel.preset(r)) for r in ('iiwa', 'panda')]"
 # 8000: dashboard HTTP (REST, /ws, page); 8081: the 3D view (Viser). Zenoh: client of a router.
 EXPOSE 8000 8081
 # The same check for every service: the installation imports and runs. compose.yaml adds an

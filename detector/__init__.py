@@ -5,7 +5,15 @@ Pure numerics (Pinocchio + NumPy); no PyBullet, FastAPI, uvicorn or Viser. The Z
 """
 
 from .calibration import calibrate
-from .decision import BASE_RULES, RULES, DetectionResult, Detector, DetectorConfig, Event
+from .decision import (
+    BASE_RULES,
+    RULES,
+    DetectionResult,
+    Detector,
+    DetectorConfig,
+    Event,
+    compile_kernels,
+)
 from .detectability import DetectabilityMap, detectability_along, detectability_map
 from .errors import ConfigError, InputError, ModelError, NullguardError, WireError
 from .model import RobotModel, Terms
@@ -47,6 +55,7 @@ __all__ = [
     "WireError",
     "calibrate",
     "collision_index",
+    "compile_kernels",
     "detectability",
     "detectability_along",
     "detectability_map",

@@ -309,3 +309,26 @@ class Detector:
             else:
                 self._below_since = None
         return tuple(events)
+
+
+def compile_kernels(model: RobotModel | None = None, config: DetectorConfig | None = None
+                    ) -> None:
+    """Compile (or load from Numba's cache) the hot path's kernels for `model` and `config`
+    (default: the iiwa, default config) and for both kinds of input vectors they meet:
+    writable NumPy arrays and the read-only arrays that decoded wire messages carry (each
+    kind is its own compiled signature). Services call this before their first sample; the
+    install script and the Docker build call it once so that no process starts in the JIT."""
+    model = model or RobotModel.preset("iiwa")
+    det = Detector(model, config)
+    finite = np.isfinite(model.lower) & np.isfinite(model.upper)
+    q0 = np.where(finite, 0.5 * (model.lower + model.upper), 0.0)
+    tau0 = model.gravity(q0)
+    k = 0
+    for writable in (True, False):
+        q, dq, tau = q0.copy(), np.zeros(model.n), tau0.copy()
+        for a in (q, dq, tau):
+            a.setflags(write=writable)
+        for _ in range(2):
+            det.step(k * det.config.dt, q, dq, tau)
+            k += 1
+

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from . import wire
-from .decision import DetectionResult, Detector, DetectorConfig, Event
+from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels
 from .errors import ConfigError, ModelError, NullguardError, WireError
 from .model import RobotModel
 from .robots import PRESETS, robot_spec
@@ -656,17 +656,10 @@ class DetectorService:
 
 
 def _warm_up(model: RobotModel | None, config: DetectorConfig) -> None:
-    """Run a throwaway Detector for two samples so that Numba compiles (or loads its cache)
-    before real samples arrive, not on the worker's first sample."""
-    try:
-        model = model or RobotModel.preset("iiwa")
-        det = Detector(model, config)
-    except NullguardError:
-        return
-    q = 0.5 * (model.lower + model.upper)
-    tau = model.gravity(q)
-    for k in range(2):
-        det.step(k * config.dt, q, np.zeros(model.n), tau)
+    """Compile the kernels for this model and config before its first sample (not on the
+    worker's first sample); a config that does not fit the model is reported later."""
+    with contextlib.suppress(NullguardError):
+        compile_kernels(model, config)
 
 
 def _permutation(names: tuple[str, ...], model_names: tuple[str, ...],

@@ -40,11 +40,9 @@ fi
 # service or test to start does not spend seconds in the JIT.
 .venv/bin/python - <<'PY'
 import numpy as np
-from detector import Detector, RobotModel, null_space
-model = RobotModel.preset("iiwa")
-det, q = Detector(model), np.full(model.n, 0.3)
-for k in range(2):
-    det.step(k * 1e-3, q, np.zeros(model.n), model.gravity(q))
-null_space(model.frame_jacobian(q))
+from detector import RobotModel, compile_kernels, null_space
+for robot in ("iiwa", "panda"):
+    compile_kernels(RobotModel.preset(robot))
+null_space(RobotModel.preset("iiwa").frame_jacobian(np.full(7, 0.3)))
 PY
 echo "[install] ok: $(.venv/bin/nullguard version)"

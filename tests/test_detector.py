@@ -284,3 +284,21 @@ def test_configure_switches_rule_and_thresholds_live(iiwa: RobotModel) -> None:
     det.configure(dataclasses.replace(det.config, rule="switching"))
     det.set_contact_task(True)
     assert _hold(det, q, wrench, 1, t0=0.06)[-1].rule == "score"
+
+
+def test_compile_kernels_covers_the_inputs_services_meet(iiwa: RobotModel) -> None:
+    """After compile_kernels no sample compiles anything: neither NumPy arrays nor the
+    read-only arrays of a decoded wire message (a first-sample JIT stalls a live detector
+    for seconds)."""
+    from detector import compile_kernels, wire
+    from detector._kernels import detector_step
+
+    compile_kernels(iiwa)
+    known = set(detector_step.signatures)
+    q = np.full(iiwa.n, 0.2)
+    msg = wire.State.from_json(wire.State(1.0, 1, iiwa.joint_names, q, np.zeros(iiwa.n),
+                                          iiwa.gravity(q)).to_json())
+    det = Detector(iiwa)
+    det.step(1.0, msg.position, msg.velocity, msg.effort)
+    det.step(1.001, q, np.zeros(iiwa.n), iiwa.gravity(q))
+    assert set(detector_step.signatures) == known
