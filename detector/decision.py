@@ -320,8 +320,9 @@ def compile_kernels(model: RobotModel | None = None, config: DetectorConfig | No
     install script and the Docker build call it once so that no process starts in the JIT."""
     model = model or RobotModel.preset("iiwa")
     det = Detector(model, config)
-    finite = np.isfinite(model.lower) & np.isfinite(model.upper)
-    q0 = np.where(finite, 0.5 * (model.lower + model.upper), 0.0)
+    finite = np.isfinite(model.lower) & np.isfinite(model.upper)  # continuous joints: 0
+    q0 = np.zeros(model.n)
+    q0[finite] = 0.5 * (model.lower[finite] + model.upper[finite])
     tau0 = model.gravity(q0)
     k = 0
     for writable in (True, False):

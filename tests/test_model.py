@@ -551,3 +551,10 @@ def test_continuous_joints_are_angles(tmp_path: Path) -> None:
         t = m.terms(q, np.ones(3))
         np.testing.assert_allclose(t.M, M_ref, atol=1e-12)
         np.testing.assert_allclose(t.J, m.frame_jacobian(q), atol=1e-12)
+    # the detector runs on it too (its warm-up must not trip over the infinite limits)
+    from detector import Detector, DetectorConfig, compile_kernels
+
+    cfg = DetectorConfig(task_dims=("fx",))
+    compile_kernels(m, cfg)
+    res = Detector(m, cfg).step(0.0, np.array([4.0, 0.3, -5.0]), np.zeros(3), np.zeros(3))
+    assert res.null_dim == 2 and np.isfinite(res.score)
