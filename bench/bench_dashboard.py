@@ -7,7 +7,7 @@ the dashboard's CPU (% of one core, from /proc over the measured window), the up
 client got, alerts lost per client (ordinals are consecutive, so any gap is a loss), frames
 the server skipped for slow clients, and publish→browser-socket alert latency.
 
-    python -m bench.bench_dashboard [--quick] [--clients 20]
+    python -m bench.bench_dashboard [--quick] [--clients 20] [--robots 1]
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ async def _clients(url: str, n: int, start: float, stop: float) -> list[dict[str
 
 
 def run(quick: bool = False, clients: int = CLIENTS, seconds: float | None = None,
-        with_3d: bool = False) -> dict[str, Any]:
+        with_3d: bool = False, robots: int = 1) -> dict[str, Any]:
     seconds = seconds or (10.0 if quick else 60.0)
     port, zport, vport = free_port(), free_port(), free_port()
     listen = f"tcp/127.0.0.1:{zport}"
@@ -79,6 +79,7 @@ def run(quick: bool = False, clients: int = CLIENTS, seconds: float | None = Non
          listen, "--viser-port", str(vport), *([] if with_3d else ["--no-3d"])],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     robot = None
+    others: list[subprocess.Popen] = []  # robots arm1.. (no alerts, nobody watches them)
     try:
         import httpx
 
@@ -98,7 +99,11 @@ def run(quick: bool = False, clients: int = CLIENTS, seconds: float | None = Non
             [sys.executable, "-m", "server.testing", "--connect", listen, "--seconds",
              str(WARMUP_S + seconds + 1.0), "--rate", str(INPUT_HZ), "--alert-every",
              str(ALERT_EVERY_S)], stdout=subprocess.PIPE, text=True)
-        wait_until(lambda: bool(httpx.get(f"{base}/api/robots").json()), 15)
+        others = [subprocess.Popen(
+            [sys.executable, "-m", "server.testing", "--connect", listen, "--seconds",
+             str(WARMUP_S + seconds + 1.0), "--rate", str(INPUT_HZ), "--robot-id", f"arm{i}"],
+            stdout=subprocess.DEVNULL) for i in range(1, robots)]
+        wait_until(lambda: len(httpx.get(f"{base}/api/robots").json()) >= robots, 15)
         t0 = time.time()
         start, stop = t0 + WARMUP_S, t0 + WARMUP_S + seconds
         ws_url = f"ws://127.0.0.1:{port}/ws?robot=arm0"
@@ -117,7 +122,7 @@ def run(quick: bool = False, clients: int = CLIENTS, seconds: float | None = Non
         history = httpx.get(f"{base}/api/robots/arm0/alerts", params={"limit": 2000}).json()
         received_by_server = len(history)
     finally:
-        for proc in (robot, server):
+        for proc in (*others, robot, server):
             if proc is not None and proc.poll() is None:
                 proc.terminate()
                 try:
@@ -142,7 +147,8 @@ def run(quick: bool = False, clients: int = CLIENTS, seconds: float | None = Non
     # zenoh leg: robot publish -> dashboard callback
     zlat = np.array([a["received"] - a["stamp"] for a in history])
     report = {
-        "benchmark": "dashboard", "quick": quick, "clients": clients, "seconds": seconds,
+        "benchmark": "dashboard", "quick": quick, "clients": clients, "robots": robots,
+        "seconds": seconds,
         "with_3d": with_3d, "input_hz": INPUT_HZ, "stream_rate_hz": stats["rate_hz"],
         "server_cpu_percent_of_one_core": round(100 * cpu, 1),
         "delivered_update_hz": {"mean": round(float(rates.mean()), 2),
@@ -174,9 +180,11 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="10 s instead of 60 s")
     p.add_argument("--clients", type=int, default=CLIENTS)
     p.add_argument("--with-3d", action="store_true", help="also run the Viser scene")
+    p.add_argument("--robots", type=int, default=1,
+                   help="robots publishing at 1 kHz (the clients watch arm0)")
     p.add_argument("--out", type=Path, default=Path("out/bench_dashboard.json"))
     a = p.parse_args()
-    report = run(a.quick, a.clients, with_3d=a.with_3d)
+    report = run(a.quick, a.clients, with_3d=a.with_3d, robots=a.robots)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))

@@ -1,10 +1,11 @@
-"""Bounded per-robot buffers of live telemetry, written by Zenoh threads, read by the event loop.
+"""Bounded per-robot buffers of live telemetry: the hub's ingest thread writes, the event loop
+reads.
 
 A `TraceRing` is a fixed-capacity numpy ring with a monotonically increasing write counter:
 readers remember the counter they saw and ask for everything written since (`since`), which
 is how the WebSocket stream builds min/max envelopes that lose no spike to decimation.
 A `RobotFeed` holds one robot's index ring, latest messages and alert history behind one lock,
-so Zenoh callbacks only parse and copy (they never call Zenoh and never touch the event loop);
+so the hub's ingest thread only parses and copies (it never calls Zenoh or the event loop);
 1 kHz `state` / `truth` payloads are only stored, and parsed when somebody reads them.
 """
 

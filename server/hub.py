@@ -1,8 +1,9 @@
 """The dashboard's Zenoh side: subscribe to every robot's telemetry, query `info`, publish `cmd/*`.
 
-Callbacks run on Zenoh's threads. They only decode JSON and copy into the robot's `RobotFeed`
-under its lock; they never call Zenoh (which would deadlock) and never touch the asyncio loop.
-Queries and publications happen from the event loop or worker threads, never from a callback.
+Samples arrive in channel handlers; one ingest thread of ours drains them in batches, decodes
+JSON and copies into the robot's `RobotFeed` under its lock. It never calls Zenoh and never
+touches the asyncio loop. Queries and publications happen from the event loop or worker
+threads.
 """
 
 from __future__ import annotations
@@ -40,6 +41,11 @@ LAZY_TOPICS = ("state", "truth")
 #: message. Unchecked samples still go through strict JSON parsing and numeric conversion.
 FAST_TOPICS = ("index",)
 VALIDATE_EVERY = 100
+#: samples buffered per topic between Zenoh and the ingest thread (alerts are never dropped:
+#: a full channel makes Zenoh wait), samples taken per topic per turn, nap when all are empty
+CHANNEL_CAPACITY = 100_000
+DRAIN_MAX = 2_000
+POLL_S = 1e-3
 
 
 class ZenohHub:
@@ -54,19 +60,50 @@ class ZenohHub:
         self._robots: dict[str, RobotFeed] = {}
         self._robots_lock = threading.Lock()
         self._subscribers: list[Any] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
         self.decode_errors = 0
         self.on_new_robot: Callable[[str], None] | None = None
         self.on_alert: Callable[[str], None] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
+        handlers = []
         for topic in TOPICS:
-            key = self.keys.robot("*", topic)
-            self._subscribers.append(
-                self.session.declare_subscriber(key, self._make_callback(topic)))
+            sub = self.session.declare_subscriber(self.keys.robot("*", topic),
+                                                  zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+            self._subscribers.append(sub)
+            handlers.append((sub, self._make_handler(topic)))
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._ingest, args=(handlers,),
+                                        name="dashboard-ingest", daemon=True)
+        self._thread.start()
         log.info("subscribed to %s/robot/*/{%s}", self.prefix, ",".join(TOPICS))
 
+    def _ingest(self, handlers: list[tuple[Any, Callable[[zenoh.Sample], None]]]) -> None:
+        """Our own thread drains every topic's channel in turn, then naps POLL_S when all
+        were empty: one wake-up handles many samples (many robots at 1 kHz), where a Zenoh
+        callback per sample would take the GIL from a Zenoh thread each time."""
+        while not self._stop.is_set():
+            busy = False
+            for sub, handle in handlers:
+                for _ in range(DRAIN_MAX):
+                    try:
+                        sample = sub.try_recv()
+                    except zenoh.ZError:  # undeclared while stopping
+                        return
+                    if sample is None:
+                        break
+                    busy = True
+                    handle(sample)
+            if not busy:
+                self._stop.wait(POLL_S)
+
     def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
         for sub in self._subscribers:
             with contextlib.suppress(zenoh.ZError):  # session already closed
                 sub.undeclare()
@@ -93,13 +130,13 @@ class ZenohHub:
             self.on_new_robot(robot_id)  # must be cheap and must not call Zenoh
         return feed
 
-    def _make_callback(self, topic: str) -> Callable[[zenoh.Sample], None]:
+    def _make_handler(self, topic: str) -> Callable[[zenoh.Sample], None]:
         base = len(self.prefix) + len("/robot/")  # robot ids start here (Keys.robot's layout)
         fast = topic in FAST_TOPICS
         lazy = topic in LAZY_TOPICS
         seen = [0]
 
-        def callback(sample: zenoh.Sample) -> None:
+        def handle(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             robot_id = key[base:].split("/", 1)[0]
             if not ROBOT_ID.match(robot_id):
@@ -120,9 +157,9 @@ class ZenohHub:
             if topic == "alert" and self.on_alert is not None:
                 self.on_alert(robot_id)  # must be thread-safe and must not call Zenoh
 
-        return callback
+        return handle
 
-    # -- queries and commands (never from a Zenoh callback) ---------------------------------
+    # -- queries and commands (never from the ingest thread) --------------------------------
     def query_info(self, robot_id: str, timeout_s: float = 2.0,
                    detector: bool = False) -> dict[str, Any] | None:
         """Ask `<prefix>/robot/<id>/info` (or `info/detector`); blocking: use a worker thread."""
