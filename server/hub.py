@@ -95,7 +95,11 @@ class ZenohHub:
                     if sample is None:
                         break
                     busy = True
-                    handle(sample)
+                    try:
+                        handle(sample)
+                    except Exception:  # a bug must not stop the dashboard's ingestion
+                        self.decode_errors += 1
+                        log.exception("dropping a sample on %s", sample.key_expr)
             if not busy:
                 self._stop.wait(POLL_S)
 
