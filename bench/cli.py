@@ -180,9 +180,48 @@ def run_all(names: tuple[str, ...], quick: bool, out_dir: Path, isolate: bool = 
                 "command": "python -m bench" + (" --quick" if quick else ""),
                 "machine": {**mach, "load_avg_end": _loadavg()},
                 "ok": all(b["ok"] for b in benchmarks.values()), "benchmarks": benchmarks}
+    pipeline = benchmarks.get("pipeline", {})
+    if pipeline.get("ok") and pipeline["result"].get("capacity"):
+        plot_capacity(pipeline["result"], out_dir / CAPACITY_PNG)
+        combined["figures"] = {"pipeline_capacity": CAPACITY_PNG}
     save(combined, out_dir / "bench.json")
     (out_dir / "PERFORMANCE.md").write_text(markdown(combined))
     return combined
+
+
+CAPACITY_PNG = "pipeline_capacity.png"
+
+
+def plot_capacity(result: dict[str, Any], path: Path) -> None:
+    """Latency and CPU against the number of 1 kHz robots (the pipeline's capacity levels)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    levels = result["capacity"]
+    n = [c["robots"] for c in levels]
+    ok = [c.get("sustained", False) for c in levels]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    for key, style in (("p50_ms", "o-"), ("p99_ms", "s-"), ("max_ms", "^:")):
+        ax1.plot(n, [c.get(key, float("nan")) for c in levels], style, label=key[:-3])
+    ax1.axhline(result.get("sustain_p99_ms", 20.0), color="red", ls="--", lw=1,
+                label="p99 limit")
+    for x, good in zip(n, ok, strict=True):
+        if not good:
+            ax1.axvspan(x - 0.5, x + 0.5, color="red", alpha=0.12, lw=0)
+    ax1.set(yscale="log", xlabel="robots at 1 kHz", ylabel="state → index latency [ms]",
+            title="one detector process (red band: not sustained)")
+    ax1.legend(fontsize=8)
+    ax2.plot(n, [c.get("detector_cores", float("nan")) for c in levels], "o-",
+             label="detector process")
+    ax2.plot(n, [c.get("bench_cores", float("nan")) for c in levels], "s-",
+             label="load generator (robots + subscriber)")
+    ax2.set(xlabel="robots at 1 kHz", ylabel="CPU [cores]", ylim=(0, None),
+            title="CPU (both share the machine)")
+    ax2.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _loadavg() -> list[float] | None:
@@ -369,6 +408,9 @@ def markdown(combined: dict[str, Any]) -> str:
     if pipeline.get("ok") and pipeline["result"].get("capacity"):
         out += capacity_table(pipeline["result"]["capacity"],
                               pipeline["result"].get("sustain_p99_ms", 20.0))
+        png = combined.get("figures", {}).get("pipeline_capacity")
+        if png:
+            out += [f"![latency and CPU against the number of robots]({png})", ""]
     if heads:
         out += ["All figures, per benchmark:", ""]
     for name, rec in combined["benchmarks"].items():

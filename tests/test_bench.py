@@ -65,6 +65,9 @@ def test_quick_run_writes_every_file_and_figure(quick_run):
     assert f"Python {m['python']}" in md and str(m.get("cpu", "")) in md
     for name in cli.MODULES:
         assert f"### {name}" in md
+    # the capacity levels as a plot, linked from the Markdown
+    assert (out / cli.CAPACITY_PNG).stat().st_size > 10_000
+    assert f"]({cli.CAPACITY_PNG})" in md
 
 
 def test_quick_run_figures_are_sane(quick_run):
