@@ -417,9 +417,9 @@ class DetectorService:
         except WireError as exc:  # not expected: Detector.step keeps its outputs finite
             st.count_invalid("nonfinite", f"index of seq {msg.seq} not sent: {exc}")
             self._ratelog(st.robot_id, "nonfinite", str(exc))
-            return
-        st.index_pub.put(payload)
-        for ev in events:
+        else:
+            st.index_pub.put(payload)
+        for ev in events:  # alerts go out even if the index sample could not
             alert = wire.Alert(ev.stamp, msg.seq, ev.level, ev.edge, ev.rule,
                                float(ev.peak_score), None)
             self._pub(st.robot_id, "alert").put(alert.to_json())
