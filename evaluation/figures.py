@@ -48,42 +48,49 @@ def fig3_forces(t, F_e, F_c, intervals, path: Path) -> Path:
     return _save(fig, path)
 
 
-def fig4_tau_ext(t, tau_hat, tau_true, tau_e, thr_free, intervals, path: Path) -> Path:
+def _joint_panels(path: Path, title: str, ylabel: str, intervals, legend_cols: int,
+                  draw) -> Path:
+    """Joints 1–3 as stacked panels over time: `draw(ax, j)` plots joint j's curves; the
+    collision windows are shaded. `ylabel` is formatted with the joint number."""
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
     for j, ax in enumerate(axs):
-        ax.plot(t, tau_hat[:, j], color="tab:blue", lw=1.0, label="observer $r$ (estimate)")
-        ax.plot(t, tau_true[:, j], color="k", lw=0.8, ls="--", label="true $τ_{ext}$")
-        ax.plot(t, tau_e[:, j], color="gray", lw=0.8, ls=":", label="true $τ_e = J^T F_e$")
-        ax.axhline(thr_free[j], color="tab:red", ls="--", lw=1,
-                   label="residual threshold (calibrated on free motion)")
-        ax.axhline(-thr_free[j], color="tab:red", ls="--", lw=1)
+        draw(ax, j)
         _shade(ax, intervals)
-        ax.set_ylabel(f"joint {j + 1} [Nm]")
+        ax.set_ylabel(ylabel.format(j + 1))
         ax.grid(alpha=0.3)
-    axs[0].legend(loc="upper left", ncol=2, fontsize=8)
+    axs[0].legend(loc="upper left", ncol=legend_cols, fontsize=8)
     axs[-1].set_xlabel("time [s]")
-    fig.suptitle("Fig. 4 — external torque $τ_{ext}$, joints 1–3, 0 % error: "
-                 "$F_e$ dominates, the collisions are not separable")
+    fig.suptitle(title)
     return _save(fig, path)
 
 
+def _band(ax, value: float, label: str, lw: float) -> None:
+    """A symmetric threshold ±value, labelled once."""
+    ax.axhline(value, color="tab:red", ls="--", lw=lw, label=label)
+    ax.axhline(-value, color="tab:red", ls="--", lw=lw)
+
+
+def fig4_tau_ext(t, tau_hat, tau_true, tau_e, thr_free, intervals, path: Path) -> Path:
+    def draw(ax, j):
+        ax.plot(t, tau_hat[:, j], color="tab:blue", lw=1.0, label="observer $r$ (estimate)")
+        ax.plot(t, tau_true[:, j], color="k", lw=0.8, ls="--", label="true $τ_{ext}$")
+        ax.plot(t, tau_e[:, j], color="gray", lw=0.8, ls=":", label="true $τ_e = J^T F_e$")
+        _band(ax, thr_free[j], "residual threshold (calibrated on free motion)", 1)
+
+    return _joint_panels(path, "Fig. 4 — external torque $τ_{ext}$, joints 1–3, 0 % error: "
+                         "$F_e$ dominates, the collisions are not separable",
+                         "joint {} [Nm]", intervals, 2, draw)
+
+
 def fig_N(t, N, intervals, path: Path, title: str, N_nocoll=None, thr=None) -> Path:
-    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
-    for j, ax in enumerate(axs):
+    def draw(ax, j):
         ax.plot(t, N[:, j], color="tab:blue", lw=0.8, label="with collisions")
         if N_nocoll is not None:
             ax.plot(t, N_nocoll[:, j], color="k", lw=1.2, ls=":", label="without collisions")
         if thr is not None:
-            ax.axhline(thr[j], color="tab:red", ls="--", lw=1.2,
-                       label="row threshold (calibrated on the task)")
-            ax.axhline(-thr[j], color="tab:red", ls="--", lw=1.2)
-        _shade(ax, intervals)
-        ax.set_ylabel(f"$N_{j + 1}$ [Nm]")
-        ax.grid(alpha=0.3)
-    axs[0].legend(loc="upper left", ncol=3, fontsize=8)
-    axs[-1].set_xlabel("time [s]")
-    fig.suptitle(title)
-    return _save(fig, path)
+            _band(ax, thr[j], "row threshold (calibrated on the task)", 1.2)
+
+    return _joint_panels(path, title, "$N_{}$ [Nm]", intervals, 3, draw)
 
 
 def fig_ratios(levels, path: Path) -> Path:

@@ -63,10 +63,6 @@ class JointTracker:
     def reset(self) -> None:
         self._integral = np.zeros(self.model.n)  # Ki ∫ e dt [rad/s²]
 
-    def stiffness(self, q: np.ndarray) -> np.ndarray:
-        """Static joint stiffness in torque units at q, M(q) Kp, (n, n) [Nm/rad]."""
-        return self.model.mass_matrix(q) * self.kp[None, :]
-
     def __call__(self, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: np.ndarray,
                  ddq_d: np.ndarray) -> np.ndarray:
         e = q_d - q
