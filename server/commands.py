@@ -163,5 +163,12 @@ def _demo(args: argparse.Namespace) -> int:
     except (KeyboardInterrupt, _Terminate):
         return 0
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        stop_children(children)
+        # a second Ctrl-C / SIGTERM (impatient user, `timeout`, a process manager) must not
+        # cut the shutdown short: the children, in sessions of their own, would be orphaned
+        previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        try:
+            stop_children(children)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+            signal.signal(signal.SIGINT, previous_int)

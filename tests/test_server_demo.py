@@ -68,6 +68,8 @@ def test_demo_prints_one_url_and_stops_its_children():
         wait_until(flowing, 60, 0.5)  # sim -> detector -> dashboard over peer-to-peer Zenoh
         t0 = time.monotonic()
         demo.send_signal(signal.SIGTERM)
+        time.sleep(0.2)
+        demo.send_signal(signal.SIGINT)  # a second, impatient signal during the shutdown
         assert demo.wait(timeout=20) == 0
         assert time.monotonic() - t0 < 15
         rest = demo.stdout.read()
