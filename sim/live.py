@@ -17,14 +17,22 @@ ground truth) whose `seq` and `t` are continuous across loops, resets and scenar
 Pacing: absolute deadlines t_next += dt / rate, `time.sleep` for the slack (never a
 busy-wait: the detector's and Zenoh's threads share the cores). A step that ends after its
 deadline is late, one whose compute alone takes longer than dt / rate an overrun; more
-than `max_lag_s` behind, the loop drops the backlog and
-re-anchors (counted in `LiveStats.lag_resets`). rate = 0 or inf: as fast as possible.
+than `max_lag_s` behind, the loop drops the backlog and re-anchors (counted in
+`LiveStats.lag_resets`). rate = 0 or inf: as fast as possible.
+
+Clock (the one policy, for every paced run): the stamp `t` keeps to the schedule, i.e. to
+the wall clock. Consecutive steps are exactly dt apart, and whenever the schedule skips wall
+time — a stall longer than `max_lag_s` (an overloaded machine, SIGSTOP), a pause, a command
+that took long — the stamps skip the same time (times `rate`): the stream shows a gap, which
+a detector handles as one, and the stamps are back on the wall clock at once instead of
+staying behind for good. A publisher can therefore stamp `wall clock at start + t`.
 
 Timeline: the stamp `t` starts at 0 and only grows. With `loop=True` (default) a finished
 scenario is followed by a `return_s` [s] quintic return of the arm to its start pose (no F_e,
 no collisions), then the scenario starts again; without loop, the arm holds its final pose
-(commands still work). `reset()` and `load()` teleport the arm: the stamp then jumps by
-`RESET_GAP_S`, longer than the detector's `max_gap_s`, so a detector restarts its observer.
+(commands still work). `reset()` and `load()` teleport the arm: the stream then pauses for
+`RESET_GAP_S` (paced runs sleep it; the stamp jumps by it), longer than the detector's
+`max_gap_s`, so a detector restarts its observer.
 """
 
 from __future__ import annotations
@@ -270,12 +278,14 @@ class LiveSim:
             if max_steps is not None and steps >= max_steps:
                 break
             self._apply_commands()
-            if self._reanchor:
+            if self._reanchor:  # a teleport: the stream pauses for RESET_GAP_S
                 self._reanchor = False
-                next_t = time.perf_counter()
+                gap_wall = RESET_GAP_S / self.rate if self._period() > 0 else 0.0
+                time.sleep(gap_wall)
+                next_t = self._resync(next_t, gap_wall)
             if self._paused:
                 self._wait_command(0.05)
-                next_t = time.perf_counter()
+                next_t = self._resync(next_t)
                 continue
             t_begin = time.perf_counter()
             sample = self._step()
@@ -299,8 +309,20 @@ class LiveSim:
             elif slack < -self.max_lag_s:
                 with self._lock:
                     self._lag_resets += 1
-                next_t = time.perf_counter()
+                log.warning("live simulation %.0f ms behind its schedule: stamps jump forward "
+                            "to the wall clock", -slack * 1e3)
+                next_t = self._resync(next_t)
         return steps
+
+    def _resync(self, next_t: float, accounted_s: float = 0.0) -> float:
+        """Restart the schedule now (perf_counter [s]); the wall time it skips beyond
+        `accounted_s` (already in the stamp) moves the stamps forward by the same simulated
+        time, so that they stay on the wall clock. Returns the new deadline."""
+        now = time.perf_counter()
+        skipped = now - next_t - accounted_s
+        if skipped > 0 and self._period() > 0:
+            self._stamp_offset += skipped * self.rate
+        return now
 
     def _period(self) -> float:
         r = self.rate

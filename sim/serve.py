@@ -4,12 +4,12 @@ Publishes `state` and `truth` for every 1 kHz step (from the LiveSim loop thread
 not a Zenoh callback), serves the `info` queryable and maps `cmd/*` onto the simulator. The
 queryable and the command subscriber use channel handlers read by our own thread.
 
-Stamps: `stamp = epoch + t_sim`, with `epoch` the wall clock at the first step, so stamps
-advance by exactly dt per sample (the detector integrates over stamp differences) and stay
-close to the wall clock at rate 1. If the simulation falls behind the wall clock by more
-than `REANCHOR_S` (pause, an overloaded machine), the epoch is moved forward: the stamps
-jump, which the detector sees as a time gap (observer re-initialized). At a rate other than
-1 the stamps follow simulated time and the detector's latency figures do not apply.
+Stamps: `stamp = epoch + t`, with `epoch` the wall clock at the first step and `t` LiveSim's
+stamp, which keeps to the wall clock by itself (sim.live: one clock policy): consecutive
+stamps are exactly dt apart (the detector integrates over stamp differences), and after a
+stall or a pause they jump forward by the time lost, which the detector sees as a gap
+(observer re-initialized) rather than as a stream left behind for good. At a rate other
+than 1 the stamps follow simulated time and the detector's latency figures do not apply.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ from detector.transport import Keys, alive, open_session
 
 log = logging.getLogger("nullguard.sim.serve")
 
-REANCHOR_S = 0.5
 SIM_VERBS = ("inject", "wrench", "error", "scenario", "pause", "reset")
 
 
@@ -74,13 +73,8 @@ class SimServer:
 
     # per step (LiveSim loop thread) ---------------------------------------------------------
     def _on_sample(self, s: Any) -> None:
-        now = time.time()
         if self._epoch is None:
-            self._epoch = now - s.t
-        elif self.live.rate == 1.0 and now - (self._epoch + s.t) > REANCHOR_S:
-            log.warning("simulation %.0f ms behind the wall clock (pause or overload): stamps "
-                        "re-anchored", (now - self._epoch - s.t) * 1e3)
-            self._epoch = now - s.t
+            self._epoch = time.time() - s.t
         stamp = self._epoch + s.t
         names = self.live.model.joint_names
         state = wire.State(stamp, s.seq, names, s.q, s.dq, s.tau_m)

@@ -91,7 +91,13 @@ def test_pause_reset_and_load():
 
 def test_real_time_pacing_in_a_thread_with_pause():
     got = []
-    with LiveSim(SHORT, rate=1.0, on_sample=got.append) as sim:
+    seen = []
+
+    def on_sample(s):
+        got.append(s)
+        seen.append(time.perf_counter())
+
+    with LiveSim(SHORT, rate=1.0, on_sample=on_sample) as sim:
         t0 = time.perf_counter()
         sim.start()
         time.sleep(0.4)
@@ -107,7 +113,13 @@ def test_real_time_pacing_in_a_thread_with_pause():
         st = sim.stats()
     assert sim.error is None
     assert st.steps == len(got) and wall > 0.9
-    assert got[-1].t == pytest.approx((len(got) - 1) * 1e-3)
+    # one clock: stamps are dt apart except across the pause, where they skip the paused
+    # time, so the last stamp is as far from the first as the wall clock says
+    t = np.array([s.t for s in got])
+    steps = np.diff(t)
+    jumps = np.flatnonzero(np.abs(steps - 1e-3) > 1e-9)
+    assert len(jumps) == 1 and 0.25 < steps[jumps[0]] < 0.5, steps[jumps]
+    assert (t[-1] - t[0]) - (seen[-1] - seen[0]) == pytest.approx(0, abs=0.02)
     # ≈ 0.6 s of unpaused wall time at real time → ≈ 600 samples, never more
     assert len(got) <= 650, len(got)
     if os.getloadavg()[0] < (os.cpu_count() or 1):
