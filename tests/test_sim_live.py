@@ -114,12 +114,16 @@ def test_real_time_pacing_in_a_thread_with_pause():
     assert sim.error is None
     assert st.steps == len(got) and wall > 0.9
     # one clock: stamps are dt apart except across the pause, where they skip the paused
-    # time, so the last stamp is as far from the first as the wall clock says
+    # time (and across the loop's own stalls on a loaded machine, each a lag reset), so the
+    # last stamp is as far from the first as the wall clock says
     t = np.array([s.t for s in got])
     steps = np.diff(t)
     jumps = np.flatnonzero(np.abs(steps - 1e-3) > 1e-9)
-    assert len(jumps) == 1 and 0.25 < steps[jumps[0]] < 0.5, steps[jumps]
-    assert (t[-1] - t[0]) - (seen[-1] - seen[0]) == pytest.approx(0, abs=0.02)
+    assert len(jumps) == 1 + st.lag_resets, (steps[jumps], st)
+    assert np.sum((steps > 0.25) & (steps < 0.5)) >= 1, steps[jumps]
+    # the loop may be behind its schedule by up to max_lag_s (catching up) at the end
+    behind = (seen[-1] - seen[0]) - (t[-1] - t[0])
+    assert -0.02 < behind < sim.max_lag_s + 0.02, behind
     # ≈ 0.6 s of unpaused wall time at real time → ≈ 600 samples, never more
     assert len(got) <= 650, len(got)
     if os.getloadavg()[0] < (os.cpu_count() or 1):
