@@ -21,6 +21,7 @@ COPY sim ./sim
 COPY server ./server
 COPY evaluation ./evaluation
 COPY bench ./bench
+COPY bridge ./bridge
 RUN pip install --upgrade pip setuptools wheel && pip install .
 # The dashboard serves the page from `web/` next to the installed `server` package
 # (server/app.py: WEB_DIR = <server>/../web), which a wheel does not contain: put it there.

@@ -22,6 +22,7 @@ _REGISTRARS = (
     "server.commands",  # serve, demo
     "evaluation.cli",  # reproduce, evaluate
     "bench.cli",  # bench
+    "bridge.cli",  # analyze, record, play, ros2-bridge
 )
 
 

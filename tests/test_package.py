@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-PACKAGES = ["detector", "sim", "server", "evaluation", "bench"]
+PACKAGES = ["detector", "sim", "server", "evaluation", "bench", "bridge"]
 
 
 @pytest.mark.parametrize("name", PACKAGES)
@@ -19,7 +19,8 @@ def test_every_public_name_resolves(name: str) -> None:
 
 
 def test_detector_core_imports_no_adapter_library() -> None:
-    code = ("import sys, detector, detector.replay, detector.calibration; "
+    code = ("import sys, detector, detector.replay, detector.calibration, detector.ros2, "
+            "detector.timing; "
             "bad = [m for m in ('pybullet', 'pybullet_data', 'fastapi', 'uvicorn', 'viser') "
             "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

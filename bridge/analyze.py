@@ -1,0 +1,204 @@
+"""`nullguard analyze`: what the detector would have said about a recorded run.
+
+    recording ──bridge.bag──▶ JointStream ──detector.timing──▶ uniform segments
+        ──detector.calibrate (collision-free span)──▶ DetectorConfig ──detector.replay──▶ events
+
+The observer's step follows the recording: `dt` is the nominal sample period and the gain
+is lowered to 0.8 / dt when the default would make K·dt ≥ 0.8 (a 100 Hz stream). Outputs
+(written only once the analysis has succeeded, each file replaced atomically, so a failed
+run never damages an earlier one): `events.csv`, `analysis.json`, `analysis.png`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from detector import DetectorConfig, Replay, RobotModel, calibrate, replay
+from detector.errors import InputError
+from detector.ros2 import JointMap
+from detector.timing import Regular, regularize
+
+from .bag import JointStream, read_joint_states
+
+DEFAULT_CALIBRATION_S = 3.0
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """The result of one analysis: the stream read, its cleaned timebase, the configuration
+    used, the replay and every event (stamps in the bag's time [s])."""
+
+    stream: JointStream
+    regular: Regular
+    config: DetectorConfig
+    calibration: tuple[float, float] | None
+    result: Replay
+    t0: float  # bag time [s] of relative time 0 (the first stamp)
+
+    def events(self) -> list[dict]:
+        return [{"level": e.level, "edge": e.edge, "stamp": self.t0 + e.stamp,
+                 "t": e.stamp, "rule": e.rule, "peak": e.peak_score,
+                 "peak_ratio": e.peak_ratio} for e in self.result.events]
+
+    def report(self) -> dict:
+        s = self.stream
+        return {
+            "recording": str(s.path), "storage": s.storage, "topic": s.topic,
+            "messages": len(s.t_ns), "joints": list(s.names),
+            "message_joints": list(s.message_names),
+            "effort_sign": None, "start_stamp": self.t0,
+            "duration_s": float(self.regular.t[-1] - self.regular.t[0]),
+            "header_stamps_missing": s.log_stamped,
+            "timing": self.regular.summary(),
+            "calibration": None if self.calibration is None else
+            {"from_s": self.calibration[0], "to_s": self.calibration[1]},
+            "config": self.config.to_dict(),
+            "events": self.events(),
+        }
+
+
+def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> DetectorConfig:
+    """`base` with the recording's step, a stable gain for it and the gap limit."""
+    gain = base.gain
+    if float(np.max(np.asarray(gain))) * nominal_dt > 0.8:
+        gain = 0.8 / nominal_dt
+    return dataclasses.replace(base, dt=float(nominal_dt), gain=gain, max_gap_s=float(max_gap))
+
+
+def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
+            effort_sign: float = 1.0, calibration: tuple[float, float] | None = (
+                0.0, DEFAULT_CALIBRATION_S), config: DetectorConfig | None = None,
+            timing: str = "auto", max_gap: float | None = None, salvage: bool = False,
+            progress: bool = False) -> Analysis:
+    """Read, clean, calibrate (on `calibration` = (from, to) [s] after the first stamp;
+    None keeps `config`'s thresholds) and replay one recording."""
+    bars = []
+
+    def tick(k: int, total: int) -> None:  # the bar starts with the first messages read
+        if not progress:
+            return
+        if not bars:
+            from tqdm import tqdm
+
+            bars.append(tqdm(desc="read", unit="msg", mininterval=0.5, total=total or None))
+        bars[0].n = k
+        bars[0].refresh()
+
+    try:
+        stream = read_joint_states(path, JointMap(model.joint_names, effort_sign), topic,
+                                   salvage, tick)
+    finally:
+        for b in bars:
+            b.close()
+    t_rel = (stream.t_ns - stream.t_ns[0]) * 1e-9
+    base = config or DetectorConfig()
+    d = np.diff(np.sort(t_rel))
+    nominal = float(np.median(d[d > 0])) if np.any(d > 0) else base.dt
+    gap = float(max_gap) if max_gap is not None else max(base.max_gap_s, 5.0 * nominal)
+    reg = regularize(t_rel, stream.q, stream.dq, stream.tau_m, max_gap=gap, strategy=timing)
+    cfg = fit_config(base, reg.nominal_dt, gap)
+    if calibration is not None:
+        a, b = calibration
+        span = (reg.t >= a) & (reg.t < b)
+        if np.count_nonzero(span) < 20:
+            raise InputError(f"calibration span {a:g}–{b:g} s has {np.count_nonzero(span)} "
+                             f"samples (the recording lasts {reg.t[-1]:.3f} s)")
+        cfg = calibrate(model, reg.t[span], reg.q[span], reg.dq[span], reg.tau_m[span],
+                        config=cfg)
+    rep = replay(model, reg.t, reg.q, reg.dq, reg.tau_m, cfg, progress=progress)
+    return Analysis(stream, reg, cfg, calibration, rep, int(stream.t_ns[0]) * 1e-9)
+
+
+# --- outputs -----------------------------------------------------------------------------
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def events_table(events: list[dict]) -> str:
+    """A fixed-width table of the events, for the terminal."""
+    lines = [f"{'stamp [s]':>18} {'t [s]':>9} {'level':9} {'edge':5} {'rule':9} {'peak':>8}"]
+    lines += [f"{e['stamp']:18.6f} {e['t']:9.3f} {e['level']:9} {e['edge']:5} {e['rule']:9} "
+              f"{e['peak']:8.2f}" for e in events]
+    return "\n".join(lines)
+
+
+def write_outputs(an: Analysis, out: Path, effort_sign: float) -> list[Path]:
+    """events.csv, analysis.json and analysis.png in `out` (created if needed)."""
+    out.mkdir(parents=True, exist_ok=True)
+    events = an.events()
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(events[0]) if events else
+                       ["level", "edge", "stamp", "t", "rule", "peak", "peak_ratio"])
+    w.writeheader()
+    w.writerows(events)
+    report = an.report()
+    report["effort_sign"] = effort_sign
+    png = out / "analysis.png"
+    _atomic_write(png, figure_png(an))
+    _atomic_write(out / "events.csv", buf.getvalue().encode())
+    _atomic_write(out / "analysis.json", json.dumps(report, indent=1).encode())
+    return [out / "events.csv", out / "analysis.json", png]
+
+
+def figure_png(an: Analysis) -> bytes:
+    """τ_ext, N, score with its thresholds and the alerts over time, as PNG bytes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r, cfg = an.result, an.config
+    step = max(1, len(r.t) // 20000)
+    t = r.t[::step]
+    fig, ax = plt.subplots(4, 1, figsize=(11, 9), sharex=True)
+    for j, name in enumerate(an.stream.names):
+        ax[0].plot(t, r.tau_ext[::step, j], lw=0.7, label=name)
+        ax[1].plot(t, r.N[::step, j], lw=0.7)
+    ax[0].set_ylabel("τ_ext [Nm]")
+    ax[0].legend(fontsize=6, ncol=4, loc="upper right")
+    ax[1].set_ylabel("N [Nm]")
+    ax[2].plot(t, r.score[::step], lw=0.7, color="k", label="score")
+    ax[2].axhline(cfg.score_threshold, color="tab:red", ls="--", lw=0.8,
+                  label=f"collision threshold {cfg.score_threshold:.2f}")
+    ax[2].axhline(cfg.score_threshold * cfg.contact_ratio, color="tab:orange", ls=":", lw=0.8,
+                  label="contact level")
+    ax[2].set_ylabel("score")
+    ax[2].legend(fontsize=7, loc="upper right")
+    ax[2].set_yscale("symlog", linthresh=max(cfg.score_threshold, 1e-3))
+    ax[2].set_ylim(bottom=0)
+    ax[3].plot(t, r.ratio[::step], lw=0.7, color="tab:blue", label=f"ratio ({cfg.rule})")
+    ax[3].axhline(1.0, color="tab:red", ls="--", lw=0.8)
+    ax[3].set_yscale("symlog", linthresh=1.0)
+    band = ax[3].get_xaxis_transform()  # x in data, y in axes fraction: full-height bands
+    ax[3].fill_between(t, 0.5, 1, where=r.collision[::step], step="post", transform=band,
+                       color="tab:red", alpha=0.25, label="collision alert")
+    ax[3].fill_between(t, 0, 0.5, where=r.contact[::step], step="post", transform=band,
+                       color="tab:orange", alpha=0.3, label="contact alert")
+    ax[3].set_ylabel("statistic / threshold")
+    ax[3].set_xlabel(f"time [s] after {an.t0:.3f} (bag time)")
+    ax[3].legend(fontsize=7, loc="upper right")
+    for seg in an.regular.segments[1:]:
+        for a in ax:
+            a.axvline(seg.start, color="grey", lw=0.6, ls="-.")
+    fig.suptitle(f"{an.stream.path.name} {an.stream.topic}: {len(an.result.events)} events")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()

@@ -1,0 +1,260 @@
+"""Read JointState streams out of recordings: rosbag2 directories (sqlite3 or mcap storage,
+read with `rosbags`) and MCAP files (read with the `mcap` library, CDR decoded by rosbags).
+
+Every failure is an `InputError` with one line that names the file and what is wrong; a
+truncated MCAP (a recorder killed mid-file) is `Truncated`, which says how many messages
+are readable, and `salvage=True` reads those instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from detector.errors import InputError, WireError
+from detector.ros2 import JOINT_STATE, JointMap, JointSample, decode_joint_state, from_message
+
+DEFAULT_TOPIC = "/joint_states"
+
+
+class Truncated(InputError):
+    """A recording that ends inside a record; `readable` messages precede the damage."""
+
+    def __init__(self, msg: str, readable: int):
+        super().__init__(msg)
+        self.readable = readable
+
+
+@dataclass
+class JointStream:
+    """JointState samples of one topic, in the model's joint order. t_ns (T,) int64 [ns]:
+    header stamps (the log time where a header stamp is zero); q, dq, tau_m (T, n)."""
+
+    path: Path
+    storage: str
+    topic: str
+    names: tuple[str, ...]
+    t_ns: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    tau_m: np.ndarray
+    message_names: tuple[str, ...] = ()
+    log_stamped: int = 0  # messages without a header stamp
+    notes: list[str] = field(default_factory=list)
+
+
+def storage_of(path: Path) -> str:
+    """'rosbag2' (a directory or a .db3 file) or 'mcap' (an .mcap file)."""
+    if not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    if path.is_dir():
+        if not (path / "metadata.yaml").is_file():
+            mcaps = sorted(path.glob("*.mcap"))
+            if len(mcaps) == 1:
+                return "mcap"
+            raise InputError(f"{path}: not a rosbag2 directory (no metadata.yaml)")
+        return "rosbag2"
+    if path.suffix == ".db3":
+        return "rosbag2"
+    if path.suffix == ".mcap":
+        return "mcap"
+    raise InputError(f"{path}: not a recording (expected a rosbag2 directory, .db3 or .mcap)")
+
+
+def _pick_topic(available: dict[str, str], topic: str | None, path: Path) -> str:
+    """The JointState topic to read: `topic` if given, else /joint_states, else the only one."""
+    js = sorted(t for t, ty in available.items() if ty == JOINT_STATE)
+    if topic is not None:
+        if topic not in available:
+            raise InputError(f"{path}: no topic {topic!r}; its JointState topics: {js or 'none'}")
+        if available[topic] != JOINT_STATE:
+            raise InputError(f"{path}: topic {topic!r} is {available[topic]}, not {JOINT_STATE}")
+        return topic
+    if DEFAULT_TOPIC in js:
+        return DEFAULT_TOPIC
+    if len(js) == 1:
+        return js[0]
+    raise InputError(f"{path}: no {DEFAULT_TOPIC} topic; its JointState topics: "
+                     f"{js or 'none'} (choose one with --topic)")
+
+
+def _rosbag2_messages(path: Path, topic: str | None
+                      ) -> tuple[str, int, Iterator[tuple[int, JointSample]]]:
+    from rosbags.highlevel import AnyReader
+
+    try:
+        reader = AnyReader([path])
+        reader.open()
+    except Exception as exc:  # rosbags: AnyReaderError, ReaderError, apsw / yaml errors
+        raise InputError(f"{path}: cannot open rosbag2: {_one_line(exc)}") from None
+    try:
+        available = {c.topic: c.msgtype for c in reader.connections}
+        chosen = _pick_topic(available, topic, path)
+    except InputError:
+        reader.close()
+        raise
+    conns = [c for c in reader.connections if c.topic == chosen]
+    total = sum(c.msgcount for c in conns)
+
+    def gen() -> Iterator[tuple[int, JointSample]]:
+        try:
+            for conn, log_ns, raw in reader.messages(connections=conns):
+                try:
+                    yield log_ns, from_message(reader.deserialize(raw, conn.msgtype))
+                except Exception as exc:
+                    raise InputError(f"{path}: a {chosen} message at {log_ns} ns does not "
+                                     f"decode: {_one_line(exc)}") from None
+        except InputError:
+            raise
+        except Exception as exc:
+            raise InputError(f"{path}: cannot read rosbag2 messages: {_one_line(exc)}") from None
+        finally:
+            reader.close()
+
+    return chosen, total, gen()
+
+
+def iter_mcap(path: Path, salvage: bool = False):
+    """(schema, channel, message) of every message of an MCAP file in file order. A file
+    without its summary (cut short) is read record by record; damage raises `Truncated`
+    (or ends the iteration with `salvage`)."""
+    from mcap.exceptions import InvalidMagic, McapError
+    from mcap.reader import make_reader
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except InvalidMagic:
+            raise InputError(f"{path}: not an MCAP file (bad magic bytes)") from None
+        except Exception:
+            summary = None  # no footer: a file cut short; read it as a stream
+        if summary is not None and summary.chunk_indexes:
+            f.seek(0)
+            try:
+                yield from make_reader(f).iter_messages(log_time_order=False)
+            except Exception as exc:
+                raise InputError(f"{path}: damaged MCAP: {_one_line(exc)}") from None
+            return
+        f.seek(0)
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        count = 0
+        try:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        continue
+                    count += 1
+                    yield schemas.get(ch.schema_id), ch, rec
+        except InvalidMagic:
+            raise InputError(f"{path}: not an MCAP file (bad magic bytes)") from None
+        except (McapError, EOFError, ValueError, OSError, KeyError, IndexError) as exc:
+            if salvage:
+                return
+            raise Truncated(f"{path}: truncated or damaged MCAP after {count} readable "
+                            f"messages ({_one_line(exc) or type(exc).__name__}); pass "
+                            "--salvage to use them", count) from None
+
+
+def _mcap_topics(path: Path, salvage: bool) -> dict[str, str]:
+    topics: dict[str, str] = {}
+    for schema, channel, _ in iter_mcap(path, salvage):
+        if channel.topic not in topics:
+            topics[channel.topic] = (schema.name if schema is not None
+                                     and channel.message_encoding == "cdr" else "")
+    return topics
+
+
+def _mcap_messages(path: Path, topic: str | None, salvage: bool
+                   ) -> tuple[str, int, Iterator[tuple[int, JointSample]]]:
+    from mcap.reader import make_reader
+
+    total = 0
+    with open(path, "rb") as f, contextlib.suppress(Exception):
+        summary = make_reader(f).get_summary()
+        if summary is not None and summary.statistics is not None:
+            available = {c.topic: summary.schemas[c.schema_id].name
+                         if c.schema_id in summary.schemas and c.message_encoding == "cdr"
+                         else "" for c in summary.channels.values()}
+            chosen = _pick_topic(available, topic, path)
+            ids = {i for i, c in summary.channels.items() if c.topic == chosen}
+            total = sum(n for i, n in summary.statistics.channel_message_counts.items()
+                        if i in ids)
+    if not total:
+        chosen = _pick_topic(_mcap_topics(path, salvage), topic, path)
+
+    def gen() -> Iterator[tuple[int, JointSample]]:
+        for _schema, channel, msg in iter_mcap(path, salvage):
+            if channel.topic != chosen:
+                continue
+            try:
+                yield msg.log_time, decode_joint_state(msg.data)
+            except WireError as exc:
+                raise InputError(f"{path}: a {chosen} message at {msg.log_time} ns: "
+                                 f"{exc}") from None
+
+    return chosen, total, gen()
+
+
+def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None = None,
+                      salvage: bool = False,
+                      progress: Callable[[int, int], None] | None = None) -> JointStream:
+    """Every JointState of `topic` in `path`, mapped to the model's joints by `joint_map`.
+    progress(k, total) is called every 1000 messages (total 0 when unknown)."""
+    path = Path(path)
+    storage = storage_of(path)
+    if storage == "mcap" and path.is_dir():
+        path = sorted(path.glob("*.mcap"))[0]
+    if storage == "rosbag2":
+        chosen, total, messages = _rosbag2_messages(path, topic)
+    else:
+        chosen, total, messages = _mcap_messages(path, topic, salvage)
+    t_ns, q, dq, tau = [], [], [], []
+    log_stamped = 0
+    first_names: tuple[str, ...] = ()
+    for k, (log_ns, s) in enumerate(messages):
+        try:
+            qk, dqk, tk = joint_map(s)
+        except InputError as exc:
+            raise InputError(f"{path}: {chosen} message {k}: {exc}") from None
+        if not first_names:
+            first_names = s.name
+        stamp = s.stamp_ns
+        if stamp == 0:
+            stamp, log_stamped = log_ns, log_stamped + 1
+        t_ns.append(stamp)
+        q.append(qk)
+        dq.append(dqk)
+        tau.append(tk)
+        if progress is not None and k % 1000 == 999:
+            progress(k + 1, total)
+    if not t_ns:
+        raise InputError(f"{path}: topic {chosen!r} has no messages")
+    if progress is not None:
+        progress(len(t_ns), total)
+    kind = "mcap" if storage == "mcap" else _rosbag2_storage(path)
+    return JointStream(path, kind, chosen, joint_map.model_joints,
+                       np.asarray(t_ns, dtype=np.int64), np.array(q), np.array(dq),
+                       np.array(tau), first_names, log_stamped)
+
+
+def _rosbag2_storage(path: Path) -> str:
+    if path.suffix == ".db3" or any(path.glob("*.db3")):
+        return "rosbag2/sqlite3"
+    return "rosbag2/mcap"
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text[:300] or type(exc).__name__

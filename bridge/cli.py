@@ -1,0 +1,110 @@
+"""`nullguard analyze | record | play | ros2-bridge` (registered by server.cli)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from detector import settings as settings_mod
+
+
+def add_model_arguments(p: argparse.ArgumentParser, required: bool = True) -> None:
+    g = p.add_argument_group("robot model")
+    g.add_argument("--robot", help="robot preset (iiwa, panda)")
+    g.add_argument("--urdf", type=Path, help="a URDF file (with --ee-frame)")
+    g.add_argument("--ee-frame", help="end-effector frame of the URDF")
+    g.add_argument("--locked-joints", default="", help="comma-separated URDF joints to lock")
+    p.set_defaults(_model_required=required)
+
+
+def model_from_args(args: argparse.Namespace):
+    """(RobotModel, RobotSpec) from --robot / --urdf --ee-frame; None if neither is given
+    and the command does not require one."""
+    from detector import ConfigError, RobotModel, robot_spec
+
+    if args.robot and args.urdf:
+        raise ConfigError("give --robot or --urdf, not both")
+    if not args.robot and not args.urdf:
+        if args._model_required:
+            raise ConfigError("give the robot: --robot iiwa | --urdf FILE --ee-frame NAME")
+        return None, None
+    locked = tuple(settings_mod.split_endpoints(args.locked_joints))
+    spec = robot_spec(args.robot or str(args.urdf), args.ee_frame, locked)
+    model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
+    model.name = spec.name
+    return model, spec
+
+
+def _span(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FROM:TO in seconds, got {text!r}") from None
+    if not 0 <= a < b:
+        raise argparse.ArgumentTypeError(f"need 0 ≤ FROM < TO, got {text!r}")
+    return a, b
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    from detector import DetectorConfig
+
+    from .analyze import analyze, events_table, write_outputs
+
+    model, _ = model_from_args(args)
+    base = None
+    if args.detector_config:
+        d = settings_mod.load(detector_config=args.detector_config).detector_config_dict()
+        base = DetectorConfig.from_dict(d)
+    an = analyze(args.bag, model, args.topic, args.effort_sign,
+                 None if args.no_calibrate else args.calibrate, base, args.timing,
+                 args.max_gap, args.salvage, progress=not args.quiet)
+    reg = an.regular.summary()
+    print(f"{an.stream.path}: {an.stream.storage}, topic {an.stream.topic}, "
+          f"{len(an.stream.t_ns)} messages, {an.report()['duration_s']:.3f} s at "
+          f"{1 / an.regular.nominal_dt:.1f} Hz")
+    print(f"timing ({reg['strategy']}): {reg['segments']} segment(s), "
+          f"{reg['resampled_segments']} resampled, {len(reg['gaps'])} gap(s) (observer "
+          f"re-initialized after each), {reg['dropped']} repeated stamps dropped, max jitter "
+          f"{100 * reg['max_jitter']:.1f} % of the period")
+    cal = (f"calibrated on {an.calibration[0]:g}–{an.calibration[1]:g} s"
+           if an.calibration else "thresholds as configured (no calibration)")
+    print(f"{cal}; rule {an.config.rule}, score threshold {an.config.score_threshold:.3f}, "
+          f"gain {an.config.gain} 1/s, effort sign {args.effort_sign:+g}")
+    print(events_table(an.events()))
+    if args.out:
+        for p in write_outputs(an, Path(args.out), args.effort_sign):
+            print(f"wrote {p}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "analyze", help="offline detection over a rosbag2 directory or an MCAP file",
+        description="Run the detector over the sensor_msgs/msg/JointState messages of a "
+        "recording (rosbag2 with sqlite3 or mcap storage, or an MCAP file; effort = measured "
+        "joint torque) and report every contact / collision event in the bag's time.")
+    p.add_argument("bag", type=Path, help="rosbag2 directory, .db3 or .mcap file")
+    add_model_arguments(p)
+    p.add_argument("--topic", help="JointState topic (default: /joint_states, or the only "
+                   "JointState topic)")
+    p.add_argument("--out", type=Path, help="folder for events.csv, analysis.json, "
+                   "analysis.png")
+    p.add_argument("--effort-sign", type=float, choices=(1.0, -1.0), default=1.0,
+                   help="+1 if effort is the torque the drive applies to the link "
+                   "(nullguard's convention, ros2_control's), -1 for the opposite sign")
+    p.add_argument("--calibrate", type=_span, default=(0.0, 3.0), metavar="FROM:TO",
+                   help="collision-free span [s after the first stamp] to calibrate the "
+                   "noise and the thresholds on (default 0:3, the first three seconds)")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="keep the thresholds of --detector-config (or the defaults)")
+    p.add_argument("--detector-config", help="DetectorConfig fields as JSON or a JSON file")
+    p.add_argument("--timing", choices=("auto", "resample", "raw"), default="auto",
+                   help="jittery segments: auto = resample those whose jitter exceeds 5 %% "
+                   "of the period onto a uniform grid, resample = always, raw = never "
+                   "(gaps always split the run and re-initialize the observer)")
+    p.add_argument("--max-gap", type=float, help="a stamp step above this [s] is a gap "
+                   "(default: the larger of 50 ms and 5 periods)")
+    p.add_argument("--salvage", action="store_true",
+                   help="analyze the readable part of a truncated MCAP")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_analyze)

@@ -1,0 +1,195 @@
+"""`nullguard analyze` against independent implementations: bags written by rosbags' own
+Writer (sqlite3 and mcap storage) from a simulated run give the events that
+`detector.replay` gives on the original arrays; messy bags (joint order, extra joints,
+effort sign, jitter, gaps) and broken ones (truncated, corrupt, no topic, no effort)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from bridge.analyze import analyze
+from detector import DetectorConfig, calibrate, replay
+from server.cli import main
+
+JS = "sensor_msgs/msg/JointState"
+BASE_NS = 1_765_650_000_000_000_000
+CAL = (0.0, 5.5)  # the paper scenario's first collision starts at 6.0 s
+TS = get_typestore(Stores.ROS2_HUMBLE)  # another store than nullguard's (Jazzy): same bytes
+
+
+def joint_state(stamp_ns, names, q, dq, tau):
+    Time, Header = TS.types["builtin_interfaces/msg/Time"], TS.types["std_msgs/msg/Header"]
+    sec, nsec = divmod(int(stamp_ns), 10**9)
+    return TS.serialize_cdr(TS.types[JS](Header(Time(sec, nsec), "base"), list(names),
+                                         np.asarray(q, float), np.asarray(dq, float),
+                                         np.asarray(tau, float)), JS)
+
+
+def write_bag(path: Path, rec, plugin=StoragePlugin.SQLITE3, stamps_ns=None, rows=None,
+              names=None, perm=None, extra=0, effort_sign=1.0, topic="/joint_states",
+              no_effort=False) -> Path:
+    stamps_ns = stamps_ns if stamps_ns is not None else BASE_NS + np.round(
+        rec.t * 1e9).astype(np.int64)
+    rows = range(rec.n_samples) if rows is None else rows
+    names = list(rec.joint_names) + [f"extra_{i}" for i in range(extra)]
+    perm = np.arange(len(names)) if perm is None else perm
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        conn = w.add_connection(topic, JS, typestore=TS)
+        for k in rows:
+            pad = np.full(extra, 0.5)
+            q, dq = np.r_[rec.q[k], pad][perm], np.r_[rec.dq[k], pad][perm]
+            tau = (effort_sign * np.r_[rec.tau_m[k], pad])[perm]
+            w.write(conn, int(stamps_ns[k]) + 150_000,
+                    joint_state(stamps_ns[k], np.array(names)[perm], q, dq,
+                                [] if no_effort else tau))
+    return path
+
+
+@pytest.fixture(scope="module")
+def rec():
+    """The paper scenario cut after its third collision (8.5 s), to keep the tests short."""
+    import dataclasses
+
+    from sim import run_scenario
+    from sim.recording import ARRAYS
+
+    full = run_scenario("paper", seed=0)
+    return dataclasses.replace(full, **{a: getattr(full, a)[:8500].copy() for a in ARRAYS})
+
+
+@pytest.fixture(scope="module")
+def bags(rec, tmp_path_factory):
+    """The run as rosbags writes it, in both storages."""
+    root = tmp_path_factory.mktemp("bags")
+    return {p: write_bag(root / p.name.lower(), rec, p)
+            for p in (StoragePlugin.SQLITE3, StoragePlugin.MCAP)}
+
+
+@pytest.fixture(scope="module")
+def reference(rec, iiwa):
+    """Events of detector.replay on the simulator's own arrays, calibrated on CAL."""
+    span = (rec.t >= CAL[0]) & (rec.t < CAL[1])
+    cfg = calibrate(iiwa, rec.t[span], rec.q[span], rec.dq[span], rec.tau_m[span],
+                    config=DetectorConfig())
+    return replay(iiwa, rec.t, rec.q, rec.dq, rec.tau_m, cfg).events
+
+
+def assert_same_events(an, ref):
+    got = an.result.events
+    assert [(e.level, e.edge, e.rule) for e in got] == [(e.level, e.edge, e.rule) for e in ref]
+    assert any(e.level == "collision" for e in ref)
+    np.testing.assert_allclose([e.stamp for e in got], [e.stamp for e in ref], atol=1e-9)
+    np.testing.assert_allclose([e.peak_score for e in got], [e.peak_score for e in ref],
+                               rtol=1e-6)
+    np.testing.assert_allclose([d["stamp"] for d in an.events()],
+                               [BASE_NS * 1e-9 + e.stamp for e in ref], atol=1e-6)
+
+
+@pytest.mark.parametrize("plugin", [StoragePlugin.SQLITE3, StoragePlugin.MCAP])
+def test_rosbags_bag_gives_replay_events(bags, reference, iiwa, plugin):
+    bag = bags[plugin]
+    an = analyze(bag, iiwa, calibration=CAL)
+    assert an.stream.storage == f"rosbag2/{plugin.name.lower()}"
+    assert len(an.regular.segments) == 1 and not an.regular.segments[0].resampled
+    assert_same_events(an, reference)
+    if plugin == StoragePlugin.MCAP:  # the storage file alone is an MCAP file
+        assert_same_events(analyze(next(bag.glob("*.mcap")), iiwa, calibration=CAL), reference)
+
+
+def test_joint_order_extra_joints_and_effort_sign(tmp_path, rec, reference, iiwa):
+    perm = np.random.default_rng(3).permutation(9)
+    bag = write_bag(tmp_path / "bag", rec, StoragePlugin.MCAP, perm=perm, extra=2,
+                    effort_sign=-1.0)
+    assert_same_events(analyze(bag, iiwa, calibration=CAL, effort_sign=-1.0), reference)
+
+
+def test_jitter_and_gap_are_resampled_and_reinitialized(tmp_path, rec, iiwa):
+    rng = np.random.default_rng(0)
+    stamps = BASE_NS + np.round(rec.t * 1e9 + rng.uniform(-3e5, 3e5, rec.n_samples)
+                                ).astype(np.int64)
+    rows = [k for k in range(rec.n_samples) if not 4000 <= k < 4200]  # 200 ms lost at 4 s
+    an = analyze(write_bag(tmp_path / "bag", rec, stamps_ns=stamps, rows=rows), iiwa,
+                 calibration=(0.0, 3.5))
+    rep = an.report()["timing"]
+    assert rep["segments"] == 2 and rep["resampled_segments"] == 2
+    assert rep["gaps"][0]["after_s"] == pytest.approx(4.0, abs=3e-3)
+    assert rep["gaps"][0]["length_s"] == pytest.approx(0.2, abs=3e-3)
+    np.testing.assert_allclose(np.diff(an.regular.t[:3000]), an.regular.nominal_dt, rtol=1e-6)
+    starts = [e["t"] for e in an.events() if e["level"] == "collision" and e["edge"] == "start"]
+    assert starts and 6.0 <= starts[0] < 6.05, an.events()
+
+
+def test_cli_writes_table_json_figure(tmp_path, bags, reference, capsys):
+    bag = bags[StoragePlugin.SQLITE3]
+    out = tmp_path / "out"
+    assert main(["analyze", str(bag), "--robot", "iiwa", "--calibrate", "0:5.5", "--quiet",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "collision start" in text and "1 segment(s), 0 resampled" in text
+    report = json.loads((out / "analysis.json").read_text())
+    assert [(e["level"], e["edge"]) for e in report["events"]] == [
+        (e.level, e.edge) for e in reference]
+    assert set(report["events"][0]) >= {"level", "edge", "stamp", "rule", "peak"}
+    assert report["calibration"] == {"from_s": 0.0, "to_s": 5.5}
+    assert len((out / "events.csv").read_text().splitlines()) == len(reference) + 1
+    assert (out / "analysis.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # a failing analysis into the same folder leaves the earlier outputs as they were
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main(["analyze", str(bag), "--robot", "iiwa", "--topic", "/nope", "--quiet",
+                 "--out", str(out)]) == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def _one_line_error(capsys, argv) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("nullguard: error: ") and "\n" not in err and "Traceback" not in err
+    return err
+
+
+def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, capsys):
+    mcap = next(bags[StoragePlugin.MCAP].glob("*.mcap"))  # 1 MiB chunks: 4 of them
+    data = mcap.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    err = _one_line_error(capsys, ["analyze", str(cut), "--robot", "iiwa", "--quiet"])
+    assert "truncated" in err and "--salvage" in err
+    assert main(["analyze", str(cut), "--robot", "iiwa", "--quiet", "--salvage",
+                 "--calibrate", "0:1"]) == 0
+    assert 0 < int(capsys.readouterr().out.split(" messages")[0].split()[-1]) < rec.n_samples
+
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap file at all" * 10)
+    assert "not an MCAP" in _one_line_error(capsys, ["analyze", str(garbage), "--robot",
+                                                     "iiwa", "--quiet"])
+
+    db = write_bag(tmp_path / "sq", rec, rows=range(500))
+    db3 = next(db.glob("*.db3"))
+    raw = bytearray(db3.read_bytes())
+    raw[:100] = b"\x00" * 100  # the SQLite header
+    db3.write_bytes(bytes(raw))
+    assert "cannot" in _one_line_error(capsys, ["analyze", str(db), "--robot", "iiwa",
+                                                "--quiet"])
+
+    other = write_bag(tmp_path / "other", rec, rows=range(500), topic="/arm/joint_states")
+    write_bag(tmp_path / "two", rec, rows=range(10))
+    err = _one_line_error(capsys, ["analyze", str(other), "--robot", "iiwa", "--quiet",
+                                   "--topic", "/joint_states"])
+    assert "no topic '/joint_states'" in err and "/arm/joint_states" in err
+
+    no_effort = write_bag(tmp_path / "ne", rec, rows=range(500), no_effort=True)
+    assert "effort is empty" in _one_line_error(capsys, ["analyze", str(no_effort), "--robot",
+                                                         "iiwa", "--quiet"])
+
+    panda = _one_line_error(capsys, ["analyze", str(other), "--robot", "panda", "--quiet"])
+    assert "no joint(s)" in panda
+
+    assert "no such file" in _one_line_error(capsys, ["analyze", str(tmp_path / "missing"),
+                                                      "--robot", "iiwa"])
