@@ -1,6 +1,7 @@
 """Zenoh sessions from the settings, and the key expressions of the wire protocol.
 
     <prefix>/robot/<id>/state | truth | index | alert | status | info | info/detector | cmd/<verb>
+    <prefix>/robot/<id>/monitor/<detector_id>   (liveliness token)
 
 Zenoh is imported here and in the service modules only; the wire format (detector.wire) does
 not need it.
@@ -51,6 +52,10 @@ class Keys:
 
     def cmd(self, robot_id: str = "*", verb: str = "*") -> str:
         return self.robot(robot_id, f"cmd/{verb}")
+
+    def monitor(self, robot_id: str = "*", detector_id: str = "*") -> str:
+        """Liveliness token of a detector watching a robot (detector.lease)."""
+        return self.robot(robot_id, f"monitor/{detector_id}")
 
     def service(self, name: str) -> str:
         """Liveliness token of a running service: `<prefix>/service/<name>` (detector, sim)."""

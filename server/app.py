@@ -25,6 +25,7 @@ from fastapi.staticfiles import StaticFiles
 
 from .api import controls, ensure_info, router
 from .detectability import LiveDetectability
+from .fleet import MonitorTokens, fleet_router
 from .hub import ZenohHub
 from .security import check_bind
 from .stream import Broadcaster
@@ -94,6 +95,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
         app.state.broadcaster = Broadcaster(hub, options.stream_rate_hz)
         app.state.scene = None
         app.state.detectability = LiveDetectability(hub)
+        app.state.monitor_tokens = MonitorTokens(session, options.prefix)
         scene = None
         infos: asyncio.Task[None] | None = None
         try:
@@ -106,6 +108,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
                 await asyncio.to_thread(scene.start)
                 app.state.scene = scene
             hub.start()
+            app.state.monitor_tokens.start()
             app.state.broadcaster.start()
             infos = asyncio.get_running_loop().create_task(_fetch_infos(app))
             yield
@@ -117,6 +120,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
             await app.state.broadcaster.stop()
             if scene is not None:
                 await asyncio.to_thread(scene.stop)
+            app.state.monitor_tokens.stop()
             hub.stop()
             await asyncio.to_thread(session.close)
             log.info("dashboard stopped; Zenoh session closed")
@@ -129,6 +133,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
     app.state.viser_port = options.viser_port
     app.include_router(router)
     app.include_router(controls)
+    app.include_router(fleet_router)
 
     @app.websocket("/ws")
     async def ws_endpoint(websocket: WebSocket) -> None:

@@ -1,0 +1,137 @@
+"""The fleet view: `GET /api/fleet` and web/fleet.html in a real headless Chromium, against a
+real dashboard (uvicorn + Zenoh) and 50 synthetic robots on real Zenoh. Monitor tokens are
+declared by this test's session as detectors would (`<prefix>/robot/<id>/monitor/<det>`)."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import zenoh
+
+from detector.transport import Keys, explicit_config
+from server.app import DashboardOptions, create_app
+from server.testing import SyntheticRobot, ThreadedServer, free_port, wait_until
+
+N = 50
+UNMONITORED = {"arm48", "arm49"}
+COLLIDING = "arm7"
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
+
+
+@pytest.fixture(scope="module")
+def fleet():
+    """(base url, session, tokens by (robot, detector)) with N robots streaming at 20 Hz."""
+    zport = free_port()
+    listen = f"tcp/127.0.0.1:{zport}"
+    app = create_app(DashboardOptions(
+        open_session=lambda: zenoh.open(explicit_config(listen=[listen])), viser_port=None))
+    with ThreadedServer(app, free_port()) as server:
+        session = zenoh.open(explicit_config(connect=[listen]))
+        keys = Keys()
+        robots = [SyntheticRobot(session, f"arm{i}") for i in range(N)]
+        tokens = {}
+        for i, r in enumerate(robots):
+            rid = r.base.rsplit("/", 1)[1]
+            if rid in UNMONITORED:
+                continue
+            dets = ["det-a", "det-b"] if i % 2 == 0 else ["det-b"]
+            for d in dets:
+                tokens[(rid, d)] = session.liveliness().declare_token(keys.monitor(rid, d))
+        stop = threading.Event()
+
+        def stream() -> None:
+            while not stop.is_set():
+                for r in robots:
+                    r.sample(collision=r.base.endswith("/" + COLLIDING))
+                time.sleep(0.05)
+
+        thread = threading.Thread(target=stream, daemon=True)
+        thread.start()
+        robots[7].alert("start")
+        try:
+            wait_until(lambda: len(_rows(server.url)) == N
+                       and all(r["score"] is not None for r in _rows(server.url)), 20)
+            yield server.url, session, tokens
+        finally:
+            stop.set()
+            thread.join(5)
+            for t in tokens.values():
+                t.undeclare()
+            for r in robots:
+                r.close()
+            session.close()
+
+
+def _rows(base: str) -> list[dict]:
+    return httpx.get(f"{base}/api/fleet", timeout=5).json()["robots"]
+
+
+def test_fleet_endpoint_lists_every_robot_with_its_monitor(fleet):
+    base, _, _ = fleet
+    t0 = time.perf_counter()
+    r = httpx.get(f"{base}/api/fleet", timeout=5)
+    elapsed = time.perf_counter() - t0
+    rows = {row["id"]: row for row in r.json()["robots"]}
+    assert len(rows) == N and len(r.content) < 40_000 and elapsed < 1.0
+    assert rows["arm0"]["monitored_by"] == "det-a" and rows["arm0"]["monitors"] == ["det-a",
+                                                                                     "det-b"]
+    assert rows["arm1"]["monitored_by"] == "det-b"
+    assert all(rows[u]["monitored_by"] is None and rows[u]["monitors"] == []
+               for u in UNMONITORED)
+    assert rows[COLLIDING]["collision"] is True and rows["arm1"]["collision"] is False
+    row = rows["arm3"]
+    assert row["name"] is None or row["name"] == "iiwa"
+    assert row["threshold"] == 3.0 and row["latency_s"] == pytest.approx(3e-4)
+    assert 0 <= row["age_s"] < 2.0 and row["alerts"] == 0 and rows[COLLIDING]["alerts"] == 1
+
+
+@pytest.mark.browser
+def test_fleet_page_in_chromium(fleet):
+    if not os.access(CHROMIUM, os.X_OK):
+        pytest.skip(f"{CHROMIUM} not installed")
+    from playwright.sync_api import sync_playwright
+
+    base, _, tokens = fleet
+    errors: list[str] = []
+    sockets: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM,
+                                     args=["--headless", "--no-sandbox", "--disable-gpu"])
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("websocket", lambda ws: sockets.append(ws.url))
+            page.goto(base + "/fleet.html")
+            page.wait_for_function(f"window.ngFleet.robots === {N}", timeout=20_000)
+            cards = page.locator(".robot-card")
+            assert cards.count() == N
+            assert page.locator(".robot-card.unmonitored").count() == len(UNMONITORED)
+            assert page.locator("#fleet-unmonitored").inner_text() == "2 not monitored"
+            assert "NOT MONITORED" in page.locator('[data-robot="arm48"]').inner_text()
+            card0 = page.locator('[data-robot="arm0"]')
+            assert "monitored by det-a +1 standby" in card0.inner_text()
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "e2e_fleet.png"), timeout=30_000)
+            colliding = page.locator(f'[data-robot="{COLLIDING}"]')
+            assert "collision" in (colliding.get_attribute("class") or "")
+            assert "COLLISION" in colliding.inner_text()
+            # the active detector of arm0 goes away: the card follows within a couple of polls
+            tokens.pop(("arm0", "det-a")).undeclare()
+            page.wait_for_function(
+                "document.querySelector('[data-robot=\"arm0\"] .by').textContent"
+                " === 'monitored by det-b'", timeout=5_000)
+            page.fill("#fleet-filter", "arm4")  # arm4, arm40..arm49
+            assert page.locator(".robot-card:visible").count() == 11
+            polls = page.evaluate("window.ngFleet.polls")
+            assert not sockets, f"the fleet page opened a stream: {sockets}"
+            page.locator('[data-robot="arm42"]').click()
+            page.wait_for_url("**/?robot=arm42", timeout=10_000)
+        finally:
+            browser.close()
+    assert polls >= 2 and not errors, errors
