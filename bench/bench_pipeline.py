@@ -15,8 +15,8 @@ Real processes on loopback, explicit endpoints, no multicast:
   at each level: both share the machine's cores.
 - service throughput: the detector service's per-sample path in-process, one sample at a
   time and in batches as the worker takes them when many robots publish.
-- codec: per-message cost of the wire fast paths (state decode, index encode, dashboard
-  ingest) against the generic validating paths they stand in for.
+- codec: per-message cost of the wire on the 1 kHz topics (state decode, index encode,
+  dashboard ingest), each one msgspec call with validation.
 
 Run: python -m bench.bench_pipeline [--quick] [--out bench/results/pipeline.json]
 """
@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from bench.common import cpu_seconds, machine, percentiles, save, time_each
+from detector.wire import SCHEMA_VERSION
 from server.testing import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,7 +60,8 @@ class _Payloads:
         rng = np.random.default_rng(seed)
         q0 = 0.5 * (model.lower + model.upper) + 0.3
         names = json.dumps(list(model.joint_names), separators=(",", ":"))
-        self.head = '{"schema_version":1,"stamp":%.6f,"seq":%d,"name":' + names
+        self.head = (f'{{"schema_version":{SCHEMA_VERSION},"stamp":%.6f,"seq":%d,"name":'
+                     + names)
         self.tails = []
         g = model.gravity(q0)
         zero = [0.0] * model.n
@@ -277,43 +279,35 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
 
 
 def codec(n: int = 20000) -> dict:
-    """Per-message cost [µs] of the wire paths on the 1 kHz topics, each fast path against
-    the generic one it stands in for (same inputs, same results: tests/test_wire_fast.py):
-    state decode (msgspec fast path vs field-by-field validation), index encode (IndexWriter
-    vs the Index message), and the dashboard's ingest of an index sample (parse + ring)."""
+    """Per-message cost [µs] of the wire on the 1 kHz topics: decoding a state sample (one
+    msgspec call, with validation), building and encoding an index message, and the
+    dashboard's ingest of an index sample (validate + ring)."""
     from detector import wire
     from server.buffers import RobotFeed
 
     payloads = _Payloads()
     states = [payloads.state(1.7e9 + k * 1e-3, k) for k in range(1000)]
-    wire.State.from_json(states[0])  # the joint names are now known
-    msgs = [wire.State.from_json(p) for p in states]
-    thr = wire.Threshold.make(score=5.0, rows=np.full(7, 0.15), residual=np.full(7, 2.0))
-    writer = wire.IndexWriter(thr)
-
-    def index_fields(i: int) -> tuple:
-        m = msgs[i % 1000]
-        return (m.stamp, m.seq, m.effort, m.position, m.velocity[:1], 0.5, False, False,
-                None, 12.0, 1, 2e-5, 3e-4)
+    msgs = [wire.decode(wire.State, p) for p in states]
+    thr = wire.Threshold(score=5.0, rows=[0.15] * 7, residual=[2.0] * 7)
+    rng = np.random.default_rng(0)
+    outputs = [(rng.normal(size=7), rng.normal(size=7), rng.normal(size=1))
+               for _ in range(1000)]
 
     def index_message(i: int) -> bytes:
-        f = index_fields(i)
-        return wire.Index.make(
-            stamp=f[0], seq=f[1], tau_ext=f[2], N=f[3], s=f[4], score=f[5], threshold=thr,
-            flags=wire.Flags.make(contact=f[6], collision=f[7], rule=f[8], cond=f[9],
-                                  null_dim=f[10]),
-            latency=wire.Latency.make(compute_s=f[11], e2e_s=f[12])).to_json()
+        m, (tau, N, s) = msgs[i % 1000], outputs[i % 1000]
+        return wire.encode(wire.Index(
+            stamp=m.stamp, seq=m.seq, tau_ext=tau.tolist(), N=N.tolist(), s=s.tolist(),
+            score=0.5, threshold=thr,
+            flags=wire.Flags(contact=False, collision=False, cond=12.0, null_dim=1),
+            latency=wire.Latency(2e-5, 3e-4)))
 
-    index_payloads = [writer.encode(*index_fields(i)) for i in range(1000)]
+    index_payloads = [index_message(i) for i in range(1000)]
     feed = RobotFeed("bench")
     cases = {
-        "state_decode_fast_us": lambda i: wire.State.from_json(states[i % 1000]),
-        "state_decode_validating_us":
-            lambda i: wire.State.from_obj(wire.loads(states[i % 1000], "state")),
-        "index_encode_writer_us": lambda i: writer.encode(*index_fields(i)),
-        "index_encode_message_us": index_message,
+        "state_decode_us": lambda i: wire.decode(wire.State, states[i % 1000]),
+        "index_encode_us": index_message,
         "dashboard_index_ingest_us":
-            lambda i: feed.on_index(wire.decode_obj("index", index_payloads[i % 1000], False)),
+            lambda i: feed.on_index(wire.decode_obj("index", index_payloads[i % 1000])),
     }
     return {name: percentiles(time_each(fn, n, 1000)) for name, fn in cases.items()}
 

@@ -20,4 +20,9 @@ class ConfigError(NullguardError, ValueError):
 
 
 class WireError(NullguardError, ValueError):
-    """A wire message could not be decoded or does not follow its schema."""
+    """A wire message could not be decoded or does not follow its schema; `reason` says why
+    in one word (one of `detector.wire.REASONS`) so that services can count by cause."""
+
+    def __init__(self, message: str, reason: str = "schema") -> None:
+        super().__init__(message)
+        self.reason = reason

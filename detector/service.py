@@ -106,7 +106,7 @@ class RobotStream:
     resolving: bool = False
     failed_at: float | None = None
     perms: dict[tuple[str, ...], np.ndarray | None] = field(default_factory=dict)
-    writer: wire.IndexWriter | None = None  # None: rebuilt from the detector's thresholds
+    threshold: wire.Threshold | None = None  # None: rebuilt from the detector's config
     index_pub: Any = None  # this robot's index publisher (declared with its detector)
     ignored: frozenset[str] = frozenset()  # locked joints that samples may carry
 
@@ -222,6 +222,11 @@ class DetectorService:
                     self._pubs[key] = pub
         return pub
 
+    def _alert(self, robot_id: str, seq: int, ev: Event, rule: str | None) -> None:
+        alert = wire.Alert(stamp=ev.stamp, seq=seq, level=ev.level, edge=ev.edge, rule=rule,
+                           peak_score=float(ev.peak_score))
+        self._pub(robot_id, "alert").put(wire.encode(alert))
+
     # worker: the hot path -------------------------------------------------------------------
     def _work(self) -> None:
         sub = self._state_sub
@@ -303,11 +308,10 @@ class DetectorService:
         robot's model is resolved."""
         st = self._stream(robot_id)
         try:
-            msg = wire.State.from_json(payload)
+            msg = wire.decode(wire.State, payload)
         except WireError as exc:
-            reason = wire.error_reason(exc)
-            st.count_invalid(reason, str(exc))
-            self._ratelog(robot_id, reason, str(exc))
+            st.count_invalid(exc.reason, str(exc))
+            self._ratelog(robot_id, exc.reason, str(exc))
             return None
         if st.detector is not None:
             return st, msg
@@ -344,9 +348,9 @@ class DetectorService:
             st.count_invalid("unknown_joints", text)
             self._ratelog(rid, "unknown_joints", text)
             return None
-        q, dq, tau = msg.position, msg.velocity, msg.effort
-        if perm is not True:
-            q, dq, tau = q[perm], dq[perm], tau[perm]
+        # one writable float64 array, C-contiguous rows: the one signature the kernels have
+        a = np.array((msg.position, msg.velocity, msg.effort))
+        q, dq, tau = a if perm is True else a[:, perm]
         # sequence and time
         events: list[Event] = []
         restarted = False
@@ -404,25 +408,26 @@ class DetectorService:
 
     def _publish(self, st: RobotStream, msg: wire.State, res: DetectionResult, compute: float,
                  events: list[Event], restarted: bool) -> None:
-        writer = st.writer
-        if writer is None:  # first sample, or the thresholds changed
-            writer = st.writer = wire.IndexWriter(_threshold(st.detector))
+        threshold = st.threshold
+        if threshold is None:  # first sample, or the thresholds changed
+            threshold = st.threshold = _threshold(st.detector)
         cond = res.cond
         e2e = time.time() - msg.stamp
         try:
-            payload = writer.encode(msg.stamp, msg.seq, res.tau_ext, res.N, res.s, res.score,
-                                    res.contact, res.collision, res.fired,
-                                    cond if math.isfinite(cond) else None, res.null_dim,
-                                    compute, e2e)
+            index = wire.Index(
+                stamp=msg.stamp, seq=msg.seq, tau_ext=res.tau_ext.tolist(), N=res.N.tolist(),
+                s=res.s.tolist(), score=res.score, threshold=threshold,
+                flags=wire.Flags(contact=res.contact, collision=res.collision, rule=res.fired,
+                                 cond=cond if math.isfinite(cond) else None,
+                                 null_dim=res.null_dim),
+                latency=wire.Latency(compute, e2e))
         except WireError as exc:  # not expected: Detector.step keeps its outputs finite
             st.count_invalid("nonfinite", f"index of seq {msg.seq} not sent: {exc}")
             self._ratelog(st.robot_id, "nonfinite", str(exc))
         else:
-            st.index_pub.put(payload)
+            st.index_pub.put(wire.encode(index))
         for ev in events:  # alerts go out even if the index sample could not
-            alert = wire.Alert(ev.stamp, msg.seq, ev.level, ev.edge, ev.rule,
-                               float(ev.peak_score), None)
-            self._pub(st.robot_id, "alert").put(alert.to_json())
+            self._alert(st.robot_id, msg.seq, ev, ev.rule)
             log.info("robot %s: %s %s at %.3f (rule %s, peak score %.2f)", st.robot_id,
                      ev.level, ev.edge, ev.stamp, ev.rule, ev.peak_score)
         st.e2e.append(e2e)
@@ -469,7 +474,7 @@ class DetectorService:
                     why = f"error reply: {reply.err.payload.to_string()}"
                     continue
                 try:
-                    info = wire.Info.from_json(reply.ok.payload.to_bytes())
+                    info = wire.decode(wire.Info, reply.ok.payload.to_bytes())
                     break
                 except WireError as exc:
                     why = str(exc)
@@ -541,7 +546,7 @@ class DetectorService:
                 self._publish(*out)
 
     # commands (applied on the worker thread, between samples) -------------------------------
-    def _apply_command(self, robot_id: str, msg: wire.Message) -> None:
+    def _apply_command(self, robot_id: str, msg: wire.Part) -> None:
         st = self.streams.get(robot_id)
         if st is None or st.detector is None:
             log.warning("robot %s: %s ignored: no detector for this robot yet", robot_id,
@@ -562,15 +567,13 @@ class DetectorService:
                 st.last_error = f"cmd/thresholds rejected: {exc}"
                 log.warning("robot %s: %s", robot_id, st.last_error)
                 return
-            st.writer = None
+            st.threshold = None
             log.info("robot %s: thresholds changed: %s", robot_id, changes)
         elif isinstance(msg, wire.Clear):
             ev = det.clear_latch()
             if ev is not None and st.last_seq is not None:
                 st.collision = False
-                alert = wire.Alert(ev.stamp, st.last_seq, ev.level, ev.edge, "clear",
-                                   float(ev.peak_score), None)
-                self._pub(robot_id, "alert").put(alert.to_json())
+                self._alert(robot_id, st.last_seq, ev, "clear")
 
     # control thread: commands, queries, status ----------------------------------------------
     def _control(self) -> None:
@@ -618,10 +621,11 @@ class DetectorService:
             key = self.keys.detector_info(st.robot_id)
             if not selector.intersects(zenoh.KeyExpr(key)):
                 continue
-            info = wire.DetectorInfo(st.model.name, st.model.joint_names, st.model.ee_frame,
-                                     st.source, st.detector.config.to_dict(),
-                                     _threshold(st.detector))
-            query.reply(key, info.to_json(), encoding=zenoh.Encoding.APPLICATION_JSON)
+            info = wire.DetectorInfo(robot=st.model.name, joint_names=st.model.joint_names,
+                                     ee_frame=st.model.ee_frame, source=st.source,
+                                     config=st.detector.config.to_dict(),
+                                     threshold=_threshold(st.detector))
+            query.reply(key, wire.encode(info), encoding=zenoh.Encoding.APPLICATION_JSON)
         query.drop()
 
     def status_of(self, st: RobotStream) -> wire.Status:
@@ -636,10 +640,11 @@ class DetectorService:
         if compute_window:
             c50, c99 = map(float, np.percentile(compute_window, (50, 99)))
         return wire.Status(
-            time.time(), st.samples, st.invalid, st.dropped, st.late, st.out_of_order,
-            st.duplicates, st.restarts, st.lagging, e50, e99, c99, st.last_error,
-            gaps=st.gaps, compute_p50_s=c50, latency_max_s=emax, errors=dict(st.errors),
-            ready=st.detector is not None)
+            stamp=time.time(), samples=st.samples, invalid=st.invalid, dropped=st.dropped,
+            late=st.late, out_of_order=st.out_of_order, duplicates=st.duplicates,
+            restarts=st.restarts, gaps=st.gaps, lagging=st.lagging, latency_p50_s=e50,
+            latency_p99_s=e99, latency_max_s=emax, compute_p50_s=c50, compute_p99_s=c99,
+            ready=st.detector is not None, errors=dict(st.errors), last_error=st.last_error)
 
     def publish_status(self) -> None:
         with self._lock:
@@ -647,7 +652,7 @@ class DetectorService:
         for st in streams:
             time.sleep(0)  # let the worker have the GIL between robots
             status = self.status_of(st)
-            self._pub(st.robot_id, "status").put(status.to_json())
+            self._pub(st.robot_id, "status").put(wire.encode(status))
             if status.lagging or (status.latency_p99_s and status.latency_p99_s > 0.01):
                 self._ratelog(st.robot_id, "latency",
                               f"{status.samples} samples, latency p99 "
@@ -676,15 +681,16 @@ def _permutation(names: tuple[str, ...], model_names: tuple[str, ...],
 
 
 def _threshold(det: Detector | None) -> wire.Threshold:
+    """The thresholds in force, one value per joint for the per-joint ones."""
     if det is None:
         return wire.Threshold()
     cfg, n = det.config, det.model.n
 
-    def vec(v: Any) -> np.ndarray:
-        return np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy()
+    def vec(v: Any) -> list[float]:
+        return np.broadcast_to(np.asarray(v, dtype=float), (n,)).tolist()
 
-    return wire.Threshold(float(cfg.score_threshold), vec(cfg.row_threshold),
-                          vec(cfg.residual_threshold))
+    return wire.Threshold(score=float(cfg.score_threshold), rows=vec(cfg.row_threshold),
+                          residual=vec(cfg.residual_threshold))
 
 
 def serve(settings: Settings, stop: threading.Event) -> None:

@@ -15,6 +15,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+import msgspec
 import zenoh
 
 from detector import wire
@@ -34,13 +35,9 @@ COMMAND_VERBS = ("inject", "wrench", "error", "scenario", "pause", "reset", "thr
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
-#: 1 kHz topics whose newest payload is kept raw and parsed (and validated) only when read
+#: 1 kHz topics whose newest payload is kept raw and parsed (and validated) only when read;
+#: every other message is validated on arrival (one msgspec call, a few µs)
 LAZY_TOPICS = ("state", "truth")
-#: `index` is parsed on every sample but schema-checked on its first and every
-#: VALIDATE_EVERY-th (detector.wire costs ~100 µs per index message); the others on every
-#: message. Unchecked samples still go through strict JSON parsing and numeric conversion.
-FAST_TOPICS = ("index",)
-VALIDATE_EVERY = 100
 #: samples buffered per topic between Zenoh and the ingest thread (alerts are never dropped:
 #: a full channel makes Zenoh wait), samples taken per topic per turn, nap when all are empty
 CHANNEL_CAPACITY = 100_000
@@ -136,9 +133,7 @@ class ZenohHub:
 
     def _make_handler(self, topic: str) -> Callable[[zenoh.Sample], None]:
         base = len(self.prefix) + len("/robot/")  # robot ids start here (Keys.robot's layout)
-        fast = topic in FAST_TOPICS
         lazy = topic in LAZY_TOPICS
-        seen = [0]
 
         def handle(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
@@ -148,10 +143,8 @@ class ZenohHub:
             if lazy:
                 self._feed_for(robot_id).on_raw(topic, sample.payload.to_bytes())
                 return
-            validate = not fast or seen[0] % VALIDATE_EVERY == 0
-            seen[0] += 1
             try:
-                msg = wire.decode_obj(topic, sample.payload.to_bytes(), validate)
+                msg = wire.decode_obj(topic, sample.payload.to_bytes())
                 feed = self._feed_for(robot_id)
                 getattr(feed, f"on_{topic}")(msg)
             except (WireError, ValueError, TypeError, KeyError) as exc:
@@ -184,7 +177,10 @@ class ZenohHub:
             raise ValueError(f"unknown command verb {verb!r}")
         if not ROBOT_ID.match(robot_id):
             raise ValueError(f"bad robot id {robot_id!r}")
-        payload = wire.COMMANDS[verb].from_obj(body).to_json()
+        try:
+            payload = wire.encode(msgspec.convert(body, wire.COMMANDS[verb]))
+        except msgspec.ValidationError as exc:
+            raise WireError(f"cmd/{verb}: {exc}") from exc
         key = self.keys.cmd(robot_id, verb)
         self.session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
         return key

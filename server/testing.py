@@ -22,6 +22,7 @@ import zenoh
 
 from detector.robots import PRESETS
 from detector.transport import explicit_config
+from detector.wire import SCHEMA_VERSION
 
 IIWA_JOINTS = [f"lbr_iiwa_joint_{i}" for i in range(1, 8)]
 
@@ -34,13 +35,13 @@ def free_port() -> int:
 
 def info_message(robot: str = "iiwa") -> dict[str, Any]:
     spec = PRESETS[robot]
-    return {"schema_version": 1, "robot": robot, "joint_names": IIWA_JOINTS,
+    return {"schema_version": SCHEMA_VERSION, "robot": robot, "joint_names": IIWA_JOINTS,
             "lower": [-2.9] * 7, "upper": [2.9] * 7, "effort": [320.0] * 7,
             "urdf": str(spec.urdf_path()), "ee_frame": spec.ee_frame, "locked_joints": []}
 
 
 def state_message(seq: int, stamp: float) -> dict[str, Any]:
-    return {"schema_version": 1, "stamp": stamp, "seq": seq, "name": IIWA_JOINTS,
+    return {"schema_version": SCHEMA_VERSION, "stamp": stamp, "seq": seq, "name": IIWA_JOINTS,
             "position": [0.4 * math.sin(0.5 * stamp + i) for i in range(7)],
             "velocity": [0.2 * math.cos(0.5 * stamp + i) for i in range(7)],
             "effort": [0.0] * 7}
@@ -50,7 +51,7 @@ def index_message(seq: int, stamp: float, spike: float = 0.0, score_threshold: f
                   collision: bool = False) -> dict[str, Any]:
     """A plausible index sample; `spike` [Nm] is added to N and the score of this one sample."""
     score = abs(math.sin(stamp)) + spike
-    return {"schema_version": 1, "stamp": stamp, "seq": seq,
+    return {"schema_version": SCHEMA_VERSION, "stamp": stamp, "seq": seq,
             "tau_ext": [math.sin(stamp + i) for i in range(7)],
             "N": [0.1 * math.sin(3 * stamp + i) + spike for i in range(7)], "s": [score],
             "score": score,
@@ -62,7 +63,7 @@ def index_message(seq: int, stamp: float, spike: float = 0.0, score_threshold: f
 
 def alert_message(seq: int, stamp: float, edge: str = "start",
                   link: str | None = "lbr_iiwa_link_3") -> dict[str, Any]:
-    return {"schema_version": 1, "stamp": stamp, "seq": seq, "level": "collision",
+    return {"schema_version": SCHEMA_VERSION, "stamp": stamp, "seq": seq, "level": "collision",
             "edge": edge, "rule": "score", "peak_score": 5.0, "link": link}
 
 

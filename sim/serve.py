@@ -77,23 +77,26 @@ class SimServer:
             self._epoch = time.time() - s.t
         stamp = self._epoch + s.t
         names = self.live.model.joint_names
-        state = wire.State(stamp, s.seq, names, s.q, s.dq, s.tau_m)
-        self._state_pub.put(state.to_json())
+        state = wire.State(stamp, s.seq, names, s.q.tolist(), s.dq.tolist(), s.tau_m.tolist())
+        self._state_pub.put(wire.encode(state))
         collision = None
         if s.active >= 0:
             col = self.live.sim.collisions.get(s.active)
             point = s.contact_point if np.all(np.isfinite(s.contact_point)) else np.zeros(3)
-            collision = wire.Collision(int(s.active), col.link if col else "?", point, s.F_c)
-        truth = wire.Truth(stamp, s.seq, s.tau_ext, s.tau_e, s.tau_c, s.F_e, s.F_c, collision)
-        self._truth_pub.put(truth.to_json())
+            collision = wire.Collision(int(s.active), col.link if col else "?", point.tolist(),
+                                       s.F_c.tolist())
+        truth = wire.Truth(stamp, s.seq, s.tau_ext.tolist(), s.tau_e.tolist(),
+                           s.tau_c.tolist(), s.F_e.tolist(), s.F_c.tolist(), collision)
+        self._truth_pub.put(wire.encode(truth))
         self.published += 1
 
     # info queries and commands (our own thread) ----------------------------------------------
     def _info(self) -> wire.Info:
         d = self.live.info()
-        return wire.Info(d["robot"], tuple(d["joint_names"]), np.asarray(d["lower"]),
-                         np.asarray(d["upper"]), np.asarray(d["effort"]), d["urdf"],
-                         d["ee_frame"], tuple(d["locked_joints"]))
+        return wire.Info(robot=d["robot"], joint_names=tuple(d["joint_names"]),
+                         lower=list(d["lower"]), upper=list(d["upper"]),
+                         effort=list(d["effort"]), urdf=d["urdf"], ee_frame=d["ee_frame"],
+                         locked_joints=tuple(d["locked_joints"]))
 
     def _serve_requests(self, stop: threading.Event) -> None:
         zenoh = self._zenoh
@@ -105,7 +108,7 @@ class SimServer:
             if query is not None:
                 busy = True
                 try:
-                    query.reply(info_key, self._info().to_json(),
+                    query.reply(info_key, wire.encode(self._info()),
                                 encoding=zenoh.Encoding.APPLICATION_JSON)
                 finally:
                     query.drop()
@@ -135,7 +138,7 @@ class SimServer:
             return
         log.info("cmd/%s applied", verb)
 
-    def _apply(self, msg: wire.Message) -> None:
+    def _apply(self, msg: wire.Part) -> None:
         live = self.live
         if isinstance(msg, wire.Inject):
             live.inject(msg.link, msg.point, msg.force, msg.duration, msg.shape)

@@ -287,18 +287,17 @@ def test_configure_switches_rule_and_thresholds_live(iiwa: RobotModel) -> None:
 
 
 def test_compile_kernels_covers_the_inputs_services_meet(iiwa: RobotModel) -> None:
-    """After compile_kernels no sample compiles anything: neither NumPy arrays nor the
-    read-only arrays of a decoded wire message (a first-sample JIT stalls a live detector
-    for seconds)."""
+    """After compile_kernels no sample compiles anything, for the arrays the service builds
+    from a decoded wire message (a first-sample JIT stalls a live detector for seconds)."""
     from detector import compile_kernels, wire
     from detector._kernels import detector_step
 
     compile_kernels(iiwa)
     known = set(detector_step.signatures)
     q = np.full(iiwa.n, 0.2)
-    msg = wire.State.from_json(wire.State(1.0, 1, iiwa.joint_names, q, np.zeros(iiwa.n),
-                                          iiwa.gravity(q)).to_json())
+    msg = wire.decode(wire.State, wire.encode(wire.State(
+        1.0, 1, iiwa.joint_names, q.tolist(), [0.0] * iiwa.n, iiwa.gravity(q).tolist())))
     det = Detector(iiwa)
-    det.step(1.0, msg.position, msg.velocity, msg.effort)
+    det.step(1.0, *np.array((msg.position, msg.velocity, msg.effort)))
     det.step(1.001, q, np.zeros(iiwa.n), iiwa.gravity(q))
     assert set(detector_step.signatures) == known

@@ -4,11 +4,11 @@ the status topic. Real Zenoh on loopback (explicit endpoints, no multicast), no 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import threading
 import time
 
+import msgspec
 import numpy as np
 import pytest
 from test_pipeline_support import (
@@ -62,8 +62,10 @@ class InfoServer:
     """The robot side's `info` queryable, answered from our own thread (never a callback)."""
 
     def __init__(self, session, robot_id: str, model: RobotModel):
-        self.info = wire.Info(model.name, model.joint_names, model.lower, model.upper,
-                              model.effort_limit, str(model.urdf_path), model.ee_frame)
+        self.info = wire.Info(robot=model.name, joint_names=model.joint_names,
+                              lower=model.lower.tolist(), upper=model.upper.tolist(),
+                              effort=model.effort_limit.tolist(), urdf=str(model.urdf_path),
+                              ee_frame=model.ee_frame)
         self.key = KEYS.info(robot_id)
         self.queryable = session.declare_queryable(self.key, zenoh.handlers.FifoChannel(16))
         self.stop = threading.Event()
@@ -94,7 +96,7 @@ def _bad_stream(model: RobotModel, stamp0: float):
     g = model.gravity(q0)
 
     def good(seq, stamp):
-        return wire.State(stamp, seq, names, q0, np.zeros(model.n), g).to_json()
+        return wire.State(stamp, seq, names, q0.tolist(), [0.0] * model.n, g.tolist()).to_json()
 
     def obj(seq, stamp, **changes):
         d = json.loads(good(seq, stamp))
@@ -105,7 +107,7 @@ def _bad_stream(model: RobotModel, stamp0: float):
     t = stamp0 + 0.1
     out += [
         b"\x00\xff\xfe garbage bytes \x81",                              # garbage
-        b'{"schema_version": 1, "stamp": 1.0, "seq": ',                  # json
+        b'{"schema_version": 2, "stamp": 1.0, "seq": ',                  # json
         json.dumps(obj(100, t, position=list(q0[:6]))).encode(),        # length
         json.dumps(obj(100, t, effort=[float("nan")] * model.n)).encode(),  # nonfinite (NaN)
         json.dumps(obj(100, t)).replace('"stamp":', '"stamp":1e999,"x":').encode(),  # inf
@@ -144,14 +146,15 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
     panda = RobotModel.preset("panda")
     qp = 0.5 * (panda.lower + panda.upper)
     fingers = ("panda_finger_joint1", "panda_finger_joint2")
-    panda_state = wire.State(0.0, 0, (*fingers, *panda.joint_names), np.r_[0.02, 0.02, qp],
-                             np.zeros(panda.n + 2), np.r_[0.0, 0.0, panda.gravity(qp)])
+    panda_state = wire.State(0.0, 0, (*fingers, *panda.joint_names),
+                             np.r_[0.02, 0.02, qp].tolist(), [0.0] * (panda.n + 2),
+                             np.r_[0.0, 0.0, panda.gravity(qp)].tolist())
     try:
         wait_until(lambda: alive(session, KEYS.service("detector"), 2.0), 60, 0.1,
                    what="the detector's liveliness token")
         stamp0 = time.time() + 0.05
         bad, expected = _bad_stream(iiwa, stamp0)
-        ghost = wire.State(stamp0, 0, ("a", "b"), np.zeros(2), np.zeros(2), np.zeros(2))
+        ghost = wire.State(stamp0, 0, ("a", "b"), [0.0] * 2, [0.0] * 2, [0.0] * 2)
         t_start = time.perf_counter() + 0.05
         sent = []
         for k in range(T):
@@ -164,8 +167,8 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
             if k % 100 == 0:
                 pubs["ghost"].put(ghost.to_json())
             if k % 10 == 0:  # 100 Hz
-                pubs["panda"].put(dataclasses.replace(panda_state, stamp=stamp0 + k * 1e-3,
-                                                      seq=k // 10).to_json())
+                pubs["panda"].put(msgspec.structs.replace(panda_state, stamp=stamp0 + k * 1e-3,
+                                                          seq=k // 10).to_json())
 
         def statuses():
             out = {}
@@ -224,11 +227,12 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
     session.put(KEYS.cmd("good", "thresholds"), b'{"score": 7.5, "rows": [0.3]}')
     session.put(KEYS.cmd("good", "thresholds"), b'{"score": "high"}')  # rejected, logged
     q_end = traj.q[-1]
-    rest = wire.State(0.0, 0, traj.names, q_end, np.zeros(iiwa.n), iiwa.gravity(q_end))
+    rest = wire.State(0.0, 0, traj.names, q_end.tolist(), [0.0] * iiwa.n,
+                      iiwa.gravity(q_end).tolist())
     t_start = time.perf_counter() + 0.2
     for k in range(T, T + 300):  # the arm now holds its last pose
         pace(t_start, k - T)
-        pubs["good"].put(dataclasses.replace(rest, stamp=stamp0 + k * 1e-3, seq=k).to_json())
+        pubs["good"].put(msgspec.structs.replace(rest, stamp=stamp0 + k * 1e-3, seq=k).to_json())
     more = wait_until(lambda: [m for m in (wire.Index.from_json(x.payload.to_bytes())
                                            for x in drain(subs["index"])) if m.seq >= T + 250],
                       10, what="index after the thresholds command")

@@ -106,8 +106,8 @@ class Trajectory:
         self.names = model.joint_names
 
     def state(self, k: int, stamp0: float, seq0: int = 0) -> wire.State:
-        return wire.State(stamp0 + self.t[k], seq0 + k, self.names, self.q[k], self.dq[k],
-                          self.tau[k])
+        return wire.State(float(stamp0 + self.t[k]), seq0 + k, self.names, self.q[k].tolist(),
+                          self.dq[k].tolist(), self.tau[k].tolist())
 
 
 def pace(t_start: float, k: int, dt: float = 1e-3) -> None:

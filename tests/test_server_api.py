@@ -160,9 +160,9 @@ def test_inject_publishes_the_agreed_wire_message(stack):
     ("error", {"percent": 5}, lambda m: m.percent == 5),
     ("scenario", {"name": "paper", "loop": False}, lambda m: m.name == "paper" and not m.loop),
     ("pause", {"paused": True}, lambda m: m.paused is True),
-    ("reset", {}, lambda m: m.schema_version == 1),
+    ("reset", {}, lambda m: m.schema_version == wire.SCHEMA_VERSION),
     ("thresholds", {"score": 4.5}, lambda m: m.score == 4.5 and m.rows is None),
-    ("clear", {}, lambda m: m.schema_version == 1),
+    ("clear", {}, lambda m: m.schema_version == wire.SCHEMA_VERSION),
 ])
 def test_other_controls(stack, verb, body, check):
     url, _, commands = stack

@@ -12,10 +12,12 @@ from server.buffers import RobotFeed
 
 
 def _index_payload(rng: np.random.Generator, n: int = 7, k: int = 1, seq: int = 1) -> bytes:
-    thr = wire.Threshold.make(score=5.0, rows=np.full(n, 0.15), residual=None)
-    return wire.IndexWriter(thr).encode(1e9 + seq * 1e-3, seq, rng.normal(size=n),
-                                        rng.normal(size=n), rng.normal(size=k), 0.7, True,
-                                        False, "score", 12.5, k, 2e-5, 4e-4)
+    return wire.encode(wire.Index(
+        stamp=1e9 + seq * 1e-3, seq=seq, tau_ext=rng.normal(size=n).tolist(),
+        N=rng.normal(size=n).tolist(), s=rng.normal(size=k).tolist(), score=0.7,
+        threshold=wire.Threshold(score=5.0, rows=[0.15] * n),
+        flags=wire.Flags(contact=True, collision=False, rule="score", cond=12.5, null_dim=k),
+        latency=wire.Latency(2e-5, 4e-4)))
 
 
 @pytest.mark.parametrize(("n", "k"), [(7, 1), (6, 2), (9, 3)])
@@ -24,7 +26,7 @@ def test_index_rows_hold_every_field_in_layout_order(n: int, k: int) -> None:
     feed = RobotFeed("r", capacity=16)
     payloads = [_index_payload(rng, n, k, seq) for seq in range(20)]  # wraps the ring
     for p in payloads:
-        feed.on_index(wire.decode_obj("index", p, validate=True))
+        feed.on_index(wire.decode_obj("index", p))
     rows, count = feed.index.since(0)
     assert count == 20 and rows.shape == (16, 7 + 2 * n + k)
     last = json.loads(payloads[-1])
@@ -40,7 +42,7 @@ def test_index_rows_hold_every_field_in_layout_order(n: int, k: int) -> None:
 def test_malformed_index_is_rejected_without_touching_the_ring() -> None:
     rng = np.random.default_rng(0)
     feed = RobotFeed("r", capacity=8)
-    good = wire.decode_obj("index", _index_payload(rng), validate=False)
+    good = wire.decode_obj("index", _index_payload(rng))
     feed.on_index(good)
     for bad in ({**good, "N": good["N"][:-1]}, {**good, "tau_ext": ["x"] * 7}):
         with pytest.raises(ValueError):
