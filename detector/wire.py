@@ -248,7 +248,7 @@ class Alert(Message, frozen=True, kw_only=True):
 
 
 Count = Annotated[int, Meta(ge=0)]
-Seconds = Annotated[float, Meta(ge=0.0)] | None
+Seconds = float | None  # latencies may be negative when the robot's clock runs ahead
 
 
 class Status(Message, frozen=True, kw_only=True):
