@@ -77,7 +77,48 @@ def _analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+NETWORK = ("zenoh_mode", "zenoh_connect", "zenoh_listen", "zenoh_config", "zenoh_multicast",
+           "prefix", "robot_id")
+
+
+def _ros2_bridge(args: argparse.Namespace) -> int:
+    from detector.cli import stop_on_signals
+
+    from .ros2live import Ros2Bridge
+
+    model, spec = model_from_args(args)
+    s = settings_mod.from_args(args)
+    bridge = Ros2Bridge(s, model, args.ros2_topic, args.ros2_domain,
+                        settings_mod.split_endpoints(args.ros2_connect), args.effort_sign,
+                        spec.locked_joints)
+    with stop_on_signals() as stop:
+        st = bridge.run(stop, args.count or None)
+    print(f"ros2-bridge: {st.received} received, {st.published} published, {st.invalid} "
+          f"invalid {st.errors or ''}")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
+    import os
+
+    p = subparsers.add_parser(
+        "ros2-bridge", help="live ROS 2 JointState (rmw_zenoh) → nullguard state",
+        description="Subscribe to a ROS 2 sensor_msgs/msg/JointState topic as rmw_zenoh "
+        "publishes it (Zenoh client of the ROS 2 router; no ROS 2 needed), decode the CDR "
+        "and publish it as <prefix>/robot/<id>/state for `nullguard detect`.")
+    p.add_argument("--ros2-topic", default="/joint_states", help="JointState topic "
+                   "(fully qualified, e.g. /robot1/joint_states)")
+    p.add_argument("--ros2-domain", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)),
+                   help="ROS domain id [default: $ROS_DOMAIN_ID or 0]")
+    p.add_argument("--ros2-connect", default="tcp/127.0.0.1:7447",
+                   help="the ROS 2 Zenoh router's endpoint(s), comma-separated")
+    p.add_argument("--effort-sign", type=float, choices=(1.0, -1.0), default=1.0,
+                   help="-1 if the driver's effort has the opposite sign of nullguard's")
+    p.add_argument("--count", type=int, default=0, help="exit after this many samples")
+    add_model_arguments(p)
+    settings_mod.add_arguments(p, fields=NETWORK)
+    p.set_defaults(func=_ros2_bridge)
+
     p = subparsers.add_parser(
         "analyze", help="offline detection over a rosbag2 directory or an MCAP file",
         description="Run the detector over the sensor_msgs/msg/JointState messages of a "

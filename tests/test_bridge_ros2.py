@@ -1,0 +1,202 @@
+"""Live ROS 2 without ROS 2: JointState CDR and the rmw_zenoh key / attachment against
+independent references, then a JointState serialized by rosbags, put on its rmw_zenoh key
+through a real Zenoh router, bridged and detected live.
+
+What this does NOT verify (no ROS 2 here): a real rmw_zenoh_cpp node's traffic. The key
+format and the attachment layout follow rmw_zenoh's docs/design.md; the CDR bytes are
+checked against a hand-written XCDR1 encoder and rosbags' serializer."""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from rosbags.typesys import Stores, get_typestore
+
+from bridge.ros2live import Ros2Bridge
+from detector import DetectorConfig, RobotModel, replay, wire
+from detector.errors import InputError, WireError
+from detector.ros2 import (
+    Attachment,
+    JointMap,
+    JointSample,
+    decode_joint_state,
+    encode_joint_state,
+    topic_key,
+)
+from detector.service import DetectorService
+from detector.settings import load
+from detector.transport import Keys, alive, explicit_config
+from server.testing import free_port
+
+JS = "sensor_msgs/msg/JointState"
+HUMBLE = get_typestore(Stores.ROS2_HUMBLE)
+# the key of /joint_states in a public listing of a live rmw_zenoh system (ROS 2 Jazzy)
+KEY_SEEN_LIVE = ("0/joint_states/sensor_msgs::msg::dds_::JointState_/"
+                 "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e")
+
+
+def xcdr1_joint_state(sec, nsec, frame, names, q, dq, tau) -> bytes:
+    """JointState in plain little-endian CDR, written from the spec (not by rosbags):
+    encapsulation 00 01 00 00, then fields aligned to their size from the body's start."""
+    body = bytearray()
+
+    def align(n):
+        body.extend(b"\0" * (-len(body) % n))
+
+    def string(s):
+        align(4)
+        raw = s.encode() + b"\0"
+        body.extend(struct.pack("<I", len(raw)) + raw)
+
+    align(4)
+    body.extend(struct.pack("<iI", sec, nsec))
+    string(frame)
+    align(4)
+    body.extend(struct.pack("<I", len(names)))
+    for n in names:
+        string(n)
+    for v in (q, dq, tau):
+        align(4)
+        body.extend(struct.pack("<I", len(v)))
+        if len(v):
+            align(8)
+            body.extend(struct.pack(f"<{len(v)}d", *v))
+    return b"\x00\x01\x00\x00" + bytes(body)
+
+
+def humble_joint_state(stamp_ns, names, q, dq, tau, frame=""):
+    Time, Header = HUMBLE.types["builtin_interfaces/msg/Time"], HUMBLE.types["std_msgs/msg/Header"]
+    sec, nsec = divmod(int(stamp_ns), 10**9)
+    return bytes(HUMBLE.serialize_cdr(HUMBLE.types[JS](
+        Header(Time(sec, nsec), frame), list(names), np.asarray(q, float),
+        np.asarray(dq, float), np.asarray(tau, float)), JS))
+
+
+@pytest.mark.parametrize("n,frame", [(7, ""), (9, "base_link"), (1, "x"), (0, "")])
+def test_cdr_bytes_match_rosbags_and_the_spec(n, frame):
+    rng = np.random.default_rng(n)
+    names = [f"joint_{i}" * (i % 3 + 1) for i in range(n)]  # odd lengths: padding matters
+    q, dq, tau = rng.normal(size=(3, n))
+    stamp_ns = 1_765_650_000_123_456_789
+    ours = encode_joint_state(stamp_ns, names, q, dq, tau, frame)
+    assert ours == humble_joint_state(stamp_ns, names, q, dq, tau, frame)
+    assert ours == xcdr1_joint_state(1_765_650_000, 123_456_789, frame, names, q, dq, tau)
+    s = decode_joint_state(ours)
+    assert s.stamp_ns == stamp_ns and s.name == tuple(names) and s.frame_id == frame
+    np.testing.assert_array_equal(s.effort, tau)
+
+
+def test_decoding_garbage_is_a_wire_error():
+    with pytest.raises(WireError):
+        decode_joint_state(b"\x00\x01\x00\x00\xff\xff")
+
+
+def test_rmw_zenoh_key_and_attachment_layout():
+    assert topic_key("/joint_states", hash_=None) == KEY_SEEN_LIVE
+    assert topic_key("/robot1/joint_states", 3) == \
+        "3/robot1/joint_states/sensor_msgs::msg::dds_::JointState_/*"
+    with pytest.raises(InputError):
+        topic_key("/a/*/b")
+    gid = bytes(range(16))
+    raw = Attachment(42, 1_765_650_000_000_000_001, gid).to_bytes()
+    # design.md: int64 LE sequence number, int64 LE timestamp [ns], 1 byte GID length, GID
+    assert raw == (42).to_bytes(8, "little") + (1_765_650_000_000_000_001).to_bytes(
+        8, "little") + b"\x10" + gid
+    assert Attachment.from_bytes(raw) == Attachment(42, 1_765_650_000_000_000_001, gid)
+    with pytest.raises(WireError):
+        Attachment.from_bytes(raw[:20])
+
+
+def test_joint_map_by_name_extra_joints_sign():
+    m = JointMap(("a", "b", "c"), effort_sign=-1)
+    s = JointSample(1.0, 10**9, ("x", "c", "a", "b"), np.array([9, 3, 1, 2.0]),
+                    np.array([9, 30, 10, 20.0]), np.array([9, 300, 100, 200.0]))
+    q, _dq, tau = m(s)
+    np.testing.assert_array_equal(q, [1, 2, 3])
+    np.testing.assert_array_equal(tau, [-100, -200, -300])
+    with pytest.raises(InputError, match="no joint"):
+        m(JointSample(1.0, 10**9, ("a", "b"), np.zeros(2), np.zeros(2), np.zeros(2)))
+    with pytest.raises(InputError, match="effort is empty"):
+        m(JointSample(1.0, 10**9, ("a", "b", "c"), np.zeros(3), np.zeros(3), np.zeros(0)))
+
+
+@pytest.fixture(scope="module")
+def window():
+    """5.0–7.3 s of the paper run (its first two collisions), as a robot would send it."""
+    from sim import run_scenario
+
+    rec = run_scenario("paper", seed=0)
+    sl = slice(5000, 7300)
+    return rec.t[sl] - rec.t[sl][0], rec.q[sl], rec.dq[sl], rec.tau_m[sl]
+
+
+def test_rosbags_joint_state_on_rmw_zenoh_key_is_detected_live(window, iiwa: RobotModel):
+    t, q, dq, tau = window
+    ros_port, det_port = free_port(), free_port()
+    router = zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{ros_port}"], mode="router"))
+    prefix = f"ros2test{det_port}"
+    det_settings = load(prefix=prefix, zenoh_listen=f"tcp/127.0.0.1:{det_port}",
+                        zenoh_connect="")
+    bridge_settings = load(prefix=prefix, zenoh_listen="",
+                           zenoh_connect=f"tcp/127.0.0.1:{det_port}")
+    service = DetectorService(det_settings).start()
+    own = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{det_port}"]))
+    keys = Keys(prefix)
+    alerts, index = [], []
+    sub_a = own.declare_subscriber(keys.alert("*"), zenoh.handlers.FifoChannel(1024))
+    sub_i = own.declare_subscriber(keys.index("*"), zenoh.handlers.FifoChannel(8192))
+    stop = threading.Event()
+    bridge = Ros2Bridge(bridge_settings, iiwa, "/joint_states",
+                        ros2_connect=[f"tcp/127.0.0.1:{ros_port}"], session=own)
+    th = threading.Thread(target=bridge.run, args=(stop,), daemon=True)
+    # the ROS 2 node: a peer of the router, as rmw_zenoh_cpp's default session is
+    node = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{ros_port}"]))
+    try:
+        th.start()
+        assert alive(own, keys.service("detector"), 5.0)
+        # BLOCK: this tests decoding and detection, not Zenoh's drop policy under CI load
+        pub = node.declare_publisher(KEY_SEEN_LIVE,
+                                     congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert pub.matching_status.matching, "the bridge's subscription never reached the node"
+        base_ns = (time.time_ns() // 10**6) * 10**6
+        stamps_ns = base_ns + np.round(t * 1e9).astype(np.int64)
+        names = [*iiwa.joint_names[::-1], "gripper"]  # another order, one extra joint
+        gid = bytes(range(100, 116))
+        for k in range(len(t)):
+            payload = humble_joint_state(stamps_ns[k], names, [*q[k][::-1], 0.0],
+                                         [*dq[k][::-1], 0.0], [*tau[k][::-1], 0.0])
+            pub.put(payload, attachment=Attachment(k + 1, int(stamps_ns[k]), gid).to_bytes())
+            if k % 20 == 19:
+                time.sleep(0.01)
+        quiet = time.monotonic()
+        while time.monotonic() - quiet < 1.5 and time.monotonic() - deadline < 30:
+            got = False
+            for sub, out, cls in ((sub_i, index, wire.Index), (sub_a, alerts, wire.Alert)):
+                while (s := sub.try_recv()) is not None:
+                    out.append(cls.from_json(s.payload.to_bytes()))
+                    got = True
+            if got:
+                quiet = time.monotonic()
+            time.sleep(0.02)
+    finally:
+        stop.set()
+        th.join(10)
+        for s in (sub_a, sub_i):
+            s.undeclare()
+        service.stop()
+        for sess in (node, own, router):
+            sess.close()
+    assert bridge.stats.published == len(t) and bridge.stats.invalid == 0
+    assert len(index) == len(t) and [m.seq for m in index] == list(range(1, len(t) + 1))
+    ref = replay(iiwa, stamps_ns * 1e-9, q, dq, tau, DetectorConfig()).events
+    assert any(e.level == "collision" and e.edge == "start" for e in ref)
+    assert [(a.level, a.edge) for a in alerts] == [(e.level, e.edge) for e in ref]
+    np.testing.assert_allclose([a.stamp for a in alerts], [e.stamp for e in ref], atol=1e-6)
