@@ -22,9 +22,12 @@ log = logging.getLogger("nullguard.bridge")
 
 def info_of(model: RobotModel, locked_joints: tuple[str, ...] = ()) -> wire.Info:
     """The `info` message describing `model`."""
-    return wire.Info(model.name, model.joint_names, np.asarray(model.lower),
-                     np.asarray(model.upper), np.asarray(model.effort_limit),
-                     str(model.urdf_path), model.ee_frame, tuple(locked_joints))
+    return wire.Info(robot=model.name, joint_names=model.joint_names,
+                     lower=np.asarray(model.lower, float).tolist(),
+                     upper=np.asarray(model.upper, float).tolist(),
+                     effort=np.asarray(model.effort_limit, float).tolist(),
+                     urdf=str(model.urdf_path), ee_frame=model.ee_frame,
+                     locked_joints=tuple(locked_joints))
 
 
 class RobotPublisher:
@@ -55,8 +58,8 @@ class RobotPublisher:
         """One `state` sample: stamp [s] (wall clock), seq, q, q̇, τ_m in `names`' order
         (default: the model's)."""
         msg = wire.State(float(stamp), int(seq), names or self.model.joint_names,
-                         np.asarray(q, float), np.asarray(dq, float),
-                         np.asarray(tau_m, float))
+                         np.asarray(q, float).tolist(), np.asarray(dq, float).tolist(),
+                         np.asarray(tau_m, float).tolist())
         self._pub.put(msg.to_json())
         self.published += 1
 
