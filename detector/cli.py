@@ -37,7 +37,9 @@ def stop_on_signals() -> Iterator[threading.Event]:
 
 def _detect(args: argparse.Namespace) -> int:
     from .service import serve
+    from .supervision import watch_parent
 
+    watch_parent()  # stop as on SIGTERM when a supervisor (`nullguard demo`) ends
     s = settings_mod.from_args(args)
     with stop_on_signals() as stop:
         serve(s, stop)

@@ -107,6 +107,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
                                  detectability=app.state.detectability)
                 await asyncio.to_thread(scene.start)
                 app.state.scene = scene
+                app.state.viser_port = scene.port  # the one it got: embed no other's view
             hub.start()
             app.state.monitor_tokens.start()
             app.state.broadcaster.start()

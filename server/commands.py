@@ -1,9 +1,18 @@
 """`nullguard serve` (the dashboard alone) and `nullguard demo` (sim + detector + dashboard).
 
 `demo` runs the three services as separate processes on the embedded default (Zenoh peers on
-loopback with fixed ports, no router), prints one URL, and on Ctrl-C / SIGTERM stops the
-children in reverse order (SIGTERM, then SIGKILL after a grace period). Settings reach the
-children through `NULLGUARD_*` environment variables, so a token never shows up in `ps`.
+loopback, no router) and prints one URL. It supervises them:
+
+- its ports are checked before anything starts: a taken dashboard port is an error that names
+  the holder; taken Zenoh ports (7451-7453, another demo's or a stale service's) or 3D-view
+  port are replaced by free ones, which it says, so two demos (`--port 8000`, `--port 8010`)
+  run side by side on separate buses;
+- on Ctrl-C / SIGTERM it stops the children in reverse order (SIGTERM, then SIGKILL after a
+  grace period); however else it ends (crash, `kill -9`, OOM kill) the children stop by
+  themselves (`detector.supervision`: parent-death signal, lifeline pipe).
+
+Settings reach the children through `NULLGUARD_*` environment variables, so a token never
+shows up in `ps`.
 """
 
 from __future__ import annotations
@@ -17,14 +26,17 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from dataclasses import dataclass
 from typing import Any
+
+from detector.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
 #: settings each dashboard command accepts as flags
 DASHBOARD_FIELDS = ("host", "port", "viser_port", "token", "zenoh_mode", "zenoh_connect",
                     "zenoh_listen", "zenoh_config", "zenoh_multicast", "prefix")
-# no zenoh_listen: each demo service listens on its own fixed port (settings.SERVICE_PORTS)
+# no zenoh_listen: each demo service listens on a port of its own (plan_ports)
 DEMO_FIELDS = (*(f for f in DASHBOARD_FIELDS if f != "zenoh_listen"), "robot", "robot_id",
                "scenario", "rate", "detector_config")
 # The demo loops its scenario for a person watching: a collision alert releases itself 1 s
@@ -61,9 +73,11 @@ def _serve(args: argparse.Namespace) -> int:
 
     from detector import transport
     from detector.settings import from_args
+    from detector.supervision import watch_parent
 
     from .app import DashboardOptions, create_app
 
+    watch_parent()  # stop as on SIGTERM when a supervisor (`nullguard demo`) ends
     settings = from_args(args)
     options = DashboardOptions(
         open_session=lambda: transport.open_session(settings, "dashboard"),
@@ -80,13 +94,79 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _child_env(settings: Any) -> dict[str, str]:
+@dataclass(frozen=True)
+class DemoPorts:
+    """The ports one demo uses, all checked free before anything starts."""
+
+    http: int
+    viser: int | None  # None: no 3D view
+    zenoh: dict[str, int] | None  # loopback listen port per service; None: client mode
+
+
+def plan_ports(settings: Any, with_3d: bool) -> tuple[DemoPorts, list[str]]:
+    """The demo's ports and the notes to show about them.
+
+    The dashboard's HTTP port is the user's: when it is taken, ConfigError names the holder
+    (and how to stop it when that is a nullguard process). The 3D view's port and, in peer
+    mode, the three Zenoh ports (`SERVICE_PORTS`) move to free ports when taken, unless the
+    3D port was given explicitly. Moved Zenoh ports make the demo a bus of its own.
+    """
+    from detector.settings import SERVICE_PORTS, endpoint
+
+    from .ports import describe_holder, free_ports, port_free
+
+    if not port_free(settings.port, settings.host):
+        raise ConfigError(f"the dashboard port {settings.port} is taken by "
+                          f"{describe_holder(settings.port)}; or choose another with --port")
+    spare = [p for p in free_ports(5) if p != settings.port]
+    notes: list[str] = []
+    viser = settings.viser_port if with_3d else None
+    if viser is not None and not port_free(viser, settings.host):
+        taken = f"the 3D view's port {viser} is taken by {describe_holder(viser)}"
+        if "viser_port" in settings.model_fields_set:
+            raise ConfigError(f"{taken}; or choose another with --viser-port")
+        viser = spare.pop()
+        notes.append(f"{taken}; this demo's 3D view uses port {viser}")
+    zenoh = None
+    if settings.zenoh_mode == "peer":
+        zenoh = dict(SERVICE_PORTS)
+        busy = [p for p in zenoh.values() if not port_free(p)]
+        if busy:
+            notes += [f"Zenoh port {p} is taken by {describe_holder(p)}" for p in busy]
+            zenoh = dict(zip(SERVICE_PORTS, spare, strict=False))
+            where = ", ".join(f"{s} {endpoint(p)}" for s, p in zenoh.items())
+            notes.append(f"so this demo's services listen on free ports, a Zenoh bus of their "
+                         f"own (prefix {settings.prefix!r}): {where}; tools join it with "
+                         f"--zenoh-connect {endpoint(zenoh['dashboard'])}")
+    return DemoPorts(settings.port, viser, zenoh), notes
+
+
+def _base_env(settings: Any) -> dict[str, str]:
     env = dict(os.environ)
     for name in settings.model_fields_set:
         value = getattr(settings, name)
         if value is not None:
             env[f"NULLGUARD_{name.upper()}"] = str(value)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    env.setdefault("NULLGUARD_DETECTOR_CONFIG", DEMO_DETECTOR_CONFIG)
+    return env
+
+
+def _service_env(base: dict[str, str], settings: Any, ports: DemoPorts,
+                 service: str) -> dict[str, str]:
+    """One child's environment: the demo's settings plus this service's own endpoints."""
+    from detector.settings import endpoint, split_endpoints
+
+    env = dict(base)
+    if ports.zenoh is not None:  # peers: listen on its own port, connect to the others
+        env["NULLGUARD_ZENOH_LISTEN"] = endpoint(ports.zenoh[service])
+        env["NULLGUARD_ZENOH_CONNECT"] = ",".join(
+            [endpoint(p) for s, p in ports.zenoh.items() if s != service]
+            + split_endpoints(settings.zenoh_connect))
+    if service == "dashboard":
+        env["NULLGUARD_PORT"] = str(ports.http)
+        if ports.viser is not None:
+            env["NULLGUARD_VISER_PORT"] = str(ports.viser)
     return env
 
 
@@ -126,13 +206,16 @@ class _Terminate(Exception):
 
 def _demo(args: argparse.Namespace) -> int:
     from detector.settings import from_args
+    from detector.supervision import Lifeline
 
     from .security import check_bind
 
     settings = from_args(args)
     check_bind(settings.host, settings.token)
-    env = _child_env(settings)
-    env.setdefault("NULLGUARD_DETECTOR_CONFIG", DEMO_DETECTOR_CONFIG)
+    ports, notes = plan_ports(settings, with_3d=not args.no_3d)  # before anything starts
+    for note in notes:
+        print(f"nullguard demo: {note}", file=sys.stderr, flush=True)
+    base = _base_env(settings)
     cli = [sys.executable, "-m", "server.cli"]
     plan = [("sim", [*cli, "sim", "serve"]), ("detector", [*cli, "detect"]),
             ("dashboard", [*cli, "serve", *(["--no-3d"] if args.no_3d else [])])]
@@ -141,12 +224,14 @@ def _demo(args: argparse.Namespace) -> int:
         raise _Terminate(signum)
 
     previous = signal.signal(signal.SIGTERM, on_term)
+    lifeline = Lifeline()  # the children end with this process, even on SIGKILL
     children: list[tuple[str, subprocess.Popen]] = []
     try:
         for name, argv in plan:
             # own session: Ctrl-C reaches only us, and we stop the children in order
-            children.append((name, subprocess.Popen(argv, env=env, start_new_session=True)))
-        url = dashboard_url(settings.host, settings.port)
+            env = _service_env(base, settings, ports, name)
+            children.append((name, lifeline.popen(argv, env, start_new_session=True)))
+        url = dashboard_url(settings.host, ports.http)
         if not _wait_http(url + "api/health", 60.0, [p for _, p in children]):
             dead = [f"{n} (exit {p.returncode})" for n, p in children if p.poll() is not None]
             print(f"nullguard demo: services failed to start: {', '.join(dead) or 'timeout'}",
@@ -170,5 +255,6 @@ def _demo(args: argparse.Namespace) -> int:
         try:
             stop_children(children)
         finally:
+            lifeline.close()
             signal.signal(signal.SIGTERM, previous)
             signal.signal(signal.SIGINT, previous_int)

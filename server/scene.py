@@ -156,6 +156,7 @@ class ArmScene:
     def start(self) -> None:
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner with its URL
             server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        self.port = server.get_port()  # Viser moves to the next port when its own is taken
         server.gui.configure_theme(show_logo=False, dark_mode=True, brand_color=(40, 90, 200))
         server.gui.main_panel.minimize()  # the page holds the controls
         server.scene.set_up_direction("+z")

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import socket
 import threading
 import time
 from typing import Any
@@ -24,13 +23,9 @@ from detector.robots import PRESETS
 from detector.transport import explicit_config
 from detector.wire import SCHEMA_VERSION
 
+from .ports import free_port  # noqa: F401  (re-exported: the tests import it from here)
+
 IIWA_JOINTS = [f"lbr_iiwa_joint_{i}" for i in range(1, 8)]
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def info_message(robot: str = "iiwa") -> dict[str, Any]:

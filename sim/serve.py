@@ -207,7 +207,9 @@ class SimServer:
 
 def _serve(args: argparse.Namespace) -> int:
     from detector.cli import stop_on_signals
+    from detector.supervision import watch_parent
 
+    watch_parent()  # stop as on SIGTERM when a supervisor (`nullguard demo`) ends
     settings = from_args(args)
     server = SimServer(settings, seed=args.seed, error_percent=args.error)
     with stop_on_signals() as stop:

@@ -1,15 +1,21 @@
-"""`nullguard demo`: real sim + detector + dashboard processes, one URL, clean stop on SIGTERM.
+"""`nullguard demo` as a supervisor, on real processes and real Zenoh on loopback.
 
-The demo uses the embedded default (Zenoh peers on the fixed loopback ports of
-`detector.settings.SERVICE_PORTS`, no router), so the test is skipped when one of those ports
-is taken by something else.
+- Its services stop with it however it ends: `timeout -s INT` (two SIGINTs: to the demo and
+  to its process group) leaves nothing behind, and after `kill -9` of the demo every service
+  is gone within 2 s and its ports are free (`detector.supervision`).
+- Stale nullguard processes holding the default Zenoh ports (7451-7453) do not block a new
+  demo, and two demos side by side run on separate buses: each shows only its own robot and
+  an injection on one never reaches the other. A demo whose dashboard port is taken by
+  another demo's dashboard names that demo and does not start.
+- The lifeline pipe alone (the portable fallback, without the parent-death signal) stops a
+  child whose parent was killed.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,22 +24,19 @@ from pathlib import Path
 import httpx
 import pytest
 
-from detector.settings import SERVICE_PORTS
-from server.testing import free_port, wait_until
+from detector.settings import SERVICE_PORTS, endpoint
+from server.ports import describe_holder, free_ports, holder, port_free
+from server.testing import wait_until
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "server.cli"]
+TIMEOUT_S = 20  # `timeout -s INT 20 nullguard demo`
+PUSH = {"link": "lbr_iiwa_link_3", "direction": [0.0, 1.0, 0.0], "magnitude": 100.0,
+        "duration": 0.3}
 
 
-def _port_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _children(pid: int) -> list[int]:
-    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
-    return [int(x) for x in out.split()]
+def _env() -> dict[str, str]:
+    return {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
 
 
 def _alive(pid: int) -> bool:
@@ -41,44 +44,180 @@ def _alive(pid: int) -> bool:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
     except (FileNotFoundError, ProcessLookupError):
         return False
-    return state != "Z"
+    return state != "Z"  # a zombie has exited; only its parent (init) has not reaped it yet
 
 
-def test_demo_prints_one_url_and_stops_its_children():
-    busy = [p for p in SERVICE_PORTS.values() if not _port_free(p)]
-    if busy:
-        pytest.skip(f"demo's fixed Zenoh ports in use: {busy}")
-    port = free_port()
-    children: list[int] = []
-    env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
-    demo = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "demo", "--no-3d", "--port", str(port)],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        assert demo.stdout is not None
-        url = demo.stdout.readline().strip()  # blocks until the dashboard answers
-        assert url == f"http://127.0.0.1:{port}/"
-        children = _children(demo.pid)
-        assert len(children) == 3
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(x) for x in out.split()]
 
-        def flowing() -> bool:
-            robots = httpx.get(f"{url}api/robots", timeout=2).json()
-            return bool(robots) and robots[0]["received"].get("index", 0) > 200
 
-        wait_until(flowing, 60, 0.5)  # sim -> detector -> dashboard over peer-to-peer Zenoh
-        t0 = time.monotonic()
-        demo.send_signal(signal.SIGTERM)
-        time.sleep(0.2)
-        demo.send_signal(signal.SIGINT)  # a second, impatient signal during the shutdown
-        assert demo.wait(timeout=20) == 0
-        assert time.monotonic() - t0 < 15
-        rest = demo.stdout.read()
-        assert "http" not in rest  # one URL, printed once
-        wait_until(lambda: not any(_alive(c) for c in children), 5)
-    finally:
-        if demo.poll() is None:
-            demo.kill()
-            demo.wait()
-        for pid in children:  # only if the demo failed to stop them itself
+def _quiet_scenario(tmp_path: Path) -> Path:
+    """The shipped free_motion scenario without its collisions: any alert is our push."""
+    text = (ROOT / "sim" / "scenarios" / "free_motion.toml").read_text()
+    text = re.sub(r"\[\[collisions\]\].*?(?=\n\[[a-z])", "", text, flags=re.S)
+    path = tmp_path / "quiet.toml"
+    path.write_text(text.replace('name = "free_motion"', 'name = "quiet"'))
+    return path
+
+
+class Demo:
+    """One `nullguard demo` process (optionally under `timeout -s INT`), its log in a file."""
+
+    def __init__(self, tmp_path: Path, name: str, port: int, *args: str,
+                 timeout_s: float | None = None) -> None:
+        self.log = tmp_path / f"{name}.log"
+        wrap = ["timeout", "-s", "INT", str(timeout_s)] if timeout_s else []
+        self.proc = subprocess.Popen(
+            [*wrap, *CLI, "demo", "--no-3d", "--port", str(port), *args], env=_env(),
+            stdout=subprocess.PIPE, stderr=self.log.open("w"), text=True)
+        self.url = f"http://127.0.0.1:{port}/"
+        self.demo_pid = self.proc.pid
+        self.services: list[int] = []
+
+    def wait_url(self) -> None:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline().strip()  # blocks until the dashboard answers
+        assert line == self.url, f"{line!r}\n{self.text()[-3000:]}"
+        if self.proc.args[0] == "timeout":
+            (self.demo_pid,) = _children(self.proc.pid)
+        self.services = _children(self.demo_pid)
+        assert len(self.services) == 3
+
+    def text(self) -> str:
+        return self.log.read_text()
+
+    def zenoh_ports(self) -> list[int]:
+        """The demo's Zenoh ports: the moved ones it announced, else the defaults."""
+        moved = re.search(r"listen on free ports.*", self.text())
+        if moved is None:
+            return list(SERVICE_PORTS.values())
+        return [int(p) for p in re.findall(r"tcp/127\.0\.0\.1:(\d+)", moved.group(0))[:3]]
+
+    def get(self, path: str) -> object:
+        return httpx.get(self.url + path, timeout=3).json()
+
+    def robots(self) -> list[str]:
+        return [r["id"] for r in self.get("api/robots")]  # type: ignore[union-attr]
+
+    def flowing(self) -> bool:
+        robots = self.get("api/robots")
+        return bool(robots) and robots[0]["received"].get("index", 0) > 200  # type: ignore
+
+    def collisions(self, robot_id: str) -> list[dict]:
+        return [a for a in self.get(f"api/robots/{robot_id}/alerts")  # type: ignore
+                if a["level"] == "collision"]
+
+    def cleanup(self) -> None:
+        for pid in [self.proc.pid, self.demo_pid, *self.services]:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
+        self.proc.wait()
+
+
+def test_two_demos_beside_stale_services_never_share_a_bus_and_leave_nothing(tmp_path):
+    # stale nullguard processes on the default Zenoh ports (or whatever holds them already)
+    stale = [subprocess.Popen([*CLI, "listen", "--zenoh-listen", endpoint(p),
+                               "--zenoh-connect", ""], env=_env(), stderr=subprocess.DEVNULL)
+             for p in SERVICE_PORTS.values()]
+    demos: list[Demo] = []
+    try:
+        wait_until(lambda: not any(port_free(p) for p in SERVICE_PORTS.values()), 30, 0.1)
+        port_a, port_b = free_ports(2)
+        scenario = str(_quiet_scenario(tmp_path))
+        a = Demo(tmp_path, "a", port_a, "--robot-id", "left", "--scenario", scenario,
+                 timeout_s=TIMEOUT_S)
+        b = Demo(tmp_path, "b", port_b, "--robot-id", "right", "--scenario", scenario)
+        demos += [a, b]
+        t_a = time.monotonic()
+        a.wait_url()
+        b.wait_url()
+        for demo in (a, b):  # it said which ports it moved to, and why
+            assert "Zenoh port 7451 is taken by" in demo.text(), demo.text()[-2000:]
+            assert "a Zenoh bus of their own" in demo.text()
+            assert not set(demo.zenoh_ports()) & set(SERVICE_PORTS.values())
+        assert not set(a.zenoh_ports()) & set(b.zenoh_ports())
+        own = holder(SERVICE_PORTS["sim"])
+        if own is not None and own.pid == stale[0].pid:  # ours (not another program's)
+            assert f"stop it with `kill {own.pid}`" in a.text()
+
+        wait_until(lambda: a.flowing() and b.flowing(), 60, 0.5)
+        assert a.robots() == ["left"] and b.robots() == ["right"]
+        assert httpx.get(a.url, timeout=3).status_code == 200  # the page is served
+        r = httpx.post(f"{a.url}api/robots/left/cmd/inject", json=PUSH, timeout=5)
+        assert r.status_code == 200, r.text
+        wait_until(lambda: a.collisions("left"), 20, 0.2)  # the push reached A's detector
+        time.sleep(1.0)
+        assert b.robots() == ["right"] and not b.collisions("right")  # and nothing of B's
+
+        # a third demo on B's dashboard port names B and starts nothing
+        third = subprocess.run([*CLI, "demo", "--no-3d", "--port", str(port_b)], env=_env(),
+                               capture_output=True, text=True, timeout=60)
+        assert third.returncode == 2
+        assert f"of a running `nullguard demo` (pid {b.demo_pid})" in third.stderr, third.stderr
+
+        # A ends by `timeout -s INT`: exit status 124, no process of it left
+        assert a.proc.wait(timeout=TIMEOUT_S + 20 - (time.monotonic() - t_a)) == 124
+        wait_until(lambda: not any(_alive(p) for p in [a.demo_pid, *a.services]), 5, 0.1)
+        assert "http" not in (a.proc.stdout.read() if a.proc.stdout else "")  # one URL
+        for line in ("detector stopped", "sim stopped", "dashboard stopped"):
+            assert line in a.text()  # a clean stop: final counts logged, sessions closed
+
+        # kill -9 of B: within 2 s none of its services is alive and its ports are free
+        ports_b = [port_b, *b.zenoh_ports()]
+        b.proc.kill()
+        t0 = time.monotonic()
+        b.proc.wait()
+        wait_until(lambda: not any(_alive(p) for p in b.services), 2.0, 0.05)
+        wait_until(lambda: all(port_free(p) for p in ports_b), 2.0 - (time.monotonic() - t0),
+                   0.05)
+        for line in ("detector stopped", "sim stopped", "dashboard stopped"):
+            assert line in b.text()  # each stopped as on SIGTERM, not killed
+    finally:
+        for demo in demos:
+            demo.cleanup()
+        for p in stale:
+            p.kill()
+            p.wait()
+
+
+def test_lifeline_pipe_alone_stops_an_orphan(tmp_path):
+    """Without the parent-death signal (as off Linux): the pipe's end stops the child."""
+    flag = tmp_path / "stopped"
+    child = ("import signal, sys, time; from detector.supervision import watch_parent; "
+             f"signal.signal(signal.SIGTERM, lambda *_: open({str(flag)!r}, 'w').close() "
+             "or sys.exit(0)); watch_parent(); print('ready', flush=True); time.sleep(60)")
+    parent = ("import os, subprocess, sys; r, w = os.pipe(); "
+              "env = {**os.environ, 'NULLGUARD_LIFELINE_FD': str(r)}; "
+              f"p = subprocess.Popen([sys.executable, '-c', {child!r}], env=env, "
+              "pass_fds=(r,)); print(p.pid, flush=True); p.wait()")
+    proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True,
+                            cwd=ROOT, env=_env())
+    assert proc.stdout is not None
+    pid = int(proc.stdout.readline())
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.kill()
+        proc.wait()
+        wait_until(lambda: not _alive(pid), 5, 0.05)
+        assert flag.exists()  # it stopped through its SIGTERM handler, not by a kill
+    finally:
+        if _alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_port_holder_is_named(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert not port_free(port)
+        if not Path("/proc/net/tcp").exists():
+            pytest.skip("no /proc: holders are not named on this system")
+        h = holder(port)
+        assert h is not None and h.pid == os.getpid()
+        assert f"pid {os.getpid()}" in describe_holder(port)
+    assert port_free(port)
+    assert holder(port) is None
