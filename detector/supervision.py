@@ -12,11 +12,14 @@ kill of the supervisor all stop the children:
   the service's main thread.
 
 Either way the service stops exactly as when it is asked to (sessions closed, final counts
-logged). If it is still running `ORPHAN_GRACE_S` later, the thread ends the process.
+logged), then exits without the interpreter's teardown. If it is still running
+`ORPHAN_GRACE_S` later, the thread ends the process.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import logging
 import os
 import signal
@@ -52,8 +55,22 @@ def watch_parent() -> None:
     except (ValueError, OSError) as exc:
         log.warning("ignoring %s=%r: %s", LIFELINE_ENV, text, exc)
         return
-    threading.Thread(target=_watch, args=(fd, os.getppid()), name="lifeline",
-                     daemon=True).start()
+    parent = os.getppid()
+    threading.Thread(target=_watch, args=(fd, parent), name="lifeline", daemon=True).start()
+    atexit.register(_exit_fast_if_orphaned, parent)
+
+
+def _exit_fast_if_orphaned(parent_pid: int) -> None:
+    """The last exit handler of an orphan: its service has stopped (sessions closed, counts
+    logged); skip the interpreter's teardown, which alone can take seconds on a loaded
+    machine, so that its ports are free at once. Nobody waits for its exit status."""
+    if os.getppid() == parent_pid:
+        return
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(0)
 
 
 def _watch(fd: int, parent_pid: int) -> None:

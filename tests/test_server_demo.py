@@ -1,8 +1,9 @@
 """`nullguard demo` as a supervisor, on real processes and real Zenoh on loopback.
 
-- Its services stop with it however it ends: `timeout -s INT` (two SIGINTs: to the demo and
-  to its process group) leaves nothing behind, and after `kill -9` of the demo every service
-  is gone within 2 s and its ports are free (`detector.supervision`).
+- Its services stop with it however it ends: `timeout -s INT 20` (two SIGINTs: to the demo
+  and to its process group) leaves nothing behind, SIGTERM then SIGINT is a clean stop, and
+  after `kill -9` of the demo every service is gone within 2 s and its ports are free
+  (`detector.supervision`).
 - Stale nullguard processes holding the default Zenoh ports (7451-7453) do not block a new
   demo, and two demos side by side run on separate buses: each shows only its own robot and
   an injection on one never reaches the other. A demo whose dashboard port is taken by
@@ -115,21 +116,59 @@ class Demo:
         self.proc.wait()
 
 
-def test_two_demos_beside_stale_services_never_share_a_bus_and_leave_nothing(tmp_path):
-    # stale nullguard processes on the default Zenoh ports (or whatever holds them already)
-    stale = [subprocess.Popen([*CLI, "listen", "--zenoh-listen", endpoint(p),
-                               "--zenoh-connect", ""], env=_env(), stderr=subprocess.DEVNULL)
-             for p in SERVICE_PORTS.values()]
-    demos: list[Demo] = []
+def _descendants(pid: int) -> set[int]:
+    found, todo = set(), [pid]
+    while todo:
+        kids = _children(todo.pop())
+        found.update(kids)
+        todo += kids
+    return found
+
+
+def test_demo_under_timeout_leaves_nothing_behind(tmp_path):
+    """`timeout -s INT 20 nullguard demo`, as a user ran it: SIGINT to the demo and to its
+    process group, wherever the demo is by then (on a loaded machine: maybe still starting)."""
+    port = free_ports(1)[0]
+    demo = Demo(tmp_path, "demo", port, timeout_s=TIMEOUT_S)
+    seen: set[int] = set()
     try:
-        wait_until(lambda: not any(port_free(p) for p in SERVICE_PORTS.values()), 30, 0.1)
+        while demo.proc.poll() is None:  # everything it started, until it ends
+            seen |= _descendants(demo.proc.pid)
+            time.sleep(0.2)
+        assert demo.proc.returncode == 124  # ended by timeout's signal, not by an error
+        assert len(seen) >= 1
+        out = demo.proc.stdout.read() if demo.proc.stdout else ""
+        assert out in ("", demo.url + "\n"), out  # at most one URL
+        wait_until(lambda: not any(_alive(p) for p in seen), 5, 0.1)
+        assert all(port_free(p) for p in [port, *demo.zenoh_ports()])
+        if out:  # it had come up: every service stopped cleanly
+            for line in ("detector stopped", "sim stopped", "dashboard stopped"):
+                assert line in demo.text(), demo.text()[-3000:]
+    finally:
+        demo.services = sorted(seen)
+        demo.cleanup()
+
+
+def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
+    stale: dict[int, subprocess.Popen] = {}
+    demos: list[Demo] = []
+
+    def hold_default_ports() -> bool:
+        """Stale nullguard processes on 7451-7453 (a port held by anything else counts)."""
+        for port in SERVICE_PORTS.values():
+            if port_free(port) and (port not in stale or stale[port].poll() is not None):
+                stale[port] = subprocess.Popen(
+                    [*CLI, "listen", "--zenoh-listen", endpoint(port), "--zenoh-connect", ""],
+                    env=_env(), stderr=subprocess.DEVNULL)
+        return not any(port_free(p) for p in SERVICE_PORTS.values())
+
+    try:
+        wait_until(hold_default_ports, 60, 0.2)
         port_a, port_b = free_ports(2)
         scenario = str(_quiet_scenario(tmp_path))
-        a = Demo(tmp_path, "a", port_a, "--robot-id", "left", "--scenario", scenario,
-                 timeout_s=TIMEOUT_S)
+        a = Demo(tmp_path, "a", port_a, "--robot-id", "left", "--scenario", scenario)
         b = Demo(tmp_path, "b", port_b, "--robot-id", "right", "--scenario", scenario)
         demos += [a, b]
-        t_a = time.monotonic()
         a.wait_url()
         b.wait_url()
         for demo in (a, b):  # it said which ports it moved to, and why
@@ -138,7 +177,8 @@ def test_two_demos_beside_stale_services_never_share_a_bus_and_leave_nothing(tmp
             assert not set(demo.zenoh_ports()) & set(SERVICE_PORTS.values())
         assert not set(a.zenoh_ports()) & set(b.zenoh_ports())
         own = holder(SERVICE_PORTS["sim"])
-        if own is not None and own.pid == stale[0].pid:  # ours (not another program's)
+        if own is not None and SERVICE_PORTS["sim"] in stale \
+                and own.pid == stale[SERVICE_PORTS["sim"]].pid:  # ours, not another's
             assert f"stop it with `kill {own.pid}`" in a.text()
 
         wait_until(lambda: a.flowing() and b.flowing(), 60, 0.5)
@@ -146,7 +186,7 @@ def test_two_demos_beside_stale_services_never_share_a_bus_and_leave_nothing(tmp
         assert httpx.get(a.url, timeout=3).status_code == 200  # the page is served
         r = httpx.post(f"{a.url}api/robots/left/cmd/inject", json=PUSH, timeout=5)
         assert r.status_code == 200, r.text
-        wait_until(lambda: a.collisions("left"), 20, 0.2)  # the push reached A's detector
+        wait_until(lambda: a.collisions("left"), 30, 0.2)  # the push reached A's detector
         time.sleep(1.0)
         assert b.robots() == ["right"] and not b.collisions("right")  # and nothing of B's
 
@@ -156,12 +196,17 @@ def test_two_demos_beside_stale_services_never_share_a_bus_and_leave_nothing(tmp
         assert third.returncode == 2
         assert f"of a running `nullguard demo` (pid {b.demo_pid})" in third.stderr, third.stderr
 
-        # A ends by `timeout -s INT`: exit status 124, no process of it left
-        assert a.proc.wait(timeout=TIMEOUT_S + 20 - (time.monotonic() - t_a)) == 124
-        wait_until(lambda: not any(_alive(p) for p in [a.demo_pid, *a.services]), 5, 0.1)
+        # A: SIGTERM, then an impatient SIGINT during the shutdown: a clean stop all the same
+        t0 = time.monotonic()
+        a.proc.send_signal(signal.SIGTERM)
+        time.sleep(0.2)
+        a.proc.send_signal(signal.SIGINT)
+        assert a.proc.wait(timeout=20) == 0
+        assert time.monotonic() - t0 < 15
+        wait_until(lambda: not any(_alive(p) for p in a.services), 5, 0.1)
         assert "http" not in (a.proc.stdout.read() if a.proc.stdout else "")  # one URL
         for line in ("detector stopped", "sim stopped", "dashboard stopped"):
-            assert line in a.text()  # a clean stop: final counts logged, sessions closed
+            assert line in a.text()  # final counts logged, sessions closed
 
         # kill -9 of B: within 2 s none of its services is alive and its ports are free
         ports_b = [port_b, *b.zenoh_ports()]
@@ -176,7 +221,7 @@ def test_two_demos_beside_stale_services_never_share_a_bus_and_leave_nothing(tmp
     finally:
         for demo in demos:
             demo.cleanup()
-        for p in stale:
+        for p in stale.values():
             p.kill()
             p.wait()
 
