@@ -92,6 +92,28 @@ def _listen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _certs(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from .access import Credentials, Policy, router_config
+    from .certs import issue
+
+    out = Path(args.dir)
+    robots = settings_mod.split_endpoints(args.robots)
+    policy = Policy.for_robots(robots)
+    if args.operator is False:
+        policy = Policy(commanders=("dashboard",), robots=policy.robots)
+    names = issue(out, policy, hosts=settings_mod.split_endpoints(args.hosts), days=args.days,
+                  keep_ca_key=args.keep_ca_key)
+    router = router_config(Credentials(out, "router"), [args.router_listen], args.prefix,
+                           Path(args.router_dir) if args.router_dir else None)
+    (out / "router.json5").write_text(json.dumps(router, indent=2) + "\n")
+    print(f"wrote {out}/: ca.pem, policy.json, router.json5 and a certificate + key for "
+          f"{', '.join(names)}")
+    return 0
+
+
 def _format(robot_id: str, msg) -> str:
     from . import wire
 
@@ -113,6 +135,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "index, alert and status (see docs/wire.md).")
     settings_mod.add_arguments(p)
     p.set_defaults(func=_detect)
+
+    p = subparsers.add_parser(
+        "certs", help="make a development CA, certificates and the access policy",
+        description="Write DIR/ca.pem, DIR/policy.json, DIR/router.json5 (a zenohd config with "
+        "a TLS listener and the policy) and DIR/<name>.pem/.key for every identity: dashboard, "
+        "operator, detector, reader, router, robot-<id> per --robots (see detector/access.py, "
+        "docs/wire.md). Keys are 0600 in a 0700 directory.")
+    p.add_argument("dir", help="output directory")
+    p.add_argument("--robots", default="arm0", help="comma-separated robot ids (default arm0)")
+    p.add_argument("--hosts", default="", help="extra host names / addresses every "
+                   "certificate names (e.g. router), besides localhost, 127.0.0.1, ::1")
+    p.add_argument("--operator", action=argparse.BooleanOptionalAction, default=True,
+                   help="an operator identity that may command (scripts)")
+    p.add_argument("--days", type=int, default=30, help="validity [days]")
+    p.add_argument("--keep-ca-key", action="store_true", help="also write ca.key (to issue "
+                   "more certificates later)")
+    p.add_argument("--router-listen", default="tls/0.0.0.0:7447",
+                   help="listen endpoint written into router.json5")
+    p.add_argument("--router-dir", default="", help="where the router finds DIR (e.g. a "
+                   "container's mount point; default: DIR's absolute path)")
+    p.add_argument("--prefix", default="nullguard", help="key-expression prefix of the policy")
+    p.set_defaults(func=_certs)
 
     p = subparsers.add_parser(
         "listen", help="print alerts (and optionally index / status samples)",

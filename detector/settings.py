@@ -27,8 +27,8 @@ SERVICE_PORTS: dict[str, int] = {"sim": 7451, "detector": 7452, "dashboard": 745
 LOOPBACK = "127.0.0.1"
 
 
-def endpoint(port: int, host: str = LOOPBACK) -> str:
-    return f"tcp/{host}:{port}"
+def endpoint(port: int, host: str = LOOPBACK, scheme: str = "tcp") -> str:
+    return f"{scheme}/{host}:{port}"
 
 
 def split_endpoints(text: str | None) -> list[str]:
@@ -56,6 +56,13 @@ class Settings(BaseSettings):
     zenoh_multicast: bool = Field(
         False, description="enable Zenoh multicast scouting (off by default)")
     prefix: str = Field("nullguard", description="key-expression prefix")
+    credentials: Path | None = Field(
+        None, description="directory of Zenoh credentials (ca.pem, policy.json, <identity>"
+        ".pem/.key; `nullguard certs DIR`): mutual TLS and the access policy (detector/access.py"
+        "); unset: plain TCP, no authentication")
+    identity: str | None = Field(
+        None, description="certificate name to use from --credentials (default: sim "
+        "robot-<robot_id>, detect detector, serve dashboard, tools reader)")
 
     # --- robot / simulator -----------------------------------------------------------------
     robot_id: str = Field("arm0", description="robot id: <prefix>/robot/<robot_id>/...")
@@ -110,15 +117,29 @@ class Settings(BaseSettings):
         if self.zenoh_listen is not None:
             return split_endpoints(self.zenoh_listen)
         if self.zenoh_mode == "peer" and service in SERVICE_PORTS:
-            return [endpoint(SERVICE_PORTS[service])]
+            return [endpoint(SERVICE_PORTS[service], scheme=self.link_scheme)]
         return []
 
     def connect_endpoints(self, service: str | None) -> list[str]:
         if self.zenoh_connect is not None:
             return split_endpoints(self.zenoh_connect)
+        scheme = self.link_scheme
         if self.zenoh_mode == "peer":
-            return [endpoint(p) for s, p in SERVICE_PORTS.items() if s != service]
-        return [endpoint(7447)]
+            return [endpoint(p, scheme=scheme) for s, p in SERVICE_PORTS.items() if s != service]
+        return [endpoint(7447, scheme=scheme)]
+
+    @property
+    def link_scheme(self) -> str:
+        """Zenoh link of the default endpoints: `tls` with credentials, else `tcp`."""
+        return "tls" if self.credentials is not None else "tcp"
+
+    def identity_for(self, service: str | None) -> str:
+        """The certificate name this process uses (see `identity`)."""
+        if self.identity:
+            return self.identity
+        if service == "sim":
+            return f"robot-{self.robot_id}"
+        return {"detector": "detector", "dashboard": "dashboard"}.get(service or "", "reader")
 
     def detector_config_dict(self) -> dict[str, Any]:
         """`detector_config` parsed (a JSON object or a JSON file), {} when unset."""

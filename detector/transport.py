@@ -13,6 +13,7 @@ import json
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from .errors import ConfigError
 from .settings import Settings
@@ -97,6 +98,11 @@ def zenoh_config(settings: Settings, service: str | None = None):
         connect = settings.connect_endpoints(service)
     _apply(conf, listen, connect, settings.zenoh_multicast if settings.zenoh_config is None
            or "zenoh_multicast" in settings.model_fields_set else None)
+    if settings.credentials is not None:
+        from .access import Credentials
+
+        Credentials(settings.credentials, settings.identity_for(service)).apply(
+            conf, settings.prefix)
     return conf
 
 
@@ -115,13 +121,16 @@ def _apply(conf, listen: Sequence[str] | None, connect: Sequence[str] | None,
 
 
 def explicit_config(listen: Sequence[str] = (), connect: Sequence[str] = (),
-                    mode: str = "peer"):
-    """A hermetic `zenoh.Config` (tests, benchmarks): given endpoints only, no multicast."""
+                    mode: str = "peer", credentials: Any = None, prefix: str = "nullguard"):
+    """A hermetic `zenoh.Config` (tests, benchmarks): given endpoints only, no multicast;
+    with `credentials` (a `detector.access.Credentials`), its identity and access policy."""
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     _apply(conf, listen, connect, False)
+    if credentials is not None:
+        credentials.apply(conf, prefix)
     return conf
 
 
@@ -140,6 +149,12 @@ def open_session(settings: Settings, service: str | None = None):
     conf = zenoh_config(settings, service)
     log.info("zenoh %s mode, listen %s, connect %s", settings.zenoh_mode,
              settings.listen_endpoints(service) or "-", settings.connect_endpoints(service) or "-")
+    if settings.credentials is None:
+        log.warning("zenoh without credentials: anyone who reaches these endpoints can "
+                    "command and feed this service (see --credentials, `nullguard certs`)")
+    else:
+        log.info("zenoh identity %r (mutual TLS, access policy from %s)",
+                 settings.identity_for(service), settings.credentials)
     try:
         return zenoh.open(conf)
     except Exception as exc:  # e.g. the listen port is taken

@@ -1,0 +1,143 @@
+"""Nobody without an identity can change what the detector does (real processes, real Zenoh).
+
+`nullguard detect` and `nullguard sim serve` run as processes with credentials from
+`nullguard certs` (mutual TLS, the access policy of detector/access.py on each one's
+ingress). From the test process, sessions without credentials, with plain TCP, and with the
+read-only `reader` identity (and a robot's identity on another robot) try to change the
+thresholds, clear a latched collision, inject a push and feed fake `state` for the running
+robot: nothing changes. The `dashboard` identity then does the same and each one works.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+
+from detector import wire
+from detector.access import Credentials, Policy, access_control
+from detector.settings import endpoint
+from detector.transport import Keys, explicit_config
+from tests.test_pipeline_support import REPO, Service, free_port, wait_until
+
+KEYS = Keys("nullguard")
+RID = "arm0"
+PUSH = {"link": "lbr_iiwa_link_3", "point": [0, 0, 0], "force": [0, 120, 0], "duration": 0.3}
+
+
+def test_policy_names_every_role_once():
+    acl = access_control(Policy.for_robots(["arm0", "arm1"]), "ng")
+    ids = [r["id"] for r in acl["rules"]]
+    assert len(ids) == len(set(ids)) and acl["default_permission"] == "deny"
+    by_id = {r["id"]: r for r in acl["rules"]}
+    assert by_id["command"]["key_exprs"] == ["ng/robot/*/cmd/**"]
+    assert by_id["robot 1 puts"]["key_exprs"] == [f"ng/robot/arm1/{t}"
+                                                 for t in ("state", "truth", "audit")]
+    subjects = {s["id"]: s.get("cert_common_names") for s in acl["subjects"]}
+    assert subjects["commanders"] == ["dashboard", "operator"]
+    assert subjects["robot 0"] == ["robot-arm0"] and subjects["anyone"] is None
+
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory):
+    out = tmp_path_factory.mktemp("creds")
+    subprocess.run([sys.executable, "-m", "server.cli", "certs", str(out), "--robots",
+                    "arm0,arm1"], cwd=REPO, check=True, capture_output=True)
+    return out
+
+
+def _session(creds, name: str | None, *ports: int, scheme: str = "tls"):
+    cred = Credentials(creds, name) if name else None
+    return zenoh.open(explicit_config(connect=[endpoint(p, scheme=scheme) for p in ports],
+                                      credentials=cred))
+
+
+def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
+    det_port, sim_port = free_port(), free_port()
+    flags = ["--credentials", str(creds), "--no-zenoh-multicast"]
+    det = Service(["detect", "--zenoh-listen", endpoint(det_port, scheme="tls"),
+                   "--zenoh-connect", "", *flags], tmp_path / "detect.log")
+    sim = Service(["sim", "serve", "--scenario", "free_motion", "--wait-detector", "20",
+                   "--zenoh-listen", endpoint(sim_port, scheme="tls"), "--zenoh-connect",
+                   endpoint(det_port, scheme="tls"), *flags], tmp_path / "sim.log")
+    dash = _session(creds, "dashboard", det_port, sim_port)
+    try:
+        index = dash.declare_subscriber(KEYS.index(RID), zenoh.handlers.RingChannel(20000))
+        alerts = dash.declare_subscriber(KEYS.alert(RID), zenoh.handlers.FifoChannel(1000))
+        truth = dash.declare_subscriber(KEYS.truth(RID), zenoh.handlers.RingChannel(20000))
+
+        def drain(sub, kind):
+            out = []
+            while (s := sub.try_recv()) is not None:
+                out.append(kind.from_json(s.payload.to_bytes()))
+            return out
+
+        def latest_index() -> wire.Index:
+            got = wait_until(lambda: drain(index, wire.Index), 60, what="index samples")
+            return got[-1]
+
+        first = latest_index()
+        score0 = first.threshold.score
+
+        def attack(session) -> None:
+            session.put(KEYS.cmd(RID, "thresholds"), json.dumps({"score": 1e6}))
+            session.put(KEYS.cmd(RID, "clear"), "{}")
+            session.put(KEYS.cmd(RID, "inject"), json.dumps(PUSH))
+            for k in range(50):  # fake samples far ahead of the robot's own seq
+                session.put(KEYS.state(RID), wire.State(
+                    time.time(), 10**9 + k, first_names, [0.0] * 7, [0.0] * 7,
+                    [500.0] * 7).to_json())
+
+        first_names = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
+        # a latched collision to try to clear: the dashboard pushes the arm
+        dash.put(KEYS.cmd(RID, "inject"), json.dumps(PUSH))
+        wait_until(lambda: any(a.level == "collision" and a.edge == "start"
+                               for a in drain(alerts, wire.Alert)), 10, what="collision")
+        wait_until(lambda: drain(index, wire.Index)[-1:] and latest_index().flags.collision,
+                   10, what="the latched collision in the index")
+
+        def injects() -> int:  # pushes the sim accepted (the truth would lag behind them)
+            return sim.log().count("cmd/inject applied")
+
+        attackers = [("no credentials, tls", None, "tls"), ("plain tcp", None, "tcp"),
+                     ("reader", "reader", "tls"), ("another robot", "robot-arm1", "tls"),
+                     ("detector", "detector", "tls")]
+        for what, name, scheme in attackers:
+            s = _session(creds, name, det_port, sim_port, scheme=scheme)
+            try:
+                time.sleep(1.0)  # links up, declarations exchanged
+                attack(s)
+                time.sleep(1.0)
+            finally:
+                s.close()
+            after = drain(index, wire.Index)
+            assert after, f"{what}: the detector stopped publishing"
+            assert all(i.seq < 10**9 for i in after), f"{what}: index from fake state"
+            assert all(i.threshold.score == score0 for i in after), f"{what}: thresholds"
+            assert all(i.flags.collision for i in after), f"{what}: the latch was cleared"
+            assert injects() == 1, f"{what}: a push was injected"
+        assert det.alive() and sim.alive()
+
+        # the dashboard's identity can do all of it
+        dash.put(KEYS.cmd(RID, "thresholds"), json.dumps({"score": 7.5}))
+        dash.put(KEYS.cmd(RID, "clear"), "{}")
+        ends = wait_until(lambda: [a for a in drain(alerts, wire.Alert)
+                                   if a.edge == "end" and a.rule == "clear"], 5,
+                          what="the latch cleared")
+        assert ends[0].level == "collision"
+        wait_until(lambda: any(i.threshold.score == 7.5 and not i.flags.collision
+                               for i in drain(index, wire.Index)), 5, what="new threshold")
+        dash.put(KEYS.cmd(RID, "inject"), json.dumps(PUSH))
+        wait_until(lambda: injects() == 2, 10, what="the push applied")
+        drain(truth, wire.Truth)
+        wait_until(lambda: any(t.collision for t in drain(truth, wire.Truth)), 10,
+                   what="the push in the truth")
+    finally:
+        dash.close()
+        sim.stop()
+        det.stop()
+    assert "without credentials" not in det.log()
