@@ -98,8 +98,68 @@ def _ros2_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _record(args: argparse.Namespace) -> int:
+    from detector.cli import stop_on_signals
+
+    from .record import Recorder
+
+    out = Path(args.out)
+    bag = None if args.no_ros2_bag else out.with_name(out.stem + "_ros2")
+    rec = Recorder(settings_mod.from_args(args), out, bag)
+    with stop_on_signals() as stop:
+        st = rec.run(stop, args.duration, progress=not args.quiet)
+    print(f"wrote {out} ({st.bytes / 1e6:.2f} MB): {st.messages} messages "
+          f"{dict(sorted(st.by_topic.items()))}, {st.joint_states} JointState"
+          + (f"; rosbag2 {bag}" if bag else ""))
+    return 0
+
+
+def _play(args: argparse.Namespace) -> int:
+    from detector.cli import stop_on_signals
+
+    from .play import Player, load_track
+
+    model, _ = model_from_args(args)
+    track = load_track(args.file, model, args.topic, args.effort_sign, args.salvage)
+    player = Player(settings_mod.from_args(args), track, model, args.rate, args.loop)
+    print(f"playing {args.file}: {len(track.stamp)} samples, "
+          f"{track.stamp[-1] - track.stamp[0]:.3f} s, rate {args.rate:g}"
+          + (", looping" if args.loop else ""), flush=True)
+    with stop_on_signals() as stop:
+        n = player.run(stop)
+    print(f"published {n} state samples in {player.passes} pass(es)")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     import os
+
+    p = subparsers.add_parser(
+        "record", help="record one robot's Zenoh traffic to MCAP (+ a rosbag2 bag)",
+        description="Subscribe to <prefix>/robot/<id>/** and write every message to an MCAP "
+        "file (JSON with nullguard's JSON Schemas; state also as sensor_msgs/msg/JointState "
+        "CDR), plus the JointState stream as a rosbag2 directory <out stem>_ros2/.")
+    p.add_argument("--out", required=True, type=Path, help="the .mcap file to write")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--no-ros2-bag", action="store_true", help="do not write <stem>_ros2/")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    settings_mod.add_arguments(p, fields=NETWORK)
+    p.set_defaults(func=_record)
+
+    p = subparsers.add_parser(
+        "play", help="replay a recording as a live robot (state + info, fresh stamps)",
+        description="Publish a nullguard MCAP or a ROS 2 bag / MCAP with JointState as "
+        "<prefix>/robot/<id>/state (stamps shifted to now, spacing kept) and answer info.")
+    p.add_argument("file", type=Path, help="nullguard .mcap, rosbag2 directory or .mcap")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
+    p.add_argument("--loop", action="store_true", help="start over at the end")
+    p.add_argument("--topic", help="JointState topic of a ROS 2 recording")
+    p.add_argument("--effort-sign", type=float, choices=(1.0, -1.0), default=1.0)
+    p.add_argument("--salvage", action="store_true", help="play the readable part of a "
+                   "truncated MCAP")
+    add_model_arguments(p, required=False)
+    settings_mod.add_arguments(p, fields=NETWORK)
+    p.set_defaults(func=_play)
 
     p = subparsers.add_parser(
         "ros2-bridge", help="live ROS 2 JointState (rmw_zenoh) → nullguard state",

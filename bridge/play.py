@@ -1,0 +1,164 @@
+"""`nullguard play`: a recording back onto Zenoh as a live robot (`state` + `info`).
+
+Sources: a nullguard MCAP (`nullguard record`: its `state` channel and its recorded
+`info`), or any ROS 2 bag / MCAP with JointState (`bridge.bag`; the model comes from
+--robot / --urdf and the joints are mapped to it by name).
+
+Fresh stamps: each pass is shifted to start now. The shift is rounded to a multiple of the
+spacing of floats at the stamps' magnitude, so every stamp difference, which is what the
+detector's observer integrates over, stays bit-for-bit the recorded one. `--rate R` plays
+R times as fast while the stamps keep the recorded spacing (so `detect` computes exactly
+what it computed live; stamps then run ahead of or behind the wall clock). `--loop`
+starts over with `seq` from 0, which the detector takes as a restart (observer
+re-initialized, open alerts closed).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from detector import RobotModel, wire
+from detector.errors import InputError, WireError
+from detector.ros2 import JointMap
+from detector.settings import Settings
+from detector.transport import open_session
+
+from .bag import iter_mcap, read_joint_states, storage_of
+from .producer import RobotPublisher
+
+log = logging.getLogger("nullguard.play")
+
+
+@dataclass
+class Track:
+    """What play sends: stamps (T,) [s], seq (T,), joint names and q, dq, tau_m (T, n)."""
+
+    stamp: np.ndarray
+    seq: np.ndarray
+    names: tuple[str, ...]
+    q: np.ndarray
+    dq: np.ndarray
+    tau_m: np.ndarray
+    info: wire.Info | None = None
+
+
+def exact_shift(stamps: np.ndarray, start: float) -> float:
+    """An offset ≈ start − stamps[0] such that stamps + offset is exact in float64: a
+    multiple of the float spacing at twice the largest magnitude involved."""
+    top = 2.0 * max(float(np.max(np.abs(stamps))), abs(start), 1.0)
+    quantum = 2.0 ** (math.frexp(top)[1] - 53)
+    return round((start - float(stamps[0])) / quantum) * quantum
+
+
+def nullguard_track(path: Path, salvage: bool = False) -> Track | None:
+    """The `state` channel of a nullguard recording, None if `path` has none."""
+    stamps, seqs, rows, names, info = [], [], [], None, None
+    for _schema, channel, msg in iter_mcap(path, salvage):
+        topic = channel.metadata.get("topic") if channel.metadata else None
+        if topic == "info" and info is None:
+            try:
+                info = wire.Info.from_json(msg.data)
+            except WireError as exc:
+                log.warning("recorded info is invalid (%s): ignored", exc)
+        if topic != "state":
+            continue
+        try:
+            s = wire.State.from_json(msg.data)
+        except WireError:
+            continue  # invalid on the wire then: the detector dropped it too
+        if names is None:
+            names = tuple(s.name)
+        if tuple(s.name) != names:
+            raise InputError(f"{path}: the state's joint names change at seq {s.seq}")
+        stamps.append(s.stamp)
+        seqs.append(s.seq)
+        rows.append((s.position, s.velocity, s.effort))
+    if names is None:
+        return None
+    a = np.asarray(rows, float)
+    return Track(np.asarray(stamps), np.asarray(seqs, np.int64), names, a[:, 0], a[:, 1],
+                 a[:, 2], info)
+
+
+def load_track(path: str | Path, model: RobotModel | None, topic: str | None = None,
+               effort_sign: float = 1.0, salvage: bool = False) -> Track:
+    path = Path(path)
+    if storage_of(path) == "mcap" and path.is_file():
+        track = nullguard_track(path, salvage)
+        if track is not None:
+            return track
+    if model is None:
+        raise InputError(f"{path} is a ROS 2 recording: give the robot (--robot / --urdf)")
+    js = read_joint_states(path, JointMap(model.joint_names, effort_sign), topic, salvage)
+    return Track(js.t_ns * 1e-9, np.arange(len(js.t_ns)), model.joint_names, js.q, js.dq,
+                 js.tau_m)
+
+
+class Player:
+    """Publishes a Track as robot `settings.robot_id`, paced by the recorded stamps."""
+
+    def __init__(self, settings: Settings, track: Track, model: RobotModel | None = None,
+                 rate: float = 1.0, loop: bool = False, session: Any = None):
+        if not rate > 0:
+            raise InputError(f"--rate must be positive, got {rate!r}")
+        if model is None and track.info is None:
+            raise InputError("no robot model: the recording has no info; give --robot")
+        self.settings, self.track, self.model = settings, track, model
+        self.rate, self.loop = rate, loop
+        self._session = session
+        self.published = 0
+        self.passes = 0
+
+    def run(self, stop: threading.Event) -> int:
+        tr = self.track
+        own = self._session is None
+        session = open_session(self.settings, None) if own else self._session
+        info = tr.info
+        if self.model is not None:
+            from .producer import info_of
+
+            info = info_of(self.model)
+        assert info is not None
+        robot = RobotPublisher(session, self.settings.prefix, self.settings.robot_id,
+                               self.model or _placeholder(info), info=info)
+        rel = tr.stamp - tr.stamp[0]
+        try:
+            while not stop.is_set():
+                shift = exact_shift(tr.stamp, time.time())
+                t0 = time.monotonic()
+                seq = tr.seq if self.passes == 0 else np.arange(len(rel))
+                for k in range(len(rel)):
+                    wait = t0 + rel[k] / self.rate - time.monotonic()
+                    if wait > 0.0005 and stop.wait(wait):
+                        break
+                    robot.publish(tr.stamp[k] + shift, int(seq[k]), tr.q[k], tr.dq[k],
+                                  tr.tau_m[k], tr.names)
+                    self.published += 1
+                self.passes += 1
+                if not self.loop:
+                    break
+                if not stop.is_set():
+                    stop.wait(0.1)  # the next pass starts with a fresh stamp anyway
+        finally:
+            robot.close()
+            if own:
+                session.close()
+        return self.published
+
+
+def _placeholder(info: wire.Info) -> Any:
+    """What RobotPublisher needs of a model when only the recorded info is known."""
+
+    class _Model:
+        name = info.robot
+        joint_names = tuple(info.joint_names)
+
+    return _Model()
