@@ -45,7 +45,7 @@ from .errors import ConfigError, ModelError, NullguardError, WireError
 from .model import RobotModel
 from .robots import PRESETS, robot_spec
 from .settings import Settings
-from .transport import Keys, open_session
+from .transport import Keys, Poller, command_of, open_session, undeclare
 
 log = logging.getLogger("nullguard.detect")
 
@@ -161,31 +161,28 @@ class DetectorService:
         self._state_sub = self.session.declare_subscriber(
             self.keys.state("*"), zenoh.handlers.RingChannel(RING_CAPACITY))
         self._cmd_sub = self.session.declare_subscriber(
-            self.keys.cmd("*", "*"), zenoh.handlers.FifoChannel(256))
+            self.keys.cmd("*", "detector", "*"), zenoh.handlers.FifoChannel(256))
         self._queryable = self.session.declare_queryable(
             self.keys.detector_info("*"), zenoh.handlers.FifoChannel(64))
         self._token = self.session.liveliness().declare_token(self.keys.service("detector"))
-        for target, name in ((self._work, "detect-worker"), (self._control, "detect-control")):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
+        worker = threading.Thread(target=self._work, name="detect-worker", daemon=True)
+        worker.start()
+        control = (Poller(name="detect-control").on(self._cmd_sub, self._on_command)
+                   .on(self._queryable, self._on_query)
+                   .every(self.settings.status_period, self.publish_status))
+        self._threads = [worker, control.start(self._stop)]
         log.info("detector listening on %s", self.keys.state("*"))
         return self
 
     def stop(self) -> None:
         """Undeclare everything, join the threads and close the session (if we opened it)."""
         self._stop.set()
-        for ent in (self._token, self._state_sub, self._cmd_sub, self._queryable):
-            if ent is not None:
-                with contextlib.suppress(Exception):  # already undeclared / session closed
-                    ent.undeclare()
+        undeclare(self._token, self._state_sub, self._cmd_sub, self._queryable)
         for t in self._threads:
             t.join(timeout=5.0)
         with self._lock:
             pubs, self._pubs = list(self._pubs.values()), {}
-        for p in pubs:
-            with contextlib.suppress(Exception):
-                p.undeclare()
+        undeclare(*pubs)
         if self._own_session:
             self.session.close()
         for st in list(self.streams.values()):
@@ -575,40 +572,14 @@ class DetectorService:
                 st.collision = False
                 self._alert(robot_id, st.last_seq, ev, "clear")
 
-    # control thread: commands, queries, status ----------------------------------------------
-    def _control(self) -> None:
-        next_status = time.monotonic() + self.settings.status_period
-        while not self._stop.is_set():
-            busy = False
-            sample = self._cmd_sub.try_recv() if self._cmd_sub is not None else None
-            if sample is not None:
-                busy = True
-                self._on_command(sample)
-            query = self._queryable.try_recv() if self._queryable is not None else None
-            if query is not None:
-                busy = True
-                self._on_query(query)
-            now = time.monotonic()
-            if now >= next_status:
-                next_status = now + self.settings.status_period
-                self.publish_status()
-            if not busy:
-                self._stop.wait(0.01)
-
+    # control thread (a transport.Poller): commands, queries, status -------------------------
     def _on_command(self, sample: Any) -> None:
         try:
-            robot_id, topic = self.keys.parse(sample.key_expr)
-        except ValueError:
+            robot_id, msg = command_of(self.keys, sample)
+        except (WireError, ValueError) as exc:
+            log.warning("bad command on %s: %s", sample.key_expr, exc)
             return
-        verb = topic.removeprefix("cmd/")
-        if verb not in ("thresholds", "clear"):
-            return  # commands for the simulator
-        try:
-            msg = wire.decode_command(verb, sample.payload.to_bytes())
-        except WireError as exc:
-            log.warning("robot %s: bad cmd/%s: %s", robot_id, verb, exc)
-            return
-        self._commands.put((robot_id, msg))
+        self._commands.put((robot_id, msg))  # applied by the worker, between samples
 
     def _on_query(self, query: Any) -> None:
         zenoh = self._zenoh

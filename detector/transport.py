@@ -1,6 +1,7 @@
 """Zenoh sessions from the settings, and the key expressions of the wire protocol.
 
-    <prefix>/robot/<id>/state | truth | index | alert | status | info | info/detector | cmd/<verb>
+    <prefix>/robot/<id>/state | truth | index | alert | status | info | info/detector
+    <prefix>/robot/<id>/cmd/<service>/<verb>      (service: sim or detector)
     <prefix>/robot/<id>/monitor/<detector_id>   (liveliness token)
 
 Zenoh is imported here and in the service modules only; the wire format (detector.wire) does
@@ -9,16 +10,21 @@ not need it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
-from collections.abc import Sequence
+import threading
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from . import wire
 from .errors import ConfigError
 from .settings import Settings
 
 log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class Keys:
@@ -51,8 +57,14 @@ class Keys:
     def detector_info(self, robot_id: str = "*") -> str:
         return self.robot(robot_id, "info/detector")
 
-    def cmd(self, robot_id: str = "*", verb: str = "*") -> str:
-        return self.robot(robot_id, f"cmd/{verb}")
+    def cmd(self, robot_id: str = "*", service: str = "*", verb: str = "*") -> str:
+        """`<prefix>/robot/<id>/cmd/<service>/<verb>`: the commands of one service (sim,
+        detector), so that each subscribes to its own only."""
+        return self.robot(robot_id, f"cmd/{service}/{verb}")
+
+    def command(self, robot_id: str, msg: object) -> str:
+        """The key of a command message (a `detector.wire` command instance or class)."""
+        return self.robot(robot_id, msg.KIND)  # type: ignore[attr-defined]
 
     def monitor(self, robot_id: str = "*", detector_id: str = "*") -> str:
         """Liveliness token of a detector watching a robot (detector.lease)."""
@@ -160,3 +172,86 @@ def open_session(settings: Settings, service: str | None = None):
     except Exception as exc:  # e.g. the listen port is taken
         raise ConfigError(f"cannot open Zenoh session ({exc}); is another nullguard service "
                           "already listening on the same port? see --zenoh-listen") from exc
+
+
+def command_of(keys: Keys, sample: Any) -> tuple[str, wire.Part]:
+    """(robot id, command message) of a sample on `<prefix>/robot/<id>/cmd/<service>/<verb>`;
+    ValueError for a key outside the prefix, WireError for a bad payload."""
+    robot_id, topic = keys.parse(sample.key_expr)
+    return robot_id, wire.decode_command(topic.removeprefix("cmd/"), sample.payload.to_bytes())
+
+
+def undeclare(*entities: Any) -> None:
+    """Undeclare Zenoh subscribers, queryables, publishers and tokens; those already gone
+    (or whose session is closed) are skipped: shutdown must get through all of them."""
+    for ent in entities:
+        if ent is not None:
+            with contextlib.suppress(Exception):
+                ent.undeclare()
+
+
+class Poller:
+    """Drains channel handlers (subscribers, queryables) from one thread of ours and runs
+    periodic jobs there: Zenoh's callbacks never run our code, so our code may call Zenoh.
+
+        Poller().on(sub, handle).on(queryable, answer).every(1.0, publish_status).run(stop)
+
+    Each turn takes up to `drain_max` items per handler, naps `idle_s` when all were empty;
+    a handler's exception is logged and counted (`errors`), never fatal. The loop ends when
+    `stop` is set or a handler is undeclared.
+    """
+
+    def __init__(self, idle_s: float = 0.01, drain_max: int = 64, name: str = "poller"):
+        self.idle_s, self.drain_max, self.name = idle_s, drain_max, name
+        self._sources: list[tuple[Any, Callable[[Any], None]]] = []
+        self._jobs: list[list[Any]] = []  # [period_s, next_due, fn]
+        self.errors = 0
+
+    def on(self, handler: Any, fn: Callable[[Any], None]) -> Poller:
+        self._sources.append((handler, fn))
+        return self
+
+    def every(self, period_s: float, fn: Callable[[], None]) -> Poller:
+        self._jobs.append([period_s, time.monotonic() + period_s, fn])
+        return self
+
+    def poll(self) -> bool | None:
+        """One turn: True if anything was handled, None once a handler is undeclared."""
+        busy = False
+        for handler, fn in self._sources:
+            for _ in range(self.drain_max):
+                try:
+                    item = handler.try_recv()
+                except Exception:  # zenoh.ZError: undeclared while stopping
+                    return None
+                if item is None:
+                    break
+                busy = True
+                self._call(fn, item)
+        now = time.monotonic()
+        for job in self._jobs:
+            if now >= job[1]:
+                job[1] = now + job[0]
+                self._call(job[2])
+        return busy
+
+    def _call(self, fn: Callable[..., None], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception:  # a bug in one handler must not stop the others
+            self.errors += 1
+            log.exception("%s: handler failed", self.name)
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            busy = self.poll()
+            if busy is None:
+                return
+            if not busy:
+                stop.wait(self.idle_s)
+
+    def start(self, stop: threading.Event) -> threading.Thread:
+        """`run(stop)` on a daemon thread named after this poller."""
+        t = threading.Thread(target=self.run, args=(stop,), name=self.name, daemon=True)
+        t.start()
+        return t

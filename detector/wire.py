@@ -312,13 +312,13 @@ class DetectorInfo(Message, frozen=True, kw_only=True):
 
 
 # --------------------------------------------------------------------------------------------
-# commands: <prefix>/robot/<id>/cmd/<verb>
+# commands: <prefix>/robot/<id>/cmd/<service>/<verb>; each service subscribes to its own
 
 
 class Inject(Message, frozen=True, kw_only=True):
     """Apply a collision force to a link of the simulated robot."""
 
-    KIND = "cmd/inject"
+    KIND = "cmd/sim/inject"
     link: Annotated[str, _doc("link name", min_length=1)]
     point: Annotated[Vec3, _doc("application point [m] in the link frame")] = msgspec.field(
         default_factory=lambda: [0.0, 0.0, 0.0])
@@ -330,7 +330,7 @@ class Inject(Message, frozen=True, kw_only=True):
 class Wrench(Message, frozen=True, kw_only=True):
     """Set the end-effector wrench (the deliberate contact)."""
 
-    KIND = "cmd/wrench"
+    KIND = "cmd/sim/wrench"
     wrench: Annotated[Vector, _doc("force [N] then moment [Nm], world-aligned at the "
                                    "end-effector frame origin, ON the robot",
                                    min_length=6, max_length=6)]
@@ -339,14 +339,14 @@ class Wrench(Message, frozen=True, kw_only=True):
 class ErrorLevel(Message, frozen=True, kw_only=True):
     """Set the torque-sensor error level."""
 
-    KIND = "cmd/error"
+    KIND = "cmd/sim/error"
     percent: Annotated[float, _doc("error on τ_ext [% of the sensor range]", ge=0.0)]
 
 
 class Scenario(Message, frozen=True, kw_only=True):
     """Load and play a named scenario."""
 
-    KIND = "cmd/scenario"
+    KIND = "cmd/sim/scenario"
     name: Annotated[str, _doc("scenario name (nullguard sim list)", min_length=1)]
     loop: Annotated[bool, _doc("restart the scenario when it ends")] = True
 
@@ -354,36 +354,42 @@ class Scenario(Message, frozen=True, kw_only=True):
 class Pause(Message, frozen=True, kw_only=True):
     """Pause or resume the simulation (no state is published while paused)."""
 
-    KIND = "cmd/pause"
+    KIND = "cmd/sim/pause"
     paused: Annotated[bool, _doc("true to pause")]
 
 
 class Reset(Message, frozen=True, kw_only=True):
     """Restart the current scenario from t = 0 (seq restarts at 0)."""
 
-    KIND = "cmd/reset"
+    KIND = "cmd/sim/reset"
 
 
 class Thresholds(Threshold, frozen=True, kw_only=True):
     """Change the detector's thresholds for this robot (omitted fields are unchanged)."""
 
-    KIND: ClassVar[str] = "cmd/thresholds"
+    KIND: ClassVar[str] = "cmd/detector/thresholds"
     schema_version: _VERSION = SCHEMA_VERSION  # a Message, with Threshold's fields
 
 
 class Clear(Message, frozen=True, kw_only=True):
     """Release a latched collision alert of this robot; the detector publishes its end."""
 
-    KIND = "cmd/clear"
+    KIND = "cmd/detector/clear"
 
 
 #: top-level messages by kind (the schema files are named after these)
 MESSAGES: dict[str, type[Part]] = {
     c.KIND: c for c in (State, Truth, Index, Alert, Status, Info, DetectorInfo, Inject,
                         Wrench, ErrorLevel, Scenario, Pause, Reset, Thresholds, Clear)}
-#: commands by verb (the last chunk of <prefix>/robot/<id>/cmd/<verb>)
+#: commands by `<service>/<verb>` (the key after <prefix>/robot/<id>/cmd/)
 COMMANDS: dict[str, type[Part]] = {
-    k.split("/", 1)[1]: c for k, c in MESSAGES.items() if k.startswith("cmd/")}
+    k.removeprefix("cmd/"): c for k, c in MESSAGES.items() if k.startswith("cmd/")}
+
+
+def commands_of(service: str) -> dict[str, type[Part]]:
+    """verb → command class of the commands `service` ('sim', 'detector') obeys."""
+    return {k.partition("/")[2]: c for k, c in COMMANDS.items()
+            if k.partition("/")[0] == service}
 
 
 # --------------------------------------------------------------------------------------------
@@ -434,11 +440,11 @@ def encode(msg: Part) -> bytes:
     return _ENCODER.encode(msg)
 
 
-def decode_command(verb: str, payload: bytes | str) -> Message:
-    """The command message for `verb` (inject, wrench, ...), or WireError."""
-    cls = COMMANDS.get(verb)
+def decode_command(name: str, payload: bytes | str) -> Part:
+    """The command `name` (`<service>/<verb>`, e.g. sim/inject), or WireError."""
+    cls = COMMANDS.get(name)
     if cls is None:
-        raise WireError(f"unknown command {verb!r}; commands are {sorted(COMMANDS)}")
+        raise WireError(f"unknown command {name!r}; commands are {sorted(COMMANDS)}")
     return decode(cls, payload)
 
 

@@ -1,8 +1,9 @@
 """REST API under `/api/`: robots, status, alerts, trace windows (JSON / CSV) and controls.
 
 Reads take a robot's lock only to copy; Zenoh queries run in worker threads; control
-endpoints validate their body (422 on violation), check the token and publish exactly one
-`<prefix>/robot/<id>/cmd/<verb>` message to a robot the dashboard has already seen.
+endpoints (one per wire command, made by `_control`) validate their body (422 on
+violation), check the token and publish exactly one `<prefix>/robot/<id>/cmd/<service>/<verb>`
+message to a robot the dashboard has already seen.
 """
 
 from __future__ import annotations
@@ -16,22 +17,27 @@ import time
 from typing import Any
 from xml.etree import ElementTree
 
+import msgspec
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 
 from .buffers import RobotFeed
 from .hub import ZenohHub
 from .schemas import (
-    ClearBody,
+    CONTROL_BODIES,
     CommandAck,
-    ErrorBody,
-    InjectBody,
-    PauseBody,
-    ResetBody,
-    ScenarioBody,
+    DashboardConfig,
+    Detectability,
+    Health,
+    RobotDetail,
+    RobotStatus,
+    RobotSummary,
     SceneBody,
-    ThresholdsBody,
-    WrenchBody,
+    SceneSelection,
+    SceneStats,
+    StreamStats,
+    Traces,
+    WireObject,
     _Body,
 )
 from .security import require_token
@@ -79,7 +85,7 @@ async def ensure_info(hub: ZenohHub, feed: RobotFeed, timeout_s: float = 2.0) ->
 
 
 # -- reads -----------------------------------------------------------------------------------
-@router.get("/health", tags=["meta"])
+@router.get("/health", tags=["meta"], response_model=Health)
 def health(request: Request) -> dict[str, Any]:
     hub = _hub(request)
     robots = hub.robots()
@@ -87,7 +93,7 @@ def health(request: Request) -> dict[str, Any]:
     return {"ok": True, "robots": sorted(robots), "decode_errors": errors}
 
 
-@router.get("/config", tags=["meta"])
+@router.get("/config", tags=["meta"], response_model=DashboardConfig)
 def config(request: Request) -> dict[str, Any]:
     """What the page needs to know: where Viser listens, whether controls need a token."""
     st = request.app.state
@@ -97,12 +103,12 @@ def config(request: Request) -> dict[str, Any]:
             "click_to_push": bool(st.scene is not None and st.scene.click_to_push)}
 
 
-@router.get("/robots", tags=["robots"])
+@router.get("/robots", tags=["robots"], response_model=list[RobotSummary])
 def list_robots(request: Request) -> list[dict[str, Any]]:
     return [_summary(feed) for _, feed in sorted(_hub(request).robots().items())]
 
 
-@router.get("/robots/{robot_id}", tags=["robots"])
+@router.get("/robots/{robot_id}", tags=["robots"], response_model=RobotDetail)
 async def robot_info(request: Request, robot_id: str) -> dict[str, Any]:
     """The robot's `info` (from its queryable) and the detector's configuration."""
     feed = _feed(request, robot_id)
@@ -129,7 +135,7 @@ def urdf_links(path: str) -> list[str]:
             if (name := link.get("name")) is not None and name in moving]
 
 
-@router.get("/robots/{robot_id}/detectability", tags=["robots"])
+@router.get("/robots/{robot_id}/detectability", tags=["robots"], response_model=Detectability)
 async def robot_detectability(request: Request, robot_id: str) -> dict[str, Any]:
     """Per moving link and world axis x, y, z at the newest state: the share of a collision's
     joint torque that survives the null-space projection (`fractions`, 0..1), the null-space
@@ -141,7 +147,7 @@ async def robot_detectability(request: Request, robot_id: str) -> dict[str, Any]
     return out
 
 
-@router.get("/robots/{robot_id}/status", tags=["robots"])
+@router.get("/robots/{robot_id}/status", tags=["robots"], response_model=RobotStatus)
 def robot_status(request: Request, robot_id: str) -> dict[str, Any]:
     """Detector health (its `status` message) and the newest index flags and thresholds."""
     feed = _feed(request, robot_id)
@@ -155,7 +161,7 @@ def robot_status(request: Request, robot_id: str) -> dict[str, Any]:
                 "received": dict(feed.received)}
 
 
-@router.get("/robots/{robot_id}/alerts", tags=["robots"])
+@router.get("/robots/{robot_id}/alerts", tags=["robots"], response_model=list[WireObject])
 def robot_alerts(request: Request, robot_id: str,
                  after: int = Query(0, ge=0, description="only alerts with ordinal > after"),
                  limit: int = Query(200, ge=1, le=2000)) -> list[dict[str, Any]]:
@@ -175,7 +181,7 @@ def _window(feed: RobotFeed, seconds: float, max_points: int) -> tuple[list[str]
     return columns, rows
 
 
-@router.get("/robots/{robot_id}/traces", tags=["robots"])
+@router.get("/robots/{robot_id}/traces", tags=["robots"], response_model=Traces)
 def robot_traces(request: Request, robot_id: str,
                  seconds: float = Query(10.0, gt=0, le=600),
                  max_points: int = Query(20_000, ge=2, le=600_000)) -> dict[str, Any]:
@@ -198,12 +204,12 @@ def robot_traces_csv(request: Request, robot_id: str,
         "Content-Disposition": f'attachment; filename="nullguard_{robot_id}_traces.csv"'})
 
 
-@router.get("/stream/stats", tags=["meta"])
+@router.get("/stream/stats", tags=["meta"], response_model=StreamStats)
 def stream_stats(request: Request) -> dict[str, Any]:
     return request.app.state.broadcaster.stats()
 
 
-@router.get("/scene", tags=["meta"])
+@router.get("/scene", tags=["meta"], response_model=SceneStats)
 def scene_stats(request: Request) -> dict[str, Any]:
     """What the 3D view shows and how much its redraws cost."""
     scene = request.app.state.scene
@@ -214,7 +220,7 @@ def scene_stats(request: Request) -> dict[str, Any]:
             "update_ms_mean": round(1e3 * scene.update_seconds / max(scene.frames, 1), 3)}
 
 
-@router.put("/scene", tags=["meta"])
+@router.put("/scene", tags=["meta"], response_model=SceneSelection)
 def select_scene_robot(request: Request, body: SceneBody) -> dict[str, Any]:
     """Show this robot in the 3D view."""
     _feed(request, body.robot)
@@ -225,54 +231,34 @@ def select_scene_robot(request: Request, body: SceneBody) -> dict[str, Any]:
     return {"robot": body.robot}
 
 
-# -- controls --------------------------------------------------------------------------------
-def _send(request: Request, robot_id: str, verb: str, body: _Body) -> CommandAck:
+# -- controls: one endpoint per wire command, all made the same way -------------------------
+def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
     _feed(request, robot_id)
-    command = body.to_command()
-    key = _hub(request).publish_command(robot_id, verb, command)
-    return CommandAck(key=key, command=command)
+    command = body.to_wire()
+    key = _hub(request).publish_command(robot_id, command)
+    return CommandAck(key=key, command=msgspec.to_builtins(command))
 
 
-@controls.post("/inject", response_model=CommandAck)
-def inject(request: Request, robot_id: str, body: InjectBody) -> CommandAck:
-    """Simulate a body collision (force = magnitude · direction / |direction|)."""
-    return _send(request, robot_id, "inject", body)
+def _control(body_cls: type[_Body]) -> None:
+    """POST /api/robots/{robot_id}/cmd/<verb> for the wire command `body_cls.COMMAND`; a body
+    without required fields may be omitted."""
+    verb = body_cls.COMMAND.KIND.rpartition("/")[2]  # type: ignore[attr-defined]
+    optional = not any(f.is_required() for f in body_cls.model_fields.values())
+
+    def endpoint(request: Request, robot_id: str, body: Any = None) -> CommandAck:
+        return _send(request, robot_id, body if body is not None else body_cls())
+
+    endpoint.__annotations__ = {"request": Request, "robot_id": str,
+                                "body": (body_cls | None) if optional else body_cls,
+                                "return": CommandAck}
+    if not optional:
+        endpoint.__defaults__ = ()
+        endpoint.__kwdefaults__ = None
+    endpoint.__name__ = verb
+    controls.post(f"/{verb}", response_model=CommandAck, description=(
+        f"{body_cls.__doc__}\n\nPublishes `<prefix>/robot/<id>/{body_cls.COMMAND.KIND}` "
+        "(docs/wire.md)."))(endpoint)
 
 
-@controls.post("/wrench", response_model=CommandAck)
-def wrench(request: Request, robot_id: str, body: WrenchBody) -> CommandAck:
-    """Set the end-effector task wrench."""
-    return _send(request, robot_id, "wrench", body)
-
-
-@controls.post("/error", response_model=CommandAck)
-def error_level(request: Request, robot_id: str, body: ErrorBody) -> CommandAck:
-    """Set the torque-sensor error level [% of range]."""
-    return _send(request, robot_id, "error", body)
-
-
-@controls.post("/scenario", response_model=CommandAck)
-def scenario(request: Request, robot_id: str, body: ScenarioBody) -> CommandAck:
-    return _send(request, robot_id, "scenario", body)
-
-
-@controls.post("/pause", response_model=CommandAck)
-def pause(request: Request, robot_id: str, body: PauseBody) -> CommandAck:
-    return _send(request, robot_id, "pause", body)
-
-
-@controls.post("/reset", response_model=CommandAck)
-def reset(request: Request, robot_id: str, body: ResetBody | None = None) -> CommandAck:
-    return _send(request, robot_id, "reset", body or ResetBody())
-
-
-@controls.post("/thresholds", response_model=CommandAck)
-def thresholds(request: Request, robot_id: str, body: ThresholdsBody) -> CommandAck:
-    """Set the detector's thresholds [Nm] (the detector listens to this robot's cmd/)."""
-    return _send(request, robot_id, "thresholds", body)
-
-
-@controls.post("/clear", response_model=CommandAck)
-def clear(request: Request, robot_id: str, body: ClearBody | None = None) -> CommandAck:
-    """Release a latched collision alert (the detector then publishes its end)."""
-    return _send(request, robot_id, "clear", body or ClearBody())
+for _body in CONTROL_BODIES:
+    _control(_body)

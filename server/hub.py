@@ -1,4 +1,4 @@
-"""The dashboard's Zenoh side: subscribe to every robot's telemetry, query `info`, publish `cmd/*`.
+"""The dashboard's Zenoh side: subscribe to every robot's telemetry, query `info`, publish commands.
 
 Samples arrive in channel handlers; one ingest thread of ours drains them in batches, decodes
 JSON and copies into the robot's `RobotFeed` under its lock. It never calls Zenoh and never
@@ -8,19 +8,17 @@ threads.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import re
 import threading
 from collections.abc import Callable
 from typing import Any
 
-import msgspec
 import zenoh
 
 from detector import wire
 from detector.errors import WireError
-from detector.transport import Keys
+from detector.transport import Keys, Poller, undeclare
 
 from .buffers import DEFAULT_CAPACITY, RobotFeed
 
@@ -28,9 +26,6 @@ log = logging.getLogger(__name__)
 
 #: topics the dashboard listens to, per robot
 TOPICS = ("state", "truth", "index", "alert", "status")
-#: the only command verbs the dashboard publishes (`<prefix>/robot/<id>/cmd/<verb>`)
-COMMAND_VERBS = ("inject", "wrench", "error", "scenario", "pause", "reset", "thresholds",
-                 "clear")
 #: a robot id is one key-expression chunk: no '/', no wildcards, no '$'
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
@@ -59,55 +54,37 @@ class ZenohHub:
         self._subscribers: list[Any] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self.decode_errors = 0
+        self._poller: Poller | None = None
+        self._decode_errors = 0
         self.on_new_robot: Callable[[str], None] | None = None
         self.on_alert: Callable[[str], None] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
-        handlers = []
+        # One ingest thread of ours drains every topic's channel in turn, then naps POLL_S
+        # when all were empty: one wake-up handles many samples (many robots at 1 kHz), where
+        # a Zenoh callback per sample would take the GIL from a Zenoh thread each time.
+        self._poller = Poller(idle_s=POLL_S, drain_max=DRAIN_MAX, name="dashboard-ingest")
         for topic in TOPICS:
             sub = self.session.declare_subscriber(self.keys.robot("*", topic),
                                                   zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
             self._subscribers.append(sub)
-            handlers.append((sub, self._make_handler(topic)))
+            self._poller.on(sub, self._make_handler(topic))
         self._stop.clear()
-        self._thread = threading.Thread(target=self._ingest, args=(handlers,),
-                                        name="dashboard-ingest", daemon=True)
-        self._thread.start()
+        self._thread = self._poller.start(self._stop)
         log.info("subscribed to %s/robot/*/{%s}", self.prefix, ",".join(TOPICS))
 
-    def _ingest(self, handlers: list[tuple[Any, Callable[[zenoh.Sample], None]]]) -> None:
-        """Our own thread drains every topic's channel in turn, then naps POLL_S when all
-        were empty: one wake-up handles many samples (many robots at 1 kHz), where a Zenoh
-        callback per sample would take the GIL from a Zenoh thread each time."""
-        while not self._stop.is_set():
-            busy = False
-            for sub, handle in handlers:
-                for _ in range(DRAIN_MAX):
-                    try:
-                        sample = sub.try_recv()
-                    except zenoh.ZError:  # undeclared while stopping
-                        return
-                    if sample is None:
-                        break
-                    busy = True
-                    try:
-                        handle(sample)
-                    except Exception:  # a bug must not stop the dashboard's ingestion
-                        self.decode_errors += 1
-                        log.exception("dropping a sample on %s", sample.key_expr)
-            if not busy:
-                self._stop.wait(POLL_S)
+    @property
+    def decode_errors(self) -> int:
+        """Samples dropped: undecodable, or a handler's unexpected error."""
+        return self._decode_errors + (self._poller.errors if self._poller else 0)
 
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
             self._thread = None
-        for sub in self._subscribers:
-            with contextlib.suppress(zenoh.ZError):  # session already closed
-                sub.undeclare()
+        undeclare(*self._subscribers)
         self._subscribers.clear()
 
     # -- robots ------------------------------------------------------------------------------
@@ -148,7 +125,7 @@ class ZenohHub:
                 feed = self._feed_for(robot_id)
                 getattr(feed, f"on_{topic}")(msg)
             except (WireError, ValueError, TypeError, KeyError) as exc:
-                self.decode_errors += 1
+                self._decode_errors += 1
                 log.debug("dropping %s: %s", key, exc)
                 return
             if topic == "alert" and self.on_alert is not None:
@@ -171,16 +148,13 @@ class ZenohHub:
                 log.warning("bad info reply on %s: %s", key, exc)
         return None
 
-    def publish_command(self, robot_id: str, verb: str, body: dict[str, Any]) -> str:
-        """Encode one command with detector.wire and publish it; returns its key expression."""
-        if verb not in COMMAND_VERBS:
-            raise ValueError(f"unknown command verb {verb!r}")
+    def publish_command(self, robot_id: str, msg: wire.Part) -> str:
+        """Publish one command message (a `detector.wire` command, e.g. `wire.Inject`) on
+        `<prefix>/robot/<id>/cmd/<service>/<verb>`; returns that key expression."""
+        if type(msg) not in wire.COMMANDS.values():
+            raise ValueError(f"{type(msg).__name__} is not a command")
         if not ROBOT_ID.match(robot_id):
             raise ValueError(f"bad robot id {robot_id!r}")
-        try:
-            payload = wire.encode(msgspec.convert(body, wire.COMMANDS[verb]))
-        except msgspec.ValidationError as exc:
-            raise WireError(f"cmd/{verb}: {exc}") from exc
-        key = self.keys.cmd(robot_id, verb)
-        self.session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        key = self.keys.command(robot_id, msg)
+        self.session.put(key, wire.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON)
         return key

@@ -25,6 +25,7 @@ import viser
 import yourdfpy
 from viser.extras import ViserUrdf
 
+from detector import wire
 from detector.errors import ModelError
 from detector.robots import PRESETS, robot_spec
 
@@ -217,9 +218,8 @@ class ArmScene:
         direction = np.asarray(event.ray_direction, dtype=float)
         direction /= max(np.linalg.norm(direction), 1e-9)
         force = (CLICK_FORCE_N * direction).tolist()
-        key = self.hub.publish_command(robot_id, "inject", {
-            "link": link, "point": [0.0, 0.0, 0.0], "force": force,
-            "duration": CLICK_DURATION_S, "shape": "rect"})
+        key = self.hub.publish_command(robot_id, wire.Inject(
+            link=link, force=force, duration=CLICK_DURATION_S))
         event.client.add_notification("Push injected", f"{CLICK_FORCE_N:.0f} N on {link} "
                                       f"({key})", auto_close_seconds=2.0)
 

@@ -1,15 +1,19 @@
-"""Request bodies of the control endpoints, with physical bounds (violations give a 422).
+"""The REST API's bodies and responses.
 
-Each body converts itself to the `cmd/<verb>` wire message of docs/contracts.md with
-`to_command()`, so the JSON on Zenoh has exactly the agreed fields.
+Control bodies carry the dashboard's physical bounds (violations give a 422) and build their
+wire command (`COMMAND`, a `detector.wire` struct) with `to_wire()`: what goes on Zenoh is
+that struct, encoded by detector.wire. Responses are pydantic models (OpenAPI documents
+them); a wire message inside a response is its JSON object (docs/wire.md).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from detector import wire
 
 #: largest collision force the dashboard will ask the simulator for [N]
 MAX_FORCE_N = 500.0
@@ -27,14 +31,18 @@ Link = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.
 
 class _Body(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    #: the wire command this body builds (its verb is the endpoint's path)
+    COMMAND: ClassVar[type[wire.Part]]
 
-    def to_command(self) -> dict[str, Any]:
-        return self.model_dump()
+    def to_wire(self) -> wire.Part:
+        return self.COMMAND(**self.model_dump(exclude_none=True))
 
 
 class InjectBody(_Body):
     """A simulated body collision: `magnitude` newtons along `direction` (world frame) on
     `link` at `point` (link frame), for `duration` seconds with the given time profile."""
+
+    COMMAND = wire.Inject
 
     link: Link = Field(examples=["lbr_iiwa_link_3"])
     point: Vec3 = Field(default=[0.0, 0.0, 0.0], description="contact point, link frame [m]")
@@ -59,14 +67,16 @@ class InjectBody(_Body):
             raise ValueError("direction must be a non-zero vector")
         return [x / norm for x in v]
 
-    def to_command(self) -> dict[str, Any]:
-        return {"link": self.link, "point": list(self.point),
-                "force": [self.magnitude * x for x in self.direction],
-                "duration": self.duration, "shape": self.shape}
+    def to_wire(self) -> wire.Inject:
+        return wire.Inject(link=self.link, point=list(self.point),
+                           force=[self.magnitude * x for x in self.direction],
+                           duration=self.duration, shape=self.shape)
 
 
 class WrenchBody(_Body):
     """Task wrench on the end-effector: force [N] then moment [Nm], world-aligned."""
+
+    COMMAND = wire.Wrench
 
     wrench: list[Finite] = Field(min_length=6, max_length=6, examples=[[0, 0, -20, 0, 0, 0]])
 
@@ -83,45 +93,63 @@ class WrenchBody(_Body):
 class ErrorBody(_Body):
     """Torque-sensor error level, in percent of the sensor's range."""
 
+    COMMAND = wire.ErrorLevel
+
     percent: Finite = Field(ge=0.0, le=100.0)
 
 
 class ScenarioBody(_Body):
+    """Load and play a scenario (`nullguard sim list`)."""
+
+    COMMAND = wire.Scenario
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$",
                       examples=["paper"])
     loop: bool = False
 
 
 class PauseBody(_Body):
+    """Pause or resume the simulation."""
+
+    COMMAND = wire.Pause
     paused: bool
 
 
 class ResetBody(_Body):
-    pass
+    """Restart the scenario at t = 0."""
+
+    COMMAND = wire.Reset
 
 
 Positive = Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]
 
 
 class ThresholdsBody(_Body):
-    """Detector thresholds [Nm]: on the score, per row of N, per joint of the residual."""
+    """Detector thresholds: on the score, per row of N [Nm], per joint of the residual [Nm],
+    on the sequential statistic (omitted: unchanged; one value applies to every joint)."""
+
+    COMMAND = wire.Thresholds
 
     score: Positive | None = None
     rows: list[Positive] | None = Field(default=None, min_length=1, max_length=16)
     residual: list[Positive] | None = Field(default=None, min_length=1, max_length=16)
+    sequential: Positive | None = None
 
     @model_validator(mode="after")
     def _something_set(self) -> ThresholdsBody:
-        if self.score is None and self.rows is None and self.residual is None:
-            raise ValueError("give at least one of 'score', 'rows', 'residual'")
+        if all(v is None for v in self.model_dump().values()):
+            raise ValueError("give at least one of 'score', 'rows', 'residual', 'sequential'")
         return self
-
-    def to_command(self) -> dict[str, Any]:
-        return self.model_dump(exclude_none=True)
 
 
 class ClearBody(_Body):
-    pass
+    """Release a latched collision (the detector then publishes its end)."""
+
+    COMMAND = wire.Clear
+
+
+#: every control endpoint's body, one per wire command the dashboard sends
+CONTROL_BODIES: tuple[type[_Body], ...] = (InjectBody, WrenchBody, ErrorBody, ScenarioBody,
+                                           PauseBody, ResetBody, ThresholdsBody, ClearBody)
 
 
 class SceneBody(_Body):
@@ -131,5 +159,97 @@ class SceneBody(_Body):
 class CommandAck(BaseModel):
     """What a control endpoint returns: where the command went and what it said."""
 
-    key: str
-    command: dict[str, Any]
+    key: str = Field(description="<prefix>/robot/<id>/cmd/<service>/<verb>")
+    command: dict[str, Any] = Field(description="the wire command as sent (docs/wire.md)")
+
+
+# -- responses of the reads ------------------------------------------------------------------
+WireObject = dict[str, Any]  # a detector.wire message as its JSON object
+
+
+class Health(BaseModel):
+    ok: bool
+    robots: list[str]
+    decode_errors: int = Field(description="samples dropped as undecodable")
+
+
+class DashboardConfig(BaseModel):
+    prefix: str
+    viser_port: int | None = Field(description="port of the 3D view (null: disabled)")
+    auth_required: bool
+    stream_rate_hz: float
+    scene_robot: str | None
+    click_to_push: bool
+
+
+class RobotSummary(BaseModel):
+    id: str
+    joint_names: list[str]
+    seconds_since_last_sample: float | None
+    received: dict[str, int] = Field(description="messages received per topic")
+    alerts: int
+    has_info: bool
+
+
+class RobotDetail(RobotSummary):
+    info: WireObject | None = Field(description="the robot's `info` message")
+    detector: WireObject | None = Field(description="the detector's `detector_info` message")
+    links: list[str] = Field(description="links moved by a joint (where pushes can go)")
+
+
+class RobotStatus(BaseModel):
+    id: str
+    detector: WireObject | None = Field(description="the detector's newest `status` message")
+    stamp: float | None
+    score: float | None
+    threshold: WireObject | None
+    flags: WireObject | None
+    latency: WireObject | None
+    active_alert: WireObject | None
+    collision_truth: WireObject | None
+    received: dict[str, int]
+
+
+class Traces(BaseModel):
+    robot: str
+    columns: list[str]
+    rows: list[list[float | None]]
+
+
+class SceneStats(BaseModel):
+    enabled: bool
+    robot: str | None = None
+    frames: int | None = None
+    viewers: int | None = None
+    update_ms_mean: float | None = None
+
+
+class SceneSelection(BaseModel):
+    robot: str
+
+
+class Detectability(BaseModel):
+    """Per moving link and world axis x, y, z at the newest state (detector.detectability_map):
+    the share of a collision's joint torque that survives the null-space projection."""
+
+    links: list[str]
+    point: list[float] = Field(description="contact point in each link's frame [m]")
+    axes: list[str]
+    fractions: list[list[float]] = Field(description="per link, per axis: 0..1")
+    gains_nm_per_n: list[list[float]] = Field(description="null-space signal per newton")
+    best_directions: list[list[float]] = Field(description="most visible unit direction")
+    best_gains_nm_per_n: list[float]
+    null_dim: int
+    task_dims: str | list[int] | None
+    stamp: float | None = Field(description="stamp of the state it was computed at [s]")
+    link_origins_world: list[list[float]] = Field(description="link origins, world [m]")
+
+
+class StreamStats(BaseModel):
+    clients: int
+    rate_hz: float
+    ticks: int
+    tick_ms_mean: float
+    frames_sent: int
+    frames_skipped: int
+    alerts_sent: int

@@ -1,8 +1,9 @@
 """`nullguard sim serve`: the live simulator as a Zenoh service (thin adapter on `LiveSim`).
 
 Publishes `state` and `truth` for every 1 kHz step (from the LiveSim loop thread, which is
-not a Zenoh callback), serves the `info` queryable and maps `cmd/*` onto the simulator. The
-queryable and the command subscriber use channel handlers read by our own thread.
+not a Zenoh callback), serves the `info` queryable and maps its commands (`cmd/sim/*`) onto the
+simulator. The queryable and the command subscriber use channel handlers read by our own
+thread (`transport.Poller`).
 
 Stamps: `stamp = epoch + t`, with `epoch` the wall clock at the first step and `t` LiveSim's
 stamp, which keeps to the wall clock by itself (sim.live: one clock policy): consecutive
@@ -25,11 +26,10 @@ import numpy as np
 from detector import wire
 from detector.errors import NullguardError, WireError
 from detector.settings import Settings, add_arguments, from_args
-from detector.transport import Keys, alive, open_session
+from detector.transport import Keys, Poller, alive, command_of, open_session, undeclare
 
 log = logging.getLogger("nullguard.sim.serve")
 
-SIM_VERBS = ("inject", "wrench", "error", "scenario", "pause", "reset")
 
 
 def _scenario(settings: Settings):
@@ -49,6 +49,17 @@ def _scenario(settings: Settings):
                      "locked_joints": list(settings.locked_joint_tuple())}
         sc = sc.with_changes(robot=robot)
     return sc
+
+
+#: what each of the simulator's commands (`wire.commands_of("sim")`) does to the LiveSim
+SIM_COMMANDS: dict[type, Any] = {
+    wire.Inject: lambda live, m: live.inject(m.link, m.point, m.force, m.duration, m.shape),
+    wire.Wrench: lambda live, m: live.set_wrench(m.wrench),
+    wire.ErrorLevel: lambda live, m: live.set_error(m.percent),
+    wire.Scenario: lambda live, m: live.load(m.name, m.loop),
+    wire.Pause: lambda live, m: live.pause(m.paused),
+    wire.Reset: lambda live, m: live.reset(),
+}
 
 
 class SimServer:
@@ -98,60 +109,28 @@ class SimServer:
                          effort=list(d["effort"]), urdf=d["urdf"], ee_frame=d["ee_frame"],
                          locked_joints=tuple(d["locked_joints"]))
 
-    def _serve_requests(self, stop: threading.Event) -> None:
-        zenoh = self._zenoh
-        info_key = self.keys.info(self.robot_id)
-        last_stats = time.monotonic()
-        while not stop.is_set():
-            busy = False
-            query = self._queryable.try_recv()
-            if query is not None:
-                busy = True
-                try:
-                    query.reply(info_key, wire.encode(self._info()),
-                                encoding=zenoh.Encoding.APPLICATION_JSON)
-                finally:
-                    query.drop()
-            sample = self._cmd_sub.try_recv()
-            if sample is not None:
-                busy = True
-                self._on_command(sample)
-            if time.monotonic() - last_stats > 10.0:
-                last_stats = time.monotonic()
-                st = self.live.stats()
-                log.info("sim: %d steps, late %d, overruns %d, lag resets %d, step p99 %.2f ms, "
-                         "loops %d", st.steps, st.late, st.overruns, st.lag_resets,
-                         st.step_p99_s * 1e3, st.loops)
-            if not busy:
-                stop.wait(0.01)
+    def _answer_info(self, query: Any) -> None:
+        try:
+            query.reply(self.keys.info(self.robot_id), wire.encode(self._info()),
+                        encoding=self._zenoh.Encoding.APPLICATION_JSON)
+        finally:
+            query.drop()
+
+    def _log_stats(self) -> None:
+        st = self.live.stats()
+        log.info("sim: %d steps, late %d, overruns %d, lag resets %d, step p99 %.2f ms, "
+                 "loops %d", st.steps, st.late, st.overruns, st.lag_resets,
+                 st.step_p99_s * 1e3, st.loops)
 
     def _on_command(self, sample: Any) -> None:
-        _rid, topic = self.keys.parse(sample.key_expr)
-        verb = topic.removeprefix("cmd/")
-        if verb not in SIM_VERBS:
-            return  # the detector's (thresholds, clear)
+        name = str(sample.key_expr).rpartition("/cmd/")[2]
         try:
-            msg = wire.decode_command(verb, sample.payload.to_bytes())
-            self._apply(msg)
-        except (WireError, NullguardError, ValueError) as exc:
-            log.warning("cmd/%s rejected: %s", verb, exc)
+            _rid, msg = command_of(self.keys, sample)
+            SIM_COMMANDS[type(msg)](self.live, msg)
+        except (WireError, NullguardError, ValueError, KeyError) as exc:
+            log.warning("cmd/%s rejected: %s", name, exc)
             return
-        log.info("cmd/%s applied", verb)
-
-    def _apply(self, msg: wire.Part) -> None:
-        live = self.live
-        if isinstance(msg, wire.Inject):
-            live.inject(msg.link, msg.point, msg.force, msg.duration, msg.shape)
-        elif isinstance(msg, wire.Wrench):
-            live.set_wrench(msg.wrench)
-        elif isinstance(msg, wire.ErrorLevel):
-            live.set_error(msg.percent)
-        elif isinstance(msg, wire.Scenario):
-            live.load(msg.name, msg.loop)
-        elif isinstance(msg, wire.Pause):
-            live.pause(msg.paused)
-        elif isinstance(msg, wire.Reset):
-            live.reset()
+        log.info("cmd/%s applied", name)
 
     # lifecycle ------------------------------------------------------------------------------
     def run(self, stop: threading.Event, wait_detector: float = 0.0,
@@ -167,12 +146,12 @@ class SimServer:
             congestion_control=zenoh.CongestionControl.DROP)
         self._queryable = session.declare_queryable(self.keys.info(rid),
                                                     zenoh.handlers.FifoChannel(64))
-        self._cmd_sub = session.declare_subscriber(self.keys.cmd(rid, "*"),
+        self._cmd_sub = session.declare_subscriber(self.keys.cmd(rid, "sim", "*"),
                                                    zenoh.handlers.FifoChannel(256))
         token = session.liveliness().declare_token(self.keys.service(f"sim/{rid}"))
-        requests = threading.Thread(target=self._serve_requests, args=(stop,),
-                                    name="sim-requests", daemon=True)
-        requests.start()
+        requests = (Poller(name="sim-requests").on(self._queryable, self._answer_info)
+                    .on(self._cmd_sub, self._on_command).every(10.0, self._log_stats)
+                    .start(stop))
         try:
             if wait_detector > 0:
                 deadline = time.monotonic() + wait_detector
@@ -190,12 +169,7 @@ class SimServer:
         finally:
             stop.set()
             requests.join(5)
-            for ent in (token, self._cmd_sub, self._queryable, self._state_pub,
-                        self._truth_pub):
-                try:
-                    ent.undeclare()
-                except Exception:
-                    log.debug("undeclare failed", exc_info=True)
+            undeclare(token, self._cmd_sub, self._queryable, self._state_pub, self._truth_pub)
             session.close()
             self.live.close()
             st = self.live.stats()

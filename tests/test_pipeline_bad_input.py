@@ -224,8 +224,8 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
 
     # commands and the detector's own queryable: thresholds change at once, info/detector
     # reports them
-    session.put(KEYS.cmd("good", "thresholds"), b'{"score": 7.5, "rows": [0.3]}')
-    session.put(KEYS.cmd("good", "thresholds"), b'{"score": "high"}')  # rejected, logged
+    session.put(KEYS.cmd("good", "detector", "thresholds"), b'{"score": 7.5, "rows": [0.3]}')
+    session.put(KEYS.cmd("good", "detector", "thresholds"), b'{"score": "high"}')  # rejected, logged
     q_end = traj.q[-1]
     rest = wire.State(0.0, 0, traj.names, q_end.tolist(), [0.0] * iiwa.n,
                       iiwa.gravity(q_end).tolist())

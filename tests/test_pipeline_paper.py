@@ -94,13 +94,13 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
     # a command through Zenoh, mapped onto the live simulator: one more collision, at ~2 s
     wait_until(lambda: collect() or max(states, default=0) >= 2000, 60, 0.05,
                what="2 s of the scenario")
-    session.put(KEYS.cmd("arm0", "inject"), wire.encode(wire.Inject(
+    session.put(KEYS.command("arm0", wire.Inject), wire.encode(wire.Inject(
         link="lbr_iiwa_link_4", force=[0.0, 80.0, 0.0], duration=0.2)))
-    session.put(KEYS.cmd("arm0", "inject"), b'{"link": "no_such_link", "point": [0, 0, 0], '
+    session.put(KEYS.command("arm0", wire.Inject), b'{"link": "no_such_link", "point": [0, 0, 0], '
                 b'"force": [1, 0, 0], "duration": 0.1}')  # rejected by the sim, logged
     wait_until(lambda: not sim.alive(), 200, 0.2, what="the sim to play the scenario")
     assert sim.proc.returncode == 0, sim.log()[-3000:]
-    assert "cmd/inject rejected" in sim.log()
+    assert "cmd/sim/inject rejected" in sim.log()
     wait_until(collect, 30, 0.1, what="the index of the last sample")
     collect()
     assert det.stop() == 0, "detector did not exit cleanly on SIGTERM"

@@ -136,9 +136,9 @@ def test_csv_export(stack):
 
 
 def _last_command(commands, verb: str, timeout_s: float = 5.0):
-    wait_until(lambda: any(k.endswith(f"/cmd/{verb}") for k, _ in commands), timeout_s)
-    key, payload = [c for c in commands if c[0].endswith(f"/cmd/{verb}")][-1]
-    return key, wire.decode_command(verb, payload)
+    wait_until(lambda: any(k.rpartition("/")[2] == verb for k, _ in commands), timeout_s)
+    key, payload = [c for c in commands if c[0].rpartition("/")[2] == verb][-1]
+    return key, wire.decode_command(key.partition("/cmd/")[2], payload)
 
 
 def test_inject_publishes_the_agreed_wire_message(stack):
@@ -147,9 +147,9 @@ def test_inject_publishes_the_agreed_wire_message(stack):
         "link": "lbr_iiwa_link_3", "point": [0.0, 0.0, 0.05], "direction": [0, 3, 4],
         "magnitude": 50, "duration": 0.2, "shape": "half_sine"})
     assert r.status_code == 200, r.text
-    assert r.json()["key"] == "nullguard/robot/arm0/cmd/inject"
+    assert r.json()["key"] == "nullguard/robot/arm0/cmd/sim/inject"
     key, msg = _last_command(commands, "inject")
-    assert key == "nullguard/robot/arm0/cmd/inject"
+    assert key == "nullguard/robot/arm0/cmd/sim/inject"
     assert msg.link == "lbr_iiwa_link_3" and msg.shape == "half_sine"
     assert list(msg.force) == pytest.approx([0.0, 30.0, 40.0])  # 50 N along (0, .6, .8)
     assert list(msg.point) == [0.0, 0.0, 0.05] and msg.duration == 0.2

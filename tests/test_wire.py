@@ -96,14 +96,16 @@ def test_fixed_lengths_and_enums():
         wire.decode(wire.Inject, b'{"link": "l", "force": [1, 0, 0], "duration": 0.1, '
                                  b'"shape": "square"}')
     with pytest.raises(WireError, match="unknown command"):
-        wire.decode_command("explode", b"{}")
+        wire.decode_command("sim/explode", b"{}")
+    with pytest.raises(WireError, match="unknown command"):
+        wire.decode_command("inject", b"{}")  # the service is part of the name
 
 
 def test_commands_need_no_version_and_ignore_unknown_fields():
-    assert isinstance(wire.decode_command("reset", b"{}"), wire.Reset)
-    msg = wire.decode_command("thresholds", b'{"score": 7, "future_field": 1}')
+    assert isinstance(wire.decode_command("sim/reset", b"{}"), wire.Reset)
+    msg = wire.decode_command("detector/thresholds", b'{"score": 7, "future_field": 1}')
     assert msg.score == 7.0 and msg.rows is None and msg.sequential is None
-    inject = wire.decode_command("inject", b'{"link": "l", "force": [1, 0, 0], "duration": 1}')
+    inject = wire.decode_command("sim/inject", b'{"link": "l", "force": [1, 0, 0], "duration": 1}')
     assert inject.point == [0.0, 0.0, 0.0] and inject.shape == "rect"
 
 
@@ -226,7 +228,9 @@ def test_state_decoder_agrees_with_the_schema(data) -> None:
 def test_keys():
     keys = Keys("ng")
     assert keys.state("r1") == "ng/robot/r1/state"
-    assert keys.cmd("r1", "inject") == "ng/robot/r1/cmd/inject"
+    assert keys.cmd("r1", "sim", "inject") == "ng/robot/r1/cmd/sim/inject"
+    assert keys.command("r1", wire.Thresholds()) == "ng/robot/r1/cmd/detector/thresholds"
+    assert keys.cmd("*", "detector") == "ng/robot/*/cmd/detector/*"
     assert keys.parse("ng/robot/r1/info/detector") == ("r1", "info/detector")
     with pytest.raises(ValueError):
         keys.parse("other/robot/r1/state")
@@ -299,3 +303,15 @@ def test_zenoh_config_file_with_overrides(tmp_path, monkeypatch):
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.2.2.2:7447"]
     with pytest.raises(ConfigError, match="cannot load Zenoh config"):
         zenoh_config(load(zenoh_config=tmp_path / "missing.json5"))
+
+
+def test_each_service_obeys_exactly_its_own_commands():
+    from sim.serve import SIM_COMMANDS
+
+    sim, detector = wire.commands_of("sim"), wire.commands_of("detector")
+    assert set(SIM_COMMANDS) == set(sim.values())
+    assert set(detector.values()) == {wire.Thresholds, wire.Clear}
+    assert set(wire.COMMANDS.values()) == set(sim.values()) | set(detector.values())
+    for service, commands in (("sim", sim), ("detector", detector)):
+        for verb, cls in commands.items():
+            assert Keys().command("r", cls) == f"nullguard/robot/r/cmd/{service}/{verb}"
