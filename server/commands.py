@@ -45,6 +45,7 @@ DEMO_FIELDS = (*(f for f in DASHBOARD_FIELDS if f != "zenoh_listen"), "robot", "
 DEMO_DETECTOR_CONFIG = '{"auto_reset_s": 1.0}'
 
 STOP_GRACE_S = 5.0
+START_TIMEOUT_S = 120.0  # until the dashboard answers (a loaded machine can take a minute)
 
 
 def register(subparsers: Any) -> None:
@@ -102,6 +103,9 @@ class DemoPorts:
     viser: int | None  # None: no 3D view
     zenoh: dict[str, int] | None  # loopback listen port per service; None: client mode
 
+    def all(self) -> list[int]:
+        return [self.http, *([self.viser] if self.viser else []), *(self.zenoh or {}).values()]
+
 
 def plan_ports(settings: Any, with_3d: bool) -> tuple[DemoPorts, list[str]]:
     """The demo's ports and the notes to show about them.
@@ -139,6 +143,13 @@ def plan_ports(settings: Any, with_3d: bool) -> tuple[DemoPorts, list[str]]:
                          f"own (prefix {settings.prefix!r}): {where}; tools join it with "
                          f"--zenoh-connect {endpoint(zenoh['dashboard'])}")
     return DemoPorts(settings.port, viser, zenoh), notes
+
+
+def _plan_and_say(settings: Any, no_3d: bool) -> DemoPorts:
+    ports, notes = plan_ports(settings, with_3d=not no_3d)
+    for note in notes:
+        print(f"nullguard demo: {note}", file=sys.stderr, flush=True)
+    return ports
 
 
 def _base_env(settings: Any) -> dict[str, str]:
@@ -208,13 +219,12 @@ def _demo(args: argparse.Namespace) -> int:
     from detector.settings import from_args
     from detector.supervision import Lifeline
 
+    from .ports import port_free
     from .security import check_bind
 
     settings = from_args(args)
     check_bind(settings.host, settings.token)
-    ports, notes = plan_ports(settings, with_3d=not args.no_3d)  # before anything starts
-    for note in notes:
-        print(f"nullguard demo: {note}", file=sys.stderr, flush=True)
+    ports = _plan_and_say(settings, args.no_3d)  # before anything starts
     base = _base_env(settings)
     cli = [sys.executable, "-m", "server.cli"]
     plan = [("sim", [*cli, "sim", "serve"]), ("detector", [*cli, "detect"]),
@@ -227,13 +237,24 @@ def _demo(args: argparse.Namespace) -> int:
     lifeline = Lifeline()  # the children end with this process, even on SIGKILL
     children: list[tuple[str, subprocess.Popen]] = []
     try:
-        for name, argv in plan:
-            # own session: Ctrl-C reaches only us, and we stop the children in order
-            env = _service_env(base, settings, ports, name)
-            children.append((name, lifeline.popen(argv, env, start_new_session=True)))
-        url = dashboard_url(settings.host, ports.http)
-        if not _wait_http(url + "api/health", 60.0, [p for _, p in children]):
+        for attempt in range(2):
+            for name, argv in plan:
+                # own session: Ctrl-C reaches only us, and we stop the children in order
+                env = _service_env(base, settings, ports, name)
+                children.append((name, lifeline.popen(argv, env, start_new_session=True)))
+            url = dashboard_url(settings.host, ports.http)
+            if _wait_http(url + "api/health", START_TIMEOUT_S, [p for _, p in children]):
+                break
             dead = [f"{n} (exit {p.returncode})" for n, p in children if p.poll() is not None]
+            stop_children(children)
+            children.clear()
+            lost = [p for p in ports.all() if not port_free(p)]
+            if attempt == 0 and lost:  # taken by another process between check and bind
+                print(f"nullguard demo: taken by another process while the services started: "
+                      f"port {', '.join(map(str, lost))}; starting them again",
+                      file=sys.stderr, flush=True)
+                ports = _plan_and_say(settings, args.no_3d)
+                continue
             print(f"nullguard demo: services failed to start: {', '.join(dead) or 'timeout'}",
                   file=sys.stderr)
             return 1

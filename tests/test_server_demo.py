@@ -6,7 +6,8 @@
   (`detector.supervision`).
 - Stale nullguard processes holding the default Zenoh ports (7451-7453) do not block a new
   demo, and two demos side by side run on separate buses: each shows only its own robot and
-  an injection on one never reaches the other. A demo whose dashboard port is taken by
+  an injection on one never reaches the other. A port taken between the demo's check and its
+  service's bind makes it start its services again on other ports. A demo whose dashboard port is taken by
   another demo's dashboard names that demo and does not start.
 - The lifeline pipe alone (the portable fallback, without the parent-death signal) stops a
   child whose parent was killed.
@@ -17,6 +18,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -96,7 +98,7 @@ class Demo:
         return [int(p) for p in re.findall(r"tcp/127\.0\.0\.1:(\d+)", moved.group(0))[:3]]
 
     def get(self, path: str) -> object:
-        return httpx.get(self.url + path, timeout=3).json()
+        return httpx.get(self.url + path, timeout=10).json()
 
     def robots(self) -> list[str]:
         return [r["id"] for r in self.get("api/robots")]  # type: ignore[union-attr]
@@ -169,7 +171,18 @@ def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
         a = Demo(tmp_path, "a", port_a, "--robot-id", "left", "--scenario", scenario)
         b = Demo(tmp_path, "b", port_b, "--robot-id", "right", "--scenario", scenario)
         demos += [a, b]
-        a.wait_url()
+        # another process takes A's sim port after A's check, before its sim binds it
+        wait_until(lambda: _children(a.proc.pid), 60, 0.05)
+        thief = socket.socket()
+        try:
+            thief.bind(("127.0.0.1", a.zenoh_ports()[0]))
+            thief.listen()
+        except OSError:  # the sim was quicker: nothing to race
+            thief.close()
+        a.wait_url()  # A started its services again, on other ports
+        if thief.fileno() != -1:
+            assert "taken by another process while the services started" in a.text()
+            thief.close()
         b.wait_url()
         for demo in (a, b):  # it said which ports it moved to, and why
             assert "Zenoh port 7451 is taken by" in demo.text(), demo.text()[-2000:]
@@ -252,8 +265,6 @@ def test_lifeline_pipe_alone_stops_an_orphan(tmp_path):
 
 
 def test_port_holder_is_named(tmp_path):
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
