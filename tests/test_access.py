@@ -84,9 +84,9 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
         score0 = first.threshold.score
 
         def attack(session) -> None:
-            session.put(KEYS.cmd(RID, "thresholds"), json.dumps({"score": 1e6}))
-            session.put(KEYS.cmd(RID, "clear"), "{}")
-            session.put(KEYS.cmd(RID, "inject"), json.dumps(PUSH))
+            session.put(KEYS.cmd(RID, "detector", "thresholds"), json.dumps({"score": 1e6}))
+            session.put(KEYS.cmd(RID, "detector", "clear"), "{}")
+            session.put(KEYS.cmd(RID, "sim", "inject"), json.dumps(PUSH))
             for k in range(50):  # fake samples far ahead of the robot's own seq
                 session.put(KEYS.state(RID), wire.State(
                     time.time(), 10**9 + k, first_names, [0.0] * 7, [0.0] * 7,
@@ -94,14 +94,14 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
 
         first_names = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
         # a latched collision to try to clear: the dashboard pushes the arm
-        dash.put(KEYS.cmd(RID, "inject"), json.dumps(PUSH))
+        dash.put(KEYS.cmd(RID, "sim", "inject"), json.dumps(PUSH))
         wait_until(lambda: any(a.level == "collision" and a.edge == "start"
                                for a in drain(alerts, wire.Alert)), 10, what="collision")
         wait_until(lambda: drain(index, wire.Index)[-1:] and latest_index().flags.collision,
                    10, what="the latched collision in the index")
 
         def injects() -> int:  # pushes the sim accepted (the truth would lag behind them)
-            return sim.log().count("cmd/inject applied")
+            return sim.log().count("cmd/sim/inject applied")
 
         attackers = [("no credentials, tls", None, "tls"), ("plain tcp", None, "tcp"),
                      ("reader", "reader", "tls"), ("another robot", "robot-arm1", "tls"),
@@ -123,15 +123,15 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
         assert det.alive() and sim.alive()
 
         # the dashboard's identity can do all of it
-        dash.put(KEYS.cmd(RID, "thresholds"), json.dumps({"score": 7.5}))
-        dash.put(KEYS.cmd(RID, "clear"), "{}")
+        dash.put(KEYS.cmd(RID, "detector", "thresholds"), json.dumps({"score": 7.5}))
+        dash.put(KEYS.cmd(RID, "detector", "clear"), "{}")
         ends = wait_until(lambda: [a for a in drain(alerts, wire.Alert)
                                    if a.edge == "end" and a.rule == "clear"], 5,
                           what="the latch cleared")
         assert ends[0].level == "collision"
         wait_until(lambda: any(i.threshold.score == 7.5 and not i.flags.collision
                                for i in drain(index, wire.Index)), 5, what="new threshold")
-        dash.put(KEYS.cmd(RID, "inject"), json.dumps(PUSH))
+        dash.put(KEYS.cmd(RID, "sim", "inject"), json.dumps(PUSH))
         wait_until(lambda: injects() == 2, 10, what="the push applied")
         drain(truth, wire.Truth)
         wait_until(lambda: any(t.collision for t in drain(truth, wire.Truth)), 10,
