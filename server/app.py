@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import tempfile
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -27,6 +28,8 @@ from .api import controls, ensure_info, router
 from .detectability import LiveDetectability
 from .fleet import MonitorTokens, fleet_router
 from .hub import ZenohHub
+from .recording import Recordings
+from .recording import router as recordings_router
 from .security import check_bind
 from .stream import Broadcaster
 
@@ -48,6 +51,8 @@ class DashboardOptions:
     web_dir: Path = WEB_DIR
     #: inject a push when a link is clicked in the 3D view (only without a token)
     click_to_push: bool = True
+    #: where the Record button's MCAP files go (server/recording.py)
+    record_dir: Path = Path(tempfile.gettempdir()) / "nullguard-recordings"
 
 
 async def _fetch_infos(app: FastAPI) -> None:
@@ -96,6 +101,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
         app.state.scene = None
         app.state.detectability = LiveDetectability(hub)
         app.state.monitor_tokens = MonitorTokens(session, options.prefix)
+        app.state.recordings = Recordings(session, options.prefix, options.record_dir)
         scene = None
         infos: asyncio.Task[None] | None = None
         try:
@@ -118,6 +124,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
                 infos.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await infos
+            await asyncio.to_thread(app.state.recordings.stop_all)
             await app.state.broadcaster.stop()
             if scene is not None:
                 await asyncio.to_thread(scene.stop)
@@ -135,6 +142,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
     app.include_router(router)
     app.include_router(controls)
     app.include_router(fleet_router)
+    app.include_router(recordings_router)
 
     @app.websocket("/ws")
     async def ws_endpoint(websocket: WebSocket) -> None:

@@ -1,0 +1,60 @@
+"""The dashboard's recording endpoints against a real uvicorn server and real Zenoh: start
+needs the token, the MCAP it writes downloads and reads back with the mcap library."""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+
+import httpx
+import zenoh
+from mcap.reader import make_reader
+
+from detector.transport import explicit_config
+from server.app import DashboardOptions, create_app
+from server.testing import SyntheticRobot, ThreadedServer, free_port, wait_until
+
+TOKEN = "recording-token-for-tests"
+
+
+def test_record_stop_download(tmp_path):
+    zport = free_port()
+    app = create_app(DashboardOptions(
+        open_session=lambda: zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{zport}"])),
+        token=TOKEN, viser_port=None, record_dir=tmp_path))
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with ThreadedServer(app, free_port()) as server:
+        url = f"{server.url}/api/robots/arm0/recording"
+        session = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{zport}"]))
+        robot = SyntheticRobot(session)
+        try:
+            assert httpx.post(url).status_code == 401
+            r = httpx.post(url, headers=auth, timeout=30)  # the first start imports mcap
+            assert r.status_code == 200, r.text
+            name = r.json()["name"]
+            assert httpx.post(url, headers=auth).status_code == 409
+            t0 = time.time()
+            for k in range(500):
+                robot.sample(t0 + k * 1e-3)
+            robot.alert("start", t0 + 0.3)
+            wait_until(lambda: httpx.get(url).json().get("messages", 0) >= 1001, 15)
+            assert httpx.get(url).json()["recording"] is True
+            done = httpx.delete(url, headers=auth, timeout=30).json()
+            assert done["name"] == name and done["bytes"] > 0
+            assert httpx.get(url).json() == {"recording": False}
+            assert [f["name"] for f in httpx.get(f"{server.url}/api/recordings").json()] == [name]
+            data = httpx.get(f"{server.url}/api/recordings/{name}").content
+            assert httpx.get(f"{server.url}/api/recordings/..%2Fx.mcap").status_code == 404
+        finally:
+            robot.close()
+            session.close()
+    reader = make_reader(io.BytesIO(data))
+    topics = {}
+    for _schema, channel, msg in reader.iter_messages():
+        topics.setdefault(channel.topic, []).append(msg)
+    states = [json.loads(m.data) for m in topics["/nullguard/robot/arm0/state"]]
+    assert [s["seq"] for s in states] == list(range(1, 501))
+    assert len(topics["/arm0/joint_states"]) == 500
+    assert len(topics["/nullguard/robot/arm0/alert"]) == 1
+    assert len(topics["/nullguard/robot/arm0/info"]) == 1
