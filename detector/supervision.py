@@ -28,7 +28,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 log = logging.getLogger(__name__)
 
@@ -64,13 +64,18 @@ def _exit_fast_if_orphaned(parent_pid: int) -> None:
     """The last exit handler of an orphan: its service has stopped (sessions closed, counts
     logged); skip the interpreter's teardown, which alone can take seconds on a loaded
     machine, so that its ports are free at once. Nobody waits for its exit status."""
-    if os.getppid() == parent_pid:
-        return
+    if os.getppid() != parent_pid:
+        exit_now(0)
+
+
+def exit_now(code: int) -> NoReturn:
+    """Flush the logs and standard streams, then exit without the interpreter's teardown
+    (for a service that has already closed its sessions and logged its final counts)."""
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
-    os._exit(0)
+    os._exit(code)
 
 
 def _watch(fd: int, parent_pid: int) -> None:

@@ -74,7 +74,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from detector import transport
     from detector.settings import from_args
-    from detector.supervision import watch_parent
+    from detector.supervision import exit_now, watch_parent
 
     from .app import DashboardOptions, create_app
 
@@ -92,7 +92,10 @@ def _serve(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: None)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning",
                 timeout_graceful_shutdown=3)
-    return 0
+    # stopped: session closed, logged. The interpreter's teardown of the 3D stack's objects
+    # alone took 2-10 s on a loaded machine (gdb: the GC in finalize_modules), past the
+    # demo's and `docker stop`'s grace, which then SIGKILLed a dashboard that had stopped
+    exit_now(0)
 
 
 @dataclass(frozen=True)
