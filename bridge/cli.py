@@ -35,6 +35,12 @@ def model_from_args(args: argparse.Namespace):
     return model, spec
 
 
+def add_effort_sign(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--effort-sign", type=float, choices=(1.0, -1.0), default=1.0,
+                   help="+1 if effort is the torque the drive applies to the link "
+                   "(nullguard's convention, ros2_control's), -1 for the opposite sign")
+
+
 def _span(text: str) -> tuple[float, float]:
     try:
         a, b = (float(x) for x in text.split(":"))
@@ -154,7 +160,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
     p.add_argument("--loop", action="store_true", help="start over at the end")
     p.add_argument("--topic", help="JointState topic of a ROS 2 recording")
-    p.add_argument("--effort-sign", type=float, choices=(1.0, -1.0), default=1.0)
+    add_effort_sign(p)
     p.add_argument("--salvage", action="store_true", help="play the readable part of a "
                    "truncated MCAP")
     add_model_arguments(p, required=False)
@@ -172,8 +178,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="ROS domain id [default: $ROS_DOMAIN_ID or 0]")
     p.add_argument("--ros2-connect", default="tcp/127.0.0.1:7447",
                    help="the ROS 2 Zenoh router's endpoint(s), comma-separated")
-    p.add_argument("--effort-sign", type=float, choices=(1.0, -1.0), default=1.0,
-                   help="-1 if the driver's effort has the opposite sign of nullguard's")
+    add_effort_sign(p)
     p.add_argument("--count", type=int, default=0, help="exit after this many samples")
     add_model_arguments(p)
     settings_mod.add_arguments(p, fields=NETWORK)
@@ -190,9 +195,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "JointState topic)")
     p.add_argument("--out", type=Path, help="folder for events.csv, analysis.json, "
                    "analysis.png")
-    p.add_argument("--effort-sign", type=float, choices=(1.0, -1.0), default=1.0,
-                   help="+1 if effort is the torque the drive applies to the link "
-                   "(nullguard's convention, ros2_control's), -1 for the opposite sign")
+    add_effort_sign(p)
     p.add_argument("--calibrate", type=_span, default=(0.0, 3.0), metavar="FROM:TO",
                    help="collision-free span [s after the first stamp] to calibrate the "
                    "noise and the thresholds on (default 0:3, the first three seconds)")

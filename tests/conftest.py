@@ -24,3 +24,14 @@ def iiwa() -> RobotModel:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="module")
+def paper_window():
+    """(t, q, dq, tau_m) of 5.0–7.3 s of the paper run, seed 0 (its first two collisions),
+    t from 0: what a robot would stream (tests of the bridges)."""
+    from sim import run_scenario
+
+    rec = run_scenario("paper", seed=0)
+    sl = slice(5000, 7300)
+    return rec.t[sl] - rec.t[sl][0], rec.q[sl], rec.dq[sl], rec.tau_m[sl]

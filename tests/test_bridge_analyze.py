@@ -193,3 +193,15 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, capsys):
 
     assert "no such file" in _one_line_error(capsys, ["analyze", str(tmp_path / "missing"),
                                                       "--robot", "iiwa"])
+
+
+def test_play_reads_a_ros2_bag_and_keeps_stamp_spacing_exactly(bags, rec, iiwa):
+    from bridge.play import exact_shift, load_track
+
+    track = load_track(bags[StoragePlugin.MCAP], iiwa)
+    np.testing.assert_array_equal(track.q, rec.q)
+    np.testing.assert_array_equal(track.tau_m, rec.tau_m)
+    for start in (1.8e9 + 0.123456789, 1.1e9, 12.5):
+        moved = track.stamp + exact_shift(track.stamp, start)
+        assert abs(moved[0] - start) < 1e-6
+        np.testing.assert_array_equal(np.diff(moved), np.diff(track.stamp))

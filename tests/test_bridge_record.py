@@ -37,22 +37,21 @@ from server.testing import free_port
 JS = "sensor_msgs/msg/JointState"
 
 
-@pytest.fixture(scope="module")
-def window():
-    """5.0–7.3 s of the paper run (its first two collisions)."""
-    from sim import run_scenario
-
-    rec = run_scenario("paper", seed=0)
-    sl = slice(5000, 7300)
-    return rec.t[sl] - rec.t[sl][0], rec.q[sl], rec.dq[sl], rec.tau_m[sl]
-
-
 def drain(sub, cls, out) -> bool:
     got = False
     while (s := sub.try_recv()) is not None:
         out.append(cls.from_json(s.payload.to_bytes()))
         got = True
     return got
+
+
+def detector(tag: str):
+    """(keys, running DetectorService, a session connected to it) under a fresh prefix."""
+    port = free_port()
+    det = DetectorService(load(prefix=f"{tag}{port}", zenoh_listen=f"tcp/127.0.0.1:{port}",
+                               zenoh_connect="")).start()
+    return Keys(f"{tag}{port}"), det, zenoh.open(explicit_config(
+        connect=[f"tcp/127.0.0.1:{port}"]))
 
 
 def send(robot, t, q, dq, tau, stamp0):
@@ -62,15 +61,11 @@ def send(robot, t, q, dq, tau, stamp0):
             time.sleep(0.003)
 
 
-def test_record_play_detect_gives_the_live_alerts(tmp_path, window, iiwa: RobotModel):
-    t, q, dq, tau = window
+def test_record_play_detect_gives_the_live_alerts(tmp_path, paper_window, iiwa):
+    t, q, dq, tau = paper_window
     out, bag = tmp_path / "run.mcap", tmp_path / "run_ros2"
-    port = free_port()
-    prefix = f"rec{port}"
-    keys = Keys(prefix)
-    det = DetectorService(load(prefix=prefix, zenoh_listen=f"tcp/127.0.0.1:{port}",
-                               zenoh_connect="")).start()
-    own = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    keys, det, own = detector("rec")
+    prefix = keys.prefix
     stop = threading.Event()
     recorder = Recorder(load(prefix=prefix, robot_id="arm0"), out, bag, session=own)
     th = threading.Thread(target=recorder.run, args=(stop,), kwargs={"progress": False})
@@ -145,16 +140,11 @@ def test_record_play_detect_gives_the_live_alerts(tmp_path, window, iiwa: RobotM
     np.testing.assert_array_equal([m.position for m in msgs], q)
 
     # --- play into a fresh detector (twice as fast; stamps keep their spacing) ----------
-    port2 = free_port()
-    prefix2 = f"play{port2}"
-    keys2 = Keys(prefix2)
-    det2 = DetectorService(load(prefix=prefix2, zenoh_listen=f"tcp/127.0.0.1:{port2}",
-                                zenoh_connect="")).start()
-    own2 = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{port2}"]))
+    keys2, det2, own2 = detector("play")
     sub_a = own2.declare_subscriber(keys2.alert("*"), zenoh.handlers.FifoChannel(1024))
     sub_i = own2.declare_subscriber(keys2.index("*"), zenoh.handlers.FifoChannel(8192))
     track = load_track(out, None)
-    player = Player(load(prefix=prefix2), track, None, rate=2.0, session=own2)
+    player = Player(load(prefix=keys2.prefix), track, None, rate=2.0, session=own2)
     alerts, index = [], []
     try:
         assert alive(own2, keys2.service("detector"), 5.0)
@@ -183,9 +173,9 @@ def test_record_play_detect_gives_the_live_alerts(tmp_path, window, iiwa: RobotM
                                [a["peak_score"] for a in recorded_alerts], rtol=1e-12)
 
 
-def test_kill_9_leaves_an_mcap_readable_up_to_its_last_chunk(tmp_path, window,
+def test_kill_9_leaves_an_mcap_readable_up_to_its_last_chunk(tmp_path, paper_window,
                                                              iiwa: RobotModel):
-    t, q, dq, tau = window
+    t, q, dq, tau = paper_window
     port = free_port()
     prefix = f"kill{port}"
     keys = Keys(prefix)

@@ -18,7 +18,7 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from bridge.ros2live import Ros2Bridge
-from detector import DetectorConfig, RobotModel, replay, wire
+from detector import DetectorConfig, replay, wire
 from detector.errors import InputError, WireError
 from detector.ros2 import (
     Attachment,
@@ -125,18 +125,8 @@ def test_joint_map_by_name_extra_joints_sign():
         m(JointSample(1.0, 10**9, ("a", "b", "c"), np.zeros(3), np.zeros(3), np.zeros(0)))
 
 
-@pytest.fixture(scope="module")
-def window():
-    """5.0–7.3 s of the paper run (its first two collisions), as a robot would send it."""
-    from sim import run_scenario
-
-    rec = run_scenario("paper", seed=0)
-    sl = slice(5000, 7300)
-    return rec.t[sl] - rec.t[sl][0], rec.q[sl], rec.dq[sl], rec.tau_m[sl]
-
-
-def test_rosbags_joint_state_on_rmw_zenoh_key_is_detected_live(window, iiwa: RobotModel):
-    t, q, dq, tau = window
+def test_rosbags_joint_state_on_rmw_zenoh_key_is_detected_live(paper_window, iiwa):
+    t, q, dq, tau = paper_window
     ros_port, det_port = free_port(), free_port()
     router = zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{ros_port}"], mode="router"))
     prefix = f"ros2test{det_port}"
