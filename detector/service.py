@@ -1,25 +1,28 @@
 """`nullguard detect`: the detector as a Zenoh service, one `Detector` per robot.
 
-Thin adapter; the numerics stay in `detector.decision`. Data flow:
+A thin adapter: it moves bytes and calls the pure pieces, which are testable without Zenoh:
+`sequence.StreamGuard` (duplicate / restart / out of order / stamp / gap per sample),
+`health.StreamHealth` (counters, latency windows, lag; renders `status`), `resolve`
+(which model for a new robot) and `decision.Detector` (the numerics). Data flow:
 
-    <prefix>/robot/*/state ──RingChannel──▶ worker thread ──▶ Detector.step ──▶ index, alert
-    cmd/thresholds, cmd/clear, info/detector ──channels──▶ control thread ──▶ status (1 Hz)
+    <prefix>/robot/<robots>/state ──RingChannel──▶ worker thread ──▶ Detector.step ──▶ index, alert
+    cmd/detector/*, info/detector ──channels──▶ control thread (transport.Poller) ──▶ status (1 Hz)
 
 The worker takes every sample waiting at each wake-up (up to BATCH_MAX) and handles them
 stage by stage: decode all, step all, publish all. With many robots that keeps each stage's
-code hot in the CPU caches (per-sample cost ≈ 0.8× that of one sample at a time) and lets
-Zenoh put the index messages that leave together into one batch (`index` is not `express`;
-on an idle link Zenoh still sends at once). One robot alone mostly sees batches of one.
+code hot in the CPU caches and lets Zenoh put the index messages that leave together into
+one batch (`index` is not `express`; on an idle link Zenoh still sends at once).
 
 Zenoh callbacks never call Zenoh: every subscriber / queryable uses a channel handler and our
 own threads publish. The ring channel drops the oldest samples if the worker falls behind;
-such losses show up as gaps in `seq` (`dropped`), and the latency above the lowest latency
-seen (`lag`) raises the `lagging` flag, logged and on the status topic.
+such losses show up as gaps in `seq` (`dropped`) and as `lagging`.
 
-Clock assumption: `state.stamp` is the wall clock (Unix time) of the publishing machine;
-`e2e_s = time.time() at publish − stamp` is only meaningful when both clocks agree (same
-machine, or NTP/PTP); `lagging` uses latency minus its minimum, so a constant offset between
-clocks does not raise it.
+Extending it: `robots` (a key-expression chunk, default `*`) selects the robots this process
+serves; `on_robot_ready(robot_id)` / `on_robot_stop(robot_id)` run on the worker thread when a
+robot's detector is installed / when the service stops (liveliness tokens, leases, audit).
+
+Clock assumption: `state.stamp` is the publisher's wall clock (Unix time); `e2e_s = publish
+time − stamp` is only meaningful when both clocks agree (same machine, or NTP/PTP).
 """
 
 from __future__ import annotations
@@ -41,9 +44,11 @@ import numpy as np
 
 from . import wire
 from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels
-from .errors import ConfigError, ModelError, NullguardError, WireError
+from .errors import ConfigError, NullguardError, WireError
+from .health import StreamHealth
 from .model import RobotModel
-from .robots import PRESETS, robot_spec
+from .resolve import resolve_model
+from .sequence import StreamGuard, Verdict
 from .settings import Settings
 from .transport import Keys, Poller, command_of, open_session, undeclare
 
@@ -76,60 +81,42 @@ class _RateLog:
 
 @dataclass
 class RobotStream:
-    """Bookkeeping of one robot's sample stream (no I/O)."""
+    """One robot as the service sees it: its detector, stream guard, health and publisher."""
 
     robot_id: str
+    health: StreamHealth
+    guard: StreamGuard = field(default_factory=StreamGuard)
     detector: Detector | None = None
     model: RobotModel | None = None
     source: str = "none"
-    samples: int = 0
-    invalid: int = 0
-    dropped: int = 0
-    late: int = 0
-    out_of_order: int = 0
-    duplicates: int = 0
-    restarts: int = 0
-    gaps: int = 0
-    errors: dict[str, int] = field(default_factory=dict)
-    lagging: bool = False
-    last_error: str | None = None
-    last_seq: int | None = None
-    last_stamp: float | None = None
-    min_e2e: float = float("inf")
-    contact: bool = False
+    contact: bool = False  # decision state after the last processed sample
     collision: bool = False
-    # window since the last status message
-    e2e: list[float] = field(default_factory=list)
-    compute: list[float] = field(default_factory=list)
     # model resolution
     pending: deque = field(default_factory=lambda: deque(maxlen=PENDING_CAPACITY))
     resolving: bool = False
     failed_at: float | None = None
-    perms: dict[tuple[str, ...], np.ndarray | None] = field(default_factory=dict)
+    perms: dict[tuple[str, ...], np.ndarray | bool | None] = field(default_factory=dict)
     threshold: wire.Threshold | None = None  # None: rebuilt from the detector's config
-    index_pub: Any = None  # this robot's index publisher (declared with its detector)
+    index_pub: Any = None
     ignored: frozenset[str] = frozenset()  # locked joints that samples may carry
 
-    def count_invalid(self, reason: str, msg: str) -> None:
-        self.invalid += 1
-        self.errors[reason] = self.errors.get(reason, 0) + 1
-        self.last_error = msg
 
-
-#: what `_process` hands to `_publish`: stream, sample, result, compute [s], events, restarted
-_Output = tuple[RobotStream, wire.State, DetectionResult, float, list[Event], bool]
+#: what `_process` hands to `_publish`: stream, sample, receipt time, result, compute [s],
+#: events
+_Output = tuple[RobotStream, wire.State, float, DetectionResult, float, list[Event]]
 
 
 class DetectorService:
-    """Subscribes to every robot's state, publishes index / alert / status per robot."""
+    """Subscribes to the robots' state, publishes index / alert / status per robot."""
 
     def __init__(self, settings: Settings, session: Any = None,
-                 config: DetectorConfig | None = None):
+                 config: DetectorConfig | None = None, robots: str = "*"):
         import zenoh
 
         self._zenoh = zenoh
         self.settings = settings
         self.keys = Keys(settings.prefix)
+        self.robots = robots
         self._own_session = session is None
         self.session = session if session is not None else open_session(settings, "detector")
         try:
@@ -145,49 +132,57 @@ class DetectorService:
         self._lock = threading.Lock()  # guards self.streams' dict and the publisher cache
         self._threads: list[threading.Thread] = []
         self._robot_of_key: dict[str, str] = {}  # state key expression → robot id (worker)
+        self._entities: list[Any] = []  # subscribers, queryable, token: undeclared at stop
         self._state_sub: Any = None
-        self._cmd_sub: Any = None
-        self._queryable: Any = None
-        self._token: Any = None
+
+    # hooks (worker thread) -------------------------------------------------------------------
+    def on_robot_ready(self, robot_id: str) -> None:
+        """A robot's detector was installed: its index / alerts start now."""
+
+    def on_robot_stop(self, robot_id: str) -> None:
+        """The service stops serving this robot."""
 
     # lifecycle ----------------------------------------------------------------------------
     def start(self) -> DetectorService:
-        zenoh = self._zenoh
+        zenoh, keys, session = self._zenoh, self.keys, self.session
         _warm_up(None, self.config)
         # Everything loaded so far (numpy, Pinocchio, Numba...) is long-lived: keep it out of
         # the cyclic GC's full collections, which would otherwise cost milliseconds of p99.
         gc.collect()
         gc.freeze()
-        self._state_sub = self.session.declare_subscriber(
-            self.keys.state("*"), zenoh.handlers.RingChannel(RING_CAPACITY))
-        self._cmd_sub = self.session.declare_subscriber(
-            self.keys.cmd("*", "detector", "*"), zenoh.handlers.FifoChannel(256))
-        self._queryable = self.session.declare_queryable(
-            self.keys.detector_info("*"), zenoh.handlers.FifoChannel(64))
-        self._token = self.session.liveliness().declare_token(self.keys.service("detector"))
+        self._state_sub = session.declare_subscriber(
+            keys.state(self.robots), zenoh.handlers.RingChannel(RING_CAPACITY))
+        commands = session.declare_subscriber(keys.cmd(self.robots, "detector"),
+                                              zenoh.handlers.FifoChannel(256))
+        queryable = session.declare_queryable(keys.detector_info(self.robots),
+                                              zenoh.handlers.FifoChannel(64))
+        token = session.liveliness().declare_token(keys.service("detector"))
+        self._entities = [token, self._state_sub, commands, queryable]
         worker = threading.Thread(target=self._work, name="detect-worker", daemon=True)
         worker.start()
-        control = (Poller(name="detect-control").on(self._cmd_sub, self._on_command)
-                   .on(self._queryable, self._on_query)
+        control = (Poller(name="detect-control").on(commands, self._on_command)
+                   .on(queryable, self._on_query)
                    .every(self.settings.status_period, self.publish_status))
         self._threads = [worker, control.start(self._stop)]
-        log.info("detector listening on %s", self.keys.state("*"))
+        log.info("detector listening on %s", keys.state(self.robots))
         return self
 
     def stop(self) -> None:
         """Undeclare everything, join the threads and close the session (if we opened it)."""
         self._stop.set()
-        undeclare(self._token, self._state_sub, self._cmd_sub, self._queryable)
+        undeclare(*self._entities)
         for t in self._threads:
             t.join(timeout=5.0)
+        for st in list(self.streams.values()):
+            self.on_robot_stop(st.robot_id)
+            h = st.health
+            log.info("robot %s: %d samples, %d invalid, %d dropped, %d restarts, %d gaps",
+                     st.robot_id, h.samples, h.invalid, h.dropped, h.restarts, h.gaps)
         with self._lock:
             pubs, self._pubs = list(self._pubs.values()), {}
         undeclare(*pubs)
         if self._own_session:
             self.session.close()
-        for st in list(self.streams.values()):
-            log.info("robot %s: %d samples, %d invalid, %d dropped, %d restarts, %d gaps",
-                     st.robot_id, st.samples, st.invalid, st.dropped, st.restarts, st.gaps)
         log.info("detector stopped")
 
     def run(self, stop: threading.Event) -> None:
@@ -211,18 +206,18 @@ class DetectorService:
             with self._lock:
                 pub = self._pubs.get(key)
                 if pub is None:
-                    pub = self.session.declare_publisher(
+                    pub = self._pubs[key] = self.session.declare_publisher(
                         self.keys.robot(robot_id, topic),
                         encoding=zenoh.Encoding.APPLICATION_JSON,
-                        congestion_control=zenoh.CongestionControl.BLOCK,
-                        express=False)
-                    self._pubs[key] = pub
+                        congestion_control=zenoh.CongestionControl.BLOCK, express=False)
         return pub
 
     def _alert(self, robot_id: str, seq: int, ev: Event, rule: str | None) -> None:
         alert = wire.Alert(stamp=ev.stamp, seq=seq, level=ev.level, edge=ev.edge, rule=rule,
                            peak_score=float(ev.peak_score))
         self._pub(robot_id, "alert").put(wire.encode(alert))
+        log.info("robot %s: %s %s at %.3f (rule %s, peak score %.2f)", robot_id, ev.level,
+                 ev.edge, ev.stamp, rule, ev.peak_score)
 
     # worker: the hot path -------------------------------------------------------------------
     def _work(self) -> None:
@@ -247,9 +242,7 @@ class DetectorService:
 
     def _on_batch(self, samples: list[tuple[str, bytes]], t_recv: float) -> None:
         """The (key, payload) samples waiting at one wake-up, stage by stage (decode all,
-        step all, publish all): with many robots each stage's code stays in the CPU's caches,
-        which lowers the per-sample cost below that of one sample at a time (service
-        throughput in bench/bench_pipeline.py). `t_recv`: when the first was received."""
+        step all, publish all); `t_recv`: when the first was received."""
         robots = self._robot_of_key
         ready = []
         for key, payload in samples:
@@ -268,36 +261,33 @@ class DetectorService:
         for out in outputs:
             self._publish(*out)
 
-    def _drain_control(self) -> None:
-        if self._resolved.empty() and self._commands.empty():  # the usual case, per sample
-            return
-        while True:
-            try:
-                robot_id, result = self._resolved.get_nowait()
-            except queue.Empty:
-                break
-            self._install(robot_id, result)
-        while True:
-            try:
-                robot_id, msg = self._commands.get_nowait()
-            except queue.Empty:
-                break
-            self._apply_command(robot_id, msg)
-
-    def _stream(self, robot_id: str) -> RobotStream:
-        st = self.streams.get(robot_id)
-        if st is None:
-            with self._lock:
-                st = self.streams[robot_id] = RobotStream(robot_id)
-            log.info("robot %s: first sample", robot_id)
-        return st
-
     def _on_state(self, robot_id: str, payload: bytes, t_recv: float) -> None:
         """One sample, start to end (benchmarks; the worker goes through `_on_batch`)."""
         item = self._decode(robot_id, payload, t_recv)
         out = self._process(*item, t_recv) if item is not None else None
         if out is not None:
             self._publish(*out)
+
+    def _drain_control(self) -> None:
+        """Models resolved and commands received since the last batch (worker thread)."""
+        while not self._resolved.empty():
+            self._install(*self._resolved.get_nowait())
+        while not self._commands.empty():
+            self._apply_command(*self._commands.get_nowait())
+
+    def _stream(self, robot_id: str) -> RobotStream:
+        st = self.streams.get(robot_id)
+        if st is None:
+            s = self.settings
+            with self._lock:
+                st = self.streams[robot_id] = RobotStream(
+                    robot_id, StreamHealth(lag_after=s.lag_after, late_after=s.late_after))
+            log.info("robot %s: first sample", robot_id)
+        return st
+
+    def _invalid(self, st: RobotStream, reason: str, text: str) -> None:
+        st.health.count_invalid(reason, text)
+        self._ratelog(st.robot_id, reason, text)
 
     def _decode(self, robot_id: str, payload: bytes, t_recv: float
                 ) -> tuple[RobotStream, wire.State] | None:
@@ -307,104 +297,83 @@ class DetectorService:
         try:
             msg = wire.decode(wire.State, payload)
         except WireError as exc:
-            st.count_invalid(exc.reason, str(exc))
-            self._ratelog(robot_id, exc.reason, str(exc))
+            self._invalid(st, exc.reason, str(exc))
             return None
         if st.detector is not None:
             return st, msg
-        now = time.monotonic()
-        if not st.resolving and st.failed_at is not None and now - st.failed_at < RETRY_INFO_S:
-            st.count_invalid("model", st.last_error or "no model for this robot")
+        if not st.resolving and st.failed_at is not None \
+                and time.monotonic() - st.failed_at < RETRY_INFO_S:
+            st.health.count_invalid("model", st.health.last_error or "no model for this robot")
             return None
         if not st.resolving:
             st.resolving = True
             threading.Thread(target=self._resolve, args=(robot_id, msg.name),
                              name=f"resolve-{robot_id}", daemon=True).start()
         if len(st.pending) == PENDING_CAPACITY:  # the oldest is pushed out: say so
-            st.count_invalid("model", "sample buffer full while the model is resolved")
+            st.health.count_invalid("model", "sample buffer full while the model is resolved")
         st.pending.append((msg, t_recv))
         return None
 
     def _process(self, st: RobotStream, msg: wire.State, t_recv: float) -> _Output | None:
-        """Sequence and time checks, then Detector.step; what `_publish` sends (None: the
-        sample is dropped, and counted)."""
-        det = st.detector
-        assert det is not None and st.model is not None
+        """Joint order, sequence and time checks, then Detector.step; what `_publish` sends
+        (None: the sample is dropped, and counted)."""
+        det, model = st.detector, st.model
+        assert det is not None and model is not None
         rid = st.robot_id
-        # joint names: any order, exactly the model's joints (plus its locked joints, e.g. a
-        # gripper's fingers, which are ignored)
         perm = st.perms.get(msg.name, False)
         if perm is False:
-            perm = _permutation(msg.name, st.model.joint_names, st.ignored)
+            perm = _permutation(msg.name, model.joint_names, st.ignored)
             if len(st.perms) < 16:
                 st.perms[msg.name] = perm
         if perm is None:
-            unknown = sorted(set(msg.name) - set(st.model.joint_names) - st.ignored)
-            missing = sorted(set(st.model.joint_names) - set(msg.name))
-            text = f"joint names do not match the model: unknown {unknown}, missing {missing}"
-            st.count_invalid("unknown_joints", text)
-            self._ratelog(rid, "unknown_joints", text)
+            unknown = sorted(set(msg.name) - set(model.joint_names) - st.ignored)
+            missing = sorted(set(model.joint_names) - set(msg.name))
+            self._invalid(st, "unknown_joints", "joint names do not match the model: "
+                          f"unknown {unknown}, missing {missing}")
             return None
+        check = st.guard.check(msg.seq, msg.stamp, det.config.max_gap_s)
+        verdict = check.verdict
+        events: list[Event] = []
+        if verdict is Verdict.STAMP:
+            self._invalid(st, "stamp", f"stamp {msg.stamp!r} not after "
+                          f"{st.guard.last_stamp!r} at seq {msg.seq}")
+            return None
+        st.health.count(check)
+        if verdict is Verdict.DUPLICATE or verdict is Verdict.OUT_OF_ORDER:
+            self._ratelog(rid, verdict.value, f"seq {msg.seq} after {st.guard.last_seq}; "
+                          "dropped", logging.INFO)
+            return None
+        if verdict is Verdict.RESTART:
+            self._ratelog(rid, "restart", f"seq went back {st.guard.last_seq} → {msg.seq}: "
+                          "robot restarted, observer re-initialized", logging.INFO)
+            events.extend(self._end_events(st, msg.stamp, "restart"))
+            det.reset()
+        else:
+            if check.dropped:
+                self._ratelog(rid, "dropped", f"{check.dropped} samples missing before seq "
+                              f"{msg.seq}")
+            if check.gap:  # Detector.step re-initializes its observer on this gap
+                self._ratelog(rid, "gap", f"{msg.stamp - (st.guard.last_stamp or 0.0):.3f} s "
+                              f"without samples before seq {msg.seq}: observer "
+                              "re-initialized", logging.INFO)
         # one writable float64 array, C-contiguous rows: the one signature the kernels have
         a = np.array((msg.position, msg.velocity, msg.effort))
         q, dq, tau = a if perm is True else a[:, perm]
-        # sequence and time
-        events: list[Event] = []
-        restarted = False
-        last_stamp = st.last_stamp if st.last_stamp is not None else -np.inf
-        if st.last_seq is not None:
-            if msg.seq == st.last_seq:
-                st.duplicates += 1
-                self._ratelog(rid, "duplicate", f"seq {msg.seq} received twice; dropped",
-                              logging.INFO)
-                return None
-            if msg.seq < st.last_seq:
-                if msg.seq == 0 or msg.stamp > last_stamp:
-                    st.restarts += 1
-                    self._ratelog(rid, "restart", f"seq went back {st.last_seq} → {msg.seq}: "
-                                  "robot restarted, observer re-initialized", logging.INFO)
-                    events.extend(self._end_events(st, msg.stamp, "restart"))
-                    det.reset()
-                    restarted = True
-                else:
-                    st.out_of_order += 1
-                    self._ratelog(rid, "out_of_order", f"seq {msg.seq} after {st.last_seq}; "
-                                  "dropped")
-                    return None
-            else:
-                if msg.stamp <= last_stamp:
-                    text = f"stamp {msg.stamp!r} not after {st.last_stamp!r} at seq {msg.seq}"
-                    st.count_invalid("stamp", text)
-                    self._ratelog(rid, "stamp", text)
-                    return None
-                if msg.seq > st.last_seq + 1:
-                    st.dropped += msg.seq - st.last_seq - 1
-                    self._ratelog(rid, "dropped", f"{msg.seq - st.last_seq - 1} samples "
-                                  f"missing before seq {msg.seq}")
-                if msg.stamp - last_stamp > det.config.max_gap_s:
-                    st.gaps += 1  # Detector.step re-initializes its observer on this gap
-                    self._ratelog(rid, "gap", f"{msg.stamp - last_stamp:.3f} s without "
-                                  f"samples before seq {msg.seq}: observer re-initialized",
-                                  logging.INFO)
         t0 = time.perf_counter()
         try:
             res = det.step(msg.stamp, q, dq, tau)
         except NullguardError as exc:
-            st.count_invalid("model", str(exc))
-            self._ratelog(rid, "model", str(exc))
+            self._invalid(st, "model", str(exc))
             return None
         compute = time.perf_counter() - t0
-        st.last_seq, st.last_stamp = msg.seq, msg.stamp
+        st.guard.accept(msg.seq, msg.stamp)
         # set here, not at publish: a restart later in the same batch reads them
         st.contact, st.collision = res.contact, res.collision
-        st.samples += 1
-        if t_recv - msg.stamp > self.settings.late_after:
-            st.late += 1
         events.extend(res.events)
-        return st, msg, res, compute, events, restarted
+        return st, msg, t_recv, res, compute, events
 
-    def _publish(self, st: RobotStream, msg: wire.State, res: DetectionResult, compute: float,
-                 events: list[Event], restarted: bool) -> None:
+    def _publish(self, st: RobotStream, msg: wire.State, t_recv: float, res: DetectionResult,
+                 compute: float, events: list[Event]) -> None:
         threshold = st.threshold
         if threshold is None:  # first sample, or the thresholds changed
             threshold = st.threshold = _threshold(st.detector)
@@ -419,124 +388,76 @@ class DetectorService:
                                  null_dim=res.null_dim),
                 latency=wire.Latency(compute, e2e))
         except WireError as exc:  # not expected: Detector.step keeps its outputs finite
-            st.count_invalid("nonfinite", f"index of seq {msg.seq} not sent: {exc}")
-            self._ratelog(st.robot_id, "nonfinite", str(exc))
+            self._invalid(st, "nonfinite", f"index of seq {msg.seq} not sent: {exc}")
         else:
             st.index_pub.put(wire.encode(index))
         for ev in events:  # alerts go out even if the index sample could not
             self._alert(st.robot_id, msg.seq, ev, ev.rule)
-            log.info("robot %s: %s %s at %.3f (rule %s, peak score %.2f)", st.robot_id,
-                     ev.level, ev.edge, ev.stamp, ev.rule, ev.peak_score)
-        st.e2e.append(e2e)
-        st.compute.append(compute)
-        if restarted:  # the robot's clock may differ now: latency is measured afresh
-            st.min_e2e = float("inf")
-        st.min_e2e = min(st.min_e2e, e2e)
-        lag = e2e - st.min_e2e
-        if not st.lagging and lag > self.settings.lag_after:
-            st.lagging = True
-            st.last_error = f"lagging: {lag * 1e3:.0f} ms behind the stream"
-            log.warning("robot %s: LAGGING, %.0f ms behind (latency %.1f ms)", st.robot_id,
-                        lag * 1e3, e2e * 1e3)
-        elif st.lagging and lag < 0.5 * self.settings.lag_after:
-            st.lagging = False
-            log.warning("robot %s: caught up (latency %.1f ms)", st.robot_id, e2e * 1e3)
+        change = st.health.processed(t_recv - msg.stamp, e2e, compute)
+        if change is not None:
+            log.warning("robot %s: %s (latency %.1f ms)", st.robot_id, change.upper()
+                        if change == "lagging" else change, e2e * 1e3)
 
     def _end_events(self, st: RobotStream, stamp: float, rule: str) -> list[Event]:
-        out = []
-        for level, active in (("contact", st.contact), ("collision", st.collision)):
-            if active:
-                out.append(Event(level, "end", stamp, rule, 0.0, 0.0))
+        out = [Event(level, "end", stamp, rule, 0.0, 0.0)
+               for level, active in (("contact", st.contact), ("collision", st.collision))
+               if active]
         st.contact = st.collision = False
         return out
 
     # model resolution (own thread per new robot; may call Zenoh: not a callback) ------------
     def _resolve(self, robot_id: str, names: tuple[str, ...]) -> None:
         try:
-            result: Any = self._model_checked(robot_id, names)
+            info, why = self._query_info(robot_id)
+            s = self.settings
+            result: Any = resolve_model(names, info, why, s.robot, s.ee_frame,
+                                        s.locked_joint_tuple())
+            _warm_up(result.model, self.config)
         except Exception as exc:  # reported on the worker thread
             result = exc
         self._resolved.put((robot_id, result))
 
-    def _model_for(self, robot_id: str, names: tuple[str, ...]
-                   ) -> tuple[RobotModel, str, tuple[str, ...]]:
-        """(model, source, locked joints) for a new robot: from its info queryable, else the
-        --robot setting, else the preset whose joints are the sample's."""
-        info, why = None, "no reply"
+    def _query_info(self, robot_id: str) -> tuple[wire.Info | None, str]:
+        """The robot's info reply, or None and why not."""
+        key, why = self.keys.info(robot_id), "no reply"
         try:
-            replies = self.session.get(self.keys.info(robot_id),
-                                       timeout=self.settings.info_timeout)
-            for reply in replies:
+            for reply in self.session.get(key, timeout=self.settings.info_timeout):
                 if reply.ok is None:
                     why = f"error reply: {reply.err.payload.to_string()}"
                     continue
                 try:
-                    info = wire.decode(wire.Info, reply.ok.payload.to_bytes())
-                    break
+                    return wire.decode(wire.Info, reply.ok.payload.to_bytes()), ""
                 except WireError as exc:
                     why = str(exc)
         except Exception as exc:
             why = f"query failed: {exc}"
-        errors = []
-        if info is not None:
-            try:
-                model = RobotModel.from_urdf(info.urdf, info.ee_frame, info.locked_joints)
-                model.name = info.robot
-                return model, "info", tuple(info.locked_joints)
-            except ModelError as exc:
-                errors.append(f"info's URDF: {exc}")
-            if info.robot in PRESETS:
-                return (RobotModel.preset(info.robot), "preset",
-                        PRESETS[info.robot].locked_joints)
-        else:
-            errors.append(f"info query {self.keys.info(robot_id)}: {why}")
-        s = self.settings
-        if s.robot:
-            spec = robot_spec(s.robot, s.ee_frame, s.locked_joint_tuple())
-            model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
-            model.name = spec.name
-            return model, "preset", spec.locked_joints
-        for name in PRESETS:  # a preset whose joints are exactly the sample's
-            model = RobotModel.preset(name)
-            locked = PRESETS[name].locked_joints
-            if set(model.joint_names) == set(names) - set(locked):
-                return model, "preset", locked
-        raise ModelError("; ".join(errors) + "; no --robot given and no preset has joints "
-                         f"{list(names)}")
-
-    def _model_checked(self, robot_id: str, names: tuple[str, ...]):
-        model, source, locked = self._model_for(robot_id, names)
-        _warm_up(model, self.config)
-        return model, source, locked
+        return None, f"query {key}: {why}"
 
     def _install(self, robot_id: str, result: Any) -> None:
         st = self._stream(robot_id)
         st.resolving = False
+        pending = list(st.pending)
+        st.pending.clear()
         if isinstance(result, Exception):
             st.failed_at = time.monotonic()
-            n = len(st.pending)
-            st.pending.clear()
-            text = f"no model ({result}); {n} samples discarded, retrying in {RETRY_INFO_S:g} s"
-            st.errors["model"] = st.errors.get("model", 0) + n
-            st.invalid += n
-            st.last_error = text
+            text = (f"no model ({result}); {len(pending)} samples discarded, retrying in "
+                    f"{RETRY_INFO_S:g} s")
+            st.health.count_invalid("model", text, len(pending))
             log.error("robot %s: %s", robot_id, text)
             return
-        model, source, locked = result
-        st.model, st.source, st.ignored = model, source, frozenset(locked)
+        model = result.model
         try:
             st.detector = Detector(model, self.config)
         except NullguardError as exc:
             st.failed_at = time.monotonic()
-            st.last_error = f"detector config does not fit {model.name}: {exc}"
-            log.error("robot %s: %s", robot_id, st.last_error)
-            st.pending.clear()
+            st.health.last_error = f"detector config does not fit {model.name}: {exc}"
+            log.error("robot %s: %s", robot_id, st.health.last_error)
             return
+        st.model, st.source, st.ignored = model, result.source, frozenset(result.locked_joints)
         st.index_pub = self._pub(robot_id, "index")
         log.info("robot %s: detector ready (%s from %s, %d joints, ee %s); %d buffered samples",
-                 robot_id, model.name, source, model.n, model.ee_frame, len(st.pending))
-        pending = list(st.pending)
-        st.pending.clear()
+                 robot_id, model.name, result.source, model.n, model.ee_frame, len(pending))
+        self.on_robot_ready(robot_id)
         for msg, t_recv in pending:
             out = self._process(st, msg, t_recv)
             if out is not None:
@@ -547,32 +468,36 @@ class DetectorService:
         st = self.streams.get(robot_id)
         if st is None or st.detector is None:
             log.warning("robot %s: %s ignored: no detector for this robot yet", robot_id,
-                        msg.KIND)
+                        type(msg).__name__)
             return
-        det = st.detector
-        if isinstance(msg, wire.Thresholds):
-            changes: dict[str, Any] = {}
-            if msg.score is not None:
-                changes["score_threshold"] = float(msg.score)
-            for field_name, v in (("row_threshold", msg.rows),
-                                  ("residual_threshold", msg.residual)):
-                if v is not None:
-                    changes[field_name] = float(v[0]) if len(v) == 1 else tuple(map(float, v))
-            try:
-                det.configure(dataclasses.replace(det.config, **changes))
-            except NullguardError as exc:
-                st.last_error = f"cmd/thresholds rejected: {exc}"
-                log.warning("robot %s: %s", robot_id, st.last_error)
-                return
-            st.threshold = None
-            log.info("robot %s: thresholds changed: %s", robot_id, changes)
-        elif isinstance(msg, wire.Clear):
-            ev = det.clear_latch()
-            if ev is not None and st.last_seq is not None:
-                st.collision = False
-                self._alert(robot_id, st.last_seq, ev, "clear")
+        DETECTOR_COMMANDS[type(msg)](self, st, msg)
 
-    # control thread (a transport.Poller): commands, queries, status -------------------------
+    def _set_thresholds(self, st: RobotStream, msg: wire.Thresholds) -> None:
+        det = st.detector
+        assert det is not None
+        changes: dict[str, Any] = {}
+        if msg.score is not None:
+            changes["score_threshold"] = msg.score
+        for name, v in (("row_threshold", msg.rows), ("residual_threshold", msg.residual)):
+            if v is not None:
+                changes[name] = v[0] if len(v) == 1 else tuple(v)
+        try:
+            det.configure(dataclasses.replace(det.config, **changes))
+        except NullguardError as exc:
+            st.health.last_error = f"cmd/detector/thresholds rejected: {exc}"
+            log.warning("robot %s: %s", st.robot_id, st.health.last_error)
+            return
+        st.threshold = None
+        log.info("robot %s: thresholds changed: %s", st.robot_id, changes)
+
+    def _clear(self, st: RobotStream, _msg: wire.Clear) -> None:
+        assert st.detector is not None
+        ev = st.detector.clear_latch()
+        if ev is not None and st.guard.last_seq is not None:
+            st.collision = False
+            self._alert(st.robot_id, st.guard.last_seq, ev, "clear")
+
+    # control thread: commands, queries, status ----------------------------------------------
     def _on_command(self, sample: Any) -> None:
         try:
             robot_id, msg = command_of(self.keys, sample)
@@ -600,22 +525,7 @@ class DetectorService:
         query.drop()
 
     def status_of(self, st: RobotStream) -> wire.Status:
-        # swap the windows first (the worker appends to the new lists), then summarize them
-        # with one percentile call each: this runs on the control thread and holds the GIL
-        # that the worker needs
-        e2e_window, st.e2e = st.e2e, []
-        compute_window, st.compute = st.compute, []
-        e50 = e99 = emax = c50 = c99 = None
-        if e2e_window:
-            e50, e99, emax = map(float, np.percentile(e2e_window, (50, 99, 100)))
-        if compute_window:
-            c50, c99 = map(float, np.percentile(compute_window, (50, 99)))
-        return wire.Status(
-            stamp=time.time(), samples=st.samples, invalid=st.invalid, dropped=st.dropped,
-            late=st.late, out_of_order=st.out_of_order, duplicates=st.duplicates,
-            restarts=st.restarts, gaps=st.gaps, lagging=st.lagging, latency_p50_s=e50,
-            latency_p99_s=e99, latency_max_s=emax, compute_p50_s=c50, compute_p99_s=c99,
-            ready=st.detector is not None, errors=dict(st.errors), last_error=st.last_error)
+        return st.health.status(time.time(), ready=st.detector is not None)
 
     def publish_status(self) -> None:
         with self._lock:
@@ -629,6 +539,13 @@ class DetectorService:
                               f"{status.samples} samples, latency p99 "
                               f"{(status.latency_p99_s or 0) * 1e3:.1f} ms, "
                               f"lagging={status.lagging}")
+
+
+#: what each of the detector's commands (`wire.commands_of("detector")`) does
+DETECTOR_COMMANDS: dict[type, Any] = {
+    wire.Thresholds: DetectorService._set_thresholds,
+    wire.Clear: DetectorService._clear,
+}
 
 
 def _warm_up(model: RobotModel | None, config: DetectorConfig) -> None:

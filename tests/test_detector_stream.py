@@ -1,0 +1,93 @@
+"""The detector service's pure pieces, without Zenoh: the stream guard's verdicts, the health
+counters and their `status` message, model resolution."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from detector import ModelError, RobotModel, wire
+from detector.health import StreamHealth
+from detector.resolve import resolve_model
+from detector.sequence import Check, StreamGuard, Verdict
+
+
+def _run(samples, max_gap_s=0.05):
+    """Feed (seq, stamp) pairs, accepting each NEXT / RESTART; the verdicts in order."""
+    guard, out = StreamGuard(), []
+    for seq, stamp in samples:
+        check = guard.check(seq, stamp, max_gap_s)
+        out.append(check)
+        if check.verdict in (Verdict.NEXT, Verdict.RESTART):
+            guard.accept(seq, stamp)
+    return out
+
+
+def test_every_verdict():
+    got = _run([(0, 1.000), (1, 1.001), (1, 1.001), (5, 1.005), (3, 1.003), (6, 1.005),
+                (7, 1.2), (0, 1.3), (1, 1.301), (2, 1.3005)])
+    assert [c.verdict for c in got] == [
+        Verdict.NEXT, Verdict.NEXT, Verdict.DUPLICATE, Verdict.NEXT, Verdict.OUT_OF_ORDER,
+        Verdict.STAMP, Verdict.NEXT, Verdict.RESTART, Verdict.NEXT, Verdict.STAMP]
+    assert got[3] == Check(Verdict.NEXT, dropped=3, gap=False)
+    assert got[6] == Check(Verdict.NEXT, dropped=1, gap=True)  # seq 6 was rejected; 0.195 s
+
+
+def test_seq_back_with_a_later_stamp_is_a_restart_even_without_zero():
+    got = _run([(100, 5.0), (101, 5.001), (40, 9.0), (10, 4.0)])
+    assert [c.verdict for c in got][2:] == [Verdict.RESTART, Verdict.OUT_OF_ORDER]
+
+
+def test_a_rejected_sample_leaves_the_guard_unchanged():
+    guard = StreamGuard()
+    guard.accept(10, 1.0)
+    assert guard.check(11, 1.001, 0.05).verdict is Verdict.NEXT  # not accepted (step failed)
+    assert guard.check(11, 1.001, 0.05).verdict is Verdict.NEXT  # so it is not a duplicate
+
+
+def test_health_counts_and_renders_status():
+    h = StreamHealth(lag_after=0.05, late_after=0.01)
+    for check in _run([(0, 1.0), (1, 1.001), (1, 1.001), (4, 1.004), (2, 1.002), (0, 2.0)]):
+        h.count(check)
+    h.count_invalid("json", "state: JSON is malformed")
+    h.count_invalid("model", "no model", n=3)
+    assert h.processed(0.002, 0.003, 1e-5) is None
+    assert h.processed(0.020, 0.021, 2e-5) is None  # late, not lagging (18 ms above min)
+    assert h.processed(0.080, 0.080, 2e-5) == "lagging"
+    assert h.processed(0.010, 0.010, 2e-5) == "caught up"
+    status = wire.decode(wire.Status, wire.encode(h.status(1.7e9, ready=True)))
+    assert (status.samples, status.invalid, status.dropped, status.duplicates,
+            status.out_of_order, status.restarts, status.late) == (4, 4, 2, 1, 1, 1, 2)
+    assert status.errors == {"json": 1, "model": 3} and not status.lagging
+    assert status.latency_max_s == 0.080 and status.compute_p50_s == pytest.approx(2e-5)
+    empty = h.status(1.7e9 + 1, ready=True)  # a fresh window
+    assert empty.latency_p50_s is None and empty.samples == 4
+
+
+def test_restart_measures_latency_afresh():
+    h = StreamHealth(lag_after=0.05)
+    h.processed(0.0, 0.001, 0.0)
+    h.count(Check(Verdict.RESTART))
+    assert math.isinf(h.min_e2e)
+    assert h.processed(0.0, 0.5, 0.0) is None  # a new clock offset, not a lag
+
+
+def test_model_resolution_in_order():
+    iiwa = RobotModel.preset("iiwa")
+    names = iiwa.joint_names
+    info = wire.Info(robot="iiwa", joint_names=names, lower=iiwa.lower.tolist(),
+                     upper=iiwa.upper.tolist(), effort=iiwa.effort_limit.tolist(),
+                     urdf=str(iiwa.urdf_path), ee_frame=iiwa.ee_frame)
+    assert resolve_model(names, info).source == "info"
+    gone = wire.Info(**{**{f: getattr(info, f) for f in info.__struct_fields__},
+                        "urdf": "/nowhere/model.urdf"})
+    assert resolve_model(names, gone).source == "preset"  # the preset info names
+    assert resolve_model(names, None, robot="iiwa").model.joint_names == names
+    panda = RobotModel.preset("panda")
+    fingers = ("panda_finger_joint1", "panda_finger_joint2")
+    found = resolve_model((*fingers, *panda.joint_names))  # by joint names, fingers locked
+    assert found.model.joint_names == panda.joint_names and set(found.locked_joints) == set(
+        fingers)
+    with pytest.raises(ModelError, match="no preset has joints"):
+        resolve_model(("a", "b"), None, "no reply")
