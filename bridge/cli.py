@@ -83,8 +83,10 @@ def _analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the settings these commands take: transport, credentials (a bridge or a player publishes
+#: as the robot: --identity robot-<id> under an access policy), prefix and robot id
 NETWORK = ("zenoh_mode", "zenoh_connect", "zenoh_listen", "zenoh_config", "zenoh_multicast",
-           "prefix", "robot_id")
+           "prefix", "credentials", "identity", "robot_id")
 
 
 def _ros2_bridge(args: argparse.Namespace) -> int:
