@@ -220,6 +220,16 @@ class Detector:
         t = self._last_stamp if stamp is None else stamp
         return Event("collision", "end", float(t or 0.0), self._rule, ps, pr)
 
+    def latch(self, score: float = 0.0, ratio: float = 0.0) -> bool:
+        """Hold a collision latched without an event of its own: a standby detector carries
+        the latch that the active one announced (detector.lease). True if it was not latched."""
+        if self._collision:
+            return False
+        self._collision = True
+        self._below_since = None
+        self._peak["collision"] = (float(score), float(ratio))
+        return True
+
     def step(self, stamp: float, q: Any, dq: Any, tau_m: Any,
              contact_task: bool | None = None) -> DetectionResult:
         """Process one sample: stamp [s], q [rad], q̇ [rad/s], τ_m [Nm] (applied from this

@@ -21,6 +21,13 @@ Extending it: `robots` (a key-expression chunk, default `*`) selects the robots 
 serves; `on_robot_ready(robot_id)` / `on_robot_stop(robot_id)` run on the worker thread when a
 robot's detector is installed / when the service stops (liveliness tokens, leases, audit).
 
+Shards and failover (`detector.lease`, `detector.monitor`): `--robots` (one key expression
+on the robot id, or a list) picks the robots; for each robot ready this detector holds a
+monitor token, and only the robot's active detector (the lowest alive id) publishes its
+index, alerts and status, each with its detector id as the Zenoh attachment. A standby runs
+the same observer, follows the latch the alerts announce, and takes over at once when the
+active token disappears.
+
 Clock assumption: `state.stamp` is the publisher's wall clock (Unix time); `e2e_s = publish
 time − stamp` is only meaningful when both clocks agree (same machine, or NTP/PTP).
 """
@@ -32,7 +39,9 @@ import dataclasses
 import gc
 import logging
 import math
+import os
 import queue
+import socket
 import sys
 import threading
 import time
@@ -46,7 +55,9 @@ from . import wire
 from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels
 from .errors import ConfigError, NullguardError, WireError
 from .health import StreamHealth
+from .lease import Lease, Shard, Told, takeover_edges
 from .model import RobotModel
+from .monitor import Monitors
 from .resolve import resolve_model
 from .sequence import StreamGuard, Verdict
 from .settings import Settings
@@ -99,6 +110,10 @@ class RobotStream:
     threshold: wire.Threshold | None = None  # None: rebuilt from the detector's config
     index_pub: Any = None
     ignored: frozenset[str] = frozenset()  # locked joints that samples may carry
+    # lease (detector.lease): only the active detector of a robot publishes for it
+    lease: Lease | None = None
+    active: bool = False  # as of the last sample published
+    told: Told = field(default_factory=Told)  # what the robot's alerts told the bus
 
 
 #: what `_process` hands to `_publish`: stream, sample, receipt time, result, compute [s],
@@ -110,19 +125,24 @@ class DetectorService:
     """Subscribes to the robots' state, publishes index / alert / status per robot."""
 
     def __init__(self, settings: Settings, session: Any = None,
-                 config: DetectorConfig | None = None, robots: str = "*"):
+                 config: DetectorConfig | None = None, robots: str | None = None):
         import zenoh
 
         self._zenoh = zenoh
         self.settings = settings
         self.keys = Keys(settings.prefix)
-        self.robots = robots
+        self.shard = Shard(settings.robots if robots is None else robots)
+        self.robots = self.shard.subscription()  # the router filters by it; `shard` too
         self._own_session = session is None
         self.session = session if session is not None else open_session(settings, "detector")
         try:
             self.config = config or DetectorConfig.from_dict(settings.detector_config_dict())
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"detector_config: {exc}") from exc
+        self.detector_id = settings.detector_id or default_detector_id()
+        self.monitors = Monitors(self.session, self.keys, self.shard, self.detector_id,
+                                 settings.handover)
+        self._attachment = self.monitors.attachment
         self.streams: dict[str, RobotStream] = {}
         self._resolved: queue.SimpleQueue = queue.SimpleQueue()
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
@@ -137,7 +157,9 @@ class DetectorService:
 
     # hooks (worker thread) -------------------------------------------------------------------
     def on_robot_ready(self, robot_id: str) -> None:
-        """A robot's detector was installed: its index / alerts start now."""
+        """A robot's detector was installed: join its lease (index / alerts start when this
+        detector is its active one)."""
+        self.streams[robot_id].lease = self.monitors.watch(robot_id, time.monotonic())
 
     def on_robot_stop(self, robot_id: str) -> None:
         """The service stops serving this robot."""
@@ -150,6 +172,7 @@ class DetectorService:
         # the cyclic GC's full collections, which would otherwise cost milliseconds of p99.
         gc.collect()
         gc.freeze()
+        self.monitors.start()  # before the state: the tokens alive are known by the first
         self._state_sub = session.declare_subscriber(
             keys.state(self.robots), zenoh.handlers.RingChannel(RING_CAPACITY))
         commands = session.declare_subscriber(keys.cmd(self.robots, "detector"),
@@ -164,12 +187,13 @@ class DetectorService:
                    .on(queryable, self._on_query)
                    .every(self.settings.status_period, self.publish_status))
         self._threads = [worker, control.start(self._stop)]
-        log.info("detector listening on %s", keys.state(self.robots))
+        log.info("detector %s listening on %s", self.detector_id, keys.state(self.robots))
         return self
 
     def stop(self) -> None:
         """Undeclare everything, join the threads and close the session (if we opened it)."""
         self._stop.set()
+        self.monitors.stop()  # tokens first: a standby takes over at once
         undeclare(*self._entities)
         for t in self._threads:
             t.join(timeout=5.0)
@@ -212,11 +236,12 @@ class DetectorService:
                         congestion_control=zenoh.CongestionControl.BLOCK, express=False)
         return pub
 
-    def _alert(self, robot_id: str, seq: int, ev: Event, rule: str | None) -> None:
+    def _alert(self, st: RobotStream, seq: int, ev: Event, rule: str | None) -> None:
         alert = wire.Alert(stamp=ev.stamp, seq=seq, level=ev.level, edge=ev.edge, rule=rule,
                            peak_score=float(ev.peak_score))
-        self._pub(robot_id, "alert").put(wire.encode(alert))
-        log.info("robot %s: %s %s at %.3f (rule %s, peak score %.2f)", robot_id, ev.level,
+        st.told.on_alert(ev.level, ev.edge)
+        self._pub(st.robot_id, "alert").put(wire.encode(alert), attachment=self._attachment)
+        log.info("robot %s: %s %s at %.3f (rule %s, peak score %.2f)", st.robot_id, ev.level,
                  ev.edge, ev.stamp, rule, ev.peak_score)
 
     # worker: the hot path -------------------------------------------------------------------
@@ -252,8 +277,12 @@ class DetectorService:
                     robot_id, _ = self.keys.parse(key)
                 except ValueError:
                     continue
+                if not self.shard.matches(robot_id):  # a list of patterns: not ours
+                    robot_id = ""
                 if len(robots) < 100_000:
                     robots[key] = robot_id
+            if not robot_id:
+                continue
             item = self._decode(robot_id, payload, t_recv)
             if item is not None:
                 ready.append(item)
@@ -269,7 +298,16 @@ class DetectorService:
             self._publish(*out)
 
     def _drain_control(self) -> None:
-        """Models resolved and commands received since the last batch (worker thread)."""
+        """Models resolved, commands received and the lease events since the last batch
+        (worker thread)."""
+        snapshots, alerts = self.monitors.poll(time.monotonic())
+        told_at = {}
+        for robot_id, index in snapshots:
+            told_at[robot_id] = index.seq
+            self._mirror_index(robot_id, index)
+        for robot_id, alert in alerts:  # an alert not after the index is in its flags
+            if alert.seq > told_at.get(robot_id, -1):
+                self._mirror(robot_id, alert)
         while not self._resolved.empty():
             self._install(*self._resolved.get_nowait())
         while not self._commands.empty():
@@ -374,29 +412,90 @@ class DetectorService:
 
     def _publish(self, st: RobotStream, msg: wire.State, t_recv: float, res: DetectionResult,
                  compute: float, events: list[Event]) -> None:
+        active = st.lease is not None and st.lease.active(time.monotonic())
+        collision = res.collision
+        if active != st.active:
+            st.active = active
+            if active:
+                carried, edges = self._take_over(st, msg, res)
+                collision |= carried
+                events = edges + events
+            else:
+                log.info("robot %s: standby (%s is active)", st.robot_id,
+                         st.lease.holder if st.lease else None)
+        e2e = time.time() - msg.stamp
+        if active:
+            self._send(st, msg, res, collision, compute, e2e, events)
+        change = st.health.processed(t_recv - msg.stamp, e2e, compute)
+        if change is not None:
+            log.warning("robot %s: %s (latency %.1f ms)", st.robot_id, change.upper()
+                        if change == "lagging" else change, e2e * 1e3)
+
+    def _send(self, st: RobotStream, msg: wire.State, res: DetectionResult, collision: bool,
+              compute: float, e2e: float, events: list[Event]) -> None:
         threshold = st.threshold
         if threshold is None:  # first sample, or the thresholds changed
             threshold = st.threshold = _threshold(st.detector)
         cond = res.cond
-        e2e = time.time() - msg.stamp
         try:
             index = wire.Index(
                 stamp=msg.stamp, seq=msg.seq, tau_ext=res.tau_ext.tolist(), N=res.N.tolist(),
                 s=res.s.tolist(), score=res.score, threshold=threshold,
-                flags=wire.Flags(contact=res.contact, collision=res.collision, rule=res.fired,
+                flags=wire.Flags(contact=res.contact, collision=collision, rule=res.fired,
                                  cond=cond if math.isfinite(cond) else None,
                                  null_dim=res.null_dim),
                 latency=wire.Latency(compute, e2e))
         except WireError as exc:  # not expected: Detector.step keeps its outputs finite
             self._invalid(st, "nonfinite", f"index of seq {msg.seq} not sent: {exc}")
         else:
-            st.index_pub.put(wire.encode(index))
+            st.index_pub.put(wire.encode(index), attachment=self._attachment)
         for ev in events:  # alerts go out even if the index sample could not
-            self._alert(st.robot_id, msg.seq, ev, ev.rule)
-        change = st.health.processed(t_recv - msg.stamp, e2e, compute)
-        if change is not None:
-            log.warning("robot %s: %s (latency %.1f ms)", st.robot_id, change.upper()
-                        if change == "lagging" else change, e2e * 1e3)
+            self._alert(st, msg.seq, ev, ev.rule)
+
+    # lease: takeover, and the standby's mirror of what the active one announces -------------
+    def _take_over(self, st: RobotStream, msg: wire.State, res: DetectionResult
+                   ) -> tuple[bool, list[Event]]:
+        """This detector becomes the robot's active one: carry the collision latch that the
+        bus was told of; announce what the bus was not told (an alert lost with the dead
+        detector). (latch carried, events to publish with this sample)."""
+        det, lease = st.detector, st.lease
+        assert det is not None and lease is not None
+        carry, edges = takeover_edges(st.told, res.contact, res.collision)
+        if carry:
+            det.latch()
+            st.collision = True
+        log.log(logging.WARNING if len(lease.alive) > 1 or st.health.samples > 1
+                else logging.INFO, "robot %s: ACTIVE (%s) from seq %d%s", st.robot_id,
+                self.detector_id, msg.seq, "; collision latch carried" if carry else "")
+        return carry, [Event(level, edge, msg.stamp, "takeover", 0.0, 0.0)
+                       for level, edge in edges]
+
+    def _mirror(self, robot_id: str, alert: wire.Alert) -> None:
+        """An alert of another detector on a robot of ours: a standby follows the latch."""
+        st = self.streams.get(robot_id)
+        if st is None or st.active:
+            return
+        st.told.on_alert(alert.level, alert.edge)
+        if alert.level == "collision":
+            self._follow_latch(st, alert.edge == "start", alert.peak_score)
+
+    def _mirror_index(self, robot_id: str, index: wire.Index) -> None:
+        """The active detector's index when we joined the robot: what the bus was told."""
+        st = self.streams.get(robot_id)
+        if st is None or st.active:
+            return
+        st.told.contact, st.told.collision = index.flags.contact, index.flags.collision
+        self._follow_latch(st, index.flags.collision, index.score)
+
+    def _follow_latch(self, st: RobotStream, latched: bool, score: float) -> None:
+        det = st.detector
+        if det is None:
+            return
+        if latched:
+            det.latch(score)
+        else:
+            det.clear_latch()
+        st.collision = latched
 
     def _end_events(self, st: RobotStream, stamp: float, rule: str) -> list[Event]:
         out = [Event(level, "end", stamp, rule, 0.0, 0.0)
@@ -495,7 +594,10 @@ class DetectorService:
         ev = st.detector.clear_latch()
         if ev is not None and st.guard.last_seq is not None:
             st.collision = False
-            self._alert(st.robot_id, st.guard.last_seq, ev, "clear")
+            if st.active:
+                self._alert(st, st.guard.last_seq, ev, "clear")
+            else:
+                st.told.on_alert(ev.level, ev.edge)  # the active one announces it
 
     # control thread: commands, queries, status ----------------------------------------------
     def _on_command(self, sample: Any) -> None:
@@ -504,7 +606,8 @@ class DetectorService:
         except (WireError, ValueError) as exc:
             log.warning("bad command on %s: %s", sample.key_expr, exc)
             return
-        self._commands.put((robot_id, msg))  # applied by the worker, between samples
+        if self.shard.matches(robot_id):  # a list of patterns subscribes to every robot
+            self._commands.put((robot_id, msg))  # applied by the worker, between samples
 
     def _on_query(self, query: Any) -> None:
         zenoh = self._zenoh
@@ -512,7 +615,7 @@ class DetectorService:
         with self._lock:
             streams = list(self.streams.values())
         for st in streams:
-            if st.detector is None or st.model is None:
+            if st.detector is None or st.model is None or not st.active:
                 continue
             key = self.keys.detector_info(st.robot_id)
             if not selector.intersects(zenoh.KeyExpr(key)):
@@ -533,7 +636,10 @@ class DetectorService:
         for st in streams:
             time.sleep(0)  # let the worker have the GIL between robots
             status = self.status_of(st)
-            self._pub(st.robot_id, "status").put(wire.encode(status))
+            lease = self.monitors.leases.get(st.robot_id)
+            if not st.active and lease is not None and lease.holder is not None:
+                continue  # another detector reports it (a robot nobody watches: each of us)
+            self._pub(st.robot_id, "status").put(wire.encode(status), attachment=self._attachment)
             if status.lagging or (status.latency_p99_s and status.latency_p99_s > 0.01):
                 self._ratelog(st.robot_id, "latency",
                               f"{status.samples} samples, latency p99 "
@@ -546,6 +652,12 @@ DETECTOR_COMMANDS: dict[type, Any] = {
     wire.Thresholds: DetectorService._set_thresholds,
     wire.Clear: DetectorService._clear,
 }
+
+
+def default_detector_id() -> str:
+    """`<hostname>-<pid>` as one key chunk."""
+    host = "".join(c if c.isalnum() or c in "-_." else "_" for c in socket.gethostname())
+    return f"{host or 'detector'}-{os.getpid()}"
 
 
 def _warm_up(model: RobotModel | None, config: DetectorConfig) -> None:

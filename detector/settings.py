@@ -88,6 +88,17 @@ class Settings(BaseSettings):
         0.05, gt=0, description="detect: backlog [s] (latency above the lowest seen) that "
         "raises the lagging flag")
 
+    robots: str = Field(
+        "*", description="detect: the robots to watch, a key expression on the robot id or a "
+        "comma-separated list, e.g. 'cell1-*' or 'arm0,arm1' (a '*' inside an id is Zenoh's "
+        "'$*')")
+    detector_id: str | None = Field(
+        None, description="detect: this detector's id in the monitor tokens; of the detectors "
+        "watching a robot the lowest id is active (default: <hostname>-<pid>)")
+    handover: float = Field(
+        0.1, ge=0, description="detect: a detector with a lower id that joins waits this long "
+        "[s] before it takes over from the active one")
+
     # --- dashboard (serve, demo) ------------------------------------------------------------
     host: str = Field("127.0.0.1", description="dashboard: address to bind (anything but "
                       "loopback requires a token)")
@@ -110,6 +121,21 @@ class Settings(BaseSettings):
     def _id_ok(cls, v: str) -> str:
         if not v or any(c in v for c in "/*$?#"):
             raise ValueError(f"robot id must be one key chunk (no / * $ ? #), got {v!r}")
+        return v
+
+    @field_validator("detector_id")
+    @classmethod
+    def _detector_id_ok(cls, v: str | None) -> str | None:
+        if v is not None and (not v or any(c in v for c in "/*$?#")):
+            raise ValueError(f"detector id must be one key chunk (no / * $ ? #), got {v!r}")
+        return v
+
+    @field_validator("robots")
+    @classmethod
+    def _robots_ok(cls, v: str) -> str:
+        from .lease import robot_patterns
+
+        robot_patterns(v)  # ConfigError (a ValueError) says what is wrong
         return v
 
     # --- derived -----------------------------------------------------------------------------

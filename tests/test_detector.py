@@ -150,6 +150,17 @@ def test_auto_reset_releases_collision(iiwa: RobotModel) -> None:
     assert edges == [("collision", "start"), ("collision", "end")]
 
 
+def test_a_carried_latch_holds_without_an_event_until_cleared(iiwa: RobotModel) -> None:
+    q = _static(iiwa)
+    det = Detector(iiwa, DetectorConfig())
+    assert det.latch(score=7.0, ratio=2.0) and not det.latch()
+    quiet = _hold(det, q, np.zeros(7), 100)
+    assert all(r.collision and not r.events for r in quiet)
+    end = det.clear_latch()
+    assert end is not None and (end.level, end.edge, end.peak_score) == ("collision", "end", 7.0)
+    assert not _hold(det, q, np.zeros(7), 1, 0.1)[-1].collision
+
+
 def test_bad_input_raises_and_leaves_state_alone(iiwa: RobotModel) -> None:
     t, q, dq, tau = _moving(iiwa, 300, noise=0.2)
     a, b = Detector(iiwa), Detector(iiwa)

@@ -1,0 +1,524 @@
+"""Scale-out and failover behind a real Zenoh router, on loopback.
+
+Every process its own: a zenoh-python router (`mode: "router"`), `nullguard detect`
+processes in client mode (as compose runs them), one load generator publishing the robots'
+`state` at 1 kHz each (paced with sleeps), and this process collecting `index` and `alert`
+(receipt on the wall clock; the generator stamps with it too, same machine). Measured:
+
+- takeover: two detectors (`a`, `b`) watch the same robots; `a` is active. `kill -9` of `a`
+  at a random phase, then the time to the first index from `b` per robot, the state samples
+  that got no index meanwhile, and duplicate alerts over the whole run (collisions every
+  second, latched and auto-released). `a` is restarted each time; it takes the robots back
+  after the handover (a preemption, also counted for duplicates).
+- capacity: robots sustained at 1 kHz with 1 detector process and with 2 (shards
+  `s0-*` / `s1-*`), with the CPU of every process (detectors, router, generator, collector):
+  the machine has 2 cores, which all of them share.
+- fleet: the dashboard's CPU at 20 robots × 1 kHz (state + index from the generator) with 0
+  and with 5 fleet viewers polling `GET /api/fleet` twice a second.
+
+Run: python -m bench.bench_scale [--quick] [--out bench/results/scale.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.bench_pipeline import _start, _stop
+from bench.common import cpu_seconds, machine, percentiles, save
+from server.testing import free_port
+
+PREFIX = "scale"
+PERIOD = 1000  # samples: one collision per second of stream
+COLLISION = (300, 450)  # samples within the period where the push acts
+SUSTAIN_P99_S = 0.020
+_SEQ = re.compile(rb'"seq":(\d+)')
+_STAMP = re.compile(rb'"stamp":([0-9.e+-]+)')
+_COLLIDING = re.compile(rb'"collision":(true|false)')
+
+
+# --- the processes -------------------------------------------------------------------------
+def router_main(port: int) -> None:
+    """A zenoh-python router on loopback until stdin closes."""
+    import zenoh
+
+    from detector.transport import explicit_config
+
+    session = zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{port}"], mode="router"))
+    try:
+        sys.stdin.read()
+    finally:
+        session.close()
+
+
+class Telemetry:
+    """iiwa `state` payloads at rest with sensor noise, and a push on link 4 along its most
+    visible direction during COLLISION of every PERIOD (τ_m = g − τ_c keeps it at rest)."""
+
+    def __init__(self, force_n: float = 80.0, seed: int = 0):
+        from detector import RobotModel
+        from detector.wire import SCHEMA_VERSION
+
+        model = RobotModel.preset("iiwa")
+        rng = np.random.default_rng(seed)
+        q0 = 0.5 * (model.lower + model.upper) + 0.3
+        _, _, vt = np.linalg.svd(model.frame_jacobian(q0))
+        Jc = model.point_jacobian(q0, model.link_names[4], (0, 0, 0))
+        v = Jc @ vt[-1]  # the contact point's self-motion velocity: what the index sees
+        tau_c = Jc.T @ (force_n * v / np.linalg.norm(v))
+        g = model.gravity(q0)
+        names = json.dumps(list(model.joint_names), separators=(",", ":"))
+        self.head = (f'{{"schema_version":{SCHEMA_VERSION},"stamp":%.6f,"seq":%d,"name":'
+                     + names)
+        self.tails = []
+        zero = json.dumps([0.0] * model.n)
+        for k in range(PERIOD):
+            tau = g + rng.normal(0, 0.002, model.n)
+            if COLLISION[0] <= k < COLLISION[1]:
+                tau = tau - tau_c
+            self.tails.append(f',"position":{json.dumps(q0.tolist())},"velocity":{zero},'
+                              f'"effort":{json.dumps(tau.tolist())}}}')
+
+    def state(self, stamp: float, seq: int) -> bytes:
+        return ((self.head % (stamp, seq)) + self.tails[seq % PERIOD]).encode()
+
+
+def _index_template() -> str:
+    from server.testing import index_message
+
+    text = json.dumps(index_message(0, 0.0), separators=(",", ":"))
+    return text.replace('"stamp":0.0', '"stamp":%.6f', 1).replace('"seq":0', '"seq":%d', 1)
+
+
+def generate_main(connect: str, robots: list[str], seconds: float, with_index: bool) -> None:
+    """Publish every robot's state at 1 kHz for `seconds` (and a synthetic index, with a
+    monitor token per robot, for the fleet benchmark); prints what it published (JSON)."""
+    import zenoh
+
+    from detector.transport import Keys, explicit_config
+
+    keys = Keys(PREFIX)
+    tel = Telemetry()
+    index = _index_template() if with_index else None
+    session = zenoh.open(explicit_config(connect=[connect], mode="client"))
+    qos = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": False}
+    pubs = [session.declare_publisher(keys.state(r), **qos) for r in robots]
+    ipubs = [session.declare_publisher(keys.index(r), **qos) for r in robots] if index else []
+    tokens = [session.liveliness().declare_token(keys.monitor(r, "synthetic"))
+              for r in robots] if index else []
+    n = int(seconds * 1000)
+    clock = time.perf_counter
+    time.sleep(0.3)  # the router learns the subscriptions
+    print(json.dumps({"started": time.time()}), flush=True)
+    t0, late = clock(), 0
+    stamp0 = time.time()
+    try:
+        for k in range(n):
+            delay = t0 + k * 1e-3 - clock()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.005:
+                late += 1
+            # the schedule's stamp, not the (jittery) time of publishing: the robot's clock
+            # ticks evenly; a generator that falls behind shows up as latency
+            stamp = stamp0 + k * 1e-3
+            for i, pub in enumerate(pubs):
+                pub.put(tel.state(stamp, k))
+                if index is not None:
+                    ipubs[i].put((index % (stamp, k)).encode())
+        wall = clock() - t0
+    finally:
+        for ent in (*pubs, *ipubs, *tokens):
+            ent.undeclare()
+        session.close()
+    print(json.dumps({"samples": n, "rate_hz": (n - 1) / wall if wall > 0 else 0.0,
+                      "late_ticks": late}), flush=True)
+
+
+def _detector(endpoint: str, detector_id: str, robots: str, log, config: str = "{}"):
+    return _start(["-m", "server.cli", "detect", "--zenoh-mode", "client", "--zenoh-connect",
+                   endpoint, "--prefix", PREFIX, "--robot", "iiwa", "--info-timeout", "0.3",
+                   "--detector-id", detector_id, "--robots", robots, "--status-period", "0.5",
+                   "--detector-config", config], log)
+
+
+def _generator(endpoint: str, robots: list[str], seconds: float, log,
+               with_index: bool = False) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "bench.bench_scale", "--generate", endpoint, "--ids",
+         ",".join(robots), "--seconds", str(seconds), *(["--with-index"] if with_index else [])],
+        cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=log, text=True)
+
+
+# --- what comes back -------------------------------------------------------------------------
+class Collector:
+    """Own thread reading `index` and `alert` of every robot: per index sample (receipt wall
+    time, seq, stamp, detector id from the attachment, collision flag); every alert."""
+
+    def __init__(self, session, prefix: str = PREFIX):
+        import zenoh
+
+        from detector.transport import Keys
+
+        keys = Keys(prefix)
+        self.index: dict[str, list[tuple[float, int, float, str, bool]]] = defaultdict(list)
+        self.alerts: list[tuple[float, str, dict, str]] = []
+        self.last_from: dict[str, tuple[str, float]] = {}  # robot → (detector, t_recv)
+        self._base = len(f"{prefix}/robot/")
+        self._subs = [session.declare_subscriber(keys.index("*"),
+                                                 zenoh.handlers.FifoChannel(200_000)),
+                      session.declare_subscriber(keys.alert("*"),
+                                                 zenoh.handlers.FifoChannel(10_000))]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        isub, asub = self._subs
+        while not self._stop.is_set():
+            busy = False
+            for sample in iter(isub.try_recv, None):
+                busy = True
+                now = time.time()
+                p = sample.payload.to_bytes()
+                robot = str(sample.key_expr)[self._base:].split("/", 1)[0]
+                att = sample.attachment
+                det = att.to_bytes().decode() if att is not None else "?"
+                m, s, c = _SEQ.search(p), _STAMP.search(p), _COLLIDING.search(p)
+                if m is None or s is None:
+                    continue
+                self.index[robot].append((now, int(m.group(1)), float(s.group(1)), det,
+                                          c is not None and c.group(1) == b"true"))
+                self.last_from[robot] = (det, now)
+            for sample in iter(asub.try_recv, None):
+                busy = True
+                att = sample.attachment
+                robot = str(sample.key_expr)[self._base:].split("/", 1)[0]
+                self.alerts.append((time.time(), robot, json.loads(sample.payload.to_bytes()),
+                                    att.to_bytes().decode() if att is not None else "?"))
+            if not busy:
+                time.sleep(0.001)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        for s in self._subs:
+            s.undeclare()
+
+
+def duplicate_alerts(alerts: list[tuple[float, str, dict, str]]) -> int:
+    """Alerts published more than once: same robot, seq, level and edge."""
+    seen: dict[tuple, int] = defaultdict(int)
+    for _, robot, a, _ in alerts:
+        seen[(robot, a["seq"], a["level"], a["edge"])] += 1
+    return sum(n - 1 for n in seen.values() if n > 1)
+
+
+def collision_starts_per_push(alerts, robots: list[str], first: int, last: int) -> dict:
+    """How many `collision start` alerts each push (PERIOD) got: 1 each is right."""
+    counts: dict[tuple[str, int], int] = {(r, p): 0 for r in robots
+                                          for p in range(first // PERIOD + 1, last // PERIOD)}
+    for _, robot, a, _ in alerts:
+        key = (robot, a["seq"] // PERIOD)
+        if a["level"] == "collision" and a["edge"] == "start" and key in counts:
+            counts[key] += 1
+    hist: dict[int, int] = defaultdict(int)
+    for n in counts.values():
+        hist[n] += 1
+    extra = [(t, robot, a["seq"], a["rule"], det) for t, robot, a, det in alerts
+             if a["level"] == "collision" and a["edge"] == "start"
+             and counts.get((robot, a["seq"] // PERIOD), 0) > 1]
+    return {"histogram": {str(k): v for k, v in sorted(hist.items())},
+            "more_than_one": [(round(t, 3), r, seq, rule, det)
+                              for t, r, seq, rule, det in extra[:12]]}
+
+
+def _monitors(session, robot: str) -> set[str]:
+    from detector.transport import Keys
+
+    replies = session.liveliness().get(Keys(PREFIX).monitor(robot, "*"), timeout=1.0)
+    return {str(r.ok.key_expr).rpartition("/")[2] for r in replies if r.ok is not None}
+
+
+def _wait(pred, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def connect(endpoint: str, timeout: float = 30.0):
+    """A client session to the router at `endpoint`, once it listens."""
+    import zenoh
+
+    from detector.transport import explicit_config
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(explicit_config(connect=[endpoint], mode="client"))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def _uptime() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
+# --- takeover --------------------------------------------------------------------------------
+def takeover(endpoint: str, session, kills: int, log, robots: int = 4) -> dict[str, Any]:
+    ids = [f"t{i}" for i in range(robots)]
+    coll = Collector(session)
+    config = json.dumps({"auto_reset_s": 0.2})
+    procs = {"a": _detector(endpoint, "a", "*", log, config),
+             "b": _detector(endpoint, "b", "*", log, config)}
+    gen = _generator(endpoint, ids, 3600, log)
+    events: list[dict[str, Any]] = []
+    rng = random.Random(0)
+    try:
+        for _ in range(kills):
+            def steady() -> bool:
+                now = time.time()
+                return all(_monitors(session, r) == {"a", "b"} for r in ids) and all(
+                    coll.last_from.get(r, ("", 0))[0] == "a"
+                    and now - coll.last_from[r][1] < 0.05 for r in ids)
+            _wait(steady, 90, "a active and b standby on every robot")
+            time.sleep(rng.uniform(0.3, 1.3))  # a random phase of the pushes
+            t_kill = time.time()
+            os.kill(procs["a"].pid, signal.SIGKILL)
+            procs["a"].wait(5)
+            def taken(t_kill: float = t_kill) -> bool:
+                return all(coll.last_from.get(r, ("", 0))[0] == "b"
+                           and coll.last_from[r][1] > t_kill for r in ids)
+            _wait(taken, 10, "b taking over every robot")
+            events.append({"t_kill": t_kill})
+            procs["a"] = _detector(endpoint, "a", "*", log, config)
+        time.sleep(2.0)
+    finally:
+        for p in procs.values():
+            _stop(p)
+        gen.kill()
+        gen.wait(5)
+        coll.close()
+    takeover_s, missing, latched, carried = [], [], 0, 0
+    for ev in events:
+        per_robot = []
+        for r in ids:
+            rows = coll.index[r]
+            before = [x for x in rows if x[0] <= ev["t_kill"]]
+            after_b = next(x for x in rows if x[0] > ev["t_kill"] and x[3] == "b")
+            per_robot.append(after_b[0] - ev["t_kill"])
+            s0 = before[-1][1] if before else after_b[1]
+            indexed = {x[1] for x in rows if s0 < x[1] < after_b[1]}
+            missing.append(after_b[1] - s0 - 1 - len(indexed))
+            if before and before[-1][4]:  # killed while a collision was latched
+                latched += 1
+                carried += after_b[4]
+        takeover_s.extend(per_robot)
+        ev["takeover_ms_max_over_robots"] = 1e3 * max(per_robot)
+    seqs = [x[1] for r in ids for x in coll.index[r]]
+    dup_index = sum(len(rows) - len({x[1] for x in rows}) for rows in coll.index.values())
+    return {
+        "robots": robots, "kills": len(events), "takeovers": len(takeover_s),
+        "takeover_ms": percentiles(takeover_s, scale=1e3),
+        "samples_without_index_per_takeover": percentiles(missing, scale=1.0),
+        "duplicate_alerts": duplicate_alerts(coll.alerts),
+        "duplicate_index_samples": dup_index,
+        "alerts": len(coll.alerts),
+        "collision_starts_per_push": collision_starts_per_push(coll.alerts, ids, min(seqs),
+                                                               max(seqs)),
+        "kill_times": [round(ev["t_kill"], 3) for ev in events],
+        "kills_during_a_latched_collision": latched,
+        "latch_held_in_first_index_after_takeover": carried,
+    }
+
+
+# --- capacity --------------------------------------------------------------------------------
+def capacity(endpoint: str, session, shards: int, levels: list[int], level_s: float,
+             router_pid: int, log) -> dict[str, Any]:
+    dets = [_detector(endpoint, f"d{i}", f"s{i}-*" if shards > 1 else "*", log)
+            for i in range(shards)]
+    out = []
+    try:
+        _wait(lambda: all(p.poll() is None for p in dets), 5, "detectors")
+        for n in levels:
+            ids = [f"s{i % shards}-n{n}-{i}" for i in range(n)]
+            coll = Collector(session)
+            warm = 1.5
+            gen = _generator(endpoint, ids, warm + level_s, log)
+            assert gen.stdout is not None
+            gen.stdout.readline()  # it publishes from now on
+            time.sleep(warm + 0.5)  # model resolution, first samples
+            pids = {**{f"detector_{i}": p.pid for i, p in enumerate(dets)},
+                    "router": router_pid, "generator": gen.pid}
+            c0 = {k: cpu_seconds(pid) for k, pid in pids.items()}
+            c0["collector"], w0 = cpu_seconds(), time.perf_counter()
+            time.sleep(level_s - 1.0)
+            wall = time.perf_counter() - w0
+            cpu = {f"{k}_cores": round((cpu_seconds(pid) - c0[k]) / wall, 3)
+                   for k, pid in pids.items()}
+            cpu["collector_cores"] = round((cpu_seconds() - c0["collector"]) / wall, 3)
+            stdout, _ = gen.communicate(timeout=60)
+            time.sleep(0.5)
+            coll.close()
+            sent = json.loads(stdout.strip().splitlines()[-1])
+            first = int(warm * 1000) + 500
+            lat, lost = [], 0
+            for r in ids:
+                rows = [x for x in coll.index[r] if x[1] >= first]
+                lat.extend(x[0] - x[2] for x in rows)
+                lost += (sent["samples"] - first) - len({x[1] for x in rows})
+            level = {"robots": n, "lost": int(lost), "publish_rate_hz": round(sent["rate_hz"], 1),
+                     **({f"e2e_{k}_ms": v for k, v in percentiles(lat, scale=1e3).items()
+                         if k != "n"} if lat else {}), **cpu}
+            level["sustained"] = (lost == 0 and sent["rate_hz"] >= 950
+                                  and level.get("e2e_p99_ms", 1e9) < SUSTAIN_P99_S * 1e3)
+            if sent["rate_hz"] < 950:
+                level["generator_limited"] = True
+            out.append(level)
+            print(f"  {shards} detector(s), {n:3d} robots: p99 "
+                  f"{level.get('e2e_p99_ms', float('nan')):.2f} ms, lost {lost}, generator "
+                  f"{sent['rate_hz']:.0f} Hz, CPU {cpu} -> "
+                  f"{'ok' if level['sustained'] else 'NOT sustained'}", flush=True)
+            if not level["sustained"]:
+                break
+    finally:
+        for p in dets:
+            _stop(p)
+    ok = [lv["robots"] for lv in out if lv["sustained"]]
+    return {"detector_processes": shards, "levels": out,
+            "robots_sustained": max(ok) if ok else 0}
+
+
+# --- fleet view ------------------------------------------------------------------------------
+def fleet(endpoint: str, robots: int, viewers: int, seconds: float, log) -> dict[str, Any]:
+    import httpx
+
+    port = free_port()
+    server = _start(["-m", "server.cli", "serve", "--zenoh-mode", "client", "--zenoh-connect",
+                     endpoint, "--prefix", PREFIX, "--port", str(port), "--no-3d"], log)
+    ids = [f"f{i}" for i in range(robots)]
+    gen = _generator(endpoint, ids, 4 + 2 * seconds + 5, log, with_index=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        def seen() -> bool:
+            try:
+                body = httpx.get(f"{base}/api/fleet", timeout=2).json()
+            except httpx.HTTPError:
+                return False
+            return sum(r["monitored_by"] is not None and r["score"] is not None
+                       for r in body["robots"]) == robots
+        _wait(seen, 60, "every robot in the fleet view")
+        time.sleep(1.0)
+        res: dict[str, Any] = {"robots": robots, "viewers": viewers, "seconds": seconds}
+        c0, w0 = cpu_seconds(server.pid), time.perf_counter()
+        time.sleep(seconds)
+        res["server_cpu_percent_no_viewer"] = round(
+            100 * (cpu_seconds(server.pid) - c0) / (time.perf_counter() - w0), 1)
+        stop = time.monotonic() + seconds
+        polls: list[float] = []
+        sizes: list[int] = []
+
+        def viewer() -> None:
+            with httpx.Client(base_url=base, timeout=5) as client:
+                while time.monotonic() < stop:
+                    t0 = time.perf_counter()
+                    r = client.get("/api/fleet")
+                    polls.append(time.perf_counter() - t0)
+                    sizes.append(len(r.content))
+                    time.sleep(max(0.0, 0.5 - (time.perf_counter() - t0)))
+
+        threads = [threading.Thread(target=viewer, daemon=True) for _ in range(viewers)]
+        c0, w0 = cpu_seconds(server.pid), time.perf_counter()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(seconds + 10)
+        res["server_cpu_percent_with_viewers"] = round(
+            100 * (cpu_seconds(server.pid) - c0) / (time.perf_counter() - w0), 1)
+        res["poll_ms"] = percentiles(polls, scale=1e3)
+        res["response_bytes"] = int(np.mean(sizes)) if sizes else None
+        res["polls_per_s"] = round(len(polls) / seconds, 2)
+    finally:
+        gen.kill()
+        gen.wait(5)
+        _stop(server)
+    return res
+
+
+PARTS = ("takeover", "capacity", "fleet")
+
+
+def run(quick: bool = False, kills: int | None = None, log_path: Path | None = None,
+        parts: tuple[str, ...] = PARTS) -> dict:
+    kills = kills or (5 if quick else 24)
+    levels = [2, 4, 8] if quick else [2, 4, 6, 8, 10, 12, 14, 16, 20, 24]
+    log_path = log_path or Path("/tmp/nullguard_bench_scale.log")
+    result: dict[str, Any] = {"machine": machine(), "quick": quick,
+                              "uptime_before": _uptime()}
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with open(log_path, "w") as log:
+        router = _start(["-m", "bench.bench_scale", "--router", str(port)], log)
+        session = connect(endpoint)
+        try:
+            if "takeover" in parts:
+                result["takeover"] = takeover(endpoint, session, kills, log)
+                result["uptime_after_takeover"] = _uptime()
+            if "capacity" in parts:
+                result["capacity"] = [capacity(endpoint, session, k, levels,
+                                               3.0 if quick else 4.0, router.pid, log)
+                                      for k in (1, 2)]
+                result["uptime_after_capacity"] = _uptime()
+            if "fleet" in parts:
+                result["fleet"] = fleet(endpoint, 20, 5, 5.0 if quick else 10.0, log)
+                result["uptime_after_fleet"] = _uptime()
+        finally:
+            session.close()
+            _stop(router)
+    return result
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--kills", type=int, default=None, help="kill -9 takeovers (default 24)")
+    p.add_argument("--out", type=Path, default=None, help="save the result as JSON here")
+    p.add_argument("--parts", default=",".join(PARTS),
+                   help=f"comma-separated, of {', '.join(PARTS)} (default: all)")
+    p.add_argument("--router", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--generate", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--ids", default="", help=argparse.SUPPRESS)
+    p.add_argument("--seconds", type=float, default=10.0, help=argparse.SUPPRESS)
+    p.add_argument("--with-index", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.router is not None:
+        router_main(args.router)
+        return
+    if args.generate is not None:
+        generate_main(args.generate, args.ids.split(","), args.seconds, args.with_index)
+        return
+    res = run(args.quick, args.kills, parts=tuple(args.parts.split(",")))
+    if args.out:
+        save(res, args.out)
+    print(json.dumps(res, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

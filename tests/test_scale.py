@@ -1,0 +1,181 @@
+"""Shards and failover with real processes behind a real Zenoh router (zenoh-python, router
+mode, loopback): `nullguard detect --robots KEYEXPR` split a fleet, and a standby takes over
+from a `kill -9`-ed active detector with its collision latch and without a second alert."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from test_pipeline_support import Service, wait_until
+
+from bench.bench_scale import PERIOD, Collector, Telemetry
+from detector import wire
+from detector.transport import Keys, explicit_config
+from server.testing import free_port
+
+PREFIX = "scale"
+
+
+@pytest.fixture
+def router():
+    port = free_port()
+    session = zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{port}"], mode="router"))
+    try:
+        yield session, f"tcp/127.0.0.1:{port}"
+    finally:
+        session.close()
+
+
+def _detector(endpoint: str, detector_id: str, robots: str, log: Path,
+              config: dict | None = None) -> Service:
+    return Service(["detect", "--zenoh-mode", "client", "--zenoh-connect", endpoint,
+                    "--prefix", PREFIX, "--robot", "iiwa", "--info-timeout", "0.3",
+                    "--detector-id", detector_id, "--robots", robots,
+                    "--detector-config", json.dumps(config or {})], log)
+
+
+class Robots:
+    """The robots' state at 1 kHz from this process (paced with sleeps, own thread);
+    `add` starts one more robot at any time."""
+
+    def __init__(self, session, ids: list[str]):
+        self.session = session
+        self.tel = Telemetry()
+        self.pubs: dict[str, tuple[object, list[int]]] = {}
+        self._lock = threading.Lock()
+        for r in ids:
+            self.add(r)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def add(self, robot_id: str) -> None:
+        pub = self.session.declare_publisher(
+            Keys(PREFIX).state(robot_id), congestion_control=zenoh.CongestionControl.BLOCK)
+        with self._lock:
+            self.pubs[robot_id] = (pub, [0])
+
+    def _run(self) -> None:
+        t0, k, stamp0 = time.perf_counter(), 0, time.time()
+        while not self._stop.is_set():
+            with self._lock:
+                pubs = list(self.pubs.values())
+            stamp = stamp0 + k * 1e-3  # evenly: the detector sees no jitter of this thread
+            for pub, seq in pubs:
+                pub.put(self.tel.state(stamp, seq[0]))
+                seq[0] += 1
+            k += 1
+            delay = t0 + k * 1e-3 - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        for pub, _ in self.pubs.values():
+            pub.undeclare()
+
+
+def _monitors(session, robot: str) -> set[str]:
+    replies = session.liveliness().get(Keys(PREFIX).monitor(robot, "*"), timeout=2.0)
+    return {str(r.ok.key_expr).rpartition("/")[2] for r in replies if r.ok is not None}
+
+
+def test_shards_split_a_fleet_and_pick_up_a_late_robot(router, tmp_path):
+    session, endpoint = router
+    shards = {"d1": "cell1-*", "d2": "cell2-*,arm9"}
+    owner = {"cell1-a": "d1", "cell1-b": "d1", "cell2-a": "d2", "arm9": "d2",
+             "cell2-late": "d2"}
+    coll = Collector(session, PREFIX)
+    dets = {d: _detector(endpoint, d, robots, tmp_path / f"{d}.log")
+            for d, robots in shards.items()}
+    robots = Robots(session, ["cell1-a", "cell1-b", "cell2-a", "arm9", "other"])
+    try:
+        def indexed(ids) -> bool:
+            assert all(d.alive() for d in dets.values()), [d.log()[-2000:] for d in
+                                                           dets.values()]
+            return all(len(coll.index.get(r, [])) > 200 for r in ids)
+
+        wait_until(lambda: indexed(["cell1-a", "cell1-b", "cell2-a", "arm9"]), 90,
+                   what="every robot of a shard indexed")
+        robots.add("cell2-late")  # appears later: its shard picks it up
+        wait_until(lambda: indexed(owner), 60, what="the late robot indexed")
+        tokens = {r: _monitors(session, r) for r in [*owner, "other"]}
+    finally:
+        robots.close()
+        time.sleep(0.3)
+        coll.close()
+        for d in dets.values():
+            d.stop()
+    assert tokens == {**{r: {d} for r, d in owner.items()}, "other": set()}
+    assert "other" not in coll.index  # no shard matches it: nobody computes it
+    for r, d in owner.items():
+        rows = coll.index[r]
+        assert {x[3] for x in rows} == {d}, r  # one detector only, the attachment says which
+        seqs = [x[1] for x in rows]
+        assert len(seqs) == len(set(seqs)), f"{r}: an index sample published twice"
+        assert seqs == sorted(seqs) and seqs[-1] - seqs[0] + 1 - len(seqs) < 0.01 * len(seqs)
+
+
+def test_standby_takes_over_a_kill_9_with_the_latch_and_no_second_alert(router, tmp_path):
+    """`b` is deaf (its own thresholds never fire): any collision it reports after the
+    takeover was carried from `a`'s alert, not detected again."""
+    session, endpoint = router
+    coll = Collector(session, PREFIX)
+    a = _detector(endpoint, "a", "*", tmp_path / "a.log")
+    b = _detector(endpoint, "b", "*", tmp_path / "b.log",
+                  {"score_threshold": 1e9, "contact_ratio": 1.0})
+    robots = Robots(session, ["arm0", "arm1"])
+    ids = ["arm0", "arm1"]
+    try:
+        def latched_on_a() -> bool:
+            assert a.alive() and b.alive(), a.log()[-2000:] + b.log()[-2000:]
+            rows = {r: coll.index.get(r, []) for r in ids}
+            return all(rows[r] and rows[r][-1][3] == "a" and rows[r][-1][4] for r in ids) \
+                and all(_monitors(session, r) == {"a", "b"} for r in ids)
+
+        wait_until(latched_on_a, 90, 0.1, what="a active with a collision latched, b standby")
+        time.sleep(0.3)
+        t_kill = time.time()
+        os.kill(a.proc.pid, signal.SIGKILL)
+        a.proc.wait(5)
+
+        def on_b() -> bool:
+            return all(r in coll.last_from and coll.last_from[r][0] == "b"
+                       and coll.last_from[r][1] > t_kill for r in ids)
+
+        wait_until(on_b, 10, 0.01, what="b taking over")
+        # more than one push (PERIOD) later: b stayed latched and announced nothing new
+        time.sleep(1.5 * PERIOD / 1000)
+        # from b's first index on (a's last ones may still be in flight at the kill)
+        after = {r: coll.index[r][next(i for i, x in enumerate(coll.index[r])
+                                       if x[0] > t_kill and x[3] == "b"):] for r in ids}
+        session.put(Keys(PREFIX).cmd("arm0", "detector", "clear"), wire.Clear().to_json())
+        wait_until(lambda: coll.index["arm0"][-1][3] == "b" and not coll.index["arm0"][-1][4],
+                   10, what="the carried latch cleared on b")
+    finally:
+        robots.close()
+        time.sleep(0.3)
+        coll.close()
+        a.stop()
+        b.stop()
+    takeover_s = {r: after[r][0][0] - t_kill for r in ids}
+    assert max(takeover_s.values()) < 2.0, takeover_s  # loose: a loaded 2-core machine
+    for r in ids:
+        assert {x[3] for x in after[r]} == {"b"}
+        assert all(x[4] for x in after[r]), f"{r}: the latch was not carried"
+    starts = [(robot, a_["seq"], det) for _, robot, a_, det in coll.alerts
+              if a_["level"] == "collision" and a_["edge"] == "start"]
+    assert sorted(r for r, _, _ in starts) == ids, starts  # one per robot, by a, never again
+    assert {det for _, _, det in starts} == {"a"}
+    keyed = [(robot, a_["seq"], a_["level"], a_["edge"]) for _, robot, a_, _ in coll.alerts]
+    assert len(keyed) == len(set(keyed)), "an alert published twice"
+    clears = [a_ for _, robot, a_, det in coll.alerts if a_["rule"] == "clear"]
+    assert [(c["level"], c["edge"]) for c in clears] == [("collision", "end")]
