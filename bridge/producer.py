@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from detector import RobotModel, wire
+from detector.resolve import info_for
 from detector.transport import Keys
 
 log = logging.getLogger("nullguard.bridge")
@@ -22,12 +23,7 @@ log = logging.getLogger("nullguard.bridge")
 
 def info_of(model: RobotModel, locked_joints: tuple[str, ...] = ()) -> wire.Info:
     """The `info` message describing `model`."""
-    return wire.Info(robot=model.name, joint_names=model.joint_names,
-                     lower=np.asarray(model.lower, float).tolist(),
-                     upper=np.asarray(model.upper, float).tolist(),
-                     effort=np.asarray(model.effort_limit, float).tolist(),
-                     urdf=str(model.urdf_path), ee_frame=model.ee_frame,
-                     locked_joints=tuple(locked_joints))
+    return info_for(model, model.urdf_path, locked_joints)
 
 
 class RobotPublisher:

@@ -1,18 +1,74 @@
-"""Which model a detector builds for a robot it has just seen: one place, no I/O but files.
+"""The robot description on the wire, both ways, and which model a detector builds: one
+place, no I/O but files.
 
-In order: the robot's own `info` reply (its URDF, end-effector frame, locked joints); the
-preset that `info` names; the `--robot` setting; the shipped preset whose joints are
-exactly the sample's. The Zenoh query for `info` is the service's business.
+`info_for` builds the `info` message a robot's side serves: the URDF by content (its text and
+SHA-256) and, for a shipped preset, the preset's name. `description_path` turns a received
+`info` into a local URDF file: the receiver's own copy of the preset when the hashes match
+(its meshes resolve), else the text saved in a cache folder under its hash (dynamics need
+no meshes; a 3D view draws what it can find). `resolve_model` picks the model for a robot:
+its `info`; the preset that `info` names; the `--robot` setting; the shipped preset whose
+joints are exactly the sample's. The Zenoh query for `info` is the services' business.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, NamedTuple
 
 from . import wire
 from .errors import ModelError
 from .model import RobotModel
 from .robots import PRESETS, robot_spec
+
+CACHE_DIR = Path(os.environ.get("NULLGUARD_CACHE", Path(tempfile.gettempdir()) /
+                                 f"nullguard-{os.getuid()}")) / "urdf"
+
+
+def info_for(model: RobotModel, urdf_path: str | Path, locked_joints: tuple[str, ...] = (),
+             robot: str | None = None) -> wire.Info:
+    """The `info` message of a robot loaded from `urdf_path` (the file is sent by content;
+    `robot` names it, and if it is a shipped preset's file the preset is named too)."""
+    path = Path(urdf_path)
+    text = path.read_text(encoding="utf-8")
+    preset = next((name for name, spec in PRESETS.items()
+                   if _same_file(spec, path)), None)
+    return wire.Info(robot=robot or model.name, joint_names=model.joint_names,
+                     lower=model.lower.tolist(), upper=model.upper.tolist(),
+                     effort=model.effort_limit.tolist(), urdf=text,
+                     urdf_sha256=wire.sha256_hex(text), preset=preset,
+                     ee_frame=model.ee_frame, locked_joints=tuple(locked_joints))
+
+
+def _same_file(spec, path: Path) -> bool:
+    try:
+        return spec.urdf_path().resolve() == path.resolve()
+    except ModelError:  # pybullet_data missing
+        return False
+
+
+def description_path(info: wire.Info | dict[str, Any], cache_dir: Path | None = None) -> Path:
+    """A local URDF file for `info` (the message, or its JSON object): the receiver's own
+    preset file when `info` names a preset whose text has the same SHA-256, else `info.urdf`
+    written to `<cache_dir>/<sha256>.urdf` (once). WireError for a malformed `info`."""
+    if not isinstance(info, wire.Info):
+        info = wire.convert(info, wire.Info)
+    if info.preset in PRESETS:
+        try:
+            own = PRESETS[info.preset].urdf_path()
+            if wire.sha256_hex(own.read_text(encoding="utf-8")) == info.urdf_sha256:
+                return own
+        except (OSError, ModelError):
+            pass
+    folder = cache_dir or CACHE_DIR
+    path = folder / f"{info.urdf_sha256}.urdf"
+    if not path.is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(info.urdf, encoding="utf-8")
+        tmp.replace(path)  # atomic: readers never see half a file
+    return path
 
 
 class Resolved(NamedTuple):
@@ -31,7 +87,8 @@ def resolve_model(names: tuple[str, ...], info: wire.Info | None = None,
     errors = []
     if info is not None:
         try:
-            model = RobotModel.from_urdf(info.urdf, info.ee_frame, info.locked_joints)
+            model = RobotModel.from_urdf(description_path(info), info.ee_frame,
+                                         info.locked_joints)
             model.name = info.robot
             return Resolved(model, "info", tuple(info.locked_joints))
         except ModelError as exc:

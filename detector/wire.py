@@ -17,6 +17,7 @@ version is assumed), a different version is rejected.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Callable
@@ -120,6 +121,10 @@ def _same_len(ref: str, n: int, **vectors: Any) -> None:
         if v is not None and len(v) != n:
             raise WireError(f"{k}: expected {n} values (one per entry of {ref}), got "
                             f"{len(v)}", "length")
+
+
+def sha256_hex(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _unique(field: str, names: Names) -> None:
@@ -288,7 +293,13 @@ class Info(Message, frozen=True, kw_only=True):
     lower: Annotated[Vector, _doc("lower position limits [rad]")]
     upper: Annotated[Vector, _doc("upper position limits [rad]")]
     effort: Annotated[Vector, _doc("torque limits [Nm] (torque sensor range)")]
-    urdf: Annotated[str, _doc("absolute path of the URDF on the publishing machine")]
+    urdf: Annotated[str, _doc("the robot description by content: the URDF's XML text (mesh "
+                              "files are the receiver's business)", min_length=1)]
+    urdf_sha256: Annotated[str, _doc("SHA-256 of urdf's UTF-8 bytes, hex",
+                                     pattern="^[0-9a-f]{64}$")]
+    preset: Annotated[str | None, _doc(
+        "the shipped preset (iiwa, panda) this URDF is, if any: a receiver may use its own "
+        "copy, meshes included, when the hash matches")] = None
     ee_frame: Annotated[str, _doc("end-effector frame name in the URDF")]
     locked_joints: Annotated[Names, _doc("URDF joints held fixed (e.g. fingers)")] = ()
 
@@ -296,6 +307,8 @@ class Info(Message, frozen=True, kw_only=True):
         _same_len("joint_names", len(self.joint_names), lower=self.lower, upper=self.upper,
                   effort=self.effort)
         _unique("joint_names", self.joint_names)
+        if sha256_hex(self.urdf) != self.urdf_sha256:
+            raise WireError("urdf_sha256 is not the SHA-256 of urdf", "schema")
 
 
 class DetectorInfo(Message, frozen=True, kw_only=True):
@@ -440,6 +453,17 @@ def encode(msg: Part) -> bytes:
     return _ENCODER.encode(msg)
 
 
+def convert(obj: Any, cls: type[M]) -> M:
+    """The `cls` message from a decoded JSON object (e.g. the dashboard's dicts), or
+    WireError."""
+    try:
+        return msgspec.convert(obj, cls)
+    except msgspec.ValidationError as exc:
+        cause = exc.__cause__
+        raise WireError(f"{_kind(cls)}: {exc}", cause.reason if isinstance(
+            cause, WireError) else "schema") from None
+
+
 def decode_command(name: str, payload: bytes | str) -> Part:
     """The command `name` (`<service>/<verb>`, e.g. sim/inject), or WireError."""
     cls = COMMANDS.get(name)
@@ -490,6 +514,7 @@ def write_schemas(folder: Path = SCHEMA_DIR) -> list[Path]:
 
 
 _J = ("j1", "j2", "j3")
+_URDF = '<robot name="arm"><link name="base"/></robot>'
 _EXAMPLES: dict[type[Message], Callable[[], Message]] = {
     State: lambda: State(1765650000.001, 1, _J, [0.0, 0.5, -0.2], [0.0, 0.1, 0.0],
                          [0.1, -12.3, 4.0]),
@@ -507,8 +532,8 @@ _EXAMPLES: dict[type[Message], Callable[[], Message]] = {
                            out_of_order=0, duplicates=0, restarts=0, lagging=False,
                            latency_p50_s=3e-4, latency_p99_s=9e-4, errors={"json": 2}),
     Info: lambda: Info(robot="iiwa", joint_names=_J, lower=[-2.9, -2.0, -2.9],
-                       upper=[2.9, 2.0, 2.9], effort=[300.0] * 3, urdf="/abs/model.urdf",
-                       ee_frame="lbr_iiwa_link_7"),
+                       upper=[2.9, 2.0, 2.9], effort=[300.0] * 3, urdf=_URDF,
+                       urdf_sha256=sha256_hex(_URDF), ee_frame="lbr_iiwa_link_7"),
     DetectorInfo: lambda: DetectorInfo(robot="iiwa", joint_names=_J, ee_frame="lbr_iiwa_link_7",
                                        source="info", config={"dt": 0.001, "gain": 1000.0},
                                        threshold=Threshold(score=5.0)),

@@ -120,11 +120,12 @@ async def robot_info(request: Request, robot_id: str) -> dict[str, Any]:
 
 
 @functools.lru_cache(maxsize=16)
-def urdf_links(path: str) -> list[str]:
-    """Links moved by a joint, in URDF order (where a collision can be injected)."""
+def urdf_links(urdf: str) -> list[str]:
+    """Links moved by a joint, in URDF order (where a collision can be injected), from the
+    URDF's text (`info.urdf`)."""
     try:
-        root = ElementTree.parse(path).getroot()
-    except (OSError, ElementTree.ParseError):
+        root = ElementTree.fromstring(urdf)
+    except ElementTree.ParseError:
         return []
     moving = set()
     for joint in root.iter("joint"):

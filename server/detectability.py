@@ -18,6 +18,7 @@ import numpy as np
 from detector.detectability import DetectabilityMap, detectability_map
 from detector.errors import NullguardError
 from detector.model import RobotModel
+from detector.resolve import description_path
 
 from .hub import ZenohHub
 
@@ -38,7 +39,8 @@ class LiveDetectability:
         if robot_id not in self._models:
             try:
                 self._models[robot_id] = RobotModel.from_urdf(
-                    info["urdf"], info["ee_frame"], tuple(info.get("locked_joints") or ()))
+                    description_path(info), info["ee_frame"],
+                    tuple(info.get("locked_joints") or ()))
             except (NullguardError, KeyError, OSError) as exc:
                 log.warning("no detectability for %s: %s", robot_id, exc)
                 self._models[robot_id] = None

@@ -27,6 +27,7 @@ from viser.extras import ViserUrdf
 
 from detector import wire
 from detector.errors import ModelError
+from detector.resolve import description_path
 from detector.robots import PRESETS, robot_spec
 
 from .hub import ZenohHub
@@ -69,7 +70,7 @@ def urdf_path_from_info(robot_id: str, info: dict[str, Any] | None) -> tuple[Pat
     """The URDF and end-effector frame a robot's `info` names (or its preset's)."""
     info = info or {}
     if info.get("urdf"):
-        return Path(info["urdf"]), info.get("ee_frame")
+        return description_path(info), info.get("ee_frame")
     name = info.get("robot") or robot_id
     if name not in PRESETS:
         raise ModelError(f"robot {robot_id!r} gives no URDF and is not a preset")

@@ -21,7 +21,7 @@ import zenoh
 
 from detector.robots import PRESETS
 from detector.transport import explicit_config
-from detector.wire import SCHEMA_VERSION
+from detector.wire import SCHEMA_VERSION, sha256_hex
 
 from .ports import free_port  # noqa: F401  (re-exported: the tests import it from here)
 
@@ -30,9 +30,11 @@ IIWA_JOINTS = [f"lbr_iiwa_joint_{i}" for i in range(1, 8)]
 
 def info_message(robot: str = "iiwa") -> dict[str, Any]:
     spec = PRESETS[robot]
+    urdf = spec.urdf_path().read_text(encoding="utf-8")  # the description by content
     return {"schema_version": SCHEMA_VERSION, "robot": robot, "joint_names": IIWA_JOINTS,
             "lower": [-2.9] * 7, "upper": [2.9] * 7, "effort": [320.0] * 7,
-            "urdf": str(spec.urdf_path()), "ee_frame": spec.ee_frame, "locked_joints": []}
+            "urdf": urdf, "urdf_sha256": sha256_hex(urdf), "preset": robot,
+            "ee_frame": spec.ee_frame, "locked_joints": []}
 
 
 def state_message(seq: int, stamp: float) -> dict[str, Any]:

@@ -25,6 +25,7 @@ import numpy as np
 
 from detector import wire
 from detector.errors import NullguardError, WireError
+from detector.resolve import info_for
 from detector.settings import Settings, add_arguments, from_args
 from detector.transport import Keys, Poller, alive, command_of, open_session, undeclare
 
@@ -104,10 +105,7 @@ class SimServer:
     # info queries and commands (our own thread) ----------------------------------------------
     def _info(self) -> wire.Info:
         d = self.live.info()
-        return wire.Info(robot=d["robot"], joint_names=tuple(d["joint_names"]),
-                         lower=list(d["lower"]), upper=list(d["upper"]),
-                         effort=list(d["effort"]), urdf=d["urdf"], ee_frame=d["ee_frame"],
-                         locked_joints=tuple(d["locked_joints"]))
+        return info_for(self.live.model, d["urdf"], tuple(d["locked_joints"]), d["robot"])
 
     def _answer_info(self, query: Any) -> None:
         try:

@@ -9,7 +9,7 @@ import pytest
 
 from detector import ModelError, RobotModel, wire
 from detector.health import StreamHealth
-from detector.resolve import resolve_model
+from detector.resolve import info_for, resolve_model
 from detector.sequence import Check, StreamGuard, Verdict
 
 
@@ -76,13 +76,9 @@ def test_restart_measures_latency_afresh():
 def test_model_resolution_in_order():
     iiwa = RobotModel.preset("iiwa")
     names = iiwa.joint_names
-    info = wire.Info(robot="iiwa", joint_names=names, lower=iiwa.lower.tolist(),
-                     upper=iiwa.upper.tolist(), effort=iiwa.effort_limit.tolist(),
-                     urdf=str(iiwa.urdf_path), ee_frame=iiwa.ee_frame)
+    info = info_for(iiwa, iiwa.urdf_path)
+    assert info.preset == "iiwa" and "<robot" in info.urdf
     assert resolve_model(names, info).source == "info"
-    gone = wire.Info(**{**{f: getattr(info, f) for f in info.__struct_fields__},
-                        "urdf": "/nowhere/model.urdf"})
-    assert resolve_model(names, gone).source == "preset"  # the preset info names
     assert resolve_model(names, None, robot="iiwa").model.joint_names == names
     panda = RobotModel.preset("panda")
     fingers = ("panda_finger_joint1", "panda_finger_joint2")

@@ -23,6 +23,7 @@ from test_pipeline_support import (
 )
 
 from detector import DetectorConfig, RobotModel, replay, wire
+from detector.resolve import info_for
 from detector.transport import Keys, alive, explicit_config
 
 zenoh = pytest.importorskip("zenoh")
@@ -62,10 +63,7 @@ class InfoServer:
     """The robot side's `info` queryable, answered from our own thread (never a callback)."""
 
     def __init__(self, session, robot_id: str, model: RobotModel):
-        self.info = wire.Info(robot=model.name, joint_names=model.joint_names,
-                              lower=model.lower.tolist(), upper=model.upper.tolist(),
-                              effort=model.effort_limit.tolist(), urdf=str(model.urdf_path),
-                              ee_frame=model.ee_frame)
+        self.info = info_for(model, model.urdf_path)
         self.key = KEYS.info(robot_id)
         self.queryable = session.declare_queryable(self.key, zenoh.handlers.FifoChannel(16))
         self.stop = threading.Event()

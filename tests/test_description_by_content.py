@@ -1,0 +1,80 @@
+"""The robot description travels by content: a robot whose URDF file is gone by the time
+anyone asks (no path on the publisher's machine exists anywhere) is still modelled by a
+`nullguard detect` process and by the dashboard, from `info` alone. Real processes and real
+Zenoh on loopback, no mocks."""
+
+from __future__ import annotations
+
+import shutil
+import time
+
+import httpx
+import numpy as np
+import pytest
+from test_pipeline_support import Service, detector_args, endpoint, free_port, wait_until
+
+from bridge.producer import RobotPublisher
+from detector import RobotModel, wire
+from detector.resolve import info_for
+from detector.transport import Keys, alive, explicit_config
+from server.app import DashboardOptions, create_app
+from server.testing import ThreadedServer
+
+zenoh = pytest.importorskip("zenoh")
+KEYS = Keys("nullguard")
+
+
+def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
+    iiwa = RobotModel.preset("iiwa")
+    folder = tmp_path / "publisher_only"
+    folder.mkdir()
+    urdf = folder / "cell7_arm.urdf"  # not a preset's file: no fallback to a local copy
+    shutil.copy(iiwa.urdf_path, urdf)
+    model = RobotModel.from_urdf(urdf, iiwa.ee_frame)
+    info = info_for(model, urdf, robot="cell7_arm")
+    shutil.rmtree(folder)  # the publisher's path exists nowhere now
+    assert info.preset is None and not urdf.exists()
+
+    det_port, dash_port = free_port(), free_port()
+    svc = Service(detector_args(det_port, [endpoint(dash_port)], "--info-timeout", "5"),
+                  tmp_path / "detect.log")
+    app = create_app(DashboardOptions(
+        open_session=lambda: zenoh.open(explicit_config(listen=[endpoint(dash_port)])),
+        viser_port=None))
+    session = None
+    try:
+        with ThreadedServer(app, free_port()) as dash:
+            session = zenoh.open(explicit_config(connect=[endpoint(det_port),
+                                                          endpoint(dash_port)]))
+            robot = RobotPublisher(session, "nullguard", "cell7", model, info=info)
+            wait_until(lambda: alive(session, KEYS.service("detector"), 1.0), 60, 0.1,
+                       what="the detector")
+            q = 0.5 * (model.lower + model.upper)
+            g = model.gravity(q)
+            t0 = time.time()
+            for k in range(400):
+                robot.publish(t0 + k * 1e-3, k, q, np.zeros(model.n), g)
+                time.sleep(1e-3)
+
+            def detector_info():
+                replies = session.get(KEYS.detector_info("cell7"), timeout=2.0)
+                return next((wire.decode(wire.DetectorInfo, r.ok.payload.to_bytes())
+                             for r in replies if r.ok is not None), None)
+
+            got = wait_until(detector_info, 30, 0.2, what="the detector's model")
+            assert (got.source, got.robot, got.joint_names) == ("info", "cell7_arm",
+                                                                model.joint_names)
+            detail = httpx.get(f"{dash.url}/api/robots/cell7", timeout=10).json()
+            assert detail["info"]["urdf_sha256"] == info.urdf_sha256
+            assert "lbr_iiwa_link_3" in detail["links"]
+            r = wait_until(lambda: (x := httpx.get(
+                f"{dash.url}/api/robots/cell7/detectability", timeout=10)).status_code == 200
+                and x, 10, 0.2, what="detectability from the dashboard's own model")
+            assert len(r.json()["fractions"]) == len(r.json()["links"]) > 0
+            robot.close()
+    finally:
+        if session is not None:
+            session.close()
+        rc = svc.stop()
+        print(svc.log()[-3000:])
+    assert rc == 0
