@@ -184,17 +184,31 @@ def _service_env(base: dict[str, str], settings: Any, ports: DemoPorts,
     return env
 
 
-def _wait_http(url: str, timeout_s: float, children: list[subprocess.Popen]) -> bool:
+def _wait_started(url: str, ports: DemoPorts, children: list[tuple[str, subprocess.Popen]],
+                  timeout_s: float) -> bool:
+    """True once the dashboard answers `url` and each service listens on its Zenoh port;
+    False as soon as a child exits (e.g. its port was taken meanwhile) or at the timeout."""
+    from .ports import holder, port_free
+
+    pids = {name: proc.pid for name, proc in children}
+
+    def listening(service: str, port: int) -> bool:
+        h = holder(port)
+        return h.pid == pids[service] if h is not None else not port_free(port)
+
     deadline = time.monotonic() + timeout_s
+    answered = False
     while time.monotonic() < deadline:
-        if any(c.poll() is not None for c in children):
+        if any(proc.poll() is not None for _, proc in children):
             return False
-        try:
-            with urllib.request.urlopen(url, timeout=1.0) as resp:
-                if resp.status == 200:
-                    return True
-        except (urllib.error.URLError, OSError):
-            pass
+        if not answered:
+            try:
+                with urllib.request.urlopen(url, timeout=1.0) as resp:
+                    answered = resp.status == 200
+            except (urllib.error.URLError, OSError):
+                pass
+        if answered and all(listening(s, p) for s, p in (ports.zenoh or {}).items()):
+            return True
         time.sleep(0.2)
     return False
 
@@ -246,7 +260,7 @@ def _demo(args: argparse.Namespace) -> int:
                 env = _service_env(base, settings, ports, name)
                 children.append((name, lifeline.popen(argv, env, start_new_session=True)))
             url = dashboard_url(settings.host, ports.http)
-            if _wait_http(url + "api/health", START_TIMEOUT_S, [p for _, p in children]):
+            if _wait_started(url + "api/health", ports, children, START_TIMEOUT_S):
                 break
             dead = [f"{n} (exit {p.returncode})" for n, p in children if p.poll() is not None]
             stop_children(children)

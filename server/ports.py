@@ -64,7 +64,9 @@ class Holder:
 
     def command(self) -> str:
         args = self.nullguard_args
-        return shlex.join(("nullguard", *args) if args is not None else self.argv) or "?"
+        text = shlex.join(("nullguard", *args) if args is not None else self.argv) or "?"
+        text = " ".join(text.split())  # one line
+        return text if len(text) <= 100 else text[:99] + "…"
 
 
 def holder(port: int, proc: Path = PROC) -> Holder | None:

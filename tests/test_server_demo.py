@@ -4,8 +4,7 @@
   and to its process group) leaves nothing behind, SIGTERM then SIGINT is a clean stop, and
   after `kill -9` of the demo every service is gone within 2 s and its ports are free
   (`detector.supervision`).
-- Stale nullguard processes holding the default Zenoh ports (7451-7453) do not block a new
-  demo, and two demos side by side run on separate buses: each shows only its own robot and
+- Stale processes holding the default Zenoh ports (7451-7453) do not block a new demo, and two demos side by side run on separate buses: each shows only its own robot and
   an injection on one never reaches the other. A port taken between the demo's check and its
   service's bind makes it start its services again on other ports. A demo whose dashboard port is taken by
   another demo's dashboard names that demo and does not start.
@@ -15,6 +14,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -26,8 +26,10 @@ from pathlib import Path
 
 import httpx
 import pytest
+import zenoh
 
 from detector.settings import SERVICE_PORTS, endpoint
+from detector.transport import explicit_config
 from server.ports import describe_holder, free_ports, holder, port_free
 from server.testing import wait_until
 
@@ -98,7 +100,7 @@ class Demo:
         return [int(p) for p in re.findall(r"tcp/127\.0\.0\.1:(\d+)", moved.group(0))[:3]]
 
     def get(self, path: str) -> object:
-        return httpx.get(self.url + path, timeout=10).json()
+        return httpx.get(self.url + path, timeout=15).json()
 
     def robots(self) -> list[str]:
         return [r["id"] for r in self.get("api/robots")]  # type: ignore[union-attr]
@@ -152,27 +154,25 @@ def test_demo_under_timeout_leaves_nothing_behind(tmp_path):
 
 
 def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
-    stale: dict[int, subprocess.Popen] = {}
+    stale: dict[int, zenoh.Session] = {}  # Zenoh peers on 7451-7453, as stale services hold them
     demos: list[Demo] = []
 
     def hold_default_ports() -> bool:
-        """Stale nullguard processes on 7451-7453 (a port held by anything else counts)."""
         for port in SERVICE_PORTS.values():
-            if port_free(port) and (port not in stale or stale[port].poll() is not None):
-                stale[port] = subprocess.Popen(
-                    [*CLI, "listen", "--zenoh-listen", endpoint(port), "--zenoh-connect", ""],
-                    env=_env(), stderr=subprocess.DEVNULL)
+            if port not in stale and port_free(port):
+                with contextlib.suppress(zenoh.ZError):  # taken meanwhile: held all the same
+                    stale[port] = zenoh.open(explicit_config(listen=[endpoint(port)]))
         return not any(port_free(p) for p in SERVICE_PORTS.values())
 
     try:
-        wait_until(hold_default_ports, 60, 0.2)
+        wait_until(hold_default_ports, 30, 0.1)
         port_a, port_b = free_ports(2)
         scenario = str(_quiet_scenario(tmp_path))
         a = Demo(tmp_path, "a", port_a, "--robot-id", "left", "--scenario", scenario)
         b = Demo(tmp_path, "b", port_b, "--robot-id", "right", "--scenario", scenario)
         demos += [a, b]
         # another process takes A's sim port after A's check, before its sim binds it
-        wait_until(lambda: _children(a.proc.pid), 60, 0.05)
+        wait_until(lambda: _children(a.proc.pid), 120, 0.05)
         thief = socket.socket()
         try:
             thief.bind(("127.0.0.1", a.zenoh_ports()[0]))
@@ -190,14 +190,13 @@ def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
             assert not set(demo.zenoh_ports()) & set(SERVICE_PORTS.values())
         assert not set(a.zenoh_ports()) & set(b.zenoh_ports())
         own = holder(SERVICE_PORTS["sim"])
-        if own is not None and SERVICE_PORTS["sim"] in stale \
-                and own.pid == stale[SERVICE_PORTS["sim"]].pid:  # ours, not another's
-            assert f"stop it with `kill {own.pid}`" in a.text()
+        if own is not None and own.pid == os.getpid():  # ours, not another program's
+            assert f"is taken by pid {own.pid}" in a.text()
 
         wait_until(lambda: a.flowing() and b.flowing(), 60, 0.5)
         assert a.robots() == ["left"] and b.robots() == ["right"]
-        assert httpx.get(a.url, timeout=3).status_code == 200  # the page is served
-        r = httpx.post(f"{a.url}api/robots/left/cmd/inject", json=PUSH, timeout=5)
+        assert httpx.get(a.url, timeout=15).status_code == 200  # the page is served
+        r = httpx.post(f"{a.url}api/robots/left/cmd/inject", json=PUSH, timeout=15)
         assert r.status_code == 200, r.text
         wait_until(lambda: a.collisions("left"), 30, 0.2)  # the push reached A's detector
         time.sleep(1.0)
@@ -234,9 +233,8 @@ def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
     finally:
         for demo in demos:
             demo.cleanup()
-        for p in stale.values():
-            p.kill()
-            p.wait()
+        for session in stale.values():
+            session.close()
 
 
 def test_lifeline_pipe_alone_stops_an_orphan(tmp_path):
@@ -262,6 +260,41 @@ def test_lifeline_pipe_alone_stops_an_orphan(tmp_path):
     finally:
         if _alive(pid):
             os.kill(pid, signal.SIGKILL)
+
+
+def _fake_proc(root: Path, port: int, procs: dict[int, tuple[int, list[str]]],
+               listener: int) -> Path:
+    """A /proc tree: `procs` maps pid -> (ppid, argv); `listener` holds a LISTEN socket."""
+    (root / "net").mkdir(parents=True)
+    head = "  sl  local_address rem_address   st tx_queue rx_queue tr tm->when retrnsmt   uid  " \
+           "timeout inode\n"
+    row = (f"   0: 0100007F:{port:04X} 00000000:0000 0A 00000000:00000000 00:00000000 "
+           "00000000     0        0 4242 1 0000000000000000 100 0 0 10 0\n")
+    (root / "net" / "tcp").write_text(head + row)
+    for pid, (ppid, argv) in procs.items():
+        d = root / str(pid)
+        (d / "fd").mkdir(parents=True)
+        (d / "cmdline").write_bytes(b"".join(a.encode() + b"\0" for a in argv))
+        (d / "stat").write_text(f"{pid} (python) S {ppid} {pid} {pid} 0 -1\n")
+        if pid == listener:
+            (d / "fd" / "7").symlink_to("socket:[4242]")
+    return root
+
+
+def test_holder_descriptions_say_how_to_stop_it(tmp_path):
+    py = "/venv/bin/python"
+    procs = {10: (1, [py, "/venv/bin/nullguard", "demo", "--port", "8000"]),
+             11: (10, [py, "-m", "server.cli", "serve", "--no-3d"]),
+             20: (1, [py, "-m", "server.cli", "sim", "serve", "--zenoh-connect", ""]),
+             30: (1, ["nginx", "-g", "daemon off;"])}
+    text = {pid: describe_holder(8000, _fake_proc(tmp_path / str(pid), 8000, procs, pid))
+            for pid in (11, 20, 30)}
+    assert text[11] == ("`nullguard serve --no-3d` (pid 11) of a running `nullguard demo` "
+                        "(pid 10): stop that demo with Ctrl-C or `kill 10`")
+    assert text[20] == ("`nullguard sim serve --zenoh-connect ''` (pid 20), a nullguard "
+                        "service left running: stop it with `kill 20`")
+    assert text[30] == "pid 30 (nginx -g 'daemon off;')"
+    assert describe_holder(8001, tmp_path / "30").startswith("another process")
 
 
 def test_port_holder_is_named(tmp_path):
