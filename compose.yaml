@@ -63,12 +63,13 @@ services:
       # the published port; the server then requires a token for its control endpoints
       NULLGUARD_HOST: 0.0.0.0
       NULLGUARD_PORT: "8000"
-      NULLGUARD_VISER_PORT: "8081"
+      # the page embeds the 3D view from the same host name on this port: the same number
+      # inside the container and on the host
+      NULLGUARD_VISER_PORT: ${NULLGUARD_VISER_PORT:-8081}
       NULLGUARD_TOKEN: ${NULLGUARD_TOKEN:?set NULLGUARD_TOKEN (8+ characters) for the dashboard controls}
     ports:
       - "127.0.0.1:${NULLGUARD_DASHBOARD_PORT:-8000}:8000"
-      # the page embeds the 3D view from the same host name on port 8081
-      - "127.0.0.1:8081:8081"
+      - "127.0.0.1:${NULLGUARD_VISER_PORT:-8081}:${NULLGUARD_VISER_PORT:-8081}"
     healthcheck:
       test: ["CMD", "python", "-c",
              "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health', timeout=3)"]
