@@ -7,7 +7,8 @@
 # --help`, detector/settings.py); the ${...} below can be set in the shell or in a .env file.
 # Only the dashboard (HTTP + 3D view) is published, on 127.0.0.1 of the host.
 # tests/test_compose.py runs each service's command with this environment against a Zenoh
-# router on loopback (no Docker engine there); see docs/docker.md for what is verified where.
+# router on loopback; tests/test_docker.py builds the image and runs this file in Docker
+# (with a test-only router image); docs/docker.md says what is verified where.
 name: nullguard
 
 x-nullguard: &nullguard

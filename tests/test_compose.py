@@ -10,8 +10,8 @@ no multicast) and runs each service's command from compose.yaml as a real proces
 service's environment, the router address rewritten to the test's endpoint, the dashboard
 bound to 127.0.0.1 on free ports. It checks that index samples and alerts reach the router's
 own subscribers and the dashboard's REST API, after a collision injected through the
-dashboard (REST → cmd/inject → sim). What is not tested: the image build and Docker
-networking (no engine here).
+dashboard (REST → cmd/inject → sim). The image build and the same checks through real
+containers and Docker's network: tests/test_docker.py.
 """
 
 from __future__ import annotations
