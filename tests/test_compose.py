@@ -259,13 +259,17 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path)
         assert r.status_code == 200, r.text
 
         def collision_alert():
+            # the scenario's own collisions (50 N) raise alerts too: skip those that started
+            # before the sim applied our push (stamps: the sim's clock, as in truth); the
+            # level (contact or collision) depends on where the arm is when it is pushed
             while (s := alerts.try_recv()) is not None:
                 msg = json.loads(s.payload.to_bytes())
-                if msg["level"] == "collision" and msg["edge"] == "start":
+                if msg["level"] in ("contact", "collision") and msg["edge"] == "start" and injected \
+                        and msg["stamp"] >= injected[0] - 0.01:
                     return msg
             return None
 
-        alert = _wait(collision_alert, 30, procs, "a collision alert on the router", tmp_path)
+        alert = _wait(collision_alert, 30, procs, "an alert of our push on the router", tmp_path)
         assert alert["rule"] and alert["peak_score"] > 0
         # it is our push (100 N along y; the scenario's own are 50 N): the sim applied it
         # (truth), and the alert started while it was applied
@@ -274,7 +278,7 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path)
 
         def dashboard_alerts():
             r = httpx.get(f"{url}/api/robots/{robot_id}/alerts", timeout=2)
-            return r.status_code == 200 and [a for a in r.json() if a.get("level") == "collision"]
+            return r.status_code == 200 and [a for a in r.json() if a["stamp"] >= alert["stamp"]]
 
         assert _wait(dashboard_alerts, 10, procs, "the alert in the dashboard's REST API",
                      tmp_path)
