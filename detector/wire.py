@@ -136,13 +136,18 @@ def _unique(field: str, names: Names) -> None:
 # telemetry: <prefix>/robot/<id>/{state,truth,index,alert,status}
 
 
-class State(Message, frozen=True):
+class Sample(Message, frozen=True):
+    """A message about one state sample: its stamp and seq come first."""
+
+    stamp: Annotated[float, _doc("measurement time of the state sample [s], Unix epoch")]
+    seq: Annotated[int, _doc("the state sample's counter, +1 per sample", ge=0)]
+
+
+class State(Sample, frozen=True):
     """Joint state of one robot at one sample (ROS 2 sensor_msgs/JointState names), on
-    <prefix>/robot/<id>/state."""
+    <prefix>/robot/<id>/state. seq going back means the robot restarted."""
 
     KIND = "state"
-    stamp: Annotated[float, _doc("measurement time [s], Unix epoch (wall clock)")]
-    seq: Annotated[int, _doc("sample counter, +1 per sample; going back means a restart", ge=0)]
     name: Annotated[Names, _doc("joint names (unique, any order); vectors follow this order")]
     position: Annotated[Vector, _doc("joint positions q [rad]")]
     velocity: Annotated[Vector, _doc("joint velocities q̇ [rad/s]")]
@@ -163,13 +168,11 @@ class Collision(Part, frozen=True):
     force_world: Annotated[Vec3, _doc("force ON the robot [N], world frame")]
 
 
-class Truth(Message, frozen=True):
+class Truth(Sample, frozen=True):
     """Ground truth of the simulator for the state sample with the same seq, on
     <prefix>/robot/<id>/truth. τ_ext = τ_e + τ_c = J_eᵀ F_e + J_cᵀ F_c."""
 
     KIND = "truth"
-    stamp: Annotated[float, _doc("time of the state sample [s]")]
-    seq: Annotated[int, _doc("seq of the matching state sample", ge=0)]
     tau_ext: Annotated[Vector, _doc("true external joint torque [Nm]")]
     tau_e: Annotated[Vector, _doc("part of tau_ext due to the end-effector wrench [Nm]")]
     tau_c: Annotated[Vector, _doc("part of tau_ext due to the collision force [Nm]")]
@@ -216,13 +219,11 @@ class Latency(Part, frozen=True):
     e2e_s: Annotated[float, _doc("publish time minus the state's stamp [s] (same clock)")]
 
 
-class Index(Message, frozen=True, kw_only=True):
+class Index(Sample, frozen=True, kw_only=True):
     """Detector output for one state sample (same stamp and seq), on
     <prefix>/robot/<id>/index."""
 
     KIND = "index"
-    stamp: Annotated[float, _doc("stamp of the state sample [s]")]
-    seq: Annotated[int, _doc("seq of the state sample", ge=0)]
     tau_ext: Annotated[Vector, _doc("estimated external torque (observer residual r) [Nm]")]
     N: Annotated[Vector, _doc("null-space collision index N = P r [Nm]")]
     s: Annotated[Vector, _doc("null-space coordinates s = Bᵀ r [Nm], one per null dimension")]
@@ -238,13 +239,12 @@ class Index(Message, frozen=True, kw_only=True):
         _same_len("tau_ext", len(self.tau_ext), N=self.N)
 
 
-class Alert(Message, frozen=True, kw_only=True):
+class Alert(Sample, frozen=True, kw_only=True):
     """A detection event (start or end of a contact or a collision), on
-    <prefix>/robot/<id>/alert."""
+    <prefix>/robot/<id>/alert; stamp and seq are those of the sample where the edge
+    happened."""
 
     KIND = "alert"
-    stamp: Annotated[float, _doc("stamp of the state sample where the edge happened [s]")]
-    seq: Annotated[int, _doc("seq of that state sample", ge=0)]
     level: Annotated[Literal["contact", "collision"], _doc("what was detected")]
     edge: Annotated[Literal["start", "end"], _doc("rising or falling edge")]
     rule: Annotated[str | None, _doc("decision rule, or restart / clear for forced ends")]

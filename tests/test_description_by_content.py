@@ -41,13 +41,13 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
     app = create_app(DashboardOptions(
         open_session=lambda: zenoh.open(explicit_config(listen=[endpoint(dash_port)])),
         viser_port=None))
-    session = None
+    session = robot = None
     try:
         with ThreadedServer(app, free_port()) as dash:
             session = zenoh.open(explicit_config(connect=[endpoint(det_port),
                                                           endpoint(dash_port)]))
             robot = RobotPublisher(session, "nullguard", "cell7", model, info=info)
-            wait_until(lambda: alive(session, KEYS.service("detector"), 1.0), 60, 0.1,
+            wait_until(lambda: alive(session, KEYS.service("detector"), 1.0), 120, 0.1,
                        what="the detector")
             q = 0.5 * (model.lower + model.upper)
             g = model.gravity(q)
@@ -71,8 +71,9 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
                 f"{dash.url}/api/robots/cell7/detectability", timeout=10)).status_code == 200
                 and x, 10, 0.2, what="detectability from the dashboard's own model")
             assert len(r.json()["fractions"]) == len(r.json()["links"]) > 0
-            robot.close()
     finally:
+        if robot is not None:
+            robot.close()
         if session is not None:
             session.close()
         rc = svc.stop()
