@@ -291,14 +291,21 @@ def takeover(endpoint: str, session, kills: int, log, robots: int = 4) -> dict[s
     gen = _generator(endpoint, ids, 3600, log)
     events: list[dict[str, Any]] = []
     rng = random.Random(0)
+    cpu: dict[str, float] = {}
     try:
-        for _ in range(kills):
+        for k in range(kills):
             def steady() -> bool:
                 now = time.time()
                 return all(_monitors(session, r) == {"a", "b"} for r in ids) and all(
                     coll.last_from.get(r, ("", 0))[0] == "a"
                     and now - coll.last_from[r][1] < 0.05 for r in ids)
             _wait(steady, 90, "a active and b standby on every robot")
+            if k == 0:  # CPU of the active and of the standby, same robots, same stream
+                c0, w0 = {d: cpu_seconds(p.pid) for d, p in procs.items()}, time.perf_counter()
+                time.sleep(3.0)
+                cpu = {f"{d}_cores": round((cpu_seconds(p.pid) - c0[d])
+                                           / (time.perf_counter() - w0), 3)
+                       for d, p in procs.items()}
             time.sleep(rng.uniform(0.3, 1.3))  # a random phase of the pushes
             t_kill = time.time()
             os.kill(procs["a"].pid, signal.SIGKILL)
@@ -344,6 +351,7 @@ def takeover(endpoint: str, session, kills: int, log, robots: int = 4) -> dict[s
         "collision_starts_per_push": collision_starts_per_push(coll.alerts, ids, min(seqs),
                                                                max(seqs)),
         "kill_times": [round(ev["t_kill"], 3) for ev in events],
+        "cpu_active_a_and_standby_b": cpu,
         "kills_during_a_latched_collision": latched,
         "latch_held_in_first_index_after_takeover": carried,
     }
@@ -355,10 +363,12 @@ def capacity(endpoint: str, session, shards: int, levels: list[int], level_s: fl
     dets = [_detector(endpoint, f"d{i}", f"s{i}-*" if shards > 1 else "*", log)
             for i in range(shards)]
     out = []
+    # the same robots from level to level (models resolved once; each level restarts seq)
+    fleet_ids = [f"s{i % shards}-{i}" for i in range(max(levels))]
     try:
         _wait(lambda: all(p.poll() is None for p in dets), 5, "detectors")
         for n in levels:
-            ids = [f"s{i % shards}-n{n}-{i}" for i in range(n)]
+            ids = fleet_ids[:n]
             coll = Collector(session)
             warm = 1.5
             gen = _generator(endpoint, ids, warm + level_s, log)
@@ -427,10 +437,17 @@ def fleet(endpoint: str, robots: int, viewers: int, seconds: float, log) -> dict
         _wait(seen, 60, "every robot in the fleet view")
         time.sleep(1.0)
         res: dict[str, Any] = {"robots": robots, "viewers": viewers, "seconds": seconds}
-        c0, w0 = cpu_seconds(server.pid), time.perf_counter()
+
+        def received() -> int:  # index samples the dashboard has taken in, all robots
+            return sum(r["received"].get("index", 0)
+                       for r in httpx.get(f"{base}/api/robots", timeout=5).json())
+
+        n0, c0, w0 = received(), cpu_seconds(server.pid), time.perf_counter()
         time.sleep(seconds)
+        wall = time.perf_counter() - w0
         res["server_cpu_percent_no_viewer"] = round(
-            100 * (cpu_seconds(server.pid) - c0) / (time.perf_counter() - w0), 1)
+            100 * (cpu_seconds(server.pid) - c0) / wall, 1)
+        res["index_received_per_s_no_viewer"] = round((received() - n0) / wall)
         stop = time.monotonic() + seconds
         polls: list[float] = []
         sizes: list[int] = []
@@ -445,13 +462,15 @@ def fleet(endpoint: str, robots: int, viewers: int, seconds: float, log) -> dict
                     time.sleep(max(0.0, 0.5 - (time.perf_counter() - t0)))
 
         threads = [threading.Thread(target=viewer, daemon=True) for _ in range(viewers)]
-        c0, w0 = cpu_seconds(server.pid), time.perf_counter()
+        n0, c0, w0 = received(), cpu_seconds(server.pid), time.perf_counter()
         for t in threads:
             t.start()
         for t in threads:
             t.join(seconds + 10)
+        wall = time.perf_counter() - w0
         res["server_cpu_percent_with_viewers"] = round(
-            100 * (cpu_seconds(server.pid) - c0) / (time.perf_counter() - w0), 1)
+            100 * (cpu_seconds(server.pid) - c0) / wall, 1)
+        res["index_received_per_s_with_viewers"] = round((received() - n0) / wall)
         res["poll_ms"] = percentiles(polls, scale=1e3)
         res["response_bytes"] = int(np.mean(sizes)) if sizes else None
         res["polls_per_s"] = round(len(polls) / seconds, 2)
