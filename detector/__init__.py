@@ -4,10 +4,11 @@ Pure numerics (Pinocchio + NumPy); no PyBullet, FastAPI, uvicorn or Viser. The Z
 (`detector.service`) is a thin adapter beside it.
 """
 
-from .calibration import calibrate
+from .calibration import NoiseModel, calibrate, fit_noise_model
 from .decision import (
     BASE_RULES,
     RULES,
+    SEQUENTIAL_RULES,
     DetectionResult,
     Detector,
     DetectorConfig,
@@ -28,13 +29,14 @@ from .nullspace import (
     task_rows,
 )
 from .observer import MomentumObserver
-from .replay import Replay, replay
+from .replay import Replay, TrajectoryTerms, replay, replay_stats
 from .robots import PRESETS, RobotSpec, robot_spec
 
 __all__ = [
     "BASE_RULES",
     "PRESETS",
     "RULES",
+    "SEQUENTIAL_RULES",
     "ConfigError",
     "Detectability",
     "DetectabilityMap",
@@ -46,12 +48,14 @@ __all__ = [
     "InputError",
     "ModelError",
     "MomentumObserver",
+    "NoiseModel",
     "NullSpace",
     "NullguardError",
     "Replay",
     "RobotModel",
     "RobotSpec",
     "Terms",
+    "TrajectoryTerms",
     "WireError",
     "calibrate",
     "collision_index",
@@ -59,9 +63,11 @@ __all__ = [
     "detectability",
     "detectability_along",
     "detectability_map",
+    "fit_noise_model",
     "normalized_score",
     "null_space",
     "replay",
+    "replay_stats",
     "robot_spec",
     "task_rows",
 ]

@@ -1,20 +1,44 @@
-"""Threshold calibration from a collision-free recording, the same way for every rule.
+"""Calibration from a collision-free recording, the same way for every rule.
 
 1. Replay the recording with the given configuration.
-2. Fit the per-joint noise level σ of the τ_ext estimate from the null-space index alone:
-   E[N Nᵀ] = P diag(σ²) P, so each row gives E[N_i²] = Σ_j P_ij² σ_j², a non-negative
-   least-squares problem over all samples. Using N (not τ_ext) keeps the task wrench out.
-3. For each rule, the threshold is the (1 − false_alarm_rate) quantile of its statistic on
-   the recording (per row for the row rules), times `margin`.
+2. Fit the noise model of the τ_ext estimate r from the null-space part of the recording
+   alone (the task wrench never reaches it), `fit_noise_model`:
+   - per-joint σ: E[N Nᵀ] = P diag(σ²) P, so each row gives E[N_i²] = Σ_j P_ij² σ_j², a
+     non-negative least-squares problem over all samples. Along one trajectory the null
+     space moves little, so these equations only pin down some combinations of the σ_j²:
+     the fit is regularized towards the single pooled variance that explains all rows, and
+     a joint that the null space never moves (n_4 ≡ 0 on an S-R-S arm like the iiwa) is
+     reported as unobservable and given that pooled value (never a huge number);
+   - time correlation: the observer turns white sensor noise into an AR(1) residual
+     (r[k] = a r[k−1] + w[k], a = 1 − K·dt for white noise). One coefficient a, shared by
+     the null-space coordinates, is the least-squares fit of s[k] = Bₖᵀ r[k] on
+     a·Bₖᵀ r[k−1]; one coefficient for all joints, because with different a_i the task
+     torque itself would leak into the innovation r − a ∘ r_prev. The innovations' σ_w per
+     joint are fitted like σ, from P (r[k] − a r[k−1]).
+3. Thresholds, two ways:
+   - `false_alarms_per_hour=None` (default): each rule's threshold is the
+     (1 − false_alarm_rate) quantile of its statistic on the recording (per row for the
+     row rules; the maximum by default) times `margin` (whitened ones at least 1);
+   - `false_alarms_per_hour=X`: the thresholds of the whitened rules (score, cusum, glr,
+     combined) are chosen so that the fitted noise model raises X collision alarms per hour
+     (debounce and release as configured), by Monte Carlo on the statistics of white
+     Gaussian innovations (`null_alarm_peaks`); hours of synthetic noise stand in for the
+     hours of recording that a rate of one per hour would need. The rows / residual rules
+     keep the quantile × margin rule (they have no whitened noise model). Check the rate
+     on held-out collision-free data (`evaluation` does).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from scipy.optimize import nnls
 
+from ._kernels import sequential_update
 from .decision import DetectorConfig
 from .errors import InputError
 from .model import RobotModel
@@ -22,58 +46,203 @@ from .nullspace import null_basis, task_rows
 from .replay import replay
 
 SIGMA_FLOOR = 1e-3  # [Nm]: below what a torque sensor or a model can promise
+UNIT_FLOOR = 1.0  # whitened thresholds (score, cusum, glr) below 1 σ mean nothing
+UNOBSERVABLE = 1e-6  # a joint whose mean P_ii stays below this is never seen by N
+RIDGE = 1e-3  # weight of the pull towards the pooled variance, relative to the data's
+HOLD_S = 0.1  # episodes of one false alarm are separated by this long below release
+MC_EVENTS = 15  # synthetic false alarms the Monte Carlo aims for (Poisson ±26 %)
+MC_HOURS = (0.25, 6.0)  # bounds of the synthetic noise's length [h]
+UNCAPPED = 1e300  # a CUSUM threshold that never caps the sums (while calibrating)
+
+
+class NoiseModel(NamedTuple):
+    """The fitted noise of r: sigma, innovation_std (n,) [Nm]; ar_coef a (one, for every
+    null-space coordinate); observable (n,) bool: joints the null space moves."""
+
+    sigma: np.ndarray
+    ar_coef: float
+    innovation_std: np.ndarray
+    observable: np.ndarray
+
+    def unobservable_joints(self) -> list[int]:
+        """0-based indices of the joints whose noise the null space cannot see."""
+        return np.flatnonzero(~self.observable).tolist()
+
+
+def _bases(model: RobotModel, q: np.ndarray, config: DetectorConfig, ks: np.ndarray
+           ) -> list[np.ndarray]:
+    rows = list(task_rows(config.task_dims))
+    return [null_basis(model.frame_jacobian(q[k])[rows], config.rcond)[0] for k in ks]
+
+
+def _fit_variances(bases: list[np.ndarray], N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(σ (n,), observable (n,)) with E[N_i²] = Σ_j P_ij² σ_j², N (S, n) at the bases' samples,
+    ridge-regularized towards the pooled variance (see the module docstring)."""
+    A = np.vstack([(B @ B.T) ** 2 for B in bases])
+    y = (N**2).ravel()
+    n = A.shape[1]
+    weight = np.array([np.mean([(B[j] ** 2).sum() for B in bases]) for j in range(n)])
+    seen = weight > UNOBSERVABLE
+    row = A[:, seen].sum(axis=1)
+    pooled = float(max(row @ y, 0.0) / max(row @ row, 1e-300))
+    lam = math.sqrt(RIDGE * np.trace(A.T @ A) / n)
+    Aa = np.vstack([A[:, seen], lam * np.eye(int(seen.sum()))])
+    ya = np.concatenate([y, np.full(int(seen.sum()), lam * pooled)])
+    var = np.full(n, pooled)
+    var[seen], _ = nnls(Aa, ya)
+    return np.maximum(np.sqrt(var), SIGMA_FLOOR), seen
+
+
+def fit_noise_model(model: RobotModel, q: np.ndarray, r: np.ndarray, config: DetectorConfig,
+                    stride: int = 1) -> NoiseModel:
+    """The noise model (module docstring) of r (T, n) [Nm] along q (T, n), from the samples
+    1, 1 + stride, … (each with its predecessor)."""
+    ks = np.arange(1, len(q), max(1, stride))
+    if ks.size < 5:
+        raise InputError("calibration recording is too short")
+    bases = _bases(model, q, config, ks)
+    s = np.concatenate([B.T @ r[k] for B, k in zip(bases, ks, strict=True)])
+    x = np.concatenate([B.T @ r[k - 1] for B, k in zip(bases, ks, strict=True)])
+    a = float(np.clip(s @ x / max(x @ x, 1e-300), -0.99, 0.99))
+    N = np.array([B @ (B.T @ r[k]) for B, k in zip(bases, ks, strict=True)])
+    Nw = np.array([B @ (B.T @ (r[k] - a * r[k - 1])) for B, k in zip(bases, ks, strict=True)])
+    sigma, seen = _fit_variances(bases, N)
+    sigw, _ = _fit_variances(bases, Nw)
+    return NoiseModel(sigma, a, sigw, seen)
 
 
 def fit_noise_std(model: RobotModel, q: np.ndarray, N: np.ndarray,
                   config: DetectorConfig, stride: int = 1) -> np.ndarray:
     """Per-joint σ [Nm] with E[N_i²] = Σ_j P_ij² σ_j² over the samples of q (T, n), N (T, n)."""
-    rows = list(task_rows(config.task_dims))
-    A, y = [], []
-    for k in range(0, len(q), stride):
-        basis, _, _ = null_basis(model.frame_jacobian(q[k])[rows], config.rcond)
-        P = basis @ basis.T
-        A.append(P**2)
-        y.append(N[k] ** 2)
-    A_all = np.vstack(A)
-    # A joint the null space never moves (n_4 ≡ 0 on an S-R-S arm like the iiwa) leaves its σ
-    # undetermined: NNLS may return anything there. Fit the others, give it their largest σ.
-    weight = A_all.sum(axis=0)
-    seen = weight > 1e-9 * weight.max()
-    var = np.zeros(A_all.shape[1])
-    var[seen], _ = nnls(A_all[:, seen], np.concatenate(y))
-    sigma = np.maximum(np.sqrt(var), SIGMA_FLOOR)
-    sigma[~seen] = sigma[seen].max()
-    return sigma
+    ks = np.arange(0, len(q), max(1, stride))
+    return _fit_variances(_bases(model, q, config, ks), np.asarray(N)[ks])[0]
+
+
+@njit(cache=True)
+def null_alarm_peaks(seed, T, k, a, drift, wins, ring, debounce, block, weights
+                     ):  # pragma: no cover - compiled
+    """Block maxima (4, T // block) of the debounced statistics that T samples of white
+    unit-variance Gaussian innovations z (k per sample) produce: rows score, cusum, glr and
+    max_j weights_j · stat_j (the combined rule's ratio). The score comes from the AR(1)
+    coordinates u ← a u + √(1 − a²) z (|u| for k = 1, ‖u‖ otherwise), the sequential
+    statistics from z itself, uncapped."""
+    np.random.seed(seed)  # noqa: NPY002 - Numba has only the legacy generator
+    seq = np.zeros((2 + ring, max(k, 1)))
+    ctr = np.zeros(2, np.int64)
+    u = np.zeros(k)
+    z = np.zeros(k)
+    c = np.sqrt(1.0 - a * a)
+    hist = np.full((4, debounce), np.inf)
+    nb = T // block
+    peaks = np.full((4, nb), -np.inf)
+    v = np.empty(4)
+    for t in range(nb * block):
+        sc = 0.0
+        for i in range(k):
+            z[i] = np.random.standard_normal()  # noqa: NPY002
+            u[i] = a * u[i] + c * z[i] if t > 0 else z[i]
+            sc += u[i] * u[i]
+        cu, glr = sequential_update(z, k, seq, ctr, wins, drift, np.inf)
+        v[0], v[1], v[2] = np.sqrt(sc), cu, glr
+        v[3] = max(weights[0] * v[0], weights[1] * v[1], weights[2] * v[2])
+        b = t // block
+        for j in range(4):
+            hist[j, t % debounce] = v[j]
+            d = hist[j].min()
+            if d > peaks[j, b]:
+                peaks[j, b] = d
+    return peaks
+
+
+def _threshold_for_rate(peaks: np.ndarray, hours: float, per_hour: float) -> float:
+    """The smallest c such that every threshold c' ≥ c gives at most per_hour · hours alarm
+    episodes, an episode being a run of consecutive blocks whose peak exceeds c' (so the
+    count at c' is #(peaks > c') − #(min of neighbouring peaks > c'))."""
+    p = np.where(np.isfinite(peaks), peaks, -np.inf)
+    pairs = np.sort(np.minimum(p[1:], p[:-1]))
+    cands = np.sort(p)[::-1]
+    above = np.arange(cands.size)  # peaks strictly above cands[j] (distinct values)
+    episodes = above - (pairs.size - np.searchsorted(pairs, cands, side="right"))
+    over = np.flatnonzero(episodes > per_hour * hours)
+    if over.size == 0:
+        return float(max(cands[-1], 1e-9))
+    return float(cands[max(over[0] - 1, 0)])
+
+
+def rate_thresholds(config: DetectorConfig, k: int, ar_coef: float, per_hour: float,
+                    seed: int = 0) -> dict[str, float]:
+    """Thresholds of score, cusum, glr and the combined rule's scale for `per_hour` false
+    collision alarms under white innovations (see the module docstring)."""
+    hours = float(np.clip(MC_EVENTS / per_hour, *MC_HOURS))
+    T = int(hours * 3600.0 / config.dt)
+    wins = config.window_samples()
+    ring = int(wins.max()) + 2
+    hold = max(config.auto_reset_s or 0.0, HOLD_S)
+    block = max(1, round(hold / config.dt))
+    args = (T, k, ar_coef, config.cusum_drift, wins, ring, config.debounce, block)
+    hours = (T // block) * block * config.dt / 3600.0
+    out = {}
+    peaks = null_alarm_peaks(seed, *args, np.zeros(3))
+    for j, name in enumerate(("score", "cusum", "glr")):
+        out[name] = _threshold_for_rate(peaks[j], hours, per_hour)
+    w = np.zeros(3)
+    w[0] = 1.0 / out["score"]
+    w[1 + ("cusum", "glr").index(config.sequential_rule)] = 1.0 / out[config.sequential_rule]
+    peaks = null_alarm_peaks(seed + 1, *args, w)
+    out["combined_scale"] = max(1.0, _threshold_for_rate(peaks[3], hours, per_hour))
+    return out
 
 
 def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
               tau_m: np.ndarray, config: DetectorConfig | None = None,
               false_alarm_rate: float = 0.0, margin: float = 1.25,
-              contact_task: np.ndarray | None = None, skip_s: float = 0.05) -> DetectorConfig:
-    """A copy of `config` with noise_std and the thresholds of every rule calibrated on a
-    collision-free recording, so that at most `false_alarm_rate` of its samples (after the
-    first `skip_s` seconds, while the observer settles) exceed each threshold / margin."""
+              contact_task: np.ndarray | None = None, skip_s: float = 0.05,
+              false_alarms_per_hour: float | None = None) -> DetectorConfig:
+    """A copy of `config` with the noise model and the thresholds of every rule calibrated on
+    a collision-free recording (module docstring): at most `false_alarm_rate` of its samples
+    (after the first `skip_s` seconds, while the observer settles) exceed each threshold /
+    margin, or, with `false_alarms_per_hour`, the whitened rules' thresholds give that many
+    false collision alarms per hour under the fitted noise model."""
     config = config or DetectorConfig()
     if not 0.0 <= false_alarm_rate < 1.0:
         raise InputError(f"false_alarm_rate must be in [0, 1), got {false_alarm_rate!r}")
     if not margin >= 1.0:
         raise InputError(f"margin must be ≥ 1, got {margin!r}")
+    if false_alarms_per_hour is not None and not false_alarms_per_hour > 0:
+        raise InputError(f"false_alarms_per_hour must be > 0, got {false_alarms_per_hour!r}")
     rep = replay(model, t, q, dq, tau_m, config, contact_task)
     keep = np.asarray(t) - np.asarray(t)[0] >= skip_s
     if np.count_nonzero(keep) < 10:
         raise InputError("calibration recording is too short")
-    q_k = np.asarray(q)[keep]
-    sigma = fit_noise_std(model, q_k, rep.N[keep], config, stride=max(1, len(q_k) // 4000))
+    first = int(np.argmax(keep))
+    q_k, r_k = np.asarray(q)[first:], rep.tau_ext[first:]
+    noise = fit_noise_model(model, q_k, r_k, config, stride=max(1, len(q_k) // 4000))
     level = 1.0 - false_alarm_rate
 
     def thr(x: np.ndarray) -> np.ndarray:
         return np.maximum(np.quantile(np.abs(x), level, axis=0) * margin, SIGMA_FLOOR)
 
-    noisy = dataclasses.replace(config, noise_std=tuple(sigma))
-    rescored = replay(model, t, q, dq, tau_m, noisy, contact_task)
-    return dataclasses.replace(
-        noisy,
-        score_threshold=float(thr(rescored.score[keep])),
-        row_threshold=tuple(thr(rep.N[keep])),
-        residual_threshold=tuple(thr(rep.tau_ext[keep])),
-    )
+    # uncapped sequential statistics while their thresholds are found
+    noisy = dataclasses.replace(config, noise_std=tuple(noise.sigma), ar_coef=noise.ar_coef,
+                                innovation_std=tuple(noise.innovation_std),
+                                cusum_threshold=UNCAPPED)
+    out = dataclasses.replace(noisy, row_threshold=tuple(thr(rep.N[keep])),
+                              residual_threshold=tuple(thr(rep.tau_ext[keep])))
+    if false_alarms_per_hour is None:
+        rescored = replay(model, t, q, dq, tau_m, noisy, contact_task)
+        def unit(x: np.ndarray) -> float:
+            return float(max(thr(x), UNIT_FLOOR))
+
+        return dataclasses.replace(
+            out, score_threshold=unit(rescored.score[keep]),
+            cusum_threshold=unit(rescored.ratio_of("cusum")[keep] * UNCAPPED),
+            glr_threshold=unit(rescored.ratio_of("glr")[keep] * noisy.glr_threshold))
+    k = int(np.median(rep.null_dim[keep]))
+    th = rate_thresholds(config, k, noise.ar_coef, float(false_alarms_per_hour))
+    c = th["combined_scale"] if config.rule == "combined" else 1.0
+    return dataclasses.replace(out, score_threshold=th["score"] * c,
+                               cusum_threshold=th["cusum"] * c, glr_threshold=th["glr"] * c)
+
+
+__all__ = ["NoiseModel", "calibrate", "fit_noise_model", "fit_noise_std",
+           "rate_thresholds"]

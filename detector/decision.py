@@ -6,8 +6,24 @@ Rules (each reduces a sample to a ratio ρ = statistic / threshold; it fires whe
 - ``score``: the normalized null-space score √(sᵀ Σ_s⁻¹ s) / thr (dimensionless).
 - ``residual``: the plain residual rule, max_i |τ_ext,i| / thr_i ([Nm]); blind to the
   difference between a collision and the task wrench (the paper's method for free motion).
+- ``cusum``: a two-sided CUSUM per whitened null-space coordinate (see below) / thr.
+- ``glr``: a matched-window bank (GLR of a mean shift of `glr_windows_s` lengths) / thr.
+- ``combined``: fires when ``score`` or the sequential rule `sequential_rule` fires,
+  ρ = max of the two ratios: a strong collision keeps the per-sample rule's delay, a weak
+  one is caught by accumulating evidence.
 - ``switching``: the paper's suggestion: ``residual`` while no contact task is expected,
   ``score`` while one is (tell the detector with `set_contact_task` or per sample).
+
+Whitening (sequential rules): the observer turns white sensor noise into a residual whose
+noise is correlated in time, modelled per joint as AR(1), r_i[k] = a_i r_i[k−1] + w_i[k]
+with innovations of standard deviation σ_w,i (`ar_coef`, `innovation_std`, fitted by
+`calibrate`). The innovation w = r − a ∘ r_prev is projected on the null space and whitened
+with its covariance: z = L⁻¹ Bᵀ w, L Lᵀ = Bᵀ diag(σ_w²) B, one coordinate per null-space
+dimension (the basis is kept continuous along the trajectory). Under the noise model z is
+white with unit variance, whatever the pose. The CUSUM sums are capped at `CUSUM_CAP` × its
+threshold so that it re-arms within a bounded time after an alarm; every sequential
+statistic restarts with the observer, when the null-space dimension changes, and when a
+latched collision is cleared (`clear_latch`, `reset`).
 
 Two levels, as industrial arms use them: ``contact`` (soft: ρ above `contact_ratio`, with
 hysteresis, never latched) and ``collision`` (hard: ρ > 1 for `debounce` samples; latched
@@ -28,8 +44,10 @@ from .model import RobotModel
 from .nullspace import task_rows
 from .observer import MomentumObserver
 
-RULES = ("score", "rows", "residual", "switching")
-BASE_RULES = ("score", "rows", "residual")
+RULES = ("score", "rows", "residual", "switching", "cusum", "glr", "combined")
+BASE_RULES = ("score", "rows", "residual", "cusum", "glr", "combined")
+SEQUENTIAL_RULES = ("cusum", "glr")
+CUSUM_CAP = 2.0  # the CUSUM sums stop at this multiple of the threshold (re-arm time)
 
 Scalar = float | tuple[float, ...]
 _F64 = np.dtype(np.float64)  # NumPy's float64 dtype is a singleton; others take the slow path
@@ -41,7 +59,12 @@ class DetectorConfig:
 
     Thresholds given as one number apply to every joint / row; a tuple gives one per joint.
     `noise_std` is the per-joint standard deviation of the τ_ext estimate's error, used to
-    normalize the score; `calibrate()` fits it and the thresholds from a recording.
+    normalize the score; `ar_coef` and `innovation_std` [Nm] its AR(1) time correlation per
+    joint, used to whiten the sequential rules' input (`innovation_std` None: that of a
+    stationary AR(1), noise_std · √(1 − a²)). `cusum_drift` is the CUSUM's reference value
+    (half the mean shift, in whitened units, that it is tuned to), `glr_windows_s` the
+    matched-window lengths [s]. `sequential_rule` is the sequential rule that `combined`
+    uses. `calibrate()` fits the noise model and every threshold from a recording.
     """
 
     dt: float = 1e-3
@@ -53,6 +76,13 @@ class DetectorConfig:
     score_threshold: float = 5.0
     row_threshold: Scalar = 0.15
     residual_threshold: Scalar = 2.0
+    ar_coef: Scalar = 0.0
+    innovation_std: Scalar | None = None
+    cusum_threshold: float = 25.0
+    cusum_drift: float = 0.25
+    glr_threshold: float = 6.0
+    glr_windows_s: tuple[float, ...] = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
+    sequential_rule: str = "cusum"
     contact_ratio: float = 0.6
     release_ratio: float = 0.8
     debounce: int = 2
@@ -63,11 +93,33 @@ class DetectorConfig:
     def __post_init__(self) -> None:
         if self.rule not in RULES:
             raise ConfigError(f"rule must be one of {RULES}, got {self.rule!r}")
-        for name in ("dt", "rcond", "score_threshold", "max_gap_s"):
+        if self.sequential_rule not in SEQUENTIAL_RULES:
+            raise ConfigError(f"sequential_rule must be one of {SEQUENTIAL_RULES}, got "
+                              f"{self.sequential_rule!r}")
+        for name in ("dt", "rcond", "score_threshold", "max_gap_s", "cusum_threshold",
+                     "glr_threshold"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
-        for name in ("gain", "noise_std", "row_threshold", "residual_threshold"):
+        if not (isinstance(self.cusum_drift, int | float) and np.isfinite(self.cusum_drift)
+                and self.cusum_drift >= 0):
+            raise ConfigError(f"cusum_drift must be a number ≥ 0, got {self.cusum_drift!r}")
+        wins = np.asarray(self.glr_windows_s, dtype=float)
+        if wins.ndim != 1 or wins.size == 0 or not np.all(np.isfinite(wins)) \
+                or np.any(wins <= 0):
+            raise ConfigError(f"glr_windows_s must be one or more positive durations [s], got "
+                              f"{self.glr_windows_s!r}")
+        object.__setattr__(self, "glr_windows_s", tuple(float(x) for x in wins.ravel()))
+        a = np.asarray(self.ar_coef, dtype=float)
+        if a.ndim > 1 or a.size == 0 or not np.all(np.abs(a) < 1):
+            raise ConfigError(f"ar_coef must be in (−1, 1) (one value or one per joint), got "
+                              f"{self.ar_coef!r}")
+        if a.ndim == 1:
+            object.__setattr__(self, "ar_coef", tuple(float(x) for x in a))
+        for name in ("gain", "noise_std", "row_threshold", "residual_threshold",
+                     "innovation_std"):
+            if getattr(self, name) is None:
+                continue
             v = np.asarray(getattr(self, name), dtype=float)
             if v.ndim > 1 or v.size == 0 or not np.all(np.isfinite(v)) or np.any(v <= 0):
                 raise ConfigError(f"{name} must be positive (one value or one per joint), "
@@ -91,6 +143,16 @@ class DetectorConfig:
             task_rows(self.task_dims)
         except InputError as exc:
             raise ConfigError(f"task_dims: {exc}") from exc
+
+    @property
+    def sequential_threshold(self) -> float:
+        """The threshold of the sequential statistic of `rule` (NaN for a rule without one)."""
+        seq = self.sequential_rule if self.rule == "combined" else self.rule
+        return {"cusum": self.cusum_threshold, "glr": self.glr_threshold}.get(seq, math.nan)
+
+    def window_samples(self) -> np.ndarray:
+        """The matched-window lengths in samples of `dt` (at least 1 each)."""
+        return np.maximum(1, np.rint(np.asarray(self.glr_windows_s) / self.dt)).astype(np.int64)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -119,8 +181,10 @@ class Event(NamedTuple):
 
 class DetectionResult(NamedTuple):
     """One sample's output. tau_ext, N: (n,) [Nm]; s: (k,) [Nm] null-space coordinates;
-    score: normalized score; ratios: statistic / threshold per base rule (score, rows,
-    residual); ratio / rule: those of the rule in charge of this sample."""
+    score: normalized score; ratios: statistic / threshold per base rule (`BASE_RULES`:
+    score, rows, residual, cusum, glr, combined); ratio / rule: those of the rule in charge of
+    this sample; sequential: the sequential statistic of that rule (whitened units; NaN for
+    a rule without one), whose threshold is `DetectorConfig.sequential_threshold`."""
 
     stamp: float
     tau_ext: np.ndarray
@@ -128,7 +192,7 @@ class DetectionResult(NamedTuple):
     s: np.ndarray
     score: float
     threshold: float
-    ratios: tuple[float, float, float]
+    ratios: tuple[float, float, float, float, float, float]
     ratio: float
     rule: str
     contact: bool
@@ -136,6 +200,7 @@ class DetectionResult(NamedTuple):
     cond: float
     null_dim: int
     events: tuple[Event, ...] = ()
+    sequential: float = math.nan
 
     @property
     def fired(self) -> str | None:
@@ -178,11 +243,14 @@ class Detector:
         self._all_rows = self._rows == list(range(6))
         if old is None or old.gain != config.gain or old.dt != config.dt:
             self.observer = MomentumObserver(self.model, np.asarray(config.gain), config.dt)
-        self._params = np.vstack([
-            self.observer.K,
-            _per_joint(config.noise_std, n, "noise_std") ** 2,
-            _per_joint(config.row_threshold, n, "row_threshold"),
-            _per_joint(config.residual_threshold, n, "residual_threshold")])
+        self._params = kernel_params(config, self.observer.K)
+        self._wins = config.window_samples()
+        self._cap = CUSUM_CAP * config.cusum_threshold
+        ring = int(self._wins.max()) + 2
+        if getattr(self, "_seq", None) is None or self._seq.shape[0] != ring + 2:
+            self._seq = np.zeros((ring + 2, n))  # CUSUM sums + the window bank's ring
+            self._ctr = np.zeros(2, np.int64)
+            self._seq_restart = True
         self._task_expected = getattr(self, "_task_expected", config.contact_task)
         self._resolve_rule()
 
@@ -198,6 +266,8 @@ class Detector:
         if rule == "switching":
             rule = "score" if self._task_expected else "residual"
         self._rule, self._rule_index = rule, BASE_RULES.index(rule)
+        seq = self.config.sequential_rule if rule == "combined" else rule
+        self._seq_index = {"cusum": 0, "glr": 1}.get(seq, -1)
 
     def reset(self) -> None:
         """Restart the observer at the next sample and clear every alert state."""
@@ -209,11 +279,18 @@ class Detector:
         self._below_since: float | None = None
         self._peak = {"contact": (0.0, 0.0), "collision": (0.0, 0.0)}
         self._basis_k = 0  # columns of self._basis in use (0: no previous basis)
+        self._seq_restart = True
 
     def clear_latch(self, stamp: float | None = None) -> Event | None:
-        """Release a latched collision; returns its end event (None if none was latched)."""
+        """Release a latched collision and restart the sequential statistics (the alarm was
+        seen); returns its end event (None if none was latched)."""
         if not self._collision:
             return None
+        self._seq_restart = True
+        return self._release(stamp)
+
+    def _release(self, stamp: float | None) -> Event:
+        """The latch's end (also `auto_reset_s`, which leaves the statistics running)."""
         self._collision = False
         self._above = 0
         ps, pr = self._peak["collision"]
@@ -253,27 +330,34 @@ class Detector:
                 init = True
         M, C, g, J = model.terms(q, dq)
         out = np.empty(self._out_size)
-        k, score, rows, res, _rank, cond = detector_step(
+        k, score, rows, res, _rank, cond, cu, glr = detector_step(
             M, C, g, J if self._all_rows else J[self._rows], q, dq, tau_m, h, init,
-            self._basis, self._basis_k, cfg.rcond, obs.state, self._params, out)
+            self._basis, self._basis_k, cfg.rcond, obs.state, self._params, cfg.cusum_drift,
+            self._cap, self._wins, self._seq, self._ctr, self._seq_restart, out)
         if k < 0:
             self._checked(stamp, q, dq, tau_m)  # raises on NaN / inf in the input
             raise InputError(f"the dynamics or the observer of {model.name} overflow at "
                              f"q = {q}, q̇ = {dq}, τ_m = {tau_m}; sample ignored")
         self._basis_k = k
         self._last_stamp = stamp
+        self._seq_restart = False
         obs.initialized = True
         if task is not None and task != self._task_expected:
             self.set_contact_task(task)
-        ratios = (score / cfg.score_threshold, rows, res)
+        r_score, r_cu, r_glr = score / cfg.score_threshold, cu / cfg.cusum_threshold, \
+            glr / cfg.glr_threshold
+        r_seq = r_cu if cfg.sequential_rule == "cusum" else r_glr
+        ratios = (r_score, rows, res, r_cu, r_glr, r_score if r_score > r_seq else r_seq)
         rule = self._rule
         ratio = ratios[self._rule_index]
         events = self._decide(stamp, ratio, score, rule)
         out.setflags(write=False)
         n = shape[0]
+        seq = self._seq_index
         return DetectionResult(stamp, out[:n], out[n:2 * n], out[2 * n:2 * n + k], score,
                                cfg.score_threshold, ratios, ratio, rule, self._contact,
-                               self._collision, cond, k, events)
+                               self._collision, cond, k, events,
+                               math.nan if seq < 0 else (cu, glr)[seq])
 
     def _checked(self, stamp: float, q: Any, dq: Any, tau_m: Any
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -313,12 +397,23 @@ class Detector:
             if ratio < cfg.release_ratio:
                 self._below_since = stamp if self._below_since is None else self._below_since
                 if stamp - self._below_since >= cfg.auto_reset_s:
-                    end = self.clear_latch(stamp)
-                    if end is not None:
-                        events.append(end)
+                    events.append(self._release(stamp))
             else:
                 self._below_since = None
         return tuple(events)
+
+
+def kernel_params(config: DetectorConfig, K: np.ndarray) -> np.ndarray:
+    """The compiled step's per-joint parameters (6, n): K, σ², row and residual thresholds,
+    AR(1) coefficients, innovation variances (see `_kernels.detector_step`)."""
+    n = len(K)
+    sigma = _per_joint(config.noise_std, n, "noise_std")
+    a = _per_joint(config.ar_coef, n, "ar_coef")
+    sigw = sigma * np.sqrt(1.0 - a**2) if config.innovation_std is None else \
+        _per_joint(config.innovation_std, n, "innovation_std")
+    return np.vstack([K, sigma**2, _per_joint(config.row_threshold, n, "row_threshold"),
+                      _per_joint(config.residual_threshold, n, "residual_threshold"), a,
+                      sigw**2])
 
 
 def compile_kernels(model: RobotModel | None = None, config: DetectorConfig | None = None

@@ -28,9 +28,17 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    if args.sweep:
+        from .sweep import sweep
+
+        summary = sweep(args.out, levels=args.levels, seeds=args.seeds,
+                        heldout_min=args.heldout_min, jobs=args.jobs)
+        print((Path(args.out) / "sweep.md").read_text())
+        print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s")
+        return 0
     from .campaign import evaluate
 
-    t0 = time.perf_counter()
     summary = evaluate(args.out, runs=args.runs, seed=args.seed, jobs=args.jobs,
                        resume=args.resume, duration_s=args.duration)
     print(json.dumps({k: summary[k] for k in ("runs", "collisions", "auc", "p_d_at_fa",
@@ -70,4 +78,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=4.0, help="seconds per scenario")
     p.add_argument("--resume", action="store_true",
                    help="keep the runs already in --out and run only the missing ones")
+    p.add_argument("--sweep", action="store_true",
+                   help="instead of the campaign: P(detect) per paper collision against the "
+                   "error level over many noise seeds, every rule, held-out false alarms/h")
+    p.add_argument("--seeds", type=int, default=20, help="--sweep: noise seeds per level")
+    p.add_argument("--levels", type=_levels, default=(0.0, 0.5, 1.0, 2.0, 5.0, 10.0),
+                   help="--sweep: error levels in %% of the sensor range, comma-separated")
+    p.add_argument("--heldout-min", type=float, default=30.0,
+                   help="--sweep: minutes of held-out collision-free task motion per level")
     p.set_defaults(func=_evaluate)

@@ -258,3 +258,36 @@ def campaign_figures(summary: dict, out: Path) -> list[Path]:
     ax.grid(alpha=0.3, axis="y")
     paths.append(_save(fig, out / "campaign_delays.png"))
     return paths
+
+
+SWEEP_STYLE = {"rows": ("tab:blue", ":"), "score": ("tab:green", ":"),
+               "residual": ("tab:red", ":"), "cusum": ("tab:orange", "--"),
+               "glr": ("tab:brown", "--"), "combined": ("k", "-"),
+               "combined_glr": ("tab:gray", "-"), "combined_fa": ("tab:cyan", "-"),
+               "force": ("tab:purple", ":"), "force_combined": ("tab:pink", "-")}
+
+
+def sweep_figure(summary: dict, path: Path) -> Path:
+    """P(detect) of each collision against the error level, one line per rule, with the
+    Wilson 95 % band (the sweep of `evaluation.sweep`)."""
+    levels = [lv["error_percent"] for lv in summary["levels"]]
+    x = np.arange(len(levels))
+    n_coll = len(summary["levels"][0]["rules"]["score"]["p_detect"])
+    fig, axs = plt.subplots(1, n_coll, figsize=(4.2 * n_coll, 4.2), sharey=True,
+                            constrained_layout=True)
+    for c, ax in enumerate(np.atleast_1d(axs)):
+        for rule, label in summary["rules"].items():
+            p = [lv["rules"][rule]["p_detect"][c] for lv in summary["levels"]]
+            lo = [lv["rules"][rule]["ci95"][c][0] for lv in summary["levels"]]
+            hi = [lv["rules"][rule]["ci95"][c][1] for lv in summary["levels"]]
+            color, ls = SWEEP_STYLE.get(rule, (None, "-"))
+            ax.plot(x, p, color=color, ls=ls, marker="o", ms=3, label=label)
+            ax.fill_between(x, lo, hi, color=color, alpha=0.08, lw=0)
+        ax.set_xticks(x, [f"{v:g}" for v in levels])
+        ax.set_xlabel("sensor error [% of range]")
+        ax.set_title(f"C{c + 1}")
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axs)[0].set_ylabel(f"P(detect), {summary['seeds']} seeds per level")
+    np.atleast_1d(axs)[-1].legend(fontsize=7, loc="lower left")
+    fig.suptitle("Paper scenario: P(detect) against the sensor error (bands: Wilson 95 %)")
+    return _save(fig, path)

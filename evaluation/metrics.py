@@ -29,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.stats import rankdata
 
 GRACE_S = 0.05
@@ -37,28 +38,39 @@ SKIP_S = 0.05
 SEGMENT_S = 1.0
 
 
+@njit(cache=True)
+def _latch(t, r, debounce, release_ratio, hold_s, active):  # pragma: no cover - compiled
+    """The Detector's collision latch over r (T,) (see `alarm_trace`): onset flags, and
+    `active` (T,) filled in."""
+    onset = np.zeros(len(r), np.bool_)
+    latched, above, below_since = False, 0, 0.0
+    below = False
+    for k in range(len(r)):
+        above = above + 1 if r[k] > 1.0 else 0
+        if not latched and above >= debounce:
+            latched, below = True, False
+            onset[k] = True
+        elif latched:
+            if r[k] < release_ratio:
+                if not below:
+                    below, below_since = True, t[k]
+                if t[k] - below_since >= hold_s:
+                    latched, above = False, 0
+            else:
+                below = False
+        active[k] = latched
+    return onset
+
+
 def alarm_trace(t: np.ndarray, ratio: np.ndarray, scale: float = 1.0, debounce: int = 2,
                 release_ratio: float = 0.8, hold_s: float = HOLD_S
                 ) -> tuple[np.ndarray, np.ndarray]:
     """(onsets [s], active (T,) bool): the detector's collision alarm on ratio / scale."""
-    r = np.asarray(ratio, dtype=float) / scale
-    onsets = []
+    t = np.ascontiguousarray(t, dtype=float)
+    r = np.ascontiguousarray(ratio, dtype=float) / scale
     active = np.zeros(len(r), bool)
-    latched, above, below_since = False, 0, None
-    for k in range(len(r)):
-        above = above + 1 if r[k] > 1.0 else 0
-        if not latched and above >= debounce:
-            latched, below_since = True, None
-            onsets.append(t[k])
-        elif latched:
-            if r[k] < release_ratio:
-                below_since = t[k] if below_since is None else below_since
-                if t[k] - below_since >= hold_s:
-                    latched, above = False, 0
-            else:
-                below_since = None
-        active[k] = latched
-    return np.asarray(onsets, dtype=float), active
+    onset = _latch(t, r, int(debounce), float(release_ratio), float(hold_s), active)
+    return t[onset], active
 
 
 def alarm_onsets(t: np.ndarray, ratio: np.ndarray, scale: float = 1.0, debounce: int = 2,

@@ -274,14 +274,20 @@ def test_null_space_of_result_matches_model(iiwa: RobotModel) -> None:
 
 
 def test_calibrated_noise_of_a_joint_the_null_space_never_moves(iiwa: RobotModel) -> None:
-    """On the iiwa n_4 ≡ 0: joint 4's σ is undetermined by N; it gets the others' largest."""
+    """On the iiwa n_4 ≡ 0: joint 4's σ is undetermined by N. It is reported unobservable
+    and gets the pooled σ, within the others' range (it used to come out as ~1e9 Nm)."""
+    from detector import fit_noise_model
+
     t, q, dq, tau = _moving(iiwa, 1500, seed=4, noise=0.0)
     rng = np.random.default_rng(2)
     slow = np.cumsum(rng.normal(0, 1, tau.shape), axis=0)
     noisy = tau + (slow - slow.mean(0)) / slow.std(0) * 0.2
     cfg = calibrate(iiwa, t, q, dq, noisy)
     sigma = np.asarray(cfg.noise_std)
-    assert np.all(np.isfinite(sigma)) and sigma[3] == pytest.approx(np.delete(sigma, 3).max())
+    others = np.delete(sigma, 3)
+    assert np.all(np.isfinite(sigma)) and others.min() <= sigma[3] <= others.max()
+    rep = replay(iiwa, t, q, dq, noisy, cfg)
+    assert fit_noise_model(iiwa, q, rep.tau_ext, cfg).unobservable_joints() == [3]
 
 
 def test_configure_switches_rule_and_thresholds_live(iiwa: RobotModel) -> None:
