@@ -21,8 +21,10 @@
      row rules; the maximum by default) times `margin` (whitened ones at least 1);
    - `false_alarms_per_hour=X`: the thresholds of the whitened rules (score, cusum, glr,
      combined) are chosen so that the fitted noise model raises X collision alarms per hour
-     (debounce and release as configured), by Monte Carlo on the statistics of white
-     Gaussian innovations (`null_alarm_peaks`); hours of synthetic noise stand in for the
+     (debounce and release as configured, the hold taken as `auto_reset_s` or 0.1 s), by
+     Monte Carlo on the statistics of white Gaussian innovations (`null_alarm_peaks`,
+     counted block by block of the hold; a rate that the hold makes unreachable, as for the
+     per-sample score at hundreds per hour, gives the threshold with the most alarms); hours of synthetic noise stand in for the
      hours of recording that a rate of one per hour would need. The rows / residual rules
      keep the quantile × margin rule (they have no whitened noise model). Check the rate
      on held-out collision-free data (`evaluation` does).
@@ -51,7 +53,7 @@ UNOBSERVABLE = 1e-6  # a joint whose mean P_ii stays below this is never seen by
 RIDGE = 1e-3  # weight of the pull towards the pooled variance, relative to the data's
 HOLD_S = 0.1  # episodes of one false alarm are separated by this long below release
 MC_EVENTS = 15  # synthetic false alarms the Monte Carlo aims for (Poisson ±26 %)
-MC_HOURS = (0.25, 6.0)  # bounds of the synthetic noise's length [h]
+MC_HOURS = (0.02, 6.0)  # bounds of the synthetic noise's length [h]
 UNCAPPED = 1e300  # a CUSUM threshold that never caps the sums (while calibrating)
 
 
@@ -121,8 +123,9 @@ def fit_noise_std(model: RobotModel, q: np.ndarray, N: np.ndarray,
 @njit(cache=True)
 def null_alarm_peaks(seed, T, k, a, drift, wins, ring, debounce, block, weights
                      ):  # pragma: no cover - compiled
-    """Block maxima (4, T // block) of the debounced statistics that T samples of white
-    unit-variance Gaussian innovations z (k per sample) produce: rows score, cusum, glr and
+    """Block maxima (8, T // block) of the statistics that T samples of white unit-variance
+    Gaussian innovations z (k per sample) produce: rows 0-3 debounced (the minimum of the
+    last `debounce` samples), rows 4-7 as they are, each for score, cusum, glr and
     max_j weights_j · stat_j (the combined rule's ratio). The score comes from the AR(1)
     coordinates u ← a u + √(1 − a²) z (|u| for k = 1, ‖u‖ otherwise), the sequential
     statistics from z itself, uncapped."""
@@ -134,7 +137,7 @@ def null_alarm_peaks(seed, T, k, a, drift, wins, ring, debounce, block, weights
     c = np.sqrt(1.0 - a * a)
     hist = np.full((4, debounce), np.inf)
     nb = T // block
-    peaks = np.full((4, nb), -np.inf)
+    peaks = np.full((8, nb), -np.inf)
     v = np.empty(4)
     for t in range(nb * block):
         sc = 0.0
@@ -151,22 +154,52 @@ def null_alarm_peaks(seed, T, k, a, drift, wins, ring, debounce, block, weights
             d = hist[j].min()
             if d > peaks[j, b]:
                 peaks[j, b] = d
+            if v[j] > peaks[4 + j, b]:
+                peaks[4 + j, b] = v[j]
     return peaks
 
 
-def _threshold_for_rate(peaks: np.ndarray, hours: float, per_hour: float) -> float:
-    """The smallest c such that every threshold c' ≥ c gives at most per_hour · hours alarm
-    episodes, an episode being a run of consecutive blocks whose peak exceeds c' (so the
-    count at c' is #(peaks > c') − #(min of neighbouring peaks > c'))."""
-    p = np.where(np.isfinite(peaks), peaks, -np.inf)
-    pairs = np.sort(np.minimum(p[1:], p[:-1]))
-    cands = np.sort(p)[::-1]
-    above = np.arange(cands.size)  # peaks strictly above cands[j] (distinct values)
-    episodes = above - (pairs.size - np.searchsorted(pairs, cands, side="right"))
-    over = np.flatnonzero(episodes > per_hour * hours)
-    if over.size == 0:
-        return float(max(cands[-1], 1e-9))
-    return float(cands[max(over[0] - 1, 0)])
+@njit(cache=True)
+def _episodes(deb, raw, c, release):  # pragma: no cover - compiled
+    """Collision alarms at threshold c, block by block: one starts in a block whose debounced
+    peak exceeds c; it is released after a whole block stays below release · c (the hold)."""
+    n, latched = 0, False
+    for b in range(deb.shape[0]):
+        if latched:
+            if raw[b] < release * c:
+                latched = False
+        elif deb[b] > c:
+            latched = True
+            n += 1
+    return n
+
+
+def _threshold_for_rate(deb: np.ndarray, raw: np.ndarray, hours: float, per_hour: float,
+                        release: float) -> float:
+    """The smallest threshold c above which the alarm count `_episodes` per hour stays at or
+    below `per_hour`. The count is not monotone (a threshold that low keeps the alarm
+    latched and counts few), so the search comes down from the top: a geometric scan finds
+    the first c with too many alarms, bisection refines it."""
+    finite = deb[np.isfinite(deb)]
+    top = float(finite.max()) * 1.001 + 1e-9
+    grid = np.geomspace(top, max(float(np.median(finite)) * 0.5, 1e-6), 200)
+    hi = lo = top
+    counts = []
+    for c in grid:
+        counts.append(_episodes(deb, raw, c, release))
+        if counts[-1] / hours > per_hour:
+            lo = c
+            break
+        hi = c
+    else:  # the latch's hold keeps the rate below per_hour: take the c with the most alarms
+        return float(grid[int(np.argmax(counts))])
+    for _ in range(40):
+        mid = math.sqrt(lo * hi)
+        if _episodes(deb, raw, mid, release) / hours > per_hour:
+            lo = mid
+        else:
+            hi = mid
+    return hi
 
 
 def rate_thresholds(config: DetectorConfig, k: int, ar_coef: float, per_hour: float,
@@ -183,13 +216,14 @@ def rate_thresholds(config: DetectorConfig, k: int, ar_coef: float, per_hour: fl
     hours = (T // block) * block * config.dt / 3600.0
     out = {}
     peaks = null_alarm_peaks(seed, *args, np.zeros(3))
+    rel = config.release_ratio
     for j, name in enumerate(("score", "cusum", "glr")):
-        out[name] = _threshold_for_rate(peaks[j], hours, per_hour)
+        out[name] = _threshold_for_rate(peaks[j], peaks[4 + j], hours, per_hour, rel)
     w = np.zeros(3)
     w[0] = 1.0 / out["score"]
     w[1 + ("cusum", "glr").index(config.sequential_rule)] = 1.0 / out[config.sequential_rule]
     peaks = null_alarm_peaks(seed + 1, *args, w)
-    out["combined_scale"] = max(1.0, _threshold_for_rate(peaks[3], hours, per_hour))
+    out["combined_scale"] = _threshold_for_rate(peaks[3], peaks[7], hours, per_hour, rel)
     return out
 
 

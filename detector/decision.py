@@ -145,10 +145,16 @@ class DetectorConfig:
             raise ConfigError(f"task_dims: {exc}") from exc
 
     @property
+    def sequential_threshold_field(self) -> str | None:
+        """The field holding the threshold of `rule`'s sequential statistic, or None."""
+        seq = self.sequential_rule if self.rule == "combined" else self.rule
+        return {"cusum": "cusum_threshold", "glr": "glr_threshold"}.get(seq)
+
+    @property
     def sequential_threshold(self) -> float:
         """The threshold of the sequential statistic of `rule` (NaN for a rule without one)."""
-        seq = self.sequential_rule if self.rule == "combined" else self.rule
-        return {"cusum": self.cusum_threshold, "glr": self.glr_threshold}.get(seq, math.nan)
+        name = self.sequential_threshold_field
+        return math.nan if name is None else float(getattr(self, name))
 
     def window_samples(self) -> np.ndarray:
         """The matched-window lengths in samples of `dt` (at least 1 each)."""
@@ -268,6 +274,7 @@ class Detector:
         self._rule, self._rule_index = rule, BASE_RULES.index(rule)
         seq = self.config.sequential_rule if rule == "combined" else rule
         self._seq_index = {"cusum": 0, "glr": 1}.get(seq, -1)
+        self._combined_seq = f"combined:{self.config.sequential_rule}"
 
     def reset(self) -> None:
         """Restart the observer at the next sample and clear every alert state."""
@@ -350,6 +357,8 @@ class Detector:
         ratios = (r_score, rows, res, r_cu, r_glr, r_score if r_score > r_seq else r_seq)
         rule = self._rule
         ratio = ratios[self._rule_index]
+        if rule == "combined":  # alerts name the part that fired
+            rule = "combined:score" if r_score >= r_seq else self._combined_seq
         events = self._decide(stamp, ratio, score, rule)
         out.setflags(write=False)
         n = shape[0]

@@ -440,7 +440,9 @@ class DetectorService:
         try:
             index = wire.Index(
                 stamp=msg.stamp, seq=msg.seq, tau_ext=res.tau_ext.tolist(), N=res.N.tolist(),
-                s=res.s.tolist(), score=res.score, threshold=threshold,
+                s=res.s.tolist(), score=res.score,
+                sequential=res.sequential if math.isfinite(res.sequential) else None,
+                threshold=threshold,
                 flags=wire.Flags(contact=res.contact, collision=collision, rule=res.fired,
                                  cond=cond if math.isfinite(cond) else None,
                                  null_dim=res.null_dim),
@@ -577,6 +579,14 @@ class DetectorService:
         changes: dict[str, Any] = {}
         if msg.score is not None:
             changes["score_threshold"] = msg.score
+        if msg.sequential is not None:
+            seq = det.config.sequential_threshold_field
+            if seq is None:
+                st.health.last_error = (f"cmd/detector/thresholds rejected: rule "
+                                        f"{det.config.rule!r} has no sequential statistic")
+                log.warning("robot %s: %s", st.robot_id, st.health.last_error)
+                return
+            changes[seq] = msg.sequential
         for name, v in (("row_threshold", msg.rows), ("residual_threshold", msg.residual)):
             if v is not None:
                 changes[name] = v[0] if len(v) == 1 else tuple(v)
@@ -689,8 +699,10 @@ def _threshold(det: Detector | None) -> wire.Threshold:
     def vec(v: Any) -> list[float]:
         return np.broadcast_to(np.asarray(v, dtype=float), (n,)).tolist()
 
+    seq = cfg.sequential_threshold
     return wire.Threshold(score=float(cfg.score_threshold), rows=vec(cfg.row_threshold),
-                          residual=vec(cfg.residual_threshold))
+                          residual=vec(cfg.residual_threshold),
+                          sequential=float(seq) if math.isfinite(seq) else None)
 
 
 def serve(settings: Settings, stop: threading.Event) -> None:

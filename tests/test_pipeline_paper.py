@@ -24,7 +24,7 @@ from detector.transport import Keys, alive, explicit_config
 zenoh = pytest.importorskip("zenoh")
 pytest.importorskip("pybullet")
 
-CONFIG = {"auto_reset_s": 0.3}
+CONFIG = {"auto_reset_s": 0.3, "rule": "combined"}  # score or CUSUM, both live
 STEPS = 9000  # the paper's three collisions are at 6.0, 6.9 and 7.8 s
 KEYS = Keys("nullguard")
 
@@ -116,9 +116,12 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
                  np.array([s.effort for s in used]), DetectorConfig(**CONFIG))
     np.testing.assert_allclose([index[k].score for k in seqs], ref.score, rtol=1e-9,
                                atol=1e-12)
+    np.testing.assert_allclose([index[k].sequential for k in seqs], ref.sequential, rtol=1e-9,
+                               atol=1e-9)
+    assert index[seqs[0]].threshold.sequential == ref.config.cusum_threshold
     seq_of = {s.stamp: s.seq for s in used}
-    live = [(a.level, a.edge, a.seq) for a in alerts]
-    offline = [(e.level, e.edge, seq_of[e.stamp]) for e in ref.events]
+    live = [(a.level, a.edge, a.seq, a.rule) for a in alerts]
+    offline = [(e.level, e.edge, seq_of[e.stamp], e.rule) for e in ref.events]
     assert live == offline
     assert [a.stamp for a in alerts] == [e.stamp for e in ref.events]
 
