@@ -160,10 +160,10 @@ build() {
   log "docker build $IMAGE (base $BASE_IMAGE)"
   local t0=$SECONDS
   mkdir -p "$STATE"
-  docker build --build-arg "PYTHON_IMAGE=$BASE_IMAGE" "${args[@]}" -t "$IMAGE" . \
+  docker build --force-rm --build-arg "PYTHON_IMAGE=$BASE_IMAGE" "${args[@]}" -t "$IMAGE" . \
     >"$STATE/build.log" 2>&1 || { tail -n 40 "$STATE/build.log" >&2; die "docker build failed"; }
   log "built $IMAGE in $((SECONDS - t0)) s: $(docker image inspect -f '{{.Size}}' "$IMAGE") bytes"
-  docker build --build-arg "NULLGUARD_IMAGE=$IMAGE" -t "$ROUTER_IMAGE" tests/docker/router \
+  docker build --force-rm --build-arg "NULLGUARD_IMAGE=$IMAGE" -t "$ROUTER_IMAGE" tests/docker/router \
     >>"$STATE/build.log" 2>&1 || { tail -n 20 "$STATE/build.log" >&2; die "router image failed"; }
 }
 
