@@ -11,10 +11,18 @@
 # (with a test-only router image); docs/docker.md says what is verified where.
 name: nullguard
 
+# Zenoh credentials (mutual TLS + the access policy of detector/access.py), made once with
+#   nullguard certs ./credentials --hosts router --router-dir /credentials
+#   chown -R 10001:10001 ./credentials        # the image's user reads its key
+# and mounted read-only into every container; NULLGUARD_CREDENTIALS names that directory.
+x-credentials: &credentials
+  - ${NULLGUARD_CREDENTIALS:?set NULLGUARD_CREDENTIALS to a directory made by nullguard certs (see compose.yaml)}:/credentials:ro
+
 x-nullguard: &nullguard
   image: nullguard:${NULLGUARD_VERSION:-0.1.0}
   build: .
   init: true
+  volumes: *credentials
   # a Zenoh client exits when the router is not reachable yet: Docker restarts it
   restart: on-failure
   depends_on:
@@ -22,7 +30,8 @@ x-nullguard: &nullguard
 
 x-zenoh-client: &zenoh-client
   NULLGUARD_ZENOH_MODE: client
-  NULLGUARD_ZENOH_CONNECT: tcp/router:7447
+  NULLGUARD_ZENOH_CONNECT: tls/router:7447
+  NULLGUARD_CREDENTIALS: /credentials
   NULLGUARD_PREFIX: ${NULLGUARD_PREFIX:-nullguard}
 
 services:
@@ -30,10 +39,12 @@ services:
     # the same Zenoh release as the Python package (eclipse-zenoh 1.10.2)
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
-    # listen for the clients on the compose network only; no multicast scouting (Docker
+    # router.json5 (written by `nullguard certs`): a TLS listener for the clients on the
+    # compose network only, mutual TLS, the access policy; no multicast scouting (Docker
     # networks do not carry it) and no REST plugin
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
+    command: ["--config", "/credentials/router.json5", "--no-multicast-scouting",
               "--rest-http-port", "none"]
+    volumes: *credentials
     environment:
       RUST_LOG: ${NULLGUARD_ROUTER_LOG:-info}
 

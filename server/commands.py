@@ -34,7 +34,8 @@ from detector.errors import ConfigError
 log = logging.getLogger(__name__)
 
 #: settings each dashboard command accepts as flags
-DASHBOARD_FIELDS = ("host", "port", "viser_port", "token", "zenoh_mode", "zenoh_connect",
+DASHBOARD_FIELDS = ("host", "port", "viser_port", "token", "credentials", "identity",
+                    "zenoh_mode", "zenoh_connect",
                     "zenoh_listen", "zenoh_config", "zenoh_multicast", "prefix")
 # no zenoh_listen: each demo service listens on a port of its own (plan_ports)
 DEMO_FIELDS = (*(f for f in DASHBOARD_FIELDS if f != "zenoh_listen"), "robot", "robot_id",
@@ -141,10 +142,11 @@ def plan_ports(settings: Any, with_3d: bool) -> tuple[DemoPorts, list[str]]:
         if busy:
             notes += [f"Zenoh port {p} is taken by {describe_holder(p)}" for p in busy]
             zenoh = dict(zip(SERVICE_PORTS, spare, strict=False))
-            where = ", ".join(f"{s} {endpoint(p)}" for s, p in zenoh.items())
+            # the demo's bus is always TLS (its own credentials or the given ones)
+            where = ", ".join(f"{s} {endpoint(p, scheme='tls')}" for s, p in zenoh.items())
             notes.append(f"so this demo's services listen on free ports, a Zenoh bus of their "
                          f"own (prefix {settings.prefix!r}): {where}; tools join it with "
-                         f"--zenoh-connect {endpoint(zenoh['dashboard'])}")
+                         f"--zenoh-connect {endpoint(zenoh['dashboard'], scheme='tls')}")
     return DemoPorts(settings.port, viser, zenoh), notes
 
 
@@ -172,16 +174,31 @@ def _service_env(base: dict[str, str], settings: Any, ports: DemoPorts,
     from detector.settings import endpoint, split_endpoints
 
     env = dict(base)
+    scheme = "tls" if env.get("NULLGUARD_CREDENTIALS") else "tcp"
     if ports.zenoh is not None:  # peers: listen on its own port, connect to the others
-        env["NULLGUARD_ZENOH_LISTEN"] = endpoint(ports.zenoh[service])
+        env["NULLGUARD_ZENOH_LISTEN"] = endpoint(ports.zenoh[service], scheme=scheme)
         env["NULLGUARD_ZENOH_CONNECT"] = ",".join(
-            [endpoint(p) for s, p in ports.zenoh.items() if s != service]
+            [endpoint(p, scheme=scheme) for s, p in ports.zenoh.items() if s != service]
             + split_endpoints(settings.zenoh_connect))
     if service == "dashboard":
         env["NULLGUARD_PORT"] = str(ports.http)
         if ports.viser is not None:
             env["NULLGUARD_VISER_PORT"] = str(ports.viser)
     return env
+
+
+def fresh_credentials(settings: Any) -> str:
+    """A new credentials directory for one demo run (0700, keys 0600, no CA key kept: no
+    one can add an identity to this run); its path only ever goes into the environment."""
+    import tempfile
+    from pathlib import Path
+
+    from detector.access import Policy
+    from detector.certs import issue
+
+    directory = tempfile.mkdtemp(prefix="nullguard-demo-")
+    issue(Path(directory), Policy.for_robots([settings.robot_id]), days=2)
+    return directory
 
 
 def _wait_started(url: str, ports: DemoPorts, children: list[tuple[str, subprocess.Popen]],
@@ -243,6 +260,12 @@ def _demo(args: argparse.Namespace) -> int:
     check_bind(settings.host, settings.token)
     ports = _plan_and_say(settings, args.no_3d)  # before anything starts
     base = _base_env(settings)
+    own_credentials = None
+    if settings.credentials is None:  # the bus of this run: mutual TLS + the access policy
+        own_credentials = base["NULLGUARD_CREDENTIALS"] = fresh_credentials(settings)
+        print(f"nullguard demo: fresh Zenoh credentials for this run in {own_credentials} "
+              "(removed at exit); tools join with --credentials DIR (reader: read only; "
+              "--identity operator: may command)", file=sys.stderr, flush=True)
     cli = [sys.executable, "-m", "server.cli"]
     plan = [("sim", [*cli, "sim", "serve"]), ("detector", [*cli, "detect"]),
             ("dashboard", [*cli, "serve", *(["--no-3d"] if args.no_3d else [])])]
@@ -294,5 +317,9 @@ def _demo(args: argparse.Namespace) -> int:
             stop_children(children)
         finally:
             lifeline.close()
+            if own_credentials is not None:
+                import shutil
+
+                shutil.rmtree(own_credentials, ignore_errors=True)
             signal.signal(signal.SIGTERM, previous)
             signal.signal(signal.SIGINT, previous_int)

@@ -11,10 +11,14 @@ robot: nothing changes. The `dashboard` identity then does the same and each one
 from __future__ import annotations
 
 import json
+import re
+import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
+import httpx
 import pytest
 import zenoh
 
@@ -93,15 +97,18 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
                     [500.0] * 7).to_json())
 
         first_names = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
-        # a latched collision to try to clear: the dashboard pushes the arm
-        dash.put(KEYS.cmd(RID, "sim", "inject"), json.dumps(PUSH))
+        def injects() -> int:  # pushes the sim accepted (the truth would lag behind them)
+            return sim.log().count("cmd/sim/inject applied")
+
+        # a latched collision to try to clear: the dashboard pushes the arm (again each
+        # second until the sim has it: its link to the sim may come up after the index)
+        push = KEYS.cmd(RID, "sim", "inject")
+        wait_until(lambda: injects() or dash.put(push, json.dumps(PUSH)), 20, step=1.0,
+                   what="the dashboard's push applied")
         wait_until(lambda: any(a.level == "collision" and a.edge == "start"
                                for a in drain(alerts, wire.Alert)), 10, what="collision")
         wait_until(lambda: drain(index, wire.Index)[-1:] and latest_index().flags.collision,
                    10, what="the latched collision in the index")
-
-        def injects() -> int:  # pushes the sim accepted (the truth would lag behind them)
-            return sim.log().count("cmd/sim/inject applied")
 
         attackers = [("no credentials, tls", None, "tls"), ("plain tcp", None, "tcp"),
                      ("reader", "reader", "tls"), ("another robot", "robot-arm1", "tls"),
@@ -141,3 +148,68 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
         sim.stop()
         det.stop()
     assert "without credentials" not in det.log()
+
+
+def test_the_demo_bus_refuses_what_its_dashboard_may_do(tmp_path):
+    """`nullguard demo`'s default peers: fresh credentials per run, never on a command line
+    or in the log; attackers change nothing, the dashboard (REST) and the operator can."""
+    from tests.test_server_demo import Demo, _quiet_scenario
+
+    demo = Demo(tmp_path, "demo", free_port(), "--scenario", str(_quiet_scenario(tmp_path)))
+    try:
+        demo.wait_url()
+        wait_until(demo.flowing, 90, what="index samples at the dashboard")
+        text = demo.text()
+        creds = re.search(r"fresh Zenoh credentials for this run in (\S+) ", text).group(1)
+        assert "PRIVATE KEY" not in text
+        for pid in [demo.demo_pid, *demo.services]:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode()
+            assert creds not in argv and "PRIVATE KEY" not in argv
+        assert not (Path(creds) / "ca.key").exists()  # nobody can issue a new identity
+        ports = demo.zenoh_ports()
+
+        def status() -> dict:
+            return demo.get(f"api/robots/{RID}/status")  # type: ignore[return-value]
+
+        score0 = status()["threshold"]["score"]
+        spy = _session(creds, "reader", *ports)
+        index = spy.declare_subscriber(KEYS.index(RID), zenoh.handlers.RingChannel(20000))
+        names = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
+        for name, scheme in ((None, "tls"), (None, "tcp"), ("reader", "tls")):
+            s = _session(creds, name, *ports, scheme=scheme)
+            try:
+                time.sleep(1.0)
+                s.put(KEYS.cmd(RID, "detector", "thresholds"), json.dumps({"score": 1e6}))
+                s.put(KEYS.cmd(RID, "sim", "inject"), json.dumps(PUSH))
+                for k in range(50):
+                    s.put(KEYS.state(RID), wire.State(time.time(), 10**9 + k, names, [0.0] * 7,
+                                                      [0.0] * 7, [500.0] * 7).to_json())
+                time.sleep(1.0)
+            finally:
+                s.close()
+        seen = []
+        while (x := index.try_recv()) is not None:
+            seen.append(wire.Index.from_json(x.payload.to_bytes()).seq)
+        assert seen and max(seen) < 10**9, "an index was computed from fake state"
+        assert status()["threshold"]["score"] == score0
+        assert demo.collisions(RID) == [] and status()["collision_truth"] is None
+        # the dashboard, through its REST API, and the operator, on the bus, can
+        r = httpx.post(demo.url + f"api/robots/{RID}/cmd/thresholds", json={"score": 7.5})
+        assert r.status_code == 200, r.text
+        wait_until(lambda: status()["threshold"]["score"] == 7.5, 10, what="REST thresholds")
+        op = _session(creds, "operator", *ports)
+        try:
+            time.sleep(1.0)
+            op.put(KEYS.cmd(RID, "detector", "thresholds"), json.dumps({"score": 8.5}))
+            wait_until(lambda: status()["threshold"]["score"] == 8.5, 10,
+                       what="the operator's thresholds")
+        finally:
+            op.close()
+        spy.close()
+    finally:
+        demo.proc.send_signal(signal.SIGINT)
+        try:
+            demo.proc.wait(30)
+        finally:
+            demo.cleanup()
+    assert not Path(creds).exists(), "the run's credentials outlived it"

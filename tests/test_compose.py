@@ -33,6 +33,7 @@ import yaml
 import zenoh
 
 from detector import settings as settings_mod
+from detector.access import Credentials
 from detector.transport import explicit_config
 from server.cli import build_parser
 from server.testing import free_port
@@ -43,7 +44,7 @@ DOCKERFILE = ROOT / "Dockerfile"
 SERVICES = ("sim", "detector", "dashboard")  # started in dependency order below
 START_ORDER = ("detector", "sim", "dashboard")
 TOKEN = "compose-test-token-0123"  # what a user would put in NULLGUARD_TOKEN
-SHELL_ENV = {"NULLGUARD_TOKEN": TOKEN}
+SHELL_ENV = {"NULLGUARD_TOKEN": TOKEN, "NULLGUARD_CREDENTIALS": "./credentials"}
 
 _VAR = re.compile(r"\$\$|\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:?[-?])([^}]*))?\}|\$([A-Za-z_]\w*)")
 
@@ -104,7 +105,12 @@ def test_compose_parses_and_pins_the_zenoh_release():
     assert router["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
     assert "ports" not in router, "the router is reachable on the compose network only"
     with pytest.raises(ValueError, match="NULLGUARD_TOKEN"):
-        load_compose({})  # no token: compose refuses to start the dashboard
+        load_compose({"NULLGUARD_CREDENTIALS": "c"})  # no token: no dashboard
+    with pytest.raises(ValueError, match="NULLGUARD_CREDENTIALS"):
+        load_compose({"NULLGUARD_TOKEN": TOKEN})  # no credentials: nothing starts
+    for name in ("router", *SERVICES):
+        assert doc["services"][name]["volumes"] == ["./credentials:/credentials:ro"]
+    assert router["command"][:2] == ["--config", "/credentials/router.json5"]
 
 
 def test_dockerfile_is_slim_non_root_with_healthcheck():
@@ -123,7 +129,8 @@ def test_service_command_and_environment_are_accepted_by_the_cli(name, monkeypat
     svc = load_compose()["services"][name]
     env = service_env(svc)
     assert env["NULLGUARD_ZENOH_MODE"] == "client"
-    assert env["NULLGUARD_ZENOH_CONNECT"] == "tcp/router:7447"
+    assert env["NULLGUARD_ZENOH_CONNECT"] == "tls/router:7447"
+    assert env["NULLGUARD_CREDENTIALS"] == "/credentials"
     fields = set(settings_mod.Settings.model_fields)
     for key in env:
         assert key.startswith("NULLGUARD_"), key
@@ -138,7 +145,7 @@ def test_service_command_and_environment_are_accepted_by_the_cli(name, monkeypat
         monkeypatch.setenv(key, value)
     s = settings_mod.from_args(args)  # ConfigError on an invalid value
     assert s.zenoh_mode == "client"
-    assert s.connect_endpoints(name) == ["tcp/router:7447"]
+    assert s.connect_endpoints(name) == ["tls/router:7447"]
     assert s.listen_endpoints(name) == []
     if name == "dashboard":
         assert s.host == "0.0.0.0" and s.token == TOKEN
@@ -181,16 +188,30 @@ def _wait(pred, timeout: float, procs: dict[str, subprocess.Popen], what: str, l
 
 
 @pytest.fixture
-def router():
+def credentials(tmp_path_factory):
+    """What the README says to run before `docker compose up` (router.json5 with this
+    directory's own paths: the test's router is not in a container)."""
+    out = tmp_path_factory.mktemp("credentials")
+    subprocess.run([sys.executable, "-m", "server.cli", "certs", str(out), "--hosts",
+                    "router"], check=True, capture_output=True, cwd=ROOT)
+    return out
+
+
+@pytest.fixture
+def router(credentials):
+    """A zenoh-python router with the router.json5 of `nullguard certs` (TLS listener,
+    mutual TLS, the shipped access policy); only its listen address is rewritten."""
     port = free_port()
-    session = zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{port}"], mode="router"))
+    conf = zenoh.Config.from_file(str(credentials / "router.json5"))
+    conf.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    session = zenoh.open(conf)
     try:
-        yield session, f"tcp/127.0.0.1:{port}"
+        yield session, f"tls/127.0.0.1:{port}"
     finally:
         session.close()
 
 
-def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path):
+def test_compose_services_run_against_a_router_and_alerts_flow(router, credentials, tmp_path):
     session, endpoint = router
     doc = load_compose()
     # COMPOSE_TEST_BIN: another install's bin/ (e.g. a non-editable wheel install laid out
@@ -220,7 +241,8 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path)
             env = service_env(svc)
             # the only rewrites: router address, loopback bind, free ports
             env["NULLGUARD_ZENOH_CONNECT"] = env["NULLGUARD_ZENOH_CONNECT"].replace(
-                "tcp/router:7447", endpoint)
+                "tls/router:7447", endpoint)
+            env["NULLGUARD_CREDENTIALS"] = str(credentials)  # the mount's source
             if name == "dashboard":
                 assert env["NULLGUARD_HOST"] == "0.0.0.0"
                 env.update(NULLGUARD_HOST="127.0.0.1", NULLGUARD_PORT=str(http_port),
@@ -282,6 +304,25 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path)
 
         assert _wait(dashboard_alerts, 10, procs, "the alert in the dashboard's REST API",
                      tmp_path)
+        # a tool with the read-only identity, connected to the router, cannot push (once
+        # our push is over: no new truth sample carries it for half a second)
+        def push_over():
+            n = len(injected)
+            time.sleep(0.5)
+            return n == len(injected)
+
+        _wait(push_over, 20, procs, "the end of the push", tmp_path)
+        injected.clear()
+        reader = zenoh.open(explicit_config(connect=[endpoint], mode="client",
+                                            credentials=Credentials(credentials, "reader")))
+        try:
+            reader.put(f"{prefix}/robot/{robot_id}/cmd/inject", json.dumps(
+                {"link": "lbr_iiwa_link_3", "point": [0, 0, 0], "force": [0, 100.0, 0],
+                 "duration": 0.3}))
+            time.sleep(2.0)
+        finally:
+            reader.close()
+        assert not injected, "the router let a reader's command through"
         for name, p in procs.items():
             assert p.poll() is None, f"{name} exited"
     finally:
@@ -294,7 +335,7 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, tmp_path)
             f"{name} exit code {p.returncode}:\n{(tmp_path / f'{name}.log').read_text()[-2000:]}")
 
 
-def test_services_exit_non_zero_while_the_router_is_unreachable(tmp_path):
+def test_services_exit_non_zero_while_the_router_is_unreachable(credentials, tmp_path):
     """compose's `restart: on-failure` relies on it: a client that starts before the router
     listens exits with an error (rather than hanging), and Docker starts it again. The sim
     opens its session exactly as the detector does (`transport.open_session`), so the
@@ -302,11 +343,12 @@ def test_services_exit_non_zero_while_the_router_is_unreachable(tmp_path):
     doc = load_compose()
     exe = Path(os.environ.get("COMPOSE_TEST_BIN") or Path(sys.executable).parent) / entrypoint()[0]
     base_env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
-    dead = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    dead = f"tls/127.0.0.1:{free_port()}"  # nothing listens there
     procs = {}
     for name in ("detector", "dashboard"):
         svc = doc["services"][name]
-        env = {**service_env(svc), "NULLGUARD_ZENOH_CONNECT": dead}
+        env = {**service_env(svc), "NULLGUARD_ZENOH_CONNECT": dead,
+               "NULLGUARD_CREDENTIALS": str(credentials)}
         if name == "dashboard":
             env.update(NULLGUARD_HOST="127.0.0.1", NULLGUARD_PORT=str(free_port()),
                        NULLGUARD_VISER_PORT=str(free_port()))

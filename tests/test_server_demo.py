@@ -97,7 +97,7 @@ class Demo:
         moved = re.search(r"listen on free ports.*", self.text())
         if moved is None:
             return list(SERVICE_PORTS.values())
-        return [int(p) for p in re.findall(r"tcp/127\.0\.0\.1:(\d+)", moved.group(0))[:3]]
+        return [int(p) for p in re.findall(r"tls/127\.0\.0\.1:(\d+)", moved.group(0))[:3]]
 
     def get(self, path: str) -> object:
         return httpx.get(self.url + path, timeout=15).json()
