@@ -316,7 +316,7 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, credentia
         reader = zenoh.open(explicit_config(connect=[endpoint], mode="client",
                                             credentials=Credentials(credentials, "reader")))
         try:
-            reader.put(f"{prefix}/robot/{robot_id}/cmd/inject", json.dumps(
+            reader.put(f"{prefix}/robot/{robot_id}/cmd/sim/inject", json.dumps(
                 {"link": "lbr_iiwa_link_3", "point": [0, 0, 0], "force": [0, 100.0, 0],
                  "duration": 0.3}))
             time.sleep(2.0)
