@@ -56,18 +56,30 @@ def _listen(args: argparse.Namespace) -> int:
     s = settings_mod.from_args(args)
     keys = Keys(s.prefix)
     robot = args.robot_filter or "*"
-    topics = ["alert"] + (["index"] if args.index else []) + (["status"] if args.status else [])
+    topics = ["alert", "event"] + (["index"] if args.index else []) + (
+        ["status"] if args.status else [])
     decoders: dict[str, type[wire.Message]] = {"alert": wire.Alert, "index": wire.Index,
-                                               "status": wire.Status}
+                                               "status": wire.Status, "event": wire.Event}
+    watching: dict[str, set[str]] = {}  # robot id → detector ids holding its monitor token
     deadline = time.monotonic() + args.duration if args.duration else None
     count = 0
     with stop_on_signals() as stop:
         session = open_session(s, None)
         subs = [session.declare_subscriber(keys.robot(robot, t), zenoh.handlers.FifoChannel(4096))
                 for t in topics]
+        tokens = session.liveliness().declare_subscriber(
+            keys.monitor(robot, "*"), zenoh.handlers.FifoChannel(256), history=True)
         try:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 got = False
+                while (token := tokens.try_recv()) is not None:
+                    got = True
+                    robot_id, topic = keys.parse(token.key_expr)
+                    line = _on_token(watching.setdefault(robot_id, set()), robot_id,
+                                     topic.rpartition("/")[2],
+                                     token.kind == zenoh.SampleKind.PUT)
+                    if line:
+                        print(line, flush=True)
                 for sub in subs:
                     sample = sub.try_recv()
                     if sample is None:
@@ -86,10 +98,21 @@ def _listen(args: argparse.Namespace) -> int:
                 if not got:
                     time.sleep(0.002)
         finally:
-            for sub in subs:
+            for sub in (*subs, tokens):
                 sub.undeclare()
             session.close()
     return 0
+
+
+def _on_token(alive: set[str], robot_id: str, detector_id: str, put: bool) -> str | None:
+    """A monitor token came or went: the line to print when the robot's state changed."""
+    was = bool(alive)
+    (alive.add if put else alive.discard)(detector_id)
+    if was and not alive:
+        return f"{robot_id} NOT MONITORED: detector {detector_id} is gone (no monitor token)"
+    if alive and not was:
+        return f"{robot_id} monitored by {', '.join(sorted(alive))}"
+    return None
 
 
 def _certs(args: argparse.Namespace) -> int:
@@ -125,6 +148,10 @@ def _format(robot_id: str, msg) -> str:
         return (f"{robot_id} index seq={msg.seq} score={msg.score:.2f} "
                 f"contact={msg.flags.contact} collision={msg.flags.collision} "
                 f"e2e={msg.latency.e2e_s * 1e3:.2f}ms")
+    if isinstance(msg, wire.Event):
+        if msg.kind == "monitor_lost":
+            return f"{robot_id} NOT MONITORED (dashboard): {msg.reason}"
+        return f"{robot_id} monitored again (dashboard): {', '.join(msg.monitors)}"
     return f"{robot_id} {msg.KIND} {msg.to_json().decode()}"
 
 

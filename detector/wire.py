@@ -390,9 +390,22 @@ class Clear(Message, frozen=True, kw_only=True):
     KIND = "cmd/detector/clear"
 
 
+class Event(Message, frozen=True, kw_only=True):
+    """A change of a robot's monitoring state, on <prefix>/robot/<id>/event (published by
+    the dashboard): `monitor_lost` when no detector holds the robot's monitor token, or its
+    index stopped while its state still flows; `monitor_restored` when both are back."""
+
+    KIND = "event"
+    stamp: Annotated[float, _doc("wall clock of the change [s]")]
+    kind: Annotated[Literal["monitor_lost", "monitor_restored"], _doc("what changed")]
+    reason: Annotated[str | None, _doc("why the robot is not monitored (null: it is)")] = None
+    monitors: Annotated[tuple[str, ...], _doc("detector ids holding the robot's monitor "
+                                              "token")] = ()
+
+
 #: top-level messages by kind (the schema files are named after these)
 MESSAGES: dict[str, type[Part]] = {
-    c.KIND: c for c in (State, Truth, Index, Alert, Status, Info, DetectorInfo, Inject,
+    c.KIND: c for c in (State, Truth, Index, Alert, Status, Info, DetectorInfo, Event, Inject,
                         Wrench, ErrorLevel, Scenario, Pause, Reset, Thresholds, Clear)}
 #: commands by `<service>/<verb>` (the key after <prefix>/robot/<id>/cmd/)
 COMMANDS: dict[str, type[Part]] = {
@@ -534,6 +547,8 @@ _EXAMPLES: dict[type[Message], Callable[[], Message]] = {
     Info: lambda: Info(robot="iiwa", joint_names=_J, lower=[-2.9, -2.0, -2.9],
                        upper=[2.9, 2.0, 2.9], effort=[300.0] * 3, urdf=_URDF,
                        urdf_sha256=sha256_hex(_URDF), ee_frame="lbr_iiwa_link_7"),
+    Event: lambda: Event(stamp=1765650010.2, kind="monitor_lost",
+                         reason="no detector holds this robot's monitor token"),
     DetectorInfo: lambda: DetectorInfo(robot="iiwa", joint_names=_J, ee_frame="lbr_iiwa_link_7",
                                        source="info", config={"dt": 0.001, "gain": 1000.0},
                                        threshold=Threshold(score=5.0)),

@@ -152,9 +152,12 @@ async def robot_detectability(request: Request, robot_id: str) -> dict[str, Any]
 def robot_status(request: Request, robot_id: str) -> dict[str, Any]:
     """Detector health (its `status` message) and the newest index flags and thresholds."""
     feed = _feed(request, robot_id)
+    mon = request.app.state.monitor_watch.state(robot_id)
     with feed.lock:
         last = feed.last_index or {}
-        return {"id": robot_id, "detector": feed.status, "stamp": last.get("stamp"),
+        return {"id": robot_id, "monitored": mon.monitored, "monitor_reason": mon.reason,
+                "monitors": list(mon.monitors), "detector": feed.status,
+                "stamp": last.get("stamp"),
                 "score": last.get("score"), "threshold": last.get("threshold"),
                 "flags": last.get("flags"), "latency": last.get("latency"),
                 "active_alert": feed.active_alert,

@@ -28,6 +28,7 @@ from .api import controls, ensure_info, router
 from .detectability import LiveDetectability
 from .fleet import MonitorTokens, fleet_router
 from .hub import ZenohHub
+from .monitoring import MonitorWatch
 from .recording import Recordings
 from .recording import router as recordings_router
 from .security import check_bind
@@ -102,6 +103,8 @@ def create_app(options: DashboardOptions) -> FastAPI:
         app.state.detectability = LiveDetectability(hub)
         app.state.monitor_tokens = MonitorTokens(session, options.prefix)
         app.state.recordings = Recordings(session, options.prefix, options.record_dir)
+        app.state.monitor_watch = MonitorWatch(hub, app.state.monitor_tokens, session,
+                                               options.prefix)
         scene = None
         infos: asyncio.Task[None] | None = None
         try:
@@ -116,6 +119,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
                 app.state.viser_port = scene.port  # the one it got: embed no other's view
             hub.start()
             app.state.monitor_tokens.start()
+            app.state.monitor_watch.start()
             app.state.broadcaster.start()
             infos = asyncio.get_running_loop().create_task(_fetch_infos(app))
             yield
@@ -128,6 +132,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
             await app.state.broadcaster.stop()
             if scene is not None:
                 await asyncio.to_thread(scene.stop)
+            app.state.monitor_watch.stop()
             app.state.monitor_tokens.stop()
             hub.stop()
             await asyncio.to_thread(session.close)

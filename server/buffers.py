@@ -105,10 +105,11 @@ class RobotFeed:
     active_alert: dict[str, Any] | None = None  # latest collision 'start' without its 'end'
     received: dict[str, int] = field(default_factory=dict)
     last_seen: float = 0.0  # time.monotonic() of the newest sample
+    seen_at: dict[str, float] = field(default_factory=dict)  # kind → monotonic of its newest
 
     def _touch(self, kind: str) -> None:
         self.received[kind] = self.received.get(kind, 0) + 1
-        self.last_seen = time.monotonic()
+        self.last_seen = self.seen_at[kind] = time.monotonic()
 
     def on_raw(self, kind: str, payload: bytes) -> None:
         """Keep the newest payload of a lazily parsed topic ('state', 'truth')."""

@@ -199,6 +199,10 @@ class RobotDetail(RobotSummary):
 
 class RobotStatus(BaseModel):
     id: str
+    monitored: bool = Field(description="a detector holds this robot's monitor token and, "
+                            "while its state flows, its index flows too (false: NOT MONITORED)")
+    monitor_reason: str | None = Field(description="why it is not monitored (null: it is)")
+    monitors: list[str] = Field(description="ids of the detectors holding its monitor token")
     detector: WireObject | None = Field(description="the detector's newest `status` message")
     stamp: float | None
     score: float | None

@@ -446,6 +446,22 @@ async function main() {
   wireControls();
   connect();
   pollDetectability();
+  pollMonitored();
   requestAnimationFrame(loop);
+}
+
+// "not monitored" is a state (server/monitoring.py): a red banner while no detector watches
+async function pollMonitored() {
+  try {
+    if (S.robot) {
+      const r = await fetch(`/api/robots/${encodeURIComponent(S.robot)}/status`);
+      if (r.ok) {
+        const st = await r.json();
+        $("not-monitored").hidden = st.monitored;
+        $("not-monitored-why").textContent = st.monitored ? "" : `${S.robot}: ${st.monitor_reason}`;
+      }
+    }
+  } catch (e) { /* the connection badge shows a lost server */ }
+  setTimeout(pollMonitored, 250);
 }
 main();

@@ -1,0 +1,114 @@
+""""Not monitored" is a state: per robot, whether a detector is watching it right now.
+
+A robot is monitored when some detector holds its liveliness token
+
+    <prefix>/robot/<id>/monitor/<detector_id>
+
+(Zenoh drops the token within about a lease when the detector dies, `kill -9` included) and,
+while the robot's `state` flows, its `index` flows too (a detector that hangs, or lost its
+subscription, keeps its token but computes nothing). `monitor_state` is that rule, pure;
+`MonitorWatch` applies it every `period_s` on the dashboard's own thread, keeps each robot's
+state for `GET /api/robots/<id>/status` and the page (`monitored: false` → a red NOT
+MONITORED banner) and publishes a `monitor_lost` / `monitor_restored` event
+(`<prefix>/robot/<id>/event`, detector.wire.Event) on every change, also logged.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from detector import wire
+from detector.transport import Keys, Poller
+
+log = logging.getLogger("nullguard.monitoring")
+
+#: an index older than this while state is newer than this: the detector computes nothing
+STALE_S = 0.5
+
+
+@dataclass(frozen=True)
+class MonitorState:
+    monitored: bool
+    reason: str | None
+    monitors: tuple[str, ...]
+    since: float  # wall clock [s] of the last change
+
+
+def monitor_state(monitors: tuple[str, ...] | list[str], state_age_s: float | None,
+                  index_age_s: float | None, stale_s: float = STALE_S
+                  ) -> tuple[bool, str | None]:
+    """(monitored, reason if not). Ages [s] of the newest state / index sample, None: never."""
+    if not monitors:
+        return False, "no detector holds this robot's monitor token"
+    state_flows = state_age_s is not None and state_age_s < stale_s
+    if state_flows and (index_age_s is None or index_age_s > stale_s):
+        return False, (f"state flows but no index for {index_age_s:.1f} s"
+                       if index_age_s is not None else "state flows but no index yet")
+    return True, None
+
+
+class MonitorWatch:
+    """Applies `monitor_state` to every robot the hub or the tokens know, every `period_s`."""
+
+    def __init__(self, hub: Any, tokens: Any, session: Any, prefix: str = "nullguard",
+                 period_s: float = 0.1) -> None:
+        self.hub, self.tokens, self.session = hub, tokens, session
+        self.keys = Keys(prefix)
+        self.period_s = period_s
+        self.states: dict[str, MonitorState] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> MonitorWatch:
+        self._thread = Poller(name="monitor-watch").every(self.period_s, self.check).start(
+            self._stop)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def state(self, robot_id: str) -> MonitorState:
+        st = self.states.get(robot_id)
+        if st is None:  # not checked yet: judge now
+            monitors = tuple(self.tokens.monitors().get(robot_id, ()))
+            ok, why = monitor_state(monitors, *self._ages(robot_id))
+            st = MonitorState(ok, why, monitors, time.time())
+        return st
+
+    def _ages(self, robot_id: str) -> tuple[float | None, float | None]:
+        feed = self.hub.robots().get(robot_id)
+        if feed is None:
+            return None, None
+        now = time.monotonic()
+        with feed.lock:
+            seen = dict(feed.seen_at)
+        return tuple(now - seen[k] if k in seen else None  # type: ignore[return-value]
+                     for k in ("state", "index"))
+
+    def check(self) -> None:
+        monitors = self.tokens.monitors()
+        for robot_id in set(self.hub.robots()) | set(monitors):
+            ids = tuple(monitors.get(robot_id, ()))
+            ok, why = monitor_state(ids, *self._ages(robot_id))
+            old = self.states.get(robot_id)
+            if old is not None and old.monitored == ok:
+                if old.monitors != ids or old.reason != why:
+                    self.states[robot_id] = MonitorState(ok, why, ids, old.since)
+                continue
+            now = time.time()
+            self.states[robot_id] = MonitorState(ok, why, ids, now)
+            if old is None and ok:
+                continue  # first sight of a monitored robot: nothing was lost
+            kind = "monitor_restored" if ok else "monitor_lost"
+            if ok:
+                log.warning("robot %s: monitored again (by %s)", robot_id, ", ".join(ids))
+            else:
+                log.warning("robot %s: NOT MONITORED: %s", robot_id, why)
+            event = wire.Event(stamp=now, kind=kind, reason=why, monitors=ids)
+            self.session.put(self.keys.robot(robot_id, "event"), event.to_json())

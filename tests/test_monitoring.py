@@ -1,0 +1,129 @@
+""""Not monitored" is a state: real sim, detector, dashboard and `nullguard listen` processes.
+
+The detector is stopped (SIGSTOP: its token stays, its index stops while state flows), then
+continued, then killed with `kill -9` (its token goes). Each time `GET /api/robots/<id>/status`
+says `monitored: false` within 1 s, a `monitor_lost` event is on the bus, `nullguard listen`
+prints NOT MONITORED, and the page in a real headless Chromium shows the red banner.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import httpx
+import zenoh
+
+from detector import wire
+from detector.settings import endpoint
+from detector.transport import Keys, explicit_config
+from server.monitoring import monitor_state
+from tests.test_e2e_browser import CHROMIUM, CHROMIUM_ARGS, ROOT
+from tests.test_pipeline_support import Service, free_port, wait_until
+
+RID = "arm0"
+
+
+def test_monitor_state_rule():
+    assert monitor_state((), 0.01, 0.01) == (False, "no detector holds this robot's monitor token")
+    assert monitor_state(("d1",), 0.01, 0.01) == (True, None)
+    ok, why = monitor_state(("d1",), 0.01, 0.8)
+    assert not ok and "no index for 0.8 s" in why
+    assert not monitor_state(("d1",), 0.01, None)[0]
+    assert monitor_state(("d1",), 5.0, 6.0) == (True, None)  # robot silent: nothing to watch
+
+
+def _until(pred, timeout_s: float) -> tuple[float, object]:
+    """(seconds until pred() is truthy, its value), polled every 20 ms; TimeoutError."""
+    t0 = time.monotonic()
+    while not (value := pred()):
+        if time.monotonic() - t0 > timeout_s:
+            raise TimeoutError(f"not within {timeout_s} s")
+        time.sleep(0.02)
+    return time.monotonic() - t0, value
+
+
+def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
+    zs, zd, zw = (free_port() for _ in range(3))
+    http = free_port()
+    det = Service(["detect", "--zenoh-listen", endpoint(zd), "--zenoh-connect", endpoint(zs),
+                   "--no-zenoh-multicast"], tmp_path / "detect.log")
+    sim = Service(["sim", "serve", "--scenario", "free_motion", "--zenoh-listen", endpoint(zs),
+                   "--zenoh-connect", "", "--no-zenoh-multicast"], tmp_path / "sim.log")
+    dash = Service(["serve", "--no-3d", "--port", str(http), "--zenoh-listen", endpoint(zw),
+                    "--zenoh-connect", f"{endpoint(zs)},{endpoint(zd)}",
+                    "--no-zenoh-multicast"], tmp_path / "serve.log")
+    listen = Service(["listen", "--zenoh-connect", f"{endpoint(zs)},{endpoint(zd)},"
+                      f"{endpoint(zw)}", "--no-zenoh-multicast"], tmp_path / "listen.log")
+    session = zenoh.open(explicit_config(connect=[endpoint(zw)]))
+    events: list[wire.Event] = []
+    sub = session.declare_subscriber(Keys().robot(RID, "event"),
+                                     lambda s: events.append(wire.Event.from_json(
+                                         s.payload.to_bytes())))
+    url = f"http://127.0.0.1:{http}/api/robots/{RID}/status"
+
+    def status() -> dict:
+        try:
+            r = httpx.get(url, timeout=1)
+        except httpx.HTTPError:
+            return {}
+        return r.json() if r.status_code == 200 else {}
+
+    browser = page = pw = None
+    try:
+        wait_until(lambda: status().get("monitored"), 120, step=0.25)
+        assert status()["monitors"], status()
+        if os.access(CHROMIUM, os.X_OK):
+            from playwright.sync_api import sync_playwright
+
+            pw = sync_playwright().start()
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1400, "height": 800})
+            page.goto(f"http://127.0.0.1:{http}/")
+            page.wait_for_function("document.getElementById('robot-select').value === 'arm0'",
+                                   timeout=30_000, polling=250)
+            page.wait_for_timeout(1000)
+            assert page.locator("#not-monitored").is_hidden()
+
+        # stuck: SIGSTOP keeps its token (its links stay open), its index stops
+        os.kill(det.proc.pid, signal.SIGSTOP)
+        dt, st = _until(lambda: (st := status()).get("monitored") is False and st, 5)
+        assert "no index" in st["monitor_reason"] and st["monitors"], st
+        assert dt < 1.0, f"{dt:.2f} s to NOT MONITORED (stuck detector)"
+        wait_until(lambda: any(e.kind == "monitor_lost" for e in events), 2)
+        os.kill(det.proc.pid, signal.SIGCONT)
+        wait_until(lambda: status().get("monitored"), 10, step=0.05)
+        wait_until(lambda: any(e.kind == "monitor_restored" for e in events), 2)
+
+        # dead: kill -9 drops its token with its links
+        events.clear()
+        t0 = time.monotonic()
+        det.proc.kill()
+        dt, _ = _until(lambda: status().get("monitored") is False, 5)
+        assert dt < 1.0, f"{dt:.2f} s to NOT MONITORED (kill -9)"
+        wait_until(lambda: status().get("monitors") == [], 5)  # the token went (not only index)
+        wait_until(lambda: any(e.kind == "monitor_lost" for e in events), 2)
+        if page is not None:
+            page.locator("#not-monitored").wait_for(state="visible", timeout=5_000)
+            seen_s = time.monotonic() - t0
+            text = page.locator("#not-monitored").inner_text()
+            assert "NOT MONITORED" in text and RID in text
+            assert page.evaluate("getComputedStyle(document.getElementById('not-monitored'))"
+                                 ".backgroundColor") == "rgb(198, 40, 40)"
+            (ROOT / "artifacts").mkdir(exist_ok=True)
+            page.screenshot(path=str(ROOT / "artifacts" / "not_monitored.png"))
+            print(f"kill -9 -> REST {dt * 1e3:.0f} ms, banner in the page {seen_s * 1e3:.0f} ms")
+        wait_until(lambda: "arm0 NOT MONITORED: detector" in listen.log(), 5)
+        assert "arm0 NOT MONITORED (dashboard)" in listen.log()
+    finally:
+        if browser is not None:
+            browser.close()
+        if pw is not None:
+            pw.stop()
+        sub.undeclare()
+        session.close()
+        for s in (listen, dash, sim, det):
+            if s.alive() and s is det:
+                os.kill(det.proc.pid, signal.SIGCONT)
+            s.stop()
