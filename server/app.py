@@ -27,6 +27,7 @@ from fastapi.staticfiles import StaticFiles
 from .api import controls, ensure_info, router
 from .detectability import LiveDetectability
 from .fleet import MonitorTokens, fleet_router
+from .history import router as history
 from .hub import ZenohHub
 from .monitoring import MonitorWatch
 from .recording import Recordings
@@ -145,6 +146,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
     app.state.token = options.token
     app.state.viser_port = options.viser_port
     app.include_router(router)
+    app.include_router(history)
     app.include_router(controls)
     app.include_router(fleet_router)
     app.include_router(recordings_router)

@@ -4,13 +4,21 @@ reads.
 A `TraceRing` is a fixed-capacity numpy ring with a monotonically increasing write counter:
 readers remember the counter they saw and ask for everything written since (`since`), which
 is how the WebSocket stream builds min/max envelopes that lose no spike to decimation.
-A `RobotFeed` holds one robot's index ring, latest messages and alert history behind one lock,
-so the hub's ingest thread only parses and copies (it never calls Zenoh or the event loop);
-1 kHz `state` / `truth` payloads are only stored, and parsed when somebody reads them.
+A `RobotFeed` holds one robot's rings, latest messages, alert history, threshold changes and
+the simulator's ground-truth collision windows behind one lock, so the hub's ingest thread
+only parses and copies (it never calls Zenoh or the event loop); 1 kHz `state` / `truth`
+payloads are only stored, and parsed (validated) when somebody reads them.
+
+Two rings per robot: the full-rate `index` ring (the last minute at 1 kHz: CSV, zoomed-in
+views) and the decimated `history` ring: one row per `BUCKET_S` of stamp time holding each
+channel's min and max over the bucket (the last `HISTORY_S`, 11 minutes). `envelopes` bins
+either of them into a requested number of points, so any span of the history can be drawn
+at screen resolution without losing a spike.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -18,14 +26,21 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
 from detector import wire
 from detector.errors import WireError
 
 #: seconds of 1 kHz history kept per robot
 DEFAULT_CAPACITY = 60_000
-#: alerts kept per robot
+#: width of one decimated history bucket [s] (the stream's frame period) and its length [s]
+BUCKET_S = 0.025
+HISTORY_S = 660.0
+#: fold full-rate rows into the history every this many samples (amortizes the numpy call)
+FOLD_EVERY = 100
+#: alerts, threshold changes and ground-truth collision windows kept per robot
 ALERT_HISTORY = 2_000
+EVENT_HISTORY = 1_000
 
 
 class TraceRing:
@@ -42,6 +57,13 @@ class TraceRing:
         self._data[self.count % self.capacity] = row
         self.count += 1
 
+    def extend(self, rows: np.ndarray) -> None:
+        """(R, width) rows at once (the newest `capacity` of them if there are more)."""
+        total, rows = rows.shape[0], rows[-self.capacity:]
+        first = self.count + total - rows.shape[0]
+        self._data[(first + np.arange(rows.shape[0])) % self.capacity] = rows
+        self.count += total
+
     def since(self, start: int, limit: int | None = None) -> tuple[np.ndarray, int]:
         """Rows written at counter >= start (older ones are gone), and the current counter."""
         start = max(start, self.count - self.capacity, 0)
@@ -51,12 +73,21 @@ class TraceRing:
         idx = np.arange(start, stop) % self.capacity
         return self._data[idx].copy(), stop
 
+    def all(self) -> np.ndarray:
+        """Every row still held, oldest first."""
+        return self.since(self.count - self.capacity)[0]
+
     def window(self, seconds: float) -> np.ndarray:
         """Rows whose stamp lies within `seconds` of the newest one, oldest first."""
-        rows, _ = self.since(self.count - self.capacity)
+        rows = self.all()
         if rows.shape[0] == 0:
             return rows
         return rows[rows[:, 0] >= rows[-1, 0] - seconds]
+
+    def oldest_stamp(self) -> float | None:
+        if self.count == 0:
+            return None
+        return float(self._data[max(self.count - self.capacity, 0) % self.capacity, 0])
 
 
 @dataclass
@@ -66,20 +97,53 @@ class IndexLayout:
     n: int
     k: int
 
+    #: scalar columns before the vectors
+    SCALARS = ("stamp", "score", "threshold", "cond", "null_dim", "contact", "collision",
+               "sequential", "latency_e2e_s", "received")
+
     @property
     def width(self) -> int:
-        # stamp, score, threshold, cond, null_dim, contact, collision, tau_ext[n], N[n], s[k]
-        return 7 + 2 * self.n + self.k
+        return len(self.SCALARS) + 2 * self.n + self.k
+
+    def col(self, name: str) -> int:
+        return self.SCALARS.index(name)
+
+    def vector(self, name: str) -> slice:
+        """Columns of one vector: 'tau_ext', 'N' (n each) or 's' (k)."""
+        base = len(self.SCALARS)
+        return {"tau_ext": slice(base, base + self.n),
+                "N": slice(base + self.n, base + 2 * self.n),
+                "s": slice(base + 2 * self.n, base + 2 * self.n + self.k)}[name]
 
     def columns(self) -> list[str]:
-        return (["stamp", "score", "threshold", "cond", "null_dim", "contact", "collision"]
-                + [f"tau_ext_{i + 1}" for i in range(self.n)]
+        return ([*self.SCALARS] + [f"tau_ext_{i + 1}" for i in range(self.n)]
                 + [f"N_{i + 1}" for i in range(self.n)]
                 + [f"s_{i + 1}" for i in range(self.k)])
 
 
 def _num(value: Any) -> float:
     return float(value) if isinstance(value, (int, float)) else float("nan")
+
+
+def bin_rows(t: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: float, end: float,
+             points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Min / max of (T, C) `lo` / `hi` in `points` equal bins of [start, end] by stamp `t`.
+    Returns the first stamp of each non-empty bin and the (B, C) min and max; bins are
+    consecutive runs, so stamps that go back (a robot restart) still lose nothing."""
+    keep = (t >= start) & (t <= end)
+    t, lo, hi = t[keep], lo[keep], hi[keep]
+    if t.shape[0] == 0:
+        return t, lo, hi
+    if t.shape[0] > points:
+        b = np.floor((t - start) * (points / max(end - start, 1e-9))).astype(np.int64)
+        b = np.minimum(b, points - 1)  # t == end belongs to the last bin
+        cuts = np.flatnonzero(np.diff(b)) + 1
+        starts = np.concatenate(([0], cuts))
+        with np.errstate(invalid="ignore"):
+            t = t[starts]
+            lo = np.fmin.reduceat(lo, starts, axis=0)
+            hi = np.fmax.reduceat(hi, starts, axis=0)
+    return t, lo, hi
 
 
 @dataclass
@@ -91,6 +155,9 @@ class RobotFeed:
     lock: threading.Lock = field(default_factory=threading.Lock)
     index: TraceRing | None = None
     layout: IndexLayout | None = None
+    #: decimated history: [bucket start, last stamp, min of columns 1.., max of columns 1..]
+    history: TraceRing | None = None
+    _folded: int = 0  # index-ring counter already folded into `history`
     # state and truth arrive at 1 kHz but only their newest sample is shown (3D view, ~30 Hz):
     # keep the raw payload and parse it when read
     _raw: dict[str, bytes] = field(default_factory=dict)
@@ -103,6 +170,13 @@ class RobotFeed:
     alerts: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=ALERT_HISTORY))
     alert_count: int = 0  # alerts ever received; each alert carries its ordinal as `n`
     active_alert: dict[str, Any] | None = None  # latest collision 'start' without its 'end'
+    #: (stamp, threshold message) each time the thresholds in force changed
+    thresholds: deque[tuple[float, dict[str, Any]]] = field(
+        default_factory=lambda: deque(maxlen=EVENT_HISTORY))
+    #: the simulator's collision windows: {"id", "link", "start", "end" (None: ongoing), "peak_force"}
+    truth_windows: deque[dict[str, Any]] = field(
+        default_factory=lambda: deque(maxlen=EVENT_HISTORY))
+    _truth_open: dict[str, Any] | None = None
     received: dict[str, int] = field(default_factory=dict)
     last_seen: float = 0.0  # time.monotonic() of the newest sample
     seen_at: dict[str, float] = field(default_factory=dict)  # kind → monotonic of its newest
@@ -112,10 +186,38 @@ class RobotFeed:
         self.last_seen = self.seen_at[kind] = time.monotonic()
 
     def on_raw(self, kind: str, payload: bytes) -> None:
-        """Keep the newest payload of a lazily parsed topic ('state', 'truth')."""
+        """Keep the newest payload of a lazily parsed topic ('state', 'truth'); truth's
+        collision field is read at once (a plain parse, ~µs) to keep the collision windows."""
+        collision: Any = False
+        if kind == "truth":
+            try:
+                msg = orjson.loads(payload)
+                stamp, collision = float(msg["stamp"]), msg.get("collision")
+            except (orjson.JSONDecodeError, KeyError, TypeError, ValueError):
+                collision = False
         with self.lock:
             self._raw[kind] = payload
             self._touch(kind)
+            if collision is not False:
+                self._track_truth(stamp, collision)
+
+    def _track_truth(self, stamp: float, col: dict[str, Any] | None) -> None:
+        cur = self._truth_open
+        if cur is not None and (col is None or col.get("id") != cur["id"]
+                                or stamp < cur["last"]):
+            cur["end"] = cur["last"]
+            self._truth_open = cur = None
+        if col is None:
+            return
+        force = col.get("force_world") or []
+        mag = math.sqrt(sum(f * f for f in force)) if force else 0.0
+        if cur is None:
+            cur = self._truth_open = {"id": col.get("id"), "link": col.get("link"),
+                                      "start": stamp, "end": None, "last": stamp,
+                                      "peak_force": mag}
+            self.truth_windows.append(cur)
+        cur["last"] = stamp
+        cur["peak_force"] = max(cur["peak_force"], mag)
 
     def latest(self, kind: str) -> dict[str, Any] | None:
         """The newest valid message of a lazily parsed topic (caller holds the lock)."""
@@ -140,27 +242,102 @@ class RobotFeed:
         state = self.latest("state")
         return list(state["name"]) if state else []
 
-    def on_index(self, msg: dict[str, Any]) -> None:
+    def on_index(self, msg: dict[str, Any], received: float | None = None) -> None:
         """One index message into the ring (1 kHz per robot: one row built as a list, which
-        NumPy converts on assignment; a row of the wrong length raises ValueError)."""
+        NumPy converts on assignment; a row of the wrong length raises ValueError).
+        `received`: wall-clock time the dashboard took it off Zenoh [s] (default: now)."""
         tau, N, s = msg.get("tau_ext") or [], msg.get("N") or [], msg.get("s") or []
         flags = msg.get("flags") or {}
         thr = msg.get("threshold") or {}
         n, k = len(tau), len(s)
         if len(N) != n:
             raise ValueError(f"index: {len(N)} values of N for {n} of tau_ext")
-        row = [_num(msg.get("stamp")), _num(msg.get("score")), _num(thr.get("score")),
+        stamp = _num(msg.get("stamp"))
+        row = [stamp, _num(msg.get("score")), _num(thr.get("score")),
                _num(flags.get("cond")), _num(flags.get("null_dim")),
                float(bool(flags.get("contact"))), float(bool(flags.get("collision"))),
-               *tau, *N, *s]
+               _num(msg.get("sequential")), _num((msg.get("latency") or {}).get("e2e_s")),
+               time.time() if received is None else received, *tau, *N, *s]
         with self.lock:
             if self.layout is None or (self.layout.n, self.layout.k) != (n, k):
                 self.layout = IndexLayout(n, k)
                 self.index = TraceRing(self.layout.width, self.capacity)
+                self.history = TraceRing(2 * self.layout.width,
+                                         int(HISTORY_S / BUCKET_S))
+                self._folded = 0
             assert self.index is not None
             self.index.append(row)
+            if not self.thresholds or self.thresholds[-1][1] != thr:
+                self.thresholds.append((stamp, thr))
             self.last_index = msg
             self._touch("index")
+            if self.index.count - self._folded >= min(FOLD_EVERY, self.capacity // 2):
+                self._fold(final=False)
+
+    def _fold(self, final: bool) -> None:
+        """Fold full-rate rows into complete history buckets (the newest, still filling
+        bucket waits unless `final`). Caller holds the lock."""
+        assert self.index is not None and self.history is not None
+        rows, stop = self.index.since(self._folded)
+        if rows.shape[0] == 0:
+            return
+        b = np.floor(rows[:, 0] / BUCKET_S)
+        cuts = np.flatnonzero(np.diff(b)) + 1
+        starts = np.concatenate(([0], cuts))
+        if not final:
+            if starts.shape[0] < 2:
+                return
+            rows = rows[:starts[-1]]
+            stop = self._folded + int(starts[-1])
+            starts = starts[:-1]
+        self.history.extend(self._buckets(rows, starts))
+        self._folded = stop
+
+    @staticmethod
+    def _buckets(rows: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            lo = np.fmin.reduceat(rows, starts, axis=0)
+            hi = np.fmax.reduceat(rows, starts, axis=0)
+        ends = np.concatenate((starts[1:], [rows.shape[0]])) - 1
+        return np.concatenate([rows[starts, :1], rows[ends, :1], lo[:, 1:], hi[:, 1:]], axis=1)
+
+    def span(self) -> tuple[float, float] | None:
+        """Oldest and newest stamp the feed can show [s] (caller holds the lock)."""
+        if self.index is None or self.index.count == 0 or self.history is None:
+            return None
+        oldest = self.history.oldest_stamp()
+        raw_oldest = self.index.oldest_stamp()
+        assert raw_oldest is not None
+        newest = float(self.index.since(self.index.count - 1)[0][0, 0])
+        return (min(oldest, raw_oldest) if oldest is not None else raw_oldest, newest)
+
+    def envelopes(self, start: float, end: float, points: int) -> dict[str, Any] | None:
+        """Min / max of every column over [start, end] in at most `points` bins: from the
+        full-rate ring where it reaches back to `start`, else from the decimated history.
+        Returns columns, stamps (first of each bin), (B, W) `min` / `max` arrays and the
+        source ('raw' or 'history', with its resolution [s]); None before any index sample.
+        Caller holds the lock."""
+        if self.index is None or self.layout is None or self.history is None:
+            return None
+        raw_oldest = self.index.oldest_stamp()
+        if raw_oldest is not None and start >= raw_oldest:
+            rows = self.index.all()
+            t, lo, hi, source, res = rows[:, 0], rows, rows, "raw", 1e-3
+        else:
+            self._fold(final=False)
+            hist = self.history.all()
+            tail, _ = self.index.since(self._folded)  # not yet folded: still full rate
+            w = self.layout.width
+            t = np.concatenate([hist[:, 0], tail[:, 0]])
+            lo = np.concatenate([np.concatenate([hist[:, :1], hist[:, 2:w + 1]], axis=1), tail])
+            hi = np.concatenate([np.concatenate([hist[:, :1], hist[:, w + 1:]], axis=1), tail])
+            source, res = "history", BUCKET_S
+        binned = np.count_nonzero((t >= start) & (t <= end)) > points
+        t, lo, hi = bin_rows(t, lo, hi, start, end, points)
+        if binned:
+            res = max(res, (end - start) / points)
+        return {"columns": self.layout.columns(), "t": t, "min": lo, "max": hi,
+                "source": source, "resolution_s": res}
 
     def on_alert(self, msg: dict[str, Any]) -> None:
         with self.lock:
@@ -182,3 +359,14 @@ class RobotFeed:
         if not self.alerts or self.alerts[-1]["n"] <= n:
             return []
         return [a for a in self.alerts if a["n"] > n]
+
+    def events_in(self, start: float, end: float) -> dict[str, list[Any]]:
+        """Alerts, threshold changes and truth collision windows touching [start, end]
+        (a threshold change before `start` is included: it was in force then). Caller holds
+        the lock."""
+        alerts = [a for a in self.alerts if start <= _num(a.get("stamp")) <= end]
+        thr = [[s, t] for s, t in self.thresholds if s <= end]
+        first = max((i for i, (s, _) in enumerate(thr) if s <= start), default=0)
+        windows = [{k: v for k, v in w.items() if k != "last"} for w in self.truth_windows
+                   if w["start"] <= end and (w["end"] is None or w["end"] >= start)]
+        return {"alerts": alerts, "thresholds": thr[first:], "truth_windows": windows}

@@ -12,6 +12,12 @@ Messages (JSON text):
     server→client  {"type": "batch", "robot", "alerts": [...], "frame": {...} | null}
                    {"type": "meta", "robots": [...], "robot", "status", "stats"} (1 Hz)
     client→server  {"type": "select", "robot": "<id>"}
+                   {"type": "latency", "stages": {name: {"p50_ms", "p99_ms", ...}}, "frames"}
+                   (the page's own measurements, shown in /api/stream/stats)
+
+Latency is measured per stage on the same wall clock (one machine, or NTP/PTP): the index
+ring keeps each sample's detector latency (`latency.e2e_s`: stamp → detector publish) and
+its receipt time, a frame carries its build time, and the page adds receipt and draw times.
 """
 
 from __future__ import annotations
@@ -27,46 +33,75 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 from fastapi import WebSocket, WebSocketDisconnect
 
-from .buffers import RobotFeed
+from .buffers import RobotFeed, TraceRing
 from .hub import ZenohHub
 
 log = logging.getLogger(__name__)
 
 
-def _clean(x: float) -> float | None:
-    return None if math.isnan(x) or math.isinf(x) else round(float(x), 6)
-
-
-def envelope(rows: np.ndarray) -> list[list[float | None]]:
-    """Per column of (T, C) rows: [min, max, last], NaN-free (None for missing)."""
+def envelope(rows: np.ndarray) -> np.ndarray:
+    """Per column of (T, C) rows: (C, 3) [min, max, last], NaN where a column has no value."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
         lo = np.nanmin(rows, axis=0)
         hi = np.nanmax(rows, axis=0)
-    return [[_clean(a), _clean(b), _clean(c)] for a, b, c in zip(lo, hi, rows[-1], strict=True)]
+    return np.round(np.stack([lo, hi, rows[-1]], axis=1), 6)
 
 
-def build_frame(feed: RobotFeed, rows: np.ndarray) -> dict[str, Any]:
-    """One decimated frame from the index rows of one tick (caller holds `feed.lock`)."""
-    assert feed.layout is not None
-    n, k = feed.layout.n, feed.layout.k
+def _scalar(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
+def build_frame(feed: RobotFeed, rows: np.ndarray, now: float) -> dict[str, Any]:
+    """One decimated frame from the index rows of one tick (caller holds `feed.lock`).
+    Vectors are lists of [min, max, last] per row; `lat` carries the newest sample's stage
+    times so that the page can add its own: `e2e` (state stamp → detector publish), `recv`
+    (dashboard receipt) and `sent` (this frame built), all wall clock [s]."""
+    lay = feed.layout
+    assert lay is not None
     env = envelope(rows)
     last = feed.last_index or {}
     thr = last.get("threshold") or {}
     truth = feed.last_truth or {}
+    col = lay.col
+
+    def vec(name: str) -> list[list[float]]:
+        return env[lay.vector(name)].tolist()
+
     return {
-        "t": env[0][2], "samples": int(rows.shape[0]),
-        "score": env[1], "threshold": env[2][2], "cond": env[3][2],
-        "null_dim": env[4][2], "contact": bool(env[5][1]), "collision": bool(env[6][1]),
-        "tau_ext": env[7:7 + n], "N": env[7 + n:7 + 2 * n], "s": env[7 + 2 * n:7 + 2 * n + k],
+        "t": env[0, 2], "t0": float(rows[0, 0]), "samples": int(rows.shape[0]),
+        "score": env[col("score")].tolist(), "threshold": env[col("threshold"), 2],
+        "cond": env[col("cond"), 2], "null_dim": env[col("null_dim"), 2],
+        "contact": bool(env[col("contact"), 1]), "collision": bool(env[col("collision"), 1]),
+        "sequential": (env[col("sequential")].tolist()
+                       if math.isfinite(env[col("sequential"), 1]) else None),
+        "tau_ext": vec("tau_ext"), "N": vec("N"), "s": vec("s"),
         "rows_threshold": thr.get("rows"), "residual_threshold": thr.get("residual"),
+        "sequential_threshold": thr.get("sequential"),
         "rule": (last.get("flags") or {}).get("rule"),
         "latency": last.get("latency"),
+        "lat": {"e2e": _scalar(rows[-1, col("latency_e2e_s")]),
+                "recv": _scalar(rows[-1, col("received")]), "sent": now},
         "F_e": truth.get("F_e"), "truth_collision": truth.get("collision"),
         "active_alert": feed.active_alert,
     }
+
+
+#: per-stage latency samples kept per robot for /api/stream/stats (~10 s at 1 kHz)
+STAGE_SAMPLES = 10_000
+STAGES = ("sim_to_detector", "detector_to_dashboard", "dashboard_hold")
+
+
+def _percentiles(values: np.ndarray) -> dict[str, float | None]:
+    values = values[np.isfinite(values)]
+    if values.shape[0] == 0:
+        return {"p50_ms": None, "p99_ms": None, "max_ms": None, "n": 0}
+    p50, p99 = np.percentile(values, [50, 99])
+    return {"p50_ms": round(1e3 * p50, 3), "p99_ms": round(1e3 * p99, 3),
+            "max_ms": round(1e3 * float(values.max()), 3), "n": int(values.shape[0])}
 
 
 @dataclass(eq=False)
@@ -81,6 +116,8 @@ class StreamClient:
     skipped: int = 0
     alerts_sent: int = 0
     connected_at: float = field(default_factory=time.monotonic)
+    #: the page's own measurements (its 'latency' messages): stage percentiles [ms]
+    report: dict[str, Any] | None = None
 
 
 class Broadcaster:
@@ -91,6 +128,7 @@ class Broadcaster:
         self.rate_hz = rate_hz
         self.clients: set[StreamClient] = set()
         self._cursor: dict[str, int] = {}  # per robot: index-ring counter already framed
+        self._stages: dict[str, TraceRing] = {}  # per robot: [sim→det, det→dash, hold] [s]
         self._task: asyncio.Task[None] | None = None
         self.ticks = 0
         self.tick_seconds = 0.0  # cumulated time spent building frames
@@ -122,11 +160,23 @@ class Broadcaster:
                 await client.ws.close(code=1001)
 
     def stats(self) -> dict[str, Any]:
+        """Counters, and the latency of each stage from a state sample's stamp to the
+        browser: per watched robot the last ~10 s of samples (sim → detector: the detector's
+        publish; detector → dashboard: the dashboard's receipt; dashboard hold: receipt →
+        frame built, i.e. decimation), and per page what it measured itself (frame built →
+        received by the page, received → drawn, and the total stamp → drawn)."""
+        latency = {}
+        for robot_id, ring in self._stages.items():
+            rows = ring.all()
+            latency[robot_id] = {name: _percentiles(rows[:, i])
+                                 for i, name in enumerate(STAGES)}
         return {"clients": len(self.clients), "rate_hz": self.rate_hz, "ticks": self.ticks,
                 "tick_ms_mean": 1e3 * self.tick_seconds / max(self.ticks, 1),
                 "frames_sent": sum(c.sent for c in self.clients),
                 "frames_skipped": sum(c.skipped for c in self.clients),
-                "alerts_sent": sum(c.alerts_sent for c in self.clients)}
+                "alerts_sent": sum(c.alerts_sent for c in self.clients),
+                "latency": latency,
+                "pages": [{"robot": c.robot, **c.report} for c in self.clients if c.report]}
 
     # -- ticker ------------------------------------------------------------------------------
     async def _run(self) -> None:
@@ -159,12 +209,15 @@ class Broadcaster:
                 continue
             frame_json = None
             with feed.lock:
-                if feed.index is not None:
+                if feed.index is not None and feed.layout is not None:
                     start = self._cursor.get(robot_id, max(feed.index.count - 1, 0))
                     rows, stop = feed.index.since(start)
                     self._cursor[robot_id] = stop
                     if rows.shape[0]:
-                        frame_json = json.dumps(build_frame(feed, rows))
+                        now = time.time()
+                        frame_json = orjson.dumps(build_frame(feed, rows, now),
+                                                  option=orjson.OPT_SERIALIZE_NUMPY).decode()
+                        self._record_stages(robot_id, feed, rows, now)
                 has_alerts = feed.alert_count
             for client in self.clients:
                 if client.robot != robot_id:
@@ -176,16 +229,27 @@ class Broadcaster:
                 if frame_json is not None or has_alerts > client.alert_cursor:
                     client.wake.set()
 
+    def _record_stages(self, robot_id: str, feed: RobotFeed, rows: np.ndarray,
+                       now: float) -> None:
+        assert feed.layout is not None
+        col = feed.layout.col
+        stamp, e2e, recv = (rows[:, col(c)] for c in ("stamp", "latency_e2e_s", "received"))
+        ring = self._stages.get(robot_id)
+        if ring is None:
+            ring = self._stages[robot_id] = TraceRing(len(STAGES), STAGE_SAMPLES)
+        ring.extend(np.stack([e2e, recv - stamp - e2e, now - recv], axis=1))
+
     def _meta(self) -> None:
         robots = sorted(self.hub.robots())
         for client in self.clients:
             feed = self.hub.feed(client.robot) if client.robot else None
-            status = None
+            status = scenario = None
             if feed is not None:
                 with feed.lock:
                     status = feed.status
+                    scenario = (feed.info or {}).get("scenario")
             client.meta = json.dumps({"type": "meta", "robots": robots, "robot": client.robot,
-                                      "status": status,
+                                      "status": status, "scenario": scenario,
                                       "stats": {"sent": client.sent, "skipped": client.skipped}})
             client.wake.set()
 
@@ -206,8 +270,13 @@ class Broadcaster:
                     data = json.loads(msg)
                 except ValueError:
                     continue
-                if isinstance(data, dict) and data.get("type") == "select":
+                if not isinstance(data, dict):
+                    continue
+                if data.get("type") == "select":
                     self._select(client, str(data.get("robot") or ""))
+                elif data.get("type") == "latency" and isinstance(data.get("stages"), dict):
+                    client.report = {"stages": data["stages"],
+                                     "frames": data.get("frames"), "at": time.time()}
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:

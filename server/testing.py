@@ -13,8 +13,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import re
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -23,7 +28,7 @@ from detector.robots import PRESETS
 from detector.transport import explicit_config
 from detector.wire import SCHEMA_VERSION, sha256_hex
 
-from .ports import free_port  # noqa: F401  (re-exported: the tests import it from here)
+from .ports import free_port  # also re-exported: the tests import it from here
 
 IIWA_JOINTS = [f"lbr_iiwa_joint_{i}" for i in range(1, 8)]
 
@@ -164,6 +169,102 @@ class ThreadedServer:
     def __exit__(self, *exc: object) -> None:
         self.server.should_exit = True
         self.thread.join(timeout=15)
+
+
+class LiveStack:
+    """`nullguard sim serve`, `nullguard detect` and `nullguard serve` as three processes on
+    free loopback ports (explicit Zenoh endpoints, no multicast), logs in `tmp`; entering
+    waits until the dashboard has received `ready_index` index samples. For browser tests
+    and benches of the whole pipeline."""
+
+    SIM_LINE = re.compile(r"sim(?: stopped)?: (\d+) steps(?: published)?, late (\d+)")
+
+    def __init__(self, tmp: Path, scenario: str = "paper", sim_args: tuple[str, ...] = (),
+                 viser: bool = True, ready_index: int = 500) -> None:
+        self.tmp = Path(tmp)
+        self.scenario = scenario
+        self.sim_args = sim_args
+        self.viser = viser
+        self.ready_index = ready_index
+        self.zenoh = {name: f"tcp/127.0.0.1:{free_port()}" for name in ("sim", "detect", "serve")}
+        self.port, self.viser_port = free_port(), free_port()
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: dict[str, Any] = {}
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text()
+
+    def start(self, name: str) -> None:
+        """(Re)start one of the three services."""
+        z = self.zenoh
+        cli = [sys.executable, "-m", "server.cli"]
+        argv = {
+            "sim": [*cli, "sim", "serve", "--scenario", self.scenario, "--zenoh-listen",
+                    z["sim"], "--zenoh-connect", "", *self.sim_args],
+            "detect": [*cli, "detect", "--zenoh-listen", z["detect"], "--zenoh-connect",
+                       z["sim"]],
+            "serve": [*cli, "serve", "--port", str(self.port), "--zenoh-listen", z["serve"],
+                      "--zenoh-connect", f"{z['sim']},{z['detect']}",
+                      *(["--viser-port", str(self.viser_port)] if self.viser else ["--no-3d"])],
+        }[name]
+        env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
+        env["PYTHONUNBUFFERED"] = "1"
+        self._logs[name] = (self.tmp / f"{name}.log").open("a")
+        self.procs[name] = subprocess.Popen(argv, env=env, stdout=self._logs[name],
+                                            stderr=subprocess.STDOUT,
+                                            cwd=Path(__file__).resolve().parent.parent)
+
+    def stop(self, name: str) -> None:
+        p = self.procs.pop(name, None)
+        if p is not None and p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        log = self._logs.pop(name, None)
+        if log is not None:
+            log.close()
+
+    def sim_steps(self) -> tuple[int, int]:
+        """(steps, late steps) of the simulator's newest report (every 10 s and at exit)."""
+        found = self.SIM_LINE.findall(self.log("sim"))
+        return (int(found[-1][0]), int(found[-1][1])) if found else (0, 0)
+
+    def __enter__(self) -> LiveStack:
+        try:
+            for name in ("sim", "detect", "serve"):
+                self.start(name)
+            self.wait_ready()
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def wait_ready(self, timeout_s: float = 90.0) -> None:
+        """Until the dashboard has received `ready_index` index samples of a robot."""
+        import httpx
+
+        def ready() -> bool:
+            for name, p in self.procs.items():
+                if p.poll() is not None:
+                    raise RuntimeError(f"{name} exited: {self.log(name)}")
+            try:
+                robots = httpx.get(f"{self.url}/api/robots", timeout=1).json()
+            except httpx.HTTPError:
+                return False
+            return bool(robots) and robots[0]["received"].get("index", 0) > self.ready_index
+
+        wait_until(ready, timeout_s, 0.25)
+
+    def __exit__(self, *exc: object) -> None:
+        for name in reversed(list(self.procs)):
+            self.stop(name)
 
 
 def wait_until(predicate: Any, timeout_s: float = 5.0, every_s: float = 0.05) -> None:

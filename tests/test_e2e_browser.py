@@ -1,26 +1,30 @@
 """End to end in a real headless Chromium: the real simulator, detector and dashboard processes.
 
-`nullguard sim serve` (a collision-free copy of the paper scenario, so that the only collision
-is the one we inject), `nullguard detect` and `nullguard serve` run as separate processes on
-free loopback ports (explicit Zenoh endpoints, no multicast). Playwright drives Debian's
-/usr/bin/chromium: the page loads, the Viser canvas renders (SwiftShader WebGL), the traces
-update, a collision injected from the page's controls shows up in the alert log within one
-second, and a screenshot lands in artifacts/.
+The detector and the dashboard start first and receive a real run as history: the paper
+scenario (its three scripted collisions), simulated offline with PyBullet and published as
+another program would (`state` and `truth` JSON on Zenoh, stamps placed ~70 s in the past),
+so the live detector computes its index and alerts. Then `nullguard sim serve` plays a
+collision-free copy of the paper scenario live at 1 kHz. Playwright drives Debian's
+/usr/bin/chromium at 1280 × 800: every joint is drawn, the history strip scrolls back to the
+seeded collisions, clicking an alert puts the cursor on its moment with the sim's collision
+window overlaid, the per-stage latency shows (and, on a machine that is not overloaded,
+stays below target while the sim stays real-time), a collision injected from the page shows
+up within a second, and a screenshot with every panel lands in artifacts/.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
-import re
-import subprocess
-import sys
+import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
-from server.testing import free_port, wait_until
+from server.testing import LiveStack, wait_until
 
 pytestmark = pytest.mark.browser
 
@@ -29,6 +33,9 @@ ARTIFACTS = ROOT / "artifacts"
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
+VIEWPORT = {"width": 1280, "height": 800}
+SEED_AGO_S = 70.0  # the seeded run's collisions happened about this long before the test
+TARGET_P99_MS = 100.0
 
 
 def _quiet_scenario(tmp: Path) -> Path:
@@ -48,127 +55,249 @@ def _quiet_scenario(tmp: Path) -> Path:
     return path
 
 
+def _seed_history(connect: str, ago_s: float) -> list[float]:
+    """Simulate the first 8.5 s of the paper scenario offline and publish its state and truth
+    samples as a robot would, ending `ago_s` s before now. Returns the collisions' starts."""
+    import zenoh
+
+    from detector.transport import explicit_config
+    from sim import run_scenario
+    from sim.scenario import load_scenario
+
+    sc = load_scenario("paper").with_changes(duration_s=8.5)
+    rec = run_scenario(sc, seed=0)
+    names = list(rec.metadata.get("joint_names") or [f"lbr_iiwa_joint_{i}" for i in range(1, 8)])
+    links = [c.link for c in sc.collisions]
+    t0 = time.time() - ago_s - float(rec.t[-1])
+    session = zenoh.open(explicit_config(connect=[connect]))
+    try:
+        block = zenoh.CongestionControl.BLOCK
+        state = session.declare_publisher("nullguard/robot/arm0/state", congestion_control=block)
+        truth = session.declare_publisher("nullguard/robot/arm0/truth", congestion_control=block)
+        time.sleep(0.5)  # links up
+        for k in range(rec.t.shape[0]):
+            stamp = t0 + float(rec.t[k])
+            state.put(json.dumps({
+                "schema_version": 1, "stamp": stamp, "seq": k, "name": names,
+                "position": rec.q[k].tolist(), "velocity": rec.dq[k].tolist(),
+                "effort": rec.tau_m[k].tolist()}))
+            a = int(rec.active[k])
+            collision = None if a < 0 else {
+                "id": a, "link": links[a], "point_world": [0.0, 0.0, 0.0],
+                "force_world": rec.F_c[k].tolist()}
+            truth.put(json.dumps({
+                "schema_version": 1, "stamp": stamp, "seq": k, "tau_ext": rec.tau_ext[k].tolist(),
+                "tau_e": rec.tau_e[k].tolist(), "tau_c": rec.tau_c[k].tolist(),
+                "F_e": rec.F_e[k].tolist(), "F_c": rec.F_c[k].tolist(),
+                "collision": collision}))
+            if k % 500 == 499:
+                time.sleep(0.02)  # ~20x real time: the detector keeps up on a busy machine
+        state.undeclare()
+        truth.undeclare()
+    finally:
+        session.close()
+    starts = np.flatnonzero(np.diff(np.concatenate(([-1], rec.active))) != 0)
+    return [t0 + float(rec.t[i]) for i in starts if rec.active[i] >= 0]
+
+
 @pytest.fixture(scope="module")
 def live_stack(tmp_path_factory):
     if not os.access(CHROMIUM, os.X_OK):
         pytest.skip(f"{CHROMIUM} not installed")
     tmp = tmp_path_factory.mktemp("e2e")
-    scenario = _quiet_scenario(tmp)
-    zs, zd, zw = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
-    port, vport = free_port(), free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
-    env["PYTHONUNBUFFERED"] = "1"
-    cli = [sys.executable, "-m", "server.cli"]
-    plan = {
-        "sim": [*cli, "sim", "serve", "--scenario", str(scenario), "--zenoh-listen", zs,
-                "--zenoh-connect", ""],
-        "detect": [*cli, "detect", "--zenoh-listen", zd, "--zenoh-connect", zs],
-        "serve": [*cli, "serve", "--port", str(port), "--viser-port", str(vport),
-                  "--zenoh-listen", zw, "--zenoh-connect", f"{zs},{zd}"],
-    }
-    procs = {}
-    logs = {}
+    stack = LiveStack(tmp, str(_quiet_scenario(tmp)))
     try:
-        for name, argv in plan.items():
-            logs[name] = (tmp / f"{name}.log").open("w")
-            procs[name] = subprocess.Popen(argv, env=env, stdout=logs[name],
-                                           stderr=subprocess.STDOUT, cwd=ROOT)
-        base = f"http://127.0.0.1:{port}"
-
-        def ready() -> bool:
-            for name, p in procs.items():
-                if p.poll() is not None:
-                    raise RuntimeError(f"{name} exited: {(tmp / f'{name}.log').read_text()}")
-            try:
-                robots = httpx.get(f"{base}/api/robots", timeout=1).json()
-            except httpx.HTTPError:
-                return False
-            return bool(robots) and robots[0]["received"].get("index", 0) > 500
-
-        wait_until(ready, 60, 0.25)
-        yield base
+        stack.start("detect")
+        stack.start("serve")
+        wait_until(lambda: _up(f"{stack.url}/api/health"), 90, 0.25)
+        seeded = _seed_history(stack.zenoh["detect"], SEED_AGO_S)
+        # the detector has judged the seeded run: its collision alerts reached the dashboard
+        wait_until(lambda: _collision_starts(stack.url) >= 2, 60, 0.25)
+        stack.start("sim")
+        stack.wait_ready()
+        yield stack, seeded
     finally:
-        for p in reversed(list(procs.values())):
-            if p.poll() is None:
-                p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-        for f in logs.values():
-            f.close()
+        stack.__exit__()
 
 
-def test_page_shows_arm_traces_and_an_injected_collision(live_stack):
+def _up(url: str) -> bool:
+    try:
+        return httpx.get(url, timeout=1).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def _collision_starts(base: str) -> int:
+    try:
+        alerts = httpx.get(f"{base}/api/robots/arm0/alerts", timeout=2).json()
+    except (httpx.HTTPError, ValueError):
+        return 0
+    if not isinstance(alerts, list):
+        return 0
+    return sum(a["level"] == "collision" and a["edge"] == "start" for a in alerts)
+
+
+def test_dashboard_in_chromium(live_stack):
     from playwright.sync_api import sync_playwright
 
-    base = live_stack
+    stack, seeded = live_stack
     ARTIFACTS.mkdir(exist_ok=True)
     errors: list[str] = []
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1600, "height": 900})
+            page = browser.new_page(viewport=VIEWPORT)
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(base + "/?dpr=0.6")  # software WebGL: keep the 3D view cheap
+            page.goto(stack.url + "/?dpr=0.6")  # software WebGL: keep the 3D view cheap
             try:
-                _drive(page)
+                _every_joint(page)
+                _history_and_drill_down(page, seeded)
+                _latency(page, stack)
+                _screenshot_shows_every_panel(page)
+                _inject(page)
             except Exception:
                 with contextlib.suppress(Exception):  # keep the original error
-                    page.screenshot(path=str(ARTIFACTS / "e2e_failure.png"), timeout=20_000)
+                    page.screenshot(path=str(ARTIFACTS / "e2e_failure.png"), timeout=120_000)
                 raise
         finally:
             browser.close()
     assert not errors, errors
 
 
-def _drive(page) -> None:
-    """The checks, in the order a user would see things."""
-
+def _every_joint(page) -> None:
     # the 3D view: Viser's WebGL canvas inside the iframe, with a real size
-    big_canvas = ("Array.from(document.querySelectorAll('canvas'))"
-                  ".some(c => c.width > 200 && c.height > 200)")
-    viser = page.frame_locator("#viser-frame").locator("body")
-    viser.wait_for(state="attached", timeout=30_000)
-    frame = next(f for f in page.frames if f.parent_frame is not None)
-    frame.wait_for_function(big_canvas, timeout=30_000, polling=250)
-    assert frame.evaluate("!!document.querySelector('canvas')")
-    base = page.url.split("/?")[0]
-    wait_until(lambda: httpx.get(f"{base}/api/scene").json()["frames"] > 10, 20)
-    scene = httpx.get(f"{base}/api/scene").json()
-    assert scene["viewers"] >= 1 and scene["robot"] == "arm0"
-
-    # the traces update: frames arrive and uPlot redraws
-    page.wait_for_function("window.ngStats.frames > 20", timeout=30_000, polling=250)
+    frame = page.frame_locator("#viser-frame").locator("body")
+    frame.wait_for(state="attached", timeout=60_000)
+    inner = next(f for f in page.frames if f.parent_frame is not None)
+    inner.wait_for_function("Array.from(document.querySelectorAll('canvas'))"
+                            ".some(c => c.width > 200 && c.height > 100)",
+                            timeout=60_000, polling=250)
+    page.wait_for_function("window.ngStats.frames > 20 && window.ngStats.joints === 7",
+                           timeout=60_000, polling=250)
     before = page.evaluate("({...window.ngStats})")
-    # 10 more frames: 0.25 s at the idle rate of 40/s; allow a loaded 2-core machine (the
-    # browser, three services and pytest share it) up to 10 s
-    page.wait_for_function(f"window.ngStats.frames >= {before['frames'] + 10}",
-                           timeout=10_000, polling=100)
-    after = page.evaluate("({...window.ngStats})")
-    assert after["frames"] - before["frames"] >= 10
-    assert after["renders"] > before["renders"]
-    assert after["lastFrameT"] > before["lastFrameT"]
-    assert page.locator("#chart-tau canvas").count() == 1
-    assert page.locator("#robot-select").input_value() == "arm0"
-    assert re.match(r"\d+ Hz", page.locator("#rate").inner_text())
-    assert page.locator("#cond").inner_text().startswith("cond ")
-    # which links / directions a collision would be visible in, right now
-    page.wait_for_function("document.querySelectorAll('#det-table tbody tr').length >= 7",
-                           timeout=20_000, polling=250)
+    page.wait_for_function(f"window.ngStats.renders > {before['renders'] + 5}", timeout=20_000)
+    # every one of the 7 rows of τ_ext and N has values on screen, and 7 thresholds rows
+    drawn = page.evaluate("""() => {
+        const visible = (u, k) => {
+            const x = u.data[0], y = u.data[k], lo = u.scales.x.min, hi = u.scales.x.max;
+            let n = 0;
+            for (let i = 0; i < x.length; i++) if (x[i] >= lo && x[i] <= hi && y[i] != null) n++;
+            return n;
+        };
+        const tau = ngCharts.tau, N = ngCharts.N;
+        return {tau: tau.series.slice(1).map((s, i) => visible(tau, i + 1)),
+                N: N.series.slice(1).map((s, i) => visible(N, i + 1))};
+    }""")
+    assert len(drawn["tau"]) == 14 and min(drawn["tau"]) > 10, drawn  # max and min per joint
+    assert len(drawn["N"]) == 28 and min(drawn["N"]) > 10, drawn  # + ± threshold per row
+    assert page.locator("#joint-toggles .joint-chip").count() == 7
+    page.click("#joint-toggles .joint-chip[data-joint='4']")  # joint 5 off
+    assert page.evaluate("ngCharts.tau.series[9].show || ngCharts.N.series[10].show") is False
+    page.click("#joint-toggles .joint-chip[data-joint='4']")
+    assert page.evaluate("ngCharts.tau.series[9].show && ngCharts.N.series[24].show") is True
 
-    # inject a 100 N push on link 3 along world y from the page's controls
+
+def _history_and_drill_down(page, seeded: list[float]) -> None:
+    # the overview strip holds the history; drag on it over the seeded collisions (~70 s ago)
+    page.wait_for_function("ngCharts.overview.data[0].length > 50", timeout=30_000)
+    box = page.locator("#chart-overview .u-over").bounding_box()
+    a, b = seeded[0] - 3.0, seeded[-1] + 3.0
+    xa, xb = page.evaluate(f"[ngCharts.overview.valToPos({a}, 'x'), "
+                           f"ngCharts.overview.valToPos({b}, 'x')]")
+    assert 0 < xa < xb < box["width"], (xa, xb, box)
+    fetched = page.evaluate("window.ngStats.viewFetches")
+    y = box["y"] + box["height"] / 2
+    page.mouse.move(box["x"] + xa, y)
+    page.mouse.down()
+    page.mouse.move(box["x"] + (xa + xb) / 2, y, steps=4)
+    page.mouse.move(box["x"] + xb, y, steps=4)
+    page.mouse.up()
+    page.wait_for_function(f"window.ngStats.viewFetches > {fetched}", timeout=30_000)
+    assert page.evaluate("window.ngStats.paused") is True
+    lo, hi = page.evaluate("[ngCharts.score.scales.x.min, ngCharts.score.scales.x.max]")
+    assert lo <= seeded[0] <= hi and time.time() - hi > 50  # about a minute back
+    page.wait_for_function("window.ngStats.markers > 0", timeout=10_000)  # alert lines drawn
+    assert page.evaluate("window.ngStats.truthInView") >= 1  # the sim's collision windows
+
+    # click the first seeded collision's alert: the traces jump to it, the cursor on it
+    row = page.locator("#alert-log tbody tr.collision.start").last
+    stamp = float(row.get_attribute("data-stamp"))
+    assert abs(stamp - seeded[0]) < 0.5  # detected within 0.5 s of the collision's start
+    fetched = page.evaluate("window.ngStats.viewFetches")
+    row.click()
+    page.wait_for_function(f"window.ngStats.viewFetches > {fetched} && "
+                           "window.ngStats.cursorT != null", timeout=30_000)
+    lo, hi = page.evaluate("[ngCharts.tau.scales.x.min, ngCharts.tau.scales.x.max]")
+    assert lo < stamp < hi and hi - lo < 10
+    per_px = (hi - lo) / page.evaluate("ngCharts.tau.over.clientWidth")
+    for chart in ("tau", "N", "score"):  # the cursor is synced: all charts point at it
+        t = page.evaluate(f"ngCharts.{chart}.posToVal(ngCharts.{chart}.cursor.left, 'x')")
+        assert abs(t - stamp) <= 1.5 * per_px, (chart, t, stamp)
+    page.wait_for_function("window.ngStats.truthInView >= 1", timeout=10_000)
+    csv_href = page.get_attribute("#csv-link", "href")
+    assert "history.csv?start=" in csv_href
+    csv = httpx.get(page.url.split("/?")[0] + csv_href, timeout=30).text.splitlines()
+    assert csv[0].startswith("stamp,") and len(csv) > 100  # the 4 s span, 25 ms buckets or better
+    page.click("#pause-view")  # back to live
+    page.wait_for_function("window.ngStats.paused === false", timeout=10_000)
+
+
+def _latency(page, stack: LiveStack) -> None:
+    steps0 = stack.sim_steps()
+    load0 = os.getloadavg()[0]
+    page.wait_for_timeout(11_000)  # a full latency window, and one more sim report
+    lat = page.evaluate("window.ngStats.latency")
+    for stage in ("sim_to_detector", "detector_to_dashboard", "dashboard_hold",
+                  "dashboard_to_browser", "browser_draw", "total"):
+        assert lat[stage]["p99_ms"] is not None, stage
+        assert page.locator(f"#latency-strip [data-stage='{stage}'] b").inner_text()
+    stats = httpx.get(f"{stack.url}/api/stream/stats").json()
+    assert stats["pages"] and stats["pages"][0]["stages"]["total"]["p99_ms"] is not None
+    assert stats["latency"]["arm0"]["sim_to_detector"]["n"] > 1000
+    steps1 = stack.sim_steps()
+    late = (steps1[1] - steps0[1]) / max(steps1[0] - steps0[0], 1)
+    loaded = max(load0, os.getloadavg()[0]) > (os.cpu_count() or 1)
+    summary = {k: v["p99_ms"] for k, v in lat.items()}
+    print(f"p99 per stage [ms]: {summary}; sim late {100 * late:.2f} % "
+          f"({steps1[0] - steps0[0]} steps); load {os.getloadavg()}")
+    if loaded:
+        pytest.xfail(f"machine overloaded (load {os.getloadavg()} on {os.cpu_count()} CPUs): "
+                     f"total p99 {lat['total']['p99_ms']} ms, sim late {100 * late:.1f} %")
+    assert lat["total"]["p99_ms"] <= TARGET_P99_MS, summary
+    assert steps1[0] > steps0[0] and late < 0.01, (steps0, steps1)
+
+
+def _screenshot_shows_every_panel(page) -> None:
+    path = ARTIFACTS / "e2e_dashboard.png"
+    page.screenshot(path=str(path), timeout=120_000)
+    assert path.stat().st_size > 50_000
+    boxes = page.evaluate("""() => Array.from(document.querySelectorAll(
+        '.panel, .chart canvas, #latency-strip, #alert-log, #det-table, #inject-btn, #scn-btn'
+        )).filter(e => e.offsetParent !== null).map(e => {
+            const r = e.getBoundingClientRect();
+            return {id: e.id || e.className, x: r.x, y: r.y, w: r.width, h: r.height};
+        })""")
+    for b in boxes:  # on screen, whole, and not squashed
+        assert b["x"] >= 0 and b["y"] >= 0, b
+        assert b["x"] + b["w"] <= VIEWPORT["width"] + 1, b
+        assert b["y"] + b["h"] <= VIEWPORT["height"] + 1, b
+        assert b["w"] >= 40 and b["h"] >= 12, b
+    assert sum(b["id"] == "panel view3d" or "panel" in b["id"] for b in boxes) == 4
+
+
+def _inject(page) -> None:
     page.wait_for_function(
         "document.querySelectorAll('#inj-link option').length > 3", timeout=10_000, polling=250)
+    page.wait_for_function("document.querySelectorAll('#det-table tbody tr').length >= 7",
+                           timeout=20_000, polling=250)
+    assert page.input_value("#scn-name") == "quiet"  # the scenario the sim is playing
     page.select_option("#inj-link", "lbr_iiwa_link_3")
     page.fill("#inj-dx", "0")
     page.fill("#inj-dy", "1")
     page.fill("#inj-dz", "0")
     page.fill("#inj-mag", "100")
     page.fill("#inj-dur", "0.3")
-    page.check("#trigger")  # freeze the charts 2 s after the collision, for the screenshot
+    page.check("#trigger")  # freeze the charts 2 s after the collision
     rows = page.locator("#alert-log tbody tr.collision.start")
     n0 = rows.count()
     page.click("#inject-btn")
@@ -176,15 +305,10 @@ def _drive(page) -> None:
     page.wait_for_function("window.ngStats.injectToAlertMs !== null", timeout=20_000, polling=250)
     elapsed_ms = page.evaluate("window.ngStats.injectToAlertMs")
     assert rows.count() > n0
-    row = rows.first.inner_text()
-    assert "collision" in row and "start" in row
-    # the trigger fired
     page.wait_for_function("window.ngStats.paused", timeout=30_000, polling=250)
-    assert page.locator("#scrollback").is_visible()
     frozen = page.evaluate("window.ngStats.renders")
     page.wait_for_timeout(300)
-    assert page.evaluate("window.ngStats.renders") == frozen  # paused: no redraws
-    page.screenshot(path=str(ARTIFACTS / "e2e_dashboard.png"), timeout=60_000)
+    assert page.evaluate("window.ngStats.renders") == frozen  # frozen: no redraws
     page.click("#pause-view")  # back to live
     page.wait_for_function(f"window.ngStats.renders > {frozen}", timeout=10_000, polling=250)
     print(f"inject -> alert in the log: {elapsed_ms:.0f} ms")

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
 
 from detector import wire
-from server.buffers import RobotFeed
+from server.buffers import BUCKET_S, HISTORY_S, RobotFeed
 
 
 def _index_payload(rng: np.random.Generator, n: int = 7, k: int = 1, seq: int = 1) -> bytes:
@@ -28,15 +29,18 @@ def test_index_rows_hold_every_field_in_layout_order(n: int, k: int) -> None:
     for p in payloads:
         feed.on_index(wire.decode_obj("index", p))
     rows, count = feed.index.since(0)
-    assert count == 20 and rows.shape == (16, 7 + 2 * n + k)
+    lay = feed.layout
+    assert count == 20 and rows.shape == (16, len(lay.SCALARS) + 2 * n + k)
     last = json.loads(payloads[-1])
-    cols = dict(zip(feed.layout.columns(), rows[-1], strict=True))
+    cols = dict(zip(lay.columns(), rows[-1], strict=True))
     assert cols["stamp"] == last["stamp"] and cols["score"] == last["score"]
     assert cols["threshold"] == 5.0 and cols["cond"] == 12.5 and cols["null_dim"] == k
     assert (cols["contact"], cols["collision"]) == (1.0, 0.0)
-    np.testing.assert_array_equal(rows[-1, 7:7 + n], last["tau_ext"])
-    np.testing.assert_array_equal(rows[-1, 7 + n:7 + 2 * n], last["N"])
-    np.testing.assert_array_equal(rows[-1, 7 + 2 * n:], last["s"])
+    assert cols["latency_e2e_s"] == 4e-4 and abs(cols["received"] - time.time()) < 60
+    assert np.isnan(cols["sequential"])  # this detector sends none
+    np.testing.assert_array_equal(rows[-1, lay.vector("tau_ext")], last["tau_ext"])
+    np.testing.assert_array_equal(rows[-1, lay.vector("N")], last["N"])
+    np.testing.assert_array_equal(rows[-1, lay.vector("s")], last["s"])
 
 
 def test_malformed_index_is_rejected_without_touching_the_ring() -> None:
@@ -50,3 +54,77 @@ def test_malformed_index_is_rejected_without_touching_the_ring() -> None:
     assert feed.index.count == 1
     feed.on_index({**good, "score": None})  # a missing number shows as a gap (NaN)
     assert np.isnan(feed.index.since(1)[0][0, 1])
+
+
+def _feed_run(feed: RobotFeed, seconds: float, t0: float = 1.7e9, rate: float = 1000.0,
+              spikes: dict[int, float] | None = None) -> np.ndarray:
+    """`seconds` of index samples at `rate`; N_1 is 0.1·sin except one-sample spikes."""
+    rng = np.random.default_rng(1)
+    good = wire.decode_obj("index", _index_payload(rng), validate=False)
+    stamps = t0 + np.arange(int(seconds * rate)) / rate
+    spikes = spikes or {}
+    for i, t in enumerate(stamps):
+        N = [0.1 * np.sin(t - t0)] * 7
+        N[0] += spikes.get(i, 0.0)
+        feed.on_index({**good, "stamp": float(t), "seq": i, "N": N})
+    return stamps
+
+
+def test_history_keeps_ten_minutes_of_envelopes_that_lose_no_spike() -> None:
+    """11 minutes at 100 Hz into a 60-sample full-rate ring: the decimated history still
+    reaches back past 10 minutes, every bucket's min / max is that of its samples, and a
+    single-sample spike 9 minutes back survives any binning."""
+    feed = RobotFeed("r", capacity=60)
+    rate, seconds = 100.0, HISTORY_S
+    spike_at = int(120 * rate)  # 2 minutes in: 9 minutes before the end
+    stamps = _feed_run(feed, seconds, rate=rate, spikes={spike_at: 7.0})
+    with feed.lock:
+        oldest, newest = feed.span()
+        assert newest == stamps[-1] and newest - oldest >= 600.0
+        col = feed.layout.columns().index("N_1")
+        for points in (40, 600, 10_000):
+            env = feed.envelopes(stamps[0], stamps[-1], points)
+            assert env["source"] == "history" and env["t"].shape[0] <= points
+            assert np.nanmax(env["max"][:, col]) == pytest.approx(7.0, abs=0.2)
+            assert np.nanmin(env["min"][:, col]) == pytest.approx(-0.1, abs=1e-3)
+        # the bins around the spike: the spike is in the bin that holds its stamp
+        env = feed.envelopes(stamps[spike_at] - 1.0, stamps[spike_at] + 1.0, 10_000)
+        assert env["resolution_s"] == BUCKET_S
+        hit = env["t"][np.argmax(env["max"][:, col])]
+        assert stamps[spike_at] - BUCKET_S <= hit <= stamps[spike_at]
+        # inside the full-rate ring, the envelopes are the samples themselves
+        env = feed.envelopes(stamps[-30], stamps[-1], 1000)
+        assert env["source"] == "raw" and env["t"].shape[0] == 30
+        np.testing.assert_array_equal(env["t"], stamps[-30:])
+
+
+def test_events_thresholds_and_truth_windows_of_a_span() -> None:
+    feed = RobotFeed("r", capacity=1000)
+    rng = np.random.default_rng(2)
+    good = wire.decode_obj("index", _index_payload(rng), validate=False)
+    truth = {"schema_version": 1, "seq": 0, "tau_ext": [0.0] * 7, "tau_e": [0.0] * 7,
+             "tau_c": [0.0] * 7, "F_e": [0.0] * 6, "F_c": [0.0] * 3}
+    t0 = 1.7e9
+    for i in range(3000):
+        t = t0 + i * 1e-3
+        thr = good["threshold"] if i < 1500 else {**good["threshold"], "score": 8.0}
+        feed.on_index({**good, "stamp": t, "seq": i, "threshold": thr})
+        col = None
+        if 1000 <= i < 1200:
+            col = {"id": 3, "link": "link_3", "point_world": [0, 0, 0.4],
+                   "force_world": [30.0, 40.0, 0.0]}
+        feed.on_raw("truth", json.dumps({**truth, "stamp": t, "seq": i,
+                                         "collision": col}).encode())
+    feed.on_alert({"schema_version": 1, "stamp": t0 + 1.01, "seq": 1010, "level": "collision",
+                   "edge": "start", "rule": "score", "peak_score": 9.0, "link": None})
+    with feed.lock:
+        ev = feed.events_in(t0 + 0.5, t0 + 2.0)
+        assert [a["seq"] for a in ev["alerts"]] == [1010]
+        (w,) = ev["truth_windows"]
+        assert (w["id"], w["link"], w["peak_force"]) == (3, "link_3", 50.0)
+        assert w["start"] == t0 + 1.0 and w["end"] == pytest.approx(t0 + 1.199)
+        assert [round(s - t0, 3) for s, _ in ev["thresholds"]] == [0.0, 1.5]
+        assert ev["thresholds"][1][1]["score"] == 8.0
+        assert feed.events_in(t0 + 2.0, t0 + 2.5)["truth_windows"] == []
+        # the threshold in force at the start of a later span comes with it
+        assert [s - t0 for s, _ in feed.events_in(t0 + 2.0, t0 + 2.5)["thresholds"]] == [1.5]

@@ -1,179 +1,449 @@
-// nullguard dashboard page: WebSocket frames -> uPlot traces, alert log, controls -> REST.
-// The server decimates 1 kHz input to ~40 frames/s of [min, max, last] envelopes; the page
-// keeps ~2 minutes of frames for scroll-back and redraws at most once per animation frame.
+// nullguard dashboard page: WebSocket frames -> uPlot traces, history views, events, controls.
+//
+// Live: the server decimates 1 kHz input to ~40 frames/s of [min, max, last] envelopes; the
+// page keeps the last LIVE_S of them (seeded from /history at load) and redraws at most once
+// per animation frame, drawing only the window on screen (uPlot's x scale; no copies).
+// History: freezing, dragging on a chart (uPlot's zoom, cursor-synced over every chart) or on
+// the overview strip, the ◀ ▶ buttons or clicking an event fetch that span's envelopes from
+// /api/robots/<id>/history at screen resolution (full rate where the server still has it).
+// Latency: every frame carries its stage times; the page adds receipt and draw times, shows
+// p50 / p99 per stage and reports them to the server (/api/stream/stats).
 "use strict";
 
-const COLORS = ["#4f8cff", "#ffa940", "#36cfc9"];
-const BANDS = ["rgba(79,140,255,0.28)", "rgba(255,169,64,0.28)", "rgba(54,207,201,0.28)"];
-const HISTORY_S = 130;
+const LIVE_S = 130;          // seconds of live frames kept in the page
+const OVERVIEW_S = 660;      // the overview strip's span (the server keeps ≥ 10 min)
+const LAT_FRAMES = 400;      // frames in the latency window (~10 s at 40 frames/s)
+const DRILL_S = 4;           // span shown around an event that was clicked
+const TARGET_MS = 100;       // stamp → screen target (p99)
+const params0 = new URLSearchParams(location.search);
+const NO_CHARTS = params0.has("nocharts");  // benchmarks: the page without chart redraws
+const MAX_FPS = +params0.get("fps") || 30;  // live redraws per second at most (?fps=)
 const params = new URLSearchParams(location.search);
 
 const S = {
   cfg: null, robot: params.get("robot"), robots: [], ws: null,
   token: params.get("token") || localStorage.getItem("nullguard.token") || "",
-  paused: false, windowS: 10, scrollFrac: 1, dirty: false, triggerAt: null,
-  thresholdsFilled: false, simPaused: false, clickHint: true,
-  rateWindow: [], alerts: [],
-  data: null,
+  n: 0, hidden: new Set(), windowS: 10, dirty: false, triggerAt: null,
+  view: null,                 // null: live; else {start, end, data, source}
+  live: null,                 // store of live frames
+  alerts: [], truth: [], span: null, overview: null, info: null,
+  thresholdsFilled: false, simPaused: false, rateWindow: [],
+  pendingLat: [], lat: [], drawnAt: null, rafLast: null, rafGaps: [], renderMs: [],
 };
-// counters for tests and the curious: frames received, alerts logged, chart redraws, and the
-// time from the last "Inject" click to the first collision alert logged after it [ms]
+// counters for tests and the curious
 window.ngStats = {
   frames: 0, alerts: 0, renders: 0, lastFrameT: null, injectToAlertMs: null, paused: false,
+  joints: 0, viewFetches: 0, markers: 0, latency: null,
 };
 let injectClickedAt = null;
 
 const $ = (id) => document.getElementById(id);
+const nowS = () => (performance.timeOrigin + performance.now()) / 1000;
 
-function emptyData() {
-  const d = { x: [], score: [], thr: [] };
-  for (let j = 0; j < 3; j++) {
-    d[`tmax${j}`] = []; d[`tmin${j}`] = []; d[`nmax${j}`] = []; d[`nmin${j}`] = [];
-    d[`rthp${j}`] = []; d[`rthm${j}`] = [];
+// ------------------------------------------------------------------------------- colors
+const BASE_COLORS = ["#4f8cff", "#ffa940", "#36cfc9", "#f759ab", "#95de64", "#b37feb", "#ffd666",
+  "#ff7a45", "#5cdbd3", "#adc6ff"];
+const color = (j) => BASE_COLORS[j % BASE_COLORS.length];
+const alpha = (hex, a) => {
+  const v = parseInt(hex.slice(1), 16);
+  return `rgba(${v >> 16}, ${(v >> 8) & 255}, ${v & 255}, ${a})`;
+};
+
+// -------------------------------------------------------------------------------- stores
+// Columnar arrays, one per uPlot series; charts hold references to them (no copies).
+function makeStore(n) {
+  const cols = () => Array.from({ length: n }, () => []);
+  return { n, x: [], tmax: cols(), tmin: cols(), nmax: cols(), nmin: cols(), rthp: cols(),
+    rthm: cols(), score: [], thr: [], seq: [], seqThr: [], hasSeq: false };
+}
+
+function trimStore(d, cap) {
+  const extra = d.x.length - cap;
+  if (extra < 200) return;
+  for (const k of ["x", "score", "thr", "seq", "seqThr"]) d[k].splice(0, extra);
+  for (const k of ["tmax", "tmin", "nmax", "nmin", "rthp", "rthm"]) for (const a of d[k]) a.splice(0, extra);
+}
+
+const env = (arr, j, k) => (arr && arr[j] ? arr[j][k] : null);
+
+function pushFrameToStore(d, f) {
+  d.x.push(f.t);
+  for (let j = 0; j < d.n; j++) {
+    d.tmin[j].push(env(f.tau_ext, j, 0)); d.tmax[j].push(env(f.tau_ext, j, 1));
+    d.nmin[j].push(env(f.N, j, 0)); d.nmax[j].push(env(f.N, j, 1));
+    const r = f.rows_threshold && f.rows_threshold[j] != null ? f.rows_threshold[j] : null;
+    d.rthp[j].push(r); d.rthm[j].push(r == null ? null : -r);
   }
+  d.score.push(f.score ? f.score[1] : null);
+  d.thr.push(f.threshold);
+  const seq = f.sequential ? f.sequential[1] : null;
+  if (seq != null) d.hasSeq = true;
+  d.seq.push(seq);
+  d.seqThr.push(f.sequential_threshold == null ? null : f.sequential_threshold);
+}
+
+// The thresholds in force at each stamp, from the server's list of changes [[stamp, thr]].
+function thresholdAt(changes, t, i0) {
+  let i = i0;
+  while (i + 1 < changes.length && changes[i + 1][0] <= t) i++;
+  return i;
+}
+
+// A /history answer as a store (bins: min / max of each column).
+function storeFromHistory(h, n) {
+  const d = makeStore(n);
+  const lo = h.min, hi = h.max, th = h.thresholds || [];
+  let ti = 0;
+  h.t.forEach((t, i) => {
+    d.x.push(t);
+    for (let j = 0; j < n; j++) {
+      d.tmin[j].push(lo[`tau_ext_${j + 1}`][i]); d.tmax[j].push(hi[`tau_ext_${j + 1}`][i]);
+      d.nmin[j].push(lo[`N_${j + 1}`][i]); d.nmax[j].push(hi[`N_${j + 1}`][i]);
+    }
+    ti = thresholdAt(th, t, ti);
+    const thr = th.length && th[ti][0] <= t ? th[ti][1] : null;
+    for (let j = 0; j < n; j++) {
+      const r = thr && thr.rows && thr.rows[j] != null ? thr.rows[j] : null;
+      d.rthp[j].push(r); d.rthm[j].push(r == null ? null : -r);
+    }
+    d.score.push(hi.score[i]);
+    d.thr.push(hi.threshold[i]);
+    const seq = hi.sequential ? hi.sequential[i] : null;
+    if (seq != null) d.hasSeq = true;
+    d.seq.push(seq);
+    d.seqThr.push(thr && thr.sequential != null ? thr.sequential : null);
+  });
   return d;
 }
-S.data = emptyData();
+
+function jointCount(h) {
+  let n = 0;
+  while (h.min && h.min[`tau_ext_${n + 1}`]) n++;
+  return n;
+}
 
 // ---------------------------------------------------------------------------------- charts
 function axisStyle() {
   return { stroke: "#8593a3", grid: { stroke: "#242b35", width: 1 }, ticks: { stroke: "#2a323d" } };
 }
+// Wall-clock tick labels; nothing at all while a chart holds no data (never "00:00:00").
 const clock = (u, splits) => {
+  if (!u.data[0] || !u.data[0].length) return splits.map(() => "");
   const fine = splits.length > 1 && splits[1] - splits[0] < 1;  // sub-second ticks
   return splits.map((v) => {
     const d = new Date(v * 1000);
     const hms = d.toLocaleTimeString([], { hour12: false });
-    return fine ? `${hms}.${Math.floor(d.getMilliseconds() / 100)}` : hms;
+    return fine ? `${hms}.${String(d.getMilliseconds()).padStart(3, "0").slice(0, 2)}` : hms;
   });
 };
+const yRange = (u, lo, hi) => (lo == null || hi == null ? [-1, 1]
+  : hi - lo < 1e-9 ? [lo - 1, hi + 1] : uPlot.rangeNum(lo, hi, 0.1, true));
 
-function makeChart(el, series, bands, extraHooks) {
-  const opts = {
-    width: el.clientWidth || 600, height: el.clientHeight || 150,
-    legend: { show: false }, cursor: { drag: { x: false, y: false } },
-    // a flat trace (e.g. no contact yet) gets ±1 around its value, not uPlot's 0..100
-    scales: {
-      x: { time: true },
-      y: { range: (u, lo, hi) => (hi - lo < 1e-9 ? [lo - 1, hi + 1] : uPlot.rangeNum(lo, hi, 0.1, true)) },
+const charts = {};
+window.ngCharts = charts;  // for tests: the uPlot instances
+const SYNC = "ng-detail";
+
+function makeChart(el, series, bands, hooks, opts = {}) {
+  const u = new uPlot({
+    width: el.clientWidth || 400, height: el.clientHeight || 100,
+    legend: { show: false },
+    cursor: opts.cursor || {
+      sync: { key: SYNC }, drag: { x: true, y: false, setScale: false }, points: { show: false },
     },
-    axes: [{ ...axisStyle(), values: clock, size: 28, space: 80 }, { ...axisStyle(), size: 48 }],
-    series: [{}, ...series], bands, hooks: extraHooks || {},
-  };
-  const u = new uPlot(opts, [[], ...series.map(() => [])], el);
+    scales: { x: { time: true, auto: false }, y: { range: yRange } },
+    axes: [{ ...axisStyle(), values: clock, size: 22, space: 70 }, { ...axisStyle(), size: 44 }],
+    series: [{}, ...series], bands, hooks,
+  }, [[], ...series.map(() => [])], el);
   new ResizeObserver(() => u.setSize({ width: el.clientWidth, height: el.clientHeight })).observe(el);
   return u;
 }
 
-function envelopeSeries(prefix) {
-  const out = [];
-  for (let j = 0; j < 3; j++) {
-    out.push({ label: `${prefix}${j + 1} max`, stroke: COLORS[j], width: 1.3 });
-    out.push({ label: `${prefix}${j + 1} min`, stroke: BANDS[j].replace("0.28", "0.9"), width: 1 });
-  }
-  return out;
-}
-// envelopes are drawn as two lines per channel (max solid, min thinner); uPlot band fills
-// left artifacts where frames arrive in bursts
-const envBands = [];
-
-function alertMarkers(u) {
-  const ctx = u.ctx;
-  const [x0, x1] = [u.scales.x.min, u.scales.x.max];
+function drawEvents(u) {
+  const ctx = u.ctx, { left, top, width, height } = u.bbox;
+  const x0 = u.scales.x.min, x1 = u.scales.x.max;
+  if (x0 == null || x1 == null) return;
   ctx.save();
+  ctx.beginPath(); ctx.rect(left, top, width, height); ctx.clip();
+  ctx.fillStyle = "rgba(255, 150, 0, 0.16)";
+  let windows = 0;
+  for (const w of S.truth) {
+    const end = w.end == null ? x1 : w.end;
+    if (end < x0 || w.start > x1) continue;
+    windows++;
+    const a = u.valToPos(w.start, "x", true), b = u.valToPos(end, "x", true);
+    ctx.fillRect(a, top, Math.max(b - a, 2), height);
+  }
+  let drawn = 0;
   for (const a of S.alerts) {
     if (a.stamp < x0 || a.stamp > x1) continue;
+    drawn++;
     const px = u.valToPos(a.stamp, "x", true);
-    ctx.strokeStyle = a.level === "collision" ? (a.edge === "start" ? "#ff4d4f" : "#ff9c9e")
-      : "#69b1ff";
+    ctx.strokeStyle = a.level === "collision" ? (a.edge === "start" ? "#ff4d4f" : "#ff9c9e") : "#69b1ff";
     ctx.lineWidth = a.edge === "start" ? 2 : 1;
     ctx.setLineDash(a.edge === "start" ? [] : [3, 3]);
-    ctx.beginPath();
-    ctx.moveTo(px, u.bbox.top);
-    ctx.lineTo(px, u.bbox.top + u.bbox.height);
-    ctx.stroke();
+    ctx.beginPath(); ctx.moveTo(px, top); ctx.lineTo(px, top + height); ctx.stroke();
+  }
+  if (u === charts.score) { window.ngStats.markers = drawn; window.ngStats.truthInView = windows; }
+  if (u === charts.overview) {  // the span on screen
+    const v = currentSpan();
+    if (v) {
+      const a = u.valToPos(v[0], "x", true), b = u.valToPos(v[1], "x", true);
+      ctx.fillStyle = "rgba(79, 140, 255, 0.18)"; ctx.fillRect(a, top, Math.max(b - a, 2), height);
+      ctx.strokeStyle = "#4f8cff"; ctx.lineWidth = 1; ctx.setLineDash([]);
+      ctx.strokeRect(a, top, Math.max(b - a, 2), height);
+    }
   }
   ctx.restore();
 }
 
-const charts = {};
-function buildCharts() {
-  charts.tau = makeChart($("chart-tau"), envelopeSeries("τ"), envBands);
-  const nSeries = envelopeSeries("N");
-  for (let j = 0; j < 3; j++) {
-    nSeries.push({ label: `+thr${j + 1}`, stroke: COLORS[j], width: 1, dash: [5, 4] });
-    nSeries.push({ label: `-thr${j + 1}`, stroke: COLORS[j], width: 1, dash: [5, 4] });
-  }
-  charts.N = makeChart($("chart-N"), nSeries, envBands);
-  charts.score = makeChart($("chart-score"), [
-    { label: "score", stroke: "#e6e6e6", width: 1.4, fill: "rgba(230,230,230,0.06)" },
-    { label: "threshold", stroke: "#ff4d4f", width: 1.5, dash: [6, 4] },
-  ], [], { draw: [alertMarkers] });
-  $("legend-tau").innerHTML = COLORS.map((c, j) => `<span title="joint ${j + 1}"><i style="background:${c}"></i>j${j + 1}</span>`).join("");
+// a drag on a chart selects a span: zoom into it (fetched at screen resolution)
+function onSelect(u) {
+  if (u.select.width < 3) return;
+  const a = u.posToVal(u.select.left, "x"), b = u.posToVal(u.select.left + u.select.width, "x");
+  for (const c of Object.values(charts)) c.setSelect({ left: 0, width: 0, top: 0, height: 0 }, false);
+  showSpan(a, b);
 }
 
-function windowSlice() {
-  const x = S.data.x;
-  if (!x.length) return [0, 0];
-  const first = x[0], last = x[x.length - 1];
-  const span = Math.max(last - first - S.windowS, 0);
-  const end = S.paused ? first + S.windowS + span * S.scrollFrac : last;
-  const start = end - S.windowS;
-  let i0 = 0; while (i0 < x.length && x[i0] < start) i0++;
-  let i1 = x.length; while (i1 > i0 && x[i1 - 1] > end) i1--;
-  return [i0, i1];
+function onCursor(u) {
+  if (u !== charts.tau) return;
+  const left = u.cursor.left;
+  const t = left != null && left >= 0 && u.data[0].length ? u.posToVal(left, "x") : null;
+  window.ngStats.cursorT = t;
+  $("cursor-label").textContent = t == null ? "" : `cursor ${fmtTime(t)}`;
+}
+
+function envelopeSeries(prefix, n) {
+  const series = [], bands = [];
+  for (let j = 0; j < n; j++) {
+    series.push({ label: `${prefix}${j + 1} max`, stroke: color(j), width: 1 });
+    series.push({ label: `${prefix}${j + 1} min`, stroke: alpha(color(j), 0.75), width: 1 });
+    bands.push({ series: [1 + 2 * j, 2 + 2 * j], fill: alpha(color(j), 0.22) });
+  }
+  return { series, bands };
+}
+
+function buildCharts(n) {
+  for (const c of Object.values(charts)) c.destroy();
+  for (const k of Object.keys(charts)) delete charts[k];
+  const hooks = { draw: [drawEvents], setSelect: [onSelect], setCursor: [onCursor] };
+  const tau = envelopeSeries("τ", n);
+  charts.tau = makeChart($("chart-tau"), tau.series, tau.bands, hooks);
+  const N = envelopeSeries("N", n);
+  for (let j = 0; j < n; j++) {
+    N.series.push({ label: `+thr${j + 1}`, stroke: color(j), width: 1, dash: [5, 4] });
+    N.series.push({ label: `-thr${j + 1}`, stroke: color(j), width: 1, dash: [5, 4] });
+  }
+  charts.N = makeChart($("chart-N"), N.series, N.bands, hooks);
+  charts.score = makeChart($("chart-score"), [
+    { label: "score", stroke: "#e6e6e6", width: 1.3, fill: "rgba(230,230,230,0.06)" },
+    { label: "threshold", stroke: "#ff4d4f", width: 1.4, dash: [6, 4] },
+  ], [], hooks);
+  charts.seq = makeChart($("chart-seq"), [
+    { label: "sequential", stroke: "#b37feb", width: 1.3 },
+    { label: "threshold", stroke: "#ff4d4f", width: 1.4, dash: [6, 4] },
+  ], [], hooks);
+  charts.overview = makeChart($("chart-overview"), [
+    { label: "score", stroke: "#cfd6de", width: 1 },
+    { label: "threshold", stroke: "#ff4d4f", width: 1, dash: [4, 3] },
+  ], [], { draw: [drawEvents], setSelect: [onSelect] },
+  { cursor: { drag: { x: true, y: false, setScale: false }, points: { show: false }, y: false } });
+  for (const c of [charts.tau, charts.N, charts.score, charts.seq]) {
+    c.over.addEventListener("dblclick", () => {  // zoom out 3x around the middle
+      const [a, b] = currentSpan() || [0, 0];
+      const mid = (a + b) / 2, half = 1.5 * (b - a);
+      showSpan(mid - half, mid + half);
+    });
+  }
+  S.n = n;
+  window.ngStats.joints = n;
+  buildJointToggles(n);
+  applyJointVisibility();
+}
+
+function buildJointToggles(n) {
+  const box = $("joint-toggles");
+  box.innerHTML = "";
+  for (let j = 0; j < n; j++) {
+    const chip = document.createElement("span");
+    chip.className = `joint-chip${S.hidden.has(j) ? " off" : ""}`;
+    chip.dataset.joint = String(j);
+    chip.title = `joint ${j + 1}: show / hide its τ_ext, N and threshold rows`;
+    chip.innerHTML = `<i style="background:${color(j)}"></i>${j + 1}`;
+    chip.onclick = () => {
+      if (S.hidden.has(j)) S.hidden.delete(j); else S.hidden.add(j);
+      chip.classList.toggle("off", S.hidden.has(j));
+      applyJointVisibility();
+    };
+    box.appendChild(chip);
+  }
+}
+
+function applyJointVisibility() {
+  const n = S.n;
+  for (let j = 0; j < n; j++) {
+    const show = !S.hidden.has(j);
+    for (const k of [1 + 2 * j, 2 + 2 * j]) {
+      charts.tau.setSeries(k, { show }, false);
+      charts.N.setSeries(k, { show }, false);
+    }
+    charts.N.setSeries(1 + 2 * n + 2 * j, { show }, false);
+    charts.N.setSeries(2 + 2 * n + 2 * j, { show }, false);
+  }
+}
+
+function chartData(d) {
+  const tau = [d.x], nn = [d.x];
+  for (let j = 0; j < d.n; j++) { tau.push(d.tmax[j], d.tmin[j]); nn.push(d.nmax[j], d.nmin[j]); }
+  for (let j = 0; j < d.n; j++) nn.push(d.rthp[j], d.rthm[j]);
+  return { tau, N: nn, score: [d.x, d.score, d.thr], seq: [d.x, d.seq, d.seqThr] };
+}
+
+function currentSpan() {
+  if (S.view) return [S.view.start, S.view.end];
+  const x = S.live && S.live.x;
+  if (!x || !x.length) return null;
+  const last = x[x.length - 1];
+  return [last - S.windowS, last];
 }
 
 function render() {
-  const d = S.data;
-  const [i0, i1] = windowSlice();
-  const sl = (a) => a.slice(i0, i1);
-  const x = sl(d.x);
-  const tau = [x], nn = [x];
-  for (let j = 0; j < 3; j++) { tau.push(sl(d[`tmax${j}`]), sl(d[`tmin${j}`])); nn.push(sl(d[`nmax${j}`]), sl(d[`nmin${j}`])); }
-  for (let j = 0; j < 3; j++) nn.push(sl(d[`rthp${j}`]), sl(d[`rthm${j}`]));
-  charts.tau.setData(tau);
-  charts.N.setData(nn);
-  charts.score.setData([x, sl(d.score), sl(d.thr)]);
-  if (S.paused && d.x.length) {
-    $("scroll-label").textContent = x.length ? `${fmtTime(x[0])} – ${fmtTime(x[x.length - 1])}` : "";
+  const d = S.view ? S.view.data : S.live;
+  const span = currentSpan();
+  if (!d || !span || !S.n || d.n !== S.n || NO_CHARTS) return;
+  const t0 = performance.now();
+  const cd = chartData(d);
+  $("seq-block").hidden = !d.hasSeq;
+  for (const k of ["tau", "N", "score", "seq"]) {
+    if (k === "seq" && !d.hasSeq) continue;
+    const u = charts[k];
+    u.batch(() => { u.setData(cd[k], false); u.setScale("x", { min: span[0], max: span[1] }); });
   }
+  if (S.view || t0 - (S.overviewDrawn || 0) > 500) {  // the span marker moves slowly
+    S.overviewDrawn = t0;
+    charts.overview.redraw(false, false);
+  }
+  S.renderMs.push(performance.now() - t0);
+  if (S.renderMs.length > LAT_FRAMES) S.renderMs.shift();
   window.ngStats.renders++;
+  updateViewLabel();
 }
 
-function loop() {
-  if (S.dirty && !S.paused) { S.dirty = false; render(); }
+function loop(ts) {
+  if (S.rafLast != null) {
+    S.rafGaps.push(ts - S.rafLast);
+    if (S.rafGaps.length > LAT_FRAMES) S.rafGaps.shift();
+  }
+  S.rafLast = ts;
+  // frames drawn in the previous animation frame are on screen now
+  if (S.drawnAt != null) { finishLatency(nowS()); S.drawnAt = null; }
+  if (S.dirty && !S.view && ts - (S.renderedAt || 0) >= 1000 / MAX_FPS - 2) {
+    S.dirty = false;
+    S.renderedAt = ts;
+    render();
+    S.drawnAt = nowS();
+  }
   requestAnimationFrame(loop);
+}
+
+// ------------------------------------------------------------------------------- history
+let spanSeq = 0;
+async function showSpan(start, end) {
+  if (!S.robot || !(end > start)) return;
+  const my = ++spanSeq;
+  const points = Math.max(200, Math.round(2 * (charts.tau ? charts.tau.bbox.width / devicePixelRatio : 600)));
+  setFrozen(true, { start, end, data: S.view ? S.view.data : S.live, source: "…" });
+  const q = `start=${start}&end=${end}&points=${points}`;
+  try {
+    const r = await fetch(`/api/robots/${encodeURIComponent(S.robot)}/history?${q}`);
+    if (!r.ok) throw new Error(`${r.status}`);
+    const h = await r.json();
+    if (my !== spanSeq || !S.view) return;  // a newer request or back to live
+    const n = jointCount(h);
+    if (n && n !== S.n) buildCharts(n);
+    S.view = { start, end, data: storeFromHistory(h, n || S.n), source: h.source, res: h.resolution_s };
+    mergeEvents(h);
+    window.ngStats.viewFetches++;
+    render();
+  } catch (e) { toast(`history: ${e}`, true); }
+}
+
+function mergeEvents(h) {
+  if (h.truth_windows) {
+    const byKey = new Map(S.truth.map((w) => [`${w.id}@${w.start}`, w]));
+    for (const w of h.truth_windows) byKey.set(`${w.id}@${w.start}`, w);
+    S.truth = [...byKey.values()].sort((a, b) => a.start - b.start).slice(-500);
+  }
+  if (h.alerts) addAlerts(h.alerts.filter((a) => !S.alerts.some((b) => b.n === a.n)), true);
+}
+
+async function refreshOverview() {
+  if (S.robot && !document.hidden && charts.overview) {
+    try {
+      const points = Math.max(200, Math.round(charts.overview.bbox.width / devicePixelRatio));
+      const r = await fetch(`/api/robots/${encodeURIComponent(S.robot)}/history?seconds=${OVERVIEW_S}&points=${points}`);
+      if (r.ok) {
+        const h = await r.json();
+        S.span = h.span;
+        mergeEvents(h);
+        const u = charts.overview;
+        u.batch(() => {
+          u.setData([h.t, h.max.score, h.max.threshold], false);
+          u.setScale("x", { min: Math.max(h.span[0], h.span[1] - OVERVIEW_S), max: h.span[1] });
+        });
+        const back = h.span[1] - h.span[0];
+        $("history-label").textContent = `${fmtDuration(back)} kept · drag to look back`;
+      }
+    } catch (e) { /* next time */ }
+  }
+  setTimeout(refreshOverview, 2000);
+}
+
+function setFrozen(frozen, view) {
+  S.view = frozen ? (view || { start: currentSpan()[0], end: currentSpan()[1], data: S.live }) : null;
+  window.ngStats.paused = frozen;
+  $("pause-view").textContent = frozen ? "Live" : "Freeze";
+  $("pause-view").classList.toggle("active", frozen);
+  S.pendingLat = [];
+  if (!frozen) { S.dirty = true; document.querySelectorAll("#alert-log tr.selected").forEach((r) => r.classList.remove("selected")); }
+  render();
+}
+
+function updateViewLabel() {
+  const span = currentSpan();
+  const el = $("view-label");
+  if (!S.view) {
+    el.textContent = `live · last ${fmtDuration(S.windowS)}`;
+    el.className = "muted";
+  } else {
+    const res = S.view.res != null ? ` · ${S.view.source === "raw" ? "full rate" : `${(S.view.res * 1e3).toFixed(0)} ms bins`}` : "";
+    el.textContent = `frozen · ${fmtTime(S.view.start)} – ${fmtTime(S.view.end)}${res}`;
+    el.className = "frozen";
+  }
+  if (span && S.robot) {
+    $("csv-link").href = `/api/robots/${encodeURIComponent(S.robot)}/history.csv?start=${span[0]}&end=${span[1]}`;
+  }
 }
 
 // ------------------------------------------------------------------------------ streaming
 function pushFrame(f) {
-  const d = S.data;
   if (f.t == null) return;
+  const n = (f.tau_ext || []).length;
+  if (!S.live || S.live.n !== n) { S.live = makeStore(n); if (n !== S.n) buildCharts(n); }
+  const d = S.live;
   if (d.x.length && f.t <= d.x[d.x.length - 1]) {
-    // stamps went back: the robot restarted; start the traces over
-    S.data = emptyData();
-    S.rateWindow = [];
-    return pushFrame(f);
+    if (f.t < d.x[d.x.length - 1] - 1) {  // stamps went back: the robot restarted
+      S.live = makeStore(n); S.rateWindow = [];
+      return pushFrame(f);
+    }
+    return;  // already seeded from the history
   }
-  d.x.push(f.t);
-  const env = (arr, j, k) => (arr && arr[j] ? arr[j][k] : null);
-  for (let j = 0; j < 3; j++) {
-    d[`tmin${j}`].push(env(f.tau_ext, j, 0)); d[`tmax${j}`].push(env(f.tau_ext, j, 1));
-    d[`nmin${j}`].push(env(f.N, j, 0)); d[`nmax${j}`].push(env(f.N, j, 1));
-    const r = f.rows_threshold && f.rows_threshold[j] != null ? f.rows_threshold[j] : null;
-    d[`rthp${j}`].push(r); d[`rthm${j}`].push(r == null ? null : -r);
-  }
-  S.lastRowsLen = (f.rows_threshold && f.rows_threshold.length) || (f.tau_ext && f.tau_ext.length) || 7;
-  d.score.push(f.score ? f.score[1] : null);
-  d.thr.push(f.threshold);
-  const cap = Math.ceil(HISTORY_S * (S.cfg ? S.cfg.stream_rate_hz : 40));
-  if (d.x.length > cap + 200) for (const k in d) d[k].splice(0, 200);
+  pushFrameToStore(d, f);
+  trimStore(d, Math.ceil(LIVE_S * (S.cfg ? S.cfg.stream_rate_hz : 40)));
   S.dirty = true;
+  if (!S.view) S.pendingLat.push(f);
   if (S.triggerAt !== null && f.t >= S.triggerAt) {
     S.triggerAt = null;
-    render();
-    setPaused(true);
+    setFrozen(true);
   }
   window.ngStats.frames++;
   window.ngStats.lastFrameT = f.t;
@@ -186,7 +456,6 @@ function pushFrame(f) {
   const cond = f.cond == null ? "–" : f.cond.toFixed(1);
   setBadge("cond", `cond ${cond} · null ${f.null_dim == null ? "–" : f.null_dim}`,
     f.cond != null && f.cond > 1e3 ? "bad" : "");
-  if (f.latency && f.latency.e2e_s != null) S.lastE2e = f.latency.e2e_s;
   const a = f.active_alert;
   const alarm = $("alarm");
   if (a) {
@@ -204,18 +473,92 @@ function pushFrame(f) {
   }
 }
 
-function addAlerts(alerts) {
+// ------------------------------------------------------------------------------- latency
+// Per frame drawn: the newest sample's stages (stamp → detector publish → dashboard receipt →
+// frame built → page receipt → on screen) and the total from the frame's oldest sample.
+function finishLatency(drawn) {
+  for (const f of S.pendingLat) {
+    const l = f.lat || {}, recvPage = f._recv;
+    const row = {
+      sim_to_detector: l.e2e,
+      detector_to_dashboard: l.recv != null && l.e2e != null ? l.recv - f.t - l.e2e : null,
+      dashboard_hold: l.sent != null && l.recv != null ? l.sent - l.recv : null,
+      dashboard_to_browser: l.sent != null ? recvPage - l.sent : null,
+      browser_draw: drawn - recvPage,
+      newest_to_screen: drawn - f.t,
+      total: drawn - (f.t0 != null ? f.t0 : f.t),
+    };
+    S.lat.push(row);
+  }
+  S.pendingLat = [];
+  if (S.lat.length > LAT_FRAMES) S.lat.splice(0, S.lat.length - LAT_FRAMES);
+}
+
+const STAGE_LABELS = [
+  ["sim_to_detector", "sim→detector"], ["detector_to_dashboard", "detector→dashboard"],
+  ["dashboard_hold", "dashboard (decimation)"], ["dashboard_to_browser", "dashboard→browser"],
+  ["browser_draw", "browser draw"], ["total", "stamp→screen"],
+];
+
+function pct(values, p) {
+  const v = values.filter((x) => x != null && Number.isFinite(x)).sort((a, b) => a - b);
+  if (!v.length) return null;
+  return v[Math.min(v.length - 1, Math.floor(p * v.length))];
+}
+
+function latencySummary() {
+  const out = {};
+  for (const [key] of STAGE_LABELS.concat([["newest_to_screen"]])) {
+    const vals = S.lat.map((r) => r[key]);
+    const p50 = pct(vals, 0.5), p99 = pct(vals, 0.99);
+    out[key] = { p50_ms: p50 == null ? null : +(p50 * 1e3).toFixed(2), p99_ms: p99 == null ? null : +(p99 * 1e3).toFixed(2) };
+  }
+  const gap99 = pct(S.rafGaps, 0.99), r99 = pct(S.renderMs, 0.99);
+  out.frame_interval = { p50_ms: pct(S.rafGaps, 0.5), p99_ms: gap99 };
+  out.render_script = { p50_ms: pct(S.renderMs, 0.5), p99_ms: r99 };
+  return out;
+}
+
+function showLatency() {
+  if (S.lat.length) {
+    const sum = latencySummary();
+    window.ngStats.latency = sum;
+    const fmt = (x) => (x == null ? "–" : x < 10 ? x.toFixed(1) : x.toFixed(0));
+    $("latency-strip").innerHTML = STAGE_LABELS.map(([k, label]) => {
+      const s = sum[k];
+      const bad = k === "total" && s.p99_ms != null && s.p99_ms > TARGET_MS;
+      return `<span class="${bad ? "bad" : ""}" data-stage="${k}">${label} <b>${fmt(s.p50_ms)} / ${fmt(s.p99_ms)}</b></span>`;
+    }).join("") + `<span>ms p50 / p99 · frame gap p99 <b>${fmt(sum.frame_interval.p99_ms)}</b></span>`;
+    const tot = sum.total.p99_ms;
+    setBadge("latency", `stamp→screen p99 ${fmt(tot)} ms`, tot == null ? "" : tot > TARGET_MS ? "bad" : "ok");
+    if (S.ws && S.ws.readyState === 1) {
+      S.ws.send(JSON.stringify({ type: "latency", stages: sum, frames: S.lat.length }));
+    }
+  }
+  setTimeout(showLatency, 1000);
+}
+
+// -------------------------------------------------------------------------------- events
+function addAlerts(alerts, fromHistory) {
   const tbody = $("alert-log").querySelector("tbody");
   for (const a of alerts) {
     S.alerts.push(a);
     const tr = document.createElement("tr");
-    tr.className = `${a.level} ${a.edge} fresh`;
+    tr.className = `${a.level} ${a.edge}${fromHistory ? "" : " fresh"}`;
+    tr.dataset.kind = "alert";
+    tr.dataset.stamp = String(a.stamp);
+    tr.dataset.n = String(a.n);
     const cells = [fmtTime(a.stamp), a.level, a.edge, a.rule || "–",
       a.peak_score != null ? (+a.peak_score).toFixed(2) : "–", a.link || "–"];
     for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
-    tbody.insertBefore(tr, tbody.firstChild);
+    tr.onclick = () => drill(a, tr);
+    // newest first, also for events that arrive late from a history answer
+    let before = tbody.firstChild;
+    while (before && +before.dataset.stamp > a.stamp) before = before.nextSibling;
+    tbody.insertBefore(tr, before);
+    if (fromHistory) continue;
     window.ngStats.alerts++;
-    if (a.level === "collision" && a.edge === "start" && $("trigger").checked && !S.paused) {
+    if (a.level === "collision" && a.edge === "start" && $("trigger").checked && !S.view) {
       S.triggerAt = a.stamp + 2.0;  // freeze with the event inside the window
       $("trigger").checked = false;
     }
@@ -224,12 +567,24 @@ function addAlerts(alerts) {
       injectClickedAt = null;
     }
   }
-  while (tbody.children.length > 300) tbody.removeChild(tbody.lastChild);
-  if (S.alerts.length > 1000) S.alerts.splice(0, S.alerts.length - 1000);
-  $("alert-count").textContent = String(window.ngStats.alerts);
-  if (alerts.length) S.dirty = true;
+  while (tbody.children.length > 500) tbody.removeChild(tbody.lastChild);
+  if (S.alerts.length > 2000) S.alerts.splice(0, S.alerts.length - 2000);
+  $("alert-count").textContent = String(tbody.children.length);
+  if (alerts.length) { S.dirty = true; if (charts.overview) charts.overview.redraw(false, false); }
 }
 
+// Jump every chart to an event's moment and put the (synced) cursor on it.
+async function drill(a, tr) {
+  document.querySelectorAll("#alert-log tr.selected").forEach((r) => r.classList.remove("selected"));
+  if (tr) tr.classList.add("selected");
+  await showSpan(a.stamp - DRILL_S / 2, a.stamp + DRILL_S / 2);
+  const u = charts.tau;
+  const left = u.valToPos(a.stamp, "x");
+  u.setCursor({ left, top: u.bbox.height / devicePixelRatio / 2 }, true, true);
+  window.ngStats.drilled = a.stamp;
+}
+
+// ------------------------------------------------------------------------------ connection
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
   const q = S.robot ? `?robot=${encodeURIComponent(S.robot)}` : "";
@@ -238,14 +593,16 @@ function connect() {
   ws.onopen = () => setBadge("conn", "live", "ok");
   ws.onclose = () => { setBadge("conn", "reconnecting…", "bad"); setTimeout(connect, 1000); };
   ws.onmessage = (ev) => {
+    const recv = nowS();
     const m = JSON.parse(ev.data);
     if (m.type === "hello" || m.type === "meta") {
       updateRobots(m.robots, m.robot);
       if (m.status) updateStatus(m.status);
+      if (m.scenario !== undefined) showScenario(m.scenario);
     } else if (m.type === "batch") {
       if (m.robot !== S.robot) updateRobots(S.robots, m.robot);
-      if (m.alerts.length) addAlerts(m.alerts);
-      if (m.frame) pushFrame(m.frame);
+      if (m.alerts.length) addAlerts(m.alerts, false);
+      if (m.frame) { m.frame._recv = recv; pushFrame(m.frame); }
     }
   };
 }
@@ -259,14 +616,23 @@ function updateRobots(robots, current) {
     for (const r of S.robots) { const o = document.createElement("option"); o.value = o.textContent = r; sel.appendChild(o); }
   }
   if (current && current !== S.robot) { S.robot = current; loadRobot(); }
+  else if (current && !S.loaded) loadRobot();
   if (S.robot) sel.value = S.robot;
 }
 
 function updateStatus(st) {
-  const fmt = (s) => (s == null ? "–" : `${(s * 1e3).toFixed(2)} ms`);
-  setBadge("latency", `p99 ${fmt(st.latency_p99_s)}`, st.lagging ? "bad" : "");
   const bad = (st.dropped || 0) + (st.invalid || 0) + (st.late || 0);
-  setBadge("health", `${st.samples} samples · ${st.dropped} dropped · ${st.late} late`, bad ? "" : "ok");
+  const fmt = (s) => (s == null ? "–" : `${(s * 1e3).toFixed(1)} ms`);
+  setBadge("health", `detector p99 ${fmt(st.latency_p99_s)} · ${st.dropped} dropped · ${st.late} late`,
+    st.lagging ? "bad" : bad ? "" : "ok");
+  $("health").title = `detector: ${st.samples} samples, ${st.dropped} dropped, ${st.late} late, ${st.invalid} invalid; stamp → index publish p99 ${fmt(st.latency_p99_s)}`;
+}
+
+function showScenario(name) {
+  const el = $("scn-name");
+  if (document.activeElement === el) return;  // the operator is typing another one
+  el.value = name || "";
+  el.placeholder = name ? "" : "not a simulator";
 }
 
 function setBadge(id, text, cls) {
@@ -278,21 +644,45 @@ function setBadge(id, text, cls) {
 // -------------------------------------------------------------------------------- robots
 async function loadRobot() {
   if (!S.robot) return;
-  S.data = emptyData(); S.alerts = []; S.thresholdsFilled = false; S.dirty = true;
+  S.loaded = true;
+  S.live = null; S.view = null; S.alerts = []; S.truth = []; S.thresholdsFilled = false;
   $("alert-log").querySelector("tbody").innerHTML = "";
-  $("csv-link").href = `/api/robots/${encodeURIComponent(S.robot)}/traces.csv?seconds=60`;
+  const id = encodeURIComponent(S.robot);
   try {
-    const [info, hist] = await Promise.all([
-      fetch(`/api/robots/${encodeURIComponent(S.robot)}`).then((r) => r.json()),
-      fetch(`/api/robots/${encodeURIComponent(S.robot)}/alerts?limit=50`).then((r) => r.json()),
+    const points = Math.round(LIVE_S * (S.cfg ? S.cfg.stream_rate_hz : 40));
+    const [info, hist, seed] = await Promise.all([
+      fetch(`/api/robots/${id}`).then((r) => r.json()),
+      fetch(`/api/robots/${id}/alerts?limit=500`).then((r) => r.json()),
+      fetch(`/api/robots/${id}/history?seconds=${LIVE_S}&points=${points}`).then((r) => (r.ok ? r.json() : null)),
     ]);
+    S.info = info;
+    showScenario(info.info && info.info.scenario);
     const links = info.links || [];
     const sel = $("inj-link");
     sel.innerHTML = "";
     for (const l of links) { const o = document.createElement("option"); o.value = o.textContent = l; sel.appendChild(o); }
     const pick = links.find((l) => /link_?3$/.test(l)) || links[Math.min(2, links.length - 1)];
     if (pick) sel.value = pick;
-    if (Array.isArray(hist)) addAlerts(hist.filter((a) => !S.alerts.some((b) => b.n === a.n)));
+    if (seed && seed.t.length) {
+      // the live charts start with the server's recent history, then frames append to it
+      const n = jointCount(seed);
+      if (n !== S.n) buildCharts(n);
+      const fresh = S.live;
+      S.live = storeFromHistory(seed, n);
+      if (fresh && fresh.n === n) {
+        const last = S.live.x.length ? S.live.x[S.live.x.length - 1] : -Infinity;
+        fresh.x.forEach((t, i) => {
+          if (t <= last) return;
+          S.live.x.push(t);
+          for (const k of ["score", "thr", "seq", "seqThr"]) S.live[k].push(fresh[k][i]);
+          for (const k of ["tmax", "tmin", "nmax", "nmin", "rthp", "rthm"]) for (let j = 0; j < n; j++) S.live[k][j].push(fresh[k][j][i]);
+        });
+        S.live.hasSeq = S.live.hasSeq || fresh.hasSeq;
+      }
+      mergeEvents(seed);
+      S.dirty = true;
+    }
+    if (Array.isArray(hist)) addAlerts(hist.filter((a) => !S.alerts.some((b) => b.n === a.n)), true);
   } catch (e) { toast(`could not load robot ${S.robot}: ${e}`, true); }
 }
 
@@ -351,10 +741,7 @@ function wireControls() {
   $("thr-btn").onclick = () => {
     const body = {};
     if ($("thr-score").value) body.score = num("thr-score");
-    if ($("thr-rows").value) {
-      const n = (S.data && S.lastRowsLen) || 7;
-      body.rows = Array(n).fill(num("thr-rows"));
-    }
+    if ($("thr-rows").value) body.rows = Array(S.n || 7).fill(num("thr-rows"));
     command("thresholds", body);
   };
   $("scn-btn").onclick = () => command("scenario", { name: $("scn-name").value.trim(), loop: $("scn-loop").checked });
@@ -368,9 +755,13 @@ function wireControls() {
   };
   $("reset-sim").onclick = () => command("reset", {});
   $("clear-latch").onclick = () => command("clear", {});
-  $("pause-view").onclick = () => setPaused(!S.paused);
-  $("scroll-range").oninput = () => { S.scrollFrac = $("scroll-range").value / 1000; render(); };
-  $("window-select").onchange = () => { S.windowS = +$("window-select").value; render(); };
+  $("pause-view").onclick = () => setFrozen(!S.view);
+  $("pan-back").onclick = () => { const [a, b] = currentSpan() || [0, 0]; showSpan(a - (b - a) / 2, b - (b - a) / 2); };
+  $("pan-fwd").onclick = () => { const [a, b] = currentSpan() || [0, 0]; showSpan(a + (b - a) / 2, b + (b - a) / 2); };
+  $("window-select").onchange = () => {
+    S.windowS = +$("window-select").value;
+    if (S.view) setFrozen(false); else render();
+  };
   $("robot-select").onchange = () => {
     const r = $("robot-select").value;
     if (!r || r === S.robot) return;
@@ -381,19 +772,12 @@ function wireControls() {
   };
 }
 
-function setPaused(paused) {
-  S.paused = paused;
-  window.ngStats.paused = paused;
-  $("pause-view").textContent = paused ? "Live" : "Pause view";
-  $("pause-view").classList.toggle("active", paused);
-  $("scrollback").hidden = !paused;
-  S.scrollFrac = 1; $("scroll-range").value = 1000;
-  render();
-}
-
 function fmtTime(stamp) {
   const d = new Date(stamp * 1000);
   return d.toLocaleTimeString([], { hour12: false }) + "." + String(d.getMilliseconds()).padStart(3, "0");
+}
+function fmtDuration(s) {
+  return s >= 120 ? `${(s / 60).toFixed(s >= 600 ? 0 : 1)} min` : `${s.toFixed(s < 10 ? 1 : 0)} s`;
 }
 
 // -------------------------------------------------------------------------- detectability
@@ -432,21 +816,37 @@ function showDetectability(d) {
 }
 
 // --------------------------------------------------------------------------------- start
+const VISER_MIN_W = 600;  // Viser's desktop layout needs > 576 px
+function fitViser() {
+  const box = $("viser-box"), frame = $("viser-frame");
+  const fit = () => {
+    const w = box.clientWidth, h = box.clientHeight;
+    const k = w < VISER_MIN_W ? w / VISER_MIN_W : 1;
+    frame.style.width = `${w / k}px`;
+    frame.style.height = `${h / k}px`;
+    frame.style.transform = k < 1 ? `scale(${k})` : "";
+  };
+  new ResizeObserver(fit).observe(box);
+  fit();
+}
+
 async function main() {
   S.cfg = await fetch("/api/config").then((r) => r.json());
   const frame = $("viser-frame");
-  if (S.cfg.viser_port) {
+  if (S.cfg.viser_port && !params.has("no3d")) {  // ?no3d: this page without the 3D view
     // ?dpr=0.5 on this page renders the 3D view at a fixed, lower resolution (weak machines)
     const dpr = params.get("dpr") ? `&fixedDpr=${encodeURIComponent(params.get("dpr"))}` : "";
     frame.src = `${location.protocol}//${location.hostname}:${S.cfg.viser_port}/?hideViserLogo&darkMode${dpr}`;
+    fitViser();
   } else { frame.hidden = true; $("viser-off").hidden = false; }
   $("click-hint").hidden = !S.cfg.click_to_push;
   $("auth-hint").textContent = S.cfg.auth_required ? "token required" : "loopback: no token needed";
-  buildCharts();
   wireControls();
   connect();
   pollDetectability();
   pollMonitored();
+  refreshOverview();
+  showLatency();
   requestAnimationFrame(loop);
 }
 
