@@ -27,6 +27,7 @@ Variants: `none` (no browser), `full` (the page with the 3D view), `no3d` (the p
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -71,10 +72,8 @@ def _children(pid: int) -> list[int]:
 def _cpu(pids: list[int]) -> float:
     total = 0.0
     for pid in pids:
-        try:
+        with contextlib.suppress(OSError, IndexError, ValueError):  # exited
             total += cpu_seconds(pid)
-        except (OSError, IndexError, ValueError):
-            pass  # exited
     return total
 
 

@@ -302,6 +302,8 @@ class Info(Message, frozen=True, kw_only=True):
         "copy, meshes included, when the hash matches")] = None
     ee_frame: Annotated[str, _doc("end-effector frame name in the URDF")]
     locked_joints: Annotated[Names, _doc("URDF joints held fixed (e.g. fingers)")] = ()
+    scenario: Annotated[str | None, _doc(
+        "scenario being played (a simulator; null for a real robot)")] = None
 
     def _check(self) -> None:
         _same_len("joint_names", len(self.joint_names), lower=self.lower, upper=self.upper,

@@ -21,6 +21,8 @@ import msgspec
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 
+from detector import wire
+
 from .buffers import RobotFeed
 from .hub import ZenohHub
 from .schemas import (
@@ -240,6 +242,10 @@ def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
     _feed(request, robot_id)
     command = body.to_wire()
     key = _hub(request).publish_command(robot_id, command)
+    if isinstance(command, wire.Scenario):
+        feed = _feed(request, robot_id)
+        with feed.lock:
+            feed.info = None  # names the old scenario: asked again within a second
     return CommandAck(key=key, command=msgspec.to_builtins(command))
 
 

@@ -25,8 +25,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import numpy as np
-import orjson
 
 from detector import wire
 from detector.errors import WireError
@@ -121,6 +121,10 @@ class IndexLayout:
                 + [f"s_{i + 1}" for i in range(self.k)])
 
 
+#: a plain JSON parse of truth samples (~µs), for the collision windows only
+_TRUTH_PEEK = msgspec.json.Decoder(dict)
+
+
 def _num(value: Any) -> float:
     return float(value) if isinstance(value, (int, float)) else float("nan")
 
@@ -191,9 +195,9 @@ class RobotFeed:
         collision: Any = False
         if kind == "truth":
             try:
-                msg = orjson.loads(payload)
+                msg = _TRUTH_PEEK.decode(payload)
                 stamp, collision = float(msg["stamp"]), msg.get("collision")
-            except (orjson.JSONDecodeError, KeyError, TypeError, ValueError):
+            except (msgspec.DecodeError, KeyError, TypeError, ValueError):
                 collision = False
         with self.lock:
             self._raw[kind] = payload

@@ -16,8 +16,8 @@ import io
 import math
 from typing import Any
 
+import msgspec
 import numpy as np
-import orjson
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 
 from .api import _feed
@@ -53,13 +53,13 @@ def robot_history(request: Request, robot_id: str,
         events = feed.events_in(start, end)
     assert env is not None
     cols = env["columns"][1:]
-    lo, hi = env["min"][:, 1:].T.copy(), env["max"][:, 1:].T.copy()
+    lo, hi = env["min"][:, 1:].T.tolist(), env["max"][:, 1:].T.tolist()
     body = {"robot": robot_id, "start": start, "end": end, "span": list(span),
-            "source": env["source"], "resolution_s": env["resolution_s"], "t": env["t"],
+            "source": env["source"], "resolution_s": env["resolution_s"], "t": env["t"].tolist(),
             "min": dict(zip(cols, lo, strict=True)), "max": dict(zip(cols, hi, strict=True)),
             **events}
-    return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY),
-                    media_type="application/json")
+    # msgspec writes NaN (no value in a bin) as null
+    return Response(msgspec.json.encode(body), media_type="application/json")
 
 
 @router.get("/robots/{robot_id}/history.csv", response_class=Response,

@@ -8,10 +8,18 @@ client skips frames (counted) but never blocks the others. Alerts travel separat
 client keeps the ordinal of the last alert it was sent, and each message carries all newer
 alerts, so an alert is never lost even when frames are skipped.
 
+Flow control: a page acknowledges each frame it has taken (`ack`); to such a client at most
+MAX_IN_FLIGHT frames are unacknowledged, newer ones wait in its mailbox (only the newest
+kept), so a busy browser gets fewer, fresh frames instead of a queue of old ones in the
+socket (measured: seconds of latency on a loaded machine). Clients that never acknowledge
+get every frame as before.
+
 Messages (JSON text):
-    server→client  {"type": "batch", "robot", "alerts": [...], "frame": {...} | null}
+    server→client  {"type": "batch", "robot", "n": frames sent, "alerts": [...],
+                    "frame": {...} | null}
                    {"type": "meta", "robots": [...], "robot", "status", "stats"} (1 Hz)
     client→server  {"type": "select", "robot": "<id>"}
+                   {"type": "ack", "n": <the batch's n>} (opts in to flow control)
                    {"type": "latency", "stages": {name: {"p50_ms", "p99_ms", ...}}, "frames"}
                    (the page's own measurements, shown in /api/stream/stats)
 
@@ -32,8 +40,8 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import numpy as np
-import orjson
 from fastapi import WebSocket, WebSocketDisconnect
 
 from .buffers import RobotFeed, TraceRing
@@ -62,22 +70,22 @@ def build_frame(feed: RobotFeed, rows: np.ndarray, now: float) -> dict[str, Any]
     (dashboard receipt) and `sent` (this frame built), all wall clock [s]."""
     lay = feed.layout
     assert lay is not None
-    env = envelope(rows)
+    env = envelope(rows).tolist()  # plain floats; NaN goes out as null
     last = feed.last_index or {}
     thr = last.get("threshold") or {}
     truth = feed.last_truth or {}
     col = lay.col
 
     def vec(name: str) -> list[list[float]]:
-        return env[lay.vector(name)].tolist()
+        return env[lay.vector(name)]
 
+    seq = env[col("sequential")]
     return {
-        "t": env[0, 2], "t0": float(rows[0, 0]), "samples": int(rows.shape[0]),
-        "score": env[col("score")].tolist(), "threshold": env[col("threshold"), 2],
-        "cond": env[col("cond"), 2], "null_dim": env[col("null_dim"), 2],
-        "contact": bool(env[col("contact"), 1]), "collision": bool(env[col("collision"), 1]),
-        "sequential": (env[col("sequential")].tolist()
-                       if math.isfinite(env[col("sequential"), 1]) else None),
+        "t": env[0][2], "t0": float(rows[0, 0]), "samples": int(rows.shape[0]),
+        "score": env[col("score")], "threshold": env[col("threshold")][2],
+        "cond": env[col("cond")][2], "null_dim": env[col("null_dim")][2],
+        "contact": env[col("contact")][1] == 1.0, "collision": env[col("collision")][1] == 1.0,
+        "sequential": seq if math.isfinite(seq[1]) else None,
         "tau_ext": vec("tau_ext"), "N": vec("N"), "s": vec("s"),
         "rows_threshold": thr.get("rows"), "residual_threshold": thr.get("residual"),
         "sequential_threshold": thr.get("sequential"),
@@ -90,6 +98,8 @@ def build_frame(feed: RobotFeed, rows: np.ndarray, now: float) -> dict[str, Any]
     }
 
 
+#: frames sent to an acknowledging client before its acknowledgement of the oldest
+MAX_IN_FLIGHT = 2
 #: per-stage latency samples kept per robot for /api/stream/stats (~10 s at 1 kHz)
 STAGE_SAMPLES = 10_000
 STAGES = ("sim_to_detector", "detector_to_dashboard", "dashboard_hold")
@@ -118,6 +128,9 @@ class StreamClient:
     connected_at: float = field(default_factory=time.monotonic)
     #: the page's own measurements (its 'latency' messages): stage percentiles [ms]
     report: dict[str, Any] | None = None
+    #: newest frame ordinal the client acknowledged; None: it does not acknowledge
+    acked: int | None = None
+    held: int = 0  # times a frame waited for an acknowledgement
 
 
 class Broadcaster:
@@ -174,6 +187,7 @@ class Broadcaster:
                 "tick_ms_mean": 1e3 * self.tick_seconds / max(self.ticks, 1),
                 "frames_sent": sum(c.sent for c in self.clients),
                 "frames_skipped": sum(c.skipped for c in self.clients),
+                "frames_held_for_ack": sum(c.held for c in self.clients),
                 "alerts_sent": sum(c.alerts_sent for c in self.clients),
                 "latency": latency,
                 "pages": [{"robot": c.robot, **c.report} for c in self.clients if c.report]}
@@ -215,8 +229,7 @@ class Broadcaster:
                     self._cursor[robot_id] = stop
                     if rows.shape[0]:
                         now = time.time()
-                        frame_json = orjson.dumps(build_frame(feed, rows, now),
-                                                  option=orjson.OPT_SERIALIZE_NUMPY).decode()
+                        frame_json = msgspec.json.encode(build_frame(feed, rows, now)).decode()
                         self._record_stages(robot_id, feed, rows, now)
                 has_alerts = feed.alert_count
             for client in self.clients:
@@ -274,6 +287,9 @@ class Broadcaster:
                     continue
                 if data.get("type") == "select":
                     self._select(client, str(data.get("robot") or ""))
+                elif data.get("type") == "ack" and isinstance(data.get("n"), int):
+                    client.acked = data["n"]
+                    client.wake.set()
                 elif data.get("type") == "latency" and isinstance(data.get("stages"), dict):
                     client.report = {"stages": data["stages"],
                                      "frames": data.get("frames"), "at": time.time()}
@@ -307,6 +323,14 @@ class Broadcaster:
                 meta, client.meta = client.meta, None
                 await client.ws.send_text(meta)
             frame, client.frame = client.frame, None
+            if (frame is not None and client.acked is not None
+                    and client.sent - client.acked >= MAX_IN_FLIGHT):
+                # the page has not taken the last frames yet: keep the newest in the mailbox
+                # rather than queue it in the socket (where it would only add latency)
+                if client.frame is None:
+                    client.frame = frame
+                client.held += 1
+                frame = None
             alerts: list[dict[str, Any]] = []
             feed = self.hub.feed(client.robot) if client.robot else None
             if feed is not None:
@@ -314,7 +338,8 @@ class Broadcaster:
                     alerts = feed.alerts_after(client.alert_cursor)
             if frame is None and not alerts:
                 continue
-            text = ('{"type":"batch","robot":' + json.dumps(client.robot) + ',"alerts":'
+            text = ('{"type":"batch","robot":' + json.dumps(client.robot)
+                    + ',"n":' + str(client.sent + (frame is not None)) + ',"alerts":'
                     + json.dumps(alerts) + ',"frame":' + (frame or "null") + "}")
             await client.ws.send_text(text)
             if alerts:

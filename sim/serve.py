@@ -21,6 +21,7 @@ import threading
 import time
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from detector import wire
@@ -105,7 +106,8 @@ class SimServer:
     # info queries and commands (our own thread) ----------------------------------------------
     def _info(self) -> wire.Info:
         d = self.live.info()
-        return info_for(self.live.model, d["urdf"], tuple(d["locked_joints"]), d["robot"])
+        info = info_for(self.live.model, d["urdf"], tuple(d["locked_joints"]), d["robot"])
+        return msgspec.structs.replace(info, scenario=d["scenario"])
 
     def _answer_info(self, query: Any) -> None:
         try:

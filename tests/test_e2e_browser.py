@@ -60,6 +60,7 @@ def _seed_history(connect: str, ago_s: float) -> list[float]:
     samples as a robot would, ending `ago_s` s before now. Returns the collisions' starts."""
     import zenoh
 
+    from detector import wire
     from detector.transport import explicit_config
     from sim import run_scenario
     from sim.scenario import load_scenario
@@ -78,7 +79,7 @@ def _seed_history(connect: str, ago_s: float) -> list[float]:
         for k in range(rec.t.shape[0]):
             stamp = t0 + float(rec.t[k])
             state.put(json.dumps({
-                "schema_version": 1, "stamp": stamp, "seq": k, "name": names,
+                "schema_version": wire.SCHEMA_VERSION, "stamp": stamp, "seq": k, "name": names,
                 "position": rec.q[k].tolist(), "velocity": rec.dq[k].tolist(),
                 "effort": rec.tau_m[k].tolist()}))
             a = int(rec.active[k])
@@ -86,7 +87,7 @@ def _seed_history(connect: str, ago_s: float) -> list[float]:
                 "id": a, "link": links[a], "point_world": [0.0, 0.0, 0.0],
                 "force_world": rec.F_c[k].tolist()}
             truth.put(json.dumps({
-                "schema_version": 1, "stamp": stamp, "seq": k, "tau_ext": rec.tau_ext[k].tolist(),
+                "schema_version": wire.SCHEMA_VERSION, "stamp": stamp, "seq": k, "tau_ext": rec.tau_ext[k].tolist(),
                 "tau_e": rec.tau_e[k].tolist(), "tau_c": rec.tau_c[k].tolist(),
                 "F_e": rec.F_e[k].tolist(), "F_c": rec.F_c[k].tolist(),
                 "collision": collision}))
@@ -111,8 +112,9 @@ def live_stack(tmp_path_factory):
         stack.start("serve")
         wait_until(lambda: _up(f"{stack.url}/api/health"), 90, 0.25)
         seeded = _seed_history(stack.zenoh["detect"], SEED_AGO_S)
-        # the detector has judged the seeded run: its collision alerts reached the dashboard
-        wait_until(lambda: _collision_starts(stack.url) >= 2, 60, 0.25)
+        # the detector has judged the seeded run: its collision alert (latched: the next two
+        # collisions show as contact edges) reached the dashboard
+        wait_until(lambda: _collision_starts(stack.url) >= 1, 60, 0.25)
         stack.start("sim")
         stack.wait_ready()
         yield stack, seeded
@@ -175,7 +177,7 @@ def _every_joint(page) -> None:
     page.wait_for_function("window.ngStats.frames > 20 && window.ngStats.joints === 7",
                            timeout=60_000, polling=250)
     before = page.evaluate("({...window.ngStats})")
-    page.wait_for_function(f"window.ngStats.renders > {before['renders'] + 5}", timeout=20_000)
+    page.wait_for_function(f"window.ngStats.renders > {before['renders'] + 5}", timeout=60_000)
     # every one of the 7 rows of τ_ext and N has values on screen, and 7 thresholds rows
     drawn = page.evaluate("""() => {
         const visible = (u, k) => {

@@ -60,7 +60,7 @@ def _feed_run(feed: RobotFeed, seconds: float, t0: float = 1.7e9, rate: float = 
               spikes: dict[int, float] | None = None) -> np.ndarray:
     """`seconds` of index samples at `rate`; N_1 is 0.1·sin except one-sample spikes."""
     rng = np.random.default_rng(1)
-    good = wire.decode_obj("index", _index_payload(rng), validate=False)
+    good = wire.decode_obj("index", _index_payload(rng))
     stamps = t0 + np.arange(int(seconds * rate)) / rate
     spikes = spikes or {}
     for i, t in enumerate(stamps):
@@ -101,8 +101,8 @@ def test_history_keeps_ten_minutes_of_envelopes_that_lose_no_spike() -> None:
 def test_events_thresholds_and_truth_windows_of_a_span() -> None:
     feed = RobotFeed("r", capacity=1000)
     rng = np.random.default_rng(2)
-    good = wire.decode_obj("index", _index_payload(rng), validate=False)
-    truth = {"schema_version": 1, "seq": 0, "tau_ext": [0.0] * 7, "tau_e": [0.0] * 7,
+    good = wire.decode_obj("index", _index_payload(rng))
+    truth = {"schema_version": wire.SCHEMA_VERSION, "seq": 0, "tau_ext": [0.0] * 7, "tau_e": [0.0] * 7,
              "tau_c": [0.0] * 7, "F_e": [0.0] * 6, "F_c": [0.0] * 3}
     t0 = 1.7e9
     for i in range(3000):
@@ -115,7 +115,7 @@ def test_events_thresholds_and_truth_windows_of_a_span() -> None:
                    "force_world": [30.0, 40.0, 0.0]}
         feed.on_raw("truth", json.dumps({**truth, "stamp": t, "seq": i,
                                          "collision": col}).encode())
-    feed.on_alert({"schema_version": 1, "stamp": t0 + 1.01, "seq": 1010, "level": "collision",
+    feed.on_alert({"schema_version": wire.SCHEMA_VERSION, "stamp": t0 + 1.01, "seq": 1010, "level": "collision",
                    "edge": "start", "rule": "score", "peak_score": 9.0, "link": None})
     with feed.lock:
         ev = feed.events_in(t0 + 0.5, t0 + 2.0)

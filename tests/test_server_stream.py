@@ -89,6 +89,23 @@ def test_stream_rate_envelopes_and_every_alert():
         assert len(hist) == sent["alerts"]
         stats = httpx.get(f"{server.url}/api/stream/stats").json()
         assert stats["ticks"] > 0
+        # per-stage latency: the synthetic detector says 0.3 ms; the rest is measured here
+        lat = stats["latency"]["arm0"]
+        assert lat["sim_to_detector"]["p50_ms"] == pytest.approx(0.3)
+        for stage in ("detector_to_dashboard", "dashboard_hold"):
+            assert lat[stage]["n"] > 1000 and 0 <= lat[stage]["p50_ms"] < 1000, lat
+        frame = frames[-1]
+        assert frame["lat"]["sent"] >= frame["lat"]["recv"] >= frame["t"]
+
+        # the history of the run, binned to 100 points: the spikes and alerts are all there
+        hist = httpx.get(f"{server.url}/api/robots/arm0/history",
+                         params={"seconds": 10, "points": 100}).json()
+        assert hist["source"] == "raw" and 20 <= len(hist["t"]) <= 100
+        assert sum(m > 4.9 for m in hist["max"]["N_1"]) >= 8
+        assert len(hist["alerts"]) == sent["alerts"]
+        csv = httpx.get(f"{server.url}/api/robots/arm0/history.csv",
+                        params={"start": hist["t"][0], "end": hist["t"][-1]}).text.splitlines()
+        assert csv[0].startswith("stamp,score,") and len(csv) > 2500  # every sample
 
         # the 3D view: Viser serves its client and the scene loaded this robot's URDF
         assert httpx.get(f"http://127.0.0.1:{vport}/").status_code == 200

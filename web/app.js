@@ -590,7 +590,7 @@ function connect() {
   const q = S.robot ? `?robot=${encodeURIComponent(S.robot)}` : "";
   const ws = new WebSocket(`${proto}://${location.host}/ws${q}`);
   S.ws = ws;
-  ws.onopen = () => setBadge("conn", "live", "ok");
+  ws.onopen = () => { setBadge("conn", "live", "ok"); ws.send(JSON.stringify({ type: "ack", n: 0 })); };
   ws.onclose = () => { setBadge("conn", "reconnecting…", "bad"); setTimeout(connect, 1000); };
   ws.onmessage = (ev) => {
     const recv = nowS();
@@ -602,7 +602,11 @@ function connect() {
     } else if (m.type === "batch") {
       if (m.robot !== S.robot) updateRobots(S.robots, m.robot);
       if (m.alerts.length) addAlerts(m.alerts, false);
-      if (m.frame) { m.frame._recv = recv; pushFrame(m.frame); }
+      if (m.frame) {
+        m.frame._recv = recv;
+        pushFrame(m.frame);
+        ws.send(JSON.stringify({ type: "ack", n: m.n }));  // the server's flow control
+      }
     }
   };
 }
