@@ -246,9 +246,12 @@ class LiveStack:
             raise
         return self
 
-    def wait_ready(self, timeout_s: float = 90.0) -> None:
-        """Until the dashboard has received `ready_index` index samples of a robot."""
+    def wait_ready(self, timeout_s: float = 180.0, more_than: int | None = None) -> None:
+        """Until the dashboard has received more than `more_than` (default `ready_index`)
+        index samples of a robot."""
         import httpx
+
+        more_than = self.ready_index if more_than is None else more_than
 
         def ready() -> bool:
             for name, p in self.procs.items():
@@ -258,7 +261,7 @@ class LiveStack:
                 robots = httpx.get(f"{self.url}/api/robots", timeout=1).json()
             except httpx.HTTPError:
                 return False
-            return bool(robots) and robots[0]["received"].get("index", 0) > self.ready_index
+            return bool(robots) and robots[0]["received"].get("index", 0) > more_than
 
         wait_until(ready, timeout_s, 0.25)
 

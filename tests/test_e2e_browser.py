@@ -115,8 +115,9 @@ def live_stack(tmp_path_factory):
         # the detector has judged the seeded run: its collision alert (latched: the next two
         # collisions show as contact edges) reached the dashboard
         wait_until(lambda: _collision_starts(stack.url) >= 1, 60, 0.25)
+        seeded_samples = httpx.get(f"{stack.url}/api/robots").json()[0]["received"]["index"]
         stack.start("sim")
-        stack.wait_ready()
+        stack.wait_ready(more_than=seeded_samples + 2000)  # 2 s of the live sim
         yield stack, seeded
     finally:
         stack.__exit__()

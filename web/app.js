@@ -17,6 +17,7 @@ const DRILL_S = 4;           // span shown around an event that was clicked
 const TARGET_MS = 100;       // stamp → screen target (p99)
 const params0 = new URLSearchParams(location.search);
 const NO_CHARTS = params0.has("nocharts");  // benchmarks: the page without chart redraws
+const BANDS = params0.has("bands");  // fill between min and max (costs a third path per row)
 const MAX_FPS = +params0.get("fps") || 30;  // live redraws per second at most (?fps=)
 const params = new URLSearchParams(location.search);
 
@@ -217,7 +218,7 @@ function envelopeSeries(prefix, n) {
   for (let j = 0; j < n; j++) {
     series.push({ label: `${prefix}${j + 1} max`, stroke: color(j), width: 1 });
     series.push({ label: `${prefix}${j + 1} min`, stroke: alpha(color(j), 0.75), width: 1 });
-    bands.push({ series: [1 + 2 * j, 2 + 2 * j], fill: alpha(color(j), 0.22) });
+    if (BANDS) bands.push({ series: [1 + 2 * j, 2 + 2 * j], fill: alpha(color(j), 0.22) });
   }
   return { series, bands };
 }
