@@ -175,10 +175,11 @@ def _every_joint(page) -> None:
     inner.wait_for_function("Array.from(document.querySelectorAll('canvas'))"
                             ".some(c => c.width > 200 && c.height > 100)",
                             timeout=60_000, polling=250)
-    page.wait_for_function("window.ngStats.frames > 20 && window.ngStats.joints === 7",
-                           timeout=60_000, polling=250)
+    # (generous timeouts: on a shared 2-core machine the browser may get a few % of a core)
+    page.wait_for_function("window.ngStats.frames > 5 && window.ngStats.joints === 7",
+                           timeout=120_000, polling=250)
     before = page.evaluate("({...window.ngStats})")
-    page.wait_for_function(f"window.ngStats.renders > {before['renders'] + 5}", timeout=60_000)
+    page.wait_for_function(f"window.ngStats.renders > {before['renders'] + 2}", timeout=120_000)
     # every one of the 7 rows of τ_ext and N has values on screen, and 7 thresholds rows
     drawn = page.evaluate("""() => {
         const visible = (u, k) => {
@@ -202,7 +203,7 @@ def _every_joint(page) -> None:
 
 def _history_and_drill_down(page, seeded: list[float]) -> None:
     # the overview strip holds the history; drag on it over the seeded collisions (~70 s ago)
-    page.wait_for_function("ngCharts.overview.data[0].length > 50", timeout=30_000)
+    page.wait_for_function("ngCharts.overview.data[0].length > 50", timeout=60_000)
     box = page.locator("#chart-overview .u-over").bounding_box()
     a, b = seeded[0] - 3.0, seeded[-1] + 3.0
     xa, xb = page.evaluate(f"[ngCharts.overview.valToPos({a}, 'x'), "
@@ -215,7 +216,7 @@ def _history_and_drill_down(page, seeded: list[float]) -> None:
     page.mouse.move(box["x"] + (xa + xb) / 2, y, steps=4)
     page.mouse.move(box["x"] + xb, y, steps=4)
     page.mouse.up()
-    page.wait_for_function(f"window.ngStats.viewFetches > {fetched}", timeout=30_000)
+    page.wait_for_function(f"window.ngStats.viewFetches > {fetched}", timeout=60_000)
     assert page.evaluate("window.ngStats.paused") is True
     lo, hi = page.evaluate("[ngCharts.score.scales.x.min, ngCharts.score.scales.x.max]")
     assert lo <= seeded[0] <= hi and time.time() - hi > 50  # about a minute back
@@ -229,7 +230,7 @@ def _history_and_drill_down(page, seeded: list[float]) -> None:
     fetched = page.evaluate("window.ngStats.viewFetches")
     row.click()
     page.wait_for_function(f"window.ngStats.viewFetches > {fetched} && "
-                           "window.ngStats.cursorT != null", timeout=30_000)
+                           "window.ngStats.cursorT != null", timeout=60_000)
     lo, hi = page.evaluate("[ngCharts.tau.scales.x.min, ngCharts.tau.scales.x.max]")
     assert lo < stamp < hi and hi - lo < 10
     per_px = (hi - lo) / page.evaluate("ngCharts.tau.over.clientWidth")

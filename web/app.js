@@ -821,6 +821,16 @@ function showDetectability(d) {
 }
 
 // --------------------------------------------------------------------------------- start
+// The 3D view from another site than the page when the page is on loopback (127.0.0.1 <->
+// localhost): the browser then runs it in its own renderer process, so that its WebGL work
+// (software-rendered on machines without a GPU) does not hold up the traces' main thread.
+// Measured: bench/bench_browser.py. ?viser_host= overrides.
+function viserHost() {
+  if (params.get("viser_host")) return params.get("viser_host");
+  const h = location.hostname;
+  return h === "127.0.0.1" ? "localhost" : h === "localhost" ? "127.0.0.1" : h;
+}
+
 const VISER_MIN_W = 600;  // Viser's desktop layout needs > 576 px
 function fitViser() {
   const box = $("viser-box"), frame = $("viser-frame");
@@ -841,7 +851,7 @@ async function main() {
   if (S.cfg.viser_port && !params.has("no3d")) {  // ?no3d: this page without the 3D view
     // ?dpr=0.5 on this page renders the 3D view at a fixed, lower resolution (weak machines)
     const dpr = params.get("dpr") ? `&fixedDpr=${encodeURIComponent(params.get("dpr"))}` : "";
-    frame.src = `${location.protocol}//${location.hostname}:${S.cfg.viser_port}/?hideViserLogo&darkMode${dpr}`;
+    frame.src = `${location.protocol}//${viserHost()}:${S.cfg.viser_port}/?hideViserLogo&darkMode${dpr}`;
     fitViser();
   } else { frame.hidden = true; $("viser-off").hidden = false; }
   $("click-hint").hidden = !S.cfg.click_to_push;
