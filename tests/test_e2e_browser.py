@@ -155,9 +155,9 @@ def test_dashboard_in_chromium(live_stack):
             try:
                 _every_joint(page)
                 _history_and_drill_down(page, seeded)
-                _latency(page, stack)
                 _screenshot_shows_every_panel(page)
                 _inject(page)
+                _latency(page, stack)  # last: on an overloaded machine it ends in xfail
             except Exception:
                 with contextlib.suppress(Exception):  # keep the original error
                     page.screenshot(path=str(ARTIFACTS / "e2e_failure.png"), timeout=120_000)
