@@ -195,9 +195,10 @@ def _every_joint(page) -> None:
     assert len(drawn["tau"]) == 14 and min(drawn["tau"]) > 10, drawn  # max and min per joint
     assert len(drawn["N"]) == 28 and min(drawn["N"]) > 10, drawn  # + ± threshold per row
     assert page.locator("#joint-toggles .joint-chip").count() == 7
-    page.click("#joint-toggles .joint-chip[data-joint='4']")  # joint 5 off
+    # force: a starved browser's animation frames are seconds apart (Playwright's stability wait)
+    page.click("#joint-toggles .joint-chip[data-joint='4']", force=True)  # joint 5 off
     assert page.evaluate("ngCharts.tau.series[9].show || ngCharts.N.series[10].show") is False
-    page.click("#joint-toggles .joint-chip[data-joint='4']")
+    page.click("#joint-toggles .joint-chip[data-joint='4']", force=True)
     assert page.evaluate("ngCharts.tau.series[9].show && ngCharts.N.series[24].show") is True
 
 
