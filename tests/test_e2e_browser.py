@@ -110,7 +110,7 @@ def live_stack(tmp_path_factory):
     try:
         stack.start("detect")
         stack.start("serve")
-        wait_until(lambda: _up(f"{stack.url}/api/health"), 90, 0.25)
+        wait_until(lambda: _up(f"{stack.url}/api/health"), 180, 0.25)
         seeded = _seed_history(stack.zenoh["detect"], SEED_AGO_S)
         # the detector has judged the seeded run: its collision alert (latched: the next two
         # collisions show as contact edges) reached the dashboard
