@@ -256,4 +256,11 @@ class StreamStats(BaseModel):
     tick_ms_mean: float
     frames_sent: int
     frames_skipped: int
+    frames_held_for_ack: int = Field(0, description="frames that waited for a page's ack")
     alerts_sent: int
+    latency: dict[str, dict[str, dict[str, Any]]] = Field(
+        default_factory=dict, description="per watched robot, per stage (sim_to_detector, "
+        "detector_to_dashboard, dashboard_hold): p50_ms, p99_ms, max_ms, n over ~10 s")
+    pages: list[dict[str, Any]] = Field(
+        default_factory=list, description="what each page measured: robot, stages "
+        "(dashboard_to_browser, browser_draw, total = stamp → on screen, ...), frames, at")
