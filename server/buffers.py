@@ -324,7 +324,11 @@ class RobotFeed:
         if self.index is None or self.layout is None or self.history is None:
             return None
         raw_oldest = self.index.oldest_stamp()
-        if raw_oldest is not None and start >= raw_oldest:
+        hist_oldest = self.history.oldest_stamp()
+        # the full-rate ring when it reaches back to `start`, or when the history holds
+        # nothing older than it does
+        if raw_oldest is not None and (start >= raw_oldest or hist_oldest is None
+                                       or hist_oldest >= raw_oldest - BUCKET_S):
             rows = self.index.all()
             t, lo, hi, source, res = rows[:, 0], rows, rows, "raw", 1e-3
         else:
