@@ -25,6 +25,7 @@ import json
 import os
 import re
 import subprocess
+import sys
 import textwrap
 import threading
 import time
@@ -161,11 +162,12 @@ def test_every_compiled_module_finds_its_shared_libraries(images):
 class Stack:
     """`docker compose` on one project: compose.yaml + the test override, free host ports."""
 
-    def __init__(self) -> None:
+    def __init__(self, credentials: Path) -> None:
         self.project = f"nullguard-test-{os.getpid()}"
         self.http_port, self.viser_port = free_port(), free_port()
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
         self.env.update(NULLGUARD_TOKEN=TOKEN, NULLGUARD_DASHBOARD_PORT=str(self.http_port),
+                        NULLGUARD_CREDENTIALS=str(credentials),
                         NULLGUARD_VISER_PORT=str(self.viser_port),
                         # the scenario plays once, then the arm holds: an alert after its
                         # end comes from the test's push
@@ -216,8 +218,23 @@ def robot_status(stack: Stack) -> dict[str, Any] | None:
 
 
 @pytest.fixture(scope="module")
-def stack(images) -> Iterator[Stack]:
-    s = Stack()
+def credentials(tmp_path_factory) -> Path:
+    """What compose.yaml says to run before `up`: `nullguard certs` with the router's mount
+    point, owned by the image's user (uid 10001) so that the services can read their keys."""
+    out = tmp_path_factory.mktemp("docker-credentials") / "credentials"
+    run(sys.executable, "-m", "server.cli", "certs", str(out), "--hosts", "router",
+        "--router-dir", "/credentials")
+    for path in (out, *out.rglob("*")):
+        if os.geteuid() == 0:
+            os.chown(path, 10001, 10001)
+        else:  # a user in the docker group: the container's user reads them as "other"
+            path.chmod(0o755 if path.is_dir() else 0o644)
+    return out
+
+
+@pytest.fixture(scope="module")
+def stack(images, credentials) -> Iterator[Stack]:
+    s = Stack(credentials)
     try:
         yield s
     finally:
