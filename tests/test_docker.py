@@ -14,6 +14,8 @@ debootstrap, cached) and builds the nullguard image and the test-only router ima
   measured), the dashboard lists the robot, the control endpoint refuses a request without
   the token, a push injected with it raises an alert that
   `docker compose exec detector nullguard listen` prints; the HEALTHCHECKs turn healthy;
+  the stack runs with `nullguard certs` credentials (mutual TLS, the access policy) and a
+  container without them cannot change the detector's thresholds;
   a detector started while the router is down is restarted by Docker and then connects;
   `stop` exits every service with 0 and `down` leaves no container or network behind.
 Figures (build time, size, up → first index) go to artifacts/docker.json.
@@ -315,6 +317,44 @@ def test_compose_up_flows_alerts_and_health(images, stack):
              2)
     for s in ("router", "sim", "detector", "dashboard"):
         assert stack.container(s)["State"]["Running"], s
+
+
+# A container on the compose network with no credentials, over plain TCP and over TLS to the
+# router, tries to switch detection off (the attack of issue 13). Whatever the session does,
+# the detector's thresholds as the dashboard shows them stay the same.
+NO_CREDENTIALS = textwrap.dedent("""
+    import json, zenoh
+    out = {}
+    for ep in ("tcp/router:7447", "tls/router:7447"):
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([ep]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        try:
+            session = zenoh.open(conf)
+        except Exception as exc:
+            out[ep] = "refused: " + type(exc).__name__
+            continue
+        for _ in range(20):
+            session.put("nullguard/robot/arm0/cmd/detector/thresholds", json.dumps({"score": 1e6}))
+        session.close()
+        out[ep] = "opened"
+    print(json.dumps(out))
+""")
+
+
+def test_a_container_without_credentials_cannot_change_the_detector(images, stack):
+    before = wait_for(lambda: (st := robot_status(stack)) and st.get("threshold"), 60,
+                      "the thresholds in force")
+    out = run("docker", "run", "--rm", "--network", f"{stack.project}_default",
+              "--entrypoint", "python", images["image"], "-c", NO_CREDENTIALS,
+              timeout=120).stdout
+    attempts = json.loads(out.strip().splitlines()[-1])
+    assert set(attempts) == {"tcp/router:7447", "tls/router:7447"}, attempts
+    time.sleep(2.0)  # what a put that got through would need to show in the index
+    after = robot_status(stack)
+    assert after is not None and after["threshold"] == before, (attempts, before, after)
+    assert after["threshold"].get("score") != 1e6
 
 
 def test_a_detector_started_before_the_router_is_restarted_and_connects(stack):
