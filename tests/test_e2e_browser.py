@@ -266,8 +266,12 @@ def _latency(page, stack: LiveStack) -> None:
     print(f"p99 per stage [ms]: {summary}; sim late {100 * late:.2f} % "
           f"({steps1[0] - steps0[0]} steps); load {os.getloadavg()}")
     if loaded:
-        pytest.xfail(f"machine overloaded (load {os.getloadavg()} on {os.cpu_count()} CPUs): "
-                     f"total p99 {lat['total']['p99_ms']} ms, sim late {100 * late:.1f} %")
+        # Not judged, and said so: the load counts this test's own sim, detector, dashboard
+        # and browser (about 5 on 2 cores even on an otherwise idle machine), so the target
+        # of issue 16 (p99 <= 100 ms, < 1 % late steps) is still open, not met
+        pytest.xfail(f"latency target not judged, load {os.getloadavg()} on {os.cpu_count()} "
+                     f"CPUs (this stack's own included): total p99 {lat['total']['p99_ms']} ms, "
+                     f"sim late {100 * late:.1f} %")
     assert lat["total"]["p99_ms"] <= TARGET_P99_MS, summary
     assert steps1[0] > steps0[0] and late < 0.01, (steps0, steps1)
 
