@@ -106,3 +106,37 @@ def replays_for(model: RobotModel, rec, configs: dict[str | None, DetectorConfig
                 ) -> dict[str | None, Replay]:
     """One replay of `rec` per task_dims config."""
     return {k: replay(model, *arrays(rec), config=c) for k, c in configs.items()}
+
+
+def map_levels(fn, levels: tuple[float, ...], args: tuple, *, jobs: int, progress: bool,
+               desc: str) -> dict:
+    """`fn(level, *args)` for every error level, in `jobs` spawned processes (one level per
+    task) or in this one, with a progress bar; {level: result}."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    done: dict = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(levels), desc=desc, unit="level")
+    try:
+        if jobs <= 1 or len(levels) == 1:
+            for lv in levels:
+                done[lv] = fn(lv, *args)
+                if bar is not None:
+                    bar.update()
+        else:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(max_workers=min(jobs, len(levels)),
+                                     mp_context=mp.get_context("spawn")) as ex:
+                futs = {ex.submit(fn, lv, *args): lv for lv in levels}
+                for f in as_completed(futs):
+                    done[futs[f]] = f.result()
+                    if bar is not None:
+                        bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+    return done

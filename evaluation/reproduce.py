@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +31,7 @@ from .common import (
     force_only_wrench,
     free_motion,
     intervals,
+    map_levels,
     model_for,
     replays_for,
     rule_ratio,
@@ -150,30 +150,9 @@ def reproduce(out: str | Path = "reproduce_out", levels=LEVELS, scenario: str = 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     levels = tuple(float(x) for x in levels)
-    done: dict[float, LevelResult] = {}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(levels), desc="reproduce (error levels)", unit="level")
-    if jobs <= 1 or len(levels) == 1:
-        for lv in levels:
-            done[lv] = run_level(lv, scenario, seed, duration_s, gain)
-            if bar is not None:
-                bar.update()
-    else:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(max_workers=min(jobs, len(levels)),
-                                 mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(run_level, lv, scenario, seed, duration_s, gain): lv
-                    for lv in levels}
-            for f in as_completed(futs):
-                done[futs[f]] = f.result()
-                if bar is not None:
-                    bar.update()
-    if bar is not None:
-        bar.close()
+    done: dict[float, LevelResult] = map_levels(
+        run_level, levels, (scenario, seed, duration_s, gain), jobs=jobs, progress=progress,
+        desc="reproduce (error levels)")
     ordered = [done[lv] for lv in levels]
     summary = {
         "scenario": scenario, "seed": seed, "calibration_seed": seed + CAL_SEED_OFFSET,

@@ -29,9 +29,7 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +38,14 @@ from detector import BASE_RULES, DetectorConfig, calibrate, replay_stats
 from detector.errors import ConfigError
 from detector.replay import TrajectoryTerms
 
-from .common import MARGIN, force_only_wrench, model_for, thresholds, without_collisions
+from .common import (
+    MARGIN,
+    force_only_wrench,
+    map_levels,
+    model_for,
+    thresholds,
+    without_collisions,
+)
 from .metrics import GRACE_S, HOLD_S, SKIP_S, alarm_trace, outcome
 
 LEVELS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)
@@ -231,28 +236,9 @@ def sweep(out: str | Path = "sweep_out", levels=LEVELS, seeds: int = 20,
     t0 = time.perf_counter()
     rdir = simulate(out)
     levels = tuple(float(x) for x in levels)
-    done: dict[float, dict] = {}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(levels), desc="sweep (error levels)", unit="level")
     args = (str(rdir), int(seeds), float(heldout_min), float(fa_per_hour))
-    if jobs <= 1:
-        for lv in levels:
-            done[lv] = run_level(lv, *args)
-            if bar is not None:
-                bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=min(jobs, len(levels)),
-                                 mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(run_level, lv, *args): lv for lv in levels}
-            for f in as_completed(futs):
-                done[futs[f]] = f.result()
-                if bar is not None:
-                    bar.update()
-    if bar is not None:
-        bar.close()
+    done = map_levels(run_level, levels, args, jobs=jobs, progress=progress,
+                      desc="sweep (error levels)")
     summary = {
         "scenario": "paper", "seeds": seeds, "heldout_min_per_level": heldout_min,
         "calibration_seed": CAL_SEED, "margin": MARGIN, "fa_target_per_hour": fa_per_hour,

@@ -10,6 +10,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from test_detector import _moving  # the same smooth inverse-dynamics trajectory
 
 from detector import (
     Detector,
@@ -28,19 +29,6 @@ from detector.nullspace import null_basis, task_rows
 @pytest.fixture(scope="module")
 def iiwa() -> RobotModel:
     return RobotModel.preset("iiwa")
-
-
-def _moving(model: RobotModel, n: int, seed: int, noise: float):
-    """A smooth trajectory with inverse-dynamics torques plus white Gaussian sensor noise."""
-    rng = np.random.default_rng(seed)
-    q0 = model.random_configuration(rng, margin=0.3)
-    w = rng.uniform(0.5, 1.5, model.n)
-    t = np.arange(n) * 1e-3
-    q = q0 + 0.3 * np.sin(np.outer(t, w))
-    dq = 0.3 * w * np.cos(np.outer(t, w))
-    ddq = -0.3 * w**2 * np.sin(np.outer(t, w))
-    tau = np.array([model.inverse_dynamics(*x) for x in zip(q, dq, ddq, strict=True)])
-    return t, q, dq, tau + rng.normal(0, noise, tau.shape)
 
 
 def _ref_statistics(z: np.ndarray, drift: float, cap: float, wins: np.ndarray):
