@@ -238,14 +238,15 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
     import zenoh
 
     from detector.service import DetectorService
-    from detector.settings import load
+    from detector.settings import DetectorSettings
 
     payloads = _Payloads()
     session = zenoh.open(_config())
     solo, ids = "tp", [f"tp{i}" for i in range(robots)]
     keys = [f"tp/robot/{r}/state" for r in ids]
     try:
-        svc = DetectorService(load(robot="iiwa", lag_after=1e9, prefix="tp"), session=session)
+        svc = DetectorService(DetectorSettings.load(robot="iiwa", lag_after=1e9, prefix="tp"),
+                              session=session)
         stamp0 = time.time()
         for r in (solo, *ids):
             svc._on_state(r, payloads.state(stamp0, 0), time.time())

@@ -13,7 +13,8 @@ def add_model_arguments(p: argparse.ArgumentParser, required: bool = True) -> No
     g.add_argument("--robot", help="robot preset (iiwa, panda)")
     g.add_argument("--urdf", type=Path, help="a URDF file (with --ee-frame)")
     g.add_argument("--ee-frame", help="end-effector frame of the URDF")
-    g.add_argument("--locked-joints", default="", help="comma-separated URDF joints to lock")
+    g.add_argument("--locked-joints", action="extend", type=settings_mod.split_list,
+                   default=[], help="URDF joints to lock (repeat or separate by commas)")
     p.set_defaults(_model_required=required)
 
 
@@ -28,8 +29,7 @@ def model_from_args(args: argparse.Namespace):
         if args._model_required:
             raise ConfigError("give the robot: --robot iiwa | --urdf FILE --ee-frame NAME")
         return None, None
-    locked = tuple(settings_mod.split_endpoints(args.locked_joints))
-    spec = robot_spec(args.robot or str(args.urdf), args.ee_frame, locked)
+    spec = robot_spec(args.robot or str(args.urdf), args.ee_frame, tuple(args.locked_joints))
     model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
     model.name = spec.name
     return model, spec
@@ -52,15 +52,11 @@ def _span(text: str) -> tuple[float, float]:
 
 
 def _analyze(args: argparse.Namespace) -> int:
-    from detector import DetectorConfig
-
     from .analyze import analyze, events_table, write_outputs
 
     model, _ = model_from_args(args)
-    base = None
-    if args.detector_config:
-        d = settings_mod.load(detector_config=args.detector_config).detector_config_dict()
-        base = DetectorConfig.from_dict(d)
+    base = settings_mod.parse_detector_config(args.detector_config) \
+        if args.detector_config else None
     an = analyze(args.bag, model, args.topic, args.effort_sign,
                  None if args.no_calibrate else args.calibrate, base, args.timing,
                  args.max_gap, args.salvage, progress=not args.quiet)
@@ -83,12 +79,6 @@ def _analyze(args: argparse.Namespace) -> int:
     return 0
 
 
-#: the settings these commands take: transport, credentials (a bridge or a player publishes
-#: as the robot: --identity robot-<id> under an access policy), prefix and robot id
-NETWORK = ("zenoh_mode", "zenoh_connect", "zenoh_listen", "zenoh_config", "zenoh_multicast",
-           "prefix", "credentials", "identity", "robot_id")
-
-
 def _ros2_bridge(args: argparse.Namespace) -> int:
     from detector.cli import stop_on_signals
 
@@ -97,7 +87,7 @@ def _ros2_bridge(args: argparse.Namespace) -> int:
     model, spec = model_from_args(args)
     s = settings_mod.from_args(args)
     bridge = Ros2Bridge(s, model, args.ros2_topic, args.ros2_domain,
-                        settings_mod.split_endpoints(args.ros2_connect), args.effort_sign,
+                        settings_mod.split_list(args.ros2_connect), args.effort_sign,
                         spec.locked_joints)
     with stop_on_signals() as stop:
         st = bridge.run(stop, args.count or None)
@@ -151,7 +141,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--no-ros2-bag", action="store_true", help="do not write <stem>_ros2/")
     p.add_argument("--quiet", action="store_true", help="no progress line")
-    settings_mod.add_arguments(p, fields=NETWORK)
+    settings_mod.add_arguments(p, settings_mod.RobotSettings)
     p.set_defaults(func=_record)
 
     p = subparsers.add_parser(
@@ -166,7 +156,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--salvage", action="store_true", help="play the readable part of a "
                    "truncated MCAP")
     add_model_arguments(p, required=False)
-    settings_mod.add_arguments(p, fields=NETWORK)
+    settings_mod.add_arguments(p, settings_mod.RobotSettings)
     p.set_defaults(func=_play)
 
     p = subparsers.add_parser(
@@ -183,7 +173,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_effort_sign(p)
     p.add_argument("--count", type=int, default=0, help="exit after this many samples")
     add_model_arguments(p)
-    settings_mod.add_arguments(p, fields=NETWORK)
+    settings_mod.add_arguments(p, settings_mod.RobotSettings)
     p.set_defaults(func=_ros2_bridge)
 
     p = subparsers.add_parser(

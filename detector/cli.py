@@ -123,11 +123,11 @@ def _certs(args: argparse.Namespace) -> int:
     from .certs import issue
 
     out = Path(args.dir)
-    robots = settings_mod.split_endpoints(args.robots)
+    robots = settings_mod.split_list(args.robots)
     policy = Policy.for_robots(robots)
     if args.operator is False:
         policy = Policy(commanders=("dashboard",), robots=policy.robots)
-    names = issue(out, policy, hosts=settings_mod.split_endpoints(args.hosts), days=args.days,
+    names = issue(out, policy, hosts=settings_mod.split_list(args.hosts), days=args.days,
                   keep_ca_key=args.keep_ca_key)
     router = router_config(Credentials(out, "router"), [args.router_listen], args.prefix,
                            Path(args.router_dir) if args.router_dir else None)
@@ -160,7 +160,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "detect", help="run the detector service: robots' state in, index / alert out",
         description="Subscribe to <prefix>/robot/*/state, run one detector per robot, publish "
         "index, alert and status (see docs/wire.md).")
-    settings_mod.add_arguments(p)
+    settings_mod.add_arguments(p, settings_mod.DetectorSettings)
     p.set_defaults(func=_detect)
 
     p = subparsers.add_parser(

@@ -53,14 +53,14 @@ import numpy as np
 
 from . import wire
 from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels
-from .errors import ConfigError, NullguardError, WireError
+from .errors import NullguardError, WireError
 from .health import StreamHealth
 from .lease import Lease, Shard, Told, takeover_edges
 from .model import RobotModel
 from .monitor import Monitors
 from .resolve import resolve_model
 from .sequence import StreamGuard, Verdict
-from .settings import Settings
+from .settings import DetectorSettings
 from .transport import Keys, Poller, command_of, open_session, undeclare
 
 log = logging.getLogger("nullguard.detect")
@@ -124,7 +124,7 @@ _Output = tuple[RobotStream, wire.State, float, DetectionResult, float, list[Eve
 class DetectorService:
     """Subscribes to the robots' state, publishes index / alert / status per robot."""
 
-    def __init__(self, settings: Settings, session: Any = None,
+    def __init__(self, settings: DetectorSettings, session: Any = None,
                  config: DetectorConfig | None = None, robots: str | None = None):
         import zenoh
 
@@ -135,10 +135,7 @@ class DetectorService:
         self.robots = self.shard.subscription()  # the router filters by it; `shard` too
         self._own_session = session is None
         self.session = session if session is not None else open_session(settings, "detector")
-        try:
-            self.config = config or DetectorConfig.from_dict(settings.detector_config_dict())
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"detector_config: {exc}") from exc
+        self.config = config or settings.detector_config
         self.detector_id = settings.detector_id or default_detector_id()
         self.monitors = Monitors(self.session, self.keys, self.shard, self.detector_id,
                                  settings.handover)
@@ -512,7 +509,7 @@ class DetectorService:
             info, why = self._query_info(robot_id)
             s = self.settings
             result: Any = resolve_model(names, info, why, s.robot, s.ee_frame,
-                                        s.locked_joint_tuple())
+                                        tuple(s.locked_joints))
             _warm_up(result.model, self.config)
         except Exception as exc:  # reported on the worker thread
             result = exc
@@ -705,7 +702,7 @@ def _threshold(det: Detector | None) -> wire.Threshold:
                           sequential=float(seq) if math.isfinite(seq) else None)
 
 
-def serve(settings: Settings, stop: threading.Event) -> None:
+def serve(settings: DetectorSettings, stop: threading.Event) -> None:
     """Run the detector until `stop` is set (the CLI sets it on SIGINT / SIGTERM).
 
     This process is the detector's alone, so it also shortens the interpreter's GIL switch

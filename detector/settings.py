@@ -1,8 +1,21 @@
-"""Configuration: ONE pydantic-settings class, read from `NULLGUARD_*` env vars and CLI flags.
+"""Configuration: one pydantic-settings class per command, on a shared base.
 
-Every field is also a command-line flag (`zenoh_mode` → `--zenoh-mode`); flags override the
-environment, which overrides the defaults. `add_arguments` / `from_args` do the mapping, so
-a field added here (e.g. by the dashboard) is a flag of every command at once.
+`Settings` holds what every command on the bus takes (Zenoh transport, prefix, credentials);
+each command's class adds its own fields (`SimSettings`, `DetectorSettings`,
+`DashboardSettings`, `DemoSettings`, `RobotSettings` for the tools that publish as a robot),
+so a command lists and accepts only its own flags. Every field is a flag (`zenoh_mode` →
+`--zenoh-mode`) and an environment variable (`NULLGUARD_ZENOH_MODE`); flags override the
+environment, which overrides the defaults. A variable of another command's field is ignored
+(`nullguard demo` and compose hand one environment to several services); a flag of another
+command is an error that says which commands take it (server/cli.py).
+
+- Lists (`zenoh_connect`, `zenoh_listen`, `locked_joints`, `robots`) are lists: on the command
+  line repeat the flag or separate the items by commas (`--zenoh-connect tcp/a:7447
+  --zenoh-connect tcp/b:7447` = `--zenoh-connect tcp/a:7447,tcp/b:7447`; `''` for none); in
+  the environment, comma-separated.
+- `detector_config` is a nested model (`DetectorConfig`, validated field by field): a JSON
+  object or the path of a JSON file, on the command line or in `NULLGUARD_DETECTOR_CONFIG`;
+  or one field per variable, `NULLGUARD_DETECTOR_CONFIG__AUTO_RESET_S=0.3`.
 
 Default transport: Zenoh peer mode on loopback, multicast scouting off, and fixed ports so
 that the services of `nullguard demo` find each other without a router: each service listens
@@ -14,12 +27,16 @@ tcp/ROUTER:7447`.
 from __future__ import annotations
 
 import argparse
+import os
+import typing
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
-from pydantic import Field, ValidationError, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import BeforeValidator, Field, ValidationError, field_validator
+from pydantic_core import from_json
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from .decision import DetectorConfig
 from .errors import ConfigError
 
 #: fixed loopback port per service in the default (router-less peer) setup
@@ -31,26 +48,67 @@ def endpoint(port: int, host: str = LOOPBACK, scheme: str = "tcp") -> str:
     return f"{scheme}/{host}:{port}"
 
 
-def split_endpoints(text: str | None) -> list[str]:
+def split_list(text: str | None) -> list[str]:
     """'tcp/a:1, tcp/b:2' → ['tcp/a:1', 'tcp/b:2'] (empty string → [])."""
     return [e.strip() for e in (text or "").split(",") if e.strip()]
 
 
+def _items(value: Any) -> Any:
+    return split_list(value) if isinstance(value, str) else value
+
+
+def _detector_config(value: Any) -> Any:
+    """A JSON object's text or a JSON file's path → the object (pydantic validates it)."""
+    if not isinstance(value, str):
+        return value
+    text = value.strip()
+    if not text.startswith("{"):
+        try:
+            text = Path(text).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ValueError(f"not a JSON object and not a readable file: {exc}") from exc
+    return from_json(text)
+
+
+def parse_detector_config(text: str) -> DetectorConfig:
+    """A DetectorConfig from a JSON object's text or a JSON file's path; ConfigError."""
+    from pydantic import TypeAdapter
+
+    try:
+        return TypeAdapter(_DetectorConfig).validate_python(text)
+    except ValidationError as exc:
+        raise ConfigError(_explain(exc, "detector_config")) from exc
+
+
+#: a list setting: a list, or (flags, environment) comma-separated text
+Items = Annotated[list[str], NoDecode, BeforeValidator(_items)]
+_DetectorConfig = Annotated[DetectorConfig, NoDecode, BeforeValidator(_detector_config)]
+ChunkText = "one key chunk (no / * $ ? #)"
+
+
+def _chunk(what: str, v: str) -> str:
+    if not v or any(c in v for c in "/*$?#"):
+        raise ValueError(f"{what} must be {ChunkText}, got {v!r}")
+    return v
+
+
 class Settings(BaseSettings):
-    """All settings of the nullguard services. Env: `NULLGUARD_<FIELD>`; flag: `--<field>`."""
+    """The bus: what every command that opens a Zenoh session takes. Env: `NULLGUARD_<FIELD>`;
+    flag: `--<field>`."""
 
-    model_config = SettingsConfigDict(env_prefix="NULLGUARD_", extra="ignore",
-                                      validate_assignment=True)
+    model_config = SettingsConfigDict(env_prefix="NULLGUARD_", extra="forbid",
+                                      env_nested_delimiter="__", validate_assignment=True)
+    #: fields that are settings but not flags of this command
+    NOT_FLAGS: ClassVar[frozenset[str]] = frozenset()
 
-    # --- Zenoh ---------------------------------------------------------------------------
     zenoh_mode: Literal["peer", "client"] = Field(
         "peer", description="Zenoh mode: peer (default, no router) or client (of routers)")
-    zenoh_connect: str | None = Field(
-        None, description="comma-separated endpoints to connect to, e.g. tcp/127.0.0.1:7447 "
-        "(default in peer mode: the other services' fixed loopback ports; '' for none)")
-    zenoh_listen: str | None = Field(
-        None, description="comma-separated endpoints to listen on (default in peer mode: this "
-        "service's fixed loopback port; '' for none)")
+    zenoh_connect: Items | None = Field(
+        None, description="endpoints to connect to, e.g. tcp/127.0.0.1:7447 (default in peer "
+        "mode: the other services' fixed loopback ports; '' for none)")
+    zenoh_listen: Items | None = Field(
+        None, description="endpoints to listen on (default in peer mode: this service's fixed "
+        "loopback port; '' for none)")
     zenoh_config: Path | None = Field(
         None, description="Zenoh JSON5 config file; mode/connect/listen flags still override")
     zenoh_multicast: bool = Field(
@@ -64,50 +122,6 @@ class Settings(BaseSettings):
         None, description="certificate name to use from --credentials (default: sim "
         "robot-<robot_id>, detect detector, serve dashboard, tools reader)")
 
-    # --- robot / simulator -----------------------------------------------------------------
-    robot_id: str = Field("arm0", description="robot id: <prefix>/robot/<robot_id>/...")
-    robot: str | None = Field(
-        None, description="robot preset (iiwa, panda) or URDF path; sim: the robot to simulate "
-        "(default iiwa); detect: the model for robots whose info query gets no answer")
-    ee_frame: str | None = Field(None, description="end-effector frame (with a URDF path)")
-    locked_joints: str = Field("", description="comma-separated URDF joints to lock")
-    scenario: str | None = Field(None, description="sim: scenario to play")
-    rate: float = Field(1.0, gt=0, description="sim: real-time factor (1.0 = real time)")
-    loop: bool = Field(True, description="sim: restart the scenario when it ends")
-
-    # --- detector service ------------------------------------------------------------------
-    detector_config: str | None = Field(
-        None, description="detect: DetectorConfig fields as a JSON object, or a path to a "
-        "JSON file, e.g. '{\"auto_reset_s\": 0.3}'")
-    status_period: float = Field(1.0, gt=0, description="detect: status period [s]")
-    info_timeout: float = Field(2.0, gt=0, description="detect: timeout of the info query [s]")
-    late_after: float = Field(
-        0.01, gt=0, description="detect: a sample published later than this after its "
-        "stamp [s] counts as late")
-    lag_after: float = Field(
-        0.05, gt=0, description="detect: backlog [s] (latency above the lowest seen) that "
-        "raises the lagging flag")
-
-    robots: str = Field(
-        "*", description="detect: the robots to watch, a key expression on the robot id or a "
-        "comma-separated list, e.g. 'cell1-*' or 'arm0,arm1' (a '*' inside an id is Zenoh's "
-        "'$*')")
-    detector_id: str | None = Field(
-        None, description="detect: this detector's id in the monitor tokens; of the detectors "
-        "watching a robot the lowest id is active (default: <hostname>-<pid>)")
-    handover: float = Field(
-        0.1, ge=0, description="detect: a detector with a lower id that joins waits this long "
-        "[s] before it takes over from the active one")
-
-    # --- dashboard (serve, demo) ------------------------------------------------------------
-    host: str = Field("127.0.0.1", description="dashboard: address to bind (anything but "
-                      "loopback requires a token)")
-    port: int = Field(8000, ge=1, le=65535, description="dashboard: HTTP port")
-    viser_port: int = Field(8081, ge=1, le=65535, description="dashboard: port of the 3D view "
-                            "(Viser)")
-    token: str | None = Field(None, description="dashboard: token the control endpoints "
-                              "require (no default; needed when --host is not loopback)")
-
     @field_validator("prefix")
     @classmethod
     def _prefix_ok(cls, v: str) -> str:
@@ -116,39 +130,17 @@ class Settings(BaseSettings):
             raise ValueError(f"prefix must be a plain key expression, got {v!r}")
         return v
 
-    @field_validator("robot_id")
-    @classmethod
-    def _id_ok(cls, v: str) -> str:
-        if not v or any(c in v for c in "/*$?#"):
-            raise ValueError(f"robot id must be one key chunk (no / * $ ? #), got {v!r}")
-        return v
-
-    @field_validator("detector_id")
-    @classmethod
-    def _detector_id_ok(cls, v: str | None) -> str | None:
-        if v is not None and (not v or any(c in v for c in "/*$?#")):
-            raise ValueError(f"detector id must be one key chunk (no / * $ ? #), got {v!r}")
-        return v
-
-    @field_validator("robots")
-    @classmethod
-    def _robots_ok(cls, v: str) -> str:
-        from .lease import robot_patterns
-
-        robot_patterns(v)  # ConfigError (a ValueError) says what is wrong
-        return v
-
     # --- derived -----------------------------------------------------------------------------
     def listen_endpoints(self, service: str | None) -> list[str]:
         if self.zenoh_listen is not None:
-            return split_endpoints(self.zenoh_listen)
+            return list(self.zenoh_listen)
         if self.zenoh_mode == "peer" and service in SERVICE_PORTS:
             return [endpoint(SERVICE_PORTS[service], scheme=self.link_scheme)]
         return []
 
     def connect_endpoints(self, service: str | None) -> list[str]:
         if self.zenoh_connect is not None:
-            return split_endpoints(self.zenoh_connect)
+            return list(self.zenoh_connect)
         scheme = self.link_scheme
         if self.zenoh_mode == "peer":
             return [endpoint(p, scheme=scheme) for s, p in SERVICE_PORTS.items() if s != service]
@@ -164,74 +156,196 @@ class Settings(BaseSettings):
         if self.identity:
             return self.identity
         if service == "sim":
-            return f"robot-{self.robot_id}"
+            return f"robot-{getattr(self, 'robot_id', 'arm0')}"
         return {"detector": "detector", "dashboard": "dashboard"}.get(service or "", "reader")
 
-    def detector_config_dict(self) -> dict[str, Any]:
-        """`detector_config` parsed (a JSON object or a JSON file), {} when unset."""
-        import json
+    def to_env(self, fields: typing.Iterable[str] | None = None) -> dict[str, str]:
+        """`NULLGUARD_*` variables that give another process these settings (those set, by
+        default): the inverse of reading them."""
+        values = self.model_dump(mode="json")
+        env = {}
+        for name in self.model_fields_set if fields is None else fields:
+            v = values[name]
+            if v is None:
+                continue
+            if isinstance(v, list):
+                v = ",".join(v)
+            elif isinstance(v, dict):
+                v = from_json_text(v)
+            elif isinstance(v, bool):
+                v = str(v).lower()
+            env[f"NULLGUARD_{name.upper()}"] = str(v)
+        return env
 
-        text = (self.detector_config or "").strip()
-        if not text:
-            return {}
-        if not text.startswith("{"):
-            try:
-                text = Path(text).read_text(encoding="utf-8")
-            except OSError as exc:
-                raise ConfigError(f"detector_config: cannot read {text!r}: {exc}") from exc
+    @classmethod
+    def load(cls: type[S], **overrides: Any) -> S:
+        """Settings from the environment with `overrides`; ConfigError on invalid values."""
         try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"detector_config is not valid JSON: {exc}") from exc
-        if not isinstance(d, dict):
-            raise ConfigError("detector_config must be a JSON object of DetectorConfig fields")
-        return d
-
-    def locked_joint_tuple(self) -> tuple[str, ...]:
-        return tuple(split_endpoints(self.locked_joints))
+            return cls(**overrides)
+        except ValidationError as exc:
+            raise ConfigError(_explain(exc)) from exc
 
 
-def load(**overrides: Any) -> Settings:
-    """Settings from the environment with `overrides`; ConfigError on invalid values."""
-    try:
-        return Settings(**overrides)
-    except ValidationError as exc:
-        raise ConfigError(_explain(exc)) from exc
+S = TypeVar("S", bound=Settings)
 
 
-def _explain(exc: ValidationError) -> str:
-    parts = [f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']} (got {e.get('input')!r})"
+def from_json_text(obj: Any) -> str:
+    from pydantic_core import to_json
+
+    return to_json(obj).decode()
+
+
+class RobotSettings(Settings):
+    """A command that speaks for one robot (sim serve, play, record, ros2-bridge)."""
+
+    robot_id: str = Field("arm0", description="robot id: <prefix>/robot/<robot_id>/...")
+
+    @field_validator("robot_id")
+    @classmethod
+    def _id_ok(cls, v: str) -> str:
+        return _chunk("robot id", v)
+
+
+class ModelSettings(Settings):
+    """A command that builds a robot model from a preset or a URDF."""
+
+    robot: str | None = Field(None, description="robot preset (iiwa, panda) or URDF path "
+                              "(default iiwa)")
+    ee_frame: str | None = Field(None, description="end-effector frame (with a URDF path)")
+    locked_joints: Items = Field([], description="URDF joints to lock")
+
+
+class DetectorConfigSettings(Settings):
+    """A command that configures detectors."""
+
+    detector_config: _DetectorConfig = Field(
+        default_factory=DetectorConfig, description="DetectorConfig fields: a JSON object or "
+        "a JSON file, e.g. '{\"auto_reset_s\": 0.3}' (env also "
+        "NULLGUARD_DETECTOR_CONFIG__<FIELD>)")
+
+
+class SimSettings(RobotSettings, ModelSettings):
+    """`nullguard sim serve`."""
+
+    scenario: str | None = Field(None, description="scenario to play (default paper)")
+    rate: float = Field(1.0, gt=0, description="real-time factor (1.0 = real time)")
+    loop: bool = Field(True, description="restart the scenario when it ends")
+
+
+class DetectorSettings(ModelSettings, DetectorConfigSettings):
+    """`nullguard detect`."""
+
+    robot: str | None = Field(None, description="robot preset (iiwa, panda) or URDF path: the "
+                              "model of robots whose info query gets no answer")
+    status_period: float = Field(1.0, gt=0, description="status period [s]")
+    info_timeout: float = Field(2.0, gt=0, description="timeout of the info query [s]")
+    late_after: float = Field(
+        0.01, gt=0, description="a sample published later than this after its stamp [s] "
+        "counts as late")
+    lag_after: float = Field(
+        0.05, gt=0, description="backlog [s] (latency above the lowest seen) that raises the "
+        "lagging flag")
+    robots: Items = Field(
+        ["*"], description="the robots to watch: key expressions on the robot id, e.g. "
+        "'cell1-*' or 'arm0,arm1' (a '*' inside an id is Zenoh's '$*')")
+    detector_id: str | None = Field(
+        None, description="this detector's id in the monitor tokens; of the detectors "
+        "watching a robot the lowest id is active (default: <hostname>-<pid>)")
+    handover: float = Field(
+        0.1, ge=0, description="a detector with a lower id that joins waits this long [s] "
+        "before it takes over from the active one")
+
+    @field_validator("detector_id")
+    @classmethod
+    def _detector_id_ok(cls, v: str | None) -> str | None:
+        return v if v is None else _chunk("detector id", v)
+
+    @field_validator("robots")
+    @classmethod
+    def _robots_ok(cls, v: list[str]) -> list[str]:
+        from .lease import robot_patterns
+
+        robot_patterns(",".join(v))  # ConfigError (a ValueError) says what is wrong
+        return v
+
+
+class DashboardSettings(Settings):
+    """`nullguard serve`."""
+
+    host: str = Field("127.0.0.1", description="address to bind (anything but loopback "
+                      "requires a token)")
+    port: int = Field(8000, ge=1, le=65535, description="HTTP port")
+    viser_port: int = Field(8081, ge=1, le=65535, description="port of the 3D view (Viser)")
+    token: str | None = Field(None, description="token the control endpoints require (no "
+                              "default; needed when --host is not loopback)")
+
+
+#: the demo loops its scenario for a person watching: a collision alert releases itself 1 s
+#: after the index falls back, so every collision of every loop shows up (the library's and
+#: `nullguard detect`'s default stays latched until reset, as on an industrial arm)
+DEMO_DETECTOR_CONFIG = DetectorConfig(auto_reset_s=1.0)
+
+
+class DemoSettings(DashboardSettings, SimSettings, DetectorConfigSettings):
+    """`nullguard demo`: the dashboard's, the simulator's and the detector config; each
+    service listens on a port of its own (no --zenoh-listen)."""
+
+    NOT_FLAGS: ClassVar[frozenset[str]] = frozenset({"zenoh_listen"})
+    detector_config: _DetectorConfig = Field(
+        DEMO_DETECTOR_CONFIG, description="DetectorConfig fields of the demo's detector: a "
+        "JSON object or a JSON file (default: auto_reset_s 1.0, alerts release themselves)")
+
+
+def _explain(exc: ValidationError, where: str = "settings") -> str:
+    parts = [f"{'.'.join(map(str, e['loc'])) or where}: {e['msg']} (got {e.get('input')!r})"
              for e in exc.errors()]
     return "invalid settings: " + "; ".join(parts)
 
 
-def _flag(name: str) -> str:
+def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def add_arguments(parser: argparse.ArgumentParser, fields: tuple[str, ...] | None = None,
+def _is_list(annotation: Any) -> bool:
+    """list[...], Annotated[list[...], ...] or a union with one of them."""
+    origin = typing.get_origin(annotation)
+    if origin is list:
+        return True
+    if origin is Annotated:
+        return _is_list(typing.get_args(annotation)[0])
+    return origin is not None and any(_is_list(a) for a in typing.get_args(annotation))
+
+
+def _shown(value: Any) -> str:
+    return ",".join(value) if isinstance(value, list) else repr(value)
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls: type[Settings] = Settings,
                   **defaults: Any) -> None:
-    """Add one flag per settings field (all by default). Unset flags are left to env/defaults."""
-    group = parser.add_argument_group("settings (also NULLGUARD_<FIELD> env vars)")
-    for name, info in Settings.model_fields.items():
-        if fields is not None and name not in fields:
+    """Add one flag per field of `cls`. Unset flags are left to env/defaults."""
+    group = parser.add_argument_group("settings (also NULLGUARD_<FIELD> env vars; lists: "
+                                      "repeat the flag or separate by commas)")
+    for name, info in cls.model_fields.items():
+        if name in cls.NOT_FLAGS:
             continue
-        default = defaults.get(name, info.default)
-        help_ = f"{info.description} [default: {default!r}]"
+        default = defaults.get(name, info.get_default(call_default_factory=True))
+        help_ = f"{info.description} [default: {_shown(default)}]"
         if info.annotation is bool:
-            group.add_argument(_flag(name), dest=name, action=argparse.BooleanOptionalAction,
+            group.add_argument(flag(name), dest=name, action=argparse.BooleanOptionalAction,
                                default=argparse.SUPPRESS, help=help_)
+        elif _is_list(info.annotation):
+            group.add_argument(flag(name), dest=name, action="extend", type=split_list,
+                               default=argparse.SUPPRESS, metavar=name.upper(), help=help_)
         else:
-            group.add_argument(_flag(name), dest=name, default=argparse.SUPPRESS,
+            group.add_argument(flag(name), dest=name, default=argparse.SUPPRESS,
                                metavar=name.upper(), help=help_)
-    parser.set_defaults(_settings_defaults=defaults)
+    parser.set_defaults(_settings_cls=cls, _settings_defaults=defaults)
 
 
 def from_args(args: argparse.Namespace) -> Settings:
-    """Settings from env vars, the command's defaults, then the flags given on the line."""
-    import os
-
-    given = {k: v for k, v in vars(args).items() if k in Settings.model_fields}
+    """The command's settings from env vars, its defaults, then the flags given."""
+    cls: type[Settings] = getattr(args, "_settings_cls", Settings)
+    given = {k: v for k, v in vars(args).items() if k in cls.model_fields}
     cmd_defaults = {k: v for k, v in (getattr(args, "_settings_defaults", None) or {}).items()
                     if k not in given and f"NULLGUARD_{k.upper()}" not in os.environ}
-    return load(**cmd_defaults, **given)
+    return cls.load(**cmd_defaults, **given)

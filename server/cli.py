@@ -52,12 +52,41 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.register(sub)
+    for name, p in commands(parser).items():
+        p.set_defaults(_command=name)
     return parser
+
+
+def commands(parser: argparse.ArgumentParser, path: str = "nullguard"
+             ) -> dict[str, argparse.ArgumentParser]:
+    """'nullguard sim serve' → its parser, for every command (nested groups included)."""
+    out = {path: parser}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                out.update(commands(sub, f"{path} {name}"))
+    return out
+
+
+def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """Parse the command line; a flag the command does not take is an error that names the
+    commands which take it (each command has only its own settings)."""
+    args, extra = parser.parse_known_args(argv)
+    if not extra:
+        return args
+    every = commands(parser)
+    name = getattr(args, "_command", "nullguard")
+    flag = extra[0].partition("=")[0]
+    owners = [n for n, p in every.items() if n != name and flag in p._option_string_actions]
+    where = f"; it is a flag of {', '.join(owners)}" if owners else ""
+    every[name].error(f"{flag} is not a flag of {name}{where} (see {name} --help)"
+                      if flag.startswith("-") else f"unrecognized arguments: {' '.join(extra)}")
+    raise AssertionError("unreachable")  # argparse's error() exits
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse(parser, argv)
     logging.basicConfig(
         level=logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s: %(message)s")

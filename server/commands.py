@@ -33,35 +33,23 @@ from detector.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-#: settings each dashboard command accepts as flags
-DASHBOARD_FIELDS = ("host", "port", "viser_port", "token", "credentials", "identity",
-                    "zenoh_mode", "zenoh_connect",
-                    "zenoh_listen", "zenoh_config", "zenoh_multicast", "prefix")
-# no zenoh_listen: each demo service listens on a port of its own (plan_ports)
-DEMO_FIELDS = (*(f for f in DASHBOARD_FIELDS if f != "zenoh_listen"), "robot", "robot_id",
-               "scenario", "rate", "detector_config")
-# The demo loops its scenario for a person watching: a collision alert releases itself 1 s
-# after the index falls back, so every collision of every loop shows up (the library's and
-# `nullguard detect`'s default stays latched until reset, as on an industrial arm).
-DEMO_DETECTOR_CONFIG = '{"auto_reset_s": 1.0}'
-
 STOP_GRACE_S = 5.0
 START_TIMEOUT_S = 120.0  # until the dashboard answers (a loaded machine can take a minute)
 
 
 def register(subparsers: Any) -> None:
-    from detector.settings import add_arguments
+    from detector.settings import DashboardSettings, DemoSettings, add_arguments
 
     p = subparsers.add_parser("serve", help="live dashboard against an existing Zenoh network",
                               description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--no-3d", action="store_true", help="do not start the Viser 3D view")
-    add_arguments(p, DASHBOARD_FIELDS)
+    add_arguments(p, DashboardSettings)
     p.set_defaults(func=_serve)
 
     p = subparsers.add_parser("demo", help="simulator + detector + dashboard, one URL",
                               description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--no-3d", action="store_true", help="do not start the Viser 3D view")
-    add_arguments(p, DEMO_FIELDS)
+    add_arguments(p, DemoSettings)
     p.set_defaults(func=_demo)
 
 
@@ -158,20 +146,18 @@ def _plan_and_say(settings: Any, no_3d: bool) -> DemoPorts:
 
 
 def _base_env(settings: Any) -> dict[str, str]:
-    env = dict(os.environ)
-    for name in settings.model_fields_set:
-        value = getattr(settings, name)
-        if value is not None:
-            env[f"NULLGUARD_{name.upper()}"] = str(value)
+    """The children's environment: ours with the demo's settings (those given, and its
+    detector config, whose default is the demo's own)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_DETECTOR_CONFIG")}
+    env.update(settings.to_env({*settings.model_fields_set, "detector_config"}))
     env.setdefault("PYTHONUNBUFFERED", "1")
-    env.setdefault("NULLGUARD_DETECTOR_CONFIG", DEMO_DETECTOR_CONFIG)
     return env
 
 
 def _service_env(base: dict[str, str], settings: Any, ports: DemoPorts,
                  service: str) -> dict[str, str]:
     """One child's environment: the demo's settings plus this service's own endpoints."""
-    from detector.settings import endpoint, split_endpoints
+    from detector.settings import endpoint
 
     env = dict(base)
     scheme = "tls" if env.get("NULLGUARD_CREDENTIALS") else "tcp"
@@ -179,7 +165,7 @@ def _service_env(base: dict[str, str], settings: Any, ports: DemoPorts,
         env["NULLGUARD_ZENOH_LISTEN"] = endpoint(ports.zenoh[service], scheme=scheme)
         env["NULLGUARD_ZENOH_CONNECT"] = ",".join(
             [endpoint(p, scheme=scheme) for s, p in ports.zenoh.items() if s != service]
-            + split_endpoints(settings.zenoh_connect))
+            + (settings.zenoh_connect or []))
     if service == "dashboard":
         env["NULLGUARD_PORT"] = str(ports.http)
         if ports.viser is not None:

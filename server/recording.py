@@ -47,7 +47,7 @@ class Recordings:
     def start(self, robot_id: str) -> dict[str, Any]:
         from bridge.record import Recorder
         from detector.errors import ConfigError
-        from detector.settings import load
+        from detector.settings import RobotSettings
 
         with self._lock:
             if robot_id in self._running:
@@ -55,7 +55,7 @@ class Recordings:
             self.folder.mkdir(parents=True, exist_ok=True)
             name = f"{robot_id}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
             try:
-                settings = load(prefix=self.prefix, robot_id=robot_id)
+                settings = RobotSettings.load(prefix=self.prefix, robot_id=robot_id)
             except ConfigError as exc:
                 raise HTTPException(422, detail=str(exc)) from None
             rec = Recorder(settings, self.folder / name, None, session=self.session)

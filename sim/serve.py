@@ -27,14 +27,14 @@ import numpy as np
 from detector import wire
 from detector.errors import NullguardError, WireError
 from detector.resolve import info_for
-from detector.settings import Settings, add_arguments, from_args
+from detector.settings import SimSettings, add_arguments, from_args
 from detector.transport import Keys, Poller, alive, command_of, open_session, undeclare
 
 log = logging.getLogger("nullguard.sim.serve")
 
 
 
-def _scenario(settings: Settings):
+def _scenario(settings: SimSettings):
     from .scenario import load_scenario
 
     sc = load_scenario(settings.scenario or "paper")
@@ -45,10 +45,10 @@ def _scenario(settings: Settings):
             robot = {"name": Path(settings.robot).stem, "urdf": str(Path(settings.robot)
                                                                      .resolve()),
                      "ee_frame": settings.ee_frame,
-                     "locked_joints": list(settings.locked_joint_tuple())}
+                     "locked_joints": settings.locked_joints}
         else:
             robot = {"name": settings.robot, "ee_frame": settings.ee_frame,
-                     "locked_joints": list(settings.locked_joint_tuple())}
+                     "locked_joints": settings.locked_joints}
         sc = sc.with_changes(robot=robot)
     return sc
 
@@ -67,7 +67,7 @@ SIM_COMMANDS: dict[type, Any] = {
 class SimServer:
     """A LiveSim publishing on `<prefix>/robot/<robot_id>/...`; `run(stop)` blocks."""
 
-    def __init__(self, settings: Settings, seed: int = 0, error_percent: float | None = None):
+    def __init__(self, settings: SimSettings, seed: int = 0, error_percent: float | None = None):
         import zenoh
 
         from .live import LiveSim
@@ -204,5 +204,5 @@ def add_serve(sim_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--wait-detector", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a running detector before starting")
     p.add_argument("--max-steps", type=int, default=0, help="stop after this many steps")
-    add_arguments(p)
+    add_arguments(p, SimSettings)
     p.set_defaults(func=_serve)

@@ -30,7 +30,7 @@ from bridge.producer import RobotPublisher
 from bridge.record import Recorder
 from detector import RobotModel, wire
 from detector.service import DetectorService
-from detector.settings import load
+from detector.settings import DetectorSettings, RobotSettings
 from detector.transport import Keys, alive, explicit_config
 from server.testing import free_port
 
@@ -48,8 +48,8 @@ def drain(sub, cls, out) -> bool:
 def detector(tag: str):
     """(keys, running DetectorService, a session connected to it) under a fresh prefix."""
     port = free_port()
-    det = DetectorService(load(prefix=f"{tag}{port}", zenoh_listen=f"tcp/127.0.0.1:{port}",
-                               zenoh_connect="")).start()
+    det = DetectorService(DetectorSettings.load(
+        prefix=f"{tag}{port}", zenoh_listen=f"tcp/127.0.0.1:{port}", zenoh_connect="")).start()
     return Keys(f"{tag}{port}"), det, zenoh.open(explicit_config(
         connect=[f"tcp/127.0.0.1:{port}"]))
 
@@ -67,7 +67,7 @@ def test_record_play_detect_gives_the_live_alerts(tmp_path, paper_window, iiwa):
     keys, det, own = detector("rec")
     prefix = keys.prefix
     stop = threading.Event()
-    recorder = Recorder(load(prefix=prefix, robot_id="arm0"), out, bag, session=own)
+    recorder = Recorder(RobotSettings.load(prefix=prefix, robot_id="arm0"), out, bag, session=own)
     th = threading.Thread(target=recorder.run, args=(stop,), kwargs={"progress": False})
     th.start()
     robot = None
@@ -144,7 +144,7 @@ def test_record_play_detect_gives_the_live_alerts(tmp_path, paper_window, iiwa):
     sub_a = own2.declare_subscriber(keys2.alert("*"), zenoh.handlers.FifoChannel(1024))
     sub_i = own2.declare_subscriber(keys2.index("*"), zenoh.handlers.FifoChannel(8192))
     track = load_track(out, None)
-    player = Player(load(prefix=keys2.prefix), track, None, rate=2.0, session=own2)
+    player = Player(RobotSettings.load(prefix=keys2.prefix), track, None, rate=2.0, session=own2)
     alerts, index = [], []
     try:
         assert alive(own2, keys2.service("detector"), 5.0)

@@ -29,7 +29,7 @@ from detector.ros2 import (
     topic_key,
 )
 from detector.service import DetectorService
-from detector.settings import load
+from detector.settings import DetectorSettings, RobotSettings
 from detector.transport import Keys, alive, explicit_config
 from server.testing import free_port
 
@@ -130,10 +130,10 @@ def test_rosbags_joint_state_on_rmw_zenoh_key_is_detected_live(paper_window, iiw
     ros_port, det_port = free_port(), free_port()
     router = zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{ros_port}"], mode="router"))
     prefix = f"ros2test{det_port}"
-    det_settings = load(prefix=prefix, zenoh_listen=f"tcp/127.0.0.1:{det_port}",
-                        zenoh_connect="")
-    bridge_settings = load(prefix=prefix, zenoh_listen="",
-                           zenoh_connect=f"tcp/127.0.0.1:{det_port}")
+    det_settings = DetectorSettings.load(
+        prefix=prefix, zenoh_listen=f"tcp/127.0.0.1:{det_port}", zenoh_connect="")
+    bridge_settings = RobotSettings.load(prefix=prefix, zenoh_listen="",
+                                         zenoh_connect=f"tcp/127.0.0.1:{det_port}")
     service = DetectorService(det_settings).start()
     own = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{det_port}"]))
     keys = Keys(prefix)

@@ -131,14 +131,14 @@ def test_service_command_and_environment_are_accepted_by_the_cli(name, monkeypat
     assert env["NULLGUARD_ZENOH_MODE"] == "client"
     assert env["NULLGUARD_ZENOH_CONNECT"] == "tls/router:7447"
     assert env["NULLGUARD_CREDENTIALS"] == "/credentials"
-    fields = set(settings_mod.Settings.model_fields)
-    for key in env:
-        assert key.startswith("NULLGUARD_"), key
-        assert key[len("NULLGUARD_"):].lower() in fields, f"{name}: {key} is not a setting"
     argv = svc["command"]
     assert isinstance(argv, list) and all(isinstance(a, str) for a in argv)
     args = build_parser().parse_args(argv)  # argparse exits (SystemExit) on anything unknown
     assert callable(getattr(args, "func", None)), f"{name}: {argv} selects no command"
+    fields = set(args._settings_cls.model_fields)  # the settings of this service's command
+    for key in env:
+        assert key.startswith("NULLGUARD_"), key
+        assert key[len("NULLGUARD_"):].lower() in fields, f"{name}: {key} is not its setting"
     for key in [k for k in os.environ if k.startswith("NULLGUARD_")]:
         monkeypatch.delenv(key)
     for key, value in env.items():

@@ -13,7 +13,7 @@ from test_pipeline_support import Trajectory
 
 from detector import Detector, RobotModel, wire
 from detector.service import DetectorService
-from detector.settings import load
+from detector.settings import DetectorSettings
 from detector.transport import explicit_config
 
 
@@ -33,7 +33,7 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
                 for r, (_, tr) in robots.items()}
     session = zenoh.open(explicit_config())
     try:
-        svc = DetectorService(load(prefix="tb", info_timeout=0.2), session=session)
+        svc = DetectorService(DetectorSettings.load(prefix="tb", info_timeout=0.2), session=session)
         subs = {topic: session.declare_subscriber(f"tb/robot/*/{topic}",
                                                   zenoh.handlers.FifoChannel(100_000))
                 for topic in ("index", "alert")}
@@ -93,7 +93,7 @@ def test_a_restart_in_the_same_batch_ends_what_the_sample_before_started() -> No
     payloads = [tr.state(k, stamp0).to_json() for k in range(600)]
     session = zenoh.open(explicit_config())
     try:
-        svc = DetectorService(load(prefix="tr", info_timeout=0.2), session=session)
+        svc = DetectorService(DetectorSettings.load(prefix="tr", info_timeout=0.2), session=session)
         det = Detector(model, svc.config)  # offline: where the collision starts
         onset = next(k for k in range(600) if any(
             e.level == "collision" and e.edge == "start"

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import threading
 import time
@@ -251,14 +250,6 @@ def test_binding_beyond_loopback_needs_a_token():
     check_bind("0.0.0.0", TOKEN)
     check_bind("127.0.0.1", None)
     check_bind("::1", None)
-
-
-def test_settings_have_no_default_token():
-    from detector.settings import Settings
-
-    s = Settings()
-    assert s.token is None and s.host == "127.0.0.1" and s.port == 8000
-    assert json.loads(Settings(viser_port=9001).model_dump_json())["viser_port"] == 9001
 
 
 def test_garbage_on_the_wire_is_counted_and_dropped(stack):

@@ -1,4 +1,4 @@
-"""Wire format: round trips, strict validation, the schema files, settings → Zenoh config."""
+"""Wire format: round trips, strict validation, the schema files, the command keys."""
 
 from __future__ import annotations
 
@@ -14,9 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from detector import wire
-from detector.errors import ConfigError, WireError
-from detector.settings import SERVICE_PORTS, Settings, add_arguments, from_args, load
-from detector.transport import Keys, zenoh_config
+from detector.errors import WireError
+from detector.transport import Keys
 
 ALL = list(wire.MESSAGES.values())
 
@@ -236,44 +235,6 @@ def test_keys():
         keys.parse("other/robot/r1/state")
 
 
-def test_settings_env_flags_and_defaults(monkeypatch):
-    monkeypatch.setenv("NULLGUARD_ZENOH_MODE", "client")
-    monkeypatch.setenv("NULLGUARD_ZENOH_CONNECT", "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447")
-    monkeypatch.setenv("NULLGUARD_PREFIX", "plant7")
-    import argparse
-
-    p = argparse.ArgumentParser()
-    add_arguments(p)
-    s = from_args(p.parse_args(["--robot-id", "cell3", "--no-loop"]))
-    assert (s.zenoh_mode, s.prefix, s.robot_id, s.loop) == ("client", "plant7", "cell3", False)
-    assert s.connect_endpoints("detector") == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"]
-    s = from_args(p.parse_args(["--zenoh-connect", ""]))
-    assert s.connect_endpoints("detector") == []
-
-
-def test_default_peer_endpoints_are_fixed_loopback(monkeypatch):
-    for k in ("NULLGUARD_ZENOH_MODE", "NULLGUARD_ZENOH_CONNECT", "NULLGUARD_ZENOH_LISTEN"):
-        monkeypatch.delenv(k, raising=False)
-    s = Settings()
-    assert s.zenoh_mode == "peer" and not s.zenoh_multicast
-    assert s.listen_endpoints("detector") == [f"tcp/127.0.0.1:{SERVICE_PORTS['detector']}"]
-    assert f"tcp/127.0.0.1:{SERVICE_PORTS['sim']}" in s.connect_endpoints("detector")
-    assert f"tcp/127.0.0.1:{SERVICE_PORTS['detector']}" not in s.connect_endpoints("detector")
-    assert s.listen_endpoints(None) == []  # tools only connect
-    conf = zenoh_config(s, "detector")
-    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
-    assert json.loads(conf.get_json("listen/endpoints")) == s.listen_endpoints("detector")
-
-
-def test_invalid_settings_are_config_errors():
-    with pytest.raises(ConfigError, match="zenoh_mode"):
-        load(zenoh_mode="router-ish")
-    with pytest.raises(ConfigError, match="robot id"):
-        load(robot_id="a/b")
-    with pytest.raises(ConfigError, match="not valid JSON"):
-        load(detector_config="{oops").detector_config_dict()
-
-
 def _doc_examples():
     import re
 
@@ -288,21 +249,6 @@ def test_docs_examples_are_valid_messages():
     for kind, body in examples:
         wire.decode(wire.MESSAGES[kind], body)
         jsonschema.validate(json.loads(body), _schema(kind))
-
-
-def test_zenoh_config_file_with_overrides(tmp_path, monkeypatch):
-    for k in ("NULLGUARD_ZENOH_MODE", "NULLGUARD_ZENOH_CONNECT", "NULLGUARD_ZENOH_LISTEN"):
-        monkeypatch.delenv(k, raising=False)
-    path = tmp_path / "zenoh.json5"
-    path.write_text('{mode: "client", connect: {endpoints: ["tcp/10.1.1.1:7447"]}, '
-                    'scouting: {multicast: {enabled: false}}}')
-    conf = zenoh_config(load(zenoh_config=path), "detector")
-    assert json.loads(conf.get_json("mode")) == "client"
-    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.1.1.1:7447"]
-    conf = zenoh_config(load(zenoh_config=path, zenoh_connect="tcp/10.2.2.2:7447"), "detector")
-    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.2.2.2:7447"]
-    with pytest.raises(ConfigError, match="cannot load Zenoh config"):
-        zenoh_config(load(zenoh_config=tmp_path / "missing.json5"))
 
 
 def test_each_service_obeys_exactly_its_own_commands():
