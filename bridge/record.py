@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from detector import wire
+from detector import schema, wire
 from detector.errors import ConfigError, WireError
 from detector.ros2 import JOINT_STATE, encode_joint_state, message_definition, typestore
 from detector.settings import Settings
@@ -86,7 +86,7 @@ class Recorder:
             if kind is not None:
                 schema_id = self._schemas.get(kind, 0)
                 if not schema_id:
-                    data = (wire.SCHEMA_DIR / wire.schema_filename(kind)).read_bytes()
+                    data = (schema.SCHEMA_DIR / schema.schema_filename(kind)).read_bytes()
                     schema_id = self._writer.register_schema(
                         name=f"nullguard.{kind.replace('/', '_')}", encoding="jsonschema",
                         data=data)

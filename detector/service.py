@@ -654,7 +654,7 @@ class DetectorService:
                               f"lagging={status.lagging}")
 
 
-#: what each of the detector's commands (`wire.commands_of("detector")`) does
+#: what each of the detector's commands (`wire.COMMANDS` under detector/) does
 DETECTOR_COMMANDS: dict[type, Any] = {
     wire.Thresholds: DetectorService._set_thresholds,
     wire.Clear: DetectorService._clear,

@@ -1,39 +1,36 @@
 """Wire messages: one frozen `msgspec.Struct` per message, JSON through `msgspec.json`.
 
 Everything that crosses Zenoh is defined here and nowhere else. A field's type carries its
-constraints and units (`Annotated[..., Meta(...)]`); one `msgspec.json.Decoder` per message
-parses and validates in one call, one `msgspec.json.Encoder` writes, and the JSON Schema
-files in `detector/schemas/` are generated from the same classes (`msgspec.json.schema`,
-`python -m detector.wire`).
-
-Conventions (docs/wire.md is the public description): SI units ([s], [rad], [rad/s], [Nm],
-[N], [m]); stamps in seconds; vectors are JSON arrays of numbers in the joint order named by
-`name`; forces and wrenches world-aligned. Numbers are finite: JSON has no NaN / inf token
-and msgspec rejects numbers beyond float range when decoding; a message built in Python
-checks its floats once, in `__post_init__` (msgspec would write NaN as null). Unknown fields
-are ignored so that producers can add fields; `schema_version` may be omitted (the current
-version is assumed), a different version is rejected.
+constraints and units (`Annotated[..., Meta(...)]`); `detector.codec` decodes, validates
+(finite numbers, equal lengths, unique names: once, on decode and on construction, but for
+messages built under `trusted()`) and encodes them with `msgspec.json`; `detector.schema`
+generates the JSON Schema files from these classes. Conventions (docs/wire.md): SI units,
+stamps in seconds, vectors in the joint order named by `name`, forces world-aligned.
+Unknown fields are ignored so that producers can add fields; `schema_version` may be
+omitted (the current one is assumed), another one is rejected.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
-import math
-from collections.abc import Callable
-from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal, TypeVar
+from typing import Annotated, Any, Literal
 
 import msgspec
 from msgspec import Meta
 
+# the codec's names are the wire's (wire.decode, wire.encode, wire.trusted, ...)
+from .codec import (  # noqa: F401
+    _VERSION,
+    REASONS,
+    SCHEMA_VERSION,
+    Message,
+    Part,
+    convert,
+    decode,
+    encode,
+    trusted,
+)
 from .errors import WireError
-
-SCHEMA_VERSION = 2
-ENCODING = "application/json"
-
-#: why a message was rejected: WireError.reason is one of these
-REASONS = ("garbage", "json", "nonfinite", "length", "schema", "version")
 
 
 def _doc(text: str, **constraints: Any) -> Meta:
@@ -45,91 +42,8 @@ Names = Annotated[tuple[str, ...], Meta(extra_json_schema={"uniqueItems": True})
 Vec3 = Annotated[Vector, Meta(min_length=3, max_length=3)]
 
 
-class Part(msgspec.Struct, frozen=True, gc=False):
-    """Base of every struct on the wire: validated once, on decode and on construction."""
-
-    def __post_init__(self) -> None:
-        plan = _PLANS.get(type(self)) or _plan(type(self))
-        total = 0.0
-        for name, is_vector in plan:  # NaN / inf make the sum NaN / inf
-            v = getattr(self, name)
-            if v is not None:
-                total += sum(v) if is_vector else v
-        if total - total != 0.0:
-            _check_finite(self, plan)
-        if getattr(self, "schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
-            raise WireError(f"unsupported schema_version {self.schema_version} (this "
-                            f"nullguard speaks {SCHEMA_VERSION})", "version")
-        self._check()
-
-    def _check(self) -> None:
-        """Cross-field checks (equal lengths, unique names); raise WireError."""
-
-    def to_json(self) -> bytes:
-        return _ENCODER.encode(self)
-
-    @classmethod
-    def from_json(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
-        return decode(cls, payload)
-
-
-_VERSION = Annotated[int, Meta(ge=1, description=f"wire schema version, now {SCHEMA_VERSION}",
-                               extra_json_schema={"const": SCHEMA_VERSION})]
-
-
-class Message(Part, frozen=True, kw_only=True):
-    """A top-level message (its own key expression, its own schema file)."""
-
-    KIND: ClassVar[str] = ""
-    schema_version: _VERSION = SCHEMA_VERSION
-
-
-M = TypeVar("M", bound=Part)
-
-_PLANS: dict[type, tuple[tuple[str, bool], ...]] = {}
-
-
-def _plan(cls: type) -> tuple[tuple[str, bool], ...]:
-    """(field, is_vector) of the float and float-vector fields of `cls`."""
-    ins = msgspec.inspect
-    out = []
-    for f in ins.type_info(cls).fields:
-        t = f.type.type if isinstance(f.type, ins.Metadata) else f.type
-        if isinstance(t, ins.UnionType):  # X | None
-            t = next(x for x in t.types if not isinstance(x, ins.NoneType))
-        t = t.type if isinstance(t, ins.Metadata) else t
-        if isinstance(t, ins.FloatType):
-            out.append((f.name, False))
-        elif isinstance(t, ins.ListType | ins.VarTupleType) and isinstance(t.item_type,
-                                                                            ins.FloatType):
-            out.append((f.name, True))
-    _PLANS[cls] = plan = tuple(out)
-    return plan
-
-
-def _check_finite(msg: Part, plan: tuple[tuple[str, bool], ...]) -> None:
-    for name, is_vector in plan:
-        v = getattr(msg, name)
-        if v is not None and not all(map(math.isfinite, v if is_vector else (v,))):
-            raise WireError(f"{type(msg).__name__}.{name}: NaN / inf is not a valid number",
-                            "nonfinite")
-    # finite values whose sum overflowed: valid
-
-
-def _same_len(ref: str, n: int, **vectors: Any) -> None:
-    for k, v in vectors.items():
-        if v is not None and len(v) != n:
-            raise WireError(f"{k}: expected {n} values (one per entry of {ref}), got "
-                            f"{len(v)}", "length")
-
-
 def sha256_hex(text: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
-
-
-def _unique(field: str, names: Names) -> None:
-    if len(set(names)) != len(names):
-        raise WireError(f"{field}: names must be unique, got {list(names)}", "schema")
 
 
 # --------------------------------------------------------------------------------------------
@@ -152,11 +66,8 @@ class State(Sample, frozen=True):
     position: Annotated[Vector, _doc("joint positions q [rad]")]
     velocity: Annotated[Vector, _doc("joint velocities q̇ [rad/s]")]
     effort: Annotated[Vector, _doc("measured joint torques τ_m [Nm] (torque sensors)")]
-
-    def _check(self) -> None:
-        _same_len("name", len(self.name), position=self.position, velocity=self.velocity,
-                  effort=self.effort)
-        _unique("name", self.name)
+    SAME_LENGTH = ("name", "position", "velocity", "effort")
+    UNIQUE = "name"
 
 
 class Collision(Part, frozen=True):
@@ -181,9 +92,7 @@ class Truth(Sample, frozen=True):
                                 min_length=6, max_length=6)]
     F_c: Annotated[Vec3, _doc("collision force ON the robot [N], world frame (0 if none)")]
     collision: Annotated[Collision | None, _doc("active collision, or null")]
-
-    def _check(self) -> None:
-        _same_len("tau_ext", len(self.tau_ext), tau_e=self.tau_e, tau_c=self.tau_c)
+    SAME_LENGTH = ("tau_ext", "tau_e", "tau_c")
 
 
 Positive = Annotated[float, Meta(gt=0.0)]
@@ -234,9 +143,7 @@ class Index(Sample, frozen=True, kw_only=True):
     threshold: Annotated[Threshold, _doc("thresholds in force")]
     flags: Annotated[Flags, _doc("decision state")]
     latency: Annotated[Latency, _doc("detector timing")]
-
-    def _check(self) -> None:
-        _same_len("tau_ext", len(self.tau_ext), N=self.N)
+    SAME_LENGTH = ("tau_ext", "N")
 
 
 class Alert(Sample, frozen=True, kw_only=True):
@@ -279,17 +186,24 @@ class Status(Message, frozen=True, kw_only=True):
     ready: Annotated[bool, _doc("a detector (model) exists for this robot")] = True
     errors: Annotated[dict[str, Count], _doc(
         "invalid samples by reason (garbage, json, nonfinite, length, schema, version, "
-        "unknown_joints, stamp, model)")] = {}
+        "unknown_joints, stamp, model)")] = {}  # noqa: RUF012 (msgspec copies it)
     last_error: Annotated[str | None, _doc("last problem seen, human-readable")] = None
 
 
-class Info(Message, frozen=True, kw_only=True):
+class _Model(Message, frozen=True, kw_only=True):
+    """The robot model a message is about."""
+
+    robot: Annotated[str, _doc("robot model name (e.g. iiwa)")]
+    joint_names: Annotated[Names, _doc("joint names in model order (that of index vectors)")]
+    ee_frame: Annotated[str, _doc("end-effector frame name in the URDF")]
+    UNIQUE = "joint_names"
+
+
+class Info(_Model, frozen=True, kw_only=True):
     """Robot description, answered by the robot's (simulator's) queryable
     <prefix>/robot/<id>/info."""
 
     KIND = "info"
-    robot: Annotated[str, _doc("robot model name (e.g. iiwa)")]
-    joint_names: Annotated[Names, _doc("joint names in model order")]
     lower: Annotated[Vector, _doc("lower position limits [rad]")]
     upper: Annotated[Vector, _doc("upper position limits [rad]")]
     effort: Annotated[Vector, _doc("torque limits [Nm] (torque sensor range)")]
@@ -300,27 +214,21 @@ class Info(Message, frozen=True, kw_only=True):
     preset: Annotated[str | None, _doc(
         "the shipped preset (iiwa, panda) this URDF is, if any: a receiver may use its own "
         "copy, meshes included, when the hash matches")] = None
-    ee_frame: Annotated[str, _doc("end-effector frame name in the URDF")]
     locked_joints: Annotated[Names, _doc("URDF joints held fixed (e.g. fingers)")] = ()
     scenario: Annotated[str | None, _doc(
         "scenario being played (a simulator; null for a real robot)")] = None
+    SAME_LENGTH = ("joint_names", "lower", "upper", "effort")
 
     def _check(self) -> None:
-        _same_len("joint_names", len(self.joint_names), lower=self.lower, upper=self.upper,
-                  effort=self.effort)
-        _unique("joint_names", self.joint_names)
         if sha256_hex(self.urdf) != self.urdf_sha256:
             raise WireError("urdf_sha256 is not the SHA-256 of urdf", "schema")
 
 
-class DetectorInfo(Message, frozen=True, kw_only=True):
+class DetectorInfo(_Model, frozen=True, kw_only=True):
     """The detector's configuration for one robot, answered by the detector's queryable
-    <prefix>/robot/<id>/info/detector."""
+    <prefix>/robot/<id>/info/detector (robot: the model the detector uses)."""
 
     KIND = "detector_info"
-    robot: Annotated[str, _doc("robot model name the detector uses")]
-    joint_names: Annotated[Names, _doc("joint order of index vectors")]
-    ee_frame: Annotated[str, _doc("end-effector frame")]
     source: Annotated[Literal["info", "preset", "none"], _doc("where the model came from")]
     config: Annotated[dict[str, Any], _doc("detector configuration (DetectorConfig fields)")]
     threshold: Annotated[Threshold, _doc("thresholds in force")]
@@ -382,7 +290,7 @@ class Reset(Message, frozen=True, kw_only=True):
 class Thresholds(Threshold, frozen=True, kw_only=True):
     """Change the detector's thresholds for this robot (omitted fields are unchanged)."""
 
-    KIND: ClassVar[str] = "cmd/detector/thresholds"
+    KIND = "cmd/detector/thresholds"
     schema_version: _VERSION = SCHEMA_VERSION  # a Message, with Threshold's fields
 
 
@@ -414,71 +322,6 @@ COMMANDS: dict[str, type[Part]] = {
     k.removeprefix("cmd/"): c for k, c in MESSAGES.items() if k.startswith("cmd/")}
 
 
-def commands_of(service: str) -> dict[str, type[Part]]:
-    """verb → command class of the commands `service` ('sim', 'detector') obeys."""
-    return {k.partition("/")[2]: c for k, c in COMMANDS.items()
-            if k.partition("/")[0] == service}
-
-
-# --------------------------------------------------------------------------------------------
-# decoding and encoding
-
-_ENCODER = msgspec.json.Encoder()
-_DECODERS: dict[type, msgspec.json.Decoder] = {}
-_NONFINITE_TOKENS = (b"NaN", b"Infinity", b"-Infinity")
-
-
-def decode(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
-    """Parse and validate one `cls` message, or raise WireError (`.reason` in REASONS)."""
-    dec = _DECODERS.get(cls)
-    if dec is None:
-        dec = _DECODERS[cls] = msgspec.json.Decoder(cls)
-    try:
-        return dec.decode(payload)
-    except msgspec.ValidationError as exc:
-        cause = exc.__cause__
-        if isinstance(cause, WireError):  # raised by __post_init__
-            raise WireError(f"{_kind(cls)}: {exc}", cause.reason) from None
-        text = str(exc)
-        reason = "nonfinite" if text.startswith("Number out of range") else "schema"
-        raise WireError(f"{_kind(cls)}: {text}", reason) from None
-    except msgspec.DecodeError as exc:
-        raise WireError(f"{_kind(cls)}: {exc}", _malformed(payload, str(exc))) from None
-
-
-def _kind(cls: type) -> str:
-    return getattr(cls, "KIND", "") or cls.__name__
-
-
-def _malformed(payload: bytes | bytearray | memoryview | str, text: str) -> str:
-    """Reason of a DecodeError: not UTF-8 (garbage), a NaN / Infinity token, or bad JSON."""
-    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
-    try:
-        raw.decode("utf-8")
-    except UnicodeDecodeError:
-        return "garbage"
-    at = text.rpartition("(byte ")[2].rstrip(")")
-    if at.isdigit() and raw[int(at):].startswith(_NONFINITE_TOKENS):
-        return "nonfinite"
-    return "json"
-
-
-def encode(msg: Part) -> bytes:
-    """UTF-8 JSON of a message (its floats were checked finite when it was built)."""
-    return _ENCODER.encode(msg)
-
-
-def convert(obj: Any, cls: type[M]) -> M:
-    """The `cls` message from a decoded JSON object (e.g. the dashboard's dicts), or
-    WireError."""
-    try:
-        return msgspec.convert(obj, cls)
-    except msgspec.ValidationError as exc:
-        cause = exc.__cause__
-        raise WireError(f"{_kind(cls)}: {exc}", cause.reason if isinstance(
-            cause, WireError) else "schema") from None
-
-
 def decode_command(name: str, payload: bytes | str) -> Part:
     """The command `name` (`<service>/<verb>`, e.g. sim/inject), or WireError."""
     cls = COMMANDS.get(name)
@@ -491,85 +334,3 @@ def decode_obj(kind: str, payload: bytes | str) -> dict[str, Any]:
     """The validated message of `kind` (a key of MESSAGES) as plain JSON values, or
     WireError (for the dashboard, which forwards JSON to its page)."""
     return msgspec.to_builtins(decode(MESSAGES[kind], payload))
-
-
-# --------------------------------------------------------------------------------------------
-# JSON Schema files (generated from the same classes)
-
-SCHEMA_DIR = Path(__file__).with_name("schemas")
-
-
-def json_schema(cls: type[Message]) -> dict[str, Any]:
-    """JSON Schema (draft 2020-12) of a top-level message."""
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema",
-            "$id": f"nullguard/{schema_filename(cls.KIND)}", "title": f"nullguard {cls.KIND}",
-            **msgspec.json.schema(cls)}
-
-
-def schema_filename(kind: str) -> str:
-    return kind.replace("/", "_") + ".schema.json"
-
-
-def schema_texts() -> dict[str, str]:
-    """File name → content of every schema file (what `write_schemas` writes)."""
-    return {schema_filename(k): json.dumps(json_schema(c), indent=2, ensure_ascii=False) + "\n"
-            for k, c in MESSAGES.items()}
-
-
-def write_schemas(folder: Path = SCHEMA_DIR) -> list[Path]:
-    """Regenerate the schema files (removing stale ones): `python -m detector.wire`."""
-    folder.mkdir(parents=True, exist_ok=True)
-    texts = schema_texts()
-    for old in folder.glob("*.schema.json"):
-        if old.name not in texts:
-            old.unlink()
-    for name, text in texts.items():
-        (folder / name).write_text(text, encoding="utf-8")
-    return [folder / name for name in texts]
-
-
-_J = ("j1", "j2", "j3")
-_URDF = '<robot name="arm"><link name="base"/></robot>'
-_EXAMPLES: dict[type[Message], Callable[[], Message]] = {
-    State: lambda: State(1765650000.001, 1, _J, [0.0, 0.5, -0.2], [0.0, 0.1, 0.0],
-                         [0.1, -12.3, 4.0]),
-    Truth: lambda: Truth(1765650000.001, 1, [0.0, 1.0, 2.0], [0.0, 1.0, 1.5], [0.0, 0.0, 0.5],
-                         [0.0, 0.0, 50.0, 0.0, 0.0, 0.0], [0.0, 50.0, 0.0],
-                         Collision(2, "lbr_iiwa_link_3", [0.0, 0.1, 0.5], [0.0, 50.0, 0.0])),
-    Index: lambda: Index(stamp=1765650000.001, seq=1, tau_ext=[0.0, 1.0, 2.0],
-                         N=[0.0, 0.1, -0.1], s=[0.14], score=0.7,
-                         threshold=Threshold(score=5.0, rows=[0.15] * 3),
-                         flags=Flags(contact=False, collision=False, cond=12.0, null_dim=1),
-                         latency=Latency(8e-5, 4e-4)),
-    Alert: lambda: Alert(stamp=1765650006.012, seq=6012, level="collision", edge="start",
-                         rule="score", peak_score=9.3, link="lbr_iiwa_link_3"),
-    Status: lambda: Status(stamp=1765650010.0, samples=10000, invalid=2, dropped=0, late=0,
-                           out_of_order=0, duplicates=0, restarts=0, lagging=False,
-                           latency_p50_s=3e-4, latency_p99_s=9e-4, errors={"json": 2}),
-    Info: lambda: Info(robot="iiwa", joint_names=_J, lower=[-2.9, -2.0, -2.9],
-                       upper=[2.9, 2.0, 2.9], effort=[300.0] * 3, urdf=_URDF,
-                       urdf_sha256=sha256_hex(_URDF), ee_frame="lbr_iiwa_link_7"),
-    Event: lambda: Event(stamp=1765650010.2, kind="monitor_lost",
-                         reason="no detector holds this robot's monitor token"),
-    DetectorInfo: lambda: DetectorInfo(robot="iiwa", joint_names=_J, ee_frame="lbr_iiwa_link_7",
-                                       source="info", config={"dt": 0.001, "gain": 1000.0},
-                                       threshold=Threshold(score=5.0)),
-    Inject: lambda: Inject(link="lbr_iiwa_link_3", force=[50.0, 0.0, 0.0], duration=0.2),
-    Wrench: lambda: Wrench(wrench=[0.0, 0.0, 20.0, 0.0, 0.0, 0.0]),
-    ErrorLevel: lambda: ErrorLevel(percent=5.0),
-    Scenario: lambda: Scenario(name="paper"),
-    Pause: lambda: Pause(paused=True),
-    Reset: lambda: Reset(),
-    Thresholds: lambda: Thresholds(score=6.0),
-    Clear: lambda: Clear(),
-}
-
-
-def example(cls: type[Message]) -> Message:
-    """A small valid instance (docs, tests)."""
-    return _EXAMPLES[cls]()
-
-
-if __name__ == "__main__":
-    for p in write_schemas():
-        print(p)

@@ -53,7 +53,7 @@ def _scenario(settings: SimSettings):
     return sc
 
 
-#: what each of the simulator's commands (`wire.commands_of("sim")`) does to the LiveSim
+#: what each of the simulator's commands (`wire.COMMANDS` under sim/) does to the LiveSim
 SIM_COMMANDS: dict[type, Any] = {
     wire.Inject: lambda live, m: live.inject(m.link, m.point, m.force, m.duration, m.shape),
     wire.Wrench: lambda live, m: live.set_wrench(m.wrench),

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from detector import schema as wire_schema
 from detector import wire
 from detector.errors import WireError
 from detector.transport import Keys
@@ -22,7 +23,7 @@ ALL = list(wire.MESSAGES.values())
 
 @pytest.mark.parametrize("cls", ALL, ids=lambda c: c.KIND)
 def test_round_trip_is_exact(cls):
-    msg = wire.example(cls)
+    msg = wire_schema.example(cls)
     payload = wire.encode(msg)
     back = wire.decode(cls, payload)
     assert back == msg and wire.encode(back) == payload
@@ -30,31 +31,31 @@ def test_round_trip_is_exact(cls):
 
 
 def _schema(kind: str) -> dict:
-    return json.loads((wire.SCHEMA_DIR / wire.schema_filename(kind)).read_text())
+    return json.loads((wire_schema.SCHEMA_DIR / wire_schema.schema_filename(kind)).read_text())
 
 
 @pytest.mark.parametrize("cls", ALL, ids=lambda c: c.KIND)
 def test_examples_validate_against_schema_files(cls):
     schema = _schema(cls.KIND)
     jsonschema.Draft202012Validator.check_schema(schema)
-    jsonschema.validate(json.loads(wire.encode(wire.example(cls))), schema)
+    jsonschema.validate(json.loads(wire.encode(wire_schema.example(cls))), schema)
 
 
 def test_schema_files_are_current():
-    expected = wire.schema_texts()
-    on_disk = {p.name: p.read_text(encoding="utf-8") for p in wire.SCHEMA_DIR.glob("*.json")}
-    assert on_disk == expected, "run `python -m detector.wire` to regenerate detector/schemas"
+    expected = wire_schema.schema_texts()
+    on_disk = {p.name: p.read_text(encoding="utf-8") for p in wire_schema.SCHEMA_DIR.glob("*.json")}
+    assert on_disk == expected, "run `python -m detector.schema` to regenerate detector/schemas"
 
 
 def test_decoded_messages_are_frozen_with_plain_vectors():
-    msg = wire.decode(wire.State, wire.encode(wire.example(wire.State)))
+    msg = wire.decode(wire.State, wire.encode(wire_schema.example(wire.State)))
     assert type(msg.position) is list and all(type(x) is float for x in msg.position)
     with pytest.raises(AttributeError):
         msg.seq = 3  # frozen
 
 
 def _state(**changes):
-    obj = json.loads(wire.encode(wire.example(wire.State)))
+    obj = json.loads(wire.encode(wire_schema.example(wire.State)))
     obj.update(changes)
     return obj
 
@@ -109,7 +110,7 @@ def test_commands_need_no_version_and_ignore_unknown_fields():
 
 
 def test_index_carries_the_sequential_statistic_or_null():
-    index = wire.example(wire.Index)
+    index = wire_schema.example(wire.Index)
     assert json.loads(wire.encode(index))["sequential"] is None
     index = msgspec.structs.replace(index, sequential=3.5, threshold=wire.Threshold(
         score=5.0, sequential=8.0))
@@ -126,8 +127,8 @@ _FLOAT_FIELDS = [("Alert", "peak_score"), ("Latency", "e2e_s"), ("Index", "score
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_nan_and_inf_never_leave_as_null(cls, name, bad):
     """msgspec writes NaN as null: every message checks its floats when it is built."""
-    base = {"Alert": lambda: wire.example(wire.Alert), "Index": lambda: wire.example(wire.Index),
-            "State": lambda: wire.example(wire.State),
+    base = {"Alert": lambda: wire_schema.example(wire.Alert), "Index": lambda: wire_schema.example(wire.Index),
+            "State": lambda: wire_schema.example(wire.State),
             "Latency": lambda: wire.Latency(1e-5, 1e-4),
             "Flags": lambda: wire.Flags(contact=True, collision=False, cond=1.0),
             "Collision": lambda: wire.Collision(0, "l", [0.0] * 3, [1.0] * 3),
@@ -238,7 +239,7 @@ def test_keys():
 def _doc_examples():
     import re
 
-    text = (wire.SCHEMA_DIR.parents[1] / "docs" / "wire.md").read_text(encoding="utf-8")
+    text = (wire_schema.SCHEMA_DIR.parents[1] / "docs" / "wire.md").read_text(encoding="utf-8")
     return re.findall(r"<!-- message: (\S+) -->\s*```json\n(.*?)```", text, re.S)
 
 
@@ -254,7 +255,8 @@ def test_docs_examples_are_valid_messages():
 def test_each_service_obeys_exactly_its_own_commands():
     from sim.serve import SIM_COMMANDS
 
-    sim, detector = wire.commands_of("sim"), wire.commands_of("detector")
+    sim, detector = ({k.partition("/")[2]: c for k, c in wire.COMMANDS.items()
+                      if k.startswith(f"{service}/")} for service in ("sim", "detector"))
     assert set(SIM_COMMANDS) == set(sim.values())
     assert set(detector.values()) == {wire.Thresholds, wire.Clear}
     assert set(wire.COMMANDS.values()) == set(sim.values()) | set(detector.values())

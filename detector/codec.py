@@ -1,0 +1,157 @@
+"""The codec under `detector.wire`: the base struct of every wire message, with the one check
+of its values (finite numbers, equal lengths, unique names, the schema version) that runs on
+decode and on construction, and decoding / encoding through `msgspec.json` with the reason
+of every rejection. The messages themselves are in `detector.wire` (which re-exports these).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from typing import Annotated, Any, ClassVar, TypeVar
+
+import msgspec
+from msgspec import Meta
+
+from .errors import WireError
+
+SCHEMA_VERSION = 2
+
+#: why a message was rejected: WireError.reason is one of these
+REASONS = ("garbage", "json", "nonfinite", "length", "schema", "version")
+
+
+class Part(msgspec.Struct, frozen=True, gc=False):
+    """Base of every struct on the wire: validated once, on decode and on construction.
+    `SAME_LENGTH`: vector fields that must have as many entries as the first; `UNIQUE`: a
+    field of names that must differ."""
+
+    KIND: ClassVar[str] = ""  # a top-level message's kind (its topic or command)
+    SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
+    UNIQUE: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        if _LOCAL.__dict__.get("trusted"):
+            return
+        total = 0.0
+        for name in self.__struct_fields__:  # NaN / inf make the sum NaN / inf
+            v = getattr(self, name)
+            if type(v) is float:
+                total += v
+            elif type(v) is list:  # every list on the wire is one of numbers
+                total += sum(v)
+        if total - total != 0.0:  # (finite values whose sum overflowed are valid)
+            for name in self.__struct_fields__:
+                v = getattr(self, name)
+                if type(v) in (float, list) and not all(map(math.isfinite, v if type(
+                        v) is list else (v,))):
+                    raise WireError(f"{type(self).__name__}.{name}: NaN / inf is not a valid "
+                                    "number", "nonfinite")
+        if getattr(self, "schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
+            raise WireError(f"unsupported schema_version {self.schema_version} (this "
+                            f"nullguard speaks {SCHEMA_VERSION})", "version")
+        if self.SAME_LENGTH:
+            ref, *others = self.SAME_LENGTH
+            n = len(getattr(self, ref))
+            for k in others:
+                if len(getattr(self, k)) != n:
+                    raise WireError(f"{k}: expected {n} values (one per entry of {ref}), got "
+                                    f"{len(getattr(self, k))}", "length")
+        names = getattr(self, self.UNIQUE) if self.UNIQUE else ()
+        if len(set(names)) != len(names):
+            raise WireError(f"{self.UNIQUE}: names must be unique, got {list(names)}", "schema")
+        self._check()
+
+    def _check(self) -> None:
+        """Other cross-field checks; raise WireError."""
+
+    def to_json(self) -> bytes:
+        return _ENCODER.encode(self)
+
+    @classmethod
+    def from_json(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
+        return decode(cls, payload)
+
+
+_VERSION = Annotated[int, Meta(ge=1, description=f"wire schema version, now {SCHEMA_VERSION}",
+                               extra_json_schema={"const": SCHEMA_VERSION})]
+
+
+class Message(Part, frozen=True, kw_only=True):
+    """A top-level message (its own key expression, its own schema file)."""
+
+    schema_version: _VERSION = SCHEMA_VERSION
+
+
+M = TypeVar("M", bound=Part)
+_LOCAL = threading.local()
+
+
+def trusted(build: Callable[[], M]) -> M:
+    """`build()`, its messages built without `__post_init__`'s checks: only for values this
+    process computed and knows valid (the detector's index: Detector.step keeps its outputs
+    finite, its vectors one per joint). Decoded messages are always checked."""
+    _LOCAL.trusted = True
+    try:
+        return build()
+    finally:
+        _LOCAL.trusted = False
+
+
+
+_ENCODER = msgspec.json.Encoder()
+_DECODERS: dict[type, msgspec.json.Decoder] = {}
+_NONFINITE_TOKENS = (b"NaN", b"Infinity", b"-Infinity")
+
+
+def decode(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
+    """Parse and validate one `cls` message, or raise WireError (`.reason` in REASONS)."""
+    dec = _DECODERS.get(cls)
+    if dec is None:
+        dec = _DECODERS[cls] = msgspec.json.Decoder(cls)
+    try:
+        return dec.decode(payload)
+    except msgspec.ValidationError as exc:
+        raise _invalid(cls, exc) from None
+    except msgspec.DecodeError as exc:
+        raise WireError(f"{_kind(cls)}: {exc}", _malformed(payload, str(exc))) from None
+
+
+def convert(obj: Any, cls: type[M]) -> M:
+    """The `cls` message from a decoded JSON object (e.g. the dashboard's dicts), or
+    WireError."""
+    try:
+        return msgspec.convert(obj, cls)
+    except msgspec.ValidationError as exc:
+        raise _invalid(cls, exc) from None
+
+
+def _invalid(cls: type[Part], exc: msgspec.ValidationError) -> WireError:
+    cause, text = exc.__cause__, str(exc)
+    if isinstance(cause, WireError):  # raised by __post_init__
+        return WireError(f"{_kind(cls)}: {text}", cause.reason)
+    return WireError(f"{_kind(cls)}: {text}", "nonfinite" if text.startswith(
+        "Number out of range") else "schema")
+
+
+def _kind(cls: type[Part]) -> str:
+    return cls.KIND or cls.__name__
+
+
+def _malformed(payload: bytes | bytearray | memoryview | str, text: str) -> str:
+    """Reason of a DecodeError: not UTF-8 (garbage), a NaN / Infinity token, or bad JSON."""
+    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return "garbage"
+    at = text.rpartition("(byte ")[2].rstrip(")")
+    if at.isdigit() and raw[int(at):].startswith(_NONFINITE_TOKENS):
+        return "nonfinite"
+    return "json"
+
+
+def encode(msg: Part) -> bytes:
+    """UTF-8 JSON of a message (its floats were checked finite when it was built)."""
+    return _ENCODER.encode(msg)
