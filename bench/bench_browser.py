@@ -2,23 +2,25 @@
 state sample's stamp to the frame drawn on the page?
 
 `nullguard sim serve` (the paper scenario), `nullguard detect` and `nullguard serve` run as
-three processes on loopback (server.testing.LiveStack); headless Chromium (Debian's, driven
-by Playwright) opens the dashboard at 1280 × 800. For each variant the run measures, over
-`--seconds` after a warm-up:
+three processes on loopback (server.testing.LiveStack, started with the same priorities as
+`nullguard demo` gives them); headless Chromium (Debian's, driven by Playwright, the flags of
+tests/test_e2e_browser.py) opens the dashboard at 1280 × 800. For each variant the run
+measures, over `--seconds` after a warm-up:
 
-- the sim's late steps (steps that missed their 1 ms deadline) from its own counters,
+- the sim's late steps (steps that missed their 1 ms deadline) from its own counters
+  (reported every second),
 - the page's per-stage latency (sim → detector, detector → dashboard, dashboard decimation,
   dashboard → browser, browser draw; total = oldest sample of a frame → on screen) as the
   page measures and reports it (window.ngStats.latency; also in /api/stream/stats),
-- the server-side stage percentiles of /api/stream/stats,
-- CPU [% of one core] of each process group (sim, detector, dashboard, Chromium) from /proc,
-- `uptime`'s load average before and after: on a shared machine the figures are only
-  comparable between variants of one run.
+- CPU [% of one core] of each process (sim, detector, dashboard, and Chromium's browser, GPU,
+  renderer and utility processes) and of everything else on the machine (`others`, and
+  `others_niced` for niced work), from /proc,
+- `uptime`'s load average before and after.
 
 Variants: `none` (no browser), `full` (the page with the 3D view), `no3d` (the page with the
 3D view disabled on the page: `?no3d`), `nocharts` (3D view only: `?nocharts`).
 
-    python -m bench.bench_browser [--seconds 20] [--variants none,full,no3d] [--profile]
+    python -m bench.bench_browser [--seconds 30] [--variants none,full,no3d] [--repeat 3]
 
 `--profile` also records the dashboard process with py-spy (if installed) into
 `bench/results/bench_browser_dashboard.speedscope.json`.
@@ -27,8 +29,6 @@ Variants: `none` (no browser), `full` (the page with the 3D view), `no3d` (the p
 from __future__ import annotations
 
 import argparse
-import contextlib
-import json
 import os
 import shutil
 import subprocess
@@ -39,49 +39,17 @@ from typing import Any
 
 import httpx
 
-from bench.common import cpu_seconds, machine, save
+from bench.common import CpuWindow, descendants, machine, save
 from server.testing import LiveStack
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
-PAGE_QUERY = {"full": "?dpr=0.6", "no3d": "?no3d", "nocharts": "?dpr=0.6&nocharts"}
+PAGE_QUERY = {"full": "", "no3d": "?no3d", "nocharts": "?nocharts"}
 WARMUP_S = 8.0
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-def _children(pid: int) -> list[int]:
-    """Every descendant of `pid` (Linux /proc)."""
-    kids: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        kids.setdefault(ppid, []).append(int(d.name))
-    out, todo = [], [pid]
-    while todo:
-        for c in kids.get(todo.pop(), []):
-            out.append(c)
-            todo.append(c)
-    return out
-
-
-def _cpu(pids: list[int]) -> float:
-    total = 0.0
-    for pid in pids:
-        with contextlib.suppress(OSError, IndexError, ValueError):  # exited
-            total += cpu_seconds(pid)
-    return total
-
-
-def _groups(stack: LiveStack) -> dict[str, list[int]]:
-    groups = {name: [p.pid] for name, p in stack.procs.items()}
-    mine = set(_children(os.getpid())) - {pid for g in groups.values() for pid in g}
-    groups["browser"] = [pid for pid in mine if "chrom" in _cmd(pid)]
-    return groups
+STAGES = ("sim_to_detector", "detector_to_dashboard", "dashboard_hold", "dashboard_to_browser",
+          "browser_draw", "total")
 
 
 def _cmd(pid: int) -> str:
@@ -91,33 +59,57 @@ def _cmd(pid: int) -> str:
         return ""
 
 
+def chromium_kind(cmdline: str) -> str:
+    """'browser', 'gpu', 'renderer', 'utility', 'zygote' ... from a Chromium command line."""
+    for arg in cmdline.split():
+        if arg.startswith("--type="):
+            kind = arg[len("--type="):]
+            return "gpu" if kind == "gpu-process" else kind
+    return "browser"
+
+
+def process_groups(stack: LiveStack, root: int | None = None) -> dict[str, list[int]]:
+    """The stack's services, and every Chromium process under `root` (default: this one)
+    by kind ('chromium:renderer', ...)."""
+    groups = {name: [p.pid] for name, p in stack.procs.items()}
+    ours = {pid for g in groups.values() for pid in g}
+    for pid in descendants(os.getpid() if root is None else root):
+        cmd = _cmd(pid)
+        if pid not in ours and "chrom" in cmd.split(" ", 1)[0]:
+            groups.setdefault(f"chromium:{chromium_kind(cmd)}", []).append(pid)
+    return groups
+
+
 def _uptime() -> str:
     return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
 
 
+def late_steps(before: tuple[int, int], after: tuple[int, int]) -> dict[str, Any]:
+    steps, late = after[0] - before[0], after[1] - before[1]
+    return {"steps": steps, "late": late, "late_percent": round(100 * late / max(steps, 1), 2)}
+
+
 def measure(stack: LiveStack, seconds: float, page: Any = None) -> dict[str, Any]:
     """One measurement window on a running stack (and page, if any)."""
-    groups = _groups(stack)
-    cpu0 = {g: _cpu(p) for g, p in groups.items()}
+    groups = process_groups(stack)
     steps0 = stack.sim_steps()
-    t0 = time.monotonic()
+    cpu = CpuWindow(groups)
     time.sleep(seconds)
-    wall = time.monotonic() - t0
-    cpu = {g: round(100 * (_cpu(p) - cpu0[g]) / wall, 1) for g, p in groups.items()}
-    out: dict[str, Any] = {"cpu_percent_of_one_core": cpu,
+    out: dict[str, Any] = {"cpu": cpu.stop(), "sim": late_steps(steps0, stack.sim_steps()),
                            "stream_stats": httpx.get(f"{stack.url}/api/stream/stats").json()}
+    out["cpu"]["pids"] = {g: p for g, p in groups.items()}
     if page is not None:
         out["page"] = page.evaluate("window.ngStats.latency")
         out["page_frames"] = page.evaluate("window.ngStats.frames")
-    out["sim_steps_before"] = list(steps0)
+        out["page_renders"] = page.evaluate("window.ngStats.renders")
     return out
 
 
 def run_variant(variant: str, seconds: float, tmp: Path, profile: bool) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
-    (tmp / variant).mkdir()
-    with LiveStack(tmp / variant, "paper") as stack:
+    tmp.mkdir(parents=True)
+    with LiveStack(tmp, "paper") as stack:
         result: dict[str, Any] = {"variant": variant, "uptime_before": _uptime()}
         spy = None
         with sync_playwright() as pw:
@@ -140,26 +132,47 @@ def run_variant(variant: str, seconds: float, tmp: Path, profile: bool) -> dict[
                 spy.wait(timeout=60)
             if browser is not None:
                 browser.close()
-        stack.stop("sim")  # its final counters
-        steps = stack.sim_steps()
-    before = result.pop("sim_steps_before")
-    d_steps, d_late = steps[0] - before[0], steps[1] - before[1]
-    result["sim"] = {"steps": d_steps, "late": d_late,
-                     "late_percent": round(100 * d_late / max(d_steps, 1), 2),
-                     "note": "from the sim's 10 s reports: the window is rounded to them"}
     result["uptime_after"] = _uptime()
     return result
 
 
+def summary(res: dict[str, Any]) -> str:
+    """One variant's figures as a few lines of text."""
+    cpu = res["cpu"]
+    lines = [f"[{res['variant']}] {res['uptime_before'].split('load average:')[-1].strip()}"
+             f" -> {res['uptime_after'].split('load average:')[-1].strip()} (load)",
+             f"  sim: {res['sim']['steps']} steps, late {res['sim']['late']} "
+             f"({res['sim']['late_percent']} %)",
+             "  cpu % of a core: " + ", ".join(f"{g} {v}" for g, v in cpu["groups"].items())
+             + f"; others {cpu['others']} (niced {cpu['others_niced']})"]
+    page = res.get("page")
+    if page:
+        lines.append("  p50 / p99 [ms]: " + ", ".join(
+            f"{s} {page[s]['p50_ms']} / {page[s]['p99_ms']}" for s in STAGES if s in page))
+        lines.append(f"  frames {res['page_frames']}, renders {res['page_renders']}, "
+                     f"frame gap p99 {page.get('frame_interval', {}).get('p99_ms')} ms, "
+                     f"render script p99 {page.get('render_script', {}).get('p99_ms')} ms")
+    else:
+        lat = next(iter(res["stream_stats"]["latency"].values()), {})
+        lines.append("  server p50 / p99 [ms]: " + ", ".join(
+            f"{s} {v['p50_ms']} / {v['p99_ms']}" for s, v in lat.items()))
+    return "\n".join(lines)
+
+
 def run(quick: bool = False, seconds: float | None = None,
         variants: tuple[str, ...] = ("none", "full", "no3d"),
-        profile: bool = False) -> dict[str, Any]:
+        profile: bool = False, repeat: int = 1) -> dict[str, Any]:
     if not os.access(CHROMIUM, os.X_OK):
         raise RuntimeError(f"{CHROMIUM} is needed (scripts/install.sh installs it as root)")
     seconds = seconds or (12.0 if quick else 30.0)
+    runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="nullguard-bench-browser-") as tmp:
-        return {"machine": machine(), "seconds": seconds,
-                "variants": {v: run_variant(v, seconds, Path(tmp), profile) for v in variants}}
+        for r in range(repeat):
+            for v in variants:
+                res = run_variant(v, seconds, Path(tmp) / f"{v}{r}", profile)
+                print(summary(res), flush=True)
+                runs.append(res)
+    return {"machine": machine(), "seconds": seconds, "runs": runs}
 
 
 def main() -> None:
@@ -167,12 +180,14 @@ def main() -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=30.0, help="measured window per variant")
     p.add_argument("--variants", default="none,full,no3d")
+    p.add_argument("--repeat", type=int, default=1, help="run every variant this many times")
     p.add_argument("--profile", action="store_true", help="py-spy the dashboard (full)")
     p.add_argument("--out", type=Path, default=RESULTS / "bench_browser.json")
     a = p.parse_args()
-    result = run(seconds=a.seconds, variants=tuple(a.variants.split(",")), profile=a.profile)
+    result = run(seconds=a.seconds, variants=tuple(a.variants.split(",")), profile=a.profile,
+                 repeat=a.repeat)
     save(result, a.out)
-    print(json.dumps(result, indent=1))
+    print(f"saved {a.out}")
 
 
 if __name__ == "__main__":

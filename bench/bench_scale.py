@@ -434,7 +434,7 @@ def fleet(endpoint: str, robots: int, viewers: int, seconds: float, log) -> dict
                 return False
             return sum(r["monitored_by"] is not None and r["score"] is not None
                        for r in body["robots"]) == robots
-        _wait(seen, 60, "every robot in the fleet view")
+        _wait(seen, 180, "every robot in the fleet view")
         time.sleep(1.0)
         res: dict[str, Any] = {"robots": robots, "viewers": viewers, "seconds": seconds}
 

@@ -43,6 +43,91 @@ def cpu_seconds(pid: int | None = None) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def proc_stat(pid: int) -> tuple[float, float, int] | None:
+    """(CPU time, user time [s], nice) of process `pid`, None once it is gone (Linux)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    tck = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / tck, int(fields[11]) / tck, int(fields[16])
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live descendant of `pid` (Linux /proc)."""
+    kids: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        kids.setdefault(ppid, []).append(int(d.name))
+    out, todo = [], [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _machine_busy() -> tuple[float, float]:
+    """(busy, user time of niced processes) CPU seconds of the whole machine since boot."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    user, nice, system, _idle, _iowait, irq, softirq, steal = fields
+    tck = os.sysconf("SC_CLK_TCK")
+    return (user + nice + system + irq + softirq + steal) / tck, nice / tck
+
+
+class CpuWindow:
+    """CPU used over a window by named groups of our processes and by everything else.
+
+        w = CpuWindow({"sim": [pid], "browser": pids})   # starts the window
+        ...
+        w.stop()  # {"groups": {"sim": 34.1, ...}, "others": 12.0, "others_niced": 80.5, ...}
+
+    Figures are % of one core. `others` is the machine's busy time (/proc/stat) minus our
+    groups' and this process's, less the user time of niced processes that are not ours
+    (`others_niced`: at nice > 0 they yield to normal-priority work, so they disturb the
+    measured stack much less; their system time is counted in `others`). A process that
+    exits inside the window loses its share (it moves to `others`)."""
+
+    def __init__(self, groups: dict[str, list[int]]) -> None:
+        self.groups = {g: list(p) for g, p in groups.items()}
+        self._t0 = time.monotonic()
+        self._mine0 = cpu_seconds()
+        self._busy0 = _machine_busy()
+        self._cpu0 = {pid: proc_stat(pid) for pids in self.groups.values() for pid in pids}
+
+    def stop(self) -> dict[str, Any]:
+        wall = time.monotonic() - self._t0
+        busy, niced = (b - a for a, b in zip(self._busy0, _machine_busy(), strict=True))
+        ours = ours_niced = 0.0
+        groups: dict[str, float] = {}
+        per_pid: dict[int, float] = {}
+        for g, pids in self.groups.items():
+            total = 0.0
+            for pid in pids:
+                a, b = self._cpu0.get(pid), proc_stat(pid)
+                if a is None or b is None:
+                    continue
+                used = b[0] - a[0]
+                per_pid[pid] = round(100 * used / wall, 1)
+                total += used
+                if b[2] > 0:
+                    ours_niced += b[1] - a[1]
+            groups[g] = round(100 * total / wall, 1)
+            ours += total
+        ours += cpu_seconds() - self._mine0
+        others_niced = max(niced - ours_niced, 0.0)
+        others = max(busy - ours - others_niced, 0.0)
+        return {"seconds": round(wall, 2), "groups": groups, "per_pid": per_pid,
+                "others": round(100 * others / wall, 1),
+                "others_niced": round(100 * others_niced / wall, 1),
+                "machine_busy": round(100 * busy / wall, 1), "cpus": os.cpu_count()}
+
+
 def machine() -> dict[str, Any]:
     """What the figures were measured on."""
     info: dict[str, Any] = {"python": platform.python_version(), "cpus": os.cpu_count(),

@@ -203,12 +203,14 @@ class Poller:
 
     def __init__(self, idle_s: float = 0.01, drain_max: int = 64, name: str = "poller"):
         self.idle_s, self.drain_max, self.name = idle_s, drain_max, name
-        self._sources: list[tuple[Any, Callable[[Any], None]]] = []
+        self._sources: list[tuple[Any, Callable[[Any], None], bool]] = []
         self._jobs: list[list[Any]] = []  # [period_s, next_due, fn]
         self.errors = 0
 
-    def on(self, handler: Any, fn: Callable[[Any], None]) -> Poller:
-        self._sources.append((handler, fn))
+    def on(self, handler: Any, fn: Callable[[Any], None], batch: bool = False) -> Poller:
+        """Call `fn(item)` per item of `handler`; with `batch`, `fn(items)` once per turn
+        with the (up to `drain_max`) items taken, oldest first."""
+        self._sources.append((handler, fn, batch))
         return self
 
     def every(self, period_s: float, fn: Callable[[], None]) -> Poller:
@@ -218,7 +220,8 @@ class Poller:
     def poll(self) -> bool | None:
         """One turn: True if anything was handled, None once a handler is undeclared."""
         busy = False
-        for handler, fn in self._sources:
+        for handler, fn, batch in self._sources:
+            items = []
             for _ in range(self.drain_max):
                 try:
                     item = handler.try_recv()
@@ -227,7 +230,12 @@ class Poller:
                 if item is None:
                     break
                 busy = True
-                self._call(fn, item)
+                if batch:
+                    items.append(item)
+                else:
+                    self._call(fn, item)
+            if items:
+                self._call(fn, items)
         now = time.monotonic()
         for job in self._jobs:
             if now >= job[1]:

@@ -49,7 +49,9 @@ class TraceRing:
     def __init__(self, width: int, capacity: int = DEFAULT_CAPACITY) -> None:
         self.width = width
         self.capacity = capacity
-        self._data = np.full((capacity, width), np.nan)
+        # np.empty: pages are mapped on first write, so a robot's rings cost memory and time
+        # as they fill, not when it appears; readers only ever see rows that were written
+        self._data = np.empty((capacity, width))
         self.count = 0  # rows ever written
 
     def append(self, row: np.ndarray | list[float]) -> None:
@@ -129,6 +131,35 @@ def _num(value: Any) -> float:
     return float(value) if isinstance(value, (int, float)) else float("nan")
 
 
+def _shape(msg: Any) -> tuple[int, int]:
+    return len(msg.tau_ext), len(msg.s)
+
+
+def index_rows(lay: IndexLayout, msgs: list[Any], received: float) -> np.ndarray:
+    """(R, lay.width) ring rows of R index samples of one shape (column-wise: one list
+    comprehension per column, NumPy copies each in C); None becomes NaN."""
+    nan = math.nan
+    rows = np.empty((len(msgs), lay.width))
+    thr = [m.threshold for m in msgs]
+    flags = [m.flags for m in msgs]
+    col = lay.col
+    rows[:, col("stamp")] = [m.stamp for m in msgs]
+    rows[:, col("score")] = [m.score for m in msgs]
+    rows[:, col("threshold")] = [nan if t.score is None else t.score for t in thr]
+    rows[:, col("cond")] = [nan if f.cond is None else f.cond for f in flags]
+    rows[:, col("null_dim")] = [f.null_dim for f in flags]
+    rows[:, col("contact")] = [f.contact for f in flags]
+    rows[:, col("collision")] = [f.collision for f in flags]
+    rows[:, col("sequential")] = [nan if m.sequential is None else m.sequential for m in msgs]
+    rows[:, col("latency_e2e_s")] = [m.latency.e2e_s for m in msgs]
+    rows[:, col("received")] = received
+    rows[:, lay.vector("tau_ext")] = [m.tau_ext for m in msgs]
+    rows[:, lay.vector("N")] = [m.N for m in msgs]
+    if lay.k:
+        rows[:, lay.vector("s")] = [m.s for m in msgs]
+    return rows
+
+
 def bin_rows(t: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: float, end: float,
              points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Min / max of (T, C) `lo` / `hi` in `points` equal bins of [start, end] by stamp `t`.
@@ -167,7 +198,9 @@ class RobotFeed:
     _raw: dict[str, bytes] = field(default_factory=dict)
     _parsed: dict[str, dict[str, Any] | None] = field(default_factory=dict)
     decode_errors: int = 0
-    last_index: dict[str, Any] | None = None
+    _last: Any = None  # newest index sample (an IndexView), as a dict on demand (`last_index`)
+    _last_dict: dict[str, Any] | None = None
+    _thr: Any = None  # thresholds of the newest index sample (wire struct)
     status: dict[str, Any] | None = None
     info: dict[str, Any] | None = None
     detector_info: dict[str, Any] | None = None
@@ -185,24 +218,27 @@ class RobotFeed:
     last_seen: float = 0.0  # time.monotonic() of the newest sample
     seen_at: dict[str, float] = field(default_factory=dict)  # kind → monotonic of its newest
 
-    def _touch(self, kind: str) -> None:
-        self.received[kind] = self.received.get(kind, 0) + 1
+    def _touch(self, kind: str, count: int = 1) -> None:
+        self.received[kind] = self.received.get(kind, 0) + count
         self.last_seen = self.seen_at[kind] = time.monotonic()
 
-    def on_raw(self, kind: str, payload: bytes) -> None:
-        """Keep the newest payload of a lazily parsed topic ('state', 'truth'); truth's
-        collision field is read at once (a plain parse, ~µs) to keep the collision windows."""
-        collision: Any = False
+    def on_raw(self, kind: str, *payloads: bytes, count: int | None = None) -> None:
+        """Samples of a lazily parsed topic ('state', 'truth'), oldest first: the newest
+        payload is kept (parsed when read), `count` (default: the payloads given) samples
+        are counted; truth's collision field is read from each (a plain parse, ~µs) to keep
+        the collision windows."""
+        seen: list[tuple[float, Any]] = []
         if kind == "truth":
-            try:
-                msg = _TRUTH_PEEK.decode(payload)
-                stamp, collision = float(msg["stamp"]), msg.get("collision")
-            except (msgspec.DecodeError, KeyError, TypeError, ValueError):
-                collision = False
+            for payload in payloads:
+                try:
+                    msg = _TRUTH_PEEK.decode(payload)
+                    seen.append((float(msg["stamp"]), msg.get("collision")))
+                except (msgspec.DecodeError, KeyError, TypeError, ValueError):
+                    continue
         with self.lock:
-            self._raw[kind] = payload
-            self._touch(kind)
-            if collision is not False:
+            self._raw[kind] = payloads[-1]
+            self._touch(kind, len(payloads) if count is None else count)
+            for stamp, collision in seen:
                 self._track_truth(stamp, collision)
 
     def _track_truth(self, stamp: float, col: dict[str, Any] | None) -> None:
@@ -246,37 +282,54 @@ class RobotFeed:
         state = self.latest("state")
         return list(state["name"]) if state else []
 
-    def on_index(self, msg: dict[str, Any], received: float | None = None) -> None:
-        """One index message into the ring (1 kHz per robot: one row built as a list, which
-        NumPy converts on assignment; a row of the wrong length raises ValueError).
-        `received`: wall-clock time the dashboard took it off Zenoh [s] (default: now)."""
-        tau, N, s = msg.get("tau_ext") or [], msg.get("N") or [], msg.get("s") or []
-        flags = msg.get("flags") or {}
-        thr = msg.get("threshold") or {}
-        n, k = len(tau), len(s)
-        if len(N) != n:
-            raise ValueError(f"index: {len(N)} values of N for {n} of tau_ext")
-        stamp = _num(msg.get("stamp"))
-        row = [stamp, _num(msg.get("score")), _num(thr.get("score")),
-               _num(flags.get("cond")), _num(flags.get("null_dim")),
-               float(bool(flags.get("contact"))), float(bool(flags.get("collision"))),
-               _num(msg.get("sequential")), _num((msg.get("latency") or {}).get("e2e_s")),
-               time.time() if received is None else received, *tau, *N, *s]
+    @property
+    def last_index(self) -> dict[str, Any] | None:
+        """The newest index sample as plain JSON values (caller holds the lock)."""
+        if self._last_dict is None and self._last is not None:
+            self._last_dict = msgspec.to_builtins(self._last)
+        return self._last_dict
+
+    def on_index(self, msg: dict[str, Any] | Any, received: float | None = None) -> None:
+        """One index sample: a `wire.Index` / `server.ingest.IndexView`, or its dict (then
+        validated as `wire.Index`: ValueError if it is not a valid index message)."""
+        if isinstance(msg, dict):
+            msg = msgspec.convert(msg, wire.Index)
+        self.on_indexes([msg], received)
+
+    def on_indexes(self, msgs: list[Any], received: float | None = None) -> None:
+        """Validated index samples (`wire.Index` or `server.ingest.IndexView`: the hub's
+        fast decode, oldest first) into the ring in one go.
+        `received`: wall-clock time the dashboard took them off Zenoh [s] (default: now)."""
+        if not msgs:
+            return
+        received = time.time() if received is None else received
         with self.lock:
-            if self.layout is None or (self.layout.n, self.layout.k) != (n, k):
-                self.layout = IndexLayout(n, k)
-                self.index = TraceRing(self.layout.width, self.capacity)
-                self.history = TraceRing(2 * self.layout.width,
-                                         int(HISTORY_S / BUCKET_S))
-                self._folded = 0
-            assert self.index is not None
-            self.index.append(row)
-            if not self.thresholds or self.thresholds[-1][1] != thr:
-                self.thresholds.append((stamp, thr))
-            self.last_index = msg
-            self._touch("index")
-            if self.index.count - self._folded >= min(FOLD_EVERY, self.capacity // 2):
+            start = 0
+            for i in range(1, len(msgs) + 1):  # runs of one shape (a new arm: a new layout)
+                if i == len(msgs) or _shape(msgs[i]) != _shape(msgs[start]):
+                    self._append_run(msgs[start:i], received)
+                    start = i
+            self._last, self._last_dict = msgs[-1], None
+            self._touch("index", len(msgs))
+
+    def _append_run(self, msgs: list[Any], received: float) -> None:
+        n, k = _shape(msgs[0])
+        if self.layout is None or (self.layout.n, self.layout.k) != (n, k):
+            self.layout = IndexLayout(n, k)
+            self.index = TraceRing(self.layout.width, self.capacity)
+            self.history = TraceRing(2 * self.layout.width, int(HISTORY_S / BUCKET_S))
+            self._folded = 0
+        assert self.index is not None
+        # at most half the ring between folds, so that no row leaves it before it is folded
+        step = max(self.capacity // 2, 1)
+        for i in range(0, len(msgs), step):
+            self.index.extend(index_rows(self.layout, msgs[i:i + step], received))
+            if self.index.count - self._folded >= min(FOLD_EVERY, step):
                 self._fold(final=False)
+        for m in msgs:  # struct comparison: cheap while the thresholds stay the same
+            if m.threshold != self._thr:
+                self._thr = m.threshold
+                self.thresholds.append((m.stamp, msgspec.to_builtins(m.threshold)))
 
     def _fold(self, final: bool) -> None:
         """Fold full-rate rows into complete history buckets (the newest, still filling

@@ -4,6 +4,12 @@ Samples arrive in channel handlers; one ingest thread of ours drains them in bat
 JSON and copies into the robot's `RobotFeed` under its lock. It never calls Zenoh and never
 touches the asyncio loop. Queries and publications happen from the event loop or worker
 threads.
+
+The 1 kHz topics (`state`, `truth`, `index`; every robot's, the fleet view needs them all)
+are taken a batch at a time: grouped by robot, one lock and one ring write per robot and
+batch; index samples are validated with `server.ingest.decode_index` (the schema in C,
+no Python pass per number), `state` payloads are only kept (the newest per robot, parsed when
+read). Measured: `python -m bench.bench_scale --parts fleet`.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from __future__ import annotations
 import logging
 import re
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -21,6 +28,7 @@ from detector.errors import WireError
 from detector.transport import Keys, Poller, undeclare
 
 from .buffers import DEFAULT_CAPACITY, RobotFeed
+from .ingest import decode_index
 
 log = logging.getLogger(__name__)
 
@@ -30,9 +38,10 @@ TOPICS = ("state", "truth", "index", "alert", "status")
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
-#: 1 kHz topics whose newest payload is kept raw and parsed (and validated) only when read;
-#: every other message is validated on arrival (one msgspec call, a few µs)
-LAZY_TOPICS = ("state", "truth")
+#: 1 kHz topics taken a batch (one ingest turn) at a time, grouped by robot: `state` and
+#: `truth` payloads are kept raw and parsed (validated) only when read, `index` samples are
+#: validated on arrival; every other message is validated on arrival, one at a time
+BATCHED_TOPICS = ("state", "truth", "index")
 #: samples buffered per topic between Zenoh and the ingest thread (alerts are never dropped:
 #: a full channel makes Zenoh wait), samples taken per topic per turn, nap when all are empty
 CHANNEL_CAPACITY = 100_000
@@ -69,7 +78,10 @@ class ZenohHub:
             sub = self.session.declare_subscriber(self.keys.robot("*", topic),
                                                   zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
             self._subscribers.append(sub)
-            self._poller.on(sub, self._make_handler(topic))
+            if topic in BATCHED_TOPICS:
+                self._poller.on(sub, self._make_batch_handler(topic), batch=True)
+            else:
+                self._poller.on(sub, self._make_handler(topic))
         self._stop.clear()
         self._thread = self._poller.start(self._stop)
         log.info("subscribed to %s/robot/*/{%s}", self.prefix, ",".join(TOPICS))
@@ -110,15 +122,11 @@ class ZenohHub:
 
     def _make_handler(self, topic: str) -> Callable[[zenoh.Sample], None]:
         base = len(self.prefix) + len("/robot/")  # robot ids start here (Keys.robot's layout)
-        lazy = topic in LAZY_TOPICS
 
         def handle(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             robot_id = key[base:].split("/", 1)[0]
             if not ROBOT_ID.match(robot_id):
-                return
-            if lazy:
-                self._feed_for(robot_id).on_raw(topic, sample.payload.to_bytes())
                 return
             try:
                 msg = wire.decode_obj(topic, sample.payload.to_bytes())
@@ -130,6 +138,35 @@ class ZenohHub:
                 return
             if topic == "alert" and self.on_alert is not None:
                 self.on_alert(robot_id)  # must be thread-safe and must not call Zenoh
+
+        return handle
+
+    def _make_batch_handler(self, topic: str) -> Callable[[list[zenoh.Sample]], None]:
+        base = len(self.prefix) + len("/robot/")
+
+        def handle(samples: list[zenoh.Sample]) -> None:
+            by_robot: dict[str, list[zenoh.Sample]] = {}
+            for sample in samples:
+                robot_id = str(sample.key_expr)[base:].split("/", 1)[0]
+                by_robot.setdefault(robot_id, []).append(sample)
+            received = time.time()
+            for robot_id, mine in by_robot.items():
+                if not ROBOT_ID.match(robot_id):
+                    continue
+                feed = self._feed_for(robot_id)
+                if topic == "state":  # only the newest is ever shown
+                    feed.on_raw(topic, mine[-1].payload.to_bytes(), count=len(mine))
+                elif topic == "truth":
+                    feed.on_raw(topic, *(s.payload.to_bytes() for s in mine))
+                else:
+                    msgs = []
+                    for s in mine:
+                        try:
+                            msgs.append(decode_index(s.payload.to_bytes()))
+                        except WireError as exc:
+                            self._decode_errors += 1
+                            log.debug("dropping %s: %s", s.key_expr, exc)
+                    feed.on_indexes(msgs, received)
 
         return handle
 

@@ -204,7 +204,7 @@ class LiveStack:
         cli = [sys.executable, "-m", "server.cli"]
         argv = {
             "sim": [*cli, "sim", "serve", "--scenario", self.scenario, "--zenoh-listen",
-                    z["sim"], "--zenoh-connect", "", *self.sim_args],
+                    z["sim"], "--zenoh-connect", "", "--stats-every", "1", *self.sim_args],
             "detect": [*cli, "detect", "--zenoh-listen", z["detect"], "--zenoh-connect",
                        z["sim"]],
             "serve": [*cli, "serve", "--port", str(self.port), "--zenoh-listen", z["serve"],
@@ -232,7 +232,7 @@ class LiveStack:
             log.close()
 
     def sim_steps(self) -> tuple[int, int]:
-        """(steps, late steps) of the simulator's newest report (every 10 s and at exit)."""
+        """(steps, late steps) of the simulator's newest report (every second and at exit)."""
         found = self.SIM_LINE.findall(self.log("sim"))
         return (int(found[-1][0]), int(found[-1][1])) if found else (0, 0)
 

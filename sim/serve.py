@@ -134,7 +134,7 @@ class SimServer:
 
     # lifecycle ------------------------------------------------------------------------------
     def run(self, stop: threading.Event, wait_detector: float = 0.0,
-            max_steps: int | None = None) -> None:
+            max_steps: int | None = None, stats_every_s: float = 10.0) -> None:
         zenoh = self._zenoh
         self.session = session = open_session(self.settings, "sim")
         rid = self.robot_id
@@ -150,7 +150,7 @@ class SimServer:
                                                    zenoh.handlers.FifoChannel(256))
         token = session.liveliness().declare_token(self.keys.service(f"sim/{rid}"))
         requests = (Poller(name="sim-requests").on(self._queryable, self._answer_info)
-                    .on(self._cmd_sub, self._on_command).every(10.0, self._log_stats)
+                    .on(self._cmd_sub, self._on_command).every(stats_every_s, self._log_stats)
                     .start(stop))
         try:
             if wait_detector > 0:
@@ -188,7 +188,7 @@ def _serve(args: argparse.Namespace) -> int:
     server = SimServer(settings, seed=args.seed, error_percent=args.error)
     with stop_on_signals() as stop:
         server.run(stop, wait_detector=args.wait_detector,
-                   max_steps=args.max_steps or None)
+                   max_steps=args.max_steps or None, stats_every_s=args.stats_every)
     return 0
 
 
@@ -204,5 +204,7 @@ def add_serve(sim_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--wait-detector", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a running detector before starting")
     p.add_argument("--max-steps", type=int, default=0, help="stop after this many steps")
+    p.add_argument("--stats-every", type=float, default=10.0, metavar="S",
+                   help="log the step counters (steps, late, overruns) every S seconds")
     add_arguments(p, SimSettings)
     p.set_defaults(func=_serve)

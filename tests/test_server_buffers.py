@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -48,25 +49,30 @@ def test_malformed_index_is_rejected_without_touching_the_ring() -> None:
     feed = RobotFeed("r", capacity=8)
     good = wire.decode_obj("index", _index_payload(rng))
     feed.on_index(good)
-    for bad in ({**good, "N": good["N"][:-1]}, {**good, "tau_ext": ["x"] * 7}):
+    for bad in ({**good, "N": good["N"][:-1]}, {**good, "tau_ext": ["x"] * 7},
+                {**good, "score": None}, {**good, "score": float("nan")}):
         with pytest.raises(ValueError):
             feed.on_index(bad)
     assert feed.index.count == 1
-    feed.on_index({**good, "score": None})  # a missing number shows as a gap (NaN)
-    assert np.isnan(feed.index.since(1)[0][0, 1])
+    # an optional number the detector leaves out shows as a gap (NaN)
+    feed.on_index({**good, "flags": {**good["flags"], "cond": None}})
+    assert np.isnan(feed.index.since(1)[0][0, feed.layout.col("cond")])
 
 
 def _feed_run(feed: RobotFeed, seconds: float, t0: float = 1.7e9, rate: float = 1000.0,
               spikes: dict[int, float] | None = None) -> np.ndarray:
     """`seconds` of index samples at `rate`; N_1 is 0.1·sin except one-sample spikes."""
     rng = np.random.default_rng(1)
-    good = wire.decode_obj("index", _index_payload(rng))
+    good = wire.decode(wire.Index, _index_payload(rng))
     stamps = t0 + np.arange(int(seconds * rate)) / rate
     spikes = spikes or {}
+    msgs = []
     for i, t in enumerate(stamps):
-        N = [0.1 * np.sin(t - t0)] * 7
+        N = [float(0.1 * np.sin(t - t0))] * 7
         N[0] += spikes.get(i, 0.0)
-        feed.on_index({**good, "stamp": float(t), "seq": i, "N": N})
+        msgs.append(msgspec.structs.replace(good, stamp=float(t), seq=i, N=N))
+    for i in range(0, len(msgs), 250):  # in batches, as the hub's ingest thread does
+        feed.on_indexes(msgs[i:i + 250])
     return stamps
 
 
