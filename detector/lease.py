@@ -1,25 +1,29 @@
 """Who watches which robot: a detector's shard, and the per-robot lease among detectors.
 
-Pure policy, no I/O: the Zenoh adapter (`detector.service`) feeds it liveliness events and
-alerts, and asks it whether to publish. The contract on the bus (docs/wire.md):
+Pure policy, no I/O: the Zenoh adapter (`detector.monitor`) feeds it liveliness events, the
+other detectors' handover requests and answers, and the session's transport events; the
+service asks it, sample by sample, whether to publish. The contract on the bus (docs/wire.md):
 
     <prefix>/robot/<id>/monitor/<detector_id>      a Zenoh liveliness token
+    <prefix>/robot/<id>/lease/<detector_id>        a queryable: "hand this robot over to me"
 
 Every detector that watches a robot, active or standby, holds that robot's token while it
-computes the robot's index. The active detector is a function of the alive tokens alone
-(`elect`: the lowest detector id), so detectors and consumers (the dashboard's monitored-by)
-agree without a coordinator and without talking to each other. Only the active detector
-publishes the robot's `index`, `alert` and `status`; the others run the same observer on the
-same stream (warm: no re-initialization transient when they take over).
+computes the robot's index. The lowest alive detector id *should* be active (`elect`); who
+*is* active is a range of the robot's `seq` that one detector publishes, `[first, until)`,
+handed from one detector to the next on the sample sequence, never on the wall clock:
 
-Two ways to become active, with different timing (`Lease`):
-
-- takeover: the active detector's token disappears (it stopped, was killed, or its link was
-  cut; the router drops the tokens of a lost session). The next one is active at once.
-- preemption: a detector with a lower id joins while another is active. The incumbent sees
-  the new token and stops publishing; the newcomer waits `handover_s` (≫ the token's
-  propagation time) before it publishes, so the two never publish at the same time. Its
-  observer warms up meanwhile.
+- planned handover (a lower id joins, or a detector comes back after a lost session): the
+  newcomer asks every other watcher (one Zenoh query, `T` = its next seq + `margin`); the
+  active one answers `until = max(T, its next seq)`, publishes up to `until - 1`, and only
+  then replies (with what the bus was told: contact / collision). The newcomer publishes from
+  `until`: each seq is published by exactly one detector. Meanwhile it holds its own outputs
+  from `T` on, so that nothing is lost when the answer comes after it has passed `until`.
+- takeover (the active one's token disappears: killed, stopped, or its link cut and its
+  Zenoh lease expired at the router): the lowest remaining id publishes from its next seq at
+  once if it is alone; with others alive it asks them first (one of them may be active).
+- lost session (`fence`): a detector whose transport to the router closes stops publishing
+  at once and, once reconnected, asks like a newcomer: it never resumes on its own, so a
+  detector cut off while active does not publish next to the one that took over.
 
 A collision latched on the active detector stays latched after a takeover: a standby reads the
 robot's alerts and mirrors what the bus was told (`Told`); at takeover `takeover_edges` says
@@ -31,6 +35,7 @@ matches robot ids with Zenoh's own key-expression inclusion.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -41,52 +46,173 @@ LEVELS = ("contact", "collision")
 
 
 def elect(alive: Iterable[str]) -> str | None:
-    """The active detector among the alive detector ids: the lowest (None if none)."""
+    """The detector that should be active among the alive detector ids: the lowest."""
     return min(alive, default=None)
 
 
+@dataclass(frozen=True)
+class Answer:
+    """One detector's answer to a handover request: `until` is None for a standby (no range,
+    or the active one keeping its range because it is the lower id); else the first seq it no
+    longer publishes, `to` whom it handed over, and what the bus was told up to `until - 1`."""
+
+    detector: str
+    active: bool
+    until: int | None = None
+    to: str | None = None
+    contact: bool = False
+    collision: bool = False
+
+
 class Lease:
-    """One robot's lease as detector `me` sees it: the alive tokens, and whether `me` may
-    publish now. Times are monotonic seconds supplied by the caller."""
+    """One robot's lease as detector `me` sees it. Seqs are the robot's sample numbers; the
+    caller reports each sample processed (`seen`) and asks `publishes(seq)` / `holds(seq)`."""
 
     def __init__(self, robot_id: str, me: str, handover_s: float = 0.1):
         self.robot_id = robot_id
         self.me = me
-        self.handover_s = float(handover_s)
+        self.handover_s = float(handover_s)  # how far ahead of our next sample we ask
+        self._origin: tuple[int, float] | None = None  # (seq, stamp): the sample period
+        self._period = 1e-3
         self.alive: set[str] = set()
-        self.holder: str | None = None  # elected from `alive`
-        self._active_from: float | None = None  # when `me` may publish (None: never)
-        self._preempted: str | None = None  # the incumbent we wait for during a handover
+        self.holder: str | None = None  # elected from `alive` (who should be active)
+        self.first: int | None = None  # our range [first, until): None = not active
+        self.until: int | None = None
+        self.to: str | None = None  # whom we hand over to at `until`
+        self.next: int | None = None  # the next seq we will process (last seen + 1)
+        self.asking: int | None = None  # T of our pending request
+        self.abandoned = False  # a lower id asked meanwhile: our request is moot
+        self.connected = True
+        self.fresh = True  # declared / reconnected since the last answer: always ask
 
-    def update(self, detector_id: str, alive: bool, now: float) -> None:
+    # token and session events ------------------------------------------------------------
+    def update(self, detector_id: str, alive: bool) -> None:
         """A token of `detector_id` appeared (alive) or disappeared."""
         if alive:
             self.alive.add(detector_id)
         else:
             self.alive.discard(detector_id)
-        old, new = self.holder, elect(self.alive)
-        self.holder = new
-        if new != self.me:
-            self._active_from = self._preempted = None
-        elif old != self.me:
-            if old is not None and old in self.alive:  # preemption: let the incumbent stop
-                self._active_from, self._preempted = now + self.handover_s, old
-            else:  # takeover, or alone
-                self._active_from, self._preempted = now, None
-        elif self._preempted is not None and self._preempted not in self.alive:
-            self._active_from = min(self._active_from or now, now)  # it died meanwhile
-            self._preempted = None
+            if detector_id == self.to and self.until is not None \
+                    and (self.next is None or self.next < self.until):
+                self.until = self.to = None  # it died before it started: we keep our range
+        self.holder = elect(self.alive)
 
-    def declare(self, now: float) -> None:
+    def declare(self) -> None:
         """`me` now holds a token for this robot."""
-        self.update(self.me, True, now)
+        self.fresh = True
+        self.update(self.me, True)
 
-    def withdraw(self, now: float) -> None:
-        self.update(self.me, False, now)
+    def withdraw(self) -> None:
+        self.first = self.until = self.to = self.asking = None
+        self.update(self.me, False)
 
-    def active(self, now: float) -> bool:
-        """Whether `me` publishes this robot's index / alert / status at time `now`."""
-        return self._active_from is not None and now >= self._active_from
+    def fence(self) -> None:
+        """Our session to the router closed: stop at once, forget the others' tokens (the
+        router re-sends those alive when we reconnect) and any request in flight."""
+        self.connected = False
+        self.first = self.until = self.to = self.asking = None
+        self.abandoned = False
+        self.alive &= {self.me}
+        self.holder = elect(self.alive)
+
+    def reconnect(self) -> None:
+        self.connected = True
+        self.fresh = True
+
+    # the sample path -----------------------------------------------------------------------
+    def seen(self, seq: int, stamp: float) -> None:
+        """A sample was processed (published, held or not)."""
+        self.next = seq + 1
+        origin = self._origin
+        if origin is None or seq <= origin[0]:
+            self._origin = (seq, stamp)
+        elif stamp > origin[1]:
+            self._period = (stamp - origin[1]) / (seq - origin[0])
+
+    @property
+    def margin(self) -> int:
+        """`handover_s` in samples of this robot's stream (at least 1)."""
+        return max(1, math.ceil(self.handover_s / self._period))
+
+    def publishes(self, seq: int) -> bool:
+        return (self.connected and self.first is not None and seq >= self.first
+                and (self.until is None or seq < self.until))
+
+    def holds(self, seq: int) -> bool:
+        """Keep this sample's output until our request is answered (it may be ours)."""
+        return self.asking is not None and not self.abandoned and seq >= self.asking
+
+    @property
+    def active(self) -> bool:
+        """We have a range that is open or not over yet."""
+        return self.first is not None and (self.until is None or self.next is None
+                                           or self.next < self.until)
+
+    # requests ------------------------------------------------------------------------------
+    def wants(self) -> bool:
+        """Called after events: True if we should ask the others for the robot now (then
+        call `ask`). A takeover with nobody else alive starts here, at our next seq."""
+        if (not self.connected or self.asking is not None or self.next is None
+                or self.me not in self.alive or self.holder != self.me):
+            return False
+        if self.first is not None and self.until is None:
+            return False  # ours already
+        if self.alive == {self.me} and not self.fresh:
+            self.first, self.until, self.to = self.next, None, None
+            return False
+        return True
+
+    def ask(self) -> int:
+        """Start a request; returns T, the seq from which we ask to publish."""
+        self.asking = (self.next or 0) + self.margin
+        self.abandoned = False
+        return self.asking
+
+    def on_ask(self, joiner: str, seq: int) -> Answer:
+        """Another detector asks to publish from `seq`. If we have a range and the joiner is
+        the lower id, we hand over at `until` (the caller replies once it has published
+        `until - 1`); a higher id is told we keep it."""
+        self.alive.add(joiner)  # its request proves it is alive (its token may lag)
+        self.holder = elect(self.alive)
+        if self.asking is not None and joiner < self.me:
+            self.abandoned = True
+        if not self.active:  # no range, or one that is over
+            self.first = self.until = self.to = None
+            return Answer(self.me, False)
+        if self.until is None:
+            if joiner > self.me:
+                return Answer(self.me, True)
+            self.until = max(seq, self.first, self.next if self.next is not None else seq)
+            self.to = joiner
+        return Answer(self.me, True, self.until, self.to)
+
+    def answered(self, answers: Iterable[Answer], silent: set[str]) -> Answer | None:
+        """Our request is complete: the answers, and the alive detectors that did not answer
+        (a timeout). Returns the answer we start after (its `until` is our `first`), or None.
+        Asked again later (see `wants`) if someone alive was silent."""
+        answers = list(answers)
+        T, self.asking = self.asking, None
+        for a in answers:
+            self.alive.add(a.detector)
+        self.holder = elect(self.alive)
+        silent = silent & self.alive - {self.me}
+        if self.abandoned or self.holder != self.me or not self.connected or T is None:
+            self.abandoned = False
+            return None
+        if silent:
+            return None  # `fresh` stays: ask again
+        self.fresh = False
+        if any(a.active and a.until is None for a in answers):
+            return None  # a lower id keeps it (we learn its token soon)
+        handed = [a for a in answers if a.until is not None]
+        if not handed:  # nobody active: from our next seq
+            self.first, self.until, self.to = self.next, None, None
+            return None
+        best = max(handed, key=lambda a: a.until or 0)
+        if best.to is not None and best.to < self.me:
+            return None  # handed to a lower id than us
+        self.first, self.until, self.to = best.until, None, None
+        return best
 
 
 @dataclass
@@ -102,6 +228,18 @@ class Told:
 
     def get(self, level: str) -> bool:
         return bool(getattr(self, level))
+
+
+def state_before(events: Iterable, contact: bool, collision: bool) -> tuple[bool, bool]:
+    """(contact, collision) before a sample, from the state after it and its events (each
+    with `level` and `edge`): a level's first edge in the sample tells what it was."""
+    before = {"contact": contact, "collision": collision}
+    seen = set()
+    for ev in events:
+        if ev.level in before and ev.level not in seen:
+            seen.add(ev.level)
+            before[ev.level] = ev.edge == "end"
+    return before["contact"], before["collision"]
 
 
 def takeover_edges(told: Told, contact: bool, collision: bool

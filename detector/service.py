@@ -49,13 +49,14 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from . import wire
 from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels
 from .errors import NullguardError, WireError
 from .health import StreamHealth
-from .lease import Lease, Shard, Told, takeover_edges
+from .lease import Lease, Shard, Told, state_before, takeover_edges
 from .model import RobotModel
 from .monitor import Monitors
 from .resolve import resolve_model
@@ -67,6 +68,7 @@ log = logging.getLogger("nullguard.detect")
 
 RING_CAPACITY = 20000  # samples buffered between Zenoh and the worker (2 s of 10 robots)
 PENDING_CAPACITY = 5000  # samples kept per robot while its model is being resolved
+HOLD_CAPACITY = 5000  # outputs kept per robot while a handover request is answered
 RETRY_INFO_S = 5.0
 BATCH_MAX = 256  # samples taken from the ring per worker wake-up
 SWITCH_INTERVAL_S = 5e-4  # GIL switch interval of the `nullguard detect` process
@@ -114,6 +116,9 @@ class RobotStream:
     lease: Lease | None = None
     active: bool = False  # as of the last sample published
     told: Told = field(default_factory=Told)  # what the robot's alerts told the bus
+    # outputs held during our handover request: (seq, stamp, index, events, contact,
+    # collision), published from the seq the answer gives, dropped before it
+    held: deque = field(default_factory=lambda: deque(maxlen=HOLD_CAPACITY))
 
 
 #: what `_process` hands to `_publish`: stream, sample, receipt time, result, compute [s],
@@ -138,7 +143,7 @@ class DetectorService:
         self.config = config or settings.detector_config
         self.detector_id = settings.detector_id or default_detector_id()
         self.monitors = Monitors(self.session, self.keys, self.shard, self.detector_id,
-                                 settings.handover)
+                                 settings.handover, self._told_of)
         self._attachment = self.monitors.attachment
         self.streams: dict[str, RobotStream] = {}
         self._resolved: queue.SimpleQueue = queue.SimpleQueue()
@@ -160,6 +165,10 @@ class DetectorService:
 
     def on_robot_stop(self, robot_id: str) -> None:
         """The service stops serving this robot."""
+
+    def _told_of(self, robot_id: str) -> tuple[bool, bool]:
+        told = self.streams[robot_id].told
+        return told.contact, told.collision
 
     # lifecycle ----------------------------------------------------------------------------
     def start(self) -> DetectorService:
@@ -234,6 +243,8 @@ class DetectorService:
         return pub
 
     def _alert(self, st: RobotStream, seq: int, ev: Event, rule: str | None) -> None:
+        if st.told.get(ev.level) == (ev.edge == "start"):
+            return  # the bus knows already (told by us or by the detector before us)
         alert = wire.Alert(stamp=ev.stamp, seq=seq, level=ev.level, edge=ev.edge, rule=rule,
                            peak_score=float(ev.peak_score))
         st.told.on_alert(ev.level, ev.edge)
@@ -297,7 +308,9 @@ class DetectorService:
     def _drain_control(self) -> None:
         """Models resolved, commands received and the lease events since the last batch
         (worker thread)."""
-        snapshots, alerts = self.monitors.poll(time.monotonic())
+        snapshots, alerts, answered = self.monitors.poll(time.monotonic())
+        for robot_id, answer in answered:
+            self._answered(robot_id, answer)
         told_at = {}
         for robot_id, index in snapshots:
             told_at[robot_id] = index.seq
@@ -409,65 +422,101 @@ class DetectorService:
 
     def _publish(self, st: RobotStream, msg: wire.State, t_recv: float, res: DetectionResult,
                  compute: float, events: list[Event]) -> None:
-        active = st.lease is not None and st.lease.active(time.monotonic())
-        collision = res.collision
-        if active != st.active:
-            st.active = active
-            if active:
-                carried, edges = self._take_over(st, msg, res)
-                collision |= carried
-                events = edges + events
-            else:
-                log.info("robot %s: standby (%s is active)", st.robot_id,
-                         st.lease.holder if st.lease else None)
         e2e = time.time() - msg.stamp
-        if active:
-            self._send(st, msg, res, collision, compute, e2e, events)
+        lease, seq = st.lease, msg.seq
+        if lease is not None:
+            if self.monitors.connected and lease.publishes(seq):
+                self._emit(st, seq, msg.stamp, self._index(st, msg, res, compute, e2e), events,
+                           res.contact, res.collision)
+            elif lease.holds(seq):  # our handover request is out: maybe ours, maybe not
+                st.held.append((seq, msg.stamp, self._index(st, msg, res, compute, e2e),
+                                events, res.contact, res.collision))
+            elif st.active:
+                st.active = False
+                log.info("robot %s: standby from seq %d (%s should be active)", st.robot_id,
+                         seq, lease.holder)
+            lease.seen(seq, msg.stamp)
         change = st.health.processed(t_recv - msg.stamp, e2e, compute)
         if change is not None:
             log.warning("robot %s: %s (latency %.1f ms)", st.robot_id, change.upper()
                         if change == "lagging" else change, e2e * 1e3)
 
-    def _send(self, st: RobotStream, msg: wire.State, res: DetectionResult, collision: bool,
-              compute: float, e2e: float, events: list[Event]) -> None:
+    def _index(self, st: RobotStream, msg: wire.State, res: DetectionResult, compute: float,
+               e2e: float) -> wire.Index | None:
         threshold = st.threshold
         if threshold is None:  # first sample, or the thresholds changed
             threshold = st.threshold = _threshold(st.detector)
         cond = res.cond
         try:
-            index = wire.Index(
+            return wire.Index(
                 stamp=msg.stamp, seq=msg.seq, tau_ext=res.tau_ext.tolist(), N=res.N.tolist(),
                 s=res.s.tolist(), score=res.score,
                 sequential=res.sequential if math.isfinite(res.sequential) else None,
                 threshold=threshold,
-                flags=wire.Flags(contact=res.contact, collision=collision, rule=res.fired,
+                flags=wire.Flags(contact=res.contact, collision=res.collision, rule=res.fired,
                                  cond=cond if math.isfinite(cond) else None,
                                  null_dim=res.null_dim),
                 latency=wire.Latency(compute, e2e))
         except WireError as exc:  # not expected: Detector.step keeps its outputs finite
             self._invalid(st, "nonfinite", f"index of seq {msg.seq} not sent: {exc}")
-        else:
+            return None
+
+    def _emit(self, st: RobotStream, seq: int, stamp: float, index: wire.Index | None,
+              events: list[Event], contact: bool, collision: bool) -> bool:
+        """Publish one sample's index and alerts (`contact` / `collision`: the decision after
+        it); the first one since we became active takes over. True if a latch was carried."""
+        carried = False
+        if not st.active:
+            carried, events = self._take_over(st, seq, stamp, events, contact, collision)
+        if carried and index is not None:
+            index = msgspec.structs.replace(
+                index, flags=msgspec.structs.replace(index.flags, collision=True))
+        if index is not None:
             st.index_pub.put(wire.encode(index), attachment=self._attachment)
         for ev in events:  # alerts go out even if the index sample could not
-            self._alert(st, msg.seq, ev, ev.rule)
+            self._alert(st, seq, ev, ev.rule)
+        return carried
+
+    def _answered(self, robot_id: str, answer: Any) -> None:
+        """Our handover request for `robot_id` is complete: publish what we held from the
+        seq we start at (the incumbent published everything before it), drop the rest."""
+        st = self.streams.get(robot_id)
+        if st is None or st.lease is None:
+            return
+        held, st.held = list(st.held), deque(maxlen=HOLD_CAPACITY)
+        first = st.lease.first
+        if first is None or not self.monitors.connected:
+            return
+        if answer is not None:  # the incumbent's last word: what the bus was told
+            st.told.contact, st.told.collision = answer.contact, answer.collision
+        carried = False
+        for seq, stamp, index, events, contact, collision in held:
+            if seq < first:
+                continue
+            if carried and index is not None:
+                index = msgspec.structs.replace(
+                    index, flags=msgspec.structs.replace(index.flags, collision=True))
+            carried |= self._emit(st, seq, stamp, index, events, contact, collision)
 
     # lease: takeover, and the standby's mirror of what the active one announces -------------
-    def _take_over(self, st: RobotStream, msg: wire.State, res: DetectionResult
-                   ) -> tuple[bool, list[Event]]:
-        """This detector becomes the robot's active one: carry the collision latch that the
-        bus was told of; announce what the bus was not told (an alert lost with the dead
-        detector). (latch carried, events to publish with this sample)."""
+    def _take_over(self, st: RobotStream, seq: int, stamp: float, events: list[Event],
+                   contact: bool, collision: bool) -> tuple[bool, list[Event]]:
+        """This detector becomes the robot's active one at `seq`: carry the collision latch
+        that the bus was told of; announce what the bus was not told (an alert lost with the
+        dead detector), against our state before this sample (its own edges follow).
+        (latch carried, events to publish with this sample)."""
         det, lease = st.detector, st.lease
         assert det is not None and lease is not None
-        carry, edges = takeover_edges(st.told, res.contact, res.collision)
+        st.active = True
+        carry, edges = takeover_edges(st.told, *state_before(events, contact, collision))
         if carry:
             det.latch()
             st.collision = True
         log.log(logging.WARNING if len(lease.alive) > 1 or st.health.samples > 1
                 else logging.INFO, "robot %s: ACTIVE (%s) from seq %d%s", st.robot_id,
-                self.detector_id, msg.seq, "; collision latch carried" if carry else "")
-        return carry, [Event(level, edge, msg.stamp, "takeover", 0.0, 0.0)
-                       for level, edge in edges]
+                self.detector_id, seq, "; collision latch carried" if carry else "")
+        return carry, [Event(level, edge, stamp, "takeover", 0.0, 0.0)
+                       for level, edge in edges] + list(events)
 
     def _mirror(self, robot_id: str, alert: wire.Alert) -> None:
         """An alert of another detector on a robot of ours: a standby follows the latch."""

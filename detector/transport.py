@@ -3,6 +3,7 @@
     <prefix>/robot/<id>/state | truth | index | alert | status | info | info/detector
     <prefix>/robot/<id>/cmd/<service>/<verb>      (service: sim or detector)
     <prefix>/robot/<id>/monitor/<detector_id>   (liveliness token)
+    <prefix>/robot/<id>/lease/<detector_id>     (queryable: handover requests)
 
 Zenoh is imported here and in the service modules only; the wire format (detector.wire) does
 not need it.
@@ -70,6 +71,10 @@ class Keys:
         """Liveliness token of a detector watching a robot (detector.lease)."""
         return self.robot(robot_id, f"monitor/{detector_id}")
 
+    def lease(self, robot_id: str = "*", detector_id: str = "*") -> str:
+        """Queryable of a detector for handover requests on a robot (detector.lease)."""
+        return self.robot(robot_id, f"lease/{detector_id}")
+
     def service(self, name: str) -> str:
         """Liveliness token of a running service: `<prefix>/service/<name>` (detector, sim)."""
         return f"{self.prefix}/service/{name}"
@@ -84,10 +89,18 @@ class Keys:
         return robot_id, topic
 
 
+#: the Zenoh link lease a detector announces [ms] (Zenoh's default: 10 000): the router ends
+#: the session of a detector it has heard nothing from (not even a keep-alive, sent every
+#: lease / 4) for this long, with its monitor tokens, and a standby takes over. It bounds the
+#: takeover after a network cut or a frozen process; `kill -9` closes the socket at once.
+DETECTOR_LEASE_MS = 1000
+
+
 def zenoh_config(settings: Settings, service: str | None = None):
     """A `zenoh.Config` for `service` ('sim', 'detector', 'dashboard' or None for a tool).
 
-    Starts from `settings.zenoh_config` (a JSON5 file) if given, else from Zenoh's defaults;
+    Starts from `settings.zenoh_config` (a JSON5 file) if given, else from Zenoh's defaults (a
+    detector's link lease: DETECTOR_LEASE_MS);
     then mode, listen and connect endpoints and multicast scouting are set from the settings.
     With a config file, only the endpoints given explicitly (flags / env) are applied.
     """
@@ -106,6 +119,8 @@ def zenoh_config(settings: Settings, service: str | None = None):
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
+        if service == "detector":  # a router drops a silent detector's tokens after this
+            conf.insert_json5("transport/link/tx/lease", str(DETECTOR_LEASE_MS))
         listen = settings.listen_endpoints(service)
         connect = settings.connect_endpoints(service)
     _apply(conf, listen, connect, settings.zenoh_multicast if settings.zenoh_config is None

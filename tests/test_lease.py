@@ -7,9 +7,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from detector.errors import ConfigError
-from detector.lease import Lease, Shard, Told, elect, robot_patterns, takeover_edges
+from detector.lease import (Answer, Lease, Shard, Told, elect, robot_patterns, state_before,
+                            takeover_edges)
 
-H = 0.1  # handover [s]
+H = 0.01  # handover [s]: 10 samples at 1 kHz
+
+
+def _fed(lease: Lease, upto: int) -> Lease:
+    """`lease` after the samples 0..upto-1 of a 1 kHz stream."""
+    for seq in range(upto):
+        lease.seen(seq, 1e-3 * seq)
+    return lease
 
 
 def test_elect_is_the_lowest_id_of_the_alive_tokens():
@@ -17,91 +25,254 @@ def test_elect_is_the_lowest_id_of_the_alive_tokens():
     assert elect({"det-b", "det-a", "det-c"}) == "det-a"
 
 
-def test_alone_a_detector_is_active_at_once():
-    lease = Lease("arm0", "a", H)
-    assert not lease.active(0.0)
-    lease.declare(0.0)
-    assert lease.active(0.0) and lease.holder == "a"
+def test_alone_a_detector_asks_once_then_publishes_from_its_next_sample():
+    lease = _fed(Lease("arm0", "a", H), 5)
+    lease.declare()
+    assert not lease.publishes(5) and lease.wants()
+    assert lease.ask() == 5 + 10  # its next seq + the handover in samples
+    assert lease.holds(15) and not lease.holds(14)
+    assert lease.answered([], set()) is None
+    assert lease.first == 5 and lease.publishes(5) and lease.active
 
 
-def test_takeover_is_immediate_when_the_active_token_disappears():
-    b = Lease("arm0", "b", H)
-    b.update("a", True, 0.0)
-    b.declare(0.0)
-    assert b.holder == "a" and not b.active(5.0)
-    b.update("a", False, 7.0)
-    assert b.holder == "b" and b.active(7.0)
+def test_takeover_is_immediate_when_the_active_token_disappears_and_we_are_alone():
+    b = _fed(Lease("arm0", "b", H), 100)
+    b.update("a", True)
+    b.declare()
+    assert not b.wants()  # a should be active
+    b.fresh = False  # b's join request was answered (a keeps it)
+    b.update("a", False)
+    assert not b.wants() and b.publishes(100)  # from its next sample, no request
 
 
-def test_a_higher_id_joining_leaves_the_active_one_alone():
-    a = Lease("arm0", "a", H)
-    a.declare(0.0)
-    a.update("b", True, 1.0)
-    assert a.active(1.0)
-    b = Lease("arm0", "b", H)
-    b.update("a", True, 1.0)
-    b.declare(1.0)
-    assert not b.active(1.0)
+def test_with_others_alive_a_takeover_asks_first():
+    b = _fed(Lease("arm0", "b", H), 100)
+    for d in "ac":
+        b.update(d, True)
+    b.declare()
+    b.fresh = False
+    b.update("a", False)
+    assert b.wants()
 
 
-def test_preemption_waits_the_handover_so_that_the_two_never_publish_together():
-    a = Lease("arm0", "a", H)
-    a.update("b", True, 0.0)  # b is active
-    a.declare(10.0)
-    assert a.holder == "a"
-    assert not a.active(10.0) and not a.active(10.0 + 0.9 * H)
-    assert a.active(10.0 + H)
-    b = Lease("arm0", "b", H)
-    b.declare(0.0)
-    b.update("a", True, 10.001)  # b sees a's token: it stops at once
-    assert not b.active(10.001)
+def test_planned_handover_one_publisher_per_seq():
+    """b is active; a (lower id) joins, asks from T; b hands over at T, a starts at T."""
+    b = _fed(Lease("arm0", "b", H), 50)
+    b.declare()
+    b.ask()
+    b.answered([], set())
+    a = _fed(Lease("arm0", "a", H), 50)
+    a.update("b", True)
+    a.declare()
+    assert a.wants()
+    T = a.ask()
+    answer = b.on_ask("a", T)
+    assert (answer.until, answer.to) == (T, "a")
+    assert [s for s in range(50, 80) if b.publishes(s)] == list(range(50, T))
+    best = a.answered([Answer("b", True, answer.until, "a", True, False)], set())
+    assert best is not None and best.contact
+    assert [s for s in range(50, 80) if a.publishes(s)] == list(range(T, 80))
 
 
-def test_an_incumbent_that_dies_during_the_handover_is_taken_over_at_once():
-    a = Lease("arm0", "a", H)
-    a.update("b", True, 0.0)
-    a.declare(10.0)
-    a.update("b", False, 10.02)
-    assert a.active(10.02)
+def test_a_lagging_joiner_starts_after_what_the_incumbent_published_already():
+    b = _fed(Lease("arm0", "b", H), 500)  # b is 400 samples ahead
+    b.declare()
+    b.ask()
+    b.answered([], set())
+    a = _fed(Lease("arm0", "a", H), 100)
+    a.update("b", True)
+    a.declare()
+    T = a.ask()
+    answer = b.on_ask("a", T)
+    assert answer.until == 500  # b's next seq, not a's T
+    a.answered([answer], set())
+    assert a.first == 500 and not a.publishes(499)
+
+
+def test_the_active_lower_id_keeps_it_when_a_higher_id_asks():
+    a = _fed(Lease("arm0", "a", H), 10)
+    a.declare()
+    a.ask()
+    a.answered([], set())
+    answer = a.on_ask("b", 30)
+    assert answer.active and answer.until is None and a.publishes(40)
+    b = _fed(Lease("arm0", "b", H), 10)
+    b.declare()
+    b.ask()
+    assert b.answered([answer], set()) is None and b.first is None
+    assert b.holder == "a"  # the answer proved a alive
+
+
+def test_an_incumbent_whose_joiner_dies_before_it_starts_keeps_its_range():
+    b = _fed(Lease("arm0", "b", H), 10)
+    b.declare()
+    b.ask()
+    b.answered([], set())
+    b.update("a", True)
+    b.on_ask("a", 30)
+    b.update("a", False)  # a died before seq 30
+    assert b.until is None and b.publishes(31)
+
+
+def test_a_silent_watcher_is_asked_again():
+    a = _fed(Lease("arm0", "a", H), 10)
+    a.update("b", True)
+    a.declare()
+    a.ask()
+    assert a.answered([], {"b"}) is None and a.first is None
+    assert a.wants()
+
+
+def test_a_fenced_detector_stops_at_once_and_asks_when_back():
+    a = _fed(Lease("arm0", "a", H), 10)
+    a.declare()
+    a.ask()
+    a.answered([], set())
+    a.update("b", True)
+    a.fence()
+    assert not a.publishes(10) and not a.wants() and a.alive == {"a"}
+    a.reconnect()
+    assert a.wants()  # even alone: the router re-sends the others' tokens after this
 
 
 def test_withdrawing_stops_publishing():
-    a = Lease("arm0", "a", H)
-    a.declare(0.0)
-    a.withdraw(1.0)
-    assert not a.active(1.0) and a.holder is None
+    a = _fed(Lease("arm0", "a", H), 10)
+    a.declare()
+    a.ask()
+    a.answered([], set())
+    a.withdraw()
+    assert not a.publishes(10) and a.holder is None
 
 
-def test_a_repeated_token_event_changes_nothing():
-    a = Lease("arm0", "a", H)
-    a.update("b", True, 0.0)
-    a.declare(1.0)
-    a.update("a", True, 1.05)  # our own token seen through the liveliness subscriber
-    assert not a.active(1.0 + 0.9 * H) and a.active(1.0 + H)
+def test_the_margin_follows_the_stream_rate():
+    lease = Lease("arm0", "a", 0.1)
+    for seq in range(20):
+        lease.seen(seq, 0.004 * seq)  # 250 Hz
+    assert lease.margin == 25
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.sampled_from("abcd"), st.booleans()), min_size=1, max_size=30))
-def test_at_most_one_detector_publishes_and_one_does_once_the_handover_is_over(events):
-    """Every detector sees each token event (its own declare / withdraw included); between
-    events at most one is active, and after `handover_s` exactly one is if any is alive."""
-    leases = {d: Lease("arm0", d, H) for d in "abcd"}
-    alive: set[str] = set()
-    for k, (who, up) in enumerate(events):
-        now = 1.0 * k
-        if up:
-            alive.add(who)
+class _Bus:
+    """Detectors exchanging token events, requests and answers as messages delivered in any
+    order; the stream's samples reach each detector at its own pace."""
+
+    def __init__(self, ids: str):
+        self.leases = {d: Lease("arm0", d, H) for d in ids}
+        self.up: set[str] = set()
+        self.pos = dict.fromkeys(ids, 0)
+        self.msgs: list[tuple] = []
+        self.published: list[tuple[int, str]] = []
+        self.held: dict[str, list[int]] = {d: [] for d in ids}
+        self.asks: dict[str, tuple[set[str], list[Answer]]] = {}
+        self.due: dict[str, list[str]] = {d: [] for d in ids}
+
+    def start(self, d: str) -> None:
+        if d in self.up:
+            return
+        self.up.add(d)
+        self.leases[d] = lease = Lease("arm0", d, H)
+        self.pos[d] = max(self.pos.values())
+        for e in self.up - {d}:
+            lease.update(e, True)
+            self.msgs.append(("token", e, d, True))
+        lease.declare()
+        self.held[d], self.due[d] = [], []
+        self.asks.pop(d, None)
+
+    def kill(self, d: str) -> None:
+        if d not in self.up:
+            return
+        self.up.discard(d)
+        self.msgs = [m for m in self.msgs if m[1] != d]  # nothing reaches a dead one
+        for e in self.up:
+            self.msgs.append(("token", e, d, False))
+            if e in self.asks:
+                self.asks[e][0].discard(d)  # its queryable is gone: no answer from it
+
+    def tick(self, d: str) -> None:
+        if d not in self.up:
+            return
+        lease, seq = self.leases[d], self.pos[d]
+        if lease.publishes(seq):
+            self.published.append((seq, d))
+        elif lease.holds(seq):
+            self.held[d].append(seq)
+        lease.seen(seq, 1e-3 * seq)
+        self.pos[d] += 1
+        self.react(d)
+
+    def react(self, d: str) -> None:
+        lease = self.leases[d]
+        for asker in list(self.due[d]):
+            if lease.until is None or lease.first is None or lease.next >= lease.until:
+                self.due[d].remove(asker)
+                self.msgs.append(("answer", asker, Answer(d, lease.first is not None,
+                                                          lease.until, lease.to)))
+        if d in self.asks and not self.asks[d][0]:
+            _, answers = self.asks.pop(d)
+            lease.answered(answers, set())
+            held, self.held[d] = self.held[d], []
+            if lease.first is not None:
+                self.published += [(s, d) for s in held if s >= lease.first]
+        if d not in self.asks and lease.wants():
+            seq = lease.ask()
+            others = set(self.up) - {d}
+            self.asks[d] = (others, [])
+            self.msgs += [("ask", e, d, seq) for e in others]
+
+    def deliver(self, k: int) -> None:
+        if not self.msgs:
+            return
+        msg = self.msgs.pop(k % len(self.msgs))
+        kind, to = msg[0], msg[1]
+        if to not in self.up:
+            return
+        lease = self.leases[to]
+        if kind == "token":
+            lease.update(msg[2], msg[3])
+        elif kind == "ask":
+            lease.on_ask(msg[2], msg[3])
+            self.due[to].append(msg[2])
+        elif kind == "answer" and to in self.asks:
+            pending, answers = self.asks[to]
+            pending.discard(msg[2].detector)
+            answers.append(msg[2])
+        self.react(to)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["tick", "tick", "tick", "deliver", "deliver",
+                                           "start", "kill"]),
+                          st.sampled_from("abc"), st.integers(0, 50)),
+                min_size=1, max_size=120))
+def test_no_seq_is_published_twice_and_someone_publishes_once_the_messages_are_in(steps):
+    """Joins (planned handovers) and kills in any order, messages delivered in any order,
+    each detector at its own position in the stream: no seq is ever published twice, and
+    once every message is delivered the lowest alive detector publishes what comes next."""
+    bus = _Bus("abc")
+    bus.start("b")
+    for action, d, k in steps:
+        if action == "tick":
+            bus.tick(d)
+        elif action == "deliver":
+            bus.deliver(k)
+        elif action == "start":
+            bus.start(d)
         else:
-            alive.discard(who)
-        for d, lease in leases.items():
-            if d == who:
-                (lease.declare if up else lease.withdraw)(now)
-            else:
-                lease.update(who, up, now)
-        for t in (now, now + 0.5 * H):
-            assert sum(lease.active(t) for d, lease in leases.items() if d in alive) <= 1
-        active = [d for d, lease in leases.items() if d in alive and lease.active(now + H)]
-        assert active == ([min(alive)] if alive else [])
+            bus.kill(d)
+        seqs = [s for s, _ in bus.published]
+        assert len(seqs) == len(set(seqs)), sorted(bus.published)
+    for _ in range(50):  # let the protocol settle
+        while bus.msgs:
+            bus.deliver(0)
+        for d in sorted(bus.up):
+            bus.tick(d)
+    seqs = [s for s, _ in bus.published]
+    assert len(seqs) == len(set(seqs))
+    if bus.up:
+        head = min(bus.pos[d] for d in bus.up)
+        for d in sorted(bus.up):
+            bus.tick(d)
+        assert [who for s, who in bus.published if s == head] == [min(bus.up)]
 
 
 def test_told_follows_the_alerts():
@@ -151,3 +322,14 @@ def test_shards_split_a_fleet_without_overlap_or_gap():
     shards = [Shard("cell1-*"), Shard("cell2-*,cell3-arm$*")]
     owners = [[s for s in shards if s.matches(r)] for r in fleet]
     assert all(len(o) == 1 for o in owners)
+
+
+def test_state_before_a_sample_from_its_edges():
+    class E:
+        def __init__(self, level, edge):
+            self.level, self.edge = level, edge
+
+    assert state_before([], True, False) == (True, False)
+    assert state_before([E("contact", "start")], True, False) == (False, False)
+    assert state_before([E("collision", "end"), E("collision", "start")], False, True) \
+        == (False, True)
