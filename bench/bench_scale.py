@@ -22,6 +22,8 @@ Run: python -m bench.bench_scale [--quick] [--out bench/results/scale.json]
 from __future__ import annotations
 
 import argparse
+import contextlib
+import itertools
 import json
 import os
 import random
@@ -163,6 +165,87 @@ def _generator(endpoint: str, robots: list[str], seconds: float, log,
         cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=log, text=True)
 
 
+class Forwarder:
+    """A TCP forwarder on loopback between a client and the router, that a test can cut.
+
+    `cut()`: bytes stop moving but every socket stays open, as on a pulled cable (what
+    arrives is read and dropped, no FIN or reset is passed on): only Zenoh's lease tells
+    either end. `heal()`: the connections of the cut are closed (what a peer that the other
+    end forgot meanwhile would answer with a reset) and new ones are forwarded again."""
+
+    def __init__(self, target_port: int):
+        import socket
+
+        self._target = target_port
+        self._server = socket.create_server(("127.0.0.1", 0))
+        self.port = self._server.getsockname()[1]
+        self._cut = threading.Event()
+        self._conns: list[tuple[Any, Any]] = []
+        self._lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        import socket
+
+        while True:
+            try:
+                client, _ = self._server.accept()
+            except OSError:  # closed
+                return
+            if self._cut.is_set():
+                client.close()  # refused while cut: the client retries
+                continue
+            try:
+                upstream = socket.create_connection(("127.0.0.1", self._target), timeout=5)
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                self._conns.append((client, upstream))
+            for src, dst in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pump, args=(src, dst), daemon=True).start()
+
+    def _pump(self, src, dst) -> None:
+        while True:
+            try:
+                data = src.recv(65536)
+            except OSError:
+                data = b""
+            if not data:
+                if not self._cut.is_set():  # a close outside a cut is passed on
+                    self._close(src, dst)
+                return
+            if not self._cut.is_set():
+                try:
+                    dst.sendall(data)
+                except OSError:
+                    self._close(src, dst)
+                    return
+
+    def _close(self, *socks) -> None:
+        import socket
+
+        for sock in socks:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            with contextlib.suppress(OSError):
+                sock.close()
+
+    def cut(self) -> None:
+        self._cut.set()
+
+    def heal(self) -> None:
+        with self._lock:
+            conns, self._conns = self._conns, []
+        for pair in conns:
+            self._close(*pair)
+        self._cut.clear()
+
+    def close(self) -> None:
+        self.heal()
+        self._close(self._server)
+
+
 # --- what comes back -------------------------------------------------------------------------
 class Collector:
     """Own thread reading `index` and `alert` of every robot: per index sample (receipt wall
@@ -282,9 +365,25 @@ def _uptime() -> str:
 
 
 # --- takeover --------------------------------------------------------------------------------
-def takeover(endpoint: str, session, kills: int, log, robots: int = 4) -> dict[str, Any]:
+def takeover(endpoint: str, session, kills: int, log, robots: int = 4, cuts: int = 0,
+             cut_s: float = 1.5) -> dict[str, Any]:
+    """`kills` × `kill -9` of the active detector `a`, then `cuts` × SIGSTOP of it for
+    `cut_s` (its link goes silent without a close: only its Zenoh lease tells the router)
+    and SIGCONT. After each, `a` comes back (restarted, or resumed) and takes the robots
+    back from `b` by a handover on the seq."""
+    import zenoh
+
+    from detector.transport import Keys
+
     ids = [f"t{i}" for i in range(robots)]
     coll = Collector(session)
+    tokens: list[tuple[float, str, str, bool]] = []  # the router's view, as this process sees
+
+    def on_token(sample) -> None:
+        robot, _, det = str(sample.key_expr)[len(f"{PREFIX}/robot/"):].partition("/monitor/")
+        tokens.append((time.time(), robot, det, sample.kind == zenoh.SampleKind.PUT))
+
+    live = session.liveliness().declare_subscriber(Keys(PREFIX).monitor("*", "*"), on_token)
     config = json.dumps({"auto_reset_s": 0.2})
     procs = {"a": _detector(endpoint, "a", "*", log, config),
              "b": _detector(endpoint, "b", "*", log, config)}
@@ -293,13 +392,15 @@ def takeover(endpoint: str, session, kills: int, log, robots: int = 4) -> dict[s
     rng = random.Random(0)
     cpu: dict[str, float] = {}
     try:
-        for k in range(kills):
+        for k in range(kills + cuts):
+            kind = "kill" if k < kills else "cut"
+
             def steady() -> bool:
                 now = time.time()
                 return all(_monitors(session, r) == {"a", "b"} for r in ids) and all(
                     coll.last_from.get(r, ("", 0))[0] == "a"
                     and now - coll.last_from[r][1] < 0.05 for r in ids)
-            _wait(steady, 90, "a active and b standby on every robot")
+            _wait(steady, 120, "a active and b standby on every robot")
             if k == 0:  # CPU of the active and of the standby, same robots, same stream
                 c0, w0 = {d: cpu_seconds(p.pid) for d, p in procs.items()}, time.perf_counter()
                 time.sleep(3.0)
@@ -307,54 +408,111 @@ def takeover(endpoint: str, session, kills: int, log, robots: int = 4) -> dict[s
                                            / (time.perf_counter() - w0), 3)
                        for d, p in procs.items()}
             time.sleep(rng.uniform(0.3, 1.3))  # a random phase of the pushes
-            t_kill = time.time()
-            os.kill(procs["a"].pid, signal.SIGKILL)
-            procs["a"].wait(5)
-            def taken(t_kill: float = t_kill) -> bool:
+            t0 = time.time()
+            os.kill(procs["a"].pid, signal.SIGKILL if kind == "kill" else signal.SIGSTOP)
+
+            def taken(t0: float = t0) -> bool:
                 return all(coll.last_from.get(r, ("", 0))[0] == "b"
-                           and coll.last_from[r][1] > t_kill for r in ids)
+                           and coll.last_from[r][1] > t0 for r in ids)
             _wait(taken, 10, "b taking over every robot")
-            events.append({"t_kill": t_kill})
-            procs["a"] = _detector(endpoint, "a", "*", log, config)
+            events.append({"kind": kind, "t": t0})
+            if kind == "kill":
+                procs["a"].wait(5)
+                procs["a"] = _detector(endpoint, "a", "*", log, config)
+            else:
+                time.sleep(max(0.0, t0 + cut_s - time.time()))
+                os.kill(procs["a"].pid, signal.SIGCONT)
+        _wait(steady, 120, "a back after the last event")
         time.sleep(2.0)
     finally:
         for p in procs.values():
+            with contextlib.suppress(OSError):
+                os.kill(p.pid, signal.SIGCONT)
             _stop(p)
         gen.kill()
         gen.wait(5)
+        live.undeclare()
         coll.close()
-    takeover_s, missing, latched, carried = [], [], 0, 0
-    for ev in events:
-        per_robot = []
-        for r in ids:
-            rows = coll.index[r]
-            before = [x for x in rows if x[0] <= ev["t_kill"]]
-            after_b = next(x for x in rows if x[0] > ev["t_kill"] and x[3] == "b")
-            per_robot.append(after_b[0] - ev["t_kill"])
-            s0 = before[-1][1] if before else after_b[1]
-            indexed = {x[1] for x in rows if s0 < x[1] < after_b[1]}
-            missing.append(after_b[1] - s0 - 1 - len(indexed))
-            if before and before[-1][4]:  # killed while a collision was latched
-                latched += 1
-                carried += after_b[4]
-        takeover_s.extend(per_robot)
-        ev["takeover_ms_max_over_robots"] = 1e3 * max(per_robot)
+    out: dict[str, Any] = {"robots": robots, "kills": kills, "cuts": cuts, "cut_s": cut_s}
+    for kind in ("kill", "cut"):
+        evs = [ev for ev in events if ev["kind"] == kind]
+        if evs:
+            out[kind] = _takeovers(evs, coll, tokens, ids)
+    out.update(_handovers(coll, ids, events))
     seqs = [x[1] for r in ids for x in coll.index[r]]
-    dup_index = sum(len(rows) - len({x[1] for x in rows}) for rows in coll.index.values())
-    return {
-        "robots": robots, "kills": len(events), "takeovers": len(takeover_s),
-        "takeover_ms": percentiles(takeover_s, scale=1e3),
-        "samples_without_index_per_takeover": percentiles(missing, scale=1.0),
+    out.update({
         "duplicate_alerts": duplicate_alerts(coll.alerts),
-        "duplicate_index_samples": dup_index,
         "alerts": len(coll.alerts),
         "collision_starts_per_push": collision_starts_per_push(coll.alerts, ids, min(seqs),
                                                                max(seqs)),
-        "kill_times": [round(ev["t_kill"], 3) for ev in events],
+        "event_times": [(ev["kind"], round(ev["t"], 3)) for ev in events],
         "cpu_active_a_and_standby_b": cpu,
-        "kills_during_a_latched_collision": latched,
-        "latch_held_in_first_index_after_takeover": carried,
-    }
+    })
+    return out
+
+
+def _takeovers(events: list[dict], coll: Collector, tokens: list, ids: list[str]) -> dict:
+    """Per takeover and robot: time to b's first index, split at the moment the router's
+    token deletion reached this process (router side | b's reaction, publication and
+    delivery); samples without index; whether a latched collision stayed latched."""
+    takeover_s, router_s, react_s, missing, latched, carried = [], [], [], [], 0, 0
+    for ev in events:
+        for r in ids:
+            rows = coll.index[r]
+            before = [x for x in rows if x[0] <= ev["t"]]
+            after_b = next(x for x in rows if x[0] > ev["t"] and x[3] == "b")
+            takeover_s.append(after_b[0] - ev["t"])
+            gone = next((t for t, robot, det, up in tokens
+                         if t > ev["t"] and robot == r and det == "a" and not up), None)
+            if gone is not None:
+                router_s.append(gone - ev["t"])
+                react_s.append(after_b[0] - gone)
+            s0 = before[-1][1] if before else after_b[1]
+            indexed = {x[1] for x in rows if s0 < x[1] < after_b[1]}
+            missing.append(after_b[1] - s0 - 1 - len(indexed))
+            if before and before[-1][4]:  # while a collision was latched
+                latched += 1
+                carried += after_b[4]
+    return {"events": len(events), "takeovers": len(takeover_s),
+            "takeover_ms": percentiles(takeover_s, scale=1e3),
+            "token_gone_at_router_ms": percentiles(router_s, scale=1e3) if router_s else None,
+            "b_reaction_after_token_ms": percentiles(react_s, scale=1e3) if react_s else None,
+            "samples_without_index_per_takeover": percentiles(missing, scale=1.0),
+            "during_a_latched_collision": latched,
+            "latch_held_in_first_index_after_takeover": carried}
+
+
+def _handovers(coll: Collector, ids: list[str], events: list[dict]) -> dict:
+    """a taking the robots back from b (planned handovers on the seq): the samples neither
+    indexed at each switch; index samples published twice, those within 2 s after a kill
+    (b starts at its next sample: it cannot know how far the killed one got) apart."""
+    gaps, dup_after_kill, dup_else = [], 0, 0
+    kills = [ev["t"] for ev in events if ev["kind"] == "kill"]
+    for r in ids:
+        rows = sorted(coll.index[r], key=lambda x: (x[1], x[0]))
+        first_seen: dict[int, tuple] = {}
+        for x in rows:
+            if x[1] in first_seen:
+                if any(0 <= x[0] - t < 2.0 for t in kills):
+                    dup_after_kill += 1
+                else:
+                    dup_else += 1
+            else:
+                first_seen[x[1]] = x
+        runs = []
+        for x in first_seen.values():
+            if runs and runs[-1][0] == x[3]:
+                runs[-1][2] = x[1]
+            else:
+                runs.append([x[3], x[1], x[1]])
+        gaps += [nxt[1] - prev[2] - 1 for prev, nxt in itertools.pairwise(runs)
+                 if prev[0] == "b" and nxt[0] == "a"]
+    return {"handovers_b_to_a": len(gaps),
+            "samples_without_index_per_handover": percentiles(gaps, scale=1.0) if gaps
+            else None,
+            "handovers_with_a_gap": sum(g > 0 for g in gaps),
+            "duplicate_index_samples_after_kills": dup_after_kill,
+            "duplicate_index_samples_elsewhere": dup_else}
 
 
 # --- capacity --------------------------------------------------------------------------------
@@ -485,8 +643,9 @@ PARTS = ("takeover", "capacity", "fleet")
 
 
 def run(quick: bool = False, kills: int | None = None, log_path: Path | None = None,
-        parts: tuple[str, ...] = PARTS) -> dict:
+        parts: tuple[str, ...] = PARTS, cuts: int | None = None) -> dict:
     kills = kills or (5 if quick else 24)
+    cuts = cuts if cuts is not None else (2 if quick else 8)
     levels = [2, 4, 8] if quick else [2, 4, 6, 8, 10, 12, 14, 16, 20, 24]
     log_path = log_path or Path("/tmp/nullguard_bench_scale.log")
     result: dict[str, Any] = {"machine": machine(), "quick": quick,
@@ -498,7 +657,7 @@ def run(quick: bool = False, kills: int | None = None, log_path: Path | None = N
         session = connect(endpoint)
         try:
             if "takeover" in parts:
-                result["takeover"] = takeover(endpoint, session, kills, log)
+                result["takeover"] = takeover(endpoint, session, kills, log, cuts=cuts)
                 result["uptime_after_takeover"] = _uptime()
             if "capacity" in parts:
                 result["capacity"] = [capacity(endpoint, session, k, levels,
@@ -518,6 +677,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--kills", type=int, default=None, help="kill -9 takeovers (default 24)")
+    p.add_argument("--cuts", type=int, default=None,
+                   help="takeovers after a SIGSTOP of the active detector (default 8)")
     p.add_argument("--out", type=Path, default=None, help="save the result as JSON here")
     p.add_argument("--parts", default=",".join(PARTS),
                    help=f"comma-separated, of {', '.join(PARTS)} (default: all)")
@@ -533,7 +694,7 @@ def main() -> None:
     if args.generate is not None:
         generate_main(args.generate, args.ids.split(","), args.seconds, args.with_index)
         return
-    res = run(args.quick, args.kills, parts=tuple(args.parts.split(",")))
+    res = run(args.quick, args.kills, parts=tuple(args.parts.split(",")), cuts=args.cuts)
     if args.out:
         save(res, args.out)
     print(json.dumps(res, indent=1, default=float))

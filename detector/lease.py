@@ -98,9 +98,14 @@ class Lease:
         self.holder = elect(self.alive)
 
     def declare(self) -> None:
-        """`me` now holds a token for this robot."""
+        """`me` now holds a token for this robot. Alone (the liveliness history is in before
+        a robot's model is resolved), we publish at once, from whatever sample comes next;
+        else we ask (`wants`)."""
         self.fresh = True
         self.update(self.me, True)
+        if self.alive == {self.me} and self.connected and self.first is None:
+            self.first, self.until, self.to = -1, None, None
+            self.fresh = False
 
     def withdraw(self) -> None:
         self.first = self.until = self.to = self.asking = None
@@ -122,6 +127,9 @@ class Lease:
     # the sample path -----------------------------------------------------------------------
     def seen(self, seq: int, stamp: float) -> None:
         """A sample was processed (published, held or not)."""
+        if self.next is not None and seq < self.next - 1 and self.first is not None \
+                and self.until is None and seq < self.first:
+            self.first = seq  # the robot restarted its seq: an open range stays open
         self.next = seq + 1
         origin = self._origin
         if origin is None or seq <= origin[0]:

@@ -7,8 +7,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from detector.errors import ConfigError
-from detector.lease import (Answer, Lease, Shard, Told, elect, robot_patterns, state_before,
-                            takeover_edges)
+from detector.lease import (
+    Answer,
+    Lease,
+    Shard,
+    Told,
+    elect,
+    robot_patterns,
+    state_before,
+    takeover_edges,
+)
 
 H = 0.01  # handover [s]: 10 samples at 1 kHz
 
@@ -25,13 +33,22 @@ def test_elect_is_the_lowest_id_of_the_alive_tokens():
     assert elect({"det-b", "det-a", "det-c"}) == "det-a"
 
 
-def test_alone_a_detector_asks_once_then_publishes_from_its_next_sample():
+def test_alone_a_detector_publishes_at_once_and_through_a_robot_restart():
+    lease = Lease("arm0", "a", H)
+    lease.declare()
+    assert lease.publishes(0) and lease.publishes(7) and not lease.wants()
+    _fed(lease, 100)
+    assert lease.publishes(0)  # the robot restarted: seq 0 again
+
+
+def test_a_request_nobody_active_answers_starts_at_our_next_sample():
     lease = _fed(Lease("arm0", "a", H), 5)
+    lease.update("b", True)
     lease.declare()
     assert not lease.publishes(5) and lease.wants()
     assert lease.ask() == 5 + 10  # its next seq + the handover in samples
     assert lease.holds(15) and not lease.holds(14)
-    assert lease.answered([], set()) is None
+    assert lease.answered([Answer("b", False)], set()) is None
     assert lease.first == 5 and lease.publishes(5) and lease.active
 
 
@@ -59,8 +76,6 @@ def test_planned_handover_one_publisher_per_seq():
     """b is active; a (lower id) joins, asks from T; b hands over at T, a starts at T."""
     b = _fed(Lease("arm0", "b", H), 50)
     b.declare()
-    b.ask()
-    b.answered([], set())
     a = _fed(Lease("arm0", "a", H), 50)
     a.update("b", True)
     a.declare()
@@ -77,8 +92,6 @@ def test_planned_handover_one_publisher_per_seq():
 def test_a_lagging_joiner_starts_after_what_the_incumbent_published_already():
     b = _fed(Lease("arm0", "b", H), 500)  # b is 400 samples ahead
     b.declare()
-    b.ask()
-    b.answered([], set())
     a = _fed(Lease("arm0", "a", H), 100)
     a.update("b", True)
     a.declare()
@@ -92,12 +105,13 @@ def test_a_lagging_joiner_starts_after_what_the_incumbent_published_already():
 def test_the_active_lower_id_keeps_it_when_a_higher_id_asks():
     a = _fed(Lease("arm0", "a", H), 10)
     a.declare()
-    a.ask()
-    a.answered([], set())
     answer = a.on_ask("b", 30)
     assert answer.active and answer.until is None and a.publishes(40)
     b = _fed(Lease("arm0", "b", H), 10)
-    b.declare()
+    b.declare()  # alone as far as it knows; then back from a lost session, it asks
+    b.fence()
+    b.reconnect()
+    assert b.wants()
     b.ask()
     assert b.answered([answer], set()) is None and b.first is None
     assert b.holder == "a"  # the answer proved a alive
@@ -106,8 +120,6 @@ def test_the_active_lower_id_keeps_it_when_a_higher_id_asks():
 def test_an_incumbent_whose_joiner_dies_before_it_starts_keeps_its_range():
     b = _fed(Lease("arm0", "b", H), 10)
     b.declare()
-    b.ask()
-    b.answered([], set())
     b.update("a", True)
     b.on_ask("a", 30)
     b.update("a", False)  # a died before seq 30
@@ -126,8 +138,6 @@ def test_a_silent_watcher_is_asked_again():
 def test_a_fenced_detector_stops_at_once_and_asks_when_back():
     a = _fed(Lease("arm0", "a", H), 10)
     a.declare()
-    a.ask()
-    a.answered([], set())
     a.update("b", True)
     a.fence()
     assert not a.publishes(10) and not a.wants() and a.alive == {"a"}
@@ -138,8 +148,6 @@ def test_a_fenced_detector_stops_at_once_and_asks_when_back():
 def test_withdrawing_stops_publishing():
     a = _fed(Lease("arm0", "a", H), 10)
     a.declare()
-    a.ask()
-    a.answered([], set())
     a.withdraw()
     assert not a.publishes(10) and a.holder is None
 
@@ -203,7 +211,8 @@ class _Bus:
     def react(self, d: str) -> None:
         lease = self.leases[d]
         for asker in list(self.due[d]):
-            if lease.until is None or lease.first is None or lease.next >= lease.until:
+            if lease.until is None or lease.first is None or lease.next is None \
+                    or lease.next >= lease.until:
                 self.due[d].remove(asker)
                 self.msgs.append(("answer", asker, Answer(d, lease.first is not None,
                                                           lease.until, lease.to)))
@@ -246,10 +255,14 @@ class _Bus:
                 min_size=1, max_size=120))
 def test_no_seq_is_published_twice_and_someone_publishes_once_the_messages_are_in(steps):
     """Joins (planned handovers) and kills in any order, messages delivered in any order,
-    each detector at its own position in the stream: no seq is ever published twice, and
-    once every message is delivered the lowest alive detector publishes what comes next."""
+    each detector at its own position in the stream: no seq is published by two detectors
+    alive (a killed one's last samples may be published again by the one that takes over,
+    from its own next sample: it cannot know how far the dead one got), none at all without
+    kills; once every message is delivered the lowest alive detector publishes what comes
+    next."""
     bus = _Bus("abc")
     bus.start("b")
+    killed = False
     for action, d, k in steps:
         if action == "tick":
             bus.tick(d)
@@ -258,15 +271,16 @@ def test_no_seq_is_published_twice_and_someone_publishes_once_the_messages_are_i
         elif action == "start":
             bus.start(d)
         else:
+            killed |= d in bus.up
             bus.kill(d)
-        seqs = [s for s, _ in bus.published]
-        assert len(seqs) == len(set(seqs)), sorted(bus.published)
+        by_alive = [s for s, who in bus.published if who in bus.up]
+        assert len(by_alive) == len(set(by_alive)), sorted(bus.published)
     for _ in range(50):  # let the protocol settle
         while bus.msgs:
             bus.deliver(0)
         for d in sorted(bus.up):
             bus.tick(d)
-    seqs = [s for s, _ in bus.published]
+    seqs = [s for s, who in bus.published if who in bus.up or not killed]
     assert len(seqs) == len(set(seqs))
     if bus.up:
         head = min(bus.pos[d] for d in bus.up)

@@ -15,7 +15,14 @@ import pytest
 import zenoh
 from test_pipeline_support import Service, wait_until
 
-from bench.bench_scale import PERIOD, Collector, Telemetry
+from bench.bench_scale import (
+    PERIOD,
+    Collector,
+    Forwarder,
+    Telemetry,
+    collision_starts_per_push,
+    duplicate_alerts,
+)
 from detector import wire
 from detector.transport import Keys, explicit_config
 from server.testing import free_port
@@ -179,3 +186,80 @@ def test_standby_takes_over_a_kill_9_with_the_latch_and_no_second_alert(router, 
     assert len(keyed) == len(set(keyed)), "an alert published twice"
     clears = [a_ for _, robot, a_, det in coll.alerts if a_["rule"] == "clear"]
     assert [(c["level"], c["edge"]) for c in clears] == [("collision", "end")]
+
+
+def _one_publisher_per_seq(coll: Collector, ids: list[str]) -> dict[str, list[tuple[str, int,
+                                                                               int]]]:
+    """Per robot: no seq indexed twice; the runs of seqs by one detector, as (detector,
+    first seq, last seq) (a run may have gaps: samples a loaded detector dropped)."""
+    runs: dict[str, list[tuple[str, int, int]]] = {}
+    for r in ids:
+        rows = sorted(coll.index[r], key=lambda x: x[1])
+        seqs = [x[1] for x in rows]
+        assert len(seqs) == len(set(seqs)), f"{r}: an index sample published twice"
+        runs[r] = []
+        for x in rows:
+            if runs[r] and runs[r][-1][0] == x[3]:
+                runs[r][-1] = (x[3], runs[r][-1][1], x[1])
+            else:
+                runs[r].append((x[3], x[1], x[1]))
+    return runs
+
+
+def test_handover_on_the_sequence_and_a_network_cut(router, tmp_path):
+    """`b` runs alone; `a` (lower id) joins: `b` hands over on the seq, no seq indexed twice
+    or skipped. `a`'s link is cut (a forwarder that stops moving bytes, sockets open): `b`
+    takes over within `a`'s Zenoh lease. The link heals: `a` finds its session gone, stands
+    by, asks, and takes the robots back on the seq again; never an alert twice."""
+    session, endpoint = router
+    fwd = Forwarder(int(endpoint.rpartition(":")[2]))
+    coll = Collector(session, PREFIX)
+    config = {"auto_reset_s": 0.2}
+    ids = ["arm0", "arm1"]
+    robots = Robots(session, ids)
+    b = _detector(endpoint, "b", "*", tmp_path / "b.log", config)
+    a = None
+    try:
+        def all_on(det: str, since: float = 0.0) -> bool:
+            assert b.alive() and (a is None or a.alive()), \
+                b.log()[-3000:] + (a.log()[-3000:] if a else "")
+            return all(coll.last_from.get(r, ("", 0))[0] == det
+                       and coll.last_from[r][1] > since for r in ids)
+
+        wait_until(lambda: all_on("b"), 90, 0.05, what="b publishing alone")
+        a = _detector(f"tcp/127.0.0.1:{fwd.port}", "a", "*", tmp_path / "a.log", config)
+        wait_until(lambda: all_on("a"), 90, 0.05, what="a taking over from b on the seq")
+        time.sleep(1.2)  # a push (PERIOD) on a
+        t_cut = time.time()
+        fwd.cut()
+        wait_until(lambda: all_on("b", t_cut), 10, 0.01, what="b taking over the cut a")
+        takeover_s = max(coll.last_from[r][1] for r in ids) - t_cut
+        tokens_cut = {r: _monitors(session, r) for r in ids}
+        time.sleep(1.2)  # a push on b while a still believes it is active
+        t_heal = time.time()
+        fwd.heal()
+        wait_until(lambda: all_on("a", t_heal), 30, 0.05, what="a back, handed over on the seq")
+        time.sleep(1.2)
+    finally:
+        robots.close()
+        time.sleep(0.3)
+        coll.close()
+        for d in (a, b):
+            if d is not None:
+                d.stop()
+        fwd.close()
+    log_a = a.log() if a else ""
+    assert "session to the router lost" in log_a and "session to the router back" in log_a
+    assert tokens_cut == {r: {"b"} for r in ids}  # the router dropped a's tokens
+    assert 0.2 < takeover_s < 1.0 + 2.0, takeover_s  # a's lease 1 s (slack: loaded machine)
+    runs = _one_publisher_per_seq(coll, ids)
+    for r in ids:
+        dets = [d for d, _, _ in runs[r]]
+        assert dets == ["b", "a", "b", "a"], runs[r]
+        (_, _, b1), (_, a1, a2), (_, b2, b3), (_, a3, _) = runs[r]
+        assert a1 == b1 + 1 and a3 == b3 + 1, runs[r]  # planned handovers: no gap
+        assert b2 > a2 + 1  # the cut: what a computed meanwhile never arrived
+    assert duplicate_alerts(coll.alerts) == 0
+    hist = collision_starts_per_push(coll.alerts, ids, 0, min(
+        max(x[1] for x in coll.index[r]) for r in ids))["histogram"]
+    assert set(hist) <= {"0", "1"} and hist.get("1"), hist  # never a push announced twice
