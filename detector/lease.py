@@ -84,6 +84,7 @@ class Lease:
         self.abandoned = False  # a lower id asked meanwhile: our request is moot
         self.connected = True
         self.fresh = True  # declared / reconnected since the last answer: always ask
+        self._retry: int | None = None  # T of a request left unanswered by someone alive
 
     # token and session events ------------------------------------------------------------
     def update(self, detector_id: str, alive: bool) -> None:
@@ -108,7 +109,7 @@ class Lease:
             self.fresh = False
 
     def withdraw(self) -> None:
-        self.first = self.until = self.to = self.asking = None
+        self.first = self.until = self.to = self.asking = self._retry = None
         self.update(self.me, False)
 
     def fence(self) -> None:
@@ -116,6 +117,7 @@ class Lease:
         router re-sends those alive when we reconnect) and any request in flight."""
         self.connected = False
         self.first = self.until = self.to = self.asking = None
+        self.next = self._retry = None  # where the stream is: known from the next sample
         self.abandoned = False
         self.alive &= {self.me}
         self.holder = elect(self.alive)
@@ -170,9 +172,16 @@ class Lease:
             return False
         return True
 
+    @property
+    def retrying(self) -> bool:
+        """Our last request was left unanswered by someone alive: we ask again from its T."""
+        return self._retry is not None
+
     def ask(self) -> int:
-        """Start a request; returns T, the seq from which we ask to publish."""
-        self.asking = (self.next or 0) + self.margin
+        """Start a request; returns T, the seq from which we ask to publish (the same T
+        again after a request that someone alive left unanswered: we still hold from it)."""
+        retry, self._retry = self._retry, None
+        self.asking = retry if retry is not None else (self.next or 0) + self.margin
         self.abandoned = False
         return self.asking
 
@@ -208,7 +217,8 @@ class Lease:
             self.abandoned = False
             return None
         if silent:
-            return None  # `fresh` stays: ask again
+            self._retry = T  # `fresh` stays: ask again, from the same seq
+            return None
         self.fresh = False
         if any(a.active and a.until is None for a in answers):
             return None  # a lower id keeps it (we learn its token soon)

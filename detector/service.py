@@ -483,8 +483,10 @@ class DetectorService:
         st = self.streams.get(robot_id)
         if st is None or st.lease is None:
             return
-        held, st.held = list(st.held), deque(maxlen=HOLD_CAPACITY)
         first = st.lease.first
+        if first is None and st.lease.retrying:
+            return  # asked again from the same seq: keep holding
+        held, st.held = list(st.held), deque(maxlen=HOLD_CAPACITY)
         if first is None or not self.monitors.connected:
             return
         if answer is not None:  # the incumbent's last word: what the bus was told

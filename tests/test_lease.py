@@ -111,6 +111,7 @@ def test_the_active_lower_id_keeps_it_when_a_higher_id_asks():
     b.declare()  # alone as far as it knows; then back from a lost session, it asks
     b.fence()
     b.reconnect()
+    b.seen(10, 0.01)
     assert b.wants()
     b.ask()
     assert b.answered([answer], set()) is None and b.first is None
@@ -130,9 +131,9 @@ def test_a_silent_watcher_is_asked_again():
     a = _fed(Lease("arm0", "a", H), 10)
     a.update("b", True)
     a.declare()
-    a.ask()
+    T = a.ask()
     assert a.answered([], {"b"}) is None and a.first is None
-    assert a.wants()
+    assert a.wants() and a.ask() == T  # from the same seq: what we hold is still ours
 
 
 def test_a_fenced_detector_stops_at_once_and_asks_when_back():
@@ -142,7 +143,9 @@ def test_a_fenced_detector_stops_at_once_and_asks_when_back():
     a.fence()
     assert not a.publishes(10) and not a.wants() and a.alive == {"a"}
     a.reconnect()
-    assert a.wants()  # even alone: the router re-sends the others' tokens after this
+    assert not a.wants()  # not before a sample tells where the stream is now
+    a.seen(500, 0.5)
+    assert a.wants() and a.ask() == 501 + 10  # even alone: the others' tokens come later
 
 
 def test_withdrawing_stops_publishing():

@@ -188,22 +188,22 @@ def test_standby_takes_over_a_kill_9_with_the_latch_and_no_second_alert(router, 
     assert [(c["level"], c["edge"]) for c in clears] == [("collision", "end")]
 
 
-def _one_publisher_per_seq(coll: Collector, ids: list[str]) -> dict[str, list[tuple[str, int,
-                                                                               int]]]:
-    """Per robot: no seq indexed twice; the runs of seqs by one detector, as (detector,
-    first seq, last seq) (a run may have gaps: samples a loaded detector dropped)."""
-    runs: dict[str, list[tuple[str, int, int]]] = {}
-    for r in ids:
-        rows = sorted(coll.index[r], key=lambda x: x[1])
-        seqs = [x[1] for x in rows]
-        assert len(seqs) == len(set(seqs)), f"{r}: an index sample published twice"
-        runs[r] = []
-        for x in rows:
-            if runs[r] and runs[r][-1][0] == x[3]:
-                runs[r][-1] = (x[3], runs[r][-1][1], x[1])
-            else:
-                runs[r].append((x[3], x[1], x[1]))
-    return runs
+def _runs(coll: Collector, r: str) -> tuple[list[tuple[str, int, int]], list[tuple[int, str]]]:
+    """Robot `r`'s index in seq order: the runs of seqs by one detector, as (detector, first
+    seq, last seq) (a run may have gaps: samples a loaded detector dropped), and the samples
+    indexed again (seq, by whom)."""
+    runs: list[tuple[str, int, int]] = []
+    again, seen = [], set()
+    for x in sorted(coll.index[r], key=lambda x: (x[1], x[0])):
+        if x[1] in seen:
+            again.append((x[1], x[3]))
+            continue
+        seen.add(x[1])
+        if runs and runs[-1][0] == x[3]:
+            runs[-1] = (x[3], runs[-1][1], x[1])
+        else:
+            runs.append((x[3], x[1], x[1]))
+    return runs, again
 
 
 def test_handover_on_the_sequence_and_a_network_cut(router, tmp_path):
@@ -252,13 +252,14 @@ def test_handover_on_the_sequence_and_a_network_cut(router, tmp_path):
     assert "session to the router lost" in log_a and "session to the router back" in log_a
     assert tokens_cut == {r: {"b"} for r in ids}  # the router dropped a's tokens
     assert 0.2 < takeover_s < 1.0 + 2.0, takeover_s  # a's lease 1 s (slack: loaded machine)
-    runs = _one_publisher_per_seq(coll, ids)
     for r in ids:
-        dets = [d for d, _, _ in runs[r]]
-        assert dets == ["b", "a", "b", "a"], runs[r]
-        (_, _, b1), (_, a1, a2), (_, b2, b3), (_, a3, _) = runs[r]
-        assert a1 == b1 + 1 and a3 == b3 + 1, runs[r]  # planned handovers: no gap
-        assert b2 > a2 + 1  # the cut: what a computed meanwhile never arrived
+        runs, again = _runs(coll, r)
+        assert [d for d, _, _ in runs] == ["b", "a", "b", "a"], runs
+        (_, _, b1), (_, a1, a2), (_, _, b3), (_, a3, _) = runs
+        assert a1 == b1 + 1 and a3 == b3 + 1, runs  # planned handovers: no gap
+        # the takeover after the cut starts at b's next sample: if b lagged a, it indexes
+        # again what a had published before the cut (counted by bench_scale); nothing else
+        assert all(a1 <= seq <= a2 and who == "b" for seq, who in again), (runs, again[:8])
     assert duplicate_alerts(coll.alerts) == 0
     hist = collision_starts_per_push(coll.alerts, ids, 0, min(
         max(x[1] for x in coll.index[r]) for r in ids))["histogram"]
