@@ -85,6 +85,7 @@ class Lease:
         self.connected = True
         self.fresh = True  # declared / reconnected since the last answer: always ask
         self._retry: int | None = None  # T of a request left unanswered by someone alive
+        self.last_heard: int | None = None  # the highest seq another detector published
 
     # token and session events ------------------------------------------------------------
     def update(self, detector_id: str, alive: bool) -> None:
@@ -129,9 +130,10 @@ class Lease:
     # the sample path -----------------------------------------------------------------------
     def seen(self, seq: int, stamp: float) -> None:
         """A sample was processed (published, held or not)."""
-        if self.next is not None and seq < self.next - 1 and self.first is not None \
-                and self.until is None and seq < self.first:
-            self.first = seq  # the robot restarted its seq: an open range stays open
+        if self.next is not None and seq < self.next - 1:  # the robot restarted its seq
+            self.last_heard = None
+            if self.first is not None and self.until is None and seq < self.first:
+                self.first = seq  # an open range stays open
         self.next = seq + 1
         origin = self._origin
         if origin is None or seq <= origin[0]:
@@ -168,9 +170,21 @@ class Lease:
         if self.first is not None and self.until is None:
             return False  # ours already
         if self.alive == {self.me} and not self.fresh:
-            self.first, self.until, self.to = self.next, None, None
+            self.first, self.until, self.to = self._resume(), None, None
             return False
         return True
+
+    def heard(self, seq: int) -> None:
+        """Another detector published this seq (an alert, an index sample we read)."""
+        if self.last_heard is None or seq > self.last_heard:
+            self.last_heard = seq
+
+    def _resume(self) -> int | None:
+        """Where a takeover starts: our next sample, but never at or before a sample the
+        one before us announced something for (we lag it: the bus has heard of those)."""
+        if self.next is None or self.last_heard is None:
+            return self.next
+        return max(self.next, self.last_heard + 1)
 
     @property
     def retrying(self) -> bool:
@@ -224,7 +238,7 @@ class Lease:
             return None  # a lower id keeps it (we learn its token soon)
         handed = [a for a in answers if a.until is not None]
         if not handed:  # nobody active: from our next seq
-            self.first, self.until, self.to = self.next, None, None
+            self.first, self.until, self.to = self._resume(), None, None
             return None
         best = max(handed, key=lambda a: a.until or 0)
         if best.to is not None and best.to < self.me:

@@ -525,6 +525,8 @@ class DetectorService:
         st = self.streams.get(robot_id)
         if st is None or st.active:
             return
+        if st.lease is not None:
+            st.lease.heard(alert.seq)
         st.told.on_alert(alert.level, alert.edge)
         if alert.level == "collision":
             self._follow_latch(st, alert.edge == "start", alert.peak_score)
@@ -534,6 +536,8 @@ class DetectorService:
         st = self.streams.get(robot_id)
         if st is None or st.active:
             return
+        if st.lease is not None:
+            st.lease.heard(index.seq)
         st.told.contact, st.told.collision = index.flags.contact, index.flags.collision
         self._follow_latch(st, index.flags.collision, index.score)
 

@@ -62,6 +62,16 @@ def test_takeover_is_immediate_when_the_active_token_disappears_and_we_are_alone
     assert not b.wants() and b.publishes(100)  # from its next sample, no request
 
 
+def test_a_lagging_standby_takes_over_after_the_last_sample_it_heard_of():
+    b = _fed(Lease("arm0", "b", H), 100)
+    b.update("a", True)
+    b.declare()
+    b.fresh = False
+    b.heard(130)  # an alert of a at seq 130: b is 30 samples behind a
+    b.update("a", False)
+    assert not b.wants() and b.first == 131 and not b.publishes(120)
+
+
 def test_with_others_alive_a_takeover_asks_first():
     b = _fed(Lease("arm0", "b", H), 100)
     for d in "ac":
