@@ -484,7 +484,7 @@ class DetectorService:
         if st is None or st.lease is None:
             return
         first = st.lease.first
-        if first is None and st.lease.retrying:
+        if first is None and (st.lease.asking is not None or st.lease.retrying):
             return  # asked again from the same seq: keep holding
         held, st.held = list(st.held), deque(maxlen=HOLD_CAPACITY)
         if first is None or not self.monitors.connected:
