@@ -3,7 +3,9 @@
 Reads take a robot's lock only to copy; Zenoh queries run in worker threads; control
 endpoints (one per wire command, made by `_control`) validate their body (422 on
 violation), check the token and publish exactly one `<prefix>/robot/<id>/cmd/<service>/<verb>`
-message to a robot the dashboard has already seen.
+message to a robot the dashboard has already seen. Each route documents every status it
+can answer with (`responses=`), tests/test_openapi_contract.py checks that against the
+running server.
 """
 
 from __future__ import annotations
@@ -20,18 +22,23 @@ from xml.etree import ElementTree
 import msgspec
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from pydantic import ValidationError
 
 from detector import wire
 
 from .buffers import RobotFeed
 from .hub import ZenohHub
 from .schemas import (
+    BAD_JSON,
     CONTROL_BODIES,
+    NO_ROBOT,
+    UNAUTHORIZED,
     CommandAck,
     DashboardConfig,
     Detectability,
     Health,
     RobotDetail,
+    RobotId,
     RobotStatus,
     RobotSummary,
     SceneBody,
@@ -41,12 +48,22 @@ from .schemas import (
     Traces,
     WireObject,
     _Body,
+    error,
 )
 from .security import require_token
 
 router = APIRouter(prefix="/api")
 controls = APIRouter(prefix="/api/robots/{robot_id}/cmd", tags=["controls"],
-                     dependencies=[Depends(require_token)])
+                     dependencies=[Depends(require_token)],
+                     responses={**BAD_JSON, **UNAUTHORIZED, **NO_ROBOT})
+#: 503 of a read whose data has not arrived yet (it comes within a second or so of a robot)
+NOT_YET = {503: {**error("the robot has not sent what this needs yet; try again"),
+                 "headers": {"Retry-After": {"schema": {"type": "integer"},
+                                             "description": "seconds"}}}}
+
+
+def not_yet(detail: str) -> HTTPException:
+    return HTTPException(503, detail=detail, headers={"Retry-After": "1"})
 
 
 def _hub(request: Request) -> ZenohHub:
@@ -87,6 +104,11 @@ async def ensure_info(hub: ZenohHub, feed: RobotFeed, timeout_s: float = 2.0) ->
 
 
 # -- reads -----------------------------------------------------------------------------------
+#: the 200 of a CSV export
+CSV = {"description": "CSV, one header row (NaN: empty cell)",
+       "content": {"text/csv": {"schema": {"type": "string"}}}}
+
+
 @router.get("/health", tags=["meta"], response_model=Health)
 def health(request: Request) -> dict[str, Any]:
     hub = _hub(request)
@@ -110,8 +132,9 @@ def list_robots(request: Request) -> list[dict[str, Any]]:
     return [_summary(feed) for _, feed in sorted(_hub(request).robots().items())]
 
 
-@router.get("/robots/{robot_id}", tags=["robots"], response_model=RobotDetail)
-async def robot_info(request: Request, robot_id: str) -> dict[str, Any]:
+@router.get("/robots/{robot_id}", tags=["robots"], response_model=RobotDetail,
+            responses=NO_ROBOT)
+async def robot_info(request: Request, robot_id: RobotId) -> dict[str, Any]:
     """The robot's `info` (from its queryable) and the detector's configuration."""
     feed = _feed(request, robot_id)
     await ensure_info(_hub(request), feed)
@@ -138,20 +161,22 @@ def urdf_links(urdf: str) -> list[str]:
             if (name := link.get("name")) is not None and name in moving]
 
 
-@router.get("/robots/{robot_id}/detectability", tags=["robots"], response_model=Detectability)
-async def robot_detectability(request: Request, robot_id: str) -> dict[str, Any]:
+@router.get("/robots/{robot_id}/detectability", tags=["robots"], response_model=Detectability,
+            responses={**NO_ROBOT, **NOT_YET})
+async def robot_detectability(request: Request, robot_id: RobotId) -> dict[str, Any]:
     """Per moving link and world axis x, y, z at the newest state: the share of a collision's
     joint torque that survives the null-space projection (`fractions`, 0..1), the null-space
     signal per newton (`gains_nm_per_n`) and the most visible direction."""
     _feed(request, robot_id)
     out = await asyncio.to_thread(request.app.state.detectability.current, robot_id)
     if out is None:
-        raise HTTPException(503, detail=f"no model or no state for {robot_id!r} yet")
+        raise not_yet(f"no model or no state for {robot_id!r} yet")
     return out
 
 
-@router.get("/robots/{robot_id}/status", tags=["robots"], response_model=RobotStatus)
-def robot_status(request: Request, robot_id: str) -> dict[str, Any]:
+@router.get("/robots/{robot_id}/status", tags=["robots"], response_model=RobotStatus,
+            responses=NO_ROBOT)
+def robot_status(request: Request, robot_id: RobotId) -> dict[str, Any]:
     """Detector health (its `status` message) and the newest index flags and thresholds."""
     feed = _feed(request, robot_id)
     mon = request.app.state.monitor_watch.state(robot_id)
@@ -167,8 +192,9 @@ def robot_status(request: Request, robot_id: str) -> dict[str, Any]:
                 "received": dict(feed.received)}
 
 
-@router.get("/robots/{robot_id}/alerts", tags=["robots"], response_model=list[WireObject])
-def robot_alerts(request: Request, robot_id: str,
+@router.get("/robots/{robot_id}/alerts", tags=["robots"], response_model=list[WireObject],
+            responses=NO_ROBOT)
+def robot_alerts(request: Request, robot_id: RobotId,
                  after: int = Query(0, ge=0, description="only alerts with ordinal > after"),
                  limit: int = Query(200, ge=1, le=2000)) -> list[dict[str, Any]]:
     feed = _feed(request, robot_id)
@@ -187,8 +213,9 @@ def _window(feed: RobotFeed, seconds: float, max_points: int) -> tuple[list[str]
     return columns, rows
 
 
-@router.get("/robots/{robot_id}/traces", tags=["robots"], response_model=Traces)
-def robot_traces(request: Request, robot_id: str,
+@router.get("/robots/{robot_id}/traces", tags=["robots"], response_model=Traces,
+            responses=NO_ROBOT)
+def robot_traces(request: Request, robot_id: RobotId,
                  seconds: float = Query(10.0, gt=0, le=600),
                  max_points: int = Query(20_000, ge=2, le=600_000)) -> dict[str, Any]:
     """The last `seconds` of index samples at full rate (uniformly thinned past max_points)."""
@@ -196,18 +223,31 @@ def robot_traces(request: Request, robot_id: str,
     return {"robot": robot_id, "columns": columns, "rows": _json_safe(rows)}
 
 
-@router.get("/robots/{robot_id}/traces.csv", tags=["robots"],
-            response_class=Response, responses={200: {"content": {"text/csv": {}}}})
-def robot_traces_csv(request: Request, robot_id: str,
+@router.get("/robots/{robot_id}/traces.csv", tags=["robots"], response_class=Response,
+            responses={200: CSV, **NO_ROBOT})
+def robot_traces_csv(request: Request, robot_id: RobotId,
                      seconds: float = Query(60.0, gt=0, le=600)) -> Response:
     columns, rows = _window(_feed(request, robot_id), seconds, 10**7)
+    return csv_response(columns, rows, f"nullguard_{robot_id}_traces.csv")
+
+
+def csv_response(header: list[str], rows: np.ndarray, filename: str) -> Response:
+    """A CSV download: the header, then each row's floats (shortest text that reads back to
+    the same float), NaN as an empty cell. The rows are written by msgspec's JSON encoder
+    (NaN → null), 5x faster than csv.writer with repr for 60 000 rows x 25 columns; JSON has
+    no infinity, so rows holding one take the slow path."""
     buf = io.StringIO()
-    writer = csv.writer(buf)
-    writer.writerow(columns)
-    for row in rows.tolist():
-        writer.writerow(["" if math.isnan(x) else repr(x) for x in row])
-    return Response(buf.getvalue(), media_type="text/csv", headers={
-        "Content-Disposition": f'attachment; filename="nullguard_{robot_id}_traces.csv"'})
+    csv.writer(buf).writerow(header)
+    if rows.size and np.isinf(rows).any():
+        text = "".join(",".join(["" if x != x else repr(x) for x in row]) + "\r\n"
+                       for row in rows.tolist())
+    elif rows.size:
+        encoded = msgspec.json.encode(rows.tolist())[2:-2]  # b"[[a,b],[c,d]]" → b"a,b],[c,d"
+        text = encoded.replace(b"],[", b"\r\n").replace(b"null", b"").decode() + "\r\n"
+    else:
+        text = ""
+    return Response(buf.getvalue() + text, media_type="text/csv",
+                    headers={"Content-Disposition": f'attachment; filename="{filename}"'})
 
 
 @router.get("/stream/stats", tags=["meta"], response_model=StreamStats)
@@ -226,13 +266,14 @@ def scene_stats(request: Request) -> dict[str, Any]:
             "update_ms_mean": round(1e3 * scene.update_seconds / max(scene.frames, 1), 3)}
 
 
-@router.put("/scene", tags=["meta"], response_model=SceneSelection)
+@router.put("/scene", tags=["meta"], response_model=SceneSelection, responses={
+    **BAD_JSON, **NO_ROBOT, 409: error("the 3D view is disabled (nullguard serve --no-3d)")})
 def select_scene_robot(request: Request, body: SceneBody) -> dict[str, Any]:
     """Show this robot in the 3D view."""
     _feed(request, body.robot)
     scene = request.app.state.scene
     if scene is None:
-        raise HTTPException(503, detail="the 3D view is disabled")
+        raise HTTPException(409, detail="the 3D view is disabled")
     scene.select(body.robot)
     return {"robot": body.robot}
 
@@ -251,14 +292,18 @@ def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
 
 def _control(body_cls: type[_Body]) -> None:
     """POST /api/robots/{robot_id}/cmd/<verb> for the wire command `body_cls.COMMAND`; a body
-    without required fields may be omitted."""
+    that may be empty (`{}` is valid) may also be omitted or null."""
     verb = body_cls.COMMAND.KIND.rpartition("/")[2]  # type: ignore[attr-defined]
-    optional = not any(f.is_required() for f in body_cls.model_fields.values())
+    try:
+        body_cls.model_validate({})
+        optional = True
+    except ValidationError:
+        optional = False
 
     def endpoint(request: Request, robot_id: str, body: Any = None) -> CommandAck:
         return _send(request, robot_id, body if body is not None else body_cls())
 
-    endpoint.__annotations__ = {"request": Request, "robot_id": str,
+    endpoint.__annotations__ = {"request": Request, "robot_id": RobotId,
                                 "body": (body_cls | None) if optional else body_cls,
                                 "return": CommandAck}
     if not optional:

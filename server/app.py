@@ -23,6 +23,9 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import BaseRoute, Match, Mount
+from starlette.types import Scope
 
 from .api import controls, ensure_info, router
 from .detectability import LiveDetectability
@@ -91,6 +94,46 @@ async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
                         content={"detail": _finite(jsonable_encoder(exc.errors()))})
 
 
+class _Site(Mount):
+    """The page's static files at `/`, behind the API: a path that a route of the app knows
+    is that route's, whatever the method (so a wrong method gets the route's 405 with its
+    `Allow`, not the static files' 405 or 404)."""
+
+    def __init__(self, directory: Path, routes: list[BaseRoute]) -> None:
+        super().__init__("/", app=StaticFiles(directory=directory, html=True), name="web")
+        self._routes = routes
+
+    def matches(self, scope: Scope) -> tuple[Match, Scope]:
+        if any(r is not self and r.matches(scope)[0] != Match.NONE for r in self._routes):
+            return Match.NONE, {}
+        return super().matches(scope)
+
+
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+async def _method_not_allowed(request: Request, exc: Exception) -> JSONResponse:
+    """405 with an `Allow` that lists every method of the path: Starlette's lists only those
+    of the first route that matched (a path with GET, POST and DELETE has three routes)."""
+    assert isinstance(exc, StarletteHTTPException)
+    scope = request.scope
+    allow = [m for m in _METHODS if any(
+        not isinstance(r, Mount) and r.matches({**scope, "method": m})[0] == Match.FULL
+        for r in request.app.routes)]
+    return JSONResponse({"detail": exc.detail}, status_code=405,
+                        headers={"Allow": ", ".join(allow) or (exc.headers or {}).get("Allow", "")})
+
+
+def _without_auth(schema: dict[str, Any]) -> dict[str, Any]:
+    """The document of a dashboard without a token: no endpoint needs one, none answers 401."""
+    schema.get("components", {}).pop("securitySchemes", None)
+    for item in schema.get("paths", {}).values():
+        for operation in item.values():
+            operation.pop("security", None)
+            operation.get("responses", {}).pop("401", None)
+    return schema
+
+
 def create_app(options: DashboardOptions) -> FastAPI:
     check_bind(options.host, options.token)
 
@@ -141,8 +184,11 @@ def create_app(options: DashboardOptions) -> FastAPI:
 
     app = FastAPI(title="nullguard dashboard", lifespan=lifespan,
                   description="Live body-collision detection: robots, traces, alerts and "
-                              "simulator controls over Zenoh.")
+                              "simulator controls over Zenoh. Not in this document: the "
+                              "WebSocket `/ws` (the live stream; its messages are described "
+                              "in server/stream.py) and the page's static files.")
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(405, _method_not_allowed)
     app.state.token = options.token
     app.state.viser_port = options.viser_port
     app.include_router(router)
@@ -156,5 +202,8 @@ def create_app(options: DashboardOptions) -> FastAPI:
         await app.state.broadcaster.serve(websocket)
 
     if options.web_dir.is_dir():
-        app.mount("/", StaticFiles(directory=options.web_dir, html=True), name="web")
+        app.router.routes.append(_Site(options.web_dir, app.router.routes))
+    if not options.token:
+        document = app.openapi
+        app.openapi = lambda: app.openapi_schema or _without_auth(document())  # type: ignore[method-assign]
     return app

@@ -26,6 +26,7 @@ from detector.lease import elect
 from detector.transport import Keys
 
 from .buffers import RobotFeed
+from .schemas import Fleet
 
 fleet_router = APIRouter(prefix="/api", tags=["fleet"])
 
@@ -102,7 +103,7 @@ def _natural(robot_id: str) -> list:
             for t in re.split(r"(\d+)", robot_id) if t]
 
 
-@fleet_router.get("/fleet")
+@fleet_router.get("/fleet", response_model=Fleet)
 def fleet(request: Request) -> dict[str, Any]:
     """Every robot seen on Zenoh or watched by a detector: name, monitored-by (null: NOT
     MONITORED), contact / collision, newest score and latency. A few kB for 50 robots."""

@@ -11,17 +11,22 @@ full-rate rows where the ring still holds them, else the bucket envelopes.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from typing import Any
 
 import msgspec
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
 
-from .api import _feed
+from .api import CSV, NOT_YET, _feed, csv_response, not_yet
 from .buffers import BUCKET_S
+from .schemas import NO_ROBOT, HistoryWindow, RobotId
+
+#: start < end is a relation of two parameters, which JSON Schema cannot state: said in the
+#: description and answered with a documented 422 (a request validation error like the others)
+SPAN_RULE = ("The span [start, end] must be non-empty and finite (start < end, after the "
+             "defaults are applied); otherwise 422.")
 
 router = APIRouter(prefix="/api", tags=["robots"])
 
@@ -30,22 +35,30 @@ def _span(feed: Any, start: float | None, end: float | None,
           seconds: float) -> tuple[float, float, tuple[float, float]]:
     span = feed.span()
     if span is None:
-        raise HTTPException(503, detail=f"no index samples from {feed.robot_id!r} yet")
+        raise not_yet(f"no index samples from {feed.robot_id!r} yet")
     end = span[1] if end is None else end
     start = end - seconds if start is None else start
-    if not (math.isfinite(start) and math.isfinite(end) and end > start):
-        raise HTTPException(422, detail=f"need start < end, got {start} .. {end}")
+    if not (end > start and math.isfinite(end - start)):
+        raise RequestValidationError([{
+            "type": "value_error", "loc": ("query", "start"), "input": start,
+            "msg": f"need start < end (a finite span), got {start} .. {end}"}])
     return start, end, span
 
 
-@router.get("/robots/{robot_id}/history")
-def robot_history(request: Request, robot_id: str,
-                  start: float | None = Query(None, description="first stamp [s] (default: end − seconds)"),
-                  end: float | None = Query(None, description="last stamp [s] (default: newest)"),
+Start = Query(None, allow_inf_nan=False,
+              description="first stamp [s] (default: end − seconds)")
+End = Query(None, allow_inf_nan=False, description="last stamp [s] (default: newest)")
+
+
+@router.get("/robots/{robot_id}/history", response_model=HistoryWindow,
+            responses={**NO_ROBOT, **NOT_YET}, description=(
+                "Min / max envelopes of every index column over a span, with its events. "
+                + SPAN_RULE))
+def robot_history(request: Request, robot_id: RobotId,
+                  start: float | None = Start, end: float | None = End,
                   seconds: float = Query(60.0, gt=0, le=3600),
                   points: int = Query(1000, ge=10, le=20_000,
                                       description="at most this many bins")) -> Response:
-    """Min / max envelopes of every index column over a span, with its events."""
     feed = _feed(request, robot_id)
     with feed.lock:
         start, end, span = _span(feed, start, end, seconds)
@@ -63,35 +76,25 @@ def robot_history(request: Request, robot_id: str,
 
 
 @router.get("/robots/{robot_id}/history.csv", response_class=Response,
-            responses={200: {"content": {"text/csv": {}}}})
-def robot_history_csv(request: Request, robot_id: str,
-                      start: float | None = Query(None), end: float | None = Query(None),
+            responses={200: CSV, **NO_ROBOT, **NOT_YET}, description=(
+                "The span as CSV: every sample (1 kHz) where the full-rate ring holds it, "
+                "otherwise one row per history bucket with each column's `_min` and `_max`. "
+                + SPAN_RULE))
+def robot_history_csv(request: Request, robot_id: RobotId,
+                      start: float | None = Start, end: float | None = End,
                       seconds: float = Query(60.0, gt=0, le=3600)) -> Response:
-    """The span as CSV: every sample (1 kHz) where the full-rate ring holds it, otherwise one
-    row per history bucket with each column's `_min` and `_max`."""
     feed = _feed(request, robot_id)
     with feed.lock:
         start, end, _ = _span(feed, start, end, seconds)
         env = feed.envelopes(start, end, 10**8)
     assert env is not None
-    buf = io.StringIO()
-    writer = csv.writer(buf)
     cols = env["columns"]
-
-    def cells(row: np.ndarray) -> list[str]:
-        return ["" if math.isnan(x) else repr(x) for x in row.tolist()]
-
     if env["source"] == "raw":
-        writer.writerow(cols)
-        for row in env["min"]:
-            writer.writerow(cells(row))
+        header, rows = cols, env["min"]
     else:
-        writer.writerow(["stamp"] + [f"{c}_{m}" for c in cols[1:] for m in ("min", "max")])
-        both = np.empty((env["t"].shape[0], 2 * (len(cols) - 1)))
-        both[:, 0::2], both[:, 1::2] = env["min"][:, 1:], env["max"][:, 1:]
-        for t, row in zip(env["t"], both, strict=True):
-            writer.writerow([repr(float(t)), *cells(row)])
+        header = ["stamp"] + [f"{c}_{m}" for c in cols[1:] for m in ("min", "max")]
+        rows = np.empty((env["t"].shape[0], 2 * len(cols) - 1))
+        rows[:, 0] = env["t"]
+        rows[:, 1::2], rows[:, 2::2] = env["min"][:, 1:], env["max"][:, 1:]
     kind = "samples" if env["source"] == "raw" else f"{1e3 * BUCKET_S:g}ms_envelopes"
-    name = f"nullguard_{robot_id}_{start:.3f}-{end:.3f}_{kind}.csv"
-    return Response(buf.getvalue(), media_type="text/csv",
-                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+    return csv_response(header, rows, f"nullguard_{robot_id}_{start:.3f}-{end:.3f}_{kind}.csv")

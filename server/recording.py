@@ -2,9 +2,9 @@
 
     POST   /api/robots/{id}/recording   start (token)        → {"name", "started"}
     DELETE /api/robots/{id}/recording   stop (token)         → {"name", "bytes", "messages"}
-    GET    /api/robots/{id}/recording   this robot's recording, if any
+    GET    /api/robots/{id}/recording   this robot's running recording (404: none)
     GET    /api/recordings              the MCAP files in the recordings folder
-    GET    /api/recordings/{name}       download one
+    GET    /api/recordings/{name}       download one (409 while it is being written)
 
 The recorder (`bridge.record.Recorder`) runs on the dashboard's own Zenoh session in a
 thread of its own; files go to `DashboardOptions.record_dir` (no rosbag2 copy here).
@@ -12,7 +12,6 @@ thread of its own; files go to `DashboardOptions.record_dir` (no rosbag2 copy he
 
 from __future__ import annotations
 
-import re
 import threading
 import time
 from dataclasses import dataclass
@@ -20,12 +19,25 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 
+from .api import _feed
+from .schemas import (
+    NO_ROBOT,
+    UNAUTHORIZED,
+    RecordingFile,
+    RecordingStarted,
+    RecordingStatus,
+    RecordingStopped,
+    RobotId,
+    error,
+)
 from .security import require_token
 
 router = APIRouter(prefix="/api", tags=["recording"])
-_NAME = re.compile(r"^[A-Za-z0-9_.-]+\.mcap$")
+_NAME = r"^[A-Za-z0-9_.-]+\.mcap$"
+STOP_WAIT_S = 5.0
 
 
 @dataclass
@@ -42,35 +54,39 @@ class Recordings:
     def __init__(self, session: Any, prefix: str, folder: Path):
         self.session, self.prefix, self.folder = session, prefix, Path(folder)
         self._running: dict[str, _Running] = {}
+        #: file name → its recorder's thread, alive until the file is complete (a stopped
+        #: recorder still writes what it had received, then the MCAP summary)
+        self._writers: dict[str, threading.Thread] = {}
         self._lock = threading.Lock()
 
     def start(self, robot_id: str) -> dict[str, Any]:
         from bridge.record import Recorder
-        from detector.errors import ConfigError
         from detector.settings import RobotSettings
 
         with self._lock:
             if robot_id in self._running:
                 raise HTTPException(409, detail=f"robot {robot_id!r} is being recorded")
             self.folder.mkdir(parents=True, exist_ok=True)
-            name = f"{robot_id}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
-            try:
-                settings = RobotSettings.load(prefix=self.prefix, robot_id=robot_id)
-            except ConfigError as exc:
-                raise HTTPException(422, detail=str(exc)) from None
+            stem = f"{robot_id}-{time.strftime('%Y%m%d-%H%M%S')}"
+            name, k = f"{stem}.mcap", 1
+            while (self.folder / name).exists() or name in self._writers:  # same second
+                name, k = f"{stem}-{k}.mcap", k + 1
+            # the id matched the API's RobotId pattern, which Settings accepts
+            settings = RobotSettings.load(prefix=self.prefix, robot_id=robot_id)
             rec = Recorder(settings, self.folder / name, None, session=self.session)
             stop = threading.Event()
             th = threading.Thread(target=rec.run, args=(stop,), kwargs={"progress": False},
                                   name=f"record-{robot_id}", daemon=True)
             th.start()
             self._running[robot_id] = _Running(rec, th, stop, time.time())
+            self._writers[name] = th
         rec.ready.wait(5.0)
         return {"name": name, "started": True}
 
     def status(self, robot_id: str) -> dict[str, Any]:
         run = self._running.get(robot_id)
         if run is None:
-            return {"recording": False}
+            raise HTTPException(404, detail=f"robot {robot_id!r} is not being recorded")
         st = run.recorder.stats
         return {"recording": True, "name": run.recorder.out.name,
                 "elapsed_s": round(time.time() - run.started, 1), "messages": st.messages,
@@ -82,9 +98,15 @@ class Recordings:
         if run is None:
             raise HTTPException(404, detail=f"robot {robot_id!r} is not being recorded")
         run.stop.set()
-        run.thread.join(10)
+        # it writes what it still holds, then the summary: on a loaded machine that can take
+        # seconds; the answer does not wait past STOP_WAIT_S (the download is 409 until done)
+        run.thread.join(STOP_WAIT_S)
         st = run.recorder.stats
         return {"name": run.recorder.out.name, "bytes": st.bytes, "messages": st.messages}
+
+    def writing(self, name: str) -> bool:
+        th = self._writers.get(name)
+        return th is not None and th.is_alive()
 
     def stop_all(self) -> None:
         for robot_id in list(self._running):
@@ -101,30 +123,49 @@ def _recordings(request: Request) -> Recordings:
     return request.app.state.recordings
 
 
-@router.post("/robots/{robot_id}/recording", dependencies=[Depends(require_token)])
-def start_recording(request: Request, robot_id: str) -> dict[str, Any]:
+@router.post("/robots/{robot_id}/recording", dependencies=[Depends(require_token)],
+             response_model=RecordingStarted, responses={
+                 **UNAUTHORIZED, **NO_ROBOT, 409: error("this robot is being recorded")})
+def start_recording(request: Request, robot_id: RobotId) -> dict[str, Any]:
+    """Start recording a robot the dashboard has seen (its state, index, alerts, ...)."""
+    _feed(request, robot_id)
     return _recordings(request).start(robot_id)
 
 
-@router.delete("/robots/{robot_id}/recording", dependencies=[Depends(require_token)])
-def stop_recording(request: Request, robot_id: str) -> dict[str, Any]:
+@router.delete("/robots/{robot_id}/recording", dependencies=[Depends(require_token)],
+               response_model=RecordingStopped, responses={
+                   **UNAUTHORIZED, 404: error("this robot is not being recorded")})
+def stop_recording(request: Request, robot_id: RobotId) -> dict[str, Any]:
+    """Stop the recording; `bytes` and `messages` are those written when it answers (within
+    5 s): the file is complete once GET /api/recordings/{name} no longer answers 409."""
     return _recordings(request).stop(robot_id)
 
 
-@router.get("/robots/{robot_id}/recording")
-def recording_status(request: Request, robot_id: str) -> dict[str, Any]:
+@router.get("/robots/{robot_id}/recording", response_model=RecordingStatus,
+            responses={404: error("this robot is not being recorded")})
+def recording_status(request: Request, robot_id: RobotId) -> dict[str, Any]:
+    """This robot's running recording."""
     return _recordings(request).status(robot_id)
 
 
-@router.get("/recordings")
+@router.get("/recordings", response_model=list[RecordingFile])
 def list_recordings(request: Request) -> list[dict[str, Any]]:
     return _recordings(request).files()
 
 
-@router.get("/recordings/{name}")
-def download_recording(request: Request, name: str) -> FileResponse:
+@router.get("/recordings/{name}", response_class=FileResponse, responses={
+    200: {"description": "the MCAP file",
+          "content": {"application/octet-stream": {"schema": {"type": "string",
+                                                              "format": "binary"}}}},
+    404: error("no such recording"),
+    409: error("this recording is still being written (stop it first)")})
+def download_recording(request: Request,
+                       name: str = PathParam(pattern=_NAME, examples=["arm0-20260101-120000.mcap"])
+                       ) -> FileResponse:
     rec = _recordings(request)
     path = rec.folder / name
-    if not _NAME.match(name) or not path.is_file():
+    if not path.is_file():
         raise HTTPException(404, detail=f"no recording {name!r}")
+    if rec.writing(name):  # its size changes while it is sent
+        raise HTTPException(409, detail=f"{name!r} is still being recorded")
     return FileResponse(path, media_type="application/octet-stream", filename=name)

@@ -2,8 +2,13 @@
 
 Control bodies carry the dashboard's physical bounds (violations give a 422) and build their
 wire command (`COMMAND`, a `detector.wire` struct) with `to_wire()`: what goes on Zenoh is
-that struct, encoded by detector.wire. Responses are pydantic models (OpenAPI documents
-them); a wire message inside a response is its JSON object (docs/wire.md).
+that struct, encoded by detector.wire. Every bound is a JSON Schema constraint of the body
+(pydantic `Field` constraints, so the schema in /openapi.json and the validation are one
+thing); the two that pydantic cannot check by itself (a non-zero direction, at least one
+threshold) are stated in the schema too (`contains`, `minProperties`) and checked by a
+validator next to them. tests/test_openapi_contract.py holds the server to that schema.
+Responses are pydantic models (OpenAPI documents them); a wire message inside a response is
+its JSON object (docs/wire.md).
 """
 
 from __future__ import annotations
@@ -11,9 +16,12 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from fastapi import Path
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 from detector import wire
+
+from .hub import ROBOT_ID
 
 #: largest collision force the dashboard will ask the simulator for [N]
 MAX_FORCE_N = 500.0
@@ -21,12 +29,32 @@ MAX_FORCE_N = 500.0
 MAX_MOMENT_NM = 100.0
 #: longest injected collision [s]
 MAX_DURATION_S = 5.0
-#: contact point offset from the link origin [m]
+#: largest contact point offset from the link origin, per link-frame axis [m]
 MAX_POINT_M = 0.5
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: a JSON number (strict: no `false` or "1" read as one), finite (json.loads reads NaN too)
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
-Link = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+#: a name that is one Zenoh key chunk and a file name (links, scenarios, robot ids)
+NAME_PATTERN = r"^[A-Za-z0-9_.\-]+$"
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=NAME_PATTERN)]
+Link = Name
+#: the `{robot_id}` of every robot path: what the hub accepts as one (else 422)
+RobotId = Annotated[str, Path(pattern=ROBOT_ID.pattern, examples=["arm0"],
+                              description="robot id, one Zenoh key chunk: <prefix>/robot/<id>/...")]
+Offset = Annotated[Finite, Field(ge=-MAX_POINT_M, le=MAX_POINT_M)]
+Force = Annotated[Finite, Field(ge=-MAX_FORCE_N, le=MAX_FORCE_N)]
+Moment = Annotated[Finite, Field(ge=-MAX_MOMENT_NM, le=MAX_MOMENT_NM)]
+
+
+def _no_default(schema: dict[str, Any]) -> None:
+    """A field that may be left out but not be null: no `default: null` in its schema."""
+    schema.pop("default", None)
+
+
+def omittable(**kw: Any) -> Any:
+    """`Field` of an optional body member: absent means "unchanged", null is refused."""
+    return Field(default=None, json_schema_extra=_no_default, **kw)
 
 
 class _Body(BaseModel):
@@ -45,27 +73,28 @@ class InjectBody(_Body):
     COMMAND = wire.Inject
 
     link: Link = Field(examples=["lbr_iiwa_link_3"])
-    point: Vec3 = Field(default=[0.0, 0.0, 0.0], description="contact point, link frame [m]")
-    direction: Vec3 = Field(description="force direction, world frame (normalized here)",
-                            examples=[[0.0, 1.0, 0.0]])
+    point: tuple[Offset, Offset, Offset] = Field(
+        default=(0.0, 0.0, 0.0),
+        description=f"contact point, link frame [m], each coordinate within ±{MAX_POINT_M} m")
+    direction: Vec3 = Field(
+        description="force direction, world frame: any vector with a non-zero component "
+        "(normalized here)", examples=[[0.0, 1.0, 0.0]],
+        json_schema_extra={"contains": {"not": {"const": 0}}})
     magnitude: Finite = Field(gt=0.0, le=MAX_FORCE_N, description="force magnitude [N]")
     duration: Finite = Field(default=0.2, gt=0.0, le=MAX_DURATION_S, description="[s]")
     shape: Literal["rect", "ramp", "half_sine"] = "rect"
 
-    @field_validator("point")
-    @classmethod
-    def _point_near_link(cls, v: list[float]) -> list[float]:
-        if math.sqrt(sum(x * x for x in v)) > MAX_POINT_M:
-            raise ValueError(f"contact point must lie within {MAX_POINT_M} m of the link origin")
-        return v
-
     @field_validator("direction")
     @classmethod
     def _direction_nonzero(cls, v: list[float]) -> list[float]:
-        norm = math.sqrt(sum(x * x for x in v))
-        if norm < 1e-9:
-            raise ValueError("direction must be a non-zero vector")
-        return [x / norm for x in v]
+        """The schema's `contains: {not: {const: 0}}`; any such vector normalizes (scaled
+        first: no underflow for 1e-300, no overflow for 1e308)."""
+        scale = max(abs(x) for x in v)
+        if scale == 0.0:
+            raise ValueError("direction must have a non-zero component")
+        u = [x / scale for x in v]
+        norm = math.hypot(*u)
+        return [x / norm for x in u]
 
     def to_wire(self) -> wire.Inject:
         return wire.Inject(link=self.link, point=list(self.point),
@@ -78,16 +107,12 @@ class WrenchBody(_Body):
 
     COMMAND = wire.Wrench
 
-    wrench: list[Finite] = Field(min_length=6, max_length=6, examples=[[0, 0, -20, 0, 0, 0]])
+    wrench: tuple[Force, Force, Force, Moment, Moment, Moment] = Field(
+        description=f"fx, fy, fz within ±{MAX_FORCE_N:g} N, then mx, my, mz within "
+        f"±{MAX_MOMENT_NM:g} Nm", examples=[[0, 0, -20, 0, 0, 0]])
 
-    @field_validator("wrench")
-    @classmethod
-    def _bounded(cls, v: list[float]) -> list[float]:
-        if any(abs(x) > MAX_FORCE_N for x in v[:3]):
-            raise ValueError(f"force components must be within ±{MAX_FORCE_N} N")
-        if any(abs(x) > MAX_MOMENT_NM for x in v[3:]):
-            raise ValueError(f"moment components must be within ±{MAX_MOMENT_NM} Nm")
-        return v
+    def to_wire(self) -> wire.Wrench:
+        return wire.Wrench(wrench=list(self.wrench))
 
 
 class ErrorBody(_Body):
@@ -102,16 +127,15 @@ class ScenarioBody(_Body):
     """Load and play a scenario (`nullguard sim list`)."""
 
     COMMAND = wire.Scenario
-    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$",
-                      examples=["paper"])
-    loop: bool = False
+    name: Name = Field(examples=["paper"])
+    loop: StrictBool = False
 
 
 class PauseBody(_Body):
     """Pause or resume the simulation."""
 
     COMMAND = wire.Pause
-    paused: bool
+    paused: StrictBool
 
 
 class ResetBody(_Body):
@@ -120,23 +144,26 @@ class ResetBody(_Body):
     COMMAND = wire.Reset
 
 
-Positive = Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]
+Positive = Annotated[Finite, Field(gt=0.0, le=1e4)]
 
 
 class ThresholdsBody(_Body):
     """Detector thresholds: on the score, per row of N [Nm], per joint of the residual [Nm],
-    on the sequential statistic (omitted: unchanged; one value applies to every joint)."""
+    on the sequential statistic (omitted: unchanged; one value applies to every joint). At
+    least one of them."""
 
+    # at least one member, none null: JSON Schema's minProperties (the validator below)
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"minProperties": 1})
     COMMAND = wire.Thresholds
 
-    score: Positive | None = None
-    rows: list[Positive] | None = Field(default=None, min_length=1, max_length=16)
-    residual: list[Positive] | None = Field(default=None, min_length=1, max_length=16)
-    sequential: Positive | None = None
+    score: Positive = omittable()
+    rows: list[Positive] = omittable(min_length=1, max_length=16)
+    residual: list[Positive] = omittable(min_length=1, max_length=16)
+    sequential: Positive = omittable()
 
     @model_validator(mode="after")
     def _something_set(self) -> ThresholdsBody:
-        if all(v is None for v in self.model_dump().values()):
+        if not self.model_fields_set:
             raise ValueError("give at least one of 'score', 'rows', 'residual', 'sequential'")
         return self
 
@@ -153,7 +180,13 @@ CONTROL_BODIES: tuple[type[_Body], ...] = (InjectBody, WrenchBody, ErrorBody, Sc
 
 
 class SceneBody(_Body):
-    robot: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
+    robot: Name
+
+
+class Error(BaseModel):
+    """An error other than a request validation error (those are 422 HTTPValidationError)."""
+
+    detail: str
 
 
 class CommandAck(BaseModel):
@@ -264,3 +297,80 @@ class StreamStats(BaseModel):
     pages: list[dict[str, Any]] = Field(
         default_factory=list, description="what each page measured: robot, stages "
         "(dashboard_to_browser, browser_draw, total = stamp → on screen, ...), frames, at")
+
+
+class HistoryWindow(BaseModel):
+    """Min / max envelopes of every index column over [start, end] (null: no sample in the
+    bin), with the alerts, threshold changes and ground-truth windows of the span."""
+
+    robot: str
+    start: float
+    end: float
+    span: list[float] = Field(min_length=2, max_length=2,
+                              description="oldest and newest stamp held [s]")
+    source: Literal["raw", "history"] = Field(
+        description="raw: the full-rate ring; history: the decimated buckets")
+    resolution_s: float
+    t: list[float] = Field(description="first stamp of each bin [s]")
+    min: dict[str, list[float | None]] = Field(description="per column, per bin")
+    max: dict[str, list[float | None]] = Field(description="per column, per bin")
+    alerts: list[WireObject]
+    # pairs as lists, not tuples: schemathesis 4.32 misreads prefixItems in a response schema
+    thresholds: list[Annotated[list[float | WireObject], Field(min_length=2, max_length=2)]] = (
+        Field(description="[stamp, thresholds] each time those in force changed"))
+    truth_windows: list[WireObject] = Field(description="ground-truth collision windows")
+
+
+class FleetRow(BaseModel):
+    id: str
+    name: str | None
+    monitored_by: str | None = Field(description="the active detector (null: NOT MONITORED)")
+    monitors: list[str]
+    contact: bool | None
+    collision: bool | None
+    score: float | None
+    threshold: float | None
+    latency_s: float | None
+    latency_p99_s: float | None
+    alerts: int
+    age_s: float | None
+
+
+class Fleet(BaseModel):
+    stamp: float
+    robots: list[FleetRow]
+
+
+class RecordingStarted(BaseModel):
+    name: str = Field(description="the MCAP file being written (GET /api/recordings/{name})")
+    started: bool
+
+
+class RecordingStopped(BaseModel):
+    name: str
+    bytes: int
+    messages: int
+
+
+class RecordingStatus(BaseModel):
+    recording: bool = Field(description="always true (no recording: 404)")
+    name: str
+    elapsed_s: float
+    messages: int
+    bytes: int
+
+
+class RecordingFile(BaseModel):
+    name: str
+    bytes: int
+
+
+# -- documented error responses (OpenAPI `responses=`) ----------------------------------------
+def error(description: str) -> dict[str, Any]:
+    return {"model": Error, "description": description}
+
+
+NO_ROBOT = {404: error("no robot with this id has been seen on Zenoh")}
+BAD_JSON = {400: error("the body is not JSON text (e.g. not UTF-8)")}
+UNAUTHORIZED = {401: error("the dashboard was started with a token and the request does "
+                           "not carry it (Authorization: Bearer, or X-Nullguard-Token)")}

@@ -3,7 +3,9 @@
 The dashboard binds 127.0.0.1 by default. Binding any other address without a configured
 token is refused at start-up (`check_bind`); with a token, every control endpoint requires
 `Authorization: Bearer <token>` (or the `X-Nullguard-Token` header). There is no default
-token. A configured token is enforced on loopback too.
+token. A configured token is enforced on loopback too. Both headers are FastAPI security
+schemes, so /openapi.json states them on every endpoint that needs the token (only when
+one is configured: `create_app` drops them from the document otherwise).
 """
 
 from __future__ import annotations
@@ -11,7 +13,8 @@ from __future__ import annotations
 import hmac
 import ipaddress
 
-from fastapi import HTTPException, Request, status
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
 from detector.errors import ConfigError
 
@@ -39,15 +42,20 @@ def token_required(request: Request) -> bool:
     return bool(getattr(request.app.state, "token", None))
 
 
-def require_token(request: Request) -> None:
-    """FastAPI dependency of every control endpoint."""
+_bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
+                     description="Authorization: Bearer <the dashboard token>")
+_header = APIKeyHeader(name="X-Nullguard-Token", auto_error=False, scheme_name="token",
+                       description="the dashboard token")
+
+
+def require_token(request: Request,
+                  bearer: HTTPAuthorizationCredentials | None = Depends(_bearer),
+                  header: str | None = Depends(_header)) -> None:
+    """FastAPI dependency of every control endpoint: either header carries the token."""
     expected: str | None = getattr(request.app.state, "token", None)
     if not expected:
         return
-    given = request.headers.get("x-nullguard-token")
-    auth = request.headers.get("authorization", "")
-    if given is None and auth.lower().startswith("bearer "):
-        given = auth[7:].strip()
+    given = header if header is not None else (bearer.credentials if bearer else None)
     if given is None or not hmac.compare_digest(given.encode(), expected.encode()):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED,
                             detail="control endpoints need the dashboard token",

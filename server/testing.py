@@ -175,13 +175,16 @@ class LiveStack:
     """`nullguard sim serve`, `nullguard detect` and `nullguard serve` as three processes on
     free loopback ports (explicit Zenoh endpoints, no multicast), logs in `tmp`; entering
     waits until the dashboard has received `ready_index` index samples. For browser tests
-    and benches of the whole pipeline."""
+    and benches of the whole pipeline; `serve_env` adds to the dashboard's environment
+    (e.g. NULLGUARD_TOKEN, or TMPDIR for its recordings)."""
 
     SIM_LINE = re.compile(r"sim(?: stopped)?: (\d+) steps(?: published)?, late (\d+)")
 
     def __init__(self, tmp: Path, scenario: str = "paper", sim_args: tuple[str, ...] = (),
-                 viser: bool = True, ready_index: int = 500) -> None:
+                 viser: bool = True, ready_index: int = 500,
+                 serve_env: dict[str, str] | None = None) -> None:
         self.tmp = Path(tmp)
+        self.serve_env = dict(serve_env or {})
         self.scenario = scenario
         self.sim_args = sim_args
         self.viser = viser
@@ -213,6 +216,8 @@ class LiveStack:
         }[name]
         env = {k: v for k, v in os.environ.items() if not k.startswith("NULLGUARD_")}
         env["PYTHONUNBUFFERED"] = "1"
+        if name == "serve":
+            env.update(self.serve_env)
         self._logs[name] = (self.tmp / f"{name}.log").open("a")
         self.procs[name] = subprocess.Popen(argv, env=env, stdout=self._logs[name],
                                             stderr=subprocess.STDOUT,

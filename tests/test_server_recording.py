@@ -1,5 +1,6 @@
 """The dashboard's recording endpoints against a real uvicorn server and real Zenoh: start
-needs the token, the MCAP it writes downloads and reads back with the mcap library."""
+needs the token and a robot the dashboard has seen, the MCAP it writes downloads (not while
+it is written) and reads back with the mcap library."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from mcap.reader import make_reader
 
 from detector.transport import explicit_config
 from server.app import DashboardOptions, create_app
-from server.testing import SyntheticRobot, ThreadedServer, free_port, wait_until
+from server.testing import SyntheticRobot, ThreadedServer, free_port, index_message, wait_until
 
 TOKEN = "recording-token-for-tests"
 
@@ -30,6 +31,11 @@ def test_record_stop_download(tmp_path):
         robot = SyntheticRobot(session)
         try:
             assert httpx.post(url).status_code == 401
+            assert httpx.post(url, headers=auth).status_code == 404  # not seen yet
+            assert httpx.get(url).status_code == 404  # nothing recorded
+            # an index sample (not recorded below) makes the robot known
+            robot.put("index", index_message(0, time.time()))
+            wait_until(lambda: httpx.get(f"{server.url}/api/robots").json() != [], 10)
             r = httpx.post(url, headers=auth, timeout=30)  # the first start imports mcap
             assert r.status_code == 200, r.text
             name = r.json()["name"]
@@ -40,11 +46,15 @@ def test_record_stop_download(tmp_path):
             robot.alert("start", t0 + 0.3)
             wait_until(lambda: httpx.get(url).json().get("messages", 0) >= 1001, 15)
             assert httpx.get(url).json()["recording"] is True
+            assert httpx.get(f"{server.url}/api/recordings/{name}").status_code == 409
             done = httpx.delete(url, headers=auth, timeout=30).json()
             assert done["name"] == name and done["bytes"] > 0
-            assert httpx.get(url).json() == {"recording": False}
+            assert httpx.get(url).status_code == 404
+            assert httpx.delete(url, headers=auth).status_code == 404
             assert [f["name"] for f in httpx.get(f"{server.url}/api/recordings").json()] == [name]
-            data = httpx.get(f"{server.url}/api/recordings/{name}").content
+            download = f"{server.url}/api/recordings/{name}"
+            wait_until(lambda: httpx.get(download).status_code == 200, 15)  # 409: finishing
+            data = httpx.get(download).content
             assert httpx.get(f"{server.url}/api/recordings/..%2Fx.mcap").status_code == 404
         finally:
             robot.close()

@@ -51,6 +51,7 @@
     try {
       const r = await fetch(`/api/robots/${encodeURIComponent(robot())}/recording`);
       if (r.ok) show(await r.json());
+      else if (r.status === 404) show({ recording: false });  // none running
     } catch (_) { /* the page's own badges report a lost server */ }
   }, 1000);
 })();
