@@ -55,11 +55,11 @@ def _schemathesis(url: str, report: Path, *args: str) -> dict:
     argv = [str(Path(sys.executable).with_name("schemathesis")), "--config-file", str(CONFIG),
             "run", f"{url}/openapi.json", "--checks", "all", "--generation-deterministic",
             "--seed", "20261216", "--max-examples", str(EXAMPLES), "--workers", "1",
-            "--request-timeout", "60", "--generation-database", "none", "--no-color",
-            "--report", "json",
+            "--request-timeout", "60", "--no-color", "--report", "json",
             "--report-json-path", str(report), *args]
     t0 = time.monotonic()
     out = subprocess.run(argv, capture_output=True, text=True, timeout=900)
+    assert report.is_file(), out.stdout[-5000:] + out.stderr[-5000:]
     result = json.loads(report.read_text())
     cases = result["test_cases"]
     print(f"schemathesis: {cases['generated']} cases, {cases['unique_failures']} failures, "
