@@ -69,14 +69,18 @@ def chromium_kind(cmdline: str) -> str:
 
 
 def process_groups(stack: LiveStack, root: int | None = None) -> dict[str, list[int]]:
-    """The stack's services, and every Chromium process under `root` (default: this one)
-    by kind ('chromium:renderer', ...)."""
+    """The stack's services, every Chromium process under `root` (default: this one) by
+    kind ('chromium:renderer', ...), and the rest of its descendants ('harness': Playwright's
+    driver, ...)."""
     groups = {name: [p.pid] for name, p in stack.procs.items()}
     ours = {pid for g in groups.values() for pid in g}
     for pid in descendants(os.getpid() if root is None else root):
+        if pid in ours:
+            continue
         cmd = _cmd(pid)
-        if pid not in ours and "chrom" in cmd.split(" ", 1)[0]:
-            groups.setdefault(f"chromium:{chromium_kind(cmd)}", []).append(pid)
+        kind = (f"chromium:{chromium_kind(cmd)}" if "chrom" in cmd.split(" ", 1)[0]
+                else "harness")
+        groups.setdefault(kind, []).append(pid)
     return groups
 
 

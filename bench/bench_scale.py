@@ -629,6 +629,12 @@ def fleet(endpoint: str, robots: int, viewers: int, seconds: float, log) -> dict
         res["server_cpu_percent_with_viewers"] = round(
             100 * (cpu_seconds(server.pid) - c0) / wall, 1)
         res["index_received_per_s_with_viewers"] = round((received() - n0) / wall)
+        # the CPU per robot-sample (its index and its state), and what it makes at the
+        # nominal rate: the generator may fall short of robots × 1 kHz on a busy machine
+        per = (cpu_seconds(server.pid) - c0) / max(received() - n0, 1)
+        res["server_cpu_us_per_index_and_state"] = round(1e6 * per, 1)
+        res["server_cpu_percent_at_nominal_rate"] = round(100 * per * robots * 1000, 1)
+        res["load_average"] = os.getloadavg()
         res["poll_ms"] = percentiles(polls, scale=1e3)
         res["response_bytes"] = int(np.mean(sizes)) if sizes else None
         res["polls_per_s"] = round(len(polls) / seconds, 2)

@@ -48,19 +48,7 @@ class Part(msgspec.Struct, frozen=True, gc=False):
                         v) is list else (v,))):
                     raise WireError(f"{type(self).__name__}.{name}: NaN / inf is not a valid "
                                     "number", "nonfinite")
-        if getattr(self, "schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
-            raise WireError(f"unsupported schema_version {self.schema_version} (this "
-                            f"nullguard speaks {SCHEMA_VERSION})", "version")
-        if self.SAME_LENGTH:
-            ref, *others = self.SAME_LENGTH
-            n = len(getattr(self, ref))
-            for k in others:
-                if len(getattr(self, k)) != n:
-                    raise WireError(f"{k}: expected {n} values (one per entry of {ref}), got "
-                                    f"{len(getattr(self, k))}", "length")
-        names = getattr(self, self.UNIQUE) if self.UNIQUE else ()
-        if len(set(names)) != len(names):
-            raise WireError(f"{self.UNIQUE}: names must be unique, got {list(names)}", "schema")
+        check_fields(type(self), self)
         self._check()
 
     def _check(self) -> None:
@@ -72,6 +60,25 @@ class Part(msgspec.Struct, frozen=True, gc=False):
     @classmethod
     def from_json(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
         return decode(cls, payload)
+
+
+def check_fields(cls: type[Part], msg: Any) -> None:
+    """The checks of `cls` that its schema cannot express: the schema version,
+    `cls.SAME_LENGTH`, `cls.UNIQUE` (on `msg`, a `cls` or a struct of its fields); WireError."""
+    version = getattr(msg, "schema_version", SCHEMA_VERSION)
+    if version != SCHEMA_VERSION:
+        raise WireError(f"unsupported schema_version {version} (this nullguard speaks "
+                        f"{SCHEMA_VERSION})", "version")
+    if cls.SAME_LENGTH:
+        ref, *others = cls.SAME_LENGTH
+        n = len(getattr(msg, ref))
+        for k in others:
+            if len(getattr(msg, k)) != n:
+                raise WireError(f"{k}: expected {n} values (one per entry of {ref}), got "
+                                f"{len(getattr(msg, k))}", "length")
+    names = getattr(msg, cls.UNIQUE) if cls.UNIQUE else ()
+    if len(set(names)) != len(names):
+        raise WireError(f"{cls.UNIQUE}: names must be unique, got {list(names)}", "schema")
 
 
 _VERSION = Annotated[int, Meta(ge=1, description=f"wire schema version, now {SCHEMA_VERSION}",

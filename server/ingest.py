@@ -6,8 +6,9 @@ numbers out of float range), then every `Part.__post_init__` re-checks finitenes
 and converts nothing. At 20 robots × 1 kHz that Python pass, and `msgspec.to_builtins` after
 it, were most of the dashboard's ingest CPU. `unchecked(cls)` is the same schema as a wire
 struct (same fields, types, constraints and defaults, derived from the class, so it cannot
-drift) without the Python hooks; `checked` adds back the checks the hooks did that JSON does
-not already guarantee: the schema version, equal lengths (τ_ext and N), unique names.
+drift) without the Python hooks; `decode_index` adds back the checks the hooks did that JSON
+does not already guarantee (`detector.codec.check_fields`: the schema version, equal
+lengths of τ_ext and N).
 tests/test_server_ingest.py holds the two to the same JSON Schema and the same verdicts.
 """
 
@@ -20,7 +21,7 @@ from typing import Any
 import msgspec
 
 from detector import wire
-from detector.errors import WireError
+from detector.codec import check_fields
 
 _VIEWS: dict[type, type] = {}
 
@@ -59,33 +60,13 @@ def unchecked(cls: type[wire.Part]) -> type[msgspec.Struct]:
     return view
 
 
-assert wire.Index._check is wire.Part._check  # nothing beyond what `checked` does
+assert wire.Index._check is wire.Part._check  # nothing beyond what `check_fields` does
 IndexView = unchecked(wire.Index)
-
-
-def checked(cls: type[wire.Part], msg: Any) -> Any:
-    """`msg` (an `unchecked(cls)`) if it passes the checks `cls.__post_init__` adds to the
-    schema (JSON already guarantees finite numbers): the schema version, `cls.SAME_LENGTH`
-    and `cls.UNIQUE`; else WireError with the same reason. Other `_check`s are not done:
-    `unchecked` is for messages without them."""
-    version = getattr(msg, "schema_version", wire.SCHEMA_VERSION)
-    if version != wire.SCHEMA_VERSION:
-        raise WireError(f"unsupported schema_version {version} (this nullguard speaks "
-                        f"{wire.SCHEMA_VERSION})", "version")
-    if cls.SAME_LENGTH:
-        ref, *others = cls.SAME_LENGTH
-        n = len(getattr(msg, ref))
-        for k in others:
-            if len(getattr(msg, k)) != n:
-                raise WireError(f"{k}: expected {n} values (one per entry of {ref}), got "
-                                f"{len(getattr(msg, k))}", "length")
-    names = getattr(msg, cls.UNIQUE) if cls.UNIQUE else ()
-    if len(set(names)) != len(names):
-        raise WireError(f"{cls.UNIQUE}: names must be unique, got {list(names)}", "schema")
-    return msg
 
 
 def decode_index(payload: bytes) -> Any:
     """One index sample as an `IndexView`, validated as `wire.decode(wire.Index, …)` would
     (WireError with the same `reason` otherwise)."""
-    return checked(wire.Index, wire.decode(IndexView, payload))
+    msg = wire.decode(IndexView, payload)
+    check_fields(wire.Index, msg)  # what JSON does not already guarantee (finite numbers)
+    return msg

@@ -20,6 +20,15 @@ deadline is late, one whose compute alone takes longer than dt / rate an overrun
 than `max_lag_s` behind, the loop drops the backlog and re-anchors (counted in
 `LiveStats.lag_resets`). rate = 0 or inf: as fast as possible.
 
+Priority (`realtime=True`, what `nullguard sim serve` asks for): the loop thread moves to
+the real-time class (SCHED_FIFO, priority `RT_PRIORITY`) for the run when the OS allows it
+(root, CAP_SYS_NICE or an RLIMIT_RTPRIO; otherwise it stays as it is, and says so in the
+log). The sim is the robot: its 1 ms deadline must hold while a browser, the dashboard and
+other work share the cores. Nice values cannot give that here: the kernel groups processes
+by session (autogroup) and shares the CPU between groups, nice only orders the processes
+inside one, and Chromium run as root raises its own display threads to nice -8. The thread
+sleeps most of each period, so it takes a fraction of a core (`LiveStats.step_p50_s`).
+
 Clock (the one policy, for every paced run): the stamp `t` keeps to the schedule, i.e. to
 the wall clock. Consecutive steps are exactly dt apart, and whenever the schedule skips wall
 time — a stall longer than `max_lag_s` (an overloaded machine, SIGSTOP), a pause, a command
@@ -37,8 +46,10 @@ no collisions), then the scenario starts again; without loop, the arm holds its 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -60,6 +71,27 @@ from .trajectory import QuinticTrajectory
 log = logging.getLogger(__name__)
 
 RESET_GAP_S = 0.1  # [s] stamp jump after a teleport (detector max_gap_s default: 0.05 s)
+#: SCHED_FIFO priority of a real-time loop thread (1..99; low: kernel threads stay above)
+RT_PRIORITY = 10
+
+
+def realtime_thread(priority: int = RT_PRIORITY) -> str | None:
+    """Move the calling thread to SCHED_FIFO at `priority`; returns the reason if the OS
+    refuses (not permitted, not Linux), None if it worked."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "no SCHED_FIFO on this OS"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
+def normal_thread() -> None:
+    """Back to the normal time-sharing class (after `realtime_thread`)."""
+    if hasattr(os, "sched_setscheduler"):
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 @dataclass(frozen=True)
@@ -100,8 +132,12 @@ class LiveSim:
                  rate: float = 1.0, loop: bool = True,
                  on_sample: Callable[[Sample], Any] | None = None,
                  robot: str | None = None, error_percent: float | None = None,
-                 return_s: float = 2.0, max_lag_s: float = 0.1, window: int = 2000):
+                 return_s: float = 2.0, max_lag_s: float = 0.1, window: int = 2000,
+                 realtime: bool = False):
         self.seed, self.on_sample = int(seed), on_sample
+        self.realtime = realtime
+        #: the scheduling the loop thread got: 'SCHED_FIFO <p>', 'normal (<why>)', or None
+        self.scheduling: str | None = None
         self.return_s, self.max_lag_s = float(return_s), float(max_lag_s)
         self._robot_override, self._error_override = robot, error_percent
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
@@ -270,6 +306,19 @@ class LiveSim:
         steps taken. Exceptions of `on_sample` propagate and end the loop."""
         stop_ev = stop or self._stop
         period = self._period()
+        rt = self.realtime and period > 0  # (an as-fast-as-possible run would hog a core)
+        if rt:
+            why = realtime_thread()
+            self.scheduling = "normal (" + why + ")" if why else f"SCHED_FIFO {RT_PRIORITY}"
+            log.log(logging.WARNING if why else logging.INFO,
+                    "live simulation loop: %s", self.scheduling)
+        try:
+            return self._loop(stop_ev, max_steps, period)
+        finally:
+            if rt and self.scheduling and self.scheduling.startswith("SCHED_FIFO"):
+                normal_thread()
+
+    def _loop(self, stop_ev: threading.Event, max_steps: int | None, period: float) -> int:
         next_t = time.perf_counter()
         if self._wall0 is None:
             self._wall0 = next_t

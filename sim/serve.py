@@ -67,7 +67,8 @@ SIM_COMMANDS: dict[type, Any] = {
 class SimServer:
     """A LiveSim publishing on `<prefix>/robot/<robot_id>/...`; `run(stop)` blocks."""
 
-    def __init__(self, settings: SimSettings, seed: int = 0, error_percent: float | None = None):
+    def __init__(self, settings: SimSettings, seed: int = 0, error_percent: float | None = None,
+                 realtime: bool = True):
         import zenoh
 
         from .live import LiveSim
@@ -78,7 +79,7 @@ class SimServer:
         self.robot_id = settings.robot_id
         self.live = LiveSim(_scenario(settings), seed=seed, rate=settings.rate,
                             loop=settings.loop, on_sample=self._on_sample,
-                            error_percent=error_percent)
+                            error_percent=error_percent, realtime=realtime)
         self.session = None
         self._epoch: float | None = None
         self._names: tuple[str, ...] = ()
@@ -185,7 +186,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     watch_parent()  # stop as on SIGTERM when a supervisor (`nullguard demo`) ends
     settings = from_args(args)
-    server = SimServer(settings, seed=args.seed, error_percent=args.error)
+    server = SimServer(settings, seed=args.seed, error_percent=args.error,
+                       realtime=not args.no_realtime)
     with stop_on_signals() as stop:
         server.run(stop, wait_detector=args.wait_detector,
                    max_steps=args.max_steps or None, stats_every_s=args.stats_every)
@@ -204,6 +206,9 @@ def add_serve(sim_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--wait-detector", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a running detector before starting")
     p.add_argument("--max-steps", type=int, default=0, help="stop after this many steps")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="keep the step loop at normal priority (default: SCHED_FIFO when the "
+                   "OS allows it, see sim.live)")
     p.add_argument("--stats-every", type=float, default=10.0, metavar="S",
                    help="log the step counters (steps, late, overruns) every S seconds")
     add_arguments(p, SimSettings)

@@ -7,8 +7,8 @@ so the live detector computes its index and alerts. Then `nullguard sim serve` p
 collision-free copy of the paper scenario live at 1 kHz. Playwright drives Debian's
 /usr/bin/chromium at 1280 × 800: every joint is drawn, the history strip scrolls back to the
 seeded collisions, clicking an alert puts the cursor on its moment with the sim's collision
-window overlaid, the per-stage latency shows (and, on a machine that is not overloaded,
-stays below target while the sim stays real-time), a collision injected from the page shows
+window overlaid, the per-stage latency shows (and, unless other processes take a share of
+the machine meanwhile, stays below target while the sim stays real-time), a collision injected from the page shows
 up within a second, and a screenshot with every panel lands in artifacts/.
 """
 
@@ -151,13 +151,13 @@ def test_dashboard_in_chromium(live_stack):
         try:
             page = browser.new_page(viewport=VIEWPORT)
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(stack.url + "/?dpr=0.6")  # software WebGL: keep the 3D view cheap
+            page.goto(stack.url + "/")
             try:
                 _every_joint(page)
                 _history_and_drill_down(page, seeded)
                 _screenshot_shows_every_panel(page)
                 _inject(page)
-                _latency(page, stack)  # last: on an overloaded machine it ends in xfail
+                _latency(page, stack)  # last: on a machine others load it ends in xfail
             except Exception:
                 with contextlib.suppress(Exception):  # keep the original error
                     page.screenshot(path=str(ARTIFACTS / "e2e_failure.png"), timeout=120_000)
@@ -247,10 +247,20 @@ def _history_and_drill_down(page, seeded: list[float]) -> None:
     page.wait_for_function("window.ngStats.paused === false", timeout=10_000)
 
 
+#: CPU that processes other than this test's own may take while the latency is judged [%
+#: of one core, normal priority]: above it the machine is shared and the figure says more
+#: about the others than about the dashboard
+OTHERS_MAX_PERCENT = 25.0
+
+
 def _latency(page, stack: LiveStack) -> None:
+    from bench.bench_browser import late_steps, process_groups
+    from bench.common import CpuWindow
+
     steps0 = stack.sim_steps()
-    load0 = os.getloadavg()[0]
-    page.wait_for_timeout(11_000)  # a full latency window, and one more sim report
+    cpu = CpuWindow(process_groups(stack))
+    page.wait_for_timeout(11_000)  # a full latency window, and more sim reports
+    used = cpu.stop()
     lat = page.evaluate("window.ngStats.latency")
     for stage in ("sim_to_detector", "detector_to_dashboard", "dashboard_hold",
                   "dashboard_to_browser", "browser_draw", "total"):
@@ -259,21 +269,20 @@ def _latency(page, stack: LiveStack) -> None:
     stats = httpx.get(f"{stack.url}/api/stream/stats").json()
     assert stats["pages"] and stats["pages"][0]["stages"]["total"]["p99_ms"] is not None
     assert stats["latency"]["arm0"]["sim_to_detector"]["n"] > 1000
-    steps1 = stack.sim_steps()
-    late = (steps1[1] - steps0[1]) / max(steps1[0] - steps0[0], 1)
-    loaded = max(load0, os.getloadavg()[0]) > (os.cpu_count() or 1)
+    sim = late_steps(steps0, stack.sim_steps())
     summary = {k: v["p99_ms"] for k, v in lat.items()}
-    print(f"p99 per stage [ms]: {summary}; sim late {100 * late:.2f} % "
-          f"({steps1[0] - steps0[0]} steps); load {os.getloadavg()}")
-    if loaded:
-        # Not judged, and said so: the load counts this test's own sim, detector, dashboard
-        # and browser (about 5 on 2 cores even on an otherwise idle machine), so the target
-        # of issue 16 (p99 <= 100 ms, < 1 % late steps) is still open, not met
-        pytest.xfail(f"latency target not judged, load {os.getloadavg()} on {os.cpu_count()} "
-                     f"CPUs (this stack's own included): total p99 {lat['total']['p99_ms']} ms, "
-                     f"sim late {100 * late:.1f} %")
+    print(f"p99 per stage [ms]: {summary}; sim late {sim['late_percent']} % ({sim['steps']} "
+          f"steps); CPU % of a core: {used['groups']}, other processes {used['others']} "
+          f"(niced {used['others_niced']}); load {os.getloadavg()}")
+    assert sim["steps"] > 5000
+    if used["others"] > OTHERS_MAX_PERCENT:
+        # Not judged, and said so: processes other than this test's sim, detector,
+        # dashboard and browser took that much of the 2 cores meanwhile
+        pytest.xfail(f"latency target not judged: other processes used {used['others']} % "
+                     f"of a core (> {OTHERS_MAX_PERCENT}): total p99 {lat['total']['p99_ms']} "
+                     f"ms, sim late {sim['late_percent']} %")
     assert lat["total"]["p99_ms"] <= TARGET_P99_MS, summary
-    assert steps1[0] > steps0[0] and late < 0.01, (steps0, steps1)
+    assert sim["late_percent"] < 1.0, sim
 
 
 def _screenshot_shows_every_panel(page) -> None:

@@ -18,7 +18,10 @@ const TARGET_MS = 100;       // stamp → screen target (p99)
 const params0 = new URLSearchParams(location.search);
 const NO_CHARTS = params0.has("nocharts");  // benchmarks: the page without chart redraws
 const BANDS = params0.has("bands");  // fill between min and max (costs a third path per row)
-const MAX_FPS = +params0.get("fps") || 30;  // live redraws per second at most (?fps=)
+// Live redraws: at the first animation frame after a stream frame arrived (so at most the
+// stream's 40/s), which keeps the wait for a redraw under one animation frame; a 30/s cap
+// against 40 frames/s had made frames wait up to 33 ms more. ?fps=N caps it (weak machines).
+const MAX_FPS = +params0.get("fps") || 0;
 const params = new URLSearchParams(location.search);
 
 const S = {
@@ -337,7 +340,7 @@ function loop(ts) {
   S.rafLast = ts;
   // frames drawn in the previous animation frame are on screen now
   if (S.drawnAt != null) { finishLatency(nowS()); S.drawnAt = null; }
-  if (S.dirty && !S.view && ts - (S.renderedAt || 0) >= 1000 / MAX_FPS - 2) {
+  if (S.dirty && !S.view && (!MAX_FPS || ts - (S.renderedAt || 0) >= 1000 / MAX_FPS - 2)) {
     S.dirty = false;
     S.renderedAt = ts;
     render();
