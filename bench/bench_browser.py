@@ -17,8 +17,9 @@ measures, over `--seconds` after a warm-up:
   `others_niced` for niced work), from /proc,
 - `uptime`'s load average before and after.
 
-Variants: `none` (no browser), `full` (the page with the 3D view), `no3d` (the page with the
-3D view disabled on the page: `?no3d`), `nocharts` (3D view only: `?nocharts`).
+Variants: `none` (no browser), `full` (the page as it opens, with the 3D view), `dpr` (the 3D
+view at a fixed 0.6 device pixel ratio, `?dpr=0.6`, as tests/test_e2e_browser.py opens it),
+`no3d` (the page with the 3D view disabled: `?no3d`), `nocharts` (3D view only).
 
     python -m bench.bench_browser [--seconds 30] [--variants none,full,no3d] [--repeat 3]
 
@@ -45,7 +46,7 @@ from server.testing import LiveStack
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
-PAGE_QUERY = {"full": "", "no3d": "?no3d", "nocharts": "?nocharts"}
+PAGE_QUERY = {"full": "", "dpr": "?dpr=0.6", "no3d": "?no3d", "nocharts": "?nocharts"}
 WARMUP_S = 8.0
 RESULTS = Path(__file__).resolve().parent / "results"
 STAGES = ("sim_to_detector", "detector_to_dashboard", "dashboard_hold", "dashboard_to_browser",

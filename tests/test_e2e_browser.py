@@ -151,7 +151,7 @@ def test_dashboard_in_chromium(live_stack):
         try:
             page = browser.new_page(viewport=VIEWPORT)
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(stack.url + "/")
+            page.goto(stack.url + "/?dpr=0.6")  # software WebGL: keep the 3D view cheap
             try:
                 _every_joint(page)
                 _history_and_drill_down(page, seeded)
