@@ -144,3 +144,23 @@ def test_callback_error_stops_the_thread():
                 break
             time.sleep(0.01)
         assert not sim.running and isinstance(sim.error, RuntimeError)
+
+
+def test_real_time_class_for_the_paced_loop_only_while_it_runs():
+    """`realtime=True`: the loop thread runs in SCHED_FIFO when the OS allows it (root here
+    on CI) and is back in the normal class afterwards; an unpaced run never asks for it."""
+    from sim.live import RT_PRIORITY
+
+    seen: list[int] = []
+    with LiveSim(SHORT, rate=1.0, realtime=True,
+                 on_sample=lambda s: seen.append(os.sched_getscheduler(0))) as sim:
+        sim.run(max_steps=50)  # in this thread
+        assert len(seen) == 50 and sim.scheduling is not None
+        if sim.scheduling == f"SCHED_FIFO {RT_PRIORITY}":
+            assert set(seen) == {os.SCHED_FIFO}
+        else:  # refused: said why, and stepped at normal priority
+            assert sim.scheduling.startswith("normal (") and set(seen) == {os.SCHED_OTHER}
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    with LiveSim(SHORT, rate=0, realtime=True) as fast:
+        fast.run(max_steps=10)
+        assert fast.scheduling is None
