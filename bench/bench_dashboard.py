@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from bench.common import cpu_seconds
-from server.testing import free_port, wait_until
+from server.testing import free_port, stop_process, wait_until
 
 CLIENTS = 20
 INPUT_HZ = 1000.0
@@ -123,13 +123,7 @@ def run(quick: bool = False, clients: int = CLIENTS, seconds: float | None = Non
         received_by_server = len(history)
     finally:
         for proc in (*others, robot, server):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+            stop_process(proc)
 
     # every alert the server got after a client connected must reach that client
     server_ordinals = {a["n"] for a in history}

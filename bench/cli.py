@@ -116,7 +116,7 @@ def run_isolated(name: str, quick: bool, timeout_s: float) -> dict[str, Any]:
             log, _ = proc.communicate(timeout=timeout_s)
             timed_out = False
         except subprocess.TimeoutExpired:
-            _kill_group(proc)
+            kill_group(proc)
             log, _ = proc.communicate()
             timed_out = True
         wall = time.perf_counter() - t0
@@ -133,9 +133,12 @@ def run_isolated(name: str, quick: bool, timeout_s: float) -> dict[str, Any]:
         return rec
 
 
-def _kill_group(proc: subprocess.Popen) -> None:
-    """SIGTERM the child's process group (it and whatever it started), SIGKILL after 5 s."""
-    for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+def kill_group(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """SIGTERM the child's process group (it and whatever it started), SIGKILL after
+    `grace_s` (the child must lead its group: start_new_session=True)."""
+    for sig, wait in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
+        if proc.poll() is not None:
+            return
         try:
             os.killpg(proc.pid, sig)
         except ProcessLookupError:

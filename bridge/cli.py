@@ -132,21 +132,20 @@ def _play(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     import os
 
-    p = subparsers.add_parser(
-        "record", help="record one robot's Zenoh traffic to MCAP (+ a rosbag2 bag)",
-        description="Subscribe to <prefix>/robot/<id>/** and write every message to an MCAP "
+    robot = settings_mod.RobotSettings
+    p = settings_mod.add_command(
+        subparsers, "record", _record, "record one robot's Zenoh traffic to MCAP (+ a rosbag2 "
+        "bag)", settings=robot, description="Subscribe to <prefix>/robot/<id>/** and write every message to an MCAP "
         "file (JSON with nullguard's JSON Schemas; state also as sensor_msgs/msg/JointState "
         "CDR), plus the JointState stream as a rosbag2 directory <out stem>_ros2/.")
     p.add_argument("--out", required=True, type=Path, help="the .mcap file to write")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--no-ros2-bag", action="store_true", help="do not write <stem>_ros2/")
     p.add_argument("--quiet", action="store_true", help="no progress line")
-    settings_mod.add_arguments(p, settings_mod.RobotSettings)
-    p.set_defaults(func=_record)
 
-    p = subparsers.add_parser(
-        "play", help="replay a recording as a live robot (state + info, fresh stamps)",
-        description="Publish a nullguard MCAP or a ROS 2 bag / MCAP with JointState as "
+    p = settings_mod.add_command(
+        subparsers, "play", _play, "replay a recording as a live robot (state + info, fresh "
+        "stamps)", settings=robot, description="Publish a nullguard MCAP or a ROS 2 bag / MCAP with JointState as "
         "<prefix>/robot/<id>/state (stamps shifted to now, spacing kept) and answer info.")
     p.add_argument("file", type=Path, help="nullguard .mcap, rosbag2 directory or .mcap")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
@@ -156,12 +155,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--salvage", action="store_true", help="play the readable part of a "
                    "truncated MCAP")
     add_model_arguments(p, required=False)
-    settings_mod.add_arguments(p, settings_mod.RobotSettings)
-    p.set_defaults(func=_play)
 
-    p = subparsers.add_parser(
-        "ros2-bridge", help="live ROS 2 JointState (rmw_zenoh) → nullguard state",
-        description="Subscribe to a ROS 2 sensor_msgs/msg/JointState topic as rmw_zenoh "
+    p = settings_mod.add_command(
+        subparsers, "ros2-bridge", _ros2_bridge, "live ROS 2 JointState (rmw_zenoh) → "
+        "nullguard state", settings=robot, description="Subscribe to a ROS 2 sensor_msgs/msg/JointState topic as rmw_zenoh "
         "publishes it (Zenoh client of the ROS 2 router; no ROS 2 needed), decode the CDR "
         "and publish it as <prefix>/robot/<id>/state for `nullguard detect`.")
     p.add_argument("--ros2-topic", default="/joint_states", help="JointState topic "
@@ -173,12 +170,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_effort_sign(p)
     p.add_argument("--count", type=int, default=0, help="exit after this many samples")
     add_model_arguments(p)
-    settings_mod.add_arguments(p, settings_mod.RobotSettings)
-    p.set_defaults(func=_ros2_bridge)
 
-    p = subparsers.add_parser(
-        "analyze", help="offline detection over a rosbag2 directory or an MCAP file",
-        description="Run the detector over the sensor_msgs/msg/JointState messages of a "
+    p = settings_mod.add_command(
+        subparsers, "analyze", _analyze, "offline detection over a rosbag2 directory or an MCAP "
+        "file", description="Run the detector over the sensor_msgs/msg/JointState messages of a "
         "recording (rosbag2 with sqlite3 or mcap storage, or an MCAP file; effort = measured "
         "joint torque) and report every contact / collision event in the bag's time.")
     p.add_argument("bag", type=Path, help="rosbag2 directory, .db3 or .mcap file")
@@ -203,4 +198,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--salvage", action="store_true",
                    help="analyze the readable part of a truncated MCAP")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=_analyze)

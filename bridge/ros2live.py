@@ -20,11 +20,12 @@ import contextlib
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from detector import RobotModel
 from detector.errors import InputError, WireError
+from detector.health import Rejects
 from detector.ros2 import Attachment, JointMap, decode_joint_state, topic_key
 from detector.settings import Settings
 from detector.transport import explicit_config, open_session
@@ -36,20 +37,15 @@ ROS2_ROUTER = "tcp/127.0.0.1:7447"
 
 
 @dataclass
-class BridgeStats:
+class BridgeStats(Rejects):
     received: int = 0
     published: int = 0
-    invalid: int = 0
     restarts: int = 0
-    last_error: str | None = None
-    errors: dict[str, int] = field(default_factory=dict)
 
     def bad(self, reason: str, text: str) -> None:
-        self.invalid += 1
-        self.errors[reason] = self.errors.get(reason, 0) + 1
-        if self.errors[reason] == 1 or self.errors[reason] % 1000 == 0:
-            log.warning("ros2: %s (%d so far): %s", reason, self.errors[reason], text)
-        self.last_error = text
+        so_far = self.count_invalid(reason, text)
+        if so_far == 1 or so_far % 1000 == 0:
+            log.warning("ros2: %s (%d so far): %s", reason, so_far, text)
 
 
 class Ros2Bridge:

@@ -52,12 +52,7 @@ def null_basis_qr(J_task, rcond):  # pragma: no cover - compiled
             vnorm2 += V[i, j] * V[i, j]
         beta[j] = 2.0 / vnorm2 if vnorm2 > 0.0 else 0.0
         for c in range(j, m):
-            acc = 0.0
-            for i in range(j, n):
-                acc += V[i, j] * A[i, c]
-            acc *= beta[j]
-            for i in range(j, n):
-                A[i, c] -= acc * V[i, j]
+            _reflect(V, beta[j], j, A, c)
         diag[j] = norm
     rank = 0
     if diag[0] > 0.0:
@@ -73,13 +68,20 @@ def null_basis_qr(J_task, rcond):  # pragma: no cover - compiled
         if beta[j] == 0.0:
             continue
         for c in range(k):
-            acc = 0.0
-            for i in range(j, n):
-                acc += V[i, j] * B[i, c]
-            acc *= beta[j]
-            for i in range(j, n):
-                B[i, c] -= acc * V[i, j]
+            _reflect(V, beta[j], j, B, c)
     return B, rank, cond
+
+
+@njit(cache=True, inline="always")
+def _reflect(V, beta_j, j, M, c):  # pragma: no cover - compiled
+    """M[:, c] ← H_j M[:, c], the Householder reflection H_j = I − β_j v_j v_jᵀ of the QR
+    (v_j = V[j:, j], zero above row j)."""
+    acc = 0.0
+    for i in range(j, V.shape[0]):
+        acc += V[i, j] * M[i, c]
+    acc *= beta_j
+    for i in range(j, V.shape[0]):
+        M[i, c] -= acc * V[i, j]
 
 
 @njit(cache=True)

@@ -156,16 +156,15 @@ def _format(robot_id: str, msg) -> str:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "detect", help="run the detector service: robots' state in, index / alert out",
-        description="Subscribe to <prefix>/robot/*/state, run one detector per robot, publish "
-        "index, alert and status (see docs/wire.md).")
-    settings_mod.add_arguments(p, settings_mod.DetectorSettings)
-    p.set_defaults(func=_detect)
+    add_command = settings_mod.add_command
+    add_command(subparsers, "detect", _detect,
+                "run the detector service: robots' state in, index / alert out",
+                "Subscribe to <prefix>/robot/*/state, run one detector per robot, publish "
+                "index, alert and status (see docs/wire.md).", settings_mod.DetectorSettings)
 
-    p = subparsers.add_parser(
-        "certs", help="make a development CA, certificates and the access policy",
-        description="Write DIR/ca.pem, DIR/policy.json, DIR/router.json5 (a zenohd config with "
+    p = add_command(
+        subparsers, "certs", _certs, "make a development CA, certificates and the access policy",
+        "Write DIR/ca.pem, DIR/policy.json, DIR/router.json5 (a zenohd config with "
         "a TLS listener and the policy) and DIR/<name>.pem/.key for every identity: dashboard, "
         "operator, detector, reader, router, robot-<id> per --robots (see detector/access.py, "
         "docs/wire.md). Keys are 0600 in a 0700 directory.")
@@ -183,15 +182,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--router-dir", default="", help="where the router finds DIR (e.g. a "
                    "container's mount point; default: DIR's absolute path)")
     p.add_argument("--prefix", default="nullguard", help="key-expression prefix of the policy")
-    p.set_defaults(func=_certs)
 
-    p = subparsers.add_parser(
-        "listen", help="print alerts (and optionally index / status samples)",
-        description="Example subscriber: prints every alert on <prefix>/robot/*/alert.")
+    p = add_command(subparsers, "listen", _listen,
+                    "print alerts (and optionally index / status samples)",
+                    "Example subscriber: prints every alert on <prefix>/robot/*/alert.",
+                    settings_mod.Settings)
     p.add_argument("--index", action="store_true", help="also print index samples")
     p.add_argument("--status", action="store_true", help="also print status messages")
     p.add_argument("--robot-filter", metavar="ID", help="only this robot id (default: all)")
     p.add_argument("--count", type=int, default=0, help="exit after this many alerts")
     p.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds")
-    settings_mod.add_arguments(p)
-    p.set_defaults(func=_listen)

@@ -19,32 +19,39 @@ from .sequence import Check, Verdict
 
 
 @dataclass
-class StreamHealth:
+class Rejects:
+    """Samples rejected, in total and by reason, and the last problem seen."""
+
+    invalid: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+    last_error: str | None = None
+
+    def count_invalid(self, reason: str, msg: str, n: int = 1) -> int:
+        """`n` samples rejected for `reason` (a wire.REASONS entry, unknown_joints, stamp,
+        model, ...); `msg` says what was wrong. Returns how many so far for `reason`."""
+        self.invalid += n
+        self.errors[reason] = so_far = self.errors.get(reason, 0) + n
+        self.last_error = msg
+        return so_far
+
+
+@dataclass
+class StreamHealth(Rejects):
     """Counters and windows of one robot's stream. Units: seconds."""
 
     lag_after: float = 0.05
     late_after: float = 0.01
     samples: int = 0
-    invalid: int = 0
     dropped: int = 0
     late: int = 0
     out_of_order: int = 0
     duplicates: int = 0
     restarts: int = 0
     gaps: int = 0
-    errors: dict[str, int] = field(default_factory=dict)
     lagging: bool = False
-    last_error: str | None = None
     min_e2e: float = math.inf
     e2e: list[float] = field(default_factory=list)
     compute: list[float] = field(default_factory=list)
-
-    def count_invalid(self, reason: str, msg: str, n: int = 1) -> None:
-        """`n` samples rejected for `reason` (a wire.REASONS entry, unknown_joints, stamp,
-        model); `msg` says what was wrong."""
-        self.invalid += n
-        self.errors[reason] = self.errors.get(reason, 0) + n
-        self.last_error = msg
 
     def count(self, check: Check) -> None:
         """Count what the stream guard said about a sample."""

@@ -349,3 +349,14 @@ def from_args(args: argparse.Namespace) -> Settings:
     cmd_defaults = {k: v for k, v in (getattr(args, "_settings_defaults", None) or {}).items()
                     if k not in given and f"NULLGUARD_{k.upper()}" not in os.environ}
     return cls.load(**cmd_defaults, **given)
+
+
+def add_command(subparsers: Any, name: str, func: Any, help: str, description: str = "",
+                settings: type[Settings] | None = None, **kwargs: Any
+                ) -> argparse.ArgumentParser:
+    """A subcommand running `func(args)`, with the flags of `settings` (a Settings class)."""
+    p = subparsers.add_parser(name, help=help, description=description or None, **kwargs)
+    if settings is not None:
+        add_arguments(p, settings)
+    p.set_defaults(func=func)
+    return p

@@ -38,19 +38,15 @@ START_TIMEOUT_S = 120.0  # until the dashboard answers (a loaded machine can tak
 
 
 def register(subparsers: Any) -> None:
-    from detector.settings import DashboardSettings, DemoSettings, add_arguments
+    from detector.settings import DashboardSettings, DemoSettings, add_command
 
-    p = subparsers.add_parser("serve", help="live dashboard against an existing Zenoh network",
-                              description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--no-3d", action="store_true", help="do not start the Viser 3D view")
-    add_arguments(p, DashboardSettings)
-    p.set_defaults(func=_serve)
-
-    p = subparsers.add_parser("demo", help="simulator + detector + dashboard, one URL",
-                              description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--no-3d", action="store_true", help="do not start the Viser 3D view")
-    add_arguments(p, DemoSettings)
-    p.set_defaults(func=_demo)
+    for name, func, help_, settings in (
+            ("serve", _serve, "live dashboard against an existing Zenoh network",
+             DashboardSettings),
+            ("demo", _demo, "simulator + detector + dashboard, one URL", DemoSettings)):
+        p = add_command(subparsers, name, func, help_, __doc__, settings,
+                        formatter_class=argparse.RawTextHelpFormatter)
+        p.add_argument("--no-3d", action="store_true", help="do not start the Viser 3D view")
 
 
 def dashboard_url(host: str, port: int) -> str:

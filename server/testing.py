@@ -171,6 +171,31 @@ class ThreadedServer:
         self.thread.join(timeout=15)
 
 
+def stop_process(proc: subprocess.Popen | None, grace_s: float = 10.0) -> None:
+    """SIGTERM a child still running, SIGKILL it after `grace_s`; None: nothing."""
+    if proc is not None and proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def fresh_dashboard(zenoh_port: int | None = None, **options: Any
+                    ) -> tuple[Any, ThreadedServer, str]:
+    """A dashboard app whose Zenoh session listens on loopback (`zenoh_port`, default a free
+    one), with `options` for `DashboardOptions` (no 3D view unless `viser_port` is given):
+    (app, its ThreadedServer on a free port — enter it to start —, the Zenoh endpoint)."""
+    from .app import DashboardOptions, create_app
+
+    listen = f"tcp/127.0.0.1:{zenoh_port or free_port()}"
+    options.setdefault("viser_port", None)
+    app = create_app(DashboardOptions(
+        open_session=lambda: zenoh.open(explicit_config(listen=[listen])), **options))
+    return app, ThreadedServer(app, free_port()), listen
+
+
 class LiveStack:
     """`nullguard sim serve`, `nullguard detect` and `nullguard serve` as three processes on
     free loopback ports (explicit Zenoh endpoints, no multicast), logs in `tmp`; entering
@@ -224,14 +249,7 @@ class LiveStack:
                                             cwd=Path(__file__).resolve().parent.parent)
 
     def stop(self, name: str) -> None:
-        p = self.procs.pop(name, None)
-        if p is not None and p.poll() is None:
-            p.terminate()
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_process(self.procs.pop(name, None))
         log = self._logs.pop(name, None)
         if log is not None:
             log.close()

@@ -27,7 +27,7 @@ import numpy as np
 from detector import wire
 from detector.errors import NullguardError, WireError
 from detector.resolve import info_for
-from detector.settings import SimSettings, add_arguments, from_args
+from detector.settings import SimSettings, add_command, from_args
 from detector.transport import Keys, Poller, alive, command_of, open_session, undeclare
 
 log = logging.getLogger("nullguard.sim.serve")
@@ -196,10 +196,10 @@ def _serve(args: argparse.Namespace) -> int:
 
 def add_serve(sim_sub: argparse._SubParsersAction) -> None:
     """Add `sim serve` to the `sim` group (called by sim.cli)."""
-    p = sim_sub.add_parser(
-        "serve", help="run the simulator live at 1 kHz over Zenoh (state, truth, info, cmd)",
-        description="Play a scenario in real time, publish state and truth every step on "
-        "<prefix>/robot/<robot-id>/, serve info and obey cmd/* (see docs/wire.md).")
+    p = add_command(
+        sim_sub, "serve", _serve, "run the simulator live at 1 kHz over Zenoh (state, truth, "
+        "info, cmd)", "Play a scenario in real time, publish state and truth every step on "
+        "<prefix>/robot/<robot-id>/, serve info and obey cmd/* (see docs/wire.md).", SimSettings)
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--error", type=float, default=None,
                    help="torque-sensor error level [%% of range] (default: the scenario's)")
@@ -211,5 +211,3 @@ def add_serve(sim_sub: argparse._SubParsersAction) -> None:
                    "OS allows it, see sim.live)")
     p.add_argument("--stats-every", type=float, default=10.0, metavar="S",
                    help="log the step counters (steps, late, overruns) every S seconds")
-    add_arguments(p, SimSettings)
-    p.set_defaults(func=_serve)

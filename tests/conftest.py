@@ -35,3 +35,26 @@ def paper_window():
     rec = run_scenario("paper", seed=0)
     sl = slice(5000, 7300)
     return rec.t[sl] - rec.t[sl][0], rec.q[sl], rec.dq[sl], rec.tau_m[sl]
+
+
+@pytest.fixture
+def ports() -> dict[str, int]:
+    """Free loopback ports of a pipeline test: the detector's, the simulator's, the test's."""
+    from server.testing import free_port
+
+    return {"detector": free_port(), "sim": free_port(), "test": free_port()}
+
+
+@pytest.fixture
+def session(ports):
+    """The test's Zenoh session: it listens and the detector connects to it, so the link
+    exists as soon as the detector's session is open (no waiting for a connect retry)."""
+    import zenoh
+
+    from detector.settings import endpoint
+    from detector.transport import explicit_config
+
+    s = zenoh.open(explicit_config(listen=[endpoint(ports["test"])],
+                                   connect=[endpoint(ports["detector"])]))
+    yield s
+    s.close()

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -32,6 +31,7 @@ import pytest
 import yaml
 import zenoh
 
+from bench.cli import kill_group
 from detector import settings as settings_mod
 from detector.access import Credentials
 from detector.transport import explicit_config
@@ -156,20 +156,6 @@ def test_service_command_and_environment_are_accepted_by_the_cli(name, monkeypat
 
 
 # --- end to end against a loopback router -----------------------------------------------------
-
-
-def _kill(proc: subprocess.Popen) -> None:
-    for sig, grace in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
-        if proc.poll() is not None:
-            return
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            continue
 
 
 def _wait(pred, timeout: float, procs: dict[str, subprocess.Popen], what: str, logs: Path):
@@ -327,7 +313,7 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, credentia
             assert p.poll() is None, f"{name} exited"
     finally:
         for p in reversed(list(procs.values())):
-            _kill(p)
+            kill_group(p, 10.0)
         for sub in (alerts, index, truth):
             sub.undeclare()
     for name, p in procs.items():  # clean exit on SIGTERM, as `docker stop` sends it
@@ -361,4 +347,4 @@ def test_services_exit_non_zero_while_the_router_is_unreachable(credentials, tmp
             assert p.returncode not in (0, None), (name, out[-2000:])
     finally:
         for p in procs.values():
-            _kill(p)
+            kill_group(p, 10.0)

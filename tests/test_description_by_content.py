@@ -17,8 +17,7 @@ from bridge.producer import RobotPublisher
 from detector import RobotModel, wire
 from detector.resolve import info_for
 from detector.transport import Keys, alive, explicit_config
-from server.app import DashboardOptions, create_app
-from server.testing import ThreadedServer
+from server.testing import fresh_dashboard
 
 zenoh = pytest.importorskip("zenoh")
 KEYS = Keys("nullguard")
@@ -38,12 +37,10 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
     det_port, dash_port = free_port(), free_port()
     svc = Service(detector_args(det_port, [endpoint(dash_port)], "--info-timeout", "5"),
                   tmp_path / "detect.log")
-    app = create_app(DashboardOptions(
-        open_session=lambda: zenoh.open(explicit_config(listen=[endpoint(dash_port)])),
-        viser_port=None))
+    _, dashboard, _ = fresh_dashboard(dash_port)
     session = robot = None
     try:
-        with ThreadedServer(app, free_port()) as dash:
+        with dashboard as dash:
             session = zenoh.open(explicit_config(connect=[endpoint(det_port),
                                                           endpoint(dash_port)]))
             robot = RobotPublisher(session, "nullguard", "cell7", model, info=info)

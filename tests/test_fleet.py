@@ -14,8 +14,7 @@ import pytest
 import zenoh
 
 from detector.transport import Keys, explicit_config
-from server.app import DashboardOptions, create_app
-from server.testing import SyntheticRobot, ThreadedServer, free_port, wait_until
+from server.testing import SyntheticRobot, fresh_dashboard, wait_until
 
 N = 50
 UNMONITORED = {"arm48", "arm49"}
@@ -27,11 +26,8 @@ ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
 @pytest.fixture(scope="module")
 def fleet():
     """(base url, session, tokens by (robot, detector)) with N robots streaming at 20 Hz."""
-    zport = free_port()
-    listen = f"tcp/127.0.0.1:{zport}"
-    app = create_app(DashboardOptions(
-        open_session=lambda: zenoh.open(explicit_config(listen=[listen])), viser_port=None))
-    with ThreadedServer(app, free_port()) as server:
+    _, dashboard, listen = fresh_dashboard()
+    with dashboard as server:
         session = zenoh.open(explicit_config(connect=[listen]))
         keys = Keys()
         robots = [SyntheticRobot(session, f"arm{i}") for i in range(N)]

@@ -17,34 +17,18 @@ from test_pipeline_support import (
     detector_args,
     drain,
     endpoint,
-    free_port,
     pace,
     wait_until,
 )
 
 from detector import DetectorConfig, RobotModel, replay, wire
 from detector.resolve import info_for
-from detector.transport import Keys, alive, explicit_config
+from detector.transport import Keys, alive
 
 zenoh = pytest.importorskip("zenoh")
 
 CONFIG = {"auto_reset_s": 0.2}
 KEYS = Keys("nullguard")
-
-
-@pytest.fixture
-def ports():
-    return {"detector": free_port(), "test": free_port()}
-
-
-@pytest.fixture
-def session(ports):
-    # The test listens and the detector connects to it: the link exists as soon as the
-    # detector's session is open (no waiting for a connect retry).
-    s = zenoh.open(explicit_config(listen=[endpoint(ports["test"])],
-                                   connect=[endpoint(ports["detector"])]))
-    yield s
-    s.close()
 
 
 @pytest.fixture

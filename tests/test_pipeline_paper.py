@@ -14,12 +14,11 @@ from test_pipeline_support import (
     detector_args,
     drain,
     endpoint,
-    free_port,
     wait_until,
 )
 
 from detector import DetectorConfig, RobotModel, replay, wire
-from detector.transport import Keys, alive, explicit_config
+from detector.transport import Keys, alive
 
 zenoh = pytest.importorskip("zenoh")
 pytest.importorskip("pybullet")
@@ -27,19 +26,6 @@ pytest.importorskip("pybullet")
 CONFIG = {"auto_reset_s": 0.3, "rule": "combined"}  # score or CUSUM, both live
 STEPS = 9000  # the paper's three collisions are at 6.0, 6.9 and 7.8 s
 KEYS = Keys("nullguard")
-
-
-@pytest.fixture
-def ports():
-    return {"detector": free_port(), "sim": free_port(), "test": free_port()}
-
-
-@pytest.fixture
-def session(ports):
-    s = zenoh.open(explicit_config(listen=[endpoint(ports["test"])],
-                                   connect=[endpoint(ports["detector"])]))
-    yield s
-    s.close()
 
 
 @pytest.fixture

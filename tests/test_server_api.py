@@ -22,7 +22,13 @@ from detector.errors import ConfigError
 from detector.transport import explicit_config
 from server.app import DashboardOptions, create_app
 from server.security import check_bind
-from server.testing import SyntheticRobot, ThreadedServer, free_port, wait_until
+from server.testing import (
+    SyntheticRobot,
+    ThreadedServer,
+    free_port,
+    fresh_dashboard,
+    wait_until,
+)
 
 TOKEN = "s3cret-token-for-tests"
 
@@ -33,11 +39,7 @@ def zenoh_port() -> int:
 
 
 def _dashboard(zport: int, token: str | None = None) -> ThreadedServer:
-    listen = f"tcp/127.0.0.1:{zport}"
-    app = create_app(DashboardOptions(
-        open_session=lambda: zenoh.open(explicit_config(listen=[listen])),
-        token=token, viser_port=None))
-    return ThreadedServer(app, free_port())
+    return fresh_dashboard(zport, token=token)[1]
 
 
 @pytest.fixture(scope="module")

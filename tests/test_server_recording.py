@@ -13,21 +13,17 @@ import zenoh
 from mcap.reader import make_reader
 
 from detector.transport import explicit_config
-from server.app import DashboardOptions, create_app
-from server.testing import SyntheticRobot, ThreadedServer, free_port, index_message, wait_until
+from server.testing import SyntheticRobot, fresh_dashboard, index_message, wait_until
 
 TOKEN = "recording-token-for-tests"
 
 
 def test_record_stop_download(tmp_path):
-    zport = free_port()
-    app = create_app(DashboardOptions(
-        open_session=lambda: zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{zport}"])),
-        token=TOKEN, viser_port=None, record_dir=tmp_path))
+    _, dashboard, listen = fresh_dashboard(token=TOKEN, record_dir=tmp_path)
     auth = {"Authorization": f"Bearer {TOKEN}"}
-    with ThreadedServer(app, free_port()) as server:
+    with dashboard as server:
         url = f"{server.url}/api/robots/arm0/recording"
-        session = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{zport}"]))
+        session = zenoh.open(explicit_config(connect=[listen]))
         robot = SyntheticRobot(session)
         try:
             assert httpx.post(url).status_code == 401

@@ -22,8 +22,7 @@ import websockets
 import zenoh
 
 from detector.transport import explicit_config
-from server.app import DashboardOptions, create_app
-from server.testing import SyntheticRobot, ThreadedServer, free_port, wait_until
+from server.testing import SyntheticRobot, free_port, fresh_dashboard, wait_until
 
 
 async def _collect(url: str, seconds: float) -> list[dict]:
@@ -39,11 +38,9 @@ async def _collect(url: str, seconds: float) -> list[dict]:
 
 
 def test_stream_rate_envelopes_and_every_alert():
-    zport, vport = free_port(), free_port()
-    listen = f"tcp/127.0.0.1:{zport}"
-    app = create_app(DashboardOptions(
-        open_session=lambda: zenoh.open(explicit_config(listen=[listen])), viser_port=vport))
-    with ThreadedServer(app, free_port()) as server:
+    vport = free_port()
+    app, dashboard, listen = fresh_dashboard(viser_port=vport)
+    with dashboard as server:
         publisher = subprocess.Popen(
             [sys.executable, "-m", "server.testing", "--connect", listen, "--seconds", "4",
              "--rate", "1000", "--alert-every", "0.25"], stdout=subprocess.PIPE, text=True)
@@ -116,11 +113,8 @@ def test_stream_rate_envelopes_and_every_alert():
 
 
 def test_robot_selection_over_the_socket():
-    zport = free_port()
-    listen = f"tcp/127.0.0.1:{zport}"
-    app = create_app(DashboardOptions(
-        open_session=lambda: zenoh.open(explicit_config(listen=[listen])), viser_port=None))
-    with ThreadedServer(app, free_port()) as server:
+    _, dashboard, listen = fresh_dashboard()
+    with dashboard as server:
         session = zenoh.open(explicit_config(connect=[listen]))
         a, b = SyntheticRobot(session, "arm_a"), SyntheticRobot(session, "arm_b")
         try:
