@@ -333,7 +333,7 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
 
     seconds = 3.0 if quick else 12.0
     skip = 1000  # first second: model resolution, JIT load, connection warm-up
-    levels = [1, 2, 3, 5, 10] if quick else [1, 2, 3, 5, 8, 10, 12, 15, 20, 30]
+    levels = [1, 2, 5, 10, 16] if quick else [1, 2, 3, 5, 8, 10, 12, 16, 20, 30]
     level_s = 2.0 if quick else 4.0
     log_path = log_path or Path("/tmp/nullguard_bench_pipeline.log")
     payloads = _Payloads()

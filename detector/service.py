@@ -446,20 +446,18 @@ class DetectorService:
         threshold = st.threshold
         if threshold is None:  # first sample, or the thresholds changed
             threshold = st.threshold = _threshold(st.detector)
-        cond = res.cond
-        try:
-            return wire.Index(
-                stamp=msg.stamp, seq=msg.seq, tau_ext=res.tau_ext.tolist(), N=res.N.tolist(),
-                s=res.s.tolist(), score=res.score,
-                sequential=res.sequential if math.isfinite(res.sequential) else None,
-                threshold=threshold,
-                flags=wire.Flags(contact=res.contact, collision=res.collision, rule=res.fired,
-                                 cond=cond if math.isfinite(cond) else None,
-                                 null_dim=res.null_dim),
-                latency=wire.Latency(compute, e2e))
-        except WireError as exc:  # not expected: Detector.step keeps its outputs finite
-            self._invalid(st, "nonfinite", f"index of seq {msg.seq} not sent: {exc}")
-            return None
+        cond, seq = res.cond, res.sequential
+        # built from this process's own values, trusted (no second finiteness check):
+        # Detector.step keeps its outputs finite (its kernel refuses a step that would not
+        # be) and one per joint
+        return wire.trusted(lambda: wire.Index(
+            stamp=msg.stamp, seq=msg.seq, tau_ext=res.tau_ext.tolist(), N=res.N.tolist(),
+            s=res.s.tolist(), score=res.score, sequential=seq if math.isfinite(seq) else None,
+            threshold=threshold,
+            flags=wire.Flags(contact=res.contact, collision=res.collision, rule=res.fired,
+                             cond=cond if math.isfinite(cond) else None,
+                             null_dim=res.null_dim),
+            latency=wire.Latency(compute, e2e)))
 
     def _emit(self, st: RobotStream, seq: int, stamp: float, index: wire.Index | None,
               events: list[Event], contact: bool, collision: bool) -> bool:
