@@ -12,7 +12,8 @@ process sends anything to anyone, but its peers drop what the policy refuses):
     commanders       <prefix>/robot/*/cmd/**          (the dashboard; `operator` for scripts)
     robot-<id>       <prefix>/robot/<id>/state, truth, audit; queryable <id>/info;
                      token <prefix>/service/sim/<id>
-    detectors        <prefix>/robot/*/index, alert, status, audit; queryable */info/detector;
+    detectors        <prefix>/robot/*/index, alert, status, audit; queryables */info/detector,
+                     */lease/* (handover requests);
                      tokens <prefix>/service/detector, <prefix>/robot/*/monitor/*
     dashboards       <prefix>/robot/*/event (monitor_lost / monitor_restored)
     routers          everything (a router enforces this same policy on its own ingress)
@@ -97,7 +98,8 @@ def access_control(policy: Policy, prefix: str) -> dict[str, Any]:
     grant("detectors", policy.detectors,
           rule("detector puts", ("put",), [f"{p}/*/{t}" for t in
                                            ("index", "alert", "status", "audit")]),
-          rule("detector serves", ("declare_queryable", "reply"), [f"{p}/*/info/detector"]),
+          rule("detector serves", ("declare_queryable", "reply"),
+               [f"{p}/*/info/detector", f"{p}/*/lease/*"]),
           rule("detector tokens", ("liveliness_token",),
                [f"{prefix}/service/detector", f"{p}/*/monitor/*"]))
     grant("dashboards", policy.dashboards, rule("dashboard puts", ("put",), [f"{p}/*/event"]))

@@ -175,11 +175,7 @@ class Monitors:
                 for lease in self.leases.values():
                     lease.fence()
                 self._asks.clear()
-                for queries in self._due.values():
-                    for q in queries:
-                        with contextlib.suppress(Exception):
-                            q.drop()
-                self._due.clear()
+                self._drop_due()
             elif opened and routers == 1:
                 log.warning("session to the router back: asking for our robots again")
                 self.connected = True
@@ -323,17 +319,21 @@ class Monitors:
                             robot_id, exc)
         return alerts
 
+    def _drop_due(self) -> None:
+        """Requests we will not answer (our session is gone, or we stop)."""
+        for queries in self._due.values():
+            for q in queries:
+                with contextlib.suppress(Exception):
+                    q.drop()
+        self._due.clear()
+
     def stop(self) -> None:
         """Undeclare our tokens first: a standby takes over at once, not at a timeout."""
         for token in self._tokens.values():
             with contextlib.suppress(Exception):  # session already closed
                 token.undeclare()
         self._tokens.clear()
-        for queries in self._due.values():
-            for q in queries:
-                with contextlib.suppress(Exception):
-                    q.drop()
-        self._due.clear()
+        self._drop_due()
         for sub in (self._live_sub, self._alert_sub, self._queryable, self._listener,
                     *(s for s, _ in self._snapshots.values())):
             if sub is not None:

@@ -252,8 +252,9 @@ class DetectorSettings(ModelSettings, DetectorConfigSettings):
         None, description="this detector's id in the monitor tokens; of the detectors "
         "watching a robot the lowest id is active (default: <hostname>-<pid>)")
     handover: float = Field(
-        0.1, ge=0, description="a detector with a lower id that joins waits this long [s] "
-        "before it takes over from the active one")
+        0.1, ge=0, description="a detector with a lower id that joins asks to take over "
+        "this far [s of the robot's stream] ahead of its next sample; the active one hands "
+        "over at that seq (or at its own next one if it is further)")
 
     @field_validator("detector_id")
     @classmethod
