@@ -525,6 +525,17 @@ def capacity(endpoint: str, session, shards: int, levels: list[int], level_s: fl
     fleet_ids = [f"s{i % shards}-{i}" for i in range(max(levels))]
     try:
         _wait(lambda: all(p.poll() is None for p in dets), 5, "detectors")
+        # every robot's model resolved and its kernels warm before the first level (a loaded
+        # machine takes tens of seconds to start a detector)
+        coll = Collector(session)
+        gen = _generator(endpoint, fleet_ids, 300, log)
+        try:
+            _wait(lambda: all(coll.index.get(r) for r in fleet_ids), 240, "every robot indexed")
+        finally:
+            gen.kill()
+            gen.wait(5)
+            coll.close()
+        time.sleep(1.0)
         for n in levels:
             ids = fleet_ids[:n]
             coll = Collector(session)

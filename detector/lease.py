@@ -83,7 +83,7 @@ class Lease:
         self.asking: int | None = None  # T of our pending request
         self.abandoned = False  # a lower id asked meanwhile: our request is moot
         self.connected = True
-        self.fresh = True  # declared / reconnected since the last answer: always ask
+        self.fresh = False  # reconnected, no answer or other token since: always ask
         self._retry: int | None = None  # T of a request left unanswered by someone alive
         self.last_heard: int | None = None  # the highest seq another detector published
 
@@ -92,6 +92,8 @@ class Lease:
         """A token of `detector_id` appeared (alive) or disappeared."""
         if alive:
             self.alive.add(detector_id)
+            if detector_id != self.me:
+                self.fresh = False  # the others' tokens reach us: our view is not empty
         else:
             self.alive.discard(detector_id)
             if detector_id == self.to and self.until is not None \
@@ -102,12 +104,11 @@ class Lease:
     def declare(self) -> None:
         """`me` now holds a token for this robot. Alone (the liveliness history is in before
         a robot's model is resolved), we publish at once, from whatever sample comes next;
-        else we ask (`wants`)."""
-        self.fresh = True
+        else we ask if we are the lowest (`wants`)."""
+        self.fresh = False  # what we know of the others is what the liveliness history said
         self.update(self.me, True)
         if self.alive == {self.me} and self.connected and self.first is None:
             self.first, self.until, self.to = -1, None, None
-            self.fresh = False
 
     def withdraw(self) -> None:
         self.first = self.until = self.to = self.asking = self._retry = None

@@ -265,7 +265,8 @@ class Monitors:
         handler = self.session.get(
             self.keys.lease(robot_id, "*"), zenoh.handlers.FifoChannel(64),
             payload=_encode(_Request(self.me, seq)), timeout=ASK_TIMEOUT_S,
-            consolidation=zenoh.ConsolidationMode.NONE)
+            consolidation=zenoh.ConsolidationMode.NONE,
+            allowed_destination=zenoh.Locality.REMOTE)  # not our own queryable
         self._asks[robot_id] = (handler, [])
         log.info("robot %s: asking to publish from seq %d (tokens: %s)", robot_id, seq,
                  ", ".join(sorted(lease.alive)))

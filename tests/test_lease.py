@@ -57,7 +57,6 @@ def test_takeover_is_immediate_when_the_active_token_disappears_and_we_are_alone
     b.update("a", True)
     b.declare()
     assert not b.wants()  # a should be active
-    b.fresh = False  # b's join request was answered (a keeps it)
     b.update("a", False)
     assert not b.wants() and b.publishes(100)  # from its next sample, no request
 
@@ -66,7 +65,6 @@ def test_a_lagging_standby_takes_over_after_the_last_sample_it_heard_of():
     b = _fed(Lease("arm0", "b", H), 100)
     b.update("a", True)
     b.declare()
-    b.fresh = False
     b.heard(130)  # an alert of a at seq 130: b is 30 samples behind a
     b.update("a", False)
     assert not b.wants() and b.first == 131 and not b.publishes(120)
@@ -77,7 +75,6 @@ def test_with_others_alive_a_takeover_asks_first():
     for d in "ac":
         b.update(d, True)
     b.declare()
-    b.fresh = False
     b.update("a", False)
     assert b.wants()
 
