@@ -182,11 +182,19 @@ class _Bus:
         self.held: dict[str, list[int]] = {d: [] for d in ids}
         self.asks: dict[str, tuple[set[str], list[Answer]]] = {}
         self.due: dict[str, list[str]] = {d: [] for d in ids}
+        self.gen = dict.fromkeys(ids, 0)  # incarnation: a restarted detector is a new one
+
+    def name(self, d: str) -> str:
+        return f"{d}{self.gen[d]}"
+
+    def alive(self) -> set[str]:
+        return {self.name(d) for d in self.up}
 
     def start(self, d: str) -> None:
         if d in self.up:
             return
         self.up.add(d)
+        self.gen[d] += 1
         self.leases[d] = lease = Lease("arm0", d, H)
         self.pos[d] = max(self.pos.values())
         for e in self.up - {d}:
@@ -211,7 +219,7 @@ class _Bus:
             return
         lease, seq = self.leases[d], self.pos[d]
         if lease.publishes(seq):
-            self.published.append((seq, d))
+            self.published.append((seq, self.name(d)))
         elif lease.holds(seq):
             self.held[d].append(seq)
         lease.seen(seq, 1e-3 * seq)
@@ -231,7 +239,7 @@ class _Bus:
             lease.answered(answers, set())
             held, self.held[d] = self.held[d], []
             if lease.first is not None:
-                self.published += [(s, d) for s in held if s >= lease.first]
+                self.published += [(s, self.name(d)) for s in held if s >= lease.first]
         if d not in self.asks and lease.wants():
             seq = lease.ask()
             others = set(self.up) - {d}
@@ -283,20 +291,20 @@ def test_no_seq_is_published_twice_and_someone_publishes_once_the_messages_are_i
         else:
             killed |= d in bus.up
             bus.kill(d)
-        by_alive = [s for s, who in bus.published if who in bus.up]
+        by_alive = [s for s, who in bus.published if who in bus.alive()]
         assert len(by_alive) == len(set(by_alive)), sorted(bus.published)
     for _ in range(50):  # let the protocol settle
         while bus.msgs:
             bus.deliver(0)
         for d in sorted(bus.up):
             bus.tick(d)
-    seqs = [s for s, who in bus.published if who in bus.up or not killed]
+    seqs = [s for s, who in bus.published if who in bus.alive() or not killed]
     assert len(seqs) == len(set(seqs))
     if bus.up:
         head = min(bus.pos[d] for d in bus.up)
         for d in sorted(bus.up):
             bus.tick(d)
-        assert [who for s, who in bus.published if s == head] == [min(bus.up)]
+        assert [who[0] for s, who in bus.published if s == head] == [min(bus.up)]
 
 
 def test_told_follows_the_alerts():
