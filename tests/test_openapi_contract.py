@@ -3,8 +3,9 @@ against the real server finds no failure.
 
 The server is a real `nullguard serve` (uvicorn on loopback) with a real `nullguard sim
 serve` and `nullguard detect` behind it on real Zenoh (server.testing.LiveStack), so the
-robot endpoints have a robot (schemathesis finds its id through GET /api/robots in its
-stateful phase). The dashboard has a token, so the document declares its security schemes
+robot endpoints have a robot (its id `arm0` is the documented example of `robot_id`, and
+the stateful phase finds it through GET /api/robots). No 3D view (PUT /api/scene answers
+its documented 409) to keep the machine free for the run. The dashboard has a token, so the document declares its security schemes
 and schemathesis' ignored_auth check removes and falsifies the token on every control
 endpoint; its recordings go to the test's temporary folder.
 
