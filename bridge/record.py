@@ -45,10 +45,12 @@ QUERIED = ("info", "info/detector")
 
 
 def kind_of(topic: str) -> str | None:
-    """The wire message kind of a robot topic ('cmd/inject' → 'cmd/inject', 'info/detector'
-    → 'detector_info'), None when nullguard defines no message for it."""
+    """The wire message kind of a robot topic ('cmd/sim/inject/by/dashboard' →
+    'cmd/sim/inject', 'info/detector' → 'detector_info'), None when nullguard defines no
+    message for it."""
     if topic == "info/detector":
         return "detector_info"
+    topic = topic.partition("/by/")[0]
     return topic if topic in wire.MESSAGES else None
 
 
@@ -164,7 +166,7 @@ class Recorder:
             self._bag_conn = self._bag.add_connection(f"/{self.robot_id}/joint_states",
                                                       JOINT_STATE, typestore=typestore())
         own = self._session is None
-        session = open_session(self.settings, None) if own else self._session
+        session = open_session(self.settings, "recorder") if own else self._session
         sub = session.declare_subscriber(self.keys.robot(self.robot_id, "**"),
                                          zenoh.handlers.FifoChannel(1 << 16))
         token = session.liveliness().declare_token(

@@ -9,13 +9,15 @@ process sends anything to anyone, but its peers drop what the policy refuses):
 
     identity         may put / declare (everything else under the prefix: refused)
     ---------------  -----------------------------------------------------------------------
-    commanders       <prefix>/robot/*/cmd/**          (the dashboard; `operator` for scripts)
+    commanders       <prefix>/robot/*/cmd/<service>/<verb>/by/<own name> (the dashboard;
+                     `operator` for scripts): the key names the sender, Zenoh checks it
     robot-<id>       <prefix>/robot/<id>/state, truth, audit; queryable <id>/info;
                      token <prefix>/service/sim/<id>
     detectors        <prefix>/robot/*/index, alert, status, audit; queryables */info/detector,
                      */lease/* (handover requests);
                      tokens <prefix>/service/detector, <prefix>/robot/*/monitor/*
     dashboards       <prefix>/robot/*/event (monitor_lost / monitor_restored)
+    recorders        token <prefix>/service/recorder/<id> (`nullguard record`, the dashboard)
     routers          everything (a router enforces this same policy on its own ingress)
     anyone else      subscribe, query, liveliness queries: read only (`reader` for tools)
 
@@ -51,6 +53,7 @@ class Policy(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     dashboards: tuple[str, ...] = ("dashboard",)
     routers: tuple[str, ...] = ("router",)
     readers: tuple[str, ...] = ("reader",)
+    recorders: tuple[str, ...] = ("recorder", "dashboard")
     robots: dict[str, tuple[str, ...]] = msgspec.field(default_factory=dict)
     schema_version: int = 1
 
@@ -63,13 +66,25 @@ class Policy(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         """Every identity the policy names (each needs a certificate)."""
         out: list[str] = []
         for group in (self.commanders, self.detectors, self.dashboards, self.routers,
-                      self.readers, *self.robots.values()):
+                      self.readers, self.recorders, *self.robots.values()):
             out.extend(n for n in group if n not in out)
         return out
 
 
 def robot_identity(robot_id: str) -> str:
     return f"robot-{robot_id}"
+
+
+def command_key(prefix: str, robot_id: str = "*", command: str = "*/*", by: str = "*") -> str:
+    """`<prefix>/robot/<id>/cmd/<service>/<verb>/by/<identity>`: a command that names its
+    sender. With credentials, the policy lets identity N put only keys ending in by/N, so
+    a service reads who sent a command from its key."""
+    return f"{prefix}/robot/{robot_id}/cmd/{command}/by/{by}"
+
+
+def _check_chunk(name: str) -> None:
+    if not name or any(c in name for c in "/*$?#@"):
+        raise ConfigError(f"policy: identity {name!r} must be one key chunk (no / * $ ? # @)")
 
 
 def access_control(policy: Policy, prefix: str) -> dict[str, Any]:
@@ -94,7 +109,10 @@ def access_control(policy: Policy, prefix: str) -> dict[str, Any]:
     everyone = [rule("read", READ_MESSAGES, ["**"]),
                 rule("send", ALL_MESSAGES, ["**"], ("egress",))]
     policies.append({"id": "anyone may", "subjects": ["anyone"], "rules": everyone})
-    grant("commanders", policy.commanders, rule("command", ("put",), [f"{p}/*/cmd/**"]))
+    for name in policy.commanders:  # each one under its own name only: the key says who
+        _check_chunk(name)
+        grant(f"commander {name}", (name,),
+              rule(f"command by {name}", ("put",), [command_key(prefix, by=name)]))
     grant("detectors", policy.detectors,
           rule("detector puts", ("put",), [f"{p}/*/{t}" for t in
                                            ("index", "alert", "status", "audit")]),
@@ -103,6 +121,8 @@ def access_control(policy: Policy, prefix: str) -> dict[str, Any]:
           rule("detector tokens", ("liveliness_token",),
                [f"{prefix}/service/detector", f"{p}/*/monitor/*"]))
     grant("dashboards", policy.dashboards, rule("dashboard puts", ("put",), [f"{p}/*/event"]))
+    grant("recorders", policy.recorders, rule("recorder token", ("liveliness_token",),
+                                              [f"{prefix}/service/recorder/*"]))
     grant("routers", policy.routers, rule("router relays", ALL_MESSAGES, ["**"]))
     for i, (robot_id, names) in enumerate(sorted(policy.robots.items())):
         grant(f"robot {i}", names,

@@ -3,7 +3,7 @@
     issue(Path("creds"), Policy.for_robots(["arm0"]), hosts=["router"])
 
 writes `ca.pem`, `policy.json` and `<name>.pem` / `<name>.key` for every identity the policy
-names (detector, dashboard, operator, reader, router, robot-arm0). Keys are ECDSA P-256,
+names (detector, dashboard, operator, reader, recorder, router, robot-arm0). Keys are ECDSA P-256,
 written 0600 into a 0700 directory; certificates are valid for `days` and name `localhost`,
 127.0.0.1, ::1 and `hosts` so that any identity can listen there (Zenoh checks the name
 it connects to). The CA's key is written only with `keep_ca_key` (to issue more later);

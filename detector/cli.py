@@ -56,10 +56,11 @@ def _listen(args: argparse.Namespace) -> int:
     s = settings_mod.from_args(args)
     keys = Keys(s.prefix)
     robot = args.robot_filter or "*"
-    topics = ["alert", "event"] + (["index"] if args.index else []) + (
+    topics = ["alert", "event", "audit"] + (["index"] if args.index else []) + (
         ["status"] if args.status else [])
     decoders: dict[str, type[wire.Message]] = {"alert": wire.Alert, "index": wire.Index,
-                                               "status": wire.Status, "event": wire.Event}
+                                               "status": wire.Status, "event": wire.Event,
+                                               "audit": wire.Audit}
     watching: dict[str, set[str]] = {}  # robot id → detector ids holding its monitor token
     deadline = time.monotonic() + args.duration if args.duration else None
     count = 0
@@ -148,6 +149,10 @@ def _format(robot_id: str, msg) -> str:
         return (f"{robot_id} index seq={msg.seq} score={msg.score:.2f} "
                 f"contact={msg.flags.contact} collision={msg.flags.collision} "
                 f"e2e={msg.latency.e2e_s * 1e3:.2f}ms")
+    if isinstance(msg, wire.Audit):
+        from .transport import audit_line
+
+        return f"{robot_id} AUDIT ({msg.service}) {audit_line(msg)}"
     if isinstance(msg, wire.Event):
         if msg.kind == "monitor_lost":
             return f"{robot_id} NOT MONITORED (dashboard): {msg.reason}"
@@ -166,7 +171,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         subparsers, "certs", _certs, "make a development CA, certificates and the access policy",
         "Write DIR/ca.pem, DIR/policy.json, DIR/router.json5 (a zenohd config with "
         "a TLS listener and the policy) and DIR/<name>.pem/.key for every identity: dashboard, "
-        "operator, detector, reader, router, robot-<id> per --robots (see detector/access.py, "
+        "operator, detector, reader, recorder, router, robot-<id> per --robots (see "
+        "detector/access.py, "
         "docs/wire.md). Keys are 0600 in a 0700 directory.")
     p.add_argument("dir", help="output directory")
     p.add_argument("--robots", default="arm0", help="comma-separated robot ids (default arm0)")

@@ -73,6 +73,10 @@ _EXAMPLES: dict[type[w.Message], Callable[[], w.Message]] = {
                            urdf_sha256=w.sha256_hex(_URDF), ee_frame="lbr_iiwa_link_7"),
     w.Event: lambda: w.Event(stamp=1765650010.2, kind="monitor_lost",
                              reason="no detector holds this robot's monitor token"),
+    w.Audit: lambda: w.Audit(stamp=1765650011.5, service="detector/host-41",
+                             command="detector/clear", body={}, identity="dashboard",
+                             client="rest 127.0.0.1:50412", before={"collision": True},
+                             after={"collision": False}),
     w.DetectorInfo: lambda: w.DetectorInfo(
         robot="iiwa", joint_names=_J, ee_frame="lbr_iiwa_link_7", source="info",
         config={"dt": 0.001, "gain": 1000.0}, threshold=w.Threshold(score=5.0)),

@@ -62,7 +62,7 @@ from .monitor import Monitors
 from .resolve import resolve_model
 from .sequence import StreamGuard, Verdict
 from .settings import DetectorSettings
-from .transport import Keys, Poller, command_of, open_session, undeclare
+from .transport import Command, Keys, Poller, audit_line, command_of, open_session, undeclare
 
 log = logging.getLogger("nullguard.detect")
 
@@ -120,6 +120,9 @@ class RobotStream:
     # collision), published from the seq the answer gives, dropped before it
     held: deque = field(default_factory=lambda: deque(maxlen=HOLD_CAPACITY))
 
+
+#: what a command changed: before, after, why it was refused (None: applied)
+_Change = tuple[dict[str, Any] | None, dict[str, Any] | None, str | None]
 
 #: what `_process` hands to `_publish`: stream, sample, receipt time, result, compute [s],
 #: events
@@ -181,7 +184,7 @@ class DetectorService:
         self.monitors.start()  # before the state: the tokens alive are known by the first
         self._state_sub = session.declare_subscriber(
             keys.state(self.robots), zenoh.handlers.RingChannel(RING_CAPACITY))
-        commands = session.declare_subscriber(keys.cmd(self.robots, "detector"),
+        commands = session.declare_subscriber(keys.cmd(self.robots, "detector", "**"),
                                               zenoh.handlers.FifoChannel(256))
         queryable = session.declare_queryable(keys.detector_info(self.robots),
                                               zenoh.handlers.FifoChannel(64))
@@ -321,7 +324,7 @@ class DetectorService:
         while not self._resolved.empty():
             self._install(*self._resolved.get_nowait())
         while not self._commands.empty():
-            self._apply_command(*self._commands.get_nowait())
+            self._apply_command(self._commands.get_nowait())
 
     def _stream(self, robot_id: str) -> RobotStream:
         st = self.streams.get(robot_id)
@@ -615,27 +618,40 @@ class DetectorService:
                 self._publish(*out)
 
     # commands (applied on the worker thread, between samples) -------------------------------
-    def _apply_command(self, robot_id: str, msg: wire.Part) -> None:
-        st = self.streams.get(robot_id)
+    def _apply_command(self, cmd: Command) -> None:
+        """Apply one command, log it with its sender and, on the robot's active detector,
+        publish its audit (`wire.Audit`: what it changed, before and after)."""
+        st = self.streams.get(cmd.robot_id)
         if st is None or st.detector is None:
-            log.warning("robot %s: %s ignored: no detector for this robot yet", robot_id,
-                        type(msg).__name__)
+            log.warning("robot %s: cmd/%s by %s ignored: no detector for this robot yet",
+                        cmd.robot_id, cmd.name, cmd.identity)
             return
-        DETECTOR_COMMANDS[type(msg)](self, st, msg)
+        try:
+            msg = cmd.decode()
+        except WireError as exc:
+            before = after = None
+            error: str | None = str(exc)
+        else:
+            before, after, error = DETECTOR_COMMANDS[type(msg)](self, st, msg)
+        audit = cmd.audit(f"detector/{self.detector_id}", before, after, error)
+        if error is not None:
+            st.health.last_error = f"cmd/{cmd.name} rejected: {error}"
+        log.log(logging.WARNING if error else logging.INFO, "robot %s: %s", st.robot_id,
+                audit_line(audit))
+        if st.active:  # a standby applies it too (same state), the active one reports it
+            self._pub(st.robot_id, "audit").put(wire.encode(audit), attachment=self._attachment)
 
-    def _set_thresholds(self, st: RobotStream, msg: wire.Thresholds) -> None:
+    def _set_thresholds(self, st: RobotStream, msg: wire.Thresholds) -> _Change:
         det = st.detector
         assert det is not None
+        before = msgspec.to_builtins(_threshold(det))
         changes: dict[str, Any] = {}
         if msg.score is not None:
             changes["score_threshold"] = msg.score
         if msg.sequential is not None:
             seq = det.config.sequential_threshold_field
             if seq is None:
-                st.health.last_error = (f"cmd/detector/thresholds rejected: rule "
-                                        f"{det.config.rule!r} has no sequential statistic")
-                log.warning("robot %s: %s", st.robot_id, st.health.last_error)
-                return
+                return before, before, f"rule {det.config.rule!r} has no sequential statistic"
             changes[seq] = msg.sequential
         for name, v in (("row_threshold", msg.rows), ("residual_threshold", msg.residual)):
             if v is not None:
@@ -643,14 +659,13 @@ class DetectorService:
         try:
             det.configure(dataclasses.replace(det.config, **changes))
         except NullguardError as exc:
-            st.health.last_error = f"cmd/detector/thresholds rejected: {exc}"
-            log.warning("robot %s: %s", st.robot_id, st.health.last_error)
-            return
+            return before, before, str(exc)
         st.threshold = None
-        log.info("robot %s: thresholds changed: %s", st.robot_id, changes)
+        return before, msgspec.to_builtins(_threshold(det)), None
 
-    def _clear(self, st: RobotStream, _msg: wire.Clear) -> None:
+    def _clear(self, st: RobotStream, _msg: wire.Clear) -> _Change:
         assert st.detector is not None
+        before = {"collision": st.collision}
         ev = st.detector.clear_latch()
         if ev is not None and st.guard.last_seq is not None:
             st.collision = False
@@ -658,16 +673,17 @@ class DetectorService:
                 self._alert(st, st.guard.last_seq, ev, "clear")
             else:
                 st.told.on_alert(ev.level, ev.edge)  # the active one announces it
+        return before, {"collision": st.collision}, None
 
     # control thread: commands, queries, status ----------------------------------------------
     def _on_command(self, sample: Any) -> None:
         try:
-            robot_id, msg = command_of(self.keys, sample)
-        except (WireError, ValueError) as exc:
-            log.warning("bad command on %s: %s", sample.key_expr, exc)
+            cmd = command_of(self.keys, sample, self.settings.credentials is not None)
+        except ValueError as exc:
+            log.warning("command refused: %s", exc)
             return
-        if self.shard.matches(robot_id):  # a list of patterns subscribes to every robot
-            self._commands.put((robot_id, msg))  # applied by the worker, between samples
+        if self.shard.matches(cmd.robot_id):  # a list of patterns subscribes to every robot
+            self._commands.put(cmd)  # applied by the worker, between samples
 
     def _on_query(self, query: Any) -> None:
         zenoh = self._zenoh

@@ -120,7 +120,7 @@ class Settings(BaseSettings):
         "); unset: plain TCP, no authentication")
     identity: str | None = Field(
         None, description="certificate name to use from --credentials (default: sim "
-        "robot-<robot_id>, detect detector, serve dashboard, tools reader)")
+        "robot-<robot_id>, detect detector, serve dashboard, record recorder, tools reader)")
 
     @field_validator("prefix")
     @classmethod
@@ -157,7 +157,8 @@ class Settings(BaseSettings):
             return self.identity
         if service == "sim":
             return f"robot-{getattr(self, 'robot_id', 'arm0')}"
-        return {"detector": "detector", "dashboard": "dashboard"}.get(service or "", "reader")
+        return {"detector": "detector", "dashboard": "dashboard", "recorder": "recorder"}.get(
+            service or "", "reader")
 
     def to_env(self, fields: typing.Iterable[str] | None = None) -> dict[str, str]:
         """`NULLGUARD_*` variables that give another process these settings (those set, by

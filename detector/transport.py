@@ -1,7 +1,8 @@
 """Zenoh sessions from the settings, and the key expressions of the wire protocol.
 
     <prefix>/robot/<id>/state | truth | index | alert | status | info | info/detector
-    <prefix>/robot/<id>/cmd/<service>/<verb>      (service: sim or detector)
+    <prefix>/robot/<id>/cmd/<service>/<verb>[/by/<identity>]   (service: sim or detector)
+    <prefix>/robot/<id>/audit                   (what a service did with a command)
     <prefix>/robot/<id>/monitor/<detector_id>   (liveliness token)
     <prefix>/robot/<id>/lease/<detector_id>     (queryable: handover requests)
 
@@ -63,9 +64,15 @@ class Keys:
         detector), so that each subscribes to its own only."""
         return self.robot(robot_id, f"cmd/{service}/{verb}")
 
-    def command(self, robot_id: str, msg: object) -> str:
-        """The key of a command message (a `detector.wire` command instance or class)."""
-        return self.robot(robot_id, msg.KIND)  # type: ignore[attr-defined]
+    def command(self, robot_id: str, msg: object, by: str | None = None) -> str:
+        """The key of a command message (a `detector.wire` command instance or class);
+        `by`: the sender's identity, which the access policy checks (detector.access)."""
+        kind: str = msg.KIND  # type: ignore[attr-defined]
+        if by is None:
+            return self.robot(robot_id, kind)
+        from .access import command_key
+
+        return command_key(self.prefix, robot_id, kind.removeprefix("cmd/"), by)
 
     def monitor(self, robot_id: str = "*", detector_id: str = "*") -> str:
         """Liveliness token of a detector watching a robot (detector.lease)."""
@@ -189,11 +196,70 @@ def open_session(settings: Settings, service: str | None = None):
                           "already listening on the same port? see --zenoh-listen") from exc
 
 
-def command_of(keys: Keys, sample: Any) -> tuple[str, wire.Part]:
-    """(robot id, command message) of a sample on `<prefix>/robot/<id>/cmd/<service>/<verb>`;
-    ValueError for a key outside the prefix, WireError for a bad payload."""
+UNAUTHENTICATED = "unauthenticated"
+CLIENT_MAX = 200  # characters of a sender's attachment kept in the audit
+
+
+@dataclass(frozen=True)
+class Command:
+    """A command sample: robot, `<service>/<verb>`, who sent it, its payload.
+
+    `identity` is the certificate name in the key's `by/<name>` chunk, which the access policy
+    of a service with credentials lets only that identity write (Zenoh checks the key on
+    every hop's ingress against the link's mTLS name); a service without credentials cannot
+    tell: UNAUTHENTICATED, with the name the key claims in `claimed`. `client` is the
+    sender's attachment (whom it acts for, as it says: the dashboard's REST client)."""
+
+    robot_id: str
+    name: str
+    identity: str
+    claimed: str | None
+    client: str | None
+    payload: bytes
+
+    def decode(self) -> wire.Part:
+        """The command message, or WireError."""
+        return wire.decode_command(self.name, self.payload)
+
+    def audit(self, service: str, before: dict | None, after: dict | None,
+              error: str | None = None) -> wire.Audit:
+        """The audit message of this command, acted on by `service`."""
+        try:
+            body = json.loads(self.payload)
+        except ValueError:
+            body = None
+        if not isinstance(body, dict):
+            body = {"payload": self.payload[:CLIENT_MAX].decode("utf-8", "replace")}
+        return wire.Audit(stamp=time.time(), service=service, command=self.name, body=body,
+                          identity=self.identity, claimed=self.claimed, client=self.client,
+                          before=before, after=after, error=error)
+
+
+def command_of(keys: Keys, sample: Any, authenticated: bool) -> Command:
+    """The command of a sample on `<prefix>/robot/<id>/cmd/<service>/<verb>[/by/<name>]`;
+    `authenticated`: this service runs with credentials (its access policy checked the
+    name). ValueError for a key outside the prefix, or one without `by/<name>` when
+    authenticated (the policy lets no identity send those: a misconfigured router)."""
     robot_id, topic = keys.parse(sample.key_expr)
-    return robot_id, wire.decode_command(topic.removeprefix("cmd/"), sample.payload.to_bytes())
+    name, _, by = topic.removeprefix("cmd/").partition("/by/")
+    if authenticated and not by:
+        raise ValueError(f"{sample.key_expr}: no by/<identity> chunk; refused (is the router "
+                         "running the policy of `nullguard certs`?)")
+    att = sample.attachment
+    client = att.to_bytes()[:CLIENT_MAX].decode("utf-8", "replace") if att is not None else None
+    return Command(robot_id, name, by if authenticated else UNAUTHENTICATED,
+                   None if authenticated else by or None, client, sample.payload.to_bytes())
+
+
+def audit_line(a: wire.Audit) -> str:
+    """One log line of an audit message."""
+    claim = f" (claims {a.claimed})" if a.claimed else ""
+    client = f" for {a.client}" if a.client else ""
+    before = a.before or {}
+    what = a.error or ", ".join(f"{k} {before.get(k)} -> {v}" for k, v in (a.after or {}).items()
+                                if before.get(k) != v) or "no change"
+    return (f"cmd/{a.command} {'REFUSED' if a.error else 'applied'} by {a.identity}{claim}"
+            f"{client}: {json.dumps(a.body)}: {what}")
 
 
 def undeclare(*entities: Any) -> None:

@@ -313,10 +313,33 @@ class Event(Message, frozen=True, kw_only=True):
                                               "token")] = ()
 
 
+class Audit(Message, frozen=True, kw_only=True):
+    """A command a service received, on <prefix>/robot/<id>/audit: who sent it, what it
+    asked, the state it changes before and after. Published by the service that acted on it
+    (the simulator for cmd/sim/*, the robot's active detector for cmd/detector/*)."""
+
+    KIND = "audit"
+    stamp: Annotated[float, _doc("wall clock when the service acted on the command [s]")]
+    service: Annotated[str, _doc("who acted: sim, or detector/<detector id>")]
+    command: Annotated[str, _doc("<service>/<verb>, e.g. detector/clear")]
+    body: Annotated[dict[str, Any], _doc("the command's fields as received")]
+    identity: Annotated[str, _doc(
+        "the sender's certificate name, checked by Zenoh's access control against the key's "
+        "by/<name> chunk; 'unauthenticated' when this service runs without credentials")]
+    claimed: Annotated[str | None, _doc("the by/<name> of an unauthenticated command "
+                                        "(anyone can write it)")] = None
+    client: Annotated[str | None, _doc(
+        "whom the sender acts for, as it says (its attachment, not checked by Zenoh): the "
+        "dashboard's REST client")] = None
+    before: Annotated[dict[str, Any] | None, _doc("what the command changes, before")] = None
+    after: Annotated[dict[str, Any] | None, _doc("the same, after")] = None
+    error: Annotated[str | None, _doc("why it was not applied (null: applied)")] = None
+
+
 #: top-level messages by kind (the schema files are named after these)
 MESSAGES: dict[str, type[Part]] = {
-    c.KIND: c for c in (State, Truth, Index, Alert, Status, Info, DetectorInfo, Event, Inject,
-                        Wrench, ErrorLevel, Scenario, Pause, Reset, Thresholds, Clear)}
+    c.KIND: c for c in (State, Truth, Index, Alert, Status, Info, DetectorInfo, Event, Audit,
+                        Inject, Wrench, ErrorLevel, Scenario, Pause, Reset, Thresholds, Clear)}
 #: commands by `<service>/<verb>` (the key after <prefix>/robot/<id>/cmd/)
 COMMANDS: dict[str, type[Part]] = {
     k.removeprefix("cmd/"): c for k, c in MESSAGES.items() if k.startswith("cmd/")}

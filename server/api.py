@@ -50,7 +50,7 @@ from .schemas import (
     _Body,
     error,
 )
-from .security import require_token
+from .security import require_token, rest_client
 
 router = APIRouter(prefix="/api")
 controls = APIRouter(prefix="/api/robots/{robot_id}/cmd", tags=["controls"],
@@ -187,7 +187,7 @@ def robot_status(request: Request, robot_id: RobotId) -> dict[str, Any]:
                 "stamp": last.get("stamp"),
                 "score": last.get("score"), "threshold": last.get("threshold"),
                 "flags": last.get("flags"), "latency": last.get("latency"),
-                "active_alert": feed.active_alert,
+                "active_alert": feed.active_alert, "cleared_by": feed.cleared_by,
                 "collision_truth": (feed.last_truth or {}).get("collision"),
                 "received": dict(feed.received)}
 
@@ -200,6 +200,17 @@ def robot_alerts(request: Request, robot_id: RobotId,
     feed = _feed(request, robot_id)
     with feed.lock:
         return feed.alerts_after(after)[-limit:]
+
+
+@router.get("/robots/{robot_id}/audit", tags=["robots"], response_model=list[WireObject])
+def robot_audit(request: Request, robot_id: str,
+                after: int = Query(0, ge=0, description="only entries with ordinal > after"),
+                limit: int = Query(200, ge=1, le=2000)) -> list[dict[str, Any]]:
+    """The `audit` messages of this robot's services: every command they received, who sent
+    it, what it changed (each with its ordinal `n`)."""
+    feed = _feed(request, robot_id)
+    with feed.lock:
+        return [a for a in feed.audits if a["n"] > after][-limit:]
 
 
 def _window(feed: RobotFeed, seconds: float, max_points: int) -> tuple[list[str], np.ndarray]:
@@ -282,7 +293,7 @@ def select_scene_robot(request: Request, body: SceneBody) -> dict[str, Any]:
 def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
     _feed(request, robot_id)
     command = body.to_wire()
-    key = _hub(request).publish_command(robot_id, command)
+    key = _hub(request).publish_command(robot_id, command, client=rest_client(request))
     if isinstance(command, wire.Scenario):
         feed = _feed(request, robot_id)
         with feed.lock:

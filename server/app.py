@@ -49,6 +49,8 @@ class DashboardOptions:
 
     open_session: Callable[[], Any]
     prefix: str = "nullguard"
+    #: the session's certificate name (None: no credentials); commands carry it in their key
+    identity: str | None = None
     host: str = "127.0.0.1"
     token: str | None = None
     viser_port: int | None = 8081  # None: no 3D view
@@ -140,7 +142,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         session = await asyncio.to_thread(options.open_session)
-        hub = ZenohHub(session, options.prefix)
+        hub = ZenohHub(session, options.prefix, identity=options.identity)
         app.state.hub = hub
         app.state.broadcaster = Broadcaster(hub, options.stream_rate_hz)
         app.state.scene = None

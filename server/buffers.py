@@ -38,6 +38,8 @@ BUCKET_S = 0.025
 HISTORY_S = 660.0
 #: fold full-rate rows into the history every this many samples (amortizes the numpy call)
 FOLD_EVERY = 100
+#: a latch release's alert and its audit are matched when received this close [s]
+CLEAR_MATCH_S = 5.0
 #: alerts, threshold changes and ground-truth collision windows kept per robot
 ALERT_HISTORY = 2_000
 EVENT_HISTORY = 1_000
@@ -207,6 +209,10 @@ class RobotFeed:
     alerts: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=ALERT_HISTORY))
     alert_count: int = 0  # alerts ever received; each alert carries its ordinal as `n`
     active_alert: dict[str, Any] | None = None  # latest collision 'start' without its 'end'
+    #: the services' `audit` messages (every command they received), each with its ordinal `n`
+    audits: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=ALERT_HISTORY))
+    audit_count: int = 0
+    cleared_by: dict[str, Any] | None = None  # audit of the last clear that released a latch
     #: (stamp, threshold message) each time the thresholds in force changed
     thresholds: deque[tuple[float, dict[str, Any]]] = field(
         default_factory=lambda: deque(maxlen=EVENT_HISTORY))
@@ -408,7 +414,32 @@ class RobotFeed:
             self.alerts.append(entry)
             if msg.get("level") == "collision":
                 self.active_alert = entry if msg.get("edge") == "start" else None
+                if msg.get("rule") == "clear":
+                    self._name_clearer()
             self._touch("alert")
+
+    def on_audit(self, msg: dict[str, Any]) -> None:
+        with self.lock:
+            self.audit_count += 1
+            entry = {**msg, "n": self.audit_count, "robot": self.robot_id,
+                     "received": time.time()}
+            self.audits.append(entry)
+            if (msg.get("command") == "detector/clear" and not msg.get("error")
+                    and (msg.get("before") or {}).get("collision")
+                    and not (msg.get("after") or {}).get("collision")):
+                self.cleared_by = entry
+                self._name_clearer()
+            self._touch("audit")
+
+    def _name_clearer(self) -> None:
+        """The collision end of a `clear` says who cleared it (its audit, which arrives on
+        another key just before or after it). Caller holds the lock."""
+        by = self.cleared_by
+        end = next((a for a in reversed(self.alerts) if a.get("rule") == "clear"
+                    and a.get("level") == "collision"), None)
+        if by is None or end is None or abs(end["received"] - by["received"]) > CLEAR_MATCH_S:
+            return
+        end["cleared_by"] = by["identity"] + (f" for {by['client']}" if by.get("client") else "")
 
     def on_status(self, msg: dict[str, Any]) -> None:
         with self.lock:

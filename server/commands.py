@@ -68,6 +68,7 @@ def _serve(args: argparse.Namespace) -> int:
     options = DashboardOptions(
         open_session=lambda: transport.open_session(settings, "dashboard"),
         prefix=settings.prefix, host=settings.host, token=settings.token,
+        identity=settings.identity_for("dashboard") if settings.credentials else None,
         viser_port=None if args.no_3d else settings.viser_port)
     app = create_app(options)
     log.info("dashboard on %s", dashboard_url(settings.host, settings.port))

@@ -33,7 +33,7 @@ from .ingest import decode_index
 log = logging.getLogger(__name__)
 
 #: topics the dashboard listens to, per robot
-TOPICS = ("state", "truth", "index", "alert", "status")
+TOPICS = ("state", "truth", "index", "alert", "status", "audit")
 #: a robot id is one key-expression chunk: no '/', no wildcards, no '$'
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
@@ -53,8 +53,9 @@ class ZenohHub:
     """Owns the subscriptions of one open Zenoh session (the caller owns the session)."""
 
     def __init__(self, session: zenoh.Session, prefix: str = "nullguard",
-                 capacity: int = DEFAULT_CAPACITY) -> None:
+                 capacity: int = DEFAULT_CAPACITY, identity: str | None = None) -> None:
         self.session = session
+        self.identity = identity  # our certificate name (commands say `by/<identity>`)
         self.prefix = prefix.rstrip("/")
         self.keys = Keys(self.prefix)
         self.capacity = capacity
@@ -185,13 +186,15 @@ class ZenohHub:
                 log.warning("bad info reply on %s: %s", key, exc)
         return None
 
-    def publish_command(self, robot_id: str, msg: wire.Part) -> str:
+    def publish_command(self, robot_id: str, msg: wire.Part, client: str | None = None) -> str:
         """Publish one command message (a `detector.wire` command, e.g. `wire.Inject`) on
-        `<prefix>/robot/<id>/cmd/<service>/<verb>`; returns that key expression."""
+        `<prefix>/robot/<id>/cmd/<service>/<verb>[/by/<identity>]`, `client` (whom we act
+        for: the REST client) as its attachment, for the audit; returns the key expression."""
         if type(msg) not in wire.COMMANDS.values():
             raise ValueError(f"{type(msg).__name__} is not a command")
         if not ROBOT_ID.match(robot_id):
             raise ValueError(f"bad robot id {robot_id!r}")
-        key = self.keys.command(robot_id, msg)
-        self.session.put(key, wire.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON)
+        key = self.keys.command(robot_id, msg, by=self.identity)
+        self.session.put(key, wire.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON,
+                         attachment=client.encode() if client else None)
         return key

@@ -243,6 +243,9 @@ class RobotStatus(BaseModel):
     flags: WireObject | None
     latency: WireObject | None
     active_alert: WireObject | None
+    cleared_by: WireObject | None = Field(
+        None, description="the `audit` of the command that last released a latched collision "
+        "(who: `identity`, `client`; when: `stamp`)")
     collision_truth: WireObject | None
     received: dict[str, int]
 

@@ -42,6 +42,14 @@ def token_required(request: Request) -> bool:
     return bool(getattr(request.app.state, "token", None))
 
 
+def rest_client(request: Request) -> str:
+    """Who asked the dashboard for a command, for the audit: the HTTP client's address, and
+    whether it presented the dashboard token (there is one token, no user names)."""
+    peer = request.client
+    where = f"{peer.host}:{peer.port}" if peer is not None else "unknown"
+    return f"rest {where} ({'token' if token_required(request) else 'no token configured'})"
+
+
 _bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
                      description="Authorization: Bearer <the dashboard token>")
 _header = APIKeyHeader(name="X-Nullguard-Token", auto_error=False, scheme_name="token",

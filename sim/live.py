@@ -5,6 +5,9 @@ with commands applied between steps and a callback per sample.
     sim.start()                                          # background thread; or sim.run()
     sim.inject("lbr_iiwa_link_3", [0, 0, 0.1], [0, 50, 0], duration=0.2)
     sim.set_wrench([0, 0, -20, 0, 0, 0]); sim.set_error(5.0); sim.pause(); sim.resume()
+    sim.hold(); sim.hold(False)                          # a watchdog's stop, and on again
+    before = sim.checkpoint(); sim.set_error(1.0); after = sim.checkpoint()
+    before.wait(1.0), after.wait(1.0)                    # what the command changed
     print(sim.stats())
     sim.stop()
 
@@ -42,6 +45,13 @@ no collisions), then the scenario starts again; without loop, the arm holds its 
 (commands still work). `reset()` and `load()` teleport the arm: the stream then pauses for
 `RESET_GAP_S` (paced runs sleep it; the stamp jumps by it), longer than the detector's
 `max_gap_s`, so a detector restarts its observer.
+
+Hold (`hold()`, a safety watchdog's stop, e.g. while no detector watches the arm): the
+reference becomes the pose the arm has when the command is applied, at zero velocity, with
+no end-effector wrench, so the stiff tracker stops the arm within tens of milliseconds and
+keeps it there; samples keep flowing (stamps on the wall clock). `hold(False)` moves the arm
+back to the scenario's start in `return_s` (a quintic, as at the end of a loop) and plays the
+scenario again from its beginning.
 """
 
 from __future__ import annotations
@@ -112,6 +122,7 @@ class LiveStats:
     overruns: int
     late: int
     lag_resets: int
+    holding: bool
     slack_p50_s: float
     slack_p1_s: float
     step_p50_s: float
@@ -153,10 +164,12 @@ class LiveSim:
         self._last_stamp = -RESET_GAP_S
         self._wall0: float | None = None
         self._paused = False
+        self._holding = False
         self._returning = False
         self._user_wrench: np.ndarray | None = None
         self._reanchor = False
         self.last_command_error: str | None = None
+        self.command_errors = 0  # commands that failed in the loop thread
         self.set_rate(rate)
         self.loop = bool(loop)
         self.sim = self._build(scenario)
@@ -186,6 +199,10 @@ class LiveSim:
         return self._paused
 
     @property
+    def holding(self) -> bool:
+        return self._holding
+
+    @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
@@ -206,7 +223,7 @@ class LiveSim:
             wall = 0.0 if self._wall0 is None else time.perf_counter() - self._wall0
             return LiveStats(self._seq, self._last_stamp if self._seq else 0.0, wall,
                              self.rate, self._paused, self._overruns, self._late,
-                             self._lag_resets,
+                             self._lag_resets, self._holding,
                              float(np.percentile(slack, 50)), float(np.percentile(slack, 1)),
                              float(np.percentile(step, 50)), float(np.percentile(step, 99)),
                              self.sim.scenario.name, self._loops)
@@ -250,6 +267,17 @@ class LiveSim:
 
     def resume(self) -> None:
         self.pause(False)
+
+    def hold(self, on: bool = True) -> None:
+        """Hold the arm still where it is (True) or go on (False): see the module docstring."""
+        self._commands.put(("hold", bool(on)))
+
+    def checkpoint(self) -> Checkpoint:
+        """What the commands change (`Checkpoint.state`), taken by the loop thread after the
+        commands queued before this call were applied; `wait(timeout)` returns it."""
+        cp = Checkpoint()
+        self._commands.put(("checkpoint", cp))
+        return cp
 
     def reset(self) -> None:
         """Back to the scenario's start (teleport, noise re-seeded); the stamp jumps forward."""
@@ -380,7 +408,9 @@ class LiveSim:
     # loop thread internals ----------------------------------------------------------------------
     def _step(self) -> Sample:
         sim = self.sim
-        if not self._returning and sim.t_scenario >= sim.scenario.duration_s and self.loop:
+        if self._holding:
+            pass
+        elif not self._returning and sim.t_scenario >= sim.scenario.duration_s and self.loop:
             q_end = sim.trajectory.sample(sim.t_scenario)[0]
             q_start = sim.scenario_trajectory.sample(0.0)[0]
             t_now = sim.t_scenario
@@ -423,6 +453,7 @@ class LiveSim:
         try:
             self._apply_one(cmd)
         except NullguardError as exc:
+            self.command_errors += 1
             self.last_command_error = f"{cmd[0]}: {exc}"
             log.error("live simulation: command %s failed: %s", cmd[0], exc)
 
@@ -440,11 +471,21 @@ class LiveSim:
             sim.sensors.error_percent = arg
         elif verb == "pause":
             self._paused = arg
+        elif verb == "checkpoint":
+            arg.set(self._state(), self.command_errors, self.last_command_error)
+        elif verb == "hold":
+            if arg and not self._holding:
+                self._hold()
+            elif self._holding and not arg:
+                self._go_on()
+            self._holding = arg
         elif verb == "reset":
             sim.reset()
             self._teleported()
             self._reanchor = True
             sim.wrench_override = self._user_wrench
+            if self._holding:
+                self._hold()
         elif verb == "load":
             sc, loop = arg
             old = self.sim
@@ -455,6 +496,54 @@ class LiveSim:
             self._teleported()
             self._loops = 0
             self._reanchor = True  # building PyBullet took time: do not catch up on it
+            if self._holding:
+                self._hold()
+
+    def _hold(self) -> None:
+        """Reference: the arm's pose now, at rest; no end-effector wrench."""
+        sim = self.sim
+        sim.trajectory = QuinticTrajectory([0.0], [sim.robot.state()[0]])
+        sim.wrench_override = np.zeros(6)
+        self._returning = False
+
+    def _go_on(self) -> None:
+        """From the held pose back to the scenario's start, then the scenario again."""
+        sim = self.sim
+        t_now = sim.t_scenario
+        sim.trajectory = QuinticTrajectory([t_now, t_now + self.return_s],
+                                           [sim.robot.state()[0],
+                                            sim.scenario_trajectory.sample(0.0)[0]])
+        sim.wrench_override = np.zeros(6) if self._user_wrench is None else self._user_wrench
+        self._returning = True
+
+    def _state(self) -> dict[str, Any]:
+        """What the commands change (loop thread)."""
+        sim = self.sim
+        t = sim.t
+        w = self._user_wrench
+        return {"scenario": sim.scenario.name, "loop": self.loop, "paused": self._paused,
+                "holding": self._holding, "error_percent": float(sim.sensors.error_percent),
+                "wrench": None if w is None else w.tolist(),
+                "collisions": sorted(i for i, c in sim.collisions.items()
+                                     if c.start + c.duration > t)}
+
+
+class Checkpoint:
+    """The state the live loop's commands change, as of one point in its command queue."""
+
+    def __init__(self) -> None:
+        self._done = threading.Event()
+        self.state: dict[str, Any] | None = None
+        self.errors = 0  # LiveSim.command_errors then
+        self.last_error: str | None = None
+
+    def set(self, state: dict[str, Any], errors: int, last_error: str | None) -> None:
+        self.state, self.errors, self.last_error = state, errors, last_error
+        self._done.set()
+
+    def wait(self, timeout: float) -> dict[str, Any] | None:
+        """The state, or None if the loop did not get there within `timeout` [s]."""
+        return self.state if self._done.wait(timeout) else None
 
 
 def _vec3(x: Any, name: str) -> np.ndarray:

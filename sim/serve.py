@@ -11,6 +11,13 @@ stamps are exactly dt apart (the detector integrates over stamp differences), an
 stall or a pause they jump forward by the time lost, which the detector sees as a gap
 (observer re-initialized) rather than as a stream left behind for good. At a rate other
 than 1 the stamps follow simulated time and the detector's latency figures do not apply.
+
+Audit: every command received is logged with its sender and published as a `wire.Audit` on
+<prefix>/robot/<id>/audit, with what it changed (`LiveSim.checkpoint` before and after).
+
+`--require-monitor`: the arm is held still (`LiveSim.hold`) while no detector holds the
+robot's monitor token <prefix>/robot/<id>/monitor/<detector_id> (liveliness: Zenoh drops the
+token of a detector that dies), from the start until one appears; it goes on when one does.
 """
 
 from __future__ import annotations
@@ -28,10 +35,11 @@ from detector import wire
 from detector.errors import NullguardError, WireError
 from detector.resolve import info_for
 from detector.settings import SimSettings, add_command, from_args
-from detector.transport import Keys, Poller, alive, command_of, open_session, undeclare
+from detector.transport import Keys, Poller, alive, audit_line, command_of, open_session, undeclare
 
 log = logging.getLogger("nullguard.sim.serve")
 
+CHECKPOINT_S = 10.0  # longest wait for the loop to apply a command (a scenario load)
 
 
 def _scenario(settings: SimSettings):
@@ -84,6 +92,8 @@ class SimServer:
         self._epoch: float | None = None
         self._names: tuple[str, ...] = ()
         self.published = 0
+        self.monitors: set[str] = set()  # detector ids holding this robot's monitor token
+        self._stepping = False  # the live loop runs (it applies commands between steps)
 
     # per step (LiveSim loop thread) ---------------------------------------------------------
     def _on_sample(self, s: Any) -> None:
@@ -120,22 +130,53 @@ class SimServer:
     def _log_stats(self) -> None:
         st = self.live.stats()
         log.info("sim: %d steps, late %d, overruns %d, lag resets %d, step p99 %.2f ms, "
-                 "loops %d", st.steps, st.late, st.overruns, st.lag_resets,
-                 st.step_p99_s * 1e3, st.loops)
+                 "loops %d%s", st.steps, st.late, st.overruns, st.lag_resets,
+                 st.step_p99_s * 1e3, st.loops,
+                 "; HOLDING the arm: no detector watches it" if st.holding else "")
 
     def _on_command(self, sample: Any) -> None:
-        name = str(sample.key_expr).rpartition("/cmd/")[2]
         try:
-            _rid, msg = command_of(self.keys, sample)
-            SIM_COMMANDS[type(msg)](self.live, msg)
-        except (WireError, NullguardError, ValueError, KeyError) as exc:
-            log.warning("cmd/%s rejected: %s", name, exc)
+            cmd = command_of(self.keys, sample, self.settings.credentials is not None)
+        except ValueError as exc:
+            log.warning("command refused: %s", exc)
             return
-        log.info("cmd/%s applied", name)
+        before, error = self.live.checkpoint(), None
+        try:
+            msg = cmd.decode()
+            SIM_COMMANDS[type(msg)](self.live, msg)
+        except (WireError, NullguardError, KeyError) as exc:
+            error = str(exc)
+        after = self.live.checkpoint()
+        # (before the loop runs, e.g. waiting for a detector: applied later, states unknown)
+        state1 = after.wait(CHECKPOINT_S if self._stepping else 0.0)
+        state0 = before.wait(0.0)
+        if error is None and after.errors > before.errors:  # failed in the loop thread
+            error = after.last_error
+        audit = cmd.audit("sim", state0, state1, error)
+        log.log(logging.WARNING if error else logging.INFO, "%s", audit_line(audit))
+        self._audit_pub.put(wire.encode(audit))
+
+    def _on_monitor(self, sample: Any) -> None:
+        """A monitor token of this robot came or went: hold the arm while there is none."""
+        detector_id = str(sample.key_expr).rpartition("/")[2]
+        was = bool(self.monitors)
+        if sample.kind == self._zenoh.SampleKind.PUT:
+            self.monitors.add(detector_id)
+        else:
+            self.monitors.discard(detector_id)
+        if was and not self.monitors:
+            log.warning("robot %s: no detector watches it (%s gone): HOLDING the arm still",
+                        self.robot_id, detector_id)
+            self.live.hold(True)
+        elif self.monitors and not was:
+            log.warning("robot %s: watched by %s: the arm moves again", self.robot_id,
+                        detector_id)
+            self.live.hold(False)
 
     # lifecycle ------------------------------------------------------------------------------
     def run(self, stop: threading.Event, wait_detector: float = 0.0,
-            max_steps: int | None = None, stats_every_s: float = 10.0) -> None:
+            max_steps: int | None = None, stats_every_s: float = 10.0,
+            require_monitor: bool = False) -> None:
         zenoh = self._zenoh
         self.session = session = open_session(self.settings, "sim")
         rid = self.robot_id
@@ -147,12 +188,22 @@ class SimServer:
             congestion_control=zenoh.CongestionControl.DROP)
         self._queryable = session.declare_queryable(self.keys.info(rid),
                                                     zenoh.handlers.FifoChannel(64))
-        self._cmd_sub = session.declare_subscriber(self.keys.cmd(rid, "sim", "*"),
+        self._cmd_sub = session.declare_subscriber(self.keys.cmd(rid, "sim", "**"),
                                                    zenoh.handlers.FifoChannel(256))
+        self._audit_pub = session.declare_publisher(
+            self.keys.robot(rid, "audit"), encoding=zenoh.Encoding.APPLICATION_JSON)
         token = session.liveliness().declare_token(self.keys.service(f"sim/{rid}"))
-        requests = (Poller(name="sim-requests").on(self._queryable, self._answer_info)
-                    .on(self._cmd_sub, self._on_command).every(stats_every_s, self._log_stats)
-                    .start(stop))
+        poller = (Poller(name="sim-requests").on(self._queryable, self._answer_info)
+                  .on(self._cmd_sub, self._on_command).every(stats_every_s, self._log_stats))
+        monitor_sub = None
+        if require_monitor:
+            self.live.hold(True)  # from the first step until a detector watches
+            log.warning("robot %s: --require-monitor: the arm is held still while no "
+                        "detector holds %s", rid, self.keys.monitor(rid, "*"))
+            monitor_sub = session.liveliness().declare_subscriber(
+                self.keys.monitor(rid, "*"), zenoh.handlers.FifoChannel(256), history=True)
+            poller.on(monitor_sub, self._on_monitor)
+        requests = poller.start(stop)
         try:
             if wait_detector > 0:
                 deadline = time.monotonic() + wait_detector
@@ -166,11 +217,13 @@ class SimServer:
             log.info("sim: %s on %s (%d joints) as robot %r, rate %g, loop %s", sc.name,
                      self.live.model.name, self.live.model.n, rid, self.live.rate,
                      self.live.loop)
+            self._stepping = True
             self.live.run(max_steps=max_steps, stop=stop)
         finally:
             stop.set()
             requests.join(5)
-            undeclare(token, self._cmd_sub, self._queryable, self._state_pub, self._truth_pub)
+            undeclare(token, monitor_sub, self._cmd_sub, self._queryable, self._state_pub,
+                      self._truth_pub, self._audit_pub)
             session.close()
             self.live.close()
             st = self.live.stats()
@@ -190,7 +243,8 @@ def _serve(args: argparse.Namespace) -> int:
                        realtime=not args.no_realtime)
     with stop_on_signals() as stop:
         server.run(stop, wait_detector=args.wait_detector,
-                   max_steps=args.max_steps or None, stats_every_s=args.stats_every)
+                   max_steps=args.max_steps or None, stats_every_s=args.stats_every,
+                   require_monitor=args.require_monitor)
     return 0
 
 
@@ -211,3 +265,6 @@ def add_serve(sim_sub: argparse._SubParsersAction) -> None:
                    "OS allows it, see sim.live)")
     p.add_argument("--stats-every", type=float, default=10.0, metavar="S",
                    help="log the step counters (steps, late, overruns) every S seconds")
+    p.add_argument("--require-monitor", action="store_true",
+                   help="hold the arm still while no detector holds the robot's monitor "
+                   "token (a safety watchdog); it moves again when one does")

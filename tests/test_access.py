@@ -5,12 +5,15 @@
 ingress). From the test process, sessions without credentials, with plain TCP, and with the
 read-only `reader` identity (and a robot's identity on another robot) try to change the
 thresholds, clear a latched collision, inject a push and feed fake `state` for the running
-robot: nothing changes. The `dashboard` identity then does the same and each one works.
+robot, also under the dashboard's and the operator's names (`.../by/dashboard`): nothing
+changes and no `audit` appears. The `dashboard` identity then does the same and each one
+works, each command with exactly one audit that names the dashboard and what changed.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -25,7 +28,8 @@ import zenoh
 from detector import wire
 from detector.access import Credentials, Policy, access_control
 from detector.settings import endpoint
-from detector.transport import Keys, explicit_config
+from detector.transport import Keys, alive, explicit_config
+from tests.test_e2e_browser import CHROMIUM, CHROMIUM_ARGS
 from tests.test_pipeline_support import REPO, Service, free_port, wait_until
 
 KEYS = Keys("nullguard")
@@ -38,11 +42,16 @@ def test_policy_names_every_role_once():
     ids = [r["id"] for r in acl["rules"]]
     assert len(ids) == len(set(ids)) and acl["default_permission"] == "deny"
     by_id = {r["id"]: r for r in acl["rules"]}
-    assert by_id["command"]["key_exprs"] == ["ng/robot/*/cmd/**"]
+    # each commander may put commands under its own name only: the key says who sent it
+    assert by_id["command by dashboard"]["key_exprs"] == ["ng/robot/*/cmd/*/*/by/dashboard"]
+    assert by_id["command by operator"]["key_exprs"] == ["ng/robot/*/cmd/*/*/by/operator"]
+    assert by_id["recorder token"]["key_exprs"] == ["ng/service/recorder/*"]
     assert by_id["robot 1 puts"]["key_exprs"] == [f"ng/robot/arm1/{t}"
                                                  for t in ("state", "truth", "audit")]
     subjects = {s["id"]: s.get("cert_common_names") for s in acl["subjects"]}
-    assert subjects["commanders"] == ["dashboard", "operator"]
+    assert subjects["commander dashboard"] == ["dashboard"]
+    assert subjects["commander operator"] == ["operator"]
+    assert subjects["recorders"] == ["recorder", "dashboard"]
     assert subjects["robot 0"] == ["robot-arm0"] and subjects["anyone"] is None
 
 
@@ -60,6 +69,50 @@ def _session(creds, name: str | None, *ports: int, scheme: str = "tls"):
                                       credentials=cred))
 
 
+def _latch_released_through_rest(demo, status) -> None:
+    """A push latches a collision; Clear latch (REST) releases it: the status, the audit list
+    and the page's event list say the dashboard did, for which REST client."""
+    body = {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 150,
+            "duration": 0.3}
+    r = httpx.post(demo.url + f"api/robots/{RID}/cmd/inject", json=body)
+    assert r.status_code == 200, r.text
+    wait_until(lambda: (status()["flags"] or {}).get("collision"), 20, what="a latched collision")
+    time.sleep(1.0)  # the push is over: the latch holds
+    assert status()["flags"]["collision"] and status()["cleared_by"] is None
+    r = httpx.post(demo.url + f"api/robots/{RID}/cmd/clear")
+    assert r.status_code == 200, r.text
+    by = wait_until(lambda: status()["cleared_by"], 10, what="cleared_by in the status")
+    assert by["identity"] == "dashboard" and by["client"].startswith("rest 127.0.0.1:")
+    assert by["before"] == {"collision": True} and by["after"] == {"collision": False}
+    assert not status()["flags"]["collision"]
+    end = wait_until(lambda: [a for a in demo.collisions(RID) if a.get("cleared_by")], 10,
+                     what="the collision end naming its clearer")
+    assert end[-1]["rule"] == "clear" and end[-1]["cleared_by"].startswith("dashboard for rest")
+    if not os.access(CHROMIUM, os.X_OK):
+        return
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 800})
+            page.goto(demo.url + "?no3d")
+            row = page.locator('#alert-log tr[data-kind="audit"]',
+                               has_text="detector/clear").first
+            row.wait_for(timeout=30_000)
+            text = row.inner_text()
+            assert "by dashboard for rest 127.0.0.1:" in text and "collision true → false" in text
+            ended = page.locator('#alert-log tr[data-kind="alert"].collision.end').first
+            assert "clear · by dashboard" in ended.inner_text()
+        finally:
+            browser.close()
+
+
+def _cmd(verb: str, by: str | None) -> str:
+    cls = wire.COMMANDS[verb]
+    return KEYS.command(RID, cls, by=by)
+
+
 def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
     det_port, sim_port = free_port(), free_port()
     flags = ["--credentials", str(creds), "--no-zenoh-multicast"]
@@ -73,6 +126,8 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
         index = dash.declare_subscriber(KEYS.index(RID), zenoh.handlers.RingChannel(20000))
         alerts = dash.declare_subscriber(KEYS.alert(RID), zenoh.handlers.FifoChannel(1000))
         truth = dash.declare_subscriber(KEYS.truth(RID), zenoh.handlers.RingChannel(20000))
+        audits = dash.declare_subscriber(KEYS.robot(RID, "audit"),
+                                         zenoh.handlers.FifoChannel(1000))
 
         def drain(sub, kind):
             out = []
@@ -87,10 +142,11 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
         first = latest_index()
         score0 = first.threshold.score
 
-        def attack(session) -> None:
-            session.put(KEYS.cmd(RID, "detector", "thresholds"), json.dumps({"score": 1e6}))
-            session.put(KEYS.cmd(RID, "detector", "clear"), "{}")
-            session.put(KEYS.cmd(RID, "sim", "inject"), json.dumps(PUSH))
+        def attack(session, name: str | None) -> None:
+            for by in (None, name, "dashboard", "operator"):  # plain, own name, impersonation
+                session.put(_cmd("detector/thresholds", by), json.dumps({"score": 1e6}))
+                session.put(_cmd("detector/clear", by), "{}")
+                session.put(_cmd("sim/inject", by), json.dumps(PUSH))
             for k in range(50):  # fake samples far ahead of the robot's own seq
                 session.put(KEYS.state(RID), wire.State(
                     time.time(), 10**9 + k, first_names, [0.0] * 7, [0.0] * 7,
@@ -102,13 +158,18 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
 
         # a latched collision to try to clear: the dashboard pushes the arm (again each
         # second until the sim has it: its link to the sim may come up after the index)
-        push = KEYS.cmd(RID, "sim", "inject")
+        push = _cmd("sim/inject", "dashboard")
         wait_until(lambda: injects() or dash.put(push, json.dumps(PUSH)), 20, step=1.0,
                    what="the dashboard's push applied")
         wait_until(lambda: any(a.level == "collision" and a.edge == "start"
                                for a in drain(alerts, wire.Alert)), 10, what="collision")
         wait_until(lambda: drain(index, wire.Index)[-1:] and latest_index().flags.collision,
                    10, what="the latched collision in the index")
+        first_push = wait_until(lambda: drain(audits, wire.Audit), 5, what="the push's audit")
+        assert [(a.command, a.service, a.identity) for a in first_push] == [
+            ("sim/inject", "sim", "dashboard")]
+        assert len(first_push[0].after["collisions"]) == len(first_push[0].before[
+            "collisions"]) + 1, first_push[0]
 
         attackers = [("no credentials, tls", None, "tls"), ("plain tcp", None, "tcp"),
                      ("reader", "reader", "tls"), ("another robot", "robot-arm1", "tls"),
@@ -117,7 +178,7 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
             s = _session(creds, name, det_port, sim_port, scheme=scheme)
             try:
                 time.sleep(1.0)  # links up, declarations exchanged
-                attack(s)
+                attack(s, name)
                 time.sleep(1.0)
             finally:
                 s.close()
@@ -127,19 +188,38 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
             assert all(i.threshold.score == score0 for i in after), f"{what}: thresholds"
             assert all(i.flags.collision for i in after), f"{what}: the latch was cleared"
             assert injects() == 1, f"{what}: a push was injected"
+            assert drain(audits, wire.Audit) == [], f"{what}: a refused command was audited"
         assert det.alive() and sim.alive()
 
-        # the dashboard's identity can do all of it
-        dash.put(KEYS.cmd(RID, "detector", "thresholds"), json.dumps({"score": 7.5}))
-        dash.put(KEYS.cmd(RID, "detector", "clear"), "{}")
+        # the dashboard's identity can do all of it, each command audited once
+        dash.put(_cmd("detector/thresholds", "dashboard"), json.dumps({"score": 7.5}),
+                 attachment=b"rest 127.0.0.1:5555 (token)")
+        dash.put(_cmd("detector/clear", "dashboard"), "{}")
         ends = wait_until(lambda: [a for a in drain(alerts, wire.Alert)
                                    if a.edge == "end" and a.rule == "clear"], 5,
                           what="the latch cleared")
         assert ends[0].level == "collision"
         wait_until(lambda: any(i.threshold.score == 7.5 and not i.flags.collision
                                for i in drain(index, wire.Index)), 5, what="new threshold")
-        dash.put(KEYS.cmd(RID, "sim", "inject"), json.dumps(PUSH))
+        dash.put(_cmd("sim/inject", "dashboard"), json.dumps(PUSH))
         wait_until(lambda: injects() == 2, 10, what="the push applied")
+        got: list[wire.Audit] = []
+        wait_until(lambda: got.extend(drain(audits, wire.Audit)) or len(got) >= 3, 10,
+                   what="three audits")
+        time.sleep(0.5)
+        got += drain(audits, wire.Audit)
+        thr, clear, inject = got
+        assert [a.command for a in got] == ["detector/thresholds", "detector/clear",
+                                            "sim/inject"]
+        assert {a.identity for a in got} == {"dashboard"} and not any(a.error for a in got)
+        assert thr.service.startswith("detector/") and thr.client == "rest 127.0.0.1:5555 (token)"
+        assert thr.body == {"score": 7.5}
+        assert thr.before["score"] == score0 and thr.after["score"] == 7.5
+        assert thr.before["rows"] == thr.after["rows"]
+        assert clear.before == {"collision": True} and clear.after == {"collision": False}
+        assert inject.service == "sim" and inject.body["force"] == PUSH["force"]
+        assert len(inject.after["collisions"]) == len(inject.before["collisions"]) + 1
+        assert "cmd/detector/clear applied by dashboard" in det.log()
         drain(truth, wire.Truth)
         wait_until(lambda: any(t.collision for t in drain(truth, wire.Truth)), 10,
                    what="the push in the truth")
@@ -152,10 +232,14 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
 
 def test_the_demo_bus_refuses_what_its_dashboard_may_do(tmp_path):
     """`nullguard demo`'s default peers: fresh credentials per run, never on a command line
-    or in the log; attackers change nothing, the dashboard (REST) and the operator can."""
+    or in the log; attackers change nothing, the dashboard (REST) and the operator can, and
+    each command is audited under its sender's name: a latch released through the REST API
+    says who released it in the robot's status and in the page's event list (Chromium)."""
     from tests.test_server_demo import Demo, _quiet_scenario
 
-    demo = Demo(tmp_path, "demo", free_port(), "--scenario", str(_quiet_scenario(tmp_path)))
+    # the detector's default latch (held until cleared), not the demo's 1 s auto-release
+    demo = Demo(tmp_path, "demo", free_port(), "--scenario", str(_quiet_scenario(tmp_path)),
+                "--detector-config", "{}")
     try:
         demo.wait_url()
         wait_until(demo.flowing, 90, what="index samples at the dashboard")
@@ -200,12 +284,18 @@ def test_the_demo_bus_refuses_what_its_dashboard_may_do(tmp_path):
         op = _session(creds, "operator", *ports)
         try:
             time.sleep(1.0)
-            op.put(KEYS.cmd(RID, "detector", "thresholds"), json.dumps({"score": 8.5}))
+            op.put(_cmd("detector/thresholds", "operator"), json.dumps({"score": 8.5}))
             wait_until(lambda: status()["threshold"]["score"] == 8.5, 10,
                        what="the operator's thresholds")
         finally:
             op.close()
         spy.close()
+        audits = demo.get(f"api/robots/{RID}/audit")
+        assert [(a["command"], a["identity"], a["before"]["score"], a["after"]["score"])
+                for a in audits] == [("detector/thresholds", "dashboard", score0, 7.5),
+                                     ("detector/thresholds", "operator", 7.5, 8.5)], audits
+        assert audits[0]["client"].startswith("rest 127.0.0.1:") and audits[1]["client"] is None
+        _latch_released_through_rest(demo, status)
     finally:
         demo.proc.send_signal(signal.SIGINT)
         try:
@@ -213,3 +303,31 @@ def test_the_demo_bus_refuses_what_its_dashboard_may_do(tmp_path):
         finally:
             demo.cleanup()
     assert not Path(creds).exists(), "the run's credentials outlived it"
+
+
+def test_nullguard_record_announces_itself_under_credentials(creds, tmp_path):
+    """`nullguard record` with the bus's credentials (its own `recorder` identity) declares
+    its token <prefix>/service/recorder/<id>; the same recorder with the read-only `reader`
+    identity records but its token is refused (the rule is what lets it through)."""
+    port = free_port()
+    peer = zenoh.open(explicit_config(listen=[endpoint(port, scheme="tls")],
+                                      credentials=Credentials(creds, "dashboard")))
+    procs = []
+    try:
+        for rid, identity in (("arm0", []), ("arm1", ["--identity", "reader"])):
+            procs.append(Service(
+                ["record", "--out", str(tmp_path / f"{rid}.mcap"), "--quiet", "--no-ros2-bag",
+                 "--robot-id", rid, "--credentials", str(creds), *identity,
+                 "--zenoh-listen", "", "--zenoh-connect", endpoint(port, scheme="tls"),
+                 "--no-zenoh-multicast"], tmp_path / f"record-{rid}.log"))
+        wait_until(lambda: alive(peer, KEYS.service("recorder/arm0"), 1.0), 60, step=0.2,
+                   what="the recorder's token")
+        wait_until(lambda: "zenoh identity 'reader'" in procs[1].log(), 30, what="arm1 up")
+        time.sleep(1.0)
+        assert not alive(peer, KEYS.service("recorder/arm1"), 1.0), "a reader declared a token"
+        assert all(p.alive() for p in procs)
+        assert "zenoh identity 'recorder'" in procs[0].log()
+    finally:
+        for p in procs:
+            p.stop()
+        peer.close()

@@ -86,7 +86,7 @@ def test_paper_scenario_live_alerts_match_offline_replay(session, services, port
                 b'"force": [1, 0, 0], "duration": 0.1}')  # rejected by the sim, logged
     wait_until(lambda: not sim.alive(), 200, 0.2, what="the sim to play the scenario")
     assert sim.proc.returncode == 0, sim.log()[-3000:]
-    assert "cmd/sim/inject rejected" in sim.log()
+    assert "cmd/sim/inject REFUSED by unauthenticated" in sim.log()
     wait_until(collect, 30, 0.1, what="the index of the last sample")
     collect()
     assert det.stop() == 0, "detector did not exit cleanly on SIGTERM"

@@ -230,6 +230,11 @@ def test_keys():
     assert keys.state("r1") == "ng/robot/r1/state"
     assert keys.cmd("r1", "sim", "inject") == "ng/robot/r1/cmd/sim/inject"
     assert keys.command("r1", wire.Thresholds()) == "ng/robot/r1/cmd/detector/thresholds"
+    # the sender's name, which the access policy checks (detector.access)
+    assert keys.command("r1", wire.Clear, by="operator") == \
+        "ng/robot/r1/cmd/detector/clear/by/operator"
+    from bridge.record import kind_of  # the recorder types it as the command it is
+    assert kind_of("cmd/detector/clear/by/operator") == "cmd/detector/clear"
     assert keys.cmd("*", "detector") == "ng/robot/*/cmd/detector/*"
     assert keys.parse("ng/robot/r1/info/detector") == ("r1", "info/detector")
     with pytest.raises(ValueError):

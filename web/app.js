@@ -27,7 +27,7 @@ const params = new URLSearchParams(location.search);
 const S = {
   cfg: null, robot: params.get("robot"), robots: [], ws: null,
   token: params.get("token") || localStorage.getItem("nullguard.token") || "",
-  n: 0, hidden: new Set(), windowS: 10, dirty: false, triggerAt: null,
+  n: 0, hidden: new Set(), windowS: 10, dirty: false, triggerAt: null, auditN: 0,
   view: null,                 // null: live; else {start, end, data, source}
   live: null,                 // store of live frames
   alerts: [], truth: [], span: null, overview: null, info: null,
@@ -552,7 +552,7 @@ function addAlerts(alerts, fromHistory) {
     tr.dataset.kind = "alert";
     tr.dataset.stamp = String(a.stamp);
     tr.dataset.n = String(a.n);
-    const cells = [fmtTime(a.stamp), a.level, a.edge, a.rule || "–",
+    const cells = [fmtTime(a.stamp), a.level, a.edge, a.cleared_by ? `${a.rule} · by ${a.cleared_by}` : a.rule || "–",
       a.peak_score != null ? (+a.peak_score).toFixed(2) : "–", a.link || "–"];
     for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
     tr.onclick = () => drill(a, tr);
@@ -575,6 +575,52 @@ function addAlerts(alerts, fromHistory) {
   if (S.alerts.length > 2000) S.alerts.splice(0, S.alerts.length - 2000);
   $("alert-count").textContent = String(tbody.children.length);
   if (alerts.length) { S.dirty = true; if (charts.overview) charts.overview.redraw(false, false); }
+}
+
+// Every command a service received (its `audit`: who, what, before → after) joins the list.
+function addAudits(audits) {
+  const tbody = $("alert-log").querySelector("tbody");
+  for (const a of audits) {
+    S.auditN = Math.max(S.auditN, a.n);
+    const tr = document.createElement("tr");
+    tr.className = `audit${a.error ? " refused" : ""}`;
+    tr.dataset.kind = "audit";
+    tr.dataset.stamp = String(a.stamp);
+    const who = a.identity + (a.claimed ? ` (claims ${a.claimed})` : "") + (a.client ? ` for ${a.client}` : "");
+    const before = a.before || {};
+    const changed = Object.entries(a.after || {}).filter(([k, v]) => JSON.stringify(before[k]) !== JSON.stringify(v))
+      .map(([k, v]) => `${k} ${JSON.stringify(before[k])} → ${JSON.stringify(v)}`).join("; ");
+    const cells = [fmtTime(a.stamp), "command", a.command, `by ${who}`,
+      a.error ? `refused: ${a.error}` : changed || "no change"];
+    cells.forEach((c, i) => {
+      const td = document.createElement("td");
+      td.textContent = c;
+      if (i === 4) td.colSpan = 2;
+      tr.appendChild(td);
+    });
+    tr.title = `${a.service}: ${JSON.stringify(a.body)}`;
+    let next = tbody.firstChild;
+    while (next && +next.dataset.stamp > a.stamp) next = next.nextSibling;
+    tbody.insertBefore(tr, next);
+    if (a.command === "detector/clear" && !a.error && before.collision && !(a.after || {}).collision) {
+      // the latch's end alert says who released it
+      const end = [...tbody.querySelectorAll('tr[data-kind="alert"].collision.end')]
+        .find((r) => r.children[3].textContent === "clear");
+      if (end) end.children[3].textContent = `clear · by ${who}`;
+    }
+  }
+  $("alert-count").textContent = String(tbody.children.length);
+}
+
+async function pollAudit() {
+  try {
+    if (S.robot) {
+      const robot = S.robot;
+      const r = await fetch(`/api/robots/${encodeURIComponent(robot)}/audit?after=${S.auditN}`);
+      if (r.ok && robot === S.robot) addAudits(await r.json());
+    }
+  } catch (e) { /* next time */ }
+  setTimeout(pollAudit, 1000);
 }
 
 // Jump every chart to an event's moment and put the (synced) cursor on it.
@@ -653,7 +699,7 @@ function setBadge(id, text, cls) {
 async function loadRobot() {
   if (!S.robot) return;
   S.loaded = true;
-  S.live = null; S.view = null; S.alerts = []; S.truth = []; S.thresholdsFilled = false;
+  S.live = null; S.view = null; S.alerts = []; S.truth = []; S.thresholdsFilled = false; S.auditN = 0;
   $("alert-log").querySelector("tbody").innerHTML = "";
   const id = encodeURIComponent(S.robot);
   try {
@@ -863,6 +909,7 @@ async function main() {
   connect();
   pollDetectability();
   pollMonitored();
+  pollAudit();
   refreshOverview();
   showLatency();
   requestAnimationFrame(loop);
