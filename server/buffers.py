@@ -406,11 +406,14 @@ class RobotFeed:
         return {"columns": self.layout.columns(), "t": t, "min": lo, "max": hi,
                 "source": source, "resolution_s": res}
 
+    def _entry(self, msg: dict[str, Any], n: int) -> dict[str, Any]:
+        """A message as kept: with its ordinal `n`, the robot and when it was received."""
+        return {**msg, "n": n, "robot": self.robot_id, "received": time.time()}
+
     def on_alert(self, msg: dict[str, Any]) -> None:
         with self.lock:
             self.alert_count += 1
-            entry = {**msg, "n": self.alert_count, "robot": self.robot_id,
-                     "received": time.time()}
+            entry = self._entry(msg, self.alert_count)
             self.alerts.append(entry)
             if msg.get("level") == "collision":
                 self.active_alert = entry if msg.get("edge") == "start" else None
@@ -421,8 +424,7 @@ class RobotFeed:
     def on_audit(self, msg: dict[str, Any]) -> None:
         with self.lock:
             self.audit_count += 1
-            entry = {**msg, "n": self.audit_count, "robot": self.robot_id,
-                     "received": time.time()}
+            entry = self._entry(msg, self.audit_count)
             self.audits.append(entry)
             if (msg.get("command") == "detector/clear" and not msg.get("error")
                     and (msg.get("before") or {}).get("collision")
