@@ -1,7 +1,7 @@
 """`nullguard sim serve --require-monitor`: the arm stands still while no detector watches it.
 
-Real `sim serve` and `detect` processes on loopback. The arm is held from the start until
-the detector's monitor token appears, then moves; `kill -9` of the detector makes the
+Real `sim serve` and `detect` processes on loopback. The arm is held from the start (no
+detector yet) until the detector's monitor token appears, then moves; `kill -9` of the detector makes the
 simulator hold it again (its joint velocities fall to ~0 within the bound below); a new
 detector makes it move again. The velocities are the simulator's own `state` samples.
 """
@@ -33,8 +33,7 @@ def test_the_arm_is_held_while_no_detector_watches_it(tmp_path):
     sim = Service(["sim", "serve", "--scenario", "free_motion", "--require-monitor",
                    "--zenoh-listen", endpoint(zs), "--zenoh-connect", "",
                    "--no-zenoh-multicast"], tmp_path / "sim.log")
-    det = Service(detector_args(zd, [endpoint(zs)]), tmp_path / "detect.log")
-    session = zenoh.open(explicit_config(connect=[endpoint(zs), endpoint(zd)]))
+    session = zenoh.open(explicit_config(connect=[endpoint(zs)]))
     # (receipt time, max |q̇|) of every state sample, from a Zenoh thread: append only
     speeds: list[tuple[float, float]] = []
     sub = session.declare_subscriber(keys.state(RID), lambda s: speeds.append((
@@ -43,7 +42,7 @@ def test_the_arm_is_held_while_no_detector_watches_it(tmp_path):
     tokens = session.liveliness().declare_subscriber(keys.monitor(RID, "*"),
                                                      zenoh.handlers.FifoChannel(64),
                                                      history=True)
-    det2 = None
+    det = det2 = None
 
     def token(put: bool, timeout: float) -> float:
         """Monotonic time a monitor token comes (put) / goes."""
@@ -67,9 +66,10 @@ def test_the_arm_is_held_while_no_detector_watches_it(tmp_path):
         return None
 
     try:
+        wait_until(lambda: len(speeds) > 500, 120, what="state samples from the sim")
+        assert max(v for _, v in speeds) < STILL, "the arm moved while no detector watched"
+        det = Service(detector_args(zd, [endpoint(zs)]), tmp_path / "detect.log")
         t_watch = token(True, 120)
-        held = [v for t, v in speeds if t < t_watch]
-        assert len(held) > 50 and max(held) < STILL, "the arm moved before a detector watched"
         wait_until(lambda: any(v > MOVING for t, v in speeds if t > t_watch), 10,
                    what="motion once the detector watches")
         assert "the arm moves again" in sim.log()
