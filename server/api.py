@@ -202,8 +202,9 @@ def robot_alerts(request: Request, robot_id: RobotId,
         return feed.alerts_after(after)[-limit:]
 
 
-@router.get("/robots/{robot_id}/audit", tags=["robots"], response_model=list[WireObject])
-def robot_audit(request: Request, robot_id: str,
+@router.get("/robots/{robot_id}/audit", tags=["robots"], response_model=list[WireObject],
+            responses=NO_ROBOT)
+def robot_audit(request: Request, robot_id: RobotId,
                 after: int = Query(0, ge=0, description="only entries with ordinal > after"),
                 limit: int = Query(200, ge=1, le=2000)) -> list[dict[str, Any]]:
     """The `audit` messages of this robot's services: every command they received, who sent
