@@ -14,7 +14,15 @@
      the null-space coordinates, is the least-squares fit of s[k] = Bₖᵀ r[k] on
      a·Bₖᵀ r[k−1]; one coefficient for all joints, because with different a_i the task
      torque itself would leak into the innovation r − a ∘ r_prev. The innovations' σ_w per
-     joint are fitted like σ, from P (r[k] − a r[k−1]).
+     joint are fitted like σ, from P (r[k] − a r[k−1]);
+   - adequacy: the sequential rules assume the whitened coordinates are zero-mean white
+     noise. A deterministic residual (model error, the observer's lag on the task wrench:
+     what is left at 0 % sensor error) violates that and a CUSUM integrates it without
+     bound: its threshold becomes huge and, once a collision has pushed it to its cap, it
+     never comes down (later collisions are masked). So the innovation scale is widened,
+     by the smallest factor, until the CUSUM of the recording stays within `ADEQUACY` times
+     the median maximum that white noise of the same length gives (`adequate_scale`); on
+     a noise-dominated recording the factor is 1.
 3. Thresholds, two ways:
    - `false_alarms_per_hour=None` (default): each rule's threshold is the
      (1 − false_alarm_rate) quantile of its statistic on the recording (per row for the
@@ -41,11 +49,11 @@ from numba import njit
 from scipy.optimize import nnls
 
 from ._kernels import sequential_update
-from .decision import DetectorConfig
+from .decision import DetectorConfig, kernel_params
 from .errors import InputError
 from .model import RobotModel
 from .nullspace import null_basis, task_rows
-from .replay import replay
+from .replay import TrajectoryTerms, replay, replay_stats
 
 SIGMA_FLOOR = 1e-3  # [Nm]: below what a torque sensor or a model can promise
 UNIT_FLOOR = 1.0  # whitened thresholds (score, cusum, glr) below 1 σ mean nothing
@@ -55,6 +63,8 @@ HOLD_S = 0.1  # episodes of one false alarm are separated by this long below rel
 MC_EVENTS = 15  # synthetic false alarms the Monte Carlo aims for (Poisson ±26 %)
 MC_HOURS = (0.02, 6.0)  # bounds of the synthetic noise's length [h]
 UNCAPPED = 1e300  # a CUSUM threshold that never caps the sums (while calibrating)
+ADEQUACY = 2.0  # the recording's CUSUM max may reach this multiple of white noise's median
+ADEQUACY_DRAWS = 15  # white-noise runs for that median (fewer for long recordings)
 
 
 class NoiseModel(NamedTuple):
@@ -227,6 +237,38 @@ def rate_thresholds(config: DetectorConfig, k: int, ar_coef: float, per_hour: fl
     return out
 
 
+def adequate_scale(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
+                   tau_m: np.ndarray, config: DetectorConfig, keep: np.ndarray, k: int
+                   ) -> float:
+    """The smallest factor c ≥ 1 on `config.innovation_std` for which the uncapped CUSUM of
+    the recording (samples `keep`) stays within `ADEQUACY` × the median maximum of the same
+    CUSUM on white noise of that length, k coordinates (module docstring)."""
+    cfg = dataclasses.replace(config, cusum_threshold=UNCAPPED)
+    T = int(np.count_nonzero(keep))
+    wins = cfg.window_samples()
+    draws = int(np.clip(5_000_000 // max(T, 1), 3, ADEQUACY_DRAWS))
+    peaks = null_alarm_peaks(7, T * draws, max(k, 1), 0.0, cfg.cusum_drift, wins,
+                             int(wins.max()) + 2, 1, T, np.zeros(3))
+    limit = ADEQUACY * float(np.median(peaks[5]))
+    terms = TrajectoryTerms(model, q, dq, cfg.task_dims)
+    sig_w = np.asarray(kernel_params(cfg, np.ones(model.n))[5]) ** 0.5
+
+    def peak(c: float) -> float:
+        scaled = dataclasses.replace(cfg, innovation_std=tuple(sig_w * c))
+        r = replay_stats(model, t, q, dq, tau_m, scaled, terms)[keep, 3]
+        return float(np.nanmax(r)) * UNCAPPED
+
+    if peak(1.0) <= limit:
+        return 1.0
+    lo, hi = 1.0, 2.0
+    while peak(hi) > limit and hi < 1e6:  # the CUSUM falls as the scale grows
+        lo, hi = hi, hi * 4.0
+    for _ in range(12):
+        mid = math.sqrt(lo * hi)
+        lo, hi = (mid, hi) if peak(mid) > limit else (lo, mid)
+    return hi
+
+
 def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
               tau_m: np.ndarray, config: DetectorConfig | None = None,
               false_alarm_rate: float = 0.0, margin: float = 1.25,
@@ -260,6 +302,11 @@ def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
     noisy = dataclasses.replace(config, noise_std=tuple(noise.sigma), ar_coef=noise.ar_coef,
                                 innovation_std=tuple(noise.innovation_std),
                                 cusum_threshold=UNCAPPED)
+    k = int(np.median(rep.null_dim[keep]))
+    widen = adequate_scale(model, t, q, dq, tau_m, noisy, keep, k)
+    if widen > 1.0:
+        noisy = dataclasses.replace(
+            noisy, innovation_std=tuple(np.asarray(noise.innovation_std) * widen))
     out = dataclasses.replace(noisy, row_threshold=tuple(thr(rep.N[keep])),
                               residual_threshold=tuple(thr(rep.tau_ext[keep])))
     if false_alarms_per_hour is None:
@@ -271,12 +318,11 @@ def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
             out, score_threshold=unit(rescored.score[keep]),
             cusum_threshold=unit(rescored.ratio_of("cusum")[keep] * UNCAPPED),
             glr_threshold=unit(rescored.ratio_of("glr")[keep] * noisy.glr_threshold))
-    k = int(np.median(rep.null_dim[keep]))
     th = rate_thresholds(config, k, noise.ar_coef, float(false_alarms_per_hour))
     c = th["combined_scale"] if config.rule == "combined" else 1.0
     return dataclasses.replace(out, score_threshold=th["score"] * c,
                                cusum_threshold=th["cusum"] * c, glr_threshold=th["glr"] * c)
 
 
-__all__ = ["NoiseModel", "calibrate", "fit_noise_model", "fit_noise_std",
+__all__ = ["NoiseModel", "adequate_scale", "calibrate", "fit_noise_model", "fit_noise_std",
            "rate_thresholds"]

@@ -47,7 +47,17 @@ from .observer import MomentumObserver
 RULES = ("score", "rows", "residual", "switching", "cusum", "glr", "combined")
 BASE_RULES = ("score", "rows", "residual", "cusum", "glr", "combined")
 SEQUENTIAL_RULES = ("cusum", "glr")
-CUSUM_CAP = 2.0  # the CUSUM sums stop at this multiple of the threshold (re-arm time)
+CUSUM_CAP = 1.5  # the CUSUM sums stop at this multiple of the threshold (re-arm time:
+# (CUSUM_CAP − release_ratio) · threshold / drift samples after the evidence stops)
+# Tuning of the sequential rules from what a body collision is, not from any one scenario:
+# contacts last 100–400 ms (DESIGN.md), i.e. D ≈ 100–400 samples at 1 kHz. A mean shift μ
+# (whitened units) over D samples is detectable at all only if μ √D reaches ≈ 4 (the
+# threshold of a window statistic calibrated on seconds of noise), so the weakest collision
+# worth accumulating has μ ≈ 4 / √200 ≈ 0.3, and the CUSUM's reference value is half of it.
+# The window bank starts at 50 ms: shorter, strong contacts are the per-sample score's job in
+# the combined rule, and every extra short window raises the bank's null maximum.
+CUSUM_DRIFT = 0.15
+GLR_WINDOWS_S = (0.05, 0.1, 0.2, 0.3)
 
 Scalar = float | tuple[float, ...]
 _F64 = np.dtype(np.float64)  # NumPy's float64 dtype is a singleton; others take the slow path
@@ -69,7 +79,7 @@ class DetectorConfig:
 
     dt: float = 1e-3
     gain: Scalar = 800.0
-    rule: str = "score"
+    rule: str = "combined"
     task_dims: str | tuple[int, ...] | None = None
     rcond: float = 1e-6
     noise_std: Scalar = 0.05
@@ -79,9 +89,9 @@ class DetectorConfig:
     ar_coef: Scalar = 0.0
     innovation_std: Scalar | None = None
     cusum_threshold: float = 25.0
-    cusum_drift: float = 0.25
+    cusum_drift: float = CUSUM_DRIFT
     glr_threshold: float = 6.0
-    glr_windows_s: tuple[float, ...] = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
+    glr_windows_s: tuple[float, ...] = GLR_WINDOWS_S
     sequential_rule: str = "cusum"
     contact_ratio: float = 0.6
     release_ratio: float = 0.8

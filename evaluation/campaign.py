@@ -36,6 +36,7 @@ from .common import (
     RULE_LABELS,
     RULES,
     calibrated_config,
+    force_only,
     intervals,
     model_for,
     replays_for,
@@ -114,7 +115,7 @@ def run_one(index: int, seed: int, duration_s: float) -> dict:
                               for td in dims}})
     rules = {}
     for rule in RULES:
-        if rule == "force" and not info["force_task"]:
+        if force_only(rule) and not info["force_task"]:
             continue
         r = rule_ratio(rule, reps)
         pos, neg = peaks(rec.t, r, iv)
@@ -197,9 +198,9 @@ def _delay(rise: list, c: float) -> float | None:
 
 def _pool(results: list[dict], rule: str, robot: str | None = None):
     pos, neg, snr, rises = [], [], [], []
-    key = "force" if rule == "force" else "full"
+    key = "force" if force_only(rule) else "full"
     for r in results:
-        if rule == "force" and not r["force_task"]:
+        if force_only(rule) and not r["force_task"]:
             continue  # the force-only null space is immune to forces only
         if robot is not None and r["robot"] != robot:
             continue
@@ -263,7 +264,7 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
         summary["p_d_vs_snr"][rule] = bins
         det = fa = segs = 0
         for r in results:
-            if rule == "force" and not r["force_task"]:
+            if force_only(rule) and not r["force_task"]:
                 continue
             o = r["rules"][rule]["outcome"]
             det += sum(o["detected"])

@@ -5,9 +5,11 @@ Rules (each is a ratio trace statistic / threshold from `detector.replay`):
 - ``rows``: the paper's per-row rule on N (full 6-D task wrench);
 - ``score``: nullguard's normalized null-space score (full 6-D task wrench);
 - ``residual``: the plain residual threshold on τ_ext (the method for free motion);
-- ``force``: the normalized score in the null space of a force-only task
-  (`task_dims='force'`, 4-D on a 7-DOF arm); it is immune only to end-effector *forces*,
-  so it applies where the task wrench has no moments.
+- ``cusum``, ``glr``, ``combined``: the sequential rules on the whitened null-space
+  coordinates and the combined rule (score or CUSUM), see `detector.decision`;
+- ``force``, ``force_combined``: the normalized score and the combined rule in the null
+  space of a force-only task (`task_dims='force'`, 4-D on a 7-DOF arm); it is immune only
+  to end-effector *forces*, so it applies where the task wrench has no moments.
 
 Calibration, the same for every rule (`detector.calibrate`, documented there): on a
 collision-free recording, per-joint noise σ is fitted from N and each rule's threshold is
@@ -27,17 +29,25 @@ import numpy as np
 
 from detector import DetectorConfig, Replay, RobotModel, calibrate, replay
 
-RULES = ("rows", "score", "residual", "force")
+RULES = ("rows", "score", "residual", "cusum", "glr", "combined", "force", "force_combined")
 RULE_LABELS = {
     "rows": "paper per-row rule on N",
     "score": "normalized null-space score",
     "residual": "plain residual on τ_ext",
+    "cusum": "CUSUM (whitened s)",
+    "glr": "matched-window GLR bank",
+    "combined": "combined: score or CUSUM",
     "force": "force-only null-space score",
+    "force_combined": "force-only combined",
 }
 RULE_COLORS = {"rows": "tab:blue", "score": "tab:green", "residual": "tab:red",
-               "force": "tab:purple"}
-TASK_DIMS = {"rows": None, "score": None, "residual": None, "force": "force"}
-BASE_RULE = {"rows": "rows", "score": "score", "residual": "residual", "force": "score"}
+               "cusum": "tab:olive", "glr": "tab:cyan", "combined": "k",
+               "force": "tab:purple", "force_combined": "tab:pink"}
+TASK_DIMS = {"rows": None, "score": None, "residual": None, "cusum": None, "glr": None,
+             "combined": None, "force": "force", "force_combined": "force"}
+BASE_RULE = {"rows": "rows", "score": "score", "residual": "residual", "cusum": "cusum",
+             "glr": "glr", "combined": "combined", "force": "score",
+             "force_combined": "combined"}
 MARGIN = 1.25
 FALSE_ALARM_RATE = 0.0
 CAL_SEED_OFFSET = 1000
@@ -95,6 +105,11 @@ def thresholds(cfg: DetectorConfig) -> dict:
     d = dataclasses.asdict(cfg)
     return {k: d[k] for k in ("noise_std", "score_threshold", "row_threshold",
                               "residual_threshold", "task_dims", "gain")}
+
+
+def force_only(rule: str) -> bool:
+    """True for the rules of the force-only null space (scored where F_e has no moments)."""
+    return TASK_DIMS[rule] == "force"
 
 
 def rule_ratio(rule: str, replays: dict[str | None, Replay]) -> np.ndarray:

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .common import RULE_COLORS, RULE_LABELS, RULES, model_for
+from .common import RULE_COLORS, RULE_LABELS, RULES, force_only, model_for
 
 DPI = 110
 
@@ -102,7 +102,7 @@ def fig_ratios(levels, path: Path) -> Path:
         for rule in RULES:
             r = lr.traces["ratios"][rule]
             ax.plot(t, r, lw=0.8, color=RULE_COLORS[rule], label=RULE_LABELS[rule]
-                    + (" (F_e without moments)" if rule == "force" else ""))
+                    + (" (F_e without moments)" if force_only(rule) else ""))
         ax.plot(t, lr.traces["residual_ratio_free"], lw=0.8, color="tab:orange",
                 label="plain residual, calibrated on free motion")
         ax.axhline(1.0, color="k", ls="--", lw=1, label="threshold")

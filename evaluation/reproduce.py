@@ -28,6 +28,7 @@ from .common import (
     RULE_LABELS,
     RULES,
     calibrated_config,
+    force_only,
     force_only_wrench,
     free_motion,
     intervals,
@@ -112,7 +113,7 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
             out = outcome(recs["test"].t, r, iv)
             pos, _ = peaks(recs["test"].t, r, iv)
             per_rule[rule] = {**out.to_dict(), "peak_ratio": [round(float(x), 3) for x in pos],
-                              "scenario": "force-only F_e" if rule == "force" else "paper"}
+                              "scenario": "force-only F_e" if force_only(rule) else "paper"}
         r = rule_ratio("force", on_full)
         out = outcome(recs["test"].t, r, iv)
         pos, _ = peaks(recs["test"].t, r, iv)
@@ -206,7 +207,7 @@ def markdown_table(summary: dict) -> str:
             for cal in CALIBRATIONS:
                 r = lv["calibrations"][cal]["rules"][rule]
                 name = RULE_LABELS.get(rule, "force-only score, F_e with moments (n/a)")
-                if rule == "force":
+                if force_only(rule):
                     name += " (F_e without moments)"
                 cal_name = {"task": "task (F_e)", "free": "free motion"}[cal]
                 cells = [_cell(r, i) for i in range(len(cols))]

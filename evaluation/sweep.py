@@ -13,7 +13,8 @@ trajectory with its own noise (`tests/test_sweep.py` checks it bit for bit again
 
 Per error level:
 - calibration: `detector.calibrate(model, …, config=DetectorConfig(rule=R), margin=1.25)` on
-  the collision-free task run with noise seed `CAL_SEED`, as `evaluation` does everywhere
+  the collision-free task run with noise seed `CAL_SEED` (every seed of this list is
+  offset per level by `level_seed`, so that the levels are independent draws), as `evaluation` does everywhere
   (full 6-D null space, and force-only on the force-only wrench); plus the combined rule
   calibrated for `FA_TARGET` false alarms per hour (`false_alarms_per_hour`);
 - scored: the paper scenario with noise seeds 0 … seeds − 1; per rule the Detector's own
@@ -51,6 +52,7 @@ from .metrics import GRACE_S, HOLD_S, SKIP_S, alarm_trace, outcome
 LEVELS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)
 CAL_SEED = 1000
 HELDOUT_SEED = 100_000
+LEVEL_SEED_STRIDE = 10_000_000  # every level draws its own noise (see `level_seed`)
 FA_TARGET = 1.0  # [1/h] for the rate-calibrated combined rule
 CHUNK = 25  # noise draws replayed per call (memory: CHUNK × T × n doubles)
 # rule: (calibration key, column of BASE_RULES, label); "full" = 6-D task on the paper F_e,
@@ -94,6 +96,14 @@ def noise_torques(tau_cmd: np.ndarray, torque_range: np.ndarray, error_dist: str
             else rng.standard_normal(tau_cmd.shape)
         out[i] = tau_cmd + (level / 100.0) * torque_range * u
     return out
+
+
+def level_seed(level: float, seed: int) -> int:
+    """The noise seed of draw `seed` at `level` %. Each level gets its own seeds: with the
+    same seed the draws of two levels differ only by a scale, and the whitened statistics
+    are scale-invariant, so every level would repeat the same calibration draw and the same
+    held-out alarms (the sweep showed one identical held-out alarm at every level)."""
+    return round(level * 100) * LEVEL_SEED_STRIDE + int(seed)
 
 
 def _torque_range(model, sc) -> np.ndarray:
@@ -142,7 +152,8 @@ def run_level(level: float, recs_path: str, seeds: int, heldout_min: float,
     R = _torque_range(model, sc)
 
     def taus(rec, sds):
-        return noise_torques(rec.tau_cmd, R, sc.sensors.error_dist, level, sds)
+        return noise_torques(rec.tau_cmd, R, sc.sensors.error_dist, level,
+                             [level_seed(level, s) for s in sds])
 
     def cal(rec, task_dims, **kw):
         tau = taus(rec, [CAL_SEED])[0]

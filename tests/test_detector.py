@@ -114,7 +114,9 @@ def test_switching_rule_follows_the_contact_task_flag(iiwa: RobotModel) -> None:
 
 def test_contact_hysteresis_and_collision_latch(iiwa: RobotModel) -> None:
     q = _static(iiwa)
-    cfg = DetectorConfig(noise_std=0.05, score_threshold=5.0, contact_ratio=0.5,
+    # the per-sample rule: a sequential one (the default, combined) rightly turns a
+    # sustained contact below the score's threshold into a collision
+    cfg = DetectorConfig(rule="score", noise_std=0.05, score_threshold=5.0, contact_ratio=0.5,
                          release_ratio=0.8, debounce=3)
     unit = _collision_torque(iiwa, q, 1.0)
     s_unit = Detector(iiwa, cfg)
@@ -293,8 +295,8 @@ def test_calibrated_noise_of_a_joint_the_null_space_never_moves(iiwa: RobotModel
 def test_configure_switches_rule_and_thresholds_live(iiwa: RobotModel) -> None:
     q = _static(iiwa)
     wrench = iiwa.frame_jacobian(q).T @ np.array([40.0, 0, 0, 0, 0, 0])
-    det = Detector(iiwa)
-    assert _hold(det, q, wrench, 50)[-1].rule == "score"
+    det = Detector(iiwa)  # the default rule, combined, names the part in charge
+    assert _hold(det, q, wrench, 50)[-1].rule in ("combined:score", "combined:cusum")
     det.configure(dataclasses.replace(det.config, rule="residual"))
     res = _hold(det, q, wrench, 5, t0=0.05)[-1]
     assert res.rule == "residual" and res.collision  # the observer kept running

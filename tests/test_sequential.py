@@ -207,3 +207,40 @@ def test_paper_scenario_at_0_percent_combined_3_of_3_within_2_ms(iiwa: RobotMode
     assert len(starts) == len(iv) == 3
     for (a, b), s in zip(iv, starts, strict=True):
         assert a <= s <= a + 0.002 + 1e-9 and s <= b + GRACE_S
+
+
+def test_a_deterministic_residual_widens_the_innovation_scale(iiwa: RobotModel) -> None:
+    """A slow torque error without noise (a model error: what is left at 0 % sensor error)
+    makes the whitened coordinates biased, and an unwidened CUSUM would integrate it without
+    bound. `adequate_scale` widens the innovation scale until the recording's CUSUM stays
+    within ADEQUACY × white noise's; on white torque noise it leaves the scale alone."""
+    from detector.calibration import ADEQUACY, adequate_scale
+
+    t, q, dq, tau = _moving(iiwa, 1500, seed=5)
+    rng = np.random.default_rng(3)
+    keep = t >= 0.05
+    base = DetectorConfig(rule="combined")
+    for kind in ("white", "slow"):
+        if kind == "white":
+            tau_m = tau + rng.normal(0.0, 0.3, tau.shape)
+        else:
+            tau_m = tau + 0.05 * np.sin(2 * np.pi * t / 1.5)[:, None] * np.linspace(1, 2, 7)
+        rep = replay(iiwa, t, q, dq, tau_m, base)
+        noise = fit_noise_model(iiwa, q[50:], rep.tau_ext[50:], base)
+        cfg = dataclasses.replace(base, noise_std=tuple(noise.sigma), ar_coef=noise.ar_coef,
+                                  innovation_std=tuple(noise.innovation_std))
+        c = adequate_scale(iiwa, t, q, dq, tau_m, cfg, keep, 1)
+        if kind == "white":
+            assert c == 1.0
+            continue
+        assert c > 2.0
+        widened = dataclasses.replace(cfg, innovation_std=tuple(np.asarray(
+            noise.innovation_std) * c), cusum_threshold=1e300)
+        cu = replay(iiwa, t, q, dq, tau_m, widened).ratio_of("cusum")[keep] * 1e300
+        unwidened = replay(iiwa, t, q, dq, tau_m, dataclasses.replace(
+            cfg, cusum_threshold=1e300)).ratio_of("cusum")[keep] * 1e300
+        assert cu.max() < unwidened.max() / 2
+        assert cu.max() <= ADEQUACY * 40.0  # white noise's median max is ≈ 10–20 here
+        # and calibrate applies it: its CUSUM threshold is the widened statistic's max × margin
+        cal = calibrate(iiwa, t, q, dq, tau_m, config=base, margin=1.25)
+        assert cal.cusum_threshold == pytest.approx(max(1.25 * cu.max(), 1.0), rel=1e-6)
