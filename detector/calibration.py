@@ -87,14 +87,29 @@ def _bases(model: RobotModel, q: np.ndarray, config: DetectorConfig, ks: np.ndar
     return [null_basis(model.frame_jacobian(q[k])[rows], config.rcond)[0] for k in ks]
 
 
+def _joint_weights(bases: list[np.ndarray]) -> np.ndarray:
+    """Mean P_jj per joint over the bases: how much the null space moves joint j."""
+    return np.array([np.mean([(B[j] ** 2).sum() for B in bases])
+                     for j in range(bases[0].shape[0])])
+
+
+def unobservable_joints(model: RobotModel, q: np.ndarray, config: DetectorConfig,
+                        samples: int = 400) -> list[int]:
+    """0-based indices of the joints that the null space never moves along q (T, n) (mean
+    P_jj ≤ UNOBSERVABLE): their noise cannot be fitted from N, and `calibrate` gives them the
+    pooled σ. Reports and configs name them instead of showing a fitted number."""
+    q = np.asarray(q, dtype=float)
+    ks = np.arange(0, len(q), max(1, len(q) // samples))
+    return np.flatnonzero(_joint_weights(_bases(model, q, config, ks)) <= UNOBSERVABLE).tolist()
+
+
 def _fit_variances(bases: list[np.ndarray], N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(σ (n,), observable (n,)) with E[N_i²] = Σ_j P_ij² σ_j², N (S, n) at the bases' samples,
     ridge-regularized towards the pooled variance (see the module docstring)."""
     A = np.vstack([(B @ B.T) ** 2 for B in bases])
     y = (N**2).ravel()
     n = A.shape[1]
-    weight = np.array([np.mean([(B[j] ** 2).sum() for B in bases]) for j in range(n)])
-    seen = weight > UNOBSERVABLE
+    seen = _joint_weights(bases) > UNOBSERVABLE
     row = A[:, seen].sum(axis=1)
     pooled = float(max(row @ y, 0.0) / max(row @ row, 1e-300))
     lam = math.sqrt(RIDGE * np.trace(A.T @ A) / n)
@@ -325,4 +340,4 @@ def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
 
 
 __all__ = ["NoiseModel", "adequate_scale", "calibrate", "fit_noise_model", "fit_noise_std",
-           "rate_thresholds"]
+           "rate_thresholds", "unobservable_joints"]

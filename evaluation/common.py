@@ -101,10 +101,12 @@ def calibrated_config(model: RobotModel, cal_rec, task_dims=None,
 
 
 def thresholds(cfg: DetectorConfig) -> dict:
-    """The calibrated thresholds and noise levels of a config, JSON-ready."""
+    """The calibrated thresholds and noise model of a config, JSON-ready (DetectorConfig
+    fields: `DetectorConfig.from_dict` takes them back)."""
     d = dataclasses.asdict(cfg)
     return {k: d[k] for k in ("noise_std", "score_threshold", "row_threshold",
-                              "residual_threshold", "task_dims", "gain")}
+                              "residual_threshold", "task_dims", "gain", "ar_coef",
+                              "innovation_std", "cusum_threshold", "glr_threshold")}
 
 
 def force_only(rule: str) -> bool:
@@ -124,9 +126,10 @@ def replays_for(model: RobotModel, rec, configs: dict[str | None, DetectorConfig
 
 
 def map_levels(fn, levels: tuple[float, ...], args: tuple, *, jobs: int, progress: bool,
-               desc: str) -> dict:
+               desc: str, on_result=None) -> dict:
     """`fn(level, *args)` for every error level, in `jobs` spawned processes (one level per
-    task) or in this one, with a progress bar; {level: result}."""
+    task, started in the order given) or in this one, with a progress bar; {level: result}.
+    `on_result(done)` is called with the results so far after each level (partial output)."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     done: dict = {}
@@ -139,6 +142,8 @@ def map_levels(fn, levels: tuple[float, ...], args: tuple, *, jobs: int, progres
         if jobs <= 1 or len(levels) == 1:
             for lv in levels:
                 done[lv] = fn(lv, *args)
+                if on_result is not None:
+                    on_result(done)
                 if bar is not None:
                     bar.update()
         else:
@@ -149,6 +154,8 @@ def map_levels(fn, levels: tuple[float, ...], args: tuple, *, jobs: int, progres
                 futs = {ex.submit(fn, lv, *args): lv for lv in levels}
                 for f in as_completed(futs):
                     done[futs[f]] = f.result()
+                    if on_result is not None:
+                        on_result(done)
                     if bar is not None:
                         bar.update()
     finally:

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.calibration import unobservable_joints
+
 from .common import (
     CAL_SEED_OFFSET,
     RULE_LABELS,
@@ -124,7 +126,9 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
             "rules": per_rule,
             "thresholds": {"full": thresholds(configs[cal][None]),
                            "force": thresholds(configs[cal]["force"]),
-                           "force_f": thresholds(configs[cal]["force_f"])}}
+                           "force_f": thresholds(configs[cal]["force_f"])},
+            "unobservable_joints": {k: unobservable_joints(model, recs["test"].q, configs[cal][td])
+                                    for k, td in (("full", None), ("force", "force"))}}
         if cal == "task":
             rb = base[None]
             traces.update(N=rb.N, tau_ext=rb.tau_ext, score_ratio=rb.ratio_of("score"),

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from detector import BASE_RULES, DetectorConfig, calibrate, replay_stats
+from detector.calibration import unobservable_joints
 from detector.errors import ConfigError
 from detector.replay import TrajectoryTerms
 
@@ -214,9 +215,9 @@ def run_level(level: float, recs_path: str, seeds: int, heldout_min: float,
         }
     return {"error_percent": level, "seeds": seeds, "heldout_min": held_s / 60.0,
             "heldout_runs": n_held, "rules": out_rules,
-            "thresholds": {k: {**thresholds(c), "cusum_threshold": c.cusum_threshold,
-                               "glr_threshold": c.glr_threshold, "ar_coef": c.ar_coef}
-                           for k, c in cfgs.items()},
+            "thresholds": {k: thresholds(c) for k, c in cfgs.items()},
+            "unobservable_joints": {k: unobservable_joints(model, recs["test"].q, c)
+                                    for k, c in cfgs.items()},
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
@@ -248,20 +249,28 @@ def sweep(out: str | Path = "sweep_out", levels=LEVELS, seeds: int = 20,
     rdir = simulate(out)
     levels = tuple(float(x) for x in levels)
     args = (str(rdir), int(seeds), float(heldout_min), float(fa_per_hour))
+
+    def write(done: dict) -> dict:
+        """sweep.json / sweep.md with the levels done so far, in ascending order (a long
+        sweep that is stopped keeps its finished levels)."""
+        summary = {
+            "scenario": "paper", "seeds": seeds, "heldout_min_per_level": heldout_min,
+            "calibration_seed": CAL_SEED, "margin": MARGIN, "fa_target_per_hour": fa_per_hour,
+            "conventions": {"grace_s": GRACE_S, "hold_s": HOLD_S, "debounce": 2,
+                            "noise": "one 0 % simulation per scenario, independent noise "
+                                     "draws on τ_m, own seeds per level (see evaluation.sweep)"},
+            "rules": {r: v[2].replace(f"{FA_TARGET:g} FA/h", f"{fa_per_hour:g} FA/h")
+                      for r, v in SWEEP_RULES.items()},
+            "levels": [done[lv] for lv in sorted(done)],
+            "levels_requested": sorted(levels),
+            "wall_time_s": round(time.perf_counter() - t0, 1)}
+        (out / "sweep.json").write_text(json.dumps(summary, indent=1))
+        (out / "sweep.md").write_text(markdown(summary))
+        return summary
+
     done = map_levels(run_level, levels, args, jobs=jobs, progress=progress,
-                      desc="sweep (error levels)")
-    summary = {
-        "scenario": "paper", "seeds": seeds, "heldout_min_per_level": heldout_min,
-        "calibration_seed": CAL_SEED, "margin": MARGIN, "fa_target_per_hour": fa_per_hour,
-        "conventions": {"grace_s": GRACE_S, "hold_s": HOLD_S, "debounce": 2,
-                        "noise": "one 0 % simulation per scenario, independent noise draws "
-                                 "on τ_m (see evaluation.sweep)"},
-        "rules": {r: v[2].replace(f"{FA_TARGET:g} FA/h", f"{fa_per_hour:g} FA/h")
-                  for r, v in SWEEP_RULES.items()},
-        "levels": [done[lv] for lv in levels], "wall_time_s": 0.0}
-    summary["wall_time_s"] = round(time.perf_counter() - t0, 1)
-    (out / "sweep.json").write_text(json.dumps(summary, indent=1))
-    (out / "sweep.md").write_text(markdown(summary))
+                      desc="sweep (error levels)", on_result=write)
+    summary = write(done)
     if figures:
         from .figures import sweep_figure
 

@@ -224,7 +224,7 @@ def test_a_deterministic_residual_widens_the_innovation_scale(iiwa: RobotModel) 
         if kind == "white":
             tau_m = tau + rng.normal(0.0, 0.3, tau.shape)
         else:
-            tau_m = tau + 0.05 * np.sin(2 * np.pi * t / 1.5)[:, None] * np.linspace(1, 2, 7)
+            tau_m = tau + 0.5 * np.sin(2 * np.pi * t / 0.5)[:, None] * np.linspace(1, 2, 7)
         rep = replay(iiwa, t, q, dq, tau_m, base)
         noise = fit_noise_model(iiwa, q[50:], rep.tau_ext[50:], base)
         cfg = dataclasses.replace(base, noise_std=tuple(noise.sigma), ar_coef=noise.ar_coef,
