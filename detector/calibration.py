@@ -26,7 +26,10 @@
 3. Thresholds, two ways:
    - `false_alarms_per_hour=None` (default): each rule's threshold is the
      (1 − false_alarm_rate) quantile of its statistic on the recording (per row for the
-     row rules; the maximum by default) times `margin` (whitened ones at least 1);
+     row rules; the maximum by default) times `margin` (whitened ones at least 1, the
+     sequential ones at least the median maximum that white noise of the fitted scale
+     reaches on a recording as long, `white_maxima`: with no sensor noise the σ floor, not
+     the data, sets their scale);
    - `false_alarms_per_hour=X`: the thresholds of the whitened rules (score, cusum, glr,
      combined) are chosen so that the fitted noise model raises X collision alarms per hour
      (debounce and release as configured, the hold taken as `auto_reset_s` or 0.1 s), by
@@ -252,6 +255,17 @@ def rate_thresholds(config: DetectorConfig, k: int, ar_coef: float, per_hour: fl
     return out
 
 
+def white_maxima(config: DetectorConfig, T: int, k: int) -> tuple[float, float]:
+    """(CUSUM, GLR): the median over `ADEQUACY_DRAWS` runs of T samples of white
+    unit-variance innovations (k coordinates) of each statistic's maximum: what the noise
+    model alone reaches on a recording of that length."""
+    wins = config.window_samples()
+    draws = int(np.clip(5_000_000 // max(T, 1), 3, ADEQUACY_DRAWS))
+    peaks = null_alarm_peaks(7, T * draws, max(k, 1), 0.0, config.cusum_drift, wins,
+                             int(wins.max()) + 2, 1, T, np.zeros(3))
+    return float(np.median(peaks[5])), float(np.median(peaks[6]))
+
+
 def adequate_scale(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
                    tau_m: np.ndarray, config: DetectorConfig, keep: np.ndarray, k: int
                    ) -> float:
@@ -259,12 +273,7 @@ def adequate_scale(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarr
     the recording (samples `keep`) stays within `ADEQUACY` × the median maximum of the same
     CUSUM on white noise of that length, k coordinates (module docstring)."""
     cfg = dataclasses.replace(config, cusum_threshold=UNCAPPED)
-    T = int(np.count_nonzero(keep))
-    wins = cfg.window_samples()
-    draws = int(np.clip(5_000_000 // max(T, 1), 3, ADEQUACY_DRAWS))
-    peaks = null_alarm_peaks(7, T * draws, max(k, 1), 0.0, cfg.cusum_drift, wins,
-                             int(wins.max()) + 2, 1, T, np.zeros(3))
-    limit = ADEQUACY * float(np.median(peaks[5]))
+    limit = ADEQUACY * white_maxima(cfg, int(np.count_nonzero(keep)), k)[0]
     terms = TrajectoryTerms(model, q, dq, cfg.task_dims)
     sig_w = np.asarray(kernel_params(cfg, np.ones(model.n))[5]) ** 0.5
 
@@ -326,18 +335,31 @@ def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
                               residual_threshold=tuple(thr(rep.tau_ext[keep])))
     if false_alarms_per_hour is None:
         rescored = replay(model, t, q, dq, tau_m, noisy, contact_task)
-        def unit(x: np.ndarray) -> float:
-            return float(max(thr(x), UNIT_FLOOR))
+        # a sequential threshold never below what white noise at the fitted scale reaches
+        # on a recording this long (at 0 % error the σ floor, not the data, sets the scale)
+        cu_white, glr_white = white_maxima(noisy, int(np.count_nonzero(keep)), k)
+
+        def unit(x: np.ndarray, white: float = 0.0) -> float:
+            return float(max(thr(x), UNIT_FLOOR, white))
 
         return dataclasses.replace(
             out, score_threshold=unit(rescored.score[keep]),
-            cusum_threshold=unit(rescored.ratio_of("cusum")[keep] * UNCAPPED),
-            glr_threshold=unit(rescored.ratio_of("glr")[keep] * noisy.glr_threshold))
+            cusum_threshold=unit(rescored.ratio_of("cusum")[keep] * UNCAPPED, cu_white),
+            glr_threshold=unit(rescored.ratio_of("glr")[keep] * noisy.glr_threshold,
+                               glr_white))
     th = rate_thresholds(config, k, noise.ar_coef, float(false_alarms_per_hour))
     c = th["combined_scale"] if config.rule == "combined" else 1.0
     return dataclasses.replace(out, score_threshold=th["score"] * c,
                                cusum_threshold=th["cusum"] * c, glr_threshold=th["glr"] * c)
 
 
-__all__ = ["NoiseModel", "adequate_scale", "calibrate", "fit_noise_model", "fit_noise_std",
-           "rate_thresholds", "unobservable_joints"]
+__all__ = [
+    "NoiseModel",
+    "adequate_scale",
+    "calibrate",
+    "fit_noise_model",
+    "fit_noise_std",
+    "rate_thresholds",
+    "unobservable_joints",
+    "white_maxima",
+]

@@ -214,7 +214,7 @@ def test_a_deterministic_residual_widens_the_innovation_scale(iiwa: RobotModel) 
     makes the whitened coordinates biased, and an unwidened CUSUM would integrate it without
     bound. `adequate_scale` widens the innovation scale until the recording's CUSUM stays
     within ADEQUACY × white noise's; on white torque noise it leaves the scale alone."""
-    from detector.calibration import ADEQUACY, adequate_scale
+    from detector.calibration import ADEQUACY, adequate_scale, white_maxima
 
     t, q, dq, tau = _moving(iiwa, 1500, seed=5)
     rng = np.random.default_rng(3)
@@ -240,7 +240,9 @@ def test_a_deterministic_residual_widens_the_innovation_scale(iiwa: RobotModel) 
         unwidened = replay(iiwa, t, q, dq, tau_m, dataclasses.replace(
             cfg, cusum_threshold=1e300)).ratio_of("cusum")[keep] * 1e300
         assert cu.max() < unwidened.max() / 2
-        assert cu.max() <= ADEQUACY * 40.0  # white noise's median max is ≈ 10–20 here
-        # and calibrate applies it: its CUSUM threshold is the widened statistic's max × margin
+        white = white_maxima(cfg, int(keep.sum()), 1)[0]
+        assert cu.max() <= ADEQUACY * white
+        # and calibrate applies it: its CUSUM threshold is the widened statistic's max ×
+        # margin, never below white noise's median maximum over as long a recording
         cal = calibrate(iiwa, t, q, dq, tau_m, config=base, margin=1.25)
-        assert cal.cusum_threshold == pytest.approx(max(1.25 * cu.max(), 1.0), rel=1e-6)
+        assert cal.cusum_threshold == pytest.approx(max(1.25 * cu.max(), white), rel=1e-6)
