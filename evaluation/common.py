@@ -111,7 +111,7 @@ def thresholds(cfg: DetectorConfig) -> dict:
 
 def force_only(rule: str) -> bool:
     """True for the rules of the force-only null space (scored where F_e has no moments)."""
-    return TASK_DIMS[rule] == "force"
+    return TASK_DIMS.get(rule) == "force"
 
 
 def rule_ratio(rule: str, replays: dict[str | None, Replay]) -> np.ndarray:
