@@ -111,7 +111,8 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
     for name in ("campaign.json", "campaign_roc.png", "campaign_pd_vs_snr.png",
                  "campaign_delays.png", "runs/run_00000.json"):
         assert (tmp_path / name).exists(), name
-    assert set(s["auc"]) == {"rows", "score", "residual", "force"}
+    assert set(s["auc"]) == {"rows", "score", "residual", "cusum", "glr", "combined", "force",
+                             "force_combined"}
     with pytest.raises(ConfigError):
         evaluate(tmp_path, runs=1, seed=3, jobs=1, duration_s=2.5, progress=False)
     s = evaluate(tmp_path, runs=2, seed=3, jobs=1, duration_s=2.5, progress=False,
