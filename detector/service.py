@@ -677,10 +677,8 @@ class DetectorService:
 
     # control thread: commands, queries, status ----------------------------------------------
     def _on_command(self, sample: Any) -> None:
-        try:
-            cmd = command_of(self.keys, sample, self.settings.credentials is not None)
-        except ValueError as exc:
-            log.warning("command refused: %s", exc)
+        cmd = command_of(self.keys, sample, self.settings.credentials is not None)
+        if cmd is None:
             return
         if self.shard.matches(cmd.robot_id):  # a list of patterns subscribes to every robot
             self._commands.put(cmd)  # applied by the worker, between samples

@@ -235,16 +235,22 @@ class Command:
                           before=before, after=after, error=error)
 
 
-def command_of(keys: Keys, sample: Any, authenticated: bool) -> Command:
+def command_of(keys: Keys, sample: Any, authenticated: bool) -> Command | None:
     """The command of a sample on `<prefix>/robot/<id>/cmd/<service>/<verb>[/by/<name>]`;
     `authenticated`: this service runs with credentials (its access policy checked the
-    name). ValueError for a key outside the prefix, or one without `by/<name>` when
-    authenticated (the policy lets no identity send those: a misconfigured router)."""
-    robot_id, topic = keys.parse(sample.key_expr)
+    name). None, with a warning in the log, for a key outside the prefix, or one without
+    `by/<name>` when authenticated (the policy lets no identity send those: a misconfigured
+    router)."""
+    try:
+        robot_id, topic = keys.parse(sample.key_expr)
+    except ValueError as exc:
+        log.warning("command refused: %s", exc)
+        return None
     name, _, by = topic.removeprefix("cmd/").partition("/by/")
     if authenticated and not by:
-        raise ValueError(f"{sample.key_expr}: no by/<identity> chunk; refused (is the router "
-                         "running the policy of `nullguard certs`?)")
+        log.warning("command refused: %s: no by/<identity> chunk (is the router running the "
+                    "policy of `nullguard certs`?)", sample.key_expr)
+        return None
     att = sample.attachment
     client = att.to_bytes()[:CLIENT_MAX].decode("utf-8", "replace") if att is not None else None
     return Command(robot_id, name, by if authenticated else UNAUTHENTICATED,

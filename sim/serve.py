@@ -135,10 +135,8 @@ class SimServer:
                  "; HOLDING the arm: no detector watches it" if st.holding else "")
 
     def _on_command(self, sample: Any) -> None:
-        try:
-            cmd = command_of(self.keys, sample, self.settings.credentials is not None)
-        except ValueError as exc:
-            log.warning("command refused: %s", exc)
+        cmd = command_of(self.keys, sample, self.settings.credentials is not None)
+        if cmd is None:
             return
         before, error = self.live.checkpoint(), None
         try:
