@@ -521,24 +521,30 @@ class DetectorService:
         return carry, [Event(level, edge, stamp, "takeover", 0.0, 0.0)
                        for level, edge in edges] + list(events)
 
-    def _mirror(self, robot_id: str, alert: wire.Alert) -> None:
-        """An alert of another detector on a robot of ours: a standby follows the latch."""
+    def _standby(self, robot_id: str, seq: int) -> RobotStream | None:
+        """The stream of a robot we watch as standby, the other detector's `seq` noted as
+        heard by its lease; None when we are active on it or do not watch it."""
         st = self.streams.get(robot_id)
         if st is None or st.active:
-            return
+            return None
         if st.lease is not None:
-            st.lease.heard(alert.seq)
+            st.lease.heard(seq)
+        return st
+
+    def _mirror(self, robot_id: str, alert: wire.Alert) -> None:
+        """An alert of another detector on a robot of ours: a standby follows the latch."""
+        st = self._standby(robot_id, alert.seq)
+        if st is None:
+            return
         st.told.on_alert(alert.level, alert.edge)
         if alert.level == "collision":
             self._follow_latch(st, alert.edge == "start", alert.peak_score)
 
     def _mirror_index(self, robot_id: str, index: wire.Index) -> None:
         """The active detector's index when we joined the robot: what the bus was told."""
-        st = self.streams.get(robot_id)
-        if st is None or st.active:
+        st = self._standby(robot_id, index.seq)
+        if st is None:
             return
-        if st.lease is not None:
-            st.lease.heard(index.seq)
         st.told.contact, st.told.collision = index.flags.contact, index.flags.collision
         self._follow_latch(st, index.flags.collision, index.score)
 
