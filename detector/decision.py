@@ -79,7 +79,7 @@ class DetectorConfig:
 
     dt: float = 1e-3
     gain: Scalar = 800.0
-    rule: str = "combined"
+    rule: str = "score"
     task_dims: str | tuple[int, ...] | None = None
     rcond: float = 1e-6
     noise_std: Scalar = 0.05

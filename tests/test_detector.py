@@ -295,8 +295,8 @@ def test_calibrated_noise_of_a_joint_the_null_space_never_moves(iiwa: RobotModel
 def test_configure_switches_rule_and_thresholds_live(iiwa: RobotModel) -> None:
     q = _static(iiwa)
     wrench = iiwa.frame_jacobian(q).T @ np.array([40.0, 0, 0, 0, 0, 0])
-    det = Detector(iiwa)  # the default rule, combined, names the part in charge
-    assert _hold(det, q, wrench, 50)[-1].rule in ("combined:score", "combined:cusum")
+    det = Detector(iiwa)
+    assert _hold(det, q, wrench, 50)[-1].rule == "score"
     det.configure(dataclasses.replace(det.config, rule="residual"))
     res = _hold(det, q, wrench, 5, t0=0.05)[-1]
     assert res.rule == "residual" and res.collision  # the observer kept running
