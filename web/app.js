@@ -18,10 +18,10 @@ const TARGET_MS = 100;       // stamp → screen target (p99)
 const params0 = new URLSearchParams(location.search);
 const NO_CHARTS = params0.has("nocharts");  // benchmarks: the page without chart redraws
 const BANDS = params0.has("bands");  // fill between min and max (costs a third path per row)
-// Live redraws: at the first animation frame after a stream frame arrived (so at most the
-// stream's 40/s), which keeps the wait for a redraw under one animation frame; a 30/s cap
-// against 40 frames/s had made frames wait up to 33 ms more. ?fps=N caps it (weak machines).
-const MAX_FPS = +params0.get("fps") || 0;
+// Live redraws per second at most (?fps=N; 0 = at the first animation frame after each
+// stream frame, which saves up to 33 ms of wait but kept the renderer so busy on the 2-core
+// machine that Playwright's input events timed out in the fresh-clone CI run)
+const MAX_FPS = params0.has("fps") ? +params0.get("fps") : 30;
 const params = new URLSearchParams(location.search);
 
 const S = {
