@@ -140,6 +140,9 @@ def _collision_starts(base: str) -> int:
     return sum(a["level"] == "collision" and a["edge"] == "start" for a in alerts)
 
 
+# the whole walk (7 joints, history, drill-down, screenshot, inject, an 11 s latency window)
+# in one browser session: ~3-5 min on the 2-core machine with the stack running beside it
+@pytest.mark.timeout(600)
 def test_dashboard_in_chromium(live_stack):
     from playwright.sync_api import sync_playwright
 
