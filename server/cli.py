@@ -9,8 +9,10 @@ Heavy imports (PyBullet, Zenoh, FastAPI, Viser) happen inside those functions, s
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -85,6 +87,10 @@ def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argpar
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv == ["version"]:  # the images' HEALTHCHECK: answered without importing the stack
+        print(_version())
+        return 0
     parser = build_parser()
     args = parse(parser, argv)
     logging.basicConfig(
@@ -93,6 +99,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
+    # a crash prints every thread's Python stack; `kill -USR1 PID` prints them on demand
+    faulthandler.enable()
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     try:
         return int(args.func(args) or 0)
     except NullguardError as exc:

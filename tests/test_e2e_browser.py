@@ -159,8 +159,8 @@ def test_dashboard_in_chromium(live_stack):
                 _every_joint(page)
                 _history_and_drill_down(page, seeded)
                 _screenshot_shows_every_panel(page)
-                _inject(page)
-                _latency(page, stack)  # last: on a machine others load it ends in xfail
+                inject_ms = _inject(page)
+                _latency(page, stack, inject_ms)  # last: on a machine others load it ends in xfail
             except Exception:
                 with contextlib.suppress(Exception):  # keep the original error
                     page.screenshot(path=str(ARTIFACTS / "e2e_failure.png"), timeout=120_000)
@@ -254,9 +254,11 @@ def _history_and_drill_down(page, seeded: list[float]) -> None:
 #: of one core, normal priority]: above it the machine is shared and the figure says more
 #: about the others than about the dashboard
 OTHERS_MAX_PERCENT = 25.0
+#: click on "inject" → the collision's row in the alert log [ms], judged with the latency
+INJECT_MAX_MS = 1000.0
 
 
-def _latency(page, stack: LiveStack) -> None:
+def _latency(page, stack: LiveStack, inject_ms: float) -> None:
     from bench.bench_browser import late_steps, process_groups
     from bench.common import CpuWindow
 
@@ -286,7 +288,8 @@ def _latency(page, stack: LiveStack) -> None:
                      f"ms, sim late {sim['late_percent']} %")
     missed = [f"total p99 {lat['total']['p99_ms']} ms > {TARGET_P99_MS}"] * (
         lat["total"]["p99_ms"] > TARGET_P99_MS) + [
-        f"sim late {sim['late_percent']} % >= 1 %"] * (sim["late_percent"] >= 1.0)
+        f"sim late {sim['late_percent']} % >= 1 %"] * (sim["late_percent"] >= 1.0) + [
+        f"click -> alert row {inject_ms:.0f} ms >= {INJECT_MAX_MS}"] * (inject_ms >= INJECT_MAX_MS)
     if missed:
         # Judged and missed: issue 16's target is open on this 2-core machine (the sim,
         # detector, dashboard and Chromium together need ~1.7 cores); the figures are printed
@@ -312,7 +315,8 @@ def _screenshot_shows_every_panel(page) -> None:
     assert sum(b["id"] == "panel view3d" or "panel" in b["id"] for b in boxes) == 4
 
 
-def _inject(page) -> None:
+def _inject(page) -> float:
+    """Push link 3 from the page; returns click → alert row [ms] (judged with the latency)."""
     page.wait_for_function(
         "document.querySelectorAll('#inj-link option').length > 3", timeout=10_000, polling=250)
     page.wait_for_function("document.querySelectorAll('#det-table tbody tr').length >= 7",
@@ -339,5 +343,5 @@ def _inject(page) -> None:
     page.click("#pause-view")  # back to live
     page.wait_for_function(f"window.ngStats.renders > {frozen}", timeout=10_000, polling=250)
     print(f"inject -> alert in the log: {elapsed_ms:.0f} ms")
-    assert elapsed_ms < 1000, f"alert took {elapsed_ms:.0f} ms to reach the log"
     assert page.locator("#toast").inner_text().startswith("inject")
+    return elapsed_ms

@@ -114,7 +114,7 @@ def _bad_stream(model: RobotModel, stamp0: float):
 
 
 def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session):
-    _port, _svc = detector
+    _port, svc = detector
     iiwa = RobotModel.preset("iiwa")
     T = 2000
     traj = Trajectory(iiwa, T, collisions=[(0.8, 1.0, "lbr_iiwa_link_4", (0, 80, 0)),
@@ -169,6 +169,7 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
         try:
             wait_until(done, 15, 0.1, what="status counting every sample")
         except TimeoutError as exc:
+            svc.dump_stacks()  # where the detector is, in the log printed at teardown
             raise AssertionError(f"{exc}; last statuses: {latest}") from None
     finally:
         info.close()

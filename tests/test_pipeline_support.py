@@ -49,6 +49,12 @@ class Service:
         self._log.close()
         return self.proc.returncode
 
+    def dump_stacks(self) -> None:
+        """Have the process print every thread's Python stack into its log (faulthandler)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+
     def log(self) -> str:
         if not self._log.closed:
             self._log.flush()
