@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import faulthandler
 import gc
 import logging
 import math
@@ -72,6 +73,10 @@ HOLD_CAPACITY = 5000  # outputs kept per robot while a handover request is answe
 RETRY_INFO_S = 5.0
 BATCH_MAX = 256  # samples taken from the ring per worker wake-up
 SWITCH_INTERVAL_S = 5e-4  # GIL switch interval of the `nullguard detect` process
+#: a worker that spends this long on one batch is stuck [s]: the service prints every thread's
+#: stack and stops (its tokens go, so a standby takes over and the dashboard shows the robots
+#: NOT MONITORED instead of a detector that looks ready and sees nothing)
+WORKER_STALL_S = 10.0
 
 
 class _RateLog:
@@ -159,6 +164,9 @@ class DetectorService:
         self._robot_of_key: dict[str, str] = {}  # state key expression → robot id (worker)
         self._entities: list[Any] = []  # subscribers, queryable, token: undeclared at stop
         self._state_sub: Any = None
+        self._batch_since = 0.0  # monotonic start of the worker's current batch (0: idle)
+        self.stall_s = WORKER_STALL_S
+        self.stuck = False  # a thread of ours was still running when `stop` returned
 
     # hooks (worker thread) -------------------------------------------------------------------
     def on_robot_ready(self, robot_id: str) -> None:
@@ -206,6 +214,7 @@ class DetectorService:
         undeclare(*self._entities)
         for t in self._threads:
             t.join(timeout=5.0)
+        stuck = [t.name for t in self._threads if t.is_alive()]
         for st in list(self.streams.values()):
             self.on_robot_stop(st.robot_id)
             h = st.health
@@ -214,7 +223,11 @@ class DetectorService:
         with self._lock:
             pubs, self._pubs = list(self._pubs.values()), {}
         undeclare(*pubs)
-        if self._own_session:
+        self.stuck = bool(stuck)
+        if stuck:  # closing the session under a thread inside a Zenoh call crashes the process
+            log.error("threads still running at stop: %s; the session is left open",
+                      ", ".join(stuck))
+        elif self._own_session:
             self.session.close()
         log.info("detector stopped")
 
@@ -225,8 +238,19 @@ class DetectorService:
             while not stop.wait(0.2):
                 if not all(t.is_alive() for t in self._threads):
                     raise NullguardError("a detector thread died; see the log")
+                self.check_worker(time.monotonic(), self.stall_s)
         finally:
             self.stop()
+
+    def check_worker(self, now: float, stall_s: float = WORKER_STALL_S) -> None:
+        """Raise (after printing every thread's stack to stderr) if the worker has been on one
+        batch for more than `stall_s`: a detector that sees nothing must not look alive."""
+        since = self._batch_since
+        if since and now - since > stall_s:
+            log.error("the detector worker is stuck: %.1f s on one batch; the threads' stacks "
+                      "follow, then the detector stops", now - since)
+            faulthandler.dump_traceback(all_threads=True)
+            raise NullguardError(f"detector worker stuck for {now - since:.1f} s")
 
     # publishing ---------------------------------------------------------------------------
     def _pub(self, robot_id: str, topic: str):
@@ -267,8 +291,10 @@ class DetectorService:
                     if more is None:
                         break
                     batch.append((str(more.key_expr), more.payload.to_bytes()))
+                self._batch_since = time.monotonic()
                 self._drain_control()
                 self._on_batch(batch, t_recv)
+                self._batch_since = 0.0
                 if self._stop.is_set():
                     break
         except Exception:
@@ -782,4 +808,11 @@ def serve(settings: DetectorSettings, stop: threading.Event) -> None:
     interval (5 → 0.5 ms): another thread (status, commands, Zenoh queries) then holds up
     the worker for at most that long, which keeps the latency tail of many robots short."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    DetectorService(settings).run(stop)
+    service = DetectorService(settings)
+    try:
+        service.run(stop)
+    finally:
+        if service.stuck:  # the interpreter's own exit would run into the stuck thread
+            logging.shutdown()
+            sys.stderr.flush()
+            os._exit(3)
