@@ -30,26 +30,20 @@ class Part(msgspec.Struct, frozen=True, gc=False):
     KIND: ClassVar[str] = ""  # a top-level message's kind (its topic or command)
     SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
     UNIQUE: ClassVar[str] = ""
-
     def __post_init__(self) -> None:
-        if _LOCAL.__dict__.get("trusted"):
+        mode = _LOCAL.__dict__.get("mode")
+        if mode is _TRUSTED:
             return
-        total = 0.0
-        for name in self.__struct_fields__:  # NaN / inf make the sum NaN / inf
-            v = getattr(self, name)
-            if type(v) is float:
-                total += v
-            elif type(v) is list:  # every list on the wire is one of numbers
-                total += sum(v)
-        if total - total != 0.0:  # (finite values whose sum overflowed are valid)
-            for name in self.__struct_fields__:
-                v = getattr(self, name)
-                if type(v) in (float, list) and not all(map(math.isfinite, v if type(
-                        v) is list else (v,))):
-                    raise WireError(f"{type(self).__name__}.{name}: NaN / inf is not a valid "
-                                    "number", "nonfinite")
-        check_fields(type(self), self)
-        self._check()
+        if mode is not _FROM_JSON:  # JSON has no NaN / inf; msgspec rejects numbers beyond float
+            _check_finite(self)
+        cls = type(self)
+        cross = _CROSS.get(cls)
+        if cross is None:
+            cross = _CROSS[cls] = bool(cls.SAME_LENGTH or cls.UNIQUE or "schema_version" in
+                                       cls.__struct_fields__ or cls._check is not Part._check)
+        if cross:
+            check_fields(cls, self)
+            self._check()
 
     def _check(self) -> None:
         """Other cross-field checks; raise WireError."""
@@ -60,6 +54,23 @@ class Part(msgspec.Struct, frozen=True, gc=False):
     @classmethod
     def from_json(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
         return decode(cls, payload)
+
+
+def _check_finite(msg: Part) -> None:
+    total = 0.0
+    for name in msg.__struct_fields__:  # NaN / inf make the sum NaN / inf
+        v = getattr(msg, name)
+        if type(v) is float:
+            total += v
+        elif type(v) is list:  # every list on the wire is one of numbers
+            total += sum(v)
+    if total - total != 0.0:  # (finite values whose sum overflowed are valid)
+        for name in msg.__struct_fields__:
+            v = getattr(msg, name)
+            if type(v) in (float, list) and not all(map(math.isfinite, v if type(
+                    v) is list else (v,))):
+                raise WireError(f"{type(msg).__name__}.{name}: NaN / inf is not a valid number",
+                                "nonfinite")
 
 
 def check_fields(cls: type[Part], msg: Any) -> None:
@@ -92,19 +103,27 @@ class Message(Part, frozen=True, kw_only=True):
 
 
 M = TypeVar("M", bound=Part)
+#: how `Part.__post_init__` checks the structs being built on this thread: every check (None:
+#: built in Python, or `convert` from objects), all but the finiteness pass (decoding JSON,
+#: which cannot hold NaN / inf), or none (`trusted`)
 _LOCAL = threading.local()
+_FROM_JSON, _TRUSTED = object(), object()
+_CROSS: dict[type, bool] = {}  # struct class → whether it has checks across its fields
+
+
+def _built(mode: object, build: Callable[[], M]) -> M:
+    _LOCAL.mode = mode
+    try:
+        return build()
+    finally:
+        _LOCAL.mode = None
 
 
 def trusted(build: Callable[[], M]) -> M:
     """`build()`, its messages built without `__post_init__`'s checks: only for values this
     process computed and knows valid (the detector's index: Detector.step keeps its outputs
     finite, its vectors one per joint). Decoded messages are always checked."""
-    _LOCAL.trusted = True
-    try:
-        return build()
-    finally:
-        _LOCAL.trusted = False
-
+    return _built(_TRUSTED, build)
 
 
 _ENCODER = msgspec.json.Encoder()
@@ -117,12 +136,15 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
     dec = _DECODERS.get(cls)
     if dec is None:
         dec = _DECODERS[cls] = msgspec.json.Decoder(cls)
+    _LOCAL.mode = _FROM_JSON
     try:
         return dec.decode(payload)
     except msgspec.ValidationError as exc:
         raise _invalid(cls, exc) from None
     except msgspec.DecodeError as exc:
         raise WireError(f"{_kind(cls)}: {exc}", _malformed(payload, str(exc))) from None
+    finally:
+        _LOCAL.mode = None
 
 
 def convert(obj: Any, cls: type[M]) -> M:

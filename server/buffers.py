@@ -200,7 +200,7 @@ class RobotFeed:
     _raw: dict[str, bytes] = field(default_factory=dict)
     _parsed: dict[str, dict[str, Any] | None] = field(default_factory=dict)
     decode_errors: int = 0
-    _last: Any = None  # newest index sample (an IndexView), as a dict on demand (`last_index`)
+    _last: Any = None  # newest index sample (a wire.Index), as a dict on demand (`last_index`)
     _last_dict: dict[str, Any] | None = None
     _thr: Any = None  # thresholds of the newest index sample (wire struct)
     status: dict[str, Any] | None = None
@@ -296,15 +296,14 @@ class RobotFeed:
         return self._last_dict
 
     def on_index(self, msg: dict[str, Any] | Any, received: float | None = None) -> None:
-        """One index sample: a `wire.Index` / `server.ingest.IndexView`, or its dict (then
-        validated as `wire.Index`: ValueError if it is not a valid index message)."""
+        """One index sample: a `wire.Index`, or its dict (then validated as `wire.Index`:
+        ValueError if it is not a valid index message)."""
         if isinstance(msg, dict):
             msg = msgspec.convert(msg, wire.Index)
         self.on_indexes([msg], received)
 
     def on_indexes(self, msgs: list[Any], received: float | None = None) -> None:
-        """Validated index samples (`wire.Index` or `server.ingest.IndexView`: the hub's
-        fast decode, oldest first) into the ring in one go.
+        """Validated index samples (`wire.Index`, oldest first) into the ring in one go.
         `received`: wall-clock time the dashboard took them off Zenoh [s] (default: now)."""
         if not msgs:
             return

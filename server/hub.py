@@ -7,8 +7,8 @@ threads.
 
 The 1 kHz topics (`state`, `truth`, `index`; every robot's, the fleet view needs them all)
 are taken a batch at a time: grouped by robot, one lock and one ring write per robot and
-batch; index samples are validated with `server.ingest.decode_index` (the schema in C,
-no Python pass per number), `state` payloads are only kept (the newest per robot, parsed when
+batch; index samples are validated with `wire.decode` (the schema in C, no Python pass
+per number), `state` payloads are only kept (the newest per robot, parsed when
 read). Measured: `python -m bench.bench_scale --parts fleet`.
 """
 
@@ -28,7 +28,6 @@ from detector.errors import WireError
 from detector.transport import Keys, Poller, undeclare
 
 from .buffers import DEFAULT_CAPACITY, RobotFeed
-from .ingest import decode_index
 
 log = logging.getLogger(__name__)
 
@@ -163,7 +162,7 @@ class ZenohHub:
                     msgs = []
                     for s in mine:
                         try:
-                            msgs.append(decode_index(s.payload.to_bytes()))
+                            msgs.append(wire.decode(wire.Index, s.payload.to_bytes()))
                         except WireError as exc:
                             self._decode_errors += 1
                             log.debug("dropping %s: %s", s.key_expr, exc)
