@@ -28,6 +28,17 @@ from .settings import Settings
 log = logging.getLogger(__name__)
 
 
+def _topic(topic: str) -> Callable[[Keys, str], str]:
+    """A `Keys` method giving the key of `topic` for one robot id (default "*")."""
+
+    def key(self: Keys, robot_id: str = "*") -> str:
+        return self.robot(robot_id, topic)
+
+    key.__name__ = key.__qualname__ = topic.replace("/", "_")
+    key.__doc__ = f"`<prefix>/robot/<id>/{topic}`"
+    return key
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key-expression helpers under one prefix."""
@@ -38,26 +49,14 @@ class Keys:
         """`<prefix>/robot/<id>/<topic>`; `robot_id` may be `*` (one chunk, any robot)."""
         return f"{self.prefix}/robot/{robot_id}/{topic}"
 
-    def state(self, robot_id: str = "*") -> str:
-        return self.robot(robot_id, "state")
-
-    def truth(self, robot_id: str = "*") -> str:
-        return self.robot(robot_id, "truth")
-
-    def index(self, robot_id: str = "*") -> str:
-        return self.robot(robot_id, "index")
-
-    def alert(self, robot_id: str = "*") -> str:
-        return self.robot(robot_id, "alert")
-
-    def status(self, robot_id: str = "*") -> str:
-        return self.robot(robot_id, "status")
-
-    def info(self, robot_id: str = "*") -> str:
-        return self.robot(robot_id, "info")
-
-    def detector_info(self, robot_id: str = "*") -> str:
-        return self.robot(robot_id, "info/detector")
+    # `<prefix>/robot/<id>/<topic>` of each topic (`robot_id` "*": every robot)
+    state = _topic("state")
+    truth = _topic("truth")
+    index = _topic("index")
+    alert = _topic("alert")
+    status = _topic("status")
+    info = _topic("info")
+    detector_info = _topic("info/detector")
 
     def cmd(self, robot_id: str = "*", service: str = "*", verb: str = "*") -> str:
         """`<prefix>/robot/<id>/cmd/<service>/<verb>`: the commands of one service (sim,
