@@ -258,15 +258,17 @@ class DetectorService:
         pub = self._pubs.get(key)
         if pub is None:
             zenoh = self._zenoh
-            # BLOCK everywhere: a subscriber that cannot keep up makes the detector lag
-            # (reported), it never makes index samples or alerts vanish silently.
+            # DROP: a subscriber that cannot keep up (or has stopped reading) loses samples
+            # itself (it sees the seq gaps; every index sample carries the latched state) and
+            # never holds up the detector. With BLOCK one such peer stalled every robot's
+            # index, alerts and status for seconds at a time (tests/test_slow_subscriber.py).
             with self._lock:
                 pub = self._pubs.get(key)
                 if pub is None:
                     pub = self._pubs[key] = self.session.declare_publisher(
                         self.keys.robot(robot_id, topic),
                         encoding=zenoh.Encoding.APPLICATION_JSON,
-                        congestion_control=zenoh.CongestionControl.BLOCK, express=False)
+                        congestion_control=zenoh.CongestionControl.DROP, express=False)
         return pub
 
     def _alert(self, st: RobotStream, seq: int, ev: Event, rule: str | None) -> None:

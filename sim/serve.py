@@ -180,7 +180,9 @@ class SimServer:
         rid = self.robot_id
         self._state_pub = session.declare_publisher(
             self.keys.state(rid), encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
-            congestion_control=zenoh.CongestionControl.BLOCK)
+            # the robot never waits for a subscriber: one that cannot keep up loses samples
+            # (a detector counts them as dropped, from the seq gaps)
+            congestion_control=zenoh.CongestionControl.DROP)
         self._truth_pub = session.declare_publisher(
             self.keys.truth(rid), encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
             congestion_control=zenoh.CongestionControl.DROP)
