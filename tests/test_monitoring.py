@@ -111,10 +111,12 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
         wait_until(lambda: status().get("monitors") == [], 5)  # the token went (not only index)
         wait_until(lambda: any(e.kind == "monitor_lost" for e in events), 2)
         if page is not None:
-            page.locator("#not-monitored").wait_for(state="visible", timeout=5_000)
+            # the banner and its reason (the robot, why), as the page renders them
+            page.wait_for_function(
+                "(() => { const b = document.getElementById('not-monitored');"
+                f" return !b.hidden && b.innerText.includes('NOT MONITORED')"
+                f" && b.innerText.includes('{RID}'); }})()", timeout=5_000, polling=100)
             seen_s = time.monotonic() - t0
-            text = page.locator("#not-monitored").inner_text()
-            assert "NOT MONITORED" in text and RID in text
             assert page.evaluate("getComputedStyle(document.getElementById('not-monitored'))"
                                  ".backgroundColor") == "rgb(198, 40, 40)"
             (ROOT / "artifacts").mkdir(exist_ok=True)

@@ -47,6 +47,13 @@ def stack(tmp_path_factory):
     # a quarter of the rows to write, the contract is the same
     with LiveStack(tmp, sim_args=("--rate", "0.25"), viser=False, ready_index=100,
                    serve_env={"NULLGUARD_TOKEN": TOKEN, "TMPDIR": str(records)}) as st:
+        # the robot's info (its model) may come after its first index samples on a loaded
+        # machine; until then the model endpoints answer their documented 503, which
+        # schemathesis' server-error check counts as a failure: start once they answer
+        deadline = time.monotonic() + 120
+        while httpx.get(f"{st.url}/api/robots/arm0/detectability", timeout=30).status_code != 200:
+            assert time.monotonic() < deadline, "the robot's model never reached the dashboard"
+            time.sleep(0.5)
         yield st, tmp
 
 
