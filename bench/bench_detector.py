@@ -1,4 +1,5 @@
-"""µs per `Detector.step` (iiwa and Panda) next to the straightforward implementation.
+"""µs per `Detector.step` (iiwa and Panda; the default `score` rule and the sequential
+`combined` rule, score OR CUSUM) next to the straightforward implementation.
 
 Both run on the same seeded random-walk trajectory in one process, interleaved in blocks
 so that machine noise hits both alike; their τ_ext and N are asserted identical.
@@ -31,10 +32,10 @@ def _trajectory(model: RobotModel, n: int, seed: int = 0) -> tuple[np.ndarray, .
     return t, q, dq, tau + rng.normal(0, 0.05, tau.shape)
 
 
-def bench_robot(name: str, n: int, blocks: int = 5) -> dict[str, object]:
+def bench_robot(name: str, n: int, blocks: int = 5, rule: str = "score") -> dict[str, object]:
     """Time both implementations on robot `name` over n samples in `blocks` alternations."""
     model = RobotModel.preset(name)
-    cfg = DetectorConfig()
+    cfg = DetectorConfig(rule=rule)
     t, q, dq, tau = _trajectory(model, n)
     gain = float(np.max(cfg.gain))
     fast, naive = Detector(model, cfg), NaiveDetector(model, gain, cfg.dt)
@@ -64,13 +65,15 @@ def bench_robot(name: str, n: int, blocks: int = 5) -> dict[str, object]:
         times["baseline"].append(time_each(step_naive, per, 200))
     det = percentiles(np.concatenate(times["detector"]))
     base = percentiles(np.concatenate(times["baseline"]))
-    return {"robot": name, "samples": n, "detector_us": det, "baseline_us": base,
+    return {"name": name if rule == "score" else f"{name}-{rule}", "robot": name, "rule": rule,
+            "samples": n, "detector_us": det, "baseline_us": base,
             "speedup_p50": base["p50"] / det["p50"], "outputs_identical": True}
 
 
 def run(quick: bool = False) -> dict[str, list[dict[str, object]]]:
     n = 2000 if quick else 20000
-    return {"detector_step": [bench_robot(r, n) for r in ("iiwa", "panda")]}
+    return {"detector_step": [bench_robot(r, n, rule=rule) for r in ("iiwa", "panda")
+                              for rule in ("score", "combined")]}
 
 
 def main() -> None:
@@ -80,7 +83,7 @@ def main() -> None:
     for r in res["detector_step"]:
         d, b = r["detector_us"], r["baseline_us"]
         assert isinstance(d, dict) and isinstance(b, dict)
-        print(f"{r['robot']:6s} Detector.step p50 {d['p50']:6.1f} µs p99 {d['p99']:6.1f} µs | "
+        print(f"{r['robot']:6s} {r['rule']:9s} Detector.step p50 {d['p50']:6.1f} µs p99 {d['p99']:6.1f} µs | "
               f"baseline p50 {b['p50']:6.1f} µs p99 {b['p99']:6.1f} µs | "
               f"speed-up {r['speedup_p50']:.1f}x")
     print(json.dumps(res, indent=1))

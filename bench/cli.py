@@ -45,7 +45,9 @@ REQUIRED: dict[str, tuple[tuple[str, str], ...]] = {
             (f"detector_step[{robot}].baseline_us.p50", f"{robot}: textbook baseline p50 [µs]"),
             (f"detector_step[{robot}].baseline_us.p99", f"{robot}: textbook baseline p99 [µs]"),
             (f"detector_step[{robot}].speedup_p50", f"{robot}: speed-up over the baseline (p50)"),
-            (f"detector_step[{robot}].outputs_identical", f"{robot}: outputs identical"))),
+            (f"detector_step[{robot}].outputs_identical", f"{robot}: outputs identical"),
+            (f"detector_step[{robot}-combined].detector_us.p50",
+             f"{robot}: Detector.step p50 with the sequential rule (combined) [µs]"))),
     "sim": (
         ("sim.realtime_factor", "sim alone: simulated s per wall s"),
         ("sim_detector.realtime_factor", "sim + detector: simulated s per wall s"),
@@ -274,6 +276,7 @@ def missing_figures(name: str, result: dict[str, Any]) -> list[str]:
 TARGETS: dict[str, tuple[str, float, str]] = {
     "detector_step[iiwa].detector_us.p50": ("<", 30.0, "issue 2"),
     "detector_step[iiwa].speedup_p50": (">=", 4.0, "issue 2"),
+    "detector_step[iiwa-combined].detector_us.p50": ("<=", 30.0, "issue 11"),
     "sim.realtime_factor": (">=", 5.0, "issue 3"),
     "e2e_state_to_index.p99_ms": ("<", 2.0, "issue 4"),
     "robots_sustained": (">=", 10, "issue 4"),

@@ -85,20 +85,13 @@ RESET_GAP_S = 0.1  # [s] stamp jump after a teleport (detector max_gap_s default
 RT_PRIORITY = 10
 
 
-def realtime_thread(priority: int = RT_PRIORITY, whole_process: bool = False) -> str | None:
-    """Move the calling thread (with `whole_process`: every thread of the process, Zenoh's
-    included; threads they start later inherit it) to SCHED_FIFO at `priority`; returns the
-    reason if the OS refuses (not permitted, not Linux), None if it worked."""
+def realtime_thread(priority: int = RT_PRIORITY) -> str | None:
+    """Move the calling thread to SCHED_FIFO at `priority`; returns the reason if the OS
+    refuses (not permitted, not Linux), None if it worked."""
     if not hasattr(os, "sched_setscheduler"):
         return "no SCHED_FIFO on this OS"
-    tids = [0]
-    if whole_process:
-        with contextlib.suppress(OSError):
-            tids = [int(t) for t in os.listdir("/proc/self/task")]
     try:
-        for tid in tids:
-            with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as exc:
         return exc.strerror or str(exc)
     return None
@@ -343,7 +336,7 @@ class LiveSim:
         period = self._period()
         rt = self.realtime and period > 0  # (an as-fast-as-possible run would hog a core)
         if rt:
-            why = realtime_thread(whole_process=os.environ.get("NULLGUARD_SIM_RT") == "process")
+            why = realtime_thread()
             self.scheduling = "normal (" + why + ")" if why else f"SCHED_FIFO {RT_PRIORITY}"
             log.log(logging.WARNING if why else logging.INFO,
                     "live simulation loop: %s", self.scheduling)
