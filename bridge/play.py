@@ -128,7 +128,7 @@ class Player:
             info = info_of(self.model)
         assert info is not None
         robot = RobotPublisher(session, self.settings.prefix, self.settings.robot_id,
-                               self.model or _placeholder(info), info=info, lossless=True)
+                               self.model or _placeholder(info), info=info)
         rel = tr.stamp - tr.stamp[0]
         try:
             while not stop.is_set():

@@ -27,15 +27,10 @@ def info_of(model: RobotModel, locked_joints: tuple[str, ...] = ()) -> wire.Info
 
 
 class RobotPublisher:
-    """Publishes one robot's `state` samples on `session` and answers its `info` queries.
-
-    `lossless`: a subscriber that cannot keep up holds the publisher up (Zenoh's BLOCK: right
-    for a recording played back, which has no deadline); otherwise it loses samples itself
-    and the publisher never waits (DROP: a live robot's bridge, as `sim serve`)."""
+    """Publishes one robot's `state` samples on `session` and answers its `info` queries."""
 
     def __init__(self, session: Any, prefix: str, robot_id: str, model: RobotModel,
-                 locked_joints: tuple[str, ...] = (), info: wire.Info | None = None,
-                 lossless: bool = False):
+                 locked_joints: tuple[str, ...] = (), info: wire.Info | None = None):
         import zenoh
 
         self.keys = Keys(prefix)
@@ -46,8 +41,7 @@ class RobotPublisher:
         self._zenoh = zenoh
         self._pub = session.declare_publisher(
             self.keys.state(robot_id), encoding=zenoh.Encoding.APPLICATION_JSON,
-            express=True, congestion_control=zenoh.CongestionControl.BLOCK if lossless
-            else zenoh.CongestionControl.DROP)
+            express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         self._queryable = session.declare_queryable(self.keys.info(robot_id),
                                                     zenoh.handlers.FifoChannel(64))
         self._stop = threading.Event()

@@ -73,10 +73,11 @@ HOLD_CAPACITY = 5000  # outputs kept per robot while a handover request is answe
 RETRY_INFO_S = 5.0
 BATCH_MAX = 256  # samples taken from the ring per worker wake-up
 SWITCH_INTERVAL_S = 5e-4  # GIL switch interval of the `nullguard detect` process
-#: a worker that spends this long on one batch is stuck [s]: the service prints every thread's
+#: a worker that spends this long on one batch is stuck [s] (more than any compile or load of
+#: the kernels from Numba's cache on a loaded machine): the service prints every thread's
 #: stack and stops (its tokens go, so a standby takes over and the dashboard shows the robots
 #: NOT MONITORED instead of a detector that looks ready and sees nothing)
-WORKER_STALL_S = 10.0
+WORKER_STALL_S = 30.0
 
 
 class _RateLog:
@@ -437,7 +438,9 @@ class DetectorService:
                               "re-initialized", logging.INFO)
         # one writable float64 array, C-contiguous rows: the one signature the kernels have
         a = np.array((msg.position, msg.velocity, msg.effort))
-        q, dq, tau = a if perm is True else a[:, perm]
+        # (`take`, not `a[:, perm]`: fancy indexing gives non-contiguous rows, a third kernel
+        # signature that the worker then compiled live, stalling every robot for seconds)
+        q, dq, tau = a if perm is True else a.take(perm, axis=1)
         t0 = time.perf_counter()
         try:
             res = det.step(msg.stamp, q, dq, tau)

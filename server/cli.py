@@ -16,8 +16,6 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from detector.errors import NullguardError
-
 _REGISTRARS = (
     "sim.cli",  # sim run / list / serve
     "detector.cli",  # detect, listen
@@ -86,7 +84,21 @@ def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argpar
     raise AssertionError("unreachable")  # argparse's error() exits
 
 
+def _stack_dumps() -> None:
+    """A crash prints every thread's Python stack; `kill -USR1 PID` prints them on demand
+    (only where stderr is a real file: not under a caller that captured it in memory)."""
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is an OSError
+        return
+    faulthandler.enable(fd)
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, file=fd, all_threads=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    if argv is None:  # a process of its own (not a caller's in-process use)
+        _stack_dumps()
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv == ["version"]:  # the images' HEALTHCHECK: answered without importing the stack
         print(_version())
@@ -99,10 +111,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    # a crash prints every thread's Python stack; `kill -USR1 PID` prints them on demand
-    faulthandler.enable()
-    if hasattr(signal, "SIGUSR1"):
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    from detector.errors import NullguardError  # (imports the detector package: after `version`)
+
     try:
         return int(args.func(args) or 0)
     except NullguardError as exc:

@@ -180,9 +180,10 @@ class SimServer:
         rid = self.robot_id
         self._state_pub = session.declare_publisher(
             self.keys.state(rid), encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
-            # the robot never waits for a subscriber: one that cannot keep up loses samples
-            # (a detector counts them as dropped, from the seq gaps)
-            congestion_control=zenoh.CongestionControl.DROP)
+            # BLOCK: with DROP a loaded machine lost states at the tests' subscribers (express:
+            # each sample its own batch, few in the queue); a hung subscriber can therefore
+            # hold the sim up (docs/wire.md, "QoS")
+            congestion_control=zenoh.CongestionControl.BLOCK)
         self._truth_pub = session.declare_publisher(
             self.keys.truth(rid), encoding=zenoh.Encoding.APPLICATION_JSON, express=True,
             congestion_control=zenoh.CongestionControl.DROP)

@@ -121,3 +121,36 @@ def test_a_restart_in_the_same_batch_ends_what_the_sample_before_started() -> No
     ends = {a.level for a in alerts if a.edge == "end" and a.rule == "restart"}
     assert active["collision"] and ends == {lvl for lvl, on in active.items() if on}
     assert all(a.stamp == restart.stamp for a in alerts if a.rule == "restart")
+
+
+def test_reordered_joints_reach_the_kernel_in_the_warmed_up_signature() -> None:
+    """A robot that sends its joints in another order, with extra (locked) ones, is stepped
+    with the signatures `compile_kernels` made: the worker never compiles live (it did, for
+    seconds, with non-contiguous rows from fancy indexing)."""
+    from detector import DetectorConfig, compile_kernels
+    from detector._kernels import detector_step
+
+    panda = RobotModel.preset("panda")
+    compile_kernels(panda, DetectorConfig())
+    before = len(detector_step.signatures)
+    session = zenoh.open(explicit_config())
+    try:
+        svc = DetectorService(DetectorSettings.load(prefix="to", info_timeout=0.2,
+                                                    robot="panda"), session=session)
+        names = ("panda_finger_joint1", *reversed(panda.joint_names), "panda_finger_joint2")
+        q = 0.5 * (panda.lower + panda.upper)
+        deadline = time.monotonic() + 60
+        k = 0
+        while svc.streams.get("arm") is None or svc.streams["arm"].detector is None or k < 50:
+            assert time.monotonic() < deadline, "no detector for the robot"
+            state = wire.State(1.7e9 + k * 1e-3, k, names, [0.02, *q[::-1].tolist(), 0.02],
+                               [0.0] * 9, [0.0, *panda.gravity(q)[::-1].tolist(), 0.0])
+            svc._drain_control()
+            svc._on_state("arm", state.to_json(), time.time())
+            k += 1
+            time.sleep(0.01 if svc.streams["arm"].detector is None else 0.0)
+        assert svc.streams["arm"].health.samples >= 10
+        assert len(detector_step.signatures) == before, detector_step.signatures
+        svc.stop()
+    finally:
+        session.close()
