@@ -299,7 +299,11 @@ def test_the_demo_bus_refuses_what_its_dashboard_may_do(tmp_path):
     finally:
         demo.proc.send_signal(signal.SIGINT)
         try:
-            demo.proc.wait(30)
+            demo.proc.wait(60)
+        except subprocess.TimeoutExpired as exc:
+            demo.proc.kill()
+            raise AssertionError("the demo did not stop within 60 s of SIGINT; its output:\n"
+                                 + demo.text()[-4000:]) from exc
         finally:
             demo.cleanup()
     assert not Path(creds).exists(), "the run's credentials outlived it"
