@@ -297,12 +297,12 @@ def test_the_demo_bus_refuses_what_its_dashboard_may_do(tmp_path):
         assert audits[0]["client"].startswith("rest 127.0.0.1:") and audits[1]["client"] is None
         _latch_released_through_rest(demo, status)
     finally:
-        demo.proc.send_signal(signal.SIGINT)
+        demo.proc.send_signal(signal.SIGTERM)  # (SIGINT: ignored where the runner started us in the background)
         try:
             demo.proc.wait(60)
         except subprocess.TimeoutExpired as exc:
             demo.proc.kill()
-            raise AssertionError("the demo did not stop within 60 s of SIGINT; its output:\n"
+            raise AssertionError("the demo did not stop within 60 s of SIGTERM; its output:\n"
                                  + demo.text()[-4000:]) from exc
         finally:
             demo.cleanup()
