@@ -11,15 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from test_pipeline_support import (
-    Service,
-    Trajectory,
-    detector_args,
-    drain,
-    endpoint,
-    pace,
-    wait_until,
-)
+import test_pipeline_support as pipeline
 
 from detector import RobotModel, wire
 from detector.transport import Keys, alive, explicit_config
@@ -31,31 +23,33 @@ T = 12_000  # 12 s at 1 kHz: the hung peer's socket buffers (a few MB) fill afte
 
 
 def test_a_subscriber_that_never_reads_does_not_stall_the_detector(tmp_path, ports, session):
-    svc = Service(detector_args(ports["detector"], [endpoint(ports["test"])], "--robot", "iiwa",
-                                "--status-period", "0.5"), tmp_path / "detect.log")
+    args = pipeline.detector_args(ports["detector"], [pipeline.endpoint(ports["test"])],
+                                  "--robot", "iiwa", "--status-period", "0.5")
+    svc = pipeline.Service(args, tmp_path / "detect.log")
     hung = None
     try:
-        wait_until(lambda: alive(session, KEYS.service("detector"), 2.0), 60, 0.1,
-                   what="the detector's liveliness token")
+        pipeline.wait_until(lambda: alive(session, KEYS.service("detector"), 2.0), 60, 0.1,
+                            what="the detector's liveliness token")
         # the hung peer: a channel of one sample that nobody drains, on every index sample
-        hung = zenoh.open(explicit_config(connect=[endpoint(ports["detector"])]))
+        hung = zenoh.open(explicit_config(connect=[pipeline.endpoint(ports["detector"])]))
         hung_sub = hung.declare_subscriber(KEYS.index("*"), zenoh.handlers.FifoChannel(1))
         index = session.declare_subscriber(KEYS.index("arm"), zenoh.handlers.FifoChannel(20_000))
         time.sleep(1.0)  # the hung peer's subscription reaches the detector
         pub = session.declare_publisher(KEYS.state("arm"))
-        traj = Trajectory(RobotModel.preset("iiwa"), T)
+        traj = pipeline.Trajectory(RobotModel.preset("iiwa"), T)
         t_start = time.perf_counter() + 0.05
         stamp0 = time.time() + 0.05
         for k in range(T):
-            pace(t_start, k)
+            pipeline.pace(t_start, k)
             pub.put(traj.state(k, stamp0).to_json())
         got: list[wire.Index] = []
 
         def all_in() -> bool:
-            got.extend(drain(index, lambda s: wire.Index.from_json(s.payload.to_bytes())))
+            got.extend(pipeline.drain(index, lambda s: wire.Index.from_json(
+                s.payload.to_bytes())))
             return len(got) >= T
 
-        wait_until(all_in, 30, 0.1, what=f"{T} index samples (got {len(got)})")
+        pipeline.wait_until(all_in, 30, 0.1, what=f"{T} index samples (got {len(got)})")
         assert [m.seq for m in got] == list(range(T))
         # on time: the detector did not sit waiting for the hung peer (BLOCK: 5 s stalls)
         e2e = np.array([m.latency.e2e_s for m in got])
