@@ -83,7 +83,8 @@ def main() -> None:
     for r in res["detector_step"]:
         d, b = r["detector_us"], r["baseline_us"]
         assert isinstance(d, dict) and isinstance(b, dict)
-        print(f"{r['robot']:6s} {r['rule']:9s} Detector.step p50 {d['p50']:6.1f} µs p99 {d['p99']:6.1f} µs | "
+        print(f"{r['robot']:6s} {r['rule']:9s} Detector.step p50 {d['p50']:6.1f} µs "
+              f"p99 {d['p99']:6.1f} µs | "
               f"baseline p50 {b['p50']:6.1f} µs p99 {b['p99']:6.1f} µs | "
               f"speed-up {r['speedup_p50']:.1f}x")
     print(json.dumps(res, indent=1))

@@ -30,6 +30,7 @@ class Part(msgspec.Struct, frozen=True, gc=False):
     KIND: ClassVar[str] = ""  # a top-level message's kind (its topic or command)
     SAME_LENGTH: ClassVar[tuple[str, ...]] = ()
     UNIQUE: ClassVar[str] = ""
+
     def __post_init__(self) -> None:
         mode = _LOCAL.__dict__.get("mode")
         if mode is _TRUSTED:
@@ -111,19 +112,15 @@ _FROM_JSON, _TRUSTED = object(), object()
 _CROSS: dict[type, bool] = {}  # struct class → whether it has checks across its fields
 
 
-def _built(mode: object, build: Callable[[], M]) -> M:
-    _LOCAL.mode = mode
-    try:
-        return build()
-    finally:
-        _LOCAL.mode = None
-
-
 def trusted(build: Callable[[], M]) -> M:
     """`build()`, its messages built without `__post_init__`'s checks: only for values this
     process computed and knows valid (the detector's index: Detector.step keeps its outputs
     finite, its vectors one per joint). Decoded messages are always checked."""
-    return _built(_TRUSTED, build)
+    _LOCAL.mode = _TRUSTED
+    try:
+        return build()
+    finally:
+        _LOCAL.mode = None
 
 
 _ENCODER = msgspec.json.Encoder()

@@ -239,15 +239,15 @@ class DetectorService:
             while not stop.wait(0.2):
                 if not all(t.is_alive() for t in self._threads):
                     raise NullguardError("a detector thread died; see the log")
-                self.check_worker(time.monotonic(), self.stall_s)
+                self.check_worker(time.monotonic())
         finally:
             self.stop()
 
-    def check_worker(self, now: float, stall_s: float = WORKER_STALL_S) -> None:
+    def check_worker(self, now: float) -> None:
         """Raise (after printing every thread's stack to stderr) if the worker has been on one
-        batch for more than `stall_s`: a detector that sees nothing must not look alive."""
+        batch for more than `self.stall_s`: a detector that sees nothing must not look alive."""
         since = self._batch_since
-        if since and now - since > stall_s:
+        if since and now - since > self.stall_s:
             log.error("the detector worker is stuck: %.1f s on one batch; the threads' stacks "
                       "follow, then the detector stops", now - since)
             faulthandler.dump_traceback(all_threads=True)
