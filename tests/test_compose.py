@@ -213,11 +213,15 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, credentia
                                         zenoh.handlers.FifoChannel(1024))
     index = session.declare_subscriber(f"{prefix}/robot/*/index", zenoh.handlers.RingChannel(64))
     injected: list[float] = []  # truth stamps at which our 100 N push is applied
+    busy = [time.monotonic()]  # when the sim last applied any collision (ours or the scenario's)
 
     def on_truth(sample: zenoh.Sample) -> None:  # no Zenoh calls in here
-        c = json.loads(sample.payload.to_bytes()).get("collision")
-        if c and abs(c["force_world"][1] - 100.0) < 1e-6:
-            injected.append(json.loads(sample.payload.to_bytes())["stamp"])
+        msg = json.loads(sample.payload.to_bytes())
+        c = msg.get("collision")
+        if c:
+            busy[0] = time.monotonic()
+            if abs(c["force_world"][1] - 100.0) < 1e-6:
+                injected.append(msg["stamp"])
 
     truth = session.declare_subscriber(f"{prefix}/robot/*/truth", on_truth)
     procs: dict[str, subprocess.Popen] = {}
@@ -263,13 +267,20 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, credentia
                 "duration": 0.3}
         cmd = f"{url}/api/robots/{robot_id}/cmd/inject"
         assert httpx.post(cmd, json=body, timeout=5).status_code == 401  # token enforced
-        r = httpx.post(cmd, json=body, timeout=5, headers={"Authorization": f"Bearer {TOKEN}"})
-        assert r.status_code == 200, r.text
+
+        def quiet():
+            # the paper scenario pushes link 3 itself (50 N, 6-8 s of every 12 s loop): a push
+            # of ours while the detector is still active from one of those has no start edge
+            # of its own, so push when neither the sim nor the detector has been busy for 1 s
+            while (s := index.try_recv()) is not None:
+                flags = json.loads(s.payload.to_bytes())["flags"]
+                if flags["contact"] or flags["collision"]:
+                    busy[0] = time.monotonic()
+            return time.monotonic() - busy[0] > 1.0
 
         def collision_alert():
-            # the scenario's own collisions (50 N) raise alerts too: skip those that started
-            # before the sim applied our push (stamps: the sim's clock, as in truth); the
-            # level (contact or collision) depends on where the arm is when it is pushed
+            # the first contact or collision start at or after our push's first truth sample
+            # (stamps: the sim's clock, as in truth); the level depends on where the arm is
             while (s := alerts.try_recv()) is not None:
                 msg = json.loads(s.payload.to_bytes())
                 if msg["level"] in ("contact", "collision") and msg["edge"] == "start" and injected \
@@ -277,12 +288,25 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, credentia
                     return msg
             return None
 
-        alert = _wait(collision_alert, 30, procs, "an alert of our push on the router", tmp_path)
-        assert alert["rule"] and alert["peak_score"] > 0
-        # it is our push (100 N along y; the scenario's own are 50 N): the sim applied it
-        # (truth), and the alert started while it was applied
-        pushes = _wait(lambda: list(injected), 5, procs, "the injected force in truth", tmp_path)
-        assert pushes[0] - 0.01 <= alert["stamp"] <= pushes[-1] + 0.05, (alert, pushes[0])
+        # a scenario collision may still start between the quiet check and our push: then
+        # the alert belongs to it, and the push is tried again (at most 3 times)
+        for attempt in range(3):
+            _wait(quiet, 30, procs, "a second without collisions or detections", tmp_path)
+            injected.clear()
+            while alerts.try_recv() is not None:
+                pass
+            r = httpx.post(cmd, json=body, timeout=5,
+                           headers={"Authorization": f"Bearer {TOKEN}"})
+            assert r.status_code == 200, r.text
+            alert = _wait(collision_alert, 30, procs, "an alert of our push on the router",
+                          tmp_path)
+            assert alert["rule"] and alert["peak_score"] > 0
+            # it is our push (100 N along y; the scenario's own are 50 N): the sim applied it
+            # (truth), and the alert started while it was applied
+            pushes = list(injected)
+            if alert["stamp"] <= pushes[-1] + 0.05:
+                break
+        assert pushes[0] - 0.01 <= alert["stamp"] <= pushes[-1] + 0.05, (alert, pushes, attempt)
 
         def dashboard_alerts():
             r = httpx.get(f"{url}/api/robots/{robot_id}/alerts", timeout=2)
