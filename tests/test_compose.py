@@ -290,7 +290,7 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, credentia
 
         # a scenario collision may still start between the quiet check and our push: then
         # the alert belongs to it, and the push is tried again (at most 3 times)
-        for attempt in range(3):
+        for tries in range(1, 4):  # noqa: B007 (reported below)
             _wait(quiet, 30, procs, "a second without collisions or detections", tmp_path)
             injected.clear()
             while alerts.try_recv() is not None:
@@ -306,7 +306,7 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, credentia
             pushes = list(injected)
             if alert["stamp"] <= pushes[-1] + 0.05:
                 break
-        assert pushes[0] - 0.01 <= alert["stamp"] <= pushes[-1] + 0.05, (alert, pushes, attempt)
+        assert pushes[0] - 0.01 <= alert["stamp"] <= pushes[-1] + 0.05, (alert, pushes, tries)
 
         def dashboard_alerts():
             r = httpx.get(f"{url}/api/robots/{robot_id}/alerts", timeout=2)
