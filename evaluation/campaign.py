@@ -29,21 +29,36 @@ from pathlib import Path
 
 import numpy as np
 
+from detector import TrajectoryTerms
 from detector.errors import ConfigError
 
 from .common import (
     CAL_SEED_OFFSET,
+    ROC_SCALES,
     RULE_LABELS,
     RULES,
+    TASK_DIMS,
     calibrated_config,
+    capped,
     force_only,
     intervals,
     model_for,
     replays_for,
     rule_ratio,
+    scaled_ratios,
     without_collisions,
 )
-from .metrics import GRACE_S, auc, debounced, outcome, peaks, roc, scale_at_fa, windows
+from .metrics import (
+    GRACE_S,
+    auc,
+    critical_scales,
+    debounced,
+    outcome,
+    peaks,
+    roc,
+    scale_at_fa,
+    windows,
+)
 
 ROBOTS = ("iiwa", "panda")
 LEVELS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)
@@ -51,7 +66,7 @@ TORQUE_RANGE = {"iiwa": [176.0, 176.0, 110.0, 110.0, 110.0, 40.0, 40.0], "panda"
 FA_RATES = (0.001, 0.01, 0.1)  # per 1-s collision-free segment
 OPERATING_FA = 0.01
 SNR_BINS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, np.inf)
-VERSION = 1
+VERSION = 2  # 2: the capped rules scored at a grid of threshold scales (critical_scales)
 
 
 def draw(index: int, seed: int, duration_s: float):
@@ -114,16 +129,24 @@ def run_one(index: int, seed: int, duration_s: float) -> dict:
                       "snr": {td or "full": _snr(model, rec, c, a, b, configs[td].noise_std, td)
                               for td in dims}})
     rules = {}
+    terms = {}
     for rule in RULES:
         if force_only(rule) and not info["force_task"]:
             continue
         r = rule_ratio(rule, reps)
-        pos, neg = peaks(rec.t, r, iv)
-        rd = debounced(r)
+        td = TASK_DIMS[rule]
+        if capped(rule, configs[td]):  # its trace depends on the threshold (metrics)
+            if td not in terms:
+                terms[td] = TrajectoryTerms(model, rec.q, rec.dq, td)
+            at = scaled_ratios(model, rec, configs[td], rule, ROC_SCALES, terms[td])
+            pos, neg, rise = critical_scales(rec.t, at, ROC_SCALES, iv)
+        else:
+            pos, neg = peaks(rec.t, r, iv)
+            rd = debounced(r)
+            rise = [_rise(rec.t, rd, a, b) for a, b in w]
         rules[rule] = {"pos": [float(f"{x:.5g}") for x in pos],
                        "neg": [float(f"{x:.5g}") for x in neg],
-                       "outcome": outcome(rec.t, r, iv).to_dict(),
-                       "rise": [_rise(rec.t, rd, a, b) for a, b in w]}
+                       "outcome": outcome(rec.t, r, iv).to_dict(), "rise": rise}
     return {**info, "seed": seed, "sim_seed": sim_seed, "duration_s": duration_s,
             "scenario": sc.model_dump(mode="json"), "collisions": colls, "rules": rules,
             "noise_std": {td or "full": np.atleast_1d(configs[td].noise_std).tolist()

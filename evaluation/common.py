@@ -27,7 +27,16 @@ from functools import cache
 
 import numpy as np
 
-from detector import DetectorConfig, Replay, RobotModel, calibrate, replay
+from detector import (
+    BASE_RULES,
+    DetectorConfig,
+    Replay,
+    RobotModel,
+    TrajectoryTerms,
+    calibrate,
+    replay,
+    replay_stats,
+)
 
 RULES = ("rows", "score", "residual", "cusum", "glr", "combined", "force", "force_combined")
 RULE_LABELS = {
@@ -48,6 +57,9 @@ TASK_DIMS = {"rows": None, "score": None, "residual": None, "cusum": None, "glr"
 BASE_RULE = {"rows": "rows", "score": "score", "residual": "residual", "cusum": "cusum",
              "glr": "glr", "combined": "combined", "force": "score",
              "force_combined": "combined"}
+#: threshold scales at which the rules that depend on their threshold (`capped`) are run
+#: for `evaluation.metrics.critical_scales`
+ROC_SCALES = np.geomspace(0.05, 2000.0, 48)
 MARGIN = 1.25
 FALSE_ALARM_RATE = 0.0
 CAL_SEED_OFFSET = 1000
@@ -117,6 +129,31 @@ def force_only(rule: str) -> bool:
 def rule_ratio(rule: str, replays: dict[str | None, Replay]) -> np.ndarray:
     """The ratio trace of an evaluation rule from replays keyed by task_dims."""
     return replays[TASK_DIMS[rule]].ratio_of(BASE_RULE[rule])
+
+
+def capped(rule: str, config: DetectorConfig) -> bool:
+    """True when the rule's ratio trace depends on its threshold: the CUSUM (capped at a
+    multiple of it), alone or in the combined rule."""
+    base = BASE_RULE[rule]
+    return base == "cusum" or (base == "combined" and config.sequential_rule == "cusum")
+
+
+def scaled_ratios(model: RobotModel, rec, config: DetectorConfig, rule: str,
+                  scales: np.ndarray = ROC_SCALES, terms: TrajectoryTerms | None = None
+                  ) -> np.ndarray:
+    """(G, T): the rule's ratio trace of `rec`, relative to `config`'s thresholds, with every
+    threshold of `config` × scales[i] (the CUSUM's cap with it), for
+    `evaluation.metrics.critical_scales`."""
+    col = BASE_RULES.index(BASE_RULE[rule])
+    t, q, dq, tau_m = arrays(rec)
+    terms = terms or TrajectoryTerms(model, q, dq, config.task_dims)
+    out = np.empty((len(scales), len(t)))
+    for i, c in enumerate(scales):
+        cfg = dataclasses.replace(config, score_threshold=config.score_threshold * c,
+                                  cusum_threshold=config.cusum_threshold * c,
+                                  glr_threshold=config.glr_threshold * c)
+        out[i] = replay_stats(model, t, q, dq, tau_m, cfg, terms)[:, col] * c
+    return out
 
 
 def replays_for(model: RobotModel, rec, configs: dict[str | None, DetectorConfig]

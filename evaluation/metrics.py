@@ -22,6 +22,13 @@ Conventions, the same for every rule and every table / figure:
   peak of its debounced ρ. P_D(c) = share of collisions with peak > c, P_FA(c) = share of
   1-s segments with peak > c (≈ false alarms per second at low rates); the first `SKIP_S`
   (the observer's start-up, as in `detector.calibration`) are left out of the segments.
+- A CUSUM is capped at `CUSUM_CAP` × its threshold (it re-arms within a bounded time), so
+  its trace depends on the threshold and one trace cannot be rescaled: every peak of a
+  trace run at scale 1 stops at the cap, and the ROC would rank them as ties. For such
+  rules `critical_scales` takes traces run at a grid of threshold scales c_i (the
+  detector's own alarm at each, cap included) and gives each window or segment the largest
+  scale at which an alarm fires there (between two grid points: the peak, at most the next
+  point), which then plays the peak's role.
 """
 
 from __future__ import annotations
@@ -156,6 +163,58 @@ def peaks(t: np.ndarray, ratio: np.ndarray, intervals: list[tuple[float, float]]
         if np.count_nonzero(m) >= 0.5 * SEGMENT_S / max(t[1] - t[0], 1e-9):
             neg.append(rd[m].max())
     return pos, np.asarray(neg, dtype=float)
+
+
+def critical_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
+                    intervals: list[tuple[float, float]], debounce: int = 2
+                    ) -> tuple[np.ndarray, np.ndarray, list[list[list[float]]]]:
+    """(positives (C,), negatives (S,), rises) as `peaks` gives them and `rise` lists, for a
+    rule whose statistic depends on its threshold (module docstring). ratios (G, T): the
+    ratio trace (relative to the unscaled thresholds) of the detector run with every
+    threshold × scales[i], scales (G,) ascending. A window's or a segment's value v is the
+    largest c_i whose debounced trace exceeds c_i there, as min(its peak, c_{i+1}); below
+    the whole grid, the peak at the smallest scale. rises: per collision window, [[delay
+    [ms], value]] record highs, as `campaign` stores them: the delay at threshold scale c is
+    that of the first entry with value > c."""
+    t = np.asarray(t, dtype=float)
+    scales = np.asarray(scales, dtype=float)
+    ratios = np.asarray(ratios, dtype=float)
+    if ratios.shape != (scales.size, t.size) or np.any(np.diff(scales) <= 0):
+        raise ValueError("ratios must be (len(scales), len(t)) with scales ascending")
+    upper = np.append(scales[1:], np.inf)
+    w = windows(intervals)
+    both = [peaks(t, r, intervals, debounce) for r in ratios]
+    pos_g = np.array([p for p, _ in both]).reshape(scales.size, -1)  # (G, C)
+    neg_g = np.array([n for _, n in both]).reshape(scales.size, -1)  # (G, S)
+
+    def values(g: np.ndarray) -> np.ndarray:
+        fired = g > scales[:, None]
+        capped = np.minimum(g, upper[:, None])
+        top = np.where(fired, capped, -np.inf).max(axis=0, initial=-np.inf)
+        return np.where(fired.any(axis=0), top, g[0] if g.shape[0] else -np.inf)
+
+    rds = [debounced(r, debounce) for r in ratios]
+    rises: list[list[list[float]]] = []
+    for j, (a, b) in enumerate(w):
+        m = (t >= a) & (t <= b)
+        # (delay, the scale whose alarm starts then), and for the largest such scale also
+        # (its delay, v): at a threshold between two grid points the delay is read at the
+        # point above (at most one grid step late), between the top one and v at the top one
+        events, top = [], None
+        for i in range(scales.size):
+            above = np.flatnonzero(rds[i][m] > scales[i])
+            if above.size:
+                events.append((float(t[m][above[0]] - a), float(scales[i])))
+                top = (events[-1][0], float(min(pos_g[i, j], upper[i])))
+        if top is not None:
+            events.append(top)
+        out, best = [], -np.inf
+        for d, v in sorted(events):
+            if v > best:
+                best = v
+                out.append([round(d * 1e3, 3), float(f"{v:.5g}")])
+        rises.append(out)
+    return values(pos_g), values(neg_g), rises
 
 
 def roc(pos: np.ndarray, neg: np.ndarray, n: int = 400) -> dict:

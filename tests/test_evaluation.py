@@ -132,3 +132,71 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
     pos, neg = metrics.peaks(rec.t, rep.ratio_of("score"), iv)
     np.testing.assert_allclose(stored["rules"]["score"]["pos"], pos, rtol=1e-4)
     np.testing.assert_allclose(stored["rules"]["score"]["neg"], neg, rtol=1e-4)
+
+
+def _bumpy(rng, T=4000, dt=1e-3):
+    """A stamp axis, two collision intervals and a positive trace with a bump in each."""
+    t = np.arange(T) * dt
+    iv = [(1.0, 1.2), (2.5, 2.7)]
+    u = np.abs(rng.normal(0.0, 0.3, T))
+    for (a, b), height in zip(iv, rng.uniform(2.0, 50.0, 2), strict=True):
+        u[(t >= a) & (t <= b)] += height * np.hanning(np.count_nonzero((t >= a) & (t <= b)))
+    return t, iv, u
+
+
+def test_critical_scales_of_a_trace_that_ignores_its_threshold_are_its_peaks() -> None:
+    rng = np.random.default_rng(4)
+    scales = np.geomspace(0.05, 2000.0, 48)
+    for _ in range(5):
+        t, iv, u = _bumpy(rng)
+        pos, neg, rises = metrics.critical_scales(t, np.tile(u, (scales.size, 1)), scales, iv)
+        p, n = metrics.peaks(t, u, iv)
+        np.testing.assert_allclose(pos, p)
+        np.testing.assert_allclose(neg, n)
+        assert [r[-1][1] for r in rises] == pytest.approx(list(p), rel=1e-4)
+
+
+def test_critical_scales_undo_a_cap_that_moves_with_the_threshold() -> None:
+    """A statistic capped at 1.5 × its threshold (the CUSUM): run at scale 1 every peak above
+    the cap ties at 1.5; on the grid, each window gets back its uncapped peak."""
+    from detector.decision import CUSUM_CAP
+
+    rng = np.random.default_rng(5)
+    scales = np.geomspace(0.05, 2000.0, 48)
+    assert np.all(scales[1:] / scales[:-1] <= CUSUM_CAP)  # the grid is finer than the cap
+    for _ in range(5):
+        t, iv, u = _bumpy(rng)
+        capped = np.minimum(u[None, :], CUSUM_CAP * scales[:, None])
+        pos, _, rises = metrics.critical_scales(t, capped, scales, iv)
+        p, _ = metrics.peaks(t, u, iv)
+        at_one, _ = metrics.peaks(t, np.minimum(u, CUSUM_CAP), iv)
+        assert np.all(at_one == CUSUM_CAP)  # the ties the ROC would see
+        np.testing.assert_allclose(pos, p)
+        for r, (a, b) in zip(rises, metrics.windows(iv), strict=True):
+            # the delay at a threshold c: the first crossing of c by the uncapped trace
+            c = 0.5 * r[-1][1]
+            d = next(d for d, v in r if v > c)
+            m = (t >= a) & (t <= b)
+            rd = metrics.debounced(u)[m]
+
+            def crossing(x, rd=rd, m=m, a=a):
+                return (t[m][np.flatnonzero(rd > x)[0]] - a) * 1e3
+
+            lo, hi = scales[scales <= c][-1], scales[scales > c][0]  # the grid around c
+            assert crossing(lo) - 1e-6 <= d <= crossing(hi) + 1e-6
+            assert crossing(lo) <= crossing(c) <= crossing(hi)
+
+
+def test_scaled_ratios_are_the_detector_run_with_scaled_thresholds(paper_run) -> None:
+    from evaluation.common import capped, scaled_ratios
+
+    model = model_for("iiwa")
+    arrays = (paper_run.t, paper_run.q, paper_run.dq, paper_run.tau_m)
+    cfg = DetectorConfig(rule="combined", score_threshold=3.0, cusum_threshold=20.0,
+                         glr_threshold=8.0)
+    assert capped("combined", cfg) and capped("cusum", cfg) and not capped("score", cfg)
+    at = scaled_ratios(model, paper_run, cfg, "combined", np.array([1.0, 4.0]))
+    np.testing.assert_allclose(at[0], replay(model, *arrays, cfg).ratio_of("combined"))
+    big = DetectorConfig(rule="combined", score_threshold=12.0, cusum_threshold=80.0,
+                         glr_threshold=32.0)
+    np.testing.assert_allclose(at[1], 4.0 * replay(model, *arrays, big).ratio_of("combined"))
