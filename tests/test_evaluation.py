@@ -177,10 +177,10 @@ def test_critical_scales_undo_a_cap_that_moves_with_the_threshold() -> None:
             c = 0.5 * r[-1][1]
             d = next(d for d, v in r if v > c)
             m = (t >= a) & (t <= b)
-            rd = metrics.debounced(u)[m]
+            rd, tw = metrics.debounced(u)[m], t[m] - a
 
-            def crossing(x, rd=rd, m=m, a=a):
-                return (t[m][np.flatnonzero(rd > x)[0]] - a) * 1e3
+            def crossing(x, rd=rd, tw=tw):
+                return tw[np.flatnonzero(rd > x)[0]] * 1e3
 
             lo, hi = scales[scales <= c][-1], scales[scales > c][0]  # the grid around c
             assert crossing(lo) - 1e-6 <= d <= crossing(hi) + 1e-6
