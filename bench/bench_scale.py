@@ -304,10 +304,26 @@ class Collector:
 
 def duplicate_alerts(alerts: list[tuple[float, str, dict, str]]) -> int:
     """Alerts published more than once: same robot, seq, level and edge."""
-    seen: dict[tuple, int] = defaultdict(int)
-    for _, robot, a, _ in alerts:
-        seen[(robot, a["seq"], a["level"], a["edge"])] += 1
-    return sum(n - 1 for n in seen.values() if n > 1)
+    return sum(len(v) - 1 for v in _alerts_by_key(alerts).values() if len(v) > 1)
+
+
+def _alerts_by_key(alerts: list[tuple[float, str, dict, str]]) -> dict[tuple, list]:
+    seen: dict[tuple, list] = defaultdict(list)
+    for received, robot, a, by in alerts:
+        seen[(robot, a["seq"], a["level"], a["edge"])].append((received, a.get("rule"), by))
+    return seen
+
+
+def duplicate_alert_details(alerts: list[tuple[float, str, dict, str]], limit: int = 50
+                            ) -> list[dict]:
+    """The alerts published more than once (up to `limit`): what, by whom, when received."""
+    out = []
+    for (robot, seq, level, edge), copies in _alerts_by_key(alerts).items():
+        if len(copies) > 1:
+            out.append({"robot": robot, "seq": seq, "level": level, "edge": edge,
+                        "copies": [{"received": round(r, 3), "rule": rule, "by": by}
+                                   for r, rule, by in copies]})
+    return sorted(out, key=lambda d: d["copies"][0]["received"])[:limit]
 
 
 def collision_starts_per_push(alerts, robots: list[str], first: int, last: int) -> dict:
@@ -442,6 +458,7 @@ def takeover(endpoint: str, session, kills: int, log, robots: int = 4, cuts: int
     seqs = [x[1] for r in ids for x in coll.index[r]]
     out.update({
         "duplicate_alerts": duplicate_alerts(coll.alerts),
+        "duplicate_alert_details": duplicate_alert_details(coll.alerts),
         "alerts": len(coll.alerts),
         "collision_starts_per_push": collision_starts_per_push(coll.alerts, ids, min(seqs),
                                                                max(seqs)),
