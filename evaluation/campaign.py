@@ -219,13 +219,16 @@ def _delay(rise: list, c: float) -> float | None:
     return None
 
 
-def _pool(results: list[dict], rule: str, robot: str | None = None):
+def _pool(results: list[dict], rule: str, robot: str | None = None,
+          error: float | None = None):
     pos, neg, snr, rises = [], [], [], []
     key = "force" if force_only(rule) else "full"
     for r in results:
         if force_only(rule) and not r["force_task"]:
             continue  # the force-only null space is immune to forces only
         if robot is not None and r["robot"] != robot:
+            continue
+        if error is not None and r["error_percent"] != error:
             continue
         rr = r["rules"][rule]
         pos += rr["pos"]
@@ -258,7 +261,8 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
                            "noise seed; max × 1.25"},
         "rules": RULE_LABELS, "auc": {}, "auc_by_robot": {}, "auc_force_task_runs": {},
         "p_d_at_fa": {}, "delay_ms_at_operating_point": {}, "p_d_vs_snr": {},
-        "as_calibrated": {}, "roc": {}, "run_wall_s": {}}
+        "as_calibrated": {}, "roc": {}, "run_wall_s": {}, "auc_by_error_percent": {}}
+    levels = sorted({r["error_percent"] for r in results})
     walls = np.array([r["wall_s"] for r in results])
     summary["run_wall_s"] = {"median": float(np.median(walls)), "sum": float(walls.sum())}
     force_runs = [r for r in results if r["force_task"]]
@@ -268,6 +272,8 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
         summary["roc"][rule] = {k: cur[k] for k in ("p_fa", "p_d")}
         summary["auc"][rule] = cur["auc"]
         summary["auc_by_robot"][rule] = {rb: auc(*_pool(results, rule, rb)[:2]) for rb in ROBOTS}
+        summary["auc_by_error_percent"][rule] = {
+            str(e): auc(*_pool(results, rule, error=e)[:2]) for e in levels}
         summary["auc_force_task_runs"][rule] = auc(*_pool(force_runs, rule)[:2])
         summary["p_d_at_fa"][rule] = {
             str(fa): float(np.mean(pos > scale_at_fa(neg, fa))) if pos.size else None
@@ -324,4 +330,13 @@ def markdown_summary(summary: dict) -> str:
                  f"{d.get('p50', float('nan')):.0f} / {d.get('p90', float('nan')):.0f}",
                  f"{ac['p_d']:.2f}, {ac['false_alarms_per_s']:.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
+    by_error = summary.get("auc_by_error_percent") or {}
+    levels = list(next(iter(by_error.values()), {}))
+    if levels:
+        lines += ["", "AUC per error level [% of the sensor range] (runs at that level):", "",
+                  "| rule | " + " | ".join(f"{e} %" for e in levels) + " |",
+                  "|---" * (1 + len(levels)) + "|"]
+        for rule in RULES:
+            lines.append(f"| {RULE_LABELS[rule]} | "
+                         + " | ".join(f(by_error[rule][e]) for e in levels) + " |")
     return "\n".join(lines) + "\n"
