@@ -271,10 +271,10 @@ def test_compose_services_run_against_a_router_and_alerts_flow(router, credentia
         def quiet():
             # the paper scenario pushes link 3 itself (50 N, 6-8 s of every 12 s loop): a push
             # of ours while the detector is still active from one of those has no start edge
-            # of its own, so push when neither the sim nor the detector has been busy for 1 s
+            # of its own, so push when neither the sim nor the detector's contact level (the
+            # collision level may stay latched) has been busy for 1 s
             while (s := index.try_recv()) is not None:
-                flags = json.loads(s.payload.to_bytes())["flags"]
-                if flags["contact"] or flags["collision"]:
+                if json.loads(s.payload.to_bytes())["flags"]["contact"]:
                     busy[0] = time.monotonic()
             return time.monotonic() - busy[0] > 1.0
 
