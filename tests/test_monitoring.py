@@ -95,7 +95,10 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
         # stuck: SIGSTOP keeps its token (its links stay open), its index stops
         os.kill(det.proc.pid, signal.SIGSTOP)
         dt, st = _until(lambda: (st := status()).get("monitored") is False and st, 5)
-        assert "no index" in st["monitor_reason"] and st["monitors"], st
+        # its index stops at once; its token goes too once its 1 s Zenoh lease expires (a
+        # loaded machine may not notice the missing index first): either reason is right
+        assert ("no index" in st["monitor_reason"] and st["monitors"]) or (
+            dt >= 0.9 and "monitor token" in st["monitor_reason"]), (dt, st)
         assert dt < _limit_s(), f"{dt:.2f} s to NOT MONITORED (stuck detector)"
         wait_until(lambda: any(e.kind == "monitor_lost" for e in events), 2)
         os.kill(det.proc.pid, signal.SIGCONT)
