@@ -55,6 +55,7 @@ from .metrics import (
     debounced,
     outcome,
     peaks,
+    record_highs,
     roc,
     scale_at_fa,
     windows,
@@ -88,13 +89,7 @@ def _rise(t, rd, a, b) -> list[list[float]]:
     """[[delay_ms, value], ...]: the record highs of the debounced ratio rd in [a, b]: the
     delay at threshold c is the first entry with value > c."""
     m = (t >= a) & (t <= b)
-    tt, vv = t[m], rd[m]
-    out, best = [], -np.inf
-    for x, v in zip(tt, vv, strict=True):
-        if v > best and np.isfinite(v):
-            best = v
-            out.append([round(float(x - a) * 1e3, 3), float(f"{v:.5g}")])
-    return out
+    return record_highs(t[m] - a, rd[m])
 
 
 def _snr(model, rec, coll: dict, a: float, b: float, noise, task_dims) -> float:

@@ -165,6 +165,17 @@ def peaks(t: np.ndarray, ratio: np.ndarray, intervals: list[tuple[float, float]]
     return pos, np.asarray(neg, dtype=float)
 
 
+def record_highs(delays_s, values) -> list[list[float]]:
+    """[[delay [ms], value], ...]: the entries (in the given order) whose finite value beats
+    every earlier one; the delay at threshold scale c is that of the first with value > c."""
+    out, best = [], -np.inf
+    for d, v in zip(delays_s, values, strict=True):
+        if v > best and np.isfinite(v):
+            best = v
+            out.append([round(float(d) * 1e3, 3), float(f"{v:.5g}")])
+    return out
+
+
 def critical_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
                     intervals: list[tuple[float, float]], debounce: int = 2
                     ) -> tuple[np.ndarray, np.ndarray, list[list[list[float]]]]:
@@ -173,9 +184,8 @@ def critical_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
     ratio trace (relative to the unscaled thresholds) of the detector run with every
     threshold × scales[i], scales (G,) ascending. A window's or a segment's value v is the
     largest c_i whose debounced trace exceeds c_i there, as min(its peak, c_{i+1}); below
-    the whole grid, the peak at the smallest scale. rises: per collision window, [[delay
-    [ms], value]] record highs, as `campaign` stores them: the delay at threshold scale c is
-    that of the first entry with value > c."""
+    the whole grid, the peak at the smallest scale. rises: per collision window, the
+    `record_highs` of when the alarm at each scale starts."""
     t = np.asarray(t, dtype=float)
     scales = np.asarray(scales, dtype=float)
     ratios = np.asarray(ratios, dtype=float)
@@ -208,12 +218,8 @@ def critical_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
                 top = (events[-1][0], float(min(pos_g[i, j], upper[i])))
         if top is not None:
             events.append(top)
-        out, best = [], -np.inf
-        for d, v in sorted(events):
-            if v > best:
-                best = v
-                out.append([round(d * 1e3, 3), float(f"{v:.5g}")])
-        rises.append(out)
+        events.sort()
+        rises.append(record_highs([d for d, _ in events], [v for _, v in events]))
     return values(pos_g), values(neg_g), rises
 
 

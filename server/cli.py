@@ -117,8 +117,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except NullguardError as exc:
         print(f"nullguard: error: {exc}", file=sys.stderr)
-        if argv is None:  # a process of its own: no teardown of what the imports loaded
-            from detector.supervision import exit_now  # (it took seconds on a loaded machine)
+        if argv is None:  # a process of its own: skip the interpreter's teardown (for the
+            # dashboard it took 2-10 s on a loaded machine, server/commands.py)
+            from detector.supervision import exit_now
 
             exit_now(2)
         return 2
