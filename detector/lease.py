@@ -75,6 +75,7 @@ class Lease:
         self._origin: tuple[int, float] | None = None  # (seq, stamp): the sample period
         self._period = 1e-3
         self.alive: set[str] = set()
+        self.gone: set[str] = set()  # ids whose token disappeared and has not come back
         self.holder: str | None = None  # elected from `alive` (who should be active)
         self.first: int | None = None  # our range [first, until): None = not active
         self.until: int | None = None
@@ -92,10 +93,13 @@ class Lease:
         """A token of `detector_id` appeared (alive) or disappeared."""
         if alive:
             self.alive.add(detector_id)
+            self.gone.discard(detector_id)
             if detector_id != self.me:
                 self.fresh = False  # the others' tokens reach us: our view is not empty
         else:
             self.alive.discard(detector_id)
+            if detector_id != self.me:
+                self.gone.add(detector_id)
             if detector_id == self.to and self.until is not None \
                     and (self.next is None or self.next < self.until):
                 self.until = self.to = None  # it died before it started: we keep our range
@@ -151,6 +155,11 @@ class Lease:
         return (self.connected and self.first is not None and seq >= self.first
                 and (self.until is None or seq < self.until))
 
+    def after(self, seq: int) -> bool:
+        """`seq` is past the range we handed over (another detector's, while we may still be
+        publishing up to our `until`)."""
+        return self.until is not None and seq >= self.until
+
     def holds(self, seq: int) -> bool:
         """Keep this sample's output until our request is answered (it may be ours)."""
         return self.asking is not None and not self.abandoned and seq >= self.asking
@@ -204,6 +213,10 @@ class Lease:
         """Another detector asks to publish from `seq`. If we have a range and the joiner is
         the lower id, we hand over at `until` (the caller replies once it has published
         `until - 1`); a higher id is told we keep it."""
+        if joiner in self.gone:
+            # its token went after it asked (the request overtook the news), or it restarted
+            # and its new token is not in yet: no handover to it now; a live one asks again
+            return Answer(self.me, self.active)
         self.alive.add(joiner)  # its request proves it is alive (its token may lag)
         self.holder = elect(self.alive)
         if self.asking is not None and joiner < self.me:

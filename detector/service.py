@@ -125,6 +125,9 @@ class RobotStream:
     # outputs held during our handover request: (seq, stamp, index, events, contact,
     # collision), published from the seq the answer gives, dropped before it
     held: deque = field(default_factory=lambda: deque(maxlen=HOLD_CAPACITY))
+    # alerts of the detector we handed over to, for seqs after our range that we have not
+    # reached yet: mirrored once we step down (dropping them lost a latch to carry later)
+    deferred: deque = field(default_factory=lambda: deque(maxlen=HOLD_CAPACITY))
 
 
 #: what a command changed: before, after, why it was refused (None: applied)
@@ -469,6 +472,9 @@ class DetectorService:
                 st.active = False
                 log.info("robot %s: standby from seq %d (%s should be active)", st.robot_id,
                          seq, lease.holder)
+                deferred, st.deferred = list(st.deferred), deque(maxlen=HOLD_CAPACITY)
+                for alert in deferred:
+                    self._mirror(st.robot_id, alert)
             lease.seen(seq, msg.stamp)
         change = st.health.processed(t_recv - msg.stamp, e2e, compute)
         if change is not None:
@@ -564,6 +570,10 @@ class DetectorService:
 
     def _mirror(self, robot_id: str, alert: wire.Alert) -> None:
         """An alert of another detector on a robot of ours: a standby follows the latch."""
+        st = self.streams.get(robot_id)
+        if st is not None and st.active and st.lease is not None and st.lease.after(alert.seq):
+            st.deferred.append(alert)  # we still publish up to our `until`: theirs comes next
+            return
         st = self._standby(robot_id, alert.seq)
         if st is None:
             return

@@ -154,3 +154,53 @@ def test_reordered_joints_reach_the_kernel_in_the_warmed_up_signature() -> None:
         svc.stop()
     finally:
         session.close()
+
+
+def test_an_alert_after_our_handed_over_range_is_mirrored_once_we_step_down() -> None:
+    """A detector that handed a robot over at seq U still publishes up to U - 1; an alert of
+    the new active one for a seq ≥ U that reaches it before its own sample U is kept and
+    mirrored at the step-down (it was dropped, so a later takeover did not carry the latch:
+    the CI failure of test_scale's kill -9 test)."""
+    from detector.lease import Lease
+
+    model = RobotModel.preset("iiwa")
+    tr = Trajectory(model, 400, seed=5)
+    stamp0 = 1.7e9
+    payloads = [tr.state(k, stamp0).to_json() for k in range(400)]
+    session = zenoh.open(explicit_config())
+    try:
+        svc = DetectorService(DetectorSettings.load(prefix="th", info_timeout=0.2,
+                                                    detector_id="b"), session=session)
+        key = "th/robot/arm0/state"
+        svc._on_batch([(key, payloads[0])], time.time())
+        deadline = time.monotonic() + 60
+        while svc.streams["arm0"].detector is None:
+            assert time.monotonic() < deadline, "model not resolved"
+            time.sleep(0.05)
+            svc._drain_control()
+        st = svc.streams["arm0"]
+        st.lease = lease = Lease("arm0", "b")
+        lease.declare()  # alone: b publishes from its next sample
+        for k in range(1, 100):
+            svc._on_batch([(key, payloads[k])], time.time())
+        assert st.active and not st.collision
+        lease.update("a", True)
+        U = lease.on_ask("a", 150).until  # a (the lower id) takes over at 150
+        assert U == 150
+        for k in range(100, 140):
+            svc._on_batch([(key, payloads[k])], time.time())
+        svc._mirror("arm0", wire.Alert(stamp=tr.state(U + 3, stamp0).stamp, seq=U + 3,
+                                       level="collision", edge="start", rule="score",
+                                       peak_score=4.0))
+        assert st.active and not st.told.collision  # still ours up to U - 1: not yet
+        for k in range(140, U):
+            svc._on_batch([(key, payloads[k])], time.time())
+        assert st.active and not st.collision
+        svc._on_batch([(key, payloads[U])], time.time())  # a's range: b steps down
+        assert not st.active and st.told.collision and st.collision
+        assert st.detector is not None and st.detector.step(
+            *(lambda m: (m.stamp, m.position, m.velocity, m.effort))(
+                wire.State.from_json(payloads[U + 1]))).collision  # the latch is followed
+        svc.stop()
+    finally:
+        session.close()

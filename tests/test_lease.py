@@ -134,6 +134,21 @@ def test_an_incumbent_whose_joiner_dies_before_it_starts_keeps_its_range():
     assert b.until is None and b.publishes(31)
 
 
+def test_a_request_read_after_its_senders_token_went_hands_nothing_over():
+    """A dead joiner's request read after its token's deletion (a receiver reads token
+    events first) is not answered with a range: the incumbent keeps publishing; once the
+    same id is back (restarted, token in), its request is handed over as usual."""
+    b = _fed(Lease("arm0", "b", H), 10)
+    b.declare()
+    b.update("a", True)
+    b.update("a", False)
+    answer = b.on_ask("a", 30)
+    assert answer.until is None and b.until is None and b.publishes(40)
+    assert b.alive == {"b"} and b.holder == "b"
+    b.update("a", True)
+    assert b.on_ask("a", 30).until == 30 and not b.publishes(30)
+
+
 def test_a_silent_watcher_is_asked_again():
     a = _fed(Lease("arm0", "a", H), 10)
     a.update("b", True)
@@ -171,7 +186,11 @@ def test_the_margin_follows_the_stream_rate():
 
 class _Bus:
     """Detectors exchanging token events, requests and answers as messages delivered in any
-    order; the stream's samples reach each detector at its own pace."""
+    order, except what Zenoh orders: one detector's token events reach a receiver in the
+    order they happened, and its request never before the token events it sent earlier (one
+    path through the router); a request may still be read after its sender's token is gone
+    (a receiver reads its token events before its requests). The stream's samples reach
+    each detector at its own pace."""
 
     def __init__(self, ids: str):
         self.leases = {d: Lease("arm0", d, H) for d in ids}
@@ -249,7 +268,12 @@ class _Bus:
     def deliver(self, k: int) -> None:
         if not self.msgs:
             return
-        msg = self.msgs.pop(k % len(self.msgs))
+        k %= len(self.msgs)
+        kind, to, about = self.msgs[k][:3]
+        if kind in ("token", "ask"):  # not before the sender's earlier token events
+            k = next((i for i, m in enumerate(self.msgs[:k])
+                      if m[:3] == ("token", to, about)), k)
+        msg = self.msgs.pop(k)
         kind, to = msg[0], msg[1]
         if to not in self.up:
             return
