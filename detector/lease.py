@@ -21,6 +21,10 @@ handed from one detector to the next on the sample sequence, never on the wall c
 - takeover (the active one's token disappears: killed, stopped, or its link cut and its
   Zenoh lease expired at the router): the lowest remaining id publishes from its next seq at
   once if it is alone; with others alive it asks them first (one of them may be active).
+- two at once: detectors that declare their tokens at the same moment may each go active
+  alone before the other's token reaches them. An active detector that sees another token
+  appear asks once like a newcomer if it is the lowest id (`recheck`): an active higher id
+  hands over at the `until` it answers, so both publish only until then.
 - lost session (`fence`): a detector whose transport to the router closes stops publishing
   at once and, once reconnected, asks like a newcomer: it never resumes on its own, so a
   detector cut off while active does not publish next to the one that took over.
@@ -87,15 +91,22 @@ class Lease:
         self.fresh = False  # reconnected, no answer or other token since: always ask
         self._retry: int | None = None  # T of a request left unanswered by someone alive
         self.last_heard: int | None = None  # the highest seq another detector published
+        # a token appeared while we were active or asking: its detector may have gone
+        # active alone (started at the same moment); `recheck` makes us, if the lowest id,
+        # ask the others (again), as a newcomer would
+        self.recheck = False
 
     # token and session events ------------------------------------------------------------
     def update(self, detector_id: str, alive: bool) -> None:
         """A token of `detector_id` appeared (alive) or disappeared."""
         if alive:
-            self.alive.add(detector_id)
             self.gone.discard(detector_id)
             if detector_id != self.me:
                 self.fresh = False  # the others' tokens reach us: our view is not empty
+                if detector_id not in self.alive and (self.asking is not None or (
+                        self.first is not None and self.until is None)):
+                    self.recheck = True  # it may have gone active alone; not asked yet
+            self.alive.add(detector_id)
         else:
             self.alive.discard(detector_id)
             if detector_id != self.me:
@@ -116,6 +127,7 @@ class Lease:
 
     def withdraw(self) -> None:
         self.first = self.until = self.to = self.asking = self._retry = None
+        self.recheck = False
         self.update(self.me, False)
 
     def fence(self) -> None:
@@ -124,7 +136,7 @@ class Lease:
         self.connected = False
         self.first = self.until = self.to = self.asking = None
         self.next = self._retry = None  # where the stream is: known from the next sample
-        self.abandoned = False
+        self.abandoned = self.recheck = False
         self.alive &= {self.me}
         self.holder = elect(self.alive)
 
@@ -178,7 +190,8 @@ class Lease:
                 or self.me not in self.alive or self.holder != self.me):
             return False
         if self.first is not None and self.until is None:
-            return False  # ours already
+            # ours already; another token came since: is it active too?
+            return self.recheck and self.alive != {self.me}
         if self.alive == {self.me} and not self.fresh:
             self.first, self.until, self.to = self._resume(), None, None
             return False
@@ -205,6 +218,7 @@ class Lease:
         """Start a request; returns T, the seq from which we ask to publish (the same T
         again after a request that someone alive left unanswered: we still hold from it)."""
         retry, self._retry = self._retry, None
+        self.recheck = False  # this request goes to every token known now
         self.asking = retry if retry is not None else (self.next or 0) + self.margin
         self.abandoned = False
         return self.asking
@@ -251,8 +265,9 @@ class Lease:
         if any(a.active and a.until is None for a in answers):
             return None  # a lower id keeps it (we learn its token soon)
         handed = [a for a in answers if a.until is not None]
-        if not handed:  # nobody active: from our next seq
-            self.first, self.until, self.to = self._resume(), None, None
+        if not handed:  # nobody active: from our next seq (or on, if ours already)
+            if self.first is None or self.until is not None:
+                self.first, self.until, self.to = self._resume(), None, None
             return None
         best = max(handed, key=lambda a: a.until or 0)
         if best.to is not None and best.to < self.me:

@@ -79,6 +79,43 @@ def test_with_others_alive_a_takeover_asks_first():
     assert b.wants()
 
 
+def test_two_detectors_that_went_active_at_once_settle_on_the_lowest_id():
+    """Both declared before the other's token reached them: both publish; once the tokens
+    are in, the lower id asks, the higher id hands over, and each seq has one publisher."""
+    a, b = _fed(Lease("arm0", "a", H), 50), _fed(Lease("arm0", "b", H), 50)
+    a.declare()
+    b.declare()
+    assert a.publishes(50) and b.publishes(50)  # the race: two publishers for now
+    b.update("a", True)
+    a.update("b", True)
+    assert not b.wants()  # the higher id waits to be asked
+    assert a.wants()
+    T = a.ask()
+    assert a.publishes(50)  # still publishing while it asks (nothing held, no gap)
+    answer = b.on_ask("a", T)
+    assert (answer.until, answer.to) == (T, "a")
+    assert a.answered([answer], set()) is not None
+    assert not a.wants()  # asked once
+    for seq in range(50, 120):
+        assert a.publishes(seq) + b.publishes(seq) == 1, seq
+    assert [s for s in range(50, 120) if b.publishes(s)] == list(range(50, T))
+
+
+def test_a_detector_active_alone_keeps_publishing_when_a_standby_appears():
+    a = _fed(Lease("arm0", "a", H), 50)
+    a.declare()
+    a.update("b", True)  # b joins later, as a standby
+    assert a.wants()
+    a.ask()
+    assert a.answered([Answer("b", False)], set()) is None
+    assert a.first == -1 and all(a.publishes(s) for s in range(50, 80)) and not a.wants()
+    b = _fed(Lease("arm0", "c", H), 50)  # a higher id alone again after a kill: no request
+    b.declare()
+    b.update("d", True)
+    b.update("d", False)
+    assert not b.wants() and b.publishes(50)
+
+
 def test_planned_handover_one_publisher_per_seq():
     """b is active; a (lower id) joins, asks from T; b hands over at T, a starts at T."""
     b = _fed(Lease("arm0", "b", H), 50)
@@ -209,7 +246,9 @@ class _Bus:
     def alive(self) -> set[str]:
         return {self.name(d) for d in self.up}
 
-    def start(self, d: str) -> None:
+    def start(self, d: str, blind: bool = False) -> None:
+        """`blind`: the others' tokens reach it only later, as messages (started at the same
+        moment as they were)."""
         if d in self.up:
             return
         self.up.add(d)
@@ -217,7 +256,10 @@ class _Bus:
         self.leases[d] = lease = Lease("arm0", d, H)
         self.pos[d] = max(self.pos.values())
         for e in self.up - {d}:
-            lease.update(e, True)
+            if blind:
+                self.msgs.append(("token", d, e, True))
+            else:
+                lease.update(e, True)
             self.msgs.append(("token", e, d, True))
         lease.declare()
         self.held[d], self.due[d] = [], []
@@ -292,7 +334,7 @@ class _Bus:
 
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from(["tick", "tick", "tick", "deliver", "deliver",
-                                           "start", "kill"]),
+                                           "start", "start_blind", "kill"]),
                           st.sampled_from("abc"), st.integers(0, 50)),
                 min_size=1, max_size=120))
 def test_no_seq_is_published_twice_and_someone_publishes_once_the_messages_are_in(steps):
@@ -301,29 +343,36 @@ def test_no_seq_is_published_twice_and_someone_publishes_once_the_messages_are_i
     alive (a killed one's last samples may be published again by the one that takes over,
     from its own next sample: it cannot know how far the dead one got), none at all without
     kills; once every message is delivered the lowest alive detector publishes what comes
-    next."""
+    next. Detectors started blind (the others' tokens reach them later: two started at the
+    same moment) may both publish until the tokens are in; after that, one again."""
     bus = _Bus("abc")
     bus.start("b")
-    killed = False
+    killed = raced = False
     for action, d, k in steps:
         if action == "tick":
             bus.tick(d)
         elif action == "deliver":
             bus.deliver(k)
-        elif action == "start":
-            bus.start(d)
+        elif action in ("start", "start_blind"):
+            raced |= action == "start_blind" and d not in bus.up and bool(bus.up)
+            bus.start(d, blind=action == "start_blind")
         else:
             killed |= d in bus.up
             bus.kill(d)
         by_alive = [s for s, who in bus.published if who in bus.alive()]
-        assert len(by_alive) == len(set(by_alive)), sorted(bus.published)
-    for _ in range(50):  # let the protocol settle
-        while bus.msgs:
-            bus.deliver(0)
-        for d in sorted(bus.up):
-            bus.tick(d)
-    seqs = [s for s, who in bus.published if who in bus.alive() or not killed]
-    assert len(seqs) == len(set(seqs))
+        assert raced or len(by_alive) == len(set(by_alive)), sorted(bus.published)
+    for rounds in (50, 30):  # let the protocol settle; then one publisher per seq
+        settled = len(bus.published)
+        for _ in range(rounds):
+            while bus.msgs:
+                bus.deliver(0)
+            for d in sorted(bus.up):
+                bus.tick(d)
+    after = [s for s, _ in bus.published[settled:]]
+    assert len(after) == len(set(after)), bus.published[settled:]
+    if not raced:
+        seqs = [s for s, who in bus.published if who in bus.alive() or not killed]
+        assert len(seqs) == len(set(seqs))
     if bus.up:
         head = min(bus.pos[d] for d in bus.up)
         for d in sorted(bus.up):
