@@ -15,3 +15,13 @@ def test_readme_python_blocks_run(capsys) -> None:
         exec(compile(code, str(README), "exec"), {"__name__": "readme"})
     out = capsys.readouterr().out
     assert "collision start" in out and "contact   start" in out
+
+
+def test_results_page_is_the_readmes_results_section() -> None:
+    import subprocess
+    import sys
+
+    script = README.parent / "scripts" / "results_page.py"
+    done = subprocess.run([sys.executable, str(script), "--check"], capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr
