@@ -473,6 +473,7 @@ def _takeovers(events: list[dict], coll: Collector, tokens: list, ids: list[str]
     token deletion reached this process (router side | b's reaction, publication and
     delivery); samples without index; whether a latched collision stayed latched."""
     takeover_s, router_s, react_s, missing, latched, carried = [], [], [], [], 0, 0
+    early = from_onset = 0
     for ev in events:
         for r in ids:
             rows = coll.index[r]
@@ -490,13 +491,28 @@ def _takeovers(events: list[dict], coll: Collector, tokens: list, ids: list[str]
             if before and before[-1][4]:  # while a collision was latched
                 latched += 1
                 carried += after_b[4]
+                # b takes over at its own next sample, which may precede the collision's
+                # onset when it lags: then its first index rightly has no collision; what
+                # must hold is the latch from the onset's seq on
+                onset = max((a["seq"] for t, robot, a, _ in coll.alerts
+                             if robot == r and t <= ev["t"] and a["level"] == "collision"
+                             and a["edge"] == "start"), default=None)
+                if onset is not None and after_b[1] < onset:
+                    early += 1
+                    at_onset = next((x for x in rows if x[0] > ev["t"] and x[3] == "b"
+                                     and x[1] >= onset), after_b)
+                    from_onset += at_onset[4]
+                else:
+                    from_onset += after_b[4]
     return {"events": len(events), "takeovers": len(takeover_s),
             "takeover_ms": percentiles(takeover_s, scale=1e3),
             "token_gone_at_router_ms": percentiles(router_s, scale=1e3) if router_s else None,
             "b_reaction_after_token_ms": percentiles(react_s, scale=1e3) if react_s else None,
             "samples_without_index_per_takeover": percentiles(missing, scale=1.0),
             "during_a_latched_collision": latched,
-            "latch_held_in_first_index_after_takeover": carried}
+            "latch_held_in_first_index_after_takeover": carried,
+            "of_which_b_started_before_the_onset": early,
+            "latch_held_from_the_onset_seq": from_onset}
 
 
 def _handovers(coll: Collector, ids: list[str], events: list[dict]) -> dict:
