@@ -206,6 +206,8 @@ def _every_joint(page) -> None:
 
 
 def _history_and_drill_down(page, seeded: list[float]) -> None:
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     # the overview strip holds the history; drag on it over the seeded collisions (~70 s ago)
     page.wait_for_function("ngCharts.overview.data[0].length > 50", timeout=60_000)
     page.evaluate("refreshOverview = () => {}")  # hold the strip's scale still while dragging
@@ -216,11 +218,19 @@ def _history_and_drill_down(page, seeded: list[float]) -> None:
     assert 0 < xa < xb < box["width"], (xa, xb, box)
     fetched = page.evaluate("window.ngStats.viewFetches")
     y = box["y"] + box["height"] / 2
-    page.mouse.move(box["x"] + xa, y)
-    page.mouse.down()
-    page.mouse.move(box["x"] + xb, y, steps=3)
-    page.mouse.up()
-    page.wait_for_function(f"window.ngStats.viewFetches > {fetched}", timeout=60_000)
+    for attempt in range(2):  # a starved browser once lost the gesture (CI): drag once more
+        page.mouse.move(box["x"] + xa, y)
+        page.mouse.down()
+        page.mouse.move(box["x"] + xb, y, steps=3)
+        page.mouse.up()
+        try:
+            page.wait_for_function(f"window.ngStats.viewFetches > {fetched}",
+                                   timeout=40_000 if attempt == 0 else 60_000)
+            break
+        except PlaywrightTimeout:
+            if attempt == 1:
+                raise
+            print("e2e: the drag on the history strip gave no fetch in 40 s; dragging again")
     assert page.evaluate("window.ngStats.paused") is True
     lo, hi = page.evaluate("[ngCharts.score.scales.x.min, ngCharts.score.scales.x.max]")
     assert lo <= seeded[0] <= hi and time.time() - lo > 60  # over a minute back
