@@ -86,6 +86,17 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
     assert any(alerts[r] for r in ("a", "b"))  # the collisions were seen
 
 
+def _first_sample_resolved(svc: DetectorService, key: str, payload: bytes,
+                           robot_id: str) -> None:
+    """Feed one robot's first sample and drain control until its model is installed."""
+    svc._on_batch([(key, payload)], time.time())
+    deadline = time.monotonic() + 60
+    while svc.streams[robot_id].detector is None:
+        assert time.monotonic() < deadline, "model not resolved"
+        time.sleep(0.05)
+        svc._drain_control()
+
+
 def test_a_restart_in_the_same_batch_ends_what_the_sample_before_started() -> None:
     model = RobotModel.preset("iiwa")
     tr = Trajectory(model, 600, seed=4, collisions=[(0.2, 0.5, "lbr_iiwa_link_4", (0, 80, 0))])
@@ -102,12 +113,7 @@ def test_a_restart_in_the_same_batch_ends_what_the_sample_before_started() -> No
         active = {"contact": det._contact, "collision": det._collision}
         sub = session.declare_subscriber("tr/robot/*/alert", zenoh.handlers.FifoChannel(1000))
         key = "tr/robot/a/state"
-        svc._on_batch([(key, payloads[0])], time.time())
-        deadline = time.monotonic() + 60
-        while svc.streams["a"].detector is None:
-            assert time.monotonic() < deadline, "model not resolved"
-            time.sleep(0.05)
-            svc._drain_control()
+        _first_sample_resolved(svc, key, payloads[0], "a")
         for k in range(1, onset):
             svc._on_batch([(key, payloads[k])], time.time())
         restart = tr.state(0, stamp0 + 10.0)  # seq 0 again, later: the robot restarted
@@ -172,12 +178,7 @@ def test_an_alert_after_our_handed_over_range_is_mirrored_once_we_step_down() ->
         svc = DetectorService(DetectorSettings.load(prefix="th", info_timeout=0.2,
                                                     detector_id="b"), session=session)
         key = "th/robot/arm0/state"
-        svc._on_batch([(key, payloads[0])], time.time())
-        deadline = time.monotonic() + 60
-        while svc.streams["arm0"].detector is None:
-            assert time.monotonic() < deadline, "model not resolved"
-            time.sleep(0.05)
-            svc._drain_control()
+        _first_sample_resolved(svc, key, payloads[0], "arm0")
         st = svc.streams["arm0"]
         st.lease = lease = Lease("arm0", "b")
         lease.declare()  # alone: b publishes from its next sample
