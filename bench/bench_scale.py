@@ -22,9 +22,11 @@ Run: python -m bench.bench_scale [--quick] [--out bench/results/scale.json]
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import itertools
 import json
+import math
 import os
 import random
 import re
@@ -37,10 +39,12 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from bench.bench_pipeline import _start, _stop
 from bench.common import cpu_seconds, machine, percentiles, save
+from detector.summary import BUCKET_S
 from server.testing import free_port
 
 PREFIX = "scale"
@@ -105,9 +109,37 @@ def _index_template() -> str:
     return text.replace('"stamp":0.0', '"stamp":%.6f', 1).replace('"seq":0', '"seq":%d', 1)
 
 
+class _Summaries:
+    """The `summary` a detector publishes per bucket of the template's index samples (all
+    alike but their stamp and seq: min = max = the template's values), made by
+    `detector.summary.Summarizer` once and re-stamped per bucket."""
+
+    def __init__(self) -> None:
+        from detector import wire
+        from detector.summary import BUCKET_S, Summarizer
+        from server.testing import index_message
+
+        self.wire, self.bucket_s = wire, BUCKET_S
+        self.index = wire.convert(index_message(0, 0.0), wire.Index)
+        summarizer = Summarizer()
+        summarizer.add(self.index)
+        self.template = summarizer.flush()
+
+    def bucket(self, stamp: float) -> int:
+        return math.floor(stamp / self.bucket_s)
+
+    def payload(self, first: tuple[float, int], last: tuple[float, int]) -> bytes:
+        rep = msgspec.structs.replace
+        return self.wire.encode(rep(self.template, stamp=last[0], seq=last[1],
+                                    first_stamp=first[0], first_seq=first[1],
+                                    count=last[1] - first[1] + 1,
+                                    last=rep(self.index, stamp=last[0], seq=last[1])))
+
+
 def generate_main(connect: str, robots: list[str], seconds: float, with_index: bool) -> None:
-    """Publish every robot's state at 1 kHz for `seconds` (and a synthetic index, with a
-    monitor token per robot, for the fleet benchmark); prints what it published (JSON)."""
+    """Publish every robot's state at 1 kHz for `seconds` (and, for the fleet benchmark, a
+    synthetic index with its 40 Hz summaries and a monitor token per robot, as an active
+    detector would); prints what it published (JSON)."""
     import zenoh
 
     from detector.transport import Keys, explicit_config
@@ -115,10 +147,13 @@ def generate_main(connect: str, robots: list[str], seconds: float, with_index: b
     keys = Keys(PREFIX)
     tel = Telemetry()
     index = _index_template() if with_index else None
+    summaries = _Summaries() if with_index else None
     session = zenoh.open(explicit_config(connect=[connect], mode="client"))
     qos = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": False}
     pubs = [session.declare_publisher(keys.state(r), **qos) for r in robots]
     ipubs = [session.declare_publisher(keys.index(r), **qos) for r in robots] if index else []
+    spubs = [session.declare_publisher(keys.robot(r, "summary"), **qos)
+             for r in robots] if index else []
     tokens = [session.liveliness().declare_token(keys.monitor(r, "synthetic"))
               for r in robots] if index else []
     n = int(seconds * 1000)
@@ -137,13 +172,22 @@ def generate_main(connect: str, robots: list[str], seconds: float, with_index: b
             # the schedule's stamp, not the (jittery) time of publishing: the robot's clock
             # ticks evenly; a generator that falls behind shows up as latency
             stamp = stamp0 + k * 1e-3
+            summary = None
+            if summaries is not None:
+                if k and summaries.bucket(stamp) != summaries.bucket(prev):
+                    summary = summaries.payload(first, (prev, k - 1))  # alike for all robots
+                if not k or summary is not None:
+                    first = (stamp, k)
+                prev = stamp
             for i, pub in enumerate(pubs):
                 pub.put(tel.state(stamp, k))
                 if index is not None:
                     ipubs[i].put((index % (stamp, k)).encode())
+                if summary is not None:
+                    spubs[i].put(summary)
         wall = clock() - t0
     finally:
-        for ent in (*pubs, *ipubs, *tokens):
+        for ent in (*pubs, *ipubs, *spubs, *tokens):
             ent.undeclare()
         session.close()
     print(json.dumps({"samples": n, "rate_hz": (n - 1) / wall if wall > 0 else 0.0,
@@ -626,7 +670,7 @@ def fleet(endpoint: str, robots: int, viewers: int, seconds: float, log) -> dict
     server = _start(["-m", "server.cli", "serve", "--zenoh-mode", "client", "--zenoh-connect",
                      endpoint, "--prefix", PREFIX, "--port", str(port), "--no-3d"], log)
     ids = [f"f{i}" for i in range(robots)]
-    gen = _generator(endpoint, ids, 4 + 2 * seconds + 5, log, with_index=True)
+    gen = _generator(endpoint, ids, 4 + 3 * seconds + 10, log, with_index=True)
     base = f"http://127.0.0.1:{port}"
     try:
         def seen() -> bool:
@@ -638,55 +682,90 @@ def fleet(endpoint: str, robots: int, viewers: int, seconds: float, log) -> dict
                        for r in body["robots"]) == robots
         _wait(seen, 180, "every robot in the fleet view")
         time.sleep(1.0)
-        res: dict[str, Any] = {"robots": robots, "viewers": viewers, "seconds": seconds}
+        res: dict[str, Any] = {"robots": robots, "viewers": viewers, "seconds": seconds,
+                               "load_average_before": os.getloadavg()}
 
-        def received() -> int:  # index samples the dashboard has taken in, all robots
-            return sum(r["received"].get("index", 0)
-                       for r in httpx.get(f"{base}/api/robots", timeout=5).json())
+        def received() -> tuple[int, int]:  # (index samples, summaries) taken in, all robots
+            rows = httpx.get(f"{base}/api/robots", timeout=5).json()
+            return (sum(r["received"].get("index", 0) for r in rows),
+                    sum(r["received"].get("summary", 0) for r in rows))
 
-        n0, c0, w0 = received(), cpu_seconds(server.pid), time.perf_counter()
-        time.sleep(seconds)
-        wall = time.perf_counter() - w0
-        res["server_cpu_percent_no_viewer"] = round(
-            100 * (cpu_seconds(server.pid) - c0) / wall, 1)
-        res["index_received_per_s_no_viewer"] = round((received() - n0) / wall)
-        stop = time.monotonic() + seconds
-        polls: list[float] = []
-        sizes: list[int] = []
+        def phase(name: str, fleet_viewers: int, stream: str | None) -> None:
+            """`fleet_viewers` polling /api/fleet twice a second and, with `stream`, one
+            robot page's live stream of that robot (its WebSocket, frames acknowledged)."""
+            stop = time.monotonic() + seconds
+            polls: list[float] = []
+            sizes: list[int] = []
+            frames: list[int] = [0]
 
-        def viewer() -> None:
-            with httpx.Client(base_url=base, timeout=5) as client:
-                while time.monotonic() < stop:
-                    t0 = time.perf_counter()
-                    r = client.get("/api/fleet")
-                    polls.append(time.perf_counter() - t0)
-                    sizes.append(len(r.content))
-                    time.sleep(max(0.0, 0.5 - (time.perf_counter() - t0)))
+            def viewer() -> None:
+                with httpx.Client(base_url=base, timeout=5) as client:
+                    while time.monotonic() < stop:
+                        t0 = time.perf_counter()
+                        r = client.get("/api/fleet")
+                        polls.append(time.perf_counter() - t0)
+                        sizes.append(len(r.content))
+                        time.sleep(max(0.0, 0.5 - (time.perf_counter() - t0)))
 
-        threads = [threading.Thread(target=viewer, daemon=True) for _ in range(viewers)]
-        n0, c0, w0 = received(), cpu_seconds(server.pid), time.perf_counter()
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(seconds + 10)
-        wall = time.perf_counter() - w0
-        res["server_cpu_percent_with_viewers"] = round(
-            100 * (cpu_seconds(server.pid) - c0) / wall, 1)
-        res["index_received_per_s_with_viewers"] = round((received() - n0) / wall)
-        # the CPU per robot-sample (its index and its state), and what it makes at the
-        # nominal rate: the generator may fall short of robots × 1 kHz on a busy machine
-        per = (cpu_seconds(server.pid) - c0) / max(received() - n0, 1)
-        res["server_cpu_us_per_index_and_state"] = round(1e6 * per, 1)
-        res["server_cpu_percent_at_nominal_rate"] = round(100 * per * robots * 1000, 1)
+            def page() -> None:
+                asyncio.run(_watch_stream(base, stream, stop, frames))
+
+            threads = [threading.Thread(target=viewer, daemon=True)
+                       for _ in range(fleet_viewers)]
+            if stream is not None:
+                threads.append(threading.Thread(target=page, daemon=True))
+                time.sleep(0.5)  # the hub subscribes to the viewed robot within SYNC_S
+            (i0, s0), c0, w0 = received(), cpu_seconds(server.pid), time.perf_counter()
+            for t in threads:
+                t.start()
+            if threads:
+                for t in threads:
+                    t.join(seconds + 10)
+            else:
+                time.sleep(seconds)
+            wall = time.perf_counter() - w0
+            cpu = cpu_seconds(server.pid) - c0
+            (i1, s1) = received()
+            out = {"server_cpu_percent": round(100 * cpu / wall, 1),
+                   "index_received_per_s": round((i1 - i0) / wall),
+                   "summaries_received_per_s": round((s1 - s0) / wall),
+                   # what the generator achieved: robots × 40 summaries/s at the nominal rate
+                   "rate_fraction": round((s1 - s0) / wall / (robots / BUCKET_S), 3)}
+            if polls:
+                out.update(poll_ms=percentiles(polls, scale=1e3),
+                           response_bytes=int(np.mean(sizes)),
+                           polls_per_s=round(len(polls) / seconds, 2))
+            if stream is not None:
+                out["stream_frames_per_s"] = round(frames[0] / seconds, 1)
+            res[name] = out
+
+        phase("no_viewer", 0, None)
+        phase("fleet_viewers", viewers, None)
+        phase("fleet_viewers_and_one_robot_page", viewers, ids[0])
         res["load_average"] = os.getloadavg()
-        res["poll_ms"] = percentiles(polls, scale=1e3)
-        res["response_bytes"] = int(np.mean(sizes)) if sizes else None
-        res["polls_per_s"] = round(len(polls) / seconds, 2)
     finally:
         gen.kill()
         gen.wait(5)
         _stop(server)
     return res
+
+
+async def _watch_stream(base: str, robot: str, stop: float, frames: list[int]) -> None:
+    """The robot page's WebSocket for `robot` until `stop` (monotonic), acknowledging each
+    frame as the page does; counts frames into frames[0]."""
+    import websockets
+
+    async with websockets.connect(base.replace("http", "ws") + f"/ws?robot={robot}",
+                                  max_size=None) as ws:
+        while time.monotonic() < stop:
+            try:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=1.0))
+            except TimeoutError:
+                continue
+            if msg.get("type") == "batch":
+                if msg.get("frame") is not None:
+                    frames[0] += 1
+                await ws.send(json.dumps({"type": "ack", "n": msg["n"]}))
 
 
 PARTS = ("takeover", "capacity", "fleet")

@@ -115,7 +115,7 @@ def access_control(policy: Policy, prefix: str) -> dict[str, Any]:
               rule(f"command by {name}", ("put",), [command_key(prefix, by=name)]))
     grant("detectors", policy.detectors,
           rule("detector puts", ("put",), [f"{p}/*/{t}" for t in
-                                           ("index", "alert", "status", "audit")]),
+                                           ("index", "summary", "alert", "status", "audit")]),
           rule("detector serves", ("declare_queryable", "reply"),
                [f"{p}/*/info/detector", f"{p}/*/lease/*"]),
           rule("detector tokens", ("liveliness_token",),

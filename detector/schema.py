@@ -62,6 +62,7 @@ _EXAMPLES: dict[type[w.Message], Callable[[], w.Message]] = {
         score=0.7, threshold=w.Threshold(score=5.0, rows=[0.15] * 3),
         flags=w.Flags(contact=False, collision=False, cond=12.0, null_dim=1),
         latency=w.Latency(8e-5, 4e-4)),
+    w.Summary: lambda: _summary(),
     w.Alert: lambda: w.Alert(stamp=1765650006.012, seq=6012, level="collision", edge="start",
                              rule="score", peak_score=9.3, link=_LINK),
     w.Status: lambda: w.Status(
@@ -89,6 +90,21 @@ _EXAMPLES: dict[type[w.Message], Callable[[], w.Message]] = {
     w.Thresholds: lambda: w.Thresholds(score=6.0),
     w.Clear: w.Clear,
 }
+
+
+def _summary() -> w.Summary:
+    """Two index samples of one bucket."""
+    from .summary import Summarizer
+
+    first = example(w.Index)
+    second = msgspec.structs.replace(first, stamp=first.stamp + 0.001, seq=first.seq + 1,
+                                     score=1.4, N=[0.0, 0.2, -0.1])
+    summarizer = Summarizer()
+    summarizer.add(first)
+    summarizer.add(second)
+    out = summarizer.flush()
+    assert out is not None
+    return out
 
 
 def example(cls: type[w.Message]) -> w.Message:

@@ -6,7 +6,11 @@ A thin adapter: it moves bytes and calls the pure pieces, which are testable wit
 (which model for a new robot) and `decision.Detector` (the numerics). Data flow:
 
     <prefix>/robot/<robots>/state ──RingChannel──▶ worker thread ──▶ Detector.step ──▶ index, alert
+                                                                            └──▶ summary (40 Hz)
     cmd/detector/*, info/detector ──channels──▶ control thread (transport.Poller) ──▶ status (1 Hz)
+
+`summary` (detector.summary) folds the published index samples into buckets of BUCKET_S: what
+a fleet view or a long history takes instead of every robot's 1 kHz index.
 
 The worker takes every sample waiting at each wake-up (up to BATCH_MAX) and handles them
 stage by stage: decode all, step all, publish all. With many robots that keeps each stage's
@@ -62,6 +66,7 @@ from .model import RobotModel
 from .monitor import Monitors
 from .resolve import resolve_model
 from .sequence import StreamGuard, Verdict
+from .summary import BUCKET_S, Summarizer
 from .settings import DetectorSettings
 from .transport import Command, Keys, Poller, audit_line, command_of, open_session, undeclare
 
@@ -71,6 +76,7 @@ RING_CAPACITY = 20000  # samples buffered between Zenoh and the worker (2 s of 1
 PENDING_CAPACITY = 5000  # samples kept per robot while its model is being resolved
 HOLD_CAPACITY = 5000  # outputs kept per robot while a handover request is answered
 RETRY_INFO_S = 5.0
+SUMMARY_IDLE_S = 4 * BUCKET_S  # a bucket no sample reached for this long is published
 BATCH_MAX = 256  # samples taken from the ring per worker wake-up
 SWITCH_INTERVAL_S = 5e-4  # GIL switch interval of the `nullguard detect` process
 #: a worker that spends this long on one batch is stuck [s] (more than any compile or load of
@@ -117,6 +123,12 @@ class RobotStream:
     perms: dict[tuple[str, ...], np.ndarray | bool | None] = field(default_factory=dict)
     threshold: wire.Threshold | None = None  # None: rebuilt from the detector's config
     index_pub: Any = None
+    summary_pub: Any = None
+    # the published index samples in buckets (detector.summary): the worker adds, the
+    # control thread flushes a bucket the stream left open
+    summarizer: Summarizer = field(default_factory=Summarizer)
+    summary_lock: threading.Lock = field(default_factory=threading.Lock)
+    summary_at: float = 0.0  # time.monotonic() of the last sample added
     ignored: frozenset[str] = frozenset()  # locked joints that samples may carry
     # lease (detector.lease): only the active detector of a robot publishes for it
     lease: Lease | None = None
@@ -470,6 +482,7 @@ class DetectorService:
                                 events, res.contact, res.collision))
             elif st.active:
                 st.active = False
+                self._flush_summary(st)
                 log.info("robot %s: standby from seq %d (%s should be active)", st.robot_id,
                          seq, lease.holder)
                 deferred, st.deferred = list(st.deferred), deque(maxlen=HOLD_CAPACITY)
@@ -511,6 +524,11 @@ class DetectorService:
                 index, flags=msgspec.structs.replace(index.flags, collision=True))
         if index is not None:
             st.index_pub.put(wire.encode(index), attachment=self._attachment)
+            with st.summary_lock:
+                summary = st.summarizer.add(index)
+                st.summary_at = time.monotonic()
+            if summary is not None:
+                st.summary_pub.put(wire.encode(summary), attachment=self._attachment)
         for ev in events:  # alerts go out even if the index sample could not
             self._alert(st, seq, ev, ev.rule)
         return carried
@@ -656,6 +674,7 @@ class DetectorService:
             return
         st.model, st.source, st.ignored = model, result.source, frozenset(result.locked_joints)
         st.index_pub = self._pub(robot_id, "index")
+        st.summary_pub = self._pub(robot_id, "summary")
         log.info("robot %s: detector ready (%s from %s, %d joints, ee %s); %d buffered samples",
                  robot_id, model.name, result.source, model.n, model.ee_frame, len(pending))
         self.on_robot_ready(robot_id)
@@ -751,11 +770,22 @@ class DetectorService:
     def status_of(self, st: RobotStream) -> wire.Status:
         return st.health.status(time.time(), ready=st.detector is not None)
 
+    def _flush_summary(self, st: RobotStream, idle_s: float = 0.0) -> None:
+        """Publish the open bucket of `st`'s summaries if no sample went into it for
+        `idle_s` (the stream stopped, or we stepped down)."""
+        with st.summary_lock:
+            if time.monotonic() - st.summary_at < idle_s:
+                return
+            summary = st.summarizer.flush()
+        if summary is not None:
+            st.summary_pub.put(wire.encode(summary), attachment=self._attachment)
+
     def publish_status(self) -> None:
         with self._lock:
             streams = list(self.streams.values())
         for st in streams:
             time.sleep(0)  # let the worker have the GIL between robots
+            self._flush_summary(st, idle_s=SUMMARY_IDLE_S)
             status = self.status_of(st)
             lease = self.monitors.leases.get(st.robot_id)
             if not st.active and lease is not None and lease.holder is not None:

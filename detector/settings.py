@@ -271,6 +271,10 @@ class DetectorSettings(ModelSettings, DetectorConfigSettings):
         return v
 
 
+#: the dashboard takes every robot at full rate while it knows at most this many (server/hub.py)
+FULL_RATE_ROBOTS = 4
+
+
 class DashboardSettings(Settings):
     """`nullguard serve`."""
 
@@ -280,6 +284,9 @@ class DashboardSettings(Settings):
     viser_port: int = Field(8081, ge=1, le=65535, description="port of the 3D view (Viser)")
     token: str | None = Field(None, description="token the control endpoints require (no "
                               "default; needed when --host is not loopback)")
+    full_rate_robots: int = Field(FULL_RATE_ROBOTS, ge=0, description="take every robot's 1 kHz state and "
+                                  "index while at most this many robots are known; beyond it "
+                                  "only those somebody views, the others by their summaries")
 
 
 #: the demo loops its scenario for a person watching: a collision alert releases itself 1 s

@@ -299,6 +299,12 @@ class Poller:
         self._sources.append((handler, fn, batch))
         return self
 
+    def off(self, handler: Any) -> Poller:
+        """Stop draining `handler` (before undeclaring it); from the poller's own thread (a
+        job or a handler) or while it is not running."""
+        self._sources = [s for s in self._sources if s[0] is not handler]
+        return self
+
     def every(self, period_s: float, fn: Callable[[], None]) -> Poller:
         self._jobs.append([period_s, time.monotonic() + period_s, fn])
         return self

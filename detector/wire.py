@@ -147,6 +147,37 @@ class Index(Sample, frozen=True, kw_only=True):
     SAME_LENGTH = ("tau_ext", "N")
 
 
+class Envelope(Part, frozen=True, kw_only=True):
+    """The min or the max of each index field over a summary's bucket (flags as 0 / 1)."""
+
+    score: float
+    threshold: float | None = None
+    cond: float | None = None
+    null_dim: float
+    contact: float
+    collision: float
+    sequential: float | None = None
+    latency_e2e_s: float
+    tau_ext: Vector
+    N: Vector
+    s: Vector
+    SAME_LENGTH = ("tau_ext", "N")
+
+
+class Summary(Sample, frozen=True, kw_only=True):
+    """The index samples of one bucket of stamp time (detector.summary.BUCKET_S), on
+    <prefix>/robot/<id>/summary: stamp and seq are its newest sample's (`last`)."""
+
+    KIND = "summary"
+    first_stamp: Annotated[float, _doc("stamp of the bucket's first sample [s]")]
+    first_seq: Annotated[int, _doc("seq of the bucket's first sample", ge=0)]
+    count: Annotated[int, _doc("samples in the bucket", ge=1)]
+    bucket_s: Annotated[float, _doc("bucket width [s] of stamp time", gt=0.0)]
+    min: Annotated[Envelope, _doc("each field's minimum over the bucket")]
+    max: Annotated[Envelope, _doc("each field's maximum over the bucket")]
+    last: Annotated[Index, _doc("the bucket's newest index sample")]
+
+
 class Alert(Sample, frozen=True, kw_only=True):
     """A detection event (start or end of a contact or a collision), on
     <prefix>/robot/<id>/alert; stamp and seq are those of the sample where the edge
@@ -339,7 +370,7 @@ class Audit(Message, frozen=True, kw_only=True):
 
 #: top-level messages by kind (the schema files are named after these)
 MESSAGES: dict[str, type[Part]] = {
-    c.KIND: c for c in (State, Truth, Index, Alert, Status, Info, DetectorInfo, Event, Audit,
+    c.KIND: c for c in (State, Truth, Index, Summary, Alert, Status, Info, DetectorInfo, Event, Audit,
                         Inject, Wrench, ErrorLevel, Scenario, Pause, Reset, Thresholds, Clear)}
 #: commands by `<service>/<verb>` (the key after <prefix>/robot/<id>/cmd/)
 COMMANDS: dict[str, type[Part]] = {

@@ -31,7 +31,7 @@ from .api import controls, ensure_info, router
 from .detectability import LiveDetectability
 from .fleet import MonitorTokens, fleet_router
 from .history import router as history
-from .hub import ZenohHub
+from .hub import FULL_RATE_ROBOTS, ZenohHub
 from .monitoring import MonitorWatch
 from .recording import Recordings
 from .recording import router as recordings_router
@@ -55,6 +55,9 @@ class DashboardOptions:
     token: str | None = None
     viser_port: int | None = 8081  # None: no 3D view
     stream_rate_hz: float = 40.0
+    #: every robot's 1 kHz state and index while at most this many robots are known; beyond
+    #: it only the viewed ones' (the others by their detector's summaries: server/hub.py)
+    full_rate_robots: int = FULL_RATE_ROBOTS
     web_dir: Path = WEB_DIR
     #: inject a push when a link is clicked in the 3D view (only without a token)
     click_to_push: bool = True
@@ -142,7 +145,8 @@ def create_app(options: DashboardOptions) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         session = await asyncio.to_thread(options.open_session)
-        hub = ZenohHub(session, options.prefix, identity=options.identity)
+        hub = ZenohHub(session, options.prefix, identity=options.identity,
+                       full_rate_robots=options.full_rate_robots)
         app.state.hub = hub
         app.state.broadcaster = Broadcaster(hub, options.stream_rate_hz)
         app.state.scene = None

@@ -10,10 +10,12 @@ only parses and copies (it never calls Zenoh or the event loop); 1 kHz `state` /
 payloads are only stored, and parsed (validated) when somebody reads them.
 
 Two rings per robot: the full-rate `index` ring (the last minute at 1 kHz: CSV, zoomed-in
-views) and the decimated `history` ring: one row per `BUCKET_S` of stamp time holding each
-channel's min and max over the bucket (the last `HISTORY_S`, 11 minutes). `envelopes` bins
-either of them into a requested number of points, so any span of the history can be drawn
-at screen resolution without losing a spike.
+views; fed only while the hub takes the robot's index, see `hub.ZenohHub`) and the decimated
+`history` ring: one row per `BUCKET_S` of stamp time holding each channel's min and max over
+the bucket (the last `HISTORY_S`, 11 minutes), from the detector's `summary` messages
+(`detector.summary`), which flow for every robot. `envelopes` bins either of them into a
+requested number of points, so any span of the history can be drawn at screen resolution
+without losing a spike.
 """
 
 from __future__ import annotations
@@ -30,14 +32,12 @@ import numpy as np
 
 from detector import wire
 from detector.errors import WireError
+from detector.summary import BUCKET_S, IndexLayout, history_row, index_rows
 
 #: seconds of 1 kHz history kept per robot
 DEFAULT_CAPACITY = 60_000
-#: width of one decimated history bucket [s] (the stream's frame period) and its length [s]
-BUCKET_S = 0.025
+#: seconds of decimated history kept per robot (in buckets of detector.summary.BUCKET_S)
 HISTORY_S = 660.0
-#: fold full-rate rows into the history every this many samples (amortizes the numpy call)
-FOLD_EVERY = 100
 #: a latch release's alert and its audit are matched when received this close [s]
 CLEAR_MATCH_S = 5.0
 #: alerts, threshold changes and ground-truth collision windows kept per robot
@@ -94,37 +94,6 @@ class TraceRing:
         return float(self._data[max(self.count - self.capacity, 0) % self.capacity, 0])
 
 
-@dataclass
-class IndexLayout:
-    """Column layout of the index ring for a robot with n joints and k null directions."""
-
-    n: int
-    k: int
-
-    #: scalar columns before the vectors
-    SCALARS = ("stamp", "score", "threshold", "cond", "null_dim", "contact", "collision",
-               "sequential", "latency_e2e_s", "received")
-
-    @property
-    def width(self) -> int:
-        return len(self.SCALARS) + 2 * self.n + self.k
-
-    def col(self, name: str) -> int:
-        return self.SCALARS.index(name)
-
-    def vector(self, name: str) -> slice:
-        """Columns of one vector: 'tau_ext', 'N' (n each) or 's' (k)."""
-        base = len(self.SCALARS)
-        return {"tau_ext": slice(base, base + self.n),
-                "N": slice(base + self.n, base + 2 * self.n),
-                "s": slice(base + 2 * self.n, base + 2 * self.n + self.k)}[name]
-
-    def columns(self) -> list[str]:
-        return ([*self.SCALARS] + [f"tau_ext_{i + 1}" for i in range(self.n)]
-                + [f"N_{i + 1}" for i in range(self.n)]
-                + [f"s_{i + 1}" for i in range(self.k)])
-
-
 #: a plain JSON parse of truth samples (~µs), for the collision windows only
 _TRUTH_PEEK = msgspec.json.Decoder(dict)
 
@@ -135,31 +104,6 @@ def _num(value: Any) -> float:
 
 def _shape(msg: Any) -> tuple[int, int]:
     return len(msg.tau_ext), len(msg.s)
-
-
-def index_rows(lay: IndexLayout, msgs: list[Any], received: float) -> np.ndarray:
-    """(R, lay.width) ring rows of R index samples of one shape (column-wise: one list
-    comprehension per column, NumPy copies each in C); None becomes NaN."""
-    nan = math.nan
-    rows = np.empty((len(msgs), lay.width))
-    thr = [m.threshold for m in msgs]
-    flags = [m.flags for m in msgs]
-    col = lay.col
-    rows[:, col("stamp")] = [m.stamp for m in msgs]
-    rows[:, col("score")] = [m.score for m in msgs]
-    rows[:, col("threshold")] = [nan if t.score is None else t.score for t in thr]
-    rows[:, col("cond")] = [nan if f.cond is None else f.cond for f in flags]
-    rows[:, col("null_dim")] = [f.null_dim for f in flags]
-    rows[:, col("contact")] = [f.contact for f in flags]
-    rows[:, col("collision")] = [f.collision for f in flags]
-    rows[:, col("sequential")] = [nan if m.sequential is None else m.sequential for m in msgs]
-    rows[:, col("latency_e2e_s")] = [m.latency.e2e_s for m in msgs]
-    rows[:, col("received")] = received
-    rows[:, lay.vector("tau_ext")] = [m.tau_ext for m in msgs]
-    rows[:, lay.vector("N")] = [m.N for m in msgs]
-    if lay.k:
-        rows[:, lay.vector("s")] = [m.s for m in msgs]
-    return rows
 
 
 def bin_rows(t: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: float, end: float,
@@ -192,9 +136,9 @@ class RobotFeed:
     lock: threading.Lock = field(default_factory=threading.Lock)
     index: TraceRing | None = None
     layout: IndexLayout | None = None
-    #: decimated history: [bucket start, last stamp, min of columns 1.., max of columns 1..]
+    #: decimated history, one row per summary: [first stamp, last stamp, min of columns 1..,
+    #: max of columns 1..] (detector.summary.buckets' layout)
     history: TraceRing | None = None
-    _folded: int = 0  # index-ring counter already folded into `history`
     # state and truth arrive at 1 kHz but only their newest sample is shown (3D view, ~30 Hz):
     # keep the raw payload and parse it when read
     _raw: dict[str, bytes] = field(default_factory=dict)
@@ -314,89 +258,97 @@ class RobotFeed:
                 if i == len(msgs) or _shape(msgs[i]) != _shape(msgs[start]):
                     self._append_run(msgs[start:i], received)
                     start = i
-            self._last, self._last_dict = msgs[-1], None
+            self._newest(msgs[-1])
             self._touch("index", len(msgs))
 
-    def _append_run(self, msgs: list[Any], received: float) -> None:
-        n, k = _shape(msgs[0])
+    def on_summaries(self, msgs: list[Any], received: float | None = None) -> None:
+        """Validated `wire.Summary` messages (oldest first): one history row each; the newest
+        sample they carry stands for the robot while its full-rate index is not taken."""
+        if not msgs:
+            return
+        received = time.time() if received is None else received
+        with self.lock:
+            for m in msgs:
+                lay = self._layout(m.last)
+                assert self.history is not None
+                self.history.append(history_row(lay, m, received))
+                if self._last is None or m.stamp > self._last.stamp or self._stale("index"):
+                    self._newest(m.last)
+            self._touch("summary", len(msgs))
+
+    def _stale(self, kind: str, after_s: float = 1.0) -> bool:
+        seen = self.seen_at.get(kind)
+        return seen is None or time.monotonic() - seen > after_s
+
+    def _newest(self, msg: Any) -> None:
+        """`msg` (a wire.Index) is the newest sample: shown, and its thresholds tracked."""
+        self._last, self._last_dict = msg, None
+        if msg.threshold != self._thr:
+            self._thr = msg.threshold
+            self.thresholds.append((msg.stamp, msgspec.to_builtins(msg.threshold)))
+
+    def _layout(self, msg: Any) -> IndexLayout:
+        """The layout of `msg`'s shape; a new shape (another arm) starts both rings afresh."""
+        n, k = _shape(msg)
         if self.layout is None or (self.layout.n, self.layout.k) != (n, k):
             self.layout = IndexLayout(n, k)
             self.index = TraceRing(self.layout.width, self.capacity)
             self.history = TraceRing(2 * self.layout.width, int(HISTORY_S / BUCKET_S))
-            self._folded = 0
+        return self.layout
+
+    def _append_run(self, msgs: list[Any], received: float) -> None:
+        lay = self._layout(msgs[0])
         assert self.index is not None
-        # at most half the ring between folds, so that no row leaves it before it is folded
-        step = max(self.capacity // 2, 1)
-        for i in range(0, len(msgs), step):
-            self.index.extend(index_rows(self.layout, msgs[i:i + step], received))
-            if self.index.count - self._folded >= min(FOLD_EVERY, step):
-                self._fold(final=False)
+        self.index.extend(index_rows(lay, msgs, received))
         for m in msgs:  # struct comparison: cheap while the thresholds stay the same
             if m.threshold != self._thr:
                 self._thr = m.threshold
                 self.thresholds.append((m.stamp, msgspec.to_builtins(m.threshold)))
 
-    def _fold(self, final: bool) -> None:
-        """Fold full-rate rows into complete history buckets (the newest, still filling
-        bucket waits unless `final`). Caller holds the lock."""
-        assert self.index is not None and self.history is not None
-        rows, stop = self.index.since(self._folded)
-        if rows.shape[0] == 0:
-            return
-        b = np.floor(rows[:, 0] / BUCKET_S)
-        cuts = np.flatnonzero(np.diff(b)) + 1
-        starts = np.concatenate(([0], cuts))
-        if not final:
-            if starts.shape[0] < 2:
-                return
-            rows = rows[:starts[-1]]
-            stop = self._folded + int(starts[-1])
-            starts = starts[:-1]
-        self.history.extend(self._buckets(rows, starts))
-        self._folded = stop
+    def _raw_span(self) -> tuple[float, float] | None:
+        if self.index is None or self.index.count == 0:
+            return None
+        oldest = self.index.oldest_stamp()
+        assert oldest is not None
+        return oldest, float(self.index.since(self.index.count - 1)[0][0, 0])
 
-    @staticmethod
-    def _buckets(rows: np.ndarray, starts: np.ndarray) -> np.ndarray:
-        with np.errstate(invalid="ignore"):
-            lo = np.fmin.reduceat(rows, starts, axis=0)
-            hi = np.fmax.reduceat(rows, starts, axis=0)
-        ends = np.concatenate((starts[1:], [rows.shape[0]])) - 1
-        return np.concatenate([rows[starts, :1], rows[ends, :1], lo[:, 1:], hi[:, 1:]], axis=1)
+    def _hist_span(self) -> tuple[float, float] | None:
+        if self.history is None or self.history.count == 0:
+            return None
+        oldest = self.history.oldest_stamp()
+        assert oldest is not None
+        return oldest, float(self.history.since(self.history.count - 1)[0][0, 1])
 
     def span(self) -> tuple[float, float] | None:
         """Oldest and newest stamp the feed can show [s] (caller holds the lock)."""
-        if self.index is None or self.index.count == 0 or self.history is None:
+        spans = [s for s in (self._raw_span(), self._hist_span()) if s is not None]
+        if not spans:
             return None
-        oldest = self.history.oldest_stamp()
-        raw_oldest = self.index.oldest_stamp()
-        assert raw_oldest is not None
-        newest = float(self.index.since(self.index.count - 1)[0][0, 0])
-        return (min(oldest, raw_oldest) if oldest is not None else raw_oldest, newest)
+        return min(s[0] for s in spans), max(s[1] for s in spans)
 
     def envelopes(self, start: float, end: float, points: int) -> dict[str, Any] | None:
         """Min / max of every column over [start, end] in at most `points` bins: from the
-        full-rate ring where it reaches back to `start`, else from the decimated history.
-        Returns columns, stamps (first of each bin), (B, W) `min` / `max` arrays and the
-        source ('raw' or 'history', with its resolution [s]); None before any index sample.
-        Caller holds the lock."""
-        if self.index is None or self.layout is None or self.history is None:
+        full-rate ring where it reaches back to `start` and is current, else from the
+        decimated history (with the full-rate rows newer than it). Returns columns, stamps
+        (first of each bin), (B, W) `min` / `max` arrays and the source ('raw' or 'history',
+        with its resolution [s]); None before any sample. Caller holds the lock."""
+        if self.layout is None or self.index is None or self.history is None:
             return None
-        raw_oldest = self.index.oldest_stamp()
-        hist_oldest = self.history.oldest_stamp()
-        # the full-rate ring when it reaches back to `start`, or when the history holds
-        # nothing older than it does
-        if raw_oldest is not None and (start >= raw_oldest or hist_oldest is None
-                                       or hist_oldest >= raw_oldest - BUCKET_S):
+        raw, hist = self._raw_span(), self._hist_span()
+        if raw is None and hist is None:
+            return None
+        if raw is not None and (hist is None or (raw[1] >= hist[1] - BUCKET_S and (
+                start >= raw[0] or hist[0] >= raw[0] - BUCKET_S))):
             rows = self.index.all()
             t, lo, hi, source, res = rows[:, 0], rows, rows, "raw", 1e-3
         else:
-            self._fold(final=False)
-            hist = self.history.all()
-            tail, _ = self.index.since(self._folded)  # not yet folded: still full rate
+            h = self.history.all()
+            tail = self.index.all() if raw is not None else np.empty((0, self.layout.width))
+            tail = tail[tail[:, 0] > h[-1, 1]]  # full rate where the history ends
             w = self.layout.width
-            t = np.concatenate([hist[:, 0], tail[:, 0]])
-            lo = np.concatenate([np.concatenate([hist[:, :1], hist[:, 2:w + 1]], axis=1), tail])
-            hi = np.concatenate([np.concatenate([hist[:, :1], hist[:, w + 1:]], axis=1), tail])
+            t = np.concatenate([h[:, 0], tail[:, 0]])
+            lo = np.concatenate([np.concatenate([h[:, :1], h[:, 2:w + 1]], axis=1), tail])
+            hi = np.concatenate([np.concatenate([h[:, :1], h[:, w + 1:]], axis=1), tail])
             source, res = "history", BUCKET_S
         binned = np.count_nonzero((t >= start) & (t <= end)) > points
         t, lo, hi = bin_rows(t, lo, hi, start, end, points)

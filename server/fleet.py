@@ -113,5 +113,5 @@ def fleet(request: Request) -> dict[str, Any]:
     monitors = tokens.monitors()
     now = time.monotonic()
     ids = sorted(set(feeds) | {r for r, d in monitors.items() if d}, key=_natural)
-    return {"stamp": time.time(),
+    return {"stamp": time.time(), "full_rate": hub.full_rate(),
             "robots": [fleet_row(r, feeds.get(r), monitors.get(r, []), now) for r in ids]}

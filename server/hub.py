@@ -1,15 +1,23 @@
 """The dashboard's Zenoh side: subscribe to every robot's telemetry, query `info`, publish commands.
 
 Samples arrive in channel handlers; one ingest thread of ours drains them in batches, decodes
-JSON and copies into the robot's `RobotFeed` under its lock. It never calls Zenoh and never
-touches the asyncio loop. Queries and publications happen from the event loop or worker
-threads.
+JSON and copies into the robot's `RobotFeed` under its lock. It never touches the asyncio
+loop, and calls Zenoh only to change the full-rate subscriptions (below). Queries and
+publications happen from the event loop or worker threads.
 
-The 1 kHz topics (`state`, `truth`, `index`; every robot's, the fleet view needs them all)
-are taken a batch at a time: grouped by robot, one lock and one ring write per robot and
-batch; index samples are validated with `wire.decode` (the schema in C, no Python pass
-per number), `state` payloads are only kept (the newest per robot, parsed when
-read). Measured: `python -m bench.bench_scale --parts fleet`.
+Every robot's `summary` (the detector's 40 Hz buckets: history, fleet view), `truth`, alerts,
+status and audit are taken. Its 1 kHz `state` and `index` are taken **at full rate** only
+while the dashboard knows at most `full_rate_robots` robots (one wildcard subscription each),
+or, beyond that, for the robots somebody views (`view` / `unview`: the page's live stream,
+the 3D scene): one subscription per viewed robot, declared within `SYNC_S` of the first view
+and undeclared after the last. A fleet of 20 or 50 arms then costs the dashboard its
+summaries, not 20 or 50 × 1 kHz of index and state.
+
+The batched topics are taken a batch (one ingest turn) at a time: grouped by robot, one lock
+and one ring write per robot and batch; index and summary samples are validated with
+`wire.decode` (the schema in C, no Python pass per number), `state` and `truth` payloads are
+only kept (the newest per robot, parsed when read). Measured: `python -m bench.bench_scale
+--parts fleet`.
 """
 
 from __future__ import annotations
@@ -25,34 +33,39 @@ import zenoh
 
 from detector import wire
 from detector.errors import WireError
+from detector.settings import FULL_RATE_ROBOTS
 from detector.transport import Keys, Poller, undeclare
 
 from .buffers import DEFAULT_CAPACITY, RobotFeed
 
 log = logging.getLogger(__name__)
 
-#: topics the dashboard listens to, per robot
-TOPICS = ("state", "truth", "index", "alert", "status", "audit")
+#: topics taken for every robot
+TOPICS = ("summary", "truth", "alert", "status", "audit")
+#: 1 kHz topics taken for the robots at full rate only
+FULL_RATE_TOPICS = ("state", "index")
 #: a robot id is one key-expression chunk: no '/', no wildcards, no '$'
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
-
-#: 1 kHz topics taken a batch (one ingest turn) at a time, grouped by robot: `state` and
-#: `truth` payloads are kept raw and parsed (validated) only when read, `index` samples are
-#: validated on arrival; every other message is validated on arrival, one at a time
-BATCHED_TOPICS = ("state", "truth", "index")
+#: topics taken a batch (one ingest turn) at a time, grouped by robot: `state` and `truth`
+#: payloads are kept raw and parsed (validated) only when read, `index` and `summary` samples
+#: are validated on arrival; every other message is validated on arrival, one at a time
+BATCHED_TOPICS = ("state", "truth", "index", "summary")
 #: samples buffered per topic between Zenoh and the ingest thread (alerts are never dropped:
 #: a full channel makes Zenoh wait), samples taken per topic per turn, nap when all are empty
 CHANNEL_CAPACITY = 100_000
 DRAIN_MAX = 2_000
 POLL_S = 1e-3
+#: how often the full-rate subscriptions are brought in line with the views [s]
+SYNC_S = 0.1
 
 
 class ZenohHub:
     """Owns the subscriptions of one open Zenoh session (the caller owns the session)."""
 
     def __init__(self, session: zenoh.Session, prefix: str = "nullguard",
-                 capacity: int = DEFAULT_CAPACITY, identity: str | None = None) -> None:
+                 capacity: int = DEFAULT_CAPACITY, identity: str | None = None,
+                 full_rate_robots: int = FULL_RATE_ROBOTS) -> None:
         self.session = session
         self.identity = identity  # our certificate name (commands say `by/<identity>`)
         self.prefix = prefix.rstrip("/")
@@ -65,6 +78,9 @@ class ZenohHub:
         self._thread: threading.Thread | None = None
         self._poller: Poller | None = None
         self._decode_errors = 0
+        self.full_rate_robots = full_rate_robots
+        self._views: dict[str, int] = {}  # robot id → viewers (under _robots_lock)
+        self._full: dict[str, list[Any]] = {}  # "*" or a robot id → its full-rate subscribers
         self.on_new_robot: Callable[[str], None] | None = None
         self.on_alert: Callable[[str], None] | None = None
 
@@ -75,16 +91,63 @@ class ZenohHub:
         # a Zenoh callback per sample would take the GIL from a Zenoh thread each time.
         self._poller = Poller(idle_s=POLL_S, drain_max=DRAIN_MAX, name="dashboard-ingest")
         for topic in TOPICS:
-            sub = self.session.declare_subscriber(self.keys.robot("*", topic),
-                                                  zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
-            self._subscribers.append(sub)
-            if topic in BATCHED_TOPICS:
-                self._poller.on(sub, self._make_batch_handler(topic), batch=True)
-            else:
-                self._poller.on(sub, self._make_handler(topic))
+            self._subscribe(self.keys.robot("*", topic), topic, self._subscribers)
+        self._sync()  # the wildcard full-rate subscriptions, before the first robot is seen
+        self._poller.every(SYNC_S, self._sync)
         self._stop.clear()
         self._thread = self._poller.start(self._stop)
         log.info("subscribed to %s/robot/*/{%s}", self.prefix, ",".join(TOPICS))
+
+    def _subscribe(self, key: str, topic: str, into: list[Any]) -> None:
+        sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+        into.append(sub)
+        assert self._poller is not None
+        if topic in BATCHED_TOPICS:
+            self._poller.on(sub, self._make_batch_handler(topic), batch=True)
+        else:
+            self._poller.on(sub, self._make_handler(topic))
+
+    # -- full rate: every robot while there are few, else the viewed ones ----------------------
+    def view(self, robot_id: str) -> None:
+        """Somebody looks at `robot_id` (its live traces, its 3D arm): take it at full rate."""
+        with self._robots_lock:
+            self._views[robot_id] = self._views.get(robot_id, 0) + 1
+
+    def unview(self, robot_id: str) -> None:
+        with self._robots_lock:
+            left = self._views.get(robot_id, 0) - 1
+            if left > 0:
+                self._views[robot_id] = left
+            else:
+                self._views.pop(robot_id, None)
+
+    def full_rate(self) -> list[str]:
+        """The robots taken at full rate now: ["*"] (every robot) or robot ids."""
+        return sorted(self._full)
+
+    def _wanted(self) -> set[str]:
+        with self._robots_lock:
+            if len(self._robots) <= self.full_rate_robots:
+                return {"*"}
+            return {r for r in self._views if ROBOT_ID.match(r)}
+
+    def _sync(self) -> None:
+        """Declare / undeclare full-rate subscriptions to match `_wanted` (ingest thread, or
+        before it starts: the poller's sources change only between its turns)."""
+        assert self._poller is not None
+        wanted = self._wanted()
+        for key in set(self._full) - wanted:
+            subs = self._full.pop(key)
+            for sub in subs:
+                self._poller.off(sub)
+            undeclare(*subs)
+            log.info("full rate off: %s", key)
+        for key in sorted(wanted - set(self._full)):
+            subs: list[Any] = []
+            for topic in FULL_RATE_TOPICS:
+                self._subscribe(self.keys.robot(key, topic), topic, subs)
+            self._full[key] = subs
+            log.info("full rate on: %s", "every robot" if key == "*" else key)
 
     @property
     def decode_errors(self) -> int:
@@ -96,8 +159,9 @@ class ZenohHub:
         if self._thread is not None:
             self._thread.join(timeout=5)
             self._thread = None
-        undeclare(*self._subscribers)
+        undeclare(*self._subscribers, *(s for subs in self._full.values() for s in subs))
         self._subscribers.clear()
+        self._full.clear()
 
     # -- robots ------------------------------------------------------------------------------
     def robots(self) -> dict[str, RobotFeed]:
@@ -143,6 +207,8 @@ class ZenohHub:
 
     def _make_batch_handler(self, topic: str) -> Callable[[list[zenoh.Sample]], None]:
         base = len(self.prefix) + len("/robot/")
+        cls = wire.Summary if topic == "summary" else wire.Index
+        ingest = RobotFeed.on_summaries if topic == "summary" else RobotFeed.on_indexes
 
         def handle(samples: list[zenoh.Sample]) -> None:
             by_robot: dict[str, list[zenoh.Sample]] = {}
@@ -162,11 +228,11 @@ class ZenohHub:
                     msgs = []
                     for s in mine:
                         try:
-                            msgs.append(wire.decode(wire.Index, s.payload.to_bytes()))
+                            msgs.append(wire.decode(cls, s.payload.to_bytes()))
                         except WireError as exc:
                             self._decode_errors += 1
                             log.debug("dropping %s: %s", s.key_expr, exc)
-                    feed.on_indexes(msgs, received)
+                    ingest(feed, msgs, received)
 
         return handle
 

@@ -88,8 +88,11 @@ class MonitorWatch:
         now = time.monotonic()
         with feed.lock:
             seen = dict(feed.seen_at)
-        return tuple(now - seen[k] if k in seen else None  # type: ignore[return-value]
-                     for k in ("state", "index"))
+        # a robot taken by its summaries only (server/hub.py: a large fleet, nobody viewing
+        # it) has no state here: then only its token says whether it is monitored
+        index = max((seen[k] for k in ("index", "summary") if k in seen), default=None)
+        return (now - seen["state"] if "state" in seen else None,
+                None if index is None else now - index)
 
     def check(self) -> None:
         monitors = self.tokens.monitors()

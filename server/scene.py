@@ -152,6 +152,7 @@ class ArmScene:
         self._thread: threading.Thread | None = None
         self._last_seq: Any = None
         self._hit_link: str | None = None
+        self._viewers = 0  # Viser clients connected: while any, the robot shown is viewed
         self.frames = 0
         self.update_seconds = 0.0
 
@@ -176,6 +177,8 @@ class ArmScene:
         self._det = server.scene.add_arrows("/detectability", np.zeros((1, 2, 3)), COLOR_DET,
                                             shaft_radius=0.005, head_radius=0.013,
                                             head_length=0.025, visible=False)
+        server.on_client_connect(lambda _client: self._viewers_changed(+1))
+        server.on_client_disconnect(lambda _client: self._viewers_changed(-1))
         self.server = server
         self._thread = threading.Thread(target=self._run, name="viser-display", daemon=True)
         self._thread.start()
@@ -189,6 +192,15 @@ class ArmScene:
             self.server.stop()
 
     # -- robot choice ------------------------------------------------------------------------
+    def _viewers_changed(self, delta: int) -> None:
+        """A Viser client came or went: the arm shown is viewed while anybody looks (the
+        hub takes its state and index at full rate, see `ZenohHub.view`)."""
+        with self._lock:
+            before, self._viewers = self._viewers, max(self._viewers + delta, 0)
+            robot = self.robot_id
+            if robot is not None and (before == 0) != (self._viewers == 0):
+                (self.hub.view if self._viewers else self.hub.unview)(robot)
+
     def offer(self, robot_id: str, info: dict[str, Any] | None) -> None:
         """Show this robot if nothing is shown yet."""
         if self.robot_id is None:
@@ -211,6 +223,10 @@ class ArmScene:
                 for handle, link in arm.mesh_links:
                     handle.on_click(partial(self._on_click, robot_id, link))
             self._arm = arm
+            if self._viewers and self.robot_id is not None:
+                self.hub.unview(self.robot_id)
+            if self._viewers:
+                self.hub.view(robot_id)
             self.robot_id = robot_id
         log.info("3D view shows %s (%s), loaded in %.2f s", robot_id, path.name,
                  time.perf_counter() - t0)

@@ -342,6 +342,9 @@ class FleetRow(BaseModel):
 class Fleet(BaseModel):
     stamp: float
     robots: list[FleetRow]
+    full_rate: list[str] = Field(description="the robots whose 1 kHz state and index the "
+                                 "dashboard takes now (\"*\": every robot); the others are "
+                                 "followed by their detector's 40 Hz summaries")
 
 
 class RecordingStarted(BaseModel):

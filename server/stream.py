@@ -297,6 +297,8 @@ class Broadcaster:
             pass
         finally:
             self.clients.discard(client)
+            if client.robot is not None:
+                self.hub.unview(client.robot)
             sender.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await sender
@@ -305,6 +307,11 @@ class Broadcaster:
         robots = sorted(self.hub.robots())
         if not robot_id or robot_id not in robots:
             robot_id = robots[0] if robots else None
+        if robot_id != client.robot:  # the hub takes the robot watched at full rate
+            if client.robot is not None:
+                self.hub.unview(client.robot)
+            if robot_id is not None:
+                self.hub.view(robot_id)
         client.robot = robot_id
         feed = self.hub.feed(robot_id) if robot_id else None
         if feed is not None:

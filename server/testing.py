@@ -24,7 +24,9 @@ from typing import Any
 
 import zenoh
 
+from detector import wire
 from detector.robots import PRESETS
+from detector.summary import Summarizer
 from detector.transport import explicit_config
 from detector.wire import SCHEMA_VERSION, sha256_hex
 
@@ -81,7 +83,8 @@ class SyntheticRobot:
         # BLOCK, not Zenoh's default DROP: a test that bursts samples must not lose any
         self.pubs = {t: session.declare_publisher(
             f"{self.base}/{t}", congestion_control=zenoh.CongestionControl.BLOCK)
-            for t in ("state", "index", "alert", "truth", "status")}
+            for t in ("state", "index", "summary", "alert", "truth", "status")}
+        self.summarizer = Summarizer()  # the summaries a detector would publish
         # a queryable's reply is the one Zenoh call allowed in its own callback
         self.queryable = session.declare_queryable(
             f"{self.base}/info",
@@ -93,11 +96,16 @@ class SyntheticRobot:
 
     def sample(self, stamp: float | None = None, spike: float = 0.0,
                collision: bool = False) -> int:
-        """Publish one state + index pair; returns its seq."""
+        """Publish one state + index pair (and a summary when a bucket ends); returns its
+        seq."""
         self.seq += 1
         stamp = time.time() if stamp is None else stamp
         self.put("state", state_message(self.seq, stamp))
-        self.put("index", index_message(self.seq, stamp, spike, collision=collision))
+        index = index_message(self.seq, stamp, spike, collision=collision)
+        self.put("index", index)
+        summary = self.summarizer.add(wire.convert(index, wire.Index))
+        if summary is not None:
+            self.pubs["summary"].put(wire.encode(summary))
         return self.seq
 
     def alert(self, edge: str = "start", stamp: float | None = None) -> None:

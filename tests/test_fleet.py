@@ -4,6 +4,8 @@ declared by this test's session as detectors would (`<prefix>/robot/<id>/monitor
 
 from __future__ import annotations
 
+import asyncio
+import json
 import os
 import threading
 import time
@@ -11,6 +13,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+import websockets
 import zenoh
 
 from detector.transport import Keys, explicit_config
@@ -85,6 +88,41 @@ def test_fleet_endpoint_lists_every_robot_with_its_monitor(fleet):
     assert row["name"] is None or row["name"] == "iiwa"
     assert row["threshold"] == 3.0 and row["latency_s"] == pytest.approx(3e-4)
     assert 0 <= row["age_s"] < 2.0 and row["alerts"] == 0 and rows[COLLIDING]["alerts"] == 1
+    # 50 robots, nobody viewing one: every row above came from the detectors' summaries
+    assert r.json()["full_rate"] == []
+
+
+def _full_rate(base: str) -> list[str]:
+    return httpx.get(f"{base}/api/fleet", timeout=5).json()["full_rate"]
+
+
+def test_a_robot_is_taken_at_full_rate_while_its_live_stream_is_open(fleet):
+    """The page's WebSocket for one robot: the dashboard subscribes to that robot's 1 kHz
+    state and index (its traces and ring fill), and lets go when the socket closes."""
+    base, _, _ = fleet
+
+    async def watch() -> tuple[list[str], int]:
+        async with websockets.connect(base.replace("http", "ws") + "/ws?robot=arm5") as ws:
+            assert json.loads(await ws.recv())["robot"] == "arm5"
+            deadline = time.monotonic() + 10
+            while _full_rate(base) != ["arm5"] and time.monotonic() < deadline:
+                await asyncio.sleep(0.1)
+            during = _full_rate(base)
+            traces = httpx.get(f"{base}/api/robots/arm5/traces?seconds=60", timeout=5).json()
+            return during, len(traces["rows"])
+
+    def rows_of(robot: str) -> int:
+        return len(httpx.get(f"{base}/api/robots/{robot}/traces?seconds=600",
+                             timeout=5).json()["rows"])
+
+    during, rows = asyncio.run(watch())
+    assert during == ["arm5"] and rows > 0
+    wait_until(lambda: _full_rate(base) == [], 5)
+    # neither arm6 (nobody viewed it) nor arm5 (no longer viewed) fills its full-rate ring,
+    # at 20 samples/s streamed
+    before = [rows_of("arm5"), rows_of("arm6")]
+    time.sleep(1.0)
+    assert [rows_of("arm5"), rows_of("arm6")] == before
 
 
 @pytest.mark.browser

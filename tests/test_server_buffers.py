@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from detector import wire
+from detector.summary import Summarizer
 from server.buffers import BUCKET_S, HISTORY_S, RobotFeed
 
 
@@ -60,8 +61,10 @@ def test_malformed_index_is_rejected_without_touching_the_ring() -> None:
 
 
 def _feed_run(feed: RobotFeed, seconds: float, t0: float = 1.7e9, rate: float = 1000.0,
-              spikes: dict[int, float] | None = None) -> np.ndarray:
-    """`seconds` of index samples at `rate`; N_1 is 0.1·sin except one-sample spikes."""
+              spikes: dict[int, float] | None = None, index: bool = True) -> np.ndarray:
+    """`seconds` of index samples at `rate` and the detector's summaries of them (`index`:
+    the full-rate samples too, as for a robot somebody views); N_1 is 0.1·sin except
+    one-sample spikes."""
     rng = np.random.default_rng(1)
     good = wire.decode(wire.Index, _index_payload(rng))
     stamps = t0 + np.arange(int(seconds * rate)) / rate
@@ -71,8 +74,12 @@ def _feed_run(feed: RobotFeed, seconds: float, t0: float = 1.7e9, rate: float = 
         N = [float(0.1 * np.sin(t - t0))] * 7
         N[0] += spikes.get(i, 0.0)
         msgs.append(msgspec.structs.replace(good, stamp=float(t), seq=i, N=N))
+    summarizer = Summarizer()
     for i in range(0, len(msgs), 250):  # in batches, as the hub's ingest thread does
-        feed.on_indexes(msgs[i:i + 250])
+        batch = msgs[i:i + 250]
+        if index:
+            feed.on_indexes(batch)
+        feed.on_summaries([s for s in map(summarizer.add, batch) if s is not None])
     return stamps
 
 
@@ -102,6 +109,25 @@ def test_history_keeps_ten_minutes_of_envelopes_that_lose_no_spike() -> None:
         env = feed.envelopes(stamps[-30], stamps[-1], 1000)
         assert env["source"] == "raw" and env["t"].shape[0] == 30
         np.testing.assert_array_equal(env["t"], stamps[-30:])
+
+
+def test_a_robot_known_by_its_summaries_alone_has_history_and_a_newest_sample() -> None:
+    """No full-rate index (nobody views the robot): the history, the span and the newest
+    sample come from the summaries; a spike still lands in its bucket."""
+    feed = RobotFeed("r", capacity=60)
+    stamps = _feed_run(feed, 20.0, spikes={5000: 3.0}, index=False)
+    with feed.lock:
+        assert feed.index.count == 0 and feed.received["summary"] > 0
+        oldest, newest = feed.span()
+        assert oldest == stamps[0] and stamps[-1] - BUCKET_S <= newest <= stamps[-1]
+        assert feed.last_index["stamp"] == newest
+        env = feed.envelopes(stamps[0], stamps[-1], 100)
+        col = feed.layout.columns().index("N_1")
+        assert env["source"] == "history" and np.nanmax(env["max"][:, col]) == pytest.approx(
+            3.0, abs=0.2)
+        env = feed.envelopes(stamps[4990], stamps[5010], 1000)
+        hit = env["t"][np.argmax(env["max"][:, col])]
+        assert stamps[5000] - BUCKET_S <= hit <= stamps[5000]
 
 
 def test_events_thresholds_and_truth_windows_of_a_span() -> None:

@@ -1,0 +1,168 @@
+"""Index samples folded into fixed buckets of stamp time: each column's min and max over the
+bucket, with its newest sample. Pure NumPy, no I/O.
+
+The active detector publishes one `wire.Summary` per robot and bucket (`BUCKET_S`, 40 per
+second at 1 kHz) on `<prefix>/robot/<id>/summary`, so that a fleet view or a long history can
+follow every robot without taking in its 1 kHz index: the dashboard keeps its decimated
+history from these messages, and subscribes to a robot's full-rate index only while somebody
+looks at it. The same row layout (`IndexLayout`) holds the dashboard's full-rate ring, so a
+bucket computed here and one computed there from the same samples are the same numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import wire
+
+#: width of one bucket of stamp time [s]: the dashboard's history resolution
+BUCKET_S = 0.025
+
+
+@dataclass(frozen=True)
+class IndexLayout:
+    """Column layout of index rows for a robot with n joints and k null directions."""
+
+    n: int
+    k: int
+
+    #: scalar columns before the vectors (`received`: when the dashboard took the sample)
+    SCALARS = ("stamp", "score", "threshold", "cond", "null_dim", "contact", "collision",
+               "sequential", "latency_e2e_s", "received")
+
+    @property
+    def width(self) -> int:
+        return len(self.SCALARS) + 2 * self.n + self.k
+
+    def col(self, name: str) -> int:
+        return self.SCALARS.index(name)
+
+    def vector(self, name: str) -> slice:
+        """Columns of one vector: 'tau_ext', 'N' (n each) or 's' (k)."""
+        base = len(self.SCALARS)
+        return {"tau_ext": slice(base, base + self.n),
+                "N": slice(base + self.n, base + 2 * self.n),
+                "s": slice(base + 2 * self.n, base + 2 * self.n + self.k)}[name]
+
+    def columns(self) -> list[str]:
+        return ([*self.SCALARS] + [f"tau_ext_{i + 1}" for i in range(self.n)]
+                + [f"N_{i + 1}" for i in range(self.n)]
+                + [f"s_{i + 1}" for i in range(self.k)])
+
+    @classmethod
+    def of(cls, msg: wire.Index) -> IndexLayout:
+        return cls(len(msg.tau_ext), len(msg.s))
+
+
+def index_rows(lay: IndexLayout, msgs: list[wire.Index], received: float) -> np.ndarray:
+    """(R, lay.width) rows of R index samples of one shape (column-wise: one list
+    comprehension per column, NumPy copies each in C); None becomes NaN."""
+    nan = math.nan
+    rows = np.empty((len(msgs), lay.width))
+    thr = [m.threshold for m in msgs]
+    flags = [m.flags for m in msgs]
+    col = lay.col
+    rows[:, col("stamp")] = [m.stamp for m in msgs]
+    rows[:, col("score")] = [m.score for m in msgs]
+    rows[:, col("threshold")] = [nan if t.score is None else t.score for t in thr]
+    rows[:, col("cond")] = [nan if f.cond is None else f.cond for f in flags]
+    rows[:, col("null_dim")] = [f.null_dim for f in flags]
+    rows[:, col("contact")] = [f.contact for f in flags]
+    rows[:, col("collision")] = [f.collision for f in flags]
+    rows[:, col("sequential")] = [nan if m.sequential is None else m.sequential for m in msgs]
+    rows[:, col("latency_e2e_s")] = [m.latency.e2e_s for m in msgs]
+    rows[:, col("received")] = received
+    rows[:, lay.vector("tau_ext")] = [m.tau_ext for m in msgs]
+    rows[:, lay.vector("N")] = [m.N for m in msgs]
+    if lay.k:
+        rows[:, lay.vector("s")] = [m.s for m in msgs]
+    return rows
+
+
+def buckets(rows: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """History rows of the runs of `rows` beginning at `starts`: [first stamp, last stamp,
+    min of columns 1.., max of columns 1..] (NaN where a column has no value)."""
+    with np.errstate(invalid="ignore"):
+        lo = np.fmin.reduceat(rows, starts, axis=0)
+        hi = np.fmax.reduceat(rows, starts, axis=0)
+    ends = np.concatenate((starts[1:], [rows.shape[0]])) - 1
+    return np.concatenate([rows[starts, :1], rows[ends, :1], lo[:, 1:], hi[:, 1:]], axis=1)
+
+
+def _opt(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def envelope(lay: IndexLayout, row: np.ndarray) -> wire.Envelope:
+    """One side (min or max) of a bucket, from its index-row columns."""
+    col = lay.col
+    return wire.Envelope(
+        score=float(row[col("score")]), threshold=_opt(row[col("threshold")]),
+        cond=_opt(row[col("cond")]), null_dim=float(row[col("null_dim")]),
+        contact=float(row[col("contact")]), collision=float(row[col("collision")]),
+        sequential=_opt(row[col("sequential")]),
+        latency_e2e_s=float(row[col("latency_e2e_s")]),
+        tau_ext=row[lay.vector("tau_ext")].tolist(), N=row[lay.vector("N")].tolist(),
+        s=row[lay.vector("s")].tolist())
+
+
+def history_row(lay: IndexLayout, summary: wire.Summary, received: float) -> np.ndarray:
+    """The history row (`buckets`' layout) of one summary; `received`: when it was taken."""
+    row = np.empty(2 * lay.width)
+    row[0], row[1] = summary.first_stamp, summary.stamp
+    for side, env in ((0, summary.min), (1, summary.max)):
+        part = np.empty(lay.width)
+        col = lay.col
+        for name in ("score", "threshold", "cond", "null_dim", "contact", "collision",
+                     "sequential", "latency_e2e_s"):
+            v = getattr(env, name)
+            part[col(name)] = math.nan if v is None else v
+        part[col("received")] = received
+        part[lay.vector("tau_ext")], part[lay.vector("N")] = env.tau_ext, env.N
+        part[lay.vector("s")] = env.s
+        row[2 + side * (lay.width - 1):2 + (side + 1) * (lay.width - 1)] = part[1:]
+    return row
+
+
+class Summarizer:
+    """One robot's published index samples → one `wire.Summary` per bucket of stamp time.
+
+        out = summarizer.add(index)    # the previous bucket's summary once a sample leaves it
+        out = summarizer.flush()       # the open bucket's (the stream stopped)
+
+    A bucket ends at the first sample outside it (stamps going back, after a restart, end it
+    too) or when the sample shape changes."""
+
+    def __init__(self, bucket_s: float = BUCKET_S) -> None:
+        if not bucket_s > 0:
+            raise ValueError(f"bucket_s must be > 0, got {bucket_s}")
+        self.bucket_s = bucket_s
+        self._msgs: list[wire.Index] = []
+        self._bucket = 0
+
+    def add(self, msg: wire.Index) -> wire.Summary | None:
+        bucket = math.floor(msg.stamp / self.bucket_s)
+        out = None
+        if self._msgs and (bucket != self._bucket or len(msg.tau_ext) != len(
+                self._msgs[0].tau_ext) or len(msg.s) != len(self._msgs[0].s)):
+            out = self.flush()
+        self._bucket = bucket
+        self._msgs.append(msg)
+        return out
+
+    def flush(self) -> wire.Summary | None:
+        msgs, self._msgs = self._msgs, []
+        if not msgs:
+            return None
+        lay = IndexLayout.of(msgs[0])
+        rows = index_rows(lay, msgs, math.nan)
+        with np.errstate(invalid="ignore"):  # an all-NaN column (no threshold) stays NaN
+            lo, hi = np.fmin.reduce(rows, axis=0), np.fmax.reduce(rows, axis=0)
+        last = msgs[-1]
+        return wire.trusted(lambda: wire.Summary(
+            stamp=last.stamp, seq=last.seq, first_stamp=msgs[0].stamp, first_seq=msgs[0].seq,
+            count=len(msgs), bucket_s=self.bucket_s, min=envelope(lay, lo),
+            max=envelope(lay, hi), last=last))

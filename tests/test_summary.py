@@ -1,0 +1,111 @@
+"""The detector's bucket summaries against a plain-Python reference over random streams."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from detector import wire
+from detector.summary import (
+    BUCKET_S,
+    IndexLayout,
+    Summarizer,
+    buckets,
+    history_row,
+    index_rows,
+)
+
+
+def _stream(rng: np.random.Generator, n: int, k: int, count: int) -> list[wire.Index]:
+    """Jittered 1 kHz stamps with gaps and one restart (stamps go back), optional fields
+    sometimes null, thresholds changing."""
+    t, out = 1.7e9 + rng.uniform(0, 1), []
+    for i in range(count):
+        t += 1e-3 + rng.uniform(-2e-4, 2e-4) + (0.07 if rng.random() < 0.01 else 0.0)
+        if i == count // 2:
+            t -= 3.0  # a restart
+        out.append(wire.Index(
+            stamp=t, seq=i, tau_ext=rng.normal(size=n).tolist(), N=rng.normal(size=n).tolist(),
+            s=rng.normal(size=k).tolist(), score=float(rng.exponential()),
+            sequential=None if rng.random() < 0.3 else float(rng.exponential()),
+            threshold=wire.Threshold(score=None if rng.random() < 0.2 else float(
+                rng.choice([4.0, 6.0]))),
+            flags=wire.Flags(contact=bool(rng.random() < 0.3), collision=bool(rng.random() < 0.1),
+                             cond=None if rng.random() < 0.1 else float(rng.uniform(1, 50)),
+                             null_dim=k),
+            latency=wire.Latency(1e-5, float(rng.uniform(1e-4, 5e-3)))))
+    return out
+
+
+def _reference(msgs: list[wire.Index]) -> list[list[wire.Index]]:
+    groups: list[list[wire.Index]] = []
+    for m in msgs:
+        if groups and math.floor(m.stamp / BUCKET_S) == math.floor(groups[-1][-1].stamp / BUCKET_S):
+            groups[-1].append(m)
+        else:
+            groups.append([m])
+    return groups
+
+
+def _extremes(values: list[float | None]) -> tuple[float | None, float | None]:
+    present = [v for v in values if v is not None]
+    return (min(present), max(present)) if present else (None, None)
+
+
+@pytest.mark.parametrize(("n", "k", "seed"), [(7, 1, 0), (7, 3, 1), (6, 2, 2), (9, 4, 3)])
+def test_summaries_are_each_buckets_min_max_and_newest(n: int, k: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    msgs = _stream(rng, n, k, 3000)
+    summarizer = Summarizer()
+    got = [s for s in map(summarizer.add, msgs) if s is not None]
+    last = summarizer.flush()
+    assert last is not None and summarizer.flush() is None
+    got.append(last)
+    groups = _reference(msgs)
+    assert len(got) == len(groups) > 3000 * 1e-3 / BUCKET_S
+    for s, group in zip(got, groups, strict=True):
+        assert s == wire.decode(wire.Summary, wire.encode(s))  # valid on the wire
+        assert (s.count, s.first_seq, s.seq, s.last) == (len(group), group[0].seq,
+                                                           group[-1].seq, group[-1])
+        assert (s.first_stamp, s.stamp) == (group[0].stamp, group[-1].stamp)
+        for field, get in [("score", lambda m: m.score), ("sequential", lambda m: m.sequential),
+                           ("threshold", lambda m: m.threshold.score),
+                           ("cond", lambda m: m.flags.cond),
+                           ("contact", lambda m: float(m.flags.contact)),
+                           ("collision", lambda m: float(m.flags.collision)),
+                           ("latency_e2e_s", lambda m: m.latency.e2e_s)]:
+            lo, hi = _extremes([get(m) for m in group])
+            assert (getattr(s.min, field), getattr(s.max, field)) == (lo, hi), field
+        for vec in ("tau_ext", "N", "s"):
+            cols = list(zip(*(getattr(m, vec) for m in group), strict=True))
+            assert getattr(s.min, vec) == [min(c) for c in cols]
+            assert getattr(s.max, vec) == [max(c) for c in cols]
+
+
+def test_a_summarys_history_row_is_the_dashboards_bucket_of_the_same_samples() -> None:
+    rng = np.random.default_rng(7)
+    msgs = _stream(rng, 7, 2, 400)
+    lay = IndexLayout.of(msgs[0])
+    summarizer = Summarizer()
+    summaries = [s for s in map(summarizer.add, msgs) if s is not None]
+    rows = index_rows(lay, msgs, 5.0)
+    b = np.floor(rows[:, 0] / BUCKET_S)
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(b)) + 1))
+    expected = buckets(rows, starts)[:len(summaries)]
+    got = np.array([history_row(lay, s, 5.0) for s in summaries])
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_a_shape_change_ends_the_bucket_and_bad_widths_are_refused() -> None:
+    rng = np.random.default_rng(3)
+    a, b = _stream(rng, 7, 1, 2), _stream(rng, 6, 1, 1)
+    b = [wire.Index(**{f: getattr(b[0], f) for f in wire.Index.__struct_fields__
+                       if f != "stamp"}, stamp=a[-1].stamp)]
+    summarizer = Summarizer()
+    assert summarizer.add(a[0]) is None
+    out = summarizer.add(b[0])
+    assert out is not None and out.count == 1 and len(out.min.tau_ext) == 7
+    with pytest.raises(ValueError, match="bucket_s"):
+        Summarizer(0.0)
