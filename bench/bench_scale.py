@@ -162,6 +162,7 @@ def generate_main(connect: str, robots: list[str], seconds: float, with_index: b
     print(json.dumps({"started": time.time()}), flush=True)
     t0, late = clock(), 0
     stamp0 = time.time()
+    first, prev = (stamp0, 0), stamp0  # the bucket being summarized: its first, last stamp
     try:
         for k in range(n):
             delay = t0 + k * 1e-3 - clock()
@@ -174,9 +175,8 @@ def generate_main(connect: str, robots: list[str], seconds: float, with_index: b
             stamp = stamp0 + k * 1e-3
             summary = None
             if summaries is not None:
-                if k and summaries.bucket(stamp) != summaries.bucket(prev):
+                if summaries.bucket(stamp) != summaries.bucket(prev):
                     summary = summaries.payload(first, (prev, k - 1))  # alike for all robots
-                if not k or summary is not None:
                     first = (stamp, k)
                 prev = stamp
             for i, pub in enumerate(pubs):
@@ -772,7 +772,8 @@ PARTS = ("takeover", "capacity", "fleet")
 
 
 def run(quick: bool = False, kills: int | None = None, log_path: Path | None = None,
-        parts: tuple[str, ...] = PARTS, cuts: int | None = None) -> dict:
+        parts: tuple[str, ...] = PARTS, cuts: int | None = None,
+        fleet_robots: tuple[int, ...] = (20,)) -> dict:
     kills = kills or (5 if quick else 24)
     cuts = cuts if cuts is not None else (2 if quick else 8)
     levels = [2, 4, 8] if quick else [2, 4, 6, 8, 10, 12, 14, 16, 20, 24]
@@ -794,7 +795,8 @@ def run(quick: bool = False, kills: int | None = None, log_path: Path | None = N
                                       for k in (1, 2)]
                 result["uptime_after_capacity"] = _uptime()
             if "fleet" in parts:
-                result["fleet"] = fleet(endpoint, 20, 5, 5.0 if quick else 10.0, log)
+                result["fleet"] = [fleet(endpoint, n, 5, 5.0 if quick else 10.0, log)
+                                   for n in fleet_robots]
                 result["uptime_after_fleet"] = _uptime()
         finally:
             session.close()
@@ -811,6 +813,8 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None, help="save the result as JSON here")
     p.add_argument("--parts", default=",".join(PARTS),
                    help=f"comma-separated, of {', '.join(PARTS)} (default: all)")
+    p.add_argument("--fleet-robots", default="20",
+                   help="comma-separated robot counts of the fleet part (default 20)")
     p.add_argument("--router", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--generate", default=None, help=argparse.SUPPRESS)
     p.add_argument("--ids", default="", help=argparse.SUPPRESS)
@@ -823,7 +827,8 @@ def main() -> None:
     if args.generate is not None:
         generate_main(args.generate, args.ids.split(","), args.seconds, args.with_index)
         return
-    res = run(args.quick, args.kills, parts=tuple(args.parts.split(",")), cuts=args.cuts)
+    res = run(args.quick, args.kills, parts=tuple(args.parts.split(",")), cuts=args.cuts,
+              fleet_robots=tuple(int(n) for n in args.fleet_robots.split(",")))
     if args.out:
         save(res, args.out)
     print(json.dumps(res, indent=1, default=float))

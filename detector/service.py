@@ -66,8 +66,8 @@ from .model import RobotModel
 from .monitor import Monitors
 from .resolve import resolve_model
 from .sequence import StreamGuard, Verdict
-from .summary import BUCKET_S, Summarizer
 from .settings import DetectorSettings
+from .summary import BUCKET_S, Summarizer
 from .transport import Command, Keys, Poller, audit_line, command_of, open_session, undeclare
 
 log = logging.getLogger("nullguard.detect")

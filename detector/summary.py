@@ -109,21 +109,22 @@ def envelope(lay: IndexLayout, row: np.ndarray) -> wire.Envelope:
         s=row[lay.vector("s")].tolist())
 
 
+def _side(env: wire.Envelope, received: float) -> list[float]:
+    """Columns 1.. of IndexLayout (its SCALARS after `stamp`, then the vectors) of one side."""
+    nan = math.nan
+    return [env.score, nan if env.threshold is None else env.threshold,
+            nan if env.cond is None else env.cond, env.null_dim, env.contact, env.collision,
+            nan if env.sequential is None else env.sequential, env.latency_e2e_s, received,
+            *env.tau_ext, *env.N, *env.s]
+
+
 def history_row(lay: IndexLayout, summary: wire.Summary, received: float) -> np.ndarray:
     """The history row (`buckets`' layout) of one summary; `received`: when it was taken."""
-    row = np.empty(2 * lay.width)
-    row[0], row[1] = summary.first_stamp, summary.stamp
-    for side, env in ((0, summary.min), (1, summary.max)):
-        part = np.empty(lay.width)
-        col = lay.col
-        for name in ("score", "threshold", "cond", "null_dim", "contact", "collision",
-                     "sequential", "latency_e2e_s"):
-            v = getattr(env, name)
-            part[col(name)] = math.nan if v is None else v
-        part[col("received")] = received
-        part[lay.vector("tau_ext")], part[lay.vector("N")] = env.tau_ext, env.N
-        part[lay.vector("s")] = env.s
-        row[2 + side * (lay.width - 1):2 + (side + 1) * (lay.width - 1)] = part[1:]
+    row = np.array([summary.first_stamp, summary.stamp, *_side(summary.min, received),
+                    *_side(summary.max, received)])
+    if row.shape[0] != 2 * lay.width:
+        raise ValueError(f"a summary of {len(summary.min.tau_ext)} joints and "
+                         f"{len(summary.min.s)} null directions does not fit {lay}")
     return row
 
 

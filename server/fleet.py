@@ -8,7 +8,8 @@ info) plus the detectors' monitor tokens:
     <prefix>/robot/<id>/monitor/<detector_id>     liveliness, one per detector watching
 
 `monitored_by` is the active detector, elected from the alive tokens by the same rule the
-detectors use (`detector.lease.elect`); no token: NOT MONITORED (null).
+detectors use (`detector.lease.elect`; null: no token); `monitored` is the monitoring verdict
+(server/monitoring.py: a token, and an index while the state flows).
 """
 
 from __future__ import annotations
@@ -72,11 +73,13 @@ class MonitorTokens:
             self._sub = None
 
 
-def fleet_row(robot_id: str, feed: RobotFeed | None, monitors: list[str],
-              now: float) -> dict[str, Any]:
-    """One robot's row of the fleet view (no trace data)."""
+def fleet_row(robot_id: str, feed: RobotFeed | None, monitors: list[str], now: float,
+              monitored: tuple[bool, str | None]) -> dict[str, Any]:
+    """One robot's row of the fleet view (no trace data); `monitored`: the monitoring
+    verdict (server/monitoring.py) and its reason."""
     row: dict[str, Any] = {"id": robot_id, "name": None, "monitored_by": elect(monitors),
-                           "monitors": monitors, "contact": None, "collision": None,
+                           "monitors": monitors, "monitored": monitored[0],
+                           "monitor_reason": monitored[1], "contact": None, "collision": None,
                            "score": None, "threshold": None, "latency_s": None,
                            "latency_p99_s": None, "alerts": 0, "age_s": None}
     if feed is None:
@@ -113,5 +116,10 @@ def fleet(request: Request) -> dict[str, Any]:
     monitors = tokens.monitors()
     now = time.monotonic()
     ids = sorted(set(feeds) | {r for r, d in monitors.items() if d}, key=_natural)
-    return {"stamp": time.time(), "full_rate": hub.full_rate(),
-            "robots": [fleet_row(r, feeds.get(r), monitors.get(r, []), now) for r in ids]}
+    watch = request.app.state.monitor_watch
+    rows = []
+    for r in ids:
+        mon = watch.state(r)
+        rows.append(fleet_row(r, feeds.get(r), monitors.get(r, []), now,
+                              (mon.monitored, mon.reason)))
+    return {"stamp": time.time(), "full_rate": hub.full_rate(), "robots": rows}

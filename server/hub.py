@@ -9,8 +9,8 @@ Every robot's `summary` (the detector's 40 Hz buckets: history, fleet view), `tr
 status and audit are taken. Its 1 kHz `state` and `index` are taken **at full rate** only
 while the dashboard knows at most `full_rate_robots` robots (one wildcard subscription each),
 or, beyond that, for the robots somebody views (`view` / `unview`: the page's live stream,
-the 3D scene): one subscription per viewed robot, declared within `SYNC_S` of the first view
-and undeclared after the last. A fleet of 20 or 50 arms then costs the dashboard its
+the 3D scene) or probes (`probe`: monitoring, for a few seconds): one subscription per such
+robot, declared within `SYNC_S` of the first view and undeclared after the last. A fleet of 20 or 50 arms then costs the dashboard its
 summaries, not 20 or 50 × 1 kHz of index and state.
 
 The batched topics are taken a batch (one ingest turn) at a time: grouped by robot, one lock
@@ -80,6 +80,7 @@ class ZenohHub:
         self._decode_errors = 0
         self.full_rate_robots = full_rate_robots
         self._views: dict[str, int] = {}  # robot id → viewers (under _robots_lock)
+        self._probes: dict[str, float] = {}  # robot id → monotonic end of a timed view
         self._full: dict[str, list[Any]] = {}  # "*" or a robot id → its full-rate subscribers
         self.on_new_robot: Callable[[str], None] | None = None
         self.on_alert: Callable[[str], None] | None = None
@@ -121,6 +122,12 @@ class ZenohHub:
             else:
                 self._views.pop(robot_id, None)
 
+    def probe(self, robot_id: str, seconds: float) -> None:
+        """Take `robot_id` at full rate for `seconds` (monitoring: does its state still flow
+        while its detector's summaries stopped?)."""
+        with self._robots_lock:
+            self._probes[robot_id] = time.monotonic() + seconds
+
     def full_rate(self) -> list[str]:
         """The robots taken at full rate now: ["*"] (every robot) or robot ids."""
         return sorted(self._full)
@@ -129,7 +136,9 @@ class ZenohHub:
         with self._robots_lock:
             if len(self._robots) <= self.full_rate_robots:
                 return {"*"}
-            return {r for r in self._views if ROBOT_ID.match(r)}
+            now = time.monotonic()
+            self._probes = {r: end for r, end in self._probes.items() if end > now}
+            return {r for r in (*self._views, *self._probes) if ROBOT_ID.match(r)}
 
     def _sync(self) -> None:
         """Declare / undeclare full-rate subscriptions to match `_wanted` (ingest thread, or

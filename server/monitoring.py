@@ -5,8 +5,10 @@ A robot is monitored when some detector holds its liveliness token
     <prefix>/robot/<id>/monitor/<detector_id>
 
 (Zenoh drops the token within about a lease when the detector dies, `kill -9` included) and,
-while the robot's `state` flows, its `index` flows too (a detector that hangs, or lost its
-subscription, keeps its token but computes nothing). `monitor_state` is that rule, pure;
+while the robot's `state` flows, its `index` (or `summary`) flows too (a detector that hangs,
+or lost its subscription, keeps its token but computes nothing). For a robot whose state the
+hub does not take (a large fleet, nobody viewing it), stale summaries make it take the state
+for a few seconds (`PROBE_S`) to tell a stopped robot from a hung detector. `monitor_state` is that rule, pure;
 `MonitorWatch` applies it every `period_s` on the dashboard's own thread, keeps each robot's
 state for `GET /api/robots/<id>/status` and the page (`monitored: false` → a red NOT
 MONITORED banner) and publishes a `monitor_lost` / `monitor_restored` event
@@ -28,6 +30,13 @@ log = logging.getLogger("nullguard.monitoring")
 
 #: an index older than this while state is newer than this: the detector computes nothing
 STALE_S = 0.5
+#: a robot the hub does not take at full rate (server/hub.py) has no state here: when its
+#: detector's summaries stop while its token lives, its state is taken for PROBE_S to see
+#: whether it still flows (again every REPROBE_S while the summaries stay away)
+PROBE_S = 3.0
+REPROBE_S = 10.0
+#: a robot never seen with an index is probed only once it is known for this long [s]
+STARTUP_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -60,6 +69,8 @@ class MonitorWatch:
         self.keys = Keys(prefix)
         self.period_s = period_s
         self.states: dict[str, MonitorState] = {}
+        self._probed: dict[str, float] = {}  # robot id → monotonic time of its last probe
+        self._known: dict[str, float] = {}  # robot id → when it was first judged
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -94,11 +105,29 @@ class MonitorWatch:
         return (now - seen["state"] if "state" in seen else None,
                 None if index is None else now - index)
 
+    def _probe(self, robot_id: str, ids: tuple[str, ...], ages: tuple[float | None, ...]
+               ) -> None:
+        """A token but no fresh index, and no state to judge by: take the state a while."""
+        state_age, index_age = ages
+        if not ids or (index_age is not None and index_age <= STALE_S):
+            return  # the tokens say it all, or the detector computes
+        if state_age is not None and state_age < STALE_S:
+            self.hub.probe(robot_id, PROBE_S)  # state flows, no index: keep watching it
+            return
+        now = time.monotonic()
+        if index_age is None and now - self._known.setdefault(robot_id, now) < STARTUP_S:
+            return  # just appeared (a fleet starting up): its summaries are on their way
+        if now - self._probed.get(robot_id, -REPROBE_S) >= REPROBE_S:
+            self._probed[robot_id] = now
+            self.hub.probe(robot_id, PROBE_S)
+
     def check(self) -> None:
         monitors = self.tokens.monitors()
         for robot_id in set(self.hub.robots()) | set(monitors):
             ids = tuple(monitors.get(robot_id, ()))
-            ok, why = monitor_state(ids, *self._ages(robot_id))
+            ages = self._ages(robot_id)
+            self._probe(robot_id, ids, ages)
+            ok, why = monitor_state(ids, *ages)
             old = self.states.get(robot_id)
             if old is not None and old.monitored == ok:
                 if old.monitors != ids or old.reason != why:

@@ -327,8 +327,12 @@ class HistoryWindow(BaseModel):
 class FleetRow(BaseModel):
     id: str
     name: str | None
-    monitored_by: str | None = Field(description="the active detector (null: NOT MONITORED)")
+    monitored_by: str | None = Field(description="the active detector (null: none holds a "
+                                     "token)")
     monitors: list[str]
+    monitored: bool = Field(description="a detector is watching it now (false: NOT MONITORED, "
+                            "as in /api/robots/{id}/status)")
+    monitor_reason: str | None = Field(description="why it is not monitored (null: it is)")
     contact: bool | None
     collision: bool | None
     score: float | None

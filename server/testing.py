@@ -95,12 +95,14 @@ class SyntheticRobot:
         self.pubs[topic].put(json.dumps(msg))
 
     def sample(self, stamp: float | None = None, spike: float = 0.0,
-               collision: bool = False) -> int:
-        """Publish one state + index pair (and a summary when a bucket ends); returns its
-        seq."""
+               collision: bool = False, index: bool = True) -> int:
+        """Publish one state + index pair (and a summary when a bucket ends; `index` False:
+        the state only, as under a hung detector); returns its seq."""
         self.seq += 1
         stamp = time.time() if stamp is None else stamp
         self.put("state", state_message(self.seq, stamp))
+        if not index:
+            return self.seq
         index = index_message(self.seq, stamp, spike, collision=collision)
         self.put("index", index)
         summary = self.summarizer.add(wire.convert(index, wire.Index))

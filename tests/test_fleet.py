@@ -22,6 +22,7 @@ from server.testing import SyntheticRobot, fresh_dashboard, wait_until
 N = 50
 UNMONITORED = {"arm48", "arm49"}
 COLLIDING = "arm7"
+HUNG = "arm47"  # its detector's token lives, but no index or summary comes: state only
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
 
@@ -47,7 +48,8 @@ def fleet():
         def stream() -> None:
             while not stop.is_set():
                 for r in robots:
-                    r.sample(collision=r.base.endswith("/" + COLLIDING))
+                    r.sample(collision=r.base.endswith("/" + COLLIDING),
+                             index=not r.base.endswith("/" + HUNG))
                 time.sleep(0.05)
 
         thread = threading.Thread(target=stream, daemon=True)
@@ -55,7 +57,8 @@ def fleet():
         robots[7].alert("start")
         try:
             wait_until(lambda: len(_rows(server.url)) == N
-                       and all(r["score"] is not None for r in _rows(server.url)), 20)
+                       and all(r["score"] is not None for r in _rows(server.url)
+                               if r["id"] != HUNG), 20)
             yield server.url, session, tokens
         finally:
             stop.set()
@@ -82,14 +85,36 @@ def test_fleet_endpoint_lists_every_robot_with_its_monitor(fleet):
                                                                                      "det-b"]
     assert rows["arm1"]["monitored_by"] == "det-b"
     assert all(rows[u]["monitored_by"] is None and rows[u]["monitors"] == []
-               for u in UNMONITORED)
+               and rows[u]["monitored"] is False for u in UNMONITORED)
+    assert rows["arm0"]["monitored"] is True and rows["arm0"]["monitor_reason"] is None
     assert rows[COLLIDING]["collision"] is True and rows["arm1"]["collision"] is False
     row = rows["arm3"]
     assert row["name"] is None or row["name"] == "iiwa"
     assert row["threshold"] == 3.0 and row["latency_s"] == pytest.approx(3e-4)
     assert 0 <= row["age_s"] < 2.0 and row["alerts"] == 0 and rows[COLLIDING]["alerts"] == 1
-    # 50 robots, nobody viewing one: every row above came from the detectors' summaries
-    assert r.json()["full_rate"] == []
+    # 50 robots, nobody viewing one: the rows come from the detectors' summaries; at full
+    # rate only the hung detector's robot, probed (and, for a few seconds after the start,
+    # a robot whose state came before its first summary)
+    wait_until(lambda: set(_full_rate(base)) <= {HUNG}, 10)
+
+
+def test_a_hung_detector_of_a_robot_nobody_views_is_found_by_probing_its_state(fleet):
+    """arm47's token lives but no index or summary comes; the dashboard does not take its
+    state (50 robots, nobody viewing): monitoring takes it for a while, finds it flowing,
+    says NOT MONITORED, and keeps saying it (no flapping when the probe would end)."""
+    base, _, _ = fleet
+
+    def status() -> dict:
+        r = httpx.get(f"{base}/api/robots/{HUNG}/status", timeout=5)
+        return r.json() if r.status_code == 200 else {}
+
+    wait_until(lambda: status().get("monitored") is False, 10)
+    assert "state flows but no index" in status()["monitor_reason"]
+    deadline = time.monotonic() + 5.0  # longer than one probe (monitoring.PROBE_S)
+    while time.monotonic() < deadline:
+        assert status()["monitored"] is False
+        time.sleep(0.25)
+    assert HUNG in _full_rate(base)
 
 
 def _full_rate(base: str) -> list[str]:
@@ -105,7 +130,7 @@ def test_a_robot_is_taken_at_full_rate_while_its_live_stream_is_open(fleet):
         async with websockets.connect(base.replace("http", "ws") + "/ws?robot=arm5") as ws:
             assert json.loads(await ws.recv())["robot"] == "arm5"
             deadline = time.monotonic() + 10
-            while _full_rate(base) != ["arm5"] and time.monotonic() < deadline:
+            while "arm5" not in _full_rate(base) and time.monotonic() < deadline:
                 await asyncio.sleep(0.1)
             during = _full_rate(base)
             traces = httpx.get(f"{base}/api/robots/arm5/traces?seconds=60", timeout=5).json()
@@ -116,8 +141,8 @@ def test_a_robot_is_taken_at_full_rate_while_its_live_stream_is_open(fleet):
                              timeout=5).json()["rows"])
 
     during, rows = asyncio.run(watch())
-    assert during == ["arm5"] and rows > 0
-    wait_until(lambda: _full_rate(base) == [], 5)
+    assert set(during) - {HUNG} == {"arm5"} and rows > 0
+    wait_until(lambda: "arm5" not in _full_rate(base), 5)
     # neither arm6 (nobody viewed it) nor arm5 (no longer viewed) fills its full-rate ring,
     # at 20 samples/s streamed
     before = [rows_of("arm5"), rows_of("arm6")]
@@ -145,8 +170,12 @@ def test_fleet_page_in_chromium(fleet):
             page.wait_for_function(f"window.ngFleet.robots === {N}", timeout=20_000)
             cards = page.locator(".robot-card")
             assert cards.count() == N
-            assert page.locator(".robot-card.unmonitored").count() == len(UNMONITORED)
-            assert page.locator("#fleet-unmonitored").inner_text() == "2 not monitored"
+            # the two without a token, and the hung detector's robot (its token lives)
+            page.wait_for_function(
+                f"document.querySelectorAll('.robot-card.unmonitored').length === "
+                f"{len(UNMONITORED) + 1}", timeout=10_000)
+            assert page.locator("#fleet-unmonitored").inner_text() == "3 not monitored"
+            assert "NOT MONITORED" in page.locator(f'[data-robot="{HUNG}"]').inner_text()
             assert "NOT MONITORED" in page.locator('[data-robot="arm48"]').inner_text()
             card0 = page.locator('[data-robot="arm0"]')
             assert "monitored by det-a +1 standby" in card0.inner_text()

@@ -48,12 +48,13 @@ function card(id) {
 
 function update(c, r) {
   const p = c.parts;
-  const monitored = !!r.monitored_by;
+  const monitored = r.monitored;
   const age = r.age_s == null ? "" : r.age_s > STALE_S ? `${fmt(r.age_s, 0)} s ago` : "live";
   p.name.textContent = [r.name, age].filter(Boolean).join(" · ");
   p.by.textContent = monitored
     ? `monitored by ${r.monitored_by}` + (r.monitors.length > 1 ? ` +${r.monitors.length - 1} standby` : "")
     : "NOT MONITORED";
+  p.by.title = r.monitor_reason || "";
   p.state.textContent = r.collision ? "COLLISION" : r.contact ? "contact" : r.score == null ? "–" : "free";
   p.nums.textContent = `${fmt(r.score, 2)}/${fmt(r.threshold, 1)} · ${fmt(r.latency_s == null ? null : r.latency_s * 1e3, 1)} ms`;
   p.nums.title = "score / threshold · stamp → index latency";
@@ -75,7 +76,7 @@ function render(rows) {
     seen.add(r.id);
     const c = card(r.id);
     update(c, r);
-    if (!r.monitored_by) unmonitored++;
+    if (!r.monitored) unmonitored++;
     if (r.collision) collisions++;
     const text = `${r.id} ${r.name || ""} ${r.monitors.join(" ")}`.toLowerCase();
     c.el.hidden = !!filter && !text.includes(filter);
