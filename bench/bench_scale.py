@@ -773,7 +773,7 @@ PARTS = ("takeover", "capacity", "fleet")
 
 def run(quick: bool = False, kills: int | None = None, log_path: Path | None = None,
         parts: tuple[str, ...] = PARTS, cuts: int | None = None,
-        fleet_robots: tuple[int, ...] = (20,)) -> dict:
+        fleet_robots: tuple[int, ...] = (20,), takeover_robots: int = 4) -> dict:
     kills = kills or (5 if quick else 24)
     cuts = cuts if cuts is not None else (2 if quick else 8)
     levels = [2, 4, 8] if quick else [2, 4, 6, 8, 10, 12, 14, 16, 20, 24]
@@ -787,7 +787,8 @@ def run(quick: bool = False, kills: int | None = None, log_path: Path | None = N
         session = connect(endpoint)
         try:
             if "takeover" in parts:
-                result["takeover"] = takeover(endpoint, session, kills, log, cuts=cuts)
+                result["takeover"] = takeover(endpoint, session, kills, log,
+                                              robots=takeover_robots, cuts=cuts)
                 result["uptime_after_takeover"] = _uptime()
             if "capacity" in parts:
                 result["capacity"] = [capacity(endpoint, session, k, levels,
@@ -813,6 +814,8 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None, help="save the result as JSON here")
     p.add_argument("--parts", default=",".join(PARTS),
                    help=f"comma-separated, of {', '.join(PARTS)} (default: all)")
+    p.add_argument("--takeover-robots", type=int, default=4,
+                   help="robots of the takeover part (default 4)")
     p.add_argument("--fleet-robots", default="20",
                    help="comma-separated robot counts of the fleet part (default 20)")
     p.add_argument("--router", type=int, default=None, help=argparse.SUPPRESS)
@@ -828,7 +831,8 @@ def main() -> None:
         generate_main(args.generate, args.ids.split(","), args.seconds, args.with_index)
         return
     res = run(args.quick, args.kills, parts=tuple(args.parts.split(",")), cuts=args.cuts,
-              fleet_robots=tuple(int(n) for n in args.fleet_robots.split(",")))
+              fleet_robots=tuple(int(n) for n in args.fleet_robots.split(",")),
+              takeover_robots=args.takeover_robots)
     if args.out:
         save(res, args.out)
     print(json.dumps(res, indent=1, default=float))
