@@ -5,6 +5,7 @@ multicast): the service publishes, a subscriber in the same session receives."""
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -12,8 +13,9 @@ import zenoh
 from test_pipeline_support import Trajectory
 
 from detector import Detector, RobotModel, wire
-from detector.service import DetectorService
+from detector.service import SUMMARY_IDLE_S, DetectorService
 from detector.settings import DetectorSettings
+from detector.summary import BUCKET_S
 from detector.transport import explicit_config
 
 
@@ -36,7 +38,7 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
         svc = DetectorService(DetectorSettings.load(prefix="tb", info_timeout=0.2), session=session)
         subs = {topic: session.declare_subscriber(f"tb/robot/*/{topic}",
                                                   zenoh.handlers.FifoChannel(100_000))
-                for topic in ("index", "alert")}
+                for topic in ("index", "alert", "summary")}
         rng = np.random.default_rng(0)
         nxt = dict.fromkeys(robots, 0)
         while any(k < T for k in nxt.values()):
@@ -65,6 +67,16 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
         for s in iter(subs["alert"].try_recv, None):
             alerts[str(s.key_expr).split("/")[2]].append(wire.Alert.from_json(
                 s.payload.to_bytes()))
+        time.sleep(SUMMARY_IDLE_S)
+        svc.publish_status()  # the stream stopped: each robot's open bucket goes out
+        summaries: dict[str, list] = {r: [] for r in robots}
+        deadline = time.monotonic() + 10
+        while sum(s.seq for v in summaries.values() for s in v[-1:]) < len(robots) * (T - 1):
+            assert time.monotonic() < deadline, "summaries missing"
+            for s in iter(subs["summary"].try_recv, None):
+                summaries[str(s.key_expr).split("/")[2]].append(wire.Summary.from_json(
+                    s.payload.to_bytes()))
+            time.sleep(0.01)
         for sub in subs.values():
             sub.undeclare()
         svc.stop()
@@ -83,6 +95,18 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
             assert m.score == res.score and m.flags.collision == res.collision
             expected_alerts += [(e.level, e.edge, e.stamp) for e in res.events]
         assert [(a.level, a.edge, a.stamp) for a in alerts[r]] == expected_alerts, r
+        # the summaries: consecutive buckets of the published samples, their extremes exact
+        assert [s.first_seq for s in summaries[r]] == [0] + [s.seq + 1 for s in
+                                                             summaries[r][:-1]], r
+        assert summaries[r][-1].seq == T - 1
+        for s in summaries[r]:
+            part = got[r][s.first_seq:s.seq + 1]
+            assert s.count == len(part) and s.last == part[-1]
+            assert len({math.floor(m.stamp / BUCKET_S) for m in part}) == 1
+            assert (s.min.score, s.max.score) == (min(m.score for m in part),
+                                                  max(m.score for m in part))
+            np.testing.assert_array_equal(s.max.N, np.max([m.N for m in part], axis=0))
+            np.testing.assert_array_equal(s.min.tau_ext, np.min([m.tau_ext for m in part], axis=0))
     assert any(alerts[r] for r in ("a", "b"))  # the collisions were seen
 
 
