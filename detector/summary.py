@@ -58,28 +58,15 @@ class IndexLayout:
 
 
 def index_rows(lay: IndexLayout, msgs: list[wire.Index], received: float) -> np.ndarray:
-    """(R, lay.width) rows of R index samples of one shape (column-wise: one list
-    comprehension per column, NumPy copies each in C); None becomes NaN."""
+    """(R, lay.width) rows of R index samples of one shape (one flat list per sample, one
+    NumPy conversion); None becomes NaN."""
     nan = math.nan
-    rows = np.empty((len(msgs), lay.width))
-    thr = [m.threshold for m in msgs]
-    flags = [m.flags for m in msgs]
-    col = lay.col
-    rows[:, col("stamp")] = [m.stamp for m in msgs]
-    rows[:, col("score")] = [m.score for m in msgs]
-    rows[:, col("threshold")] = [nan if t.score is None else t.score for t in thr]
-    rows[:, col("cond")] = [nan if f.cond is None else f.cond for f in flags]
-    rows[:, col("null_dim")] = [f.null_dim for f in flags]
-    rows[:, col("contact")] = [f.contact for f in flags]
-    rows[:, col("collision")] = [f.collision for f in flags]
-    rows[:, col("sequential")] = [nan if m.sequential is None else m.sequential for m in msgs]
-    rows[:, col("latency_e2e_s")] = [m.latency.e2e_s for m in msgs]
-    rows[:, col("received")] = received
-    rows[:, lay.vector("tau_ext")] = [m.tau_ext for m in msgs]
-    rows[:, lay.vector("N")] = [m.N for m in msgs]
-    if lay.k:
-        rows[:, lay.vector("s")] = [m.s for m in msgs]
-    return rows
+    rows = np.array([
+        [m.stamp, m.score, nan if (t := m.threshold.score) is None else t,
+         nan if (f := m.flags).cond is None else f.cond, f.null_dim, f.contact, f.collision,
+         nan if m.sequential is None else m.sequential, m.latency.e2e_s, received,
+         *m.tau_ext, *m.N, *m.s] for m in msgs], dtype=float)
+    return rows.reshape(len(msgs), lay.width)
 
 
 def buckets(rows: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -93,20 +80,22 @@ def buckets(rows: np.ndarray, starts: np.ndarray) -> np.ndarray:
 
 
 def _opt(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
+    return x if x == x else None  # NaN: no sample had a value
 
 
-def envelope(lay: IndexLayout, row: np.ndarray) -> wire.Envelope:
-    """One side (min or max) of a bucket, from its index-row columns."""
-    col = lay.col
-    return wire.Envelope(
-        score=float(row[col("score")]), threshold=_opt(row[col("threshold")]),
-        cond=_opt(row[col("cond")]), null_dim=float(row[col("null_dim")]),
-        contact=float(row[col("contact")]), collision=float(row[col("collision")]),
-        sequential=_opt(row[col("sequential")]),
-        latency_e2e_s=float(row[col("latency_e2e_s")]),
-        tau_ext=row[lay.vector("tau_ext")].tolist(), N=row[lay.vector("N")].tolist(),
-        s=row[lay.vector("s")].tolist())
+def envelopes(lay: IndexLayout, msgs: list[wire.Index]) -> tuple[wire.Envelope, wire.Envelope]:
+    """(min, max) of every field over `msgs`, from their `index_rows`; call under
+    `wire.trusted` (the values are finite)."""
+    rows = index_rows(lay, msgs, math.nan)
+    n, k = lay.n, lay.k
+    out = []
+    # fmin / fmax skip NaN quietly: an all-NaN column (no threshold) stays NaN, then None
+    for v in (np.fmin.reduce(rows, axis=0).tolist(), np.fmax.reduce(rows, axis=0).tolist()):
+        out.append(wire.Envelope(
+            score=v[1], threshold=_opt(v[2]), cond=_opt(v[3]), null_dim=v[4], contact=v[5],
+            collision=v[6], sequential=_opt(v[7]), latency_e2e_s=v[8],
+            tau_ext=v[10:10 + n], N=v[10 + n:10 + 2 * n], s=v[10 + 2 * n:10 + 2 * n + k]))
+    return out[0], out[1]
 
 
 def _side(env: wire.Envelope, received: float) -> list[float]:
@@ -158,12 +147,12 @@ class Summarizer:
         msgs, self._msgs = self._msgs, []
         if not msgs:
             return None
-        lay = IndexLayout.of(msgs[0])
-        rows = index_rows(lay, msgs, math.nan)
-        with np.errstate(invalid="ignore"):  # an all-NaN column (no threshold) stays NaN
-            lo, hi = np.fmin.reduce(rows, axis=0), np.fmax.reduce(rows, axis=0)
         last = msgs[-1]
-        return wire.trusted(lambda: wire.Summary(
-            stamp=last.stamp, seq=last.seq, first_stamp=msgs[0].stamp, first_seq=msgs[0].seq,
-            count=len(msgs), bucket_s=self.bucket_s, min=envelope(lay, lo),
-            max=envelope(lay, hi), last=last))
+
+        def build() -> wire.Summary:
+            lo, hi = envelopes(IndexLayout.of(msgs[0]), msgs)
+            return wire.Summary(stamp=last.stamp, seq=last.seq, first_stamp=msgs[0].stamp,
+                                first_seq=msgs[0].seq, count=len(msgs), bucket_s=self.bucket_s,
+                                min=lo, max=hi, last=last)
+
+        return wire.trusted(build)
