@@ -168,8 +168,11 @@ def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
         wait_until(hold_default_ports, 30, 0.1)
         port_a, port_b = free_ports(2)
         scenario = str(_quiet_scenario(tmp_path))
-        a = Demo(tmp_path, "a", port_a, "--robot-id", "left", "--scenario", scenario)
-        b = Demo(tmp_path, "b", port_b, "--robot-id", "right", "--scenario", scenario)
+        # six services (two sims in SCHED_FIFO) on two cores starve each other at real time
+        # (a CI run: minutes for one page); this test is about ports and buses, not speed
+        slow = ("--scenario", scenario, "--rate", "0.25")
+        a = Demo(tmp_path, "a", port_a, "--robot-id", "left", *slow)
+        b = Demo(tmp_path, "b", port_b, "--robot-id", "right", *slow)
         demos += [a, b]
         # another process takes A's sim port after A's check, before its sim binds it
         wait_until(lambda: _children(a.proc.pid), 120, 0.05)
