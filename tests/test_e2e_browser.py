@@ -342,8 +342,11 @@ def _inject(page) -> float:
     rows = page.locator("#alert-log tbody tr.collision.start")
     n0 = rows.count()
     page.click("#inject-btn")
-    # the page times click -> row itself (Playwright's own round trips are slow headless)
-    page.wait_for_function("window.ngStats.injectToAlertMs !== null", timeout=20_000, polling=250)
+    # the page times click -> row itself (Playwright's own round trips are slow headless);
+    # judged against INJECT_MAX_MS with the latency. The wait is long: on the starved 2-core
+    # machine frames (and the alert with them) reached the page seconds late (a CI run
+    # timed out at 20 s although the detector had the collision 38 ms after the click)
+    page.wait_for_function("window.ngStats.injectToAlertMs !== null", timeout=60_000, polling=250)
     elapsed_ms = page.evaluate("window.ngStats.injectToAlertMs")
     assert rows.count() > n0
     page.wait_for_function("window.ngStats.paused", timeout=30_000, polling=250)
