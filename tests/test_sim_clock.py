@@ -70,7 +70,9 @@ def test_stamps_return_to_the_wall_clock_after_a_stall(tmp_path):
         # receipt − stamp = stamp's offset from the wall clock + Zenoh's delivery (≥ 0): its
         # low percentile is the offset, its median includes the delivery of a typical sample
         lo, p50 = np.percentile(delay[after], [5, 50])
-        assert lo < 5e-3, (lo, p50)
+        # stamps left behind would be STALL_S (300 ms) off; a starved machine delivers even
+        # the quickest samples late (a CI run: 9.9 ms), hence a bound well between the two
+        assert lo < 0.1 * STALL_S, (lo, p50)
         if os.getloadavg()[0] < (os.cpu_count() or 1):
             assert p50 < 5e-3, (lo, p50)
         # the detector saw a gap and is not lagging once the stamps are back
