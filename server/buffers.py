@@ -283,6 +283,11 @@ class RobotFeed:
     def _newest(self, msg: Any) -> None:
         """`msg` (a wire.Index) is the newest sample: shown, and its thresholds tracked."""
         self._last, self._last_dict = msg, None
+        self._track_threshold(msg)
+
+    def _track_threshold(self, msg: Any) -> None:
+        """Note the thresholds of `msg` if they changed (a struct comparison: cheap while
+        they stay the same)."""
         if msg.threshold != self._thr:
             self._thr = msg.threshold
             self.thresholds.append((msg.stamp, msgspec.to_builtins(msg.threshold)))
@@ -300,24 +305,24 @@ class RobotFeed:
         lay = self._layout(msgs[0])
         assert self.index is not None
         self.index.extend(index_rows(lay, msgs, received))
-        for m in msgs:  # struct comparison: cheap while the thresholds stay the same
-            if m.threshold != self._thr:
-                self._thr = m.threshold
-                self.thresholds.append((m.stamp, msgspec.to_builtins(m.threshold)))
+        for m in msgs:
+            self._track_threshold(m)
+
+    @staticmethod
+    def _ring_span(ring: TraceRing | None, newest_col: int) -> tuple[float, float] | None:
+        """(oldest stamp, newest stamp) of a ring; the newest is in column `newest_col`
+        (the index ring: 0; the history: 1, a bucket's last stamp)."""
+        if ring is None or ring.count == 0:
+            return None
+        oldest = ring.oldest_stamp()
+        assert oldest is not None
+        return oldest, float(ring.since(ring.count - 1)[0][0, newest_col])
 
     def _raw_span(self) -> tuple[float, float] | None:
-        if self.index is None or self.index.count == 0:
-            return None
-        oldest = self.index.oldest_stamp()
-        assert oldest is not None
-        return oldest, float(self.index.since(self.index.count - 1)[0][0, 0])
+        return self._ring_span(self.index, 0)
 
     def _hist_span(self) -> tuple[float, float] | None:
-        if self.history is None or self.history.count == 0:
-            return None
-        oldest = self.history.oldest_stamp()
-        assert oldest is not None
-        return oldest, float(self.history.since(self.history.count - 1)[0][0, 1])
+        return self._ring_span(self.history, 1)
 
     def span(self) -> tuple[float, float] | None:
         """Oldest and newest stamp the feed can show [s] (caller holds the lock)."""
