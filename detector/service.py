@@ -488,6 +488,8 @@ class DetectorService:
                 deferred, st.deferred = list(st.deferred), deque(maxlen=HOLD_CAPACITY)
                 for alert in deferred:
                     self._mirror(st.robot_id, alert)
+                if st.told.collision and not st.collision:  # announced by the other one
+                    self._follow_latch(st, True, 0.0)  # while we were both active
             lease.seen(seq, msg.stamp)
         change = st.health.processed(t_recv - msg.stamp, e2e, compute)
         if change is not None:
@@ -545,12 +547,32 @@ class DetectorService:
         held, st.held = list(st.held), deque(maxlen=HOLD_CAPACITY)
         if first is None or not self.monitors.connected:
             return
-        if answer is not None:  # the incumbent's last word: what the bus was told
+        if answer is not None and st.active:
+            # we published alone meanwhile (both went active at once): our own alerts are
+            # the bus's latest word on contact; a collision either of us announced stays
+            st.told.collision |= answer.collision
+            if st.told.collision and not st.collision:
+                self._follow_latch(st, True, 0.0)
+        elif answer is not None:  # the incumbent's last word: what the bus was told
             st.told.contact, st.told.collision = answer.contact, answer.collision
+        # a collision of ours that the incumbent told the bus had ended (or never saw) is
+        # older than its word: we were cut off or behind (CI: a push announced twice). It
+        # yields; our detector announces a collision again if the evidence is still there
+        stale = answer is not None and not st.active and st.collision and not st.told.collision
+        if stale:
+            self._follow_latch(st, False, 0.0)
         carried = False
         for seq, stamp, index, events, contact, collision in held:
             if seq < first:
                 continue
+            if stale and any(ev.level == "collision" for ev in events):
+                stale = False  # the old collision's own end: the bus heard it from them
+                events = [ev for ev in events if ev.level != "collision"]
+            elif stale:  # held while the old collision was still on
+                collision = False
+                if index is not None:
+                    index = msgspec.structs.replace(
+                        index, flags=msgspec.structs.replace(index.flags, collision=False))
             if carried and index is not None:
                 index = msgspec.structs.replace(
                     index, flags=msgspec.structs.replace(index.flags, collision=True))
@@ -589,8 +611,14 @@ class DetectorService:
     def _mirror(self, robot_id: str, alert: wire.Alert) -> None:
         """An alert of another detector on a robot of ours: a standby follows the latch."""
         st = self.streams.get(robot_id)
-        if st is not None and st.active and st.lease is not None and st.lease.after(alert.seq):
-            st.deferred.append(alert)  # we still publish up to our `until`: theirs comes next
+        if st is not None and st.active and st.lease is not None:
+            if st.lease.after(alert.seq):
+                st.deferred.append(alert)  # we still publish up to our `until`: theirs next
+            else:
+                # both of us active at once (each declared its token before the other's
+                # reached it): the bus heard this alert all the same. Dropping it lost the
+                # latch that a later takeover had to carry (test_scale's kill -9 test in CI)
+                st.told.on_alert(alert.level, alert.edge)
             return
         st = self._standby(robot_id, alert.seq)
         if st is None:

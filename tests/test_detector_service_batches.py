@@ -229,3 +229,138 @@ def test_an_alert_after_our_handed_over_range_is_mirrored_once_we_step_down() ->
         svc.stop()
     finally:
         session.close()
+
+
+def _resolved_alone(prefix: str, me: str, tr: Trajectory, stamp0: float, n: int,
+                    others: tuple[str, ...] = ()):
+    """A service `me` on an isolated session, robot arm0's model installed, its lease
+    declared (alone: active from its next sample; else beside the tokens of `others`) and
+    `n` samples processed. Returns (session, service, stream, feed(k))."""
+    from detector.lease import Lease
+
+    session = zenoh.open(explicit_config())
+    svc = DetectorService(DetectorSettings.load(prefix=prefix, info_timeout=0.2,
+                                                detector_id=me), session=session)
+    key = f"{prefix}/robot/arm0/state"
+    payloads = [tr.state(k, stamp0).to_json() for k in range(len(tr.t))]
+    _first_sample_resolved(svc, key, payloads[0], "arm0")
+    st = svc.streams["arm0"]
+    st.lease = Lease("arm0", me)
+    for other in others:
+        st.lease.update(other, True)
+    st.lease.declare()
+    for k in range(1, n):
+        svc._on_batch([(key, payloads[k])], time.time())
+    assert st.active != bool(others)
+    return session, svc, st, lambda k: svc._on_batch([(key, payloads[k])], time.time())
+
+
+def test_an_alert_of_a_detector_active_at_the_same_time_is_carried() -> None:
+    """Two detectors that declare their tokens at the same moment both go active alone
+    until the lower id asks. An alert that the other one announced meanwhile was dropped
+    (we were active, not standby), so a later takeover did not carry its latch: the CI
+    failure of test_scale's kill -9 test. Now it is what the bus was told: answered to the
+    asker, latched at our step-down, carried at takeover."""
+    model = RobotModel.preset("iiwa")
+    tr = Trajectory(model, 400, seed=6)
+    stamp0 = 1.7e9
+    session, svc, st, feed = _resolved_alone("tw", "b", tr, stamp0, 100)
+    try:
+        lease = st.lease
+        assert not st.collision
+        svc._mirror("arm0", wire.Alert(stamp=tr.state(90, stamp0).stamp, seq=90,
+                                       level="collision", edge="start", rule="score",
+                                       peak_score=4.0))  # a, active alone too, saw one
+        assert st.active and st.told.collision and svc._told_of("arm0") == (False, True)
+        assert not st.collision  # our own decision, ours to publish up to the handover
+        lease.update("a", True)
+        U = lease.on_ask("a", 150).until
+        for k in range(100, U + 1):
+            feed(k)
+        assert not st.active and st.collision  # stepped down at U, the latch followed
+        lease.update("a", False)  # a is killed: b takes over at once, alone
+        assert not lease.wants() and lease.first is not None
+        sub = session.declare_subscriber("tw/robot/arm0/index", zenoh.handlers.FifoChannel(99))
+        for k in range(U + 1, U + 20):
+            feed(k)
+        published = _received(sub, 19, wire.Index.from_json)
+        assert [x.seq for x in published] == list(range(U + 1, U + 20))
+        assert all(x.flags.collision for x in published)  # the latch, carried
+        sub.undeclare()
+        svc.stop()
+    finally:
+        session.close()
+
+
+def test_a_collision_in_the_answer_of_a_detector_active_at_the_same_time_latches() -> None:
+    """The lower id, active alone, asks the other one that went active at the same moment:
+    a collision in its answer (announced while both published) is latched and kept."""
+    from detector.lease import Answer
+
+    model = RobotModel.preset("iiwa")
+    tr = Trajectory(model, 300, seed=7)
+    session, svc, st, feed = _resolved_alone("tx", "a", tr, 1.7e9, 100)
+    try:
+        lease = st.lease
+        lease.update("b", True)  # its token arrives: maybe active alone as well
+        assert lease.wants()
+        T = lease.ask()
+        best = lease.answered([Answer("b", True, T, "a", contact=False, collision=True)], set())
+        svc._answered("arm0", best)
+        assert st.active and st.told.collision and st.collision
+        for k in range(100, 140):
+            feed(k)
+        assert st.collision and st.detector.step(
+            *(lambda m: (m.stamp, m.position, m.velocity, m.effort))(tr.state(150, 1.7e9))
+        ).collision
+        svc.stop()
+    finally:
+        session.close()
+
+
+def _received(sub, n: int, decode) -> list:
+    out, deadline = [], time.monotonic() + 5
+    while len(out) < n and time.monotonic() < deadline:
+        sample = sub.try_recv()
+        if sample is None:
+            time.sleep(0.01)
+        else:
+            out.append(decode(sample.payload.to_bytes()))
+    return out
+
+
+def test_a_collision_older_than_the_incumbents_word_yields_at_a_planned_handover() -> None:
+    """`a` (lower id) was cut off or behind: its own collision is still latched while the
+    active `b` told the bus it ended. At the handover `a` takes the robot without announcing
+    that collision again (CI: a push announced twice after a network cut), and its index says
+    what the bus was told."""
+    from detector.lease import Answer
+
+    model = RobotModel.preset("iiwa")
+    tr = Trajectory(model, 500, seed=8, collisions=[(0.05, 0.12, "lbr_iiwa_link_4", (0, 80, 0))])
+    session, svc, st, feed = _resolved_alone("ty", "a", tr, 1.7e9, 200, others=("b",))
+    try:
+        lease = st.lease
+        assert st.collision and not st.told.collision  # ours, as standby: never published
+        assert lease.wants()
+        T = lease.ask()
+        isub = session.declare_subscriber("ty/robot/arm0/index", zenoh.handlers.FifoChannel(999))
+        asub = session.declare_subscriber("ty/robot/arm0/alert", zenoh.handlers.FifoChannel(99))
+        for k in range(200, T + 30):
+            feed(k)  # held: our request is out
+        assert len(st.held) == 30
+        best = lease.answered([Answer("b", True, T + 10, "a")], set())  # b: no collision
+        svc._answered("arm0", best)
+        for k in range(T + 30, T + 60):
+            feed(k)
+        index = _received(isub, 50, wire.Index.from_json)
+        assert [x.seq for x in index] == list(range(T + 10, T + 60))
+        assert not any(x.flags.collision for x in index)
+        assert not st.collision and not st.detector.step(
+            *(lambda m: (m.stamp, m.position, m.velocity, m.effort))(tr.state(T + 60, 1.7e9))
+        ).collision
+        alerts = _received(asub, 1, wire.Alert.from_json)
+        assert not [a for a in alerts if a.level == "collision"], alerts
+        svc.stop()
+    finally:
+        session.close()

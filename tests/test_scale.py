@@ -175,9 +175,10 @@ def test_standby_takes_over_a_kill_9_with_the_latch_and_no_second_alert(router, 
         b.stop()
     takeover_s = {r: after[r][0][0] - t_kill for r in ids}
     assert max(takeover_s.values()) < 2.0, takeover_s  # loose: a loaded 2-core machine
+    logs = "\n--- a ---\n" + a.log()[-4000:] + "\n--- b ---\n" + b.log()[-4000:]
     for r in ids:
         assert {x[3] for x in after[r]} == {"b"}
-        assert all(x[4] for x in after[r]), f"{r}: the latch was not carried"
+        assert all(x[4] for x in after[r]), f"{r}: the latch was not carried{logs}"
     starts = [(robot, a_["seq"], det) for _, robot, a_, det in coll.alerts
               if a_["level"] == "collision" and a_["edge"] == "start"]
     assert sorted(r for r, _, _ in starts) == ids, starts  # one per robot, by a, never again
