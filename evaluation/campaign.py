@@ -53,6 +53,7 @@ from .metrics import (
     auc,
     critical_scales,
     debounced,
+    onset_scales,
     outcome,
     peaks,
     record_highs,
@@ -67,7 +68,9 @@ TORQUE_RANGE = {"iiwa": [176.0, 176.0, 110.0, 110.0, 110.0, 40.0, 40.0], "panda"
 FA_RATES = (0.001, 0.01, 0.1)  # per 1-s collision-free segment
 OPERATING_FA = 0.01
 SNR_BINS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, np.inf)
-VERSION = 2  # 2: the capped rules scored at a grid of threshold scales (critical_scales)
+# 2: the capped rules scored at a grid of threshold scales (critical_scales); 3: the ROC
+# counts alarm starts (onset_scales), the version-2 peaks are kept beside (peak_pos / _neg)
+VERSION = 3
 
 
 def draw(index: int, seed: int, duration_s: float):
@@ -134,18 +137,27 @@ def run_one(index: int, seed: int, duration_s: float) -> dict:
             if td not in terms:
                 terms[td] = TrajectoryTerms(model, rec.q, rec.dq, td)
             at = scaled_ratios(model, rec, configs[td], rule, ROC_SCALES, terms[td])
-            pos, neg, rise = critical_scales(rec.t, at, ROC_SCALES, iv)
+            peak_pos, peak_neg, rise = critical_scales(rec.t, at, ROC_SCALES, iv)
         else:
-            pos, neg = peaks(rec.t, r, iv)
+            at = r
+            peak_pos, peak_neg = peaks(rec.t, r, iv)
             rd = debounced(r)
             rise = [_rise(rec.t, rd, a, b) for a, b in w]
-        rules[rule] = {"pos": [float(f"{x:.5g}") for x in pos],
-                       "neg": [float(f"{x:.5g}") for x in neg],
-                       "outcome": outcome(rec.t, r, iv).to_dict(), "rise": rise}
+        pos, neg = onset_scales(rec.t, at, ROC_SCALES, iv)  # the ROC counts alarm starts
+
+        def g(x):
+            return [float(f"{v:.5g}") for v in x]
+
+        rules[rule] = {"pos": g(pos), "neg": g(neg), "peak_pos": g(peak_pos),
+                       "peak_neg": g(peak_neg), "outcome": outcome(rec.t, r, iv).to_dict(),
+                       "rise": rise}
     return {**info, "seed": seed, "sim_seed": sim_seed, "duration_s": duration_s,
             "scenario": sc.model_dump(mode="json"), "collisions": colls, "rules": rules,
             "noise_std": {td or "full": np.atleast_1d(configs[td].noise_std).tolist()
                           for td in dims},
+            # the scores above are in units of these (per run): what a pooled ROC rescales
+            "thresholds": {td or "full": {k: float(getattr(configs[td], k)) for k in (
+                "score_threshold", "cusum_threshold", "glr_threshold")} for td in dims},
             "wall_s": round(time.perf_counter() - t0, 3), "version": VERSION}
 
 
@@ -215,7 +227,9 @@ def _delay(rise: list, c: float) -> float | None:
 
 
 def _pool(results: list[dict], rule: str, robot: str | None = None,
-          error: float | None = None):
+          error: float | None = None, peak: bool = False):
+    """(positives, negatives, SNR per collision, rises) of `rule` over the runs selected;
+    `peak`: the version-2 values (`peak_pos`, `peak_neg`) instead of the ROC's."""
     pos, neg, snr, rises = [], [], [], []
     key = "force" if force_only(rule) else "full"
     for r in results:
@@ -226,8 +240,8 @@ def _pool(results: list[dict], rule: str, robot: str | None = None,
         if error is not None and r["error_percent"] != error:
             continue
         rr = r["rules"][rule]
-        pos += rr["pos"]
-        neg += rr["neg"]
+        pos += rr["peak_pos" if peak else "pos"]
+        neg += rr["peak_neg" if peak else "neg"]
         rises += rr["rise"]
         snr += [c["snr"][key] for c in r["collisions"]]
     return np.array(pos), np.array(neg), np.array(snr), rises
@@ -266,6 +280,9 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
         cur = roc(pos, neg)
         summary["roc"][rule] = {k: cur[k] for k in ("p_fa", "p_d")}
         summary["auc"][rule] = cur["auc"]
+        if all("peak_pos" in r["rules"].get(rule, {"peak_pos": 0}) for r in results):
+            # version 2's ROC (the largest ρ anywhere in a segment), from the same runs
+            summary.setdefault("auc_peaks", {})[rule] = auc(*_pool(results, rule, peak=True)[:2])
         summary["auc_by_robot"][rule] = {rb: auc(*_pool(results, rule, rb)[:2]) for rb in ROBOTS}
         summary["auc_by_error_percent"][rule] = {
             str(e): auc(*_pool(results, rule, error=e)[:2]) for e in levels}

@@ -16,12 +16,17 @@ Conventions, the same for every rule and every table / figure:
   (counted as missed: the rule cannot tell it apart). We also report the share of
   collision-free time spent in alarm (leaving out each window plus `HOLD_S`, during which
   a true alarm is still held).
-- For ROC curves the threshold is scaled by c (alarm when ρ > c): a collision's peak is the
-  largest debounced ρ (min over `debounce` consecutive samples) within its window; the
-  collision-free time is cut into `SEGMENT_S` = 1 s segments, each one negative with the
-  peak of its debounced ρ. P_D(c) = share of collisions with peak > c, P_FA(c) = share of
-  1-s segments with peak > c (≈ false alarms per second at low rates); the first `SKIP_S`
-  (the observer's start-up, as in `detector.calibration`) are left out of the segments.
+- For ROC curves the threshold is scaled by c (alarm when ρ > c) and the collision-free
+  time is cut into `SEGMENT_S` = 1 s segments (the first `SKIP_S`, the observer's start-up
+  as in `detector.calibration`, left out). `onset_scales` (the campaign's ROC since its
+  version 3) counts what `outcome` counts: a collision is found at c when the detector's
+  alarm starts in its window, a segment is a false alarm when an alarm starts in it; each
+  gets the largest c at which that happens. P_D(c) = share of collisions above c, P_FA(c) =
+  share of segments above c (≈ false alarms per second at low rates). `peaks` (version 2,
+  and `reproduce`) takes the largest debounced ρ (min over `debounce` consecutive samples)
+  anywhere in a window or segment instead; it charges a rule with memory (CUSUM, GLR bank)
+  a false alarm in the segment after every strong collision, where its alarm, started in
+  the window, is still on.
 - A CUSUM is capped at `CUSUM_CAP` × its threshold (it re-arms within a bounded time), so
   its trace depends on the threshold and one trace cannot be rescaled: every peak of a
   trace run at scale 1 stops at the cap, and the ROC would rank them as ties. For such
@@ -221,6 +226,67 @@ def critical_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
         events.sort()
         rises.append(record_highs([d for d, _ in events], [v for _, v in events]))
     return values(pos_g), values(neg_g), rises
+
+
+def _segments(t: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(T,) the `SEGMENT_S` segment of each collision-free sample (after `SKIP_S`, outside
+    every window), −1 elsewhere and in segments shorter than half of `SEGMENT_S` (as
+    `peaks` cuts them)."""
+    free = t >= t[0] + SKIP_S
+    for a, b in w:
+        free &= ~((t >= a) & (t <= b))
+    seg = np.where(free, np.floor((t - t[0]) / SEGMENT_S).astype(int), -1)
+    ids, counts = np.unique(seg[free], return_counts=True)
+    short = ids[counts < 0.5 * SEGMENT_S / max(t[1] - t[0], 1e-9)]
+    seg[np.isin(seg, short)] = -1
+    return seg
+
+
+def onset_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
+                 intervals: list[tuple[float, float]], debounce: int = 2
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(positives (C,), negatives (S,)) for the ROC, counted as `outcome` counts: at a
+    threshold scale c a collision is found when the detector's alarm *starts* in its window
+    (not when it is masked by an alarm already on), and a 1-s segment of collision-free time
+    is a false alarm when an alarm *starts* in it. Both sides alike: a window and a segment
+    of pure noise get the same value distribution (an alarm stuck on at a tiny c counts
+    once, as `outcome` counts it; its alarm time share reports it).
+
+    `peaks` instead takes the largest ρ anywhere in a segment, so the tail of a true alarm
+    after its window counts as a false alarm there: a statistic with memory (a CUSUM
+    decaying from its cap, a 300 ms window of the GLR bank) is charged with a false alarm
+    right after every strong collision, which `outcome` never counts.
+
+    ratios: (G, T) the trace run at each scale of `scales` (ascending; `critical_scales`),
+    or (T,) for a rule whose trace does not depend on its threshold. A window's or a
+    segment's value is the largest c_i at which an alarm starts there, as min(its debounced
+    peak, c_{i+1}); one where no alarm starts at any scale gets min(peak, c_0)."""
+    t = np.asarray(t, dtype=float)
+    scales = np.asarray(scales, dtype=float)
+    ratios = np.asarray(ratios, dtype=float)
+    one = ratios.ndim == 1  # one trace for every scale
+    if (ratios.shape != (t.size,) if one else ratios.shape != (scales.size, t.size)) \
+            or np.any(np.diff(scales) <= 0):
+        raise ValueError("ratios must be (T,) or (len(scales), len(t)) with scales ascending")
+    w = windows(intervals)
+    seg = _segments(t, w)
+    masks = [(t >= a) & (t <= b) for a, b in w] + [seg == s for s in np.unique(seg[seg >= 0])]
+    upper = np.append(scales[1:], np.inf)
+    out = np.full(len(masks), np.nan)
+    peak = np.empty(len(masks))
+    for i in range(scales.size):
+        trace = ratios if one else ratios[i]
+        if i == 0 or not one:
+            rd = debounced(trace, debounce)
+            peak = np.array([rd[m].max(initial=-np.inf) for m in masks])
+        if i == 0:
+            out[:] = np.minimum(peak, scales[0])
+        onsets = np.zeros(t.size, bool)
+        onsets[np.searchsorted(t, alarm_onsets(t, trace, scales[i], debounce))] = True
+        for j, m in enumerate(masks):
+            if onsets[m].any():
+                out[j] = min(peak[j], upper[i])
+    return out[:len(w)], out[len(w):]
 
 
 def roc(pos: np.ndarray, neg: np.ndarray, n: int = 400) -> dict:

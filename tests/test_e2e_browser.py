@@ -171,6 +171,8 @@ def test_dashboard_in_chromium(live_stack):
 
 
 def _every_joint(page) -> None:
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     # the 3D view: Viser's WebGL canvas inside the iframe, with a real size
     frame = page.frame_locator("#viser-frame").locator("body")
     frame.wait_for(state="attached", timeout=60_000)
@@ -181,10 +183,9 @@ def _every_joint(page) -> None:
     # (generous timeouts: on a shared 2-core machine the browser may get a few % of a core)
     page.wait_for_function("window.ngStats.frames > 5 && window.ngStats.joints === 7",
                            timeout=120_000, polling=250)
-    before = page.evaluate("({...window.ngStats})")
-    page.wait_for_function(f"window.ngStats.renders > {before['renders'] + 2}", timeout=120_000)
-    # every one of the 7 rows of τ_ext and N has values on screen, and 7 thresholds rows
-    drawn = page.evaluate("""() => {
+    # every one of the 7 rows of τ_ext and N has values on screen, and 7 thresholds rows:
+    # waited for (a CI run on a starved machine drew frames seconds late, one point each)
+    drawn_js = """() => {
         const visible = (u, k) => {
             const x = u.data[0], y = u.data[k], lo = u.scales.x.min, hi = u.scales.x.max;
             let n = 0;
@@ -194,7 +195,13 @@ def _every_joint(page) -> None:
         const tau = ngCharts.tau, N = ngCharts.N;
         return {tau: tau.series.slice(1).map((s, i) => visible(tau, i + 1)),
                 N: N.series.slice(1).map((s, i) => visible(N, i + 1))};
-    }""")
+    }"""
+    with contextlib.suppress(PlaywrightTimeout):  # the asserts below tell what was drawn
+        page.wait_for_function(f"(() => {{ const d = ({drawn_js})(); return d.tau.length === 14"
+                               " && Math.min(...d.tau) > 10 && d.N.length === 28"
+                               " && Math.min(...d.N) > 10; }})()", timeout=120_000,
+                               polling=500)
+    drawn = page.evaluate(drawn_js)
     assert len(drawn["tau"]) == 14 and min(drawn["tau"]) > 10, drawn  # max and min per joint
     assert len(drawn["N"]) == 28 and min(drawn["N"]) > 10, drawn  # + ± threshold per row
     assert page.locator("#joint-toggles .joint-chip").count() == 7

@@ -104,7 +104,7 @@ def test_roc_and_auc_basics() -> None:
 def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
     import sim
     from evaluation.campaign import aggregate, draw, evaluate
-    from evaluation.common import calibrated_config, without_collisions
+    from evaluation.common import ROC_SCALES, calibrated_config, without_collisions
 
     s = evaluate(tmp_path, runs=1, seed=3, jobs=1, duration_s=2.5, progress=False)
     assert s["runs"] == 1 and s["runs_this_call"] == 1
@@ -129,9 +129,15 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
     cfg = calibrated_config(model, cal)
     rep = replay(model, rec.t, rec.q, rec.dq, rec.tau_m, cfg)
     iv = [(float(a), float(b)) for a, b in rec.collision_intervals()]
-    pos, neg = metrics.peaks(rec.t, rep.ratio_of("score"), iv)
+    pos, neg = metrics.onset_scales(rec.t, rep.ratio_of("score"), ROC_SCALES, iv)
     np.testing.assert_allclose(stored["rules"]["score"]["pos"], pos, rtol=1e-4)
     np.testing.assert_allclose(stored["rules"]["score"]["neg"], neg, rtol=1e-4)
+    pos, neg = metrics.peaks(rec.t, rep.ratio_of("score"), iv)  # version 2's, kept beside
+    np.testing.assert_allclose(stored["rules"]["score"]["peak_pos"], pos, rtol=1e-4)
+    np.testing.assert_allclose(stored["rules"]["score"]["peak_neg"], neg, rtol=1e-4)
+    # the run's thresholds, in whose units its peaks are
+    assert stored["thresholds"]["full"] == pytest.approx(
+        {k: getattr(cfg, k) for k in ("score_threshold", "cusum_threshold", "glr_threshold")})
 
 
 def _bumpy(rng, T=4000, dt=1e-3):
@@ -154,6 +160,36 @@ def test_critical_scales_of_a_trace_that_ignores_its_threshold_are_its_peaks() -
         np.testing.assert_allclose(pos, p)
         np.testing.assert_allclose(neg, n)
         assert [r[-1][1] for r in rises] == pytest.approx(list(p), rel=1e-4)
+
+
+def test_onset_scales_count_alarm_starts_as_outcome_does() -> None:
+    """The ROC's values (campaign version 3): a collision counts at scale c when the alarm
+    starts in its window, a segment when one starts in it, as `outcome` counts them; the
+    tail of a true alarm after its window is no false alarm (it was one with `peaks`)."""
+    rng = np.random.default_rng(6)
+    scales = np.geomspace(0.05, 2000.0, 48)
+    for _ in range(5):
+        t, iv, u = _bumpy(rng)
+        u = 0.3 * u  # noise ≈ 0.1: at most scales the alarm releases between events
+        (a, b), tail = iv[0], (t > iv[0][1]) & (t < iv[0][1] + 0.4)
+        u[tail] += u[(t >= a) & (t <= b)].max() * np.exp(-(t[tail] - b) / 0.1)  # memory
+        iso = (t >= 3.4) & (t <= 3.42)
+        u[iso] += 3.0  # a false alarm of its own, alone in its segment
+        pos, neg = metrics.onset_scales(t, u, scales, iv)
+        p, n = metrics.peaks(t, u, iv)
+        np.testing.assert_allclose(pos, p)  # isolated bumps: their peaks, as before
+        seg_tail, seg_iso = 1, 3  # [1, 2) s holds the tail, [3, 4) s the lone bump
+        assert n[seg_tail] > 0.5 * pos[0] and neg[seg_tail] < 1.0  # the tail: not any more
+        assert neg[seg_iso] == pytest.approx(n[seg_iso])  # a real one keeps its peak
+        for c in scales[::4]:  # every alarm that starts at c is where `outcome` says
+            o = metrics.outcome(t, u, iv, scale=c)
+            assert all(v > c for v, d in zip(pos, o.detected, strict=True) if d)
+            starts = {int((x - t[0]) // metrics.SEGMENT_S) for x in o.false_alarms}
+            ids = np.unique(np.floor((t - t[0]) / metrics.SEGMENT_S).astype(int))
+            assert all(neg[k] > c for k, s in enumerate(ids) if s in starts)
+        capped_pos, capped_neg = metrics.onset_scales(t, np.tile(u, (scales.size, 1)), scales, iv)
+        np.testing.assert_allclose(capped_pos, pos)  # a (G, T) stack of one trace: the same
+        np.testing.assert_allclose(capped_neg, neg)
 
 
 def test_critical_scales_undo_a_cap_that_moves_with_the_threshold() -> None:
