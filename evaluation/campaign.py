@@ -68,6 +68,7 @@ TORQUE_RANGE = {"iiwa": [176.0, 176.0, 110.0, 110.0, 110.0, 40.0, 40.0], "panda"
 FA_RATES = (0.001, 0.01, 0.1)  # per 1-s collision-free segment
 OPERATING_FA = 0.01
 SNR_BINS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, np.inf)
+SNR_BOUNDS = (0.2, 0.5, 1.0)  # auc_bound: every collision of SNR ≥ x found, the rest as scored
 # 2: the capped rules scored at a grid of threshold scales (critical_scales); 3: the ROC
 # counts alarm starts (onset_scales), the version-2 peaks are kept beside (peak_pos / _neg)
 VERSION = 3
@@ -283,6 +284,14 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
         if all("peak_pos" in r["rules"].get(rule, {"peak_pos": 0}) for r in results):
             # version 2's ROC (the largest ρ anywhere in a segment), from the same runs
             summary.setdefault("auc_peaks", {})[rule] = auc(*_pool(results, rule, peak=True)[:2])
+        # where the physics lets a rule see the collision, and this rule's AUC if every
+        # collision of predicted SNR ≥ x were found above every segment (the rest as scored)
+        seen = snr >= 1.0
+        summary.setdefault("auc_by_snr", {})[rule] = {
+            "below 1": auc(pos[~seen], neg) if (~seen).any() else None,
+            "1 and above": auc(pos[seen], neg) if seen.any() else None}
+        summary.setdefault("auc_bound", {})[rule] = {
+            str(x): auc(np.where(snr >= x, np.inf, pos), neg) for x in SNR_BOUNDS}
         summary["auc_by_robot"][rule] = {rb: auc(*_pool(results, rule, rb)[:2]) for rb in ROBOTS}
         summary["auc_by_error_percent"][rule] = {
             str(e): auc(*_pool(results, rule, error=e)[:2]) for e in levels}
@@ -351,4 +360,25 @@ def markdown_summary(summary: dict) -> str:
         for rule in RULES:
             lines.append(f"| {RULE_LABELS[rule]} | "
                          + " | ".join(f(by_error[rule][e]) for e in levels) + " |")
+    if summary.get("auc_bound"):
+        xs = list(next(iter(summary["auc_bound"].values())))
+        lines += ["", "AUC against the collisions' predicted null-space SNR (per sample, "
+                  "`detector.detectability.snr`), and the AUC each rule would reach if it "
+                  "found every collision of SNR ≥ x above every segment (the others as "
+                  "scored): what is left to gain above that SNR:", "",
+                  "| rule | SNR < 1 | SNR ≥ 1 | "
+                  + " | ".join(f"all of SNR ≥ {x} found" for x in xs) + " |",
+                  "|---" * (3 + len(xs)) + "|"]
+        for rule in RULES:
+            b, by = summary["auc_bound"][rule], summary["auc_by_snr"][rule]
+            lines.append(f"| {RULE_LABELS[rule]} | {f(by['below 1'])} | {f(by['1 and above'])} | "
+                         + " | ".join(f(b[x]) for x in xs) + " |")
+    if summary.get("auc_peaks"):
+        lines += ["", "AUC by how the ROC counts, from the same runs: an alarm that starts in "
+                  "a window or segment (`metrics.onset_scales`, the tables above) against the "
+                  "largest ρ anywhere in it (`metrics.peaks`, campaign version 2):", "",
+                  "| rule | alarm starts | largest ρ |", "|---|---|---|"]
+        for rule in RULES:
+            lines.append(f"| {RULE_LABELS[rule]} | {f(summary['auc'][rule])} | "
+                         f"{f(summary['auc_peaks'].get(rule))} |")
     return "\n".join(lines) + "\n"

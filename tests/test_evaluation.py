@@ -119,6 +119,11 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
                  resume=True, figures=False)
     assert s["runs"] == 2 and s["runs_this_call"] == 1
     assert aggregate(tmp_path, figures=False)["collisions"] == s["collisions"]
+    for rule, a in s["auc"].items():  # finding more collisions can only raise the AUC
+        if a == a:
+            assert all(b >= a - 1e-12 for b in s["auc_bound"][rule].values()), rule
+            assert set(s["auc_by_snr"][rule]) == {"below 1", "1 and above"}
+    assert set(s["auc_peaks"]) == set(s["auc"])  # version 2's ROC, from the same runs
 
     # run 0 re-done by hand with detector.calibrate + detector.replay gives the same peaks
     stored = json.loads((tmp_path / "runs" / "run_00000.json").read_text())
