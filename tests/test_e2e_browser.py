@@ -197,10 +197,9 @@ def _every_joint(page) -> None:
                 N: N.series.slice(1).map((s, i) => visible(N, i + 1))};
     }"""
     with contextlib.suppress(PlaywrightTimeout):  # the asserts below tell what was drawn
-        page.wait_for_function(f"(() => {{ const d = ({drawn_js})(); return d.tau.length === 14"
+        page.wait_for_function(f"() => {{ const d = ({drawn_js})(); return d.tau.length === 14"
                                " && Math.min(...d.tau) > 10 && d.N.length === 28"
-                               " && Math.min(...d.N) > 10; }})()", timeout=120_000,
-                               polling=500)
+                               " && Math.min(...d.N) > 10; }", timeout=120_000, polling=500)
     drawn = page.evaluate(drawn_js)
     assert len(drawn["tau"]) == 14 and min(drawn["tau"]) > 10, drawn  # max and min per joint
     assert len(drawn["N"]) == 28 and min(drawn["N"]) > 10, drawn  # + ± threshold per row
