@@ -488,8 +488,7 @@ class DetectorService:
                 deferred, st.deferred = list(st.deferred), deque(maxlen=HOLD_CAPACITY)
                 for alert in deferred:
                     self._mirror(st.robot_id, alert)
-                if st.told.collision and not st.collision:  # announced by the other one
-                    self._follow_latch(st, True, 0.0)  # while we were both active
+                self._latch_told(st)  # announced by the other one while we were both active
             lease.seen(seq, msg.stamp)
         change = st.health.processed(t_recv - msg.stamp, e2e, compute)
         if change is not None:
@@ -551,8 +550,7 @@ class DetectorService:
             # we published alone meanwhile (both went active at once): our own alerts are
             # the bus's latest word on contact; a collision either of us announced stays
             st.told.collision |= answer.collision
-            if st.told.collision and not st.collision:
-                self._follow_latch(st, True, 0.0)
+            self._latch_told(st)
         elif answer is not None:  # the incumbent's last word: what the bus was told
             st.told.contact, st.told.collision = answer.contact, answer.collision
         # a collision of ours that the incumbent told the bus had ended (or never saw) is
@@ -634,6 +632,11 @@ class DetectorService:
             return
         st.told.contact, st.told.collision = index.flags.contact, index.flags.collision
         self._follow_latch(st, index.flags.collision, index.score)
+
+    def _latch_told(self, st: RobotStream) -> None:
+        """Hold the collision the bus was told of, if our own decision has none."""
+        if st.told.collision and not st.collision:
+            self._follow_latch(st, True, 0.0)
 
     def _follow_latch(self, st: RobotStream, latched: bool, score: float) -> None:
         det = st.detector

@@ -105,6 +105,11 @@ def _snr(model, rec, coll: dict, a: float, b: float, noise, task_dims) -> float:
     return float(max(vals)) if vals else 0.0
 
 
+def _g5(values) -> list[float]:
+    """Floats to 5 significant digits (the run JSONs)."""
+    return [float(f"{v:.5g}") for v in values]
+
+
 def run_one(index: int, seed: int, duration_s: float) -> dict:
     """Simulate, calibrate, replay and score run `index` (in a worker process)."""
     import sim
@@ -145,12 +150,8 @@ def run_one(index: int, seed: int, duration_s: float) -> dict:
             rd = debounced(r)
             rise = [_rise(rec.t, rd, a, b) for a, b in w]
         pos, neg = onset_scales(rec.t, at, ROC_SCALES, iv)  # the ROC counts alarm starts
-
-        def g(x):
-            return [float(f"{v:.5g}") for v in x]
-
-        rules[rule] = {"pos": g(pos), "neg": g(neg), "peak_pos": g(peak_pos),
-                       "peak_neg": g(peak_neg), "outcome": outcome(rec.t, r, iv).to_dict(),
+        rules[rule] = {"pos": _g5(pos), "neg": _g5(neg), "peak_pos": _g5(peak_pos),
+                       "peak_neg": _g5(peak_neg), "outcome": outcome(rec.t, r, iv).to_dict(),
                        "rise": rise}
     return {**info, "seed": seed, "sim_seed": sim_seed, "duration_s": duration_s,
             "scenario": sc.model_dump(mode="json"), "collisions": colls, "rules": rules,
@@ -281,7 +282,7 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
         cur = roc(pos, neg)
         summary["roc"][rule] = {k: cur[k] for k in ("p_fa", "p_d")}
         summary["auc"][rule] = cur["auc"]
-        if all("peak_pos" in r["rules"].get(rule, {"peak_pos": 0}) for r in results):
+        if all("peak_pos" in r["rules"][rule] for r in results if rule in r["rules"]):
             # version 2's ROC (the largest ρ anywhere in a segment), from the same runs
             summary.setdefault("auc_peaks", {})[rule] = auc(*_pool(results, rule, peak=True)[:2])
         # where the physics lets a rule see the collision, and this rule's AUC if every

@@ -74,14 +74,22 @@ def _latch(t, r, debounce, release_ratio, hold_s, active):  # pragma: no cover -
     return onset
 
 
+def _alarm(t: np.ndarray, ratio: np.ndarray, scale: float, debounce: int,
+           release_ratio: float, hold_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(onset (T,) bool, active (T,) bool) of the detector's collision alarm on ratio / scale;
+    t contiguous float."""
+    r = np.ascontiguousarray(ratio, dtype=float) / scale
+    active = np.zeros(len(r), bool)
+    onset = _latch(t, r, int(debounce), float(release_ratio), float(hold_s), active)
+    return onset, active
+
+
 def alarm_trace(t: np.ndarray, ratio: np.ndarray, scale: float = 1.0, debounce: int = 2,
                 release_ratio: float = 0.8, hold_s: float = HOLD_S
                 ) -> tuple[np.ndarray, np.ndarray]:
     """(onsets [s], active (T,) bool): the detector's collision alarm on ratio / scale."""
     t = np.ascontiguousarray(t, dtype=float)
-    r = np.ascontiguousarray(ratio, dtype=float) / scale
-    active = np.zeros(len(r), bool)
-    onset = _latch(t, r, int(debounce), float(release_ratio), float(hold_s), active)
+    onset, active = _alarm(t, ratio, scale, debounce, release_ratio, hold_s)
     return t[onset], active
 
 
@@ -150,6 +158,20 @@ def debounced(ratio: np.ndarray, debounce: int = 2) -> np.ndarray:
     return out
 
 
+def _segments(t: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(T,) the `SEGMENT_S` segment of each collision-free sample (after `SKIP_S`, outside
+    every window), −1 elsewhere and in segments shorter than half of `SEGMENT_S` (as
+    `peaks` cuts them)."""
+    free = t >= t[0] + SKIP_S
+    for a, b in w:
+        free &= ~((t >= a) & (t <= b))
+    seg = np.where(free, np.floor((t - t[0]) / SEGMENT_S).astype(int), -1)
+    ids, counts = np.unique(seg[free], return_counts=True)
+    short = ids[counts < 0.5 * SEGMENT_S / max(t[1] - t[0], 1e-9)]
+    seg[np.isin(seg, short)] = -1
+    return seg
+
+
 def peaks(t: np.ndarray, ratio: np.ndarray, intervals: list[tuple[float, float]],
           debounce: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """(positives (C,), negatives (S,)): the debounced peak ρ in each collision window and in
@@ -158,15 +180,8 @@ def peaks(t: np.ndarray, ratio: np.ndarray, intervals: list[tuple[float, float]]
     rd = debounced(ratio, debounce)
     w = windows(intervals)
     pos = np.array([rd[(t >= a) & (t <= b)].max(initial=-np.inf) for a, b in w])
-    free = t >= t[0] + SKIP_S
-    for a, b in w:
-        free &= ~((t >= a) & (t <= b))
-    seg = np.floor((t - t[0]) / SEGMENT_S).astype(int)
-    neg = []
-    for s in np.unique(seg[free]):
-        m = free & (seg == s)
-        if np.count_nonzero(m) >= 0.5 * SEGMENT_S / max(t[1] - t[0], 1e-9):
-            neg.append(rd[m].max())
+    seg = _segments(t, w)
+    neg = [rd[seg == k].max() for k in np.unique(seg[seg >= 0])]
     return pos, np.asarray(neg, dtype=float)
 
 
@@ -228,22 +243,9 @@ def critical_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
     return values(pos_g), values(neg_g), rises
 
 
-def _segments(t: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(T,) the `SEGMENT_S` segment of each collision-free sample (after `SKIP_S`, outside
-    every window), −1 elsewhere and in segments shorter than half of `SEGMENT_S` (as
-    `peaks` cuts them)."""
-    free = t >= t[0] + SKIP_S
-    for a, b in w:
-        free &= ~((t >= a) & (t <= b))
-    seg = np.where(free, np.floor((t - t[0]) / SEGMENT_S).astype(int), -1)
-    ids, counts = np.unique(seg[free], return_counts=True)
-    short = ids[counts < 0.5 * SEGMENT_S / max(t[1] - t[0], 1e-9)]
-    seg[np.isin(seg, short)] = -1
-    return seg
-
-
 def onset_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
-                 intervals: list[tuple[float, float]], debounce: int = 2
+                 intervals: list[tuple[float, float]], debounce: int = 2,
+                 release_ratio: float = 0.8, hold_s: float = HOLD_S
                  ) -> tuple[np.ndarray, np.ndarray]:
     """(positives (C,), negatives (S,)) for the ROC, counted as `outcome` counts: at a
     threshold scale c a collision is found when the detector's alarm *starts* in its window
@@ -261,7 +263,7 @@ def onset_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
     or (T,) for a rule whose trace does not depend on its threshold. A window's or a
     segment's value is the largest c_i at which an alarm starts there, as min(its debounced
     peak, c_{i+1}); one where no alarm starts at any scale gets min(peak, c_0)."""
-    t = np.asarray(t, dtype=float)
+    t = np.ascontiguousarray(t, dtype=float)
     scales = np.asarray(scales, dtype=float)
     ratios = np.asarray(ratios, dtype=float)
     one = ratios.ndim == 1  # one trace for every scale
@@ -281,8 +283,7 @@ def onset_scales(t: np.ndarray, ratios: np.ndarray, scales: np.ndarray,
             peak = np.array([rd[m].max(initial=-np.inf) for m in masks])
         if i == 0:
             out[:] = np.minimum(peak, scales[0])
-        onsets = np.zeros(t.size, bool)
-        onsets[np.searchsorted(t, alarm_onsets(t, trace, scales[i], debounce))] = True
+        onsets = _alarm(t, trace, scales[i], debounce, release_ratio, hold_s)[0]
         for j, m in enumerate(masks):
             if onsets[m].any():
                 out[j] = min(peak[j], upper[i])

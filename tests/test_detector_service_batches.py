@@ -5,12 +5,13 @@ multicast): the service publishes, a subscriber in the same session receives."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 
 import numpy as np
 import zenoh
-from test_pipeline_support import Trajectory
+from test_pipeline_support import Trajectory, drain, wait_until
 
 from detector import Detector, RobotModel, wire
 from detector.service import SUMMARY_IDLE_S, DetectorService
@@ -319,13 +320,15 @@ def test_a_collision_in_the_answer_of_a_detector_active_at_the_same_time_latches
 
 
 def _received(sub, n: int, decode) -> list:
-    out, deadline = [], time.monotonic() + 5
-    while len(out) < n and time.monotonic() < deadline:
-        sample = sub.try_recv()
-        if sample is None:
-            time.sleep(0.01)
-        else:
-            out.append(decode(sample.payload.to_bytes()))
+    """What `sub` received, decoded, once it holds `n` samples (at most 5 s)."""
+    out: list = []
+
+    def enough() -> bool:
+        out.extend(drain(sub, lambda s: decode(s.payload.to_bytes())))
+        return len(out) >= n
+
+    with contextlib.suppress(TimeoutError):  # the caller's asserts tell what came
+        wait_until(enough, 5, 0.01, what=f"{n} samples")
     return out
 
 
