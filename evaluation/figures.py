@@ -264,7 +264,8 @@ SWEEP_STYLE = {"rows": ("tab:blue", ":"), "score": ("tab:green", ":"),
                "residual": ("tab:red", ":"), "cusum": ("tab:orange", "--"),
                "glr": ("tab:brown", "--"), "combined": ("k", "-"),
                "combined_glr": ("tab:gray", "-"), "combined_fa": ("tab:cyan", "-"),
-               "force": ("tab:purple", ":"), "force_combined": ("tab:pink", "-")}
+               "force": ("tab:purple", ":"), "force_combined": ("tab:pink", "-"),
+               "oracle": ("0.35", "-.")}
 
 
 def sweep_figure(summary: dict, path: Path) -> Path:
@@ -283,6 +284,9 @@ def sweep_figure(summary: dict, path: Path) -> Path:
             color, ls = SWEEP_STYLE.get(rule, (None, "-"))
             ax.plot(x, p, color=color, ls=ls, marker="o", ms=3, label=label)
             ax.fill_between(x, lo, hi, color=color, alpha=0.08, lw=0)
+        bound = [lv["oracle"]["gaussian_bound"][c] if "oracle" in lv else np.nan
+                 for lv in summary["levels"]]
+        ax.plot(x, bound, "x", color="0.35", label="Φ(d − u): the reference told the time too")
         ax.set_xticks(x, [f"{v:g}" for v in levels])
         ax.set_xlabel("sensor error [% of range]")
         ax.set_title(f"C{c + 1}")

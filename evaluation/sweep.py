@@ -23,7 +23,10 @@ Per error level:
   which is `replay`'s), P(detect) per collision with a Wilson 95 % interval, delays p50 / p90,
   and the false alarms outside the collision windows;
 - held-out: the collision-free task run with noise seeds `HELDOUT_SEED` + i until
-  `heldout_min` minutes, false collision alarms per hour.
+  `heldout_min` minutes, false collision alarms per hour;
+- a reference that no rule can be: matched filters told each collision's shape in advance
+  (`evaluation.oracle`), calibrated and scored the same way, and the deflection d of each
+  collision with Φ(d − u): what the data allow under this protocol.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ import numpy as np
 from detector import BASE_RULES, DetectorConfig, calibrate, replay_stats
 from detector.calibration import unobservable_joints
 from detector.errors import ConfigError
-from detector.replay import TrajectoryTerms
+from detector.replay import TrajectoryTerms, replay
 
 from .common import (
     MARGIN,
@@ -49,6 +52,7 @@ from .common import (
     without_collisions,
 )
 from .metrics import GRACE_S, HOLD_S, SKIP_S, alarm_trace, outcome
+from .oracle import Oracle
 
 LEVELS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)
 CAL_SEED = 1000
@@ -69,6 +73,7 @@ SWEEP_RULES = {
     "combined_fa": ("fa", "combined", f"combined, calibrated for {FA_TARGET:g} FA/h"),
     "force": ("force", "score", "force-only score (F_e without moments)"),
     "force_combined": ("force", "combined", "force-only combined (F_e without moments)"),
+    "oracle": ("oracle", "oracle", "reference: matched filters told each collision's shape"),
 }
 
 
@@ -113,6 +118,8 @@ def _torque_range(model, sc) -> np.ndarray:
 
 
 def _ratio(stats: np.ndarray, col: str) -> np.ndarray:
+    if col == "oracle":
+        return stats[..., 0]
     if col == "combined_glr":
         return np.maximum(stats[..., BASE_RULES.index("score")],
                           stats[..., BASE_RULES.index("glr")])
@@ -138,6 +145,17 @@ class _Run:
 
     def stats(self, model, cfg, taus) -> np.ndarray:
         return replay_stats(model, self.rec.t, self.rec.q, self.rec.dq, taus, cfg, self.terms)
+
+    def null_coords(self, model, cfg, taus) -> np.ndarray:
+        """(S, T, k) null-space coordinates s of each τ_m draw (`replay`)."""
+        r = self.rec
+        reps = [replay(model, r.t, r.q, r.dq, tau, cfg) for tau in taus]
+        k = int(np.median(reps[0].null_dim))
+        return np.stack([rep.s[:, :k] for rep in reps])
+
+    def oracle_stats(self, model, oracle: Oracle, cfg, taus) -> np.ndarray:
+        """(S, T, 1): the oracle's ratio trace per draw, in `_ratio`'s layout."""
+        return np.stack([oracle.ratio(s) for s in self.null_coords(model, cfg, taus)])[..., None]
 
 
 def run_level(level: float, recs_path: str, seeds: int, heldout_min: float,
@@ -170,12 +188,27 @@ def run_level(level: float, recs_path: str, seeds: int, heldout_min: float,
     runs["fa"] = runs["full"]
     iv = recs["test"].collision_intervals()
     t = recs["test"].t
+    # the reference: matched filters told each collision's shape (evaluation.oracle), with
+    # the full calibration's AR(1) coefficient and the same calibration draw
+    full = cfgs["full"]
+    s0 = runs["full"][0].null_coords(model, full, [recs["test"].tau_cmd])[0]
+    s_cal = runs["full"][1].null_coords(model, full, taus(recs["cal"], [CAL_SEED]))[0]
+    oracle = Oracle(t, s0, iv, recs["cal"].t, s_cal, float(np.atleast_1d(full.ar_coef)[0]),
+                    MARGIN)
+
+    def level_stats(key, run, draws):
+        if key == "oracle":
+            return run.oracle_stats(model, oracle, full, draws)
+        return run.stats(model, cfgs[key], draws)
+
+    keys = (*cfgs, "oracle")
+    runs["oracle"] = runs["full"]
     per_rule: dict = {r: {"detected": np.zeros(len(iv), int), "delays": [[] for _ in iv],
                           "false_alarms_scored": 0, "heldout_false_alarms": 0}
                       for r in SWEEP_RULES}
-    for key, cfg in cfgs.items():
+    for key in keys:
         rules = [r for r, (k, _, _) in SWEEP_RULES.items() if k == key]
-        stats = runs[key][0].stats(model, cfg, taus(runs[key][0].rec, range(seeds)))
+        stats = level_stats(key, runs[key][0], taus(runs[key][0].rec, range(seeds)))
         for rule in rules:
             col = SWEEP_RULES[rule][1]
             for s in range(seeds):
@@ -190,10 +223,10 @@ def run_level(level: float, recs_path: str, seeds: int, heldout_min: float,
     held_s = 0.0
     for start in range(0, n_held, CHUNK):
         sds = [HELDOUT_SEED + i for i in range(start, min(n_held, start + CHUNK))]
-        for key, cfg in cfgs.items():
+        for key in keys:
             rules = [r for r, (k, _, _) in SWEEP_RULES.items() if k == key]
             run = runs[key][1]
-            stats = run.stats(model, cfg, taus(run.rec, sds))
+            stats = level_stats(key, run, taus(run.rec, sds))
             th = run.rec.t
             keep = th - th[0] >= SKIP_S
             for rule in rules:
@@ -216,6 +249,8 @@ def run_level(level: float, recs_path: str, seeds: int, heldout_min: float,
     return {"error_percent": level, "seeds": seeds, "heldout_min": held_s / 60.0,
             "heldout_runs": n_held, "rules": out_rules,
             "thresholds": {k: thresholds(c) for k, c in cfgs.items()},
+            "oracle": {"deflection": oracle.deflection, "threshold": oracle.threshold,
+                       "gaussian_bound": oracle.gaussian_bound()},
             "unobservable_joints": {k: unobservable_joints(model, recs["test"].q, c)
                                     for k, c in cfgs.items()},
             "wall_s": round(time.perf_counter() - t0, 1)}
@@ -301,4 +336,17 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {lv['error_percent']:g} % | {summary['rules'][rule]} | "
                          + " | ".join(cells) + f" | {delays} | {r['false_alarms_scored']} | "
                          f"{r['heldout_false_alarms_per_hour']:.2f} ({lv['heldout_min']:.0f}) |")
+    lines += ["", "The reference (`evaluation.oracle`): matched filters told each collision's "
+              "shape in advance, thresholds max × margin on the same calibration run. d = "
+              "deflection (whitened SNR of the whole collision, the Neyman-Pearson SNR), u = "
+              "threshold, Φ(d − u) = P(detect) of a test told the collision's time too.", "",
+              "| error | d C1, C2, C3 | u C1, C2, C3 | Φ(d − u) C1, C2, C3 |", "|---|---|---|---|"]
+    for lv in summary["levels"]:
+        o = lv.get("oracle")
+        if o:
+            lines.append(f"| {lv['error_percent']:g} % | "
+                         + " | ".join(", ".join(f"{x:.2f}" if x < 1e4 else f"{x:.3g}"
+                                                for x in o[key])
+                                      for key in ("deflection", "threshold", "gaussian_bound"))
+                         + " |")
     return "\n".join(lines) + "\n"
