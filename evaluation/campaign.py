@@ -51,6 +51,7 @@ from .common import (
 from .metrics import (
     GRACE_S,
     auc,
+    auc_interval,
     critical_scales,
     debounced,
     onset_scales,
@@ -282,6 +283,9 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
         cur = roc(pos, neg)
         summary["roc"][rule] = {k: cur[k] for k in ("p_fa", "p_d")}
         summary["auc"][rule] = cur["auc"]
+        sel = [r for r in results if rule in r["rules"]]
+        summary.setdefault("auc_ci95", {})[rule] = auc_interval(
+            [r["rules"][rule]["pos"] for r in sel], [r["rules"][rule]["neg"] for r in sel])
         if all("peak_pos" in r["rules"][rule] for r in results if rule in r["rules"]):
             # version 2's ROC (the largest ρ anywhere in a segment), from the same runs
             summary.setdefault("auc_peaks", {})[rule] = auc(*_pool(results, rule, peak=True)[:2])
@@ -352,6 +356,14 @@ def markdown_summary(summary: dict) -> str:
                  f"{d.get('p50', float('nan')):.0f} / {d.get('p90', float('nan')):.0f}",
                  f"{ac['p_d']:.2f}, {ac['false_alarms_per_s']:.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
+    if summary.get("auc_ci95"):
+        lines += ["", "AUC with a 95 % bootstrap interval (2 000 draws of whole runs, "
+                  "`metrics.auc_interval`):", "", "| rule | AUC | 95 % interval |",
+                  "|---|---|---|"]
+        for rule in RULES:
+            lo, hi = summary["auc_ci95"][rule]
+            lines.append(f"| {RULE_LABELS[rule]} | {f(summary['auc'][rule])} | "
+                         f"{f(lo)} – {f(hi)} |")
     by_error = summary.get("auc_by_error_percent") or {}
     levels = list(next(iter(by_error.values()), {}))
     if levels:

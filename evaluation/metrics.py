@@ -317,6 +317,29 @@ def auc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float((r_pos - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))
 
 
+def auc_interval(pos_groups: list, neg_groups: list, draws: int = 2000, level: float = 0.95,
+                 seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of `auc` over groups (runs): each draw resamples whole
+    runs with replacement, their collisions and segments together (a run's calibration is
+    shared by both, so the run, not the collision, is the independent unit)."""
+    g = len(pos_groups)
+    if g == 0 or g != len(neg_groups):
+        return (float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    pos = [np.asarray(x, float) for x in pos_groups]
+    neg = [np.asarray(x, float) for x in neg_groups]
+    vals = []
+    for _ in range(draws):
+        idx = rng.integers(0, g, g)
+        p, n = np.concatenate([pos[i] for i in idx]), np.concatenate([neg[i] for i in idx])
+        if p.size and n.size:
+            vals.append(auc(p, n))
+    if not vals:
+        return (float("nan"), float("nan"))
+    lo, hi = np.percentile(vals, [50 * (1 - level), 50 * (1 + level)])
+    return (float(lo), float(hi))
+
+
 def scale_at_fa(neg: np.ndarray, p_fa: float) -> float:
     """The smallest threshold scale c whose P_FA over the negatives is ≤ p_fa."""
     neg = np.sort(np.asarray(neg, float))[::-1]

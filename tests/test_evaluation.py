@@ -123,6 +123,8 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
         if a == a:
             assert all(b >= a - 1e-12 for b in s["auc_bound"][rule].values()), rule
             assert set(s["auc_by_snr"][rule]) == {"below 1", "1 and above"}
+            lo, hi = s["auc_ci95"][rule]
+            assert lo <= a <= hi, rule
     assert set(s["auc_peaks"]) == set(s["auc"])  # version 2's ROC, from the same runs
 
     # run 0 re-done by hand with detector.calibrate + detector.replay gives the same peaks
@@ -241,3 +243,24 @@ def test_scaled_ratios_are_the_detector_run_with_scaled_thresholds(paper_run) ->
     big = DetectorConfig(rule="combined", score_threshold=12.0, cusum_threshold=80.0,
                          glr_threshold=32.0)
     np.testing.assert_allclose(at[1], 4.0 * replay(model, *arrays, big).ratio_of("combined"))
+
+
+def test_auc_interval_resamples_whole_runs(rng) -> None:
+    # every run separates perfectly: every resample does too
+    assert metrics.auc_interval([[2.0, 3.0]] * 5, [[1.0]] * 5) == (1.0, 1.0)
+    # runs of overlapping scores: the interval holds the pooled AUC and narrows with runs
+    def runs(g):
+        return ([rng.normal(1.0, 1.0, 2) for _ in range(g)],
+                [rng.normal(0.0, 1.0, 4) for _ in range(g)])
+    widths = []
+    for g in (20, 320):
+        pos, neg = runs(g)
+        point = metrics.auc(np.concatenate(pos), np.concatenate(neg))
+        lo, hi = metrics.auc_interval(pos, neg, draws=400)
+        assert lo <= point <= hi
+        widths.append(hi - lo)
+    assert widths[1] < widths[0] / 2
+    # the same seed gives the same interval; no runs give NaN
+    pos, neg = runs(30)
+    assert metrics.auc_interval(pos, neg, seed=3) == metrics.auc_interval(pos, neg, seed=3)
+    assert all(np.isnan(metrics.auc_interval([], [])))
