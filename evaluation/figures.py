@@ -283,7 +283,8 @@ def sweep_figure(summary: dict, path: Path) -> Path:
             hi = [lv["rules"][rule]["ci95"][c][1] for lv in summary["levels"]]
             color, ls = SWEEP_STYLE.get(rule, (None, "-"))
             ax.plot(x, p, color=color, ls=ls, marker="o", ms=3, label=label)
-            ax.fill_between(x, lo, hi, color=color, alpha=0.08, lw=0)
+            if rule != "oracle":  # a reference, drawn as a line only
+                ax.fill_between(x, lo, hi, color=color, alpha=0.08, lw=0)
         bound = [lv["oracle"]["gaussian_bound"][c] if "oracle" in lv else np.nan
                  for lv in summary["levels"]]
         ax.plot(x, bound, "x", color="0.35", label="Φ(d − u): the reference told the time too")
