@@ -451,11 +451,12 @@ class DetectorService:
                 self._ratelog(rid, "gap", f"{msg.stamp - (st.guard.last_stamp or 0.0):.3f} s "
                               f"without samples before seq {msg.seq}: observer "
                               "re-initialized", logging.INFO)
-        # one writable float64 array, C-contiguous rows: the one signature the kernels have
-        a = np.array((msg.position, msg.velocity, msg.effort))
-        # (`take`, not `a[:, perm]`: fancy indexing gives non-contiguous rows, a third kernel
-        # signature that the worker then compiled live, stalling every robot for seconds)
-        q, dq, tau = a if perm is True else a.take(perm, axis=1)
+        # one writable, C-contiguous float64 vector each: the one signature the kernels have
+        # (msgspec gives lists of floats; three 1-D conversions are cheaper than one (3, n)
+        # array unpacked into row views; a 1-D `take` is a contiguous copy)
+        q, dq, tau = np.array(msg.position), np.array(msg.velocity), np.array(msg.effort)
+        if perm is not True:
+            q, dq, tau = q.take(perm), dq.take(perm), tau.take(perm)
         t0 = time.perf_counter()
         try:
             res = det.step(msg.stamp, q, dq, tau)
