@@ -286,7 +286,7 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
         sel = [r for r in results if rule in r["rules"]]
         summary.setdefault("auc_ci95", {})[rule] = auc_interval(
             [r["rules"][rule]["pos"] for r in sel], [r["rules"][rule]["neg"] for r in sel])
-        if all("peak_pos" in r["rules"][rule] for r in results if rule in r["rules"]):
+        if all("peak_pos" in r["rules"][rule] for r in sel):
             # version 2's ROC (the largest ρ anywhere in a segment), from the same runs
             summary.setdefault("auc_peaks", {})[rule] = auc(*_pool(results, rule, peak=True)[:2])
         # where the physics lets a rule see the collision, and this rule's AUC if every

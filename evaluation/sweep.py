@@ -256,12 +256,13 @@ def run_level(level: float, recs_path: str, seeds: int, heldout_min: float,
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
-def simulate(out: Path) -> Path:
-    """The four 0 % recordings the sweep replays (paper, without collisions, and both with a
-    force-only F_e), saved under out/recordings."""
+def simulate(out: Path, sc=None) -> Path:
+    """The four 0 % recordings the sweep replays (the paper scenario, or `sc`, a variant of
+    it such as a cropped one; without collisions; and both with a force-only F_e), saved
+    under out/recordings."""
     import sim
 
-    sc = sim.load_scenario("paper")
+    sc = sc or sim.load_scenario("paper")
     _check_sensors(sc)
     d = out / "recordings"
     d.mkdir(parents=True, exist_ok=True)

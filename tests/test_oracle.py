@@ -79,16 +79,11 @@ def test_the_sweep_scores_the_reference_beside_the_rules(tmp_path) -> None:
     """One level of the sweep on the paper scenario cropped after C3: the reference row is
     scored like a rule, with its deflections, thresholds and Gaussian bound."""
     import sim
-    from evaluation.common import force_only_wrench, without_collisions
-    from evaluation.sweep import SWEEP_RULES, run_level
+    from evaluation.sweep import SWEEP_RULES, run_level, simulate
 
-    sc = sim.load_scenario("paper").with_changes(duration_s=9.0)
-    scf = force_only_wrench(sc)
-    for name, s in (("test", sc), ("cal", without_collisions(sc)), ("test_f", scf),
-                    ("cal_f", without_collisions(scf))):
-        sim.run_scenario(s, seed=0, error_percent=0.0).save(tmp_path / f"{name}.npz")
+    recs = simulate(tmp_path, sim.load_scenario("paper").with_changes(duration_s=9.0))
     # (a high rate for the rate-calibrated row keeps its Monte Carlo short)
-    out = run_level(1.0, str(tmp_path), seeds=2, heldout_min=0.1, fa_per_hour=1000.0)
+    out = run_level(1.0, str(recs), seeds=2, heldout_min=0.1, fa_per_hour=1000.0)
     assert set(out["rules"]) == set(SWEEP_RULES)
     ref, o = out["rules"]["oracle"], out["oracle"]
     assert ref["p_detect"] == [1.0, 1.0, 1.0]  # d ≈ 8 / 42 / 8 against u ≈ 4.5 at 1 %
