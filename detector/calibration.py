@@ -49,7 +49,6 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit
-from scipy.optimize import nnls
 
 from ._kernels import sequential_update
 from .decision import DetectorConfig, kernel_params
@@ -118,6 +117,8 @@ def _fit_variances(bases: list[np.ndarray], N: np.ndarray) -> tuple[np.ndarray, 
     lam = math.sqrt(RIDGE * np.trace(A.T @ A) / n)
     Aa = np.vstack([A[:, seen], lam * np.eye(int(seen.sum()))])
     ya = np.concatenate([y, np.full(int(seen.sum()), lam * pooled)])
+    from scipy.optimize import nnls  # here: SciPy's import costs every service ~1 s
+
     var = np.full(n, pooled)
     var[seen], _ = nnls(Aa, ya)
     return np.maximum(np.sqrt(var), SIGMA_FLOOR), seen

@@ -42,7 +42,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.stats import rankdata
 
 GRACE_S = 0.05
 HOLD_S = 0.1
@@ -312,6 +311,8 @@ def auc(pos: np.ndarray, neg: np.ndarray) -> float:
     pos, neg = np.asarray(pos, float), np.asarray(neg, float)
     if pos.size == 0 or neg.size == 0:
         return float("nan")
+    from scipy.stats import rankdata  # here: SciPy's import costs every command ~1 s
+
     ranks = rankdata(np.concatenate([pos, neg]))  # ties get their average rank
     r_pos = ranks[: pos.size].sum()
     return float((r_pos - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))

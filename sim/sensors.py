@@ -31,7 +31,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import erf
 
 from detector.errors import ConfigError
 
@@ -77,6 +76,11 @@ class SensorModel:
         self.n = n
         self._has_white = bool(np.any(self.tau_noise_std > 0))
         self._ar = float(np.exp(-2 * np.pi * self.error_bandwidth_hz * self.dt))
+        self._erf = None  # SciPy's erf, imported only by the model that maps through it
+        if self.error_bandwidth_hz > 0 and self.error_dist == "uniform":
+            from scipy.special import erf  # (importing SciPy costs a process ~0.6 s)
+
+            self._erf = erf
         self.reset()
 
     def reset(self) -> None:
@@ -101,7 +105,7 @@ class SensorModel:
                 nu = rng_e.standard_normal(n)
                 a = self._ar
                 self._z = nu if self._z is None else a * self._z + np.sqrt(1 - a * a) * nu
-                u = erf(self._z / np.sqrt(2.0)) if self.error_dist == "uniform" else self._z
+                u = self._erf(self._z / np.sqrt(2.0)) if self._erf is not None else self._z
             else:
                 u = rng_e.uniform(-1.0, 1.0, n) if self.error_dist == "uniform" else \
                     rng_e.standard_normal(n)

@@ -34,3 +34,18 @@ def test_cli_help_and_version() -> None:
     out = subprocess.run([sys.executable, "-m", "server.cli", "version"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip()[0].isdigit()
+
+
+def test_the_services_and_the_cli_start_without_scipy() -> None:
+    # SciPy's import (stats, optimize, special) took about a second of every service's start
+    # and of each `nullguard` command, on this 2-core machine; only the offline code that calls
+    # it (calibration's nnls, the campaign's ranks, band-limited uniform sensor error) loads
+    # them (Numba imports the bare `scipy` package, a few ms)
+    code = ("import sys, server.cli, sim.serve, sim.live, detector.service, server.app; "
+            "server.cli.build_parser(); "
+            "bad = [m for m in ('scipy.stats', 'scipy.optimize', 'scipy.special') "
+            "if m in sys.modules]; "
+            "print(bad[:5]); sys.exit(1 if bad else 0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
