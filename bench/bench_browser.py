@@ -19,7 +19,10 @@ measures, over `--seconds` after a warm-up:
 
 Variants: `none` (no browser), `full` (the page as it opens, with the 3D view), `dpr` (the 3D
 view at a fixed 0.6 device pixel ratio, `?dpr=0.6`, as tests/test_e2e_browser.py opens it),
-`no3d` (the page with the 3D view disabled: `?no3d`), `nocharts` (3D view only).
+`no3d` (the page with the 3D view disabled: `?no3d`), `nocharts` (3D view only). Two more,
+without a browser, split the dashboard's share: `summaries` (the dashboard takes no 1 kHz
+stream, only the detector's 40 Hz summaries: `NULLGUARD_FULL_RATE_ROBOTS=0`) and `nodash`
+(the dashboard stopped after the warm-up: the sim and the detector alone).
 
     python -m bench.bench_browser [--seconds 30] [--variants none,full,no3d] [--repeat 3]
 
@@ -48,6 +51,8 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 PAGE_QUERY = {"full": "", "dpr": "?dpr=0.6", "no3d": "?no3d", "nocharts": "?nocharts"}
 WARMUP_S = 8.0
+#: variants that open no page
+HEADLESS = ("none", "summaries", "nodash")
 RESULTS = Path(__file__).resolve().parent / "results"
 STAGES = ("sim_to_detector", "detector_to_dashboard", "dashboard_hold", "dashboard_to_browser",
           "browser_draw", "total")
@@ -100,8 +105,9 @@ def measure(stack: LiveStack, seconds: float, page: Any = None) -> dict[str, Any
     steps0 = stack.sim_steps()
     cpu = CpuWindow(groups)
     time.sleep(seconds)
-    out: dict[str, Any] = {"cpu": cpu.stop(), "sim": late_steps(steps0, stack.sim_steps()),
-                           "stream_stats": httpx.get(f"{stack.url}/api/stream/stats").json()}
+    out: dict[str, Any] = {"cpu": cpu.stop(), "sim": late_steps(steps0, stack.sim_steps())}
+    if "serve" in stack.procs:
+        out["stream_stats"] = httpx.get(f"{stack.url}/api/stream/stats").json()
     out["cpu"]["pids"] = {g: p for g, p in groups.items()}
     if page is not None:
         out["page"] = page.evaluate("window.ngStats.latency")
@@ -114,17 +120,22 @@ def run_variant(variant: str, seconds: float, tmp: Path, profile: bool) -> dict[
     from playwright.sync_api import sync_playwright
 
     tmp.mkdir(parents=True)
-    with LiveStack(tmp, "paper") as stack:
+    summaries = variant == "summaries"
+    with LiveStack(tmp, "paper", serve_env={"NULLGUARD_FULL_RATE_ROBOTS": "0"} if summaries
+                   else None, ready_topic="summary" if summaries else "index",
+                   ready_index=20 if summaries else 500) as stack:
         result: dict[str, Any] = {"variant": variant, "uptime_before": _uptime()}
         spy = None
         with sync_playwright() as pw:
             browser = None
             page = None
-            if variant != "none":
+            if variant not in HEADLESS:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
                 page.goto(stack.url + "/" + PAGE_QUERY[variant])
             time.sleep(WARMUP_S)
+            if variant == "nodash":
+                stack.stop("serve")
             if profile and shutil.which("py-spy") and variant == "full":
                 spy_out = RESULTS / "bench_browser_dashboard.speedscope.json"
                 spy = subprocess.Popen(
@@ -157,7 +168,7 @@ def summary(res: dict[str, Any]) -> str:
         lines.append(f"  frames {res['page_frames']}, renders {res['page_renders']}, "
                      f"frame gap p99 {page.get('frame_interval', {}).get('p99_ms')} ms, "
                      f"render script p99 {page.get('render_script', {}).get('p99_ms')} ms")
-    else:
+    elif "stream_stats" in res:
         lat = next(iter(res["stream_stats"]["latency"].values()), {})
         lines.append("  server p50 / p99 [ms]: " + ", ".join(
             f"{s} {v['p50_ms']} / {v['p99_ms']}" for s, v in lat.items()))

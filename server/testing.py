@@ -209,21 +209,23 @@ def fresh_dashboard(zenoh_port: int | None = None, **options: Any
 class LiveStack:
     """`nullguard sim serve`, `nullguard detect` and `nullguard serve` as three processes on
     free loopback ports (explicit Zenoh endpoints, no multicast), logs in `tmp`; entering
-    waits until the dashboard has received `ready_index` index samples. For browser tests
-    and benches of the whole pipeline; `serve_env` adds to the dashboard's environment
-    (e.g. NULLGUARD_TOKEN, or TMPDIR for its recordings)."""
+    waits until the dashboard has received `ready_index` samples of `ready_topic` (default:
+    index; `summary` for a dashboard that takes no full-rate stream). For browser tests and
+    benches of the whole pipeline; `serve_env` adds to the dashboard's environment (e.g.
+    NULLGUARD_TOKEN, or TMPDIR for its recordings)."""
 
     SIM_LINE = re.compile(r"sim(?: stopped)?: (\d+) steps(?: published)?, late (\d+)")
 
     def __init__(self, tmp: Path, scenario: str = "paper", sim_args: tuple[str, ...] = (),
                  viser: bool = True, ready_index: int = 500,
-                 serve_env: dict[str, str] | None = None) -> None:
+                 serve_env: dict[str, str] | None = None, ready_topic: str = "index") -> None:
         self.tmp = Path(tmp)
         self.serve_env = dict(serve_env or {})
         self.scenario = scenario
         self.sim_args = sim_args
         self.viser = viser
         self.ready_index = ready_index
+        self.ready_topic = ready_topic
         self.zenoh = {name: f"tcp/127.0.0.1:{free_port()}" for name in ("sim", "detect", "serve")}
         self.port, self.viser_port = free_port(), free_port()
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -281,7 +283,7 @@ class LiveStack:
 
     def wait_ready(self, timeout_s: float = 180.0, more_than: int | None = None) -> None:
         """Until the dashboard has received more than `more_than` (default `ready_index`)
-        index samples of a robot."""
+        samples of a robot's `ready_topic`."""
         import httpx
 
         more_than = self.ready_index if more_than is None else more_than
@@ -294,7 +296,7 @@ class LiveStack:
                 robots = httpx.get(f"{self.url}/api/robots", timeout=1).json()
             except httpx.HTTPError:
                 return False
-            return bool(robots) and robots[0]["received"].get("index", 0) > more_than
+            return bool(robots) and robots[0]["received"].get(self.ready_topic, 0) > more_than
 
         wait_until(ready, timeout_s, 0.25)
 

@@ -17,6 +17,8 @@ from bridge.analyze import analyze
 from detector import DetectorConfig, calibrate, replay
 from server.cli import main
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 JS = "sensor_msgs/msg/JointState"
 BASE_NS = 1_765_650_000_000_000_000
 CAL = (0.0, 5.5)  # the paper scenario's first collision starts at 6.0 s

@@ -21,6 +21,8 @@ from detector import (
     replay,
 )
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 def _moving(model: RobotModel, n: int, seed: int = 0, noise: float = 0.0):
     """A smooth trajectory with exact inverse-dynamics torques minus a known τ_ext."""

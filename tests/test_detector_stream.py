@@ -12,6 +12,8 @@ from detector.health import StreamHealth
 from detector.resolve import info_for, resolve_model
 from detector.sequence import Check, StreamGuard, Verdict
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 def _run(samples, max_gap_s=0.05):
     """Feed (seq, stamp) pairs, accepting each NEXT / RESTART; the verdicts in order."""

@@ -14,7 +14,8 @@ from detector.errors import ConfigError
 from evaluation import metrics
 from evaluation.common import model_for
 
-pytestmark = pytest.mark.timeout(900)  # the shared 2-core machine can be slow
+pytestmark = [pytest.mark.parallel,
+              pytest.mark.timeout(900)]  # the shared 2-core machine can be slow
 
 DURATION_S = 9.0  # the paper scenario cropped after its last collision (7.8-8.0 s)
 

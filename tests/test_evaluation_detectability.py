@@ -8,6 +8,8 @@ import pytest
 from detector import RobotModel, detectability, detectability_along, detectability_map
 from detector.detectability import moving_links, snr
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 @pytest.fixture(scope="module", params=["iiwa", "panda"])
 def model(request) -> RobotModel:

@@ -22,6 +22,8 @@ import pytest
 from detector.errors import InputError, ModelError, NullguardError
 from detector.model import RobotModel
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 pb = pytest.importorskip("pybullet")
 
 N_CONFIGS = 100

@@ -18,6 +18,8 @@ from detector import (
     task_rows,
 )
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 _MODELS = {name: RobotModel.preset(name) for name in ("iiwa", "panda")}
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
 robots = st.sampled_from(sorted(_MODELS))

@@ -7,6 +7,8 @@ import pytest
 
 from detector import InputError, MomentumObserver, RobotModel
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 def _trajectory(model: RobotModel, seconds: float, dt: float, seed: int = 0):
     """A smooth joint trajectory q(t) with analytic q̇, q̈."""

@@ -5,9 +5,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from evaluation import metrics
 from evaluation.oracle import Oracle, innovations, matched, whitener
+
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
 
 
 def test_matched_filter_is_the_causal_windowed_sum(rng) -> None:

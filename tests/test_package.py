@@ -49,3 +49,31 @@ def test_the_services_and_the_cli_start_without_scipy() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_the_tests_run_on_every_core_start_nothing() -> None:
+    # scripts/test.sh runs the modules marked `parallel` two at a time (or more): they must
+    # not start services, open ports or sessions, or keep wall-clock time
+    import ast
+    from pathlib import Path
+
+    banned = {"subprocess", "socket", "zenoh", "uvicorn", "playwright", "httpx", "threading",
+              "server.testing.LiveStack", "server.testing.free_port", "time.sleep"}
+    marked = []
+    for path in sorted(Path(__file__).parent.glob("test_*.py")):
+        tree = ast.parse(path.read_text())
+        marks = [ast.unparse(n.value) for n in tree.body if isinstance(n, ast.Assign)
+                 and any(getattr(t, "id", "") == "pytestmark" for t in n.targets)]
+        if not any("pytest.mark.parallel" in m for m in marks):
+            continue
+        marked.append(path.name)
+        used = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                used |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                used |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+            elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+                used.add(f"{node.value.id}.{node.attr}")
+        assert not used & banned, (path.name, sorted(used & banned))
+    assert len(marked) >= 10, marked  # the marker is in use (a typo would empty the run)

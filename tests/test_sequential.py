@@ -25,6 +25,8 @@ from detector._kernels import sequential_restart, sequential_update
 from detector.decision import CUSUM_CAP
 from detector.nullspace import null_basis, task_rows
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 @pytest.fixture(scope="module")
 def iiwa() -> RobotModel:

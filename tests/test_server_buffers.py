@@ -13,6 +13,8 @@ from detector import wire
 from detector.summary import Summarizer
 from server.buffers import BUCKET_S, HISTORY_S, RobotFeed
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 def _index_payload(rng: np.random.Generator, n: int = 7, k: int = 1, seq: int = 1) -> bytes:
     return wire.encode(wire.Index(

@@ -15,6 +15,8 @@ from detector.errors import ConfigError
 from detector.model import RobotModel
 from sim.robot import Mismatch, SimRobot, load_robot
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 ROBOTS = ("iiwa", "panda")
 
 

@@ -12,6 +12,8 @@ from detector import DetectorConfig, RobotModel, replay
 from sim.recording import Recording
 from sim.runner import run_scenario
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 SETTLE_S = 0.05  # the observer's lag (≈ a few 1/K) after each collision edge, excluded
 
 

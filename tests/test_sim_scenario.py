@@ -19,6 +19,8 @@ from sim.scenario import list_scenarios, load_scenario, parse_scenario
 from sim.sensors import SensorModel
 from sim.trajectory import QuinticTrajectory, cartesian_waypoints
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 def test_every_exported_name_resolves():
     for name in sim.__all__:

@@ -17,6 +17,8 @@ from detector.summary import (
     index_rows,
 )
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 def _stream(rng: np.random.Generator, n: int, k: int, count: int) -> list[wire.Index]:
     """Jittered 1 kHz stamps with gaps and one restart (stamps go back), optional fields

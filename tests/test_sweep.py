@@ -8,6 +8,8 @@ import pytest
 from evaluation.common import model_for
 from evaluation.sweep import _torque_range, noise_torques
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 pytest.importorskip("pybullet")
 
 

@@ -18,6 +18,8 @@ from detector import wire
 from detector.errors import WireError
 from detector.transport import Keys
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 ALL = list(wire.MESSAGES.values())
 
 

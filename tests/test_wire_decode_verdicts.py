@@ -13,6 +13,8 @@ from detector import wire
 from detector.errors import WireError
 from server.testing import index_message
 
+pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
+
 
 def _variants() -> list[tuple[str, bytes]]:
     good = index_message(7, 1.7e9, spike=0.5)
