@@ -160,7 +160,8 @@ def summary(res: dict[str, Any]) -> str:
              f"  sim: {res['sim']['steps']} steps, late {res['sim']['late']} "
              f"({res['sim']['late_percent']} %)",
              "  cpu % of a core: " + ", ".join(f"{g} {v}" for g, v in cpu["groups"].items())
-             + f"; others {cpu['others']} (niced {cpu['others_niced']})"]
+             + f"; others {cpu['others']} (niced {cpu['others_niced']}), host steal "
+             f"{cpu.get('steal')}"]
     page = res.get("page")
     if page:
         lines.append("  p50 / p99 [ms]: " + ", ".join(

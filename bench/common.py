@@ -72,12 +72,14 @@ def descendants(pid: int) -> list[int]:
     return out
 
 
-def _machine_busy() -> tuple[float, float]:
-    """(busy, user time of niced processes) CPU seconds of the whole machine since boot."""
+def machine_times() -> tuple[float, float, float]:
+    """(busy, user time of niced processes, steal) CPU seconds of the whole machine since
+    boot (/proc/stat). Steal is time the host ran something else on our vCPUs: it is not in
+    busy."""
     fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
     user, nice, system, _idle, _iowait, irq, softirq, steal = fields
     tck = os.sysconf("SC_CLK_TCK")
-    return (user + nice + system + irq + softirq + steal) / tck, nice / tck
+    return (user + nice + system + irq + softirq) / tck, nice / tck, steal / tck
 
 
 class CpuWindow:
@@ -90,19 +92,20 @@ class CpuWindow:
     Figures are % of one core. `others` is the machine's busy time (/proc/stat) minus our
     groups' and this process's, less the user time of niced processes that are not ours
     (`others_niced`: at nice > 0 they yield to normal-priority work, so they disturb the
-    measured stack much less; their system time is counted in `others`). A process that
-    exits inside the window loses its share (it moves to `others`)."""
+    measured stack much less; their system time is counted in `others`). `steal` is the time
+    the host took our vCPUs away (a virtual machine's neighbours), apart from `others`. A
+    process that exits inside the window loses its share (it moves to `others`)."""
 
     def __init__(self, groups: dict[str, list[int]]) -> None:
         self.groups = {g: list(p) for g, p in groups.items()}
         self._t0 = time.monotonic()
         self._mine0 = cpu_seconds()
-        self._busy0 = _machine_busy()
+        self._busy0 = machine_times()
         self._cpu0 = {pid: proc_stat(pid) for pids in self.groups.values() for pid in pids}
 
     def stop(self) -> dict[str, Any]:
         wall = time.monotonic() - self._t0
-        busy, niced = (b - a for a, b in zip(self._busy0, _machine_busy(), strict=True))
+        busy, niced, steal = (b - a for a, b in zip(self._busy0, machine_times(), strict=True))
         ours = ours_niced = 0.0
         groups: dict[str, float] = {}
         per_pid: dict[int, float] = {}
@@ -125,6 +128,7 @@ class CpuWindow:
         return {"seconds": round(wall, 2), "groups": groups, "per_pid": per_pid,
                 "others": round(100 * others / wall, 1),
                 "others_niced": round(100 * others_niced / wall, 1),
+                "steal": round(100 * steal / wall, 1),
                 "machine_busy": round(100 * busy / wall, 1), "cpus": os.cpu_count()}
 
 

@@ -266,9 +266,9 @@ def _history_and_drill_down(page, seeded: list[float]) -> None:
     page.wait_for_function("window.ngStats.paused === false", timeout=10_000)
 
 
-#: CPU that processes other than this test's own may take while the latency is judged [%
-#: of one core, normal priority]: above it the machine is shared and the figure says more
-#: about the others than about the dashboard
+#: CPU that processes other than this test's own, and the host (steal: a virtual machine's
+#: neighbours), may take while the latency is judged [% of one core, normal priority]: above
+#: it the machine is shared and the figure says more about the others than about the dashboard
 OTHERS_MAX_PERCENT = 25.0
 #: click on "inject" → the collision's row in the alert log [ms], judged with the latency
 INJECT_MAX_MS = 1000.0
@@ -294,14 +294,16 @@ def _latency(page, stack: LiveStack, inject_ms: float) -> None:
     summary = {k: v["p99_ms"] for k, v in lat.items()}
     print(f"p99 per stage [ms]: {summary}; sim late {sim['late_percent']} % ({sim['steps']} "
           f"steps); CPU % of a core: {used['groups']}, other processes {used['others']} "
-          f"(niced {used['others_niced']}); load {os.getloadavg()}")
+          f"(niced {used['others_niced']}), host steal {used['steal']}; load "
+          f"{os.getloadavg()}")
     assert sim["steps"] > 5000
-    if used["others"] > OTHERS_MAX_PERCENT:
+    if used["others"] + used["steal"] > OTHERS_MAX_PERCENT:
         # Not judged, and said so: processes other than this test's sim, detector,
-        # dashboard and browser took that much of the 2 cores meanwhile
+        # dashboard and browser, or the host, took that much of the 2 cores meanwhile
         pytest.xfail(f"latency target not judged: other processes used {used['others']} % "
-                     f"of a core (> {OTHERS_MAX_PERCENT}): total p99 {lat['total']['p99_ms']} "
-                     f"ms, sim late {sim['late_percent']} %")
+                     f"of a core and the host {used['steal']} % (> {OTHERS_MAX_PERCENT} "
+                     f"together): total p99 {lat['total']['p99_ms']} ms, sim late "
+                     f"{sim['late_percent']} %")
     missed = [f"total p99 {lat['total']['p99_ms']} ms > {TARGET_P99_MS}"] * (
         lat["total"]["p99_ms"] > TARGET_P99_MS) + [
         f"sim late {sim['late_percent']} % >= 1 %"] * (sim["late_percent"] >= 1.0) + [
