@@ -20,11 +20,14 @@ measures, over `--seconds` after a warm-up:
 Variants: `none` (no browser), `full` (the page as it opens, with the 3D view), `dpr` (the 3D
 view at a fixed 0.6 device pixel ratio, `?dpr=0.6`, as tests/test_e2e_browser.py opens it),
 `no3d` (the page with the 3D view disabled: `?no3d`), `nocharts` (3D view only). Two more,
-without a browser, split the dashboard's share: `summaries` (the dashboard takes no 1 kHz
-stream, only the detector's 40 Hz summaries: `NULLGUARD_FULL_RATE_ROBOTS=0`) and `nodash`
-(the dashboard stopped after the warm-up: the sim and the detector alone).
+without a browser, splits the dashboard's share: `nodash` (the dashboard stopped after the
+warm-up: the sim and the detector alone). `--full-rate-robots N` starts the dashboard with
+that setting (`NULLGUARD_FULL_RATE_ROBOTS`; 1 or more: it takes the robot's 1 kHz state and
+index, as before the page was drawn from the detector's summaries; default: the dashboard's
+own default).
 
     python -m bench.bench_browser [--seconds 30] [--variants none,full,no3d] [--repeat 3]
+                                  [--full-rate-robots N]
 
 `--profile` also records the dashboard process with py-spy (if installed) into
 `bench/results/bench_browser_dashboard.speedscope.json`.
@@ -52,7 +55,7 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
 PAGE_QUERY = {"full": "", "dpr": "?dpr=0.6", "no3d": "?no3d", "nocharts": "?nocharts"}
 WARMUP_S = 8.0
 #: variants that open no page
-HEADLESS = ("none", "summaries", "nodash")
+HEADLESS = ("none", "nodash")
 RESULTS = Path(__file__).resolve().parent / "results"
 STAGES = ("sim_to_detector", "detector_to_dashboard", "dashboard_hold", "dashboard_to_browser",
           "browser_draw", "total")
@@ -116,15 +119,16 @@ def measure(stack: LiveStack, seconds: float, page: Any = None) -> dict[str, Any
     return out
 
 
-def run_variant(variant: str, seconds: float, tmp: Path, profile: bool) -> dict[str, Any]:
+def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
+                full_rate_robots: int | None = None) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
     tmp.mkdir(parents=True)
-    summaries = variant == "summaries"
-    with LiveStack(tmp, "paper", serve_env={"NULLGUARD_FULL_RATE_ROBOTS": "0"} if summaries
-                   else None, ready_topic="summary" if summaries else "index",
-                   ready_index=20 if summaries else 500) as stack:
-        result: dict[str, Any] = {"variant": variant, "uptime_before": _uptime()}
+    env = None if full_rate_robots is None else {
+        "NULLGUARD_FULL_RATE_ROBOTS": str(full_rate_robots)}
+    with LiveStack(tmp, "paper", serve_env=env) as stack:
+        result: dict[str, Any] = {"variant": variant, "uptime_before": _uptime(),
+                                  "full_rate_robots": full_rate_robots}
         spy = None
         with sync_playwright() as pw:
             browser = None
@@ -178,7 +182,8 @@ def summary(res: dict[str, Any]) -> str:
 
 def run(quick: bool = False, seconds: float | None = None,
         variants: tuple[str, ...] = ("none", "full", "no3d"),
-        profile: bool = False, repeat: int = 1) -> dict[str, Any]:
+        profile: bool = False, repeat: int = 1, full_rate_robots: int | None = None
+        ) -> dict[str, Any]:
     if not os.access(CHROMIUM, os.X_OK):
         raise RuntimeError(f"{CHROMIUM} is needed (scripts/install.sh installs it as root)")
     seconds = seconds or (12.0 if quick else 30.0)
@@ -186,7 +191,7 @@ def run(quick: bool = False, seconds: float | None = None,
     with tempfile.TemporaryDirectory(prefix="nullguard-bench-browser-") as tmp:
         for r in range(repeat):
             for v in variants:
-                res = run_variant(v, seconds, Path(tmp) / f"{v}{r}", profile)
+                res = run_variant(v, seconds, Path(tmp) / f"{v}{r}", profile, full_rate_robots)
                 print(summary(res), flush=True)
                 runs.append(res)
     return {"machine": machine(), "seconds": seconds, "runs": runs}
@@ -199,10 +204,12 @@ def main() -> None:
     p.add_argument("--variants", default="none,full,no3d")
     p.add_argument("--repeat", type=int, default=1, help="run every variant this many times")
     p.add_argument("--profile", action="store_true", help="py-spy the dashboard (full)")
+    p.add_argument("--full-rate-robots", type=int, default=None,
+                   help="the dashboard's --full-rate-robots (default: its own default)")
     p.add_argument("--out", type=Path, default=RESULTS / "bench_browser.json")
     a = p.parse_args()
     result = run(seconds=a.seconds, variants=tuple(a.variants.split(",")), profile=a.profile,
-                 repeat=a.repeat)
+                 repeat=a.repeat, full_rate_robots=a.full_rate_robots)
     save(result, a.out)
     print(f"saved {a.out}")
 

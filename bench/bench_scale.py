@@ -667,8 +667,11 @@ def fleet(endpoint: str, robots: int, viewers: int, seconds: float, log) -> dict
     import httpx
 
     port = free_port()
+    # --full-rate-views: the robot page takes its robot at full rate, as in the README's
+    # figures (the default draws it from its summaries)
     server = _start(["-m", "server.cli", "serve", "--zenoh-mode", "client", "--zenoh-connect",
-                     endpoint, "--prefix", PREFIX, "--port", str(port), "--no-3d"], log)
+                     endpoint, "--prefix", PREFIX, "--port", str(port), "--no-3d",
+                     "--full-rate-views"], log)
     ids = [f"f{i}" for i in range(robots)]
     gen = _generator(endpoint, ids, 4 + 3 * seconds + 10, log, with_index=True)
     base = f"http://127.0.0.1:{port}"

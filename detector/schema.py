@@ -100,8 +100,8 @@ def _summary() -> w.Summary:
     second = msgspec.structs.replace(first, stamp=first.stamp + 0.001, seq=first.seq + 1,
                                      score=1.4, N=[0.0, 0.2, -0.1])
     summarizer = Summarizer()
-    summarizer.add(first)
-    summarizer.add(second)
+    summarizer.add(first, [0.0, 0.5, -0.3])
+    summarizer.add(second, [0.0, 0.501, -0.299])
     out = summarizer.flush()
     assert out is not None
     return out

@@ -135,7 +135,7 @@ class RobotStream:
     active: bool = False  # as of the last sample published
     told: Told = field(default_factory=Told)  # what the robot's alerts told the bus
     # outputs held during our handover request: (seq, stamp, index, events, contact,
-    # collision), published from the seq the answer gives, dropped before it
+    # collision, q), published from the seq the answer gives, dropped before it
     held: deque = field(default_factory=lambda: deque(maxlen=HOLD_CAPACITY))
     # alerts of the detector we handed over to, for seqs after our range that we have not
     # reached yet: mirrored once we step down (dropping them lost a latch to carry later)
@@ -146,8 +146,9 @@ class RobotStream:
 _Change = tuple[dict[str, Any] | None, dict[str, Any] | None, str | None]
 
 #: what `_process` hands to `_publish`: stream, sample, receipt time, result, compute [s],
-#: events
-_Output = tuple[RobotStream, wire.State, float, DetectionResult, float, list[Event]]
+#: events, q in the model's joint order
+_Output = tuple[RobotStream, wire.State, float, DetectionResult, float, list[Event],
+                np.ndarray]
 
 
 class DetectorService:
@@ -468,19 +469,19 @@ class DetectorService:
         # set here, not at publish: a restart later in the same batch reads them
         st.contact, st.collision = res.contact, res.collision
         events.extend(res.events)
-        return st, msg, t_recv, res, compute, events
+        return st, msg, t_recv, res, compute, events, q
 
     def _publish(self, st: RobotStream, msg: wire.State, t_recv: float, res: DetectionResult,
-                 compute: float, events: list[Event]) -> None:
+                 compute: float, events: list[Event], q: np.ndarray) -> None:
         e2e = time.time() - msg.stamp
         lease, seq = st.lease, msg.seq
         if lease is not None:
             if self.monitors.connected and lease.publishes(seq):
                 self._emit(st, seq, msg.stamp, self._index(st, msg, res, compute, e2e), events,
-                           res.contact, res.collision)
+                           res.contact, res.collision, q)
             elif lease.holds(seq):  # our handover request is out: maybe ours, maybe not
                 st.held.append((seq, msg.stamp, self._index(st, msg, res, compute, e2e),
-                                events, res.contact, res.collision))
+                                events, res.contact, res.collision, q))
             elif st.active:
                 st.active = False
                 self._flush_summary(st)
@@ -515,9 +516,11 @@ class DetectorService:
             latency=wire.Latency(compute, e2e)))
 
     def _emit(self, st: RobotStream, seq: int, stamp: float, index: wire.Index | None,
-              events: list[Event], contact: bool, collision: bool) -> bool:
+              events: list[Event], contact: bool, collision: bool,
+              q: np.ndarray | None = None) -> bool:
         """Publish one sample's index and alerts (`contact` / `collision`: the decision after
-        it); the first one since we became active takes over. True if a latch was carried."""
+        it; `q`: its joint positions for the summary); the first one since we became active
+        takes over. True if a latch was carried."""
         carried = False
         if not st.active:
             carried, events = self._take_over(st, seq, stamp, events, contact, collision)
@@ -527,7 +530,7 @@ class DetectorService:
         if index is not None:
             st.index_pub.put(wire.encode(index), attachment=self._attachment)
             with st.summary_lock:
-                summary = st.summarizer.add(index)
+                summary = st.summarizer.add(index, q)
                 st.summary_at = time.monotonic()
             if summary is not None:
                 st.summary_pub.put(wire.encode(summary), attachment=self._attachment)
@@ -561,7 +564,7 @@ class DetectorService:
         if stale:
             self._follow_latch(st, False, 0.0)
         carried = False
-        for seq, stamp, index, events, contact, collision in held:
+        for seq, stamp, index, events, contact, collision, q in held:
             if seq < first:
                 continue
             if stale and any(ev.level == "collision" for ev in events):
@@ -575,7 +578,7 @@ class DetectorService:
             if carried and index is not None:
                 index = msgspec.structs.replace(
                     index, flags=msgspec.structs.replace(index.flags, collision=True))
-            carried |= self._emit(st, seq, stamp, index, events, contact, collision)
+            carried |= self._emit(st, seq, stamp, index, events, contact, collision, q)
 
     # lease: takeover, and the standby's mirror of what the active one announces -------------
     def _take_over(self, st: RobotStream, seq: int, stamp: float, events: list[Event],

@@ -271,8 +271,10 @@ class DetectorSettings(ModelSettings, DetectorConfigSettings):
         return v
 
 
-#: the dashboard takes every robot at full rate while it knows at most this many (server/hub.py)
-FULL_RATE_ROBOTS = 4
+#: the dashboard takes every robot at full rate while it knows at most this many (server/hub.py);
+#: 0: none, every robot is drawn from its detector's 40 Hz summaries (a 1 kHz robot taken at
+#: full rate costs the dashboard about a third of a core, and its publishers their puts)
+FULL_RATE_ROBOTS = 0
 
 
 class DashboardSettings(Settings):
@@ -284,9 +286,12 @@ class DashboardSettings(Settings):
     viser_port: int = Field(8081, ge=1, le=65535, description="port of the 3D view (Viser)")
     token: str | None = Field(None, description="token the control endpoints require (no "
                               "default; needed when --host is not loopback)")
-    full_rate_robots: int = Field(FULL_RATE_ROBOTS, ge=0, description="take every robot's 1 kHz state and "
-                                  "index while at most this many robots are known; beyond it "
-                                  "only those somebody views, the others by their summaries")
+    full_rate_robots: int = Field(FULL_RATE_ROBOTS, ge=0, description="take every robot's "
+                                  "1 kHz state and index while at most this many robots are "
+                                  "known (0: never); the others are drawn from their "
+                                  "detector's 40 Hz summaries")
+    full_rate_views: bool = Field(False, description="also take a robot's 1 kHz state and "
+                                  "index while somebody views it (its page, the 3D view)")
 
 
 #: the demo loops its scenario for a person watching: a collision alert releases itself 1 s

@@ -12,6 +12,7 @@ bucket computed here and one computed there from the same samples are the same n
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,20 +121,24 @@ def history_row(lay: IndexLayout, summary: wire.Summary, received: float) -> np.
 class Summarizer:
     """One robot's published index samples → one `wire.Summary` per bucket of stamp time.
 
-        out = summarizer.add(index)    # the previous bucket's summary once a sample leaves it
-        out = summarizer.flush()       # the open bucket's (the stream stopped)
+        out = summarizer.add(index, q)  # the previous bucket's summary once a sample leaves it
+        out = summarizer.flush()        # the open bucket's (the stream stopped)
 
     A bucket ends at the first sample outside it (stamps going back, after a restart, end it
-    too) or when the sample shape changes."""
+    too) or when the sample shape changes. `q` (optional: the sample's joint positions in the
+    model's order) of the bucket's newest sample goes out as the summary's `position`, so that
+    a view of the arm can follow it without the 1 kHz state."""
 
     def __init__(self, bucket_s: float = BUCKET_S) -> None:
         if not bucket_s > 0:
             raise ValueError(f"bucket_s must be > 0, got {bucket_s}")
         self.bucket_s = bucket_s
         self._msgs: list[wire.Index] = []
+        self._position: Sequence[float] | None = None
         self._bucket = 0
 
-    def add(self, msg: wire.Index) -> wire.Summary | None:
+    def add(self, msg: wire.Index, position: Sequence[float] | None = None
+            ) -> wire.Summary | None:
         bucket = math.floor(msg.stamp / self.bucket_s)
         out = None
         if self._msgs and (bucket != self._bucket or len(msg.tau_ext) != len(
@@ -141,6 +146,7 @@ class Summarizer:
             out = self.flush()
         self._bucket = bucket
         self._msgs.append(msg)
+        self._position = position
         return out
 
     def flush(self) -> wire.Summary | None:
@@ -148,11 +154,12 @@ class Summarizer:
         if not msgs:
             return None
         last = msgs[-1]
+        q = None if self._position is None else [float(x) for x in self._position]
 
         def build() -> wire.Summary:
             lo, hi = envelopes(IndexLayout.of(msgs[0]), msgs)
             return wire.Summary(stamp=last.stamp, seq=last.seq, first_stamp=msgs[0].stamp,
                                 first_seq=msgs[0].seq, count=len(msgs), bucket_s=self.bucket_s,
-                                min=lo, max=hi, last=last)
+                                min=lo, max=hi, last=last, position=q)
 
         return wire.trusted(build)

@@ -176,6 +176,15 @@ class Summary(Sample, frozen=True, kw_only=True):
     min: Annotated[Envelope, _doc("each field's minimum over the bucket")]
     max: Annotated[Envelope, _doc("each field's maximum over the bucket")]
     last: Annotated[Index, _doc("the bucket's newest index sample")]
+    position: Annotated[Vector | None, _doc(
+        "joint positions q [rad] of the bucket's newest sample, in the order of the "
+        "detector's model (info/detector's joint_names); null when not given")] = None
+
+    def _check(self) -> None:
+        n = len(self.last.tau_ext)
+        if self.position is not None and len(self.position) != n:
+            raise WireError(f"position: expected {n} values (one per joint of last.tau_ext), "
+                            f"got {len(self.position)}", "length")
 
 
 class Alert(Sample, frozen=True, kw_only=True):

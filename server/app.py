@@ -55,9 +55,11 @@ class DashboardOptions:
     token: str | None = None
     viser_port: int | None = 8081  # None: no 3D view
     stream_rate_hz: float = 40.0
-    #: every robot's 1 kHz state and index while at most this many robots are known; beyond
-    #: it only the viewed ones' (the others by their detector's summaries: server/hub.py)
+    #: every robot's 1 kHz state and index while at most this many robots are known (0:
+    #: never); the others are drawn from their detector's summaries (server/hub.py)
     full_rate_robots: int = FULL_RATE_ROBOTS
+    #: also the robots somebody views (their page's live stream, the 3D view)
+    full_rate_views: bool = False
     web_dir: Path = WEB_DIR
     #: inject a push when a link is clicked in the 3D view (only without a token)
     click_to_push: bool = True
@@ -146,7 +148,8 @@ def create_app(options: DashboardOptions) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         session = await asyncio.to_thread(options.open_session)
         hub = ZenohHub(session, options.prefix, identity=options.identity,
-                       full_rate_robots=options.full_rate_robots)
+                       full_rate_robots=options.full_rate_robots,
+                       full_rate_views=options.full_rate_views)
         app.state.hub = hub
         app.state.broadcaster = Broadcaster(hub, options.stream_rate_hz)
         app.state.scene = None

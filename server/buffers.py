@@ -139,6 +139,11 @@ class RobotFeed:
     #: decimated history, one row per summary: [first stamp, last stamp, min of columns 1..,
     #: max of columns 1..] (detector.summary.buckets' layout)
     history: TraceRing | None = None
+    #: beside each history row (same counter): [samples in the bucket, the newest sample's
+    #: latency.e2e_s], for the live stream of a robot taken by its summaries
+    history_meta: TraceRing | None = None
+    #: (stamp, q in model order) of the newest summary that carried a position
+    _summary_q: tuple[float, list[float]] | None = None
     # state and truth arrive at 1 kHz but only their newest sample is shown (3D view, ~30 Hz):
     # keep the raw payload and parse it when read
     _raw: dict[str, bytes] = field(default_factory=dict)
@@ -227,10 +232,28 @@ class RobotFeed:
     def last_truth(self) -> dict[str, Any] | None:
         return self.latest("truth")
 
+    def last_position(self) -> tuple[list[str], list[float], float] | None:
+        """(joint names, q [rad], stamp [s]) of the newest joint positions known (caller holds
+        the lock): the 1 kHz state while it is taken, else the newest summary's `position`
+        in the order of the detector's model."""
+        if not self._stale("state"):
+            state = self.latest("state")
+            if state is not None:
+                return list(state["name"]), list(state["position"]), float(state["stamp"])
+        if self._summary_q is None:
+            return None
+        names = (self.detector_info or self.info or {}).get("joint_names")
+        stamp, q = self._summary_q
+        if not names or len(names) != len(q):
+            return None
+        return list(names), list(q), stamp
+
     @property
     def joint_names(self) -> list[str]:
         state = self.latest("state")
-        return list(state["name"]) if state else []
+        if state:
+            return list(state["name"])
+        return list((self.detector_info or self.info or {}).get("joint_names") or [])
 
     @property
     def last_index(self) -> dict[str, Any] | None:
@@ -238,6 +261,11 @@ class RobotFeed:
         if self._last_dict is None and self._last is not None:
             self._last_dict = msgspec.to_builtins(self._last)
         return self._last_dict
+
+    def newest_index(self) -> Any:
+        """The newest index sample (a `wire.Index`: of the full-rate index or of the newest
+        summary), None before any (caller holds the lock)."""
+        return self._last
 
     def on_index(self, msg: dict[str, Any] | Any, received: float | None = None) -> None:
         """One index sample: a `wire.Index`, or its dict (then validated as `wire.Index`:
@@ -270,11 +298,19 @@ class RobotFeed:
         with self.lock:
             for m in msgs:
                 lay = self._layout(m.last)
-                assert self.history is not None
+                assert self.history is not None and self.history_meta is not None
                 self.history.append(history_row(lay, m, received))
+                self.history_meta.append([m.count, m.last.latency.e2e_s])
                 if self._last is None or m.stamp > self._last.stamp or self._stale("index"):
                     self._newest(m.last)
+                if m.position is not None:
+                    self._summary_q = (m.stamp, m.position)
             self._touch("summary", len(msgs))
+
+    @property
+    def full_rate(self) -> bool:
+        """Its full-rate index flows (the hub takes the robot at full rate)."""
+        return not self._stale("index")
 
     def _stale(self, kind: str, after_s: float = 1.0) -> bool:
         seen = self.seen_at.get(kind)
@@ -299,6 +335,7 @@ class RobotFeed:
             self.layout = IndexLayout(n, k)
             self.index = TraceRing(self.layout.width, self.capacity)
             self.history = TraceRing(2 * self.layout.width, int(HISTORY_S / BUCKET_S))
+            self.history_meta = TraceRing(2, self.history.capacity)
         return self.layout
 
     def _append_run(self, msgs: list[Any], received: float) -> None:

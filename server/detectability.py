@@ -56,28 +56,28 @@ class LiveDetectability:
             if cached is not None and time.monotonic() - cached[0] < MIN_PERIOD_S:
                 return cached[1]
             with feed.lock:
-                info, det, state = feed.info, feed.detector_info, feed.last_state
-            if info is None or state is None:
+                info, det, pose = feed.info, feed.detector_info, feed.last_position()
+            if info is None or pose is None:
                 return None
             model = self._model(robot_id, info)
             if model is None:
                 return None
-            q = self._q(model, state)
+            q = self._q(model, pose[0], pose[1])
             task_dims = ((det or {}).get("config") or {}).get("task_dims")
             try:
                 dmap = detectability_map(model, q, task_dims=task_dims)
             except NullguardError as exc:
                 log.warning("detectability for %s failed: %s", robot_id, exc)
                 return None
-            out = {**dmap.to_dict(), "stamp": state.get("stamp"),
+            out = {**dmap.to_dict(), "stamp": pose[2],
                    "link_origins_world": self._origins(model, q, dmap)}
             self._cache[robot_id] = (time.monotonic(), out)
             return out
 
     @staticmethod
-    def _q(model: RobotModel, state: dict[str, Any]) -> np.ndarray:
-        """The state's positions in the model's joint order (unknown joints at 0)."""
-        by_name = dict(zip(state.get("name") or [], state.get("position") or [], strict=False))
+    def _q(model: RobotModel, names: list[str], position: list[float]) -> np.ndarray:
+        """Positions by joint name in the model's joint order (unknown joints at 0)."""
+        by_name = dict(zip(names, position, strict=False))
         return np.array([float(by_name.get(j, 0.0)) for j in model.joint_names])
 
     @staticmethod

@@ -5,13 +5,15 @@ JSON and copies into the robot's `RobotFeed` under its lock. It never touches th
 loop, and calls Zenoh only to change the full-rate subscriptions (below). Queries and
 publications happen from the event loop or worker threads.
 
-Every robot's `summary` (the detector's 40 Hz buckets: history, fleet view), `truth`, alerts,
-status and audit are taken. Its 1 kHz `state` and `index` are taken **at full rate** only
-while the dashboard knows at most `full_rate_robots` robots (one wildcard subscription each),
-or, beyond that, for the robots somebody views (`view` / `unview`: the page's live stream,
-the 3D scene) or probes (`probe`: monitoring, for a few seconds): one subscription per such
-robot, declared within `SYNC_S` of the first view and undeclared after the last. A fleet of 20 or 50 arms then costs the dashboard its
-summaries, not 20 or 50 × 1 kHz of index and state.
+Every robot's `summary` (the detector's 40 Hz buckets: history, fleet view, and the live
+traces and 3D arm of a robot not taken at full rate), `truth`, alerts, status and audit are
+taken. Its 1 kHz `state` and `index` are taken **at full rate** only while the dashboard knows
+at most `full_rate_robots` robots (one wildcard subscription each; 0: never), for the robots
+somebody views (`view` / `unview`: the page's live stream, the 3D scene) when
+`full_rate_views` is on, and for the robots monitoring probes (`probe`: for a few seconds):
+one subscription per such robot, declared within `SYNC_S` of the first view and undeclared
+after the last. A fleet of 20 or 50 arms then costs the dashboard its summaries, not 20 or
+50 × 1 kHz of index and state; one robot viewed on a small machine costs its summaries too.
 
 The batched topics are taken a batch (one ingest turn) at a time: grouped by robot, one lock
 and one ring write per robot and batch; index and summary samples are validated with
@@ -65,7 +67,8 @@ class ZenohHub:
 
     def __init__(self, session: zenoh.Session, prefix: str = "nullguard",
                  capacity: int = DEFAULT_CAPACITY, identity: str | None = None,
-                 full_rate_robots: int = FULL_RATE_ROBOTS) -> None:
+                 full_rate_robots: int = FULL_RATE_ROBOTS,
+                 full_rate_views: bool = False) -> None:
         self.session = session
         self.identity = identity  # our certificate name (commands say `by/<identity>`)
         self.prefix = prefix.rstrip("/")
@@ -79,11 +82,14 @@ class ZenohHub:
         self._poller: Poller | None = None
         self._decode_errors = 0
         self.full_rate_robots = full_rate_robots
+        self.full_rate_views = full_rate_views
         self._views: dict[str, int] = {}  # robot id → viewers (under _robots_lock)
         self._probes: dict[str, float] = {}  # robot id → monotonic end of a timed view
         self._full: dict[str, list[Any]] = {}  # "*" or a robot id → its full-rate subscribers
         self.on_new_robot: Callable[[str], None] | None = None
         self.on_alert: Callable[[str], None] | None = None
+        #: called (ingest thread) after a robot's summaries were taken in
+        self.on_summary: Callable[[str], None] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -110,7 +116,8 @@ class ZenohHub:
 
     # -- full rate: every robot while there are few, else the viewed ones ----------------------
     def view(self, robot_id: str) -> None:
-        """Somebody looks at `robot_id` (its live traces, its 3D arm): take it at full rate."""
+        """Somebody looks at `robot_id` (its live traces, its 3D arm): take it at full rate
+        if `full_rate_views`."""
         with self._robots_lock:
             self._views[robot_id] = self._views.get(robot_id, 0) + 1
 
@@ -134,11 +141,12 @@ class ZenohHub:
 
     def _wanted(self) -> set[str]:
         with self._robots_lock:
-            if len(self._robots) <= self.full_rate_robots:
+            if self.full_rate_robots > 0 and len(self._robots) <= self.full_rate_robots:
                 return {"*"}
             now = time.monotonic()
             self._probes = {r: end for r, end in self._probes.items() if end > now}
-            return {r for r in (*self._views, *self._probes) if ROBOT_ID.match(r)}
+            views = self._views if self.full_rate_views else ()
+            return {r for r in (*views, *self._probes) if ROBOT_ID.match(r)}
 
     def _sync(self) -> None:
         """Declare / undeclare full-rate subscriptions to match `_wanted` (ingest thread, or
@@ -242,6 +250,8 @@ class ZenohHub:
                             self._decode_errors += 1
                             log.debug("dropping %s: %s", s.key_expr, exc)
                     ingest(feed, msgs, received)
+                    if topic == "summary" and self.on_summary is not None:
+                        self.on_summary(robot_id)  # must be thread-safe, no Zenoh call
 
         return handle
 

@@ -35,6 +35,9 @@ STALE_S = 0.5
 #: whether it still flows (again every REPROBE_S while the summaries stay away)
 PROBE_S = 3.0
 REPROBE_S = 10.0
+#: summaries come every 25 ms: after this long without one the probe starts, so that the
+#: state flows here by the time the index is STALE_S old
+PROBE_AFTER_S = 0.15
 #: a robot never seen with an index is probed only once it is known for this long [s]
 STARTUP_S = 2.0
 
@@ -109,7 +112,7 @@ class MonitorWatch:
                ) -> None:
         """A token but no fresh index, and no state to judge by: take the state a while."""
         state_age, index_age = ages
-        if not ids or (index_age is not None and index_age <= STALE_S):
+        if not ids or (index_age is not None and index_age <= PROBE_AFTER_S):
             return  # the tokens say it all, or the detector computes
         if state_age is not None and state_age < STALE_S:
             self.hub.probe(robot_id, PROBE_S)  # state flows, no index: keep watching it

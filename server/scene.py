@@ -1,8 +1,9 @@
 """The 3D view (Viser): the arm from its URDF, task-wrench and collision arrows, the hit link.
 
 Viser runs its own server thread and port; the page embeds it in an iframe. A display thread
-redraws at ~30 Hz from the newest `state` / `truth` / alert of the selected robot
-(`ViserUrdf.update_cfg` costs 4–7 ms, so never per sample). Meshes come from pybullet_data;
+redraws at ~30 Hz from the newest joint positions (`RobotFeed.last_position`: the 1 kHz
+`state` where it is taken, else the detector's 40 Hz `summary`), `truth` and alert of the
+selected robot (`ViserUrdf.update_cfg` costs 4–7 ms, so never per sample). Meshes come from pybullet_data;
 `package://` URIs resolve against the URDF's folder. Arrows point INTO the robot: they end at
 the point of application, since F_e and F_c are forces the world applies on the robot.
 Viser is wxyz; nothing here converts quaternions (only rotation matrices and positions).
@@ -263,7 +264,7 @@ class ArmScene:
         if feed is None:
             return
         with feed.lock:
-            state = feed.last_state
+            pose = feed.last_position()
             truth = feed.last_truth
             alert = feed.active_alert
         t0 = time.perf_counter()
@@ -271,9 +272,9 @@ class ArmScene:
             arm = self._arm
             if arm is None or arm.robot_id != robot_id:
                 return
-            if state is not None and state.get("seq", state.get("stamp")) != self._last_seq:
-                self._last_seq = state.get("seq", state.get("stamp"))
-                arm.set_q(list(state.get("name") or []), list(state.get("position") or []))
+            if pose is not None and pose[2] != self._last_seq:
+                self._last_seq = pose[2]
+                arm.set_q(pose[0], pose[1])
             self._draw_forces(arm, truth)
             # the detector may not know the link (alert.link null): in simulation the truth
             # names it; remember it for as long as the (possibly latched) alert lasts

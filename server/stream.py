@@ -1,8 +1,11 @@
 """The `/ws` live stream: decimated batches at display rate, with every alert and no lost spike.
 
 A ticker task wakes `rate_hz` times a second. For each robot somebody watches it takes the
-index rows that arrived since its last tick (typically ~25 at 1 kHz input) and reduces them to
-[min, max, last] per channel, so a 1 ms spike survives decimation. The frame is serialized once
+index rows that arrived since its last tick (typically ~25 at 1 kHz input, for a robot the hub
+takes at full rate) and reduces them to [min, max, last] per channel, so a 1 ms spike survives
+decimation. A robot drawn from its detector's summaries (the default: server/hub.py) gets a
+frame as each summary arrives, from its bucket's min and max and its newest sample: the same
+numbers the full-rate rows of that bucket would give. The frame is serialized once
 per robot and handed to each watching client's sender task through a one-slot mailbox: a slow
 client skips frames (counted) but never blocks the others. Alerts travel separately: every
 client keeps the ordinal of the last alert it was sent, and each message carries all newer
@@ -25,7 +28,8 @@ Messages (JSON text):
 
 Latency is measured per stage on the same wall clock (one machine, or NTP/PTP): the index
 ring keeps each sample's detector latency (`latency.e2e_s`: stamp → detector publish) and
-its receipt time, a frame carries its build time, and the page adds receipt and draw times.
+its receipt time (the history ring: per summary, of its newest sample), a frame carries its
+build time, and the page adds receipt and draw times.
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ from typing import Any
 import msgspec
 import numpy as np
 from fastapi import WebSocket, WebSocketDisconnect
+
+from detector.summary import IndexLayout, index_rows
 
 from .buffers import RobotFeed, TraceRing
 from .hub import ZenohHub
@@ -63,14 +69,29 @@ def _scalar(x: float) -> float | None:
     return None if not math.isfinite(x) else float(x)
 
 
-def build_frame(feed: RobotFeed, rows: np.ndarray, now: float) -> dict[str, Any]:
-    """One decimated frame from the index rows of one tick (caller holds `feed.lock`).
-    Vectors are lists of [min, max, last] per row; `lat` carries the newest sample's stage
-    times so that the page can add its own: `e2e` (state stamp → detector publish), `recv`
-    (dashboard receipt) and `sent` (this frame built), all wall clock [s]."""
+def history_envelope(lay: IndexLayout, hist: np.ndarray, last: np.ndarray) -> np.ndarray:
+    """(W, 3) [min, max, last] per index column from (B, 2W) history rows (summaries: first
+    stamp, last stamp, min of columns 1.., max of columns 1..) and the newest sample's index
+    row `last` (W,), in `envelope`'s layout."""
+    w = lay.width
+    lo, hi = hist[:, 2:w + 1], hist[:, w + 1:]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
+        env = np.stack([np.concatenate(([hist[0, 0]], np.nanmin(lo, axis=0))),
+                        np.concatenate(([hist[-1, 1]], np.nanmax(hi, axis=0))), last], axis=1)
+    return np.round(env, 6)
+
+
+def build_frame(feed: RobotFeed, env: np.ndarray, t0: float, samples: int,
+                e2e: float, recv: float, now: float) -> dict[str, Any]:
+    """One decimated frame (caller holds `feed.lock`) from `env`, (W, 3) [min, max, last]
+    per index column, over `samples` samples from stamp `t0`. Vectors are lists of
+    [min, max, last] per row; `lat` carries the newest sample's stage times so that the page
+    can add its own: `e2e` (state stamp → detector publish), `recv` (dashboard receipt) and
+    `sent` (this frame built), all wall clock [s]."""
     lay = feed.layout
     assert lay is not None
-    env = envelope(rows).tolist()  # plain floats; NaN goes out as null
+    env = env.tolist()  # plain floats; NaN goes out as null
     last = feed.last_index or {}
     thr = last.get("threshold") or {}
     truth = feed.last_truth or {}
@@ -81,7 +102,7 @@ def build_frame(feed: RobotFeed, rows: np.ndarray, now: float) -> dict[str, Any]
 
     seq = env[col("sequential")]
     return {
-        "t": env[0][2], "t0": float(rows[0, 0]), "samples": int(rows.shape[0]),
+        "t": env[0][2], "t0": t0, "samples": samples,
         "score": env[col("score")], "threshold": env[col("threshold")][2],
         "cond": env[col("cond")][2], "null_dim": env[col("null_dim")][2],
         "contact": env[col("contact")][1] == 1.0, "collision": env[col("collision")][1] == 1.0,
@@ -91,8 +112,7 @@ def build_frame(feed: RobotFeed, rows: np.ndarray, now: float) -> dict[str, Any]
         "sequential_threshold": thr.get("sequential"),
         "rule": (last.get("flags") or {}).get("rule"),
         "latency": last.get("latency"),
-        "lat": {"e2e": _scalar(rows[-1, col("latency_e2e_s")]),
-                "recv": _scalar(rows[-1, col("received")]), "sent": now},
+        "lat": {"e2e": _scalar(e2e), "recv": _scalar(recv), "sent": now},
         "F_e": truth.get("F_e"), "truth_collision": truth.get("collision"),
         "active_alert": feed.active_alert,
     }
@@ -141,10 +161,12 @@ class Broadcaster:
         self.rate_hz = rate_hz
         self.clients: set[StreamClient] = set()
         self._cursor: dict[str, int] = {}  # per robot: index-ring counter already framed
+        self._hcursor: dict[str, int] = {}  # per robot: history-ring counter already framed
         self._stages: dict[str, TraceRing] = {}  # per robot: [sim→det, det→dash, hold] [s]
         self._task: asyncio.Task[None] | None = None
+        self._watched: set[str] = set()  # robots some client watches (as of the last tick)
         self.ticks = 0
-        self.tick_seconds = 0.0  # cumulated time spent building frames
+        self.tick_seconds = 0.0  # cumulated time spent building frames (ticks and summaries)
 
     def start(self) -> None:
         loop = asyncio.get_running_loop()
@@ -157,6 +179,15 @@ class Broadcaster:
 
         self.hub.on_alert = on_alert
 
+        def on_summary(robot_id: str) -> None:
+            # a robot drawn from its summaries gets its frame as its summary arrives rather
+            # than at the next tick (up to 1 / rate_hz later); set membership is GIL-safe
+            if robot_id in self._watched:
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(self._push, robot_id, True)
+
+        self.hub.on_summary = on_summary
+
     def _wake_alert(self, robot_id: str) -> None:
         for client in self.clients:
             if client.robot == robot_id:
@@ -164,6 +195,7 @@ class Broadcaster:
 
     async def stop(self) -> None:
         self.hub.on_alert = None
+        self.hub.on_summary = None
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -199,15 +231,13 @@ class Broadcaster:
         next_meta = next_t
         while True:
             next_t += period
-            t0 = time.perf_counter()
             try:
-                self._tick()
+                self._tick()  # (its frames' time is counted in _push)
                 if time.monotonic() >= next_meta:
                     next_meta += 1.0
                     self._meta()
             except Exception:  # keep streaming whatever one bad message did
                 log.exception("stream tick failed")
-            self.tick_seconds += time.perf_counter() - t0
             self.ticks += 1
             delay = next_t - time.monotonic()
             if delay < -period:  # fell far behind: do not try to catch up in a burst
@@ -216,37 +246,68 @@ class Broadcaster:
             await asyncio.sleep(max(delay, 0.0))
 
     def _tick(self) -> None:
-        watched = {c.robot for c in self.clients if c.robot is not None}
-        for robot_id in watched:
-            feed = self.hub.feed(robot_id)
-            if feed is None:
-                continue
-            frame_json = None
-            with feed.lock:
-                if feed.index is not None and feed.layout is not None:
-                    start = self._cursor.get(robot_id, max(feed.index.count - 1, 0))
-                    rows, stop = feed.index.since(start)
-                    self._cursor[robot_id] = stop
-                    if rows.shape[0]:
-                        now = time.time()
-                        frame_json = msgspec.json.encode(build_frame(feed, rows, now)).decode()
-                        self._record_stages(robot_id, feed, rows, now)
-                has_alerts = feed.alert_count
-            for client in self.clients:
-                if client.robot != robot_id:
-                    continue
-                if frame_json is not None:
-                    if client.frame is not None:
-                        client.skipped += 1
-                    client.frame = frame_json
-                if frame_json is not None or has_alerts > client.alert_cursor:
-                    client.wake.set()
+        self._watched = {c.robot for c in self.clients if c.robot is not None}
+        for robot_id in self._watched:
+            self._push(robot_id)
 
-    def _record_stages(self, robot_id: str, feed: RobotFeed, rows: np.ndarray,
-                       now: float) -> None:
-        assert feed.layout is not None
-        col = feed.layout.col
-        stamp, e2e, recv = (rows[:, col(c)] for c in ("stamp", "latency_e2e_s", "received"))
+    def _push(self, robot_id: str, summary: bool = False) -> None:
+        """Frame what arrived for `robot_id` since its last frame and hand it to the clients
+        watching it (event loop: the ticker, or a `summary`'s arrival, which leaves a robot
+        taken at full rate to the ticker)."""
+        feed = self.hub.feed(robot_id)
+        if feed is None or (summary and feed.full_rate):
+            return
+        t0 = time.perf_counter()
+        with feed.lock:
+            frame = self._frame(robot_id, feed)
+            frame_json = None if frame is None else msgspec.json.encode(frame).decode()
+            has_alerts = feed.alert_count
+        for client in self.clients:
+            if client.robot != robot_id:
+                continue
+            if frame_json is not None:
+                if client.frame is not None:
+                    client.skipped += 1
+                client.frame = frame_json
+            if frame_json is not None or has_alerts > client.alert_cursor:
+                client.wake.set()
+        self.tick_seconds += time.perf_counter() - t0
+
+    def _frame(self, robot_id: str, feed: RobotFeed) -> dict[str, Any] | None:
+        """The frame of what arrived since the last tick (caller holds `feed.lock`): from the
+        full-rate index rows where the hub takes them, else from the summaries (one history
+        row per 25 ms bucket, with the newest sample of the last); None if nothing arrived."""
+        lay = feed.layout
+        if lay is None or feed.index is None or feed.history is None:
+            return None
+        rows, stop = feed.index.since(self._cursor.get(robot_id, max(feed.index.count - 1, 0)))
+        self._cursor[robot_id] = stop
+        hist, hstop = feed.history.since(self._hcursor.get(robot_id,
+                                                           max(feed.history.count - 1, 0)))
+        meta = feed.history_meta.since(hstop - hist.shape[0])[0] if feed.history_meta else None
+        self._hcursor[robot_id] = hstop
+        now = time.time()
+        col = lay.col
+        if rows.shape[0]:
+            stamp, e2e, recv = (rows[:, col(c)] for c in ("stamp", "latency_e2e_s", "received"))
+            self._record_stages(robot_id, stamp, e2e, recv, now)
+            return build_frame(feed, envelope(rows), float(rows[0, 0]), int(rows.shape[0]),
+                               float(e2e[-1]), float(recv[-1]), now)
+        newest = feed.newest_index()
+        if not hist.shape[0] or newest is None or meta is None \
+                or meta.shape[0] != hist.shape[0]:
+            return None
+        recv = hist[:, 2 + col("received") - 1]  # the min side: one receipt time per row
+        stamp, e2e = hist[:, 1], meta[:, 1]
+        self._record_stages(robot_id, stamp, e2e, recv, now)
+        last = index_rows(lay, [newest], float(recv[-1]))[0]
+        return build_frame(feed, history_envelope(lay, hist, last), float(hist[0, 0]),
+                           int(meta[:, 0].sum()), float(e2e[-1]), float(recv[-1]), now)
+
+    def _record_stages(self, robot_id: str, stamp: np.ndarray, e2e: np.ndarray,
+                       recv: np.ndarray, now: float) -> None:
+        """Per sample (a full-rate index row) or per summary (its newest sample): sim →
+        detector, detector → dashboard, dashboard hold [s]."""
         ring = self._stages.get(robot_id)
         if ring is None:
             ring = self._stages[robot_id] = TraceRing(len(STAGES), STAGE_SAMPLES)

@@ -100,12 +100,13 @@ class SyntheticRobot:
         the state only, as under a hung detector); returns its seq."""
         self.seq += 1
         stamp = time.time() if stamp is None else stamp
-        self.put("state", state_message(self.seq, stamp))
+        state = state_message(self.seq, stamp)
+        self.put("state", state)
         if not index:
             return self.seq
         index = index_message(self.seq, stamp, spike, collision=collision)
         self.put("index", index)
-        summary = self.summarizer.add(wire.convert(index, wire.Index))
+        summary = self.summarizer.add(wire.convert(index, wire.Index), state["position"])
         if summary is not None:
             self.pubs["summary"].put(wire.encode(summary))
         return self.seq
@@ -210,15 +211,16 @@ class LiveStack:
     """`nullguard sim serve`, `nullguard detect` and `nullguard serve` as three processes on
     free loopback ports (explicit Zenoh endpoints, no multicast), logs in `tmp`; entering
     waits until the dashboard has received `ready_index` samples of `ready_topic` (default:
-    index; `summary` for a dashboard that takes no full-rate stream). For browser tests and
+    20 summaries: half a second; `index` only from a dashboard that takes the robot at full
+    rate). For browser tests and
     benches of the whole pipeline; `serve_env` adds to the dashboard's environment (e.g.
     NULLGUARD_TOKEN, or TMPDIR for its recordings)."""
 
     SIM_LINE = re.compile(r"sim(?: stopped)?: (\d+) steps(?: published)?, late (\d+)")
 
     def __init__(self, tmp: Path, scenario: str = "paper", sim_args: tuple[str, ...] = (),
-                 viser: bool = True, ready_index: int = 500,
-                 serve_env: dict[str, str] | None = None, ready_topic: str = "index") -> None:
+                 viser: bool = True, ready_index: int = 20,
+                 serve_env: dict[str, str] | None = None, ready_topic: str = "summary") -> None:
         self.tmp = Path(tmp)
         self.serve_env = dict(serve_env or {})
         self.scenario = scenario

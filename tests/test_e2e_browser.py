@@ -115,9 +115,9 @@ def live_stack(tmp_path_factory):
         # the detector has judged the seeded run: its collision alert (latched: the next two
         # collisions show as contact edges) reached the dashboard
         wait_until(lambda: _collision_starts(stack.url) >= 1, 60, 0.25)
-        seeded_samples = httpx.get(f"{stack.url}/api/robots").json()[0]["received"]["index"]
+        summaries = httpx.get(f"{stack.url}/api/robots").json()[0]["received"]["summary"]
         stack.start("sim")
-        stack.wait_ready(more_than=seeded_samples + 2000)  # 2 s of the live sim
+        stack.wait_ready(more_than=summaries + 80)  # 2 s of the live sim (40 summaries/s)
         yield stack, seeded
     finally:
         stack.__exit__()
@@ -289,7 +289,7 @@ def _latency(page, stack: LiveStack, inject_ms: float) -> None:
         assert page.locator(f"#latency-strip [data-stage='{stage}'] b").inner_text()
     stats = httpx.get(f"{stack.url}/api/stream/stats").json()
     assert stats["pages"] and stats["pages"][0]["stages"]["total"]["p99_ms"] is not None
-    assert stats["latency"]["arm0"]["sim_to_detector"]["n"] > 1000
+    assert stats["latency"]["arm0"]["sim_to_detector"]["n"] > 200  # one per summary
     sim = late_steps(steps0, stack.sim_steps())
     summary = {k: v["p99_ms"] for k, v in lat.items()}
     print(f"p99 per stage [ms]: {summary}; sim late {sim['late_percent']} % ({sim['steps']} "

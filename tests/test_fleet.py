@@ -29,8 +29,9 @@ ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
 
 @pytest.fixture(scope="module")
 def fleet():
-    """(base url, session, tokens by (robot, detector)) with N robots streaming at 20 Hz."""
-    _, dashboard, listen = fresh_dashboard()
+    """(base url, session, tokens by (robot, detector)) with N robots streaming at 20 Hz;
+    the dashboard takes a robot at full rate while somebody views it (--full-rate-views)."""
+    _, dashboard, listen = fresh_dashboard(full_rate_views=True)
     with dashboard as server:
         session = zenoh.open(explicit_config(connect=[listen]))
         keys = Keys()

@@ -43,9 +43,9 @@ def stack(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("contract")
     records = tmp / "tmp"
     records.mkdir()
-    # the sim at a quarter of real time (250 states/s): the CSV exports and the recorder have
-    # a quarter of the rows to write, the contract is the same
-    with LiveStack(tmp, sim_args=("--rate", "0.25"), viser=False, ready_index=100,
+    # the sim at a quarter of real time (250 states/s, 10 summaries/s): the recorder has a
+    # quarter of the rows to write, the contract is the same
+    with LiveStack(tmp, sim_args=("--rate", "0.25"), viser=False, ready_index=5,
                    serve_env={"NULLGUARD_TOKEN": TOKEN, "TMPDIR": str(records)}) as st:
         # the robot's info (its model) may come after its first index samples on a loaded
         # machine; until then the model endpoints answer their documented 503, which

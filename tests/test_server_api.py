@@ -39,7 +39,8 @@ def zenoh_port() -> int:
 
 
 def _dashboard(zport: int, token: str | None = None) -> ThreadedServer:
-    return fresh_dashboard(zport, token=token)[1]
+    # the robot at full rate: the traces and the CSV hold every sample
+    return fresh_dashboard(zport, token=token, full_rate_robots=4)[1]
 
 
 @pytest.fixture(scope="module")

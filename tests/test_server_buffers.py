@@ -162,3 +162,81 @@ def test_events_thresholds_and_truth_windows_of_a_span() -> None:
         assert feed.events_in(t0 + 2.0, t0 + 2.5)["truth_windows"] == []
         # the threshold in force at the start of a later span comes with it
         assert [s - t0 for s, _ in feed.events_in(t0 + 2.0, t0 + 2.5)["thresholds"]] == [1.5]
+
+
+def _samples(count: int, t0: float = 1.7e9, spike_at: int | None = None) -> list[wire.Index]:
+    """1 kHz index samples, stamps half a sample off the 25 ms bucket edges; random vectors
+    (one spike of 4 Nm in N_3 at `spike_at`), score and flags changing."""
+    rng = np.random.default_rng(5)
+    good = wire.decode(wire.Index, _index_payload(rng))
+    out = []
+    for i in range(count):
+        N = rng.normal(scale=0.1, size=7).tolist()
+        if i == spike_at:
+            N[2] = 4.0
+        out.append(msgspec.structs.replace(
+            good, stamp=t0 + (i + 0.5) * 1e-3, seq=i, tau_ext=rng.normal(size=7).tolist(), N=N,
+            score=float(rng.exponential()),
+            flags=msgspec.structs.replace(good.flags, collision=bool(i % 97 == 0)),
+            latency=wire.Latency(2e-5, float(rng.uniform(1e-4, 1e-3)))))
+    return out
+
+
+def test_a_live_frame_of_summaries_is_the_full_rate_frame_of_the_same_samples() -> None:
+    """The stream's frame for a robot taken by its summaries alone against the frame the
+    full-rate index rows of the same 100 samples give: every [min, max, last], the span,
+    the sample count and the newest sample's stage times."""
+    from server.stream import Broadcaster
+
+    msgs = _samples(1101, spike_at=1042)
+    by_summary, by_index = RobotFeed("r"), RobotFeed("r")
+    summarizer = Summarizer()
+
+    def summaries(batch: list[wire.Index]) -> list[wire.Summary]:
+        return [s for s in map(summarizer.add, batch) if s is not None]
+
+    by_summary.on_summaries(summaries(msgs[:1001]), received=1.7e9 + 1.0)  # up to bucket 39
+    by_index.on_indexes(msgs[:1000], received=1.7e9 + 1.0)
+    a, b = Broadcaster(None), Broadcaster(None)  # _frame reads the feed only
+    with by_summary.lock, by_index.lock:
+        assert a._frame("r", by_summary) is not None and b._frame("r", by_index) is not None
+    received = 1.7e9 + 1.2
+    by_summary.on_summaries(summaries(msgs[1001:]), received=received)  # buckets 40 - 43
+    by_index.on_indexes(msgs[1000:1100], received=received)
+    with by_summary.lock, by_index.lock:
+        got, want = a._frame("r", by_summary), b._frame("r", by_index)
+        assert a._frame("r", by_summary) is None  # nothing new since
+    assert got is not None and want is not None
+    assert (got["t0"], got["t"], got["samples"]) == (msgs[1000].stamp, msgs[1099].stamp, 100)
+    assert (got["t0"], got["t"], got["samples"]) == (want["t0"], want["t"], want["samples"])
+    for key in ("score", "threshold", "cond", "null_dim", "contact", "collision",
+                "sequential", "tau_ext", "N", "s", "rows_threshold", "rule", "latency"):
+        assert got[key] == want[key], key
+    assert got["N"][2][1] == 4.0 and got["collision"] is True  # the spike, a one-sample flag
+    assert got["lat"]["e2e"] == want["lat"]["e2e"] == msgs[1099].latency.e2e_s
+    assert got["lat"]["recv"] == want["lat"]["recv"] == received
+    stages = a.stats()["latency"]["r"]
+    # one per summary, one per full-rate sample (each first frame: the newest row only)
+    assert stages["sim_to_detector"]["n"] == 1 + 4
+    assert b.stats()["latency"]["r"]["sim_to_detector"]["n"] == 1 + 100
+
+
+def test_the_arm_is_posed_from_the_state_or_else_from_the_summaries() -> None:
+    names = [f"j{i}" for i in range(1, 8)]
+    feed = RobotFeed("r")
+    msgs = _samples(60)
+    summarizer = Summarizer()
+    qs = [[0.01 * i + j for j in range(7)] for i in range(len(msgs))]
+    out = [s for m, q in zip(msgs, qs, strict=True) if (s := summarizer.add(m, q)) is not None]
+    feed.on_summaries(out)
+    with feed.lock:
+        assert feed.last_position() is None  # no joint names known yet
+        feed.detector_info = {"joint_names": names}
+        assert feed.last_position() == (names, qs[out[-1].seq], out[-1].stamp)
+        assert feed.joint_names == names
+    state = {"schema_version": wire.SCHEMA_VERSION, "stamp": 1.7e9 + 5.0, "seq": 7,
+             "name": names[::-1], "position": [0.5] * 7, "velocity": [0.0] * 7,
+             "effort": [0.0] * 7}
+    feed.on_raw("state", json.dumps(state).encode())
+    with feed.lock:  # the 1 kHz state, while it flows, in its own order
+        assert feed.last_position() == (names[::-1], [0.5] * 7, 1.7e9 + 5.0)

@@ -107,7 +107,7 @@ class Demo:
 
     def flowing(self) -> bool:
         robots = self.get("api/robots")
-        return bool(robots) and robots[0]["received"].get("index", 0) > 200  # type: ignore
+        return bool(robots) and robots[0]["received"].get("summary", 0) > 10  # type: ignore
 
     def collisions(self, robot_id: str) -> list[dict]:
         return [a for a in self.get(f"api/robots/{robot_id}/alerts")  # type: ignore

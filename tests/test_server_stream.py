@@ -37,9 +37,13 @@ async def _collect(url: str, seconds: float) -> list[dict]:
     return out
 
 
-def test_stream_rate_envelopes_and_every_alert():
+@pytest.mark.parametrize("full_rate", [True, False], ids=["full-rate", "summaries"])
+def test_stream_rate_envelopes_and_every_alert(full_rate: bool):
+    """Taken at full rate (the 1 kHz index: frames of ~25 samples) or by its summaries (the
+    default: frames of one or two 25 ms buckets), the stream accounts for every sample."""
     vport = free_port()
-    app, dashboard, listen = fresh_dashboard(viser_port=vport)
+    app, dashboard, listen = fresh_dashboard(viser_port=vport,
+                                             full_rate_robots=4 if full_rate else 0)
     with dashboard as server:
         publisher = subprocess.Popen(
             [sys.executable, "-m", "server.testing", "--connect", listen, "--seconds", "4",
@@ -63,7 +67,7 @@ def test_stream_rate_envelopes_and_every_alert():
             batches = [m for m in msgs if m["type"] == "batch"]
             frames = [m["frame"] for m in batches if m["frame"]]
             rate = len(frames) / 3.0
-            assert 30 <= rate <= 60, rate
+            assert (30 if full_rate else 20) <= rate <= 60, rate
             samples = sum(f["samples"] for f in frames)
             assert 2500 <= samples <= 3200, samples  # ~1 kHz, every sample in one frame
             stamps = [f["t"] for f in frames]
@@ -89,20 +93,24 @@ def test_stream_rate_envelopes_and_every_alert():
         # per-stage latency: the synthetic detector says 0.3 ms; the rest is measured here
         lat = stats["latency"]["arm0"]
         assert lat["sim_to_detector"]["p50_ms"] == pytest.approx(0.3)
-        for stage in ("detector_to_dashboard", "dashboard_hold"):
-            assert lat[stage]["n"] > 1000 and 0 <= lat[stage]["p50_ms"] < 1000, lat
+        for stage in ("detector_to_dashboard", "dashboard_hold"):  # per sample or summary
+            assert lat[stage]["n"] > (1000 if full_rate else 100), lat
+            assert 0 <= lat[stage]["p50_ms"] < 1000, lat
         frame = frames[-1]
         assert frame["lat"]["sent"] >= frame["lat"]["recv"] >= frame["t"]
 
         # the history of the run, binned to 100 points: the spikes and alerts are all there
         hist = httpx.get(f"{server.url}/api/robots/arm0/history",
                          params={"seconds": 10, "points": 100}).json()
-        assert hist["source"] == "raw" and 20 <= len(hist["t"]) <= 100
+        assert hist["source"] == ("raw" if full_rate else "history")
+        assert 20 <= len(hist["t"]) <= 100
         assert sum(m > 4.9 for m in hist["max"]["N_1"]) >= 8
         assert len(hist["alerts"]) == sent["alerts"]
         csv = httpx.get(f"{server.url}/api/robots/arm0/history.csv",
                         params={"start": hist["t"][0], "end": hist["t"][-1]}).text.splitlines()
-        assert csv[0].startswith("stamp,score,") and len(csv) > 2500  # every sample
+        # every sample, or every 25 ms bucket with each column's min and max
+        assert csv[0].startswith("stamp,score," if full_rate else "stamp,score_min,score_max,")
+        assert len(csv) > (2500 if full_rate else 100)
 
         # the 3D view: Viser serves its client and the scene loaded this robot's URDF
         assert httpx.get(f"http://127.0.0.1:{vport}/").status_code == 200

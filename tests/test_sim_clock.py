@@ -75,12 +75,20 @@ def test_stamps_return_to_the_wall_clock_after_a_stall(tmp_path):
         assert lo < 0.1 * STALL_S, (lo, p50)
         if os.getloadavg()[0] < (os.cpu_count() or 1):
             assert p50 < 5e-3, (lo, p50)
-        # the detector saw a gap and is not lagging once the stamps are back
-        time.sleep(0.6)
-        last = None
-        while (s := status.try_recv()) is not None:
-            last = wire.Status.from_json(s.payload.to_bytes())
-        assert last is not None and last.gaps >= 1 and not last.lagging, last
+        # the detector saw a gap and is not lagging once the stamps are back (stamps left
+        # behind would keep it 300 ms behind for good; on a starved machine it may lag by
+        # tens of ms a while: a CI run saw 56 ms, so one status within 5 s says it)
+        seen: list[wire.Status] = []
+
+        def caught_up() -> bool:
+            while (s := status.try_recv()) is not None:
+                seen.append(wire.Status.from_json(s.payload.to_bytes()))
+            return bool(seen) and seen[-1].gaps >= 1 and not seen[-1].lagging
+
+        try:
+            wait_until(caught_up, 5, step=0.05, what="a status with a gap, not lagging")
+        except TimeoutError:
+            raise AssertionError(seen[-1:]) from None
     finally:
         states.undeclare()
         session.close()

@@ -111,3 +111,22 @@ def test_a_shape_change_ends_the_bucket_and_bad_widths_are_refused() -> None:
     assert out is not None and out.count == 1 and len(out.min.tau_ext) == 7
     with pytest.raises(ValueError, match="bucket_s"):
         Summarizer(0.0)
+
+
+def test_a_summary_carries_the_joint_positions_of_its_newest_sample() -> None:
+    rng = np.random.default_rng(11)
+    msgs = _stream(rng, 7, 1, 600)
+    qs = rng.uniform(-2, 2, size=(len(msgs), 7))
+    summarizer = Summarizer()
+    got = [s for m, q in zip(msgs, qs, strict=True) if (s := summarizer.add(m, q)) is not None]
+    seq_at = {m.seq: i for i, m in enumerate(msgs)}
+    assert len(got) > 10
+    for s in got:
+        assert s.position == qs[seq_at[s.seq]].tolist()  # the bucket's newest, not the next
+        assert wire.decode(wire.Summary, wire.encode(s)).position == s.position
+    plain = Summarizer()
+    assert all(s.position is None for s in map(plain.add, msgs) if s is not None)
+    bad = wire.encode(got[0]).replace(b'"position":[', b'"position":[0.5,')
+    with pytest.raises(wire.WireError, match="position") as err:
+        wire.decode(wire.Summary, bad)
+    assert err.value.reason == "length"
