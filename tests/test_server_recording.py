@@ -12,6 +12,8 @@ import httpx
 import zenoh
 from mcap.reader import make_reader
 
+from detector import wire
+from detector.summary import Summarizer
 from detector.transport import explicit_config
 from server.testing import SyntheticRobot, fresh_dashboard, index_message, wait_until
 
@@ -29,8 +31,11 @@ def test_record_stop_download(tmp_path):
             assert httpx.post(url).status_code == 401
             assert httpx.post(url, headers=auth).status_code == 404  # not seen yet
             assert httpx.get(url).status_code == 404  # nothing recorded
-            # an index sample (not recorded below) makes the robot known
-            robot.put("index", index_message(0, time.time()))
+            # a summary (not recorded below) makes the robot known: the dashboard takes no
+            # robot's 1 kHz index by default
+            first = Summarizer()
+            first.add(wire.convert(index_message(0, time.time()), wire.Index))
+            robot.pubs["summary"].put(wire.encode(first.flush()))
             wait_until(lambda: httpx.get(f"{server.url}/api/robots").json() != [], 10)
             r = httpx.post(url, headers=auth, timeout=30)  # the first start imports mcap
             assert r.status_code == 200, r.text
