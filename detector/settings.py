@@ -290,6 +290,9 @@ class DashboardSettings(Settings):
                                   "1 kHz state and index while at most this many robots are "
                                   "known (0: never); the others are drawn from their "
                                   "detector's 40 Hz summaries")
+    scene_hz: float = Field(15.0, ge=1.0, le=60.0, description="the 3D view's redraws "
+                            "per second at most (each costs the dashboard 4-7 ms and the "
+                            "browser a WebGL frame)")
     full_rate_views: bool = Field(False, description="also take a robot's 1 kHz state and "
                                   "index while somebody views it (its page, the 3D view)")
 

@@ -54,6 +54,7 @@ class DashboardOptions:
     host: str = "127.0.0.1"
     token: str | None = None
     viser_port: int | None = 8081  # None: no 3D view
+    scene_hz: float = 15.0  # the 3D view's redraws per second at most (server/scene.py)
     stream_rate_hz: float = 40.0
     #: every robot's 1 kHz state and index while at most this many robots are known (0:
     #: never); the others are drawn from their detector's summaries (server/hub.py)
@@ -166,7 +167,8 @@ def create_app(options: DashboardOptions) -> FastAPI:
 
                 scene = ArmScene(hub, host=options.host, port=options.viser_port,
                                  click_to_push=options.click_to_push and not options.token,
-                                 detectability=app.state.detectability)
+                                 detectability=app.state.detectability,
+                                 display_hz=options.scene_hz)
                 await asyncio.to_thread(scene.start)
                 app.state.scene = scene
                 app.state.viser_port = scene.port  # the one it got: embed no other's view

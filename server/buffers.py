@@ -144,7 +144,7 @@ class RobotFeed:
     history_meta: TraceRing | None = None
     #: (stamp, q in model order) of the newest summary that carried a position
     _summary_q: tuple[float, list[float]] | None = None
-    # state and truth arrive at 1 kHz but only their newest sample is shown (3D view, ~30 Hz):
+    # state and truth arrive at 1 kHz but only their newest sample is shown (3D view, 15 Hz):
     # keep the raw payload and parse it when read
     _raw: dict[str, bytes] = field(default_factory=dict)
     _parsed: dict[str, dict[str, Any] | None] = field(default_factory=dict)
