@@ -24,10 +24,11 @@ without a browser, splits the dashboard's share: `nodash` (the dashboard stopped
 warm-up: the sim and the detector alone). `--full-rate-robots N` starts the dashboard with
 that setting (`NULLGUARD_FULL_RATE_ROBOTS`; 1 or more: it takes the robot's 1 kHz state and
 index, as before the page was drawn from the detector's summaries; default: the dashboard's
-own default).
+own default). `--scene-hz HZ` sets the dashboard's 3D redraw rate, `--fps N` the page's
+redraw cap (`?fps=N`).
 
     python -m bench.bench_browser [--seconds 30] [--variants none,full,no3d] [--repeat 3]
-                                  [--full-rate-robots N]
+                                  [--full-rate-robots N] [--scene-hz HZ] [--fps N]
 
 `--profile` also records the dashboard process with py-spy (if installed) into
 `bench/results/bench_browser_dashboard.speedscope.json`.
@@ -120,15 +121,18 @@ def measure(stack: LiveStack, seconds: float, page: Any = None) -> dict[str, Any
 
 
 def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
-                full_rate_robots: int | None = None) -> dict[str, Any]:
+                settings: dict[str, Any] | None = None, fps: int | None = None
+                ) -> dict[str, Any]:
+    """One variant; `settings`: the dashboard's, as NULLGUARD_<NAME> (e.g. full_rate_robots,
+    scene_hz); `fps`: the page's redraw cap (its `?fps=`)."""
     from playwright.sync_api import sync_playwright
 
     tmp.mkdir(parents=True)
-    env = None if full_rate_robots is None else {
-        "NULLGUARD_FULL_RATE_ROBOTS": str(full_rate_robots)}
-    with LiveStack(tmp, "paper", serve_env=env) as stack:
+    settings = {k: v for k, v in (settings or {}).items() if v is not None}
+    env = {f"NULLGUARD_{k.upper()}": str(v) for k, v in settings.items()}
+    with LiveStack(tmp, "paper", serve_env=env or None) as stack:
         result: dict[str, Any] = {"variant": variant, "uptime_before": _uptime(),
-                                  "full_rate_robots": full_rate_robots}
+                                  "dashboard_settings": settings, "page_fps": fps}
         spy = None
         with sync_playwright() as pw:
             browser = None
@@ -136,7 +140,10 @@ def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
             if variant not in HEADLESS:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
-                page.goto(stack.url + "/" + PAGE_QUERY[variant])
+                query = PAGE_QUERY[variant]
+                if fps is not None:
+                    query += ("&" if query else "?") + f"fps={fps}"
+                page.goto(stack.url + "/" + query)
             time.sleep(WARMUP_S)
             if variant == "nodash":
                 stack.stop("serve")
@@ -182,8 +189,8 @@ def summary(res: dict[str, Any]) -> str:
 
 def run(quick: bool = False, seconds: float | None = None,
         variants: tuple[str, ...] = ("none", "full", "no3d"),
-        profile: bool = False, repeat: int = 1, full_rate_robots: int | None = None
-        ) -> dict[str, Any]:
+        profile: bool = False, repeat: int = 1, settings: dict[str, Any] | None = None,
+        fps: int | None = None) -> dict[str, Any]:
     if not os.access(CHROMIUM, os.X_OK):
         raise RuntimeError(f"{CHROMIUM} is needed (scripts/install.sh installs it as root)")
     seconds = seconds or (12.0 if quick else 30.0)
@@ -191,7 +198,7 @@ def run(quick: bool = False, seconds: float | None = None,
     with tempfile.TemporaryDirectory(prefix="nullguard-bench-browser-") as tmp:
         for r in range(repeat):
             for v in variants:
-                res = run_variant(v, seconds, Path(tmp) / f"{v}{r}", profile, full_rate_robots)
+                res = run_variant(v, seconds, Path(tmp) / f"{v}{r}", profile, settings, fps)
                 print(summary(res), flush=True)
                 runs.append(res)
     return {"machine": machine(), "seconds": seconds, "runs": runs}
@@ -206,10 +213,15 @@ def main() -> None:
     p.add_argument("--profile", action="store_true", help="py-spy the dashboard (full)")
     p.add_argument("--full-rate-robots", type=int, default=None,
                    help="the dashboard's --full-rate-robots (default: its own default)")
+    p.add_argument("--scene-hz", type=float, default=None,
+                   help="the dashboard's --scene-hz: 3D redraws per second (default: its own)")
+    p.add_argument("--fps", type=int, default=None,
+                   help="the page's redraw cap (?fps=N; default: the page's own)")
     p.add_argument("--out", type=Path, default=RESULTS / "bench_browser.json")
     a = p.parse_args()
     result = run(seconds=a.seconds, variants=tuple(a.variants.split(",")), profile=a.profile,
-                 repeat=a.repeat, full_rate_robots=a.full_rate_robots)
+                 repeat=a.repeat, fps=a.fps,
+                 settings={"full_rate_robots": a.full_rate_robots, "scene_hz": a.scene_hz})
     save(result, a.out)
     print(f"saved {a.out}")
 

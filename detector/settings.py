@@ -275,6 +275,12 @@ class DetectorSettings(ModelSettings, DetectorConfigSettings):
 #: 0: none, every robot is drawn from its detector's 40 Hz summaries (a 1 kHz robot taken at
 #: full rate costs the dashboard about a third of a core, and its publishers their puts)
 FULL_RATE_ROBOTS = 0
+#: the 3D view's redraws per second at most (server/scene.py): each costs the dashboard 4-7 ms
+#: (ViserUrdf.update_cfg) and the browser a WebGL frame (Viser renders on demand). Measured
+#: with a page open on the 2-core machine (bench_browser --variants dpr --scene-hz 15 / 30,
+#: two pairs): the dashboard 38.4 / 36.1 against 42.0 / 44.4 % of a core, the page's
+#: stamp → screen p50 257 / 246 against 355 / 331 ms
+SCENE_HZ = 15.0
 
 
 class DashboardSettings(Settings):
@@ -290,7 +296,7 @@ class DashboardSettings(Settings):
                                   "1 kHz state and index while at most this many robots are "
                                   "known (0: never); the others are drawn from their "
                                   "detector's 40 Hz summaries")
-    scene_hz: float = Field(15.0, ge=1.0, le=60.0, description="the 3D view's redraws "
+    scene_hz: float = Field(SCENE_HZ, ge=1.0, le=60.0, description="the 3D view's redraws "
                             "per second at most (each costs the dashboard 4-7 ms and the "
                             "browser a WebGL frame)")
     full_rate_views: bool = Field(False, description="also take a robot's 1 kHz state and "

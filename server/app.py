@@ -27,6 +27,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Match, Mount
 from starlette.types import Scope
 
+from detector.settings import SCENE_HZ
+
 from .api import controls, ensure_info, router
 from .detectability import LiveDetectability
 from .fleet import MonitorTokens, fleet_router
@@ -54,7 +56,7 @@ class DashboardOptions:
     host: str = "127.0.0.1"
     token: str | None = None
     viser_port: int | None = 8081  # None: no 3D view
-    scene_hz: float = 15.0  # the 3D view's redraws per second at most (server/scene.py)
+    scene_hz: float = SCENE_HZ  # the 3D view's redraws per second at most (server/scene.py)
     stream_rate_hz: float = 40.0
     #: every robot's 1 kHz state and index while at most this many robots are known (0:
     #: never); the others are drawn from their detector's summaries (server/hub.py)

@@ -242,18 +242,21 @@ class RobotFeed:
                 return list(state["name"]), list(state["position"]), float(state["stamp"])
         if self._summary_q is None:
             return None
-        names = (self.detector_info or self.info or {}).get("joint_names")
+        names = self._model_joint_names()
         stamp, q = self._summary_q
         if not names or len(names) != len(q):
             return None
-        return list(names), list(q), stamp
+        return names, list(q), stamp
+
+    def _model_joint_names(self) -> list[str]:
+        """Joint names in the order of the robot's model (that of summaries and index
+        vectors), from the detector's or the robot's info; [] before either answered."""
+        return list((self.detector_info or self.info or {}).get("joint_names") or [])
 
     @property
     def joint_names(self) -> list[str]:
         state = self.latest("state")
-        if state:
-            return list(state["name"])
-        return list((self.detector_info or self.info or {}).get("joint_names") or [])
+        return list(state["name"]) if state else self._model_joint_names()
 
     @property
     def last_index(self) -> dict[str, Any] | None:

@@ -1,9 +1,10 @@
 """The 3D view (Viser): the arm from its URDF, task-wrench and collision arrows, the hit link.
 
 Viser runs its own server thread and port; the page embeds it in an iframe. A display thread
-redraws at `display_hz` (default 15) from the newest joint positions (`RobotFeed.last_position`: the 1 kHz
-`state` where it is taken, else the detector's 40 Hz `summary`), `truth` and alert of the
-selected robot (`ViserUrdf.update_cfg` costs 4–7 ms, so never per sample). Meshes come from pybullet_data;
+redraws at `display_hz` (default `detector.settings.SCENE_HZ`) from the newest joint positions
+(`RobotFeed.last_position`: the 1 kHz `state` where it is taken, else the detector's 40 Hz
+`summary`), `truth` and alert of the selected robot (`ViserUrdf.update_cfg` costs 4–7 ms, so
+never per sample). Meshes come from pybullet_data;
 `package://` URIs resolve against the URDF's folder. Arrows point INTO the robot: they end at
 the point of application, since F_e and F_c are forces the world applies on the robot.
 Viser is wxyz; nothing here converts quaternions (only rotation matrices and positions).
@@ -30,16 +31,12 @@ from detector import wire
 from detector.errors import ModelError
 from detector.resolve import description_path
 from detector.robots import PRESETS, robot_spec
+from detector.settings import SCENE_HZ
 
 from .hub import ZenohHub
 
 log = logging.getLogger(__name__)
 
-#: redraws per second at most: each costs this process 4-7 ms (ViserUrdf.update_cfg) and the
-#: browser a WebGL frame (Viser renders on demand). Measured with a page open on the 2-core
-#: machine (bench_browser dpr, two pairs): 15 against 30 took the dashboard from 42.0 / 44.4
-#: to 38.4 / 36.1 % of a core and the page's stamp → screen p50 from 355 / 331 to 257 / 246 ms
-DISPLAY_HZ = 15.0
 #: arrow length per newton [m/N] (50 N -> 0.2 m)
 ARROW_M_PER_N = 0.004
 #: pushes injected by clicking a link
@@ -143,7 +140,7 @@ class ArmScene:
 
     def __init__(self, hub: ZenohHub, host: str = "127.0.0.1", port: int = 8081,
                  click_to_push: bool = True, detectability: Any = None,
-                 display_hz: float = DISPLAY_HZ) -> None:
+                 display_hz: float = SCENE_HZ) -> None:
         self.hub = hub
         self.display_hz = display_hz
         self.detectability = detectability  # a LiveDetectability, or None

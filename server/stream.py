@@ -274,18 +274,18 @@ class Broadcaster:
         self.tick_seconds += time.perf_counter() - t0
 
     def _frame(self, robot_id: str, feed: RobotFeed) -> dict[str, Any] | None:
-        """The frame of what arrived since the last tick (caller holds `feed.lock`): from the
+        """The frame of what arrived since its last frame (caller holds `feed.lock`): from the
         full-rate index rows where the hub takes them, else from the summaries (one history
         row per 25 ms bucket, with the newest sample of the last); None if nothing arrived."""
         lay = feed.layout
         if lay is None or feed.index is None or feed.history is None:
             return None
+        assert feed.history_meta is not None  # made with the history, same counter
         rows, stop = feed.index.since(self._cursor.get(robot_id, max(feed.index.count - 1, 0)))
         self._cursor[robot_id] = stop
-        hist, hstop = feed.history.since(self._hcursor.get(robot_id,
-                                                           max(feed.history.count - 1, 0)))
-        meta = feed.history_meta.since(hstop - hist.shape[0])[0] if feed.history_meta else None
-        self._hcursor[robot_id] = hstop
+        start = self._hcursor.get(robot_id, max(feed.history.count - 1, 0))
+        hist, self._hcursor[robot_id] = feed.history.since(start)
+        meta = feed.history_meta.since(start)[0]
         now = time.time()
         col = lay.col
         if rows.shape[0]:
@@ -293,11 +293,10 @@ class Broadcaster:
             self._record_stages(robot_id, stamp, e2e, recv, now)
             return build_frame(feed, envelope(rows), float(rows[0, 0]), int(rows.shape[0]),
                                float(e2e[-1]), float(recv[-1]), now)
-        newest = feed.newest_index()
-        if not hist.shape[0] or newest is None or meta is None \
-                or meta.shape[0] != hist.shape[0]:
+        newest = feed.newest_index()  # set by the first summary
+        if not hist.shape[0] or newest is None:
             return None
-        recv = hist[:, 2 + col("received") - 1]  # the min side: one receipt time per row
+        recv = hist[:, 1 + col("received")]  # the min side (column c at 1 + c): one per row
         stamp, e2e = hist[:, 1], meta[:, 1]
         self._record_stages(robot_id, stamp, e2e, recv, now)
         last = index_rows(lay, [newest], float(recv[-1]))[0]
