@@ -1,13 +1,11 @@
 """Wire messages: one frozen `msgspec.Struct` per message, JSON through `msgspec.json`.
 
 Everything that crosses Zenoh is defined here and nowhere else. A field's type carries its
-constraints and units (`Annotated[..., Meta(...)]`); `detector.codec` decodes, validates
-(finite numbers, equal lengths, unique names: once, on decode and on construction, but for
-messages built under `trusted()`) and encodes them with `msgspec.json`; `detector.schema`
-generates the JSON Schema files from these classes. Conventions (docs/wire.md): SI units,
-stamps in seconds, vectors in the joint order named by `name`, forces world-aligned.
-Unknown fields are ignored so that producers can add fields; `schema_version` may be
-omitted (the current one is assumed), another one is rejected.
+constraints and units (`Annotated[..., Meta(...)]`); `detector.codec` decodes, validates once
+(finite numbers, equal lengths, unique names; not for messages built under `trusted()`) and
+encodes them; `detector.schema` generates the JSON Schema files from these classes. SI units,
+stamps in seconds, vectors in the joint order of `name`, forces world-aligned (docs/wire.md).
+Unknown fields are ignored; an omitted `schema_version` is the current one, another is rejected.
 """
 
 from __future__ import annotations
@@ -87,9 +85,8 @@ class Truth(Sample, frozen=True):
     tau_ext: Annotated[Vector, _doc("true external joint torque [Nm]")]
     tau_e: Annotated[Vector, _doc("part of tau_ext due to the end-effector wrench [Nm]")]
     tau_c: Annotated[Vector, _doc("part of tau_ext due to the collision force [Nm]")]
-    F_e: Annotated[Vector, _doc("end-effector wrench ON the robot, force [N] then moment "
-                                "[Nm], world-aligned at the end-effector frame origin",
-                                min_length=6, max_length=6)]
+    F_e: Annotated[Vector, _doc("end-effector wrench ON the robot, force [N] then moment [Nm], "
+                                "world-aligned at the EE frame origin", min_length=6, max_length=6)]
     F_c: Annotated[Vec3, _doc("collision force ON the robot [N], world frame (0 if none)")]
     collision: Annotated[Collision | None, _doc("active collision, or null")]
     SAME_LENGTH = ("tau_ext", "tau_e", "tau_c")
@@ -103,12 +100,12 @@ class Threshold(Part, frozen=True, kw_only=True):
     sequential statistic; null where not used (in a command: unchanged)."""
 
     score: Annotated[Positive | None, _doc("threshold on the score (dimensionless)")] = None
-    rows: Annotated[list[Positive] | None, _doc(
-        "per-joint thresholds on |N| [Nm] (paper rule); one value: every joint")] = None
-    residual: Annotated[list[Positive] | None, _doc(
-        "per-joint thresholds on |τ_ext| [Nm]; one value: every joint")] = None
-    sequential: Annotated[Positive | None, _doc(
-        "threshold on the sequential statistic (dimensionless)")] = None
+    rows: Annotated[list[Positive] | None, _doc("per-joint thresholds on |N| [Nm] (paper rule); "
+                                                "one value: every joint")] = None
+    residual: Annotated[list[Positive] | None, _doc("per-joint thresholds on |τ_ext| [Nm]; one "
+                                                    "value: every joint")] = None
+    sequential: Annotated[Positive | None, _doc("on the sequential statistic (dimensionless)")
+                          ] = None
 
 
 class Flags(Part, frozen=True, kw_only=True):
@@ -138,9 +135,8 @@ class Index(Sample, frozen=True, kw_only=True):
     N: Annotated[Vector, _doc("null-space collision index N = P r [Nm]")]
     s: Annotated[Vector, _doc("null-space coordinates s = Bᵀ r [Nm], one per null dimension")]
     score: Annotated[float, _doc("test statistic: |s| over its noise level (dimensionless)")]
-    sequential: Annotated[float | None, _doc(
-        "the sequential statistic of the detector's rule (dimensionless), null when the "
-        "rule has none")] = None
+    sequential: Annotated[float | None, _doc("the sequential statistic of the detector's rule "
+                                             "(dimensionless), null when it has none")] = None
     threshold: Annotated[Threshold, _doc("thresholds in force")]
     flags: Annotated[Flags, _doc("decision state")]
     latency: Annotated[Latency, _doc("detector timing")]
@@ -201,9 +197,8 @@ class Summary(_Bucket, frozen=True, kw_only=True):
     min: Annotated[Envelope, _doc("each field's minimum over the bucket")]
     max: Annotated[Envelope, _doc("each field's maximum over the bucket")]
     last: Annotated[Index, _doc("the bucket's newest index sample")]
-    position: Annotated[Vector | None, _doc(
-        "joint positions q [rad] of the bucket's newest sample, in the order of the "
-        "detector's model (info/detector's joint_names); null when not given")] = None
+    position: Annotated[Vector | None, _doc("joint positions q [rad] of the bucket's newest "
+                                            "sample, in info/detector's joint order")] = None
 
     def _check(self) -> None:
         n = len(self.last.tau_ext)
@@ -250,9 +245,9 @@ class Status(Message, frozen=True, kw_only=True):
     compute_p50_s: Annotated[Seconds, _doc("median detector step time [s]")] = None
     compute_p99_s: Annotated[Seconds, _doc("99th percentile detector step time [s]")] = None
     ready: Annotated[bool, _doc("a detector (model) exists for this robot")] = True
-    errors: Annotated[dict[str, Count], _doc(
-        "invalid samples by reason (garbage, json, nonfinite, length, schema, version, "
-        "unknown_joints, stamp, model)")] = {}  # noqa: RUF012 (msgspec copies it)
+    errors: Annotated[dict[str, Count], _doc("invalid samples by reason (wire.REASONS, "
+                                             "unknown_joints, stamp, model)")
+                      ] = {}  # noqa: RUF012 (msgspec copies it)
     last_error: Annotated[str | None, _doc("last problem seen, human-readable")] = None
 
 
@@ -277,12 +272,11 @@ class Info(_Model, frozen=True, kw_only=True):
                               "files are the receiver's business)", min_length=1)]
     urdf_sha256: Annotated[str, _doc("SHA-256 of urdf's UTF-8 bytes, hex",
                                      pattern="^[0-9a-f]{64}$")]
-    preset: Annotated[str | None, _doc(
-        "the shipped preset (iiwa, panda) this URDF is, if any: a receiver may use its own "
-        "copy, meshes included, when the hash matches")] = None
+    preset: Annotated[str | None, _doc("the shipped preset (iiwa, panda) this URDF is, if any: "
+                                       "a receiver may use its own copy when the hash matches")
+                      ] = None
     locked_joints: Annotated[Names, _doc("URDF joints held fixed (e.g. fingers)")] = ()
-    scenario: Annotated[str | None, _doc(
-        "scenario being played (a simulator; null for a real robot)")] = None
+    scenario: Annotated[str | None, _doc("scenario being played (null: a real robot)")] = None
     SAME_LENGTH = ("joint_names", "lower", "upper", "effort")
 
     def _check(self) -> None:
@@ -389,14 +383,12 @@ class Audit(Message, frozen=True, kw_only=True):
     service: Annotated[str, _doc("who acted: sim, or detector/<detector id>")]
     command: Annotated[str, _doc("<service>/<verb>, e.g. detector/clear")]
     body: Annotated[dict[str, Any], _doc("the command's fields as received")]
-    identity: Annotated[str, _doc(
-        "the sender's certificate name, checked by Zenoh's access control against the key's "
-        "by/<name> chunk; 'unauthenticated' when this service runs without credentials")]
+    identity: Annotated[str, _doc("the sender's certificate name (Zenoh's access control checks "
+                                  "it against the key's by/<name>); else 'unauthenticated'")]
     claimed: Annotated[str | None, _doc("the by/<name> of an unauthenticated command "
                                         "(anyone can write it)")] = None
-    client: Annotated[str | None, _doc(
-        "whom the sender acts for, as it says (its attachment, not checked by Zenoh): the "
-        "dashboard's REST client")] = None
+    client: Annotated[str | None, _doc("whom the sender acts for, as its attachment says (not "
+                                       "checked): the dashboard's REST client")] = None
     before: Annotated[dict[str, Any] | None, _doc("what the command changes, before")] = None
     after: Annotated[dict[str, Any] | None, _doc("the same, after")] = None
     error: Annotated[str | None, _doc("why it was not applied (null: applied)")] = None
@@ -421,6 +413,5 @@ def decode_command(name: str, payload: bytes | str) -> Part:
 
 
 def decode_obj(kind: str, payload: bytes | str) -> dict[str, Any]:
-    """The validated message of `kind` (a key of MESSAGES) as plain JSON values, or
-    WireError (for the dashboard, which forwards JSON to its page)."""
+    """The validated message of `kind` (in MESSAGES) as plain JSON values, or WireError."""
     return msgspec.to_builtins(decode(MESSAGES[kind], payload))
