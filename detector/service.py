@@ -169,7 +169,8 @@ class DetectorService:
         self.detector_id = settings.detector_id or default_detector_id()
         self.monitors = Monitors(self.session, self.keys, self.shard, self.detector_id,
                                  settings.handover, self._told_of)
-        self._attachment = self.monitors.attachment
+        # built once: a bytes attachment is converted to a ZBytes on every put (~0.4 µs)
+        self._attachment = zenoh.ZBytes(self.monitors.attachment)
         self.streams: dict[str, RobotStream] = {}
         self._resolved: queue.SimpleQueue = queue.SimpleQueue()
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
