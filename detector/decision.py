@@ -249,17 +249,20 @@ class Detector:
 
     def configure(self, config: DetectorConfig) -> None:
         """Apply a new configuration; thresholds change at once, the observer keeps running
-        unless its gain or step changed."""
+        unless its gain or step changed. A config that does not fit the model raises
+        ConfigError and changes nothing (everything is checked before anything is set)."""
         n = self.model.n
         old = getattr(self, "config", None)
-        self.config = config
-        self._rows = list(task_rows(config.task_dims))
-        if len(self._rows) >= n:
-            raise ConfigError(f"a {len(self._rows)}-D task leaves no null space on a {n}-DOF arm")
-        self._all_rows = self._rows == list(range(6))
+        rows = list(task_rows(config.task_dims))
+        if len(rows) >= n:
+            raise ConfigError(f"a {len(rows)}-D task leaves no null space on a {n}-DOF arm")
+        observer = getattr(self, "observer", None)
         if old is None or old.gain != config.gain or old.dt != config.dt:
-            self.observer = MomentumObserver(self.model, np.asarray(config.gain), config.dt)
-        self._params = kernel_params(config, self.observer.K)
+            observer = MomentumObserver(self.model, np.asarray(config.gain), config.dt)
+        assert observer is not None
+        params = kernel_params(config, observer.K)  # per-joint values of the wrong size raise
+        self.config, self.observer, self._params = config, observer, params
+        self._rows, self._all_rows = rows, rows == list(range(6))
         self._wins = config.window_samples()
         self._cap = CUSUM_CAP * config.cusum_threshold
         ring = int(self._wins.max()) + 2

@@ -22,6 +22,7 @@ from xml.etree import ElementTree
 import msgspec
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
 from detector import wire
@@ -292,7 +293,14 @@ def select_scene_robot(request: Request, body: SceneBody) -> dict[str, Any]:
 
 # -- controls: one endpoint per wire command, all made the same way -------------------------
 def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
-    _feed(request, robot_id)
+    feed = _feed(request, robot_id)
+    with feed.lock:
+        joints, urdf = feed.model_joint_names(), (feed.info or {}).get("urdf") or ""
+    misfits = body.misfits(joints, urdf_links(urdf))
+    if misfits:  # FastAPI's own 422 shape, as for a body that fails its schema
+        raise RequestValidationError([{"type": "value_error", "loc": ("body", name),
+                                       "msg": why, "input": getattr(body, name)}
+                                      for name, why in misfits])
     command = body.to_wire()
     key = _hub(request).publish_command(robot_id, command, client=rest_client(request))
     if isinstance(command, wire.Scenario):

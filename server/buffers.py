@@ -244,13 +244,13 @@ class RobotFeed:
                 return list(state["name"]), list(state["position"]), float(state["stamp"])
         if self._summary_q is None:
             return None
-        names = self._model_joint_names()
+        names = self.model_joint_names()
         stamp, q = self._summary_q
         if not names or len(names) != len(q):
             return None
         return names, list(q), stamp
 
-    def _model_joint_names(self) -> list[str]:
+    def model_joint_names(self) -> list[str]:
         """Joint names in the order of the robot's model (that of summaries and index
         vectors), from the detector's or the robot's info; [] before either answered."""
         return list((self.detector_info or self.info or {}).get("joint_names") or [])
@@ -258,7 +258,7 @@ class RobotFeed:
     @property
     def joint_names(self) -> list[str]:
         state = self.latest("state")
-        return list(state["name"]) if state else self._model_joint_names()
+        return list(state["name"]) if state else self.model_joint_names()
 
     @property
     def last_index(self) -> dict[str, Any] | None:

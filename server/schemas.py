@@ -65,6 +65,12 @@ class _Body(BaseModel):
     def to_wire(self) -> wire.Part:
         return self.COMMAND(**self.model_dump(exclude_none=True))
 
+    def misfits(self, joints: list[str], links: list[str]) -> list[tuple[str, str]]:
+        """(field, why) for each field that does not fit this robot (its joint names and
+        its movable links, each empty while unknown): the endpoint answers 422 for them
+        instead of sending a command that its service would refuse."""
+        return []
+
 
 class InjectBody(_Body):
     """A simulated body collision: `magnitude` newtons along `direction` (world frame) on
@@ -95,6 +101,11 @@ class InjectBody(_Body):
         u = [x / scale for x in v]
         norm = math.hypot(*u)
         return [x / norm for x in u]
+
+    def misfits(self, joints: list[str], links: list[str]) -> list[tuple[str, str]]:
+        if links and self.link not in links:
+            return [("link", f"no movable link {self.link!r} on this robot; links: {links}")]
+        return []
 
     def to_wire(self) -> wire.Inject:
         return wire.Inject(link=self.link, point=list(self.point),
@@ -166,6 +177,12 @@ class ThresholdsBody(_Body):
         if not self.model_fields_set:
             raise ValueError("give at least one of 'score', 'rows', 'residual', 'sequential'")
         return self
+
+    def misfits(self, joints: list[str], links: list[str]) -> list[tuple[str, str]]:
+        n = len(joints)
+        return [(name, f"{len(v)} values for a {n}-joint robot: give 1 (every joint) or {n}")
+                for name, v in (("rows", self.rows), ("residual", self.residual))
+                if n and v is not None and len(v) not in (1, n)]
 
 
 class ClearBody(_Body):

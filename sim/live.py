@@ -75,7 +75,7 @@ from detector.errors import ConfigError, InputError, NullguardError
 
 from .engine import Sample, Simulation
 from .forces import SHAPES, Collision
-from .scenario import Scenario, load_scenario
+from .scenario import RobotConfig, Scenario, load_scenario
 from .trajectory import QuinticTrajectory
 
 log = logging.getLogger(__name__)
@@ -162,6 +162,7 @@ class LiveSim:
         self._seq = 0
         self._stamp_offset = 0.0
         self._last_stamp = -RESET_GAP_S
+        self._skipped = 0.0  # stamp time skipped (pause, stall) since the last sample [s]
         self._wall0: float | None = None
         self._paused = False
         self._holding = False
@@ -175,6 +176,11 @@ class LiveSim:
         self.sim = self._build(scenario)
 
     # construction ---------------------------------------------------------------------------------
+    def _robot_of(self, sc: Scenario) -> RobotConfig:
+        """The robot `sc` runs here (`robot` given to the constructor overrides its own)."""
+        return sc.robot if self._robot_override is None else \
+            sc.with_changes(robot={"name": self._robot_override}).robot
+
     def _build(self, scenario: Scenario | str | Path) -> Simulation:
         sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         if self._robot_override is not None:
@@ -284,9 +290,16 @@ class LiveSim:
         self._commands.put(("reset", None))
 
     def load(self, scenario: Scenario | str | Path, loop: bool = True) -> None:
-        """Switch to another scenario (validated here; the PyBullet world is rebuilt in the
-        loop thread before the next step)."""
+        """Switch to another scenario of the same robot (validated here; the PyBullet world is
+        rebuilt in the loop thread before the next step). A scenario of another robot is
+        refused (ConfigError): the robot's description, its detector's model and every view
+        of it were made for this one (start a new simulator for another robot)."""
         sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        robot, running = self._robot_of(sc), self.sim.scenario.robot
+        if robot != running:
+            raise ConfigError(f"scenario {sc.name!r} is for robot {robot.name!r}"
+                              f"{'' if robot.name != running.name else ' (another URDF)'}; "
+                              f"this simulator runs {running.name!r}: start another one for it")
         self._commands.put(("load", (sc, bool(loop))))
 
     def set_rate(self, rate: float) -> None:
@@ -399,6 +412,7 @@ class LiveSim:
         skipped = now - next_t - accounted_s
         if skipped > 0 and self._period() > 0:
             self._stamp_offset += skipped * self.rate
+            self._skipped += skipped * self.rate
         return now
 
     def _period(self) -> float:
@@ -425,11 +439,13 @@ class LiveSim:
         s = sim.step()
         self._seq += 1
         stamp = self._stamp_offset + s.t
-        self._last_stamp = stamp
+        self._last_stamp, self._skipped = stamp, 0.0
         return s._replace(seq=self._seq - 1, t=stamp)
 
     def _teleported(self) -> None:
-        self._stamp_offset = self._last_stamp + RESET_GAP_S
+        # the wall time skipped since the last sample (a pause) stays in the stamps
+        self._stamp_offset = self._last_stamp + self._skipped + RESET_GAP_S
+        self._skipped = 0.0
         self._returning = False
 
     def _wait_command(self, timeout: float) -> None:

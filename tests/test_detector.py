@@ -13,6 +13,7 @@ from detector import (
     DetectorConfig,
     InputError,
     MomentumObserver,
+    NullguardError,
     RobotModel,
     calibrate,
     collision_index,
@@ -305,6 +306,30 @@ def test_configure_switches_rule_and_thresholds_live(iiwa: RobotModel) -> None:
     det.configure(dataclasses.replace(det.config, rule="switching"))
     det.set_contact_task(True)
     assert _hold(det, q, wrench, 1, t0=0.06)[-1].rule == "score"
+
+
+def test_a_config_that_does_not_fit_changes_nothing(iiwa: RobotModel) -> None:
+    """configure() checks everything before it sets anything: a refused config (per-joint
+    thresholds of the wrong size, a gain of the wrong size, a task with no null space) leaves
+    the detector with its old one, stepping as before (a half-applied config crashed the
+    detector service on the next thresholds command)."""
+    q = _static(iiwa)
+    wrench = iiwa.frame_jacobian(q).T @ np.array([40.0, 0, 0, 0, 0, 0])
+    det, ref = Detector(iiwa), Detector(iiwa)
+    _hold(det, q, wrench, 20)
+    _hold(ref, q, wrench, 20)
+    before = det.config
+    for bad in ({"residual_threshold": (2.0,) * 5}, {"row_threshold": (1.0,) * 3},
+                {"noise_std": (0.1,) * 8}, {"gain": (800.0,) * 6},
+                {"task_dims": ("fx", "fy", "fz", "mx", "my", "mz"), "gain": (800.0,) * 8}):
+        config = dataclasses.replace(before, **bad)  # valid alone: it is the robot's misfit
+        with pytest.raises(NullguardError):
+            det.configure(config)
+        assert det.config is before, bad
+    a, b = _hold(det, q, wrench, 5, t0=0.02)[-1], _hold(ref, q, wrench, 5, t0=0.02)[-1]
+    np.testing.assert_array_equal(a.tau_ext, b.tau_ext)
+    np.testing.assert_array_equal(a.N, b.N)
+    assert a.ratios == b.ratios
 
 
 def test_compile_kernels_covers_the_inputs_services_meet(iiwa: RobotModel) -> None:

@@ -207,6 +207,9 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
 
     # commands and the detector's own queryable: thresholds change at once, info/detector
     # reports them
+    # a per-joint list that does not fit the robot is refused and changes nothing (it used to
+    # stay half-applied and crash the detector on the next thresholds command)
+    session.put(KEYS.cmd("good", "detector", "thresholds"), b'{"residual": [2, 2, 2, 2, 2]}')
     session.put(KEYS.cmd("good", "detector", "thresholds"), b'{"score": 7.5, "rows": [0.3]}')
     session.put(KEYS.cmd("good", "detector", "thresholds"), b'{"score": "high"}')  # rejected, logged
     q_end = traj.q[-1]
@@ -221,6 +224,8 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
                       10, what="index after the thresholds command")
     assert more[-1].threshold.score == 7.5
     np.testing.assert_array_equal(more[-1].threshold.rows, np.full(iiwa.n, 0.3))
+    np.testing.assert_array_equal(more[-1].threshold.residual, np.broadcast_to(
+        DetectorConfig(**CONFIG).residual_threshold, (iiwa.n,)))
     replies = list(session.get(KEYS.detector_info("*"), timeout=5.0))
     infos = {KEYS.parse(r.ok.key_expr)[0]: wire.DetectorInfo.from_json(r.ok.payload.to_bytes())
              for r in replies if r.ok is not None}

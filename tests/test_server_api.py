@@ -164,6 +164,8 @@ def test_inject_publishes_the_agreed_wire_message(stack):
     ("pause", {"paused": True}, lambda m: m.paused is True),
     ("reset", {}, lambda m: m.schema_version == wire.SCHEMA_VERSION),
     ("thresholds", {"score": 4.5}, lambda m: m.score == 4.5 and m.rows is None),
+    ("thresholds", {"rows": [2.0], "residual": [3.0] * 7},
+     lambda m: m.rows == [2.0] and m.residual == [3.0] * 7),
     ("clear", {}, lambda m: m.schema_version == wire.SCHEMA_VERSION),
 ])
 def test_other_controls(stack, verb, body, check):
@@ -193,6 +195,12 @@ def test_other_controls(stack, verb, body, check):
     ("error", {"percent": -1}, "percent"),
     ("thresholds", {}, "body"),
     ("thresholds", {"score": -1}, "score"),
+    # what only this robot makes wrong: a per-joint list of neither 1 nor 7 values (the
+    # detector refused it, and then crashed on the next thresholds command), a link it has not
+    ("thresholds", {"residual": [2, 2, 2, 2, 2]}, "residual"),
+    ("thresholds", {"score": 5, "rows": [1, 1, 1]}, "rows"),
+    ("inject", {"link": "lbr_iiwa_link_0", "direction": [0, 1, 0], "magnitude": 50}, "link"),
+    ("inject", {"link": "panda_link3", "direction": [0, 1, 0], "magnitude": 50}, "link"),
     ("pause", {"paused": "maybe"}, "paused"),
 ])
 def test_out_of_bounds_bodies_get_a_clear_422(stack, verb, body, field):

@@ -81,12 +81,50 @@ def test_pause_reset_and_load():
         with pytest.raises(InputError, match="wrench"):
             sim.set_wrench([1, 2, 3])
         # a scenario that fails to build in the loop thread is reported, the loop goes on
-        bad = SHORT.with_changes(robot={"name": "no_such_robot"})
+        bad = SHORT.with_changes(name="beyond", trajectory={
+            "waypoints": [[5, 5, -5, 170, -5, 5, -5]], "segment_s": 0.2})
         sim.load(bad)
         n = len(samples)
         sim.run(max_steps=3)
-        assert len(samples) == n + 3 and "no_such_robot" in sim.last_command_error
+        assert len(samples) == n + 3 and "outside the limits" in sim.last_command_error
         assert sim.scenario.name == "free_motion"
+        # a scenario of another robot is refused at once (its detector, its description and
+        # the views were made for this one), whatever its name
+        for other in (SHORT.with_changes(robot={"name": "panda"}),
+                      SHORT.with_changes(robot={"name": "iiwa", "ee_frame": "lbr_iiwa_link_5"})):
+            with pytest.raises(ConfigError, match="this simulator runs 'iiwa'"):
+                sim.load(other)
+        sim.run(max_steps=3)
+        assert sim.scenario.name == "free_motion" and sim.model.name == "iiwa"
+
+
+def test_reset_while_paused_keeps_the_stamps_on_the_wall_clock():
+    """The paused time stays in the stamps across a reset or a scenario switch made while
+    paused (it was dropped: the stream then ran seconds behind the wall clock for good)."""
+    got, seen = [], []
+
+    def on_sample(s):
+        got.append(s.t)
+        seen.append(time.perf_counter())
+
+    with LiveSim(SHORT, rate=1.0, on_sample=on_sample) as sim:
+        sim.start()
+        time.sleep(0.2)
+        for switch in (sim.reset, lambda: sim.load("free_motion")):
+            sim.pause()
+            time.sleep(0.5)
+            switch()
+            sim.resume()
+            time.sleep(0.2)
+        sim.stop()
+        st = sim.stats()
+    assert sim.error is None and st.steps == len(got)
+    t = np.array(got)
+    jumps = np.diff(t)
+    assert np.sum(jumps > 0.5) == 2, jumps[jumps > 2e-3]  # ≥ 0.5 s paused + RESET_GAP_S each
+    # the stream ends as far from its start as the wall clock (within the loop's lag bound)
+    behind = (seen[-1] - seen[0]) - (t[-1] - t[0])
+    assert -0.02 < behind < sim.max_lag_s + 0.02, behind
 
 
 def test_real_time_pacing_in_a_thread_with_pause():
