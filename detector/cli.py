@@ -7,12 +7,14 @@
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 from . import settings as settings_mod
 
@@ -105,6 +107,30 @@ def _listen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _limit(kind: type) -> Any:
+    """An argparse type: a finite number ≥ 0 of `kind` (0: no limit)."""
+
+    def parse(text: str) -> Any:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (math.isfinite(v) and v >= 0):
+            raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (0: no limit), "
+                                             f"got {text!r}")
+        return v
+
+    parse.__name__ = kind.__name__  # argparse names the type in its error
+    return parse
+
+
+def _robot_id(text: str) -> str:
+    try:
+        return settings_mod.robot_id(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _on_token(alive: set[str], robot_id: str, detector_id: str, put: bool) -> str | None:
     """A monitor token came or went: the line to print when the robot's state changed."""
     was = bool(alive)
@@ -195,6 +221,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     settings_mod.Settings)
     p.add_argument("--index", action="store_true", help="also print index samples")
     p.add_argument("--status", action="store_true", help="also print status messages")
-    p.add_argument("--robot-filter", metavar="ID", help="only this robot id (default: all)")
-    p.add_argument("--count", type=int, default=0, help="exit after this many alerts")
-    p.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds")
+    p.add_argument("--robot-filter", metavar="ID", type=_robot_id,
+                   help="only this robot id (default: all)")
+    p.add_argument("--count", type=_limit(int), default=0,
+                   help="exit after this many alerts (default 0: no limit)")
+    p.add_argument("--duration", type=_limit(float), default=0.0,
+                   help="exit after this many seconds (default 0: no limit)")

@@ -92,6 +92,11 @@ def _chunk(what: str, v: str) -> str:
     return v
 
 
+def robot_id(v: str) -> str:
+    """`v` if it is a valid robot id (one key chunk), else ValueError."""
+    return _chunk("robot id", v)
+
+
 class Settings(BaseSettings):
     """The bus: what every command that opens a Zenoh session takes. Env: `NULLGUARD_<FIELD>`;
     flag: `--<field>`."""
@@ -204,7 +209,7 @@ class RobotSettings(Settings):
     @field_validator("robot_id")
     @classmethod
     def _id_ok(cls, v: str) -> str:
-        return _chunk("robot id", v)
+        return robot_id(v)
 
 
 class ModelSettings(Settings):

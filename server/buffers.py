@@ -43,6 +43,8 @@ CLEAR_MATCH_S = 5.0
 #: alerts, threshold changes and ground-truth collision windows kept per robot
 ALERT_HISTORY = 2_000
 EVENT_HISTORY = 1_000
+#: the messages that carry samples of the robot's stream (its state and what was computed from it)
+SAMPLE_KINDS = frozenset({"state", "truth", "truth_summary", "index", "summary"})
 
 
 class TraceRing:
@@ -167,12 +169,16 @@ class RobotFeed:
     _truth_open: dict[str, Any] | None = None  # the window open at the last summary's end
     _truth_seq: int | None = None  # seq of the last truth summary's newest sample
     received: dict[str, int] = field(default_factory=dict)
-    last_seen: float = 0.0  # time.monotonic() of the newest sample
+    #: time.monotonic() of the newest sample of the robot's stream (SAMPLE_KINDS: the
+    #: detector's status, alerts and audits come without one, and a paused robot is stale)
+    last_seen: float = 0.0
     seen_at: dict[str, float] = field(default_factory=dict)  # kind → monotonic of its newest
 
     def _touch(self, kind: str, count: int = 1) -> None:
         self.received[kind] = self.received.get(kind, 0) + count
-        self.last_seen = self.seen_at[kind] = time.monotonic()
+        self.seen_at[kind] = now = time.monotonic()
+        if kind in SAMPLE_KINDS:
+            self.last_seen = now
 
     def on_raw(self, kind: str, *payloads: bytes, count: int | None = None) -> None:
         """Samples of a lazily parsed topic ('state'), oldest first: the newest payload is

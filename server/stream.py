@@ -338,7 +338,13 @@ class Broadcaster:
             await ws.send_text(json.dumps({"type": "hello", "robots": sorted(self.hub.robots()),
                                            "robot": client.robot, "rate_hz": self.rate_hz}))
             while True:
-                msg = await ws.receive_text()
+                frame = await ws.receive()
+                if frame["type"] == "websocket.disconnect":
+                    break
+                msg = frame.get("text")
+                if msg is None:  # a binary frame: not this protocol (RFC 6455: 1003)
+                    await ws.close(1003, "text frames only (JSON)")
+                    break
                 try:
                     data = json.loads(msg)
                 except ValueError:

@@ -297,3 +297,20 @@ def test_the_arm_is_posed_from_the_state_or_else_from_the_summaries() -> None:
     feed.on_raw("state", json.dumps(state).encode())
     with feed.lock:  # the 1 kHz state, while it flows, in its own order
         assert feed.last_position() == (names[::-1], [0.5] * 7, 1.7e9 + 5.0)
+
+
+def test_only_samples_keep_a_robot_fresh() -> None:
+    """The detector's 1 Hz status (and alerts, audits) carry no sample of the robot: a paused
+    robot whose detector still reports goes stale (the fleet view showed it "live" for ever)."""
+    rng = np.random.default_rng(3)
+    feed = RobotFeed("r", capacity=8)
+    feed.on_index(wire.decode_obj("index", _index_payload(rng)))
+    sampled = feed.last_seen
+    assert sampled > 0
+    time.sleep(0.02)
+    feed.on_status({"stamp": time.time(), "samples": 1})
+    feed.on_alert({"stamp": time.time(), "seq": 1, "level": "contact", "edge": "start"})
+    feed.on_audit({"stamp": time.time(), "command": "sim/pause", "identity": "dashboard"})
+    assert feed.last_seen == sampled and feed.seen_at["status"] > sampled
+    feed.on_raw("state", b"{}")
+    assert feed.last_seen > sampled

@@ -149,6 +149,19 @@ def test_robot_selection_over_the_socket():
             hello, seen = asyncio.run(talk())
             assert hello["robots"] == ["arm_a", "arm_b"] and hello["robot"] == "arm_a"
             assert "arm_b" in seen
+
+            async def binary():  # not this protocol: closed with 1003, not an ASGI error
+                async with websockets.connect(server.url.replace("http", "ws") + "/ws") as ws:
+                    await ws.recv()
+                    await ws.send("not json")  # ignored
+                    await ws.send(b"\x00\x01")
+                    with pytest.raises(websockets.ConnectionClosed) as closed:
+                        while True:
+                            await asyncio.wait_for(ws.recv(), 5)
+                    return closed.value.rcvd.code
+
+            assert asyncio.run(binary()) == 1003
+            assert httpx.get(f"{server.url}/api/health").status_code == 200
         finally:
             a.close()
             b.close()

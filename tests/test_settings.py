@@ -188,6 +188,21 @@ def test_an_unknown_flag_still_says_unknown(capsys):
     assert "--no-such-flag is not a flag of nullguard detect (see" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("flags", "says"), [
+    (["--count", "-1"], "--count: must be a finite number >= 0"),
+    (["--count", "two"], "--count: not a number"),
+    (["--duration", "nan"], "--duration: must be a finite number >= 0"),
+    (["--duration", "-1"], "--duration: must be a finite number >= 0"),
+    (["--robot-filter", "a/b"], "--robot-filter: robot id must be one key chunk"),
+])
+def test_listen_refuses_limits_it_cannot_keep(capsys, flags, says):
+    """`listen` stopped at once (rc 0, nothing printed) on a negative or NaN duration, and
+    took a robot filter that no robot id can match."""
+    with pytest.raises(SystemExit) as exc:
+        main(["listen", *flags])
+    assert exc.value.code == 2 and says in capsys.readouterr().err
+
+
 def test_the_demo_hands_its_settings_to_each_child(monkeypatch):
     from server.commands import DemoPorts, _base_env, _service_env
 
