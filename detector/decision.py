@@ -80,7 +80,7 @@ class DetectorConfig:
     dt: float = 1e-3
     gain: Scalar = 800.0
     rule: str = "score"
-    task_dims: str | tuple[int, ...] | None = None
+    task_dims: str | tuple[int | str, ...] | None = None
     rcond: float = 1e-6
     noise_std: Scalar = 0.05
     score_threshold: float = 5.0

@@ -85,6 +85,13 @@ def test_detector_config_is_a_nested_model(tmp_path, monkeypatch):
         DetectorSettings.load(detector_config='{"gain": 5000}')
     with pytest.raises(ConfigError, match="detector_config"):
         DetectorSettings.load(detector_config="{oops")
+    # the task's axes by name, as DetectorConfig and docs name them (the flag took indices only)
+    for dims, rows in ((["fx", "fy", "fz"], ("fx", "fy", "fz")), ([0, 1, 2], (0, 1, 2)),
+                       ("force", "force")):
+        s = DetectorSettings.load(detector_config=json.dumps({"task_dims": dims}))
+        assert s.detector_config.task_dims == rows
+    with pytest.raises(ConfigError, match="unknown task axis 'q'"):
+        DetectorSettings.load(detector_config='{"task_dims": ["q"]}')
     with pytest.raises(ConfigError, match="readable file"):
         DetectorSettings.load(detector_config=str(tmp_path / "missing.json"))
 
