@@ -174,6 +174,10 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
              resume: bool = False, duration_s: float = 4.0, progress: bool = True,
              figures: bool = True) -> dict:
     """Run the missing runs of the campaign in `jobs` processes, then `aggregate`."""
+    if runs < 1:
+        raise ConfigError(f"--runs must be at least 1, got {runs}")
+    if not (np.isfinite(duration_s) and duration_s > 0):
+        raise ConfigError(f"--duration must be a positive number of seconds, got {duration_s}")
     out = Path(out)
     rdir = out / "runs"
     rdir.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,11 @@ Per error level (default 0, 5, 10 % of each torque sensor's range), five simulat
 
 Every rule is calibrated on both ``cal_task`` and ``cal_free`` (see `evaluation.common`)
 and scored with `evaluation.metrics.outcome`. Figures: `evaluation.figures`.
+
+A run cropped with `duration_s` drops the collisions that would start after it ends
+(`sim.Scenario.with_changes`); they stay in the results, with ``in_run`` false and None
+(n/a) for their outcome, so that the columns are the scenario's collisions at any length.
+results.json is strict JSON: a non-finite number (e.g. the peak of an empty window) is null.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from detector.calibration import unobservable_joints
+from detector.decision import DetectorConfig
+from detector.errors import ConfigError
 
 from .common import (
     CAL_SEED_OFFSET,
@@ -70,7 +77,9 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
     """Simulate, calibrate, replay and score one error level (runs in a worker process)."""
     import sim
 
+    full = _scenario(scenario, None)
     sc = _scenario(scenario, duration_s)
+    in_run = [sc.in_run(c.start) for c in full.collisions]
     cal_seed = seed + CAL_SEED_OFFSET
     recs = {
         "test": sim.run_scenario(sc, seed=seed, error_percent=level),
@@ -101,8 +110,9 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
     }
     configs["free"]["force_f"] = configs["free"]["force"]
     results: dict = {"error_percent": level, "calibrations": {}, "collisions": [
-        {"link": c["link"], "point": c["point"], "force": c["force"], "start": c["start"],
-         "duration": c["duration"]} for c in recs["test"].collisions]}
+        {"link": c.link, "point": list(c.point), "force": list(c.force), "start": c.start,
+         "duration": c.duration, "in_run": r} for c, r in zip(full.collisions, in_run,
+                                                             strict=True)]}
     traces: dict = {"t": recs["test"].t}
     for cal in CALIBRATIONS:
         base = replays_for(model, recs["test"], {None: configs[cal][None]})
@@ -111,16 +121,10 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
         per_rule = {}
         for rule in RULES:
             rep = {**base, **forced}
-            r = rule_ratio(rule, rep)
-            out = outcome(recs["test"].t, r, iv)
-            pos, _ = peaks(recs["test"].t, r, iv)
-            per_rule[rule] = {**out.to_dict(), "peak_ratio": [round(float(x), 3) for x in pos],
+            per_rule[rule] = {**_scored(recs["test"].t, rule_ratio(rule, rep), iv, in_run),
                               "scenario": "force-only F_e" if force_only(rule) else "paper"}
-        r = rule_ratio("force", on_full)
-        out = outcome(recs["test"].t, r, iv)
-        pos, _ = peaks(recs["test"].t, r, iv)
         per_rule["force_on_full_wrench"] = {
-            **out.to_dict(), "peak_ratio": [round(float(x), 3) for x in pos],
+            **_scored(recs["test"].t, rule_ratio("force", on_full), iv, in_run),
             "scenario": "paper (F_e has moments: force-only null space does not apply)"}
         results["calibrations"][cal] = {
             "rules": per_rule,
@@ -148,13 +152,51 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
     return LevelResult(level, results, traces)
 
 
+def _scored(t: np.ndarray, ratio: np.ndarray, iv: list[tuple[float, float]],
+            in_run: list[bool]) -> dict:
+    """`outcome` and peak ρ of a ratio trace scored on the run's collision intervals `iv`,
+    one entry per scenario collision: None (n/a) for those `in_run` says are not in it."""
+    d = {**outcome(t, ratio, iv).to_dict(),
+         "peak_ratio": [round(float(x), 3) for x in peaks(t, ratio, iv)[0]]}
+    for key in ("detected", "delay_ms", "masked", "peak_ratio"):
+        scored = iter(d[key])
+        d[key] = [next(scored) if r else None for r in in_run]
+    return d
+
+
+def _check_options(levels: tuple[float, ...], scenario, duration_s: float | None,
+                   gain: float | None) -> None:
+    """The options' errors before any simulation (a level takes minutes)."""
+    if not levels or not all(np.isfinite(lv) and lv >= 0 for lv in levels):
+        raise ConfigError(f"--levels must be one or more error levels >= 0 [% of the sensor "
+                          f"range], got {list(levels)}")
+    if gain is not None:
+        try:
+            DetectorConfig(gain=float(gain))
+        except ConfigError as exc:
+            raise ConfigError(f"--gain: {exc}") from None
+    _scenario(scenario, duration_s)  # the scenario loads and `duration_s` is a valid crop
+
+
+def _strict_json(x):
+    """`x` with every non-finite float replaced by None (JSON has no inf or NaN)."""
+    if isinstance(x, dict):
+        return {k: _strict_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_strict_json(v) for v in x]
+    if isinstance(x, float | np.floating) and not np.isfinite(x):
+        return None
+    return x
+
+
 def reproduce(out: str | Path = "reproduce_out", levels=LEVELS, scenario: str = "paper",
               seed: int = 0, jobs: int = 2, duration_s: float | None = None,
               gain: float | None = None, progress: bool = True, figures: bool = True) -> dict:
     """Run every level (in `jobs` processes), write figures, results.json and results.md."""
+    levels = tuple(float(x) for x in levels)
+    _check_options(levels, scenario, duration_s, gain)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    levels = tuple(float(x) for x in levels)
     done: dict[float, LevelResult] = map_levels(
         run_level, levels, (scenario, seed, duration_s, gain), jobs=jobs, progress=progress,
         desc="reproduce (error levels)")
@@ -169,7 +211,8 @@ def reproduce(out: str | Path = "reproduce_out", levels=LEVELS, scenario: str = 
         "rules": RULE_LABELS,
         "levels": [lr.results for lr in ordered],
     }
-    (out / "results.json").write_text(json.dumps(summary, indent=1))
+    summary = _strict_json(summary)
+    (out / "results.json").write_text(json.dumps(summary, indent=1, allow_nan=False))
     (out / "results.md").write_text(markdown_table(summary))
     if figures:
         from . import figures as fig
@@ -184,11 +227,14 @@ def reproduce(out: str | Path = "reproduce_out", levels=LEVELS, scenario: str = 
 
 
 def _cell(r: dict, i: int) -> str:
+    if r["detected"][i] is None:
+        return "n/a"
     if r["detected"][i]:
         return f"✓ {r['delay_ms'][i]:.0f} ms"
     if r["masked"][i]:
         return "✗ masked"
-    return f"✗ ({r['peak_ratio'][i]:.2f})"
+    peak = r["peak_ratio"][i]
+    return "✗" if peak is None else f"✗ ({peak:.2f})"
 
 
 def markdown_table(summary: dict) -> str:
@@ -200,7 +246,11 @@ def markdown_table(summary: dict) -> str:
         "earlier (false) alarm was still active. Thresholds: maximum over the calibration "
         "run × 1.25. False alarms: alarms starting outside [start, end + "
         f"{GRACE_S * 1e3:.0f} ms] of every collision; in alarm: share of the collision-free "
-        "time spent in alarm.", ""]
+        "time spent in alarm."]
+    if any(not c.get("in_run", True) for lv in summary["levels"] for c in lv["collisions"]):
+        lines[0] += (f" n/a = not in the run (cropped to {summary['duration_s']:g} s): the "
+                     "collision would start after its end.")
+    lines.append("")
     for lv in summary["levels"]:
         cols = [f"C{i + 1} {_axis(c['force'])} @ {c['start']:g} s"
                 for i, c in enumerate(lv["collisions"])]

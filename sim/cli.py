@@ -31,7 +31,7 @@ def _run(args: argparse.Namespace) -> int:
         sc = random_scenario(seed, robot=args.robot or "iiwa")
     else:
         sc = load_scenario(args.scenario)
-    bar = tqdm(total=round(sc.duration_s / sc.dt), unit="step", desc=sc.name, mininterval=0.3,
+    bar = tqdm(total=sc.n_steps, unit="step", desc=sc.name, mininterval=0.3,
                disable=args.quiet)
 
     def progress(k: int, _total: int) -> None:

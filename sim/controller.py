@@ -42,8 +42,13 @@ class JointTracker:
     def __init__(self, model: RobotModel, dt: float,
                  gains: TrackerGains | None = None, effort_limit: np.ndarray | None = None):
         g = gains or TrackerGains()
-        w = np.broadcast_to(np.asarray(g.omega, dtype=float), (model.n,)).copy()
-        if np.any(w <= 0) or np.any(w * dt > 0.3):
+        w = np.array(g.omega, dtype=float)
+        if w.ndim == 0:
+            w = np.full(model.n, float(w))
+        if w.shape != (model.n,):
+            raise ConfigError(f"controller.omega must be a number or {model.n} numbers (one per "
+                              f"joint), got {g.omega!r}")
+        if not np.all(w > 0) or np.any(w * dt > 0.3):
             raise ConfigError(f"controller.omega must be in (0, {0.3 / dt:.0f}] rad/s at dt = "
                               f"{dt} s for a stable discrete loop, got {g.omega}")
         self.model, self.dt, self.gains, self.omega = model, float(dt), g, w

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from detector.errors import ConfigError
+
 from .robot import load_robot
 from .scenario import Scenario, parse_scenario
 from .trajectory import QuinticTrajectory
@@ -39,6 +41,10 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
                     wrench_effort_fraction: float = 0.3, collision_effort_fraction: float = 0.4,
                     ) -> Scenario:
     """A valid random scenario (see the module docstring); `seed` reproduces it."""
+    for name, value in (("duration_s", duration_s), ("segment_s", segment_s)):
+        if not (np.isfinite(value) and value > 0):
+            raise ConfigError(f"random_scenario: {name} must be a positive number of seconds, "
+                              f"got {value!r}")
     rng = np.random.default_rng(seed)
     _spec, model = load_robot(robot)
     lo, hi = np.asarray(model.lower), np.asarray(model.upper)

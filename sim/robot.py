@@ -58,6 +58,17 @@ class Mismatch:
     friction_coulomb: float | tuple[float, ...] = 0.0
 
 
+def _per_joint(x: object, n: int, name: str) -> np.ndarray:
+    """(n,) from one value or one per joint of `Mismatch.<name>`, each finite and >= 0."""
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        a = np.full(n, float(a))
+    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise ConfigError(f"mismatch.{name} must be a number >= 0 or {n} of them (one per "
+                          f"joint), got {x!r}")
+    return a
+
+
 def _links_without_inertial(urdf: Path) -> set[str]:
     root = ET.parse(urdf).getroot()
     return {link.get("name", "") for link in root.iter("link") if link.find("inertial") is None}
@@ -73,6 +84,9 @@ class SimRobot:
                  mismatch: Mismatch | None = None):
         self.spec, self.model, self.dt = spec, model, float(dt)
         self.mismatch = mismatch or Mismatch()
+        # checked before connecting, so that a bad value leaks no PyBullet client
+        self._viscous = _per_joint(self.mismatch.friction_viscous, model.n, "friction_viscous")
+        self._coulomb = _per_joint(self.mismatch.friction_coulomb, model.n, "friction_coulomb")
         if model.massless_links:
             raise ModelError(f"moving bodies without mass in {spec.urdf_path()}: "
                              f"{list(model.massless_links)}; give them an <inertial>")
@@ -90,8 +104,6 @@ class SimRobot:
         self._reconcile_dynamics(spec.urdf_path())
         self._enable_torque_control()
         n = model.n
-        self._viscous = np.broadcast_to(np.asarray(self.mismatch.friction_viscous, float), (n,))
-        self._coulomb = np.broadcast_to(np.asarray(self.mismatch.friction_coulomb, float), (n,))
         self._has_coulomb = bool(np.any(self._coulomb))
         self._has_friction = bool(np.any(self._viscous) or self._has_coulomb)
         self._no_friction = np.zeros(n)
@@ -161,10 +173,7 @@ class SimRobot:
 
     def _enable_torque_control(self) -> None:
         c, b = self.client, self.body
-        coulomb = np.broadcast_to(np.asarray(self.mismatch.friction_coulomb, float),
-                                  (len(self.joint_index),))
-        if np.any(coulomb < 0):
-            raise ConfigError(f"mismatch.friction_coulomb must be >= 0, got {coulomb}")
+        coulomb = self._coulomb
         # Velocity motors are on by default and would fight the commanded torques: off, or,
         # for dry friction, a velocity motor at 0 rad/s limited to the Coulomb torque.
         pb.setJointMotorControlArray(b, self.joint_index, pb.VELOCITY_CONTROL,

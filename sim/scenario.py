@@ -2,7 +2,11 @@
 
 Shipped scenarios live in `sim/scenarios/<name>.toml` (`list_scenarios()`); any other file is
 loaded by path. Unknown or malformed fields raise ConfigError naming the field, e.g.
-``scenario paper.toml: trajectory.segment_s: Input should be greater than 0``.
+``scenario paper.toml: trajectory.segment_s: Input should be greater than 0``. Every number
+must be finite (TOML's `inf` and `nan` are rejected); a run has at least one step of `dt`,
+and every collision starts at or before its last step and lasts at least one step (so that
+it applies). Per-joint values take one number or one per joint (checked against the robot's
+joint count when the simulation is built).
 
 File format (every table but `trajectory` is optional; units SI, angles per `units`)::
 
@@ -28,12 +32,15 @@ File format (every table but `trajectory` is optional; units SI, angles per `uni
     [wrench]                    # F_e ON the robot at the EE frame origin, world axes
     kind = "sinusoid"           # none | constant | sinusoid | piecewise | table
     amplitude = [50, 50, 50, 10, 10, 10]; period = [5, 3, 2, 5, 3, 2]; phase = 0; offset = 0
+    # (period [s] > 0 on every axis of non-zero amplitude; 6 values or one for all)
     # constant: wrench = [6]; piecewise: times = [K], values = [[6]...], interp = "linear";
     # table: file = "wrench.csv" (relative to the scenario file), interp = "linear"
 
     [[collisions]]              # any number
     link = "lbr_iiwa_link_3"; point = [0, 0, 0.1]; force = [50, 0, 0]
     start = 6.0; duration = 0.2; shape = "rect"   # rect | ramp | half_sine
+                                # start ≤ the last step, (duration_s/dt − 1)·dt; duration ≥ dt
+                                # (≥ 2 dt for ramp / half_sine: they start at 0)
 
     [sensors]                   # see sim.sensors for the exact error model
     error_percent = 0.0; error_dist = "uniform"; error_bandwidth_hz = 0.0  # 0 = white
@@ -55,6 +62,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from detector.errors import ConfigError
@@ -64,10 +72,11 @@ NonNeg = Annotated[float, Field(ge=0)]
 Vec3 = tuple[float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
 Scalar6 = float | Vec6
+_EPS = 1e-9  # [s], the margin with which sim.forces compares collision edges to sample times
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class RobotConfig(_Strict):
@@ -124,6 +133,17 @@ class WrenchConfig(_Strict):
         for name in need.get(self.kind, ()):
             if getattr(self, name) is None:
                 raise ValueError(f"kind = {self.kind!r} needs `{name}`")
+        if self.kind == "sinusoid":
+            # sim.forces treats period 0 as "no sinusoid": an amplitude there would vanish
+            amp = np.broadcast_to(np.asarray(self.amplitude, float), (6,))
+            per = np.broadcast_to(np.asarray(self.period, float), (6,))
+            if np.any(per < 0):
+                raise ValueError(f"period must be >= 0 s, got {self.period}")
+            bad = np.flatnonzero((per == 0) & (amp != 0))
+            if bad.size:
+                i = int(bad[0])
+                raise ValueError(f"period must be > 0 s on every axis with an amplitude: axis "
+                                 f"{i} has amplitude {amp[i]:g} and period 0")
         return self
 
 
@@ -176,28 +196,76 @@ class Scenario(_Strict):
     controller: ControllerConfig = ControllerConfig()
     base_dir: str | None = Field(default=None, exclude=True)  # for relative `wrench.file`
 
+    @model_validator(mode="after")
+    def _check(self) -> Scenario:
+        if self.duration_s < self.dt:
+            raise ValueError(f"duration_s = {self.duration_s:g} s is shorter than one step "
+                             f"(dt = {self.dt:g} s)")
+        for i, c in enumerate(self.collisions):
+            if c.duration < self.dt:
+                raise ValueError(f"collisions.{i}.duration = {c.duration:g} s is shorter than "
+                                 f"one step (dt = {self.dt:g} s): it would never apply")
+            if c.shape != "rect" and c.duration < 2 * self.dt:
+                raise ValueError(f"collisions.{i}.duration = {c.duration:g} s is shorter than "
+                                 f"two steps (dt = {self.dt:g} s): a {c.shape!r} starts at 0 "
+                                 "and would never apply")
+            if not self.in_run(c.start):
+                raise ValueError(f"collisions.{i}.start = {c.start:g} s is after the run's last "
+                                 f"step at {self.last_step_s:g} s (duration_s = "
+                                 f"{self.duration_s:g} s): it would never apply")
+        return self
+
+    @property
+    def n_steps(self) -> int:
+        """Samples in a run: at t = 0, dt, ..., (n_steps − 1)·dt."""
+        return round(self.duration_s / self.dt)
+
+    @property
+    def last_step_s(self) -> float:
+        """Time [s] of the run's last sample."""
+        return (self.n_steps - 1) * self.dt
+
+    def in_run(self, t: float) -> bool:
+        """True if a collision starting at t [s] starts within the run (at or before its last
+        sample, with sim.forces' 1 ns margin)."""
+        return t <= self.last_step_s + _EPS
+
     def with_changes(self, **fields: object) -> Scenario:
-        """A validated copy with top-level fields replaced (nested: pass whole dicts/models)."""
+        """A validated copy with top-level fields replaced (nested: pass whole dicts/models).
+
+        A new `duration_s` without new `collisions` crops the scenario: the collisions that
+        would start after the cropped run's last step are dropped (the others are kept,
+        even if they end after it)."""
         data = self.model_dump()
         data.update({k: (v.model_dump() if isinstance(v, BaseModel) else v)
                      for k, v in fields.items()})
+        if "duration_s" in fields and "collisions" not in fields:
+            cropped = parse_scenario({**data, "collisions": []}, source=self.name)
+            data["collisions"] = [c for c in data["collisions"] if cropped.in_run(c["start"])]
         return parse_scenario(data, source=self.name, base_dir=self.base_dir)
 
 
-_TYPE_PARTS = ("float", "int", "str", "bool", "list", "tuple", "function-after", "literal")
+_TYPE_PARTS = ("float", "int", "str", "bool", "list", "tuple", "function-after", "literal",
+               "constrained-")
 
 
 def _format(exc: ValidationError, source: str) -> str:
     """One `field.path: message` per wrong field; pydantic's union-member parts
-    (e.g. `float`, `tuple[float, ...]`) are dropped from the path."""
+    (e.g. `float`, `tuple[float, ...]`) are dropped from the path. The checks of the
+    scenario as a whole name their fields themselves."""
     lines: dict[str, str] = {}
     for err in exc.errors():
         parts = [str(x) for x in err["loc"]
                  if not (isinstance(x, str) and (x.startswith(_TYPE_PARTS) or "[" in x))]
-        loc = ".".join(parts) or "(top level)"
-        msg = "unknown field" if err["type"] == "extra_forbidden" else err["msg"]
+        loc = ".".join(parts)
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field"
+        elif err["type"] == "value_error":  # our validators' own message, without "Value error, "
+            msg = str(err.get("ctx", {}).get("error", err["msg"]))
+        else:
+            msg = err["msg"]
         lines.setdefault(loc, msg)
-    return f"scenario {source}: " + "; ".join(f"{k}: {v}" for k, v in lines.items())
+    return f"scenario {source}: " + "; ".join(f"{k}: {v}" if k else v for k, v in lines.items())
 
 
 def parse_scenario(data: dict, source: str = "<dict>", base_dir: str | None = None) -> Scenario:

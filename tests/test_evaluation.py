@@ -92,6 +92,75 @@ def test_alarm_emulation_matches_the_detector(paper_run) -> None:
                                    starts, atol=1e-12)
 
 
+def test_reproduce_reports_collisions_outside_a_cropped_run_as_not_in_it(tmp_path) -> None:
+    """Cropped to 0.5 s, the paper's collisions (6 / 6.9 / 7.8 s) are n/a, not missed, and
+    results.json is strict JSON (it held -Infinity peaks)."""
+    from evaluation.reproduce import reproduce
+
+    def no_constant(name):
+        raise ValueError(f"not strict JSON: {name}")
+
+    summary = reproduce(tmp_path, levels=(0.0,), jobs=1, duration_s=0.5, progress=False,
+                        figures=False)
+    data = json.loads((tmp_path / "results.json").read_text(), parse_constant=no_constant)
+    assert data["levels"] == summary["levels"]
+    lv = data["levels"][0]
+    assert [(c["start"], c["in_run"]) for c in lv["collisions"]] == [
+        (6.0, False), (6.9, False), (7.8, False)]
+    for cal in ("task", "free"):
+        for rule, r in lv["calibrations"][cal]["rules"].items():
+            for key in ("detected", "delay_ms", "masked", "peak_ratio"):
+                assert r[key] == [None, None, None], (cal, rule, key)
+    md = (tmp_path / "results.md").read_text()
+    assert "| n/a | n/a | n/a |" in md and "✗" not in md.split("### ")[1]
+    assert "n/a = not in the run (cropped to 0.5 s)" in md
+
+
+def test_reproduce_scores_in_run_collisions_and_marks_the_rest() -> None:
+    """One collision of two in the (cropped) run: its outcome in its column, n/a beside."""
+    from evaluation.common import RULES
+    from evaluation.reproduce import _scored, markdown_table
+
+    t = np.arange(0.0, 1.0, 1e-3)
+    ratio = np.where((t >= 0.3) & (t < 0.4), 5.0, 0.1)
+    r = _scored(t, ratio, [(0.3, 0.4)], [True, False])
+    assert r["detected"] == [True, None] and r["masked"] == [False, None]
+    assert r["delay_ms"][1] is None and r["peak_ratio"] == [5.0, None]
+    assert r["delay_ms"][0] == pytest.approx(1.0)  # debounced over 2 samples
+    rules = {rule: r for rule in (*RULES, "force_on_full_wrench")}
+    summary = {"scenario": "s", "seed": 0, "calibration_seed": 1000, "duration_s": 1.0,
+               "levels": [{"error_percent": 0.0, "collisions": [
+                   {"force": [50, 0, 0], "start": 0.3, "in_run": True},
+                   {"force": [0, 50, 0], "start": 2.0, "in_run": False}],
+                   "calibrations": {c: {"rules": rules} for c in ("task", "free")}}]}
+    md = markdown_table(summary)
+    assert "| ✓ 1 ms | n/a |" in md and "n/a = not in the run (cropped to 1 s)" in md
+
+
+def test_reproduce_and_evaluate_reject_bad_options_before_simulating(tmp_path) -> None:
+    import importlib
+
+    from evaluation.campaign import evaluate
+    from evaluation.reproduce import reproduce
+
+    for kw, msg in (({"gain": 0.0}, r"--gain: gain must be positive"),
+                    ({"levels": (0.0, float("nan"))}, r"--levels must be"),
+                    ({"levels": ()}, r"--levels must be"),
+                    ({"duration_s": 0.0}, r"scenario paper: duration_s"),
+                    ({"duration_s": float("inf")}, r"duration_s: Input should be a finite")):
+        with pytest.raises(ConfigError, match=msg):
+            reproduce(tmp_path / "r", **{"levels": (0.0,), "jobs": 1, "progress": False, **kw})
+    for kw, msg in (({"runs": 0}, r"--runs must be at least 1, got 0"),
+                    ({"duration_s": 0.0}, r"--duration must be a positive number"),
+                    ({"duration_s": float("nan")}, r"--duration must be a positive number")):
+        with pytest.raises(ConfigError, match=msg):
+            evaluate(tmp_path / "e", **{"runs": 1, "jobs": 1, "progress": False, **kw})
+    assert not (tmp_path / "r").exists() and not (tmp_path / "e").exists()
+    cli = importlib.import_module("server.cli")
+    assert cli.main(["evaluate", "--runs", "1", "--duration", "0", "--out",
+                     str(tmp_path / "e3")]) == 2
+
+
 def test_roc_and_auc_basics() -> None:
     pos, neg = np.array([3.0, 4.0, 0.5]), np.array([0.1, 0.2, 1.0, 0.3])
     assert metrics.auc(pos, neg) == pytest.approx((4 + 4 + 3) / 12)

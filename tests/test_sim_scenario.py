@@ -59,6 +59,82 @@ def test_wrong_field_is_named(patch, field):
         parse_scenario(data)
 
 
+_COLL = {"link": "lbr_iiwa_link_3", "force": [50, 0, 0], "start": 0.5, "duration": 0.1}
+
+
+@pytest.mark.parametrize(("patch", "message"), [
+    ({"duration_s": float("inf")}, r"duration_s: Input should be a finite number"),
+    ({"duration_s": float("nan")}, r"duration_s: Input should be a finite number"),
+    ({"duration_s": 1e-6}, r"duration_s = 1e-06 s is shorter than one step \(dt = 0\.001 s\)"),
+    ({"collisions": [{**_COLL, "force": [float("nan"), 0, 0]}]},
+     r"collisions\.0\.force\.0: Input should be a finite number"),
+    ({"collisions": [{**_COLL, "force": [0, float("inf"), 0]}]},
+     r"collisions\.0\.force\.1: Input should be a finite number"),
+    ({"collisions": [{**_COLL, "start": 1.0}]},
+     r"collisions\.0\.start = 1 s is after the run's last step at 0\.999 s"),
+    ({"collisions": [_COLL, {**_COLL, "start": 0.9995}]}, r"collisions\.1\.start = 0\.9995 s"),
+    ({"collisions": [{**_COLL, "duration": 1e-9}]},
+     r"collisions\.0\.duration = 1e-09 s is shorter than one step"),
+    ({"collisions": [{**_COLL, "duration": 0.001, "shape": "ramp"}]},
+     r"collisions\.0\.duration = 0\.001 s is shorter than two steps .* 'ramp' starts at 0"),
+    ({"wrench": {"kind": "sinusoid", "amplitude": 10.0, "period": 0.0}},
+     r"wrench: period must be > 0 s on every axis with an amplitude: axis 0"),
+    ({"wrench": {"kind": "sinusoid", "amplitude": [0, 0, 5, 0, 0, 0], "period": [1, 1, 0, 1, 1, 1]}},
+     r"wrench: period .* axis 2 has amplitude 5 and period 0"),
+    ({"mismatch": {"friction_viscous": "x"}},
+     r"mismatch\.friction_viscous: Input should be a valid number"),
+])
+def test_values_that_cannot_simulate_are_rejected(patch, message):
+    """Non-finite numbers, runs without a step, collisions that would never apply and
+    sinusoids without a period fail at validation, naming the field."""
+    data = {"duration_s": 1.0, "trajectory": {"waypoints": [[0.0] * 7]}}
+    data.update(patch)
+    with pytest.raises(ConfigError, match=r"^scenario <dict>: " + message):
+        parse_scenario(data)
+
+
+def test_a_collision_at_the_last_step_applies_and_a_crop_drops_the_later_ones():
+    sc = parse_scenario({"duration_s": 0.05, "trajectory": {"waypoints": [[0.0] * 7]},
+                         "collisions": [{**_COLL, "start": 0.049, "duration": 0.001}]})
+    rec = run_scenario(sc)
+    assert np.flatnonzero(rec.active >= 0).tolist() == [49]
+    paper = load_scenario("paper")
+    assert [c.start for c in paper.with_changes(duration_s=6.5).collisions] == [6.0]
+    assert paper.with_changes(duration_s=3.0).collisions == []
+    assert len(paper.with_changes(duration_s=7.8).collisions) == 2  # last step at 7.799 s
+    assert paper.with_changes(duration_s=7.801).collisions == paper.collisions
+    with pytest.raises(ConfigError, match=r"collisions\.0\.start = 6 s is after"):
+        paper.with_changes(duration_s=3.0, collisions=paper.collisions)
+    sine = parse_scenario({"duration_s": 0.1, "trajectory": {"waypoints": [[0.0] * 7]},
+                           "wrench": {"kind": "sinusoid", "amplitude": [5, 0, 0, 0, 0, 0],
+                                      "period": [1, 0, 0, 0, 0, 0]}})
+    assert sine.wrench.period[0] == 1  # period 0 where the amplitude is 0 stays allowed
+
+
+@pytest.mark.parametrize(("table", "field"), [
+    ({"mismatch": {"friction_viscous": [0.1, 0.2]}}, "mismatch.friction_viscous"),
+    ({"mismatch": {"friction_coulomb": [0.1, 0.2, 0.3]}}, "mismatch.friction_coulomb"),
+    ({"controller": {"omega": [100.0, 200.0]}}, "controller.omega"),
+])
+def test_per_joint_lists_need_one_value_or_one_per_joint(table, field):
+    """As sensors.tau_bias: a wrong length is a ConfigError naming the field and the count."""
+    import re
+
+    sc = parse_scenario({"duration_s": 0.01, "trajectory": {"waypoints": [[0.0] * 7]}, **table})
+    with pytest.raises(ConfigError, match=re.escape(field) + r" must be a number.* 7 "):
+        run_scenario(sc)
+    (section, values), = table.items()
+    (name, value), = values.items()
+    ok = parse_scenario({"duration_s": 0.01, "trajectory": {"waypoints": [[0.0] * 7]},
+                         section: {name: [value[0]] * 7}})
+    assert run_scenario(ok).n_samples == 10
+
+
+def test_random_scenario_rejects_a_run_without_time():
+    with pytest.raises(ConfigError, match=r"random_scenario: duration_s must be a positive"):
+        random_scenario(0, duration_s=0.0)
+
+
 def test_wrong_field_in_a_file_names_file_and_field(tmp_path):
     path = tmp_path / "bad.toml"
     path.write_text('duration_s = 1.0\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n'
@@ -242,6 +318,17 @@ def test_cli_list_and_run(tmp_path, capsys):
     assert rec.n_samples == 50 and rec.metadata["seed"] == 3
     assert cli.main(["sim", "run", "--scenario", "nope", "--out", str(out_npz), "-q"]) == 2
     assert cli.main(["sim", "run", "--scenario", "random:x", "--out", str(out_npz), "-q"]) == 2
+    traj = "[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n"
+    push = "[[collisions]]\nlink = 'lbr_iiwa_link_3'\nstart = 0.01\nduration = 0.01\n"
+    for head, tail, field in (("duration_s = inf\n", "", "duration_s"),
+                              ("duration_s = 1e-6\n", "", "duration_s"),
+                              ("duration_s = 0.05\n", push + "force = [nan, 0, 0]\n",
+                               "collisions.0.force")):
+        path.write_text(head + traj + tail)
+        capsys.readouterr()
+        assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz),
+                         "-q"]) == 2, head + tail
+        assert f"short.toml: {field}" in capsys.readouterr().err, head + tail
 
 
 def test_tabulated_trajectory_equals_sampled():
