@@ -233,7 +233,9 @@ class DetectorConfigSettings(Settings):
 class SimSettings(RobotSettings, ModelSettings):
     """`nullguard sim serve`."""
 
-    scenario: str | None = Field(None, description="scenario to play (default paper)")
+    scenario: str | None = Field(None, description="scenario to play: a shipped name, a .toml "
+                                 "/ .yaml file, or random:SEED (one that fits any robot; "
+                                 "default paper)")
     rate: float = Field(1.0, gt=0, description="real-time factor (1.0 = real time)")
     loop: bool = Field(True, description="restart the scenario when it ends")
 

@@ -18,19 +18,7 @@ def _run(args: argparse.Namespace) -> int:
     from .runner import run_scenario
     from .scenario import load_scenario
 
-    if args.scenario.startswith("random:"):
-        from .generator import random_scenario
-
-        try:
-            seed = int(args.scenario.split(":", 1)[1])
-        except ValueError:
-            from detector.errors import ConfigError
-
-            raise ConfigError(f"--scenario random:SEED needs an integer seed, got "
-                              f"{args.scenario!r}") from None
-        sc = random_scenario(seed, robot=args.robot or "iiwa")
-    else:
-        sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, robot=args.robot)
     bar = tqdm(total=sc.n_steps, unit="step", desc=sc.name, mininterval=0.3,
                disable=args.quiet)
 

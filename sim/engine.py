@@ -96,7 +96,8 @@ def build_trajectory(sc: Scenario, model: RobotModel) -> QuinticTrajectory:
     if bad.size:
         k, j = bad[0]
         raise ConfigError(f"scenario {sc.name}: trajectory.waypoints[{k}][{j}] = {W[k, j]:.3f} rad "
-                          f"is outside the limits of {model.joint_names[j]}")
+                          f"is outside the limits of {model.joint_names[j]} (a scenario of "
+                          f"another robot? random:SEED makes one that fits {model.name})")
     if tr.times is not None:
         times = np.asarray(tr.times, float)
     else:

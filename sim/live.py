@@ -182,7 +182,8 @@ class LiveSim:
             sc.with_changes(robot={"name": self._robot_override}).robot
 
     def _build(self, scenario: Scenario | str | Path) -> Simulation:
-        sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        sc = scenario if isinstance(scenario, Scenario) else load_scenario(
+            scenario, robot=self._robot_override)
         if self._robot_override is not None:
             sc = sc.with_changes(robot={"name": self._robot_override})
         if self._error_override is not None:
@@ -294,7 +295,8 @@ class LiveSim:
         rebuilt in the loop thread before the next step). A scenario of another robot is
         refused (ConfigError): the robot's description, its detector's model and every view
         of it were made for this one (start a new simulator for another robot)."""
-        sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        sc = scenario if isinstance(scenario, Scenario) else load_scenario(
+            scenario, robot=self._robot_override)
         robot, running = self._robot_of(sc), self.sim.scenario.robot
         if robot != running:
             raise ConfigError(f"scenario {sc.name!r} is for robot {robot.name!r}"

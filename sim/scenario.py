@@ -290,8 +290,18 @@ def list_scenarios() -> list[str]:
     return sorted(p.stem for p in scenario_dir().glob("*.toml"))
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A shipped scenario by name ('paper', 'free_motion') or a .toml / .yaml file by path."""
+def load_scenario(name_or_path: str | Path, robot: str | None = None) -> Scenario:
+    """A shipped scenario by name ('paper', 'free_motion'), a .toml / .yaml file by path, or
+    `random:SEED`: `sim.generator.random_scenario(SEED)` for `robot` (default: the iiwa), the
+    one way to a scenario that fits any robot (the shipped ones are the iiwa's)."""
+    if isinstance(name_or_path, str) and name_or_path.startswith("random:"):
+        from .generator import random_scenario
+
+        seed = name_or_path.partition(":")[2]
+        if not seed.isdigit():
+            raise ConfigError(f"scenario random:SEED needs an integer seed >= 0, got "
+                              f"{name_or_path!r}")
+        return random_scenario(int(seed), robot=robot or "iiwa")
     path = Path(name_or_path)
     if not path.suffix and not path.exists():
         path = scenario_dir() / f"{name_or_path}.toml"

@@ -46,13 +46,16 @@ CHECKPOINT_S = 10.0  # longest wait for the loop to apply a command (a scenario 
 
 
 def _scenario(settings: SimSettings):
+    from pathlib import Path
+
     from .scenario import load_scenario
 
-    sc = load_scenario(settings.scenario or "paper")
+    urdf = bool(settings.robot) and (settings.robot.endswith(".urdf")
+                                     or Path(settings.robot).is_file())
+    # random:SEED is made for the preset given (a URDF's: from its limits, by the override)
+    sc = load_scenario(settings.scenario or "paper", robot=None if urdf else settings.robot)
     if settings.robot:
-        from pathlib import Path
-
-        if settings.robot.endswith(".urdf") or Path(settings.robot).is_file():
+        if urdf:
             robot = {"name": Path(settings.robot).stem, "urdf": str(Path(settings.robot)
                                                                      .resolve()),
                      "ee_frame": settings.ee_frame,

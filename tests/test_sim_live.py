@@ -202,3 +202,19 @@ def test_real_time_class_for_the_paced_loop_only_while_it_runs():
     with LiveSim(SHORT, rate=0, realtime=True) as fast:
         fast.run(max_steps=10)
         assert fast.scheduling is None
+
+
+def test_another_robot_gets_a_random_scenario_that_fits_it():
+    """The shipped scenarios are the iiwa's: with another robot the error says how to get one
+    that fits, and `random:SEED` (as `sim run` took it) works live too (`sim serve`, demo)."""
+    with pytest.raises(ConfigError, match=r"outside the limits of panda_joint.*random:SEED"):
+        LiveSim("paper", robot="panda")
+    samples = []
+    with LiveSim("random:3", robot="panda", rate=0, on_sample=samples.append) as sim:
+        assert sim.model.name == "panda" and sim.scenario.name.startswith("random")
+        sim.run(max_steps=5)
+        sim.load("random:4")  # another of the same robot
+        sim.run(max_steps=5)
+        with pytest.raises(ConfigError, match="integer seed"):
+            sim.load("random:x")
+    assert len(samples) == 10 and len(samples[-1].q_true) == 7
