@@ -4,9 +4,19 @@
         ──detector.calibrate (collision-free span)──▶ DetectorConfig ──detector.replay──▶ events
 
 The observer's step follows the recording: `dt` is the nominal sample period and the gain
-is lowered to 0.8 / dt when the default would make K·dt ≥ 0.8 (a 100 Hz stream). Outputs
-(written only once the analysis has succeeded, each file replaced atomically, so a failed
-run never damages an earlier one): `events.csv`, `analysis.json`, `analysis.png`.
+is lowered to 0.8 / dt when the default would make K·dt ≥ 0.8 (a 100 Hz stream).
+
+Every episode is reported: the live detector latches a collision until an operator clears
+it, but a recording has no operator, so a latched collision would hide every later one.
+Offline, a collision is released after `AUTO_RESET_S` below its release level unless the
+configuration sets its own `auto_reset_s`; `latch=True` (`--latch`) keeps the live
+behaviour. A driver restart (stamps jumping back, `detector.timing`) is met as the live
+detector meets a restarted robot: open alerts end there with rule "restart" and a fresh
+detector goes on.
+
+Outputs (written only once the analysis has succeeded, each file replaced atomically, so
+a failed run never damages an earlier one): `events.csv`, `analysis.json`, `analysis.png`;
+`check_out` refuses an unusable folder before the analysis starts.
 """
 
 from __future__ import annotations
@@ -22,14 +32,18 @@ from pathlib import Path
 
 import numpy as np
 
-from detector import DetectorConfig, Replay, RobotModel, calibrate, replay
-from detector.errors import InputError
+from detector import DetectorConfig, Event, Replay, RobotModel, calibrate, replay
+from detector.errors import ConfigError, InputError
 from detector.ros2 import JointMap
 from detector.timing import Regular, regularize
 
 from .bag import JointStream, read_joint_states
 
 DEFAULT_CALIBRATION_S = 3.0
+# [s] offline release of a collision latch: longer than a collision's own dips below the
+# release level, shorter than the spacing of distinct episodes (DESIGN.md: collisions last
+# 100–400 ms; the paper scenario's three are 0.7 s apart)
+AUTO_RESET_S = 0.3
 
 
 @dataclass(frozen=True)
@@ -43,11 +57,25 @@ class Analysis:
     calibration: tuple[float, float] | None
     result: Replay
     t0: float  # bag time [s] of relative time 0 (the first stamp)
+    release: str = "config"  # whence auto_reset_s: 'config', 'default' or 'latch'
 
     def events(self) -> list[dict]:
-        return [{"level": e.level, "edge": e.edge, "stamp": self.t0 + e.stamp,
+        """Every event; `t` [s] on the analysis axis (after the first stamp, parts after a
+        restart laid end to end), `stamp` [s] in the bag's time."""
+        ev = self.result.events
+        stamps = self.regular.stamps(np.array([e.stamp for e in ev]))
+        return [{"level": e.level, "edge": e.edge, "stamp": self.t0 + float(s),
                  "t": e.stamp, "rule": e.rule, "peak": e.peak_score,
-                 "peak_ratio": e.peak_ratio} for e in self.result.events]
+                 "peak_ratio": e.peak_ratio} for e, s in zip(ev, stamps, strict=True)]
+
+    def release_text(self) -> str:
+        """How collisions end, in one line for the terminal."""
+        if self.release == "latch":
+            return "collisions latched to the end of their part (--latch, as the live detector)"
+        how = ("as configured" if self.release == "config" else
+               "offline default; the live detector holds them until cleared, --latch does too")
+        return (f"a collision ends {self.config.auto_reset_s:g} s below its release level "
+                f"({how})")
 
     def report(self) -> dict:
         s = self.stream
@@ -56,12 +84,14 @@ class Analysis:
             "messages": len(s.t_ns), "joints": list(s.names),
             "message_joints": list(s.message_names),
             "effort_sign": None, "start_stamp": self.t0,
-            "duration_s": float(self.regular.t[-1] - self.regular.t[0]),
+            "duration_s": self.regular.duration,
             "header_stamps_missing": s.log_stamped,
             "timing": self.regular.summary(),
             "calibration": None if self.calibration is None else
             {"from_s": self.calibration[0], "to_s": self.calibration[1]},
             "config": self.config.to_dict(),
+            "collision_release": {"auto_reset_s": self.config.auto_reset_s,
+                                  "source": self.release},
             "events": self.events(),
         }
 
@@ -74,13 +104,39 @@ def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> Detec
     return dataclasses.replace(base, dt=float(nominal_dt), gain=gain, max_gap_s=float(max_gap))
 
 
+def replay_parts(model: RobotModel, reg: Regular, config: DetectorConfig,
+                 progress: bool = False) -> Replay:
+    """`replay` of `reg`, a fresh detector for each part between restarts (as the live
+    detector resets on a restarted robot): alerts open when the stamps go back end at the
+    next part's first sample with rule "restart" (peaks 0, as the live detector sends)."""
+    parts: list[Replay] = []
+    events: list[Event] = []
+    for run in reg.runs:
+        rep = replay(model, reg.t[run], reg.q[run], reg.dq[run], reg.tau_m[run], config,
+                     progress=progress)
+        if parts:
+            events += [Event(level, "end", float(reg.t[run.start]), "restart", 0.0, 0.0)
+                       for level, on in (("contact", parts[-1].contact[-1]),
+                                         ("collision", parts[-1].collision[-1])) if on]
+        parts.append(rep)
+        events += rep.events
+    if len(parts) == 1:
+        return parts[0]
+    arrays = {f.name: np.concatenate([getattr(p, f.name) for p in parts])
+              for f in dataclasses.fields(Replay)
+              if isinstance(getattr(parts[0], f.name), np.ndarray)}
+    return dataclasses.replace(parts[0], **arrays, events=tuple(events))
+
+
 def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
             effort_sign: float = 1.0, calibration: tuple[float, float] | None = (
                 0.0, DEFAULT_CALIBRATION_S), config: DetectorConfig | None = None,
             timing: str = "auto", max_gap: float | None = None, salvage: bool = False,
-            progress: bool = False) -> Analysis:
+            progress: bool = False, latch: bool = False) -> Analysis:
     """Read, clean, calibrate (on `calibration` = (from, to) [s] after the first stamp;
-    None keeps `config`'s thresholds) and replay one recording."""
+    None keeps `config`'s thresholds) and replay one recording. Collisions are released
+    after `config.auto_reset_s`, else `AUTO_RESET_S`; `latch` holds them (see the module
+    docstring)."""
     bars = []
 
     def tick(k: int, total: int) -> None:  # the bar starts with the first messages read
@@ -101,7 +157,12 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
             b.close()
     t_rel = (stream.t_ns - stream.t_ns[0]) * 1e-9
     base = config or DetectorConfig()
-    d = np.diff(np.sort(t_rel))
+    release = "config"
+    if latch:
+        base, release = dataclasses.replace(base, auto_reset_s=None), "latch"
+    elif base.auto_reset_s is None:
+        base, release = dataclasses.replace(base, auto_reset_s=AUTO_RESET_S), "default"
+    d = np.diff(t_rel)  # in order of arrival: a restart's interleaved stamps would mislead
     nominal = float(np.median(d[d > 0])) if np.any(d > 0) else base.dt
     gap = float(max_gap) if max_gap is not None else max(base.max_gap_s, 5.0 * nominal)
     reg = regularize(t_rel, stream.q, stream.dq, stream.tau_m, max_gap=gap, strategy=timing)
@@ -114,8 +175,8 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
                              f"samples (the recording lasts {reg.t[-1]:.3f} s)")
         cfg = calibrate(model, reg.t[span], reg.q[span], reg.dq[span], reg.tau_m[span],
                         config=cfg)
-    rep = replay(model, reg.t, reg.q, reg.dq, reg.tau_m, cfg, progress=progress)
-    return Analysis(stream, reg, cfg, calibration, rep, int(stream.t_ns[0]) * 1e-9)
+    rep = replay_parts(model, reg, cfg, progress=progress)
+    return Analysis(stream, reg, cfg, calibration, rep, int(stream.t_ns[0]) * 1e-9, release)
 
 
 # --- outputs -----------------------------------------------------------------------------
@@ -130,6 +191,20 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def check_out(out: Path) -> None:
+    """ConfigError unless `out` is a folder or can be made one: checked before a long
+    analysis, not found out when it writes."""
+    p = out
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    if not p.is_dir():
+        what = "is a file" if p == out else f"is inside {p}, a file"
+        raise ConfigError(f"--out {out} {what}, not a folder (for events.csv, analysis.json "
+                          "and analysis.png)")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out}: cannot write into {p}")
+
+
 def events_table(events: list[dict]) -> str:
     """A fixed-width table of the events, for the terminal."""
     lines = [f"{'stamp [s]':>18} {'t [s]':>9} {'level':9} {'edge':5} {'rule':9} {'peak':>8}"]
@@ -140,6 +215,7 @@ def events_table(events: list[dict]) -> str:
 
 def write_outputs(an: Analysis, out: Path, effort_sign: float) -> list[Path]:
     """events.csv, analysis.json and analysis.png in `out` (created if needed)."""
+    check_out(out)
     out.mkdir(parents=True, exist_ok=True)
     events = an.events()
     buf = io.StringIO()
@@ -193,9 +269,12 @@ def figure_png(an: Analysis) -> bytes:
     ax[3].set_ylabel("statistic / threshold")
     ax[3].set_xlabel(f"time [s] after {an.t0:.3f} (bag time)")
     ax[3].legend(fontsize=7, loc="upper right")
-    for seg in an.regular.segments[1:]:
+    for seg in an.regular.segments[1:]:  # a gap grey, a restart red
         for a in ax:
-            a.axvline(seg.start, color="grey", lw=0.6, ls="-.")
+            a.axvline(seg.start, color="tab:red" if seg.restart else "grey", lw=0.6, ls="-.")
+    if an.regular.restarts:
+        ax[3].set_xlabel(f"time [s] after {an.t0:.3f} (bag time), in order of arrival: "
+                         f"{len(an.regular.restarts)} restart(s) (red) laid end to end")
     fig.suptitle(f"{an.stream.path.name} {an.stream.topic}: {len(an.result.events)} events")
     fig.tight_layout()
     buf = io.BytesIO()

@@ -243,10 +243,29 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
         raise InputError(f"{path}: topic {chosen!r} has no messages")
     if progress is not None:
         progress(len(t_ns), total)
+    q, dq, tau = np.array(q), np.array(dq), np.array(tau)
+    _check_finite(path, chosen, joint_map.model_joints, t_ns, q, dq, tau)
     kind = "mcap" if storage == "mcap" else _rosbag2_storage(path)
     return JointStream(path, kind, chosen, joint_map.model_joints,
-                       np.asarray(t_ns, dtype=np.int64), np.array(q), np.array(dq),
-                       np.array(tau), first_names, log_stamped)
+                       np.asarray(t_ns, dtype=np.int64), q, dq, tau, first_names, log_stamped)
+
+
+def _check_finite(path: Path, topic: str, joints: tuple[str, ...], t_ns: list[int],
+                  q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> None:
+    """InputError naming the first message with a NaN / inf among the model's joints: a
+    sensor fault is the user's to see (a value the observer integrates cannot be skipped
+    silently, and a gap there would hide it)."""
+    finite = np.isfinite(q) & np.isfinite(dq) & np.isfinite(tau)
+    if finite.all():
+        return
+    k = int(np.argmin(finite.all(axis=1)))
+    sec, nsec = divmod(int(t_ns[k]), 1_000_000_000)
+    bad = [(f, [j for j, ok in zip(joints, np.isfinite(a[k]), strict=True) if not ok])
+           for f, a in (("position", q), ("velocity", dq), ("effort", tau))]
+    what = "; ".join(f"{f} of {names}" for f, names in bad if names)
+    more = int(np.count_nonzero(~finite.all(axis=1))) - 1
+    raise InputError(f"{path}: {topic} message {k} (stamp {sec}.{nsec:09d} s) has NaN / inf: "
+                     f"{what}" + (f" ({more} later message(s) too)" if more else ""))
 
 
 def _rosbag2_storage(path: Path) -> str:

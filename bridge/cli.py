@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from detector import settings as settings_mod
@@ -52,26 +53,33 @@ def _span(text: str) -> tuple[float, float]:
 
 
 def _analyze(args: argparse.Namespace) -> int:
-    from .analyze import analyze, events_table, write_outputs
+    from .analyze import analyze, check_out, events_table, write_outputs
 
     model, _ = model_from_args(args)
     base = settings_mod.parse_detector_config(args.detector_config) \
         if args.detector_config else None
+    if args.out:
+        check_out(Path(args.out))
     an = analyze(args.bag, model, args.topic, args.effort_sign,
                  None if args.no_calibrate else args.calibrate, base, args.timing,
-                 args.max_gap, args.salvage, progress=not args.quiet)
+                 args.max_gap, args.salvage, progress=not args.quiet, latch=args.latch)
     reg = an.regular.summary()
     print(f"{an.stream.path}: {an.stream.storage}, topic {an.stream.topic}, "
-          f"{len(an.stream.t_ns)} messages, {an.report()['duration_s']:.3f} s at "
+          f"{len(an.stream.t_ns)} messages, {an.regular.duration:.3f} s at "
           f"{1 / an.regular.nominal_dt:.1f} Hz")
     print(f"timing ({reg['strategy']}): {reg['segments']} segment(s), "
           f"{reg['resampled_segments']} resampled, {len(reg['gaps'])} gap(s) (observer "
-          f"re-initialized after each), {reg['dropped']} repeated stamps dropped, max jitter "
-          f"{100 * reg['max_jitter']:.1f} % of the period")
+          f"re-initialized after each), {len(reg['restarts'])} restart(s), {reg['dropped']} "
+          f"repeated stamps dropped, max jitter {100 * reg['max_jitter']:.1f} % of the period")
+    for r in reg["restarts"]:
+        print(f"restart at t = {r['at_s']:.3f} s: the stamps went back {r['back_s']:.3f} s "
+              f"(to {an.t0 + r['stamp_s']:.6f}); the part after it analyzed next, in order "
+              "of arrival, with a fresh detector (open alerts end with rule 'restart')")
     cal = (f"calibrated on {an.calibration[0]:g}–{an.calibration[1]:g} s"
            if an.calibration else "thresholds as configured (no calibration)")
     print(f"{cal}; rule {an.config.rule}, score threshold {an.config.score_threshold:.3f}, "
           f"gain {an.config.gain} 1/s, effort sign {args.effort_sign:+g}")
+    print(an.release_text())
     print(events_table(an.events()))
     if args.out:
         for p in write_outputs(an, Path(args.out), args.effort_sign):
@@ -109,6 +117,10 @@ def _record(args: argparse.Namespace) -> int:
     print(f"wrote {out} ({st.bytes / 1e6:.2f} MB): {st.messages} messages "
           f"{dict(sorted(st.by_topic.items()))}, {st.joint_states} JointState"
           + (f"; rosbag2 {bag}" if bag else ""))
+    if not st.messages:
+        print(f"nullguard: warning: {out} holds no messages: nothing was published under "
+              f"{rec.keys.robot(rec.robot_id, '**')} while it recorded (is the robot running, "
+              "with this --prefix, --robot-id and Zenoh endpoint?)", file=sys.stderr)
     return 0
 
 
@@ -117,12 +129,17 @@ def _play(args: argparse.Namespace) -> int:
 
     from .play import Player, load_track
 
-    model, _ = model_from_args(args)
-    track = load_track(args.file, model, args.topic, args.effort_sign, args.salvage)
-    player = Player(settings_mod.from_args(args), track, model, args.rate, args.loop)
-    print(f"playing {args.file}: {len(track.stamp)} samples, "
-          f"{track.stamp[-1] - track.stamp[0]:.3f} s, rate {args.rate:g}"
-          + (", looping" if args.loop else ""), flush=True)
+    model, spec = model_from_args(args)
+    locked = spec.locked_joints if spec is not None else ()
+    track = load_track(args.file, model, args.topic, args.effort_sign, args.salvage, locked)
+    player = Player(settings_mod.from_args(args), track, model, args.rate, args.loop,
+                    locked_joints=locked)
+    parts = len(track.parts())
+    restarts = (f"; the stamps go back {parts - 1} time(s) (a restart): {parts} parts played "
+                "in recorded order, each with fresh stamps after the last one sent and its seq "
+                "starting over, which the detector takes as a restart") if parts > 1 else ""
+    print(f"playing {args.file}: {len(track.stamp)} samples, {track.duration:.3f} s, rate "
+          f"{args.rate:g}" + (", looping" if args.loop else "") + restarts, flush=True)
     with stop_on_signals() as stop:
         n = player.run(stop)
     print(f"published {n} state samples in {player.passes} pass(es)")
@@ -189,6 +206,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-calibrate", action="store_true",
                    help="keep the thresholds of --detector-config (or the defaults)")
     p.add_argument("--detector-config", help="DetectorConfig fields as JSON or a JSON file")
+    p.add_argument("--latch", action="store_true", help="hold a collision to the end of its "
+                   "part, as the live detector holds it until an operator clears it (default: "
+                   "release it after the config's auto_reset_s, else 0.3 s, so that every "
+                   "episode is reported)")
     p.add_argument("--timing", choices=("auto", "resample", "raw"), default="auto",
                    help="jittery segments: auto = resample those whose jitter exceeds 5 %% "
                    "of the period onto a uniform grid, resample = always, raw = never "

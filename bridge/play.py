@@ -11,6 +11,16 @@ R times as fast while the stamps keep the recorded spacing (so `detect` computes
 what it computed live; stamps then run ahead of or behind the wall clock). `--loop`
 starts over with `seq` from 0, which the detector takes as a restart (observer
 re-initialized, open alerts closed).
+
+A recorded restart (the stamps going back by more than the detector's gap limit, as after
+a driver restart) splits the track into parts, played in recorded order: each part gets
+fresh stamps of its own, starting now but never before the last stamp sent, and `seq`
+from 0 (unless its recorded seq goes back already), so the detector meets the restart as
+it met it live. Shorter steps back are sent as recorded (the detector discards them).
+
+With a model given (--robot / --urdf), play answers `info` for that model: the recorded
+joints must be its joints (any order, its locked joints allowed), else `load_track`
+refuses. Non-finite values are refused before anything is published.
 """
 
 from __future__ import annotations
@@ -25,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from detector import RobotModel, wire
+from detector import DetectorConfig, RobotModel, wire
 from detector.errors import InputError, WireError
 from detector.ros2 import JointMap
 from detector.settings import Settings
@@ -35,6 +45,7 @@ from .bag import iter_mcap, read_joint_states, storage_of
 from .producer import RobotPublisher
 
 log = logging.getLogger("nullguard.play")
+RESTART_BACK_S = DetectorConfig.max_gap_s  # [s] a longer step back of the stamps: a restart
 
 
 @dataclass
@@ -49,6 +60,17 @@ class Track:
     tau_m: np.ndarray
     info: wire.Info | None = None
 
+    def parts(self) -> list[slice]:
+        """The samples between recorded restarts (stamps going back > RESTART_BACK_S)."""
+        cuts = (np.flatnonzero(np.diff(self.stamp) < -RESTART_BACK_S) + 1).tolist()
+        return [slice(a, b) for a, b in zip([0, *cuts], [*cuts, len(self.stamp)],
+                                            strict=True)]
+
+    @property
+    def duration(self) -> float:
+        """[s] the recorded time of all parts."""
+        return float(sum(self.stamp[p.stop - 1] - self.stamp[p.start] for p in self.parts()))
+
 
 def exact_shift(stamps: np.ndarray, start: float) -> float:
     """An offset ≈ start − stamps[0] such that stamps + offset is exact in float64: a
@@ -61,7 +83,9 @@ def exact_shift(stamps: np.ndarray, start: float) -> float:
 def nullguard_track(path: Path, salvage: bool = False) -> Track | None:
     """The `state` channel of a nullguard recording, None if `path` has none."""
     stamps, seqs, rows, names, info = [], [], [], None, None
+    messages = 0
     for _schema, channel, msg in iter_mcap(path, salvage):
+        messages += 1
         topic = channel.metadata.get("topic") if channel.metadata else None
         if topic == "info" and info is None:
             try:
@@ -81,6 +105,9 @@ def nullguard_track(path: Path, salvage: bool = False) -> Track | None:
         stamps.append(s.stamp)
         seqs.append(s.seq)
         rows.append((s.position, s.velocity, s.effort))
+    if not messages:
+        raise InputError(f"{path}: the recording holds no messages (nothing was published "
+                         "while it was recorded)")
     if names is None:
         return None
     a = np.asarray(rows, float)
@@ -88,12 +115,32 @@ def nullguard_track(path: Path, salvage: bool = False) -> Track | None:
                  a[:, 2], info)
 
 
+def check_joints(path: Path, track: Track, model: RobotModel,
+                 locked_joints: tuple[str, ...] = ()) -> None:
+    """InputError unless the recorded joint names are `model`'s (any order), plus perhaps
+    its `locked_joints`: play answers `info` for `model`, and a detector given another
+    robot's info would reject every sample (or, worse, accept a mismatched model)."""
+    missing = [j for j in model.joint_names if j not in track.names]
+    unknown = sorted(set(track.names) - set(model.joint_names) - set(locked_joints))
+    if missing or unknown:
+        was = f" (recorded: {track.info.robot})" if track.info is not None else ""
+        raise InputError(f"{path}: the recorded joints{was} are not those of {model.name}: "
+                         f"missing {missing}, unknown {unknown}; give the recorded robot or "
+                         "no --robot / --urdf to play the recorded info")
+
+
 def load_track(path: str | Path, model: RobotModel | None, topic: str | None = None,
-               effort_sign: float = 1.0, salvage: bool = False) -> Track:
+               effort_sign: float = 1.0, salvage: bool = False,
+               locked_joints: tuple[str, ...] = ()) -> Track:
+    """The track to play from `path`: a nullguard recording's `state` (checked against
+    `model` if one is given, see `check_joints`), else the JointState of a ROS 2 recording
+    mapped to `model`'s joints."""
     path = Path(path)
     if storage_of(path) == "mcap" and path.is_file():
         track = nullguard_track(path, salvage)
         if track is not None:
+            if model is not None:
+                check_joints(path, track, model, locked_joints)
             return track
     if model is None:
         raise InputError(f"{path} is a ROS 2 recording: give the robot (--robot / --urdf)")
@@ -106,12 +153,14 @@ class Player:
     """Publishes a Track as robot `settings.robot_id`, paced by the recorded stamps."""
 
     def __init__(self, settings: Settings, track: Track, model: RobotModel | None = None,
-                 rate: float = 1.0, loop: bool = False, session: Any = None):
+                 rate: float = 1.0, loop: bool = False, session: Any = None,
+                 locked_joints: tuple[str, ...] = ()):
         if not rate > 0:
             raise InputError(f"--rate must be positive, got {rate!r}")
         if model is None and track.info is None:
             raise InputError("no robot model: the recording has no info; give --robot")
         self.settings, self.track, self.model = settings, track, model
+        self.locked_joints = tuple(locked_joints)
         self.rate, self.loop = rate, loop
         self._session = session
         self.published = 0
@@ -125,23 +174,34 @@ class Player:
         if self.model is not None:
             from .producer import info_of
 
-            info = info_of(self.model)
+            info = info_of(self.model, self.locked_joints)
         assert info is not None
         robot = RobotPublisher(session, self.settings.prefix, self.settings.robot_id,
                                self.model or _placeholder(info), info=info)
-        rel = tr.stamp - tr.stamp[0]
+        parts = tr.parts()
+        last = -math.inf  # the last stamp sent
         try:
             while not stop.is_set():
-                shift = exact_shift(tr.stamp, time.time())
-                t0 = time.monotonic()
-                seq = tr.seq if self.passes == 0 else np.arange(len(rel))
-                for k in range(len(rel)):
-                    wait = t0 + rel[k] / self.rate - time.monotonic()
-                    if wait > 0.0005 and stop.wait(wait):
+                for p, part in enumerate(parts):
+                    stamps = tr.stamp[part]
+                    step = float(np.median(np.diff(stamps))) if len(stamps) > 1 else 1e-3
+                    shift = exact_shift(stamps, max(time.time(), last + step))
+                    keep_seq = self.passes == 0 and (
+                        p == 0 or tr.seq[part.start] < tr.seq[part.start - 1])
+                    seq = tr.seq[part] if keep_seq else np.arange(len(stamps))
+                    rel = stamps - stamps[0]
+                    t0 = time.monotonic()
+                    for k in range(len(stamps)):
+                        wait = t0 + rel[k] / self.rate - time.monotonic()
+                        if wait > 0.0005 and stop.wait(wait):
+                            break
+                        i = part.start + k
+                        robot.publish(stamps[k] + shift, int(seq[k]), tr.q[i], tr.dq[i],
+                                      tr.tau_m[i], tr.names)
+                        last = stamps[k] + shift
+                        self.published += 1
+                    if stop.is_set():
                         break
-                    robot.publish(tr.stamp[k] + shift, int(seq[k]), tr.q[k], tr.dq[k],
-                                  tr.tau_m[k], tr.names)
-                    self.published += 1
                 self.passes += 1
                 if not self.loop:
                     break

@@ -146,6 +146,9 @@ class Recorder:
 
         if self.out.suffix != ".mcap":
             raise ConfigError(f"--out must end in .mcap, got {self.out}")
+        if duration is not None and not duration > 0:  # NaN too
+            raise ConfigError(f"--duration must be a positive number of seconds, got "
+                              f"{duration:g}")
         if self.ros2_bag is not None and self.ros2_bag.exists():
             raise ConfigError(f"{self.ros2_bag} exists already; remove it or pass --no-ros2-bag")
         self.out.parent.mkdir(parents=True, exist_ok=True)

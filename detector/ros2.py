@@ -86,9 +86,9 @@ def encode_joint_state(stamp_ns: int, name: tuple[str, ...] | list[str], positio
     Header = ts.types["std_msgs/msg/Header"]
     JointState = ts.types[JOINT_STATE]
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    # contiguous: the CDR writer views each array as bytes (a column slice of a table fails)
     msg = JointState(Header(Time(sec, nanosec), frame_id), list(name),
-                     np.asarray(position, float), np.asarray(velocity, float),
-                     np.asarray(effort, float))
+                     *(np.ascontiguousarray(a, float) for a in (position, velocity, effort)))
     return bytes(ts.serialize_cdr(msg, JOINT_STATE))
 
 

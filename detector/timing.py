@@ -1,11 +1,17 @@
-"""Real timestamps for offline analysis: order, duplicates, jitter and gaps (pure NumPy).
+"""Real timestamps for offline analysis: order, duplicates, jitter, gaps and restarts (pure
+NumPy).
 
 A recorded JointState stream is not the simulator's perfect 1 kHz grid: messages arrive
 with jitter, some are lost, a driver restarts. What `regularize` does, and reports:
 
-1. Sort by stamp; drop samples whose stamp repeats or is not finite.
-2. The nominal period is the median stamp difference. A difference above `max_gap` is a
-   gap: the recording is split into segments there, and the detector's observer
+1. Drop samples whose stamp is not finite. Cut the stream, in order of arrival, into parts
+   at every step back of more than `max_gap`: a driver restart (its stamps start again near
+   the first one) begins a new part. Parts are analyzed one after the other in the order
+   they arrived, never merged by stamp (merging would drop one of two samples with the same
+   stamp and interleave the rest). Within a part the samples are sorted by stamp (a shorter
+   step back is reordering) and repeated stamps are dropped.
+2. The nominal period is the median stamp difference within the parts. A difference above
+   `max_gap` is a gap: the part is split into segments there, and the detector's observer
    re-initializes at the start of each segment (`Detector.step` does that for any step
    above its `max_gap_s`, so the two must agree: see `DetectorConfig.max_gap_s`).
 3. Within a segment, if the stamp differences deviate from the nominal period by more than
@@ -14,6 +20,10 @@ with jitter, some are lost, a driver restarts. What `regularize` does, and repor
    pass unchanged (a clean 1 kHz recording is analyzed exactly as recorded).
    `strategy='resample'` always resamples, `strategy='raw'` never does (the observer then
    integrates over each actual step).
+4. One increasing time axis `t` [s] in order of arrival: the first part keeps its stamps;
+   each later part is shifted to start `max_gap` + one period after the previous part ends,
+   so that a detector run over `t` re-initializes there as after a gap. `Segment.offset`
+   is that shift (stamp = t − offset; `Regular.stamps` maps back).
 """
 
 from __future__ import annotations
@@ -30,18 +40,22 @@ STRATEGIES = ("auto", "resample", "raw")
 
 @dataclass(frozen=True)
 class Segment:
-    """A gap-free stretch [start, end] [s] of `n` output samples; `resampled` says how."""
+    """A gap-free stretch [start, end] [s] of `t` holding `n` output samples; `resampled`
+    says how; `restart`: the stamps went back before it (a new part); its stamps are
+    t − `offset`."""
 
     start: float
     end: float
     n: int
     resampled: bool
     jitter: float  # max |Δt − nominal| / nominal over the input samples of this segment
+    restart: bool = False
+    offset: float = 0.0  # [s] t − stamp, the same for every segment of a part
 
 
 @dataclass(frozen=True)
 class Regular:
-    """The cleaned stream (t (T,) [s], q, dq, tau_m (T, n)) and what was done to it."""
+    """The cleaned stream (t (T,) [s], increasing; q, dq, tau_m (T, n)) and what was done."""
 
     t: np.ndarray
     q: np.ndarray
@@ -54,8 +68,39 @@ class Regular:
 
     @property
     def gaps(self) -> list[tuple[float, float]]:
-        """(end of the segment before, length [s]) of every gap."""
-        return [(a.end, b.start - a.end) for a, b in itertools.pairwise(self.segments)]
+        """(end of the segment before, length [s]) of every gap (not restarts)."""
+        return [(a.end, b.start - a.end) for a, b in itertools.pairwise(self.segments)
+                if not b.restart]
+
+    @property
+    def restarts(self) -> list[tuple[float, float, float]]:
+        """(t [s] of the part's first sample, its stamp [s], how far the stamps went back
+        [s]) of every restart."""
+        return [(b.start, b.start - b.offset, (a.end - a.offset) - (b.start - b.offset))
+                for a, b in itertools.pairwise(self.segments) if b.restart]
+
+    @property
+    def runs(self) -> list[slice]:
+        """The samples of each part (between restarts), in order of arrival."""
+        bounds, k = [0], 0
+        for s in self.segments:
+            if s.restart:
+                bounds.append(k)
+            k += s.n
+        return [slice(a, b) for a, b in itertools.pairwise([*bounds, k])]
+
+    @property
+    def duration(self) -> float:
+        """[s] the time the parts cover (gaps included, the shifts at restarts not)."""
+        return float(sum(self.t[r.stop - 1] - self.t[r.start] for r in self.runs))
+
+    def stamps(self, t: np.ndarray) -> np.ndarray:
+        """The stamps [s] (the input's time) of times `t` on the analysis axis."""
+        t = np.asarray(t, float)
+        firsts = [s for s in self.segments if s.restart]
+        starts = np.array([s.start for s in firsts])
+        offsets = np.array([0.0, *(s.offset for s in firsts)])
+        return t - offsets[np.searchsorted(starts, t, side="right")]
 
     def summary(self) -> dict:
         return {"strategy": self.strategy, "nominal_dt_s": self.nominal_dt,
@@ -64,56 +109,75 @@ class Regular:
                 "resampled_segments": sum(s.resampled for s in self.segments),
                 "max_jitter": max((s.jitter for s in self.segments), default=0.0),
                 "gaps": [{"after_s": a, "length_s": b} for a, b in self.gaps],
-                "observer": "re-initialized at the start of each segment"}
+                "restarts": [{"at_s": a, "stamp_s": s, "back_s": b}
+                             for a, s, b in self.restarts],
+                "observer": "re-initialized at the start of each segment",
+                "order": "by stamp within each part, parts in order of arrival"}
 
 
 def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
                max_gap: float | None = None, jitter_tol: float = 0.05,
                strategy: str = "auto") -> Regular:
-    """Clean a recorded stream (see the module docstring). `max_gap` [s] defaults to
-    5 nominal periods."""
+    """Clean a recorded stream t (T,) [s] in order of arrival, q, dq, tau_m (T, n) (see the
+    module docstring). `max_gap` [s] defaults to 5 times the median positive step."""
     if strategy not in STRATEGIES:
         raise InputError(f"timing strategy must be one of {STRATEGIES}, got {strategy!r}")
     t = np.asarray(t, float)
     arrays = [np.asarray(a, float) for a in (q, dq, tau_m)]
     if t.ndim != 1 or any(a.ndim != 2 or a.shape[0] != len(t) for a in arrays):
         raise InputError("t must be (T,) and q, dq, tau_m (T, n)")
-    order = np.argsort(t, kind="stable")
-    t = t[order]
-    arrays = [a[order] for a in arrays]
-    keep = np.isfinite(t)
-    keep[1:] &= np.diff(t) > 0
-    dropped = int(len(t) - keep.sum())
-    t, arrays = t[keep], [a[keep] for a in arrays]
-    if len(t) < 3:
-        raise InputError(f"only {len(t)} samples with distinct stamps: nothing to analyze")
-    d = np.diff(t)
-    nominal = float(np.median(d))
-    max_gap = 5.0 * nominal if max_gap is None else float(max_gap)
+    finite = np.isfinite(t)
+    t, arrays = t[finite], [a[finite] for a in arrays]
+    dropped = int(np.count_nonzero(~finite))
+    if max_gap is None:
+        steps = np.diff(t)
+        steps = steps[steps > 0]
+        max_gap = 5.0 * float(np.median(steps)) if steps.size else np.inf
+    max_gap = float(max_gap)
+    parts = []  # (stamps, [q, dq, tau_m]) of each part, sorted, without repeated stamps
+    back = np.flatnonzero(np.diff(t) < -max_gap) + 1
+    for a, b in itertools.pairwise([0, *back.tolist(), len(t)]):
+        order = np.argsort(t[a:b], kind="stable")
+        ts = t[a:b][order]
+        keep = np.ones(len(ts), bool)
+        keep[1:] = np.diff(ts) > 0
+        dropped += int(len(ts) - keep.sum())
+        parts.append((ts[keep], [arr[a:b][order][keep] for arr in arrays]))
+    if sum(len(ts) for ts, _ in parts) < 3:
+        raise InputError(f"only {sum(len(ts) for ts, _ in parts)} samples with distinct "
+                         "stamps: nothing to analyze")
+    d_all = np.concatenate([np.diff(ts) for ts, _ in parts])
+    if not d_all.size:
+        raise InputError(f"no two samples in a row have increasing stamps ({len(parts)} "
+                         "parts): nothing to analyze")
+    nominal = float(np.median(d_all))
     if not max_gap > nominal:
         raise InputError(f"max_gap {max_gap} s must exceed the nominal period {nominal} s")
-    cuts = np.flatnonzero(d > max_gap) + 1
-    bounds = [0, *cuts.tolist(), len(t)]
     out_t, out = [], [[], [], []]
     segments = []
-    for a, b in itertools.pairwise(bounds):
-        ts = t[a:b]
-        jitter = float(np.max(np.abs(np.diff(ts) - nominal)) / nominal) if b - a > 1 else 0.0
-        resample = strategy == "resample" or (strategy == "auto" and jitter > jitter_tol)
-        if resample and b - a > 1:
-            grid = ts[0] + nominal * np.arange(int(np.floor((ts[-1] - ts[0]) / nominal
-                                                             + 1e-9)) + 1)
-            out_t.append(grid)
-            for k, arr in enumerate(arrays):
-                seg = arr[a:b]
-                out[k].append(np.column_stack([np.interp(grid, ts, seg[:, j])
-                                               for j in range(seg.shape[1])]))
-        else:
-            resample = False
-            out_t.append(ts)
-            for k, arr in enumerate(arrays):
-                out[k].append(arr[a:b])
-        segments.append(Segment(float(out_t[-1][0]), float(out_t[-1][-1]), len(out_t[-1]),
-                                resample, jitter))
+    for p, (stamps, part) in enumerate(parts):
+        offset = 0.0 if p == 0 else out_t[-1][-1] + max_gap + nominal - stamps[0]
+        cuts = np.flatnonzero(np.diff(stamps) > max_gap) + 1
+        for a, b in itertools.pairwise([0, *cuts.tolist(), len(stamps)]):
+            ts = stamps[a:b]
+            jitter = float(np.max(np.abs(np.diff(ts) - nominal)) / nominal) if b - a > 1 \
+                else 0.0
+            resample = strategy == "resample" or (strategy == "auto" and jitter > jitter_tol)
+            if resample and b - a > 1:
+                grid = ts[0] + nominal * np.arange(int(np.floor((ts[-1] - ts[0]) / nominal
+                                                                 + 1e-9)) + 1)
+                out_t.append(grid + offset)
+                for k, arr in enumerate(part):
+                    seg = arr[a:b]
+                    out[k].append(np.column_stack([np.interp(grid, ts, seg[:, j])
+                                                   for j in range(seg.shape[1])]))
+            else:
+                resample = False
+                out_t.append(ts + offset)
+                for k, arr in enumerate(part):
+                    out[k].append(arr[a:b])
+            segments.append(Segment(float(out_t[-1][0]), float(out_t[-1][-1]),
+                                    len(out_t[-1]), resample, jitter, p > 0 and a == 0,
+                                    float(offset)))
     return Regular(np.concatenate(out_t), *(np.concatenate(o) for o in out), nominal,
                    tuple(segments), dropped, strategy)

@@ -1,10 +1,13 @@
 """`nullguard analyze` against independent implementations: bags written by rosbags' own
 Writer (sqlite3 and mcap storage) from a simulated run give the events that
-`detector.replay` gives on the original arrays; messy bags (joint order, extra joints,
-effort sign, jitter, gaps) and broken ones (truncated, corrupt, no topic, no effort)."""
+`detector.replay` gives on the original arrays (collisions released after
+`AUTO_RESET_S`, the offline default); messy bags (joint order, extra joints, effort sign,
+jitter, gaps, a driver restart) and broken ones (truncated, corrupt, no topic, no effort,
+NaN, an --out that is a file)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -13,8 +16,9 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from bridge.analyze import analyze
-from detector import DetectorConfig, calibrate, replay
+from bridge.analyze import AUTO_RESET_S, analyze
+from detector import DetectorConfig, Event, calibrate, replay
+from detector.errors import InputError
 from server.cli import main
 
 pytestmark = pytest.mark.parallel  # offline: scripts/test.sh runs it on every core
@@ -35,9 +39,12 @@ def joint_state(stamp_ns, names, q, dq, tau):
 
 def write_bag(path: Path, rec, plugin=StoragePlugin.SQLITE3, stamps_ns=None, rows=None,
               names=None, perm=None, extra=0, effort_sign=1.0, topic="/joint_states",
-              no_effort=False) -> Path:
+              no_effort=False, log_ns=None) -> Path:
+    """`rec` as a rosbag2 bag: header stamps `stamps_ns`, log (receive) times `log_ns`
+    (default 150 µs after the stamps; readers return messages in log time order)."""
     stamps_ns = stamps_ns if stamps_ns is not None else BASE_NS + np.round(
         rec.t * 1e9).astype(np.int64)
+    log_ns = stamps_ns + 150_000 if log_ns is None else log_ns
     rows = range(rec.n_samples) if rows is None else rows
     names = list(rec.joint_names) + [f"extra_{i}" for i in range(extra)]
     perm = np.arange(len(names)) if perm is None else perm
@@ -47,7 +54,7 @@ def write_bag(path: Path, rec, plugin=StoragePlugin.SQLITE3, stamps_ns=None, row
             pad = np.full(extra, 0.5)
             q, dq = np.r_[rec.q[k], pad][perm], np.r_[rec.dq[k], pad][perm]
             tau = (effort_sign * np.r_[rec.tau_m[k], pad])[perm]
-            w.write(conn, int(stamps_ns[k]) + 150_000,
+            w.write(conn, int(log_ns[k]),
                     joint_state(stamps_ns[k], np.array(names)[perm], q, dq,
                                 [] if no_effort else tau))
     return path
@@ -56,8 +63,6 @@ def write_bag(path: Path, rec, plugin=StoragePlugin.SQLITE3, stamps_ns=None, row
 @pytest.fixture(scope="module")
 def rec():
     """The paper scenario cut after its third collision (8.5 s), to keep the tests short."""
-    import dataclasses
-
     from sim import run_scenario
     from sim.recording import ARRAYS
 
@@ -75,11 +80,14 @@ def bags(rec, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference(rec, iiwa):
-    """Events of detector.replay on the simulator's own arrays, calibrated on CAL."""
-    span = (rec.t >= CAL[0]) & (rec.t < CAL[1])
-    cfg = calibrate(iiwa, rec.t[span], rec.q[span], rec.dq[span], rec.tau_m[span],
-                    config=DetectorConfig())
-    return replay(iiwa, rec.t, rec.q, rec.dq, rec.tau_m, cfg).events
+    """Events of detector.replay on the simulator's own arrays, calibrated on CAL, with the
+    offline release of a collision (analyze's default), on the stamps as a bag holds them
+    (whole ns: the release after exactly 0.3 s may fall a sample either side of rec.t)."""
+    t = np.round(rec.t * 1e9) * 1e-9
+    span = (t >= CAL[0]) & (t < CAL[1])
+    cfg = calibrate(iiwa, t[span], rec.q[span], rec.dq[span], rec.tau_m[span],
+                    config=DetectorConfig(auto_reset_s=AUTO_RESET_S))
+    return replay(iiwa, t, rec.q, rec.dq, rec.tau_m, cfg).events
 
 
 def assert_same_events(an, ref):
@@ -102,6 +110,70 @@ def test_rosbags_bag_gives_replay_events(bags, reference, iiwa, plugin):
     assert_same_events(an, reference)
     if plugin == StoragePlugin.MCAP:  # the storage file alone is an MCAP file
         assert_same_events(analyze(next(bag.glob("*.mcap")), iiwa, calibration=CAL), reference)
+
+
+def test_every_collision_episode_is_reported_unless_latched(bags, iiwa):
+    """The live detector latches a collision until an operator clears it; a recording has
+    none, so analyze releases it and the paper's three collisions are three episodes."""
+    def starts(events):
+        return [e.stamp for e in events if e.level == "collision" and e.edge == "start"]
+
+    bag = bags[StoragePlugin.MCAP]
+    an = analyze(bag, iiwa, calibration=CAL)
+    assert an.config.auto_reset_s == AUTO_RESET_S and an.release == "default"
+    got = starts(an.result.events)
+    assert len(got) == 3 and all(a <= s < a + 0.1 for a, s in zip((6.0, 6.9, 7.8), got,
+                                                                    strict=True)), got
+    held = analyze(bag, iiwa, calibration=CAL, latch=True)  # as live: the first one only
+    assert held.config.auto_reset_s is None and held.report()["collision_release"] == {
+        "auto_reset_s": None, "source": "latch"}
+    assert len(starts(held.result.events)) == 1
+    own = analyze(bag, iiwa, calibration=CAL, config=DetectorConfig(auto_reset_s=2.0))
+    assert own.config.auto_reset_s == 2.0 and own.release == "config"  # 2 s: C1 holds on
+    assert len(starts(own.result.events)) < 3
+
+
+def test_a_driver_restart_is_a_new_part_analyzed_in_order_of_arrival(tmp_path, rec, iiwa,
+                                                                      capsys):
+    """At 4.5 s the driver restarts: its stamps start again 0.2 s after the first one. The
+    two parts are analyzed one after the other (a fresh detector for the second, as the
+    live detector does on a restart), never merged by stamp."""
+    cut = 4500
+    rel_ns = np.round(rec.t * 1e9).astype(np.int64)
+    rel_ns[cut:] = rel_ns[cut:] - rel_ns[cut] + 200_000_000
+    arrival_ns = BASE_NS + np.round(rec.t * 1e9).astype(np.int64) + 150_000
+    bag = write_bag(tmp_path / "restart", rec, StoragePlugin.MCAP, stamps_ns=BASE_NS + rel_ns,
+                    log_ns=arrival_ns)
+    out = tmp_path / "out"
+    assert main(["analyze", str(bag), "--robot", "iiwa", "--calibrate", "0:4", "--quiet",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "1 segment(s)" not in text and "1 restart(s), 0 repeated stamps dropped" in text
+    assert "the stamps went back 4.299 s (to 1765650000.200000)" in text, text
+    report = json.loads((out / "analysis.json").read_text())
+    timing = report["timing"]
+    assert timing["segments"] == 2 and timing["gaps"] == [] and timing["dropped"] == 0
+    assert [r["stamp_s"] for r in timing["restarts"]] == pytest.approx([0.2], abs=1e-9)
+    assert report["duration_s"] == pytest.approx((cut - 1 + rec.n_samples - cut - 1) * 1e-3,
+                                                 abs=1e-6)
+
+    # the reference: each part replayed by a fresh detector, with the analysis's config
+    cfg = DetectorConfig.from_dict(report["config"])
+    t = rel_ns * 1e-9
+    first = replay(iiwa, t[:cut], rec.q[:cut], rec.dq[:cut], rec.tau_m[:cut], cfg)
+    second = replay(iiwa, t[cut:], rec.q[cut:], rec.dq[cut:], rec.tau_m[cut:], cfg)
+    ended = [Event(level, "end", t[cut], "restart", 0.0, 0.0) for level, on in
+             (("contact", first.contact[-1]), ("collision", first.collision[-1])) if on]
+    ref = [*first.events, *ended, *second.events]
+    assert sum(e.level == "collision" and e.edge == "start" for e in second.events) == 3
+    got = report["events"]
+    assert [(e["level"], e["edge"], e["rule"]) for e in got] == [
+        (e.level, e.edge, e.rule) for e in ref]
+    np.testing.assert_allclose([e["stamp"] for e in got],
+                               [BASE_NS * 1e-9 + e.stamp for e in ref], atol=1e-6)
+    np.testing.assert_allclose([e["peak"] for e in got], [e.peak_score for e in ref],
+                               rtol=1e-6)
+    assert np.all(np.diff([e["t"] for e in got]) >= 0)  # t: in order of arrival
 
 
 def test_joint_order_extra_joints_and_effort_sign(tmp_path, rec, reference, iiwa):
@@ -134,7 +206,10 @@ def test_cli_writes_table_json_figure(tmp_path, bags, reference, capsys):
                  "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "collision start" in text and "1 segment(s), 0 resampled" in text
+    assert "0 restart(s)" in text and "a collision ends 0.3 s below its release level " \
+        "(offline default" in text
     report = json.loads((out / "analysis.json").read_text())
+    assert report["collision_release"] == {"auto_reset_s": AUTO_RESET_S, "source": "default"}
     assert [(e["level"], e["edge"]) for e in report["events"]] == [
         (e.level, e.edge) for e in reference]
     assert set(report["events"][0]) >= {"level", "edge", "stamp", "rule", "peak"}
@@ -156,7 +231,7 @@ def _one_line_error(capsys, argv) -> str:
     return err
 
 
-def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, capsys):
+def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
     mcap = next(bags[StoragePlugin.MCAP].glob("*.mcap"))  # 1 MiB chunks: 4 of them
     data = mcap.read_bytes()
     cut = tmp_path / "cut.mcap"
@@ -192,6 +267,29 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, capsys):
 
     panda = _one_line_error(capsys, ["analyze", str(other), "--robot", "panda", "--quiet"])
     assert "no joint(s)" in panda
+
+    tau = rec.tau_m.copy()
+    tau[300, 2], tau[400, 0] = np.nan, np.inf
+    nan_bag = write_bag(tmp_path / "nan", dataclasses.replace(rec, tau_m=tau), rows=range(500))
+    err = _one_line_error(capsys, ["analyze", str(nan_bag), "--robot", "iiwa", "--quiet"])
+    stamp = BASE_NS + round(rec.t[300] * 1e9)
+    assert str(nan_bag) in err and "message 300 " in err, err
+    assert f"(stamp {stamp // 10**9}.{stamp % 10**9:09d} s)" in err, err
+    assert "effort of ['lbr_iiwa_joint_3']" in err and "1 later message(s)" in err, err
+    from bridge.play import load_track  # play refuses it before publishing anything
+
+    with pytest.raises(InputError, match="message 300 "):
+        load_track(nan_bag, iiwa)
+
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    for out in (afile, afile / "sub"):  # refused before the analysis: nothing printed
+        assert main(["analyze", str(bags[StoragePlugin.SQLITE3]), "--robot", "iiwa",
+                     "--quiet", "--out", str(out)]) == 2
+        text = capsys.readouterr()
+        assert text.out == "" and text.err.count("\n") == 1, text
+        assert f"--out {out} " in text.err and "not a folder" in text.err, text.err
+    assert afile.read_text() == "not a folder"
 
     assert "no such file" in _one_line_error(capsys, ["analyze", str(tmp_path / "missing"),
                                                       "--robot", "iiwa"])

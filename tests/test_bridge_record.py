@@ -125,7 +125,7 @@ def test_record_play_detect_gives_the_live_alerts(tmp_path, paper_window, iiwa):
     np.testing.assert_array_equal([s["effort"] for s in states], tau)
 
     # --- nullguard analyze reads the recording's JointState channel: the same events ------
-    an = analyze(out, iiwa, calibration=None)
+    an = analyze(out, iiwa, calibration=None, latch=True)  # latched, as the live detector
     assert an.stream.topic == "/arm0/joint_states"
     assert [(e["level"], e["edge"]) for e in an.events()] == [
         (a["level"], a["edge"]) for a in recorded_alerts]

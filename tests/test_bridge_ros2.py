@@ -89,6 +89,10 @@ def test_cdr_bytes_match_rosbags_and_the_spec(n, frame):
     s = decode_joint_state(ours)
     assert s.stamp_ns == stamp_ns and s.name == tuple(names) and s.frame_id == frame
     np.testing.assert_array_equal(s.effort, tau)
+    # columns of a (samples, joints) table are strided views: the same bytes
+    table = np.stack([q, dq, tau], axis=1)
+    assert encode_joint_state(stamp_ns, names, table[:, 0], table[:, 1], table[:, 2],
+                              frame) == ours
 
 
 def test_decoding_garbage_is_a_wire_error():
