@@ -86,6 +86,7 @@ class Analysis:
             "effort_sign": None, "start_stamp": self.t0,
             "duration_s": self.regular.duration,
             "header_stamps_missing": s.log_stamped,
+            "messages_of_other_joints_skipped": s.other_devices,
             "timing": self.regular.summary(),
             "calibration": None if self.calibration is None else
             {"from_s": self.calibration[0], "to_s": self.calibration[1]},

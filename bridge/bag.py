@@ -44,6 +44,9 @@ class JointStream:
     tau_m: np.ndarray
     message_names: tuple[str, ...] = ()
     log_stamped: int = 0  # messages without a header stamp
+    #: messages skipped because they name none of the model's joints: another device on the
+    #: same topic (a gripper's own JointState); one with some of them but not all is an error
+    other_devices: int = 0
     notes: list[str] = field(default_factory=list)
 
 
@@ -221,9 +224,14 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
     else:
         chosen, total, messages = _mcap_messages(path, topic, salvage)
     t_ns, q, dq, tau = [], [], [], []
-    log_stamped = 0
+    log_stamped = other = 0
     first_names: tuple[str, ...] = ()
+    foreign: tuple[str, ...] = ()  # the joints of the first message skipped
+    model_joints = set(joint_map.model_joints)
     for k, (log_ns, s) in enumerate(messages):
+        if model_joints.isdisjoint(s.name):
+            other, foreign = other + 1, foreign or s.name
+            continue
         try:
             qk, dqk, tk = joint_map(s)
         except InputError as exc:
@@ -240,14 +248,17 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
         if progress is not None and k % 1000 == 999:
             progress(k + 1, total)
     if not t_ns:
-        raise InputError(f"{path}: topic {chosen!r} has no messages")
+        raise InputError(f"{path}: topic {chosen!r} has no messages" + (
+            f" with the model's joints {list(joint_map.model_joints)}: its {other} messages "
+            f"name other joints, e.g. {list(foreign)}" if other else ""))
     if progress is not None:
         progress(len(t_ns), total)
     q, dq, tau = np.array(q), np.array(dq), np.array(tau)
     _check_finite(path, chosen, joint_map.model_joints, t_ns, q, dq, tau)
     kind = "mcap" if storage == "mcap" else _rosbag2_storage(path)
     return JointStream(path, kind, chosen, joint_map.model_joints,
-                       np.asarray(t_ns, dtype=np.int64), q, dq, tau, first_names, log_stamped)
+                       np.asarray(t_ns, dtype=np.int64), q, dq, tau, first_names, log_stamped,
+                       other_devices=other)
 
 
 def _check_finite(path: Path, topic: str, joints: tuple[str, ...], t_ns: list[int],

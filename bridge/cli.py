@@ -66,7 +66,9 @@ def _analyze(args: argparse.Namespace) -> int:
     reg = an.regular.summary()
     print(f"{an.stream.path}: {an.stream.storage}, topic {an.stream.topic}, "
           f"{len(an.stream.t_ns)} messages, {an.regular.duration:.3f} s at "
-          f"{1 / an.regular.nominal_dt:.1f} Hz")
+          f"{1 / an.regular.nominal_dt:.1f} Hz" + (
+              f"; {an.stream.other_devices} messages of other joints skipped (another "
+              "device on the topic)" if an.stream.other_devices else ""))
     print(f"timing ({reg['strategy']}): {reg['segments']} segment(s), "
           f"{reg['resampled_segments']} resampled, {len(reg['gaps'])} gap(s) (observer "
           f"re-initialized after each), {len(reg['restarts'])} restart(s), {reg['dropped']} "

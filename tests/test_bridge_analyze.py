@@ -39,9 +39,11 @@ def joint_state(stamp_ns, names, q, dq, tau):
 
 def write_bag(path: Path, rec, plugin=StoragePlugin.SQLITE3, stamps_ns=None, rows=None,
               names=None, perm=None, extra=0, effort_sign=1.0, topic="/joint_states",
-              no_effort=False, log_ns=None) -> Path:
+              no_effort=False, log_ns=None, gripper_every=0) -> Path:
     """`rec` as a rosbag2 bag: header stamps `stamps_ns`, log (receive) times `log_ns`
-    (default 150 µs after the stamps; readers return messages in log time order)."""
+    (default 150 µs after the stamps; readers return messages in log time order);
+    `gripper_every` > 0: another device's JointState (two fingers) on the same topic after
+    every that many samples."""
     stamps_ns = stamps_ns if stamps_ns is not None else BASE_NS + np.round(
         rec.t * 1e9).astype(np.int64)
     log_ns = stamps_ns + 150_000 if log_ns is None else log_ns
@@ -57,6 +59,10 @@ def write_bag(path: Path, rec, plugin=StoragePlugin.SQLITE3, stamps_ns=None, row
             w.write(conn, int(log_ns[k]),
                     joint_state(stamps_ns[k], np.array(names)[perm], q, dq,
                                 [] if no_effort else tau))
+            if gripper_every and k % gripper_every == 0:
+                w.write(conn, int(log_ns[k]) + 1000,
+                        joint_state(stamps_ns[k], ["finger_1", "finger_2"], [0.01, 0.01],
+                                    [0.0, 0.0], [1.5, 1.5]))
     return path
 
 
@@ -183,6 +189,17 @@ def test_joint_order_extra_joints_and_effort_sign(tmp_path, rec, reference, iiwa
     assert_same_events(analyze(bag, iiwa, calibration=CAL, effort_sign=-1.0), reference)
 
 
+def test_another_devices_joint_states_on_the_topic_are_skipped(tmp_path, rec, reference,
+                                                                iiwa):
+    """A gripper that publishes its own JointState on the arm's topic (one topic, two
+    devices): its messages name none of the model's joints and are skipped, counted; the
+    arm's give the same events (it was an error at the first gripper message)."""
+    bag = write_bag(tmp_path / "bag", rec, StoragePlugin.MCAP, gripper_every=10)
+    an = analyze(bag, iiwa, calibration=CAL)
+    assert_same_events(an, reference)
+    assert an.report()["messages_of_other_joints_skipped"] == len(range(0, rec.n_samples, 10))
+
+
 def test_jitter_and_gap_are_resampled_and_reinitialized(tmp_path, rec, iiwa):
     rng = np.random.default_rng(0)
     stamps = BASE_NS + np.round(rec.t * 1e9 + rng.uniform(-3e5, 3e5, rec.n_samples)
@@ -266,7 +283,8 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
                                                          "iiwa", "--quiet"])
 
     panda = _one_line_error(capsys, ["analyze", str(other), "--robot", "panda", "--quiet"])
-    assert "no joint(s)" in panda
+    assert "has no messages with the model's joints ['panda_joint1'" in panda
+    assert "its 500 messages name other joints, e.g. ['lbr_iiwa_joint_1'" in panda
 
     tau = rec.tau_m.copy()
     tau[300, 2], tau[400, 0] = np.nan, np.inf
