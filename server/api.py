@@ -22,7 +22,6 @@ from xml.etree import ElementTree
 import msgspec
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
-from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
 from detector import wire
@@ -32,6 +31,7 @@ from .hub import ZenohHub
 from .schemas import (
     BAD_JSON,
     CONTROL_BODIES,
+    MISFIT,
     NO_ROBOT,
     UNAUTHORIZED,
     CommandAck,
@@ -56,7 +56,7 @@ from .security import require_token, rest_client
 router = APIRouter(prefix="/api")
 controls = APIRouter(prefix="/api/robots/{robot_id}/cmd", tags=["controls"],
                      dependencies=[Depends(require_token)],
-                     responses={**BAD_JSON, **UNAUTHORIZED, **NO_ROBOT})
+                     responses={**BAD_JSON, **UNAUTHORIZED, **NO_ROBOT, **MISFIT})
 #: 503 of a read whose data has not arrived yet (it comes within a second or so of a robot)
 NOT_YET = {503: {**error("the robot has not sent what this needs yet; try again"),
                  "headers": {"Retry-After": {"schema": {"type": "integer"},
@@ -297,10 +297,8 @@ def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
     with feed.lock:
         joints, urdf = feed.model_joint_names(), (feed.info or {}).get("urdf") or ""
     misfits = body.misfits(joints, urdf_links(urdf))
-    if misfits:  # FastAPI's own 422 shape, as for a body that fails its schema
-        raise RequestValidationError([{"type": "value_error", "loc": ("body", name),
-                                       "msg": why, "input": getattr(body, name)}
-                                      for name, why in misfits])
+    if misfits:  # valid for some robot (its schema's), not for this one: a conflict
+        raise HTTPException(409, detail="; ".join(f"{name}: {why}" for name, why in misfits))
     command = body.to_wire()
     key = _hub(request).publish_command(robot_id, command, client=rest_client(request))
     if isinstance(command, wire.Scenario):

@@ -67,7 +67,7 @@ class _Body(BaseModel):
 
     def misfits(self, joints: list[str], links: list[str]) -> list[tuple[str, str]]:
         """(field, why) for each field that does not fit this robot (its joint names and
-        its movable links, each empty while unknown): the endpoint answers 422 for them
+        its movable links, each empty while unknown): the endpoint answers 409 for them
         instead of sending a command that its service would refuse."""
         return []
 
@@ -399,5 +399,8 @@ def error(description: str) -> dict[str, Any]:
 
 NO_ROBOT = {404: error("no robot with this id has been seen on Zenoh")}
 BAD_JSON = {400: error("the body is not JSON text (e.g. not UTF-8)")}
+#: a control whose body is valid but does not fit the robot (its schema is every robot's)
+MISFIT = {409: error("the command does not fit this robot: a link it does not have, or a "
+                     "per-joint list of neither 1 nor as many values as it has joints")}
 UNAUTHORIZED = {401: error("the dashboard was started with a token and the request does "
                            "not carry it (Authorization: Bearer, or X-Nullguard-Token)")}

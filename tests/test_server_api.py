@@ -195,12 +195,6 @@ def test_other_controls(stack, verb, body, check):
     ("error", {"percent": -1}, "percent"),
     ("thresholds", {}, "body"),
     ("thresholds", {"score": -1}, "score"),
-    # what only this robot makes wrong: a per-joint list of neither 1 nor 7 values (the
-    # detector refused it, and then crashed on the next thresholds command), a link it has not
-    ("thresholds", {"residual": [2, 2, 2, 2, 2]}, "residual"),
-    ("thresholds", {"score": 5, "rows": [1, 1, 1]}, "rows"),
-    ("inject", {"link": "lbr_iiwa_link_0", "direction": [0, 1, 0], "magnitude": 50}, "link"),
-    ("inject", {"link": "panda_link3", "direction": [0, 1, 0], "magnitude": 50}, "link"),
     ("pause", {"paused": "maybe"}, "paused"),
 ])
 def test_out_of_bounds_bodies_get_a_clear_422(stack, verb, body, field):
@@ -211,6 +205,24 @@ def test_out_of_bounds_bodies_get_a_clear_422(stack, verb, body, field):
     detail = r.json()["detail"]
     assert any(field in [str(x) for x in e["loc"]] for e in detail), detail
     assert all(e["msg"] for e in detail)
+    time.sleep(0.05)
+    assert len(commands) == before  # nothing reached Zenoh
+
+
+@pytest.mark.parametrize(("verb", "body", "field"), [
+    # valid for some robot, not for this one: a per-joint list of neither 1 nor 7 values (the
+    # detector refused it, and then crashed on the next thresholds command), a link it has not
+    ("thresholds", {"residual": [2, 2, 2, 2, 2]}, "residual"),
+    ("thresholds", {"score": 5, "rows": [1, 1, 1]}, "rows"),
+    ("inject", {"link": "lbr_iiwa_link_0", "direction": [0, 1, 0], "magnitude": 50}, "link"),
+    ("inject", {"link": "panda_link3", "direction": [0, 1, 0], "magnitude": 50}, "link"),
+])
+def test_bodies_that_do_not_fit_the_robot_get_a_409(stack, verb, body, field):
+    url, _, commands = stack
+    before = len(commands)
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/{verb}", json=body)
+    assert r.status_code == 409, r.text
+    assert r.json()["detail"].startswith(f"{field}: ")
     time.sleep(0.05)
     assert len(commands) == before  # nothing reached Zenoh
 

@@ -305,9 +305,8 @@ def test_only_samples_keep_a_robot_fresh() -> None:
     rng = np.random.default_rng(3)
     feed = RobotFeed("r", capacity=8)
     feed.on_index(wire.decode_obj("index", _index_payload(rng)))
-    sampled = feed.last_seen
-    assert sampled > 0
-    time.sleep(0.02)
+    assert feed.last_seen > 0
+    feed.last_seen = sampled = feed.last_seen - 5.0  # as if the sample were 5 s old
     feed.on_status({"stamp": time.time(), "samples": 1})
     feed.on_alert({"stamp": time.time(), "seq": 1, "level": "contact", "edge": "start"})
     feed.on_audit({"stamp": time.time(), "command": "sim/pause", "identity": "dashboard"})
