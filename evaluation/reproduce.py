@@ -170,6 +170,8 @@ def _check_options(levels: tuple[float, ...], scenario, duration_s: float | None
     if not levels or not all(np.isfinite(lv) and lv >= 0 for lv in levels):
         raise ConfigError(f"--levels must be one or more error levels >= 0 [% of the sensor "
                           f"range], got {list(levels)}")
+    if len(set(levels)) != len(levels):
+        raise ConfigError(f"--levels lists a level twice: {list(levels)}")
     if gain is not None:
         try:
             DetectorConfig(gain=float(gain))

@@ -91,6 +91,12 @@ class WrenchProfile:
             raise ConfigError(f"wrench.file {path}: {exc}") from exc
         if data.ndim != 2 or data.shape[1] != 7:
             raise ConfigError(f"wrench.file {path}: need 7 columns t,fx,fy,fz,mx,my,mz")
+        bad = np.argwhere(~np.isfinite(data))
+        if bad.size:
+            row, col = bad[0]
+            name = ("t", "fx", "fy", "fz", "mx", "my", "mz")[col]
+            raise ConfigError(f"wrench.file {path}: data row {row + 1}, column {name}: "
+                              f"{data[row, col]} is not a finite number")
         prof = cls.piecewise(data[:, 0], data[:, 1:], interp)
         prof.kind = "table"
         return prof

@@ -146,6 +146,7 @@ def test_reproduce_and_evaluate_reject_bad_options_before_simulating(tmp_path) -
     for kw, msg in (({"gain": 0.0}, r"--gain: gain must be positive"),
                     ({"levels": (0.0, float("nan"))}, r"--levels must be"),
                     ({"levels": ()}, r"--levels must be"),
+                    ({"levels": (0.0, 5.0, 0.0)}, r"--levels lists a level twice"),
                     ({"duration_s": 0.0}, r"scenario paper: duration_s"),
                     ({"duration_s": float("inf")}, r"duration_s: Input should be a finite")):
         with pytest.raises(ConfigError, match=msg):

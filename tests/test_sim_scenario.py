@@ -175,6 +175,9 @@ def test_wrench_profiles(tmp_path):
     csv = tmp_path / "w.csv"
     csv.write_text("t,fx,fy,fz,mx,my,mz\n0,0,0,0,0,0,0\n2,2,4,6,8,10,12\n")
     np.testing.assert_allclose(WrenchProfile.table(csv)(1.0), [1, 2, 3, 4, 5, 6])
+    csv.write_text("t,fx,fy,fz,mx,my,mz\n0,0,0,0,0,0,0\n2,2,4,nan,8,10,12\n")  # NaN out
+    with pytest.raises(ConfigError, match=r"data row 2, column fz: nan is not a finite"):
+        WrenchProfile.table(csv)
     with pytest.raises(ConfigError, match=r"wrench\.amplitude"):
         WrenchProfile.sinusoid([1, 2], 1.0)
 
