@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from detector import DetectorConfig, RobotModel, wire
+from detector import DetectorConfig, RobotModel, timing, wire
 from detector.errors import InputError, WireError
 from detector.ros2 import JointMap
 from detector.settings import Settings
@@ -62,9 +62,7 @@ class Track:
 
     def parts(self) -> list[slice]:
         """The samples between recorded restarts (stamps going back > RESTART_BACK_S)."""
-        cuts = (np.flatnonzero(np.diff(self.stamp) < -RESTART_BACK_S) + 1).tolist()
-        return [slice(a, b) for a, b in zip([0, *cuts], [*cuts, len(self.stamp)],
-                                            strict=True)]
+        return timing.parts(self.stamp, RESTART_BACK_S)
 
     @property
     def duration(self) -> float:

@@ -115,6 +115,13 @@ class Regular:
                 "order": "by stamp within each part, parts in order of arrival"}
 
 
+def parts(t: np.ndarray, back_s: float) -> list[slice]:
+    """The runs of stamps `t` (in order of arrival) between steps back of more than
+    `back_s` [s]: a recording's parts, each after a driver restart but the first."""
+    cuts = (np.flatnonzero(np.diff(t) < -back_s) + 1).tolist()
+    return [slice(a, b) for a, b in itertools.pairwise([0, *cuts, len(t)])]
+
+
 def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
                max_gap: float | None = None, jitter_tol: float = 0.05,
                strategy: str = "auto") -> Regular:
@@ -134,28 +141,27 @@ def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
         steps = steps[steps > 0]
         max_gap = 5.0 * float(np.median(steps)) if steps.size else np.inf
     max_gap = float(max_gap)
-    parts = []  # (stamps, [q, dq, tau_m]) of each part, sorted, without repeated stamps
-    back = np.flatnonzero(np.diff(t) < -max_gap) + 1
-    for a, b in itertools.pairwise([0, *back.tolist(), len(t)]):
-        order = np.argsort(t[a:b], kind="stable")
-        ts = t[a:b][order]
+    runs = []  # (stamps, [q, dq, tau_m]) of each part, sorted, without repeated stamps
+    for part in parts(t, max_gap):
+        order = np.argsort(t[part], kind="stable")
+        ts = t[part][order]
         keep = np.ones(len(ts), bool)
         keep[1:] = np.diff(ts) > 0
         dropped += int(len(ts) - keep.sum())
-        parts.append((ts[keep], [arr[a:b][order][keep] for arr in arrays]))
-    if sum(len(ts) for ts, _ in parts) < 3:
-        raise InputError(f"only {sum(len(ts) for ts, _ in parts)} samples with distinct "
+        runs.append((ts[keep], [arr[part][order][keep] for arr in arrays]))
+    if sum(len(ts) for ts, _ in runs) < 3:
+        raise InputError(f"only {sum(len(ts) for ts, _ in runs)} samples with distinct "
                          "stamps: nothing to analyze")
-    d_all = np.concatenate([np.diff(ts) for ts, _ in parts])
+    d_all = np.concatenate([np.diff(ts) for ts, _ in runs])
     if not d_all.size:
-        raise InputError(f"no two samples in a row have increasing stamps ({len(parts)} "
+        raise InputError(f"no two samples in a row have increasing stamps ({len(runs)} "
                          "parts): nothing to analyze")
     nominal = float(np.median(d_all))
     if not max_gap > nominal:
         raise InputError(f"max_gap {max_gap} s must exceed the nominal period {nominal} s")
     out_t, out = [], [[], [], []]
     segments = []
-    for p, (stamps, part) in enumerate(parts):
+    for p, (stamps, part) in enumerate(runs):
         offset = 0.0 if p == 0 else out_t[-1][-1] + max_gap + nominal - stamps[0]
         cuts = np.flatnonzero(np.diff(stamps) > max_gap) + 1
         for a, b in itertools.pairwise([0, *cuts.tolist(), len(stamps)]):

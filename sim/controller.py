@@ -27,6 +27,8 @@ import pinocchio as pin
 from detector.errors import ConfigError
 from detector.model import RobotModel
 
+from .sensors import per_joint
+
 
 @dataclass(frozen=True)
 class TrackerGains:
@@ -42,12 +44,7 @@ class JointTracker:
     def __init__(self, model: RobotModel, dt: float,
                  gains: TrackerGains | None = None, effort_limit: np.ndarray | None = None):
         g = gains or TrackerGains()
-        w = np.array(g.omega, dtype=float)
-        if w.ndim == 0:
-            w = np.full(model.n, float(w))
-        if w.shape != (model.n,):
-            raise ConfigError(f"controller.omega must be a number or {model.n} numbers (one per "
-                              f"joint), got {g.omega!r}")
+        w = per_joint(g.omega, model.n, "controller.omega")
         if not np.all(w > 0) or np.any(w * dt > 0.3):
             raise ConfigError(f"controller.omega must be in (0, {0.3 / dt:.0f}] rad/s at dt = "
                               f"{dt} s for a stable discrete loop, got {g.omega}")

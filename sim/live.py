@@ -75,7 +75,7 @@ from detector.errors import ConfigError, InputError, NullguardError
 
 from .engine import Sample, Simulation
 from .forces import SHAPES, Collision
-from .scenario import RobotConfig, Scenario, load_scenario
+from .scenario import Scenario, load_scenario
 from .trajectory import QuinticTrajectory
 
 log = logging.getLogger(__name__)
@@ -173,15 +173,12 @@ class LiveSim:
         self.command_errors = 0  # commands that failed in the loop thread
         self.set_rate(rate)
         self.loop = bool(loop)
-        self.sim = self._build(scenario)
+        self.sim = Simulation(self._scenario(scenario), seed=self.seed)
 
     # construction ---------------------------------------------------------------------------------
-    def _robot_of(self, sc: Scenario) -> RobotConfig:
-        """The robot `sc` runs here (`robot` given to the constructor overrides its own)."""
-        return sc.robot if self._robot_override is None else \
-            sc.with_changes(robot={"name": self._robot_override}).robot
-
-    def _build(self, scenario: Scenario | str | Path) -> Simulation:
+    def _scenario(self, scenario: Scenario | str | Path) -> Scenario:
+        """`scenario` as this simulator runs it: the constructor's `robot` and `error_percent`
+        override its own."""
         sc = scenario if isinstance(scenario, Scenario) else load_scenario(
             scenario, robot=self._robot_override)
         if self._robot_override is not None:
@@ -189,7 +186,7 @@ class LiveSim:
         if self._error_override is not None:
             sc = sc.with_changes(sensors=sc.sensors.model_copy(
                 update={"error_percent": float(self._error_override)}))
-        return Simulation(sc, seed=self.seed)
+        return sc
 
     # read-only views (safe from any thread) -------------------------------------------------------
     @property
@@ -295,9 +292,8 @@ class LiveSim:
         rebuilt in the loop thread before the next step). A scenario of another robot is
         refused (ConfigError): the robot's description, its detector's model and every view
         of it were made for this one (start a new simulator for another robot)."""
-        sc = scenario if isinstance(scenario, Scenario) else load_scenario(
-            scenario, robot=self._robot_override)
-        robot, running = self._robot_of(sc), self.sim.scenario.robot
+        sc = self._scenario(scenario)
+        robot, running = sc.robot, self.sim.scenario.robot
         if robot != running:
             raise ConfigError(f"scenario {sc.name!r} is for robot {robot.name!r}"
                               f"{'' if robot.name != running.name else ' (another URDF)'}; "
@@ -507,7 +503,7 @@ class LiveSim:
         elif verb == "load":
             sc, loop = arg
             old = self.sim
-            self.sim = self._build(sc)
+            self.sim = Simulation(sc, seed=self.seed)
             old.close()
             self.loop = loop
             self._user_wrench = None

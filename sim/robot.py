@@ -32,6 +32,8 @@ from detector.errors import ConfigError, ModelError
 from detector.model import RobotModel
 from detector.robots import RobotSpec, robot_spec
 
+from .sensors import per_joint
+
 GRAVITY = (0.0, 0.0, -9.81)  # [m/s²], world z up, as Pinocchio's default
 
 
@@ -58,14 +60,11 @@ class Mismatch:
     friction_coulomb: float | tuple[float, ...] = 0.0
 
 
-def _per_joint(x: object, n: int, name: str) -> np.ndarray:
-    """(n,) from one value or one per joint of `Mismatch.<name>`, each finite and >= 0."""
-    a = np.asarray(x, dtype=float)
-    if a.ndim == 0:
-        a = np.full(n, float(a))
-    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(a < 0):
-        raise ConfigError(f"mismatch.{name} must be a number >= 0 or {n} of them (one per "
-                          f"joint), got {x!r}")
+def _friction(x: object, n: int, name: str) -> np.ndarray:
+    """(n,) of `Mismatch.<name>`: one value or one per joint, each >= 0."""
+    a = per_joint(x, n, f"mismatch.{name}")
+    if np.any(a < 0):
+        raise ConfigError(f"mismatch.{name} must be >= 0, got {x!r}")
     return a
 
 
@@ -85,8 +84,8 @@ class SimRobot:
         self.spec, self.model, self.dt = spec, model, float(dt)
         self.mismatch = mismatch or Mismatch()
         # checked before connecting, so that a bad value leaks no PyBullet client
-        self._viscous = _per_joint(self.mismatch.friction_viscous, model.n, "friction_viscous")
-        self._coulomb = _per_joint(self.mismatch.friction_coulomb, model.n, "friction_coulomb")
+        self._viscous = _friction(self.mismatch.friction_viscous, model.n, "friction_viscous")
+        self._coulomb = _friction(self.mismatch.friction_coulomb, model.n, "friction_coulomb")
         if model.massless_links:
             raise ModelError(f"moving bodies without mass in {spec.urdf_path()}: "
                              f"{list(model.massless_links)}; give them an <inertial>")

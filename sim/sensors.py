@@ -35,12 +35,14 @@ import numpy as np
 from detector.errors import ConfigError
 
 
-def _per_joint(x: object, n: int, name: str) -> np.ndarray:
+def per_joint(x: object, n: int, field: str) -> np.ndarray:
+    """(n,) finite values from one number or one per joint of the scenario's `field`
+    (e.g. 'sensors.tau_bias'), else ConfigError naming it and the joint count."""
     a = np.asarray(x, dtype=float)
     if a.ndim == 0:
         a = np.full(n, float(a))
     if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ConfigError(f"sensors.{name} must be a number or {n} numbers, got {x!r}")
+        raise ConfigError(f"{field} must be a number or {n} numbers (one per joint), got {x!r}")
     return a
 
 
@@ -61,11 +63,11 @@ class SensorModel:
 
     def __post_init__(self) -> None:
         n = len(np.atleast_1d(self.torque_range))
-        self.torque_range = _per_joint(self.torque_range, n, "torque_range")
+        self.torque_range = per_joint(self.torque_range, n, "sensors.torque_range")
         if np.any(self.torque_range <= 0):
             raise ConfigError(f"sensors.torque_range must be > 0, got {self.torque_range}")
-        self.tau_bias = _per_joint(self.tau_bias, n, "tau_bias")
-        self.tau_noise_std = _per_joint(self.tau_noise_std, n, "tau_noise_std")
+        self.tau_bias = per_joint(self.tau_bias, n, "sensors.tau_bias")
+        self.tau_noise_std = per_joint(self.tau_noise_std, n, "sensors.tau_noise_std")
         if self.error_dist not in ("uniform", "gaussian"):
             raise ConfigError(f"sensors.error_dist must be 'uniform' or 'gaussian', "
                               f"got {self.error_dist!r}")
