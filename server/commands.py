@@ -255,10 +255,21 @@ def _demo(args: argparse.Namespace) -> int:
     plan = [("sim", [*cli, "sim", "serve"]), ("detector", [*cli, "detect"]),
             ("dashboard", [*cli, "serve", *(["--no-3d"] if args.no_3d else [])])]
 
-    def on_term(signum: int, _frame: Any) -> None:
-        raise _Terminate(signum)
+    stopping = False
 
-    previous = signal.signal(signal.SIGTERM, on_term)
+    def on_stop(signum: int, _frame: Any) -> None:
+        # the first Ctrl-C / SIGTERM stops the run; any later one (an impatient user,
+        # `timeout`, a process manager) must not cut the shutdown short, nor kill the
+        # process once it is done: the children, in sessions of their own, would be
+        # orphaned, and a stop that was asked for exits with status 0. Two signals that
+        # arrive together run in signal-number order (SIGINT first), so both are one handler
+        nonlocal stopping
+        if not stopping:
+            stopping = True
+            raise _Terminate(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):  # kept to the end: this process ends after
+        signal.signal(sig, on_stop)
     lifeline = Lifeline()  # the children end with this process, even on SIGKILL
     children: list[tuple[str, subprocess.Popen]] = []
     try:
@@ -291,13 +302,10 @@ def _demo(args: argparse.Namespace) -> int:
                           file=sys.stderr)
                     return 1
             time.sleep(0.5)
-    except (KeyboardInterrupt, _Terminate):
+    except _Terminate:
         return 0
     finally:
-        # a second Ctrl-C / SIGTERM (impatient user, `timeout`, a process manager) must not
-        # cut the shutdown short: the children, in sessions of their own, would be orphaned
-        previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        stopping = True  # (a service that exited, or an error: no signal may cut this short)
         try:
             stop_children(children)
         finally:
@@ -306,5 +314,3 @@ def _demo(args: argparse.Namespace) -> int:
                 import shutil
 
                 shutil.rmtree(own_credentials, ignore_errors=True)
-            signal.signal(signal.SIGTERM, previous)
-            signal.signal(signal.SIGINT, previous_int)

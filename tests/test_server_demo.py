@@ -211,9 +211,13 @@ def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
         assert third.returncode == 2
         assert f"of a running `nullguard demo` (pid {b.demo_pid})" in third.stderr, third.stderr
 
-        # A: SIGTERM, then an impatient SIGINT during the shutdown: a clean stop all the same
+        # A: SIGTERM and an impatient SIGINT at once (pending together, they run SIGINT first),
+        # one more SIGINT during the shutdown: a clean stop all the same
         t0 = time.monotonic()
+        a.proc.send_signal(signal.SIGSTOP)
         a.proc.send_signal(signal.SIGTERM)
+        a.proc.send_signal(signal.SIGINT)
+        a.proc.send_signal(signal.SIGCONT)
         time.sleep(0.2)
         a.proc.send_signal(signal.SIGINT)
         assert a.proc.wait(timeout=20) == 0
