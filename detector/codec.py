@@ -22,6 +22,13 @@ SCHEMA_VERSION = 2
 REASONS = ("garbage", "json", "nonfinite", "length", "schema", "version")
 
 
+#: top-level messages by kind (the schema files are named after these), as `detector.wire`
+#: defines them: every subclass of Part with a KIND of its own
+MESSAGES: dict[str, type[Part]] = {}
+#: commands by `<service>/<verb>` (the key after <prefix>/robot/<id>/cmd/)
+COMMANDS: dict[str, type[Part]] = {}
+
+
 class Part(msgspec.Struct, frozen=True, gc=False):
     """Base of every struct on the wire: validated once, on decode and on construction.
     `SAME_LENGTH`: vector fields that must have as many entries as the first; `UNIQUE`: a
@@ -45,6 +52,15 @@ class Part(msgspec.Struct, frozen=True, gc=False):
         if cross:
             check_fields(cls, self)
             self._check()
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "KIND" in cls.__dict__:  # a top-level message: registered by its kind
+            if cls.KIND in MESSAGES:
+                raise TypeError(f"two messages of kind {cls.KIND!r}")
+            MESSAGES[cls.KIND] = cls
+            if cls.KIND.startswith("cmd/"):
+                COMMANDS[cls.KIND.removeprefix("cmd/")] = cls
 
     def _check(self) -> None:
         """Other cross-field checks; raise WireError."""
@@ -182,3 +198,16 @@ def _malformed(payload: bytes | bytearray | memoryview | str, text: str) -> str:
 def encode(msg: Part) -> bytes:
     """UTF-8 JSON of a message (its floats were checked finite when it was built)."""
     return _ENCODER.encode(msg)
+
+
+def decode_command(name: str, payload: bytes | str) -> Part:
+    """The command `name` (`<service>/<verb>`, e.g. sim/inject), or WireError."""
+    cls = COMMANDS.get(name)
+    if cls is None:
+        raise WireError(f"unknown command {name!r}; commands are {sorted(COMMANDS)}")
+    return decode(cls, payload)
+
+
+def decode_obj(kind: str, payload: bytes | str) -> dict[str, Any]:
+    """The validated message of `kind` (in MESSAGES) as plain JSON values, or WireError."""
+    return msgspec.to_builtins(decode(MESSAGES[kind], payload))

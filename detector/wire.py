@@ -19,12 +19,16 @@ from msgspec import Meta
 # the codec's names are the wire's (wire.decode, wire.encode, wire.trusted, ...)
 from .codec import (  # noqa: F401
     _VERSION,
+    COMMANDS,
+    MESSAGES,
     REASONS,
     SCHEMA_VERSION,
     Message,
     Part,
     convert,
     decode,
+    decode_command,
+    decode_obj,
     encode,
     trusted,
 )
@@ -392,26 +396,3 @@ class Audit(Message, frozen=True, kw_only=True):
     before: Annotated[dict[str, Any] | None, _doc("what the command changes, before")] = None
     after: Annotated[dict[str, Any] | None, _doc("the same, after")] = None
     error: Annotated[str | None, _doc("why it was not applied (null: applied)")] = None
-
-
-#: top-level messages by kind (the schema files are named after these)
-MESSAGES: dict[str, type[Part]] = {
-    c.KIND: c for c in (State, Truth, TruthSummary, Index, Summary, Alert, Status, Info,
-                        DetectorInfo, Event, Audit, Inject, Wrench, ErrorLevel, Scenario, Pause,
-                        Reset, Thresholds, Clear)}
-#: commands by `<service>/<verb>` (the key after <prefix>/robot/<id>/cmd/)
-COMMANDS: dict[str, type[Part]] = {
-    k.removeprefix("cmd/"): c for k, c in MESSAGES.items() if k.startswith("cmd/")}
-
-
-def decode_command(name: str, payload: bytes | str) -> Part:
-    """The command `name` (`<service>/<verb>`, e.g. sim/inject), or WireError."""
-    cls = COMMANDS.get(name)
-    if cls is None:
-        raise WireError(f"unknown command {name!r}; commands are {sorted(COMMANDS)}")
-    return decode(cls, payload)
-
-
-def decode_obj(kind: str, payload: bytes | str) -> dict[str, Any]:
-    """The validated message of `kind` (in MESSAGES) as plain JSON values, or WireError."""
-    return msgspec.to_builtins(decode(MESSAGES[kind], payload))
