@@ -98,9 +98,11 @@ def _uptime() -> str:
     return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
 
 
-def late_steps(before: tuple[int, int], after: tuple[int, int]) -> dict[str, Any]:
-    steps, late = after[0] - before[0], after[1] - before[1]
-    return {"steps": steps, "late": late, "late_percent": round(100 * late / max(steps, 1), 2)}
+def late_steps(before: tuple[int, int, int], after: tuple[int, int, int]) -> dict[str, Any]:
+    """The sim's steps, late steps and overruns between two `LiveStack.sim_steps` reports."""
+    steps, late, overruns = (a - b for a, b in zip(after, before, strict=True))
+    return {"steps": steps, "late": late, "late_percent": round(100 * late / max(steps, 1), 2),
+            "overruns": overruns}
 
 
 def measure(stack: LiveStack, seconds: float, page: Any = None) -> dict[str, Any]:
@@ -172,7 +174,8 @@ def summary(res: dict[str, Any]) -> str:
     lines = [f"[{res['variant']}] {res['uptime_before'].split('load average:')[-1].strip()}"
              f" -> {res['uptime_after'].split('load average:')[-1].strip()} (load)",
              f"  sim: {res['sim']['steps']} steps, late {res['sim']['late']} "
-             f"({res['sim']['late_percent']} %)",
+             f"({res['sim']['late_percent']} %), of which overruns (compute > 1 ms) "
+             f"{res['sim']['overruns']}",
              "  cpu % of a core: " + ", ".join(f"{g} {v}" for g, v in cpu["groups"].items())
              + f"; others {cpu['others']} (niced {cpu['others_niced']}), host steal "
              f"{cpu.get('steal')}"]

@@ -12,7 +12,9 @@ Real processes on loopback, explicit endpoints, no multicast:
   sustained when every index arrives, the detector never reports `lagging` or `dropped`,
   and p99 stays below 20 ms. Reports the largest sustained N, and the CPU (in cores) of the
   detector process and of this process (the robots' publishers and the index subscriber)
-  at each level: both share the machine's cores.
+  at each level: both share the machine's cores; and the detector's busiest threads (the
+  Python worker, Zenoh's rx / tx / app runtime threads) with their CPU and context switches
+  per second, which show where the live cost goes beyond the in-process path below.
 - service throughput: the detector service's per-sample path in-process, one sample at a
   time and in batches as the worker takes them when many robots publish.
 - codec: per-message cost of the wire on the 1 kHz topics (state decode, index encode,
@@ -35,7 +37,15 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import cpu_seconds, machine, percentiles, save, time_each
+from bench.common import (
+    cpu_seconds,
+    machine,
+    percentiles,
+    save,
+    thread_load,
+    thread_times,
+    time_each,
+)
 from detector import wire
 from detector.wire import SCHEMA_VERSION
 from server.testing import free_port
@@ -363,14 +373,15 @@ def cpu_reference_ms(repeats: int = 5) -> float:
     return best * 1e3
 
 
-def run(quick: bool = False, log_path: Path | None = None) -> dict:
+def run(quick: bool = False, log_path: Path | None = None,
+        levels: list[int] | None = None) -> dict:
     import zenoh
 
     from detector import wire
 
     seconds = 3.0 if quick else 12.0
     skip = 1000  # first second: model resolution, JIT load, connection warm-up
-    levels = [1, 2, 5, 10, 16] if quick else [1, 2, 3, 5, 8, 10, 12, 16, 20, 30]
+    levels = levels or ([1, 2, 5, 10, 16] if quick else [1, 2, 3, 5, 8, 10, 12, 16, 20, 30])
     level_s = 2.0 if quick else 4.0
     log_path = log_path or Path("/tmp/nullguard_bench_pipeline.log")
     payloads = _Payloads()
@@ -423,12 +434,14 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
                 while status_sub.try_recv() is not None:
                     pass
                 cpu0, det_cpu0, wall0 = cpu_seconds(), cpu_seconds(det.pid), time.perf_counter()
+                threads0 = thread_times(det.pid)
                 t_pub, t_recv = _run_stream(session, robots, level_s, payloads,
                                             "bench/robot/*/index",
                                             lambda r: f"bench/robot/{r}/state", seq0=50)
                 wall = time.perf_counter() - wall0
                 cpu = {"detector_cores": (cpu_seconds(det.pid) - det_cpu0) / wall,
-                       "bench_cores": (cpu_seconds() - cpu0) / wall}
+                       "bench_cores": (cpu_seconds() - cpu0) / wall,
+                       "detector_threads": thread_load(threads0, thread_times(det.pid), wall)}
                 time.sleep(0.6)
                 lagging, dropped = False, 0
                 for s in iter(status_sub.try_recv, None):
@@ -453,6 +466,9 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
                       f"lagging {lagging}, published at {rate:.0f} Hz, CPU: detector "
                       f"{cpu['detector_cores']:.2f} cores, bench {cpu['bench_cores']:.2f} -> "
                       f"{'ok' if ok else 'NOT sustained'}", flush=True)
+                print("       detector threads (cores, context switches/s): " + ", ".join(
+                    f"{k} {v['cores']:.2f} {v['switches_per_s']:.0f}"
+                    for k, v in list(cpu["detector_threads"].items())[:6]), flush=True)
                 if not ok:
                     break
                 time.sleep(0.5)
@@ -471,16 +487,30 @@ def run(quick: bool = False, log_path: Path | None = None) -> dict:
     return result
 
 
+def _levels(text: str) -> list[int]:
+    try:
+        levels = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected robot counts like 5,8,12, got {text!r}"
+                                         ) from None
+    if not levels or min(levels) < 1 or levels != sorted(set(levels)):
+        raise argparse.ArgumentTypeError(f"expected ascending robot counts ≥ 1, got {text!r}")
+    return levels
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", type=Path, default=None, help="save the result as JSON here")
+    p.add_argument("--levels", type=_levels, default=None, metavar="N,N,...",
+                   help="robot counts of the capacity run, ascending (default 1 2 3 5 8 10 12 "
+                        "16 20 30; it stops at the first level not sustained)")
     p.add_argument("--echo", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.echo is not None:
         _echo(args.echo)
         return
-    res = run(args.quick)
+    res = run(args.quick, levels=args.levels)
     e, b = res["e2e_state_to_index"], res["baseline_zenoh_round_trip"]
     print(f"state → index  p50 {e['p50_ms']:.3f} ms  p99 {e['p99_ms']:.3f} ms  "
           f"max {e['max_ms']:.3f} ms  ({e['n']} samples, lost {e['lost']})")

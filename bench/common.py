@@ -53,6 +53,39 @@ def proc_stat(pid: int) -> tuple[float, float, int] | None:
     return (int(fields[11]) + int(fields[12])) / tck, int(fields[11]) / tck, int(fields[16])
 
 
+def thread_times(pid: int) -> dict[str, tuple[float, int]]:
+    """CPU time [s] and context switches (voluntary + involuntary: how often it slept or was
+    preempted) of each thread of process `pid`, by name: a named thread (Zenoh's runtime
+    threads rx-0, tx-0, app-0, ...) by its name, others as `<name>:<tid>` (Linux /proc)."""
+    out: dict[str, tuple[float, int]] = {}
+    tck = os.sysconf("SC_CLK_TCK")
+    main = Path(f"/proc/{pid}/comm").read_text().strip()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            status = (task / "status").read_text()
+        except OSError:  # the thread ended meanwhile
+            continue
+        switches = sum(int(line.split()[1]) for line in status.splitlines()
+                       if line.endswith("ctxt_switches", 0, line.find(":")))
+        key = f"{name}:{task.name}" if name == main else name
+        out[key] = ((int(fields[11]) + int(fields[12])) / tck, switches)
+    return out
+
+
+def thread_load(before: dict[str, tuple[float, int]], after: dict[str, tuple[float, int]],
+                wall: float) -> dict[str, dict[str, float]]:
+    """Per thread of `thread_times` snapshots `wall` seconds apart: its CPU [cores] and its
+    context switches per second, busiest first (threads idle over the span left out)."""
+    rows = {}
+    for name, (cpu, sw) in after.items():
+        cpu0, sw0 = before.get(name, (0.0, 0))
+        if cpu - cpu0 > 0 or sw - sw0 > 0:
+            rows[name] = {"cores": (cpu - cpu0) / wall, "switches_per_s": (sw - sw0) / wall}
+    return dict(sorted(rows.items(), key=lambda kv: -kv[1]["cores"]))
+
+
 def descendants(pid: int) -> list[int]:
     """Every live descendant of `pid` (Linux /proc)."""
     kids: dict[int, list[int]] = {}

@@ -216,7 +216,7 @@ class LiveStack:
     benches of the whole pipeline; `serve_env` adds to the dashboard's environment (e.g.
     NULLGUARD_TOKEN, or TMPDIR for its recordings)."""
 
-    SIM_LINE = re.compile(r"sim(?: stopped)?: (\d+) steps(?: published)?, late (\d+)")
+    SIM_LINE = re.compile(r"sim: (\d+) steps, late (\d+), overruns (\d+)")
 
     def __init__(self, tmp: Path, scenario: str = "paper", sim_args: tuple[str, ...] = (),
                  viser: bool = True, ready_index: int = 20,
@@ -268,10 +268,12 @@ class LiveStack:
         if log is not None:
             log.close()
 
-    def sim_steps(self) -> tuple[int, int]:
-        """(steps, late steps) of the simulator's newest report (every second and at exit)."""
+    def sim_steps(self) -> tuple[int, int, int]:
+        """(steps, late steps, overruns) of the simulator's newest report (every second): a
+        late step missed its deadline, an overrun also took longer than the period to
+        compute (late but no overrun: the loop thread woke or ran late)."""
         found = self.SIM_LINE.findall(self.log("sim"))
-        return (int(found[-1][0]), int(found[-1][1])) if found else (0, 0)
+        return (int(found[-1][0]), int(found[-1][1]), int(found[-1][2])) if found else (0, 0, 0)
 
     def __enter__(self) -> LiveStack:
         try:

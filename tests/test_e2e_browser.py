@@ -297,7 +297,7 @@ def _latency(page, stack: LiveStack, inject_ms: float) -> None:
     sim = late_steps(steps0, stack.sim_steps())
     summary = {k: v["p99_ms"] for k, v in lat.items()}
     print(f"p99 per stage [ms]: {summary}; sim late {sim['late_percent']} % ({sim['steps']} "
-          f"steps); CPU % of a core: {used['groups']}, other processes {used['others']} "
+          f"steps, overruns {sim['overruns']}); CPU % of a core: {used['groups']}, other processes {used['others']} "
           f"(niced {used['others_niced']}), host steal {used['steal']}; load "
           f"{os.getloadavg()}")
     assert sim["steps"] > 5000
