@@ -243,7 +243,8 @@ def _statuses(session, prefix: str):
 
 def service_throughput(n: int = 5000, robots: int = 10) -> dict:
     """Samples/s through the detector service's whole per-sample path (decode, checks,
-    Detector.step, encode, Zenoh put) in this process, no pacing: the CPU bound on how many
+    Detector.step, encode, Zenoh put, and the poll of its control channels before each batch,
+    with its monitor tokens and leases live) in this process, no pacing: the CPU bound on how many
     1 kHz robots one detector process can serve (scheduling noise aside). Two ways: one
     sample at a time (one robot), and as the worker takes them when `robots` robots publish
     at the same rate (one batch of `robots` samples per tick, stage by stage)."""
@@ -259,6 +260,7 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
     try:
         svc = DetectorService(DetectorSettings.load(robot="iiwa", lag_after=1e9, prefix="tp"),
                               session=session)
+        svc.monitors.start()  # tokens, leases, the handover's subscribers: polled per batch
         stamp0 = time.time()
         for r in (solo, *ids):
             svc._on_state(r, payloads.state(stamp0, 0), time.time())
@@ -279,6 +281,7 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
         for k in range(ticks):
             batch = [(key, data[k]) for key in keys]
             t0 = clock()
+            svc._drain_control()  # as the worker does before each batch
             svc._on_batch(batch, time.time())
             batched[k] = (clock() - t0) / robots
         floor = _floor(data, svc.streams[solo].index_pub)
@@ -439,9 +442,13 @@ def run(quick: bool = False, log_path: Path | None = None,
                                             "bench/robot/*/index",
                                             lambda r: f"bench/robot/{r}/state", seq0=50)
                 wall = time.perf_counter() - wall0
+                threads = thread_load(threads0, thread_times(det.pid), wall)
+                worker = next((v for k, v in threads.items() if ":" in k), None)  # busiest
                 cpu = {"detector_cores": (cpu_seconds(det.pid) - det_cpu0) / wall,
-                       "bench_cores": (cpu_seconds() - cpu0) / wall,
-                       "detector_threads": thread_load(threads0, thread_times(det.pid), wall)}
+                       "bench_cores": (cpu_seconds() - cpu0) / wall, "detector_threads": threads,
+                       # the worker's CPU per sample, live (the in-process figure below is hot)
+                       "worker_us_per_sample": worker["cores"] / (n * 1000) * 1e6
+                       if worker else float("nan")}
                 time.sleep(0.6)
                 lagging, dropped = False, 0
                 for s in iter(status_sub.try_recv, None):
@@ -466,7 +473,8 @@ def run(quick: bool = False, log_path: Path | None = None,
                       f"lagging {lagging}, published at {rate:.0f} Hz, CPU: detector "
                       f"{cpu['detector_cores']:.2f} cores, bench {cpu['bench_cores']:.2f} -> "
                       f"{'ok' if ok else 'NOT sustained'}", flush=True)
-                print("       detector threads (cores, context switches/s): " + ", ".join(
+                print(f"       worker {cpu['worker_us_per_sample']:.0f} µs CPU per sample; "
+                      "detector threads (cores, context switches/s): " + ", ".join(
                     f"{k} {v['cores']:.2f} {v['switches_per_s']:.0f}"
                     for k, v in list(cpu["detector_threads"].items())[:6]), flush=True)
                 if not ok:
