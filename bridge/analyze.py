@@ -166,7 +166,8 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
     d = np.diff(t_rel)  # in order of arrival: a restart's interleaved stamps would mislead
     nominal = float(np.median(d[d > 0])) if np.any(d > 0) else base.dt
     gap = float(max_gap) if max_gap is not None else max(base.max_gap_s, 5.0 * nominal)
-    reg = regularize(t_rel, stream.q, stream.dq, stream.tau_m, max_gap=gap, strategy=timing)
+    reg = regularize(t_rel, stream.q, stream.dq, stream.tau_m, max_gap=gap, strategy=timing,
+                     angles=np.isinf(model.lower))  # continuous joints
     cfg = fit_config(base, reg.nominal_dt, gap)
     if calibration is not None:
         a, b = calibration

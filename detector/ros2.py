@@ -122,7 +122,8 @@ class JointMap:
         self._perm: dict[tuple[str, ...], np.ndarray] = {}
 
     def index(self, names: tuple[str, ...]) -> np.ndarray:
-        """Positions of the model's joints in `names`; InputError naming missing joints."""
+        """Positions of the model's joints in `names`; InputError naming missing joints or a
+        joint of the model named twice (which of the two would be the joint?)."""
         perm = self._perm.get(names)
         if perm is None:
             where = {n: i for i, n in enumerate(names)}
@@ -130,6 +131,10 @@ class JointMap:
             if missing:
                 raise InputError(f"JointState has no joint(s) {missing} of the model "
                                  f"(it has {list(names)})")
+            twice = [j for j in self.model_joints if names.count(j) > 1]
+            if twice:
+                raise InputError(f"JointState names joint(s) {twice} more than once (it has "
+                                 f"{list(names)}): their values are ambiguous")
             perm = np.array([where[j] for j in self.model_joints], dtype=np.intp)
             if len(self._perm) < 64:
                 self._perm[names] = perm

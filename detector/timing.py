@@ -124,9 +124,12 @@ def parts(t: np.ndarray, back_s: float) -> list[slice]:
 
 def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
                max_gap: float | None = None, jitter_tol: float = 0.05,
-               strategy: str = "auto") -> Regular:
+               strategy: str = "auto", angles: np.ndarray | None = None) -> Regular:
     """Clean a recorded stream t (T,) [s] in order of arrival, q, dq, tau_m (T, n) (see the
-    module docstring). `max_gap` [s] defaults to 5 times the median positive step."""
+    module docstring). `max_gap` [s] defaults to 5 times the median positive step.
+    `angles` (n,) bool: joints whose position is an angle modulo 2π (continuous joints, which
+    drivers often wrap to (−π, π]); they are unwrapped before a resampling interpolates them,
+    which would otherwise draw a spin of the joint back across the jump."""
     if strategy not in STRATEGIES:
         raise InputError(f"timing strategy must be one of {STRATEGIES}, got {strategy!r}")
     t = np.asarray(t, float)
@@ -175,6 +178,9 @@ def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
                 out_t.append(grid + offset)
                 for k, arr in enumerate(part):
                     seg = arr[a:b]
+                    if k == 0 and angles is not None and np.any(angles):
+                        seg = seg.copy()
+                        seg[:, angles] = np.unwrap(seg[:, angles], axis=0)
                     out[k].append(np.column_stack([np.interp(grid, ts, seg[:, j])
                                                    for j in range(seg.shape[1])]))
             else:

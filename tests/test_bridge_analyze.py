@@ -323,3 +323,56 @@ def test_play_reads_a_ros2_bag_and_keeps_stamp_spacing_exactly(bags, rec, iiwa):
         moved = track.stamp + exact_shift(track.stamp, start)
         assert abs(moved[0] - start) < 1e-6
         np.testing.assert_array_equal(np.diff(moved), np.diff(track.stamp))
+
+
+def _iiwa_with_continuous_joint_2(tmp_path):
+    """The iiwa with its shoulder (joint 2, which gravity loads most) a URDF continuous joint
+    (no position limits)."""
+    import re
+
+    from detector import RobotModel
+
+    iiwa = RobotModel.preset("iiwa")
+    text, count = re.subn(r'(<joint name="lbr_iiwa_joint_2" type=)"revolute"(.*?)'
+                          r'lower="[^"]*" upper="[^"]*" ', r'\1"continuous"\2',
+                          iiwa.urdf_path.read_text(), count=1, flags=re.S)
+    assert count == 1
+    path = tmp_path / "iiwa_continuous.urdf"
+    path.write_text(text)
+    return RobotModel.from_urdf(path, iiwa.ee_frame)
+
+
+def test_a_wrapped_continuous_joint_is_unwrapped_before_resampling(tmp_path):
+    """A driver wraps a continuous joint's position to (−π, π]; spinning at 2 rad/s with
+    ±30 % jitter (resampled), the analysis equals that of the unwrapped positions. It drew the
+    spin back across each jump: false collisions there and a 4× higher threshold."""
+    model = _iiwa_with_continuous_joint_2(tmp_path)
+    assert np.isinf(model.lower[1]) and np.isfinite(np.delete(model.lower, 1)).all()
+    rng = np.random.default_rng(3)
+    t = np.cumsum(1e-3 * (1 + rng.uniform(-0.3, 0.3, 5000)))
+    w, phase = 2 * np.pi * 0.3, rng.uniform(0, 2 * np.pi, 7)
+    amp = np.r_[0.3, 0.0, 0.3 * np.ones(5)]
+    q = np.sin(w * t[:, None] + phase) * amp + np.r_[0.0, 0.5, 0.0, -1.2, 0.0, 0.6, 0.0]
+    dq = w * np.cos(w * t[:, None] + phase) * amp
+    ddq = -w * w * np.sin(w * t[:, None] + phase) * amp
+    q[:, 1], dq[:, 1] = 2.0 * t, 2.0  # spins: more than one turn in 5 s
+    tau = np.array([model.inverse_dynamics(*x) for x in zip(q, dq, ddq, strict=True)])
+    tau += rng.normal(0.0, 0.05, tau.shape)  # sensor noise, for a calibration to fit
+    wrapped = q.copy()
+    wrapped[:, 1] = np.angle(np.exp(1j * q[:, 1]))
+    assert np.abs(np.diff(wrapped[:, 1])).max() > 6  # the jumps are in the recording
+    results = []
+    for name, positions in (("unwrapped", q), ("wrapped", wrapped)):
+        rec = dataclasses.make_dataclass("Rec", ["t", "q", "dq", "tau_m", "n_samples",
+                                                 "joint_names"])(
+            t, positions, dq, tau, len(t), model.joint_names)
+        an = analyze(write_bag(tmp_path / name, rec, StoragePlugin.MCAP), model,
+                     calibration=(0.0, 2.0))
+        assert an.report()["timing"]["resampled_segments"] == 1
+        results.append(an)
+    ref, got = results
+    assert ref.config.score_threshold == pytest.approx(got.config.score_threshold, rel=1e-6)
+    assert [(e["level"], e["edge"]) for e in got.events()] == \
+        [(e["level"], e["edge"]) for e in ref.events()]
+    assert not any(e["level"] == "collision" for e in got.events())
+    np.testing.assert_allclose(got.result.tau_ext, ref.result.tau_ext, atol=1e-6)

@@ -127,6 +127,12 @@ def test_joint_map_by_name_extra_joints_sign():
         m(JointSample(1.0, 10**9, ("a", "b"), np.zeros(2), np.zeros(2), np.zeros(2)))
     with pytest.raises(InputError, match="effort is empty"):
         m(JointSample(1.0, 10**9, ("a", "b", "c"), np.zeros(3), np.zeros(3), np.zeros(0)))
+    # a model joint named twice is refused (the last copy won); another device's, ignored
+    with pytest.raises(InputError, match=r"names joint\(s\) \['b'\] more than once"):
+        m(JointSample(1.0, 10**9, ("a", "b", "c", "b"), np.zeros(4), np.zeros(4), np.zeros(4)))
+    q, _dq, _tau = m(JointSample(1.0, 10**9, ("x", "a", "b", "c", "x"), np.arange(5.0),
+                                 np.zeros(5), np.zeros(5)))
+    np.testing.assert_array_equal(q, [1, 2, 3])
 
 
 def test_rosbags_joint_state_on_rmw_zenoh_key_is_detected_live(paper_window, iiwa):
