@@ -58,6 +58,7 @@ class Analysis:
     result: Replay
     t0: float  # bag time [s] of relative time 0 (the first stamp)
     release: str = "config"  # whence auto_reset_s: 'config', 'default' or 'latch'
+    ee_frame: str = ""  # the model's end-effector frame (the wrench the null space removes)
 
     def events(self) -> list[dict]:
         """Every event; `t` [s] on the analysis axis (after the first stamp, parts after a
@@ -90,6 +91,9 @@ class Analysis:
             "timing": self.regular.summary(),
             "calibration": None if self.calibration is None else
             {"from_s": self.calibration[0], "to_s": self.calibration[1]},
+            "null_space": {"ee_frame": self.ee_frame,
+                           "dim_min": int(self.result.null_dim.min()),
+                           "dim_max": int(self.result.null_dim.max())},
             "config": self.config.to_dict(),
             "collision_release": {"auto_reset_s": self.config.auto_reset_s,
                                   "source": self.release},
@@ -175,10 +179,17 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
         if np.count_nonzero(span) < 20:
             raise InputError(f"calibration span {a:g}–{b:g} s has {np.count_nonzero(span)} "
                              f"samples (the recording lasts {reg.t[-1]:.3f} s)")
-        cfg = calibrate(model, reg.t[span], reg.q[span], reg.dq[span], reg.tau_m[span],
-                        config=cfg)
+        try:
+            cfg = calibrate(model, reg.t[span], reg.q[span], reg.dq[span], reg.tau_m[span],
+                            config=cfg)
+        except InputError as exc:
+            raise InputError(f"calibration on {a:g}–{b:g} s of {path} ({reg.duration:.3f} s "
+                             f"long): {exc}; calibrate on another span (--calibrate FROM:TO) "
+                             "or keep the configured thresholds (--no-calibrate)") from None
+        calibration = (a, min(b, reg.duration))  # the span used
     rep = replay_parts(model, reg, cfg, progress=progress)
-    return Analysis(stream, reg, cfg, calibration, rep, int(stream.t_ns[0]) * 1e-9, release)
+    return Analysis(stream, reg, cfg, calibration, rep, int(stream.t_ns[0]) * 1e-9, release,
+                    model.ee_frame)
 
 
 # --- outputs -----------------------------------------------------------------------------

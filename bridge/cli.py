@@ -81,6 +81,10 @@ def _analyze(args: argparse.Namespace) -> int:
            if an.calibration else "thresholds as configured (no calibration)")
     print(f"{cal}; rule {an.config.rule}, score threshold {an.config.score_threshold:.3f}, "
           f"gain {an.config.gain} 1/s, effort sign {args.effort_sign:+g}")
+    ns = an.report()["null_space"]
+    dims = f"{ns['dim_min']}" if ns["dim_min"] == ns["dim_max"] else \
+        f"{ns['dim_min']}–{ns['dim_max']}"
+    print(f"null space of the end-effector frame {ns['ee_frame']}: {dims} dimension(s)")
     print(an.release_text())
     print(events_table(an.events()))
     if args.out:

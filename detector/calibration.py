@@ -314,7 +314,9 @@ def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
     rep = replay(model, t, q, dq, tau_m, config, contact_task)
     keep = np.asarray(t) - np.asarray(t)[0] >= skip_s
     if np.count_nonzero(keep) < 10:
-        raise InputError("calibration recording is too short")
+        raise InputError(f"calibration recording is too short: {np.count_nonzero(keep)} "
+                         f"samples after its first {skip_s:g} s (the observer settling), "
+                         "10 needed")
     first = int(np.argmax(keep))
     q_k, r_k = np.asarray(q)[first:], rep.tau_ext[first:]
     noise = fit_noise_model(model, q_k, r_k, config, stride=max(1, len(q_k) // 4000))

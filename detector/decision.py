@@ -32,6 +32,7 @@ until `reset()`/`clear_latch()`, or released after `auto_reset_s` below threshol
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
@@ -39,12 +40,14 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ._kernels import detector_step
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, ModelError
 from .model import RobotModel
-from .nullspace import task_rows
+from .nullspace import AXES, task_rows
 from .observer import MomentumObserver
 
 RULES = ("score", "rows", "residual", "switching", "cusum", "glr", "combined")
+log = logging.getLogger("nullguard.detector")
+
 BASE_RULES = ("score", "rows", "residual", "cusum", "glr", "combined")
 SEQUENTIAL_RULES = ("cusum", "glr")
 CUSUM_CAP = 1.5  # the CUSUM sums stop at this multiple of the threshold (re-arm time:
@@ -256,6 +259,8 @@ class Detector:
         rows = list(task_rows(config.task_dims))
         if len(rows) >= n:
             raise ConfigError(f"a {len(rows)}-D task leaves no null space on a {n}-DOF arm")
+        if rows != getattr(self, "_rows", None):
+            _check_task_rank(self.model, rows)
         observer = getattr(self, "observer", None)
         if old is None or old.gain != config.gain or old.dt != config.dt:
             observer = MomentumObserver(self.model, np.asarray(config.gain), config.dt)
@@ -436,6 +441,27 @@ def kernel_params(config: DetectorConfig, K: np.ndarray) -> np.ndarray:
     return np.vstack([K, sigma**2, _per_joint(config.row_threshold, n, "row_threshold"),
                       _per_joint(config.residual_threshold, n, "residual_threshold"), a,
                       sigw**2])
+
+
+def _check_task_rank(model: RobotModel, rows: list[int]) -> None:
+    """ModelError if the end-effector frame does not move with the joints (its task Jacobian
+    is zero at random configurations: the wrench there causes no joint torque, so the null
+    space would keep every torque of the real tool's wrench); a warning if the Jacobian's
+    rank stays below the task's dimension (a frame on an inner link, or a planar arm)."""
+    rng = np.random.default_rng(0)
+    rank = max(int(np.linalg.matrix_rank(model.frame_jacobian(model.random_configuration(rng))
+                                         [rows])) for _ in range(3))
+    axes = ", ".join(AXES[r] for r in rows)
+    if rank == 0:
+        raise ModelError(
+            f"end-effector frame {model.ee_frame!r} does not move with the joints of "
+            f"{model.name} (its Jacobian is zero): give the frame the end-effector wrench acts "
+            "at, e.g. the tool flange (--ee-frame)")
+    if rank < len(rows):
+        log.warning("end-effector frame %r of %s: its Jacobian for the task (%s) has rank "
+                    "%d < %d at random configurations; is it the frame the wrench acts at? "
+                    "(the null space then has %d dimensions instead of %d)", model.ee_frame,
+                    model.name, axes, rank, len(rows), model.n - rank, model.n - len(rows))
 
 
 def compile_kernels(model: RobotModel | None = None, config: DetectorConfig | None = None

@@ -225,7 +225,9 @@ def test_cli_writes_table_json_figure(tmp_path, bags, reference, capsys):
     assert "collision start" in text and "1 segment(s), 0 resampled" in text
     assert "0 restart(s)" in text and "a collision ends 0.3 s below its release level " \
         "(offline default" in text
+    assert "null space of the end-effector frame lbr_iiwa_link_7: 1 dimension(s)" in text
     report = json.loads((out / "analysis.json").read_text())
+    assert report["null_space"] == {"ee_frame": "lbr_iiwa_link_7", "dim_min": 1, "dim_max": 1}
     assert report["collision_release"] == {"auto_reset_s": AUTO_RESET_S, "source": "default"}
     assert [(e["level"], e["edge"]) for e in report["events"]] == [
         (e.level, e.edge) for e in reference]
@@ -277,6 +279,11 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
     err = _one_line_error(capsys, ["analyze", str(other), "--robot", "iiwa", "--quiet",
                                    "--topic", "/joint_states"])
     assert "no topic '/joint_states'" in err and "/arm/joint_states" in err
+
+    short = write_bag(tmp_path / "short", rec, rows=range(55))  # the observer settles 50 ms
+    err = _one_line_error(capsys, ["analyze", str(short), "--robot", "iiwa", "--quiet"])
+    assert "calibration on 0–3 s of" in err and "(0.054 s long)" in err, err
+    assert "too short" in err and "--calibrate FROM:TO" in err and "--no-calibrate" in err
 
     no_effort = write_bag(tmp_path / "ne", rec, rows=range(500), no_effort=True)
     assert "effort is empty" in _one_line_error(capsys, ["analyze", str(no_effort), "--robot",

@@ -225,6 +225,29 @@ def test_force_only_task_gives_larger_null_space(iiwa: RobotModel) -> None:
     assert res.null_dim == 4 and res.s.shape == (4,)
 
 
+def test_an_end_effector_frame_that_does_not_move_is_refused(robot: RobotModel, caplog) -> None:
+    """A fixed frame (the base) as the end effector: its Jacobian is zero, the wrench there
+    causes no joint torque, and the null space would keep all of the real tool's; refused.
+    A frame on an inner link (Jacobian rank below the task's) is warned about and works."""
+    from detector.errors import ModelError
+
+    base = robot.link_names[0]
+    fixed = RobotModel.from_urdf(robot.urdf_path, base)
+    with pytest.raises(ModelError, match=f"frame '{base}' does not move with the joints"):
+        Detector(fixed)
+    inner = RobotModel.from_urdf(robot.urdf_path, robot.link_names[4])
+    with caplog.at_level("WARNING", logger="nullguard.detector"):
+        det = Detector(inner)
+    assert "rank" in caplog.text and "is it the frame the wrench acts at" in caplog.text
+    t, q, dq, tau = _moving(inner, 20)
+    assert det.step(t[0], q[0], dq[0], tau[0]).null_dim > robot.n - 6
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nullguard.detector"):
+        Detector(robot)  # the tool: no warning
+        det.configure(DetectorConfig(score_threshold=9.0))  # the same task: checked once
+    assert "rank" not in caplog.text
+
+
 def test_replay_equals_step_loop(iiwa: RobotModel) -> None:
     t, q, dq, tau = _moving(iiwa, 500, noise=0.5)
     tau[250:300] -= np.array([_collision_torque(iiwa, qk, 40.0) for qk in q[250:300]])
