@@ -86,7 +86,7 @@ class Analysis:
             "message_joints": list(s.message_names),
             "effort_sign": None, "start_stamp": self.t0,
             "duration_s": self.regular.duration,
-            "header_stamps_missing": s.log_stamped,
+            "header_stamps_missing": s.log_stamped, "notes": s.notes,
             "messages_of_other_joints_skipped": s.other_devices,
             "timing": self.regular.summary(),
             "calibration": None if self.calibration is None else

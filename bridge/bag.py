@@ -9,6 +9,7 @@ are readable, and `salvage=True` reads those instead.
 from __future__ import annotations
 
 import contextlib
+import logging
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ from detector.errors import InputError, WireError
 from detector.ros2 import JOINT_STATE, JointMap, JointSample, decode_joint_state, from_message
 
 DEFAULT_TOPIC = "/joint_states"
+log = logging.getLogger("nullguard.bag")
 
 
 class Truncated(InputError):
@@ -32,7 +34,8 @@ class Truncated(InputError):
 @dataclass
 class JointStream:
     """JointState samples of one topic, in the model's joint order. t_ns (T,) int64 [ns]:
-    header stamps (the log time where a header stamp is zero); q, dq, tau_m (T, n)."""
+    one clock for the whole recording (`one_clock`: the header stamps, or the log time when
+    too many messages have none; `notes` says which); q, dq, tau_m (T, n)."""
 
     path: Path
     storage: str
@@ -43,11 +46,11 @@ class JointStream:
     dq: np.ndarray
     tau_m: np.ndarray
     message_names: tuple[str, ...] = ()
-    log_stamped: int = 0  # messages without a header stamp
+    log_stamped: int = 0  # messages without a header stamp (a zero one)
     #: messages skipped because they name none of the model's joints: another device on the
     #: same topic (a gripper's own JointState); one with some of them but not all is an error
     other_devices: int = 0
-    notes: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # how the recording was timed, if not plain
 
 
 def storage_of(path: Path) -> str:
@@ -223,8 +226,8 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
         chosen, total, messages = _rosbag2_messages(path, topic)
     else:
         chosen, total, messages = _mcap_messages(path, topic, salvage)
-    t_ns, q, dq, tau = [], [], [], []
-    log_stamped = other = 0
+    t_ns, logged, q, dq, tau = [], [], [], [], []
+    other = 0
     first_names: tuple[str, ...] = ()
     foreign: tuple[str, ...] = ()  # the joints of the first message skipped
     model_joints = set(joint_map.model_joints)
@@ -238,10 +241,8 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
             raise InputError(f"{path}: {chosen} message {k}: {exc}") from None
         if not first_names:
             first_names = s.name
-        stamp = s.stamp_ns
-        if stamp == 0:
-            stamp, log_stamped = log_ns, log_stamped + 1
-        t_ns.append(stamp)
+        t_ns.append(s.stamp_ns)
+        logged.append(log_ns)
         q.append(qk)
         dq.append(dqk)
         tau.append(tk)
@@ -254,14 +255,47 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
     if progress is not None:
         progress(len(t_ns), total)
     q, dq, tau = np.array(q), np.array(dq), np.array(tau)
-    _check_finite(path, chosen, joint_map.model_joints, t_ns, q, dq, tau)
+    header, log_ns = np.asarray(t_ns, dtype=np.int64), np.asarray(logged, dtype=np.int64)
+    _check_finite(path, chosen, joint_map.model_joints, np.where(header == 0, log_ns, header),
+                  q, dq, tau)
+    stamps, keep, notes = one_clock(header, log_ns)
+    for note in notes:
+        log.warning("%s: %s: %s", path, chosen, note)
     kind = "mcap" if storage == "mcap" else _rosbag2_storage(path)
-    return JointStream(path, kind, chosen, joint_map.model_joints,
-                       np.asarray(t_ns, dtype=np.int64), q, dq, tau, first_names, log_stamped,
-                       other_devices=other)
+    return JointStream(path, kind, chosen, joint_map.model_joints, stamps, q[keep], dq[keep],
+                       tau[keep], first_names, int(np.count_nonzero(header == 0)),
+                       other_devices=other, notes=notes)
 
 
-def _check_finite(path: Path, topic: str, joints: tuple[str, ...], t_ns: list[int],
+#: at most this share of messages without a header stamp is dropped (the others keep their
+#: header clock); more, and the whole recording is timed by its log time
+UNSTAMPED_DROP_SHARE = 0.1
+
+
+def one_clock(header_ns: np.ndarray, log_ns: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(stamps [ns], kept messages (bool mask), notes) of a recording timed by one clock: the
+    header stamps, or the log (receive) time where too many messages have none (a zero
+    stamp). The two are different clocks (sim time against wall time, or a driver's clock
+    against the recorder's), so they are never mixed message by message."""
+    missing = header_ns == 0
+    everyone = np.ones(len(header_ns), bool)
+    if not missing.any():
+        return header_ns, everyone, []
+    k, n = int(np.count_nonzero(missing)), len(header_ns)
+    if k == n:
+        return log_ns, everyone, ["no message has a header stamp: timed by the log "
+                                  "(receive) time"]
+    if k <= UNSTAMPED_DROP_SHARE * n:
+        return header_ns[~missing], ~missing, [
+            f"{k} of {n} messages have no header stamp and were dropped (the others keep "
+            "their header stamps; the log time is another clock)"]
+    return log_ns, everyone, [
+        f"{k} of {n} messages have no header stamp: the whole recording is timed by its log "
+        "(receive) time, not by the header stamps of the others (another clock)"]
+
+
+def _check_finite(path: Path, topic: str, joints: tuple[str, ...], t_ns: np.ndarray,
                   q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> None:
     """InputError naming the first message with a NaN / inf among the model's joints: a
     sensor fault is the user's to see (a value the observer integrates cannot be skipped

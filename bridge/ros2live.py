@@ -10,8 +10,9 @@ settings), so the two can be different Zenoh networks. The type hash chunk is a 
 any ROS 2 release's JointState definition is accepted (they decode the same).
 
 `seq` is the attachment's sequence number (a new publisher GID counts as a restart, which
-re-initializes the detector's observer); `stamp` is the message's header stamp, else the
-attachment's source timestamp.
+re-initializes the detector's observer); `stamp` is the message's header stamp, or for a
+stream whose first message has none, the attachment's source timestamp (one clock per
+stream: a message without a header stamp in a stream timed by them is dropped, counted).
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ class Ros2Bridge:
         self.stats = BridgeStats()
         self._session = session
         self._gid: bytes | None = None
+        self._header_clock: bool | None = None  # the stream's clock, from its first sample
 
     def _sample(self, payload: bytes, attachment: bytes | None) -> tuple[float, int, Any] | None:
         """(stamp, seq, (q, dq, tau)) of one ROS 2 sample; None if invalid (counted)."""
@@ -84,13 +86,23 @@ class Ros2Bridge:
             if self._gid is not None and att.gid != self._gid:
                 st.restarts += 1  # another publisher (a restarted driver): seq starts anew
                 log.info("ros2: new publisher GID %s: treated as a restart", att.gid.hex())
+                self._header_clock = None
             self._gid = att.gid
             seq = max(att.sequence_number, 0)
         else:
             seq = st.received
-        stamp = js.stamp if js.stamp_ns else (att.source_timestamp_ns * 1e-9 if att
-                                              else time.time())
-        return stamp, seq, qdt
+        # one clock per stream, as its first sample has it: the header stamps, or (none
+        # there) the publisher's source timestamp; never mixed sample by sample (a driver's
+        # header clock and the source clock differ: sim time against wall time)
+        if self._header_clock is None:
+            self._header_clock = bool(js.stamp_ns)
+        if self._header_clock:
+            if not js.stamp_ns:
+                st.bad("stamp", "a JointState without a header stamp in a stream timed by "
+                       "its header stamps: dropped")
+                return None
+            return js.stamp, seq, qdt
+        return (att.source_timestamp_ns * 1e-9 if att else time.time()), seq, qdt
 
     def run(self, stop: threading.Event, max_samples: int | None = None) -> BridgeStats:
         """Bridge until `stop` is set (or `max_samples` were published)."""

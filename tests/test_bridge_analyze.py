@@ -383,3 +383,32 @@ def test_a_wrapped_continuous_joint_is_unwrapped_before_resampling(tmp_path):
         [(e["level"], e["edge"]) for e in ref.events()]
     assert not any(e["level"] == "collision" for e in got.events())
     np.testing.assert_allclose(got.result.tau_ext, ref.result.tau_ext, atol=1e-6)
+
+
+def test_a_recording_is_timed_by_one_clock(tmp_path, rec, iiwa, reference):
+    """Header stamps in sim time, log times in wall time (another clock), some header stamps
+    zero: the recording keeps one clock. A few unstamped messages (a driver's start-up) are
+    dropped; many, and the log time times every message. The zero ones took the log time
+    message by message: restarts 1.8e9 s apart, a calibration span with 10 samples."""
+    sim_ns = np.round(rec.t * 1e9).astype(np.int64) + 1_000_000  # sim clock, from 1 ms
+    log_ns = BASE_NS + sim_ns + 150_000
+    few = sim_ns.copy()
+    few[:5] = 0
+    an = analyze(write_bag(tmp_path / "few", rec, stamps_ns=few, log_ns=log_ns), iiwa,
+                 calibration=CAL)
+    rep = an.report()
+    assert rep["messages"] == rec.n_samples - 5 and rep["header_stamps_missing"] == 5
+    assert "5 of 8500 messages have no header stamp and were dropped" in rep["notes"][0]
+    assert rep["timing"]["restarts"] == [] and an.t0 == pytest.approx(sim_ns[5] * 1e-9)
+    assert [(e.level, e.edge) for e in an.result.events] == \
+        [(e.level, e.edge) for e in reference]
+    many = sim_ns.copy()
+    many[::4] = 0
+    an = analyze(write_bag(tmp_path / "many", rec, stamps_ns=many, log_ns=log_ns), iiwa,
+                 calibration=CAL)
+    rep = an.report()
+    assert rep["messages"] == rec.n_samples and "timed by its log (receive) time" in \
+        rep["notes"][0]
+    assert rep["timing"]["restarts"] == [] and an.t0 == pytest.approx(log_ns[0] * 1e-9)
+    assert an.regular.duration == pytest.approx(rec.t[-1] - rec.t[0], abs=1e-6)
+    assert_same_events(dataclasses.replace(an, t0=an.t0 - 150e-6 - 1e-3), reference)

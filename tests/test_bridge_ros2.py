@@ -135,6 +135,28 @@ def test_joint_map_by_name_extra_joints_sign():
     np.testing.assert_array_equal(q, [1, 2, 3])
 
 
+def test_a_live_ros2_stream_keeps_the_clock_of_its_first_message(iiwa):
+    """Header stamps in sim time, source timestamps in wall time: a message without a header
+    stamp in a header-timed stream is dropped and counted (it took the source time, 1.8e9 s
+    away); a new publisher chooses again, and a stream without header stamps keeps the
+    source clock even when one message has one."""
+    bridge = Ros2Bridge(RobotSettings.load(), iiwa)
+    names, zeros = iiwa.joint_names, np.zeros(7)
+
+    def sample(stamp_ns, source_ns, gid=1):
+        return bridge._sample(humble_joint_state(stamp_ns, names, zeros, zeros, zeros),
+                              Attachment(1, source_ns, bytes([gid]) * 16).to_bytes())
+
+    wall = 1_765_650_000_000_000_000
+    assert sample(1_000_000, wall)[0] == pytest.approx(1e-3)
+    assert sample(0, wall + 1_000_000) is None
+    assert sample(3_000_000, wall + 2_000_000)[0] == pytest.approx(3e-3)
+    assert bridge.stats.invalid == 1 and "stamp" in bridge.stats.errors
+    assert sample(0, wall + 5_000_000, gid=2)[0] == pytest.approx(wall * 1e-9 + 5e-3)
+    assert sample(7_000_000, wall + 6_000_000, gid=2)[0] == pytest.approx(wall * 1e-9 + 6e-3)
+    assert bridge.stats.restarts == 1 and bridge.stats.invalid == 1
+
+
 def test_rosbags_joint_state_on_rmw_zenoh_key_is_detected_live(paper_window, iiwa):
     t, q, dq, tau = paper_window
     ros_port, det_port = free_port(), free_port()
