@@ -90,6 +90,10 @@ class RobotModel:
         self.joint_names: tuple[str, ...] = tuple(model.names[j] for j in range(1, model.njoints))
         self.lower = _readonly(lower)  # [rad] or [m]; ±inf for continuous joints
         self.upper = _readonly(upper)
+        #: (n,) bool: prismatic joints (their coordinate is a length [m], not an angle)
+        self.prismatic = np.array([model.joints[j].shortname().startswith("JointModelP")
+                                   for j in range(1, model.njoints)], dtype=bool)
+        self.prismatic.setflags(write=False)
         self._nq_idx = np.array([model.joints[j].idx_q for j in range(1, model.njoints)
                                  if model.joints[j].nq == 1], dtype=int)
         self._nv_idx = np.array([model.joints[j].idx_v for j in range(1, model.njoints)

@@ -79,23 +79,30 @@ def build_wrench(cfg, base_dir: str | None) -> WrenchProfile:
 
 def build_trajectory(sc: Scenario, model: RobotModel) -> QuinticTrajectory:
     tr = sc.trajectory
-    scale = np.pi / 180.0 if tr.units == "deg" else 1.0
+
+    def joint_values(x: object, field: str) -> np.ndarray:
+        a = np.asarray(x, dtype=float)
+        if a.shape[-1] != model.n:
+            raise ConfigError(f"scenario {sc.name}: trajectory.{field} have {a.shape[-1]} "
+                              f"joints, robot {model.name} has {model.n}")
+        if tr.units == "deg":  # the angles: a prismatic joint's coordinate is in metres
+            a = a * np.where(model.prismatic, 1.0, np.pi / 180.0)
+        return a
+
     if tr.kind == "joint":
-        W = np.asarray(tr.waypoints, dtype=float) * scale
+        W = joint_values(tr.waypoints, "waypoints")
     else:
-        q_start = np.asarray(tr.start, dtype=float) * scale
+        q_start = joint_values(tr.start, "start")
         P = np.asarray(tr.waypoints, dtype=float)
         if tr.relative:
             P = P + model.frame_pose(q_start)[:3, 3]
         W = cartesian_waypoints(model, q_start, P, tr.orientation)
-    if W.shape[1] != model.n:
-        raise ConfigError(f"scenario {sc.name}: trajectory.waypoints have {W.shape[1]} joints, "
-                          f"robot {model.name} has {model.n}")
     lo, hi = model.lower - 1e-9, model.upper + 1e-9
     bad = np.argwhere((lo > W) | (hi < W))
     if bad.size:
         k, j = bad[0]
-        raise ConfigError(f"scenario {sc.name}: trajectory.waypoints[{k}][{j}] = {W[k, j]:.3f} rad "
+        unit = "m" if model.prismatic[j] else "rad"
+        raise ConfigError(f"scenario {sc.name}: trajectory.waypoints[{k}][{j}] = {W[k, j]:.3f} {unit} "
                           f"is outside the limits of {model.joint_names[j]} (a scenario of "
                           f"another robot? random:SEED makes one that fits {model.name})")
     if tr.times is not None:
@@ -135,6 +142,13 @@ class Simulation:
                                                        c.duration, c.shape))
         s = scenario.sensors
         rng_range = self.model.effort_limit if s.torque_range is None else s.torque_range
+        if s.torque_range is None and not np.all(np.isfinite(rng_range) & (rng_range > 0)):
+            unlimited = [j for j, e in zip(self.model.joint_names, rng_range, strict=True)
+                         if not (np.isfinite(e) and e > 0)]
+            raise ConfigError(f"scenario {scenario.name}: the URDF gives joint(s) {unlimited} "
+                              "no effort limit, the torque sensors' range by default (their "
+                              "error is a percentage of it): set sensors.torque_range [Nm], "
+                              "one value or one per joint")
         if len(rng_range) != self.model.n:
             raise ConfigError(f"scenario {scenario.name}: sensors.torque_range needs "
                               f"{self.model.n} values, got {len(rng_range)}")

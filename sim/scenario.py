@@ -21,7 +21,7 @@ File format (every table but `trajectory` is optional; units SI, angles per `uni
 
     [trajectory]
     kind = "joint"              # or "cartesian"
-    units = "deg"               # joint angles in 'deg' or 'rad'
+    units = "deg"               # joint angles in 'deg' or 'rad' (prismatic: metres)
     waypoints = [[...7...], ...]# joint: (K, n); cartesian: (K, 3) world EE positions [m]
     start = [...]               # cartesian only: the joint configuration at t = 0
     orientation = "keep"        # cartesian only: 'keep' the start orientation or 'free'

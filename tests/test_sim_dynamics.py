@@ -198,3 +198,37 @@ def test_model_preset_matches_sim_model():
         q = preset.random_configuration(rng)
         assert preset.joint_names == model.joint_names
         np.testing.assert_allclose(preset.mass_matrix(q), model.mass_matrix(q), atol=1e-12)
+
+
+def test_a_prismatic_joint_is_in_metres_and_a_joint_without_effort_limit_needs_a_range(
+        tmp_path):
+    """The iiwa with joint 3 prismatic and joint 7 continuous without <limit>: a scenario in
+    degrees moves the prismatic joint in metres (it was scaled by π/180 too); the sensors'
+    default range, the URDF effort limits, has none for joint 7, which the error names (it
+    was a broadcast message about a torque_range the user never set)."""
+    from sim.runner import run_scenario
+    from sim.scenario import load_scenario
+
+    spec, _ = load_robot("iiwa")
+    src = spec.urdf_path()
+    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', src.read_text())
+    text, n3 = re.subn(r'(<joint name="lbr_iiwa_joint_3" type=)"revolute"(.*?)<limit [^>]*/>',
+                       r'\1"prismatic"\2<limit effort="1000" lower="-0.1" upper="0.1" '
+                       r'velocity="1"/>', text, count=1, flags=re.S)
+    text, n7 = re.subn(r'(<joint name="lbr_iiwa_joint_7" type=)"revolute"(.*?)<limit [^>]*/>',
+                       r'\1"continuous"\2', text, count=1, flags=re.S)
+    assert n3 == n7 == 1
+    (tmp_path / "arm.urdf").write_text(text)
+    scenario = ('duration_s = 1.0\n[robot]\nurdf = "arm.urdf"\nee_frame = "lbr_iiwa_link_7"\n'
+                '[trajectory]\nunits = "deg"\nsegment_s = 0.5\n'
+                'waypoints = [[0, 10, 0, -30, 0, 20, 0], [0, 10, 0.05, -30, 0, 20, 90]]\n')
+    (tmp_path / "arm.toml").write_text(scenario)
+    with pytest.raises(ConfigError, match=r"joint\(s\) \['lbr_iiwa_joint_7'\] no effort limit.*"
+                                          r"set sensors.torque_range"):
+        run_scenario(load_scenario(tmp_path / "arm.toml"))
+    (tmp_path / "arm.toml").write_text(
+        scenario + "[sensors]\ntorque_range = [176, 176, 110, 110, 110, 40, 40]\n")
+    rec = run_scenario(load_scenario(tmp_path / "arm.toml"))
+    assert rec.q_des[-1, 2] == 0.05  # metres, not 0.05°
+    assert rec.q_true[-1, 2] == pytest.approx(0.05, abs=2e-3)
+    assert rec.q_true[-1, 6] == pytest.approx(np.pi / 2, abs=2e-2)
