@@ -25,6 +25,7 @@ import csv
 import dataclasses
 import io
 import json
+import logging
 import os
 import tempfile
 from dataclasses import dataclass
@@ -38,6 +39,8 @@ from detector.ros2 import JointMap
 from detector.timing import Regular, regularize
 
 from .bag import JointStream, read_joint_states
+
+log = logging.getLogger("nullguard.analyze")
 
 DEFAULT_CALIBRATION_S = 3.0
 # [s] offline release of a collision latch: longer than a collision's own dips below the
@@ -101,6 +104,44 @@ class Analysis:
         }
 
 
+#: a recorded position beyond its URDF limit by more than this [rad or m] is reported
+LIMIT_SLACK = 0.05
+
+
+def plausibility(model: RobotModel, stream: JointStream, effort_sign: float = 1.0,
+                 samples: int = 1000) -> list[str]:
+    """What looks wrong about a recording for this model, as notes (the analysis goes on:
+    these are hints, not proofs): positions beyond the URDF limits (degrees for radians, the
+    recording of another robot), and an effort whose sign flipped explains the motion far
+    better (a driver that reports the torque with the other sign: --effort-sign)."""
+    notes = []
+    q = stream.q
+    over = np.maximum(q - model.upper, model.lower - q)  # > 0: outside (inf limits: -inf)
+    worst = np.max(over, axis=0)
+    for j in np.flatnonzero(worst > LIMIT_SLACK):
+        k = int(np.argmax(over[:, j]))
+        unit = "m" if model.prismatic[j] else "rad"
+        notes.append(f"{model.joint_names[j]} reaches {q[k, j]:.3f} {unit}, outside its URDF "
+                     f"limits [{model.lower[j]:.3f}, {model.upper[j]:.3f}]: are the positions "
+                     f"in {'metres' if unit == 'm' else 'radians'}, and of this robot?")
+    # the null-space index over the first second or so, with the effort as given and with
+    # its sign flipped: collision-free, the right sign leaves noise, the wrong one −2 P τ
+    m = min(len(q), samples)
+    t = (stream.t_ns[:m] - stream.t_ns[0]) * 1e-9
+    steps = np.diff(t)
+    if m >= 100 and np.all(steps > 0):
+        cfg = fit_config(DetectorConfig(), float(np.median(steps)), float(steps.max()) + 1.0)
+        size = [float(np.median(np.abs(replay(model, t, q[:m], stream.dq[:m],
+                                              sign * stream.tau_m[:m], cfg).N[m // 10:])
+                                .max(axis=1))) for sign in (1.0, -1.0)]
+        if size[1] < 0.25 * size[0]:
+            notes.append(f"the effort looks sign-flipped: the null-space index of the first "
+                         f"{t[-1]:.1f} s is {size[0]:.2f} Nm as recorded, {size[1]:.2f} Nm "
+                         "with the other sign: does the driver report the joint torque with "
+                         f"the other sign? (--effort-sign {-effort_sign:+g})")
+    return notes
+
+
 def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> DetectorConfig:
     """`base` with the recording's step, a stable gain for it and the gap limit."""
     gain = base.gain
@@ -160,6 +201,9 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
     finally:
         for b in bars:
             b.close()
+    for note in plausibility(model, stream, effort_sign):
+        log.warning("%s: %s", path, note)
+        stream.notes.append(note)
     t_rel = (stream.t_ns - stream.t_ns[0]) * 1e-9
     base = config or DetectorConfig()
     release = "config"

@@ -21,20 +21,31 @@ from . import settings as settings_mod
 
 @contextmanager
 def stop_on_signals() -> Iterator[threading.Event]:
-    """An Event set by SIGINT / SIGTERM (so that services close their sessions and exit)."""
+    """An Event set by SIGINT / SIGTERM (so that services close their sessions and exit).
+
+    The handler runs in the main thread between two bytecodes, possibly while that thread
+    holds the Event's lock (inside `stop.wait()`, or inside the `set()` of a first signal
+    when a second one follows, as `timeout` sends it): it never takes that lock itself, a
+    thread of its own sets the Event. Once a signal came, later ones are ignored to the end
+    (the process is on its way out: a second Ctrl-C must not turn a clean stop into a
+    traceback)."""
     stop = threading.Event()
     old = {}
+    fired: list[int] = []
 
     def handler(signum, _frame):
-        stop.set()
+        if not fired:
+            fired.append(signum)
+            threading.Thread(target=stop.set, name="stop-signal", daemon=True).start()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         old[sig] = signal.signal(sig, handler)
     try:
         yield stop
     finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
+        if not fired:  # (an in-process caller's handlers come back)
+            for sig, h in old.items():
+                signal.signal(sig, h)
 
 
 def _detect(args: argparse.Namespace) -> int:

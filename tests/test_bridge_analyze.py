@@ -186,7 +186,27 @@ def test_joint_order_extra_joints_and_effort_sign(tmp_path, rec, reference, iiwa
     perm = np.random.default_rng(3).permutation(9)
     bag = write_bag(tmp_path / "bag", rec, StoragePlugin.MCAP, perm=perm, extra=2,
                     effort_sign=-1.0)
-    assert_same_events(analyze(bag, iiwa, calibration=CAL, effort_sign=-1.0), reference)
+    an = analyze(bag, iiwa, calibration=CAL, effort_sign=-1.0)
+    assert_same_events(an, reference)
+    assert an.stream.notes == []  # nothing implausible
+    # the sign forgotten: analyzed all the same, with a hint
+    notes = analyze(bag, iiwa, calibration=CAL).report()["notes"]
+    assert len(notes) == 1 and "the effort looks sign-flipped" in notes[0], notes
+    assert "(--effort-sign -1)" in notes[0]
+
+
+def test_positions_beyond_the_urdf_limits_are_pointed_out(tmp_path, rec, iiwa, caplog):
+    """Positions in degrees (a driver's unit) are no radians: the analysis runs and says so
+    (it gave a 20x threshold and missed the collisions without a word)."""
+    deg = dataclasses.replace(rec, q=np.degrees(rec.q), dq=np.degrees(rec.dq))
+    with caplog.at_level("WARNING", logger="nullguard.analyze"):
+        an = analyze(write_bag(tmp_path / "deg", deg, rows=range(2000)), iiwa,
+                     calibration=(0.0, 1.5))
+    notes = an.report()["notes"]
+    j = int(np.argmax(np.abs(np.degrees(rec.q[:2000])).max(axis=0) - iiwa.upper))
+    assert any(n.startswith(f"{iiwa.joint_names[j]} reaches") and "outside its URDF limits"
+               in n and "in radians" in n for n in notes), notes
+    assert "outside its URDF limits" in caplog.text
 
 
 def test_another_devices_joint_states_on_the_topic_are_skipped(tmp_path, rec, reference,
