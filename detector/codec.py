@@ -80,13 +80,16 @@ def _check_finite(msg: Part) -> None:
         if type(v) is float:
             total += v
         elif type(v) is list and not (v and isinstance(v[0], Part)):
-            total += sum(v)  # a list of numbers (a list of structs: each checked itself)
+            try:
+                total += sum(v)  # a list of numbers (a list of structs: each checked itself)
+            except TypeError:  # numbers and nulls (Info's limits: null for none)
+                total += sum(x for x in v if x is not None)
     if total - total != 0.0:  # (finite values whose sum overflowed are valid)
         for name in msg.__struct_fields__:
             v = getattr(msg, name)
             numbers = (v,) if type(v) is float else v if type(v) is list and not (
                 v and isinstance(v[0], Part)) else ()
-            if not all(map(math.isfinite, numbers)):
+            if not all(math.isfinite(x) for x in numbers if x is not None):
                 raise WireError(f"{type(msg).__name__}.{name}: NaN / inf is not a valid number",
                                 "nonfinite")
 

@@ -12,6 +12,7 @@ joints are exactly the sample's. The Zenoh query for `info` is the services' bus
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -34,9 +35,12 @@ def info_for(model: RobotModel, urdf_path: str | Path, locked_joints: tuple[str,
     text = path.read_text(encoding="utf-8")
     preset = next((name for name, spec in PRESETS.items()
                    if _same_file(spec, path)), None)
+    def limits(a: Any) -> list[float | None]:  # JSON has no infinity: none is null
+        return [float(x) if math.isfinite(x) else None for x in a]
+
     return wire.Info(robot=robot or model.name, joint_names=model.joint_names,
-                     lower=model.lower.tolist(), upper=model.upper.tolist(),
-                     effort=model.effort_limit.tolist(), urdf=text,
+                     lower=limits(model.lower), upper=limits(model.upper),
+                     effort=limits(model.effort_limit), urdf=text,
                      urdf_sha256=wire.sha256_hex(text), preset=preset,
                      ee_frame=model.ee_frame, locked_joints=tuple(locked_joints))
 

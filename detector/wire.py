@@ -42,6 +42,7 @@ def _doc(text: str, **constraints: Any) -> Meta:
 Vector = list[float]
 Names = Annotated[tuple[str, ...], Meta(extra_json_schema={"uniqueItems": True})]
 Vec3 = Annotated[Vector, Meta(min_length=3, max_length=3)]
+Limits = list[float | None]  # one per joint; null: no limit (a continuous joint, the URDF's)
 
 
 def sha256_hex(text: str) -> str:
@@ -269,9 +270,9 @@ class Info(_Model, frozen=True, kw_only=True):
     <prefix>/robot/<id>/info."""
 
     KIND = "info"
-    lower: Annotated[Vector, _doc("lower position limits [rad]")]
-    upper: Annotated[Vector, _doc("upper position limits [rad]")]
-    effort: Annotated[Vector, _doc("torque limits [Nm] (torque sensor range)")]
+    lower: Annotated[Limits, _doc("lower position limits [rad] (prismatic: [m]); null: none")]
+    upper: Annotated[Limits, _doc("upper position limits [rad] (prismatic: [m]); null: none")]
+    effort: Annotated[Limits, _doc("torque limits [Nm] (torque sensor range); null: none")]
     urdf: Annotated[str, _doc("the robot description by content: the URDF's XML text (mesh "
                               "files are the receiver's business)", min_length=1)]
     urdf_sha256: Annotated[str, _doc("SHA-256 of urdf's UTF-8 bytes, hex",

@@ -5,6 +5,7 @@ Zenoh on loopback, no mocks."""
 
 from __future__ import annotations
 
+import re
 import shutil
 import time
 
@@ -28,11 +29,19 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
     folder = tmp_path / "publisher_only"
     folder.mkdir()
     urdf = folder / "cell7_arm.urdf"  # not a preset's file: no fallback to a local copy
-    shutil.copy(iiwa.urdf_path, urdf)
+    # its last joint continuous: no position limits, which `info` sends as null (an
+    # infinite limit made every info reply fail: no model, the robot never monitored)
+    text, count = re.subn(r'(<joint name="lbr_iiwa_joint_7" type=)"revolute"(.*?)'
+                          r'lower="[^"]*" upper="[^"]*" ', r'\1"continuous"\2',
+                          iiwa.urdf_path.read_text(), count=1, flags=re.S)
+    assert count == 1
+    urdf.write_text(text)
     model = RobotModel.from_urdf(urdf, iiwa.ee_frame)
     info = info_for(model, urdf, robot="cell7_arm")
     shutil.rmtree(folder)  # the publisher's path exists nowhere now
     assert info.preset is None and not urdf.exists()
+    assert info.lower[6] is None and info.upper[6] is None and info.lower[5] == model.lower[5]
+    assert wire.decode(wire.Info, wire.encode(info)) == info
 
     det_port, dash_port = free_port(), free_port()
     svc = Service(detector_args(det_port, [endpoint(dash_port)], "--info-timeout", "5"),
@@ -46,7 +55,8 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
             robot = RobotPublisher(session, "nullguard", "cell7", model, info=info)
             wait_until(lambda: alive(session, KEYS.service("detector"), 1.0), 120, 0.1,
                        what="the detector")
-            q = 0.5 * (model.lower + model.upper)
+            bounded = np.isfinite(model.lower)
+            q = 0.5 * (np.where(bounded, model.lower, 1.0) + np.where(bounded, model.upper, 1.0))
             g = model.gravity(q)
             t0 = time.time()
             for k in range(400):
