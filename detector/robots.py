@@ -57,8 +57,11 @@ def robot_spec(name_or_urdf: str, ee_frame: str | None = None,
         return RobotSpec(base.name, base.urdf, ee_frame or base.ee_frame,
                          locked_joints or base.locked_joints)
     if ee_frame is None:
+        if name_or_urdf.endswith(".urdf") or Path(name_or_urdf).is_file():
+            raise ModelError(f"robot {name_or_urdf!r} is a URDF: give its end-effector frame "
+                             "too (--ee-frame, or ee_frame in a scenario's [robot])")
         raise ModelError(
             f"unknown robot {name_or_urdf!r}: use one of {sorted(PRESETS)} or give a URDF path "
-            "together with its end-effector frame")
+            "together with its end-effector frame (--ee-frame)")
     return RobotSpec(Path(name_or_urdf).stem, str(Path(name_or_urdf).resolve()), ee_frame,
                      tuple(locked_joints))

@@ -18,7 +18,7 @@ def _run(args: argparse.Namespace) -> int:
     from .runner import run_scenario
     from .scenario import load_scenario
 
-    sc = load_scenario(args.scenario, robot=args.robot)
+    sc = load_scenario(args.scenario, robot=args.robot, ee_frame=args.ee_frame)
     bar = tqdm(total=sc.n_steps, unit="step", desc=sc.name, mininterval=0.3,
                disable=args.quiet)
 
@@ -27,7 +27,7 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         rec = run_scenario(sc, seed=args.seed, robot=args.robot, error_percent=args.error,
-                           progress=progress)
+                           progress=progress, ee_frame=args.ee_frame)
     finally:
         bar.close()
     path = rec.save(args.out)
@@ -60,6 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse._SubParsersActi
     r.add_argument("--out", required=True, help="output .npz path")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--robot", default=None, help="override the robot (preset or URDF path)")
+    r.add_argument("--ee-frame", default=None,
+                   help="end-effector frame of a --robot URDF (a preset's is known)")
     r.add_argument("--error", type=float, default=None,
                    help="override sensors.error_percent (the paper's X %% of range)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

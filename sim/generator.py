@@ -27,7 +27,7 @@ import numpy as np
 from detector.errors import ConfigError
 
 from .robot import load_robot
-from .scenario import Scenario, parse_scenario
+from .scenario import Scenario, parse_scenario, robot_section
 from .trajectory import QuinticTrajectory
 
 
@@ -39,15 +39,19 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
                     point_radius: float = 0.05, max_step: float = 0.5, margin: float = 0.15,
                     error_percent: float = 0.0, torque_range: list[float] | None = None,
                     wrench_effort_fraction: float = 0.3, collision_effort_fraction: float = 0.4,
+                    ee_frame: str | None = None, locked_joints: tuple[str, ...] = (),
                     ) -> Scenario:
-    """A valid random scenario (see the module docstring); `seed` reproduces it."""
+    """A valid random scenario (see the module docstring); `seed` reproduces it. `robot`: a
+    preset, or a URDF path with its `ee_frame` (and `locked_joints`)."""
     for name, value in (("duration_s", duration_s), ("segment_s", segment_s)):
         if not (np.isfinite(value) and value > 0):
             raise ConfigError(f"random_scenario: {name} must be a positive number of seconds, "
                               f"got {value!r}")
     rng = np.random.default_rng(seed)
-    _spec, model = load_robot(robot)
-    lo, hi = np.asarray(model.lower), np.asarray(model.upper)
+    _spec, model = load_robot(robot, ee_frame, tuple(locked_joints))
+    bounded = np.isfinite(model.lower) & np.isfinite(model.upper)  # continuous: ±π
+    lo = np.where(bounded, model.lower, -np.pi)
+    hi = np.where(bounded, model.upper, np.pi)
     span = hi - lo
     lo_m, hi_m = lo + margin * span, hi - margin * span
     K = max(int(duration_s // segment_s), 1)
@@ -92,7 +96,7 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
         t += dur + gap_s + rng.uniform(0, (duration_s - t) / max(n_collisions, 1))
     data = {
         "name": f"random_{seed}", "description": f"random_scenario(seed={seed}, robot={robot!r})",
-        "duration_s": duration_s, "robot": {"name": robot},
+        "duration_s": duration_s, "robot": robot_section(robot, ee_frame, locked_joints),
         "trajectory": {"kind": "joint", "units": "rad", "segment_s": segment_s,
                        "waypoints": [w.tolist() for w in W]},
         "wrench": wrench, "collisions": collisions,

@@ -7,23 +7,24 @@ from pathlib import Path
 
 from .engine import Simulation
 from .recording import Recording
-from .scenario import Scenario, load_scenario
+from .scenario import Scenario, load_scenario, robot_section
 
 
 def run_scenario(scenario: Scenario | str | Path, seed: int = 0, robot: str | None = None,
                  error_percent: float | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> Recording:
+                 progress: Callable[[int, int], None] | None = None,
+                 ee_frame: str | None = None) -> Recording:
     """Simulate `scenario` (a Scenario, a shipped name or a file) from t = 0 to its duration.
 
-    robot: replace the scenario's robot by a preset name or URDF path (its ee frame then
-    comes from the preset; collisions must name links of that robot).
+    robot: replace the scenario's robot by a preset name or a URDF path with its `ee_frame`
+    (a preset's comes from the preset; collisions must name links of that robot).
     error_percent: override `sensors.error_percent`.
     progress(k, total) is called every 100 samples (for a progress bar).
     The same scenario and seed give the same recording, bit for bit.
     """
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if robot is not None:
-        sc = sc.with_changes(robot={"name": robot})
+        sc = sc.with_changes(robot=robot_section(robot, ee_frame))
     if error_percent is not None:
         sc = sc.with_changes(sensors=sc.sensors.model_copy(update={"error_percent":
                                                                      float(error_percent)}))

@@ -290,10 +290,26 @@ def list_scenarios() -> list[str]:
     return sorted(p.stem for p in scenario_dir().glob("*.toml"))
 
 
-def load_scenario(name_or_path: str | Path, robot: str | None = None) -> Scenario:
+def robot_section(robot: str, ee_frame: str | None = None,
+                  locked_joints: tuple[str, ...] | list[str] = ()) -> dict:
+    """A scenario's [robot] table for a preset name or a URDF path (made absolute; its
+    end-effector frame is then needed: ModelError without)."""
+    from detector.robots import PRESETS, robot_spec
+
+    if robot in PRESETS:
+        return {"name": robot, "ee_frame": ee_frame, "locked_joints": list(locked_joints)}
+    spec = robot_spec(robot, ee_frame, tuple(locked_joints))
+    return {"name": spec.name, "urdf": spec.urdf, "ee_frame": spec.ee_frame,
+            "locked_joints": list(spec.locked_joints)}
+
+
+def load_scenario(name_or_path: str | Path, robot: str | None = None,
+                  ee_frame: str | None = None,
+                  locked_joints: tuple[str, ...] | list[str] = ()) -> Scenario:
     """A shipped scenario by name ('paper', 'free_motion'), a .toml / .yaml file by path, or
-    `random:SEED`: `sim.generator.random_scenario(SEED)` for `robot` (default: the iiwa), the
-    one way to a scenario that fits any robot (the shipped ones are the iiwa's)."""
+    `random:SEED`: `sim.generator.random_scenario(SEED)` for `robot` (a preset, default the
+    iiwa, or a URDF path with its `ee_frame`), the one way to a scenario that fits any robot
+    (the shipped ones are the iiwa's)."""
     if isinstance(name_or_path, str) and name_or_path.startswith("random:"):
         from .generator import random_scenario
 
@@ -301,7 +317,8 @@ def load_scenario(name_or_path: str | Path, robot: str | None = None) -> Scenari
         if not seed.isdigit():
             raise ConfigError(f"scenario random:SEED needs an integer seed >= 0, got "
                               f"{name_or_path!r}")
-        return random_scenario(int(seed), robot=robot or "iiwa")
+        return random_scenario(int(seed), robot=robot or "iiwa", ee_frame=ee_frame,
+                               locked_joints=tuple(locked_joints))
     path = Path(name_or_path)
     if not path.suffix and not path.exists():
         path = scenario_dir() / f"{name_or_path}.toml"

@@ -46,24 +46,14 @@ CHECKPOINT_S = 10.0  # longest wait for the loop to apply a command (a scenario 
 
 
 def _scenario(settings: SimSettings):
-    from pathlib import Path
+    from .scenario import load_scenario, robot_section
 
-    from .scenario import load_scenario
-
-    urdf = bool(settings.robot) and (settings.robot.endswith(".urdf")
-                                     or Path(settings.robot).is_file())
-    # random:SEED is made for the preset given (a URDF's: from its limits, by the override)
-    sc = load_scenario(settings.scenario or "paper", robot=None if urdf else settings.robot)
+    # random:SEED is made for the robot given, a preset or a URDF (its links, its limits)
+    locked = tuple(settings.locked_joints)
+    sc = load_scenario(settings.scenario or "paper", robot=settings.robot or None,
+                       ee_frame=settings.ee_frame, locked_joints=locked)
     if settings.robot:
-        if urdf:
-            robot = {"name": Path(settings.robot).stem, "urdf": str(Path(settings.robot)
-                                                                     .resolve()),
-                     "ee_frame": settings.ee_frame,
-                     "locked_joints": settings.locked_joints}
-        else:
-            robot = {"name": settings.robot, "ee_frame": settings.ee_frame,
-                     "locked_joints": settings.locked_joints}
-        sc = sc.with_changes(robot=robot)
+        sc = sc.with_changes(robot=robot_section(settings.robot, settings.ee_frame, locked))
     return sc
 
 

@@ -377,3 +377,42 @@ def test_random_panda_scenario_is_feasible_and_avoids_the_hand():
     rec = run_scenario(sc, seed=0)
     assert np.degrees(rec.tracking_error()).max() < 2.0
     assert np.all(np.abs(rec.tau_cmd) < np.asarray(rec.metadata["effort"]))
+
+
+def test_random_scenarios_fit_a_urdf_robot(tmp_path, capsys):
+    """random:SEED for a robot of one's own (a URDF path with its end-effector frame, here
+    the iiwa renamed, with a continuous last joint): its links, its limits. It was made for
+    the iiwa and failed on the first collision's link; `sim run` had no --ee-frame."""
+    import re
+
+    from detector.errors import ModelError
+    from detector.settings import SimSettings
+    from server.cli import main
+    from sim.serve import _scenario
+
+    src = RobotModel.preset("iiwa").urdf_path
+    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', src.read_text())
+    text = text.replace("lbr_iiwa_", "cell_")
+    text, count = re.subn(r'(<joint name="cell_joint_7" type=)"revolute"(.*?)lower="[^"]*" '
+                          r'upper="[^"]*" ', r'\1"continuous"\2', text, count=1, flags=re.S)
+    assert count == 1
+    urdf = tmp_path / "cell.urdf"
+    urdf.write_text(text)
+    sc = load_scenario("random:4", robot=str(urdf), ee_frame="cell_link_7")
+    model = RobotModel.from_urdf(urdf, "cell_link_7")
+    assert sc.robot.urdf == str(urdf.resolve()) and sc.robot.ee_frame == "cell_link_7"
+    assert sc.collisions and {c.link for c in sc.collisions} <= set(model.link_names)
+    assert sc == random_scenario(4, robot=str(urdf), ee_frame="cell_link_7")  # reproducible
+    short = sc.with_changes(duration_s=2.0)
+    rec = run_scenario(short)
+    assert rec.metadata["robot"] == "cell" and np.degrees(rec.tracking_error()).max() < 2.0
+    with pytest.raises(ModelError, match=r"is a URDF: give its end-effector frame too "
+                                         r"\(--ee-frame"):
+        load_scenario("random:4", robot=str(urdf))
+    live = _scenario(SimSettings.load(robot=str(urdf), ee_frame="cell_link_7",
+                                      scenario="random:4"))
+    assert live.collisions == sc.collisions and live.robot.urdf == sc.robot.urdf
+    out = tmp_path / "r.npz"
+    assert main(["sim", "run", "--robot", str(urdf), "--ee-frame", "cell_link_7", "--scenario",
+                 "random:4", "--out", str(out), "--quiet"]) == 0
+    assert "robot cell" in capsys.readouterr().out and out.exists()
