@@ -278,7 +278,15 @@ def parse_scenario(data: dict, source: str = "<dict>", base_dir: str | None = No
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_format(exc, source)) from None
-    return sc.model_copy(update={"base_dir": base_dir})
+    rc = sc.robot
+    if rc.urdf is not None:  # one robot, however the file names it: an absolute path (a
+        # relative one is relative to the scenario file), named after it unless named
+        path = Path(rc.urdf)
+        if not path.is_absolute() and base_dir:
+            path = Path(base_dir) / path
+        rc = rc.model_copy(update={"urdf": str(path.resolve()), "name": rc.name if "name" in
+                                   rc.model_fields_set else path.stem})
+    return sc.model_copy(update={"base_dir": base_dir, "robot": rc})
 
 
 def scenario_dir() -> Path:

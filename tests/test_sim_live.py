@@ -218,3 +218,33 @@ def test_another_robot_gets_a_random_scenario_that_fits_it():
         with pytest.raises(ConfigError, match="integer seed"):
             sim.load("random:x")
     assert len(samples) == 10 and len(samples[-1].q_true) == 7
+
+
+def test_a_scenario_file_of_a_urdf_robot_loads_again_by_its_relative_path(tmp_path):
+    """A scenario file whose [robot] gives only a URDF, by a path relative to the file: the
+    robot is that URDF wherever the file is loaded from, named after it. Switching to the
+    running file was refused as "for robot 'iiwa'" (the default name), and with a name as
+    "(another URDF)" (the relative path against an absolute one)."""
+    import re
+    import shutil
+
+    from detector import RobotModel
+
+    src = RobotModel.preset("iiwa").urdf_path
+    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', src.read_text())
+    (tmp_path / "cellarm.urdf").write_text(text)
+    body = ('duration_s = 0.2\n[robot]\nurdf = "cellarm.urdf"\nee_frame = "lbr_iiwa_link_7"\n'
+            '[trajectory]\nwaypoints = [[0, 10, 0, -30, 0, 20, 0]]\n')
+    (tmp_path / "cell.toml").write_text(body)
+    (tmp_path / "sub").mkdir()
+    shutil.copy(tmp_path / "cellarm.urdf", tmp_path / "sub" / "cellarm.urdf")  # another file
+    (tmp_path / "sub" / "cell.toml").write_text(body)
+    with LiveSim(tmp_path / "cell.toml", rate=0) as sim:
+        assert sim.scenario.robot.name == "cellarm"
+        assert sim.scenario.robot.urdf == str((tmp_path / "cellarm.urdf").resolve())
+        sim.load(str(tmp_path / "cell.toml"))  # the running file: the same robot
+        with pytest.raises(ConfigError, match=r"is for robot 'cellarm' \(another URDF\); this "
+                                              r"simulator runs 'cellarm'"):
+            sim.load(str(tmp_path / "sub" / "cell.toml"))
+        sim.run(max_steps=3)
+        assert sim.last_command_error is None
