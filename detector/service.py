@@ -183,6 +183,9 @@ class DetectorService:
         self._entities: list[Any] = []  # subscribers, queryable, token: undeclared at stop
         self._state_sub: Any = None
         self._batch_since = 0.0  # monotonic start of the worker's current batch (0: idle)
+        #: held by the worker over each batch, and by the control thread over the commands it
+        #: applies while the worker waits for samples: the streams' state has one writer
+        self._work_lock = threading.Lock()
         self.stall_s = WORKER_STALL_S
         self.stuck = False  # a thread of ours was still running when `stop` returned
 
@@ -312,8 +315,9 @@ class DetectorService:
                         break
                     batch.append((str(more.key_expr), more.payload.to_bytes()))
                 self._batch_since = time.monotonic()
-                self._drain_control()
-                self._on_batch(batch, t_recv)
+                with self._work_lock:
+                    self._drain_control()
+                    self._on_batch(batch, t_recv)
                 self._batch_since = 0.0
                 if self._stop.is_set():
                     break
@@ -369,6 +373,11 @@ class DetectorService:
                 self._mirror(robot_id, alert)
         while not self._resolved.empty():
             self._install(*self._resolved.get_nowait())
+        self._drain_commands()
+
+    def _drain_commands(self) -> None:
+        """Apply the commands received (under `_work_lock`: the worker, or the control thread
+        while the worker waits for samples)."""
         while not self._commands.empty():
             self._apply_command(self._commands.get_nowait())
 
@@ -783,7 +792,14 @@ class DetectorService:
         if cmd is None:
             return
         if self.shard.matches(cmd.robot_id):  # a list of patterns subscribes to every robot
-            self._commands.put(cmd)  # applied by the worker, between samples
+            self._commands.put(cmd)  # applied between samples: by the worker at its next
+            # batch, or here at once while it waits for samples (a paused robot's operator
+            # must be able to release a latch); the lock keeps the two apart
+            if self._work_lock.acquire(timeout=1.0):  # (a stuck worker: left to it)
+                try:
+                    self._drain_commands()
+                finally:
+                    self._work_lock.release()
 
     def _on_query(self, query: Any) -> None:
         zenoh = self._zenoh
