@@ -347,7 +347,7 @@ class Pause(Message, frozen=True, kw_only=True):
 
 
 class Reset(Message, frozen=True, kw_only=True):
-    """Restart the current scenario from t = 0 (seq restarts at 0)."""
+    """Restart the scenario from its start (a teleport: the stamps jump a gap; seq goes on)."""
 
     KIND = "cmd/sim/reset"
 

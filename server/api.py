@@ -147,19 +147,25 @@ async def robot_info(request: Request, robot_id: RobotId) -> dict[str, Any]:
 
 @functools.lru_cache(maxsize=16)
 def urdf_links(urdf: str) -> list[str]:
-    """Links moved by a joint, in URDF order (where a collision can be injected), from the
-    URDF's text (`info.urdf`)."""
+    """Links a joint moves (its own, or one above it: a tool fixed to the last link too), in
+    URDF order: where a collision can be injected. From the URDF's text (`info.urdf`)."""
     try:
         root = ElementTree.fromstring(urdf)
     except ElementTree.ParseError:
         return []
-    moving = set()
+    parent: dict[str | None, tuple[str | None, bool]] = {}  # link → (parent link, moved)
     for joint in root.iter("joint"):
-        child = joint.find("child")
-        if child is not None and joint.get("type") != "fixed":
-            moving.add(child.get("link"))
+        child, up = joint.find("child"), joint.find("parent")
+        if child is not None:
+            parent[child.get("link")] = (None if up is None else up.get("link"),
+                                         joint.get("type") != "fixed")
+
+    def moves(link: str | None, depth: int = 0) -> bool:  # its joint, or one above it
+        up, moved = parent.get(link, (None, False))
+        return moved or (up is not None and depth < len(parent) and moves(up, depth + 1))
+
     return [name for link in root.iter("link")
-            if (name := link.get("name")) is not None and name in moving]
+            if (name := link.get("name")) is not None and moves(name)]
 
 
 @router.get("/robots/{robot_id}/detectability", tags=["robots"], response_model=Detectability,

@@ -230,6 +230,14 @@ def stop_children(children: list[tuple[str, subprocess.Popen]]) -> None:
             proc.wait()
 
 
+def _stderr_fd() -> int | None:
+    """This process's stderr as a file descriptor (None: it has none, e.g. captured)."""
+    try:
+        return sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is an OSError
+        return None
+
+
 class _Terminate(Exception):
     pass
 
@@ -277,7 +285,10 @@ def _demo(args: argparse.Namespace) -> int:
             for name, argv in plan:
                 # own session: Ctrl-C reaches only us, and we stop the children in order
                 env = _service_env(base, settings, ports, name)
-                children.append((name, lifeline.popen(argv, env, start_new_session=True)))
+                # their stdout is our stderr: the demo's stdout is its URL alone (PyBullet's C
+                # code prints warnings to fd 1, e.g. about a link without <inertial>)
+                children.append((name, lifeline.popen(argv, env, start_new_session=True,
+                                                      stdout=_stderr_fd())))
             url = dashboard_url(settings.host, ports.http)
             if _wait_started(url + "api/health", ports, children, START_TIMEOUT_S):
                 break

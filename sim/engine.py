@@ -186,9 +186,18 @@ class Simulation:
         self.reset()
 
     def check_link(self, link: str, field: str = "link") -> None:
-        if link not in self.robot.link_index or link not in self.model.link_names:
+        """ConfigError unless a collision can be applied to `link`: a link of the robot that
+        a joint moves (a force on the base, or on a link fixed to it, causes no joint torque:
+        no detector could see it, and an evaluation would count it missed)."""
+        m = self.model
+        if link not in self.robot.link_index or link not in m.link_names:
             raise ConfigError(f"scenario {self.scenario.name}: {field}: unknown link {link!r}; "
-                              f"links are {list(self.model.link_names)}")
+                              f"links are {list(m.link_names)}")
+        if m.model.frames[m.frame_id(link)].parentJoint == 0:
+            moving = [n for n in m.link_names if m.model.frames[m.frame_id(n)].parentJoint]
+            raise ConfigError(f"scenario {self.scenario.name}: {field}: link {link!r} does not "
+                              "move with any joint (the base, or fixed to it): a force there "
+                              f"causes no joint torque; links that move: {moving}")
 
     def reset(self) -> None:
         """Back to t = 0 at the trajectory's start, at rest, with the noise re-seeded and the

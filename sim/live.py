@@ -244,9 +244,10 @@ class LiveSim:
             raise ConfigError(f"inject: shape must be one of {SHAPES}, got {shape!r}")
         if not (isinstance(duration, int | float) and 0 < duration <= 60):
             raise ConfigError(f"inject: duration must be in (0, 60] s, got {duration!r}")
-        if link not in self.sim.model.link_names or link not in self.sim.robot.link_index:
-            raise ConfigError(f"inject: unknown link {link!r}; links are "
-                              f"{list(self.sim.model.link_names)}")
+        try:
+            self.sim.check_link(link, "inject")  # (reads the model only: any thread)
+        except ConfigError as exc:
+            raise ConfigError(str(exc).partition(": ")[2]) from None  # (not the scenario's)
         self._commands.put(("inject", (link, p, f, float(duration), shape)))
 
     def set_wrench(self, wrench: Any | None) -> None:

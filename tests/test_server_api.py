@@ -311,3 +311,20 @@ def test_detectability_now(stack):
     assert max(d["gains_nm_per_n"][0]) < 1e-6 < max(d["gains_nm_per_n"][3])
     assert len(d["link_origins_world"]) == len(d["links"])
     assert httpx.get(f"{url}/api/robots/ghost/detectability").status_code == 404
+
+
+def test_links_a_collision_can_be_injected_on_are_those_a_joint_moves():
+    """A tool fixed to the last link moves with it (it was refused with 409, though the sim
+    and the detectability table take it); the base and a link fixed to it do not."""
+    from server.api import urdf_links
+
+    urdf = ('<robot name="r"><link name="base"/><link name="plate"/><link name="l1"/>'
+            '<link name="l2"/><link name="tool"/><link name="tip"/>'
+            '<joint name="p" type="fixed"><parent link="base"/><child link="plate"/></joint>'
+            '<joint name="j1" type="revolute"><parent link="plate"/><child link="l1"/></joint>'
+            '<joint name="j2" type="continuous"><parent link="l1"/><child link="l2"/></joint>'
+            '<joint name="t" type="fixed"><parent link="l2"/><child link="tool"/></joint>'
+            '<joint name="u" type="fixed"><parent link="tool"/><child link="tip"/></joint>'
+            '</robot>')
+    assert urdf_links(urdf) == ["l1", "l2", "tool", "tip"]
+    assert urdf_links("not xml") == []

@@ -74,6 +74,17 @@ def test_pause_reset_and_load():
         assert info["robot"] == "iiwa" and len(info["joint_names"]) == 7
         with pytest.raises(ConfigError, match="unknown link"):
             sim.inject("no_link", [0, 0, 0], [1, 0, 0])
+        # the base moves with no joint: a force there causes no joint torque (it was applied,
+        # counted, and no detector could ever see it)
+        with pytest.raises(ConfigError, match=r"link 'lbr_iiwa_link_0' does not move with any "
+                                              r"joint.*links that move: \['lbr_iiwa_link_1'"):
+            sim.inject("lbr_iiwa_link_0", [0, 0, 0], [1, 0, 0])
+        sim.load(SHORT.with_changes(collisions=[{"link": "lbr_iiwa_link_0", "force": [
+            50, 0, 0], "start": 0.01, "duration": 0.01}]))
+        sim.run(max_steps=3)  # (a scenario is built by the loop, which reports its error)
+        assert "collisions.0.link: link 'lbr_iiwa_link_0' does not move" in \
+            sim.last_command_error
+        assert sim.scenario.name == "free_motion"
         with pytest.raises(InputError, match="force"):
             sim.inject("lbr_iiwa_link_3", [0, 0, 0], [1, 0])
         with pytest.raises(ConfigError, match="shape"):
