@@ -25,9 +25,10 @@ threshold so that it re-arms within a bounded time after an alarm; every sequent
 statistic restarts with the observer, when the null-space dimension changes, and when a
 latched collision is cleared (`clear_latch`, `reset`).
 
-Two levels, as industrial arms use them: ``contact`` (soft: ρ above `contact_ratio`, with
-hysteresis, never latched) and ``collision`` (hard: ρ > 1 for `debounce` samples; latched
-until `reset()`/`clear_latch()`, or released after `auto_reset_s` below threshold).
+Two levels, as industrial arms use them: ``contact`` (soft: ρ above `contact_ratio` for
+`contact_hold_s`, ended once below `contact_ratio · release_ratio` as long; never latched)
+and ``collision`` (hard: ρ > 1 for `debounce` samples; latched until `reset()` /
+`clear_latch()`, or released after `auto_reset_s` below threshold).
 """
 
 from __future__ import annotations
@@ -63,6 +64,9 @@ CUSUM_DRIFT = 0.15
 GLR_WINDOWS_S = (0.05, 0.1, 0.2, 0.3)
 
 Scalar = float | tuple[float, ...]
+#: [s] slack of a duration measured between two stamps: Unix-time stamps (~1.8e9 s) carry
+#: ~2e-7 s of float rounding, so "20 samples later" must not hinge on the last bit
+TIME_EPS_S = 1e-6
 _F64 = np.dtype(np.float64)  # NumPy's float64 dtype is a singleton; others take the slow path
 
 
@@ -97,6 +101,7 @@ class DetectorConfig:
     glr_windows_s: tuple[float, ...] = GLR_WINDOWS_S
     sequential_rule: str = "cusum"
     contact_ratio: float = 0.6
+    contact_hold_s: float = 0.02
     release_ratio: float = 0.8
     debounce: int = 2
     auto_reset_s: float | None = None
@@ -141,6 +146,10 @@ class DetectorConfig:
                 object.__setattr__(self, name, tuple(float(x) for x in v))
         if not 0 < self.contact_ratio <= 1:
             raise ConfigError(f"contact_ratio must be in (0, 1], got {self.contact_ratio!r}")
+        if not (isinstance(self.contact_hold_s, int | float) and 0 <= self.contact_hold_s
+                < math.inf):
+            raise ConfigError(f"contact_hold_s must be a number of seconds ≥ 0, got "
+                              f"{self.contact_hold_s!r}")
         if not 0 < self.release_ratio <= 1:
             raise ConfigError(f"release_ratio must be in (0, 1], got {self.release_ratio!r}")
         if not (isinstance(self.debounce, int) and self.debounce >= 1):
@@ -299,6 +308,7 @@ class Detector:
         self.observer.reset()
         self._last_stamp: float | None = None
         self._contact = False
+        self._contact_since: float | None = None  # the contact level's pending change began
         self._collision = False
         self._above = 0
         self._below_since: float | None = None
@@ -398,22 +408,31 @@ class Detector:
 
     def _decide(self, stamp: float, ratio: float, score: float, rule: str) -> tuple[Event, ...]:
         cfg = self.config
-        if not (self._contact or self._collision or self._above) \
+        if not (self._contact or self._collision or self._above
+                or self._contact_since is not None) \
                 and ratio <= cfg.contact_ratio and ratio <= 1.0:
             return ()  # the common quiet sample
         events: list[Event] = []
         for level in ("contact", "collision"):
             ps, pr = self._peak[level]
             self._peak[level] = (max(ps, score), max(pr, ratio))
+        # the contact level changes once ρ has stayed past its edge for contact_hold_s: noise
+        # that crosses it for a sample or two is no contact (it flickered a start and an end
+        # per millisecond on collision-free data)
         on, off = cfg.contact_ratio, cfg.contact_ratio * cfg.release_ratio
-        if not self._contact and ratio > on:
-            self._contact = True
-            self._peak["contact"] = (score, ratio)
-            events.append(Event("contact", "start", stamp, rule, score, ratio))
-        elif self._contact and ratio < off:
-            self._contact = False
-            ps, pr = self._peak["contact"]
-            events.append(Event("contact", "end", stamp, rule, ps, pr))
+        if (ratio > on) if not self._contact else (ratio < off):
+            if self._contact_since is None:
+                self._contact_since = stamp
+                if not self._contact:
+                    self._peak["contact"] = (score, ratio)
+            if stamp - self._contact_since >= cfg.contact_hold_s - TIME_EPS_S:
+                self._contact_since = None
+                self._contact = not self._contact
+                ps, pr = self._peak["contact"]
+                events.append(Event("contact", "start" if self._contact else "end", stamp,
+                                    rule, ps, pr))
+        else:
+            self._contact_since = None
         self._above = self._above + 1 if ratio > 1.0 else 0
         if not self._collision and self._above >= cfg.debounce:
             self._collision = True
@@ -423,7 +442,7 @@ class Detector:
         elif self._collision and cfg.auto_reset_s is not None:
             if ratio < cfg.release_ratio:
                 self._below_since = stamp if self._below_since is None else self._below_since
-                if stamp - self._below_since >= cfg.auto_reset_s:
+                if stamp - self._below_since >= cfg.auto_reset_s - TIME_EPS_S:
                     events.append(self._release(stamp))
             else:
                 self._below_since = None

@@ -117,7 +117,7 @@ class Flags(Part, frozen=True, kw_only=True):
     """Decision state after this sample."""
 
     contact: Annotated[bool, _doc("soft level: the rule's ratio above contact_ratio "
-                                  "(hysteresis, never latched)")]
+                                  "for contact_hold_s (never latched)")]
     collision: Annotated[bool, _doc("body collision detected (latched until released)")]
     rule: Annotated[str | None, _doc("rule that fired on this sample, or null")] = None
     cond: Annotated[float | None, _doc("condition number of the task Jacobian")] = None

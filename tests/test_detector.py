@@ -370,3 +370,28 @@ def test_compile_kernels_covers_the_inputs_services_meet(iiwa: RobotModel) -> No
     det.step(1.0, *np.array((msg.position, msg.velocity, msg.effort)))
     det.step(1.001, q, np.zeros(iiwa.n), iiwa.gravity(q))
     assert set(detector_step.signatures) == known
+
+
+def test_the_contact_level_needs_an_excess_that_lasts(iiwa: RobotModel) -> None:
+    """Noise that crosses the contact level for a few samples is no contact: the level starts
+    once ρ has stayed above it for contact_hold_s (it flickered a start and an end per
+    millisecond on collision-free data: 378 episodes in 12 s); a lasting push starts one."""
+    q = np.array([0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0])
+    ext = np.zeros((1200, 7))
+    for k in range(0, 600, 50):
+        ext[k:k + 4, 3] = 0.9  # 4 ms pulses, 46 ms apart: above the contact level, briefly
+    ext[800:1100, 3] = 0.8  # a lasting push at 0.8 of the threshold
+    t = np.arange(1200) * 1e-3
+    tau = iiwa.gravity(q) - ext  # at rest: τ_m = g(q) − τ_ext
+    zero = np.zeros_like(ext)
+    starts = {}
+    for hold in (0.0, 0.02):
+        cfg = DetectorConfig(rule="residual", residual_threshold=1.0, contact_hold_s=hold)
+        rep = replay(iiwa, t, np.tile(q, (1200, 1)), zero, tau, cfg)
+        assert rep.ratio[:600].max() > cfg.contact_ratio  # the pulses cross the level
+        starts[hold] = [e.stamp for e in rep.events if (e.level, e.edge) == ("contact", "start")]
+        assert not any(e.level == "collision" for e in rep.events)
+    assert len(starts[0.0]) >= 12  # each pulse was a contact
+    assert len(starts[0.02]) == 1 and 0.82 <= starts[0.02][0] < 0.86, starts
+    with pytest.raises(ConfigError, match="contact_hold_s"):
+        DetectorConfig(contact_hold_s=-1.0)
