@@ -81,6 +81,7 @@ from .trajectory import QuinticTrajectory
 log = logging.getLogger(__name__)
 
 RESET_GAP_S = 0.1  # [s] stamp jump after a teleport (detector max_gap_s default: 0.05 s)
+LAG_LOG_PERIOD_S = 5.0  # [s] at most one "behind its schedule" warning per period
 #: SCHED_FIFO priority of a real-time loop thread (1..99; low: kernel threads stay above)
 RT_PRIORITY = 10
 
@@ -159,6 +160,7 @@ class LiveSim:
         self._slack: deque[float] = deque(maxlen=window)
         self._step_time: deque[float] = deque(maxlen=window)
         self._overruns = self._late = self._lag_resets = self._loops = 0
+        self._lag_told = -math.inf  # perf_counter of the last "behind its schedule" warning
         self._seq = 0
         self._stamp_offset = 0.0
         self._last_stamp = -RESET_GAP_S
@@ -398,8 +400,13 @@ class LiveSim:
             elif slack < -self.max_lag_s:
                 with self._lock:
                     self._lag_resets += 1
-                log.warning("live simulation %.0f ms behind its schedule: stamps jump forward "
-                            "to the wall clock", -slack * 1e3)
+                if end >= self._lag_told + LAG_LOG_PERIOD_S:  # (a rate the machine cannot
+                    # keep resyncs every max_lag_s: say it once in a while, with the count)
+                    self._lag_told = end
+                    log.warning("live simulation %.0f ms behind its schedule: stamps jump "
+                                "forward to the wall clock (%d times so far%s)", -slack * 1e3,
+                                self._lag_resets, f"; at rate {self.rate:g} this machine "
+                                "cannot keep up" if self.rate != 1 else "")
                 next_t = self._resync(next_t)
         return steps
 

@@ -234,6 +234,10 @@ class SimServer:
             log.info("sim: %s on %s (%d joints) as robot %r, rate %g, loop %s", sc.name,
                      self.live.model.name, self.live.model.n, rid, self.live.rate,
                      self.live.loop)
+            if self.live.rate != 1:
+                log.warning("rate %g: the stamps follow simulated time, not the wall clock: "
+                            "a detector's latency and lagging figures do not apply",
+                            self.live.rate)
             self._stepping = True
             self.live.run(max_steps=max_steps, stop=stop)
         finally:
