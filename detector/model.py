@@ -141,8 +141,10 @@ class RobotModel:
             model = full
         # Bodies that the URDF gives no <inertial>: Pinocchio makes them massless while
         # PyBullet gives them 1 kg; a simulator must reconcile them (see sim/).
-        massless = tuple(model.names[j] for j in range(1, model.njoints)
-                         if model.inertias[j].mass <= 0.0)
+        # (named by the link each such joint moves: the one to give an <inertial>)
+        massless = tuple(next((f.name for f in model.frames if f.type == pin.FrameType.BODY
+                               and f.parentJoint == j), model.names[j])
+                         for j in range(1, model.njoints) if model.inertias[j].mass <= 0.0)
         return cls(model, ee_frame, urdf_path=path.resolve(), name=path.stem,
                    massless_links=massless)
 

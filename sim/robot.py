@@ -73,6 +73,29 @@ def _links_without_inertial(urdf: Path) -> set[str]:
     return {link.get("name", "") for link in root.iter("link") if link.find("inertial") is None}
 
 
+def _unphysical_inertias(urdf: Path) -> list[str]:
+    """Links whose <inertia> no rigid body can have (a principal moment above the sum of
+    the other two, or below zero): PyBullet replaces such a tensor by zero ("Bad inertia
+    tensor properties"), the model keeps it, and the simulation would then disagree with
+    the model by that much."""
+    bad = []
+    for link in ET.parse(urdf).getroot().iter("link"):
+        node = link.find("inertial/inertia")
+        if node is None:
+            continue
+        try:
+            v = {k: float(node.get(k, 0.0)) for k in ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")}
+        except ValueError:
+            continue  # (the URDF parser reports it)
+        inertia = np.array([[v["ixx"], v["ixy"], v["ixz"]], [v["ixy"], v["iyy"], v["iyz"]],
+                            [v["ixz"], v["iyz"], v["izz"]]])
+        lam = np.linalg.eigvalsh(inertia)
+        tol = 1e-6 * max(float(np.abs(lam).max()), 1e-12)
+        if lam[0] < -tol or lam[2] > lam[0] + lam[1] + tol:
+            bad.append(f"{link.get('name')} (principal moments {np.round(lam, 6).tolist()})")
+    return bad
+
+
 class SimRobot:
     """One arm in its own PyBullet DIRECT client, stepped at `dt` [s].
 
@@ -89,6 +112,12 @@ class SimRobot:
         if model.massless_links:
             raise ModelError(f"moving bodies without mass in {spec.urdf_path()}: "
                              f"{list(model.massless_links)}; give them an <inertial>")
+        bad = _unphysical_inertias(spec.urdf_path())
+        if bad:
+            raise ModelError(f"{spec.urdf_path()}: inertia tensors no rigid body has (a "
+                             f"principal moment above the sum of the other two): {bad}; "
+                             "PyBullet would set them to zero and the simulation would "
+                             "disagree with the model: fix them in the URDF")
         self.client: int | None = pb.connect(pb.DIRECT)
         c = self.client
         try:

@@ -7,11 +7,12 @@ produces in one step (semi-implicit Euler: q̇₁ = q̇₀ + dt·q̈₀, so q̈�
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from detector.errors import ConfigError
+from detector.errors import ConfigError, ModelError
 from detector.model import RobotModel
 from sim.robot import Mismatch, SimRobot, load_robot
 
@@ -232,3 +233,30 @@ def test_a_prismatic_joint_is_in_metres_and_a_joint_without_effort_limit_needs_a
     assert rec.q_des[-1, 2] == 0.05  # metres, not 0.05°
     assert rec.q_true[-1, 2] == pytest.approx(0.05, abs=2e-3)
     assert rec.q_true[-1, 6] == pytest.approx(np.pi / 2, abs=2e-2)
+
+
+def test_inertias_no_rigid_body_has_are_refused_naming_the_links():
+    """pybullet_data's xArm6: the inertia tensors of link2 and link3 break the triangle
+    inequality; PyBullet sets them to zero ("Bad inertia tensor properties") while the model
+    keeps them, and the simulated external torque was off by 4 Nm on collision-free motion."""
+    import pybullet_data
+
+    urdf = Path(pybullet_data.getDataPath()) / "xarm" / "xarm6_robot.urdf"
+    spec, model = load_robot(str(urdf), ee_frame="link6")
+    with pytest.raises(ModelError, match=r"inertia tensors no rigid body has.*\['link2 "
+                                         r"\(principal moments .*'link3 "):
+        SimRobot(spec, model)
+
+
+def test_a_moving_body_without_mass_is_named_by_its_link(tmp_path):
+    spec, _ = load_robot("iiwa")
+    src = spec.urdf_path()
+    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', src.read_text())
+    text, count = re.subn(r'(<link name="lbr_iiwa_link_5">\s*)<inertial>.*?</inertial>', r"\1",
+                          text, count=1, flags=re.S)
+    assert count == 1
+    (tmp_path / "arm.urdf").write_text(text)
+    spec2, model = load_robot(str(tmp_path / "arm.urdf"), ee_frame="lbr_iiwa_link_7")
+    assert model.massless_links == ("lbr_iiwa_link_5",)  # it said the joint, lbr_iiwa_joint_5
+    with pytest.raises(ModelError, match=r"\['lbr_iiwa_link_5'\]; give them an <inertial>"):
+        SimRobot(spec2, model)
