@@ -21,7 +21,10 @@ This is the only module of nullguard that imports PyBullet. Conventions:
 from __future__ import annotations
 
 import contextlib
+import logging
+import tempfile
 import xml.etree.ElementTree as ET
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +36,8 @@ from detector.model import RobotModel
 from detector.robots import RobotSpec, robot_spec
 
 from .sensors import per_joint
+
+log = logging.getLogger(__name__)
 
 GRAVITY = (0.0, 0.0, -9.81)  # [m/s²], world z up, as Pinocchio's default
 
@@ -71,6 +76,48 @@ def _friction(x: object, n: int, name: str) -> np.ndarray:
 def _links_without_inertial(urdf: Path) -> set[str]:
     root = ET.parse(urdf).getroot()
     return {link.get("name", "") for link in root.iter("link") if link.find("inertial") is None}
+
+
+def _mesh_file(urdf: Path, filename: str) -> Path | None:
+    """The file a <mesh filename> names, relative to the URDF (package://<pkg>/path: looked
+    for beside the URDF and above it); None if it is nowhere."""
+    rest = filename.removeprefix("file://")
+    candidates = [Path(rest) if Path(rest).is_absolute() else urdf.parent / rest]
+    if filename.startswith("package://"):
+        _pkg, _, path = filename.removeprefix("package://").partition("/")
+        candidates = [d / path for d in (urdf.parent, *urdf.parent.parents)][:4]
+    return next((p for p in candidates if p.is_file()), None)
+
+
+@contextlib.contextmanager
+def _without_missing_meshes(urdf: Path) -> Iterator[Path]:
+    """`urdf`, or while any mesh it names is missing, a copy without the <visual> and
+    <collision> elements of those (the dynamics need no geometry: collisions here are applied
+    forces) and the others' paths made absolute. A real robot's URDF names package://
+    meshes that rarely resolve on another machine; PyBullet refused to load it at all."""
+    root = ET.parse(urdf).getroot()
+    missing = []
+    for link in root.iter("link"):
+        for tag in ("visual", "collision"):
+            for elem in link.findall(tag):
+                mesh = elem.find("geometry/mesh")
+                if mesh is None:
+                    continue
+                found = _mesh_file(urdf, mesh.get("filename", ""))
+                if found is None:
+                    missing.append(mesh.get("filename", ""))
+                    link.remove(elem)
+                else:
+                    mesh.set("filename", str(found))
+    if not missing:
+        yield urdf
+        return
+    log.warning("%s: %d mesh file(s) not found (e.g. %s): simulated without their geometry",
+                urdf, len(missing), missing[0])
+    with tempfile.TemporaryDirectory(prefix="nullguard-urdf-") as tmp:
+        copy = Path(tmp) / urdf.name
+        ET.ElementTree(root).write(copy, encoding="unicode")
+        yield copy
 
 
 def _unphysical_inertias(urdf: Path) -> list[str]:
@@ -123,8 +170,9 @@ class SimRobot:
         try:
             pb.setGravity(*GRAVITY, physicsClientId=c)
             pb.setTimeStep(self.dt, physicsClientId=c)
-            self.body = pb.loadURDF(str(spec.urdf_path()), useFixedBase=True,
-                                    flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+            with _without_missing_meshes(spec.urdf_path()) as urdf:
+                self.body = pb.loadURDF(str(urdf), useFixedBase=True,
+                                        flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
         except pb.error as exc:
             pb.disconnect(c)
             raise ModelError(f"PyBullet cannot load {spec.urdf_path()}: {exc}") from exc

@@ -260,3 +260,21 @@ def test_a_moving_body_without_mass_is_named_by_its_link(tmp_path):
     assert model.massless_links == ("lbr_iiwa_link_5",)  # it said the joint, lbr_iiwa_joint_5
     with pytest.raises(ModelError, match=r"\['lbr_iiwa_link_5'\]; give them an <inertial>"):
         SimRobot(spec2, model)
+
+
+def test_a_urdf_whose_meshes_are_missing_is_simulated_without_them(tmp_path, caplog):
+    """A real robot's URDF names meshes (package://, or files left behind) that do not
+    resolve here; the dynamics need none. PyBullet refused to load it ("Cannot load URDF")."""
+    spec, _ = load_robot("iiwa")
+    text = spec.urdf_path().read_text()  # meshes/link_N.obj: beside the original only
+    text = text.replace('filename="meshes/link_3.obj"', 'filename="package://iiwa/link_3.obj"')
+    (tmp_path / "arm.urdf").write_text(text)
+    spec2, model = load_robot(str(tmp_path / "arm.urdf"), ee_frame="lbr_iiwa_link_7")
+    with caplog.at_level("WARNING", logger="sim.robot"):
+        robot = SimRobot(spec2, model)
+    assert "mesh file(s) not found (e.g. meshes/" in caplog.text
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        q = model.random_configuration(rng)
+        np.testing.assert_allclose(robot.pb_mass_matrix(q), model.mass_matrix(q), atol=1e-9)
+    robot.close()
