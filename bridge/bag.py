@@ -13,6 +13,7 @@ import logging
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,18 +75,24 @@ def storage_of(path: Path) -> str:
 def _pick_topic(available: dict[str, str], topic: str | None, path: Path) -> str:
     """The JointState topic to read: `topic` if given, else /joint_states, else the only one."""
     js = sorted(t for t, ty in available.items() if ty == JOINT_STATE)
+    others = "; its other topics: " + ", ".join(
+        f"{t} ({ty or 'no schema'})" for t, ty in sorted(available.items())[:8]
+        if ty != JOINT_STATE) if len(js) < len(available) else ""
     if topic is not None:
         if topic not in available:
-            raise InputError(f"{path}: no topic {topic!r}; its JointState topics: {js or 'none'}")
+            raise InputError(f"{path}: no topic {topic!r}; its JointState topics: "
+                             f"{js or 'none'}{others}")
         if available[topic] != JOINT_STATE:
-            raise InputError(f"{path}: topic {topic!r} is {available[topic]}, not {JOINT_STATE}")
+            kind = available[topic] or "of no schema"
+            raise InputError(f"{path}: topic {topic!r} is {kind}" + (
+                "" if kind.endswith("not CDR") else f", not {JOINT_STATE}"))
         return topic
     if DEFAULT_TOPIC in js:
         return DEFAULT_TOPIC
     if len(js) == 1:
         return js[0]
     raise InputError(f"{path}: no {DEFAULT_TOPIC} topic; its JointState topics: "
-                     f"{js or 'none'} (choose one with --topic)")
+                     f"{js or 'none'} (choose one with --topic){others}")
 
 
 def _rosbag2_messages(path: Path, topic: str | None
@@ -173,12 +180,20 @@ def iter_mcap(path: Path, salvage: bool = False):
                             "--salvage to use them", count) from None
 
 
+def _channel_type(schema: Any, channel: Any) -> str:
+    """A channel's message type as `_pick_topic` matches it: the schema's name for CDR (ROS
+    2), else what it is (a JointState in JSON is not one nullguard reads)."""
+    name = schema.name if schema is not None else ""
+    if channel.message_encoding == "cdr":
+        return name
+    return f"{name or 'no schema'} in {channel.message_encoding or 'no'} encoding, not CDR"
+
+
 def _mcap_topics(path: Path, salvage: bool) -> dict[str, str]:
     topics: dict[str, str] = {}
     for schema, channel, _ in iter_mcap(path, salvage):
         if channel.topic not in topics:
-            topics[channel.topic] = (schema.name if schema is not None
-                                     and channel.message_encoding == "cdr" else "")
+            topics[channel.topic] = _channel_type(schema, channel)
     return topics
 
 
@@ -190,9 +205,8 @@ def _mcap_messages(path: Path, topic: str | None, salvage: bool
     with open(path, "rb") as f, contextlib.suppress(Exception):
         summary = make_reader(f).get_summary()
         if summary is not None and summary.statistics is not None:
-            available = {c.topic: summary.schemas[c.schema_id].name
-                         if c.schema_id in summary.schemas and c.message_encoding == "cdr"
-                         else "" for c in summary.channels.values()}
+            available = {c.topic: _channel_type(summary.schemas.get(c.schema_id), c)
+                         for c in summary.channels.values()}
             chosen = _pick_topic(available, topic, path)
             ids = {i for i, c in summary.channels.items() if c.topic == chosen}
             total = sum(n for i, n in summary.statistics.channel_message_counts.items()

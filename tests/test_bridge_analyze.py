@@ -305,6 +305,21 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
     assert "calibration on 0–3 s of" in err and "(0.054 s long)" in err, err
     assert "too short" in err and "--calibrate FROM:TO" in err and "--no-calibrate" in err
 
+    from mcap.writer import Writer as McapWriter  # a JointState in JSON: not ROS 2's CDR
+
+    with open(tmp_path / "json.mcap", "wb") as f:
+        w = McapWriter(f)
+        w.start()
+        sid = w.register_schema("sensor_msgs/msg/JointState", "jsonschema", b"{}")
+        cid = w.register_channel("/joint_states", "json", sid)
+        w.add_message(cid, log_time=1, publish_time=1, data=b'{"name": []}')
+        w.finish()
+    for extra in ([], ["--topic", "/joint_states"]):
+        err = _one_line_error(capsys, ["analyze", str(tmp_path / "json.mcap"), "--robot",
+                                       "iiwa", "--quiet", *extra])
+        assert "/joint_states (sensor_msgs/msg/JointState in json encoding, not CDR)" in err \
+            or "is sensor_msgs/msg/JointState in json encoding, not CDR" in err, err
+
     no_effort = write_bag(tmp_path / "ne", rec, rows=range(500), no_effort=True)
     assert "effort is empty" in _one_line_error(capsys, ["analyze", str(no_effort), "--robot",
                                                          "iiwa", "--quiet"])
