@@ -216,6 +216,12 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
     gap = float(max_gap) if max_gap is not None else max(base.max_gap_s, 5.0 * nominal)
     reg = regularize(t_rel, stream.q, stream.dq, stream.tau_m, max_gap=gap, strategy=timing,
                      angles=np.isinf(model.lower))  # continuous joints
+    if reg.dropped > 0.1 * len(stream.t_ns):
+        note = (f"{reg.dropped} of {len(stream.t_ns)} messages repeat a stamp already seen and "
+                "were dropped: do two publishers share the topic (two arms with the same joint "
+                "names)?")
+        log.warning("%s: %s", path, note)
+        stream.notes.append(note)
     cfg = fit_config(base, reg.nominal_dt, gap)
     if calibration is not None:
         a, b = calibration

@@ -447,3 +447,14 @@ def test_a_recording_is_timed_by_one_clock(tmp_path, rec, iiwa, reference):
     assert rep["timing"]["restarts"] == [] and an.t0 == pytest.approx(log_ns[0] * 1e-9)
     assert an.regular.duration == pytest.approx(rec.t[-1] - rec.t[0], abs=1e-6)
     assert_same_events(dataclasses.replace(an, t0=an.t0 - 150e-6 - 1e-3), reference)
+
+
+def test_two_publishers_on_one_topic_are_pointed_out(tmp_path, rec, iiwa):
+    """Every stamp twice (two arms with the same joint names on one topic): half the data is
+    dropped as repeated stamps, which the analysis now says instead of going on silently."""
+    rows = [k for k in range(1500) for _ in (0, 1)]
+    an = analyze(write_bag(tmp_path / "two", rec, rows=rows), iiwa, calibration=(0.0, 1.0))
+    notes = an.report()["notes"]
+    assert an.regular.dropped == 1500
+    assert any("1500 of 3000 messages repeat a stamp" in n and "two publishers" in n
+               for n in notes), notes
