@@ -138,7 +138,11 @@ class ScenarioBody(_Body):
     """Load and play a scenario (`nullguard sim list`)."""
 
     COMMAND = wire.Scenario
-    name: Name = Field(examples=["paper"])
+    name: Annotated[str, Field(min_length=1, max_length=64,
+                               pattern=r"^(?:[A-Za-z0-9_.\-]+|random:[0-9]{1,9})$")] = Field(
+        examples=["paper", "random:4"],
+        description="a shipped scenario, a scenario file the simulator can read, or random:SEED "
+                    "(one made for the simulated robot)")
     loop: StrictBool = False
 
 

@@ -161,6 +161,7 @@ def test_inject_publishes_the_agreed_wire_message(stack):
     ("wrench", {"wrench": [0, 0, -20, 0, 1, 0]}, lambda m: list(m.wrench)[2] == -20),
     ("error", {"percent": 5}, lambda m: m.percent == 5),
     ("scenario", {"name": "paper", "loop": False}, lambda m: m.name == "paper" and not m.loop),
+    ("scenario", {"name": "random:4"}, lambda m: m.name == "random:4"),  # the robot's own
     ("pause", {"paused": True}, lambda m: m.paused is True),
     ("reset", {}, lambda m: m.schema_version == wire.SCHEMA_VERSION),
     ("thresholds", {"score": 4.5}, lambda m: m.score == 4.5 and m.rows is None),
