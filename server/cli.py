@@ -97,7 +97,15 @@ def _stack_dumps() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    if argv is None:  # a process of its own (not a caller's in-process use)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C while the command starts (its imports): no traceback
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    own = argv is None  # a process of its own (not a caller's in-process use)
+    if own:
         _stack_dumps()
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv == ["version"]:  # the images' HEALTHCHECK: answered without importing the stack
@@ -117,14 +125,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except NullguardError as exc:
         print(f"nullguard: error: {exc}", file=sys.stderr)
-        if argv is None:  # a process of its own: skip the interpreter's teardown (for the
-            # dashboard it took 2-10 s on a loaded machine, server/commands.py)
+        if own:  # skip the interpreter's teardown (for the dashboard it took 2-10 s on a
+            # loaded machine, server/commands.py)
             from detector.supervision import exit_now
 
             exit_now(2)
         return 2
-    except KeyboardInterrupt:
-        return 130
 
 
 if __name__ == "__main__":

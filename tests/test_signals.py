@@ -44,3 +44,25 @@ def test_a_burst_of_signals_stops_a_service_as_one_does():
                 proc.wait()
         assert proc.returncode == 0, err
         assert out.strip() == "stopped" and "Traceback" not in err, err
+
+
+def test_ctrl_c_while_a_command_starts_gives_no_traceback(tmp_path):
+    """Ctrl-C in the first second of a command, while it imports its stack (NumPy, Numba,
+    Pinocchio, PyBullet...), printed a 40-line KeyboardInterrupt traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "run", "--scenario",
+                             "paper", "--out", str(tmp_path / "r.npz"), "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    maps = Path(f"/proc/{proc.pid}/maps")
+    deadline = time.monotonic() + 60
+    try:  # until it loads a compiled extension of the stack: inside `main`'s imports
+        while proc.poll() is None and time.monotonic() < deadline and not any(
+                lib in maps.read_text() for lib in ("numpy", "pinocchio", "pybullet")):
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        _out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err, err
