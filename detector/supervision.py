@@ -34,6 +34,10 @@ log = logging.getLogger(__name__)
 
 #: environment variable naming the inherited pipe's read end (a file descriptor number)
 LIFELINE_ENV = "NULLGUARD_LIFELINE_FD"
+#: environment variable naming a directory the supervisor made for this run only (the demo's
+#: fresh credentials, private keys included): an orphaned service removes it, since the
+#: supervisor that would have is gone (kill -9)
+RUN_DIR_ENV = "NULLGUARD_RUN_DIR"
 #: how long an orphaned service may take to stop before it is ended [s]
 ORPHAN_GRACE_S = 5.0
 
@@ -47,6 +51,7 @@ def watch_parent() -> None:
     removed from the environment, so that processes this one starts are not tied to it.
     """
     text = os.environ.pop(LIFELINE_ENV, None)
+    run_dir = os.environ.pop(RUN_DIR_ENV, None)
     if not text:
         return
     try:
@@ -56,16 +61,26 @@ def watch_parent() -> None:
         log.warning("ignoring %s=%r: %s", LIFELINE_ENV, text, exc)
         return
     parent = os.getppid()
-    threading.Thread(target=_watch, args=(fd, parent), name="lifeline", daemon=True).start()
-    atexit.register(_exit_fast_if_orphaned, parent)
+    threading.Thread(target=_watch, args=(fd, parent, run_dir), name="lifeline",
+                     daemon=True).start()
+    atexit.register(_exit_fast_if_orphaned, parent, run_dir)
 
 
-def _exit_fast_if_orphaned(parent_pid: int) -> None:
+def _exit_fast_if_orphaned(parent_pid: int, run_dir: str | None = None) -> None:
     """The last exit handler of an orphan: its service has stopped (sessions closed, counts
-    logged); skip the interpreter's teardown, which alone can take seconds on a loaded
-    machine, so that its ports are free at once. Nobody waits for its exit status."""
+    logged); remove the supervisor's run directory, and skip the interpreter's teardown,
+    which alone can take seconds on a loaded machine, so that its ports are free at once.
+    Nobody waits for its exit status."""
     if os.getppid() != parent_pid:
+        _remove_run_dir(run_dir)
         exit_now(0)
+
+
+def _remove_run_dir(run_dir: str | None) -> None:
+    if run_dir:
+        import shutil
+
+        shutil.rmtree(run_dir, ignore_errors=True)
 
 
 def exit_now(code: int) -> NoReturn:
@@ -78,7 +93,7 @@ def exit_now(code: int) -> NoReturn:
     os._exit(code)
 
 
-def _watch(fd: int, parent_pid: int) -> None:
+def _watch(fd: int, parent_pid: int, run_dir: str | None = None) -> None:
     try:
         while os.read(fd, 512):  # the supervisor never writes: only end of file matters
             pass
@@ -92,6 +107,7 @@ def _watch(fd: int, parent_pid: int) -> None:
         signal.pthread_kill(main, signal.SIGTERM)
     time.sleep(ORPHAN_GRACE_S)
     log.error("still running %.0f s after the supervisor's end: exiting", ORPHAN_GRACE_S)
+    _remove_run_dir(run_dir)
     logging.shutdown()
     os._exit(1)
 

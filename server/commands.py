@@ -244,7 +244,7 @@ class _Terminate(Exception):
 
 def _demo(args: argparse.Namespace) -> int:
     from detector.settings import from_args
-    from detector.supervision import Lifeline
+    from detector.supervision import RUN_DIR_ENV, Lifeline
 
     from .ports import port_free
     from .security import check_bind
@@ -285,6 +285,8 @@ def _demo(args: argparse.Namespace) -> int:
             for name, argv in plan:
                 # own session: Ctrl-C reaches only us, and we stop the children in order
                 env = _service_env(base, settings, ports, name)
+                if own_credentials is not None:  # removed by the last of them if we die
+                    env[RUN_DIR_ENV] = own_credentials
                 # their stdout is our stderr: the demo's stdout is its URL alone (PyBullet's C
                 # code prints warnings to fd 1, e.g. about a link without <inertial>)
                 children.append((name, lifeline.popen(argv, env, start_new_session=True,

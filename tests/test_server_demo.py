@@ -237,6 +237,10 @@ def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
                    0.05)
         for line in ("detector stopped", "sim stopped", "dashboard stopped"):
             assert line in b.text()  # each stopped as on SIGTERM, not killed
+        # and its credentials (private keys) went with them: the demo could not remove them
+        creds = re.search(r"fresh Zenoh credentials for this run in (\S+) ", b.text())
+        assert creds, b.text()[-2000:]
+        wait_until(lambda: not os.path.exists(creds.group(1)), 5.0, 0.05)
     finally:
         for demo in demos:
             demo.cleanup()
