@@ -267,7 +267,9 @@ class Detector:
         old = getattr(self, "config", None)
         rows = list(task_rows(config.task_dims))
         if len(rows) >= n:
-            raise ConfigError(f"a {len(rows)}-D task leaves no null space on a {n}-DOF arm")
+            raise ConfigError(f"a {len(rows)}-D task leaves no null space on a {n}-DOF arm: "
+                              f"give the task fewer than {n} axes (task_dims: 'force' for a "
+                              "point contact, or axis names such as ['fx', 'fy', 'fz', 'mz'])")
         if rows != getattr(self, "_rows", None):
             _check_task_rank(self.model, rows)
         observer = getattr(self, "observer", None)

@@ -41,6 +41,22 @@ def _readonly(a: Any) -> np.ndarray:
     return a
 
 
+def _urdf_hint(path: Path) -> str:
+    """What makes a URDF unreadable that urdfdom's message does not name: a revolute or
+    prismatic joint without <limit> (the URDF spec requires it; urdfdom says "joint xml is
+    not initialized correctly")."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        return f" (not XML: {exc})"
+    bare = [j.get("name") for j in root.iter("joint")
+            if j.get("type") in ("revolute", "prismatic") and j.find("limit") is None]
+    return (f" (joints {bare} have no <limit>, which a revolute or prismatic joint needs: add "
+            "one, or make a joint that turns without end a 'continuous' one)") if bare else ""
+
+
 def _check_point(point_link: object) -> np.ndarray:
     """`point_link` as a (3,) float array [m], or InputError."""
     try:
@@ -120,7 +136,7 @@ class RobotModel:
         try:
             full = pin.buildModelFromUrdf(str(path))
         except Exception as exc:  # Pinocchio raises bare RuntimeError / ValueError
-            raise ModelError(f"cannot parse URDF {path}: {exc}") from exc
+            raise ModelError(f"cannot parse URDF {path}: {exc}{_urdf_hint(path)}") from exc
         locked_positions = locked_positions or {}
         if locked_joints:
             unknown = [j for j in locked_joints if not full.existJointName(j)]

@@ -144,6 +144,8 @@ def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
         steps = steps[steps > 0]
         max_gap = 5.0 * float(np.median(steps)) if steps.size else np.inf
     max_gap = float(max_gap)
+    if not max_gap > 0:
+        raise InputError(f"max_gap must be a positive number of seconds, got {max_gap:g}")
     runs = []  # (stamps, [q, dq, tau_m]) of each part, sorted, without repeated stamps
     for part in parts(t, max_gap):
         order = np.argsort(t[part], kind="stable")
@@ -161,7 +163,7 @@ def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
                          "parts): nothing to analyze")
     nominal = float(np.median(d_all))
     if not max_gap > nominal:
-        raise InputError(f"max_gap {max_gap} s must exceed the nominal period {nominal} s")
+        raise InputError(f"max_gap {max_gap:g} s must exceed the nominal period {nominal:.6g} s")
     out_t, out = [], [[], [], []]
     segments = []
     for p, (stamps, part) in enumerate(runs):

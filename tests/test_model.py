@@ -513,6 +513,15 @@ def test_unparsable_urdf(tmp_path: Path, text: str) -> None:
         RobotModel.from_urdf(path, "a")
 
 
+def test_a_revolute_joint_without_limit_is_named(tmp_path: Path) -> None:
+    """urdfdom only says "joint xml is not initialized correctly"; the error names it."""
+    path = tmp_path / "nolimit.urdf"
+    path.write_text(_planar_urdf().replace(
+        '<limit lower="-2.5" upper="2.5" effort="50" velocity="3"/></joint>', "</joint>", 2))
+    with pytest.raises(ModelError, match=r"joints \['q1', 'q2'\] have no <limit>.*'continuous'"):
+        RobotModel.from_urdf(path, "tip")
+
+
 @pytest.mark.parametrize("joint_type, extra, dims", [
     ("floating", "", "nq=7, nv=6"),
     ("planar", "<axis xyz='0 0 1'/>", "nq=4, nv=3"),
