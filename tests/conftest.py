@@ -58,3 +58,10 @@ def session(ports):
                                    connect=[endpoint(ports["detector"])]))
     yield s
     s.close()
+
+
+def iiwa_urdf_text() -> str:
+    """The iiwa preset's URDF text with its mesh paths made absolute: a copy written
+    anywhere loads in PyBullet with its meshes (tests that edit the robot)."""
+    src = RobotModel.preset("iiwa").urdf_path
+    return src.read_text().replace('filename="meshes/', f'filename="{src.parent}/meshes/')

@@ -26,22 +26,27 @@ print("stopped", flush=True)
 """
 
 
+def _finish(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
+    """(stdout, stderr) of `proc` once it has exited; killed if it has not within `timeout`."""
+    try:
+        return proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def test_a_burst_of_signals_stops_a_service_as_one_does():
     for _ in range(3):
         proc = subprocess.Popen([sys.executable, "-c", CHILD], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, cwd=ROOT)
-        try:
-            assert proc.stdout.readline().strip() == "ready"
+        if proc.stdout.readline().strip() == "ready":
             for _ in range(30):
                 proc.send_signal(signal.SIGINT)
             proc.send_signal(signal.SIGTERM)
             time.sleep(0.1)
             proc.send_signal(signal.SIGINT)
-            out, err = proc.communicate(timeout=10)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        out, err = _finish(proc, 10)
         assert proc.returncode == 0, err
         assert out.strip() == "stopped" and "Traceback" not in err, err
 
@@ -54,15 +59,11 @@ def test_ctrl_c_while_a_command_starts_gives_no_traceback(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     maps = Path(f"/proc/{proc.pid}/maps")
     deadline = time.monotonic() + 60
-    try:  # until it loads a compiled extension of the stack: inside `main`'s imports
-        while proc.poll() is None and time.monotonic() < deadline and not any(
-                lib in maps.read_text() for lib in ("numpy", "pinocchio", "pybullet")):
-            time.sleep(0.005)
-        proc.send_signal(signal.SIGINT)
-        _out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    # until it loads a compiled extension of the stack: inside `main`'s imports
+    while proc.poll() is None and time.monotonic() < deadline and not any(
+            lib in maps.read_text() for lib in ("numpy", "pinocchio", "pybullet")):
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    _out, err = _finish(proc, 30)
     assert proc.returncode == 130, err
     assert "Traceback" not in err, err

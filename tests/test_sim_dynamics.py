@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import iiwa_urdf_text
 
 from detector.errors import ConfigError, ModelError
 from detector.model import RobotModel
@@ -136,10 +137,7 @@ def test_panda_fingers_are_held():
 
 def test_links_without_inertial_are_reconciled(tmp_path):
     """A tool link with no <inertial> (PyBullet would give it 1 kg) is massless on both sides."""
-    spec, _ = load_robot("iiwa")
-    src = spec.urdf_path()
-    text = src.read_text()
-    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', text)
+    text = iiwa_urdf_text()
     tool = ('<link name="tool"/>\n<joint name="tool_joint" type="fixed">'
             '<parent link="lbr_iiwa_link_7"/><child link="tool"/>'
             '<origin xyz="0 0 0.15"/></joint>\n</robot>')
@@ -149,12 +147,7 @@ def test_links_without_inertial_are_reconciled(tmp_path):
     spec2, model = load_robot(str(urdf), ee_frame="tool")
     robot = SimRobot(spec2, model)
     assert "tool" in robot.links_without_inertial
-    rng = np.random.default_rng(0)
-    for _ in range(3):
-        q = model.random_configuration(rng)
-        np.testing.assert_allclose(robot.pb_mass_matrix(q), model.mass_matrix(q), atol=1e-9)
-        np.testing.assert_allclose(robot.pb_inverse_dynamics(q, 0 * q, 0 * q),
-                                   model.gravity(q), atol=1e-9)
+    _assert_pybullet_matches_model(robot, model)
     robot.close()
     # the same URDF from a scenario file, by a path relative to that file
     from sim.runner import run_scenario
@@ -210,9 +203,7 @@ def test_a_prismatic_joint_is_in_metres_and_a_joint_without_effort_limit_needs_a
     from sim.runner import run_scenario
     from sim.scenario import load_scenario
 
-    spec, _ = load_robot("iiwa")
-    src = spec.urdf_path()
-    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', src.read_text())
+    text = iiwa_urdf_text()
     text, n3 = re.subn(r'(<joint name="lbr_iiwa_joint_3" type=)"revolute"(.*?)<limit [^>]*/>',
                        r'\1"prismatic"\2<limit effort="1000" lower="-0.1" upper="0.1" '
                        r'velocity="1"/>', text, count=1, flags=re.S)
@@ -249,9 +240,7 @@ def test_inertias_no_rigid_body_has_are_refused_naming_the_links():
 
 
 def test_a_moving_body_without_mass_is_named_by_its_link(tmp_path):
-    spec, _ = load_robot("iiwa")
-    src = spec.urdf_path()
-    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', src.read_text())
+    text = iiwa_urdf_text()
     text, count = re.subn(r'(<link name="lbr_iiwa_link_5">\s*)<inertial>.*?</inertial>', r"\1",
                           text, count=1, flags=re.S)
     assert count == 1
@@ -273,8 +262,15 @@ def test_a_urdf_whose_meshes_are_missing_is_simulated_without_them(tmp_path, cap
     with caplog.at_level("WARNING", logger="sim.robot"):
         robot = SimRobot(spec2, model)
     assert "mesh file(s) not found (e.g. meshes/" in caplog.text
+    _assert_pybullet_matches_model(robot, model)
+    robot.close()
+
+
+def _assert_pybullet_matches_model(robot: SimRobot, model: RobotModel) -> None:
+    """The simulated arm's M(q) and g(q) are the model's, at random configurations."""
     rng = np.random.default_rng(0)
     for _ in range(3):
         q = model.random_configuration(rng)
         np.testing.assert_allclose(robot.pb_mass_matrix(q), model.mass_matrix(q), atol=1e-9)
-    robot.close()
+        np.testing.assert_allclose(robot.pb_inverse_dynamics(q, 0 * q, 0 * q),
+                                   model.gravity(q), atol=1e-9)

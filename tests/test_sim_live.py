@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import iiwa_urdf_text
 
 from detector.errors import ConfigError, InputError
 from sim.live import RESET_GAP_S, LiveSim
@@ -236,14 +237,10 @@ def test_a_scenario_file_of_a_urdf_robot_loads_again_by_its_relative_path(tmp_pa
     robot is that URDF wherever the file is loaded from, named after it. Switching to the
     running file was refused as "for robot 'iiwa'" (the default name), and with a name as
     "(another URDF)" (the relative path against an absolute one)."""
-    import re
     import shutil
 
-    from detector import RobotModel
 
-    src = RobotModel.preset("iiwa").urdf_path
-    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', src.read_text())
-    (tmp_path / "cellarm.urdf").write_text(text)
+    (tmp_path / "cellarm.urdf").write_text(iiwa_urdf_text())
     body = ('duration_s = 0.2\n[robot]\nurdf = "cellarm.urdf"\nee_frame = "lbr_iiwa_link_7"\n'
             '[trajectory]\nwaypoints = [[0, 10, 0, -30, 0, 20, 0]]\n')
     (tmp_path / "cell.toml").write_text(body)

@@ -7,6 +7,7 @@ import itertools
 
 import numpy as np
 import pytest
+from conftest import iiwa_urdf_text
 
 import sim
 from detector.errors import ConfigError
@@ -390,9 +391,7 @@ def test_random_scenarios_fit_a_urdf_robot(tmp_path, capsys):
     from server.cli import main
     from sim.serve import _scenario
 
-    src = RobotModel.preset("iiwa").urdf_path
-    text = re.sub(r'filename="meshes/', f'filename="{src.parent}/meshes/', src.read_text())
-    text = text.replace("lbr_iiwa_", "cell_")
+    text = iiwa_urdf_text().replace("lbr_iiwa_", "cell_")
     text, count = re.subn(r'(<joint name="cell_joint_7" type=)"revolute"(.*?)lower="[^"]*" '
                           r'upper="[^"]*" ', r'\1"continuous"\2', text, count=1, flags=re.S)
     assert count == 1
