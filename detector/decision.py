@@ -26,7 +26,8 @@ statistic restarts with the observer, when the null-space dimension changes, and
 latched collision is cleared (`clear_latch`, `reset`).
 
 Two levels, as industrial arms use them: ``contact`` (soft: ρ above `contact_ratio` for
-`contact_hold_s`, ended once below `contact_ratio · release_ratio` as long; never latched)
+`contact_hold_s`, or above 1 for `debounce` samples, ended once below `contact_ratio ·
+release_ratio` for `contact_hold_s`; never latched)
 and ``collision`` (hard: ρ > 1 for `debounce` samples; latched until `reset()` /
 `clear_latch()`, or released after `auto_reset_s` below threshold).
 """
@@ -420,14 +421,16 @@ class Detector:
             self._peak[level] = (max(ps, score), max(pr, ratio))
         # the contact level changes once ρ has stayed past its edge for contact_hold_s: noise
         # that crosses it for a sample or two is no contact (it flickered a start and an end
-        # per millisecond on collision-free data)
+        # per millisecond on collision-free data); ρ > 1 for `debounce` samples is one at once
         on, off = cfg.contact_ratio, cfg.contact_ratio * cfg.release_ratio
+        self._above = self._above + 1 if ratio > 1.0 else 0
         if (ratio > on) if not self._contact else (ratio < off):
             if self._contact_since is None:
                 self._contact_since = stamp
                 if not self._contact:
                     self._peak["contact"] = (score, ratio)
-            if stamp - self._contact_since >= cfg.contact_hold_s - TIME_EPS_S:
+            if stamp - self._contact_since >= cfg.contact_hold_s - TIME_EPS_S or (
+                    not self._contact and self._above >= cfg.debounce):
                 self._contact_since = None
                 self._contact = not self._contact
                 ps, pr = self._peak["contact"]
@@ -435,7 +438,6 @@ class Detector:
                                     rule, ps, pr))
         else:
             self._contact_since = None
-        self._above = self._above + 1 if ratio > 1.0 else 0
         if not self._collision and self._above >= cfg.debounce:
             self._collision = True
             self._below_since = None

@@ -302,7 +302,9 @@ def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
     feed = _feed(request, robot_id)
     with feed.lock:
         joints, urdf = feed.model_joint_names(), (feed.info or {}).get("urdf") or ""
-    misfits = body.misfits(joints, urdf_links(urdf))
+        newest = feed.newest_index()
+    misfits = body.misfits(joints, urdf_links(urdf),
+                           None if newest is None else newest.threshold)
     if misfits:  # valid for some robot (its schema's), not for this one: a conflict
         raise HTTPException(409, detail="; ".join(f"{name}: {why}" for name, why in misfits))
     command = body.to_wire()

@@ -65,10 +65,12 @@ class _Body(BaseModel):
     def to_wire(self) -> wire.Part:
         return self.COMMAND(**self.model_dump(exclude_none=True))
 
-    def misfits(self, joints: list[str], links: list[str]) -> list[tuple[str, str]]:
-        """(field, why) for each field that does not fit this robot (its joint names and
-        its movable links, each empty while unknown): the endpoint answers 409 for them
-        instead of sending a command that its service would refuse."""
+    def misfits(self, joints: list[str], links: list[str], in_force: Any = None
+                ) -> list[tuple[str, str]]:
+        """(field, why) for each field that does not fit this robot (its joint names, its
+        movable links, each empty while unknown, and the detector's thresholds in force, a
+        wire.Threshold or None): the endpoint answers 409 for them instead of sending a
+        command that its service would refuse."""
         return []
 
 
@@ -102,7 +104,8 @@ class InjectBody(_Body):
         norm = math.hypot(*u)
         return [x / norm for x in u]
 
-    def misfits(self, joints: list[str], links: list[str]) -> list[tuple[str, str]]:
+    def misfits(self, joints: list[str], links: list[str], in_force: Any = None
+                ) -> list[tuple[str, str]]:
         if links and self.link not in links:
             return [("link", f"no movable link {self.link!r} on this robot; links: {links}")]
         return []
@@ -182,11 +185,16 @@ class ThresholdsBody(_Body):
             raise ValueError("give at least one of 'score', 'rows', 'residual', 'sequential'")
         return self
 
-    def misfits(self, joints: list[str], links: list[str]) -> list[tuple[str, str]]:
+    def misfits(self, joints: list[str], links: list[str], in_force: Any = None
+                ) -> list[tuple[str, str]]:
         n = len(joints)
-        return [(name, f"{len(v)} values for a {n}-joint robot: give 1 (every joint) or {n}")
-                for name, v in (("rows", self.rows), ("residual", self.residual))
-                if n and v is not None and len(v) not in (1, n)]
+        out = [(name, f"{len(v)} values for a {n}-joint robot: give 1 (every joint) or {n}")
+               for name, v in (("rows", self.rows), ("residual", self.residual))
+               if n and v is not None and len(v) not in (1, n)]
+        if self.sequential is not None and in_force is not None and in_force.sequential is None:
+            out.append(("sequential", "the detector's rule has no sequential statistic (its "
+                        "thresholds in force have none): set its rule to cusum, glr or combined"))
+        return out
 
 
 class ClearBody(_Body):

@@ -215,6 +215,8 @@ def test_out_of_bounds_bodies_get_a_clear_422(stack, verb, body, field):
     # detector refused it, and then crashed on the next thresholds command), a link it has not
     ("thresholds", {"residual": [2, 2, 2, 2, 2]}, "residual"),
     ("thresholds", {"score": 5, "rows": [1, 1, 1]}, "rows"),
+    # a sequential threshold for a detector whose rule has none (refused only in the audit)
+    ("thresholds", {"score": 5, "sequential": 10}, "sequential"),
     ("inject", {"link": "lbr_iiwa_link_0", "direction": [0, 1, 0], "magnitude": 50}, "link"),
     ("inject", {"link": "panda_link3", "direction": [0, 1, 0], "magnitude": 50}, "link"),
 ])
