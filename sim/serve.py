@@ -53,7 +53,12 @@ def _scenario(settings: SimSettings):
     sc = load_scenario(settings.scenario or "paper", robot=settings.robot or None,
                        ee_frame=settings.ee_frame, locked_joints=locked)
     if settings.robot:
+        own = sc.robot
         sc = sc.with_changes(robot=robot_section(settings.robot, settings.ee_frame, locked))
+        if (own.name, own.urdf) != (sc.robot.name, sc.robot.urdf) and sc.collisions:
+            log.warning("scenario %s was written for robot %r; --robot %s replaces it (its "
+                        "collisions must name links of %s)", sc.name, own.name,
+                        settings.robot, sc.robot.name)
     return sc
 
 

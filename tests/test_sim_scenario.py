@@ -415,3 +415,19 @@ def test_random_scenarios_fit_a_urdf_robot(tmp_path, capsys):
     assert main(["sim", "run", "--robot", str(urdf), "--ee-frame", "cell_link_7", "--scenario",
                  "random:4", "--out", str(out), "--quiet"]) == 0
     assert "robot cell" in capsys.readouterr().out and out.exists()
+
+
+def test_a_robot_override_of_a_scenario_written_for_another_robot_is_said(caplog):
+    """`sim serve --robot panda --scenario paper` (the iiwa's): its collisions then name links
+    the panda has not; the log says why before the link error does."""
+    from detector.settings import SimSettings
+    from sim.serve import _scenario
+
+    with caplog.at_level("WARNING", logger="nullguard.sim.serve"):
+        sc = _scenario(SimSettings.load(robot="panda", scenario="paper"))
+    assert sc.robot.name == "panda"
+    assert "scenario paper was written for robot 'iiwa'; --robot panda replaces it" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nullguard.sim.serve"):
+        _scenario(SimSettings.load(robot="panda", scenario="random:2"))  # made for the panda
+    assert "was written for robot" not in caplog.text
