@@ -216,14 +216,15 @@ def _wait_started(url: str, ports: DemoPorts, children: list[tuple[str, subproce
 
 
 def stop_children(children: list[tuple[str, subprocess.Popen]]) -> None:
-    """SIGTERM each child (newest first), SIGKILL what is still alive after the grace."""
-    for _, proc in reversed(children):
+    """Stop the children newest first, each after the one before it has exited: the
+    dashboard before the detector, so that a clean stop does not report the robot NOT
+    MONITORED on the bus (a `monitor_lost` event) as the detector's token goes. One still
+    alive `STOP_GRACE_S` after its SIGTERM is killed."""
+    for name, proc in reversed(children):
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + STOP_GRACE_S
-    for name, proc in reversed(children):
         try:
-            proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            proc.wait(timeout=STOP_GRACE_S)
         except subprocess.TimeoutExpired:
             log.warning("%s did not stop within %.0f s: killing it", name, STOP_GRACE_S)
             proc.kill()
