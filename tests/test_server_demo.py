@@ -240,7 +240,7 @@ def test_two_demos_beside_stale_services_never_share_a_bus(tmp_path):
         # and its credentials (private keys) went with them: the demo could not remove them
         creds = re.search(r"fresh Zenoh credentials for this run in (\S+) ", b.text())
         assert creds, b.text()[-2000:]
-        wait_until(lambda: not os.path.exists(creds.group(1)), 5.0, 0.05)
+        wait_until(lambda: not os.path.exists(creds.group(1)), 12.0, 0.05)  # (grace: 5 s)
     finally:
         for demo in demos:
             demo.cleanup()
