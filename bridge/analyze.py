@@ -201,9 +201,12 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
     finally:
         for b in bars:
             b.close()
-    for note in plausibility(model, stream, effort_sign):
-        log.warning("%s: %s", path, note)
-        stream.notes.append(note)
+    def note(text: str) -> None:  # in analysis.json, and on stderr now
+        log.warning("%s: %s", path, text)
+        stream.notes.append(text)
+
+    for text in plausibility(model, stream, effort_sign):
+        note(text)
     t_rel = (stream.t_ns - stream.t_ns[0]) * 1e-9
     base = config or DetectorConfig()
     release = "config"
@@ -215,13 +218,11 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
     nominal = float(np.median(d[d > 0])) if np.any(d > 0) else base.dt
     gap = float(max_gap) if max_gap is not None else max(base.max_gap_s, 5.0 * nominal)
     reg = regularize(t_rel, stream.q, stream.dq, stream.tau_m, max_gap=gap, strategy=timing,
-                     angles=np.isinf(model.lower))  # continuous joints
+                     angles=model.continuous)
     if reg.dropped > 0.1 * len(stream.t_ns):
-        note = (f"{reg.dropped} of {len(stream.t_ns)} messages repeat a stamp already seen and "
-                "were dropped: do two publishers share the topic (two arms with the same joint "
-                "names)?")
-        log.warning("%s: %s", path, note)
-        stream.notes.append(note)
+        note(f"{reg.dropped} of {len(stream.t_ns)} messages repeat a stamp already seen and "
+             "were dropped: do two publishers share the topic (two arms with the same joint "
+             "names)?")
     cfg = fit_config(base, reg.nominal_dt, gap)
     if calibration is not None:
         a, b = calibration

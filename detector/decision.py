@@ -47,9 +47,9 @@ from .model import RobotModel
 from .nullspace import AXES, task_rows
 from .observer import MomentumObserver
 
-RULES = ("score", "rows", "residual", "switching", "cusum", "glr", "combined")
 log = logging.getLogger("nullguard.detector")
 
+RULES = ("score", "rows", "residual", "switching", "cusum", "glr", "combined")
 BASE_RULES = ("score", "rows", "residual", "cusum", "glr", "combined")
 SEQUENTIAL_RULES = ("cusum", "glr")
 CUSUM_CAP = 1.5  # the CUSUM sums stop at this multiple of the threshold (re-arm time:

@@ -110,6 +110,10 @@ class RobotModel:
         self.prismatic = np.array([model.joints[j].shortname().startswith("JointModelP")
                                    for j in range(1, model.njoints)], dtype=bool)
         self.prismatic.setflags(write=False)
+        #: (n,) bool: continuous joints (an angle without limits; lower / upper are ±inf)
+        self.continuous = np.zeros(self.n, dtype=bool)
+        self.continuous[[v for _, v in self._unbounded]] = True
+        self.continuous.setflags(write=False)
         self._nq_idx = np.array([model.joints[j].idx_q for j in range(1, model.njoints)
                                  if model.joints[j].nq == 1], dtype=int)
         self._nv_idx = np.array([model.joints[j].idx_v for j in range(1, model.njoints)

@@ -160,9 +160,14 @@ def urdf_links(urdf: str) -> list[str]:
             parent[child.get("link")] = (None if up is None else up.get("link"),
                                          joint.get("type") != "fixed")
 
-    def moves(link: str | None, depth: int = 0) -> bool:  # its joint, or one above it
-        up, moved = parent.get(link, (None, False))
-        return moved or (up is not None and depth < len(parent) and moves(up, depth + 1))
+    def moves(link: str | None) -> bool:  # its joint, or one above it
+        seen = set()
+        while link in parent and link not in seen:  # (a malformed URDF may loop)
+            seen.add(link)
+            link, moved = parent[link]
+            if moved:
+                return True
+        return False
 
     return [name for link in root.iter("link")
             if (name := link.get("name")) is not None and moves(name)]

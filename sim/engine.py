@@ -186,18 +186,24 @@ class Simulation:
         self.reset()
 
     def check_link(self, link: str, field: str = "link") -> None:
-        """ConfigError unless a collision can be applied to `link`: a link of the robot that
-        a joint moves (a force on the base, or on a link fixed to it, causes no joint torque:
-        no detector could see it, and an evaluation would count it missed)."""
+        """ConfigError (naming the scenario's `field`) unless `link_problem` finds none."""
+        problem = self.link_problem(link)
+        if problem:
+            raise ConfigError(f"scenario {self.scenario.name}: {field}: {problem}")
+
+    def link_problem(self, link: str) -> str | None:
+        """Why a collision cannot be applied to `link`, None if it can: a link of the robot
+        that a joint moves (a force on the base, or on a link fixed to it, causes no joint
+        torque: no detector could see it, and an evaluation would count it missed). Reads
+        the model only: safe from any thread."""
         m = self.model
         if link not in self.robot.link_index or link not in m.link_names:
-            raise ConfigError(f"scenario {self.scenario.name}: {field}: unknown link {link!r}; "
-                              f"links are {list(m.link_names)}")
+            return f"unknown link {link!r}; links are {list(m.link_names)}"
         if m.model.frames[m.frame_id(link)].parentJoint == 0:
             moving = [n for n in m.link_names if m.model.frames[m.frame_id(n)].parentJoint]
-            raise ConfigError(f"scenario {self.scenario.name}: {field}: link {link!r} does not "
-                              "move with any joint (the base, or fixed to it): a force there "
-                              f"causes no joint torque; links that move: {moving}")
+            return (f"link {link!r} does not move with any joint (the base, or fixed to it): "
+                    f"a force there causes no joint torque; links that move: {moving}")
+        return None
 
     def reset(self) -> None:
         """Back to t = 0 at the trajectory's start, at rest, with the noise re-seeded and the

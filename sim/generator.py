@@ -49,9 +49,8 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
                               f"got {value!r}")
     rng = np.random.default_rng(seed)
     _spec, model = load_robot(robot, ee_frame, tuple(locked_joints))
-    bounded = np.isfinite(model.lower) & np.isfinite(model.upper)  # continuous: ±π
-    lo = np.where(bounded, model.lower, -np.pi)
-    hi = np.where(bounded, model.upper, np.pi)
+    lo = np.where(model.continuous, -np.pi, model.lower)  # a continuous joint: within ±π
+    hi = np.where(model.continuous, np.pi, model.upper)
     span = hi - lo
     lo_m, hi_m = lo + margin * span, hi - margin * span
     K = max(int(duration_s // segment_s), 1)

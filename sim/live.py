@@ -246,10 +246,9 @@ class LiveSim:
             raise ConfigError(f"inject: shape must be one of {SHAPES}, got {shape!r}")
         if not (isinstance(duration, int | float) and 0 < duration <= 60):
             raise ConfigError(f"inject: duration must be in (0, 60] s, got {duration!r}")
-        try:
-            self.sim.check_link(link, "inject")  # (reads the model only: any thread)
-        except ConfigError as exc:
-            raise ConfigError(str(exc).partition(": ")[2]) from None  # (not the scenario's)
+        problem = self.sim.link_problem(link)
+        if problem:
+            raise ConfigError(f"inject: {problem}")
         self._commands.put(("inject", (link, p, f, float(duration), shape)))
 
     def set_wrench(self, wrench: Any | None) -> None:
