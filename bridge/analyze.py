@@ -237,7 +237,7 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
             raise InputError(f"calibration on {a:g}–{b:g} s of {path} ({reg.duration:.3f} s "
                              f"long): {exc}; calibrate on another span (--calibrate FROM:TO) "
                              "or keep the configured thresholds (--no-calibrate)") from None
-        calibration = (a, min(b, reg.duration))  # the span used
+        calibration = (a, min(b, float(reg.t[-1])))  # the span used, on the analysis axis
     rep = replay_parts(model, reg, cfg, progress=progress)
     return Analysis(stream, reg, cfg, calibration, rep, int(stream.t_ns[0]) * 1e-9, release,
                     model.ee_frame)
