@@ -1,8 +1,9 @@
 """`nullguard evaluate`: a seeded, resumable campaign of randomized scenarios.
 
 Run i of a campaign with seed S draws everything from `numpy.random.default_rng([S, i])`:
-the robot alternates iiwa / panda; the error level is one of `LEVELS` [% of each torque
-sensor's range: the iiwa's real ratings, the panda's URDF effort limits]; half of the runs
+the robot alternates through `robots` (default iiwa / panda; `--robot`, any preset or URDF
+with its end-effector frame); the error level is one of `LEVELS` [% of each torque
+sensor's range: the iiwa's real ratings, every other robot's URDF effort limits]; half of the runs
 have a force-only task wrench (moments zero), half a full 6-D wrench; the scenario is
 `sim.random_scenario` (random waypoints, sinusoid wrench up to 50 N / 10 Nm, 2 collisions on
 random links / points / directions, 30-80 N, 0.1-0.4 s, random shapes).
@@ -29,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from detector import TrajectoryTerms
+from detector import RobotModel, TrajectoryTerms
 from detector.errors import ConfigError
 
 from .common import (
@@ -75,18 +76,42 @@ SNR_BOUNDS = (0.2, 0.5, 1.0)  # auc_bound: every collision of SNR ≥ x found, t
 VERSION = 3
 
 
-def draw(index: int, seed: int, duration_s: float):
+def robot_arg(text: str, check: bool = True) -> tuple[str, str | None]:
+    """(preset or URDF path, end-effector frame) of one `--robot`: a preset name, or
+    `PATH:FRAME` (a URDF and its end-effector frame); ConfigError / ModelError if it names no
+    robot (`check`: also load the URDF and find the frame in it)."""
+    from detector.robots import PRESETS, robot_spec
+
+    text = text.strip()
+    if text in PRESETS:
+        return text, None
+    path, sep, frame = text.rpartition(":")
+    if not sep or not path or not frame:
+        raise ConfigError(f"--robot {text!r}: give a preset ({', '.join(PRESETS)}) or "
+                          "URDF:EE_FRAME (a URDF path and its end-effector frame)")
+    spec = robot_spec(path, frame)
+    if not check:
+        return path, frame
+    if not spec.urdf_path().is_file():
+        raise ConfigError(f"--robot {text!r}: no URDF at {spec.urdf_path()}")
+    RobotModel.from_urdf(spec.urdf_path(), frame)  # ModelError now if the frame is not in it
+    return path, frame
+
+
+def draw(index: int, seed: int, duration_s: float, robots: tuple[str, ...] = ROBOTS):
     """(scenario, sim seed, description) of run `index` (see the module docstring)."""
     import sim
 
     rng = np.random.default_rng([seed, index])
-    robot = ROBOTS[index % len(ROBOTS)]
+    robot, ee_frame = robot_arg(robots[index % len(robots)], check=False)
     level = float(rng.choice(LEVELS))
     force_task = bool(rng.random() < 0.5)
     sc = sim.random_scenario(int(rng.integers(2**31)), robot=robot, duration_s=duration_s,
                              n_collisions=2, max_moment=0.0 if force_task else 10.0,
-                             error_percent=level, torque_range=TORQUE_RANGE[robot])
-    info = {"index": index, "robot": robot, "error_percent": level, "force_task": force_task}
+                             error_percent=level, torque_range=TORQUE_RANGE.get(robot),
+                             ee_frame=ee_frame)
+    info = {"index": index, "robot": sc.robot.name, "error_percent": level,
+            "force_task": force_task}
     return sc, int(rng.integers(2**31)), info
 
 
@@ -111,15 +136,15 @@ def _g5(values) -> list[float]:
     return [float(f"{v:.5g}") for v in values]
 
 
-def run_one(index: int, seed: int, duration_s: float) -> dict:
+def run_one(index: int, seed: int, duration_s: float, robots: tuple[str, ...] = ROBOTS) -> dict:
     """Simulate, calibrate, replay and score run `index` (in a worker process)."""
     import sim
 
     t0 = time.perf_counter()
-    sc, sim_seed, info = draw(index, seed, duration_s)
+    sc, sim_seed, info = draw(index, seed, duration_s, robots)
     rec = sim.run_scenario(sc, seed=sim_seed)
     cal = sim.run_scenario(without_collisions(sc), seed=sim_seed + CAL_SEED_OFFSET)
-    model = model_for(sc.robot.name)
+    model = model_for(sc.robot)
     # the force-only rule is scored on force-only-task runs only: skip it elsewhere
     dims = (None, "force") if info["force_task"] else (None,)
     configs = {td: calibrated_config(model, cal, td) for td in dims}
@@ -172,8 +197,14 @@ def _write_json(path: Path, data: dict) -> None:
 
 def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, jobs: int = 2,
              resume: bool = False, duration_s: float = 4.0, progress: bool = True,
-             figures: bool = True) -> dict:
-    """Run the missing runs of the campaign in `jobs` processes, then `aggregate`."""
+             figures: bool = True, robots: tuple[str, ...] = ROBOTS) -> dict:
+    """Run the missing runs of the campaign in `jobs` processes, then `aggregate`; run i is
+    on `robots[i % len(robots)]` (presets, or URDF:EE_FRAME)."""
+    robots = tuple(robots)
+    if not robots:
+        raise ConfigError("--robot: give at least one robot")
+    for text in robots:  # a wrong one fails here, not in every worker
+        robot_arg(text)
     if runs < 1:
         raise ConfigError(f"--runs must be at least 1, got {runs}")
     if not (np.isfinite(duration_s) and duration_s > 0):
@@ -181,7 +212,8 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
     out = Path(out)
     rdir = out / "runs"
     rdir.mkdir(parents=True, exist_ok=True)
-    manifest = {"seed": seed, "duration_s": duration_s, "version": VERSION}
+    manifest = {"seed": seed, "duration_s": duration_s, "version": VERSION,
+                "robots": list(robots)}
     mpath = out / "manifest.json"
     existing = sorted(rdir.glob("run_*.json"))
     if existing and not resume:
@@ -189,7 +221,7 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
                           "continue that campaign or choose another --out")
     if mpath.exists():
         old = json.loads(mpath.read_text())
-        if resume and old != manifest:
+        if resume and {"robots": list(ROBOTS), **old} != manifest:  # (older: no "robots")
             raise ConfigError(f"cannot resume: {mpath} was written for {old}, now {manifest}")
     _write_json(mpath, manifest)
     done = {int(p.stem.split("_")[1]) for p in existing}
@@ -208,10 +240,10 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
 
     if jobs <= 1:
         for i in todo:
-            save(run_one(i, seed, duration_s))
+            save(run_one(i, seed, duration_s, robots))
     elif todo:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-            futs = [ex.submit(run_one, i, seed, duration_s) for i in todo]
+            futs = [ex.submit(run_one, i, seed, duration_s, robots) for i in todo]
             for f in as_completed(futs):
                 save(f.result())
     if bar is not None:
@@ -263,11 +295,12 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
         results = [r for r in results if r["index"] < runs]
     if not results:
         raise ConfigError(f"no runs in {out / 'runs'}")
+    robots = list(dict.fromkeys(r["robot"] for r in results))  # in the order of the runs
     summary: dict = {
         "runs": len(results), "collisions": int(sum(len(r["collisions"]) for r in results)),
         "collision_free_segments_s": int(sum(len(r["rules"]["score"]["neg"])
                                              for r in results)),
-        "robots": {rb: sum(r["robot"] == rb for r in results) for rb in ROBOTS},
+        "robots": {rb: sum(r["robot"] == rb for r in results) for rb in robots},
         "force_task_runs": sum(r["force_task"] for r in results),
         "conventions": {
             "grace_s": GRACE_S, "false_alarm_unit": "share of 1-s collision-free segments "
@@ -301,7 +334,7 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
             "1 and above": auc(pos[seen], neg) if seen.any() else None}
         summary.setdefault("auc_bound", {})[rule] = {
             str(x): auc(np.where(snr >= x, np.inf, pos), neg) for x in SNR_BOUNDS}
-        summary["auc_by_robot"][rule] = {rb: auc(*_pool(results, rule, rb)[:2]) for rb in ROBOTS}
+        summary["auc_by_robot"][rule] = {rb: auc(*_pool(results, rule, rb)[:2]) for rb in robots}
         summary["auc_by_error_percent"][rule] = {
             str(e): auc(*_pool(results, rule, error=e)[:2]) for e in levels}
         summary["auc_force_task_runs"][rule] = auc(*_pool(force_runs, rule)[:2])
@@ -341,10 +374,11 @@ def aggregate(out: str | Path, runs: int | None = None, figures: bool = True) ->
 def markdown_summary(summary: dict) -> str:
     """The campaign's per-rule numbers as a Markdown table."""
     fas = [str(x) for x in FA_RATES]
-    head = ("| rule | AUC | AUC iiwa | AUC panda | AUC force-task runs | "
-            + " | ".join(f"P_D @ P_FA {fa}" for fa in fas)
+    robots = list(summary["robots"])
+    head = ("| rule | AUC | " + "".join(f"AUC {rb} | " for rb in robots)
+            + "AUC force-task runs | " + " | ".join(f"P_D @ P_FA {fa}" for fa in fas)
             + " | delay p50 / p90 [ms] | as calibrated: P_D, FA/s |")
-    lines = [head, "|---" * (7 + len(fas)) + "|"]
+    lines = [head, "|---" * (5 + len(robots) + len(fas)) + "|"]
 
     def f(x) -> str:
         return "–" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.3f}"
@@ -353,8 +387,7 @@ def markdown_summary(summary: dict) -> str:
         d = summary["delay_ms_at_operating_point"][rule]
         ac = summary["as_calibrated"][rule]
         cells = [RULE_LABELS[rule], f(summary["auc"][rule]),
-                 f(summary["auc_by_robot"][rule]["iiwa"]),
-                 f(summary["auc_by_robot"][rule]["panda"]),
+                 *(f(summary["auc_by_robot"][rule][rb]) for rb in robots),
                  f(summary["auc_force_task_runs"][rule]),
                  *(f(summary["p_d_at_fa"][rule][fa]) for fa in fas),
                  f"{d.get('p50', float('nan')):.0f} / {d.get('p90', float('nan')):.0f}",

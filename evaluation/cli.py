@@ -7,6 +7,8 @@ import json
 import time
 from pathlib import Path
 
+from detector.errors import ConfigError
+
 
 def _levels(text: str) -> tuple[float, ...]:
     try:
@@ -32,15 +34,19 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.sweep:
         from .sweep import sweep
 
+        if args.robot:
+            raise ConfigError("--robot is for the campaign; --sweep runs the paper scenario's "
+                              "iiwa")
         summary = sweep(args.out, levels=args.levels, seeds=args.seeds,
                         heldout_min=args.heldout_min, jobs=args.jobs)
         print((Path(args.out) / "sweep.md").read_text())
         print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s")
         return 0
-    from .campaign import evaluate
+    from .campaign import ROBOTS, evaluate
 
     summary = evaluate(args.out, runs=args.runs, seed=args.seed, jobs=args.jobs,
-                       resume=args.resume, duration_s=args.duration)
+                       resume=args.resume, duration_s=args.duration,
+                       robots=tuple(args.robot or ROBOTS))
     print(json.dumps({k: summary[k] for k in ("runs", "collisions", "auc", "p_d_at_fa",
                                                "delay_ms_at_operating_point")}, indent=1))
     print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s "
@@ -76,6 +82,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="campaign seed")
     p.add_argument("--jobs", type=int, default=default_jobs(), help="worker processes")
     p.add_argument("--duration", type=float, default=4.0, help="seconds per scenario")
+    p.add_argument("--robot", action="append", default=None, metavar="PRESET|URDF:EE_FRAME",
+                   help="a robot of the campaign (repeat for several; the runs alternate "
+                        "through them): a preset (iiwa, panda) or a URDF path and its "
+                        "end-effector frame, e.g. arm.urdf:tool0 (default: iiwa and panda)")
     p.add_argument("--resume", action="store_true",
                    help="keep the runs already in --out and run only the missing ones")
     p.add_argument("--sweep", action="store_true",

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 from functools import cache
+from typing import Any
 
 import numpy as np
 
@@ -37,6 +38,7 @@ from detector import (
     replay,
     replay_stats,
 )
+from detector.robots import robot_spec
 
 RULES = ("rows", "score", "residual", "cusum", "glr", "combined", "force", "force_combined")
 RULE_LABELS = {
@@ -66,9 +68,16 @@ CAL_SEED_OFFSET = 1000
 
 
 @cache
-def model_for(robot: str) -> RobotModel:
-    """The detector's model of a preset robot (cached per process)."""
-    return RobotModel.preset(robot)
+def model_for(robot: Any) -> RobotModel:
+    """The detector's model of a robot (cached per process): a preset by name, or a
+    scenario's `[robot]` (`sim.scenario.RobotConfig`: a preset or a URDF with its
+    end-effector frame, and the joints it locks), the robot the simulator ran."""
+    if isinstance(robot, str):
+        return RobotModel.preset(robot)
+    spec = robot_spec(robot.urdf or robot.name, robot.ee_frame, tuple(robot.locked_joints))
+    model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
+    model.name = robot.name
+    return model
 
 
 def arrays(rec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -119,7 +120,7 @@ def fig_ratios(levels, path: Path) -> Path:
     return _save(fig, path)
 
 
-def fig_detectability(robot: str, t, q, intervals, path: Path, link: str | None = None,
+def fig_detectability(robot: Any, t, q, intervals, path: Path, link: str | None = None,
                       point=(0.0, 0.0, 0.1), at_s: float | None = None) -> Path:
     """(a, b) gains per link and world axis at one pose, full and force-only task;
     (c) the gains of `link` along the trajectory."""
@@ -160,7 +161,7 @@ def fig_detectability(robot: str, t, q, intervals, path: Path, link: str | None 
                  "the trajectory", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.suptitle(f"Detectability map ({robot}): how much of a collision force survives the "
+    fig.suptitle(f"Detectability map ({model.name}): how much of a collision force survives the "
                  "null-space projection")
     return _save(fig, path)
 

@@ -96,7 +96,7 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
         # the seed only drives sensor noise: a noise-free run is the same for every seed
         recs["nocoll"] = recs["cal_task"] if noise_free else sim.run_scenario(
             without_collisions(sc), seed=seed, error_percent=0.0)
-    model = model_for(sc.robot.name)
+    model = model_for(sc.robot)
     iv = intervals(recs["test"])
 
     def cfg(rec, task_dims):
@@ -148,7 +148,7 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
                       tau_true=recs["test"].tau_ext, tau_e=recs["test"].tau_e,
                       q=recs["test"].q)
     traces["intervals"] = iv
-    traces["robot"] = sc.robot.name
+    traces["robot"] = sc.robot
     return LevelResult(level, results, traces)
 
 

@@ -167,7 +167,7 @@ def run_level(level: float, recs_path: str, seeds: int, heldout_min: float,
     recs = {k: sim.Recording.load(Path(recs_path) / f"{k}.npz")
             for k in ("test", "cal", "test_f", "cal_f")}
     sc = sim.load_scenario("paper")
-    model = model_for(sc.robot.name)
+    model = model_for(sc.robot)
     R = _torque_range(model, sc)
 
     def taus(rec, sds):

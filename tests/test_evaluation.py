@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from detector import DetectorConfig, replay
-from detector.errors import ConfigError
+from detector.errors import ConfigError, ModelError
 from evaluation import metrics
 from evaluation.common import model_for
 
@@ -216,6 +216,86 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
     # the run's thresholds, in whose units its peaks are
     assert stored["thresholds"]["full"] == pytest.approx(
         {k: getattr(cfg, k) for k in ("score_threshold", "cusum_threshold", "glr_threshold")})
+
+
+def _cell_urdf(tmp_path):
+    """The iiwa under other link and joint names, in a file that is no preset."""
+    from conftest import iiwa_urdf_text
+
+    path = tmp_path / "cell.urdf"
+    path.write_text(iiwa_urdf_text().replace("lbr_iiwa_", "cell_"))
+    return path
+
+
+def test_evaluate_runs_a_campaign_on_any_urdf_robot(tmp_path) -> None:
+    """--robot: the runs alternate through the robots given (a preset, or URDF:EE_FRAME), the
+    detector's model is the robot simulated, and the per-robot AUCs follow the robots."""
+    import importlib
+
+    from evaluation.campaign import draw, evaluate, markdown_summary, robot_arg
+
+    urdf = _cell_urdf(tmp_path)
+    robots = (f"{urdf}:cell_link_7", "iiwa")
+    s = evaluate(tmp_path / "e", runs=2, seed=5, jobs=1, duration_s=1.5, progress=False,
+                 figures=False, robots=robots)
+    runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "e" / "runs").glob("*.json"))]
+    assert [r["robot"] for r in runs] == ["cell", "iiwa"]
+    assert runs[0]["scenario"]["robot"]["urdf"] == str(urdf.resolve())
+    assert {c["link"] for c in runs[0]["collisions"]} <= {f"cell_link_{i}" for i in range(8)}
+    assert s["robots"] == {"cell": 1, "iiwa": 1}
+    assert set(s["auc_by_robot"]["score"]) == {"cell", "iiwa"}
+    head = markdown_summary(s).splitlines()[0]
+    assert "AUC cell" in head and "AUC iiwa" in head and "panda" not in head
+    # a run's draw depends on its robot, seed and index only: run 1 is the iiwa's either way
+    assert draw(1, 5, 1.5, robots)[0] == draw(1, 5, 1.5, ("panda", "iiwa"))[0]
+    # resuming with other robots would mix two campaigns
+    with pytest.raises(ConfigError, match="cannot resume"):
+        evaluate(tmp_path / "e", runs=3, seed=5, jobs=1, duration_s=1.5, progress=False,
+                 figures=False, robots=("iiwa",), resume=True)
+    for bad, msg in ((str(urdf), "URDF:EE_FRAME"), ("ur5", "URDF:EE_FRAME"),
+                     (f"{urdf}:no_such_frame", "no_such_frame"),
+                     (f"{tmp_path}/missing.urdf:tool0", "missing.urdf")):
+        with pytest.raises((ConfigError, ModelError), match=msg):
+            robot_arg(bad)
+    cli = importlib.import_module("server.cli")
+    assert cli.main(["evaluate", "--runs", "1", "--robot", "ur5", "--out",
+                     str(tmp_path / "e2")]) == 2
+    assert cli.main(["evaluate", "--sweep", "--robot", "panda", "--out",
+                     str(tmp_path / "e3")]) == 2
+    assert not (tmp_path / "e2" / "runs").exists()
+
+
+def test_reproduce_a_scenario_of_a_urdf_robot(tmp_path, reproduced) -> None:
+    """A scenario file whose [robot] is a URDF (no preset): the detector models that robot.
+    The iiwa under other names is the same physics: the preset's results, name for name."""
+    import tomllib
+
+    import yaml
+
+    from evaluation.reproduce import reproduce
+    from sim.scenario import scenario_dir
+
+    _cell_urdf(tmp_path)
+    data = tomllib.loads((scenario_dir() / "paper.toml").read_text())
+    data["robot"] = {"urdf": "cell.urdf", "ee_frame": "cell_link_7"}
+    text = yaml.safe_dump(data).replace("lbr_iiwa_", "cell_")  # its collisions' links
+    assert "cell_link_" in text
+    path = tmp_path / "cell.yaml"
+    path.write_text(text)
+    s = reproduce(tmp_path / "r", levels=(0.0,), jobs=1, duration_s=DURATION_S, progress=False,
+                  scenario=str(path), figures=False)
+    _, preset = reproduced
+    for cal in ("task", "free"):
+        got = s["levels"][0]["calibrations"][cal]["rules"]
+        want = preset["levels"][0]["calibrations"][cal]["rules"]
+        assert set(got) == set(want)
+        for rule in want:
+            assert got[rule]["detected"] == want[rule]["detected"], (cal, rule)
+            assert got[rule]["false_alarms"] == want[rule]["false_alarms"], (cal, rule)
+            g, w = got[rule]["delay_ms"], want[rule]["delay_ms"]
+            assert [d is None for d in g] == [d is None for d in w], (cal, rule)
+            assert [d for d in g if d is not None] == pytest.approx(
+                [d for d in w if d is not None], abs=1.0), (cal, rule)
 
 
 def _bumpy(rng, T=4000, dt=1e-3):
