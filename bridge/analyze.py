@@ -178,11 +178,12 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
             effort_sign: float = 1.0, calibration: tuple[float, float] | None = (
                 0.0, DEFAULT_CALIBRATION_S), config: DetectorConfig | None = None,
             timing: str = "auto", max_gap: float | None = None, salvage: bool = False,
-            progress: bool = False, latch: bool = False) -> Analysis:
+            progress: bool = False, latch: bool = False, joint_prefix: str = "") -> Analysis:
     """Read, clean, calibrate (on `calibration` = (from, to) [s] after the first stamp;
     None keeps `config`'s thresholds) and replay one recording. Collisions are released
     after `config.auto_reset_s`, else `AUTO_RESET_S`; `latch` holds them (see the module
-    docstring)."""
+    docstring). `joint_prefix`: the JointState names the model's joints with it
+    (`detector.ros2.JointMap`)."""
     bars = []
 
     def tick(k: int, total: int) -> None:  # the bar starts with the first messages read
@@ -196,7 +197,8 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
         bars[0].refresh()
 
     try:
-        stream = read_joint_states(path, JointMap(model.joint_names, effort_sign), topic,
+        stream = read_joint_states(path, JointMap(model.joint_names, effort_sign, joint_prefix),
+                                   topic,
                                    salvage, tick)
     finally:
         for b in bars:

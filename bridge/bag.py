@@ -244,7 +244,7 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
     other = 0
     first_names: tuple[str, ...] = ()
     foreign: tuple[str, ...] = ()  # the joints of the first message skipped
-    model_joints = set(joint_map.model_joints)
+    model_joints = set(joint_map.wanted)
     for k, (log_ns, s) in enumerate(messages):
         if model_joints.isdisjoint(s.name):
             other, foreign = other + 1, foreign or s.name
@@ -264,8 +264,9 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
             progress(k + 1, total)
     if not t_ns:
         raise InputError(f"{path}: topic {chosen!r} has no messages" + (
-            f" with the model's joints {list(joint_map.model_joints)}: its {other} messages "
-            f"name other joints, e.g. {list(foreign)}" if other else ""))
+            f" with the model's joints {list(joint_map.wanted)}: its {other} messages "
+            f"name other joints, e.g. {list(foreign)}{joint_map.hint(foreign)}" if other
+            else ""))
     if progress is not None:
         progress(len(t_ns), total)
     q, dq, tau = np.array(q), np.array(dq), np.array(tau)

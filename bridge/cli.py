@@ -37,9 +37,13 @@ def model_from_args(args: argparse.Namespace):
 
 
 def add_effort_sign(p: argparse.ArgumentParser) -> None:
+    """The options of reading a JointState: its effort's sign and its joints' names."""
     p.add_argument("--effort-sign", type=float, choices=(1.0, -1.0), default=1.0,
                    help="+1 if effort is the torque the drive applies to the link "
                    "(nullguard's convention, ros2_control's), -1 for the opposite sign")
+    p.add_argument("--joint-prefix", default="", metavar="PREFIX",
+                   help="the JointState names the model's joints with this prefix (e.g. "
+                   "left_: left_joint1 is the URDF's joint1; one arm of a multi-arm robot)")
 
 
 def _span(text: str) -> tuple[float, float]:
@@ -62,7 +66,8 @@ def _analyze(args: argparse.Namespace) -> int:
         check_out(Path(args.out))
     an = analyze(args.bag, model, args.topic, args.effort_sign,
                  None if args.no_calibrate else args.calibrate, base, args.timing,
-                 args.max_gap, args.salvage, progress=not args.quiet, latch=args.latch)
+                 args.max_gap, args.salvage, progress=not args.quiet, latch=args.latch,
+                 joint_prefix=args.joint_prefix)
     reg = an.regular.summary()
     print(f"{an.stream.path}: {an.stream.storage}, topic {an.stream.topic}, "
           f"{len(an.stream.t_ns)} messages, {an.regular.duration:.3f} s at "
@@ -102,7 +107,7 @@ def _ros2_bridge(args: argparse.Namespace) -> int:
     s = settings_mod.from_args(args)
     bridge = Ros2Bridge(s, model, args.ros2_topic, args.ros2_domain,
                         settings_mod.split_list(args.ros2_connect), args.effort_sign,
-                        spec.locked_joints)
+                        spec.locked_joints, joint_prefix=args.joint_prefix)
     with stop_on_signals() as stop:
         st = bridge.run(stop, args.count or None)
     print(f"ros2-bridge: {st.received} received, {st.published} published, {st.invalid} "
@@ -137,7 +142,8 @@ def _play(args: argparse.Namespace) -> int:
 
     model, spec = model_from_args(args)
     locked = spec.locked_joints if spec is not None else ()
-    track = load_track(args.file, model, args.topic, args.effort_sign, args.salvage, locked)
+    track = load_track(args.file, model, args.topic, args.effort_sign, args.salvage, locked,
+                       args.joint_prefix)
     player = Player(settings_mod.from_args(args), track, model, args.rate, args.loop,
                     locked_joints=locked)
     parts = len(track.parts())

@@ -129,10 +129,10 @@ def check_joints(path: Path, track: Track, model: RobotModel,
 
 def load_track(path: str | Path, model: RobotModel | None, topic: str | None = None,
                effort_sign: float = 1.0, salvage: bool = False,
-               locked_joints: tuple[str, ...] = ()) -> Track:
+               locked_joints: tuple[str, ...] = (), joint_prefix: str = "") -> Track:
     """The track to play from `path`: a nullguard recording's `state` (checked against
     `model` if one is given, see `check_joints`), else the JointState of a ROS 2 recording
-    mapped to `model`'s joints."""
+    mapped to `model`'s joints (named with `joint_prefix` there, if one is given)."""
     path = Path(path)
     if storage_of(path) == "mcap" and path.is_file():
         track = nullguard_track(path, salvage)
@@ -142,7 +142,8 @@ def load_track(path: str | Path, model: RobotModel | None, topic: str | None = N
             return track
     if model is None:
         raise InputError(f"{path} is a ROS 2 recording: give the robot (--robot / --urdf)")
-    js = read_joint_states(path, JointMap(model.joint_names, effort_sign), topic, salvage)
+    js = read_joint_states(path, JointMap(model.joint_names, effort_sign, joint_prefix), topic,
+                           salvage)
     return Track(js.t_ns * 1e-9, np.arange(len(js.t_ns)), model.joint_names, js.q, js.dq,
                  js.tau_m)
 

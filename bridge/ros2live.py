@@ -55,12 +55,12 @@ class Ros2Bridge:
     def __init__(self, settings: Settings, model: RobotModel, topic: str = "/joint_states",
                  domain_id: int = 0, ros2_connect: list[str] | None = None,
                  effort_sign: float = 1.0, locked_joints: tuple[str, ...] = (),
-                 session: Any = None):
+                 session: Any = None, joint_prefix: str = ""):
         self.settings = settings
         self.model = model
         self.key = topic_key(topic, domain_id)
         self.ros2_connect = ros2_connect or [ROS2_ROUTER]
-        self.map = JointMap(model.joint_names, effort_sign)
+        self.map = JointMap(model.joint_names, effort_sign, joint_prefix)
         self.locked = locked_joints
         self.stats = BridgeStats()
         self._session = session

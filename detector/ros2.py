@@ -110,16 +110,46 @@ def from_message(msg: Any) -> JointSample:
                        np.asarray(msg.effort, float), msg.header.frame_id)
 
 
+def joint_prefixes(names: tuple[str, ...] | list[str],
+                   model_joints: tuple[str, ...] | list[str]) -> list[str]:
+    """Every prefix that turns all of the model's joints into names of `names` ('left_' for
+    left_joint1... of a model's joint1...; two for a JointState of two such arms)."""
+    have, found = set(names), []
+    for name in names:
+        for j in model_joints:
+            if name.endswith(j) and len(name) > len(j):
+                prefix = name[: -len(j)]
+                if prefix not in found and all(prefix + m in have for m in model_joints):
+                    found.append(prefix)
+    return found
+
+
 class JointMap:
     """Picks a model's joints out of JointState vectors by name (any order, extra joints
-    ignored). `effort_sign` multiplies the effort (see the module docstring)."""
+    ignored). `effort_sign` multiplies the effort (see the module docstring); `prefix` is put
+    before each model joint's name to find it ('left_': left_joint1 is the model's joint1,
+    for one arm of a robot whose JointState names every arm's joints)."""
 
-    def __init__(self, model_joints: tuple[str, ...] | list[str], effort_sign: float = 1.0):
+    def __init__(self, model_joints: tuple[str, ...] | list[str], effort_sign: float = 1.0,
+                 prefix: str = ""):
         if effort_sign not in (1, -1, 1.0, -1.0):
             raise InputError(f"effort_sign must be +1 or -1, got {effort_sign!r}")
         self.model_joints = tuple(model_joints)
+        self.prefix = str(prefix or "")
+        #: the names looked for in a JointState, in model order
+        self.wanted = tuple(self.prefix + j for j in self.model_joints)
         self.effort_sign = float(effort_sign)
         self._perm: dict[tuple[str, ...], np.ndarray] = {}
+
+    def hint(self, names: tuple[str, ...] | list[str]) -> str:
+        """What to pass when `names` holds the model's joints under a prefix ('' if not)."""
+        found = [p for p in joint_prefixes(names, self.model_joints) if p != self.prefix]
+        if not found:
+            return ""
+        return (f"; they hold the model's joints under the prefix {found[0]!r}: pass "
+                f"--joint-prefix {found[0]}") if len(found) == 1 else (
+            f"; they hold the model's joints under the prefixes {found}: pass --joint-prefix "
+            "with the one of the arm to watch")
 
     def index(self, names: tuple[str, ...]) -> np.ndarray:
         """Positions of the model's joints in `names`; InputError naming missing joints or a
@@ -127,15 +157,15 @@ class JointMap:
         perm = self._perm.get(names)
         if perm is None:
             where = {n: i for i, n in enumerate(names)}
-            missing = [j for j in self.model_joints if j not in where]
+            missing = [j for j in self.wanted if j not in where]
             if missing:
                 raise InputError(f"JointState has no joint(s) {missing} of the model "
-                                 f"(it has {list(names)})")
-            twice = [j for j in self.model_joints if names.count(j) > 1]
+                                 f"(it has {list(names)}){self.hint(names)}")
+            twice = [j for j in self.wanted if names.count(j) > 1]
             if twice:
                 raise InputError(f"JointState names joint(s) {twice} more than once (it has "
                                  f"{list(names)}): their values are ambiguous")
-            perm = np.array([where[j] for j in self.model_joints], dtype=np.intp)
+            perm = np.array([where[j] for j in self.wanted], dtype=np.intp)
             if len(self._perm) < 64:
                 self._perm[names] = perm
         return perm

@@ -220,6 +220,38 @@ def test_another_devices_joint_states_on_the_topic_are_skipped(tmp_path, rec, re
     assert an.report()["messages_of_other_joints_skipped"] == len(range(0, rec.n_samples, 10))
 
 
+def _arms_bag(path: Path, rec, prefixes: tuple[str, ...]) -> Path:
+    """One JointState per sample naming every arm's joints as <prefix><joint>: the last arm
+    moves as `rec`, the others hold still with other torques."""
+    stamps = BASE_NS + np.round(rec.t * 1e9).astype(np.int64)
+    names = [p + j for p in prefixes for j in rec.joint_names]
+    hold = np.zeros(len(rec.joint_names))
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection("/joint_states", JS, typestore=TS)
+        for k in range(rec.n_samples):
+            others = len(prefixes) - 1
+            w.write(conn, int(stamps[k]) + 150_000, joint_state(
+                stamps[k], names, np.r_[np.tile(hold, others), rec.q[k]],
+                np.r_[np.tile(hold, others), rec.dq[k]],
+                np.r_[np.tile(hold + 3.0, others), rec.tau_m[k]]))
+    return path
+
+
+def test_one_arm_of_a_joint_state_of_prefixed_arms(tmp_path, rec, reference, iiwa):
+    """A JointState of two arms (left_joint..., right_joint...) and a URDF of one arm
+    (joint...): --joint-prefix picks the arm, and without it the error says which prefixes
+    there are (all messages were skipped as another device's before)."""
+    bag = _arms_bag(tmp_path / "two", rec, ("left_", "right_"))
+    assert_same_events(analyze(bag, iiwa, calibration=CAL, joint_prefix="right_"), reference)
+    with pytest.raises(InputError, match=r"prefixes \['left_', 'right_'\]: pass --joint-prefix"):
+        analyze(bag, iiwa, calibration=CAL)
+    one = _arms_bag(tmp_path / "one", rec, ("arm1/",))
+    with pytest.raises(InputError, match="under the prefix 'arm1/': pass --joint-prefix arm1/"):
+        analyze(one, iiwa, calibration=CAL)
+    assert main(["analyze", str(one), "--robot", "iiwa", "--joint-prefix", "arm1/",
+                 "--calibrate", f"{CAL[0]}:{CAL[1]}", "--quiet"]) == 0
+
+
 def test_jitter_and_gap_are_resampled_and_reinitialized(tmp_path, rec, iiwa):
     rng = np.random.default_rng(0)
     stamps = BASE_NS + np.round(rec.t * 1e9 + rng.uniform(-3e5, 3e5, rec.n_samples)

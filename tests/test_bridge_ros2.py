@@ -26,6 +26,7 @@ from detector.ros2 import (
     JointSample,
     decode_joint_state,
     encode_joint_state,
+    joint_prefixes,
     topic_key,
 )
 from detector.service import DetectorService
@@ -133,6 +134,28 @@ def test_joint_map_by_name_extra_joints_sign():
     q, _dq, _tau = m(JointSample(1.0, 10**9, ("x", "a", "b", "c", "x"), np.arange(5.0),
                                  np.zeros(5), np.zeros(5)))
     np.testing.assert_array_equal(q, [1, 2, 3])
+
+
+def test_joint_map_with_a_prefix_and_its_hint():
+    """`prefix`: the model's joint a is the JointState's r_a; names under a prefix that was
+    not given are named in the error, with every prefix that fits."""
+    m = JointMap(("a", "b"), prefix="r_")
+    assert m.wanted == ("r_a", "r_b")
+    s = JointSample(1.0, 10**9, ("l_a", "r_b", "l_b", "r_a"), np.array([1, 2, 3, 4.0]),
+                    np.zeros(4), np.array([10, 20, 30, 40.0]))
+    q, _dq, tau = m(s)
+    np.testing.assert_array_equal(q, [4, 2])
+    np.testing.assert_array_equal(tau, [40, 20])
+    with pytest.raises(InputError, match=r"prefixes \['l_', 'r_'\]"):
+        JointMap(("a", "b"))(s)
+    with pytest.raises(InputError, match=r"the prefix 'l_': pass --joint-prefix l_"):
+        JointMap(("a", "b"), prefix="x_")(JointSample(1.0, 10**9, ("l_a", "l_b"), np.zeros(2),
+                                                       np.zeros(2), np.zeros(2)))
+    assert joint_prefixes(("l_a", "l_b", "r_a"), ("a", "b")) == ["l_"]  # r_ lacks r_b
+    assert joint_prefixes(("a", "b"), ("a", "b")) == []
+    with pytest.raises(InputError, match=r"no joint\(s\) \['r_b'\] of the model \(it has "
+                       r"\['r_a'\]\)$"):  # nothing fits: no hint
+        m(JointSample(1.0, 10**9, ("r_a",), np.zeros(1), np.zeros(1), np.zeros(1)))
 
 
 def test_a_live_ros2_stream_keeps_the_clock_of_its_first_message(iiwa):
