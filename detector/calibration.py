@@ -366,3 +366,40 @@ __all__ = [
     "unobservable_joints",
     "white_maxima",
 ]
+
+
+class Transient(NamedTuple):
+    """A run of a statistic that noise does not make (`transients`): [s], and the peak of
+    the smoothed statistic over its 90th percentile in the span."""
+
+    start: float
+    end: float
+    peak: float
+
+
+#: `transients`: how far above the span's 90th percentile, for how long, after what smoothing
+TRANSIENT_FACTOR, TRANSIENT_MIN_S, TRANSIENT_SMOOTH_S = 4.0, 0.02, 0.01
+
+
+def transients(t: np.ndarray, x: np.ndarray, span: tuple[float, float],
+               factor: float = TRANSIENT_FACTOR, min_s: float = TRANSIENT_MIN_S,
+               smooth_s: float = TRANSIENT_SMOOTH_S) -> list[Transient]:
+    """The runs in `span` = [a, b) of |x| (moving average over `smooth_s`) that stay above
+    `factor` × its 90th percentile in the span for at least `min_s`. Sensor noise does not
+    do that (its maximum over a recording is 2–3 such percentiles); a collision inside a
+    calibration recording does, and calibrating on it raises every threshold to it."""
+    t, x = np.asarray(t, dtype=float), np.asarray(x, dtype=float)
+    m = (t >= span[0]) & (t < span[1]) & np.isfinite(x)
+    ts, xs = t[m], np.abs(x[m])
+    if ts.size < 3:
+        return []
+    dt = float(np.median(np.diff(ts)))
+    w = max(1, round(smooth_s / dt)) if dt > 0 else 1
+    xs = np.convolve(xs, np.ones(w) / w, mode="same")
+    level = float(np.quantile(xs, 0.9))
+    if not level > 0.0:
+        return []
+    edges = np.diff(np.r_[0, (xs > factor * level).astype(np.int8), 0])
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [Transient(float(ts[a]), float(ts[b]), float(xs[a:b + 1].max() / level))
+            for a, b in zip(starts, ends, strict=True) if ts[b] - ts[a] >= min_s]

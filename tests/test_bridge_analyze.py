@@ -252,6 +252,19 @@ def test_one_arm_of_a_joint_state_of_prefixed_arms(tmp_path, rec, reference, iiw
                  "--calibrate", f"{CAL[0]}:{CAL[1]}", "--quiet"]) == 0
 
 
+def test_a_collision_in_the_calibration_span_is_pointed_out(bags, iiwa):
+    """Calibrated on 0–7 s, which holds the paper's first collision (6.0–6.2 s): the
+    thresholds rise to it, and the analysis says where; on 0–5.5 s it says nothing."""
+    bag = bags[StoragePlugin.MCAP]
+    notes = analyze(bag, iiwa, calibration=(0.0, 7.0)).report()["notes"]
+    hits = [n for n in notes if "the calibration span 0–7 s holds" in n]
+    assert len(hits) == 1 and "--calibrate FROM:TO" in hits[0], notes
+    start = float(hits[0].split("): ")[1].split("–")[0])
+    assert 5.95 < start < 6.3, hits[0]
+    assert not any("calibration span" in n for n in analyze(bag, iiwa, calibration=CAL)
+                   .report()["notes"])
+
+
 def test_jitter_and_gap_are_resampled_and_reinitialized(tmp_path, rec, iiwa):
     rng = np.random.default_rng(0)
     stamps = BASE_NS + np.round(rec.t * 1e9 + rng.uniform(-3e5, 3e5, rec.n_samples)

@@ -248,3 +248,29 @@ def test_a_deterministic_residual_widens_the_innovation_scale(iiwa: RobotModel) 
         # margin, never below white noise's median maximum over as long a recording
         cal = calibrate(iiwa, t, q, dq, tau_m, config=base, margin=1.25)
         assert cal.cusum_threshold == pytest.approx(max(1.25 * cu.max(), white), rel=1e-6)
+
+
+def test_transients_are_found_in_a_calibration_span_and_noise_makes_none(rng) -> None:
+    """`detector.calibration.transients`: white and strongly correlated (AR(1)) noise of any
+    scale, over a minute at 1 kHz, make no transient; a 0.1-s bump of 10 σ does, at its
+    place, and one outside the span does not count."""
+    from detector.calibration import transients
+
+    t = np.arange(60_000) * 1e-3
+    for scale in (1e-3, 1.0, 40.0):
+        white = np.abs(rng.normal(0.0, scale, t.size))
+        ar = np.empty(t.size)
+        ar[0] = 0.0
+        w = rng.normal(0.0, scale, t.size)
+        for k in range(1, t.size):
+            ar[k] = 0.95 * ar[k - 1] + w[k]
+        for x in (white, ar):
+            assert transients(t, x, (0.0, 60.0)) == [], scale
+        x = white.copy()
+        x[(t >= 30.0) & (t < 30.1)] += 10.0 * scale
+        found = transients(t, x, (0.0, 60.0))
+        assert len(found) == 1 and 29.99 < found[0].start < 30.01 < 30.08 < found[0].end < 30.11
+        assert found[0].peak > 4.0
+        assert transients(t, x, (31.0, 60.0)) == []
+    assert transients(t[:2], t[:2], (0.0, 1.0)) == []  # too short to judge
+    assert transients(t, np.zeros(t.size), (0.0, 60.0)) == []  # all zero: nothing stands out
