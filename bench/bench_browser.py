@@ -24,7 +24,8 @@ view at a fixed 0.6 device pixel ratio, `?dpr=0.6`, as tests/test_e2e_browser.py
 chart redraw is timed, each with the charts rasterized, with the threshold rows drawn from
 their changes and from every frame in alternate blocks: `RENDER_BLOCKS`), `viser` (no
 dashboard page: Viser's own page of the 3D scene at 640 × 500 and a fixed 0.6 device pixel
-ratio; the frames it draws per second, and the GPU process's CPU per frame). Two more,
+ratio (`--viser-dpr`); the frames it draws per second, and the GPU process's CPU per
+frame). Two more,
 without a browser, splits the dashboard's share: `nodash` (the dashboard stopped after the
 warm-up: the sim and the detector alone). `--full-rate-robots N` starts the dashboard with
 that setting (`NULLGUARD_FULL_RATE_ROBOTS`; 1 or more: it takes the robot's 1 kHz state and
@@ -35,6 +36,7 @@ redraw cap (`?fps=N`).
     python -m bench.bench_browser [--seconds 30] [--variants none,full,no3d] [--repeat 3]
                                   [--full-rate-robots N] [--scene-hz HZ] [--fps N]
                                   [--js-profile] [--profile] [--scenario NAME|FILE]
+                                  [--viser-dpr R]
 
 `--js-profile` samples the page's main thread with V8's profiler (over CDP) during the window
 and prints its largest shares by function. `--profile` also records the dashboard process
@@ -184,9 +186,11 @@ def js_profile_shares(profile: dict[str, Any], top: int = 15) -> dict[str, float
 
 def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
                 settings: dict[str, Any] | None = None, fps: int | None = None,
-                js_profile: bool = False, scenario: str = "paper") -> dict[str, Any]:
+                js_profile: bool = False, scenario: str = "paper",
+                viser_dpr: float = 0.6) -> dict[str, Any]:
     """One variant; `settings`: the dashboard's, as NULLGUARD_<NAME> (e.g. full_rate_robots,
-    scene_hz); `fps`: the page's redraw cap (its `?fps=`)."""
+    scene_hz); `fps`: the page's redraw cap (its `?fps=`); `viser_dpr`: the `viser` variant's
+    device pixel ratio."""
     from playwright.sync_api import sync_playwright
 
     tmp.mkdir(parents=True)
@@ -205,7 +209,8 @@ def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
                 viser_page = browser.new_page(viewport={"width": 640, "height": 500})
                 viser_page.add_init_script(_COUNT_CLEARS_JS)
                 viser_page.goto(f"http://localhost:{stack.viser_port}/"
-                                "?hideViserLogo&darkMode&fixedDpr=0.6")
+                                f"?hideViserLogo&darkMode&fixedDpr={viser_dpr:g}")
+                result["viser_dpr"] = viser_dpr
             elif variant not in HEADLESS:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
@@ -272,7 +277,8 @@ def summary(res: dict[str, Any]) -> str:
     if "viser_frames_per_s" in res:
         gpu = res["cpu"]["groups"].get("chromium:gpu", 0.0)
         fps = res["viser_frames_per_s"]
-        lines.append(f"  Viser's page: {fps} frames/s, Chromium's GPU process {gpu} % of a core"
+        lines.append(f"  Viser's page at dpr {res.get('viser_dpr')}: {fps} frames/s, Chromium's "
+                     f"GPU process {gpu} % of a core"
                      + (f" ({10 * gpu / fps:.0f} ms of CPU per frame)" if fps else ""))
     if "js_profile" in res:
         lines.append("  page main thread [% of samples]: " + ", ".join(
@@ -286,8 +292,8 @@ def summary(res: dict[str, Any]) -> str:
 def run(quick: bool = False, seconds: float | None = None,
         variants: tuple[str, ...] = ("none", "full", "no3d"),
         profile: bool = False, repeat: int = 1, settings: dict[str, Any] | None = None,
-        fps: int | None = None, js_profile: bool = False, scenario: str = "paper"
-        ) -> dict[str, Any]:
+        fps: int | None = None, js_profile: bool = False, scenario: str = "paper",
+        viser_dpr: float = 0.6) -> dict[str, Any]:
     if not os.access(CHROMIUM, os.X_OK):
         raise RuntimeError(f"{CHROMIUM} is needed (scripts/install.sh installs it as root)")
     seconds = seconds or (12.0 if quick else 30.0)
@@ -296,7 +302,7 @@ def run(quick: bool = False, seconds: float | None = None,
         for r in range(repeat):
             for v in variants:
                 res = run_variant(v, seconds, Path(tmp) / f"{v}{r}", profile, settings, fps,
-                                  js_profile, scenario)
+                                  js_profile, scenario, viser_dpr)
                 print(summary(res), flush=True)
                 runs.append(res)
     return {"machine": machine(), "seconds": seconds, "scenario": scenario, "runs": runs}
@@ -320,10 +326,14 @@ def main() -> None:
     p.add_argument("--js-profile", action="store_true",
                    help="sample the page's main thread (V8's profiler over CDP) during the "
                    "window and print where its time went")
+    p.add_argument("--viser-dpr", type=float, default=0.6,
+                   help="the viser variant's device pixel ratio (Viser's ?fixedDpr; default "
+                   "0.6): its CPU per frame against the pixels drawn")
     p.add_argument("--out", type=Path, default=RESULTS / "bench_browser.json")
     a = p.parse_args()
     result = run(seconds=a.seconds, variants=tuple(a.variants.split(",")), profile=a.profile,
                  repeat=a.repeat, fps=a.fps, js_profile=a.js_profile, scenario=a.scenario,
+                 viser_dpr=a.viser_dpr,
                  settings={"full_rate_robots": a.full_rate_robots, "scene_hz": a.scene_hz})
     save(result, a.out)
     print(f"saved {a.out}")
