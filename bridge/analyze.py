@@ -107,6 +107,9 @@ class Analysis:
 
 #: a recorded position beyond its URDF limit by more than this [rad or m] is reported
 LIMIT_SLACK = 0.05
+#: plausibility: a step of the positions between two messages that their velocities miss by
+#: more than this [rad, m] is a jump; more than JUMP_SHARE of the steps jumping is pointed out
+JUMP_RAD, JUMP_SHARE = 0.05, 0.05
 
 
 def plausibility(model: RobotModel, stream: JointStream, effort_sign: float = 1.0,
@@ -114,9 +117,14 @@ def plausibility(model: RobotModel, stream: JointStream, effort_sign: float = 1.
     """What looks wrong about a recording for this model, as notes (the analysis goes on:
     these are hints, not proofs): positions beyond the URDF limits (degrees for radians, the
     recording of another robot), and an effort whose sign flipped explains the motion far
-    better (a driver that reports the torque with the other sign: --effort-sign)."""
+    better (a driver that reports the torque with the other sign: --effort-sign), and
+    positions that jump between messages as their velocities do not say (two arms with the
+    same joint names on one topic, their stamps interleaved)."""
     notes = []
     q = stream.q
+    jump = _jumps(model, stream)
+    if jump is not None:
+        notes.append(jump)
     over = np.maximum(q - model.upper, model.lower - q)  # > 0: outside (inf limits: -inf)
     worst = np.max(over, axis=0)
     for j in np.flatnonzero(worst > LIMIT_SLACK):
@@ -141,6 +149,28 @@ def plausibility(model: RobotModel, stream: JointStream, effort_sign: float = 1.
                          "with the other sign: does the driver report the joint torque with "
                          f"the other sign? (--effort-sign {-effort_sign:+g})")
     return notes
+
+
+def _jumps(model: RobotModel, stream: JointStream) -> str | None:
+    """A note if more than JUMP_SHARE of the steps between consecutive messages (in order of
+    arrival, stamps going forward) move a joint by more than JUMP_RAD beyond what the mean of
+    the two velocities times the stamp step explains; else None."""
+    t = stream.t_ns * 1e-9
+    dt = np.diff(t)
+    ok = dt > 0
+    if np.count_nonzero(ok) < 100:
+        return None
+    step = np.diff(stream.q, axis=0)
+    step[:, model.continuous] = np.angle(np.exp(1j * step[:, model.continuous]))  # wraps
+    miss = np.abs(step - 0.5 * (stream.dq[1:] + stream.dq[:-1]) * dt[:, None])[ok].max(axis=1)
+    share = float(np.mean(miss > JUMP_RAD))
+    if share <= JUMP_SHARE:
+        return None
+    return (f"{100 * share:.0f} % of the steps between consecutive messages move a joint by "
+            f"more than {JUMP_RAD:g} rad beyond what their velocities explain (up to "
+            f"{float(miss.max()):.3f}): do two publishers share the topic with the same "
+            "joint names (two arms, their stamps interleaved), or do the positions and "
+            "velocities come from different sources?")
 
 
 def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> DetectorConfig:

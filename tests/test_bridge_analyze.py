@@ -494,6 +494,25 @@ def test_a_recording_is_timed_by_one_clock(tmp_path, rec, iiwa, reference):
     assert_same_events(dataclasses.replace(an, t0=an.t0 - 150e-6 - 1e-3), reference)
 
 
+def test_two_arms_interleaved_on_one_topic_are_pointed_out(tmp_path, rec, iiwa):
+    """Two arms with the same joint names on one topic, their stamps 0.5 ms apart: no stamp
+    repeats, so the analysis went on without a word on a stream that alternates between two
+    poses. Their positions jump between messages as no velocity says: now a note."""
+    n = 2000
+    stamps = BASE_NS + np.round(rec.t[:n] * 1e9).astype(np.int64)
+    with Writer(tmp_path / "mixed", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection("/joint_states", JS, typestore=TS)
+        for k in range(n):
+            for arm, offset in ((0, 0), (1, 500_000)):  # arm 1: the run 3 s later
+                j = k + 3000 * arm
+                w.write(conn, int(stamps[k] + offset) + 150_000, joint_state(
+                    stamps[k] + offset, list(rec.joint_names), rec.q[j], rec.dq[j],
+                    rec.tau_m[j]))
+    notes = analyze(tmp_path / "mixed", iiwa, calibration=(0.0, 1.0)).report()["notes"]
+    assert any("of the steps between consecutive messages move a joint" in n
+               and "two publishers share the topic" in n for n in notes), notes
+
+
 def test_two_publishers_on_one_topic_are_pointed_out(tmp_path, rec, iiwa):
     """Every stamp twice (two arms with the same joint names on one topic): half the data is
     dropped as repeated stamps, which the analysis now says instead of going on silently."""
