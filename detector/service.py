@@ -65,6 +65,7 @@ from .lease import Lease, Shard, Told, state_before, takeover_edges
 from .model import RobotModel
 from .monitor import Monitors
 from .resolve import resolve_model
+from .ros2 import joint_prefixes
 from .sequence import StreamGuard, Verdict
 from .settings import DetectorSettings
 from .summary import BUCKET_S, Summarizer
@@ -434,8 +435,12 @@ class DetectorService:
         if perm is None:
             unknown = sorted(set(msg.name) - set(model.joint_names) - st.ignored)
             missing = sorted(set(model.joint_names) - set(msg.name))
+            prefixes = joint_prefixes(msg.name, model.joint_names)
             self._invalid(st, "unknown_joints", "joint names do not match the model: "
-                          f"unknown {unknown}, missing {missing}")
+                          f"unknown {unknown}, missing {missing}" + (
+                              f"; they hold the model's joints under the prefix(es) {prefixes}:"
+                              " publish the model's names (nullguard ros2-bridge / play / "
+                              "analyze --joint-prefix map them)" if prefixes else ""))
             return None
         check = st.guard.check(msg.seq, msg.stamp, det.config.max_gap_s)
         verdict = check.verdict

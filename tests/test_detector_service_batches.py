@@ -367,3 +367,26 @@ def test_a_collision_older_than_the_incumbents_word_yields_at_a_planned_handover
         svc.stop()
     finally:
         session.close()
+
+
+def test_joint_names_under_a_prefix_are_named_in_the_error() -> None:
+    """A state whose names are the model's under a prefix (left_lbr_iiwa_joint_1...) is
+    counted as unknown joints, and the error says which prefix would map it."""
+    iiwa = RobotModel.preset("iiwa")
+    tr = Trajectory(iiwa, 50, seed=4)
+    session = zenoh.open(explicit_config())
+    try:
+        svc = DetectorService(DetectorSettings.load(prefix="tj", robot="iiwa"), session=session)
+        good = [tr.state(k, 1.7e9) for k in range(50)]
+        for msg in good[:5]:  # the model resolves on the first sample
+            svc._on_batch([("tj/robot/r/state", msg.to_json())], time.time())
+        wait_until(lambda: svc._drain_control() or svc.streams["r"].detector is not None, 60)
+        renamed = [wire.State(m.stamp, m.seq, tuple(f"left_{n}" for n in m.name), m.position,
+                              m.velocity, m.effort).to_json() for m in good[5:10]]
+        svc._on_batch([("tj/robot/r/state", p) for p in renamed], time.time())
+        h = svc.streams["r"].health
+        assert h.errors.get("unknown_joints") == 5, h.errors
+        assert "under the prefix(es) ['left_']" in h.last_error, h.last_error
+        svc.stop()
+    finally:
+        session.close()
