@@ -19,8 +19,10 @@ Real processes on loopback, explicit endpoints, no multicast:
   time and in batches as the worker takes them when many robots publish.
 - codec: per-message cost of the wire on the 1 kHz topics (state decode, index encode,
   dashboard ingest), each one msgspec call with validation.
+- `--stages` (alone): what each stage of the batched path costs where it runs, among the
+  others (`stage_costs`): the loop with the stage and without it, in interleaved blocks.
 
-Run: python -m bench.bench_pipeline [--quick] [--out bench/results/pipeline.json]
+Run: python -m bench.bench_pipeline [--quick] [--stages] [--out bench/results/pipeline.json]
 """
 
 from __future__ import annotations
@@ -297,6 +299,108 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
             "floor_us": floor, "bookkeeping_us": p50 - floor["sum"]}
 
 
+#: `stage_costs`: each stage, replaced by what it would return anyway (a cached result, an
+#: empty payload, nothing), in the batched loop of `service_throughput`
+STAGES = ("step", "index", "encode", "put", "summary", "control")
+
+
+def stage_costs(robots: int = 10, ticks: int = 3000, blocks: int = 4) -> dict:
+    """What each stage of the detector service's batched path costs where it runs, among
+    the others (caches and all): the per-sample p50 of the whole batched loop with the stage
+    and without it, in interleaved blocks of ticks (`blocks` per variant). Without a stage,
+    its result is a cached one (the robot's first `Detector.step` result, its first index),
+    an empty payload (encode) or nothing (put, summarizer, the control drain), so the rest
+    of the path runs as it does. An in-process measurement, as `service_throughput`."""
+    import zenoh
+
+    import detector.service as service_mod
+    from detector.decision import Detector
+    from detector.service import DetectorService
+    from detector.settings import DetectorSettings
+
+    payloads = _Payloads()
+    session = zenoh.open(_config())
+    ids = [f"st{i}" for i in range(robots)]
+    keys = [f"st/robot/{r}/state" for r in ids]
+    step, index, encode = Detector.step, DetectorService._index, service_mod.wire.encode
+    steps: dict[int, Any] = {}
+    indexes: dict[str, Any] = {}
+
+    class Silent:  # a publisher, a summarizer: they take what they are given
+        def put(self, *_a: Any, **_k: Any) -> None:
+            return None
+
+        def add(self, *_a: Any, **_k: Any) -> None:
+            return None
+
+        def flush(self) -> None:
+            return None
+
+    def cached_step(det, *a, **k):
+        res = steps.get(id(det))
+        if res is None:
+            res = steps[id(det)] = step(det, *a, **k)
+        return res
+
+    def cached_index(svc, st, *a):
+        msg = indexes.get(st.robot_id)
+        if msg is None:
+            msg = indexes[st.robot_id] = index(svc, st, *a)
+        return msg
+
+    try:
+        svc = DetectorService(DetectorSettings.load(robot="iiwa", lag_after=1e9, prefix="st"),
+                              session=session)
+        svc.monitors.start()
+        stamp0 = time.time()
+        for r in ids:
+            svc._on_state(r, payloads.state(stamp0, 0), time.time())
+        deadline = time.monotonic() + 60
+        while any(svc.streams[r].detector is None for r in ids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+            svc._drain_control()
+        streams = [svc.streams[r] for r in ids]
+        real = [(st.index_pub, st.summarizer) for st in streams]
+        data = iter([payloads.state(stamp0 + k * 1e-3, k)
+                     for k in range(1, (len(STAGES) + 1) * blocks * ticks + 2)])
+
+        def run(without: str | None) -> float:
+            Detector.step = cached_step if without == "step" else step
+            DetectorService._index = cached_index if without == "index" else index
+            service_mod.wire.encode = (lambda _m: b"{}") if without == "encode" else encode
+            for st, (pub, summ) in zip(streams, real, strict=True):
+                st.index_pub = Silent() if without == "put" else pub
+                st.summarizer = Silent() if without == "summary" else summ
+            per = np.empty(ticks)
+            for k in range(ticks):
+                p = next(data)
+                batch = [(key, p) for key in keys]
+                t0 = time.perf_counter()
+                if without != "control":
+                    svc._drain_control()
+                svc._on_batch(batch, time.time())
+                per[k] = (time.perf_counter() - t0) / robots
+            return float(np.median(per)) * 1e6
+
+        runs: dict[str, list[float]] = {v: [] for v in ("all", *STAGES)}
+        try:
+            for _ in range(blocks):
+                for v in runs:
+                    runs[v].append(run(None if v == "all" else v))
+        finally:
+            Detector.step, DetectorService._index = step, index
+            service_mod.wire.encode = encode
+            for st, (pub, summ) in zip(streams, real, strict=True):
+                st.index_pub, st.summarizer = pub, summ
+        svc.stop()
+    finally:
+        session.close()
+    whole = float(np.median(runs["all"]))
+    return {"robots": robots, "ticks_per_block": ticks, "blocks": blocks,
+            "per_sample_us": whole, "blocks_us": runs,
+            "stage_us": {v: whole - float(np.median(runs[v])) for v in STAGES}}
+
+
 def _floor(payloads: list[bytes], publisher) -> dict[str, float]:
     """p50 [µs] of the per-sample calls no detector service can skip, each alone on the same
     samples right after the service ran them: the state decode, `Detector.step`, and the
@@ -514,9 +618,22 @@ def main() -> None:
                    help="robot counts of the capacity run, ascending (default 1 2 3 5 8 10 12 "
                         "16 20 30; it stops at the first level not sustained)")
     p.add_argument("--echo", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--stages", action="store_true",
+                   help="only the in-process cost of each stage of the batched path, where it "
+                        "runs (stage_costs)")
     args = p.parse_args()
     if args.echo is not None:
         _echo(args.echo)
+        return
+    if args.stages:
+        res = {"machine": machine(), "stages": stage_costs()}
+        st = res["stages"]
+        print(f"batched path, {st['robots']} robots: {st['per_sample_us']:.1f} µs per sample "
+              "(p50); each stage where it runs [µs per sample]: " + ", ".join(
+                  f"{k} {v:.1f}" for k, v in st["stage_us"].items())
+              + f"; the rest {st['per_sample_us'] - sum(st['stage_us'].values()):.1f}")
+        if args.out:
+            save(res, args.out)
         return
     res = run(args.quick, levels=args.levels)
     e, b = res["e2e_state_to_index"], res["baseline_zenoh_round_trip"]

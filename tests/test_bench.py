@@ -120,3 +120,19 @@ def test_figure_extraction_handles_unit_suffixed_percentiles():
     assert [(p, d["unit"], d["p99"]) for p, d in pct] == [("lat", "ms", 3.0),
                                                           ("rows[iiwa].t_us", "µs", 3)]
     assert ("ratio", 2.5) in scalars and not any(p.startswith("machine") for p, _ in scalars)
+
+
+def test_stage_costs_replace_each_stage_and_restore_it():
+    """`bench_pipeline.stage_costs`: every stage is measured, the step (Pinocchio and the
+    kernel) is the largest part, and the service's stages are back in place afterwards."""
+    from bench.bench_pipeline import STAGES, stage_costs
+    from detector import wire
+    from detector.decision import Detector
+    from detector.service import DetectorService
+
+    step, index, encode = Detector.step, DetectorService._index, wire.encode
+    res = stage_costs(robots=2, ticks=300, blocks=1)
+    assert set(res["stage_us"]) == set(STAGES)
+    assert all(math.isfinite(v) for v in res["stage_us"].values())
+    assert res["stage_us"]["step"] > 0.2 * res["per_sample_us"] > 0
+    assert Detector.step is step and DetectorService._index is index and wire.encode is encode
