@@ -243,6 +243,27 @@ def _statuses(session, prefix: str):
                                       zenoh.handlers.FifoChannel(10000))
 
 
+def _ready_service(session, prefix: str, robot_ids: list[str], payloads: _Payloads,
+                   stamp0: float):
+    """An in-process DetectorService (iiwa, never lagging) with its monitor tokens and leases
+    live (polled per batch, as in the worker) and a resolved model for every robot of
+    `robot_ids`, each fed its sample 0 at `stamp0`."""
+    from detector.service import DetectorService
+    from detector.settings import DetectorSettings
+
+    svc = DetectorService(DetectorSettings.load(robot="iiwa", lag_after=1e9, prefix=prefix),
+                          session=session)
+    svc.monitors.start()
+    for r in robot_ids:
+        svc._on_state(r, payloads.state(stamp0, 0), time.time())
+    deadline = time.monotonic() + 60
+    while any(svc.streams[r].detector is None for r in robot_ids) \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
+        svc._drain_control()
+    return svc
+
+
 def service_throughput(n: int = 5000, robots: int = 10) -> dict:
     """Samples/s through the detector service's whole per-sample path (decode, checks,
     Detector.step, encode, Zenoh put, and the poll of its control channels before each batch,
@@ -252,25 +273,13 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
     at the same rate (one batch of `robots` samples per tick, stage by stage)."""
     import zenoh
 
-    from detector.service import DetectorService
-    from detector.settings import DetectorSettings
-
     payloads = _Payloads()
     session = zenoh.open(_config())
     solo, ids = "tp", [f"tp{i}" for i in range(robots)]
     keys = [f"tp/robot/{r}/state" for r in ids]
     try:
-        svc = DetectorService(DetectorSettings.load(robot="iiwa", lag_after=1e9, prefix="tp"),
-                              session=session)
-        svc.monitors.start()  # tokens, leases, the handover's subscribers: polled per batch
         stamp0 = time.time()
-        for r in (solo, *ids):
-            svc._on_state(r, payloads.state(stamp0, 0), time.time())
-        deadline = time.monotonic() + 60
-        while any(svc.streams[r].detector is None for r in (solo, *ids)) \
-                and time.monotonic() < deadline:
-            time.sleep(0.05)
-            svc._drain_control()
+        svc = _ready_service(session, "tp", [solo, *ids], payloads, stamp0)
         data = [payloads.state(stamp0 + k * 1e-3, k) for k in range(1, n + 1)]
         clock = time.perf_counter
         per = np.empty(n)
@@ -316,7 +325,6 @@ def stage_costs(robots: int = 10, ticks: int = 3000, blocks: int = 4) -> dict:
     import detector.service as service_mod
     from detector.decision import Detector
     from detector.service import DetectorService
-    from detector.settings import DetectorSettings
 
     payloads = _Payloads()
     session = zenoh.open(_config())
@@ -349,16 +357,8 @@ def stage_costs(robots: int = 10, ticks: int = 3000, blocks: int = 4) -> dict:
         return msg
 
     try:
-        svc = DetectorService(DetectorSettings.load(robot="iiwa", lag_after=1e9, prefix="st"),
-                              session=session)
-        svc.monitors.start()
         stamp0 = time.time()
-        for r in ids:
-            svc._on_state(r, payloads.state(stamp0, 0), time.time())
-        deadline = time.monotonic() + 60
-        while any(svc.streams[r].detector is None for r in ids) and time.monotonic() < deadline:
-            time.sleep(0.05)
-            svc._drain_control()
+        svc = _ready_service(session, "st", ids, payloads, stamp0)
         streams = [svc.streams[r] for r in ids]
         real = [(st.index_pub, st.summarizer) for st in streams]
         data = iter([payloads.state(stamp0 + k * 1e-3, k)

@@ -273,7 +273,7 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
         calibration = (a, min(b, float(reg.t[-1])))  # the span used, on the analysis axis
     rep = replay_parts(model, reg, cfg, progress=progress)
     if calibration is not None:
-        found = transients(reg.t, rep.score, (calibration[0], calibration[1] + 1e-9))
+        found = transients(reg.t[span], rep.score[span], (a, b))  # the samples calibrated on
         if found:
             where = ", ".join(f"{tr.start:.3f}–{tr.end:.3f} s ({tr.peak:.0f}×)"
                               for tr in found[:5]) + (" ..." if len(found) > 5 else "")

@@ -244,9 +244,9 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
     other = 0
     first_names: tuple[str, ...] = ()
     foreign: tuple[str, ...] = ()  # the joints of the first message skipped
-    model_joints = set(joint_map.wanted)
+    wanted = set(joint_map.wanted)
     for k, (log_ns, s) in enumerate(messages):
-        if model_joints.isdisjoint(s.name):
+        if wanted.isdisjoint(s.name):
             other, foreign = other + 1, foreign or s.name
             continue
         try:

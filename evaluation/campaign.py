@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from detector import RobotModel, TrajectoryTerms
+from detector import TrajectoryTerms
 from detector.errors import ConfigError
 
 from .common import (
@@ -81,6 +81,7 @@ def robot_arg(text: str, check: bool = True) -> tuple[str, str | None]:
     `PATH:FRAME` (a URDF and its end-effector frame); ConfigError / ModelError if it names no
     robot (`check`: also load the URDF and find the frame in it)."""
     from detector.robots import PRESETS, robot_spec
+    from sim.robot import load_robot
 
     text = text.strip()
     if text in PRESETS:
@@ -89,12 +90,12 @@ def robot_arg(text: str, check: bool = True) -> tuple[str, str | None]:
     if not sep or not path or not frame:
         raise ConfigError(f"--robot {text!r}: give a preset ({', '.join(PRESETS)}) or "
                           "URDF:EE_FRAME (a URDF path and its end-effector frame)")
-    spec = robot_spec(path, frame)
     if not check:
         return path, frame
-    if not spec.urdf_path().is_file():
-        raise ConfigError(f"--robot {text!r}: no URDF at {spec.urdf_path()}")
-    RobotModel.from_urdf(spec.urdf_path(), frame)  # ModelError now if the frame is not in it
+    urdf = robot_spec(path, frame).urdf_path()
+    if not urdf.is_file():
+        raise ConfigError(f"--robot {text!r}: no URDF at {urdf}")
+    load_robot(path, frame)  # ModelError now if the frame is not in it
     return path, frame
 
 

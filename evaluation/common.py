@@ -38,7 +38,6 @@ from detector import (
     replay,
     replay_stats,
 )
-from detector.robots import robot_spec
 
 RULES = ("rows", "score", "residual", "cusum", "glr", "combined", "force", "force_combined")
 RULE_LABELS = {
@@ -74,8 +73,9 @@ def model_for(robot: Any) -> RobotModel:
     end-effector frame, and the joints it locks), the robot the simulator ran."""
     if isinstance(robot, str):
         return RobotModel.preset(robot)
-    spec = robot_spec(robot.urdf or robot.name, robot.ee_frame, tuple(robot.locked_joints))
-    model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
+    from sim.robot import load_robot  # the simulator's own way from a [robot] to its model
+
+    model = load_robot(robot.urdf or robot.name, robot.ee_frame, tuple(robot.locked_joints))[1]
     model.name = robot.name
     return model
 
