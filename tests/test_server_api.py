@@ -137,20 +137,26 @@ def test_csv_export(stack):
     assert all(math.isfinite(float(x)) for x in table[1][:3])
 
 
-def _last_command(commands, verb: str, timeout_s: float = 5.0):
-    wait_until(lambda: any(k.rpartition("/")[2] == verb for k, _ in commands), timeout_s)
-    key, payload = [c for c in commands if c[0].rpartition("/")[2] == verb][-1]
-    return key, wire.decode_command(key.partition("/cmd/")[2], payload)
+def _post_command(url: str, commands, verb: str, body: dict, timeout_s: float = 5.0):
+    """POST a control and return the command it published: the first one newer than the
+    POST (an earlier test's command of the same verb is already in the list)."""
+    before = len(commands)
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/{verb}", json=body)
+    assert r.status_code == 200, r.text
+
+    def new():
+        return [c for c in commands[before:] if c[0].rpartition("/")[2] == verb]
+    wait_until(lambda: new(), timeout_s)
+    key, payload = new()[0]
+    return r, key, wire.decode_command(key.partition("/cmd/")[2], payload)
 
 
 def test_inject_publishes_the_agreed_wire_message(stack):
     url, _, commands = stack
-    r = httpx.post(f"{url}/api/robots/arm0/cmd/inject", json={
+    r, key, msg = _post_command(url, commands, "inject", {
         "link": "lbr_iiwa_link_3", "point": [0.0, 0.0, 0.05], "direction": [0, 3, 4],
         "magnitude": 50, "duration": 0.2, "shape": "half_sine"})
-    assert r.status_code == 200, r.text
     assert r.json()["key"] == "nullguard/robot/arm0/cmd/sim/inject"
-    key, msg = _last_command(commands, "inject")
     assert key == "nullguard/robot/arm0/cmd/sim/inject"
     assert msg.link == "lbr_iiwa_link_3" and msg.shape == "half_sine"
     assert list(msg.force) == pytest.approx([0.0, 30.0, 40.0])  # 50 N along (0, .6, .8)
@@ -171,9 +177,7 @@ def test_inject_publishes_the_agreed_wire_message(stack):
 ])
 def test_other_controls(stack, verb, body, check):
     url, _, commands = stack
-    r = httpx.post(f"{url}/api/robots/arm0/cmd/{verb}", json=body)
-    assert r.status_code == 200, r.text
-    _, msg = _last_command(commands, verb)
+    _, _, msg = _post_command(url, commands, verb, body)
     assert check(msg)
 
 
