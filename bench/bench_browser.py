@@ -30,11 +30,14 @@ without a browser, splits the dashboard's share: `nodash` (the dashboard stopped
 warm-up: the sim and the detector alone). `--full-rate-robots N` starts the dashboard with
 that setting (`NULLGUARD_FULL_RATE_ROBOTS`; 1 or more: it takes the robot's 1 kHz state and
 index, as before the page was drawn from the detector's summaries; default: the dashboard's
-own default). `--scene-hz HZ` sets the dashboard's 3D redraw rate, `--fps N` the page's
-redraw cap (`?fps=N`).
+own default). `--scene-hz HZ` sets the dashboard's 3D redraw rate, `--scene-faces N` its
+triangles per arm, `--fps N` the page's redraw cap (`?fps=N`), `--fps3d N` the 3D view's
+frame cap (`?fps3d=N`; 0: none; default: the page's own, 5 in software GL). With a page open
+the run also counts the frames the 3D view draws (its WebGL clears) per second.
 
     python -m bench.bench_browser [--seconds 30] [--variants none,full,no3d] [--repeat 3]
                                   [--full-rate-robots N] [--scene-hz HZ] [--fps N]
+                                  [--scene-faces N] [--fps3d N]
                                   [--js-profile] [--profile] [--scenario NAME|FILE]
                                   [--viser-dpr R]
 
@@ -46,6 +49,7 @@ with py-spy (if installed) into `bench/results/bench_browser_dashboard.speedscop
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import subprocess
@@ -65,7 +69,7 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
 PAGE_QUERY = {"full": "", "dpr": "?dpr=0.6", "render": "?no3d&fps=1", "no3d": "?no3d", "nocharts": "?nocharts"}
 WARMUP_S = 8.0
 #: the `viser` variant: counts the WebGL clears of Viser's page (one per frame it draws)
-_COUNT_CLEARS_JS = """window.ngClears = 0;
+COUNT_CLEARS_JS = """window.ngClears = 0;
 (() => {
   const proto = WebGL2RenderingContext.prototype, clear = proto.clear;
   proto.clear = function (...args) { window.ngClears++; return clear.apply(this, args); };
@@ -167,6 +171,22 @@ def measure(stack: LiveStack, seconds: float, page: Any = None) -> dict[str, Any
     return out
 
 
+def _view3d(page: Any, timeout_s: float = 30.0) -> Any:
+    """The 3D view's frame in the dashboard page once its page has loaded (None without a
+    3D view, e.g. ?no3d, or if it has not loaded within `timeout_s`)."""
+    if page.evaluate("document.getElementById('viser-frame')?.hidden ?? true"):
+        return None
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for f in page.frames:
+            if f.parent_frame is not None and "/3d/" in f.url:
+                with contextlib.suppress(Exception):  # still loading
+                    if f.evaluate("typeof window.ngClears") == "number":
+                        return f
+        page.wait_for_timeout(250)  # (Playwright takes in the frame's navigation meanwhile)
+    return None
+
+
 def js_profile_shares(profile: dict[str, Any], top: int = 15) -> dict[str, float]:
     """A CDP `Profiler.stop` profile as % of the sampled time per function (self time, by
     name, file and line; '(idle)', '(program)': the renderer's own work outside JavaScript,
@@ -185,11 +205,13 @@ def js_profile_shares(profile: dict[str, Any], top: int = 15) -> dict[str, float
 
 
 def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
-                settings: dict[str, Any] | None = None, fps: int | None = None,
+                settings: dict[str, Any] | None = None,
+                page_params: dict[str, Any] | None = None,
                 js_profile: bool = False, scenario: str = "paper",
                 viser_dpr: float = 0.6) -> dict[str, Any]:
     """One variant; `settings`: the dashboard's, as NULLGUARD_<NAME> (e.g. full_rate_robots,
-    scene_hz); `fps`: the page's redraw cap (its `?fps=`); `viser_dpr`: the `viser` variant's
+    scene_hz); `page_params`: added to the page's query (e.g. fps: its redraw cap, fps3d: the
+    3D view's frame cap; None values left out); `viser_dpr`: the `viser` variant's
     device pixel ratio."""
     from playwright.sync_api import sync_playwright
 
@@ -198,7 +220,8 @@ def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
     env = {f"NULLGUARD_{k.upper()}": str(v) for k, v in settings.items()}
     with LiveStack(tmp, scenario, serve_env=env or None) as stack:
         result: dict[str, Any] = {"variant": variant, "uptime_before": _uptime(),
-                                  "dashboard_settings": settings, "page_fps": fps}
+                                  "dashboard_settings": settings,
+                                  "page_params": page_params}
         spy = None
         with sync_playwright() as pw:
             browser = None
@@ -207,19 +230,22 @@ def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
             if variant == "viser":  # Viser's own page of the scene, no dashboard page
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 viser_page = browser.new_page(viewport={"width": 640, "height": 500})
-                viser_page.add_init_script(_COUNT_CLEARS_JS)
+                viser_page.add_init_script(COUNT_CLEARS_JS)
                 viser_page.goto(f"http://localhost:{stack.viser_port}/"
                                 f"?hideViserLogo&darkMode&fixedDpr={viser_dpr:g}")
                 result["viser_dpr"] = viser_dpr
             elif variant not in HEADLESS:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
+                page.add_init_script(COUNT_CLEARS_JS)  # runs in the 3D view's iframe too
                 query = PAGE_QUERY[variant]
-                if fps is not None:
-                    query += ("&" if query else "?") + f"fps={fps}"
+                for key, value in (page_params or {}).items():
+                    if value is not None:
+                        query += ("&" if query else "?") + f"{key}={value}"
                 page.goto(stack.url + "/" + query)
             time.sleep(WARMUP_S)
-            clears = viser_page.evaluate("window.ngClears") if viser_page else 0
+            view = viser_page or (_view3d(page) if page is not None else None)
+            clears = view.evaluate("window.ngClears") if view else 0
             if variant == "nodash":
                 stack.stop("serve")
             if profile and shutil.which("py-spy") and variant == "full":
@@ -236,9 +262,9 @@ def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
                 cdp.send("Profiler.setSamplingInterval", {"interval": 500})  # [µs]
                 cdp.send("Profiler.start")
             result.update(measure(stack, seconds, page))
-            if viser_page is not None:  # frames drawn (a WebGL clear starts each)
+            if view is not None:  # frames drawn (a WebGL clear starts each)
                 result["viser_frames_per_s"] = round(
-                    (viser_page.evaluate("window.ngClears") - clears) / seconds, 1)
+                    (view.evaluate("window.ngClears") - clears) / seconds, 1)
             if cdp is not None:
                 result["js_profile"] = js_profile_shares(cdp.send("Profiler.stop")["profile"])
             if variant == "render":
@@ -277,7 +303,9 @@ def summary(res: dict[str, Any]) -> str:
     if "viser_frames_per_s" in res:
         gpu = res["cpu"]["groups"].get("chromium:gpu", 0.0)
         fps = res["viser_frames_per_s"]
-        lines.append(f"  Viser's page at dpr {res.get('viser_dpr')}: {fps} frames/s, Chromium's "
+        where = (f"Viser's page at dpr {res['viser_dpr']}" if "viser_dpr" in res
+                 else "the page's 3D view")
+        lines.append(f"  {where}: {fps} frames/s, Chromium's "
                      f"GPU process {gpu} % of a core"
                      + (f" ({10 * gpu / fps:.0f} ms of CPU per frame)" if fps else ""))
     if "js_profile" in res:
@@ -292,7 +320,8 @@ def summary(res: dict[str, Any]) -> str:
 def run(quick: bool = False, seconds: float | None = None,
         variants: tuple[str, ...] = ("none", "full", "no3d"),
         profile: bool = False, repeat: int = 1, settings: dict[str, Any] | None = None,
-        fps: int | None = None, js_profile: bool = False, scenario: str = "paper",
+        page_params: dict[str, Any] | None = None, js_profile: bool = False,
+        scenario: str = "paper",
         viser_dpr: float = 0.6) -> dict[str, Any]:
     if not os.access(CHROMIUM, os.X_OK):
         raise RuntimeError(f"{CHROMIUM} is needed (scripts/install.sh installs it as root)")
@@ -301,7 +330,8 @@ def run(quick: bool = False, seconds: float | None = None,
     with tempfile.TemporaryDirectory(prefix="nullguard-bench-browser-") as tmp:
         for r in range(repeat):
             for v in variants:
-                res = run_variant(v, seconds, Path(tmp) / f"{v}{r}", profile, settings, fps,
+                res = run_variant(v, seconds, Path(tmp) / f"{v}{r}", profile, settings,
+                                  page_params,
                                   js_profile, scenario, viser_dpr)
                 print(summary(res), flush=True)
                 runs.append(res)
@@ -319,8 +349,13 @@ def main() -> None:
                    help="the dashboard's --full-rate-robots (default: its own default)")
     p.add_argument("--scene-hz", type=float, default=None,
                    help="the dashboard's --scene-hz: 3D redraws per second (default: its own)")
+    p.add_argument("--scene-faces", type=int, default=None,
+                   help="the dashboard's --scene-faces: the 3D view's triangles per arm "
+                   "(default: its own; 0: all)")
     p.add_argument("--fps", type=int, default=None,
                    help="the page's redraw cap (?fps=N; default: the page's own)")
+    p.add_argument("--fps3d", type=float, default=None,
+                   help="the 3D view's frame cap (?fps3d=N; 0: none; default: the page's own)")
     p.add_argument("--scenario", default="paper",
                    help="the sim's scenario: a name or a scenario file (default: paper)")
     p.add_argument("--js-profile", action="store_true",
@@ -332,9 +367,11 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=RESULTS / "bench_browser.json")
     a = p.parse_args()
     result = run(seconds=a.seconds, variants=tuple(a.variants.split(",")), profile=a.profile,
-                 repeat=a.repeat, fps=a.fps, js_profile=a.js_profile, scenario=a.scenario,
+                 repeat=a.repeat, page_params={"fps": a.fps, "fps3d": a.fps3d},
+                 js_profile=a.js_profile, scenario=a.scenario,
                  viser_dpr=a.viser_dpr,
-                 settings={"full_rate_robots": a.full_rate_robots, "scene_hz": a.scene_hz})
+                 settings={"full_rate_robots": a.full_rate_robots, "scene_hz": a.scene_hz,
+                           "scene_faces": a.scene_faces})
     save(result, a.out)
     print(f"saved {a.out}")
 

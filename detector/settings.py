@@ -288,6 +288,12 @@ FULL_RATE_ROBOTS = 0
 #: two pairs): the dashboard 38.4 / 36.1 against 42.0 / 44.4 % of a core, the page's
 #: stamp → screen p50 257 / 246 against 355 / 331 ms
 SCENE_HZ = 15.0
+#: the 3D view's triangles per arm (server/scene.py decimates the URDF's meshes towards it;
+#: 0: all). A browser without a GPU draws in software (SwiftShader), where every triangle
+#: costs the frame: Viser's page alone, 640 × 500 at pixel ratio 0.6, took 34 ms of CPU per
+#: frame with the iiwa's 14 758 triangles, 20 ms with 4 417 and 10 ms with none (a script,
+#: not kept; the dashboard caps the view's frames in software GL, web/viser-fps.js)
+SCENE_FACES = 3000
 
 
 class DashboardSettings(Settings):
@@ -306,6 +312,10 @@ class DashboardSettings(Settings):
     scene_hz: float = Field(SCENE_HZ, ge=1.0, le=60.0, description="the 3D view's redraws "
                             "per second at most (each costs the dashboard 4-7 ms and the "
                             "browser a WebGL frame)")
+    scene_faces: int = Field(SCENE_FACES, ge=0, description="the 3D view's triangles per arm: "
+                             "its meshes are simplified towards it, each part keeping 200 or "
+                             "more (0: every triangle; a browser without a GPU draws each in "
+                             "software)")
     full_rate_views: bool = Field(False, description="also take a robot's 1 kHz state and "
                                   "index while somebody views it (its page, the 3D view)")
 

@@ -21,13 +21,13 @@ from typing import Any
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import BaseRoute, Match, Mount
 from starlette.types import Scope
 
-from detector.settings import SCENE_HZ
+from detector.settings import SCENE_FACES, SCENE_HZ
 
 from .api import controls, ensure_info, router
 from .detectability import LiveDetectability
@@ -57,6 +57,7 @@ class DashboardOptions:
     token: str | None = None
     viser_port: int | None = 8081  # None: no 3D view
     scene_hz: float = SCENE_HZ  # the 3D view's redraws per second at most (server/scene.py)
+    scene_faces: int = SCENE_FACES  # the 3D view's triangles per arm, about (0: all)
     stream_rate_hz: float = 40.0
     #: every robot's 1 kHz state and index while at most this many robots are known (0:
     #: never); the others are drawn from their detector's summaries (server/hub.py)
@@ -170,7 +171,8 @@ def create_app(options: DashboardOptions) -> FastAPI:
                 scene = ArmScene(hub, host=options.host, port=options.viser_port,
                                  click_to_push=options.click_to_push and not options.token,
                                  detectability=app.state.detectability,
-                                 display_hz=options.scene_hz)
+                                 display_hz=options.scene_hz,
+                                 max_faces=options.scene_faces)
                 await asyncio.to_thread(scene.start)
                 app.state.scene = scene
                 app.state.viser_port = scene.port  # the one it got: embed no other's view
@@ -213,6 +215,13 @@ def create_app(options: DashboardOptions) -> FastAPI:
     @app.websocket("/ws")
     async def ws_endpoint(websocket: WebSocket) -> None:
         await app.state.broadcaster.serve(websocket)
+
+    if options.viser_port is not None:
+        @app.get("/3d/", include_in_schema=False)
+        async def view3d() -> HTMLResponse:
+            """The 3D view's page: Viser's client with its frame cap (server/scene.py)."""
+            from .scene import client_page
+            return HTMLResponse(client_page())
 
     if options.web_dir.is_dir():
         app.router.routes.append(_Site(options.web_dir, app.router.routes))

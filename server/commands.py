@@ -71,7 +71,8 @@ def _serve(args: argparse.Namespace) -> int:
         identity=settings.identity_for("dashboard") if settings.credentials else None,
         viser_port=None if args.no_3d else settings.viser_port,
         full_rate_robots=settings.full_rate_robots,
-        full_rate_views=settings.full_rate_views, scene_hz=settings.scene_hz)
+        full_rate_views=settings.full_rate_views, scene_hz=settings.scene_hz,
+        scene_faces=settings.scene_faces)
     app = create_app(options)
     log.info("dashboard on %s", dashboard_url(settings.host, settings.port))
     # uvicorn shuts down gracefully on SIGINT/SIGTERM, then re-raises the signal with the

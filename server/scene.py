@@ -13,6 +13,7 @@ Viser is wxyz; nothing here converts quaternions (only rotation matrices and pos
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import logging
 import threading
@@ -31,7 +32,7 @@ from detector import wire
 from detector.errors import ModelError
 from detector.resolve import description_path
 from detector.robots import PRESETS, robot_spec
-from detector.settings import SCENE_HZ
+from detector.settings import SCENE_FACES, SCENE_HZ
 
 from .hub import ZenohHub
 
@@ -50,6 +51,10 @@ COLOR_DET = (60, 200, 120)
 DET_ARROW_M = (0.04, 0.22)
 DET_PERIOD_S = 0.5
 ARM_COLOR = (0.86, 0.87, 0.9)  # pybullet_data's iiwa meshes carry no material
+#: no mesh is decimated below this many triangles: a small part loses its shape first (the
+#: panda's hand lost 2 cm at 70; at 200 and the default budget every part of the iiwa and
+#: the panda stays within 3 % of its size: tests/test_scene_meshes.py)
+MIN_MESH_FACES = 200
 
 
 def _filename_handler(urdf_dir: Path, fname: str) -> str:
@@ -68,6 +73,46 @@ def load_urdf(path: Path) -> yourdfpy.URDF:
                               filename_handler=partial(_filename_handler, path.parent))
 
 
+def decimate(scene: Any, max_faces: int) -> tuple[int, int]:
+    """Simplify the meshes of a trimesh `scene` in place towards `max_faces` triangles in all
+    (quadric decimation, each mesh to its share of the budget but never below
+    `MIN_MESH_FACES`, so an arm of many small parts stays above it; 0: keep every triangle).
+    Returns (faces before, faces after). Materials and UVs are dropped: the view colours the
+    arm itself (`ARM_COLOR`)."""
+    meshes = scene.geometry
+    before = sum(len(m.faces) for m in meshes.values())
+    if max_faces <= 0 or before <= max_faces:
+        return before, before
+    keep = max_faces / before
+    for name, mesh in list(meshes.items()):
+        target = max(MIN_MESH_FACES, int(len(mesh.faces) * keep))
+        if target < len(mesh.faces):
+            # a triangle soup (an OBJ's vertices written once per face) has no edges to
+            # collapse: share the vertices first
+            welded = mesh.copy()
+            welded.merge_vertices(merge_tex=True, merge_norm=True)
+            simple = welded.simplify_quadric_decimation(face_count=target)
+            simple.update_faces(simple.nondegenerate_faces())  # collapsed to a line or a point
+            meshes[name] = simple
+    return before, sum(len(m.faces) for m in meshes.values())
+
+
+#: what the dashboard's /3d/ page runs before Viser's client: the frame cap (web/viser-fps.js)
+FRAME_CAP_SCRIPT = "/viser-fps.js"
+
+
+@functools.cache
+def client_page() -> str:
+    """Viser's own client page with the 3D view's frame cap in front of it. The dashboard
+    serves it at /3d/; it connects to the Viser server through Viser's `?websocket=`."""
+    html = (Path(viser.__file__).parent / "client" / "build" / "index.html").read_text()
+    head = html.find("<head>")
+    if head < 0:
+        raise RuntimeError("Viser's client page has no <head>: cannot add the frame cap")
+    head += len("<head>")
+    return f'{html[:head]}\n<script src="{FRAME_CAP_SCRIPT}"></script>{html[head:]}'
+
+
 def urdf_path_from_info(robot_id: str, info: dict[str, Any] | None) -> tuple[Path, str | None]:
     """The URDF and end-effector frame a robot's `info` names (or its preset's)."""
     info = info or {}
@@ -84,9 +129,10 @@ class _Arm:
     """One loaded arm in the scene: URDF meshes plus a hidden red copy of every link."""
 
     def __init__(self, server: viser.ViserServer, robot_id: str, path: Path,
-                 ee_frame: str | None) -> None:
+                 ee_frame: str | None, max_faces: int = SCENE_FACES) -> None:
         self.robot_id = robot_id
         self.urdf = load_urdf(path)
+        self.faces = decimate(self.urdf.scene, max_faces)
         self.viser_urdf = ViserUrdf(server, self.urdf, root_node_name="/arm",
                                     mesh_color_override=ARM_COLOR)
         self.ee_frame = ee_frame if ee_frame in self.urdf.link_map else None
@@ -140,9 +186,10 @@ class ArmScene:
 
     def __init__(self, hub: ZenohHub, host: str = "127.0.0.1", port: int = 8081,
                  click_to_push: bool = True, detectability: Any = None,
-                 display_hz: float = SCENE_HZ) -> None:
+                 display_hz: float = SCENE_HZ, max_faces: int = SCENE_FACES) -> None:
         self.hub = hub
         self.display_hz = display_hz
+        self.max_faces = max_faces
         self.detectability = detectability  # a LiveDetectability, or None
         self._next_detect = 0.0
         self.host = host
@@ -233,7 +280,7 @@ class ArmScene:
             if self._arm is not None:
                 self._arm.remove()
                 self._arm = None
-            arm = _Arm(self.server, robot_id, path, ee)
+            arm = _Arm(self.server, robot_id, path, ee, self.max_faces)
             if self.click_to_push:
                 for handle, link in arm.mesh_links:
                     handle.on_click(partial(self._on_click, robot_id, link))
@@ -243,8 +290,8 @@ class ArmScene:
             if self._viewers:
                 self.hub.view(robot_id)
             self.robot_id = robot_id
-        log.info("3D view shows %s (%s), loaded in %.2f s", robot_id, path.name,
-                 time.perf_counter() - t0)
+        log.info("3D view shows %s (%s, %d of its %d triangles), loaded in %.2f s", robot_id,
+                 path.name, arm.faces[1], arm.faces[0], time.perf_counter() - t0)
 
     def _on_click(self, robot_id: str, link: str, event: Any) -> None:
         direction = np.asarray(event.ray_direction, dtype=float)

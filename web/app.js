@@ -579,11 +579,12 @@ function showLatency() {
     }).join("") + `<span>ms p50 / p99 · frame gap p99 <b>${fmt(sum.frame_interval.p99_ms)}</b></span>`;
     const tot = sum.total.p99_ms;
     // over the target with the 3D view drawn on the CPU: say so (bench_browser: on the 2-core
-    // machine Viser's view in SwiftShader takes most of a core)
+    // machine Viser's view in SwiftShader takes most of a core uncapped, a third at 5 frames/s)
     if (tot != null && tot > TARGET_MS && S.softwareGL && !$("viser-frame").hidden) {
       $("latency-strip").innerHTML += `<span class="bad" id="latency-hint" title="${S.softwareGL}">`
-        + "software WebGL: the 3D view draws on the CPU here; <a href=\"?no3d\">?no3d</a> "
-        + "opens this page without it</span>";
+        + `software WebGL: the 3D view draws on the CPU here (at most ${S.viewFps || "∞"} `
+        + "frames/s untouched); <a href=\"?fps3d=2\">?fps3d=2</a> draws fewer, "
+        + "<a href=\"?no3d\">?no3d</a> opens this page without it</span>";
     }
     setBadge("latency", `stamp→screen p99 ${fmt(tot)} ms`, tot == null ? "" : tot > TARGET_MS ? "bad" : "ok");
     if (S.ws && S.ws.readyState === 1) {
@@ -937,6 +938,26 @@ function viserHost() {
   return h === "127.0.0.1" ? "localhost" : h === "localhost" ? "127.0.0.1" : h;
 }
 
+// The 3D view's page: Viser's own client from this dashboard's /3d/ (which puts the frame cap
+// web/viser-fps.js in front of it), on the other loopback name, talking to the Viser server
+// through Viser's ?websocket=.
+function view3dUrl(viserPort, fps) {
+  const host = viserHost(), port = location.port ? `:${location.port}` : "";
+  const ws = `${location.protocol === "https:" ? "wss" : "ws"}://${host}:${viserPort}`;
+  return `${location.protocol}//${host}${port}/3d/?websocket=${encodeURIComponent(ws)}` +
+    `&hideViserLogo&darkMode&fps=${fps}`;
+}
+
+// The 3D view's frames per second at most while nobody touches it: ?fps3d=N, else
+// SOFTWARE_GL_FPS where WebGL is software-rendered (no GPU), else no cap (0). Measured with
+// the arm moving on the 2-core machine: bench/bench_browser.py --fps3d.
+const SOFTWARE_GL_FPS = 5;
+function viewFps(software) {
+  const asked = Number(params.get("fps3d"));
+  if (params.has("fps3d") && Number.isFinite(asked) && asked >= 0) return asked;
+  return software ? SOFTWARE_GL_FPS : 0;
+}
+
 const VISER_MIN_W = 600;  // Viser's desktop layout needs > 576 px
 function fitViser() {
   const box = $("viser-box"), frame = $("viser-frame");
@@ -971,7 +992,8 @@ async function main() {
   if (S.cfg.viser_port && !params.has("no3d")) {  // ?no3d: this page without the 3D view
     // ?dpr=0.5 on this page renders the 3D view at a fixed, lower resolution (weak machines)
     const dpr = params.get("dpr") ? `&fixedDpr=${encodeURIComponent(params.get("dpr"))}` : "";
-    frame.src = `${location.protocol}//${viserHost()}:${S.cfg.viser_port}/?hideViserLogo&darkMode${dpr}`;
+    S.viewFps = viewFps(S.softwareGL);
+    frame.src = view3dUrl(S.cfg.viser_port, S.viewFps) + dpr;
     fitViser();
   } else { frame.hidden = true; $("viser-off").hidden = false; }
   $("click-hint").hidden = !S.cfg.click_to_push;
