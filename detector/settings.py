@@ -290,9 +290,8 @@ FULL_RATE_ROBOTS = 0
 SCENE_HZ = 15.0
 #: the 3D view's triangles per arm (server/scene.py decimates the URDF's meshes towards it;
 #: 0: all). A browser without a GPU draws in software (SwiftShader), where every triangle
-#: costs the frame: Viser's page alone, 640 × 500 at pixel ratio 0.6, took 34 ms of CPU per
-#: frame with the iiwa's 14 758 triangles, 20 ms with 4 417 and 10 ms with none (a script,
-#: not kept; the dashboard caps the view's frames in software GL, web/viser-fps.js)
+#: costs the frame (bench_browser --variants viser --scene-faces N: the README's figures);
+#: the page also caps the view's frames there (web/viser-fps.js)
 SCENE_FACES = 3000
 
 
