@@ -28,23 +28,24 @@ WINDOW_S = 4.0
 
 @pytest.fixture(scope="module")
 def moving_arm():
-    """(dashboard url, viser port) with one synthetic robot whose arm moves for two minutes."""
+    """(dashboard url, viser port, app) with one synthetic robot whose arm moves for two
+    minutes; the 3D view's triangle budget is 2500."""
     vport = free_port()
-    _, dashboard, listen = fresh_dashboard(viser_port=vport)
+    app, dashboard, listen = fresh_dashboard(viser_port=vport, scene_faces=2500)
     with dashboard as server:
         publisher = subprocess.Popen(
             [sys.executable, "-m", "server.testing", "--connect", listen, "--seconds", "120",
              "--rate", "200"], stdout=subprocess.DEVNULL)
         try:
             wait_until(lambda: httpx.get(f"{server.url}/api/robots").json(), 15)
-            yield server.url, vport
+            yield server.url, vport, app
         finally:
             publisher.kill()
             publisher.wait(timeout=10)
 
 
 def test_the_3d_page_is_vipers_client_with_the_cap_first(moving_arm):
-    url, _ = moving_arm
+    url, _, app = moving_arm
     page = httpx.get(f"{url}/3d/")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     head = page.text[page.text.index("<head>"):]
@@ -54,6 +55,10 @@ def test_the_3d_page_is_vipers_client_with_the_cap_first(moving_arm):
     script = httpx.get(url + FRAME_CAP_SCRIPT)
     assert script.status_code == 200 and "requestAnimationFrame" in script.text
     assert "/3d/" not in httpx.get(f"{url}/openapi.json").json()["paths"]
+    # the arm shown has the dashboard's triangle budget (the iiwa's 8 parts: one at the floor)
+    wait_until(lambda: app.state.scene._arm is not None, 15)
+    before, after = app.state.scene._arm.faces
+    assert before == 14758 and 2400 <= after <= 2600, (before, after)
 
 
 def _frames(view, seconds: float, during=None) -> float:
@@ -88,7 +93,7 @@ def _open(browser, url: str, query: str):
 def test_the_3d_view_keeps_its_cap_until_touched(moving_arm):
     from playwright.sync_api import sync_playwright
 
-    url, vport = moving_arm
+    url, vport, _ = moving_arm
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
