@@ -171,7 +171,7 @@ def measure(stack: LiveStack, seconds: float, page: Any = None) -> dict[str, Any
     return out
 
 
-def _view3d(page: Any, timeout_s: float = 30.0) -> Any:
+def view3d_frame(page: Any, timeout_s: float = 30.0) -> Any:
     """The 3D view's frame in the dashboard page once its page has loaded (None without a
     3D view, e.g. ?no3d, or if it has not loaded within `timeout_s`)."""
     if page.evaluate("document.getElementById('viser-frame')?.hidden ?? true"):
@@ -244,7 +244,7 @@ def run_variant(variant: str, seconds: float, tmp: Path, profile: bool,
                         query += ("&" if query else "?") + f"{key}={value}"
                 page.goto(stack.url + "/" + query)
             time.sleep(WARMUP_S)
-            view = viser_page or (_view3d(page) if page is not None else None)
+            view = viser_page or (view3d_frame(page) if page is not None else None)
             clears = view.evaluate("window.ngClears") if view else 0
             if variant == "nodash":
                 stack.stop("serve")

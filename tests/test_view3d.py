@@ -9,7 +9,6 @@ touches the view and lifts the cap while somebody does.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import subprocess
 import sys
@@ -19,7 +18,7 @@ from urllib.parse import urlparse
 import httpx
 import pytest
 
-from bench.bench_browser import CHROMIUM, CHROMIUM_ARGS, COUNT_CLEARS_JS
+from bench.bench_browser import CHROMIUM, CHROMIUM_ARGS, COUNT_CLEARS_JS, view3d_frame
 from server.scene import FRAME_CAP_SCRIPT
 from server.testing import free_port, fresh_dashboard, wait_until
 
@@ -77,15 +76,10 @@ def _open(browser, url: str, query: str):
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.add_init_script(COUNT_CLEARS_JS)  # runs in the 3D view's iframe too
     page.goto(f"{url}/{query}")
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        for f in page.frames:
-            if f.parent_frame is not None and "/3d/" in f.url:
-                with contextlib.suppress(Exception):  # still navigating
-                    if f.evaluate("window.ngClears > 0"):  # Viser connected and drew
-                        return page, f
-        page.wait_for_timeout(250)  # (Playwright takes in the frame's navigation meanwhile)
-    raise TimeoutError("the 3D view's page did not draw within 60 s")
+    view = view3d_frame(page, timeout_s=60)
+    assert view is not None, "the 3D view's page did not load within 60 s"
+    view.wait_for_function("window.ngClears > 0", timeout=60_000)  # Viser connected, drew
+    return page, view
 
 
 @pytest.mark.browser
