@@ -99,19 +99,37 @@ def robot_arg(text: str, check: bool = True) -> tuple[str, str | None]:
     return path, frame
 
 
+def robot_labels(robots: tuple[str, ...]) -> dict[str, str]:
+    """The name each `--robot` goes by in a campaign's runs and tables: a preset's name, a
+    URDF's file stem, or, where two robots would share one (kuka/model.urdf and
+    ur/model.urdf, one URDF with two end-effector frames), `stem:FRAME`, else the text as
+    given. Never two robots under one name: their runs would be pooled as one robot's."""
+    def stem(text: str, frame: bool) -> str:
+        path, ee = robot_arg(text, check=False)
+        return path if ee is None else Path(path).stem + (f":{ee}" if frame else "")
+
+    texts = list(dict.fromkeys(t.strip() for t in robots))
+    labels = {t: stem(t, False) for t in texts}
+    for level in (lambda t: stem(t, True), lambda t: t):
+        clash = {v for v in labels.values() if list(labels.values()).count(v) > 1}
+        labels = {t: level(t) if v in clash else v for t, v in labels.items()}
+    return labels
+
+
 def draw(index: int, seed: int, duration_s: float, robots: tuple[str, ...] = ROBOTS):
     """(scenario, sim seed, description) of run `index` (see the module docstring)."""
     import sim
 
     rng = np.random.default_rng([seed, index])
-    robot, ee_frame = robot_arg(robots[index % len(robots)], check=False)
+    text = robots[index % len(robots)].strip()
+    robot, ee_frame = robot_arg(text, check=False)
     level = float(rng.choice(LEVELS))
     force_task = bool(rng.random() < 0.5)
     sc = sim.random_scenario(int(rng.integers(2**31)), robot=robot, duration_s=duration_s,
                              n_collisions=2, max_moment=0.0 if force_task else 10.0,
                              error_percent=level, torque_range=TORQUE_RANGE.get(robot),
                              ee_frame=ee_frame)
-    info = {"index": index, "robot": sc.robot.name, "error_percent": level,
+    info = {"index": index, "robot": robot_labels(robots)[text], "error_percent": level,
             "force_task": force_task}
     return sc, int(rng.integers(2**31)), info
 

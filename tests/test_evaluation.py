@@ -265,6 +265,26 @@ def test_evaluate_runs_a_campaign_on_any_urdf_robot(tmp_path) -> None:
     assert not (tmp_path / "e2" / "runs").exists()
 
 
+def test_campaign_robots_never_share_a_name(tmp_path) -> None:
+    """Two URDFs with one file stem, or one URDF with two end-effector frames, are two robots
+    in a campaign's runs and tables, not one pooled robot; unique stems stay as they are."""
+    from evaluation.campaign import draw, robot_labels
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        d.mkdir()
+        (d / "cell.urdf").write_text(_cell_urdf(tmp_path).read_text())
+    robots = (f"{a}/cell.urdf:cell_link_7", f"{b}/cell.urdf:cell_link_7",
+              f"{a}/cell.urdf:cell_link_6", "iiwa")
+    labels = robot_labels(robots)
+    assert len(set(labels.values())) == 4
+    assert labels == {robots[0]: robots[0], robots[1]: robots[1],
+                      robots[2]: "cell:cell_link_6", "iiwa": "iiwa"}
+    assert [draw(i, 1, 1.0, robots)[2]["robot"] for i in range(4)] == list(labels.values())
+    assert robot_labels((f"{a}/cell.urdf:cell_link_7", "panda")) == {
+        f"{a}/cell.urdf:cell_link_7": "cell", "panda": "panda"}
+
+
 def test_reproduce_a_scenario_of_a_urdf_robot(tmp_path, reproduced) -> None:
     """A scenario file whose [robot] is a URDF (no preset): the detector models that robot.
     The iiwa under other names is the same physics: the preset's results, name for name."""
