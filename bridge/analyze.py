@@ -113,13 +113,14 @@ JUMP_RAD, JUMP_SHARE = 0.05, 0.05
 
 
 def plausibility(model: RobotModel, stream: JointStream, effort_sign: float = 1.0,
-                 samples: int = 1000) -> list[str]:
+                 samples: int = 1000, config: DetectorConfig | None = None) -> list[str]:
     """What looks wrong about a recording for this model, as notes (the analysis goes on:
     these are hints, not proofs): positions beyond the URDF limits (degrees for radians, the
     recording of another robot), and an effort whose sign flipped explains the motion far
     better (a driver that reports the torque with the other sign: --effort-sign), and
     positions that jump between messages as their velocities do not say (two arms with the
-    same joint names on one topic, their stamps interleaved)."""
+    same joint names on one topic, their stamps interleaved). `config`: the analysis's
+    detector settings (its task axes: a 6-DOF arm has a null space only for fewer than 6)."""
     notes = []
     q = stream.q
     jump = _jumps(model, stream)
@@ -139,7 +140,7 @@ def plausibility(model: RobotModel, stream: JointStream, effort_sign: float = 1.
     t = (stream.t_ns[:m] - stream.t_ns[0]) * 1e-9
     steps = np.diff(t)
     if m >= 100 and np.all(steps > 0):
-        cfg = fit_config(DetectorConfig(), float(np.median(steps)), float(steps.max()) + 1.0)
+        cfg = fit_config(config or DetectorConfig(), float(np.median(steps)), float(steps.max()) + 1.0)
         size = [float(np.median(np.abs(replay(model, t, q[:m], stream.dq[:m],
                                               sign * stream.tau_m[:m], cfg).N[m // 10:])
                                 .max(axis=1))) for sign in (1.0, -1.0)]
@@ -238,7 +239,7 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
         log.warning("%s: %s", path, text)
         stream.notes.append(text)
 
-    for text in plausibility(model, stream, effort_sign):
+    for text in plausibility(model, stream, effort_sign, config=config):
         note(text)
     t_rel = (stream.t_ns - stream.t_ns[0]) * 1e-9
     base = config or DetectorConfig()

@@ -522,3 +522,21 @@ def test_two_publishers_on_one_topic_are_pointed_out(tmp_path, rec, iiwa):
     assert an.regular.dropped == 1500
     assert any("1500 of 3000 messages repeat a stamp" in n and "two publishers" in n
                for n in notes), notes
+
+
+def test_a_six_joint_arm_is_analyzed_with_the_task_axes_given(bags, iiwa):
+    """A 6-joint arm has no null space for a 6-D task: analyze says so, and with a force-only
+    task (`--detector-config '{"task_dims": "force"}'`) it runs, the effort-sign check
+    included (it used the default config and refused every 6-joint arm)."""
+    from detector import RobotModel
+    from detector.errors import ConfigError
+
+    arm6 = RobotModel.from_urdf(iiwa.urdf_path, iiwa.ee_frame, ("lbr_iiwa_joint_7",))
+    assert arm6.n == 6
+    bag = bags[StoragePlugin.MCAP]
+    with pytest.raises(ConfigError, match="fewer than 6 axes"):
+        analyze(bag, arm6, calibration=CAL)
+    an = analyze(bag, arm6, calibration=CAL, config=DetectorConfig(task_dims="force"))
+    N = an.result.N
+    assert N.shape[1] == 6 and np.isfinite(N).all()
+    assert an.result.null_dim.max() == 3
