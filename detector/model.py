@@ -124,6 +124,7 @@ class RobotModel:
             f.name for f in model.frames if f.type == pin.FrameType.BODY)
         self.massless_links = massless_links
         self.ee_frame = ee_frame
+        self._frame_ids: dict[str, int] = {}
         self._ee_id = self.frame_id(ee_frame)
         # Views onto Pinocchio's own buffers (stable for the life of `data`): reading them
         # once saves a NumPy wrapper per access on the hot path.
@@ -180,9 +181,16 @@ class RobotModel:
 
     # validation ---------------------------------------------------------------------------
     def frame_id(self, frame: str) -> int:
-        if not self.model.existFrame(frame):
-            raise ModelError(f"unknown frame {frame!r}; links are {list(self.link_names)}")
-        return int(self.model.getFrameId(frame))
+        """Pinocchio's frame of the URDF link `frame`: its body frame where a joint has the
+        same name (Unitree's z1 names a link and its fixed joint gripperStator)."""
+        fid = self._frame_ids.get(frame)
+        if fid is None:
+            ids = [i for i, f in enumerate(self.model.frames) if f.name == frame]
+            if not ids:
+                raise ModelError(f"unknown frame {frame!r}; links are {list(self.link_names)}")
+            fid = self._frame_ids[frame] = next(
+                (i for i in ids if self.model.frames[i].type == pin.FrameType.BODY), ids[0])
+        return fid
 
     def check(self, x: object, name: str = "q") -> np.ndarray:
         """`x` as a float vector of length n, or InputError naming what is wrong."""

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import pinocchio as pin
+
 from detector.errors import InputError, ModelError, NullguardError
 from detector.model import RobotModel
 
@@ -483,6 +485,27 @@ def test_unknown_frame(iiwa: RobotModel) -> None:
                lambda: RobotModel.from_urdf(iiwa.urdf_path, "no_such_link")):
         with pytest.raises(ModelError, match=r"unknown frame 'no_such_link'.*lbr_iiwa_link_7"):
             fn()
+
+
+def test_a_link_named_as_a_joint_is_the_link(tmp_path: Path, iiwa: RobotModel) -> None:
+    """A link and a fixed joint of one name (Unitree's z1: gripperStator) name the link, as
+    everywhere nullguard takes a link; Pinocchio's own lookup refuses the ambiguous name."""
+    from conftest import iiwa_urdf_text
+
+    text = iiwa_urdf_text().replace("</robot>", """
+  <link name="tool"><inertial><mass value="0.2"/><origin xyz="0 0 0.05"/>
+    <inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial></link>
+  <joint name="tool" type="fixed"><parent link="lbr_iiwa_link_7"/><child link="tool"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/></joint>
+</robot>""")
+    (tmp_path / "tool.urdf").write_text(text)
+    m = RobotModel.from_urdf(tmp_path / "tool.urdf", "tool")
+    q = m.random_configuration(np.random.default_rng(4))
+    T7, T = iiwa.frame_pose(q, "lbr_iiwa_link_7"), m.frame_pose(q, "tool")
+    np.testing.assert_allclose(T[:3, 3], T7[:3, 3] + 0.1 * T7[:3, 2], atol=1e-12)
+    assert m.model.frames[m.frame_id("tool")].type == pin.FrameType.BODY
+    np.testing.assert_allclose(m.point_jacobian(q, "tool", np.zeros(3)),
+                               m.frame_jacobian(q, "tool")[:3], atol=1e-12)
 
 
 def test_unknown_locked_joint(iiwa: RobotModel) -> None:
