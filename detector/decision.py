@@ -472,9 +472,21 @@ def _check_task_rank(model: RobotModel, rows: list[int]) -> None:
     space would keep every torque of the real tool's wrench); a warning if the Jacobian's
     rank stays below the task's dimension (a frame on an inner link, or a planar arm)."""
     rng = np.random.default_rng(0)
-    rank = max(int(np.linalg.matrix_rank(model.frame_jacobian(model.random_configuration(rng))
-                                         [rows])) for _ in range(3))
+    jacobians = [model.frame_jacobian(model.random_configuration(rng))[rows] for _ in range(3)]
+    rank = max(int(np.linalg.matrix_rank(J)) for J in jacobians)
     axes = ", ".join(AXES[r] for r in rows)
+    # a joint that never moves the frame (after it, or on another branch: a gripper's) is a
+    # null direction of its own, where only its own torque shows
+    idle = [model.joint_names[j] for j in np.flatnonzero(
+        np.max([np.abs(J).max(axis=0) for J in jacobians], axis=0) == 0.0)]
+    if idle and rank > 0:
+        arm = model.n - len(idle) - rank
+        log.warning("joint(s) %s of %s do not move the end-effector frame %r (they come after "
+                    "it or on another branch): %d of the null space's %d dimensions hold only "
+                    "their own torques%s; if they are a gripper's, lock them (locked_joints, "
+                    "--locked-joints)", idle, model.name, model.ee_frame, len(idle),
+                    model.n - rank, ", and none is left for a collision on the arm before "
+                    "the frame" if arm <= 0 else "")
     if rank == 0:
         raise ModelError(
             f"end-effector frame {model.ee_frame!r} does not move with the joints of "

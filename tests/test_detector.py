@@ -245,7 +245,33 @@ def test_an_end_effector_frame_that_does_not_move_is_refused(robot: RobotModel, 
     with caplog.at_level("WARNING", logger="nullguard.detector"):
         Detector(robot)  # the tool: no warning
         det.configure(DetectorConfig(score_threshold=9.0))  # the same task: checked once
-    assert "rank" not in caplog.text
+    assert "rank" not in caplog.text and "do not move" not in caplog.text
+
+
+def test_joints_that_do_not_move_the_end_effector_are_pointed_out(tmp_path, caplog) -> None:
+    """A joint after the end-effector frame (a gripper's) is a null direction where only its
+    own torque shows: said, and said louder when the arm itself is left with none (a 6-joint
+    arm and its gripper look like a 7-joint arm)."""
+    from conftest import iiwa_urdf_text
+
+    text = iiwa_urdf_text().replace("</robot>", """
+  <link name="finger"><inertial><mass value="0.1"/><origin xyz="0 0 0.02"/>
+    <inertia ixx="1e-5" ixy="0" ixz="0" iyy="1e-5" iyz="0" izz="1e-5"/></inertial></link>
+  <joint name="grip" type="revolute"><parent link="lbr_iiwa_link_7"/><child link="finger"/>
+    <origin xyz="0 0 0.1"/><axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="10"
+    velocity="1"/></joint>
+</robot>""")
+    (tmp_path / "grip.urdf").write_text(text)
+    for locked, n_null, none_left in (((), 2, False), (("lbr_iiwa_joint_3",), 1, True)):
+        caplog.clear()
+        model = RobotModel.from_urdf(tmp_path / "grip.urdf", "lbr_iiwa_link_7", locked)
+        with caplog.at_level("WARNING", logger="nullguard.detector"):
+            det = Detector(model)
+        assert "joint(s) ['grip'] of" in caplog.text, caplog.text
+        assert f"1 of the null space's {n_null} dimensions" in caplog.text
+        assert ("none is left for a collision on the arm" in caplog.text) is none_left
+        t, q, dq, tau = _moving(model, 5)
+        assert det.step(t[0], q[0], dq[0], tau[0]).null_dim == n_null
 
 
 def test_replay_equals_step_loop(iiwa: RobotModel) -> None:
