@@ -10,6 +10,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
+from pathlib import Path
+
+from detector.errors import ConfigError
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -19,6 +23,11 @@ def _run(args: argparse.Namespace) -> int:
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario, robot=args.robot, ee_frame=args.ee_frame)
+    out = Path(args.out)
+    try:  # before the run, not after it
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {args.out}: cannot make its folder ({exc.strerror})") from None
     bar = tqdm(total=sc.n_steps, unit="step", desc=sc.name, mininterval=0.3,
                disable=args.quiet)
 
@@ -34,7 +43,21 @@ def _run(args: argparse.Namespace) -> int:
     err = rec.tracking_error().max(axis=0) * 180.0 / 3.141592653589793
     print(f"wrote {path}: {rec.n_samples} samples, robot {rec.metadata['robot']}, "
           f"{len(rec.collisions)} collisions, max tracking error {err.max():.3f} deg")
+    if err.max() > TRACKING_WARN_DEG:
+        j = int(err.argmax())
+        names = rec.joint_names
+        joint = names[j] if j < len(names) else j + 1
+        print(f"warning: the arm did not follow the scenario's trajectory (joint {joint} off "
+              f"by {err[j]:.1f} deg): the recording is not the motion the scenario asks for. "
+              "Do the robot's torque limits (sensors.torque_range) and the controller fit it? "
+              "Lock the joints that are not the arm's, e.g. a gripper's ([robot] "
+              "locked_joints).", file=sys.stderr)
     return 0
+
+
+#: `sim run` warns above this tracking error [deg]: collisions push the arm off its path
+#: by a degree or two, an unstable or saturated controller by tens
+TRACKING_WARN_DEG = 10.0
 
 
 def _list(args: argparse.Namespace) -> int:

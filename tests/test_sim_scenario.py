@@ -320,6 +320,20 @@ def test_cli_list_and_run(tmp_path, capsys):
                      "--seed", "3"]) == 0
     rec = Recording.load(out_npz)
     assert rec.n_samples == 50 and rec.metadata["seed"] == 3
+    assert "warning" not in capsys.readouterr().err  # it followed its trajectory
+    # the output's folder is made before the run; one that cannot be made is said at once
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out",
+                     str(tmp_path / "new" / "r.npz"), "-q"]) == 0
+    assert (tmp_path / "new" / "r.npz").is_file()
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out",
+                     str(out_npz / "r.npz"), "-q"]) == 2
+    assert "cannot make its folder" in capsys.readouterr().err
+    # an arm pushed beyond its effort limits does not follow the scenario: said
+    path.write_text('duration_s = 0.3\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n'
+                    '[wrench]\nkind = "constant"\nwrench = [3000, 0, 0, 0, 0, 0]\n')
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q"]) == 0
+    assert "warning: the arm did not follow the scenario's trajectory" in \
+        capsys.readouterr().err
     assert cli.main(["sim", "run", "--scenario", "nope", "--out", str(out_npz), "-q"]) == 2
     assert cli.main(["sim", "run", "--scenario", "random:x", "--out", str(out_npz), "-q"]) == 2
     traj = "[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n"
