@@ -27,6 +27,8 @@ tcp/ROUTER:7447`.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import difflib
 import os
 import typing
 from pathlib import Path
@@ -67,7 +69,16 @@ def _detector_config(value: Any) -> Any:
             text = Path(text).read_text(encoding="utf-8")
         except OSError as exc:
             raise ValueError(f"not a JSON object and not a readable file: {exc}") from exc
-    return from_json(text)
+    obj = from_json(text)
+    if isinstance(obj, dict):  # a misspelt key would leave its setting at the default
+        known = [f.name for f in dataclasses.fields(DetectorConfig)]
+        unknown = [k for k in obj if k not in known]
+        if unknown:
+            near = {k: m[0] for k in unknown if (m := difflib.get_close_matches(k, known, 1))}
+            raise ValueError(f"unknown key(s) {unknown}" + "".join(
+                f"; {k!r}: did you mean {v!r}?" for k, v in near.items())
+                + f" (the keys are {known})")
+    return obj
 
 
 def parse_detector_config(text: str) -> DetectorConfig:

@@ -81,6 +81,15 @@ def test_detector_config_is_a_nested_model(tmp_path, monkeypatch):
     assert DetectorSettings().detector_config.auto_reset_s == 0.7
     with pytest.raises(ConfigError, match=r"detector_config.*nope"):
         DetectorSettings.load(detector_config='{"nope": 1}')
+    # a misspelt key is refused everywhere the config is read (analyze's flag kept the
+    # default for it without a word), with the key it was likely meant to be
+    from detector.settings import parse_detector_config
+    for load in (parse_detector_config,
+                 lambda t: DetectorSettings.load(detector_config=t).detector_config):
+        with pytest.raises(ConfigError, match=r"unknown key\(s\) \['score_treshold'\]; "
+                           r"'score_treshold': did you mean 'score_threshold'\?"):
+            load('{"score_treshold": 9, "rule": "combined"}')
+        assert load('{"score_threshold": 9}').score_threshold == 9.0
     with pytest.raises(ConfigError, match="gain × dt"):
         DetectorSettings.load(detector_config='{"gain": 5000}')
     with pytest.raises(ConfigError, match="detector_config"):
