@@ -69,12 +69,14 @@ def _listen(args: argparse.Namespace) -> int:
     s = settings_mod.from_args(args)
     keys = Keys(s.prefix)
     robot = args.robot_filter or "*"
-    topics = ["alert", "event", "audit"] + (["index"] if args.index else []) + (
-        ["status"] if args.status else [])
+    # status always: a robot a detector refuses (no model, a config that does not fit) has
+    # no monitor token to come or go, only its status says so
+    topics = ["alert", "event", "audit", "status"] + (["index"] if args.index else [])
     decoders: dict[str, type[wire.Message]] = {"alert": wire.Alert, "index": wire.Index,
                                                "status": wire.Status, "event": wire.Event,
                                                "audit": wire.Audit}
     watching: dict[str, set[str]] = {}  # robot id → detector ids holding its monitor token
+    refused: dict[str, str] = {}  # robot id → why a detector could not watch it (printed)
     deadline = time.monotonic() + args.duration if args.duration else None
     count = 0
     with stop_on_signals() as stop:
@@ -105,6 +107,12 @@ def _listen(args: argparse.Namespace) -> int:
                     except WireError as exc:
                         print(f"{robot_id} {topic} INVALID: {exc}", file=sys.stderr)
                         continue
+                    if topic == "status":
+                        line = _on_status(refused, robot_id, msg)
+                        if line:
+                            print(line, flush=True)
+                        if not args.status:
+                            continue
                     print(_format(robot_id, msg), flush=True)
                     count += topic == "alert"
                     if args.count and count >= args.count:
@@ -151,6 +159,19 @@ def _on_token(alive: set[str], robot_id: str, detector_id: str, put: bool) -> st
     if alive and not was:
         return f"{robot_id} monitored by {', '.join(sorted(alive))}"
     return None
+
+
+def _on_status(refused: dict[str, str], robot_id: str, msg: Any) -> str | None:
+    """A robot's status came: the line to print when a detector started or stopped refusing
+    it (no model, a config that does not fit it), which no monitor token tells."""
+    why = None if msg.ready else msg.last_error
+    if why == refused.get(robot_id):
+        return None
+    if why is None:
+        refused.pop(robot_id, None)
+        return None  # watched now: its monitor token says so
+    refused[robot_id] = why
+    return f"{robot_id} NOT MONITORED: its detector cannot watch it: {why}"
 
 
 def _certs(args: argparse.Namespace) -> int:

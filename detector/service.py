@@ -240,6 +240,10 @@ class DetectorService:
         for st in list(self.streams.values()):
             self.on_robot_stop(st.robot_id)
             h = st.health
+            if st.detector is None:  # its samples were fine: there was nothing to run them
+                log.info("robot %s: not analysed (%s): %d samples received", st.robot_id,
+                         h.last_error or "its model was still being resolved", h.invalid)
+                continue
             log.info("robot %s: %d samples, %d invalid, %d dropped, %d restarts, %d gaps",
                      st.robot_id, h.samples, h.invalid, h.dropped, h.restarts, h.gaps)
         with self._lock:

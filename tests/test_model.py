@@ -17,9 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pytest
-
 import pinocchio as pin
+import pytest
 
 from detector.errors import InputError, ModelError, NullguardError
 from detector.model import RobotModel

@@ -138,3 +138,30 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
             if s.alive() and s is det:
                 os.kill(det.proc.pid, signal.SIGCONT)
             s.stop()
+
+
+def test_a_robot_its_detector_refuses_is_said_not_monitored(tmp_path):
+    """A detector config that does not fit the robot (two noise values for the iiwa's seven
+    joints) leaves the robot without a detector and without a monitor token: `nullguard
+    listen` says NOT MONITORED from the robot's status, and the detector's exit line says
+    its samples were not analysed (it counted them as invalid)."""
+    zs, zd = free_port(), free_port()
+    det = Service(["detect", "--zenoh-listen", endpoint(zd), "--zenoh-connect", endpoint(zs),
+                   "--no-zenoh-multicast", "--detector-config", '{"noise_std": [0.05, 0.05]}'],
+                  tmp_path / "detect.log")
+    sim = Service(["sim", "serve", "--scenario", "free_motion", "--zenoh-listen", endpoint(zs),
+                   "--zenoh-connect", "", "--no-zenoh-multicast"], tmp_path / "sim.log")
+    listen = Service(["listen", "--zenoh-connect", f"{endpoint(zs)},{endpoint(zd)}",
+                      "--no-zenoh-multicast"], tmp_path / "listen.log")
+    try:
+        wait_until(lambda: "arm0 NOT MONITORED: its detector cannot watch it: detector "
+                   "config does not fit" in listen.log(), 120, step=0.25)
+        assert "noise_std has 2 values for a 7-joint robot" in listen.log()
+        time.sleep(2.5)  # two more statuses (1 s period): said once, not every second
+        assert listen.log().count("NOT MONITORED") == 1, listen.log()
+        assert "monitored by" not in listen.log()
+    finally:
+        for s in (listen, sim):
+            s.stop()
+        det.stop()
+    assert "robot arm0: not analysed (detector config does not fit" in det.log()
