@@ -208,6 +208,19 @@ def run_one(index: int, seed: int, duration_s: float, robots: tuple[str, ...] = 
             "wall_s": round(time.perf_counter() - t0, 3), "version": VERSION}
 
 
+def _strict_json(value):
+    """`value` with NaN / inf as null: JSON has neither (Python writes bare NaN, which
+    JavaScript's and strict parsers refuse); campaign.json's NaN means "no value" (an AUC
+    without collisions, a delay without detections)."""
+    if isinstance(value, dict):
+        return {k: _strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict_json(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
 def _write_json(path: Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data))
@@ -272,7 +285,7 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
     summary["wall_time_s"] = round(wall, 1)
     summary["runs_this_call"] = len(todo)
     summary["jobs"] = jobs
-    _write_json(out / "campaign.json", summary)
+    _write_json(out / "campaign.json", _strict_json(summary))
     (out / "campaign.md").write_text(markdown_summary(summary))
     return summary
 
@@ -409,7 +422,7 @@ def markdown_summary(summary: dict) -> str:
                  *(f(summary["auc_by_robot"][rule][rb]) for rb in robots),
                  f(summary["auc_force_task_runs"][rule]),
                  *(f(summary["p_d_at_fa"][rule][fa]) for fa in fas),
-                 f"{d.get('p50', float('nan')):.0f} / {d.get('p90', float('nan')):.0f}",
+                 " / ".join(f"{d[p]:.0f}" if p in d else "–" for p in ("p50", "p90")),
                  f"{ac['p_d']:.2f}, {ac['false_alarms_per_s']:.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
     if summary.get("auc_ci95"):

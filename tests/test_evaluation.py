@@ -197,6 +197,16 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
             lo, hi = s["auc_ci95"][rule]
             assert lo <= a <= hi, rule
     assert set(s["auc_peaks"]) == set(s["auc"])  # version 2's ROC, from the same runs
+    # campaign.json is strict JSON: null, not NaN, for a value a campaign does not have (an
+    # AUC of an error level without force-task runs, a delay without detections)
+    from evaluation.campaign import _strict_json
+
+    nan, inf = float("nan"), float("inf")
+    assert _strict_json({"auc": {"2.0": nan, "5.0": 0.5}, "d": [inf, (1.0, -inf)], "n": 3}) == \
+        {"auc": {"2.0": None, "5.0": 0.5}, "d": [None, [1.0, None]], "n": 3}
+    json.loads((tmp_path / "campaign.json").read_text(),
+               parse_constant=lambda c: pytest.fail(f"{c} in campaign.json"))
+    assert "nan" not in (tmp_path / "campaign.md").read_text()
 
     # run 0 re-done by hand with detector.calibrate + detector.replay gives the same peaks
     stored = json.loads((tmp_path / "runs" / "run_00000.json").read_text())
