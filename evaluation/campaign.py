@@ -45,8 +45,10 @@ from .common import (
     intervals,
     model_for,
     replays_for,
+    require_redundant,
     rule_ratio,
     scaled_ratios,
+    strict_json,
     without_collisions,
 )
 from .metrics import (
@@ -95,7 +97,11 @@ def robot_arg(text: str, check: bool = True) -> tuple[str, str | None]:
     urdf = robot_spec(path, frame).urdf_path()
     if not urdf.is_file():
         raise ConfigError(f"--robot {text!r}: no URDF at {urdf}")
-    load_robot(path, frame)  # ModelError now if the frame is not in it
+    model = load_robot(path, frame)[1]  # ModelError now if the frame is not in it
+    try:
+        require_redundant(model, "evaluate")
+    except ConfigError as exc:
+        raise ConfigError(f"--robot {text!r}: {exc}") from None
     return path, frame
 
 
@@ -208,19 +214,6 @@ def run_one(index: int, seed: int, duration_s: float, robots: tuple[str, ...] = 
             "wall_s": round(time.perf_counter() - t0, 3), "version": VERSION}
 
 
-def _strict_json(value):
-    """`value` with NaN / inf as null: JSON has neither (Python writes bare NaN, which
-    JavaScript's and strict parsers refuse); campaign.json's NaN means "no value" (an AUC
-    without collisions, a delay without detections)."""
-    if isinstance(value, dict):
-        return {k: _strict_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_strict_json(v) for v in value]
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
-
-
 def _write_json(path: Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data))
@@ -285,7 +278,7 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
     summary["wall_time_s"] = round(wall, 1)
     summary["runs_this_call"] = len(todo)
     summary["jobs"] = jobs
-    _write_json(out / "campaign.json", _strict_json(summary))
+    _write_json(out / "campaign.json", strict_json(summary))
     (out / "campaign.md").write_text(markdown_summary(summary))
     return summary
 

@@ -38,6 +38,7 @@ from detector import (
     replay,
     replay_stats,
 )
+from detector.errors import ConfigError
 
 RULES = ("rows", "score", "residual", "cusum", "glr", "combined", "force", "force_combined")
 RULE_LABELS = {
@@ -64,6 +65,32 @@ ROC_SCALES = np.geomspace(0.05, 2000.0, 48)
 MARGIN = 1.25
 FALSE_ALARM_RATE = 0.0
 CAL_SEED_OFFSET = 1000
+
+
+def strict_json(x: Any) -> Any:
+    """`x` with every non-finite float replaced by None: JSON has no inf or NaN (Python
+    writes bare NaN, which JavaScript and strict parsers refuse); here NaN means "no value"
+    (an AUC without collisions, a delay without detections)."""
+    if isinstance(x, dict):
+        return {k: strict_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [strict_json(v) for v in x]
+    if isinstance(x, float | np.floating) and not np.isfinite(x):
+        return None
+    return x
+
+
+def require_redundant(model: RobotModel, what: str) -> None:
+    """ConfigError unless `model` has more joints than a full wrench has axes: `what`
+    (reproduce, evaluate) scores the full-task rules beside the force-only ones, and a 6-D
+    task leaves no null space on a 6-joint arm."""
+    if model.n <= 6:
+        raise ConfigError(
+            f"{what}: {model.name} has {model.n} joints, and the method's full 6-D task leaves "
+            f"no null space on it; {what} scores the full-task rules beside the force-only "
+            "ones, so it needs a redundant arm (7 joints or more). A 6-joint arm can be "
+            "watched with a task of fewer axes: nullguard detect / analyze with "
+            "--detector-config '{\"task_dims\": \"force\"}'")
 
 
 @cache

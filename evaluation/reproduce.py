@@ -44,7 +44,9 @@ from .common import (
     map_levels,
     model_for,
     replays_for,
+    require_redundant,
     rule_ratio,
+    strict_json,
     thresholds,
     without_collisions,
 )
@@ -177,18 +179,8 @@ def _check_options(levels: tuple[float, ...], scenario, duration_s: float | None
             DetectorConfig(gain=float(gain))
         except ConfigError as exc:
             raise ConfigError(f"--gain: {exc}") from None
-    _scenario(scenario, duration_s)  # the scenario loads and `duration_s` is a valid crop
-
-
-def _strict_json(x):
-    """`x` with every non-finite float replaced by None (JSON has no inf or NaN)."""
-    if isinstance(x, dict):
-        return {k: _strict_json(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_strict_json(v) for v in x]
-    if isinstance(x, float | np.floating) and not np.isfinite(x):
-        return None
-    return x
+    sc = _scenario(scenario, duration_s)  # the scenario loads and `duration_s` is a valid crop
+    require_redundant(model_for(sc.robot), "reproduce")
 
 
 def reproduce(out: str | Path = "reproduce_out", levels=LEVELS, scenario: str = "paper",
@@ -213,7 +205,7 @@ def reproduce(out: str | Path = "reproduce_out", levels=LEVELS, scenario: str = 
         "rules": RULE_LABELS,
         "levels": [lr.results for lr in ordered],
     }
-    summary = _strict_json(summary)
+    summary = strict_json(summary)
     (out / "results.json").write_text(json.dumps(summary, indent=1, allow_nan=False))
     (out / "results.md").write_text(markdown_table(summary))
     if figures:

@@ -199,10 +199,10 @@ def test_evaluate_small_campaign_resumes_and_agrees(tmp_path) -> None:
     assert set(s["auc_peaks"]) == set(s["auc"])  # version 2's ROC, from the same runs
     # campaign.json is strict JSON: null, not NaN, for a value a campaign does not have (an
     # AUC of an error level without force-task runs, a delay without detections)
-    from evaluation.campaign import _strict_json
+    from evaluation.common import strict_json
 
     nan, inf = float("nan"), float("inf")
-    assert _strict_json({"auc": {"2.0": nan, "5.0": 0.5}, "d": [inf, (1.0, -inf)], "n": 3}) == \
+    assert strict_json({"auc": {"2.0": nan, "5.0": 0.5}, "d": [inf, (1.0, -inf)], "n": 3}) == \
         {"auc": {"2.0": None, "5.0": 0.5}, "d": [None, [1.0, None]], "n": 3}
     json.loads((tmp_path / "campaign.json").read_text(),
                parse_constant=lambda c: pytest.fail(f"{c} in campaign.json"))
@@ -262,7 +262,13 @@ def test_evaluate_runs_a_campaign_on_any_urdf_robot(tmp_path) -> None:
     with pytest.raises(ConfigError, match="cannot resume"):
         evaluate(tmp_path / "e", runs=3, seed=5, jobs=1, duration_s=1.5, progress=False,
                  figures=False, robots=("iiwa",), resume=True)
+    arm6 = tmp_path / "arm6.urdf"  # the cell with its last joint made fixed: 6 joints
+    text = urdf.read_text()
+    i = text.index('name="cell_joint_7"')
+    arm6.write_text(text[:i] + text[i:].replace('type="revolute"', 'type="fixed"', 1))
     for bad, msg in ((str(urdf), "URDF:EE_FRAME"), ("ur5", "URDF:EE_FRAME"),
+                     (f"{arm6}:cell_link_7", r"has 6 joints.*needs a redundant arm.*"
+                      r"task_dims"),
                      (f"{urdf}:no_such_frame", "no_such_frame"),
                      (f"{tmp_path}/missing.urdf:tool0", "missing.urdf")):
         with pytest.raises((ConfigError, ModelError), match=msg):
@@ -327,6 +333,14 @@ def test_reproduce_a_scenario_of_a_urdf_robot(tmp_path, reproduced) -> None:
             assert [d for d in g if d is not None] == pytest.approx(
                 [d for d in w if d is not None], abs=1.0), (cal, rule)
 
+    # a 6-joint arm (the cell's last joint locked): refused before any simulation, saying
+    # what watches such an arm (the error named a task_dims that reproduce does not take)
+    data["robot"]["locked_joints"] = ["cell_joint_7"]
+    data["trajectory"]["waypoints"] = [w[:6] for w in data["trajectory"]["waypoints"]]
+    path.write_text(yaml.safe_dump(data).replace("lbr_iiwa_", "cell_"))
+    with pytest.raises(ConfigError, match=r"reproduce: cell has 6 joints.*--detector-config"):
+        reproduce(tmp_path / "r6", levels=(0.0,), jobs=1, progress=False, scenario=str(path))
+    assert not (tmp_path / "r6").exists()
 
 def _bumpy(rng, T=4000, dt=1e-3):
     """A stamp axis, two collision intervals and a positive trace with a bump in each."""
