@@ -65,6 +65,8 @@ def storage_of(path: Path) -> str:
                 return "mcap"
             raise InputError(f"{path}: not a rosbag2 directory (no metadata.yaml)")
         return "rosbag2"
+    if path.suffix in (".db3", ".mcap") and path.stat().st_size == 0:
+        raise InputError(f"{path}: an empty file (0 bytes): nothing was recorded in it")
     if path.suffix == ".db3":
         return "rosbag2"
     if path.suffix == ".mcap":

@@ -9,6 +9,13 @@ from pathlib import Path
 from detector import settings as settings_mod
 
 
+def _g(value) -> str:
+    """A gain for people: 800 for 799.9999999999993 (0.8 / dt), per joint if it is a list."""
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(f"{float(v):.6g}" for v in value) + "]"
+    return f"{float(value):.6g}"
+
+
 def add_model_arguments(p: argparse.ArgumentParser, required: bool = True) -> None:
     g = p.add_argument_group("robot model")
     g.add_argument("--robot", help="robot preset (iiwa, panda)")
@@ -85,7 +92,7 @@ def _analyze(args: argparse.Namespace) -> int:
     cal = (f"calibrated on {an.calibration[0]:g}–{an.calibration[1]:g} s"
            if an.calibration else "thresholds as configured (no calibration)")
     print(f"{cal}; rule {an.config.rule}, score threshold {an.config.score_threshold:.3f}, "
-          f"gain {an.config.gain} 1/s, effort sign {args.effort_sign:+g}")
+          f"gain {_g(an.config.gain)} 1/s, effort sign {args.effort_sign:+g}")
     ns = an.report()["null_space"]
     dims = f"{ns['dim_min']}" if ns["dim_min"] == ns["dim_max"] else \
         f"{ns['dim_min']}–{ns['dim_max']}"

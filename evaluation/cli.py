@@ -10,6 +10,17 @@ from pathlib import Path
 from detector.errors import ConfigError
 
 
+def _jobs(text: str) -> int:
+    """--jobs: a whole number of worker processes ≥ 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be 1 or more, got {n}")
+    return n
+
+
 def _levels(text: str) -> tuple[float, ...]:
     try:
         return tuple(float(x) for x in text.split(","))
@@ -66,7 +77,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="error levels in %% of the sensor range, comma-separated (0,5,10)")
     p.add_argument("--scenario", default="paper", help="scenario name or .toml path")
     p.add_argument("--seed", type=int, default=0, help="noise seed of the test runs")
-    p.add_argument("--jobs", type=int, default=default_jobs(), help="worker processes")
+    p.add_argument("--jobs", type=_jobs, default=default_jobs(), help="worker processes (1 or more)")
     p.add_argument("--duration", type=float, default=None,
                    help="crop the scenario to this many seconds")
     p.add_argument("--gain", type=float, default=None,
@@ -75,12 +86,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "evaluate", help="seeded campaign of random scenarios: ROC, AUC, delays, P_D vs SNR",
-        description="Run randomized scenarios (both robots) in parallel processes, one JSON "
+        description="Run randomized scenarios (alternating through the --robot arms) in parallel "
+        "processes, one JSON "
         "per run (resumable), then aggregate into campaign.json and PNG figures.")
     p.add_argument("--out", default="evaluate_out", help="output directory")
     p.add_argument("--runs", type=int, default=240, help="number of random scenarios")
     p.add_argument("--seed", type=int, default=0, help="campaign seed")
-    p.add_argument("--jobs", type=int, default=default_jobs(), help="worker processes")
+    p.add_argument("--jobs", type=_jobs, default=default_jobs(), help="worker processes (1 or more)")
     p.add_argument("--duration", type=float, default=4.0, help="seconds per scenario")
     p.add_argument("--robot", action="append", default=None, metavar="PRESET|URDF:EE_FRAME",
                    help="a robot of the campaign (repeat for several; the runs alternate "

@@ -28,7 +28,9 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def fig3_forces(t, F_e, F_c, intervals, path: Path) -> Path:
+def fig3_forces(t, F_e, F_c, intervals, path: Path, scenario: str = "paper",
+                links: list[str] | None = None) -> Path:
+    """The paper's Fig. 3 for `scenario`, whose collisions push on `links` (in order)."""
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
     for i, ax_name in enumerate("xyz"):
         axs[0].plot(t, F_e[:, i], label=f"$F_{{e{ax_name}}}$")
@@ -39,13 +41,14 @@ def fig3_forces(t, F_e, F_c, intervals, path: Path) -> Path:
     axs[1].set_ylabel("moment [Nm]")
     axs[1].set_title("(a) end-effector wrench $F_e$: moments")
     axs[2].set_ylabel("force [N]")
-    axs[2].set_title("(b) collision force $F_c$ on link 3")
+    where = ", ".join(dict.fromkeys(links or ())) or "no link"
+    axs[2].set_title(f"(b) collision force $F_c$ on {where}")
     for ax in axs:
         _shade(ax, intervals)
         ax.legend(loc="upper left", ncol=4, fontsize=8)
         ax.grid(alpha=0.3)
     axs[-1].set_xlabel("time [s]")
-    fig.suptitle("Fig. 3 — applied forces versus time (paper scenario)")
+    fig.suptitle(f"Fig. 3 — applied forces versus time ({scenario} scenario)")
     return _save(fig, path)
 
 
@@ -174,7 +177,8 @@ def reproduce_figures(levels, out: Path) -> list[Path]:
     if 0.0 in by:
         tr = by[0.0].traces
         t, iv = tr["t"], tr["intervals"]
-        paths.append(fig3_forces(t, tr["F_e"], tr["F_c"], iv, out / "fig3_forces.png"))
+        paths.append(fig3_forces(t, tr["F_e"], tr["F_c"], iv, out / "fig3_forces.png",
+                                 tr["scenario"], tr["collision_links"]))
         paths.append(fig4_tau_ext(t, tr["tau_ext"], tr["tau_true"], tr["tau_e"],
                                   tr["residual_threshold_free"], iv, out / "fig4_tau_ext.png"))
         paths.append(fig_N(t, tr["N"], iv, out / "fig5_N_0pct.png",

@@ -151,6 +151,9 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
                       q=recs["test"].q)
     traces["intervals"] = iv
     traces["robot"] = sc.robot
+    traces["scenario"] = sc.name
+    traces["collision_links"] = [c.link for c, r in zip(full.collisions, in_run, strict=True)
+                                 if r]
     return LevelResult(level, results, traces)
 
 

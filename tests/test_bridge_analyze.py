@@ -365,6 +365,13 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
         assert "/joint_states (sensor_msgs/msg/JointState in json encoding, not CDR)" in err \
             or "is sensor_msgs/msg/JointState in json encoding, not CDR" in err, err
 
+    (tmp_path / "empty.mcap").write_bytes(b"")  # a recorder killed before its first write
+    for cmd in (["analyze", str(tmp_path / "empty.mcap"), "--robot", "iiwa", "--quiet"],
+                ["analyze", str(tmp_path / "empty.mcap"), "--robot", "iiwa", "--salvage"],
+                ["play", str(tmp_path / "empty.mcap"), "--robot", "iiwa"]):
+        err = _one_line_error(capsys, cmd)
+        assert "an empty file (0 bytes): nothing was recorded in it" in err, (cmd, err)
+
     no_effort = write_bag(tmp_path / "ne", rec, rows=range(500), no_effort=True)
     assert "effort is empty" in _one_line_error(capsys, ["analyze", str(no_effort), "--robot",
                                                          "iiwa", "--quiet"])
