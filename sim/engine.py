@@ -137,7 +137,7 @@ class Simulation:
         self.wrench = build_wrench(scenario.wrench, scenario.base_dir)
         self._scenario_collisions: list[Collision] = []
         for i, c in enumerate(scenario.collisions):
-            self.check_link(c.link, f"collisions.{i}.link")
+            self.check_link(c.link, f"collisions.{i}.link", in_scenario=True)
             self._scenario_collisions.append(Collision(c.link, c.point, c.force, c.start,
                                                        c.duration, c.shape))
         s = scenario.sensors
@@ -185,11 +185,15 @@ class Simulation:
         self._tab_has_F: list[bool] = np.asarray(self._tab_F.any(axis=1)).tolist()
         self.reset()
 
-    def check_link(self, link: str, field: str = "link") -> None:
-        """ConfigError (naming the scenario's `field`) unless `link_problem` finds none."""
+    def check_link(self, link: str, field: str = "link", in_scenario: bool = False) -> None:
+        """ConfigError (naming the scenario's `field`) unless `link_problem` finds none;
+        `in_scenario`: a link the scenario file names (a file of another robot, likely)."""
         problem = self.link_problem(link)
         if problem:
-            raise ConfigError(f"scenario {self.scenario.name}: {field}: {problem}")
+            hint = (f" (a scenario of another robot? random:SEED makes one that fits "
+                    f"{self.model.name})") if in_scenario and problem.startswith(
+                        "unknown link") else ""
+            raise ConfigError(f"scenario {self.scenario.name}: {field}: {problem}{hint}")
 
     def link_problem(self, link: str) -> str | None:
         """Why a collision cannot be applied to `link`, None if it can: a link of the robot

@@ -74,8 +74,9 @@ def test_pause_reset_and_load():
         assert samples[-1].F_e.tolist() == [0] * 6 and samples[-5].t > samples[109].t
         info = sim.info()
         assert info["robot"] == "iiwa" and len(info["joint_names"]) == 7
-        with pytest.raises(ConfigError, match="unknown link"):
+        with pytest.raises(ConfigError, match="unknown link") as err:
             sim.inject("no_link", [0, 0, 0], [1, 0, 0])
+        assert "random:SEED" not in str(err.value)  # a push, not a scenario of another robot
         # the base moves with no joint: a force there causes no joint torque (it was applied,
         # counted, and no detector could ever see it)
         with pytest.raises(ConfigError, match=r"link 'lbr_iiwa_link_0' does not move with any "

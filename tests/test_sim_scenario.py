@@ -328,6 +328,13 @@ def test_cli_list_and_run(tmp_path, capsys):
     assert cli.main(["sim", "run", "--scenario", str(path), "--out",
                      str(out_npz / "r.npz"), "-q"]) == 2
     assert "cannot make its folder" in capsys.readouterr().err
+    # a link the robot does not have: likely a scenario of another robot, which says so
+    path.write_text('duration_s = 0.05\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n'
+                    "[[collisions]]\nlink = 'link3'\nstart = 0.01\nduration = 0.01\n"
+                    "force = [10, 0, 0]\n")
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q"]) == 2
+    assert "collisions.0.link: unknown link 'link3'" in (err := capsys.readouterr().err)
+    assert "random:SEED makes one that fits iiwa" in err
     # an arm pushed beyond its effort limits does not follow the scenario: said
     path.write_text('duration_s = 0.3\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n'
                     '[wrench]\nkind = "constant"\nwrench = [3000, 0, 0, 0, 0, 0]\n')
