@@ -49,6 +49,14 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
                               f"got {value!r}")
     rng = np.random.default_rng(seed)
     _spec, model = load_robot(robot, ee_frame, tuple(locked_joints))
+    effort = np.asarray(model.effort_limit)
+    none = [j for j, e in zip(model.joint_names, effort, strict=True)
+            if not (np.isfinite(e) and e > 0)]
+    if none:  # the forces are scaled to the joints' ratings: without them there is no scale
+        raise ConfigError(
+            f"random_scenario: {model.name} gives no effort limit for {none} (<limit "
+            "effort=...> in its URDF); a random scenario scales its wrench and collision forces "
+            "to the joints' ratings: add them to the URDF, or write a scenario file")
     lo = np.where(model.continuous, -np.pi, model.lower)  # a continuous joint: within ±π
     hi = np.where(model.continuous, np.pi, model.upper)
     span = hi - lo
@@ -58,7 +66,6 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
     for _ in range(K):
         W.append(np.clip(W[-1] + rng.uniform(-max_step, max_step, model.n), lo_m, hi_m))
     traj = QuinticTrajectory(segment_s * np.arange(len(W)), np.array(W))
-    effort = np.asarray(model.effort_limit)
     amp = np.concatenate([rng.uniform(0, max_force, 3), rng.uniform(0, max_moment, 3)])
     worst = max(float(np.max(np.abs(model.frame_jacobian(traj.sample(t)[0]).T) @ amp / effort))
                 for t in np.arange(0.0, duration_s, 0.1))

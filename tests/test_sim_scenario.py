@@ -452,3 +452,18 @@ def test_a_robot_override_of_a_scenario_written_for_another_robot_is_said(caplog
     with caplog.at_level("WARNING", logger="nullguard.sim.serve"):
         _scenario(SimSettings.load(robot="panda", scenario="random:2"))  # made for the panda
     assert "was written for robot" not in caplog.text
+
+
+def test_random_scenario_of_a_urdf_without_effort_limits_says_so(tmp_path):
+    """random:SEED scales its forces to the joints' ratings: a URDF without them (effort
+    0) is refused naming the joints (it divided by zero and asked for a scenario setting
+    that a random scenario has no file for)."""
+    import re
+
+    text, count = re.subn(r'effort="[^"]*"', 'effort="0"', iiwa_urdf_text())
+    assert count == 7
+    urdf = tmp_path / "bare.urdf"
+    urdf.write_text(text)
+    with pytest.raises(ConfigError, match=r"bare gives no effort limit for \['lbr_iiwa_joint_1',"
+                                          r".*add them to the URDF"):
+        random_scenario(0, robot=str(urdf), ee_frame="lbr_iiwa_link_7")
