@@ -159,8 +159,11 @@ class JointMap:
             where = {n: i for i, n in enumerate(names)}
             missing = [j for j in self.wanted if j not in where]
             if missing:
+                hint = self.hint(names) or (
+                    "; a joint of the URDF that the robot does not report (a gripper's) can "
+                    "be left out of the model with --locked-joints")
                 raise InputError(f"JointState has no joint(s) {missing} of the model "
-                                 f"(it has {list(names)}){self.hint(names)}")
+                                 f"(it has {list(names)}){hint}")
             twice = [j for j in self.wanted if names.count(j) > 1]
             if twice:
                 raise InputError(f"JointState names joint(s) {twice} more than once (it has "

@@ -177,6 +177,8 @@ def _check_options(levels: tuple[float, ...], scenario, duration_s: float | None
                           f"range], got {list(levels)}")
     if len(set(levels)) != len(levels):
         raise ConfigError(f"--levels lists a level twice: {list(levels)}")
+    if duration_s is not None and not (np.isfinite(duration_s) and duration_s > 0):
+        raise ConfigError(f"--duration must be a positive number of seconds, got {duration_s:g}")
     if gain is not None:
         try:
             DetectorConfig(gain=float(gain))

@@ -83,8 +83,12 @@ def build_trajectory(sc: Scenario, model: RobotModel) -> QuinticTrajectory:
     def joint_values(x: object, field: str) -> np.ndarray:
         a = np.asarray(x, dtype=float)
         if a.shape[-1] != model.n:
+            more = a.shape[-1] < model.n
             raise ConfigError(f"scenario {sc.name}: trajectory.{field} have {a.shape[-1]} "
-                              f"joints, robot {model.name} has {model.n}")
+                              f"joints, robot {model.name} has {model.n} "
+                              f"({list(model.joint_names)})" + (
+                                  "; a joint the scenario does not move (a gripper's) can be "
+                                  "locked: [robot] locked_joints" if more else ""))
         if tr.units == "deg":  # the angles: a prismatic joint's coordinate is in metres
             a = a * np.where(model.prismatic, 1.0, np.pi / 180.0)
         return a
@@ -131,7 +135,8 @@ class Simulation:
         self.robot = SimRobot(self.spec, self.model, self.dt, self.mismatch)
         if self.model.ee_frame not in self.robot.link_index:
             raise ModelError(f"end-effector frame {self.model.ee_frame!r} is not a PyBullet link "
-                             f"of {self.spec.urdf_path().name}")
+                             f"of {self.spec.urdf_path().name} (a joint's name?); its links "
+                             f"are {sorted(self.robot.link_index)}")
         self.scenario_trajectory = build_trajectory(scenario, self.model)
         self.trajectory = self.scenario_trajectory
         self.wrench = build_wrench(scenario.wrench, scenario.base_dir)

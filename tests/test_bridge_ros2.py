@@ -153,8 +153,10 @@ def test_joint_map_with_a_prefix_and_its_hint():
                                                        np.zeros(2), np.zeros(2)))
     assert joint_prefixes(("l_a", "l_b", "r_a"), ("a", "b")) == ["l_"]  # r_ lacks r_b
     assert joint_prefixes(("a", "b"), ("a", "b")) == []
+    # no prefix fits: a joint the robot does not report may be one to lock (a gripper's)
     with pytest.raises(InputError, match=r"no joint\(s\) \['r_b'\] of the model \(it has "
-                       r"\['r_a'\]\)$"):  # nothing fits: no hint
+                       r"\['r_a'\]\); a joint of the URDF that the robot does not report "
+                       r"\(a gripper's\) can be left out of the model with --locked-joints$"):
         m(JointSample(1.0, 10**9, ("r_a",), np.zeros(1), np.zeros(1), np.zeros(1)))
 
 

@@ -147,8 +147,8 @@ def test_reproduce_and_evaluate_reject_bad_options_before_simulating(tmp_path) -
                     ({"levels": (0.0, float("nan"))}, r"--levels must be"),
                     ({"levels": ()}, r"--levels must be"),
                     ({"levels": (0.0, 5.0, 0.0)}, r"--levels lists a level twice"),
-                    ({"duration_s": 0.0}, r"scenario paper: duration_s"),
-                    ({"duration_s": float("inf")}, r"duration_s: Input should be a finite")):
+                    ({"duration_s": 0.0}, r"--duration must be a positive number of seconds"),
+                    ({"duration_s": float("inf")}, r"--duration must be a positive number")):
         with pytest.raises(ConfigError, match=msg):
             reproduce(tmp_path / "r", **{"levels": (0.0,), "jobs": 1, "progress": False, **kw})
     for kw, msg in (({"runs": 0}, r"--runs must be at least 1, got 0"),

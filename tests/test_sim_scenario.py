@@ -328,6 +328,22 @@ def test_cli_list_and_run(tmp_path, capsys):
     assert cli.main(["sim", "run", "--scenario", str(path), "--out",
                      str(out_npz / "r.npz"), "-q"]) == 2
     assert "cannot make its folder" in capsys.readouterr().err
+    # six waypoint values for the iiwa's seven joints: the joints named, and the lock
+    path.write_text('duration_s = 0.05\n[trajectory]\nwaypoints = [[0,0,0,0,0,0]]\n')
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "have 6 joints, robot iiwa has 7 (['lbr_iiwa_joint_1'" in err
+    assert "[robot] locked_joints" in err
+    # a joint's name as the end-effector frame: PyBullet's links are listed
+    from detector.robots import robot_spec
+
+    path.write_text('duration_s = 0.05\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n')
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q",
+                     "--robot", str(robot_spec("iiwa").urdf_path()), "--ee-frame",
+                     "lbr_iiwa_joint_7"]) == 2
+    err = capsys.readouterr().err
+    assert "'lbr_iiwa_joint_7' is not a PyBullet link of model.urdf (a joint's name?)" in err
+    assert "its links are ['lbr_iiwa_link_0'" in err
     # a link the robot does not have: likely a scenario of another robot, which says so
     path.write_text('duration_s = 0.05\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n'
                     "[[collisions]]\nlink = 'link3'\nstart = 0.01\nduration = 0.01\n"
