@@ -476,9 +476,12 @@ def _check_task_rank(model: RobotModel, rows: list[int]) -> None:
     rank = max(int(np.linalg.matrix_rank(J)) for J in jacobians)
     axes = ", ".join(AXES[r] for r in rows)
     # a joint that never moves the frame (after it, or on another branch: a gripper's) is a
-    # null direction of its own, where only its own torque shows
-    idle = [model.joint_names[j] for j in np.flatnonzero(
-        np.max([np.abs(J).max(axis=0) for J in jacobians], axis=0) == 0.0)]
+    # null direction of its own, where only its own torque shows: one that does not support
+    # the frame's joint (by the tree, not by a zero column: a force-only task has one for
+    # a wrist joint whose axis passes through the frame)
+    pm = model.model
+    chain = set(pm.supports[pm.frames[model.frame_id(model.ee_frame)].parentJoint])
+    idle = [pm.names[j] for j in range(1, pm.njoints) if j not in chain]
     if idle and rank > 0:
         arm = model.n - len(idle) - rank
         log.warning("joint(s) %s of %s do not move the end-effector frame %r (they come after "

@@ -245,6 +245,9 @@ def test_an_end_effector_frame_that_does_not_move_is_refused(robot: RobotModel, 
     with caplog.at_level("WARNING", logger="nullguard.detector"):
         Detector(robot)  # the tool: no warning
         det.configure(DetectorConfig(score_threshold=9.0))  # the same task: checked once
+        # a force-only task: the last joint's axis through the frame zeroes its column, and
+        # it still is an arm joint (judged by the tree, not by the column)
+        Detector(robot, DetectorConfig(task_dims="force"))
     assert "rank" not in caplog.text and "do not move" not in caplog.text
 
 
