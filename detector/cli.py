@@ -108,7 +108,7 @@ def _listen(args: argparse.Namespace) -> int:
                         print(f"{robot_id} {topic} INVALID: {exc}", file=sys.stderr)
                         continue
                     if topic == "status":
-                        line = _on_status(refused, robot_id, msg)
+                        line = _on_status(refused, watching.get(robot_id), robot_id, msg)
                         if line:
                             print(line, flush=True)
                         if not args.status:
@@ -161,15 +161,16 @@ def _on_token(alive: set[str], robot_id: str, detector_id: str, put: bool) -> st
     return None
 
 
-def _on_status(refused: dict[str, str], robot_id: str, msg: Any) -> str | None:
-    """A robot's status came: the line to print when a detector started or stopped refusing
-    it (no model, a config that does not fit it), which no monitor token tells."""
-    why = None if msg.ready else msg.last_error
-    if why == refused.get(robot_id):
+def _on_status(refused: dict[str, str], watched_by: set[str] | None, robot_id: str,
+               msg: Any) -> str | None:
+    """A robot's status came: the line to print when a detector started refusing it (no
+    model, a config that does not fit it: `Status.refused`), which no monitor token tells;
+    nothing while another detector holds its monitor token (it is watched)."""
+    why = None if watched_by else msg.refused
+    if why is None or why == refused.get(robot_id):
+        if why is None:
+            refused.pop(robot_id, None)  # watched (its token says so), or no longer refused
         return None
-    if why is None:
-        refused.pop(robot_id, None)
-        return None  # watched now: its monitor token says so
     refused[robot_id] = why
     return f"{robot_id} NOT MONITORED: its detector cannot watch it: {why}"
 

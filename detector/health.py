@@ -49,6 +49,9 @@ class StreamHealth(Rejects):
     restarts: int = 0
     gaps: int = 0
     lagging: bool = False
+    #: why no detector runs for this robot (no model, a config that does not fit; kept while
+    #: it retries); None while one runs or its first model is being resolved
+    refused: str | None = None
     min_e2e: float = math.inf
     e2e: list[float] = field(default_factory=list)
     compute: list[float] = field(default_factory=list)
@@ -102,4 +105,5 @@ class StreamHealth(Rejects):
             late=self.late, out_of_order=self.out_of_order, duplicates=self.duplicates,
             restarts=self.restarts, gaps=self.gaps, lagging=self.lagging, latency_p50_s=e50,
             latency_p99_s=e99, latency_max_s=emax, compute_p50_s=c50, compute_p99_s=c99,
-            ready=ready, errors=dict(self.errors), last_error=self.last_error)
+            ready=ready, errors=dict(self.errors), last_error=self.last_error,
+            refused=self.refused)

@@ -241,8 +241,8 @@ class DetectorService:
             self.on_robot_stop(st.robot_id)
             h = st.health
             if st.detector is None:  # its samples were fine: there was nothing to run them
-                log.info("robot %s: not analysed (%s): %d samples received", st.robot_id,
-                         h.last_error or "its model was still being resolved", h.invalid)
+                log.info("robot %s: not analysed (%s): %d samples discarded", st.robot_id,
+                         h.refused or "its model was still being resolved", h.invalid)
                 continue
             log.info("robot %s: %d samples, %d invalid, %d dropped, %d restarts, %d gaps",
                      st.robot_id, h.samples, h.invalid, h.dropped, h.restarts, h.gaps)
@@ -414,7 +414,7 @@ class DetectorService:
             return st, msg
         if not st.resolving and st.failed_at is not None \
                 and time.monotonic() - st.failed_at < RETRY_INFO_S:
-            st.health.count_invalid("model", st.health.last_error or "no model for this robot")
+            st.health.count_invalid("model", st.health.refused or "no model for this robot")
             return None
         if not st.resolving:
             st.resolving = True
@@ -712,20 +712,15 @@ class DetectorService:
         pending = list(st.pending)
         st.pending.clear()
         if isinstance(result, Exception):
-            st.failed_at = time.monotonic()
-            text = (f"no model ({result}); {len(pending)} samples discarded, retrying in "
-                    f"{RETRY_INFO_S:g} s")
-            st.health.count_invalid("model", text, len(pending))
-            log.error("robot %s: %s", robot_id, text)
+            self._refuse(st, f"no model ({result}); retrying every {RETRY_INFO_S:g} s", pending)
             return
         model = result.model
         try:
             st.detector = Detector(model, self.config)
         except NullguardError as exc:
-            st.failed_at = time.monotonic()
-            st.health.last_error = f"detector config does not fit {model.name}: {exc}"
-            log.error("robot %s: %s", robot_id, st.health.last_error)
+            self._refuse(st, f"detector config does not fit {model.name}: {exc}", pending)
             return
+        st.health.refused = None
         st.model, st.source, st.ignored = model, result.source, frozenset(result.locked_joints)
         st.index_pub = self._pub(robot_id, "index")
         st.summary_pub = self._pub(robot_id, "summary")
@@ -736,6 +731,14 @@ class DetectorService:
             out = self._process(st, msg, t_recv)
             if out is not None:
                 self._publish(*out)
+
+    def _refuse(self, st: RobotStream, why: str, pending: list) -> None:
+        """No detector for `st` (`why`: the same words until it changes, which the status's
+        `refused` carries); its buffered samples are discarded, and counted."""
+        st.failed_at = time.monotonic()
+        st.health.refused = why
+        st.health.count_invalid("model", why, len(pending))
+        log.error("robot %s: %s; %d buffered samples discarded", st.robot_id, why, len(pending))
 
     # commands (applied on the worker thread, between samples) -------------------------------
     def _apply_command(self, cmd: Command) -> None:

@@ -254,6 +254,10 @@ class Status(Message, frozen=True, kw_only=True):
                                              "unknown_joints, stamp, model)")
                       ] = {}  # noqa: RUF012 (msgspec copies it)
     last_error: Annotated[str | None, _doc("last problem seen, human-readable")] = None
+    refused: Annotated[str | None, _doc(
+        "why this detector runs nothing for the robot (no model found for it, a detector "
+        "config that does not fit it; kept while it retries); null while it runs it or "
+        "resolves its model the first time")] = None
 
 
 class _Model(Message, frozen=True, kw_only=True):

@@ -140,6 +140,27 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
             s.stop()
 
 
+def test_listen_says_a_refusal_once_and_not_while_another_detector_watches():
+    """`Status.refused` keeps its words across the detector's retries: one line; a robot
+    whose monitor token another detector holds is watched, whatever this one refuses."""
+    from detector.cli import _on_status
+
+    def status(refused=None, ready=False, last_error=None):
+        return wire.Status(stamp=1.0, samples=0, invalid=0, dropped=0, late=0, out_of_order=0,
+                           duplicates=0, restarts=0, lagging=False, ready=ready,
+                           last_error=last_error, refused=refused)
+
+    seen: dict[str, str] = {}
+    why = "no model (info: no reply); retrying every 5 s"
+    assert _on_status(seen, None, RID, status(last_error="state: bad JSON")) is None  # resolving
+    assert _on_status(seen, set(), RID, status(why)) == \
+        f"{RID} NOT MONITORED: its detector cannot watch it: {why}"
+    assert _on_status(seen, None, RID, status(why, last_error="another")) is None  # retried
+    assert _on_status(seen, {"d2"}, RID, status(why)) is None and not seen  # d2 watches it
+    assert _on_status(seen, None, RID, status(why)) is not None  # d2 gone: said again
+    assert _on_status(seen, None, RID, status(ready=True)) is None and not seen
+
+
 def test_a_robot_its_detector_refuses_is_said_not_monitored(tmp_path):
     """A detector config that does not fit the robot (two noise values for the iiwa's seven
     joints) leaves the robot without a detector and without a monitor token: `nullguard
