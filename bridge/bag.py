@@ -59,6 +59,11 @@ def storage_of(path: Path) -> str:
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
     if path.is_dir():
+        data = sorted(path.glob("*.mcap")) + sorted(path.glob("*.db3"))
+        empty = [p.name for p in data if p.stat().st_size == 0]
+        if data and len(empty) == len(data):  # a recorder killed before its first write
+            raise InputError(f"{path}: its recording files {empty} are empty (0 bytes): "
+                             "nothing was recorded in them")
         if not (path / "metadata.yaml").is_file():
             mcaps = sorted(path.glob("*.mcap"))
             if len(mcaps) == 1:

@@ -83,6 +83,7 @@ def robot_arg(text: str, check: bool = True) -> tuple[str, str | None]:
     `PATH:FRAME` (a URDF and its end-effector frame); ConfigError / ModelError if it names no
     robot (`check`: also load the URDF and find the frame in it)."""
     from detector.robots import PRESETS, robot_spec
+    from sim.generator import check_ratings
     from sim.robot import load_robot
 
     text = text.strip()
@@ -100,6 +101,7 @@ def robot_arg(text: str, check: bool = True) -> tuple[str, str | None]:
     model = load_robot(path, frame)[1]  # ModelError now if the frame is not in it
     try:
         require_redundant(model, "evaluate")
+        check_ratings(model)  # its random scenarios are scaled to them
     except ConfigError as exc:
         raise ConfigError(f"--robot {text!r}: {exc}") from None
     return path, frame

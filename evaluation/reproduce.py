@@ -152,8 +152,7 @@ def run_level(level: float, scenario: str = "paper", seed: int = 0,
     traces["intervals"] = iv
     traces["robot"] = sc.robot
     traces["scenario"] = sc.name
-    traces["collision_links"] = [c.link for c, r in zip(full.collisions, in_run, strict=True)
-                                 if r]
+    traces["collision_links"] = [c["link"] for c in results["collisions"] if c["in_run"]]
     return LevelResult(level, results, traces)
 
 

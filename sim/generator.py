@@ -25,10 +25,23 @@ from __future__ import annotations
 import numpy as np
 
 from detector.errors import ConfigError
+from detector.model import RobotModel
 
 from .robot import load_robot
 from .scenario import Scenario, parse_scenario, robot_section
 from .trajectory import QuinticTrajectory
+
+
+def check_ratings(model: RobotModel) -> None:
+    """ConfigError unless every joint of `model` has an effort limit: a random scenario
+    scales its wrench and collision forces to the joints' ratings."""
+    none = [j for j, e in zip(model.joint_names, model.effort_limit, strict=True)
+            if not (np.isfinite(e) and e > 0)]
+    if none:
+        raise ConfigError(
+            f"random_scenario: {model.name} gives no effort limit for {none} (<limit "
+            "effort=...> in its URDF); a random scenario scales its wrench and collision forces "
+            "to the joints' ratings: add them to the URDF, or write a scenario file")
 
 
 def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
@@ -49,14 +62,8 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
                               f"got {value!r}")
     rng = np.random.default_rng(seed)
     _spec, model = load_robot(robot, ee_frame, tuple(locked_joints))
+    check_ratings(model)
     effort = np.asarray(model.effort_limit)
-    none = [j for j, e in zip(model.joint_names, effort, strict=True)
-            if not (np.isfinite(e) and e > 0)]
-    if none:  # the forces are scaled to the joints' ratings: without them there is no scale
-        raise ConfigError(
-            f"random_scenario: {model.name} gives no effort limit for {none} (<limit "
-            "effort=...> in its URDF); a random scenario scales its wrench and collision forces "
-            "to the joints' ratings: add them to the URDF, or write a scenario file")
     lo = np.where(model.continuous, -np.pi, model.lower)  # a continuous joint: within ±π
     hi = np.where(model.continuous, np.pi, model.upper)
     span = hi - lo

@@ -371,6 +371,14 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
                 ["play", str(tmp_path / "empty.mcap"), "--robot", "iiwa"]):
         err = _one_line_error(capsys, cmd)
         assert "an empty file (0 bytes): nothing was recorded in it" in err, (cmd, err)
+    for name, with_metadata in (("mcap", False), ("db3", True)):  # bag folders of such files
+        folder = tmp_path / f"empty_{name}"
+        folder.mkdir()
+        (folder / f"empty_{name}_0.{name}").write_bytes(b"")
+        if with_metadata:
+            (folder / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+        err = _one_line_error(capsys, ["analyze", str(folder), "--robot", "iiwa", "--quiet"])
+        assert f"its recording files ['empty_{name}_0.{name}'] are empty (0 bytes)" in err, err
 
     no_effort = write_bag(tmp_path / "ne", rec, rows=range(500), no_effort=True)
     assert "effort is empty" in _one_line_error(capsys, ["analyze", str(no_effort), "--robot",

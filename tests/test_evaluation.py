@@ -5,6 +5,7 @@ residual (calibrated on free motion) false-alarms on F_e."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -266,9 +267,12 @@ def test_evaluate_runs_a_campaign_on_any_urdf_robot(tmp_path) -> None:
     text = urdf.read_text()
     i = text.index('name="cell_joint_7"')
     arm6.write_text(text[:i] + text[i:].replace('type="revolute"', 'type="fixed"', 1))
+    bare = tmp_path / "bare.urdf"  # no effort limits: nothing to scale its forces to
+    bare.write_text(re.sub(r'effort="[^"]*"', 'effort="0"', text))
     for bad, msg in ((str(urdf), "URDF:EE_FRAME"), ("ur5", "URDF:EE_FRAME"),
                      (f"{arm6}:cell_link_7", r"has 6 joints.*needs a redundant arm.*"
                       r"task_dims"),
+                     (f"{bare}:cell_link_7", r"gives no effort limit for \['cell_joint_1',"),
                      (f"{urdf}:no_such_frame", "no_such_frame"),
                      (f"{tmp_path}/missing.urdf:tool0", "missing.urdf")):
         with pytest.raises((ConfigError, ModelError), match=msg):
