@@ -80,12 +80,14 @@ def _links_without_inertial(urdf: Path) -> set[str]:
 
 def _mesh_file(urdf: Path, filename: str) -> Path | None:
     """The file a <mesh filename> names, relative to the URDF (package://<pkg>/path: looked
-    for beside the URDF and above it); None if it is nowhere."""
+    for in a folder <pkg> or as path, beside the URDF and up to three folders above it, as a
+    ROS package's layout or a copied URDF's has it); None if it is nowhere."""
     rest = filename.removeprefix("file://")
     candidates = [Path(rest) if Path(rest).is_absolute() else urdf.parent / rest]
     if filename.startswith("package://"):
-        _pkg, _, path = filename.removeprefix("package://").partition("/")
-        candidates = [d / path for d in (urdf.parent, *urdf.parent.parents)][:4]
+        pkg, _, path = filename.removeprefix("package://").partition("/")
+        candidates = [c for d in (urdf.parent, *urdf.parent.parents)[:4]
+                      for c in (d / pkg / path, d / path)]
     return next((p for p in candidates if p.is_file()), None)
 
 

@@ -266,6 +266,28 @@ def test_a_urdf_whose_meshes_are_missing_is_simulated_without_them(tmp_path, cap
     robot.close()
 
 
+def test_package_meshes_are_found_in_a_folder_named_as_the_package(tmp_path, caplog):
+    """package://<pkg>/path is <pkg>/path beside the URDF or above it, as a ROS package's
+    layout has it: the panda preset's package://meshes/collision/link0.obj is its
+    meshes/collision/link0.obj (every panda run warned 22 meshes not found)."""
+    with caplog.at_level("WARNING", logger="sim.robot"):
+        spec, model = load_robot("panda")
+        SimRobot(spec, model).close()
+        pkg = tmp_path / "cell_description"  # a package folder two levels above the URDF
+        (pkg / "meshes").mkdir(parents=True)
+        (pkg / "meshes" / "link_3.obj").write_bytes(
+            (load_robot("iiwa")[0].urdf_path().parent / "meshes" / "link_3.obj").read_bytes())
+        (tmp_path / "robots" / "urdf").mkdir(parents=True)
+        urdf = tmp_path / "robots" / "urdf" / "arm.urdf"
+        urdf.write_text(iiwa_urdf_text())
+        from sim.robot import _mesh_file
+
+        assert _mesh_file(urdf, "package://cell_description/meshes/link_3.obj") == \
+            pkg / "meshes" / "link_3.obj"
+        assert _mesh_file(urdf, "package://other/meshes/link_3.obj") is None
+    assert "mesh file(s) not found" not in caplog.text
+
+
 def _assert_pybullet_matches_model(robot: SimRobot, model: RobotModel) -> None:
     """The simulated arm's M(q) and g(q) are the model's, at random configurations."""
     rng = np.random.default_rng(0)
