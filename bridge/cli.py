@@ -67,6 +67,16 @@ def _analyze(args: argparse.Namespace) -> int:
     from .analyze import analyze, check_out, events_table, write_outputs
 
     model, _ = model_from_args(args)
+    if model is None:  # a nullguard recording names its robot (its info, URDF by content)
+        from detector import ConfigError
+
+        from .play import recorded_model
+
+        model = recorded_model(args.bag, args.salvage)
+        if model is None:
+            raise ConfigError("give the robot: --robot iiwa | --urdf FILE --ee-frame NAME (the "
+                              "recording holds no nullguard info to take it from)")
+        print(f"robot {model.name} from the recording's info (ee {model.ee_frame})")
     base = settings_mod.parse_detector_config(args.detector_config) \
         if args.detector_config else None
     if args.out:
@@ -213,7 +223,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "recording (rosbag2 with sqlite3 or mcap storage, or an MCAP file; effort = measured "
         "joint torque) and report every contact / collision event in the bag's time.")
     p.add_argument("bag", type=Path, help="rosbag2 directory, .db3 or .mcap file")
-    add_model_arguments(p)
+    add_model_arguments(p, required=False)  # a nullguard MCAP's info names it
     p.add_argument("--topic", help="JointState topic (default: /joint_states, or the only "
                    "JointState topic)")
     p.add_argument("--out", type=Path, help="folder for events.csv, analysis.json, "

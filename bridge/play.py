@@ -113,6 +113,27 @@ def nullguard_track(path: Path, salvage: bool = False) -> Track | None:
                  a[:, 2], info)
 
 
+def recorded_model(path: Path, salvage: bool = False) -> RobotModel | None:
+    """The robot model of a nullguard recording's first valid `info` (its URDF by content:
+    `detector.resolve`), None if `path` is no MCAP or holds no info; ModelError if the
+    recorded description does not load."""
+    from detector.resolve import description_path
+
+    if storage_of(path) != "mcap" or not path.is_file():
+        return None
+    for _schema, channel, msg in iter_mcap(path, salvage):
+        if (channel.metadata or {}).get("topic") != "info":
+            continue
+        try:
+            info = wire.Info.from_json(msg.data)
+        except WireError:
+            continue
+        model = RobotModel.from_urdf(description_path(info), info.ee_frame, info.locked_joints)
+        model.name = info.robot
+        return model
+    return None
+
+
 def check_joints(path: Path, track: Track, model: RobotModel,
                  locked_joints: tuple[str, ...] = ()) -> None:
     """InputError unless the recorded joint names are `model`'s (any order), plus perhaps

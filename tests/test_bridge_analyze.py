@@ -365,6 +365,10 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
         assert "/joint_states (sensor_msgs/msg/JointState in json encoding, not CDR)" in err \
             or "is sensor_msgs/msg/JointState in json encoding, not CDR" in err, err
 
+    err = _one_line_error(capsys, ["analyze", str(other), "--quiet"])  # a ROS 2 bag: no info
+    assert "give the robot: --robot iiwa | --urdf FILE --ee-frame NAME (the recording holds " \
+        "no nullguard info" in err, err
+
     (tmp_path / "empty.mcap").write_bytes(b"")  # a recorder killed before its first write
     for cmd in (["analyze", str(tmp_path / "empty.mcap"), "--robot", "iiwa", "--quiet"],
                 ["analyze", str(tmp_path / "empty.mcap"), "--robot", "iiwa", "--salvage"],

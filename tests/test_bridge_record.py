@@ -61,7 +61,7 @@ def send(robot, t, q, dq, tau, stamp0):
             time.sleep(0.003)
 
 
-def test_record_play_detect_gives_the_live_alerts(tmp_path, paper_window, iiwa):
+def test_record_play_detect_gives_the_live_alerts(tmp_path, paper_window, iiwa, capsys):
     t, q, dq, tau = paper_window
     out, bag = tmp_path / "run.mcap", tmp_path / "run_ros2"
     keys, det, own = detector("rec")
@@ -131,6 +131,18 @@ def test_record_play_detect_gives_the_live_alerts(tmp_path, paper_window, iiwa):
         (a["level"], a["edge"]) for a in recorded_alerts]
     np.testing.assert_allclose([e["stamp"] for e in an.events()],
                                [a["stamp"] for a in recorded_alerts], atol=2e-6)
+    # without --robot: the recording's info names the robot (its URDF by content)
+    from bridge.play import recorded_model
+    from server.cli import main
+
+    rm = recorded_model(out)
+    assert rm is not None and rm.joint_names == iiwa.joint_names
+    assert rm.ee_frame == iiwa.ee_frame and rm.name == "iiwa"
+    capsys.readouterr()
+    assert main(["analyze", str(out), "--no-calibrate", "--latch", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "robot iiwa from the recording's info (ee lbr_iiwa_link_7)" in printed
+    assert printed.count("collision") >= sum(a["level"] == "collision" for a in recorded_alerts)
 
     # --- the rosbag2 copy, with rosbags -----------------------------------------------------
     with AnyReader([bag]) as r:
