@@ -6,7 +6,8 @@ Everything is drawn from `numpy.random.default_rng(seed)`, so a seed gives the s
   waypoint a uniform step of at most `max_step` [rad] per joint, clipped to the limits;
   one segment every `segment_s` [s], rest at each waypoint;
 - wrench: per-axis sinusoids with amplitudes uniform in [0, max_force] N / [0, max_moment]
-  Nm, periods uniform in [1.5, 6] s, random phases;
+  Nm, periods uniform in [1.5, 6] s, random phases; forces only on an arm of 6 joints or
+  fewer (its detector runs a force-only task, which moments would pass);
 - collisions: `n_collisions` that do not overlap (at least `gap_s` apart), each on a random
   link that moves and is not carried by the end-effector's joint (a push on the hand or the
   fingers is an end-effector contact, invisible to the null-space index by construction), at
@@ -73,7 +74,11 @@ def random_scenario(seed: int, robot: str = "iiwa", duration_s: float = 12.0,
     for _ in range(K):
         W.append(np.clip(W[-1] + rng.uniform(-max_step, max_step, model.n), lo_m, hi_m))
     traj = QuinticTrajectory(segment_s * np.arange(len(W)), np.array(W))
+    # a 6-joint arm is watched with a force-only task (no null space is left for a 6-D one),
+    # whose null space end-effector moments reach: they would read as a contact all along
     amp = np.concatenate([rng.uniform(0, max_force, 3), rng.uniform(0, max_moment, 3)])
+    if model.n <= 6:
+        amp[3:] = 0.0
     worst = max(float(np.max(np.abs(model.frame_jacobian(traj.sample(t)[0]).T) @ amp / effort))
                 for t in np.arange(0.0, duration_s, 0.1))
     if worst > wrench_effort_fraction:

@@ -483,3 +483,18 @@ def test_random_scenario_of_a_urdf_without_effort_limits_says_so(tmp_path):
     with pytest.raises(ConfigError, match=r"bare gives no effort limit for \['lbr_iiwa_joint_1',"
                                           r".*add them to the URDF"):
         random_scenario(0, robot=str(urdf), ee_frame="lbr_iiwa_link_7")
+
+
+def test_random_scenario_of_a_six_joint_arm_has_no_end_effector_moments():
+    """A 6-joint arm is watched with a force-only task (a 6-D one leaves no null space), and
+    end-effector moments reach that null space: its random scenarios push forces only (a
+    UR5's read as one contact from start to end). A 7-joint arm's keep their moments."""
+    from detector.robots import robot_spec
+
+    urdf = str(robot_spec("iiwa").urdf_path())
+    arm6 = random_scenario(5, robot=urdf, ee_frame="lbr_iiwa_link_7",
+                           locked_joints=("lbr_iiwa_joint_7",))
+    arm7 = random_scenario(5, robot=urdf, ee_frame="lbr_iiwa_link_7")
+    assert len(arm6.trajectory.waypoints[0]) == 6
+    a6, a7 = np.asarray(arm6.wrench.amplitude), np.asarray(arm7.wrench.amplitude)
+    assert np.all(a6[3:] == 0) and np.all(a6[:3] > 0) and np.all(a7[3:] > 0)
