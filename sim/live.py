@@ -204,7 +204,14 @@ class LiveSim:
     # construction ---------------------------------------------------------------------------------
     def _scenario(self, scenario: Scenario | str | Path) -> Scenario:
         """`scenario` as this simulator runs it: the constructor's `robot` and `error_percent`
-        override its own."""
+        override its own; `random:SEED` is made for the robot running (its URDF, frame and
+        locked joints), as at the start."""
+        if isinstance(scenario, str) and scenario.startswith("random:") \
+                and self._robot_override is None and hasattr(self, "sim"):
+            rb = self.sim.scenario.robot
+            scenario = load_scenario(scenario, robot=rb.urdf or rb.name,
+                                     ee_frame=rb.ee_frame if rb.urdf else None,
+                                     locked_joints=tuple(rb.locked_joints))
         sc = scenario if isinstance(scenario, Scenario) else load_scenario(
             scenario, robot=self._robot_override)
         if self._robot_override is not None:

@@ -273,6 +273,25 @@ def test_another_robot_gets_a_random_scenario_that_fits_it():
     assert len(samples) == 10 and len(samples[-1].q_true) == 7
 
 
+def test_random_seed_loaded_live_is_made_for_the_urdf_robot_running(tmp_path):
+    """`cmd/sim/scenario random:SEED` on a simulator of a URDF robot (its frame, a locked
+    joint) makes one for that robot: it was made for the iiwa and refused as another robot's."""
+    from sim.generator import random_scenario
+
+    urdf = tmp_path / "cell.urdf"
+    urdf.write_text(iiwa_urdf_text().replace("lbr_iiwa_", "cell_"))
+    start = random_scenario(2, robot=str(urdf), ee_frame="cell_link_7",
+                            locked_joints=("cell_joint_7",))
+    samples = []
+    with LiveSim(start, rate=0, on_sample=samples.append) as sim:
+        sim.run(max_steps=3)
+        sim.load("random:9")
+        sim.run(max_steps=3)
+        assert sim.scenario.name == "random_9" and sim.scenario.robot == start.robot
+        assert {c.link for c in sim.scenario.collisions} <= set(sim.model.link_names)
+    assert len(samples[-1].q_true) == 6
+
+
 def test_a_scenario_file_of_a_urdf_robot_loads_again_by_its_relative_path(tmp_path):
     """A scenario file whose [robot] gives only a URDF, by a path relative to the file: the
     robot is that URDF wherever the file is loaded from, named after it. Switching to the
