@@ -483,13 +483,17 @@ def _check_task_rank(model: RobotModel, rows: list[int]) -> None:
     chain = set(pm.supports[pm.frames[model.frame_id(model.ee_frame)].parentJoint])
     idle = [pm.names[j] for j in range(1, pm.njoints) if j not in chain]
     if idle and rank > 0:
-        arm = model.n - len(idle) - rank
-        log.warning("joint(s) %s of %s do not move the end-effector frame %r (they come after "
-                    "it or on another branch): %d of the null space's %d dimensions hold only "
-                    "their own torques%s; if they are a gripper's, lock them (locked_joints, "
-                    "--locked-joints)", idle, model.name, model.ee_frame, len(idle),
-                    model.n - rank, ", and none is left for a collision on the arm before "
-                    "the frame" if arm <= 0 else "")
+        text = (f"joint(s) {idle} of {model.name} do not move the end-effector frame "
+                f"{model.ee_frame!r} (they come after it or on another branch): {len(idle)} of "
+                f"the null space's {model.n - rank} dimensions hold only their own torques")
+        lock = "if they are a gripper's, lock them (locked_joints, --locked-joints)"
+        none_left = model.n - len(idle) - rank <= 0
+        if none_left and rank == len(rows):  # it would look ready and see no arm collision
+            raise ConfigError(f"{text}, and none is left for a collision on the arm before the "
+                              f"frame: {lock}")
+        # (a frame on an inner link, rank below the task's, is warned about below)
+        log.warning("%s%s; %s", text, ", and none is left for a collision on the arm before "
+                    "the frame" if none_left else "", lock)
     if rank == 0:
         raise ModelError(
             f"end-effector frame {model.ee_frame!r} does not move with the joints of "

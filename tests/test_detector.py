@@ -253,7 +253,7 @@ def test_an_end_effector_frame_that_does_not_move_is_refused(robot: RobotModel, 
 
 def test_joints_that_do_not_move_the_end_effector_are_pointed_out(tmp_path, caplog) -> None:
     """A joint after the end-effector frame (a gripper's) is a null direction where only its
-    own torque shows: said, and said louder when the arm itself is left with none (a 6-joint
+    own torque shows: said, and refused when the arm itself is left with none (a 6-joint
     arm and its gripper look like a 7-joint arm)."""
     from conftest import iiwa_urdf_text
 
@@ -265,16 +265,19 @@ def test_joints_that_do_not_move_the_end_effector_are_pointed_out(tmp_path, capl
     velocity="1"/></joint>
 </robot>""")
     (tmp_path / "grip.urdf").write_text(text)
-    for locked, n_null, none_left in (((), 2, False), (("lbr_iiwa_joint_3",), 1, True)):
-        caplog.clear()
-        model = RobotModel.from_urdf(tmp_path / "grip.urdf", "lbr_iiwa_link_7", locked)
-        with caplog.at_level("WARNING", logger="nullguard.detector"):
-            det = Detector(model)
-        assert "joint(s) ['grip'] of" in caplog.text, caplog.text
-        assert f"1 of the null space's {n_null} dimensions" in caplog.text
-        assert ("none is left for a collision on the arm" in caplog.text) is none_left
-        t, q, dq, tau = _moving(model, 5)
-        assert det.step(t[0], q[0], dq[0], tau[0]).null_dim == n_null
+    model = RobotModel.from_urdf(tmp_path / "grip.urdf", "lbr_iiwa_link_7")
+    with caplog.at_level("WARNING", logger="nullguard.detector"):
+        det = Detector(model)
+    assert "joint(s) ['grip'] of" in caplog.text, caplog.text
+    assert "1 of the null space's 2 dimensions hold only their own torques" in caplog.text
+    t, q, dq, tau = _moving(model, 5)
+    assert det.step(t[0], q[0], dq[0], tau[0]).null_dim == 2
+    # six arm joints and the gripper's: a detector that would look ready and see nothing
+    blind = RobotModel.from_urdf(tmp_path / "grip.urdf", "lbr_iiwa_link_7",
+                                 ("lbr_iiwa_joint_3",))
+    with pytest.raises(ConfigError, match=r"joint\(s\) \['grip'\].*none is left for a "
+                       r"collision on the arm before the frame: .*lock them"):
+        Detector(blind)
 
 
 def test_replay_equals_step_loop(iiwa: RobotModel) -> None:
