@@ -85,8 +85,13 @@ def _listen(args: argparse.Namespace) -> int:
                 for t in topics]
         tokens = session.liveliness().declare_subscriber(
             keys.monitor(robot, "*"), zenoh.handlers.FifoChannel(256), history=True)
+        lonely_at = time.monotonic() + LONELY_S  # when to say that nobody is reachable
         try:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                if lonely_at and time.monotonic() > lonely_at:
+                    lonely_at = 0.0
+                    if not (list(session.info.peers_zid()) or list(session.info.routers_zid())):
+                        print(_lonely(s), file=sys.stderr, flush=True)
                 got = False
                 while (token := tokens.try_recv()) is not None:
                     got = True
@@ -159,6 +164,20 @@ def _on_token(alive: set[str], robot_id: str, detector_id: str, put: bool) -> st
     if alive and not was:
         return f"{robot_id} monitored by {', '.join(sorted(alive))}"
     return None
+
+
+#: `listen` says after this long [s] that no Zenoh peer or router is reachable
+LONELY_S = 3.0
+
+
+def _lonely(s: Any) -> str:
+    """Why `listen` may print nothing: no Zenoh node reached at its endpoints."""
+    where = ", ".join(s.connect_endpoints(None)) or "no endpoint"
+    tls = "" if s.credentials is not None else (
+        "; a bus with credentials (as `nullguard demo` runs one) needs --credentials DIR "
+        "and tls/ endpoints")
+    return (f"listen: no Zenoh peer or router reached after {LONELY_S:g} s (connecting to "
+            f"{where}){tls}")
 
 
 def _on_status(refused: dict[str, str], watched_by: set[str] | None, robot_id: str,

@@ -181,8 +181,21 @@ def test_a_robot_its_detector_refuses_is_said_not_monitored(tmp_path):
         time.sleep(2.5)  # two more statuses (1 s period): said once, not every second
         assert listen.log().count("NOT MONITORED") == 1, listen.log()
         assert "monitored by" not in listen.log()
+        assert "no Zenoh peer or router reached" not in listen.log()  # it reached them
     finally:
         for s in (listen, sim):
             s.stop()
         det.stop()
     assert "robot arm0: not analysed (detector config does not fit" in det.log()
+
+
+def test_listen_says_when_it_reaches_nobody(capsys):
+    """A `listen` that reaches no Zenoh node (a wrong endpoint, or TCP against the demo's
+    TLS bus) printed nothing at all, as if all were quiet: it says so after a few seconds."""
+    from server.cli import main
+
+    assert main(["listen", "--zenoh-connect", endpoint(free_port()), "--no-zenoh-multicast",
+                 "--duration", "4"]) == 0
+    err = capsys.readouterr().err
+    assert "listen: no Zenoh peer or router reached after 3 s (connecting to tcp/127.0.0.1:" \
+        in err and "needs --credentials DIR" in err, err
