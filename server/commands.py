@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 STOP_GRACE_S = 5.0
 START_TIMEOUT_S = 120.0  # until the dashboard answers (a loaded machine can take a minute)
+WAIT_DETECTOR_S = 60.0  # the demo's sim waits this long for its detector, then starts anyway
 
 
 def register(subparsers: Any) -> None:
@@ -189,8 +190,9 @@ def fresh_credentials(settings: Any) -> str:
 
 def _wait_started(url: str, ports: DemoPorts, children: list[tuple[str, subprocess.Popen]],
                   timeout_s: float) -> bool:
-    """True once the dashboard answers `url` and each service listens on its Zenoh port;
-    False as soon as a child exits (e.g. its port was taken meanwhile) or at the timeout."""
+    """True once the dashboard answers `url` and each service of `children` listens on its
+    Zenoh port; False as soon as a child exits (e.g. its port was taken meanwhile) or at the
+    timeout."""
     from .ports import holder, port_free
 
     pids = {name: proc.pid for name, proc in children}
@@ -210,7 +212,8 @@ def _wait_started(url: str, ports: DemoPorts, children: list[tuple[str, subproce
                     answered = resp.status == 200
             except (urllib.error.URLError, OSError):
                 pass
-        if answered and all(listening(s, p) for s, p in (ports.zenoh or {}).items()):
+        if answered and all(listening(s, p) for s, p in (ports.zenoh or {}).items()
+                            if s in pids):
             return True
         time.sleep(0.2)
     return False
@@ -262,8 +265,13 @@ def _demo(args: argparse.Namespace) -> int:
               "(removed at exit); tools join with --credentials DIR (reader: read only; "
               "--identity operator: may command)", file=sys.stderr, flush=True)
     cli = [sys.executable, "-m", "server.cli"]
-    plan = [("sim", [*cli, "sim", "serve"]), ("detector", [*cli, "detect"]),
-            ("dashboard", [*cli, "serve", *(["--no-3d"] if args.no_3d else [])])]
+    # the dashboard first, subscribed before the robot moves, and the sim waits for the
+    # detector: the run's first collision is detected and in the dashboard's alerts (started
+    # together, the sim's first second went by before either was there); stopped in
+    # reverse, the sim first
+    plan = [("dashboard", [*cli, "serve", *(["--no-3d"] if args.no_3d else [])]),
+            ("detector", [*cli, "detect"]),
+            ("sim", [*cli, "sim", "serve", "--wait-detector", f"{WAIT_DETECTOR_S:g}"])]
 
     stopping = False
 
@@ -293,8 +301,13 @@ def _demo(args: argparse.Namespace) -> int:
                 # code prints warnings to fd 1, e.g. about a link without <inertial>)
                 children.append((name, lifeline.popen(argv, env, start_new_session=True,
                                                       stdout=_stderr_fd())))
+                if name == "dashboard" and not _wait_started(
+                        dashboard_url(settings.host, ports.http) + "api/health", ports,
+                        children, START_TIMEOUT_S):
+                    break
             url = dashboard_url(settings.host, ports.http)
-            if _wait_started(url + "api/health", ports, children, START_TIMEOUT_S):
+            if len(children) == len(plan) and _wait_started(url + "api/health", ports,
+                                                            children, START_TIMEOUT_S):
                 break
             dead = [f"{n} (exit {p.returncode})" for n, p in children if p.poll() is not None]
             stop_children(children)

@@ -321,3 +321,29 @@ def test_port_holder_is_named(tmp_path):
         assert f"pid {os.getpid()}" in describe_holder(port)
     assert port_free(port)
     assert holder(port) is None
+
+
+def test_the_demo_dashboard_holds_the_first_alerts_of_the_run(tmp_path):
+    """The demo starts its dashboard first, subscribed before the robot moves: a collision
+    0.3 s into the run is in its alert list, which begins with a start. Started together,
+    the sim's first collision went by before the dashboard subscribed (its list began with
+    an end)."""
+    text = (ROOT / "sim" / "scenarios" / "free_motion.toml").read_text()
+    assert text.count("start = 3.0") == 1
+    path = tmp_path / "early.toml"
+    path.write_text(text.replace("start = 3.0", "start = 0.3"))
+    demo = Demo(tmp_path, "demo", free_ports(1)[0], "--scenario", str(path))
+    try:
+        demo.wait_url()
+        wait_until(lambda: "arm0" in demo.robots(), 90)  # the sim waits for its detector
+        wait_until(lambda: demo.collisions("arm0"), 60)
+        alerts = demo.get("api/robots/arm0/alerts")
+        assert alerts[0]["edge"] == "start", alerts[:3]
+        first = demo.collisions("arm0")[0]
+        assert first["edge"] == "start" and first["seq"] < 1000, first  # 300 ms + detection
+    finally:
+        demo.proc.send_signal(signal.SIGINT)
+        try:
+            demo.proc.wait(30)
+        finally:
+            demo.cleanup()
