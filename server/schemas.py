@@ -148,6 +148,24 @@ class ScenarioBody(_Body):
                     "(one made for the simulated robot)")
     loop: StrictBool = False
 
+    def misfits(self, joints: list[str], links: list[str], in_force: Any = None
+                ) -> list[tuple[str, str]]:
+        """A shipped scenario written for another robot (links it pushes that this robot has
+        not, or another number of joints): the simulator refuses it, after a 200 here. A
+        file only the simulator can read, or random:SEED (made for the robot), it judges."""
+        from sim.scenario import list_scenarios, load_scenario
+
+        if not links or self.name not in list_scenarios():
+            return []
+        sc = load_scenario(self.name)
+        pushed = sorted({c.link for c in sc.collisions} - set(links))
+        waypoints = len(sc.trajectory.waypoints[0]) if sc.trajectory.kind == "joint" else None
+        if pushed or (joints and waypoints is not None and waypoints != len(joints)):
+            what = f"pushes {pushed}" if pushed else f"moves {waypoints} joints"
+            return [("name", f"scenario {self.name!r} is {sc.robot.name}'s: it {what}, which "
+                     f"this robot has not; random:SEED makes one for this robot")]
+        return []
+
 
 class PauseBody(_Body):
     """Pause or resume the simulation."""

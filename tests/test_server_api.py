@@ -320,6 +320,28 @@ def test_detectability_now(stack):
     assert httpx.get(f"{url}/api/robots/ghost/detectability").status_code == 404
 
 
+def test_a_shipped_scenario_of_another_robot_is_a_409():
+    """The shipped scenarios are the iiwa's: on another robot the simulator refused them
+    while the endpoint answered 200. random:SEED (made for the robot) and a file only the
+    simulator can read pass to it."""
+    from server.api import urdf_links
+    from server.schemas import ScenarioBody
+    from server.testing import IIWA_JOINTS, info_message
+
+    iiwa_links = urdf_links(info_message()["urdf"])
+    xarm = [f"joint{i}" for i in range(1, 8)], [f"link{i}" for i in range(1, 8)]
+    for name in ("paper", "free_motion", "cartesian_square"):
+        assert ScenarioBody(name=name).misfits(IIWA_JOINTS, iiwa_links) == [], name
+        (field, why), = ScenarioBody(name=name).misfits(*xarm)
+        assert field == "name" and f"scenario {name!r} is iiwa's" in why, why
+        assert "random:SEED makes one for this robot" in why
+    assert ScenarioBody(name="paper").misfits(*xarm)[0][1].startswith(
+        "scenario 'paper' is iiwa's: it pushes ['lbr_iiwa_link_")
+    for name in ("random:3", "my_scenario.toml"):
+        assert ScenarioBody(name=name).misfits(*xarm) == []
+    assert ScenarioBody(name="paper").misfits([], []) == []  # nothing known yet: the sim judges
+
+
 def test_links_a_collision_can_be_injected_on_are_those_a_joint_moves():
     """A tool fixed to the last link moves with it (it was refused with 409, though the sim
     and the detectability table take it); the base and a link fixed to it do not."""
