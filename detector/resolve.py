@@ -27,6 +27,27 @@ CACHE_DIR = Path(os.environ.get("NULLGUARD_CACHE", Path(tempfile.gettempdir()) /
                                  f"nullguard-{os.getuid()}")) / "urdf"
 
 
+#: folders a received URDF's package:// meshes are also looked for in (ROS's own variable:
+#: a folder holding the packages; the dashboard's copy of a URDF sits in a cache folder)
+PACKAGE_PATH_ENV = "ROS_PACKAGE_PATH"
+
+
+def mesh_file(urdf: Path, filename: str) -> Path | None:
+    """The file a URDF's <mesh filename> names, or None if it is nowhere: a path relative
+    to the URDF (or file://, or absolute), or package://<pkg>/path, looked for as <pkg>/path
+    and as path in the URDF's folder and up to three above it (a ROS package's layout, or a
+    copied URDF), then in each folder of $ROS_PACKAGE_PATH."""
+    if filename.startswith("package://"):
+        pkg, _, path = filename.removeprefix("package://").partition("/")
+        roots = [urdf.parent, *urdf.parent.parents][:4] + [
+            Path(p) for p in os.environ.get(PACKAGE_PATH_ENV, "").split(os.pathsep) if p]
+        candidates = [c for d in roots for c in (d / pkg / path, d / path)]
+    else:
+        rest = Path(filename.removeprefix("file://"))
+        candidates = [rest if rest.is_absolute() else urdf.parent / rest]
+    return next((p for p in candidates if p.is_file()), None)
+
+
 def info_for(model: RobotModel, urdf_path: str | Path, locked_joints: tuple[str, ...] = (),
              robot: str | None = None) -> wire.Info:
     """The `info` message of a robot loaded from `urdf_path` (the file is sent by content;

@@ -18,6 +18,7 @@ shows up in `ps`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -27,9 +28,11 @@ import time
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from detector.errors import ConfigError
+from detector.resolve import PACKAGE_PATH_ENV
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +174,30 @@ def _service_env(base: dict[str, str], settings: Any, ports: DemoPorts,
         env["NULLGUARD_PORT"] = str(ports.http)
         if ports.viser is not None:
             env["NULLGUARD_VISER_PORT"] = str(ports.viser)
+        # its copy of a URDF robot's description sits in a cache folder: its package://
+        # meshes are found where the simulator finds them, beside the original
+        roots = _urdf_folders(settings)
+        if roots:
+            env[PACKAGE_PATH_ENV] = os.pathsep.join(
+                [*(p for p in env.get(PACKAGE_PATH_ENV, "").split(os.pathsep) if p), *roots])
     return env
+
+
+def _urdf_folders(settings: Any) -> list[str]:
+    """The folders around the demo robot's URDF (its --robot, or its scenario file's
+    [robot] urdf) where the simulator looks for package:// meshes; none for a preset."""
+    from detector.robots import PRESETS
+
+    urdf = settings.robot if settings.robot and settings.robot not in PRESETS else None
+    if urdf is None and settings.scenario and not str(settings.scenario).startswith("random:"):
+        with contextlib.suppress(Exception):  # the sim reports a bad scenario itself
+            from sim.scenario import load_scenario
+
+            urdf = load_scenario(settings.scenario).robot.urdf
+    if not urdf:
+        return []
+    folder = Path(urdf).resolve().parent
+    return [str(d) for d in [folder, *folder.parents][:4]]
 
 
 def fresh_credentials(settings: Any) -> str:

@@ -30,7 +30,7 @@ from viser.extras import ViserUrdf
 
 from detector import wire
 from detector.errors import ModelError
-from detector.resolve import description_path
+from detector.resolve import description_path, mesh_file
 from detector.robots import PRESETS, robot_spec
 from detector.settings import SCENE_FACES, SCENE_HZ
 
@@ -57,20 +57,19 @@ ARM_COLOR = (0.86, 0.87, 0.9)  # pybullet_data's iiwa meshes carry no material
 MIN_MESH_FACES = 200
 
 
-def _filename_handler(urdf_dir: Path, fname: str) -> str:
-    """`package://x/y.obj` -> <urdf dir>/x/y.obj (pybullet_data's convention), else yourdfpy's."""
-    if fname.startswith("package://"):
-        candidate = urdf_dir / fname[len("package://"):]
-        if candidate.exists():
-            return str(candidate)
-    return yourdfpy.filename_handler_magic(fname, dir=str(urdf_dir))
+def _filename_handler(urdf: Path, fname: str) -> str:
+    """A mesh as the simulator finds it (`detector.resolve.mesh_file`: package:// in the
+    URDF's folders and $ROS_PACKAGE_PATH), else where yourdfpy's own search puts it."""
+    found = mesh_file(urdf, fname)
+    return str(found) if found is not None else yourdfpy.filename_handler_magic(
+        fname, dir=str(urdf.parent))
 
 
 def load_urdf(path: Path) -> yourdfpy.URDF:
     if not path.is_file():
         raise ModelError(f"URDF not found: {path}")
     return yourdfpy.URDF.load(path, build_scene_graph=True, load_meshes=True,
-                              filename_handler=partial(_filename_handler, path.parent))
+                              filename_handler=partial(_filename_handler, path))
 
 
 def decimate(scene: Any, max_faces: int) -> tuple[int, int]:

@@ -33,6 +33,7 @@ import pybullet as pb
 
 from detector.errors import ConfigError, ModelError
 from detector.model import RobotModel
+from detector.resolve import mesh_file
 from detector.robots import RobotSpec, robot_spec
 
 from .sensors import per_joint
@@ -78,19 +79,6 @@ def _links_without_inertial(urdf: Path) -> set[str]:
     return {link.get("name", "") for link in root.iter("link") if link.find("inertial") is None}
 
 
-def _mesh_file(urdf: Path, filename: str) -> Path | None:
-    """The file a <mesh filename> names, relative to the URDF (package://<pkg>/path: looked
-    for in a folder <pkg> or as path, beside the URDF and up to three folders above it, as a
-    ROS package's layout or a copied URDF's has it); None if it is nowhere."""
-    rest = filename.removeprefix("file://")
-    candidates = [Path(rest) if Path(rest).is_absolute() else urdf.parent / rest]
-    if filename.startswith("package://"):
-        pkg, _, path = filename.removeprefix("package://").partition("/")
-        candidates = [c for d in (urdf.parent, *urdf.parent.parents)[:4]
-                      for c in (d / pkg / path, d / path)]
-    return next((p for p in candidates if p.is_file()), None)
-
-
 @contextlib.contextmanager
 def _without_missing_meshes(urdf: Path) -> Iterator[Path]:
     """`urdf`, or while any mesh it names is missing, a copy without the <visual> and
@@ -105,7 +93,7 @@ def _without_missing_meshes(urdf: Path) -> Iterator[Path]:
                 mesh = elem.find("geometry/mesh")
                 if mesh is None:
                     continue
-                found = _mesh_file(urdf, mesh.get("filename", ""))
+                found = mesh_file(urdf, mesh.get("filename", ""))
                 if found is None:
                     missing.append(mesh.get("filename", ""))
                     link.remove(elem)

@@ -40,3 +40,40 @@ def test_no_budget_or_a_large_one_keeps_every_triangle(budget: int):
     before, after = decimate(scene, budget)
     assert before == after == sum(len(f) for f in faces.values())
     assert all(np.array_equal(scene.geometry[n].faces, f) for n, f in faces.items())
+
+
+def test_a_received_urdfs_package_meshes_are_found_on_ros_package_path(tmp_path, monkeypatch):
+    """The dashboard draws a URDF robot from its copy of the received description, in a cache
+    folder: its package:// meshes are looked for as the simulator looks for them (the URDF's
+    folders) and in $ROS_PACKAGE_PATH, which the demo sets to the original's folders (the 3D
+    view of an example-robot-data arm had 0 triangles)."""
+    import shutil
+
+    from detector.resolve import mesh_file
+
+    spec = robot_spec("iiwa")
+    pkg = tmp_path / "share" / "cell_description"
+    shutil.copytree(spec.urdf_path().parent / "meshes", pkg / "meshes")
+    cached = tmp_path / "cache" / "0123abcd.urdf"
+    cached.parent.mkdir()
+    cached.write_text(spec.urdf_path().read_text().replace(
+        'filename="meshes/', 'filename="package://cell_description/meshes/'))
+    monkeypatch.delenv("ROS_PACKAGE_PATH", raising=False)
+    assert mesh_file(cached, "package://cell_description/meshes/link_1.obj") is None
+    assert sum(len(m.faces) for m in load_urdf(cached).scene.geometry.values()) == 0
+    monkeypatch.setenv("ROS_PACKAGE_PATH", f"/nowhere:{tmp_path / 'share'}")
+    assert mesh_file(cached, "package://cell_description/meshes/link_1.obj") == \
+        pkg / "meshes" / "link_1.obj"
+    full = load_urdf(spec.urdf_path()).scene
+    assert sum(len(m.faces) for m in load_urdf(cached).scene.geometry.values()) == \
+        sum(len(m.faces) for m in full.geometry.values()) > 0
+
+
+def test_the_demo_tells_its_dashboard_where_a_urdf_robots_meshes_are(tmp_path):
+    from detector.settings import DemoSettings
+    from server.commands import _urdf_folders
+
+    urdf = tmp_path / "robots" / "arm_description" / "urdf" / "arm.urdf"
+    assert _urdf_folders(DemoSettings.load(robot="iiwa")) == []
+    assert _urdf_folders(DemoSettings.load(robot=str(urdf), ee_frame="tool")) == [
+        str(d) for d in (urdf.parent, *urdf.parent.parents)][:4]

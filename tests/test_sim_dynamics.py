@@ -280,11 +280,11 @@ def test_package_meshes_are_found_in_a_folder_named_as_the_package(tmp_path, cap
         (tmp_path / "robots" / "urdf").mkdir(parents=True)
         urdf = tmp_path / "robots" / "urdf" / "arm.urdf"
         urdf.write_text(iiwa_urdf_text())
-        from sim.robot import _mesh_file
+        from detector.resolve import mesh_file
 
-        assert _mesh_file(urdf, "package://cell_description/meshes/link_3.obj") == \
+        assert mesh_file(urdf, "package://cell_description/meshes/link_3.obj") == \
             pkg / "meshes" / "link_3.obj"
-        assert _mesh_file(urdf, "package://other/meshes/link_3.obj") is None
+        assert mesh_file(urdf, "package://other/meshes/link_3.obj") is None
     assert "mesh file(s) not found" not in caplog.text
 
 
