@@ -15,6 +15,7 @@ import logging
 import signal
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 _REGISTRARS = (
     "sim.cli",  # sim run / list / serve
@@ -96,11 +97,28 @@ def _stack_dumps() -> None:
         faulthandler.register(signal.SIGUSR1, file=fd, all_threads=True)
 
 
+_INTERRUPTED: list[int] = []  # SIGINTs seen while the command starts (see `main`)
+
+
+def _on_sigint(signum: int, frame: Any) -> None:
+    """Python's own Ctrl-C (KeyboardInterrupt), remembered: inside a C extension's import
+    the interrupt can come out as another error (NumPy's "Importing the numpy C-extensions
+    failed ... PyCapsule_Import could not import module datetime")."""
+    _INTERRUPTED.append(signum)
+    signal.default_int_handler(signum, frame)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    if argv is None and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)  # (a command's own handlers replace it)
     try:
         return _main(argv)
     except KeyboardInterrupt:  # Ctrl-C while the command starts (its imports): no traceback
         return 130
+    except ImportError:
+        if _INTERRUPTED:  # that Ctrl-C, turned into an ImportError by the module it hit
+            return 130
+        raise
 
 
 def _main(argv: Sequence[str] | None) -> int:

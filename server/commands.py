@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 from detector.errors import ConfigError
-from detector.resolve import PACKAGE_PATH_ENV
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +175,8 @@ def _service_env(base: dict[str, str], settings: Any, ports: DemoPorts,
             env["NULLGUARD_VISER_PORT"] = str(ports.viser)
         # its copy of a URDF robot's description sits in a cache folder: its package://
         # meshes are found where the simulator finds them, beside the original
+        from detector.resolve import PACKAGE_PATH_ENV
+
         roots = _urdf_folders(settings)
         if roots:
             env[PACKAGE_PATH_ENV] = os.pathsep.join(

@@ -13,11 +13,11 @@ import importlib
 import sys
 from pathlib import Path
 
-from detector.errors import ConfigError
-
 
 def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
+
+    from detector.errors import ConfigError
 
     from .runner import run_scenario
     from .scenario import load_scenario
