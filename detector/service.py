@@ -736,9 +736,11 @@ class DetectorService:
         """No detector for `st` (`why`: the same words until it changes, which the status's
         `refused` carries); its buffered samples are discarded, and counted."""
         st.failed_at = time.monotonic()
+        again = why == st.health.refused  # a retry that failed the same way: said once
         st.health.refused = why
         st.health.count_invalid("model", why, len(pending))
-        log.error("robot %s: %s; %d buffered samples discarded", st.robot_id, why, len(pending))
+        log.log(logging.DEBUG if again else logging.ERROR, "robot %s: %s; %d buffered samples "
+                "discarded", st.robot_id, why, len(pending))
 
     # commands (applied on the worker thread, between samples) -------------------------------
     def _apply_command(self, cmd: Command) -> None:

@@ -178,8 +178,9 @@ def test_a_robot_its_detector_refuses_is_said_not_monitored(tmp_path):
         wait_until(lambda: "arm0 NOT MONITORED: its detector cannot watch it: detector "
                    "config does not fit" in listen.log(), 120, step=0.25)
         assert "noise_std has 2 values for a 7-joint robot" in listen.log()
-        time.sleep(2.5)  # two more statuses (1 s period): said once, not every second
+        time.sleep(6.0)  # statuses every 1 s, a retry after 5 s: said once, not every time
         assert listen.log().count("NOT MONITORED") == 1, listen.log()
+        assert det.log().count("ERROR: robot arm0: detector config does not fit") == 1
         assert "monitored by" not in listen.log()
         assert "no Zenoh peer or router reached" not in listen.log()  # it reached them
     finally:
