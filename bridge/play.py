@@ -117,7 +117,7 @@ def recorded_model(path: Path, salvage: bool = False) -> RobotModel | None:
     """The robot model of a nullguard recording's first valid `info` (its URDF by content:
     `detector.resolve`), None if `path` is no MCAP or holds no info; ModelError if the
     recorded description does not load."""
-    from detector.resolve import description_path
+    from detector.resolve import model_of_info
 
     if storage_of(path) != "mcap" or not path.is_file():
         return None
@@ -128,9 +128,7 @@ def recorded_model(path: Path, salvage: bool = False) -> RobotModel | None:
             info = wire.Info.from_json(msg.data)
         except WireError:
             continue
-        model = RobotModel.from_urdf(description_path(info), info.ee_frame, info.locked_joints)
-        model.name = info.robot
-        return model
+        return model_of_info(info)
     return None
 
 

@@ -487,13 +487,12 @@ def _check_task_rank(model: RobotModel, rows: list[int]) -> None:
                 f"{model.ee_frame!r} (they come after it or on another branch): {len(idle)} of "
                 f"the null space's {model.n - rank} dimensions hold only their own torques")
         lock = "if they are a gripper's, lock them (locked_joints, --locked-joints)"
-        none_left = model.n - len(idle) - rank <= 0
-        if none_left and rank == len(rows):  # it would look ready and see no arm collision
-            raise ConfigError(f"{text}, and none is left for a collision on the arm before the "
-                              f"frame: {lock}")
+        if model.n - len(idle) - rank <= 0:
+            text += ", and none is left for a collision on the arm before the frame"
+            if rank == len(rows):  # it would look ready and see no arm collision
+                raise ConfigError(f"{text}: {lock}")
         # (a frame on an inner link, rank below the task's, is warned about below)
-        log.warning("%s%s; %s", text, ", and none is left for a collision on the arm before "
-                    "the frame" if none_left else "", lock)
+        log.warning("%s; %s", text, lock)
     if rank == 0:
         raise ModelError(
             f"end-effector frame {model.ee_frame!r} does not move with the joints of "

@@ -32,6 +32,12 @@ CACHE_DIR = Path(os.environ.get("NULLGUARD_CACHE", Path(tempfile.gettempdir()) /
 PACKAGE_PATH_ENV = "ROS_PACKAGE_PATH"
 
 
+def urdf_folders(urdf: Path) -> list[Path]:
+    """The URDF's folder and up to three above it: where its package:// meshes are looked
+    for first (a ROS package's layout, or a copied URDF)."""
+    return [urdf.parent, *urdf.parent.parents][:4]
+
+
 def mesh_file(urdf: Path, filename: str) -> Path | None:
     """The file a URDF's <mesh filename> names, or None if it is nowhere: a path relative
     to the URDF (or file://, or absolute), or package://<pkg>/path, looked for as <pkg>/path
@@ -39,7 +45,7 @@ def mesh_file(urdf: Path, filename: str) -> Path | None:
     copied URDF), then in each folder of $ROS_PACKAGE_PATH."""
     if filename.startswith("package://"):
         pkg, _, path = filename.removeprefix("package://").partition("/")
-        roots = [urdf.parent, *urdf.parent.parents][:4] + [
+        roots = urdf_folders(urdf) + [
             Path(p) for p in os.environ.get(PACKAGE_PATH_ENV, "").split(os.pathsep) if p]
         candidates = [c for d in roots for c in (d / pkg / path, d / path)]
     else:
@@ -102,6 +108,14 @@ class Resolved(NamedTuple):
     locked_joints: tuple[str, ...]  # joints a sample may carry that the model ignores
 
 
+def model_of_info(info: wire.Info) -> RobotModel:
+    """The model an `info` describes (its URDF by content, frame and locked joints, under
+    its robot's name); ModelError if the description does not load."""
+    model = RobotModel.from_urdf(description_path(info), info.ee_frame, info.locked_joints)
+    model.name = info.robot
+    return model
+
+
 def resolve_model(names: tuple[str, ...], info: wire.Info | None = None,
                   why_no_info: str = "no reply", robot: str | None = None,
                   ee_frame: str | None = None, locked_joints: tuple[str, ...] = ()
@@ -112,10 +126,7 @@ def resolve_model(names: tuple[str, ...], info: wire.Info | None = None,
     errors = []
     if info is not None:
         try:
-            model = RobotModel.from_urdf(description_path(info), info.ee_frame,
-                                         info.locked_joints)
-            model.name = info.robot
-            return Resolved(model, "info", tuple(info.locked_joints))
+            return Resolved(model_of_info(info), "info", tuple(info.locked_joints))
         except ModelError as exc:
             errors.append(f"info's URDF: {exc}")
         if info.robot in PRESETS:

@@ -197,8 +197,9 @@ def _urdf_folders(settings: Any) -> list[str]:
             urdf = load_scenario(settings.scenario).robot.urdf
     if not urdf:
         return []
-    folder = Path(urdf).resolve().parent
-    return [str(d) for d in [folder, *folder.parents][:4]]
+    from detector.resolve import urdf_folders
+
+    return [str(d) for d in urdf_folders(Path(urdf).resolve())]
 
 
 def fresh_credentials(settings: Any) -> str:
@@ -319,6 +320,8 @@ def _demo(args: argparse.Namespace) -> int:
     children: list[tuple[str, subprocess.Popen]] = []
     try:
         for attempt in range(2):
+            url = dashboard_url(settings.host, ports.http)
+            health = url + "api/health"
             for name, argv in plan:
                 # own session: Ctrl-C reaches only us, and we stop the children in order
                 env = _service_env(base, settings, ports, name)
@@ -328,13 +331,11 @@ def _demo(args: argparse.Namespace) -> int:
                 # code prints warnings to fd 1, e.g. about a link without <inertial>)
                 children.append((name, lifeline.popen(argv, env, start_new_session=True,
                                                       stdout=_stderr_fd())))
-                if name == "dashboard" and not _wait_started(
-                        dashboard_url(settings.host, ports.http) + "api/health", ports,
-                        children, START_TIMEOUT_S):
-                    break
-            url = dashboard_url(settings.host, ports.http)
-            if len(children) == len(plan) and _wait_started(url + "api/health", ports,
-                                                            children, START_TIMEOUT_S):
+                if name == "dashboard" and not _wait_started(health, ports, children,
+                                                              START_TIMEOUT_S):
+                    break  # (the dashboard first: it holds the run's first alerts)
+            if len(children) == len(plan) and _wait_started(health, ports, children,
+                                                            START_TIMEOUT_S):
                 break
             dead = [f"{n} (exit {p.returncode})" for n, p in children if p.poll() is not None]
             stop_children(children)
