@@ -79,6 +79,7 @@ HOLD_CAPACITY = 5000  # outputs kept per robot while a handover request is answe
 RETRY_INFO_S = 5.0
 SUMMARY_IDLE_S = 4 * BUCKET_S  # a bucket no sample reached for this long is published
 BATCH_MAX = 256  # samples taken from the ring per worker wake-up
+LATENCY_NOTE_S = 0.01  # a status window's latency p99 above this is logged
 SWITCH_INTERVAL_S = 5e-4  # GIL switch interval of the `nullguard detect` process
 #: a worker that spends this long on one batch is stuck [s] (more than any compile or load of
 #: the kernels from Numba's cache on a loaded machine): the service prints every thread's
@@ -304,8 +305,8 @@ class DetectorService:
                            peak_score=float(ev.peak_score))
         st.told.on_alert(ev.level, ev.edge)
         self._pub(st.robot_id, "alert").put(wire.encode(alert), attachment=self._attachment)
-        log.info("robot %s: %s %s at %.3f (rule %s, peak score %.2f)", st.robot_id, ev.level,
-                 ev.edge, ev.stamp, rule, ev.peak_score)
+        log.info("robot %s: %s %s at %s (rule %s, peak score %.2f)", st.robot_id, ev.level,
+                 ev.edge, clock_text(ev.stamp), rule, ev.peak_score)
 
     # worker: the hot path -------------------------------------------------------------------
     def _work(self) -> None:
@@ -857,11 +858,12 @@ class DetectorService:
             if not st.active and lease is not None and lease.holder is not None:
                 continue  # another detector reports it (a robot nobody watches: each of us)
             self._pub(st.robot_id, "status").put(wire.encode(status), attachment=self._attachment)
-            if status.lagging or (status.latency_p99_s and status.latency_p99_s > 0.01):
+            p99 = status.latency_p99_s or 0.0
+            level = latency_log_level(status.lagging, p99, st.health.lag_after)
+            if level is not None:
                 self._ratelog(st.robot_id, "latency",
-                              f"{status.samples} samples, latency p99 "
-                              f"{(status.latency_p99_s or 0) * 1e3:.1f} ms, "
-                              f"lagging={status.lagging}")
+                              f"{status.samples} samples, latency p99 {p99 * 1e3:.1f} ms, "
+                              f"lagging={status.lagging}", level)
 
 
 #: what each of the detector's commands (`wire.COMMANDS` under detector/) does
@@ -869,6 +871,26 @@ DETECTOR_COMMANDS: dict[type, Any] = {
     wire.Thresholds: DetectorService._set_thresholds,
     wire.Clear: DetectorService._clear,
 }
+
+
+def latency_log_level(lagging: bool, p99_s: float, lag_after_s: float) -> int | None:
+    """How a status window's latency is logged: a warning when the index is late enough to
+    matter (lagging, or a p99 past the lag threshold), a note for a p99 above
+    LATENCY_NOTE_S alone (a loaded host, the first window's samples that waited for the
+    model), else nothing."""
+    if lagging or p99_s > lag_after_s:
+        return logging.WARNING
+    return logging.INFO if p99_s > LATENCY_NOTE_S else None
+
+
+def clock_text(stamp: float) -> str:
+    """A stamp for a log line: the local clock time of a Unix-time stamp (with the stamp),
+    else the stamp in seconds (a robot whose clock counts from its boot, a recording)."""
+    if stamp >= 1e9:  # after 2001-09-09: a Unix time
+        local = time.localtime(stamp)
+        ms = int((stamp % 1.0) * 1000)
+        return f"{time.strftime('%H:%M:%S', local)}.{ms:03d} (stamp {stamp:.3f})"
+    return f"stamp {stamp:.3f} s"
 
 
 def default_detector_id() -> str:

@@ -27,7 +27,7 @@ from pydantic import ValidationError
 from detector import wire
 
 from .buffers import RobotFeed
-from .hub import ZenohHub
+from .hub import Unheard, ZenohHub
 from .schemas import (
     BAD_JSON,
     CONTROL_BODIES,
@@ -54,9 +54,12 @@ from .schemas import (
 from .security import require_token, rest_client
 
 router = APIRouter(prefix="/api")
+#: 503 of a command that no service on the bus would receive (Zenoh's matching status)
+UNHEARD = {503: error("no service of this robot takes this command on the bus (its simulator "
+                      "or detector is not running, or not reachable): not sent")}
 controls = APIRouter(prefix="/api/robots/{robot_id}/cmd", tags=["controls"],
                      dependencies=[Depends(require_token)],
-                     responses={**BAD_JSON, **UNAUTHORIZED, **NO_ROBOT, **MISFIT})
+                     responses={**BAD_JSON, **UNAUTHORIZED, **NO_ROBOT, **MISFIT, **UNHEARD})
 #: 503 of a read whose data has not arrived yet (it comes within a second or so of a robot)
 NOT_YET = {503: {**error("the robot has not sent what this needs yet; try again"),
                  "headers": {"Retry-After": {"schema": {"type": "integer"},
@@ -313,7 +316,10 @@ def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
     if misfits:  # valid for some robot (its schema's), not for this one: a conflict
         raise HTTPException(409, detail="; ".join(f"{name}: {why}" for name, why in misfits))
     command = body.to_wire()
-    key = _hub(request).publish_command(robot_id, command, client=rest_client(request))
+    try:
+        key = _hub(request).publish_command(robot_id, command, client=rest_client(request))
+    except Unheard as exc:
+        raise HTTPException(503, detail=str(exc)) from exc
     if isinstance(command, wire.Scenario):
         feed = _feed(request, robot_id)
         with feed.lock:

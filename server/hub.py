@@ -68,6 +68,15 @@ POLL_S = 1e-3
 SYNC_S = 0.1
 
 
+#: how long a command's new publisher waits to learn of its key's subscribers [s]
+MATCH_WAIT_S = 1.0
+
+
+class Unheard(RuntimeError):
+    """A command that no service on the bus subscribes to (its robot's sim or detector is
+    not running, or not reachable from here)."""
+
+
 class ZenohHub:
     """Owns the subscriptions of one open Zenoh session (the caller owns the session)."""
 
@@ -92,6 +101,8 @@ class ZenohHub:
         self._views: dict[str, int] = {}  # robot id → viewers (under _robots_lock)
         self._probes: dict[str, float] = {}  # robot id → monotonic end of a timed view
         self._full: dict[str, list[Any]] = {}  # "*" or a robot id → its full-rate subscribers
+        self._command_pubs: dict[str, Any] = {}  # command key → its publisher (matching status)
+        self._command_lock = threading.Lock()
         self.on_new_robot: Callable[[str], None] | None = None
         self.on_alert: Callable[[str], None] | None = None
         #: called (ingest thread) after a robot's summaries were taken in
@@ -182,7 +193,9 @@ class ZenohHub:
         if self._thread is not None:
             self._thread.join(timeout=5)
             self._thread = None
-        undeclare(*self._subscribers, *(s for subs in self._full.values() for s in subs))
+        with self._command_lock:
+            pubs, self._command_pubs = list(self._command_pubs.values()), {}
+        undeclare(*self._subscribers, *(s for subs in self._full.values() for s in subs), *pubs)
         self._subscribers.clear()
         self._full.clear()
 
@@ -283,6 +296,22 @@ class ZenohHub:
         if not ROBOT_ID.match(robot_id):
             raise ValueError(f"bad robot id {robot_id!r}")
         key = self.keys.command(robot_id, msg, by=self.identity)
-        self.session.put(key, wire.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON,
-                         attachment=client.encode() if client else None)
+        with self._command_lock:
+            pub = self._command_pubs.get(key)
+            fresh = pub is None
+            if fresh:
+                pub = self._command_pubs[key] = self.session.declare_publisher(
+                    key, encoding=zenoh.Encoding.APPLICATION_JSON)
+        # Zenoh's matching status: whether a subscriber of this key is known (the service
+        # the command is for). Without one the command would go nowhere: say so. A client of
+        # a router learns of the subscribers of a new publisher's key from the router's
+        # answer to its interest, shortly after the declaration: a fresh one waits for it
+        deadline = time.monotonic() + (MATCH_WAIT_S if fresh else 0.0)
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.005)
+        if not pub.matching_status.matching:
+            service = type(msg).KIND.split("/")[1]  # type: ignore[attr-defined]
+            raise Unheard(f"no {service} of robot {robot_id!r} takes commands on the bus "
+                          f"(nothing subscribes to {key}): not sent")
+        pub.put(wire.encode(msg), attachment=client.encode() if client else None)
         return key

@@ -34,7 +34,7 @@ from detector.resolve import description_path, mesh_file
 from detector.robots import PRESETS, robot_spec
 from detector.settings import SCENE_FACES, SCENE_HZ
 
-from .hub import ZenohHub
+from .hub import Unheard, ZenohHub
 
 log = logging.getLogger(__name__)
 
@@ -296,8 +296,12 @@ class ArmScene:
         direction = np.asarray(event.ray_direction, dtype=float)
         direction /= max(np.linalg.norm(direction), 1e-9)
         force = (CLICK_FORCE_N * direction).tolist()
-        key = self.hub.publish_command(robot_id, wire.Inject(
-            link=link, force=force, duration=CLICK_DURATION_S))
+        try:
+            key = self.hub.publish_command(robot_id, wire.Inject(
+                link=link, force=force, duration=CLICK_DURATION_S))
+        except Unheard as exc:
+            event.client.add_notification("Push not sent", str(exc), auto_close_seconds=4.0)
+            return
         event.client.add_notification("Push injected", f"{CLICK_FORCE_N:.0f} N on {link} "
                                       f"({key})", auto_close_seconds=2.0)
 

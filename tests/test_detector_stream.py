@@ -89,3 +89,20 @@ def test_model_resolution_in_order():
         fingers)
     with pytest.raises(ModelError, match="no preset has joints"):
         resolve_model(("a", "b"), None, "no reply")
+
+
+def test_log_lines_give_clock_times_and_warn_only_when_late():
+    import logging
+    import time
+
+    from detector.service import clock_text, latency_log_level
+
+    stamp = 1797581193.7271
+    local = time.localtime(stamp)
+    assert clock_text(stamp) == (f"{local.tm_hour:02d}:{local.tm_min:02d}:"
+                                 f"{local.tm_sec:02d}.727 (stamp 1797581193.727)")
+    assert clock_text(12.5) == "stamp 12.500 s"  # a clock that counts from the robot's boot
+    assert latency_log_level(False, 0.004, 0.05) is None
+    assert latency_log_level(False, 0.0136, 0.05) == logging.INFO  # a loaded host: a note
+    assert latency_log_level(False, 0.06, 0.05) == logging.WARNING
+    assert latency_log_level(True, 0.002, 0.05) == logging.WARNING

@@ -241,6 +241,26 @@ def test_nan_is_rejected(stack):
     assert r.status_code == 422
 
 
+def test_a_command_nobody_would_receive_is_a_503_not_sent(stack):
+    """arm1 streams (the dashboard knows it) but no sim or detector of it subscribes to
+    its commands: Zenoh's matching status says so, and nothing is published."""
+    url, robot, _ = stack
+    other = SyntheticRobot(robot.session, robot_id="arm1")
+    try:
+        wait_until(lambda: other.sample() > 0 and "arm1" in _robots(url), 10)
+        for verb, body in (("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50}),
+                           ("clear", {})):
+            r = httpx.post(f"{url}/api/robots/arm1/cmd/{verb}", json=body)
+            assert r.status_code == 503, r.text
+            service = "sim" if verb == "inject" else "detector"
+            assert f"no {service} of robot 'arm1'" in r.json()["detail"]
+        # the same commands to arm0, whose services (the fixture's subscriber) listen: sent
+        r = httpx.post(f"{url}/api/robots/arm0/cmd/clear", json={})
+        assert r.status_code == 200, r.text
+    finally:
+        other.close()
+
+
 def test_commands_to_unknown_robots_are_refused(stack):
     url, _, _ = stack
     r = httpx.post(f"{url}/api/robots/ghost/cmd/reset", json={})
@@ -252,6 +272,8 @@ def test_token_is_enforced_on_controls_only():
     with _dashboard(zport, token=TOKEN) as server:
         session = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{zport}"]))
         robot = SyntheticRobot(session)
+        sim = session.declare_subscriber("nullguard/robot/arm0/cmd/sim/**",
+                                         zenoh.handlers.FifoChannel(16))  # a sim takes them
         try:
             wait_until(lambda: robot.sample() > 0 and _robots(server.url) == ["arm0"], 10)
             url = f"{server.url}/api/robots/arm0/cmd/error"
@@ -266,6 +288,7 @@ def test_token_is_enforced_on_controls_only():
             assert httpx.get(f"{server.url}/api/robots").status_code == 200
             assert httpx.get(f"{server.url}/api/config").json()["auth_required"] is True
         finally:
+            sim.undeclare()
             robot.close()
             session.close()
 
