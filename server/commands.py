@@ -9,7 +9,10 @@ loopback, no router) and prints one URL. It supervises them:
   run side by side on separate buses;
 - on Ctrl-C / SIGTERM it stops the children in reverse order (SIGTERM, then SIGKILL after a
   grace period); however else it ends (crash, `kill -9`, OOM kill) the children stop by
-  themselves (`detector.supervision`: parent-death signal, lifeline pipe).
+  themselves (`detector.supervision`: parent-death signal, lifeline pipe);
+- a service that exits while the demo runs is started again (a crashed detector: the
+  dashboard shows the robot NOT MONITORED until the new one holds it), at most
+  RESTARTS_MAX times in RESTART_WINDOW_S; once more and the demo stops, exit status 1.
 
 Settings reach the children through `NULLGUARD_*` environment variables, so a token never
 shows up in `ps`.
@@ -38,6 +41,8 @@ log = logging.getLogger(__name__)
 STOP_GRACE_S = 5.0
 START_TIMEOUT_S = 120.0  # until the dashboard answers (a loaded machine can take a minute)
 WAIT_DETECTOR_S = 60.0  # the demo's sim waits this long for its detector, then starts anyway
+RESTARTS_MAX = 3  # a service that exits is started again at most this often ...
+RESTART_WINDOW_S = 60.0  # ... within this long [s]; once more and the demo stops
 
 
 def register(subparsers: Any) -> None:
@@ -318,19 +323,23 @@ def _demo(args: argparse.Namespace) -> int:
         signal.signal(sig, on_stop)
     lifeline = Lifeline()  # the children end with this process, even on SIGKILL
     children: list[tuple[str, subprocess.Popen]] = []
+
+    def start(name: str) -> subprocess.Popen:
+        # own session: Ctrl-C reaches only us, and we stop the children in order
+        env = _service_env(base, settings, ports, name)
+        if own_credentials is not None:  # removed by the last of them if we die
+            env[RUN_DIR_ENV] = own_credentials
+        # their stdout is our stderr: the demo's stdout is its URL alone (PyBullet's C code
+        # prints warnings to fd 1, e.g. about a link without <inertial>)
+        return lifeline.popen(dict(plan)[name], env, start_new_session=True,
+                              stdout=_stderr_fd())
+
     try:
         for attempt in range(2):
             url = dashboard_url(settings.host, ports.http)
             health = url + "api/health"
-            for name, argv in plan:
-                # own session: Ctrl-C reaches only us, and we stop the children in order
-                env = _service_env(base, settings, ports, name)
-                if own_credentials is not None:  # removed by the last of them if we die
-                    env[RUN_DIR_ENV] = own_credentials
-                # their stdout is our stderr: the demo's stdout is its URL alone (PyBullet's C
-                # code prints warnings to fd 1, e.g. about a link without <inertial>)
-                children.append((name, lifeline.popen(argv, env, start_new_session=True,
-                                                      stdout=_stderr_fd())))
+            for name, _argv in plan:
+                children.append((name, start(name)))
                 if name == "dashboard" and not _wait_started(health, ports, children,
                                                               START_TIMEOUT_S):
                     break  # (the dashboard first: it holds the run's first alerts)
@@ -351,12 +360,25 @@ def _demo(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 1
         print(url, flush=True)
+        exits: dict[str, list[float]] = {}  # service → monotonic times it exited, recent
         while True:
-            for name, proc in children:
-                if proc.poll() is not None:
-                    print(f"nullguard demo: {name} exited with {proc.returncode}; stopping",
-                          file=sys.stderr)
+            for i, (name, proc) in enumerate(children):
+                if proc.poll() is None:
+                    continue
+                now = time.monotonic()
+                recent = [t for t in exits.get(name, ()) if now - t < RESTART_WINDOW_S] + [now]
+                exits[name] = recent
+                if len(recent) > RESTARTS_MAX:
+                    print(f"nullguard demo: {name} exited with {proc.returncode}, "
+                          f"{len(recent)} times in {RESTART_WINDOW_S:g} s; stopping",
+                          file=sys.stderr, flush=True)
                     return 1
+                # a supervisor's restart (compose's `restart: on-failure`): meanwhile the
+                # dashboard shows what the bus says (a detector gone: NOT MONITORED)
+                print(f"nullguard demo: {name} exited with {proc.returncode}; starting it "
+                      f"again ({len(recent)} of {RESTARTS_MAX} restarts in "
+                      f"{RESTART_WINDOW_S:g} s)", file=sys.stderr, flush=True)
+                children[i] = (name, start(name))
             time.sleep(0.5)
     except _Terminate:
         return 0

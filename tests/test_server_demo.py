@@ -347,3 +347,37 @@ def test_the_demo_dashboard_holds_the_first_alerts_of_the_run(tmp_path):
             demo.proc.wait(30)
         finally:
             demo.cleanup()
+
+
+def test_a_detector_that_dies_is_started_again_and_detects(tmp_path):
+    """kill -9 of the demo's detector: the demo says so and starts it again, the dashboard
+    shows the robot NOT MONITORED meanwhile and monitored by the new detector after, and a
+    push injected then is detected (the demo ended at the first exit of a service)."""
+    demo = Demo(tmp_path, "demo", free_ports(1)[0], "--scenario",
+                str(_quiet_scenario(tmp_path)))
+    try:
+        demo.wait_url()
+        wait_until(lambda: "arm0" in demo.robots(), 90)
+
+        def robot() -> dict:
+            return demo.get("api/robots/arm0/status")  # type: ignore[return-value]
+
+        wait_until(lambda: robot()["monitored"], 60)
+        (first,) = robot()["monitors"]
+        detector = next(p for p in demo.services
+                        if " detect" in Path(f"/proc/{p}/cmdline").read_text().replace("\0", " "))
+        os.kill(detector, signal.SIGKILL)
+        wait_until(lambda: "detector exited with -9; starting it again" in demo.text(), 10)
+        wait_until(lambda: not robot()["monitored"], 30)
+        wait_until(lambda: robot()["monitored"] and robot()["monitors"] != [first], 90)
+        assert demo.proc.poll() is None
+        before = len(demo.collisions("arm0"))
+        r = httpx.post(f"{demo.url}api/robots/arm0/cmd/inject", json=PUSH, timeout=15)
+        assert r.status_code == 200, r.text
+        wait_until(lambda: len(demo.collisions("arm0")) > before, 30)
+    finally:
+        demo.proc.send_signal(signal.SIGINT)
+        try:
+            assert demo.proc.wait(30) == 0
+        finally:
+            demo.cleanup()
