@@ -50,7 +50,7 @@ def pybullet_data_path() -> Path:
 def robot_spec(name_or_urdf: str, ee_frame: str | None = None,
                locked_joints: tuple[str, ...] = ()) -> RobotSpec:
     """A preset by name ('iiwa', 'panda'), or any URDF by path with its end-effector frame."""
-    if name_or_urdf in PRESETS and ee_frame is None:
+    if name_or_urdf in PRESETS and ee_frame is None and not locked_joints:
         return PRESETS[name_or_urdf]
     if name_or_urdf in PRESETS:
         base = PRESETS[name_or_urdf]

@@ -78,33 +78,41 @@ SNR_BOUNDS = (0.2, 0.5, 1.0)  # auc_bound: every collision of SNR ≥ x found, t
 VERSION = 3
 
 
-def robot_arg(text: str, check: bool = True) -> tuple[str, str | None]:
-    """(preset or URDF path, end-effector frame) of one `--robot`: a preset name, or
-    `PATH:FRAME` (a URDF and its end-effector frame); ConfigError / ModelError if it names no
-    robot (`check`: also load the URDF and find the frame in it)."""
+def robot_arg(text: str, check: bool = True) -> tuple[str, str | None, tuple[str, ...]]:
+    """(preset or URDF path, end-effector frame, locked joints) of one `--robot`: a preset
+    name, or `PATH:FRAME` (a URDF and its end-effector frame), or `PATH:FRAME:J1,J2` (and
+    the joints to hold at 0, e.g. a gripper's; the file's name may hold no ':');
+    ConfigError / ModelError if it names no robot (`check`: also load the URDF and find the
+    frame and the joints in it)."""
     from detector.robots import PRESETS, robot_spec
     from sim.generator import check_ratings
     from sim.robot import load_robot
 
     text = text.strip()
     if text in PRESETS:
-        return text, None
-    path, sep, frame = text.rpartition(":")
-    if not sep or not path or not frame:
+        return text, None, ()
+    folder, slash, name = text.rpartition("/")
+    file, _, rest = name.partition(":")
+    frame, _, joints = rest.partition(":")
+    path = folder + slash + file
+    locked = tuple(j.strip() for j in joints.split(",") if j.strip())
+    if not file or not frame or (joints and not locked):
         raise ConfigError(f"--robot {text!r}: give a preset ({', '.join(PRESETS)}) or "
-                          "URDF:EE_FRAME (a URDF path and its end-effector frame)")
+                          "URDF:EE_FRAME (a URDF path and its end-effector frame), or "
+                          "URDF:EE_FRAME:JOINT,JOINT (and the joints to lock, e.g. a "
+                          "gripper's)")
     if not check:
-        return path, frame
+        return path, frame, locked
     urdf = robot_spec(path, frame).urdf_path()
     if not urdf.is_file():
         raise ConfigError(f"--robot {text!r}: no URDF at {urdf}")
-    model = load_robot(path, frame)[1]  # ModelError now if the frame is not in it
+    model = load_robot(path, frame, locked)[1]  # ModelError now if the frame is not in it
     try:
         require_redundant(model, "evaluate")
         check_ratings(model)  # its random scenarios are scaled to them
     except ConfigError as exc:
         raise ConfigError(f"--robot {text!r}: {exc}") from None
-    return path, frame
+    return path, frame, locked
 
 
 def robot_labels(robots: tuple[str, ...]) -> dict[str, str]:
@@ -113,7 +121,7 @@ def robot_labels(robots: tuple[str, ...]) -> dict[str, str]:
     ur/model.urdf, one URDF with two end-effector frames), `stem:FRAME`, else the text as
     given. Never two robots under one name: their runs would be pooled as one robot's."""
     def stem(text: str, frame: bool) -> str:
-        path, ee = robot_arg(text, check=False)
+        path, ee, _locked = robot_arg(text, check=False)
         return path if ee is None else Path(path).stem + (f":{ee}" if frame else "")
 
     texts = list(dict.fromkeys(t.strip() for t in robots))
@@ -130,13 +138,13 @@ def draw(index: int, seed: int, duration_s: float, robots: tuple[str, ...] = ROB
 
     rng = np.random.default_rng([seed, index])
     text = robots[index % len(robots)].strip()
-    robot, ee_frame = robot_arg(text, check=False)
+    robot, ee_frame, locked = robot_arg(text, check=False)
     level = float(rng.choice(LEVELS))
     force_task = bool(rng.random() < 0.5)
     sc = sim.random_scenario(int(rng.integers(2**31)), robot=robot, duration_s=duration_s,
                              n_collisions=2, max_moment=0.0 if force_task else 10.0,
                              error_percent=level, torque_range=TORQUE_RANGE.get(robot),
-                             ee_frame=ee_frame)
+                             ee_frame=ee_frame, locked_joints=locked)
     info = {"index": index, "robot": robot_labels(robots)[text], "error_percent": level,
             "force_task": force_task}
     return sc, int(rng.integers(2**31)), info
@@ -226,7 +234,7 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
              resume: bool = False, duration_s: float = 4.0, progress: bool = True,
              figures: bool = True, robots: tuple[str, ...] = ROBOTS) -> dict:
     """Run the missing runs of the campaign in `jobs` processes, then `aggregate`; run i is
-    on `robots[i % len(robots)]` (presets, or URDF:EE_FRAME)."""
+    on `robots[i % len(robots)]` (presets, or URDF:EE_FRAME[:LOCKED,JOINTS])."""
     robots = tuple(robots)
     if not robots:
         raise ConfigError("--robot: give at least one robot")

@@ -94,10 +94,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="campaign seed")
     p.add_argument("--jobs", type=_jobs, default=default_jobs(), help="worker processes (1 or more)")
     p.add_argument("--duration", type=float, default=4.0, help="seconds per scenario")
-    p.add_argument("--robot", action="append", default=None, metavar="PRESET|URDF:EE_FRAME",
+    p.add_argument("--robot", action="append", default=None,
+                   metavar="PRESET|URDF:EE_FRAME[:LOCKED]",
                    help="a robot of the campaign (repeat for several; the runs alternate "
                         "through them): a preset (iiwa, panda) or a URDF path and its "
-                        "end-effector frame, e.g. arm.urdf:tool0 (default: iiwa and panda)")
+                        "end-effector frame, e.g. arm.urdf:tool0, and the joints to hold at "
+                        "0 if any, e.g. arm.urdf:tool0:finger_1,finger_2 (default: iiwa and "
+                        "panda)")
     p.add_argument("--resume", action="store_true",
                    help="keep the runs already in --out and run only the missing ones")
     p.add_argument("--sweep", action="store_true",

@@ -22,7 +22,10 @@ def _run(args: argparse.Namespace) -> int:
     from .runner import run_scenario
     from .scenario import load_scenario
 
-    sc = load_scenario(args.scenario, robot=args.robot, ee_frame=args.ee_frame)
+    locked = tuple(j.strip() for text in args.locked_joints or () for j in text.split(",")
+                   if j.strip()) or None
+    sc = load_scenario(args.scenario, robot=args.robot, ee_frame=args.ee_frame,
+                       locked_joints=locked or ())
     out = Path(args.out)
     try:  # before the run, not after it
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -36,7 +39,7 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         rec = run_scenario(sc, seed=args.seed, robot=args.robot, error_percent=args.error,
-                           progress=progress, ee_frame=args.ee_frame)
+                           progress=progress, ee_frame=args.ee_frame, locked_joints=locked)
     finally:
         bar.close()
     path = rec.save(args.out)
@@ -50,8 +53,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"warning: the arm did not follow the scenario's trajectory (joint {joint} off "
               f"by {err[j]:.1f} deg): the recording is not the motion the scenario asks for. "
               "Do the robot's torque limits (sensors.torque_range) and the controller fit it? "
-              "Lock the joints that are not the arm's, e.g. a gripper's ([robot] "
-              "locked_joints).", file=sys.stderr)
+              "Lock the joints that are not the arm's, e.g. a gripper's (--locked-joints, "
+              "or [robot] locked_joints in the scenario).", file=sys.stderr)
     return 0
 
 
@@ -85,6 +88,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse._SubParsersActi
     r.add_argument("--robot", default=None, help="override the robot (preset or URDF path)")
     r.add_argument("--ee-frame", default=None,
                    help="end-effector frame of a --robot URDF (a preset's is known)")
+    r.add_argument("--locked-joints", action="append", default=None, metavar="JOINTS",
+                   help="URDF joints to hold at 0, e.g. a gripper's (repeat or separate by "
+                        "commas; replaces the scenario's [robot] locked_joints)")
     r.add_argument("--error", type=float, default=None,
                    help="override sensors.error_percent (the paper's X %% of range)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

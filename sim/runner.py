@@ -13,18 +13,23 @@ from .scenario import Scenario, load_scenario, robot_section
 def run_scenario(scenario: Scenario | str | Path, seed: int = 0, robot: str | None = None,
                  error_percent: float | None = None,
                  progress: Callable[[int, int], None] | None = None,
-                 ee_frame: str | None = None) -> Recording:
+                 ee_frame: str | None = None,
+                 locked_joints: tuple[str, ...] | None = None) -> Recording:
     """Simulate `scenario` (a Scenario, a shipped name or a file) from t = 0 to its duration.
 
     robot: replace the scenario's robot by a preset name or a URDF path with its `ee_frame`
     (a preset's comes from the preset; collisions must name links of that robot).
     error_percent: override `sensors.error_percent`.
+    locked_joints: the joints held at 0 (replacing the scenario's), e.g. a gripper's.
     progress(k, total) is called every 100 samples (for a progress bar).
     The same scenario and seed give the same recording, bit for bit.
     """
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if robot is not None:
-        sc = sc.with_changes(robot=robot_section(robot, ee_frame))
+        sc = sc.with_changes(robot=robot_section(robot, ee_frame, locked_joints or ()))
+    elif locked_joints is not None:
+        sc = sc.with_changes(robot=robot_section(sc.robot.urdf or sc.robot.name,
+                                                 sc.robot.ee_frame, locked_joints))
     if error_percent is not None:
         sc = sc.with_changes(sensors=sc.sensors.model_copy(update={"error_percent":
                                                                      float(error_percent)}))

@@ -463,3 +463,33 @@ def test_auc_interval_resamples_whole_runs(rng) -> None:
     pos, neg = runs(30)
     assert metrics.auc_interval(pos, neg, seed=3) == metrics.auc_interval(pos, neg, seed=3)
     assert all(np.isnan(metrics.auc_interval([], [])))
+
+
+def test_a_campaign_robot_may_lock_joints(tmp_path) -> None:
+    """`URDF:FRAME:J1,J2` holds those joints at 0 in the runs (a gripper's): the scenario's
+    robot locks them, its trajectory moves the other seven, and a run goes through; locking
+    an arm joint of a 7-joint arm leaves six, which a campaign refuses."""
+    from evaluation.campaign import draw, robot_arg, robot_labels, run_one
+
+    urdf = _cell_urdf(tmp_path)
+    grip = tmp_path / "cell_grip.urdf"  # the cell with a gripper's joint after its last link
+    grip.write_text(urdf.read_text().replace("</robot>", """
+  <joint name="grip" type="revolute"><parent link="cell_link_7"/><child link="grip_link"/>
+    <origin xyz="0 0 0.05"/><axis xyz="0 0 1"/>
+    <limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
+  <link name="grip_link"><inertial><mass value="0.1"/><origin xyz="0 0 0"/>
+    <inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial></link>
+</robot>"""))
+    text = f"{grip}:cell_link_7:grip"
+    assert robot_arg(text) == (str(grip), "cell_link_7", ("grip",))
+    assert robot_labels((text, "iiwa"))[text] == "cell_grip"
+    sc, _seed, _info = draw(0, 3, 1.0, (text,))
+    assert sc.robot.locked_joints == ("grip",) and sc.robot.urdf == str(grip.resolve())
+    assert {len(w) for w in sc.trajectory.waypoints} == {7}
+    run = run_one(0, 3, 1.0, (text,))
+    assert run["robot"] == "cell_grip" and run["scenario"]["robot"]["locked_joints"] == ["grip"]
+    assert len(run["noise_std"]["full"]) == 7  # the detector's model: the seven arm joints
+    with pytest.raises(ConfigError, match="has 6 joints"):
+        robot_arg(f"{urdf}:cell_link_6:cell_joint_7")
+    with pytest.raises(ConfigError, match="URDF:EE_FRAME:JOINT,JOINT"):
+        robot_arg(f"{urdf}:cell_link_7:,")

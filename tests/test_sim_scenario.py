@@ -334,6 +334,14 @@ def test_cli_list_and_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "have 6 joints, robot iiwa has 7 (['lbr_iiwa_joint_1'" in err
     assert "[robot] locked_joints" in err
+    # ... which --locked-joints gives: joint 7 held, the six others follow the waypoints
+    # (on the preset too: a preset's lock was dropped when no frame was given)
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q",
+                     "--locked-joints", "lbr_iiwa_joint_7"]) == 0
+    rec = Recording.load(out_npz)
+    assert rec.joint_names == [f"lbr_iiwa_joint_{i}" for i in range(1, 7)]
+    assert rec.metadata["locked_joints"] == ["lbr_iiwa_joint_7"]
+    assert "warning" not in capsys.readouterr().err
     # a joint's name as the end-effector frame: PyBullet's links are listed
     from detector.robots import robot_spec
 
