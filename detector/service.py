@@ -15,7 +15,12 @@ a fleet view or a long history takes instead of every robot's 1 kHz index.
 The worker takes every sample waiting at each wake-up (up to BATCH_MAX) and handles them
 stage by stage: decode all, step all, publish all. With many robots that keeps each stage's
 code hot in the CPU caches and lets Zenoh put the index messages that leave together into
-one batch (`index` is not `express`; on an idle link Zenoh still sends at once).
+one batch (`index` is not `express`; on an idle link Zenoh still sends at once). The batch's
+index, summary and alert messages are encoded first and put together at its end (up to
+OUTBOX_MAX at a time, in their order): a put that finds Zenoh's transmit thread idle wakes
+it, and puts spaced by our own work woke it for nearly every message. With 10 robots
+(`python -m bench.bench_pipeline --levels 10`) that took the index latency's p99 from
+7–11 ms to 3 ms and the detector's CPU from 0.86–1.0 to 0.8 cores.
 
 Zenoh callbacks never call Zenoh: every subscriber / queryable uses a channel handler and our
 own threads publish. The ring channel drops the oldest samples if the worker falls behind;
@@ -79,6 +84,7 @@ HOLD_CAPACITY = 5000  # outputs kept per robot while a handover request is answe
 RETRY_INFO_S = 5.0
 SUMMARY_IDLE_S = 4 * BUCKET_S  # a bucket no sample reached for this long is published
 BATCH_MAX = 256  # samples taken from the ring per worker wake-up
+OUTBOX_MAX = 32  # a batch's messages put together, at most (bounds how long they wait)
 LATENCY_NOTE_S = 0.01  # a status window's latency p99 above this is logged
 SWITCH_INTERVAL_S = 5e-4  # GIL switch interval of the `nullguard detect` process
 #: a worker that spends this long on one batch is stuck [s] (more than any compile or load of
@@ -185,6 +191,10 @@ class DetectorService:
         self._entities: list[Any] = []  # subscribers, queryable, token: undeclared at stop
         self._state_sub: Any = None
         self._batch_since = 0.0  # monotonic start of the worker's current batch (0: idle)
+        #: (publisher, payload) of the worker's current batch, put at its end (`_send`); None
+        #: outside a batch, and always for other threads
+        self._outbox: list[tuple[Any, bytes]] | None = None
+        self._worker_ident = -1
         #: held by the worker over each batch, and by the control thread over the commands it
         #: applies while the worker waits for samples: the streams' state has one writer
         self._work_lock = threading.Lock()
@@ -298,13 +308,32 @@ class DetectorService:
                         congestion_control=zenoh.CongestionControl.DROP, express=False)
         return pub
 
+    def _send(self, pub: Any, payload: bytes) -> None:
+        """Put `payload` now, or at the end of the worker's batch (in order) if this is the
+        worker inside one."""
+        box = self._outbox
+        if box is None or threading.get_ident() != self._worker_ident:
+            pub.put(payload, attachment=self._attachment)
+            return
+        box.append((pub, payload))
+        if len(box) >= OUTBOX_MAX:
+            self._flush_outbox()
+
+    def _flush_outbox(self) -> None:
+        box = self._outbox
+        if box:
+            self._outbox = []
+            attachment = self._attachment
+            for pub, payload in box:
+                pub.put(payload, attachment=attachment)
+
     def _alert(self, st: RobotStream, seq: int, ev: Event, rule: str | None) -> None:
         if st.told.get(ev.level) == (ev.edge == "start"):
             return  # the bus knows already (told by us or by the detector before us)
         alert = wire.Alert(stamp=ev.stamp, seq=seq, level=ev.level, edge=ev.edge, rule=rule,
                            peak_score=float(ev.peak_score))
         st.told.on_alert(ev.level, ev.edge)
-        self._pub(st.robot_id, "alert").put(wire.encode(alert), attachment=self._attachment)
+        self._send(self._pub(st.robot_id, "alert"), wire.encode(alert))
         log.info("robot %s: %s %s at %s (rule %s, peak score %.2f)", st.robot_id, ev.level,
                  ev.edge, clock_text(ev.stamp), rule, ev.peak_score)
 
@@ -354,8 +383,15 @@ class DetectorService:
             if item is not None:
                 ready.append(item)
         outputs = [out for st, msg in ready if (out := self._process(st, msg, t_recv))]
-        for out in outputs:
-            self._publish(*out)
+        self._outbox, self._worker_ident = [], threading.get_ident()
+        try:
+            for out in outputs:
+                self._publish(*out)
+        finally:
+            try:
+                self._flush_outbox()
+            finally:
+                self._outbox = None
 
     def _on_state(self, robot_id: str, payload: bytes, t_recv: float) -> None:
         """One sample, start to end (benchmarks; the worker goes through `_on_batch`)."""
@@ -548,12 +584,12 @@ class DetectorService:
             index = msgspec.structs.replace(
                 index, flags=msgspec.structs.replace(index.flags, collision=True))
         if index is not None:
-            st.index_pub.put(wire.encode(index), attachment=self._attachment)
+            self._send(st.index_pub, wire.encode(index))
             with st.summary_lock:
                 summary = st.summarizer.add(index, q)
                 st.summary_at = time.monotonic()
             if summary is not None:
-                st.summary_pub.put(wire.encode(summary), attachment=self._attachment)
+                self._send(st.summary_pub, wire.encode(summary))
         for ev in events:  # alerts go out even if the index sample could not
             self._alert(st, seq, ev, ev.rule)
         return carried

@@ -248,7 +248,9 @@ class SimSettings(RobotSettings, ModelSettings):
                                  "/ .yaml file, or random:SEED (one that fits any robot; "
                                  "default paper)")
     rate: float = Field(1.0, gt=0, description="real-time factor (1.0 = real time)")
-    loop: bool = Field(True, description="restart the scenario when it ends")
+    loop: bool = Field(True, description="restart the scenario when it ends (--no-loop: the "
+                       "arm stays at its end pose and its state keeps flowing; --max-steps "
+                       "ends the run)")
 
 
 class DetectorSettings(ModelSettings, DetectorConfigSettings):

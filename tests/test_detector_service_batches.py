@@ -1,7 +1,9 @@
 """The detector service's staged batches (decode all, step all, publish all) give, robot by
 robot, exactly what a Detector stepping the same samples alone gives, whatever the
-interleaving of the robots and the batch sizes. Real Zenoh session (no endpoints, no
-multicast): the service publishes, a subscriber in the same session receives."""
+interleaving of the robots and the batch sizes, and in order: a batch's messages are put at
+its end, OUTBOX_MAX at a time (5 here, so that batches of up to 11 samples also put some in
+the middle). Real Zenoh session (no endpoints, no multicast): the service publishes, a
+subscriber in the same session receives."""
 
 from __future__ import annotations
 
@@ -13,14 +15,15 @@ import numpy as np
 import zenoh
 from test_pipeline_support import Trajectory, drain, wait_until
 
-from detector import Detector, RobotModel, wire
+from detector import Detector, RobotModel, service, wire
 from detector.service import SUMMARY_IDLE_S, DetectorService
 from detector.settings import DetectorSettings
 from detector.summary import BUCKET_S
 from detector.transport import explicit_config
 
 
-def test_batches_of_many_robots_match_each_robot_alone() -> None:
+def test_batches_of_many_robots_match_each_robot_alone(monkeypatch) -> None:
+    monkeypatch.setattr(service, "OUTBOX_MAX", 5)
     T = 1200
     robots = {
         "a": (RobotModel.preset("iiwa"),
@@ -42,6 +45,19 @@ def test_batches_of_many_robots_match_each_robot_alone() -> None:
                 for topic in ("index", "alert", "summary")}
         rng = np.random.default_rng(0)
         nxt = dict.fromkeys(robots, 0)
+        # the first half as it comes (models resolved meanwhile: samples held, then all at
+        # once), the second half once every robot's detector is installed (the batches)
+        half = T // 2
+        while any(k < half for k in nxt.values()):
+            r = min(nxt, key=nxt.get)
+            svc._drain_control()
+            svc._on_batch([(f"tb/robot/{r}/state", payloads[r][nxt[r]])], time.time())
+            nxt[r] += 1
+        deadline = time.monotonic() + 60
+        while any(st.detector is None for st in svc.streams.values()):
+            assert time.monotonic() < deadline, "models not resolved"
+            time.sleep(0.05)
+            svc._drain_control()
         while any(k < T for k in nxt.values()):
             batch = []
             for _ in range(int(rng.integers(1, 12))):  # random interleaving and batch size
