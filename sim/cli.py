@@ -90,7 +90,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse._SubParsersActi
                    help="end-effector frame of a --robot URDF (a preset's is known)")
     r.add_argument("--locked-joints", action="append", default=None, metavar="JOINTS",
                    help="URDF joints to hold at 0, e.g. a gripper's (repeat or separate by "
-                        "commas; replaces the scenario's [robot] locked_joints)")
+                        "commas; replaces the scenario's [robot] locked_joints, and a "
+                        "preset's own: the panda's fingers)")
     r.add_argument("--error", type=float, default=None,
                    help="override sensors.error_percent (the paper's X %% of range)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
