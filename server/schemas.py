@@ -125,6 +125,15 @@ class WrenchBody(_Body):
         description=f"fx, fy, fz within ±{MAX_FORCE_N:g} N, then mx, my, mz within "
         f"±{MAX_MOMENT_NM:g} Nm", examples=[[0, 0, -20, 0, 0, 0]])
 
+    @field_validator("wrench", mode="before")
+    @classmethod
+    def _six(cls, v: Any) -> Any:
+        # one error for a list of another length (pydantic gave one per missing item)
+        if isinstance(v, list | tuple) and len(v) != 6:
+            raise ValueError(f"give 6 values, fx, fy, fz [N] then mx, my, mz [Nm], got {len(v)}"
+                             + (" (a force alone: add three zeros)" if len(v) == 3 else ""))
+        return v
+
     def to_wire(self) -> wire.Wrench:
         return wire.Wrench(wrench=list(self.wrench))
 

@@ -214,6 +214,16 @@ def test_out_of_bounds_bodies_get_a_clear_422(stack, verb, body, field):
     assert len(commands) == before  # nothing reached Zenoh
 
 
+def test_a_wrench_of_three_values_gets_one_error_saying_what_to_give(stack):
+    url, _, _ = stack
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/wrench", json={"wrench": [0, 0, -20]})
+    assert r.status_code == 422
+    (err,) = r.json()["detail"]  # one error, not one per missing value
+    assert err["loc"] == ["body", "wrench"]
+    assert "give 6 values, fx, fy, fz [N] then mx, my, mz [Nm], got 3" in err["msg"]
+    assert "add three zeros" in err["msg"]
+
+
 @pytest.mark.parametrize(("verb", "body", "field"), [
     # valid for some robot, not for this one: a per-joint list of neither 1 nor 7 values (the
     # detector refused it, and then crashed on the next thresholds command), a link it has not
