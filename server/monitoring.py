@@ -142,8 +142,12 @@ class MonitorWatch:
                 continue  # first sight of a monitored robot: nothing was lost
             kind = "monitor_restored" if ok else "monitor_lost"
             if ok:
-                log.warning("robot %s: monitored again (by %s)", robot_id, ", ".join(ids))
-            else:
-                log.warning("robot %s: NOT MONITORED: %s", robot_id, why)
+                log.info("robot %s: monitored again (by %s)", robot_id, ", ".join(ids))
+            else:  # a warning, unless the robot's own state had stopped first (a demo ending)
+                state_age = ages[0]
+                quiet = state_age is not None and state_age > STALE_S
+                log.log(logging.INFO if quiet else logging.WARNING, "robot %s: NOT MONITORED: "
+                        "%s%s", robot_id, why, f" (its state stopped {state_age:.1f} s before)"
+                        if quiet else "")
             event = wire.Event(stamp=now, kind=kind, reason=why, monitors=ids)
             self.session.put(self.keys.robot(robot_id, "event"), event.to_json())
