@@ -466,4 +466,23 @@ def markdown_summary(summary: dict) -> str:
         for rule in RULES:
             lines.append(f"| {RULE_LABELS[rule]} | {f(summary['auc'][rule])} | "
                          f"{f(summary['auc_peaks'].get(rule))} |")
+    lines += ["", few_runs_note(summary)]
     return "\n".join(lines) + "\n"
+
+
+#: below this many runs a campaign's figures are a smoke test, and its tables say so
+FEW_RUNS = 40
+
+
+def few_runs_note(summary: dict) -> str:
+    """What the tables rest on: runs, collisions, collision-free seconds, force-task runs;
+    with fewer than FEW_RUNS runs, that they are no statistics yet."""
+    runs, colls = summary["runs"], summary["collisions"]
+    text = (f"From {runs} runs: {colls} collisions, {summary['collision_free_segments_s']} "
+            f"collision-free 1-s segments, {summary['force_task_runs']} force-task runs (the "
+            "force-only rule is scored on those alone).")
+    if runs < FEW_RUNS:
+        text += (f" **Too few runs for statistics:** a P_D moves by 1/{max(colls, 1)} per "
+                 "collision and a false-alarm rate by one segment, so the operating point and "
+                 "the as-calibrated figures may disagree; run the default 240 (`--runs`).")
+    return text

@@ -255,8 +255,13 @@ def test_evaluate_runs_a_campaign_on_any_urdf_robot(tmp_path) -> None:
     assert {c["link"] for c in runs[0]["collisions"]} <= {f"cell_link_{i}" for i in range(8)}
     assert s["robots"] == {"cell": 1, "iiwa": 1}
     assert set(s["auc_by_robot"]["score"]) == {"cell", "iiwa"}
-    head = markdown_summary(s).splitlines()[0]
+    md = markdown_summary(s)
+    head = md.splitlines()[0]
     assert "AUC cell" in head and "AUC iiwa" in head and "panda" not in head
+    # what the figures rest on, and that two runs are no statistics
+    assert f"From 2 runs: {s['collisions']} collisions" in md
+    assert "Too few runs for statistics" in md
+    assert "Too few runs" not in markdown_summary({**s, "runs": 240})
     # a run's draw depends on its robot, seed and index only: run 1 is the iiwa's either way
     assert draw(1, 5, 1.5, robots)[0] == draw(1, 5, 1.5, ("panda", "iiwa"))[0]
     # resuming with other robots would mix two campaigns
