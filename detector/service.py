@@ -309,8 +309,8 @@ class DetectorService:
         return pub
 
     def _send(self, pub: Any, payload: bytes) -> None:
-        """Put `payload` now, or at the end of the worker's batch (in order) if this is the
-        worker inside one."""
+        """Put `payload` now, or, from the worker inside a batch, at the batch's end after the
+        messages before it (other threads always put at once)."""
         box = self._outbox
         if box is None or threading.get_ident() != self._worker_ident:
             pub.put(payload, attachment=self._attachment)
@@ -880,8 +880,8 @@ class DetectorService:
             if time.monotonic() - st.summary_at < idle_s:
                 return
             summary = st.summarizer.flush()
-        if summary is not None:
-            st.summary_pub.put(wire.encode(summary), attachment=self._attachment)
+        if summary is not None:  # (the worker's, at a handover mid-batch: after its others)
+            self._send(st.summary_pub, wire.encode(summary))
 
     def publish_status(self) -> None:
         with self._lock:
@@ -922,7 +922,7 @@ def latency_log_level(lagging: bool, p99_s: float, lag_after_s: float) -> int | 
 def clock_text(stamp: float) -> str:
     """A stamp for a log line: the local clock time of a Unix-time stamp (with the stamp),
     else the stamp in seconds (a robot whose clock counts from its boot, a recording)."""
-    if stamp >= 1e9:  # after 2001-09-09: a Unix time
+    if 1e9 <= stamp < 1e11:  # from 2001-09-09 to the year 5138: a Unix time
         local = time.localtime(stamp)
         ms = int((stamp % 1.0) * 1000)
         return f"{time.strftime('%H:%M:%S', local)}.{ms:03d} (stamp {stamp:.3f})"

@@ -80,8 +80,8 @@ VERSION = 3
 
 def robot_arg(text: str, check: bool = True) -> tuple[str, str | None, tuple[str, ...]]:
     """(preset or URDF path, end-effector frame, locked joints) of one `--robot`: a preset
-    name, or `PATH:FRAME` (a URDF and its end-effector frame), or `PATH:FRAME:J1,J2` (and
-    the joints to hold at 0, e.g. a gripper's; the file's name may hold no ':');
+    name, or `PATH:FRAME` (a URDF and its end-effector frame), or `PATH.urdf:FRAME:J1,J2`
+    (and the joints to hold at 0, e.g. a gripper's: for a file named *.urdf or *.xml);
     ConfigError / ModelError if it names no robot (`check`: also load the URDF and find the
     frame and the joints in it)."""
     from detector.robots import PRESETS, robot_spec
@@ -91,12 +91,15 @@ def robot_arg(text: str, check: bool = True) -> tuple[str, str | None, tuple[str
     text = text.strip()
     if text in PRESETS:
         return text, None, ()
-    folder, slash, name = text.rpartition("/")
-    file, _, rest = name.partition(":")
-    frame, _, joints = rest.partition(":")
-    path = folder + slash + file
+    low = text.lower()
+    cut = max(low.rfind(".urdf:"), low.rfind(".xml:"))
+    if cut >= 0:  # PATH.urdf:FRAME[:JOINTS]: the frame may hold a '/', the path a ':'
+        end = low.index(":", cut)
+        path, (frame, sep, joints) = text[:end], text[end + 1:].partition(":")
+    else:  # another file name: PATH:FRAME
+        (path, _, frame), sep, joints = text.rpartition(":"), "", ""
     locked = tuple(j.strip() for j in joints.split(",") if j.strip())
-    if not file or not frame or (joints and not locked):
+    if not path or not frame or (sep and not locked):
         raise ConfigError(f"--robot {text!r}: give a preset ({', '.join(PRESETS)}) or "
                           "URDF:EE_FRAME (a URDF path and its end-effector frame), or "
                           "URDF:EE_FRAME:JOINT,JOINT (and the joints to lock, e.g. a "

@@ -54,7 +54,7 @@ from .schemas import (
 from .security import require_token, rest_client
 
 router = APIRouter(prefix="/api")
-#: 503 of a command that no service on the bus would receive (Zenoh's matching status)
+#: 503 of a command whose service is not on the bus (its liveliness token: server.hub)
 UNHEARD = {503: error("no service of this robot takes this command on the bus (its simulator "
                       "or detector is not running, or not reachable): not sent")}
 controls = APIRouter(prefix="/api/robots/{robot_id}/cmd", tags=["controls"],

@@ -10,9 +10,10 @@ loopback, no router) and prints one URL. It supervises them:
 - on Ctrl-C / SIGTERM it stops the children in reverse order (SIGTERM, then SIGKILL after a
   grace period); however else it ends (crash, `kill -9`, OOM kill) the children stop by
   themselves (`detector.supervision`: parent-death signal, lifeline pipe);
-- a service that exits while the demo runs is started again (a crashed detector: the
-  dashboard shows the robot NOT MONITORED until the new one holds it), at most
-  RESTARTS_MAX times in RESTART_WINDOW_S; once more and the demo stops, exit status 1.
+- a service that fails while the demo runs (exits with a status other than 0: a crash, a
+  `kill -9`) is started again (a detector: the dashboard shows the robot NOT MONITORED
+  until the new one holds it), at most RESTARTS_MAX times in RESTART_WINDOW_S; once more,
+  or a service that ends with status 0 (stopped on purpose), and the demo stops, status 1.
 
 Settings reach the children through `NULLGUARD_*` environment variables, so a token never
 shows up in `ps`.
@@ -368,9 +369,11 @@ def _demo(args: argparse.Namespace) -> int:
                 now = time.monotonic()
                 recent = [t for t in exits.get(name, ()) if now - t < RESTART_WINDOW_S] + [now]
                 exits[name] = recent
-                if len(recent) > RESTARTS_MAX:
-                    print(f"nullguard demo: {name} exited with {proc.returncode}, "
-                          f"{len(recent)} times in {RESTART_WINDOW_S:g} s; stopping",
+                if proc.returncode == 0 or len(recent) > RESTARTS_MAX:
+                    # (status 0: it was stopped on purpose, e.g. `kill` of its process)
+                    print(f"nullguard demo: {name} exited with {proc.returncode}"
+                          + (f", {len(recent)} times in {RESTART_WINDOW_S:g} s"
+                             if proc.returncode else "") + "; stopping",
                           file=sys.stderr, flush=True)
                     return 1
                 # a supervisor's restart (compose's `restart: on-failure`): meanwhile the

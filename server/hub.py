@@ -37,7 +37,7 @@ import zenoh
 from detector import wire
 from detector.errors import WireError
 from detector.settings import FULL_RATE_ROBOTS
-from detector.transport import Keys, Poller, undeclare
+from detector.transport import Keys, Poller, alive, undeclare
 
 from .buffers import DEFAULT_CAPACITY, RobotFeed
 
@@ -68,8 +68,8 @@ POLL_S = 1e-3
 SYNC_S = 0.1
 
 
-#: how long a command's new publisher waits to learn of its key's subscribers [s]
-MATCH_WAIT_S = 1.0
+#: how long a command waits for the answer to the liveliness query of its service [s]
+TOKEN_QUERY_S = 2.0
 
 
 class Unheard(RuntimeError):
@@ -101,8 +101,6 @@ class ZenohHub:
         self._views: dict[str, int] = {}  # robot id → viewers (under _robots_lock)
         self._probes: dict[str, float] = {}  # robot id → monotonic end of a timed view
         self._full: dict[str, list[Any]] = {}  # "*" or a robot id → its full-rate subscribers
-        self._command_pubs: dict[str, Any] = {}  # command key → its publisher (matching status)
-        self._command_lock = threading.Lock()
         self.on_new_robot: Callable[[str], None] | None = None
         self.on_alert: Callable[[str], None] | None = None
         #: called (ingest thread) after a robot's summaries were taken in
@@ -193,9 +191,7 @@ class ZenohHub:
         if self._thread is not None:
             self._thread.join(timeout=5)
             self._thread = None
-        with self._command_lock:
-            pubs, self._command_pubs = list(self._command_pubs.values()), {}
-        undeclare(*self._subscribers, *(s for subs in self._full.values() for s in subs), *pubs)
+        undeclare(*self._subscribers, *(s for subs in self._full.values() for s in subs))
         self._subscribers.clear()
         self._full.clear()
 
@@ -296,22 +292,17 @@ class ZenohHub:
         if not ROBOT_ID.match(robot_id):
             raise ValueError(f"bad robot id {robot_id!r}")
         key = self.keys.command(robot_id, msg, by=self.identity)
-        with self._command_lock:
-            pub = self._command_pubs.get(key)
-            fresh = pub is None
-            if fresh:
-                pub = self._command_pubs[key] = self.session.declare_publisher(
-                    key, encoding=zenoh.Encoding.APPLICATION_JSON)
-        # Zenoh's matching status: whether a subscriber of this key is known (the service
-        # the command is for). Without one the command would go nowhere: say so. A client of
-        # a router learns of the subscribers of a new publisher's key from the router's
-        # answer to its interest, shortly after the declaration: a fresh one waits for it
-        deadline = time.monotonic() + (MATCH_WAIT_S if fresh else 0.0)
-        while not pub.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.005)
-        if not pub.matching_status.matching:
-            service = type(msg).KIND.split("/")[1]  # type: ignore[attr-defined]
-            raise Unheard(f"no {service} of robot {robot_id!r} takes commands on the bus "
-                          f"(nothing subscribes to {key}): not sent")
-        pub.put(wire.encode(msg), attachment=client.encode() if client else None)
+        # the service the command is for must be on the bus, or the command goes nowhere: its
+        # liveliness token (a sim's, a detector's for this robot), which it declares after
+        # its command subscriber. (Zenoh's matching status of the key would also count any
+        # subscriber of robot/<id>/**, such as a recorder's.)
+        service = type(msg).KIND.split("/")[1]  # type: ignore[attr-defined]
+        token = (self.keys.service(f"sim/{robot_id}") if service == "sim"
+                 else self.keys.monitor(robot_id, "*"))
+        if not alive(self.session, token, TOKEN_QUERY_S):
+            what = "simulator" if service == "sim" else "detector watching it"
+            raise Unheard(f"robot {robot_id!r} has no {what} on the bus (no liveliness token "
+                          f"{token}): not sent")
+        self.session.put(key, wire.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON,
+                         attachment=client.encode() if client else None)
         return key

@@ -102,6 +102,7 @@ def test_log_lines_give_clock_times_and_warn_only_when_late():
     assert clock_text(stamp) == (f"{local.tm_hour:02d}:{local.tm_min:02d}:"
                                  f"{local.tm_sec:02d}.727 (stamp 1797581193.727)")
     assert clock_text(12.5) == "stamp 12.500 s"  # a clock that counts from the robot's boot
+    assert clock_text(1e17) == "stamp 100000000000000000.000 s"  # beyond localtime's range
     assert latency_log_level(False, 0.004, 0.05) is None
     assert latency_log_level(False, 0.0136, 0.05) == logging.INFO  # a loaded host: a note
     assert latency_log_level(False, 0.06, 0.05) == logging.WARNING

@@ -496,5 +496,12 @@ def test_a_campaign_robot_may_lock_joints(tmp_path) -> None:
     assert len(run["noise_std"]["full"]) == 7  # the detector's model: the seven arm joints
     with pytest.raises(ConfigError, match="has 6 joints"):
         robot_arg(f"{urdf}:cell_link_6:cell_joint_7")
-    with pytest.raises(ConfigError, match="URDF:EE_FRAME:JOINT,JOINT"):
-        robot_arg(f"{urdf}:cell_link_7:,")
+    for bad in (f"{urdf}:cell_link_7:,", f"{urdf}:cell_link_7:"):
+        with pytest.raises(ConfigError, match="URDF:EE_FRAME:JOINT,JOINT"):
+            robot_arg(bad)
+    # the path may hold a ':' (a drive letter), the frame a '/' (a prefixed link)
+    assert robot_arg("C:\\robots\\arm.urdf:tool0", check=False) == (
+        "C:\\robots\\arm.urdf", "tool0", ())
+    assert robot_arg("a/arm.URDF:ns/tool0:grip, grip_2", check=False) == (
+        "a/arm.URDF", "ns/tool0", ("grip", "grip_2"))
+    assert robot_arg("a/arm.model:tool0", check=False) == ("a/arm.model", "tool0", ())

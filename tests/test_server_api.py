@@ -57,6 +57,10 @@ def stack(zenoh_port):
                 commands.append((str(sample.key_expr), sample.payload.to_bytes()))
 
         sub = session.declare_subscriber("nullguard/robot/arm0/cmd/**", on_cmd)
+        # what a sim and a detector of arm0 declare after their command subscribers: the
+        # dashboard sends a command only while its service's token is alive
+        tokens = [session.liveliness().declare_token(k) for k in (
+            "nullguard/service/sim/arm0", "nullguard/robot/arm0/monitor/test-detector")]
         try:
             t0 = time.time() - 2.0
             wait_until(lambda: _robots(server.url) == ["arm0"] or robot.sample(t0) < 0, 10)
@@ -67,6 +71,8 @@ def stack(zenoh_port):
             wait_until(lambda: _received(server.url, "alert") == 2, 10)
             yield server.url, robot, commands
         finally:
+            for token in tokens:
+                token.undeclare()
             sub.undeclare()
             robot.close()
             session.close()
@@ -252,22 +258,33 @@ def test_nan_is_rejected(stack):
 
 
 def test_a_command_nobody_would_receive_is_a_503_not_sent(stack):
-    """arm1 streams (the dashboard knows it) but no sim or detector of it subscribes to
-    its commands: Zenoh's matching status says so, and nothing is published."""
+    """arm1 streams (the dashboard knows it) but has no sim and no detector on the bus (no
+    liveliness token): its commands are a 503 and are not published, even while something
+    subscribes to all of arm1's keys (a recorder). Once a sim's token is there, sent."""
     url, robot, _ = stack
     other = SyntheticRobot(robot.session, robot_id="arm1")
+    got: list[str] = []
+    recorder = robot.session.declare_subscriber("nullguard/robot/arm1/**",
+                                                lambda s: got.append(str(s.key_expr)))
+    push = {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50}
     try:
         wait_until(lambda: other.sample() > 0 and "arm1" in _robots(url), 10)
-        for verb, body in (("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50}),
-                           ("clear", {})):
+        for verb, body, what in (("inject", push, "no simulator"),
+                                 ("clear", {}, "no detector watching it")):
             r = httpx.post(f"{url}/api/robots/arm1/cmd/{verb}", json=body)
             assert r.status_code == 503, r.text
-            service = "sim" if verb == "inject" else "detector"
-            assert f"no {service} of robot 'arm1'" in r.json()["detail"]
-        # the same commands to arm0, whose services (the fixture's subscriber) listen: sent
-        r = httpx.post(f"{url}/api/robots/arm0/cmd/clear", json={})
-        assert r.status_code == 200, r.text
+            assert f"robot 'arm1' has {what} on the bus" in r.json()["detail"]
+        time.sleep(0.2)
+        assert not [k for k in got if "/cmd/" in k]  # nothing was published
+        token = robot.session.liveliness().declare_token("nullguard/service/sim/arm1")
+        try:
+            r = httpx.post(f"{url}/api/robots/arm1/cmd/inject", json=push)
+            assert r.status_code == 200, r.text
+            wait_until(lambda: any(k.endswith("/cmd/sim/inject") for k in got), 5)
+        finally:
+            token.undeclare()
     finally:
+        recorder.undeclare()
         other.close()
 
 
@@ -282,8 +299,7 @@ def test_token_is_enforced_on_controls_only():
     with _dashboard(zport, token=TOKEN) as server:
         session = zenoh.open(explicit_config(connect=[f"tcp/127.0.0.1:{zport}"]))
         robot = SyntheticRobot(session)
-        sim = session.declare_subscriber("nullguard/robot/arm0/cmd/sim/**",
-                                         zenoh.handlers.FifoChannel(16))  # a sim takes them
+        sim = session.liveliness().declare_token("nullguard/service/sim/arm0")  # a sim's
         try:
             wait_until(lambda: robot.sample() > 0 and _robots(server.url) == ["arm0"], 10)
             url = f"{server.url}/api/robots/arm0/cmd/error"
