@@ -381,3 +381,31 @@ def test_a_detector_that_dies_is_started_again_and_detects(tmp_path):
             assert demo.proc.wait(30) == 0
         finally:
             demo.cleanup()
+
+
+def test_a_service_that_keeps_failing_stops_the_demo(tmp_path):
+    """Three restarts a minute at most: the fourth kill -9 of the detector within a minute
+    stops the demo, status 1, and its other services with it."""
+    demo = Demo(tmp_path, "demo", free_ports(1)[0])
+    try:
+        demo.wait_url()
+
+        def detector() -> int | None:
+            for pid in _children(demo.demo_pid):
+                with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+                    if " detect" in Path(f"/proc/{pid}/cmdline").read_text().replace("\0", " "):
+                        return pid
+            return None
+
+        for k in range(1, 5):
+            pid = detector()
+            assert pid is not None, demo.text()[-2000:]
+            os.kill(pid, signal.SIGKILL)
+            if k < 4:
+                wait_until(lambda k=k: f"starting it again ({k} of 3 restarts" in demo.text(), 10)
+                wait_until(lambda pid=pid: detector() not in (None, pid), 10)
+        assert demo.proc.wait(30) == 1
+        assert "detector exited with -9, 4 times in 60 s; stopping" in demo.text()
+        wait_until(lambda: not any(_alive(p) for p in demo.services), 10)
+    finally:
+        demo.cleanup()
