@@ -65,8 +65,7 @@ def storage_of(path: Path) -> str:
             raise InputError(f"{path}: its recording files {empty} are empty (0 bytes): "
                              "nothing was recorded in them")
         if not (path / "metadata.yaml").is_file():
-            mcaps = sorted(path.glob("*.mcap"))
-            if len(mcaps) == 1:
+            if sum(p.suffix == ".mcap" for p in data) == 1:
                 return "mcap"
             raise InputError(f"{path}: not a rosbag2 directory (no metadata.yaml)")
         return "rosbag2"

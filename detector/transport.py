@@ -87,6 +87,11 @@ class Keys:
         """Liveliness token of a running service: `<prefix>/service/<name>` (detector, sim)."""
         return f"{self.prefix}/service/{name}"
 
+    def sim(self, robot_id: str) -> str:
+        """Liveliness token of the simulator of one robot (declared after its command
+        subscriber: while it lives, the robot's sim commands are received)."""
+        return self.service(f"sim/{robot_id}")
+
     def parse(self, key_expr: object) -> tuple[str, str]:
         """(robot_id, topic) of a concrete key `<prefix>/robot/<id>/<topic...>`."""
         key = str(key_expr)

@@ -73,8 +73,8 @@ TOKEN_QUERY_S = 2.0
 
 
 class Unheard(RuntimeError):
-    """A command that no service on the bus subscribes to (its robot's sim or detector is
-    not running, or not reachable from here)."""
+    """A command whose service has no liveliness token on the bus (the robot's sim or
+    detector is not running, or not reachable from here): not sent."""
 
 
 class ZenohHub:
@@ -297,8 +297,7 @@ class ZenohHub:
         # its command subscriber. (Zenoh's matching status of the key would also count any
         # subscriber of robot/<id>/**, such as a recorder's.)
         service = type(msg).KIND.split("/")[1]  # type: ignore[attr-defined]
-        token = (self.keys.service(f"sim/{robot_id}") if service == "sim"
-                 else self.keys.monitor(robot_id, "*"))
+        token = self.keys.sim(robot_id) if service == "sim" else self.keys.monitor(robot_id)
         if not alive(self.session, token, TOKEN_QUERY_S):
             what = "simulator" if service == "sim" else "detector watching it"
             raise Unheard(f"robot {robot_id!r} has no {what} on the bus (no liveliness token "

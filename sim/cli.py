@@ -22,8 +22,7 @@ def _run(args: argparse.Namespace) -> int:
     from .runner import run_scenario
     from .scenario import load_scenario
 
-    locked = tuple(j.strip() for text in args.locked_joints or () for j in text.split(",")
-                   if j.strip()) or None
+    locked = None if args.locked_joints is None else tuple(args.locked_joints)
     sc = load_scenario(args.scenario, robot=args.robot, ee_frame=args.ee_frame,
                        locked_joints=locked or ())
     out = Path(args.out)
@@ -88,7 +87,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse._SubParsersActi
     r.add_argument("--robot", default=None, help="override the robot (preset or URDF path)")
     r.add_argument("--ee-frame", default=None,
                    help="end-effector frame of a --robot URDF (a preset's is known)")
-    r.add_argument("--locked-joints", action="append", default=None, metavar="JOINTS",
+    from detector.settings import split_list
+
+    r.add_argument("--locked-joints", action="extend", type=split_list, default=None,
+                   metavar="JOINTS",
                    help="URDF joints to hold at 0, e.g. a gripper's (repeat or separate by "
                         "commas; replaces the scenario's [robot] locked_joints, and a "
                         "preset's own: the panda's fingers)")

@@ -213,7 +213,7 @@ class SimServer:
                                                    zenoh.handlers.FifoChannel(256))
         self._audit_pub = session.declare_publisher(
             self.keys.robot(rid, "audit"), encoding=zenoh.Encoding.APPLICATION_JSON)
-        token = session.liveliness().declare_token(self.keys.service(f"sim/{rid}"))
+        token = session.liveliness().declare_token(self.keys.sim(rid))
         poller = (Poller(name="sim-requests").on(self._queryable, self._answer_info)
                   .on(self._cmd_sub, self._on_command).on(truth_matching, self._on_truth_matching)
                   .every(stats_every_s, self._log_stats))
