@@ -236,6 +236,71 @@ def _latency(t_pub: np.ndarray, t_recv: np.ndarray, skip: int) -> dict:
     return out
 
 
+def _capacity(session, prefix: str, levels: list[int], level_s: float, payloads: _Payloads,
+              pid: int, status_sub) -> list[dict]:
+    """N robots at 1 kHz each through the peer `pid` under `prefix` (the detector: its status
+    says lagging / dropped; the echo: status_sub None), level by level, up to the first one
+    not sustained."""
+    from detector import wire
+
+    capacity = []
+    state_key, index_key = (lambda r: f"{prefix}/robot/{r}/state"), f"{prefix}/robot/*/index"
+    for n in levels:
+        robots = [f"cap{i}" for i in range(n)]
+        while status_sub is not None and status_sub.try_recv() is not None:
+            pass
+        # warm-up: 50 samples each, so that every robot has its detector (model resolution
+        # buffers the first samples) before the timed run
+        _run_stream(session, robots, 0.05, payloads, index_key, state_key)
+        time.sleep(1.0)
+        while status_sub is not None and status_sub.try_recv() is not None:
+            pass
+        cpu0, peer_cpu0, wall0 = cpu_seconds(), cpu_seconds(pid), time.perf_counter()
+        threads0 = thread_times(pid)
+        t_pub, t_recv = _run_stream(session, robots, level_s, payloads, index_key, state_key,
+                                    seq0=50)
+        wall = time.perf_counter() - wall0
+        threads = thread_load(threads0, thread_times(pid), wall)
+        worker = next((v for k, v in threads.items() if ":" in k), None)  # busiest
+        cpu = {"detector_cores": (cpu_seconds(pid) - peer_cpu0) / wall,
+               "bench_cores": (cpu_seconds() - cpu0) / wall, "detector_threads": threads,
+               # the worker's CPU per sample, live (the in-process figure below is hot)
+               "worker_us_per_sample": worker["cores"] / (n * 1000) * 1e6
+               if worker else float("nan")}
+        time.sleep(0.6)
+        lagging, dropped = False, 0
+        for s in iter(status_sub.try_recv, None) if status_sub is not None else ():
+            robot = str(s.key_expr).split("/")[-2]
+            if robot not in robots:
+                continue
+            st = wire.Status.from_json(s.payload.to_bytes())
+            lagging |= st.lagging
+            dropped = max(dropped, st.dropped)  # totals; the warm-up drops none
+        lat = _latency(t_pub, t_recv, 500)
+        span = float(np.nanmax(t_pub[0]) - np.nanmin(t_pub[0]))
+        rate = (t_pub.shape[1] - 1) / span if span > 0 else float("nan")
+        lat["publish_rate_hz"] = rate  # per robot, as achieved by this process
+        ok = (lat["lost"] == 0 and not lagging and dropped == 0
+              and lat.get("p99_ms", 1e9) < SUSTAIN_P99_S * 1e3)
+        if rate < 950:  # this process could not publish at 1 kHz: not a verdict
+            lat["publisher_limited"] = True
+        capacity.append({"robots": n, "sustained": ok, "lagging": lagging,
+                         "dropped_total": dropped, **lat, **cpu})
+        print(f"  {n:3d} robots: p50 {lat.get('p50_ms', float('nan')):.2f} ms, p99 "
+              f"{lat.get('p99_ms', float('nan')):.2f} ms, lost {lat['lost']}, "
+              f"lagging {lagging}, published at {rate:.0f} Hz, CPU: {prefix} "
+              f"{cpu['detector_cores']:.2f} cores, bench {cpu['bench_cores']:.2f} -> "
+              f"{'ok' if ok else 'NOT sustained'}", flush=True)
+        print(f"       worker {cpu['worker_us_per_sample']:.0f} µs CPU per sample; "
+              f"{prefix} threads (cores, context switches/s): " + ", ".join(
+                  f"{k} {v['cores']:.2f} {v['switches_per_s']:.0f}"
+                  for k, v in list(cpu["detector_threads"].items())[:6]), flush=True)
+        if not ok:
+            break
+        time.sleep(0.5)
+    return capacity
+
+
 def _statuses(session, prefix: str):
     import zenoh
 
@@ -484,8 +549,6 @@ def run(quick: bool = False, log_path: Path | None = None,
         levels: list[int] | None = None) -> dict:
     import zenoh
 
-    from detector import wire
-
     seconds = 3.0 if quick else 12.0
     skip = 1000  # first second: model resolution, JIT load, connection warm-up
     levels = levels or ([1, 2, 5, 10, 16] if quick else [1, 2, 3, 5, 8, 10, 12, 16, 20, 30])
@@ -526,68 +589,20 @@ def run(quick: bool = False, log_path: Path | None = None,
             e, b = result["e2e_state_to_index"], result["baseline_zenoh_round_trip"]
             if e.get("p50_ms") and b.get("p50_ms"):
                 result["e2e_over_baseline_p50"] = e["p50_ms"] / b["p50_ms"]
-            # 3. capacity: N robots at 1 kHz
+            # 3. capacity: N robots at 1 kHz, through the detector, then through the echo
+            # (the floor: what receiving and publishing alone cost on this machine)
             status_sub = _statuses(session, "bench")
-            capacity = []
-            for n in levels:
-                robots = [f"cap{i}" for i in range(n)]
-                while status_sub.try_recv() is not None:
-                    pass
-                # warm-up: 50 samples each, so that every robot has its detector (model
-                # resolution buffers the first samples) before the timed run
-                _run_stream(session, robots, 0.05, payloads, "bench/robot/*/index",
-                            lambda r: f"bench/robot/{r}/state")
-                time.sleep(1.0)
-                while status_sub.try_recv() is not None:
-                    pass
-                cpu0, det_cpu0, wall0 = cpu_seconds(), cpu_seconds(det.pid), time.perf_counter()
-                threads0 = thread_times(det.pid)
-                t_pub, t_recv = _run_stream(session, robots, level_s, payloads,
-                                            "bench/robot/*/index",
-                                            lambda r: f"bench/robot/{r}/state", seq0=50)
-                wall = time.perf_counter() - wall0
-                threads = thread_load(threads0, thread_times(det.pid), wall)
-                worker = next((v for k, v in threads.items() if ":" in k), None)  # busiest
-                cpu = {"detector_cores": (cpu_seconds(det.pid) - det_cpu0) / wall,
-                       "bench_cores": (cpu_seconds() - cpu0) / wall, "detector_threads": threads,
-                       # the worker's CPU per sample, live (the in-process figure below is hot)
-                       "worker_us_per_sample": worker["cores"] / (n * 1000) * 1e6
-                       if worker else float("nan")}
-                time.sleep(0.6)
-                lagging, dropped = False, 0
-                for s in iter(status_sub.try_recv, None):
-                    robot = str(s.key_expr).split("/")[-2]
-                    if robot not in robots:
-                        continue
-                    st = wire.Status.from_json(s.payload.to_bytes())
-                    lagging |= st.lagging
-                    dropped = max(dropped, st.dropped)  # totals; the warm-up drops none
-                lat = _latency(t_pub, t_recv, 500)
-                span = float(np.nanmax(t_pub[0]) - np.nanmin(t_pub[0]))
-                rate = (t_pub.shape[1] - 1) / span if span > 0 else float("nan")
-                lat["publish_rate_hz"] = rate  # per robot, as achieved by this process
-                ok = (lat["lost"] == 0 and not lagging and dropped == 0
-                      and lat.get("p99_ms", 1e9) < SUSTAIN_P99_S * 1e3)
-                if rate < 950:  # this process could not publish at 1 kHz: not a verdict
-                    lat["publisher_limited"] = True
-                capacity.append({"robots": n, "sustained": ok, "lagging": lagging,
-                                 "dropped_total": dropped, **lat, **cpu})
-                print(f"  {n:3d} robots: p50 {lat.get('p50_ms', float('nan')):.2f} ms, p99 "
-                      f"{lat.get('p99_ms', float('nan')):.2f} ms, lost {lat['lost']}, "
-                      f"lagging {lagging}, published at {rate:.0f} Hz, CPU: detector "
-                      f"{cpu['detector_cores']:.2f} cores, bench {cpu['bench_cores']:.2f} -> "
-                      f"{'ok' if ok else 'NOT sustained'}", flush=True)
-                print(f"       worker {cpu['worker_us_per_sample']:.0f} µs CPU per sample; "
-                      "detector threads (cores, context switches/s): " + ", ".join(
-                    f"{k} {v['cores']:.2f} {v['switches_per_s']:.0f}"
-                    for k, v in list(cpu["detector_threads"].items())[:6]), flush=True)
-                if not ok:
-                    break
-                time.sleep(0.5)
+            result["capacity"] = _capacity(session, "bench", levels, level_s, payloads,
+                                           det.pid, status_sub)
             status_sub.undeclare()
-            result["capacity"] = capacity
-            ok_levels = [c["robots"] for c in capacity if c["sustained"]]
+            ok_levels = [c["robots"] for c in result["capacity"] if c["sustained"]]
             result["robots_sustained"] = max(ok_levels) if ok_levels else 0
+            print("  the echo peer instead of the detector (receive + publish only):",
+                  flush=True)
+            result["echo_capacity"] = _capacity(session, "echo", levels, level_s, payloads,
+                                                echo.pid, None)
+            ok_levels = [c["robots"] for c in result["echo_capacity"] if c["sustained"]]
+            result["echo_robots_sustained"] = max(ok_levels) if ok_levels else 0
         finally:
             session.close()
             _stop(echo)
@@ -642,6 +657,8 @@ def main() -> None:
     print(f"raw round trip p50 {b['p50_ms']:.3f} ms  p99 {b['p99_ms']:.3f} ms  "
           f"max {b['max_ms']:.3f} ms")
     print(f"robots at 1 kHz sustained by one detector: {res['robots_sustained']}")
+    print(f"robots at 1 kHz sustained by the echo peer (receive + publish only): "
+          f"{res['echo_robots_sustained']}")
     tp = res["service_throughput"]
     print(f"service per-sample path: {tp['per_sample_us']['p50']:.0f} µs p50 one at a time, "
           f"{tp['batched_per_sample_us']['p50']:.0f} µs in batches of {tp['batch_robots']} → "
