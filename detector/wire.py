@@ -214,8 +214,7 @@ class Summary(_Bucket, frozen=True, kw_only=True):
 
 class Alert(Sample, frozen=True, kw_only=True):
     """A detection event (start or end of a contact or a collision), on
-    <prefix>/robot/<id>/alert; stamp and seq are those of the sample where the edge
-    happened."""
+    <prefix>/robot/<id>/alert; stamp and seq: the sample where the edge happened."""
 
     KIND = "alert"
     level: Annotated[Literal["contact", "collision"], _doc("what was detected")]
@@ -250,9 +249,8 @@ class Status(Message, frozen=True, kw_only=True):
     compute_p50_s: Annotated[Seconds, _doc("median detector step time [s]")] = None
     compute_p99_s: Annotated[Seconds, _doc("99th percentile detector step time [s]")] = None
     ready: Annotated[bool, _doc("a detector (model) exists for this robot")] = True
-    errors: Annotated[dict[str, Count], _doc("invalid samples by reason (wire.REASONS, "
-                                             "unknown_joints, stamp, model)")
-                      ] = {}  # noqa: RUF012 (msgspec copies it)
+    errors: Annotated[dict[str, Count], _doc("invalid samples by reason: wire.REASONS, "
+                                             "unknown_joints, stamp, model")] = {}  # noqa: RUF012
     last_error: Annotated[str | None, _doc("last problem seen, human-readable")] = None
     refused: Annotated[str | None, _doc(
         "why this detector runs nothing for the robot (no model found for it, a detector "
@@ -281,9 +279,8 @@ class Info(_Model, frozen=True, kw_only=True):
                               "files are the receiver's business)", min_length=1)]
     urdf_sha256: Annotated[str, _doc("SHA-256 of urdf's UTF-8 bytes, hex",
                                      pattern="^[0-9a-f]{64}$")]
-    preset: Annotated[str | None, _doc("the shipped preset (iiwa, panda) this URDF is, if any: "
-                                       "a receiver may use its own copy when the hash matches")
-                      ] = None
+    preset: Annotated[str | None, _doc("the shipped preset this URDF is (iiwa, panda), if any: "
+                                       "a receiver may use its copy if the hash matches")] = None
     locked_joints: Annotated[Names, _doc("URDF joints held fixed (e.g. fingers)")] = ()
     scenario: Annotated[str | None, _doc("scenario being played (null: a real robot)")] = None
     SAME_LENGTH = ("joint_names", "lower", "upper", "effort")
