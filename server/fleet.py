@@ -33,20 +33,37 @@ fleet_router = APIRouter(prefix="/api", tags=["fleet"])
 
 
 class MonitorTokens:
-    """The alive monitor tokens, per robot, from a liveliness subscriber with history."""
+    """The alive monitor tokens, per robot, and the robots whose simulator's token
+    (`Keys.sim`) is alive, from liveliness subscribers with history."""
 
     def __init__(self, session: zenoh.Session, prefix: str = "nullguard") -> None:
         self.session = session
         self.keys = Keys(prefix)
         self._by_robot: dict[str, set[str]] = {}
+        self._sims: set[str] = set()
         self._lock = threading.Lock()
-        self._sub: Any = None
+        self._subs: list[Any] = []
 
     def start(self) -> MonitorTokens:
-        # a callback that only updates a dict (no Zenoh call in it): token events are rare
-        self._sub = self.session.liveliness().declare_subscriber(
-            self.keys.monitor("*", "*"), self._on_token, history=True)
+        # callbacks that only update a dict (no Zenoh call in them): token events are rare
+        live = self.session.liveliness()
+        self._subs = [live.declare_subscriber(self.keys.monitor("*", "*"), self._on_token,
+                                              history=True),
+                      live.declare_subscriber(self.keys.sim("*"), self._on_sim, history=True)]
         return self
+
+    def _on_sim(self, sample: zenoh.Sample) -> None:
+        robot_id = str(sample.key_expr).rpartition("/")[2]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._sims.add(robot_id)
+            else:
+                self._sims.discard(robot_id)
+
+    def simulated(self, robot_id: str) -> bool:
+        """Whether the robot's simulator is running (its token alive)."""
+        with self._lock:
+            return robot_id in self._sims
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         try:
@@ -67,10 +84,10 @@ class MonitorTokens:
             return {r: sorted(d) for r, d in self._by_robot.items()}
 
     def stop(self) -> None:
-        if self._sub is not None:
+        subs, self._subs = self._subs, []
+        for sub in subs:
             with contextlib.suppress(zenoh.ZError):  # session already closed
-                self._sub.undeclare()
-            self._sub = None
+                sub.undeclare()
 
 
 def fleet_row(robot_id: str, feed: RobotFeed | None, monitors: list[str], now: float,

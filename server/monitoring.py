@@ -38,7 +38,8 @@ REPROBE_S = 10.0
 #: summaries come every 25 ms: after this long without one the probe starts, so that the
 #: state flows here by the time the index is STALE_S old
 PROBE_AFTER_S = 0.15
-#: a robot never seen with an index is probed only once it is known for this long [s]
+#: a robot never seen with an index is probed only once it is known for this long [s]; and
+#: for this long after the start a robot first seen without a token is not judged yet
 STARTUP_S = 2.0
 
 
@@ -74,10 +75,13 @@ class MonitorWatch:
         self.states: dict[str, MonitorState] = {}
         self._probed: dict[str, float] = {}  # robot id → monotonic time of its last probe
         self._known: dict[str, float] = {}  # robot id → when it was first judged
+        self._sims_seen: dict[str, bool] = {}  # robot id → a simulator token was seen
+        self._started = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def start(self) -> MonitorWatch:
+        self._started = time.monotonic()
         self._thread = Poller(name="monitor-watch").every(self.period_s, self.check).start(
             self._stop)
         return self
@@ -124,14 +128,26 @@ class MonitorWatch:
             self._probed[robot_id] = now
             self.hub.probe(robot_id, PROBE_S)
 
+    def _running(self, robot_id: str, state_age: float | None) -> bool:
+        """Whether the robot may still be running: its state is not known to have stopped
+        (STALE_S), and a simulator it had (its token, `Keys.sim`) has not ended."""
+        if state_age is not None and state_age > STALE_S:
+            return False
+        had_sim = self._sims_seen.get(robot_id, False)
+        return not had_sim or self.tokens.simulated(robot_id)
+
     def check(self) -> None:
         monitors = self.tokens.monitors()
         for robot_id in set(self.hub.robots()) | set(monitors):
+            if self.tokens.simulated(robot_id):
+                self._sims_seen[robot_id] = True
             ids = tuple(monitors.get(robot_id, ()))
             ages = self._ages(robot_id)
             self._probe(robot_id, ids, ages)
             ok, why = monitor_state(ids, *ages)
             old = self.states.get(robot_id)
+            if old is None and not ok and time.monotonic() - self._started < STARTUP_S:
+                continue  # the tokens' history may still be on its way (state came first)
             if old is not None and old.monitored == ok:
                 if old.monitors != ids or old.reason != why:
                     self.states[robot_id] = MonitorState(ok, why, ids, old.since)
@@ -143,11 +159,10 @@ class MonitorWatch:
             kind = "monitor_restored" if ok else "monitor_lost"
             if ok:
                 log.info("robot %s: monitored again (by %s)", robot_id, ", ".join(ids))
-            else:  # a warning, unless the robot's own state had stopped first (a demo ending)
-                state_age = ages[0]
-                quiet = state_age is not None and state_age > STALE_S
-                log.log(logging.INFO if quiet else logging.WARNING, "robot %s: NOT MONITORED: "
-                        "%s%s", robot_id, why, f" (its state stopped {state_age:.1f} s before)"
-                        if quiet else "")
+            elif self._running(robot_id, ages[0]):
+                log.warning("robot %s: NOT MONITORED: %s", robot_id, why)
+            else:  # the robot itself had stopped first (a demo ending): no alarm
+                log.info("robot %s: NOT MONITORED: %s (the robot had stopped first: its "
+                         "state or its simulator had ended)", robot_id, why)
             event = wire.Event(stamp=now, kind=kind, reason=why, monitors=ids)
             self.session.put(self.keys.robot(robot_id, "event"), event.to_json())

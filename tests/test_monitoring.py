@@ -127,6 +127,8 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
             print(f"kill -9 -> REST {dt * 1e3:.0f} ms, banner in the page {seen_s * 1e3:.0f} ms")
         wait_until(lambda: "arm0 NOT MONITORED: detector" in listen.log(), 5)
         assert "arm0 NOT MONITORED (dashboard)" in listen.log()
+        # the sim still runs: the dashboard's log line is a warning
+        wait_until(lambda: f"WARNING: robot {RID}: NOT MONITORED: no detector" in dash.log(), 5)
     finally:
         if browser is not None:
             browser.close()
@@ -137,6 +139,45 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
         for s in (listen, dash, sim, det):
             if s.alive() and s is det:
                 os.kill(det.proc.pid, signal.SIGCONT)
+            s.stop()
+
+
+def test_a_robot_that_stopped_first_is_no_alarm_when_its_detector_stops(tmp_path):
+    """The end of a run (`nullguard demo`'s Ctrl-C stops the sim, then the detector): the
+    monitor token goes after the robot's simulator ended, within STALE_S of its last
+    state. The dashboard still says NOT MONITORED (the event, the status), but logs it as
+    INFO, not as a warning."""
+    zs, zd, http = free_port(), free_port(), free_port()
+    sim = Service(["sim", "serve", "--scenario", "free_motion", "--zenoh-listen", endpoint(zs),
+                   "--zenoh-connect", "", "--no-zenoh-multicast"], tmp_path / "sim.log")
+    det = Service(["detect", "--zenoh-listen", endpoint(zd), "--zenoh-connect", endpoint(zs),
+                   "--no-zenoh-multicast"], tmp_path / "detect.log")
+    dash = Service(["serve", "--no-3d", "--port", str(http), "--zenoh-listen",
+                    endpoint(free_port()), "--zenoh-connect", f"{endpoint(zs)},{endpoint(zd)}",
+                    "--no-zenoh-multicast"], tmp_path / "serve.log")
+    url = f"http://127.0.0.1:{http}/api/robots/{RID}/status"
+
+    def status() -> dict:
+        try:
+            r = httpx.get(url, timeout=1)
+        except httpx.HTTPError:
+            return {}
+        return r.json() if r.status_code == 200 else {}
+
+    try:
+        wait_until(lambda: status().get("monitored"), 120, step=0.25)
+        warning = f"WARNING: robot {RID}: NOT MONITORED"
+        assert warning not in dash.log()  # nor at start-up, where the robot came first
+        sim.stop()
+        det.stop()  # at once: its token goes within STALE_S of the last state
+        wait_until(lambda: status().get("monitored") is False, 5, step=0.05)
+        wait_until(lambda: "(the robot had stopped first" in dash.log(), 5)
+        log = dash.log()
+        assert f"INFO: robot {RID}: NOT MONITORED: no detector holds this robot's monitor " \
+            "token (the robot had stopped first" in log, log
+        assert warning not in log, log
+    finally:
+        for s in (dash, det, sim):
             s.stop()
 
 
