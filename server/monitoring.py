@@ -38,8 +38,8 @@ REPROBE_S = 10.0
 #: summaries come every 25 ms: after this long without one the probe starts, so that the
 #: state flows here by the time the index is STALE_S old
 PROBE_AFTER_S = 0.15
-#: a robot never seen with an index is probed only once it is known for this long [s]; and
-#: for this long after the start a robot first seen without a token is not judged yet
+#: a robot never seen with an index is probed only once it is known for this long [s], and
+#: one first seen without a token is not judged before (its detector is resolving its model)
 STARTUP_S = 2.0
 
 
@@ -76,12 +76,10 @@ class MonitorWatch:
         self._probed: dict[str, float] = {}  # robot id → monotonic time of its last probe
         self._known: dict[str, float] = {}  # robot id → when it was first judged
         self._sims_seen: dict[str, bool] = {}  # robot id → a simulator token was seen
-        self._started = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def start(self) -> MonitorWatch:
-        self._started = time.monotonic()
         self._thread = Poller(name="monitor-watch").every(self.period_s, self.check).start(
             self._stop)
         return self
@@ -146,8 +144,9 @@ class MonitorWatch:
             self._probe(robot_id, ids, ages)
             ok, why = monitor_state(ids, *ages)
             old = self.states.get(robot_id)
-            if old is None and not ok and time.monotonic() - self._started < STARTUP_S:
-                continue  # the tokens' history may still be on its way (state came first)
+            if old is None and not ok and time.monotonic() - self._known.setdefault(
+                    robot_id, time.monotonic()) < STARTUP_S:
+                continue  # just appeared: its detector's token (or its history) is on its way
             if old is not None and old.monitored == ok:
                 if old.monitors != ids or old.reason != why:
                     self.states[robot_id] = MonitorState(ok, why, ids, old.since)
