@@ -56,7 +56,8 @@ from .security import require_token, rest_client
 router = APIRouter(prefix="/api")
 #: 503 of a command whose service is not on the bus (its liveliness token: server.hub)
 UNHEARD = {503: error("no service of this robot takes this command on the bus (its simulator "
-                      "or detector is not running, or not reachable): not sent")}
+                      "or detector is not running, or not reachable), or the dashboard is "
+                      "stopping: not sent")}
 controls = APIRouter(prefix="/api/robots/{robot_id}/cmd", tags=["controls"],
                      dependencies=[Depends(require_token)],
                      responses={**BAD_JSON, **UNAUTHORIZED, **NO_ROBOT, **MISFIT, **UNHEARD})

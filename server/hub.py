@@ -74,7 +74,8 @@ TOKEN_QUERY_S = 2.0
 
 class Unheard(RuntimeError):
     """A command whose service has no liveliness token on the bus (the robot's sim or
-    detector is not running, or not reachable from here): not sent."""
+    detector is not running, or not reachable from here), or sent while the dashboard's
+    session is closed (it is stopping): not sent."""
 
 
 class ZenohHub:
@@ -298,10 +299,14 @@ class ZenohHub:
         # subscriber of robot/<id>/**, such as a recorder's.)
         service = type(msg).KIND.split("/")[1]  # type: ignore[attr-defined]
         token = self.keys.sim(robot_id) if service == "sim" else self.keys.monitor(robot_id)
-        if not alive(self.session, token, TOKEN_QUERY_S):
-            what = "simulator" if service == "sim" else "detector watching it"
-            raise Unheard(f"robot {robot_id!r} has no {what} on the bus (no liveliness token "
-                          f"{token}): not sent")
-        self.session.put(key, wire.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON,
-                         attachment=client.encode() if client else None)
+        try:
+            if not alive(self.session, token, TOKEN_QUERY_S):
+                what = "simulator" if service == "sim" else "detector watching it"
+                raise Unheard(f"robot {robot_id!r} has no {what} on the bus (no liveliness "
+                              f"token {token}): not sent")
+            self.session.put(key, wire.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON,
+                             attachment=client.encode() if client else None)
+        except zenoh.ZError as exc:  # the session closed under us: the dashboard is stopping
+            raise Unheard(f"the dashboard's Zenoh session is closed ({exc}; the dashboard is "
+                          "stopping): not sent") from exc
         return key

@@ -21,6 +21,7 @@ from detector import wire
 from detector.errors import ConfigError
 from detector.transport import explicit_config
 from server.app import DashboardOptions, create_app
+from server.hub import Unheard, ZenohHub
 from server.security import check_bind
 from server.testing import (
     SyntheticRobot,
@@ -286,6 +287,16 @@ def test_a_command_nobody_would_receive_is_a_503_not_sent(stack):
     finally:
         recorder.undeclare()
         other.close()
+
+
+def test_a_command_on_a_closed_session_is_unheard_not_an_error():
+    """A REST command that arrives while the dashboard stops (its Zenoh session closed)
+    is the 503 of a command not sent, not Zenoh's error (a 500)."""
+    session = zenoh.open(explicit_config())
+    hub = ZenohHub(session)
+    session.close()
+    with pytest.raises(Unheard, match=r"session is closed .*stopping.*not sent"):
+        hub.publish_command("arm0", wire.Clear())
 
 
 def test_commands_to_unknown_robots_are_refused(stack):
