@@ -360,6 +360,26 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
             svc._drain_control()  # as the worker does before each batch
             svc._on_batch(batch, time.time())
             batched[k] = (clock() - t0) / robots
+        # paced as live (1 ms idle before a batch, as the worker waits for the next tick's
+        # samples) against back to back, alternately: the CPU per sample [s] of each, one
+        # robot (a batch of one) and `robots`
+        more = [payloads.state(stamp0 + k * 1e-3, k) for k in range(n + 1, n + 1001)]
+        idle = {}
+        for name, group, fresh in (("one", [f"tp/robot/{solo}/state"], iter(more)),
+                                   ("batch", keys, iter(data[ticks:]))):  # seq goes on
+            cpu = np.empty((2, min(ticks, 500)))
+            for k in range(cpu.shape[1]):
+                for j in (0, 1):
+                    p = next(fresh)
+                    if j:
+                        time.sleep(1e-3)
+                    t0 = time.thread_time()
+                    svc._drain_control()
+                    svc._on_batch([(key, p) for key in group], time.time())
+                    cpu[j, k] = (time.thread_time() - t0) / len(group)
+            idle[name] = {"robots": len(group), "back_to_back": percentiles(cpu[0]),
+                          "after_1ms_idle": percentiles(cpu[1]),
+                          "ratio_p50": float(np.median(cpu[1]) / np.median(cpu[0]))}
         floor = _floor(data, svc.streams[solo].index_pub)
         svc.stop()
     finally:
@@ -370,7 +390,9 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
             "robots_at_1khz_bound": int(n / total // 1000), "batch_robots": robots,
             "batched_per_sample_us": percentiles(batched),
             "batched_robots_at_1khz_bound": int(1e-3 / float(batched.mean())),
-            "floor_us": floor, "bookkeeping_us": p50 - floor["sum"]}
+            "floor_us": floor, "bookkeeping_us": p50 - floor["sum"],
+            # CPU per sample [µs] of a batch right after another, and after a 1 ms idle gap
+            "cpu_after_idle": idle}
 
 
 #: `stage_costs`: each stage, replaced by what it would return anyway (a cached result, an
@@ -663,6 +685,10 @@ def main() -> None:
     print(f"service per-sample path: {tp['per_sample_us']['p50']:.0f} µs p50 one at a time, "
           f"{tp['batched_per_sample_us']['p50']:.0f} µs in batches of {tp['batch_robots']} → "
           f"CPU bound {tp['batched_robots_at_1khz_bound']} robots")
+    print("  CPU per sample after a 1 ms idle gap (as live) / back to back, p50: " + "; ".join(
+        f"batches of {v['robots']}: {v['after_1ms_idle']['p50']:.0f} / "
+        f"{v['back_to_back']['p50']:.0f} µs (× {v['ratio_p50']:.2f})"
+        for v in tp["cpu_after_idle"].values()))
     fl = tp["floor_us"]
     print("  of which the calls no service can skip (p50 µs each alone): "
           + ", ".join(f"{k} {v:.1f}" for k, v in fl.items() if k != "sum")
