@@ -116,6 +116,16 @@ def model_of_info(info: wire.Info) -> RobotModel:
     return model
 
 
+def given_model(robot: str, ee_frame: str | None = None,
+                locked_joints: tuple[str, ...] = ()) -> Resolved:
+    """The model of the `--robot` setting (a preset, or a URDF with its end-effector frame);
+    ModelError if it names no preset, or its URDF does not load."""
+    spec = robot_spec(robot, ee_frame, locked_joints)
+    model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
+    model.name = spec.name
+    return Resolved(model, "preset", spec.locked_joints)
+
+
 def resolve_model(names: tuple[str, ...], info: wire.Info | None = None,
                   why_no_info: str = "no reply", robot: str | None = None,
                   ee_frame: str | None = None, locked_joints: tuple[str, ...] = ()
@@ -135,10 +145,7 @@ def resolve_model(names: tuple[str, ...], info: wire.Info | None = None,
     else:
         errors.append(f"info: {why_no_info}")
     if robot:
-        spec = robot_spec(robot, ee_frame, locked_joints)
-        model = RobotModel.from_urdf(spec.urdf_path(), spec.ee_frame, spec.locked_joints)
-        model.name = spec.name
-        return Resolved(model, "preset", spec.locked_joints)
+        return given_model(robot, ee_frame, locked_joints)
     for name, spec in PRESETS.items():  # a preset whose joints are exactly the sample's
         model = RobotModel.preset(name)
         if set(model.joint_names) == set(names) - set(spec.locked_joints):

@@ -69,7 +69,7 @@ from .health import StreamHealth
 from .lease import Lease, Shard, Told, state_before, takeover_edges
 from .model import RobotModel
 from .monitor import Monitors
-from .resolve import resolve_model
+from .resolve import given_model, resolve_model
 from .ros2 import joint_prefixes
 from .sequence import StreamGuard, Verdict
 from .settings import DetectorSettings
@@ -168,6 +168,11 @@ class DetectorService:
 
         self._zenoh = zenoh
         self.settings = settings
+        # the --robot model (of robots whose info gets no answer), checked before anything
+        # starts, not at the first such robot: a name that is no preset, or a URDF that does
+        # not load, is the command's error
+        self._given = given_model(settings.robot, settings.ee_frame, tuple(
+            settings.locked_joints)).model if settings.robot else None
         self.keys = Keys(settings.prefix)
         self.shard = Shard(settings.robots if robots is None else robots)
         self.robots = self.shard.subscription()  # the router filters by it; `shard` too
@@ -217,7 +222,7 @@ class DetectorService:
     # lifecycle ----------------------------------------------------------------------------
     def start(self) -> DetectorService:
         zenoh, keys, session = self._zenoh, self.keys, self.session
-        _warm_up(None, self.config)
+        _warm_up(self._given, self.config)
         # Everything loaded so far (numpy, Pinocchio, Numba...) is long-lived: keep it out of
         # the cyclic GC's full collections, which would otherwise cost milliseconds of p99.
         gc.collect()

@@ -141,7 +141,11 @@ def _main(argv: Sequence[str] | None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except NullguardError as exc:
+    except (NullguardError, OSError) as exc:  # OSError: a path or a port it could not use
+        if args.verbose and not isinstance(exc, NullguardError):
+            import traceback
+
+            traceback.print_exc()
         print(f"nullguard: error: {exc}", file=sys.stderr)
         if own:  # skip the interpreter's teardown (for the dashboard it took 2-10 s on a
             # loaded machine, server/commands.py)

@@ -36,6 +36,18 @@ def test_cli_help_and_version() -> None:
     assert out.returncode == 0 and out.stdout.strip()[0].isdigit()
 
 
+def test_a_path_the_command_cannot_use_is_an_error_line_not_a_traceback(tmp_path) -> None:
+    """An output folder that cannot be made (here: a file stands where a folder should)
+    is `nullguard: error: ...` and exit status 2, as any other bad input."""
+    (tmp_path / "file").write_text("")
+    out = subprocess.run([sys.executable, "-m", "server.cli", "reproduce", "--out",
+                          str(tmp_path / "file" / "figures")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert "nullguard: error: [Errno 20] Not a directory" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_the_services_and_the_cli_start_without_scipy() -> None:
     # SciPy's import (stats, optimize, special) took about a second of every service's start
     # and of each `nullguard` command, on this 2-core machine; only the offline code that calls
