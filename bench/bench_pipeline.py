@@ -14,9 +14,13 @@ Real processes on loopback, explicit endpoints, no multicast:
   detector process and of this process (the robots' publishers and the index subscriber)
   at each level: both share the machine's cores; and the detector's busiest threads (the
   Python worker, Zenoh's rx / tx / app runtime threads) with their CPU and context switches
-  per second, which show where the live cost goes beyond the in-process path below.
+  per second, which show where the live cost goes beyond the in-process path below. Then
+  the same levels through the echo process (quick: the last level only): the floor, what
+  receiving and publishing alone cost here.
 - service throughput: the detector service's per-sample path in-process, one sample at a
-  time and in batches as the worker takes them when many robots publish.
+  time and in batches as the worker takes them when many robots publish; and the CPU
+  (thread time) per sample of a batch after a 1 ms idle gap, as live, against one right
+  after another (`cpu_after_idle`).
 - codec: per-message cost of the wire on the 1 kHz topics (state decode, index encode,
   dashboard ingest), each one msgspec call with validation.
 - `--stages` (alone): what each stage of the batched path costs where it runs, among the
@@ -363,11 +367,16 @@ def service_throughput(n: int = 5000, robots: int = 10) -> dict:
         # paced as live (1 ms idle before a batch, as the worker waits for the next tick's
         # samples) against back to back, alternately: the CPU per sample [s] of each, one
         # robot (a batch of one) and `robots`
-        more = [payloads.state(stamp0 + k * 1e-3, k) for k in range(n + 1, n + 1001)]
+        cap = min(ticks, 500)
+
+        def after(seq: int):  # each robot's seq goes on after its last sample
+            return iter([payloads.state(stamp0 + k * 1e-3, k) for k in range(seq + 1,
+                                                                             seq + 1 + 2 * cap)])
+
         idle = {}
-        for name, group, fresh in (("one", [f"tp/robot/{solo}/state"], iter(more)),
-                                   ("batch", keys, iter(data[ticks:]))):  # seq goes on
-            cpu = np.empty((2, min(ticks, 500)))
+        for name, group, fresh in (("one", [f"tp/robot/{solo}/state"], after(n)),
+                                   ("batch", keys, after(ticks))):
+            cpu = np.empty((2, cap))
             for k in range(cpu.shape[1]):
                 for j in (0, 1):
                     p = next(fresh)
@@ -621,8 +630,9 @@ def run(quick: bool = False, log_path: Path | None = None,
             result["robots_sustained"] = max(ok_levels) if ok_levels else 0
             print("  the echo peer instead of the detector (receive + publish only):",
                   flush=True)
-            result["echo_capacity"] = _capacity(session, "echo", levels, level_s, payloads,
-                                                echo.pid, None)
+            time.sleep(1.0)  # the detector's backlog of a level it did not sustain drains
+            result["echo_capacity"] = _capacity(session, "echo", levels[-1:] if quick else
+                                                levels, level_s, payloads, echo.pid, None)
             ok_levels = [c["robots"] for c in result["echo_capacity"] if c["sustained"]]
             result["echo_robots_sustained"] = max(ok_levels) if ok_levels else 0
         finally:

@@ -9,9 +9,11 @@ Heavy imports (PyBullet, Zenoh, FastAPI, Viser) happen inside those functions, s
 from __future__ import annotations
 
 import argparse
+import contextlib
 import faulthandler
 import importlib
 import logging
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -141,7 +143,11 @@ def _main(argv: Sequence[str] | None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (NullguardError, OSError) as exc:  # OSError: a path or a port it could not use
+    except BrokenPipeError:  # stdout closed by its reader (`nullguard listen | head`)
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except (NullguardError, OSError) as exc:  # OSError: e.g. a path it could not use
         if args.verbose and not isinstance(exc, NullguardError):
             import traceback
 

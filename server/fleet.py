@@ -33,14 +33,14 @@ fleet_router = APIRouter(prefix="/api", tags=["fleet"])
 
 
 class MonitorTokens:
-    """The alive monitor tokens, per robot, and the robots whose simulator's token
-    (`Keys.sim`) is alive, from liveliness subscribers with history."""
+    """The alive monitor tokens, per robot, and when each robot's simulator's token
+    (`Keys.sim`) went, from liveliness subscribers with history."""
 
     def __init__(self, session: zenoh.Session, prefix: str = "nullguard") -> None:
         self.session = session
         self.keys = Keys(prefix)
         self._by_robot: dict[str, set[str]] = {}
-        self._sims: set[str] = set()
+        self._sim_ended: dict[str, float] = {}  # robot id → monotonic time its sim's token went
         self._lock = threading.Lock()
         self._subs: list[Any] = []
 
@@ -56,14 +56,15 @@ class MonitorTokens:
         robot_id = str(sample.key_expr).rpartition("/")[2]
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._sims.add(robot_id)
+                self._sim_ended.pop(robot_id, None)
             else:
-                self._sims.discard(robot_id)
+                self._sim_ended[robot_id] = time.monotonic()
 
-    def simulated(self, robot_id: str) -> bool:
-        """Whether the robot's simulator is running (its token alive)."""
+    def sim_ended(self, robot_id: str) -> float | None:
+        """When (monotonic [s]) the robot's simulator's token went; None while it lives, or
+        if the robot never had one here."""
         with self._lock:
-            return robot_id in self._sims
+            return self._sim_ended.get(robot_id)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         try:

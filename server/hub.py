@@ -306,7 +306,9 @@ class ZenohHub:
                               f"token {token}): not sent")
             self.session.put(key, wire.encode(msg), encoding=zenoh.Encoding.APPLICATION_JSON,
                              attachment=client.encode() if client else None)
-        except zenoh.ZError as exc:  # the session closed under us: the dashboard is stopping
+        except zenoh.ZError as exc:
+            if not self.session.is_closed():
+                raise
             raise Unheard(f"the dashboard's Zenoh session is closed ({exc}; the dashboard is "
                           "stopping): not sent") from exc
         return key

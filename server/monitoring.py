@@ -41,6 +41,9 @@ PROBE_AFTER_S = 0.15
 #: a robot never seen with an index is probed only once it is known for this long [s], and
 #: one first seen without a token is not judged before (its detector is resolving its model)
 STARTUP_S = 2.0
+#: a robot's samples that arrive this long [s] after its simulator's token went still come
+#: from it (the detector's last summaries); later ones come from another source
+SIM_END_GRACE_S = 0.3
 
 
 @dataclass(frozen=True)
@@ -75,7 +78,6 @@ class MonitorWatch:
         self.states: dict[str, MonitorState] = {}
         self._probed: dict[str, float] = {}  # robot id → monotonic time of its last probe
         self._known: dict[str, float] = {}  # robot id → when it was first judged
-        self._sims_seen: dict[str, bool] = {}  # robot id → a simulator token was seen
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -126,19 +128,21 @@ class MonitorWatch:
             self._probed[robot_id] = now
             self.hub.probe(robot_id, PROBE_S)
 
-    def _running(self, robot_id: str, state_age: float | None) -> bool:
+    def _running(self, robot_id: str, ages: tuple[float | None, float | None]) -> bool:
         """Whether the robot may still be running: its state is not known to have stopped
-        (STALE_S), and a simulator it had (its token, `Keys.sim`) has not ended."""
-        if state_age is not None and state_age > STALE_S:
+        (STALE_S), and if its simulator's token (`Keys.sim`) went, something of the robot
+        (state, index, summary) arrived here after that (another source feeds the id)."""
+        if ages[0] is not None and ages[0] > STALE_S:
             return False
-        had_sim = self._sims_seen.get(robot_id, False)
-        return not had_sim or self.tokens.simulated(robot_id)
+        ended = self.tokens.sim_ended(robot_id)
+        if ended is None:
+            return True
+        known = [a for a in ages if a is not None]
+        return bool(known) and time.monotonic() - min(known) > ended + SIM_END_GRACE_S
 
     def check(self) -> None:
         monitors = self.tokens.monitors()
         for robot_id in set(self.hub.robots()) | set(monitors):
-            if self.tokens.simulated(robot_id):
-                self._sims_seen[robot_id] = True
             ids = tuple(monitors.get(robot_id, ()))
             ages = self._ages(robot_id)
             self._probe(robot_id, ids, ages)
@@ -158,7 +162,7 @@ class MonitorWatch:
             kind = "monitor_restored" if ok else "monitor_lost"
             if ok:
                 log.info("robot %s: monitored again (by %s)", robot_id, ", ".join(ids))
-            elif self._running(robot_id, ages[0]):
+            elif self._running(robot_id, ages):
                 log.warning("robot %s: NOT MONITORED: %s", robot_id, why)
             else:  # the robot itself had stopped first (a demo ending): no alarm
                 log.info("robot %s: NOT MONITORED: %s (the robot had stopped first: its "

@@ -93,11 +93,10 @@ def test_model_resolution_in_order():
 
 def test_a_robot_setting_that_builds_no_model_stops_the_detector_at_start(tmp_path):
     """`detect --robot` names the model of robots whose info gets no answer: a name that is
-    no preset, or a URDF that does not load, is the command's error at start (exit status 2),
-    not a log line at the first such robot, maybe hours later."""
+    no preset, or a URDF that does not load, is the service's error at start (the command's:
+    tests/test_package.py), not a log line at the first such robot, maybe hours later."""
     from detector.service import DetectorService
     from detector.settings import DetectorSettings
-    from server.cli import main
 
     with pytest.raises(ModelError, match="unknown robot 'nosuch': use one of"):
         DetectorService(DetectorSettings.load(robot="nosuch"))  # before any session opens
@@ -105,7 +104,6 @@ def test_a_robot_setting_that_builds_no_model_stops_the_detector_at_start(tmp_pa
     broken.write_text("<robot name='x'><link name='a'/>")
     with pytest.raises(ModelError):
         DetectorService(DetectorSettings.load(robot=str(broken), ee_frame="a"))
-    assert main(["detect", "--robot", "nosuch", "--no-zenoh-multicast"]) == 2
 
 
 def test_log_lines_give_clock_times_and_warn_only_when_late():

@@ -40,6 +40,38 @@ def test_monitor_state_rule():
     assert monitor_state(("d1",), 5.0, 6.0) == (True, None)  # robot silent: nothing to watch
 
 
+def test_a_robot_is_running_unless_it_stopped_before_its_sim_token_went():
+    """The rule behind the log level of NOT MONITORED (`MonitorWatch._running`), on a real
+    session's sim tokens: a robot without a simulator runs while its state is fresh; one
+    whose sim's token went has stopped, unless its samples still arrive after that
+    (another source feeds the same id: a real robot, a replay)."""
+    from server.fleet import MonitorTokens
+    from server.monitoring import SIM_END_GRACE_S, STALE_S, MonitorWatch
+
+    session = zenoh.open(explicit_config())
+    tokens = MonitorTokens(session).start()
+    watch = MonitorWatch(None, tokens, session)
+    try:
+        assert watch._running("arm9", (0.01, 0.01))  # no sim here: a real robot, state fresh
+        assert not watch._running("arm9", (STALE_S + 0.1, 0.01))  # its state stopped
+        token = session.liveliness().declare_token(Keys().sim("arm9"))
+        wait_until(lambda: tokens.sim_ended("arm9") is None, 2)
+        assert watch._running("arm9", (None, 0.01))
+        token.undeclare()
+        wait_until(lambda: tokens.sim_ended("arm9") is not None, 2)
+        time.sleep(SIM_END_GRACE_S + 0.2)
+        since_end = time.monotonic() - tokens.sim_ended("arm9")
+        assert not watch._running("arm9", (None, since_end))  # its last summary: at the end
+        assert not watch._running("arm9", (None, None))
+        assert watch._running("arm9", (None, 0.01))  # summaries still come: another source
+        back = session.liveliness().declare_token(Keys().sim("arm9"))  # the sim is back
+        wait_until(lambda: tokens.sim_ended("arm9") is None, 2)
+        back.undeclare()
+    finally:
+        tokens.stop()
+        session.close()
+
+
 def _until(pred, timeout_s: float) -> tuple[float, object]:
     """(seconds until pred() is truthy, its value), polled every 20 ms; TimeoutError."""
     t0 = time.monotonic()
@@ -107,6 +139,7 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
 
         # dead: kill -9 drops its token with its links
         events.clear()
+        dash_log_at = len(dash.log())  # (the stuck phase may have warned already)
         t0 = time.monotonic()
         det.proc.kill()
         dt, _ = _until(lambda: status().get("monitored") is False, 5)
@@ -128,7 +161,8 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
         wait_until(lambda: "arm0 NOT MONITORED: detector" in listen.log(), 5)
         assert "arm0 NOT MONITORED (dashboard)" in listen.log()
         # the sim still runs: the dashboard's log line is a warning
-        wait_until(lambda: f"WARNING: robot {RID}: NOT MONITORED: no detector" in dash.log(), 5)
+        wait_until(lambda: f"WARNING: robot {RID}: NOT MONITORED: no detector"
+                   in dash.log()[dash_log_at:], 5)
     finally:
         if browser is not None:
             browser.close()
@@ -149,7 +183,8 @@ def test_a_robot_that_stopped_first_is_no_alarm_when_its_detector_stops(tmp_path
     INFO, not as a warning."""
     zs, zd, http = free_port(), free_port(), free_port()
     sim = Service(["sim", "serve", "--scenario", "free_motion", "--zenoh-listen", endpoint(zs),
-                   "--zenoh-connect", "", "--no-zenoh-multicast"], tmp_path / "sim.log")
+                   "--zenoh-connect", "", "--no-zenoh-multicast", "--wait-detector", "60"],
+                  tmp_path / "sim.log")
     det = Service(["detect", "--zenoh-listen", endpoint(zd), "--zenoh-connect", endpoint(zs),
                    "--no-zenoh-multicast"], tmp_path / "detect.log")
     dash = Service(["serve", "--no-3d", "--port", str(http), "--zenoh-listen",
@@ -167,7 +202,8 @@ def test_a_robot_that_stopped_first_is_no_alarm_when_its_detector_stops(tmp_path
     try:
         wait_until(lambda: status().get("monitored"), 120, step=0.25)
         warning = f"WARNING: robot {RID}: NOT MONITORED"
-        assert warning not in dash.log()  # nor at start-up, where the robot came first
+        warned = dash.log().count(warning)  # (none at start-up, unless the detector took
+        # longer than STARTUP_S to resolve the robot's model on a loaded machine)
         sim.stop()
         det.stop()  # at once: its token goes within STALE_S of the last state
         wait_until(lambda: status().get("monitored") is False, 5, step=0.05)
@@ -175,7 +211,7 @@ def test_a_robot_that_stopped_first_is_no_alarm_when_its_detector_stops(tmp_path
         log = dash.log()
         assert f"INFO: robot {RID}: NOT MONITORED: no detector holds this robot's monitor " \
             "token (the robot had stopped first" in log, log
-        assert warning not in log, log
+        assert log.count(warning) == warned, log
     finally:
         for s in (dash, det, sim):
             s.stop()

@@ -48,6 +48,13 @@ def test_a_path_the_command_cannot_use_is_an_error_line_not_a_traceback(tmp_path
     assert "Traceback" not in out.stderr
 
 
+def test_a_detect_robot_that_names_no_model_is_the_commands_error() -> None:
+    out = subprocess.run([sys.executable, "-m", "server.cli", "detect", "--robot", "nosuch",
+                          "--no-zenoh-multicast"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "nullguard: error: unknown robot 'nosuch'" in out.stderr, \
+        out.stderr
+
+
 def test_the_services_and_the_cli_start_without_scipy() -> None:
     # SciPy's import (stats, optimize, special) took about a second of every service's start
     # and of each `nullguard` command, on this 2-core machine; only the offline code that calls
