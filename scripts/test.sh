@@ -14,6 +14,21 @@ if [ "$#" -gt 0 ]; then
   exec .venv/bin/python -m pytest "$@"
 fi
 status=0
+# The Docker engine, Compose and the local base image (tests/test_docker.py; mostly downloads
+# and unpacking, about 100 s on a fresh machine) are made beside the offline numerics, which
+# keep no time; done before the timed tests start. A failure here is the Docker tests' to
+# report (their fixture runs the same idempotent steps again).
+prep=
+if [ "$(id -u)" = 0 ] && [ -z "${NULLGUARD_NO_DOCKER_PREP:-}" ]; then
+  { bash scripts/docker-test.sh engine && bash scripts/docker-test.sh compose \
+      && bash scripts/docker-test.sh base; } >artifacts/docker-prepare.log 2>&1 &
+  prep=$!
+fi
 .venv/bin/python -m pytest -m parallel -n auto || status=$?
+[ -z "$prep" ] || wait "$prep" || echo "[test] Docker preparation failed (artifacts/docker-prepare.log)" >&2
 .venv/bin/python -m pytest -m "not parallel" || { rc=$?; [ "$status" -ne 0 ] || status=$rc; }
+# a dockerd started above (not by the Docker tests' fixture, which stops its own) stops too
+if [ -n "$prep" ] && grep -q "starting dockerd" artifacts/docker-prepare.log 2>/dev/null; then
+  bash scripts/docker-test.sh stop-engine || true
+fi
 exit "$status"

@@ -72,6 +72,15 @@ def test_a_robot_is_running_unless_it_stopped_before_its_sim_token_went():
         session.close()
 
 
+def _status(http: int) -> dict:
+    """The dashboard's `GET /api/robots/<RID>/status` ({} until it answers 200)."""
+    try:
+        r = httpx.get(f"http://127.0.0.1:{http}/api/robots/{RID}/status", timeout=1)
+    except httpx.HTTPError:
+        return {}
+    return r.json() if r.status_code == 200 else {}
+
+
 def _until(pred, timeout_s: float) -> tuple[float, object]:
     """(seconds until pred() is truthy, its value), polled every 20 ms; TimeoutError."""
     t0 = time.monotonic()
@@ -99,14 +108,8 @@ def test_a_dead_or_stuck_detector_shows_as_not_monitored(tmp_path):
     sub = session.declare_subscriber(Keys().robot(RID, "event"),
                                      lambda s: events.append(wire.Event.from_json(
                                          s.payload.to_bytes())))
-    url = f"http://127.0.0.1:{http}/api/robots/{RID}/status"
-
     def status() -> dict:
-        try:
-            r = httpx.get(url, timeout=1)
-        except httpx.HTTPError:
-            return {}
-        return r.json() if r.status_code == 200 else {}
+        return _status(http)
 
     browser = page = pw = None
     try:
@@ -190,14 +193,8 @@ def test_a_robot_that_stopped_first_is_no_alarm_when_its_detector_stops(tmp_path
     dash = Service(["serve", "--no-3d", "--port", str(http), "--zenoh-listen",
                     endpoint(free_port()), "--zenoh-connect", f"{endpoint(zs)},{endpoint(zd)}",
                     "--no-zenoh-multicast"], tmp_path / "serve.log")
-    url = f"http://127.0.0.1:{http}/api/robots/{RID}/status"
-
     def status() -> dict:
-        try:
-            r = httpx.get(url, timeout=1)
-        except httpx.HTTPError:
-            return {}
-        return r.json() if r.status_code == 200 else {}
+        return _status(http)
 
     try:
         wait_until(lambda: status().get("monitored"), 120, step=0.25)
