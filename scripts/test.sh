@@ -26,9 +26,11 @@ if [ "$(id -u)" = 0 ] && [ -z "${NULLGUARD_NO_DOCKER_PREP:-}" ]; then
 fi
 .venv/bin/python -m pytest -m parallel -n auto || status=$?
 [ -z "$prep" ] || wait "$prep" || echo "[test] Docker preparation failed (artifacts/docker-prepare.log)" >&2
-.venv/bin/python -m pytest -m "not parallel" || { rc=$?; [ "$status" -ne 0 ] || status=$rc; }
-# a dockerd started above (not by the Docker tests' fixture, which stops its own) stops too
+started=
 if [ -n "$prep" ] && grep -q "starting dockerd" artifacts/docker-prepare.log 2>/dev/null; then
-  bash scripts/docker-test.sh stop-engine || true
+  started=1  # the Docker tests' fixture stops it after them, as one it started itself
 fi
+NULLGUARD_DOCKER_ENGINE_STARTED=$started .venv/bin/python -m pytest -m "not parallel" \
+  || { rc=$?; [ "$status" -ne 0 ] || status=$rc; }
+[ -z "$started" ] || bash scripts/docker-test.sh stop-engine || true  # (if they did not run)
 exit "$status"

@@ -80,7 +80,10 @@ def images() -> Iterator[dict[str, Any]]:
     t0 = time.monotonic()
     proc = run("bash", str(SCRIPT), "prepare", timeout=1500)
     prepare_s = time.monotonic() - t0
-    started_engine = "starting dockerd" in proc.stderr
+    # (or scripts/test.sh started it for this run, beside the offline tests: stopped here
+    # too, so that the tests after these run without it, as they did)
+    started_engine = "starting dockerd" in proc.stderr or bool(
+        os.environ.get("NULLGUARD_DOCKER_ENGINE_STARTED"))
     # what an earlier run that was cut short left (a restart policy brings containers back
     # with the engine)
     for ls, rm in ((("ps", "-a"), ("rm", "-f")), (("network", "ls"), ("network", "rm"))):
