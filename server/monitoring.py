@@ -112,6 +112,11 @@ class MonitorWatch:
         return (now - seen["state"] if "state" in seen else None,
                 None if index is None else now - index)
 
+    def _known_for(self, robot_id: str) -> float:
+        """Seconds since this watch first judged `robot_id` (0 the first time)."""
+        now = time.monotonic()
+        return now - self._known.setdefault(robot_id, now)
+
     def _probe(self, robot_id: str, ids: tuple[str, ...], ages: tuple[float | None, ...]
                ) -> None:
         """A token but no fresh index, and no state to judge by: take the state a while."""
@@ -121,9 +126,9 @@ class MonitorWatch:
         if state_age is not None and state_age < STALE_S:
             self.hub.probe(robot_id, PROBE_S)  # state flows, no index: keep watching it
             return
-        now = time.monotonic()
-        if index_age is None and now - self._known.setdefault(robot_id, now) < STARTUP_S:
+        if index_age is None and self._known_for(robot_id) < STARTUP_S:
             return  # just appeared (a fleet starting up): its summaries are on their way
+        now = time.monotonic()
         if now - self._probed.get(robot_id, -REPROBE_S) >= REPROBE_S:
             self._probed[robot_id] = now
             self.hub.probe(robot_id, PROBE_S)
@@ -148,8 +153,7 @@ class MonitorWatch:
             self._probe(robot_id, ids, ages)
             ok, why = monitor_state(ids, *ages)
             old = self.states.get(robot_id)
-            if old is None and not ok and time.monotonic() - self._known.setdefault(
-                    robot_id, time.monotonic()) < STARTUP_S:
+            if old is None and not ok and self._known_for(robot_id) < STARTUP_S:
                 continue  # just appeared: its detector's token (or its history) is on its way
             if old is not None and old.monitored == ok:
                 if old.monitors != ids or old.reason != why:
