@@ -136,3 +136,23 @@ def test_stage_costs_replace_each_stage_and_restore_it():
     assert all(math.isfinite(v) for v in res["stage_us"].values())
     assert res["stage_us"]["step"] > 0.2 * res["per_sample_us"] > 0
     assert Detector.step is step and DetectorService._index is index and wire.encode is encode
+
+
+def test_revisions_are_measured_in_turns_each_in_its_own_checkout():
+    from bench import bench_revisions
+
+    res = bench_revisions.run(revisions=["HEAD"], rounds=1, robots=2, ticks=30)
+    (rev,) = res["revisions"]
+    assert rev["revision"] == "HEAD" and len(rev["commit"]) == 40
+    assert rev["failed"] == [], rev
+    assert _num(rev["median_us"]) and rev["median_us"] > 0 and rev["ratio_to_first"] == 1.0
+    out = subprocess.run(["git", "-C", str(ROOT), "worktree", "list"], capture_output=True,
+                         text=True, check=True).stdout
+    assert "nullguard-revs-" not in out  # its checkouts are removed
+
+
+def test_revisions_refuse_what_is_no_revision():
+    from bench import bench_revisions
+
+    with pytest.raises(ValueError, match="no-such-rev"):
+        bench_revisions.run(revisions=["HEAD", "no-such-rev"])
