@@ -476,6 +476,10 @@ class DetectorService:
         perm = st.perms.get(msg.name, False)
         if perm is False:
             perm = _permutation(msg.name, model.joint_names, st.ignored)
+            prefix = self.settings.joint_prefix
+            if perm is None and prefix:  # the model's joints under the prefix
+                perm = _permutation(msg.name, tuple(prefix + j for j in model.joint_names),
+                                    frozenset(prefix + j for j in st.ignored))
             if len(st.perms) < 16:
                 st.perms[msg.name] = perm
         if perm is None:
@@ -485,8 +489,9 @@ class DetectorService:
             self._invalid(st, "unknown_joints", "joint names do not match the model: "
                           f"unknown {unknown}, missing {missing}" + (
                               f"; they hold the model's joints under the prefix(es) {prefixes}:"
-                              " publish the model's names (nullguard ros2-bridge / play / "
-                              "analyze --joint-prefix map them)" if prefixes else ""))
+                              f" run the detector with --joint-prefix {prefixes[0]}, or publish "
+                              "the model's names (nullguard ros2-bridge / play / analyze "
+                              "--joint-prefix map them)" if prefixes else ""))
             return None
         check = st.guard.check(msg.seq, msg.stamp, det.config.max_gap_s)
         verdict = check.verdict

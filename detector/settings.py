@@ -272,6 +272,9 @@ class DetectorSettings(ModelSettings, DetectorConfigSettings):
     detector_id: str | None = Field(
         None, description="this detector's id in the monitor tokens; of the detectors "
         "watching a robot the lowest id is active (default: <hostname>-<pid>)")
+    joint_prefix: str = Field(
+        "", description="states may name the model's joints with this prefix (e.g. left_: "
+        "left_joint1 is the model's joint1); names equal to the model's are taken as well")
     handover: float = Field(
         0.1, ge=0, description="a detector with a lower id that joins asks to take over "
         "this far [s of the robot's stream] ahead of its next sample; the active one hands "

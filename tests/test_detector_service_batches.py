@@ -402,7 +402,54 @@ def test_joint_names_under_a_prefix_are_named_in_the_error() -> None:
         svc._on_batch([("tj/robot/r/state", p) for p in renamed], time.time())
         h = svc.streams["r"].health
         assert h.errors.get("unknown_joints") == 5, h.errors
-        assert "under the prefix(es) ['left_']" in h.last_error, h.last_error
+        assert "under the prefix(es) ['left_']: run the detector with --joint-prefix left_" \
+            in h.last_error, h.last_error
+        svc.stop()
+    finally:
+        session.close()
+
+
+def test_a_detector_with_a_joint_prefix_takes_the_model_joints_under_it() -> None:
+    """`detect --joint-prefix left_`: states naming the model's joints left_<joint>, in any
+    order, give the index a Detector stepping the same samples gives; the model's own names
+    are still taken, and a state under another prefix is still refused."""
+    iiwa = RobotModel.preset("iiwa")
+    T = 200
+    tr = Trajectory(iiwa, T + 1, seed=5,
+                    collisions=[(0.08, 0.16, "lbr_iiwa_link_5", (0, 50, 0))])
+    good = [tr.state(k, 1.7e9) for k in range(T)]
+    order = np.random.default_rng(5).permutation(iiwa.n)
+
+    def renamed(m: wire.State, prefix: str) -> bytes:
+        return wire.State(m.stamp, m.seq, tuple(prefix + m.name[i] for i in order),
+                          [m.position[i] for i in order], [m.velocity[i] for i in order],
+                          [m.effort[i] for i in order]).to_json()
+
+    session = zenoh.open(explicit_config())
+    try:
+        svc = DetectorService(DetectorSettings.load(prefix="tk", robot="iiwa",
+                                                    joint_prefix="left_"), session=session)
+        sub = session.declare_subscriber("tk/robot/r/index", zenoh.handlers.FifoChannel(1000))
+        svc._on_batch([("tk/robot/r/state", renamed(good[0], "left_"))], time.time())
+        wait_until(lambda: svc._drain_control() or svc.streams["r"].detector is not None, 60)
+        for m in good[1:150]:
+            svc._on_batch([("tk/robot/r/state", renamed(m, "left_"))], time.time())
+        for m in good[150:]:  # the model's own names, in its order
+            svc._on_batch([("tk/robot/r/state", m.to_json())], time.time())
+        svc._on_batch([("tk/robot/r/state", renamed(tr.state(T, 1.7e9), "right_"))],
+                      time.time())
+        h = svc.streams["r"].health
+        assert h.errors.get("unknown_joints") == 1, h.errors
+        assert "under the prefix(es) ['right_']" in h.last_error, h.last_error
+        got = _received(sub, T, wire.Index.from_json)
+        det = Detector(iiwa, svc.config)
+        want = [det.step(m.stamp, np.array(m.position), np.array(m.velocity),
+                         np.array(m.effort)) for m in good]
+        assert [x.seq for x in got] == list(range(T))
+        np.testing.assert_allclose([x.tau_ext for x in got], [w.tau_ext for w in want],
+                                   rtol=1e-9, atol=1e-9)
+        assert [x.flags.collision for x in got] == [w.collision for w in want]
+        assert any(x.flags.collision for x in got)  # the push on link 5 was seen
         svc.stop()
     finally:
         session.close()
