@@ -34,6 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 _MARK = "per-sample-us "
 DEFAULT_REVISIONS = ("HEAD^", "HEAD")
+RUN_TIMEOUT_S = 600.0  # one harness process (its Numba kernels compile in a fresh checkout)
 
 
 def _harness(robots: int, ticks: int) -> None:
@@ -83,9 +84,12 @@ def _harness(robots: int, ticks: int) -> None:
 def _run_one(tree: Path, robots: int, ticks: int, path: list[str]) -> float | str:
     """One fresh process of the harness in `tree`: µs per sample, or why it failed."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), *path]))
-    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--harness",
-                           "--robots", str(robots), "--ticks", str(ticks)], cwd=tree, env=env,
-                          capture_output=True, text=True, timeout=600)
+    try:
+        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--harness",
+                               "--robots", str(robots), "--ticks", str(ticks)], cwd=tree,
+                              env=env, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return f"no result within {RUN_TIMEOUT_S:.0f} s"
     for line in proc.stdout.splitlines():
         if line.startswith(_MARK):
             return float(line[len(_MARK):])
@@ -132,11 +136,10 @@ def run(quick: bool = False, revisions: list[str] | None = None, rounds: int | N
             for tree in trees:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
                                 str(tree)], capture_output=True)
-    base = None
-    for rev, commit, values in zip(revisions, commits, runs, strict=True):
-        ok = [v for v in values if isinstance(v, float)]
-        median = statistics.median(ok) if ok else None
-        base = median if base is None else base
+    medians = [statistics.median(ok) if (ok := [v for v in values if isinstance(v, float)])
+               else None for values in runs]
+    base = medians[0]  # None if the reference failed: no ratios then
+    for rev, commit, values, median in zip(revisions, commits, runs, medians, strict=True):
         result["revisions"].append({
             "revision": rev, "commit": commit, "per_sample_us": values,
             "median_us": median, "failed": [v for v in values if isinstance(v, str)],

@@ -141,11 +141,16 @@ def test_stage_costs_replace_each_stage_and_restore_it():
 def test_revisions_are_measured_in_turns_each_in_its_own_checkout():
     from bench import bench_revisions
 
-    res = bench_revisions.run(revisions=["HEAD"], rounds=1, robots=2, ticks=30)
-    (rev,) = res["revisions"]
+    root = subprocess.run(["git", "-C", str(ROOT), "rev-list", "--max-parents=0", "HEAD"],
+                          capture_output=True, text=True, check=True).stdout.split()[0]
+    res = bench_revisions.run(revisions=["HEAD", root], rounds=1, robots=2, ticks=30)
+    rev, old = res["revisions"]
     assert rev["revision"] == "HEAD" and len(rev["commit"]) == 40
     assert rev["failed"] == [], rev
     assert _num(rev["median_us"]) and rev["median_us"] > 0 and rev["ratio_to_first"] == 1.0
+    # the first commit has no detector service: reported with the reason, no figure
+    assert old["commit"] == root and old["median_us"] is None and old["ratio_to_first"] is None
+    assert len(old["failed"]) == 1 and "exit 1" in old["failed"][0], old
     out = subprocess.run(["git", "-C", str(ROOT), "worktree", "list"], capture_output=True,
                          text=True, check=True).stdout
     assert "nullguard-revs-" not in out  # its checkouts are removed
