@@ -143,6 +143,10 @@ def test_revisions_are_measured_in_turns_each_in_its_own_checkout():
 
     root = subprocess.run(["git", "-C", str(ROOT), "rev-list", "--max-parents=0", "HEAD"],
                           capture_output=True, text=True, check=True).stdout.split()[0]
+    shallow = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--is-shallow-repository"],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    if shallow == "true":  # a clone without the history: its root is no old revision
+        pytest.skip("a shallow clone has no first commit to compare with")
     res = bench_revisions.run(revisions=["HEAD", root], rounds=1, robots=2, ticks=30)
     rev, old = res["revisions"]
     assert rev["revision"] == "HEAD" and len(rev["commit"]) == 40
