@@ -41,7 +41,11 @@ the wall clock. Consecutive steps are exactly dt apart, and whenever the schedul
 time — a stall longer than `max_lag_s` (an overloaded machine, SIGSTOP), a pause, a command
 that took long — the stamps skip the same time (times `rate`): the stream shows a gap, which
 a detector handles as one, and the stamps are back on the wall clock at once instead of
-staying behind for good. A publisher can therefore stamp `wall clock at start + t`.
+staying behind for good. A publisher can therefore stamp `wall clock at start + t`, with
+the start taken when the first step began (`step_began`, perf_counter, set before each
+`on_sample`): taken at the first publish instead, which comes the first step's compute time
+later, every stamp would lie ahead of the wall clock, and a receiver would get samples
+before their stamps.
 
 Timeline: the stamp `t` starts at 0 and only grows. With `loop=True` (default) a finished
 scenario is followed by a `return_s` [s] quintic return of the arm to its start pose (no F_e,
@@ -190,6 +194,7 @@ class LiveSim:
         self._last_stamp = -RESET_GAP_S
         self._skipped = 0.0  # stamp time skipped (pause, stall) since the last sample [s]
         self._wall0: float | None = None
+        self.step_began = math.nan  # perf_counter when the step now in on_sample began
         self._paused = False
         self._holding = False
         self._returning = False
@@ -414,7 +419,7 @@ class LiveSim:
                 self._wait_command(0.05)
                 next_t = self._resync(next_t)
                 continue
-            t_begin = time.perf_counter()
+            t_begin = self.step_began = time.perf_counter()
             sample = self._step()
             if self.on_sample is not None:
                 self.on_sample(sample)

@@ -101,8 +101,8 @@ class SimServer:
 
     # per step (LiveSim loop thread) ---------------------------------------------------------
     def _on_sample(self, s: Any) -> None:
-        if self._epoch is None:
-            self._epoch = time.time() - s.t
+        if self._epoch is None:  # the wall clock when the first step began, minus its t
+            self._epoch = time.time() - (time.perf_counter() - self.live.step_began) - s.t
         stamp = self._epoch + s.t
         names = self.live.model.joint_names
         state = wire.State(stamp, s.seq, names, s.q.tolist(), s.dq.tolist(), s.tau_m.tolist())

@@ -3,7 +3,7 @@
 `nullguard sim serve` and `nullguard detect` run as processes (peers on free loopback ports);
 the test stops the simulator with SIGSTOP for 300 ms and continues it. Within 1 s the stamps
 are back within 5 ms of the wall clock (measured at receipt, so Zenoh's delivery is
-included), the detector counted the jump as a gap and no longer reports `lagging`.
+included), never ahead of it, the detector counted the jump as a gap and no longer reports `lagging`.
 """
 
 from __future__ import annotations
@@ -73,6 +73,10 @@ def test_stamps_return_to_the_wall_clock_after_a_stall(tmp_path):
         # stamps left behind would be STALL_S (300 ms) off; a starved machine delivers even
         # the quickest samples late (a CI run: 9.9 ms), hence a bound well between the two
         assert lo < 0.1 * STALL_S, (lo, p50)
+        # and never ahead of it: a sample is stamped when its step began, and gets here
+        # after that step's compute and Zenoh's delivery (stamps taken at the first publish
+        # lay about 0.2 ms ahead, and 99 % of the samples came before their stamps)
+        assert np.percentile(delay, 1) >= 0.0, np.percentile(delay, [0, 1, 50])
         if os.getloadavg()[0] < (os.cpu_count() or 1):
             assert p50 < 5e-3, (lo, p50)
         # the detector saw a gap and is not lagging once the stamps are back (stamps left
