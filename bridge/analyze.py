@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from detector import DetectorConfig, Event, Replay, RobotModel, calibrate, replay
-from detector.calibration import TRANSIENT_FACTOR, TRANSIENT_MIN_S, transients
+from detector.calibration import TRANSIENT_FACTOR, TRANSIENT_MIN_S, TRANSIENT_QUANTILE, transients
 from detector.errors import ConfigError, InputError
 from detector.ros2 import JointMap
 from detector.timing import Regular, regularize
@@ -276,12 +276,13 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
     if calibration is not None:
         found = transients(reg.t[span], rep.score[span], (a, b))  # the samples calibrated on
         if found:
-            where = ", ".join(f"{tr.start:.3f}–{tr.end:.3f} s ({tr.peak:.0f}×)"
-                              for tr in found[:5]) + (" ..." if len(found) > 5 else "")
+            where = ", ".join(f"{tr.start:.3f}–{tr.end:.3f} s ({tr.peak:.0f}×)" for tr in sorted(
+                found, key=lambda tr: -tr.peak)[:5]) + (" ..." if len(found) > 5 else "")
             note(f"the calibration span {calibration[0]:g}–{calibration[1]:g} s holds "
                  f"{len(found)} transient(s) of the null-space score that sensor noise does "
-                 f"not make (above {TRANSIENT_FACTOR:g}× its 90th percentile there for "
-                 f"≥ {1e3 * TRANSIENT_MIN_S:.0f} ms): {where}. If that was a collision or "
+                 f"not make (above {TRANSIENT_FACTOR:g}× its "
+                 f"{100 * TRANSIENT_QUANTILE:.0f}th percentile there for "
+                 f"≥ {1e3 * TRANSIENT_MIN_S:.0f} ms; the largest first): {where}. If that was a collision or "
                  "another contact, the thresholds were raised to it and collisions like it "
                  "go unseen: calibrate on a span without it (--calibrate FROM:TO)")
     return Analysis(stream, reg, cfg, calibration, rep, int(stream.t_ns[0]) * 1e-9, release,

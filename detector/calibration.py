@@ -370,24 +370,28 @@ __all__ = [
 
 class Transient(NamedTuple):
     """A run of a statistic that noise does not make (`transients`): [s], and the peak of
-    the smoothed statistic over its 90th percentile in the span."""
+    the smoothed statistic over its `TRANSIENT_QUANTILE` in the span."""
 
     start: float
     end: float
     peak: float
 
 
-#: `transients`: how far above the span's 90th percentile, for how long, after what smoothing
-TRANSIENT_FACTOR, TRANSIENT_MIN_S, TRANSIENT_SMOOTH_S = 4.0, 0.02, 0.01
+#: `transients`: the span's level (a quantile low enough that collisions covering up to 30 %
+#: of the span leave it to the noise), how far above it, for how long, after what smoothing
+TRANSIENT_QUANTILE, TRANSIENT_FACTOR, TRANSIENT_MIN_S, TRANSIENT_SMOOTH_S = 0.7, 5.5, 0.02, 0.01
 
 
 def transients(t: np.ndarray, x: np.ndarray, span: tuple[float, float],
                factor: float = TRANSIENT_FACTOR, min_s: float = TRANSIENT_MIN_S,
                smooth_s: float = TRANSIENT_SMOOTH_S) -> list[Transient]:
     """The runs in `span` = [a, b) of |x| (moving average over `smooth_s`) that stay above
-    `factor` × its 90th percentile in the span for at least `min_s`. Sensor noise does not
-    do that (its maximum over a recording is 2–3 such percentiles); a collision inside a
-    calibration recording does, and calibrating on it raises every threshold to it."""
+    `factor` × its `TRANSIENT_QUANTILE` in the span for at least `min_s`. Sensor noise does
+    not do that (over a minute, white noise's maximum is about 2 such levels and strongly
+    correlated AR(1) noise's up to about 4); a collision inside a calibration recording does,
+    and calibrating on it raises every threshold to it. The level is the 70th percentile,
+    not a higher one, so that collisions covering up to 30 % of the span (two of 0.4 s in a
+    3-s span) do not make it theirs and hide."""
     t, x = np.asarray(t, dtype=float), np.asarray(x, dtype=float)
     m = (t >= span[0]) & (t < span[1]) & np.isfinite(x)
     ts, xs = t[m], np.abs(x[m])
@@ -396,7 +400,7 @@ def transients(t: np.ndarray, x: np.ndarray, span: tuple[float, float],
     dt = float(np.median(np.diff(ts)))
     w = max(1, round(smooth_s / dt)) if dt > 0 else 1
     xs = np.convolve(xs, np.ones(w) / w, mode="same")
-    level = float(np.quantile(xs, 0.9))
+    level = float(np.quantile(xs, TRANSIENT_QUANTILE))
     if not level > 0.0:
         return []
     edges = np.diff(np.r_[0, (xs > factor * level).astype(np.int8), 0])

@@ -15,7 +15,8 @@ def run_scenario(scenario: Scenario | str | Path, seed: int = 0, robot: str | No
                  progress: Callable[[int, int], None] | None = None,
                  ee_frame: str | None = None,
                  locked_joints: tuple[str, ...] | None = None) -> Recording:
-    """Simulate `scenario` (a Scenario, a shipped name or a file) from t = 0 to its duration.
+    """Simulate `scenario` (a Scenario, a shipped name, a file or `random:SEED`, made for
+    `robot`) from t = 0 to its duration.
 
     robot: replace the scenario's robot by a preset name or a URDF path with its `ee_frame`
     (a preset's comes from the preset; collisions must name links of that robot).
@@ -24,7 +25,8 @@ def run_scenario(scenario: Scenario | str | Path, seed: int = 0, robot: str | No
     progress(k, total) is called every 100 samples (for a progress bar).
     The same scenario and seed give the same recording, bit for bit.
     """
-    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(
+        scenario, robot=robot, ee_frame=ee_frame, locked_joints=locked_joints or ())  # random:SEED
     if robot is not None:
         sc = sc.with_changes(robot=robot_section(robot, ee_frame, locked_joints or ()))
     elif locked_joints is not None:

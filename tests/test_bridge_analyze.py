@@ -253,14 +253,19 @@ def test_one_arm_of_a_joint_state_of_prefixed_arms(tmp_path, rec, reference, iiw
 
 
 def test_a_collision_in_the_calibration_span_is_pointed_out(bags, iiwa):
-    """Calibrated on 0–7 s, which holds the paper's first collision (6.0–6.2 s): the
-    thresholds rise to it, and the analysis says where; on 0–5.5 s it says nothing."""
+    """Calibrated on 0–7 s, which holds the paper's first two collisions (6.0–6.2 and
+    6.9–7.1 s): the thresholds rise to them, and the analysis says where, the largest
+    first; on 0–5.5 s it says nothing."""
     bag = bags[StoragePlugin.MCAP]
     notes = analyze(bag, iiwa, calibration=(0.0, 7.0)).report()["notes"]
     hits = [n for n in notes if "the calibration span 0–7 s holds" in n]
     assert len(hits) == 1 and "--calibrate FROM:TO" in hits[0], notes
-    start = float(hits[0].split("): ")[1].split("–")[0])
-    assert 5.95 < start < 6.3, hits[0]
+    runs = [(float(a), float(b.split(" s (")[0]), float(b.split(" s (")[1].split("×")[0]))
+            for a, b in (r.split("–") for r in hits[0].split("the largest first): ")[1]
+                         .split(". If")[0].split(", "))]
+    assert [p for *_, p in runs] == sorted((p for *_, p in runs), reverse=True), hits[0]
+    for start in (6.0, 6.9):  # each collision is a run beginning within 50 ms of it
+        assert any(abs(a - start) < 0.05 for a, *_ in runs), hits[0]
     assert not any("calibration span" in n for n in analyze(bag, iiwa, calibration=CAL)
                    .report()["notes"])
 

@@ -253,7 +253,8 @@ def test_a_deterministic_residual_widens_the_innovation_scale(iiwa: RobotModel) 
 def test_transients_are_found_in_a_calibration_span_and_noise_makes_none(rng) -> None:
     """`detector.calibration.transients`: white and strongly correlated (AR(1)) noise of any
     scale, over a minute at 1 kHz, make no transient; a 0.1-s bump of 10 σ does, at its
-    place, and one outside the span does not count."""
+    place, and one outside the span does not count; two bumps covering a quarter of a span
+    are both found."""
     from detector.calibration import transients
 
     t = np.arange(60_000) * 1e-3
@@ -272,5 +273,12 @@ def test_transients_are_found_in_a_calibration_span_and_noise_makes_none(rng) ->
         assert len(found) == 1 and 29.99 < found[0].start < 30.01 < 30.08 < found[0].end < 30.11
         assert found[0].peak > 4.0
         assert transients(t, x, (31.0, 60.0)) == []
+        # collisions covering a quarter of a 3-s span (a span's 90th percentile would be
+        # theirs, and hide them): each is still named
+        y = white[:3000].copy()
+        for a in (0.5, 2.0):
+            y[(t[:3000] >= a) & (t[:3000] < a + 0.4)] += 10.0 * scale
+        found = transients(t[:3000], y, (0.0, 3.0))
+        assert [round(f.start, 1) for f in found] == [0.5, 2.0], found
     assert transients(t[:2], t[:2], (0.0, 1.0)) == []  # too short to judge
     assert transients(t, np.zeros(t.size), (0.0, 60.0)) == []  # all zero: nothing stands out
