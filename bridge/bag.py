@@ -243,8 +243,16 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
     if storage == "mcap" and path.is_dir():
         path = sorted(path.glob("*.mcap"))[0]
     if storage == "rosbag2":
-        chosen, total, messages = _rosbag2_messages(path, topic)
-    else:
+        try:
+            chosen, total, messages = _rosbag2_messages(path, topic)
+        except InputError:
+            mcaps = sorted(path.glob("*.mcap")) if path.is_dir() else []
+            if len(mcaps) != 1:
+                raise
+            # rosbags cannot open its one MCAP file (`ros2 bag record` killed: a file cut
+            # short has no summary): the mcap reader says so, and salvages it with `salvage`
+            path, storage = mcaps[0], "mcap"
+    if storage == "mcap":
         chosen, total, messages = _mcap_messages(path, topic, salvage)
     t_ns, logged, q, dq, tau = [], [], [], [], []
     other = 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -328,6 +329,16 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
     err = _one_line_error(capsys, ["analyze", str(cut), "--robot", "iiwa", "--quiet"])
     assert "truncated" in err and "--salvage" in err
     assert main(["analyze", str(cut), "--robot", "iiwa", "--quiet", "--salvage",
+                 "--calibrate", "0:1"]) == 0
+    assert 0 < int(capsys.readouterr().out.split(" messages")[0].split()[-1]) < rec.n_samples
+    # the same file cut short in its rosbag2 folder (metadata.yaml kept, as a killed
+    # `ros2 bag record` leaves it): the same error, and --salvage reads it too
+    folder = tmp_path / "killed"
+    shutil.copytree(bags[StoragePlugin.MCAP], folder)
+    next(folder.glob("*.mcap")).write_bytes(data[: len(data) * 2 // 3])
+    err = _one_line_error(capsys, ["analyze", str(folder), "--robot", "iiwa", "--quiet"])
+    assert "truncated" in err and "--salvage" in err
+    assert main(["analyze", str(folder), "--robot", "iiwa", "--quiet", "--salvage",
                  "--calibrate", "0:1"]) == 0
     assert 0 < int(capsys.readouterr().out.split(" messages")[0].split()[-1]) < rec.n_samples
 
