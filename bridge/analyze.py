@@ -24,6 +24,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import itertools
 import json
 import logging
 import os
@@ -182,18 +183,31 @@ def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> Detec
     return dataclasses.replace(base, dt=float(nominal_dt), gain=gain, max_gap_s=float(max_gap))
 
 
+PROGRESS_MIN = 10_000  # samples: a segment this long gets a progress bar
+
+
 def replay_parts(model: RobotModel, reg: Regular, config: DetectorConfig,
                  progress: bool = False) -> Replay:
-    """`replay` of `reg`, a fresh detector for each part between restarts (as the live
-    detector resets on a restarted robot): alerts open when the stamps go back end at the
-    next part's first sample with rule "restart" (peaks 0, as the live detector sends)."""
+    """`replay` of `reg`, a fresh detector for each gap-free segment: alerts open when the
+    stamps go back end at the next part's first sample with rule "restart" (peaks 0, as
+    the live detector sends on a restarted robot), and those open at a gap end at its first
+    sample after it with rule "gap": the observer restarts there, and what happened in the
+    gap is not known (one detector over the gap would release a collision that ended in it
+    only 0.3 s after the gap, and stamp that as its end)."""
     parts: list[Replay] = []
     events: list[Event] = []
-    for run in reg.runs:
-        rep = replay(model, reg.t[run], reg.q[run], reg.dq[run], reg.tau_m[run], config,
-                     progress=progress)
+    bounds, k = [0], 0
+    for seg in reg.segments:
+        k += seg.n
+        bounds.append(k)
+    for seg, (a, b) in zip(reg.segments, itertools.pairwise(bounds), strict=True):
+        if a == b:
+            continue
+        rep = replay(model, reg.t[a:b], reg.q[a:b], reg.dq[a:b], reg.tau_m[a:b], config,
+                     progress=progress and b - a >= PROGRESS_MIN)
         if parts:
-            events += [Event(level, "end", float(reg.t[run.start]), "restart", 0.0, 0.0)
+            events += [Event(level, "end", float(reg.t[a]), "restart" if seg.restart else "gap",
+                             0.0, 0.0)
                        for level, on in (("contact", parts[-1].contact[-1]),
                                          ("collision", parts[-1].collision[-1])) if on]
         parts.append(rep)

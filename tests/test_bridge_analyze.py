@@ -287,6 +287,21 @@ def test_jitter_and_gap_are_resampled_and_reinitialized(tmp_path, rec, iiwa):
     assert starts and 6.0 <= starts[0] < 6.05, an.events()
 
 
+def test_an_alert_open_at_a_gap_ends_there_with_rule_gap(tmp_path, rec, iiwa):
+    """500 ms lost inside the first collision (6.0–6.2 s): its alert ends at the first
+    sample after the gap with rule "gap" (one detector over the gap stamped the end 0.3 s
+    after it, rule score), and the next collisions are found as without the gap."""
+    lost = (rec.t >= 6.1) & (rec.t < 6.6)
+    an = analyze(write_bag(tmp_path / "bag", rec, rows=np.flatnonzero(~lost)), iiwa,
+                 calibration=CAL)
+    col = [(e["edge"], round(e["t"], 3), e["rule"]) for e in an.events()
+           if e["level"] == "collision"]
+    assert col[1] == ("end", 6.6, "gap"), col
+    assert 6.0 <= col[0][1] < 6.05 and col[0][0] == "start", col
+    starts = [t for edge, t, _ in col if edge == "start"]
+    assert len(starts) == 3 and 6.9 <= starts[1] < 6.95 and 7.8 <= starts[2] < 7.85, col
+
+
 def test_cli_writes_table_json_figure(tmp_path, bags, reference, capsys):
     bag = bags[StoragePlugin.SQLITE3]
     out = tmp_path / "out"
