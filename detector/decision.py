@@ -271,6 +271,13 @@ class Detector:
             raise ConfigError(f"a {len(rows)}-D task leaves no null space on a {n}-DOF arm: "
                               f"give the task fewer than {n} axes (task_dims: 'force' for a "
                               "point contact, or axis names such as ['fx', 'fy', 'fz', 'mz'])")
+        if old is None and self.model.massless_links:
+            log.warning("moving links of %s without mass in its URDF: %s (no <inertial>, a "
+                        "mass of 0, or one the parser could not read, such as \"4kg\"): the "
+                        "dynamics leave out their weight and inertia, so if the real links "
+                        "have them, τ_ext holds them and the index reads them as a collision "
+                        "that does not end; give each an <inertial> with its mass",
+                        self.model.name, list(self.model.massless_links))
         if rows != getattr(self, "_rows", None):
             _check_task_rank(self.model, rows)
         observer = getattr(self, "observer", None)

@@ -7,6 +7,7 @@ linear rows first. M q̈ + C q̇ + g = τ_m + τ_ext with Ṁ = C + Cᵀ.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -14,6 +15,8 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import InputError, ModelError
+
+log = logging.getLogger("nullguard.model")
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 # bound once: module attribute lookups add up at 1 kHz per robot
@@ -51,10 +54,30 @@ def _urdf_hint(path: Path) -> str:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:
         return f" (not XML: {exc})"
-    bare = [j.get("name") for j in root.iter("joint")
-            if j.get("type") in ("revolute", "prismatic") and j.find("limit") is None]
-    return (f" (joints {bare} have no <limit>, which a revolute or prismatic joint needs: add "
-            "one, or make a joint that turns without end a 'continuous' one)") if bare else ""
+    if _looks_like_xacro(root):
+        return f" ({XACRO_HINT})"
+    moving = [j for j in root.iter("joint") if j.get("type") in ("revolute", "prismatic")]
+    bare = [j.get("name") for j in moving if j.find("limit") is None]
+    if bare:
+        return (f" (joints {bare} have no <limit>, which a revolute or prismatic joint needs: "
+                "add one, or make a joint that turns without end a 'continuous' one)")
+    short = [j.get("name") for j in moving if (lim := j.find("limit")) is not None
+             and (lim.get("effort") is None or lim.get("velocity") is None)]
+    return (f" (the <limit> of joints {short} lacks effort= or velocity=, which the URDF "
+            "format requires: give both, the drive's torque [Nm] or force [N] limit and its "
+            "speed limit)") if short else ""
+
+
+XACRO_HINT = ("it is an unexpanded xacro file (<xacro:...> elements or ${...} values): expand "
+              "it first, e.g. `xacro robot.urdf.xacro > robot.urdf`")
+
+
+def _looks_like_xacro(root: Any) -> bool:
+    """<xacro:...> elements or ${...} attribute values: xacro source, not a URDF (an expanded
+    URDF may keep the xmlns:xacro declaration, and nothing else of it)."""
+    return any((isinstance(el.tag, str) and el.tag.startswith("{")
+                and "xacro" in el.tag.partition("}")[0])
+               or any("${" in v for v in el.attrib.values()) for el in root.iter())
 
 
 def _check_point(point_link: object) -> np.ndarray:
@@ -96,8 +119,16 @@ class RobotModel:
                 lower.append(-np.inf)
                 upper.append(np.inf)
             else:
-                lower.append(model.lowerPositionLimit[jm.idx_q])
-                upper.append(model.upperPositionLimit[jm.idx_q])
+                lo, hi = model.lowerPositionLimit[jm.idx_q], model.upperPositionLimit[jm.idx_q]
+                if lo > hi:
+                    raise ModelError(f"joint {model.names[j]!r}: its lower limit {lo:g} is above "
+                                     f"its upper limit {hi:g} (swapped in the URDF's <limit>?)")
+                if lo == hi:  # urdfdom reads a <limit> without lower / upper as [0, 0]
+                    log.warning("joint %r has no range of motion (limits [%g, %g]): a <limit> "
+                                "without lower= and upper= reads as [0, 0]; random scenarios "
+                                "hold it still", model.names[j], lo, hi)
+                lower.append(lo)
+                upper.append(hi)
         self.model = model
         self.data = model.createData()
         self.urdf_path = urdf_path
@@ -142,6 +173,8 @@ class RobotModel:
             full = pin.buildModelFromUrdf(str(path))
         except Exception as exc:  # Pinocchio raises bare RuntimeError / ValueError
             raise ModelError(f"cannot parse URDF {path}: {exc}{_urdf_hint(path)}") from exc
+        if _urdf_hint(path).startswith(f" ({XACRO_HINT}"):  # urdfdom read it, wrongly
+            raise ModelError(f"{path}: {XACRO_HINT}")
         locked_positions = locked_positions or {}
         if locked_joints:
             unknown = [j for j in locked_joints if not full.existJointName(j)]

@@ -227,6 +227,15 @@ def run_one(index: int, seed: int, duration_s: float, robots: tuple[str, ...] = 
             "wall_s": round(time.perf_counter() - t0, 3), "version": VERSION}
 
 
+def _urdf_sha256(robot: str) -> str:
+    """SHA-256 of the URDF text of one `--robot` (a preset's too)."""
+    from detector.robots import robot_spec
+    from detector.wire import sha256_hex
+
+    path, frame, _ = robot_arg(robot, check=False)
+    return sha256_hex(robot_spec(path, frame).urdf_path().read_text(encoding="utf-8"))
+
+
 def _write_json(path: Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data))
@@ -251,15 +260,23 @@ def evaluate(out: str | Path = "evaluate_out", runs: int = 240, seed: int = 0, j
     rdir = out / "runs"
     rdir.mkdir(parents=True, exist_ok=True)
     manifest = {"seed": seed, "duration_s": duration_s, "version": VERSION,
-                "robots": list(robots)}
+                "robots": list(robots), "urdf_sha256": {r: _urdf_sha256(r) for r in robots}}
     mpath = out / "manifest.json"
     existing = sorted(rdir.glob("run_*.json"))
     if existing and not resume:
         raise ConfigError(f"{rdir} already holds {len(existing)} runs: pass --resume to "
                           "continue that campaign or choose another --out")
     if mpath.exists():
-        old = json.loads(mpath.read_text())
-        if resume and {"robots": list(ROBOTS), **old} != manifest:  # (older: no "robots")
+        # (older manifests: no "robots", no "urdf_sha256")
+        old = {"robots": list(ROBOTS), "urdf_sha256": manifest["urdf_sha256"],
+               **json.loads(mpath.read_text())}
+        changed = [r for r in robots if old["urdf_sha256"].get(r, manifest["urdf_sha256"][r])
+                   != manifest["urdf_sha256"][r]]
+        if resume and changed:
+            raise ConfigError(f"cannot resume: the URDF of --robot {changed[0]} changed since "
+                              f"{mpath} was written (its runs would mix two robots); choose "
+                              "another --out")
+        if resume and old != manifest:
             raise ConfigError(f"cannot resume: {mpath} was written for {old}, now {manifest}")
     _write_json(mpath, manifest)
     done = {int(p.stem.split("_")[1]) for p in existing}

@@ -42,15 +42,24 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     path = rec.save(args.out)
-    err = rec.tracking_error().max(axis=0) * 180.0 / 3.141592653589793
+    import numpy as np
+
+    # revolute joints' error in degrees, prismatic joints' in millimetres
+    err = rec.tracking_error().max(axis=0)
+    slide = np.asarray(rec.metadata.get("prismatic", [False] * len(err)), dtype=bool)
+    shown = np.where(slide, err * 1e3, np.degrees(err))
+    unit = np.where(slide, "mm", "deg")
+    text = f"max tracking error {shown[~slide].max(initial=0.0):.3f} deg" + (
+        f", {shown[slide].max():.3f} mm (prismatic)" if slide.any() else "")
     print(f"wrote {path}: {rec.n_samples} samples, robot {rec.metadata['robot']}, "
-          f"{len(rec.collisions)} collisions, max tracking error {err.max():.3f} deg")
-    if err.max() > TRACKING_WARN_DEG:
-        j = int(err.argmax())
+          f"{len(rec.collisions)} collisions, {text}")
+    over = shown / np.where(slide, TRACKING_WARN_MM, TRACKING_WARN_DEG)
+    if over.max(initial=0.0) > 1.0:
+        j = int(over.argmax())
         names = rec.joint_names
         joint = names[j] if j < len(names) else j + 1
         print(f"warning: the arm did not follow the scenario's trajectory (joint {joint} off "
-              f"by {err[j]:.1f} deg): the recording is not the motion the scenario asks for. "
+              f"by {shown[j]:.1f} {unit[j]}): the recording is not the motion the scenario asks for. "
               "Do the robot's torque limits (sensors.torque_range) and the controller fit it? "
               "Lock the joints that are not the arm's, e.g. a gripper's (--locked-joints, "
               "or [robot] locked_joints in the scenario).", file=sys.stderr)
@@ -60,6 +69,8 @@ def _run(args: argparse.Namespace) -> int:
 #: `sim run` warns above this tracking error [deg]: collisions push the arm off its path
 #: by a degree or two, an unstable or saturated controller by tens
 TRACKING_WARN_DEG = 10.0
+#: the same for a prismatic joint [mm] (a rail, a lift)
+TRACKING_WARN_MM = 20.0
 
 
 def _list(args: argparse.Namespace) -> int:

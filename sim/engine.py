@@ -329,6 +329,7 @@ class Simulation:
             "robot": m.name, "urdf": str(self.spec.urdf_path()), "ee_frame": m.ee_frame,
             "joint_names": list(m.joint_names), "locked_joints": list(self.spec.locked_joints),
             "lower": m.lower.tolist(), "upper": m.upper.tolist(),
+            "prismatic": m.prismatic.tolist(),
             "effort": m.effort_limit.tolist(), "torque_range": self.sensors.torque_range.tolist(),
             "scenario": self.scenario.model_dump(mode="json"), "seed": self.seed, "dt": self.dt,
             "collisions": [{"id": i, **c.to_dict()} for i, c in self.collisions.items()],

@@ -148,7 +148,9 @@ class SimRobot:
         self._coulomb = _friction(self.mismatch.friction_coulomb, model.n, "friction_coulomb")
         if model.massless_links:
             raise ModelError(f"moving bodies without mass in {spec.urdf_path()}: "
-                             f"{list(model.massless_links)}; give them an <inertial>")
+                             f"{list(model.massless_links)}; give each an <inertial> with a mass > 0 (a "
+                             "mass of 0, or one the URDF parser could not read, such as "
+                             "\"4kg\", is none)")
         bad = _unphysical_inertias(spec.urdf_path())
         if bad:
             raise ModelError(f"{spec.urdf_path()}: inertia tensors no rigid body has (a "

@@ -268,6 +268,13 @@ def test_evaluate_runs_a_campaign_on_any_urdf_robot(tmp_path) -> None:
     with pytest.raises(ConfigError, match="cannot resume"):
         evaluate(tmp_path / "e", runs=3, seed=5, jobs=1, duration_s=1.5, progress=False,
                  figures=False, robots=("iiwa",), resume=True)
+    # and so would resuming after the URDF was edited (the same path, another robot)
+    original = urdf.read_text()
+    urdf.write_text(re.sub(r'effort="[^"]*"', 'effort="1"', original, count=1))
+    with pytest.raises(ConfigError, match=rf"the URDF of --robot {urdf}:cell_link_7 changed"):
+        evaluate(tmp_path / "e", runs=3, seed=5, jobs=1, duration_s=1.5, progress=False,
+                 figures=False, robots=robots, resume=True)
+    urdf.write_text(original)
     arm6 = tmp_path / "arm6.urdf"  # the cell with its last joint made fixed: 6 joints
     text = urdf.read_text()
     i = text.index('name="cell_joint_7"')

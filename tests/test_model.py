@@ -591,3 +591,85 @@ def test_continuous_joints_are_angles(tmp_path: Path) -> None:
     compile_kernels(m, cfg)
     res = Detector(m, cfg).step(0.0, np.array([4.0, 0.3, -5.0]), np.zeros(3), np.zeros(3))
     assert res.null_dim == 2 and np.isfinite(res.score)
+
+
+# URDF mistakes a new user's arm had (edited copies of the iiwa's URDF) -------------------
+J3_LIMIT = '<limit effort="300" lower="-2.96705972839" upper="2.96705972839" velocity="10"/>'
+LINK3_MASS = '<mass value="3"/>'
+
+
+def _edited(tmp_path: Path, old: str, new: str, name: str = "edited.urdf",
+            after: str = '<joint name="lbr_iiwa_joint_3"') -> Path:
+    """The iiwa's URDF with the first `old` after `after` replaced by `new`."""
+    from conftest import iiwa_urdf_text
+
+    text = iiwa_urdf_text()
+    at = text.index(after)
+    k = text.index(old, at)
+    path = tmp_path / name
+    path.write_text(text[:k] + new + text[k + len(old):])
+    return path
+
+
+def test_swapped_joint_limits_are_refused_naming_the_joint(tmp_path: Path) -> None:
+    path = _edited(tmp_path, J3_LIMIT, J3_LIMIT.replace('lower="-', 'lower="').replace(
+        'upper="', 'upper="-'))
+    with pytest.raises(ModelError, match=r"joint 'lbr_iiwa_joint_3': its lower limit 2\.967.* "
+                                         r"above its upper limit -2\.967"):
+        RobotModel.from_urdf(path, "lbr_iiwa_link_7")
+
+
+def test_a_limit_without_lower_and_upper_is_said_to_hold_the_joint(tmp_path: Path,
+                                                                  caplog) -> None:
+    """urdfdom reads it as [0, 0], without a word: the model says so."""
+    path = _edited(tmp_path, J3_LIMIT, '<limit effort="300" velocity="10"/>')
+    with caplog.at_level("WARNING", logger="nullguard.model"):
+        m = RobotModel.from_urdf(path, "lbr_iiwa_link_7")
+    assert m.lower[2] == m.upper[2] == 0.0
+    assert "joint 'lbr_iiwa_joint_3' has no range of motion" in caplog.text, caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nullguard.model"):
+        RobotModel.preset("iiwa")
+    assert "no range of motion" not in caplog.text
+
+
+@pytest.mark.parametrize("mass", ["0", "4kg"])
+def test_a_moving_link_without_mass_is_warned_of_by_the_detector(tmp_path: Path, caplog,
+                                                                 mass: str) -> None:
+    """A mass of 0, or one urdfdom cannot read (it then takes 0): the dynamics leave the link
+    out, and a real arm's weight there reads as a collision that never ends."""
+    from detector import Detector
+
+    path = _edited(tmp_path, LINK3_MASS, f'<mass value="{mass}"/>')
+    m = RobotModel.from_urdf(path, "lbr_iiwa_link_7")
+    assert m.massless_links == ("lbr_iiwa_link_3",)
+    with caplog.at_level("WARNING", logger="nullguard.detector"):
+        Detector(m)
+    assert "moving links of edited without mass in its URDF: ['lbr_iiwa_link_3']" \
+        in caplog.text, caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nullguard.detector"):
+        Detector(RobotModel.preset("iiwa"))
+    assert "without mass" not in caplog.text
+
+
+def test_a_limit_without_effort_is_named(tmp_path: Path) -> None:
+    path = _edited(tmp_path, J3_LIMIT, J3_LIMIT.replace('effort="300" ', ""))
+    with pytest.raises(ModelError, match=r"the <limit> of joints \['lbr_iiwa_joint_3'\] lacks "
+                                         r"effort= or velocity="):
+        RobotModel.from_urdf(path, "lbr_iiwa_link_7")
+
+
+@pytest.mark.parametrize("edit", [
+    (LINK3_MASS, '<mass value="${link_mass}"/>'),  # urdfdom reads it (mass 0)
+    ("</robot>", '<xacro:property name="link_mass" value="3"/></robot>'),
+])
+def test_an_unexpanded_xacro_file_is_refused_with_how_to_expand_it(tmp_path: Path,
+                                                                    edit) -> None:
+    """The iiwa's own URDF declares xmlns:xacro (xacro leaves it in what it expands): that
+    alone is a URDF."""
+    path = _edited(tmp_path, *edit, name="arm.urdf.xacro")
+    with pytest.raises(ModelError, match=r"unexpanded xacro file.*xacro robot\.urdf\.xacro"):
+        RobotModel.from_urdf(path, "lbr_iiwa_link_7")
+    assert 'xmlns:xacro="http://www.ros.org/wiki/xacro"' in \
+        RobotModel.preset("iiwa").urdf_path.read_text()

@@ -247,7 +247,8 @@ def test_a_moving_body_without_mass_is_named_by_its_link(tmp_path):
     (tmp_path / "arm.urdf").write_text(text)
     spec2, model = load_robot(str(tmp_path / "arm.urdf"), ee_frame="lbr_iiwa_link_7")
     assert model.massless_links == ("lbr_iiwa_link_5",)  # it said the joint, lbr_iiwa_joint_5
-    with pytest.raises(ModelError, match=r"\['lbr_iiwa_link_5'\]; give them an <inertial>"):
+    with pytest.raises(ModelError,
+                       match=r"\['lbr_iiwa_link_5'\]; give each an <inertial> with a mass > 0"):
         SimRobot(spec2, model)
 
 
