@@ -195,7 +195,7 @@ def test_model_preset_matches_sim_model():
 
 
 def test_a_prismatic_joint_is_in_metres_and_a_joint_without_effort_limit_needs_a_range(
-        tmp_path):
+        tmp_path, capsys):
     """The iiwa with joint 3 prismatic and joint 7 continuous without <limit>: a scenario in
     degrees moves the prismatic joint in metres (it was scaled by π/180 too); the sensors'
     default range, the URDF effort limits, has none for joint 7, which the error names (it
@@ -224,6 +224,16 @@ def test_a_prismatic_joint_is_in_metres_and_a_joint_without_effort_limit_needs_a
     assert rec.q_des[-1, 2] == 0.05  # metres, not 0.05°
     assert rec.q_true[-1, 2] == pytest.approx(0.05, abs=2e-3)
     assert rec.q_true[-1, 6] == pytest.approx(np.pi / 2, abs=2e-2)
+    assert rec.metadata["prismatic"] == [False, False, True, False, False, False, False]
+    # `sim run` gives the prismatic joint's tracking error in mm, the others' in degrees
+    from server.cli import main
+
+    assert main(["sim", "run", "--scenario", str(tmp_path / "arm.toml"), "--quiet",
+                 "--out", str(tmp_path / "arm.npz")]) == 0
+    line = capsys.readouterr().out
+    err = rec.tracking_error().max(axis=0)
+    assert f"max tracking error {np.degrees(np.delete(err, 2)).max():.3f} deg, " \
+        f"{err[2] * 1e3:.3f} mm (prismatic)" in line, line
 
 
 def test_inertias_no_rigid_body_has_are_refused_naming_the_links():
