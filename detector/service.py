@@ -773,6 +773,10 @@ class DetectorService:
         st.summary_pub = self._pub(robot_id, "summary")
         log.info("robot %s: detector ready (%s from %s, %d joints, ee %s); %d buffered samples",
                  robot_id, model.name, result.source, model.n, model.ee_frame, len(pending))
+        if self.settings.robot and result.source == "info":
+            log.warning("robot %s answers info with its own model (%s): --robot %s is not used "
+                        "for it (it is for robots that publish no info)", robot_id, model.name,
+                        self.settings.robot)
         self.on_robot_ready(robot_id)
         for msg, t_recv in pending:
             out = self._process(st, msg, t_recv)

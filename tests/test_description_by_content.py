@@ -44,8 +44,9 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
     assert wire.decode(wire.Info, wire.encode(info)) == info
 
     det_port, dash_port = free_port(), free_port()
-    svc = Service(detector_args(det_port, [endpoint(dash_port)], "--info-timeout", "5"),
-                  tmp_path / "detect.log")
+    # (--robot is for robots that publish no info: this one's info wins, and the log says so)
+    svc = Service(detector_args(det_port, [endpoint(dash_port)], "--info-timeout", "5",
+                                "--robot", "iiwa"), tmp_path / "detect.log")
     _, dashboard, _ = fresh_dashboard(dash_port)
     session = robot = None
     try:
@@ -78,6 +79,8 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
                 f"{dash.url}/api/robots/cell7/detectability", timeout=10)).status_code == 200
                 and x, 10, 0.2, what="detectability from the dashboard's own model")
             assert len(r.json()["fractions"]) == len(r.json()["links"]) > 0
+            assert "robot cell7 answers info with its own model (cell7_arm): --robot iiwa " \
+                "is not used" in svc.log(), svc.log()[-3000:]
     finally:
         if robot is not None:
             robot.close()
