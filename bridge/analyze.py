@@ -184,6 +184,7 @@ def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> Detec
 
 
 PROGRESS_MIN = 10_000  # samples: a segment this long gets a progress bar
+CALIBRATION_MIN_S = 1.0  # [s] a shorter calibration span is said to be one
 
 
 def replay_parts(model: RobotModel, reg: Regular, config: DetectorConfig,
@@ -286,6 +287,12 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
                              f"long): {exc}; calibrate on another span (--calibrate FROM:TO) "
                              "or keep the configured thresholds (--no-calibrate)") from None
         calibration = (a, min(b, float(reg.t[-1])))  # the span used, on the analysis axis
+        covered = float(reg.t[span][-1] - reg.t[span][0])
+        if covered < CALIBRATION_MIN_S:
+            note(f"the calibration span {a:g}–{b:g} s covers only {covered:.3f} s "
+                 f"({np.count_nonzero(span)} samples): thresholds set by so short a span's "
+                 "maximum sit low, and false alarms follow; calibrate on a few seconds of the "
+                 "robot's usual motion (--calibrate FROM:TO)")
     rep = replay_parts(model, reg, cfg, progress=progress)
     if calibration is not None:
         found = transients(reg.t[span], rep.score[span], (a, b))  # the samples calibrated on

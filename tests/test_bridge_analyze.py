@@ -287,6 +287,14 @@ def test_jitter_and_gap_are_resampled_and_reinitialized(tmp_path, rec, iiwa):
     assert starts and 6.0 <= starts[0] < 6.05, an.events()
 
 
+def test_a_short_calibration_span_is_said_to_be_one(bags, iiwa):
+    notes = analyze(bags[StoragePlugin.SQLITE3], iiwa, calibration=(2.0, 2.1)).report()["notes"]
+    assert any("the calibration span 2–2.1 s covers only 0.099 s (100 samples)" in n
+               for n in notes), notes
+    assert not any("covers only" in n for n in analyze(
+        bags[StoragePlugin.SQLITE3], iiwa, calibration=CAL).report()["notes"])
+
+
 def test_an_alert_open_at_a_gap_ends_there_with_rule_gap(tmp_path, rec, iiwa):
     """500 ms lost inside the first collision (6.0–6.2 s): its alert ends at the first
     sample after the gap with rule "gap" (one detector over the gap stamped the end 0.3 s
