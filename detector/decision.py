@@ -272,7 +272,7 @@ class Detector:
                               f"give the task fewer than {n} axes (task_dims: 'force' for a "
                               "point contact, or axis names such as ['fx', 'fy', 'fz', 'mz'])")
         if old is None and self.model.massless_links:
-            log.warning("moving links of %s without mass in its URDF: %s (no <inertial>, a "
+            _warn_once("moving links of %s without mass in its URDF: %s (no <inertial>, a "
                         "mass of 0, or one the parser could not read, such as \"4kg\"): the "
                         "dynamics leave out their weight and inertia, so if the real links "
                         "have them, τ_ext holds them and the index reads them as a collision "
@@ -473,6 +473,20 @@ def kernel_params(config: DetectorConfig, K: np.ndarray) -> np.ndarray:
                       sigw**2])
 
 
+_WARNED: set[str] = set()
+
+
+def _warn_once(fmt: str, *args: Any) -> None:
+    """log.warning, once per process for each text: about the model, which every detector of
+    one robot model (a campaign's runs, a fleet's robots) would repeat."""
+    text = fmt % args
+    if text in _WARNED:
+        return
+    if len(_WARNED) < 1000:
+        _WARNED.add(text)
+    log.warning("%s", text)
+
+
 def _check_task_rank(model: RobotModel, rows: list[int]) -> None:
     """ModelError if the end-effector frame does not move with the joints (its task Jacobian
     is zero at random configurations: the wrench there causes no joint torque, so the null
@@ -499,14 +513,14 @@ def _check_task_rank(model: RobotModel, rows: list[int]) -> None:
             if rank == len(rows):  # it would look ready and see no arm collision
                 raise ConfigError(f"{text}: {lock}")
         # (a frame on an inner link, rank below the task's, is warned about below)
-        log.warning("%s; %s", text, lock)
+        _warn_once("%s; %s", text, lock)
     if rank == 0:
         raise ModelError(
             f"end-effector frame {model.ee_frame!r} does not move with the joints of "
             f"{model.name} (its Jacobian is zero): give the frame the end-effector wrench acts "
             "at, e.g. the tool flange (--ee-frame)")
     if rank < len(rows):
-        log.warning("end-effector frame %r of %s: its Jacobian for the task (%s) has rank "
+        _warn_once("end-effector frame %r of %s: its Jacobian for the task (%s) has rank "
                     "%d < %d at random configurations; is it the frame the wrench acts at? "
                     "(the null space then has %d dimensions instead of %d)", model.ee_frame,
                     model.name, axes, rank, len(rows), model.n - rank, model.n - len(rows))

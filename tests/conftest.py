@@ -10,6 +10,14 @@ from detector import RobotModel
 ROBOTS = ("iiwa", "panda")
 
 
+@pytest.fixture(autouse=True)
+def _model_warnings_said_again():
+    """Each test sees the model warnings that a process says once (detector.decision)."""
+    from detector import decision
+
+    decision._WARNED.clear()
+
+
 @pytest.fixture(scope="session", params=ROBOTS)
 def robot(request: pytest.FixtureRequest) -> RobotModel:
     """Each preset robot in turn (the iiwa and the Panda with its fingers locked)."""

@@ -270,6 +270,11 @@ def test_joints_that_do_not_move_the_end_effector_are_pointed_out(tmp_path, capl
         det = Detector(model)
     assert "joint(s) ['grip'] of" in caplog.text, caplog.text
     assert "1 of the null space's 2 dimensions hold only their own torques" in caplog.text
+    # said once per process: a campaign's runs and a fleet's robots of one model repeat it
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nullguard.detector"):
+        Detector(model)
+    assert "joint(s) ['grip'] of" not in caplog.text, caplog.text
     t, q, dq, tau = _moving(model, 5)
     assert det.step(t[0], q[0], dq[0], tau[0]).null_dim == 2
     # six arm joints and the gripper's: a detector that would look ready and see nothing
