@@ -349,21 +349,18 @@ def test_broken_inputs_give_one_line_errors(tmp_path, rec, bags, iiwa, capsys):
     data = mcap.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
-    err = _one_line_error(capsys, ["analyze", str(cut), "--robot", "iiwa", "--quiet"])
-    assert "truncated" in err and "--salvage" in err
-    assert main(["analyze", str(cut), "--robot", "iiwa", "--quiet", "--salvage",
-                 "--calibrate", "0:1"]) == 0
-    assert 0 < int(capsys.readouterr().out.split(" messages")[0].split()[-1]) < rec.n_samples
     # the same file cut short in its rosbag2 folder (metadata.yaml kept, as a killed
     # `ros2 bag record` leaves it): the same error, and --salvage reads it too
     folder = tmp_path / "killed"
     shutil.copytree(bags[StoragePlugin.MCAP], folder)
     next(folder.glob("*.mcap")).write_bytes(data[: len(data) * 2 // 3])
-    err = _one_line_error(capsys, ["analyze", str(folder), "--robot", "iiwa", "--quiet"])
-    assert "truncated" in err and "--salvage" in err
-    assert main(["analyze", str(folder), "--robot", "iiwa", "--quiet", "--salvage",
-                 "--calibrate", "0:1"]) == 0
-    assert 0 < int(capsys.readouterr().out.split(" messages")[0].split()[-1]) < rec.n_samples
+    for broken in (cut, folder):
+        err = _one_line_error(capsys, ["analyze", str(broken), "--robot", "iiwa", "--quiet"])
+        assert "truncated" in err and "--salvage" in err
+        assert main(["analyze", str(broken), "--robot", "iiwa", "--quiet", "--salvage",
+                     "--calibrate", "0:1"]) == 0
+        got = int(capsys.readouterr().out.split(" messages")[0].split()[-1])
+        assert 0 < got < rec.n_samples, broken
 
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"not an mcap file at all" * 10)
