@@ -271,13 +271,8 @@ class Detector:
             raise ConfigError(f"a {len(rows)}-D task leaves no null space on a {n}-DOF arm: "
                               f"give the task fewer than {n} axes (task_dims: 'force' for a "
                               "point contact, or axis names such as ['fx', 'fy', 'fz', 'mz'])")
-        if old is None and self.model.massless_links:
-            _warn_once("moving links of %s without mass in its URDF: %s (no <inertial>, a "
-                        "mass of 0, or one the parser could not read, such as \"4kg\"): the "
-                        "dynamics leave out their weight and inertia, so if the real links "
-                        "have them, τ_ext holds them and the index reads them as a collision "
-                        "that does not end; give each an <inertial> with its mass",
-                        self.model.name, list(self.model.massless_links))
+        if old is None:
+            _warn_massless(self.model)
         if rows != getattr(self, "_rows", None):
             _check_task_rank(self.model, rows)
         observer = getattr(self, "observer", None)
@@ -485,6 +480,25 @@ def _warn_once(fmt: str, *args: Any) -> None:
     if len(_WARNED) < 1000:
         _WARNED.add(text)
     log.warning("%s", text)
+
+
+def check_model(model: RobotModel) -> None:
+    """What a detector of `model` says of it before its first sample, for a tool that makes
+    data for one (`sim run`): massless moving links and joints that do not move the
+    end-effector frame are warned about, a frame that does not move is a ModelError. The
+    task is the full wrench, or the force for an arm of 6 joints or fewer (the full task
+    leaves it no null space)."""
+    _warn_massless(model)
+    _check_task_rank(model, list(task_rows(None if model.n > 6 else "force")))
+
+
+def _warn_massless(model: RobotModel) -> None:
+    if model.massless_links:
+        _warn_once("moving links of %s without mass in its URDF: %s (no <inertial>, a mass of "
+                   "0, or one the parser could not read, such as \"4kg\"): the dynamics leave "
+                   "out their weight and inertia, so if the real links have them, τ_ext holds "
+                   "them and the index reads them as a collision that does not end; give each "
+                   "an <inertial> with its mass", model.name, list(model.massless_links))
 
 
 def _check_task_rank(model: RobotModel, rows: list[int]) -> None:

@@ -17,14 +17,17 @@ from pathlib import Path
 def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from detector.decision import check_model
     from detector.errors import ConfigError
 
-    from .runner import run_scenario
-    from .scenario import load_scenario
+    from .engine import scenario_robot
+    from .runner import prepared, run_scenario
 
     locked = None if args.locked_joints is None else tuple(args.locked_joints)
-    sc = load_scenario(args.scenario, robot=args.robot, ee_frame=args.ee_frame,
-                       locked_joints=locked or ())
+    sc = prepared(args.scenario, args.robot, args.error, args.ee_frame, locked)
+    # what a detector will say of this robot (idle joints, the end-effector frame, massless
+    # links), said before the run rather than when its recording is analyzed
+    check_model(scenario_robot(sc)[1])
     out = Path(args.out)
     try:  # before the run, not after it
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -37,8 +40,7 @@ def _run(args: argparse.Namespace) -> int:
         bar.update(k - bar.n)
 
     try:
-        rec = run_scenario(sc, seed=args.seed, robot=args.robot, error_percent=args.error,
-                           progress=progress, ee_frame=args.ee_frame, locked_joints=locked)
+        rec = run_scenario(sc, seed=args.seed, progress=progress)
     finally:
         bar.close()
     path = rec.save(args.out)

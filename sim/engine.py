@@ -19,6 +19,7 @@ import numpy as np
 
 from detector.errors import ConfigError, ModelError
 from detector.model import RobotModel
+from detector.robots import RobotSpec
 
 from .controller import JointTracker, TrackerGains
 from .forces import Collision, WrenchProfile
@@ -117,17 +118,23 @@ def build_trajectory(sc: Scenario, model: RobotModel) -> QuinticTrajectory:
     return QuinticTrajectory(times, W, tr.via)
 
 
+def scenario_robot(scenario: Scenario) -> tuple[RobotSpec, RobotModel]:
+    """The spec and the model of the robot `scenario` names (a URDF path relative to the
+    scenario's file)."""
+    rc = scenario.robot
+    urdf = rc.urdf
+    if urdf is not None and not Path(urdf).is_absolute() and scenario.base_dir:
+        urdf = str(Path(scenario.base_dir) / urdf)  # relative to the scenario file
+    return load_robot(urdf or rc.name, rc.ee_frame, rc.locked_joints)
+
+
 class Simulation:
     """A scenario instantiated on a PyBullet arm; `step()` advances it by one dt."""
 
     def __init__(self, scenario: Scenario, seed: int = 0):
         self.scenario = scenario
         self.seed = int(seed)
-        rc = scenario.robot
-        urdf = rc.urdf
-        if urdf is not None and not Path(urdf).is_absolute() and scenario.base_dir:
-            urdf = str(Path(scenario.base_dir) / urdf)  # relative to the scenario file
-        self.spec, self.model = load_robot(urdf or rc.name, rc.ee_frame, rc.locked_joints)
+        self.spec, self.model = scenario_robot(scenario)
         self.dt = scenario.dt
         mm = scenario.mismatch
         self.mismatch = Mismatch(mm.mass_scale, mm.inertia_scale, _tup(mm.friction_viscous),

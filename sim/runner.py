@@ -10,6 +10,24 @@ from .recording import Recording
 from .scenario import Scenario, load_scenario, robot_section
 
 
+def prepared(scenario: Scenario | str | Path, robot: str | None = None,
+             error_percent: float | None = None, ee_frame: str | None = None,
+             locked_joints: tuple[str, ...] | None = None) -> Scenario:
+    """`scenario` as `run_scenario` runs it, with its robot, locked joints and error level
+    replaced by those given (see there)."""
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(
+        scenario, robot=robot, ee_frame=ee_frame, locked_joints=locked_joints or ())  # random:SEED
+    if robot is not None:
+        sc = sc.with_changes(robot=robot_section(robot, ee_frame, locked_joints or ()))
+    elif locked_joints is not None:
+        sc = sc.with_changes(robot=robot_section(sc.robot.urdf or sc.robot.name,
+                                                 sc.robot.ee_frame, locked_joints))
+    if error_percent is not None:
+        sc = sc.with_changes(sensors=sc.sensors.model_copy(update={"error_percent":
+                                                                     float(error_percent)}))
+    return sc
+
+
 def run_scenario(scenario: Scenario | str | Path, seed: int = 0, robot: str | None = None,
                  error_percent: float | None = None,
                  progress: Callable[[int, int], None] | None = None,
@@ -25,16 +43,7 @@ def run_scenario(scenario: Scenario | str | Path, seed: int = 0, robot: str | No
     progress(k, total) is called every 100 samples (for a progress bar).
     The same scenario and seed give the same recording, bit for bit.
     """
-    sc = scenario if isinstance(scenario, Scenario) else load_scenario(
-        scenario, robot=robot, ee_frame=ee_frame, locked_joints=locked_joints or ())  # random:SEED
-    if robot is not None:
-        sc = sc.with_changes(robot=robot_section(robot, ee_frame, locked_joints or ()))
-    elif locked_joints is not None:
-        sc = sc.with_changes(robot=robot_section(sc.robot.urdf or sc.robot.name,
-                                                 sc.robot.ee_frame, locked_joints))
-    if error_percent is not None:
-        sc = sc.with_changes(sensors=sc.sensors.model_copy(update={"error_percent":
-                                                                     float(error_percent)}))
+    sc = prepared(scenario, robot, error_percent, ee_frame, locked_joints)
     sim = Simulation(sc, seed=seed)
     try:
         total = round(sc.duration_s / sc.dt)

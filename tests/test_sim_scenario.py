@@ -352,6 +352,12 @@ def test_cli_list_and_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "'lbr_iiwa_joint_7' is not a PyBullet link of model.urdf (a joint's name?)" in err
     assert "its links are ['lbr_iiwa_link_0'" in err
+    # the base as the end-effector frame: refused before the run, as a detector would
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q",
+                     "--robot", str(robot_spec("iiwa").urdf_path()), "--ee-frame",
+                     "lbr_iiwa_link_0"]) == 2
+    assert "end-effector frame 'lbr_iiwa_link_0' does not move with the joints" in \
+        capsys.readouterr().err
     # a link the robot does not have: likely a scenario of another robot, which says so
     path.write_text('duration_s = 0.05\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0]]\n'
                     "[[collisions]]\nlink = 'link3'\nstart = 0.01\nduration = 0.01\n"
