@@ -25,6 +25,7 @@ from fastapi.responses import FileResponse
 from .api import _feed
 from .schemas import (
     NO_ROBOT,
+    TOO_BIG,
     UNAUTHORIZED,
     RecordingFile,
     RecordingStarted,
@@ -125,7 +126,7 @@ def _recordings(request: Request) -> Recordings:
 
 @router.post("/robots/{robot_id}/recording", dependencies=[Depends(require_token)],
              response_model=RecordingStarted, responses={
-                 **UNAUTHORIZED, **NO_ROBOT, 409: error("this robot is being recorded")})
+                 **TOO_BIG, **UNAUTHORIZED, **NO_ROBOT, 409: error("this robot is being recorded")})
 def start_recording(request: Request, robot_id: RobotId) -> dict[str, Any]:
     """Start recording a robot the dashboard has seen (its state, index, alerts, ...)."""
     _feed(request, robot_id)

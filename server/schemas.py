@@ -153,18 +153,25 @@ class ScenarioBody(_Body):
     name: Annotated[str, Field(min_length=1, max_length=64,
                                pattern=r"^(?:[A-Za-z0-9_.\-]+|random:[0-9]{1,9})$")] = Field(
         examples=["paper", "random:4"],
-        description="a shipped scenario, a scenario file the simulator can read, or random:SEED "
-                    "(one made for the simulated robot)")
-    loop: StrictBool = False
+        description="a shipped scenario, a scenario file the simulator can read (.toml, "
+                    ".yaml), or random:SEED (one made for the simulated robot)")
+    loop: StrictBool = Field(True, description="restart the scenario when it ends (the wire "
+                                               "command's default)")
 
     def misfits(self, joints: list[str], links: list[str], in_force: Any = None
                 ) -> list[tuple[str, str]]:
-        """A shipped scenario written for another robot (links it pushes that this robot has
-        not, or another number of joints): the simulator refuses it, after a 200 here. A
-        file only the simulator can read, or random:SEED (made for the robot), it judges."""
+        """A name that is no shipped scenario, no random:SEED and no scenario file, or a shipped
+        scenario written for another robot (links it pushes that this robot has not, or
+        another number of joints): the simulator refuses them, after a 200 here. A file only
+        the simulator can read, or random:SEED (made for the robot), it judges."""
         from sim.scenario import list_scenarios, load_scenario
 
-        if not links or self.name not in list_scenarios():
+        shipped = list_scenarios()
+        if self.name not in shipped and not self.name.startswith("random:") and \
+                not self.name.lower().endswith((".toml", ".yaml", ".yml")):
+            return [("name", f"unknown scenario {self.name!r}: give a shipped one {shipped}, "
+                     "random:SEED, or a .toml / .yaml file the simulator can read")]
+        if not links or self.name not in shipped:
             return []
         sc = load_scenario(self.name)
         pushed = sorted({c.link for c in sc.collisions} - set(links))
@@ -438,7 +445,9 @@ def error(description: str) -> dict[str, Any]:
 
 
 NO_ROBOT = {404: error("no robot with this id has been seen on Zenoh")}
-BAD_JSON = {400: error("the body is not JSON text (e.g. not UTF-8)")}
+TOO_BIG = {413: error("the body is over 64 KiB (a command is well under 1 KiB): refused "
+                      "before it is read (server.security.BodyGuard)")}
+BAD_JSON = {400: error("the body is not JSON text (e.g. not UTF-8)"), **TOO_BIG}
 #: a control whose body is valid but does not fit the robot (its schema is every robot's)
 MISFIT = {409: error("the command does not fit this robot: a link it does not have, or a "
                      "per-joint list of neither 1 nor as many values as it has joints")}

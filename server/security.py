@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import json
+from typing import Any
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
@@ -56,6 +58,15 @@ _header = APIKeyHeader(name="X-Nullguard-Token", auto_error=False, scheme_name="
                        description="the dashboard token")
 
 
+NO_TOKEN = "control endpoints need the dashboard token"
+
+
+def token_given(expected: str, header: str | None, bearer: str | None) -> bool:
+    """Whether the X-Nullguard-Token header, or else the Bearer credentials, is `expected`."""
+    given = header if header is not None else bearer
+    return given is not None and hmac.compare_digest(given.encode(), expected.encode())
+
+
 def require_token(request: Request,
                   bearer: HTTPAuthorizationCredentials | None = Depends(_bearer),
                   header: str | None = Depends(_header)) -> None:
@@ -63,8 +74,80 @@ def require_token(request: Request,
     expected: str | None = getattr(request.app.state, "token", None)
     if not expected:
         return
-    given = header if header is not None else (bearer.credentials if bearer else None)
-    if given is None or not hmac.compare_digest(given.encode(), expected.encode()):
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED,
-                            detail="control endpoints need the dashboard token",
+    if not token_given(expected, header, None if bearer is None else bearer.credentials):
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, detail=NO_TOKEN,
                             headers={"WWW-Authenticate": "Bearer"})
+
+
+#: the largest request body the API reads [bytes]: a command is well under 1 KiB
+MAX_BODY_BYTES = 64 * 1024
+
+
+def is_control(path: str) -> bool:
+    """The paths of the endpoints that `require_token` guards: /api/robots/<id>/cmd/<verb>
+    and /api/robots/<id>/recording."""
+    parts = path.strip("/").split("/")
+    return len(parts) >= 4 and parts[:2] == ["api", "robots"] and (
+        parts[3] == "cmd" or (parts[3] == "recording" and len(parts) == 4))
+
+
+class BodyGuard:
+    """ASGI middleware in front of the API, before any body is read: a control request
+    without the token is a 401, and a body over `MAX_BODY_BYTES` a 413 (one 8 MB body took
+    the server's event loop for 5 s, REST and the live stream with it, and its 422 echoed it
+    back). A body without Content-Length is read up to the limit first, then handed on."""
+
+    def __init__(self, app: Any, token: str | None, max_body: int = MAX_BODY_BYTES) -> None:
+        self.app, self.token, self.max_body = app, token, max_body
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH"):
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1")
+                   for k, v in scope.get("headers", [])}
+        scheme, _, bearer = headers.get("authorization", "").partition(" ")
+        if self.token and is_control(scope["path"]) and not token_given(
+                self.token, headers.get("x-nullguard-token"),
+                bearer.strip() if scheme.lower() == "bearer" else None):
+            await _reply(send, 401, NO_TOKEN, [(b"www-authenticate", b"Bearer")])
+            return
+        too_big = f"request body over {self.max_body} bytes"
+        length = headers.get("content-length")
+        if length is not None:
+            if not length.isdigit() or int(length) > self.max_body:
+                await _reply(send, 413, too_big)
+                return
+            await self.app(scope, receive, send)
+            return
+        chunks, size = [], 0  # chunked: read it here, up to the limit
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                return  # the client went away
+            chunks.append(message.get("body", b""))
+            size += len(chunks[-1])
+            if size > self.max_body:
+                await _reply(send, 413, too_big)
+                return
+            if not message.get("more_body", False):
+                break
+        body, sent = b"".join(chunks), False
+
+        async def replay() -> Any:
+            nonlocal sent
+            if sent:
+                return await receive()
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        await self.app(scope, replay, send)
+
+
+async def _reply(send: Any, code: int, detail: str,
+                 extra: list[tuple[bytes, bytes]] | None = None) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": code,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()), *(extra or [])]})
+    await send({"type": "http.response.body", "body": body})

@@ -299,6 +299,41 @@ def test_a_command_on_a_closed_session_is_unheard_not_an_error():
         hub.publish_command("arm0", wire.Clear())
 
 
+def test_a_body_over_the_limit_is_a_413_before_it_is_read(stack):
+    """One 8 MB body held the event loop for 5 s (REST and /ws with it), and its 422
+    echoed it back: the API now refuses any body over 64 KiB, given with its length or
+    chunked, at once and in a few bytes."""
+    from server.security import MAX_BODY_BYTES
+
+    url, _, _ = stack
+    inject = f"{url}/api/robots/arm0/cmd/inject"
+    big = b'{"link":"lbr_iiwa_link_3","point":[' + b",".join([b"0.1"] * 40_000) + b"]}"
+    assert len(big) > MAX_BODY_BYTES
+    t0 = time.perf_counter()
+    r = httpx.post(inject, content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "over 65536 bytes" in r.json()["detail"], r.text
+    assert len(r.content) < 100 and time.perf_counter() - t0 < 2.0
+
+    def chunks():  # no Content-Length: Transfer-Encoding chunked
+        for k in range(0, len(big), 4096):
+            yield big[k:k + 4096]
+
+    r = httpx.post(inject, content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413, r.text
+    small = b'{"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 10}'
+    r = httpx.post(inject, content=iter([small[:20], small[20:]]),
+                   headers={"content-type": "application/json"})
+    assert r.status_code == 200, r.text  # a small chunked body is read and handed on
+
+
+def test_an_unknown_scenario_is_a_409_naming_the_shipped_ones(stack):
+    url, _, _ = stack
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/scenario", json={"name": "nope"})
+    assert r.status_code == 409, r.text
+    assert "unknown scenario 'nope': give a shipped one ['cartesian_square', 'free_motion', " \
+        "'paper'], random:SEED, or a .toml / .yaml file" in r.json()["detail"], r.text
+
+
 def test_commands_to_unknown_robots_are_refused(stack):
     url, _, _ = stack
     r = httpx.post(f"{url}/api/robots/ghost/cmd/reset", json={})
@@ -315,6 +350,10 @@ def test_token_is_enforced_on_controls_only():
             wait_until(lambda: robot.sample() > 0 and _robots(server.url) == ["arm0"], 10)
             url = f"{server.url}/api/robots/arm0/cmd/error"
             assert httpx.post(url, json={"percent": 1}).status_code == 401
+            # refused before its body is read: neither parsed (a 422) nor taken in (a 413)
+            for body in (b"not json", b"[" + b"0," * 100_000 + b"0]"):
+                r = httpx.post(url, content=body, headers={"content-type": "application/json"})
+                assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", r.text
             assert httpx.post(url, json={"percent": 1},
                               headers={"Authorization": "Bearer wrong-token"}).status_code == 401
             ok = httpx.post(url, json={"percent": 1}, headers={"Authorization": f"Bearer {TOKEN}"})
