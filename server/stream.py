@@ -39,6 +39,7 @@ import contextlib
 import json
 import logging
 import math
+import re
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -151,6 +152,31 @@ class StreamClient:
     #: newest frame ordinal the client acknowledged; None: it does not acknowledge
     acked: int | None = None
     held: int = 0  # times a frame waited for an acknowledgement
+
+
+#: a page's latency report keeps at most this many stages (the page sends eight)
+PAGE_STAGES_MAX = 16
+
+
+def page_stages(stages: dict) -> dict[str, dict[str, float | None]]:
+    """What a page reported of its stages, as /api/stream/stats shows it: names of the
+    page's form (lower case, digits, underscores, ≤ 32 characters), each with its p50_ms and
+    p99_ms (finite numbers or null), at most PAGE_STAGES_MAX of them (a client that sent
+    200 000 keys grew the stats to 4.9 MB)."""
+    def ms(x: Any) -> float | None:
+        ok = isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+        return float(x) if ok else None
+
+    out: dict[str, dict[str, float | None]] = {}
+    for name, row in stages.items():
+        if len(out) == PAGE_STAGES_MAX:
+            break
+        if isinstance(name, str) and _STAGE_NAME.fullmatch(name) and isinstance(row, dict):
+            out[name] = {"p50_ms": ms(row.get("p50_ms")), "p99_ms": ms(row.get("p99_ms"))}
+    return out
+
+
+_STAGE_NAME = re.compile(r"[a-z0-9_]{1,32}")
 
 
 class Broadcaster:
@@ -365,8 +391,10 @@ class Broadcaster:
                     client.acked = data["n"]
                     client.wake.set()
                 elif data.get("type") == "latency" and isinstance(data.get("stages"), dict):
-                    client.report = {"stages": data["stages"],
-                                     "frames": data.get("frames"), "at": time.time()}
+                    frames = data.get("frames")
+                    client.report = {"stages": page_stages(data["stages"]),
+                                     "frames": frames if isinstance(frames, int) else None,
+                                     "at": time.time()}
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:

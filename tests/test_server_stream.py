@@ -241,3 +241,18 @@ def _up(url: str) -> bool:
 @pytest.fixture(autouse=True)
 def _no_token_env(monkeypatch):
     monkeypatch.delenv("NULLGUARD_TOKEN", raising=False)
+
+
+def test_a_page_latency_report_keeps_the_page_form_only():
+    """/api/stream/stats shows what pages report: a client that sent 200 000 stage names
+    grew it to 4.9 MB; now names of the page's form, their p50 / p99, at most 16."""
+    from server.stream import PAGE_STAGES_MAX, page_stages
+
+    page = {"total": {"p50_ms": 45.2, "p99_ms": 70, "extra": "x" * 10_000},
+            "browser_draw": {"p50_ms": None, "p99_ms": float("nan")}}
+    assert page_stages(page) == {"total": {"p50_ms": 45.2, "p99_ms": 70.0},
+                                 "browser_draw": {"p50_ms": None, "p99_ms": None}}
+    flood = {f"s{i}": {"p50_ms": 1.0, "p99_ms": 2.0} for i in range(200_000)}
+    assert len(page_stages(flood)) == PAGE_STAGES_MAX == 16
+    junk = {"Total": {}, "x" * 33: {}, "a b": {}, "ok": "not a dict", "flag": {"p50_ms": True}}
+    assert page_stages(junk) == {"flag": {"p50_ms": None, "p99_ms": None}}
