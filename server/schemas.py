@@ -29,6 +29,7 @@ MAX_FORCE_N = 500.0
 MAX_MOMENT_NM = 100.0
 #: longest injected collision [s]
 MAX_DURATION_S = 5.0
+MIN_DURATION_S = 1e-3  # [s] one 1 kHz step: a shorter push is at most one step, unseen
 #: largest contact point offset from the link origin, per link-frame axis [m]
 MAX_POINT_M = 0.5
 
@@ -89,7 +90,8 @@ class InjectBody(_Body):
         "(normalized here)", examples=[[0.0, 1.0, 0.0]],
         json_schema_extra={"contains": {"not": {"const": 0}}})
     magnitude: Finite = Field(gt=0.0, le=MAX_FORCE_N, description="force magnitude [N]")
-    duration: Finite = Field(default=0.2, gt=0.0, le=MAX_DURATION_S, description="[s]")
+    duration: Finite = Field(default=0.2, ge=MIN_DURATION_S, le=MAX_DURATION_S,
+                             description="[s], at least one step of the 1 kHz simulator")
     shape: Literal["rect", "ramp", "half_sine"] = "rect"
 
     @field_validator("direction")

@@ -195,6 +195,8 @@ def test_other_controls(stack, verb, body, check):
     ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50,
                 "duration": 60}, "duration"),
     ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50,
+                "duration": 1e-9}, "duration"),  # shorter than a step: no detector sees it
+    ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50,
                 "shape": "square"}, "shape"),
     ("inject", {"link": "a/b", "direction": [0, 1, 0], "magnitude": 50}, "link"),
     ("inject", {"link": "lbr_iiwa_link_3", "direction": [0, 1, 0], "magnitude": 50,
