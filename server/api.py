@@ -246,9 +246,18 @@ def _window(feed: RobotFeed, seconds: float, max_points: int) -> tuple[list[str]
 def robot_traces(request: Request, robot_id: RobotId,
                  seconds: float = Query(10.0, gt=0, le=600),
                  max_points: int = Query(20_000, ge=2, le=600_000)) -> dict[str, Any]:
-    """The last `seconds` of index samples at full rate (uniformly thinned past max_points)."""
+    """The last `seconds` of index samples at full rate (uniformly thinned past max_points),
+    while the dashboard takes the robot's 1 kHz index (`nullguard serve --full-rate-robots`,
+    `--full-rate-views`); its history at any rate is /history."""
     columns, rows = _window(_feed(request, robot_id), seconds, max_points)
-    return {"robot": robot_id, "columns": columns, "rows": _json_safe(rows)}
+    wanted = _hub(request).full_rate()
+    full = "*" in wanted or robot_id in wanted
+    note = None if len(rows) or full else (
+        "the dashboard does not take this robot's 1 kHz index (nullguard serve "
+        "--full-rate-robots N, or --full-rate-views while it is viewed); its history is "
+        f"GET /api/robots/{robot_id}/history")
+    return {"robot": robot_id, "columns": columns, "rows": _json_safe(rows), "full_rate": full,
+            "note": note}
 
 
 @router.get("/robots/{robot_id}/traces.csv", tags=["robots"], response_class=Response,

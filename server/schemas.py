@@ -319,6 +319,10 @@ class Traces(BaseModel):
     robot: str
     columns: list[str]
     rows: list[list[float | None]]
+    full_rate: bool = Field(description="whether the dashboard takes this robot's 1 kHz index "
+                                        "now: without it the rows hold only what it took "
+                                        "before (none, by default)")
+    note: str | None = Field(None, description="why there are no rows, when that is known")
 
 
 class SceneStats(BaseModel):

@@ -75,6 +75,10 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
             detail = httpx.get(f"{dash.url}/api/robots/cell7", timeout=10).json()
             assert detail["info"]["urdf_sha256"] == info.urdf_sha256
             assert "lbr_iiwa_link_3" in detail["links"]
+            # the dashboard's default takes no robot's 1 kHz index: /traces says why it is empty
+            tr = httpx.get(f"{dash.url}/api/robots/cell7/traces", timeout=10).json()
+            assert tr["rows"] == [] and tr["full_rate"] is False, tr
+            assert "--full-rate-robots N" in tr["note"] and "/api/robots/cell7/history" in tr["note"]
             r = wait_until(lambda: (x := httpx.get(
                 f"{dash.url}/api/robots/cell7/detectability", timeout=10)).status_code == 200
                 and x, 10, 0.2, what="detectability from the dashboard's own model")

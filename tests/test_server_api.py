@@ -126,6 +126,7 @@ def test_status_alerts_and_trace_window(stack):
     rows = tr["rows"]
     assert cols[:3] == ["stamp", "score", "threshold"] and "N_7" in cols and "tau_ext_1" in cols
     assert len(rows) >= 2000  # full rate, nothing decimated
+    assert tr["full_rate"] is True and tr["note"] is None
     stamps = [r[0] for r in rows]
     assert stamps == sorted(stamps)
     n1 = cols.index("N_1")
