@@ -56,9 +56,11 @@ def test_basis_matches_scipy_svd_null_space(name: str, seed: int) -> None:
     J = model.frame_jacobian(q)
     ref = scipy.linalg.null_space(J)
     np.testing.assert_allclose(null_space(J).P, ref @ ref.T, atol=1e-10)
-    # and the paper's formula, where J is well conditioned
+    # and the paper's formula, whose inverse of J Jᵀ loses digits as J Jᵀ's condition grows
+    # (a drawn configuration near a singularity: 1.2e-8 off, at a condition of ~1e6)
     P_paper = np.eye(model.n) - J.T @ np.linalg.inv(J @ J.T) @ J
-    np.testing.assert_allclose(null_space(J).P, P_paper, atol=1e-8)
+    np.testing.assert_allclose(null_space(J).P, P_paper,
+                               atol=max(1e-8, 1e-13 * np.linalg.cond(J @ J.T)))
 
 
 @settings(max_examples=100, deadline=None)
