@@ -183,6 +183,14 @@ def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> Detec
     return dataclasses.replace(base, dt=float(nominal_dt), gain=gain, max_gap_s=float(max_gap))
 
 
+def _open_peak(rep: Replay, level: str) -> tuple[float, float]:
+    """(score, ratio) peaks of the `level` alert open at the end of `rep`, since its start."""
+    start = max((e.stamp for e in rep.events if e.level == level and e.edge == "start"),
+                default=float(rep.t[0]))
+    since = rep.t >= start
+    return float(rep.score[since].max()), float(rep.ratio[since].max())
+
+
 PROGRESS_MIN = 10_000  # samples: a segment this long gets a progress bar
 CALIBRATION_MIN_S = 1.0  # [s] a shorter calibration span is said to be one
 
@@ -190,8 +198,9 @@ CALIBRATION_MIN_S = 1.0  # [s] a shorter calibration span is said to be one
 def replay_parts(model: RobotModel, reg: Regular, config: DetectorConfig,
                  progress: bool = False) -> Replay:
     """`replay` of `reg`, a fresh detector for each gap-free segment: alerts open when the
-    stamps go back end at the next part's first sample with rule "restart" (peaks 0, as
-    the live detector sends on a restarted robot), and those open at a gap end at its first
+    stamps go back end at the next part's first sample with rule "restart" (with their
+    episode's peaks, as the live detector sends on a restarted robot), and those open at a
+    gap end at its first
     sample after it with rule "gap": the observer restarts there, and what happened in the
     gap is not known (one detector over the gap would release a collision that ended in it
     only 0.3 s after the gap, and stamp that as its end)."""
@@ -208,7 +217,7 @@ def replay_parts(model: RobotModel, reg: Regular, config: DetectorConfig,
                      progress=progress and b - a >= PROGRESS_MIN)
         if parts:
             events += [Event(level, "end", float(reg.t[a]), "restart" if seg.restart else "gap",
-                             0.0, 0.0)
+                             *_open_peak(parts[-1], level))
                        for level, on in (("contact", parts[-1].contact[-1]),
                                          ("collision", parts[-1].collision[-1])) if on]
         parts.append(rep)

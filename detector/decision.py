@@ -337,6 +337,11 @@ class Detector:
         t = self._last_stamp if stamp is None else stamp
         return Event("collision", "end", float(t or 0.0), self._rule, ps, pr)
 
+    def peak(self, level: str) -> tuple[float, float]:
+        """(score, ratio) peaks of the `level` ("contact" / "collision") episode now open or
+        last closed."""
+        return self._peak[level]
+
     def latch(self, score: float = 0.0, ratio: float = 0.0) -> bool:
         """Hold a collision latched without an event of its own: a standby detector carries
         the latch that the active one announced (detector.lease). True if it was not latched."""

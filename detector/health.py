@@ -4,7 +4,11 @@ rule, rendered as the wire's `status` message (no I/O).
 Counters are totals since the detector started; the latency and compute windows cover the
 samples since the previous `status()`. Lag: a robot is `lagging` once its latency is more
 than `lag_after` [s] above the lowest latency seen (a constant clock offset between robot
-and detector does not count), and catches up below half of that.
+and detector does not count), and catches up below half of that. A latency more than
+`lag_after` below the lowest seen becomes the new lowest only after `ADOPT_AFTER` such
+samples in a row (the robot's clock stepped): one sample stamped ahead of the stream would
+otherwise leave every later one "lagging" for good. `dropped` counts the seqs never
+received: rejected samples (bad payloads, stamps going back) were received.
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ import numpy as np
 from . import wire
 from .sequence import Check, Verdict
 
+#: samples in a row far below the lowest latency seen that make it the new lowest
+ADOPT_AFTER = 10
+
 
 @dataclass
 class Rejects:
@@ -25,11 +32,13 @@ class Rejects:
     invalid: int = 0
     errors: dict[str, int] = field(default_factory=dict)
     last_error: str | None = None
+    unaccepted: int = 0  # rejected since the last sample that went through
 
     def count_invalid(self, reason: str, msg: str, n: int = 1) -> int:
         """`n` samples rejected for `reason` (a wire.REASONS entry, unknown_joints, stamp,
         model, ...); `msg` says what was wrong. Returns how many so far for `reason`."""
         self.invalid += n
+        self.unaccepted += n
         self.errors[reason] = so_far = self.errors.get(reason, 0) + n
         self.last_error = msg
         return so_far
@@ -55,12 +64,16 @@ class StreamHealth(Rejects):
     min_e2e: float = math.inf
     e2e: list[float] = field(default_factory=list)
     compute: list[float] = field(default_factory=list)
+    _below: list[float] = field(default_factory=list)  # latencies far below min_e2e, in a row
 
     def count(self, check: Check) -> None:
         """Count what the stream guard said about a sample."""
         v = check.verdict
         if v is Verdict.NEXT:
-            self.dropped += check.dropped
+            # the seqs skipped, less the samples rejected since the last one that went
+            # through (received: most likely those seqs; a payload too broken to name its
+            # seq cannot say)
+            self.dropped += max(0, check.dropped - self.unaccepted)
             self.gaps += check.gap
         elif v is Verdict.DUPLICATE:
             self.duplicates += 1
@@ -69,17 +82,24 @@ class StreamHealth(Rejects):
         elif v is Verdict.RESTART:
             self.restarts += 1
             self.min_e2e = math.inf  # the robot's clock may differ now: measured afresh
+            self._below.clear()
 
     def processed(self, received_after_s: float, e2e: float, compute: float) -> str | None:
         """One sample went through: `received_after_s` receipt − stamp, `e2e` publish −
         stamp, `compute` the step time. Returns "lagging" / "caught up" on a change."""
         self.samples += 1
+        self.unaccepted = 0
         if received_after_s > self.late_after:
             self.late += 1
         self.e2e.append(e2e)
         self.compute.append(compute)
-        if e2e < self.min_e2e:
-            self.min_e2e = e2e
+        if e2e < self.min_e2e - self.lag_after and self.min_e2e < math.inf:
+            self._below.append(e2e)  # stamped ahead of the stream, or the clock stepped
+            if len(self._below) >= ADOPT_AFTER:
+                self.min_e2e, self._below = min(self._below), []
+        else:
+            self._below.clear()
+            self.min_e2e = min(self.min_e2e, e2e)
         lag = e2e - self.min_e2e
         if not self.lagging and lag > self.lag_after:
             self.lagging = True

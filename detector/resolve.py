@@ -106,6 +106,7 @@ class Resolved(NamedTuple):
     model: RobotModel
     source: str  # "info" or "preset" (wire.DetectorInfo.source)
     locked_joints: tuple[str, ...]  # joints a sample may carry that the model ignores
+    warning: str | None = None  # what the detector's log should say of this choice
 
 
 def model_of_info(info: wire.Info) -> RobotModel:
@@ -128,11 +129,14 @@ def given_model(robot: str, ee_frame: str | None = None,
 
 def resolve_model(names: tuple[str, ...], info: wire.Info | None = None,
                   why_no_info: str = "no reply", robot: str | None = None,
-                  ee_frame: str | None = None, locked_joints: tuple[str, ...] = ()
-                  ) -> Resolved:
+                  ee_frame: str | None = None, locked_joints: tuple[str, ...] = (),
+                  rejected: bool = False) -> Resolved:
     """The model for a robot whose first sample names the joints `names`; `info` is its
-    info reply (None: `why_no_info`), `robot` / `ee_frame` / `locked_joints` the detector's
-    settings. ModelError when nothing fits, saying what was tried."""
+    info reply (None: `why_no_info`; `rejected`: it replied with an info that is not valid),
+    `robot` / `ee_frame` / `locked_joints` the detector's settings. ModelError when nothing
+    fits, saying what was tried. A robot whose info was rejected gets no model at all: it
+    describes itself, wrongly, and a preset that has its joint names, or --robot, may be
+    another arm's dynamics."""
     errors = []
     if info is not None:
         try:
@@ -141,7 +145,13 @@ def resolve_model(names: tuple[str, ...], info: wire.Info | None = None,
             errors.append(f"info's URDF: {exc}")
         if info.robot in PRESETS:
             return Resolved(RobotModel.preset(info.robot), "preset",
-                            PRESETS[info.robot].locked_joints)
+                            PRESETS[info.robot].locked_joints,
+                            f"{errors[-1]}; the preset {info.robot!r} that its info names is "
+                            "used instead")
+    elif rejected:
+        raise ModelError(f"its info was rejected ({why_no_info}): the robot describes itself "
+                         "wrongly, and no model is guessed for it (fix what it publishes on "
+                         "info)")
     else:
         errors.append(f"info: {why_no_info}")
     if robot:

@@ -719,7 +719,10 @@ class DetectorService:
         st.collision = latched
 
     def _end_events(self, st: RobotStream, stamp: float, rule: str) -> list[Event]:
-        out = [Event(level, "end", stamp, rule, 0.0, 0.0)
+        """The end of each open alert, at `stamp` for `rule` (a restart), with its episode's
+        peak score and ratio."""
+        det = st.detector
+        out = [Event(level, "end", stamp, rule, *(det.peak(level) if det else (0.0, 0.0)))
                for level, active in (("contact", st.contact), ("collision", st.collision))
                if active]
         st.contact = st.collision = False
@@ -728,30 +731,31 @@ class DetectorService:
     # model resolution (own thread per new robot; may call Zenoh: not a callback) ------------
     def _resolve(self, robot_id: str, names: tuple[str, ...]) -> None:
         try:
-            info, why = self._query_info(robot_id)
+            info, why, rejected = self._query_info(robot_id)
             s = self.settings
             result: Any = resolve_model(names, info, why, s.robot, s.ee_frame,
-                                        tuple(s.locked_joints))
+                                        tuple(s.locked_joints), rejected)
             _warm_up(result.model, self.config)
         except Exception as exc:  # reported on the worker thread
             result = exc
         self._resolved.put((robot_id, result))
 
-    def _query_info(self, robot_id: str) -> tuple[wire.Info | None, str]:
-        """The robot's info reply, or None and why not."""
-        key, why = self.keys.info(robot_id), "no reply"
+    def _query_info(self, robot_id: str) -> tuple[wire.Info | None, str, bool]:
+        """The robot's info reply, or None, why not, and whether it replied with one that
+        is not valid."""
+        key, why, rejected = self.keys.info(robot_id), "no reply", False
         try:
             for reply in self.session.get(key, timeout=self.settings.info_timeout):
                 if reply.ok is None:
                     why = f"error reply: {reply.err.payload.to_string()}"
                     continue
                 try:
-                    return wire.decode(wire.Info, reply.ok.payload.to_bytes()), ""
+                    return wire.decode(wire.Info, reply.ok.payload.to_bytes()), "", False
                 except WireError as exc:
-                    why = str(exc)
+                    why, rejected = str(exc), True
         except Exception as exc:
             why = f"query failed: {exc}"
-        return None, f"query {key}: {why}"
+        return None, f"query {key}: {why}", rejected
 
     def _install(self, robot_id: str, result: Any) -> None:
         st = self._stream(robot_id)
@@ -773,6 +777,8 @@ class DetectorService:
         st.summary_pub = self._pub(robot_id, "summary")
         log.info("robot %s: detector ready (%s from %s, %d joints, ee %s); %d buffered samples",
                  robot_id, model.name, result.source, model.n, model.ee_frame, len(pending))
+        if result.warning:
+            log.warning("robot %s: %s", robot_id, result.warning)
         if self.settings.robot and result.source == "info":
             log.warning("robot %s answers info with its own model (%s): --robot %s is not used "
                         "for it (it is for robots that publish no info)", robot_id, model.name,

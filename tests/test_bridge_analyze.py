@@ -169,7 +169,11 @@ def test_a_driver_restart_is_a_new_part_analyzed_in_order_of_arrival(tmp_path, r
     t = rel_ns * 1e-9
     first = replay(iiwa, t[:cut], rec.q[:cut], rec.dq[:cut], rec.tau_m[:cut], cfg)
     second = replay(iiwa, t[cut:], rec.q[cut:], rec.dq[cut:], rec.tau_m[cut:], cfg)
-    ended = [Event(level, "end", t[cut], "restart", 0.0, 0.0) for level, on in
+    def peaks(level):  # of the episode open at the cut, since its start
+        start = [e.stamp for e in first.events if e.level == level and e.edge == "start"][-1]
+        return first.score[first.t >= start].max(), first.ratio[first.t >= start].max()
+
+    ended = [Event(level, "end", t[cut], "restart", *peaks(level)) for level, on in
              (("contact", first.contact[-1]), ("collision", first.collision[-1])) if on]
     ref = [*first.events, *ended, *second.events]
     assert sum(e.level == "collision" and e.edge == "start" for e in second.events) == 3
@@ -305,6 +309,11 @@ def test_an_alert_open_at_a_gap_ends_there_with_rule_gap(tmp_path, rec, iiwa):
     col = [(e["edge"], round(e["t"], 3), e["rule"]) for e in an.events()
            if e["level"] == "collision"]
     assert col[1] == ("end", 6.6, "gap"), col
+    # with its episode's peak score (0 before), the largest since the collision began
+    start, end = [e for e in an.events() if e["level"] == "collision"][:2]
+    t, score = an.regular.t, an.result.score
+    assert end["peak"] == pytest.approx(score[(t >= start["t"]) & (t < 6.6)].max(), rel=1e-9)
+    assert end["peak"] > 10 * an.config.score_threshold, end
     assert 6.0 <= col[0][1] < 6.05 and col[0][0] == "start", col
     starts = [t for edge, t, _ in col if edge == "start"]
     assert len(starts) == 3 and 6.9 <= starts[1] < 6.95 and 7.8 <= starts[2] < 7.85, col

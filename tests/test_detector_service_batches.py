@@ -12,6 +12,7 @@ import math
 import time
 
 import numpy as np
+import pytest
 import zenoh
 from test_pipeline_support import Trajectory, drain, wait_until
 
@@ -152,6 +153,7 @@ def test_a_restart_in_the_same_batch_ends_what_the_sample_before_started() -> No
             for e in det.step(*(lambda m: (m.stamp, m.position, m.velocity, m.effort))(
                 wire.State.from_json(payloads[k]))).events))
         active = {"contact": det._contact, "collision": det._collision}
+        peaks = {level: det.peak(level)[0] for level in active}
         sub = session.declare_subscriber("tr/robot/*/alert", zenoh.handlers.FifoChannel(1000))
         key = "tr/robot/a/state"
         _first_sample_resolved(svc, key, payloads[0], "a")
@@ -168,6 +170,11 @@ def test_a_restart_in_the_same_batch_ends_what_the_sample_before_started() -> No
     ends = {a.level for a in alerts if a.edge == "end" and a.rule == "restart"}
     assert active["collision"] and ends == {lvl for lvl, on in active.items() if on}
     assert all(a.stamp == restart.stamp for a in alerts if a.rule == "restart")
+    # with the episode's peak score, as the detector stepping the same samples saw it (0
+    # before, whatever the episode reached)
+    for a in alerts:
+        if a.rule == "restart":
+            assert a.peak_score == pytest.approx(peaks[a.level], rel=1e-9) and a.peak_score > 0
 
 
 def test_reordered_joints_reach_the_kernel_in_the_warmed_up_signature() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import pytest
 
 from detector import ModelError, RobotModel, wire
@@ -75,6 +76,36 @@ def test_restart_measures_latency_afresh():
     assert h.processed(0.0, 0.5, 0.0) is None  # a new clock offset, not a lag
 
 
+def test_one_sample_stamped_ahead_leaves_no_lag_behind():
+    """One sample 200 ms ahead of the stream made every later one "lagging" for good (its
+    latency, −200 ms, was the lowest seen); a clock that stepped is adopted after
+    ADOPT_AFTER samples in a row; a detector that falls behind is still lagging."""
+    from detector.health import ADOPT_AFTER
+
+    h = StreamHealth(lag_after=0.05)
+    for _ in range(100):
+        assert h.processed(0.001, 0.001, 0.0) is None
+    assert h.processed(-0.199, -0.199, 0.0) is None  # the glitch
+    for _ in range(1000):
+        assert h.processed(0.001, 0.001, 0.0) is None and not h.lagging
+    for _ in range(ADOPT_AFTER):  # the robot's clock stepped 0.3 s ahead: a new offset
+        assert h.processed(-0.299, -0.299, 0.0) is None
+    assert h.min_e2e == -0.299
+    assert h.processed(-0.2, -0.2, 0.0) == "lagging"  # 99 ms behind the new offset
+    assert h.processed(-0.29, -0.29, 0.0) == "caught up"
+
+
+def test_rejected_samples_are_not_counted_dropped():
+    """A sample received and rejected is invalid, not also dropped (seqs never received)."""
+    h = StreamHealth()
+    h.processed(0.001, 0.001, 0.0)
+    h.count_invalid("length", "effort: expected 7 values")  # seq 11, received
+    h.count(Check(Verdict.NEXT, dropped=1))  # seq 12 after 10
+    h.processed(0.001, 0.001, 0.0)
+    h.count(Check(Verdict.NEXT, dropped=3))  # seq 16 after 12: 13-15 never came
+    assert (h.invalid, h.dropped) == (1, 3)
+
+
 def test_model_resolution_in_order():
     iiwa = RobotModel.preset("iiwa")
     names = iiwa.joint_names
@@ -89,6 +120,19 @@ def test_model_resolution_in_order():
         fingers)
     with pytest.raises(ModelError, match="no preset has joints"):
         resolve_model(("a", "b"), None, "no reply")
+    # an info reply that was not valid (a wrong urdf_sha256): no model guessed from the
+    # iiwa's joint names (it fell back to the iiwa, silently), nor from --robot
+    why = "query nullguard/robot/x/info: info: urdf_sha256 is not the SHA-256 of urdf"
+    for robot in (None, "iiwa"):
+        with pytest.raises(ModelError, match=r"its info was rejected \(query .*SHA-256 of "
+                                             r"urdf\): the robot describes itself wrongly"):
+            resolve_model(names, None, why, robot=robot, rejected=True)
+    # an info naming a preset whose URDF does not load: that preset, and the log says why
+    broken = msgspec.structs.replace(info, urdf="<robot>", urdf_sha256=wire.sha256_hex("<robot>"))
+    got = resolve_model(names, broken)
+    assert got.source == "preset" and got.model.joint_names == names
+    assert got.warning.startswith("info's URDF: ") and "the preset 'iiwa' that its info " \
+        "names is used instead" in got.warning
 
 
 def test_a_robot_setting_that_builds_no_model_stops_the_detector_at_start(tmp_path):

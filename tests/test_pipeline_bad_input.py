@@ -48,6 +48,7 @@ class InfoServer:
 
     def __init__(self, session, robot_id: str, model: RobotModel):
         self.info = info_for(model, model.urdf_path)
+        self.payload = self.info.to_json()  # what it answers
         self.key = KEYS.info(robot_id)
         self.queryable = session.declare_queryable(self.key, zenoh.handlers.FifoChannel(16))
         self.stop = threading.Event()
@@ -61,7 +62,7 @@ class InfoServer:
             if q is None:
                 time.sleep(0.005)
                 continue
-            q.reply(self.key, self.info.to_json())
+            q.reply(self.key, self.payload)
             q.drop()
             self.answered += 1
 
@@ -239,3 +240,41 @@ def test_bad_input_is_counted_and_healthy_robot_matches_replay(detector, session
         sub.undeclare()
     for p in pubs.values():
         p.undeclare()
+
+
+def test_a_robot_whose_info_is_rejected_gets_no_model(detector, session):
+    """An info with a wrong urdf_sha256 is rejected, as docs/wire.md says; the detector then
+    fell back to the preset with the robot's joint names, silently: another arm's dynamics,
+    for all anyone could tell. Now the robot gets no detector, and its status says why."""
+    iiwa = RobotModel.preset("iiwa")
+    info = InfoServer(session, "liar", iiwa)
+    raw = json.loads(info.payload)
+    raw["robot"], raw["urdf_sha256"] = "myarm", "0" * 64
+    info.payload = json.dumps(raw).encode()
+    status = session.declare_subscriber(KEYS.robot("liar", "status"),
+                                        zenoh.handlers.FifoChannel(1000))
+    index = session.declare_subscriber(KEYS.robot("liar", "index"),
+                                       zenoh.handlers.FifoChannel(10000))
+    pub = session.declare_publisher(KEYS.state("liar"))
+    q0 = 0.5 * (iiwa.lower + iiwa.upper)
+    state = wire.State(0.0, 0, iiwa.joint_names, q0.tolist(), [0.0] * iiwa.n,
+                       iiwa.gravity(q0).tolist())
+    try:
+        wait_until(lambda: alive(session, KEYS.service("detector"), 2.0), 60, 0.1,
+                   what="the detector")
+        stamp0 = time.time()
+
+        def refused():
+            k = refused.k = getattr(refused, "k", 0) + 50
+            for j in range(k - 50, k):
+                pub.put(msgspec.structs.replace(state, stamp=stamp0 + j * 1e-3, seq=j).to_json())
+            got = [wire.Status.from_json(x.payload.to_bytes()) for x in drain(status)]
+            return next((st.refused for st in got if st.refused), None)
+
+        why = wait_until(refused, 20, 0.05, what="a status saying why liar has no detector")
+        assert "its info was rejected" in why and "urdf_sha256" in why, why
+        assert drain(index) == [], "an index for a robot whose info was rejected"
+    finally:
+        for x in (status, index, pub):
+            x.undeclare()
+        info.close()
