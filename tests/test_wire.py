@@ -13,8 +13,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from detector import RobotModel, wire
 from detector import schema as wire_schema
-from detector import wire
 from detector.errors import WireError
 from detector.transport import Keys
 
@@ -257,6 +257,15 @@ def test_docs_examples_are_valid_messages():
     for kind, body in examples:
         wire.decode(wire.MESSAGES[kind], body)
         jsonschema.validate(json.loads(body), _schema(kind))
+
+
+def test_the_docs_state_example_keeps_the_sign_convention():
+    """The iiwa at rest: effort is g(q) (it had the other sign, a 75 Nm residual for a tool
+    that copied it)."""
+    body = next(b for k, b in _doc_examples() if k == "state")
+    msg = wire.decode(wire.State, body)
+    iiwa = RobotModel.preset("iiwa")
+    np.testing.assert_allclose(msg.effort, iiwa.gravity(np.array(msg.position)), atol=0.06)
 
 
 def test_each_service_obeys_exactly_its_own_commands():
