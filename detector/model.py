@@ -154,6 +154,8 @@ class RobotModel:
         self.link_names: tuple[str, ...] = tuple(
             f.name for f in model.frames if f.type == pin.FrameType.BODY)
         self.massless_links = massless_links
+        #: where each locked joint is held [rad] or [m] (`from_urdf`)
+        self.locked_positions: dict[str, float] = {}
         self.ee_frame = ee_frame
         self._frame_ids: dict[str, int] = {}
         self._ee_id = self.frame_id(ee_frame)
@@ -165,7 +167,9 @@ class RobotModel:
     @classmethod
     def from_urdf(cls, path: str | Path, ee_frame: str, locked_joints: tuple[str, ...] = (),
                   locked_positions: dict[str, float] | None = None) -> RobotModel:
-        """Load `path`; joints in `locked_joints` are fixed at `locked_positions` (default 0)."""
+        """Load `path`; joints in `locked_joints` are fixed at `locked_positions` (default 0,
+        or the limit nearest to 0 for a joint whose range excludes it: a gripper's fingers
+        open from 0.01 m); `.locked_positions` says where each is held."""
         path = Path(path)
         if not path.is_file():
             raise ModelError(f"URDF not found: {path}")
@@ -182,13 +186,19 @@ class RobotModel:
                 raise ModelError(f"locked joints not in {path.name}: {unknown}; "
                                  f"joints are {list(full.names)[1:]}")
             q_ref = pin.neutral(full)
+            held = {}
             for j in locked_joints:
                 jm = full.joints[full.getJointId(j)]
                 value = locked_positions.get(j, 0.0)
                 if jm.nq == 2:  # continuous joint: (cos θ, sin θ)
                     q_ref[jm.idx_q], q_ref[jm.idx_q + 1] = np.cos(value), np.sin(value)
                 elif jm.nq == 1:
+                    if j not in locked_positions:  # 0, or the nearest position it can take
+                        value = float(np.clip(0.0, full.lowerPositionLimit[jm.idx_q],
+                                              full.upperPositionLimit[jm.idx_q]))
                     q_ref[jm.idx_q] = value
+                held[j] = float(value)
+            locked_positions = held
             ids = [full.getJointId(j) for j in locked_joints]
             model = pin.buildReducedModel(full, ids, q_ref)
         else:
@@ -199,8 +209,10 @@ class RobotModel:
         massless = tuple(next((f.name for f in model.frames if f.type == pin.FrameType.BODY
                                and f.parentJoint == j), model.names[j])
                          for j in range(1, model.njoints) if model.inertias[j].mass <= 0.0)
-        return cls(model, ee_frame, urdf_path=path.resolve(), name=path.stem,
-                   massless_links=massless)
+        out = cls(model, ee_frame, urdf_path=path.resolve(), name=path.stem,
+                  massless_links=massless)
+        out.locked_positions = dict(locked_positions) if locked_joints else {}
+        return out
 
     @classmethod
     def preset(cls, name: str = "iiwa") -> RobotModel:

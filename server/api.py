@@ -244,7 +244,7 @@ def _window(feed: RobotFeed, seconds: float, max_points: int) -> tuple[list[str]
 @router.get("/robots/{robot_id}/traces", tags=["robots"], response_model=Traces,
             responses=NO_ROBOT)
 def robot_traces(request: Request, robot_id: RobotId,
-                 seconds: float = Query(10.0, gt=0, le=600),
+                 seconds: float = Query(10.0, gt=0, le=600, allow_inf_nan=False),
                  max_points: int = Query(20_000, ge=2, le=600_000)) -> dict[str, Any]:
     """The last `seconds` of index samples at full rate (uniformly thinned past max_points),
     while the dashboard takes the robot's 1 kHz index (`nullguard serve --full-rate-robots`,
@@ -263,7 +263,7 @@ def robot_traces(request: Request, robot_id: RobotId,
 @router.get("/robots/{robot_id}/traces.csv", tags=["robots"], response_class=Response,
             responses={200: CSV, **NO_ROBOT})
 def robot_traces_csv(request: Request, robot_id: RobotId,
-                     seconds: float = Query(60.0, gt=0, le=600)) -> Response:
+                     seconds: float = Query(60.0, gt=0, le=600, allow_inf_nan=False)) -> Response:
     columns, rows = _window(_feed(request, robot_id), seconds, 10**7)
     return csv_response(columns, rows, f"nullguard_{robot_id}_traces.csv")
 

@@ -56,7 +56,7 @@ End = Query(None, allow_inf_nan=False, description="last stamp [s] (default: new
                 + SPAN_RULE))
 def robot_history(request: Request, robot_id: RobotId,
                   start: float | None = Start, end: float | None = End,
-                  seconds: float = Query(60.0, gt=0, le=3600),
+                  seconds: float = Query(60.0, gt=0, le=3600, allow_inf_nan=False),
                   points: int = Query(1000, ge=10, le=20_000,
                                       description="at most this many bins")) -> Response:
     feed = _feed(request, robot_id)
@@ -82,7 +82,7 @@ def robot_history(request: Request, robot_id: RobotId,
                 + SPAN_RULE))
 def robot_history_csv(request: Request, robot_id: RobotId,
                       start: float | None = Start, end: float | None = End,
-                      seconds: float = Query(60.0, gt=0, le=3600)) -> Response:
+                      seconds: float = Query(60.0, gt=0, le=3600, allow_inf_nan=False)) -> Response:
     feed = _feed(request, robot_id)
     with feed.lock:
         start, end, _ = _span(feed, start, end, seconds)

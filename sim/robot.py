@@ -5,7 +5,8 @@ This is the only module of nullguard that imports PyBullet. Conventions:
 - Joint order is the detector model's (`RobotModel.joint_names`, the URDF's); PyBullet
   indices are looked up by joint name, never assumed.
 - Every joint that the detector model locks (e.g. the Panda's fingers) is *held* here by a
-  stiff position motor at the locked position (0, as `RobotModel.from_urdf` locks them), so
+  stiff position motor at the locked position (`RobotModel.locked_positions`: 0, or the
+  limit nearest to 0 for a joint whose range excludes it, as `RobotModel.from_urdf` locks them), so
   that the 7-DOF dynamics of the simulated arm are those of the reduced model.
 - PyBullet's link damping (default 0.04) and the URDF joint damping are zeroed: the detector
   model has neither. Unmodelled effects are added back on purpose via `Mismatch`.
@@ -196,6 +197,8 @@ class SimRobot:
                              f"{self.spec.urdf_path().name}")
         self.joint_index = [by_name[name] for name in self.model.joint_names]
         self.held_index = [by_name[name] for name in self.spec.locked_joints]
+        self._held_q = [self.model.locked_positions.get(name, 0.0)
+                        for name in self.spec.locked_joints]
         moving = {j for j, t in self._pb_types.items() if t != pb.JOINT_FIXED}
         free = moving - set(self.joint_index) - set(self.held_index)
         if free:
@@ -247,21 +250,22 @@ class SimRobot:
         pb.setJointMotorControlArray(b, self.joint_index, pb.VELOCITY_CONTROL,
                                      targetVelocities=[0.0] * len(self.joint_index),
                                      forces=coulomb.tolist(), physicsClientId=c)
-        if self.held_index:  # locked joints: a stiff position motor at 0 (the model's lock)
+        if self.held_index:  # locked joints: a stiff position motor where the model holds them
             pb.setJointMotorControlArray(b, self.held_index, pb.POSITION_CONTROL,
-                                         targetPositions=[0.0] * len(self.held_index),
+                                         targetPositions=self._held_q,
                                          forces=[1e4] * len(self.held_index),
                                          positionGains=[1.0] * len(self.held_index),
                                          physicsClientId=c)
 
     # state ------------------------------------------------------------------------------------
     def reset(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
-        """Teleport to (q, q̇) [rad, rad/s]; held joints to 0 at rest."""
+        """Teleport to (q, q̇) [rad, rad/s]; held joints to where the model holds them, at
+        rest."""
         dq = np.zeros(self.model.n) if dq is None else dq
         for j, qi, vi in zip(self.joint_index, q, dq, strict=True):
             pb.resetJointState(self.body, j, float(qi), float(vi), physicsClientId=self.client)
-        for j in self.held_index:
-            pb.resetJointState(self.body, j, 0.0, 0.0, physicsClientId=self.client)
+        for j, qj in zip(self.held_index, self._held_q, strict=True):
+            pb.resetJointState(self.body, j, qj, 0.0, physicsClientId=self.client)
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """True (q, q̇) of the arm joints, (n,) each [rad, rad/s]."""

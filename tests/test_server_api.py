@@ -329,6 +329,14 @@ def test_a_body_over_the_limit_is_a_413_before_it_is_read(stack):
     assert r.status_code == 200, r.text  # a small chunked body is read and handed on
 
 
+def test_a_span_of_nan_seconds_is_said_to_be_no_number(stack):
+    """`seconds=nan` was refused as "less than or equal to 600"."""
+    url, _, _ = stack
+    for path in ("traces", "traces.csv", "history.csv"):
+        r = httpx.get(f"{url}/api/robots/arm0/{path}", params={"seconds": "nan"})
+        assert r.status_code == 422 and "finite number" in r.text, (path, r.text)
+
+
 def test_an_unknown_scenario_is_a_409_naming_the_shipped_ones(stack):
     url, _, _ = stack
     r = httpx.post(f"{url}/api/robots/arm0/cmd/scenario", json={"name": "nope"})

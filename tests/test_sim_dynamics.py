@@ -135,6 +135,39 @@ def test_panda_fingers_are_held():
     np.testing.assert_allclose(fingers, 0.0, atol=1e-4)
 
 
+def test_a_locked_joint_whose_range_excludes_0_is_held_at_its_nearest_limit(tmp_path):
+    """A finger whose limits are [0.01, 0.04] m: the model and the simulator held it at 0,
+    outside its range; both now hold it at 0.01, and the reduced model's gravity is the full
+    model's there."""
+    import pybullet as pb
+
+    text = iiwa_urdf_text().replace("</robot>", """
+  <link name="finger"><inertial><mass value="0.5"/><origin xyz="0 0 0.02"/>
+    <inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial></link>
+  <joint name="finger_joint" type="prismatic"><parent link="lbr_iiwa_link_7"/>
+    <child link="finger"/><origin xyz="0 0 0.1"/><axis xyz="1 0 0"/>
+    <limit lower="0.01" upper="0.04" effort="20" velocity="0.1"/></joint>
+</robot>""")
+    (tmp_path / "gripper.urdf").write_text(text)
+    spec, model = load_robot(str(tmp_path / "gripper.urdf"), "lbr_iiwa_link_7",
+                             ("finger_joint",))
+    assert model.locked_positions == {"finger_joint": 0.01}
+    full = RobotModel.from_urdf(tmp_path / "gripper.urdf", "lbr_iiwa_link_7")
+    q = model.random_configuration(np.random.default_rng(5))
+    np.testing.assert_allclose(model.gravity(q), full.gravity(np.r_[q, 0.01])[:7], atol=1e-9)
+    assert RobotModel.preset("panda").locked_positions == {
+        "panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0}  # 0 is in their range
+    robot = SimRobot(spec, model)
+    try:
+        robot.reset(q)
+        for _ in range(300):
+            robot.step(model.gravity(robot.state()[0]))
+        held = pb.getJointState(robot.body, robot.held_index[0], physicsClientId=robot.client)
+    finally:
+        robot.close()
+    assert held[0] == pytest.approx(0.01, abs=1e-4)
+
+
 def test_links_without_inertial_are_reconciled(tmp_path):
     """A tool link with no <inertial> (PyBullet would give it 1 kg) is massless on both sides."""
     text = iiwa_urdf_text()
