@@ -114,6 +114,12 @@ CSV = {"description": "CSV, one header row (NaN: empty cell)",
        "content": {"text/csv": {"schema": {"type": "string"}}}}
 
 
+@router.head("/health", include_in_schema=False)
+def health_head() -> Response:
+    """GET's answer without a body, for load balancers and `curl -I`."""
+    return Response(media_type="application/json")
+
+
 @router.get("/health", tags=["meta"], response_model=Health)
 def health(request: Request) -> dict[str, Any]:
     hub = _hub(request)

@@ -329,6 +329,13 @@ def test_a_body_over_the_limit_is_a_413_before_it_is_read(stack):
     assert r.status_code == 200, r.text  # a small chunked body is read and handed on
 
 
+def test_health_answers_head_too(stack):
+    url, _, _ = stack
+    r = httpx.head(f"{url}/api/health")
+    assert r.status_code == 200 and r.content == b"", r
+    assert httpx.get(f"{url}/api/health").json()["ok"] is True
+
+
 def test_a_span_of_nan_seconds_is_said_to_be_no_number(stack):
     """`seconds=nan` was refused as "less than or equal to 600"."""
     url, _, _ = stack
