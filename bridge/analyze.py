@@ -24,7 +24,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import itertools
 import json
 import logging
 import os
@@ -200,23 +199,19 @@ def replay_parts(model: RobotModel, reg: Regular, config: DetectorConfig,
     """`replay` of `reg`, a fresh detector for each gap-free segment: alerts open when the
     stamps go back end at the next part's first sample with rule "restart" (with their
     episode's peaks, as the live detector sends on a restarted robot), and those open at a
-    gap end at its first
-    sample after it with rule "gap": the observer restarts there, and what happened in the
-    gap is not known (one detector over the gap would release a collision that ended in it
-    only 0.3 s after the gap, and stamp that as its end)."""
+    gap end at its first sample after it with rule "gap": the observer restarts there, and
+    what happened in the gap is not known (one detector over the gap would release a
+    collision that ended in it only 0.3 s after the gap, and stamp that as its end)."""
     parts: list[Replay] = []
     events: list[Event] = []
-    bounds, k = [0], 0
-    for seg in reg.segments:
-        k += seg.n
-        bounds.append(k)
-    for seg, (a, b) in zip(reg.segments, itertools.pairwise(bounds), strict=True):
-        if a == b:
+    for seg, run in reg.pieces:
+        if seg.n == 0:
             continue
-        rep = replay(model, reg.t[a:b], reg.q[a:b], reg.dq[a:b], reg.tau_m[a:b], config,
-                     progress=progress and b - a >= PROGRESS_MIN)
+        rep = replay(model, reg.t[run], reg.q[run], reg.dq[run], reg.tau_m[run], config,
+                     progress=progress and seg.n >= PROGRESS_MIN)
         if parts:
-            events += [Event(level, "end", float(reg.t[a]), "restart" if seg.restart else "gap",
+            events += [Event(level, "end", float(reg.t[run.start]),
+                             "restart" if seg.restart else "gap",
                              *_open_peak(parts[-1], level))
                        for level, on in (("contact", parts[-1].contact[-1]),
                                          ("collision", parts[-1].collision[-1])) if on]

@@ -64,7 +64,8 @@ class StreamHealth(Rejects):
     min_e2e: float = math.inf
     e2e: list[float] = field(default_factory=list)
     compute: list[float] = field(default_factory=list)
-    _below: list[float] = field(default_factory=list)  # latencies far below min_e2e, in a row
+    _below: int = 0  # latencies far below min_e2e, in a row
+    _below_min: float = math.inf  # the lowest of them
 
     def count(self, check: Check) -> None:
         """Count what the stream guard said about a sample."""
@@ -82,7 +83,7 @@ class StreamHealth(Rejects):
         elif v is Verdict.RESTART:
             self.restarts += 1
             self.min_e2e = math.inf  # the robot's clock may differ now: measured afresh
-            self._below.clear()
+            self._below, self._below_min = 0, math.inf
 
     def processed(self, received_after_s: float, e2e: float, compute: float) -> str | None:
         """One sample went through: `received_after_s` receipt − stamp, `e2e` publish −
@@ -94,11 +95,12 @@ class StreamHealth(Rejects):
         self.e2e.append(e2e)
         self.compute.append(compute)
         if e2e < self.min_e2e - self.lag_after and self.min_e2e < math.inf:
-            self._below.append(e2e)  # stamped ahead of the stream, or the clock stepped
-            if len(self._below) >= ADOPT_AFTER:
-                self.min_e2e, self._below = min(self._below), []
+            # stamped ahead of the stream, or the robot's clock stepped
+            self._below, self._below_min = self._below + 1, min(self._below_min, e2e)
+            if self._below >= ADOPT_AFTER:
+                self.min_e2e, self._below, self._below_min = self._below_min, 0, math.inf
         else:
-            self._below.clear()
+            self._below, self._below_min = 0, math.inf
             self.min_e2e = min(self.min_e2e, e2e)
         lag = e2e - self.min_e2e
         if not self.lagging and lag > self.lag_after:

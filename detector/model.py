@@ -8,6 +8,7 @@ linear rows first. M q̈ + C q̇ + g = τ_m + τ_ext with Ṁ = C + Cᵀ.
 from __future__ import annotations
 
 import logging
+import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -48,8 +49,6 @@ def _urdf_hint(path: Path) -> str:
     """What makes a URDF unreadable that urdfdom's message does not name: a revolute or
     prismatic joint without <limit> (the URDF spec requires it; urdfdom says "joint xml is
     not initialized correctly")."""
-    import xml.etree.ElementTree as ET
-
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:
@@ -177,16 +176,16 @@ class RobotModel:
             full = pin.buildModelFromUrdf(str(path))
         except Exception as exc:  # Pinocchio raises bare RuntimeError / ValueError
             raise ModelError(f"cannot parse URDF {path}: {exc}{_urdf_hint(path)}") from exc
-        if _urdf_hint(path).startswith(f" ({XACRO_HINT}"):  # urdfdom read it, wrongly
+        if _looks_like_xacro(ET.parse(path).getroot()):  # urdfdom read it, wrongly
             raise ModelError(f"{path}: {XACRO_HINT}")
         locked_positions = locked_positions or {}
+        held: dict[str, float] = {}  # where each locked joint is held
         if locked_joints:
             unknown = [j for j in locked_joints if not full.existJointName(j)]
             if unknown:
                 raise ModelError(f"locked joints not in {path.name}: {unknown}; "
                                  f"joints are {list(full.names)[1:]}")
             q_ref = pin.neutral(full)
-            held = {}
             for j in locked_joints:
                 jm = full.joints[full.getJointId(j)]
                 value = locked_positions.get(j, 0.0)
@@ -198,7 +197,6 @@ class RobotModel:
                                               full.upperPositionLimit[jm.idx_q]))
                     q_ref[jm.idx_q] = value
                 held[j] = float(value)
-            locked_positions = held
             ids = [full.getJointId(j) for j in locked_joints]
             model = pin.buildReducedModel(full, ids, q_ref)
         else:
@@ -211,7 +209,7 @@ class RobotModel:
                          for j in range(1, model.njoints) if model.inertias[j].mass <= 0.0)
         out = cls(model, ee_frame, urdf_path=path.resolve(), name=path.stem,
                   massless_links=massless)
-        out.locked_positions = dict(locked_positions) if locked_joints else {}
+        out.locked_positions = held
         return out
 
     @classmethod

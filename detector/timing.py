@@ -90,6 +90,15 @@ class Regular:
         return [slice(a, b) for a, b in itertools.pairwise([*bounds, k])]
 
     @property
+    def pieces(self) -> list[tuple[Segment, slice]]:
+        """Each gap-free segment with its samples, in order of arrival."""
+        out, k = [], 0
+        for s in self.segments:
+            out.append((s, slice(k, k + s.n)))
+            k += s.n
+        return out
+
+    @property
     def duration(self) -> float:
         """[s] the time the parts cover (gaps included, the shifts at restarts not)."""
         return float(sum(self.t[r.stop - 1] - self.t[r.start] for r in self.runs))
