@@ -15,6 +15,7 @@ up within a second, and a screenshot with every panel lands in artifacts/.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
 import time
@@ -356,6 +357,34 @@ def _screenshot_shows_every_panel(page) -> None:
     assert sum(b["id"] == "panel view3d" or "panel" in b["id"] for b in boxes) == 4
 
 
+def _header_fits(page) -> None:
+    """With the COLLISION alarm up (latched until cleared), every item of the header is on
+    one line within the 1280 px, none on another, and every badge shows (a badge may give way
+    with an ellipsis, to no less than 40 px) inside its group."""
+    page.wait_for_selector("#alarm:not([hidden])", timeout=30_000)
+    items = page.evaluate("""() => {
+        const box = e => { const r = e.getBoundingClientRect();
+            return {id: e.id || e.className, x: r.x, y: r.y, w: r.width, h: r.height}; };
+        return {top: Array.from(document.querySelectorAll('header.bar > *'))
+                    .filter(e => e.offsetParent !== null && e.getBoundingClientRect().width > 0)
+                    .map(box),
+                group: box(document.querySelector('header.bar .badges')),
+                badges: Array.from(document.querySelectorAll('header.bar .badge')).map(box),
+                alarm: document.querySelector('#alarm').textContent};
+    }""")
+    page.locator("header.bar").screenshot(path=str(ARTIFACTS / "e2e_header_alarm.png"))
+    assert items["alarm"].startswith("COLLISION"), items
+    top = sorted(items["top"], key=lambda b: b["x"])
+    for a, b in itertools.pairwise(top):
+        assert a["x"] + a["w"] <= b["x"] + 0.5, (a, b)  # side by side, no overlap
+    for b in top:
+        assert b["x"] >= 0 and b["x"] + b["w"] <= VIEWPORT["width"] + 0.5, b
+        assert b["h"] <= 40, b  # one line (the header is 48 px)
+    group = items["group"]
+    for b in items["badges"]:  # none clipped away by the group
+        assert b["w"] >= 40 and b["x"] + b["w"] <= group["x"] + group["w"] + 0.5, (b, group)
+
+
 def _inject(page) -> float:
     """Push link 3 from the page; returns click → alert row [ms] (judged with the latency)."""
     page.wait_for_function(
@@ -380,6 +409,7 @@ def _inject(page) -> float:
     page.wait_for_function("window.ngStats.injectToAlertMs !== null", timeout=60_000, polling=250)
     elapsed_ms = page.evaluate("window.ngStats.injectToAlertMs")
     assert rows.count() > n0
+    _header_fits(page)
     page.wait_for_function("window.ngStats.paused", timeout=30_000, polling=250)
     frozen = page.evaluate("window.ngStats.renders")
     page.wait_for_timeout(300)

@@ -498,8 +498,8 @@ function pushFrame(f) {
       setBadge("rate", `${rate} Hz`, rate > 0 ? "ok" : "bad");
     }
     const cond = f.cond == null ? "–" : f.cond.toFixed(1);
-    setBadge("cond", `cond ${cond} · null ${f.null_dim == null ? "–" : f.null_dim}`,
-      f.cond != null && f.cond > 1e3 ? "bad" : "");
+    setBadge("cond", `${cond} · null ${f.null_dim == null ? "–" : f.null_dim}`,
+      f.cond != null && f.cond > 1e3 ? "bad" : "", "cond");
   }
   const a = f.active_alert;
   const alarm = $("alarm");
@@ -507,9 +507,14 @@ function pushFrame(f) {
     // the detector may not name the link; in simulation the ground truth does
     const truthLink = f.truth_collision && f.truth_collision.link;
     S.hitLink = a.link || truthLink || S.hitLink;
-    const where = a.link ? ` · ${a.link}` : S.hitLink ? ` · ${S.hitLink} (sim truth)` : "";
+    const link = a.link || S.hitLink;
     if (alarm.hidden) alarm.hidden = false;
-    setText(alarm, `COLLISION${where}${a.rule ? " · rule " + a.rule : ""}`);
+    // one line in the header; the title says where the link comes from and the rule
+    setText(alarm, `COLLISION${link ? " · " + link : ""}`);
+    const title = `collision latched${link ? ` on ${link}` : ""}${a.link ? "" : link ?
+      " (the simulator's ground truth: the detector names no link)" : ""}${a.rule ?
+      `, rule ${a.rule}` : ""}; Clear latch (Events) releases it`;
+    if (alarm.title !== title) alarm.title = title;
   } else {
     if (!alarm.hidden) alarm.hidden = true;
     S.hitLink = null;
@@ -586,7 +591,8 @@ function showLatency() {
         + "frames/s untouched); <a href=\"?fps3d=2\">?fps3d=2</a> draws fewer, "
         + "<a href=\"?no3d\">?no3d</a> opens this page without it</span>";
     }
-    setBadge("latency", `stamp→screen p99 ${fmt(tot)} ms`, tot == null ? "" : tot > TARGET_MS ? "bad" : "ok");
+    setBadge("latency", `${fmt(tot)} ms`, tot == null ? "" : tot > TARGET_MS ? "bad" : "ok",
+      "stamp→screen p99");
     if (S.ws && S.ws.readyState === 1) {
       S.ws.send(JSON.stringify({ type: "latency", stages: sum, frames: S.lat.length }));
     }
@@ -729,8 +735,8 @@ function updateRobots(robots, current) {
 function updateStatus(st) {
   const bad = (st.dropped || 0) + (st.invalid || 0) + (st.late || 0);
   const fmt = (s) => (s == null ? "–" : `${(s * 1e3).toFixed(1)} ms`);
-  setBadge("health", `detector p99 ${fmt(st.latency_p99_s)} · ${st.dropped} dropped · ${st.late} late`,
-    st.lagging ? "bad" : bad ? "" : "ok");
+  setBadge("health", `${st.dropped} dropped · ${st.late} late`, st.lagging ? "bad" : bad ? "" : "ok",
+    `detector p99 ${fmt(st.latency_p99_s)} ·`);
   $("health").title = `detector: ${st.samples} samples, ${st.dropped} dropped, ${st.late} late, ${st.invalid} invalid; stamp → index publish p99 ${fmt(st.latency_p99_s)}`;
 }
 
@@ -748,8 +754,20 @@ function setText(el, text, cls) {
   if (cls !== undefined && el.className !== cls) el.className = cls;
 }
 
-function setBadge(id, text, cls) {
-  setText($(id), text, `badge ${cls || ""}`);
+// a badge's `label` (optional) gives way first on a narrow header, ending in "…"; its value
+// (`text`) always shows
+function setBadge(id, text, cls, label) {
+  const el = $(id);
+  if (label === undefined) { setText(el, text, `badge ${cls || ""}`); return; }
+  if (!el.ngValue) {
+    el.textContent = "";
+    el.ngLabel = el.appendChild(document.createElement("span"));
+    el.ngLabel.className = "lbl";
+    el.ngValue = el.appendChild(document.createElement("span"));
+  }
+  setText(el.ngLabel, label);
+  setText(el.ngValue, text);
+  if (el.className !== `badge labelled ${cls || ""}`) el.className = `badge labelled ${cls || ""}`;
 }
 
 // -------------------------------------------------------------------------------- robots
