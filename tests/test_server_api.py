@@ -159,6 +159,21 @@ def _post_command(url: str, commands, verb: str, body: dict, timeout_s: float = 
     return r, key, wire.decode_command(key.partition("/cmd/")[2], payload)
 
 
+def test_the_pages_inject_sliders_reach_the_apis_limits():
+    """The page's magnitude and duration sliders go as far as the API accepts (they stopped
+    at 200 N and 2 s while the API takes 500 N and 5 s)."""
+    import re
+    from pathlib import Path
+
+    from server.schemas import MAX_DURATION_S, MAX_FORCE_N
+
+    html = (Path(__file__).resolve().parents[1] / "web" / "index.html").read_text()
+    for slider, limit in (("inj-mag", MAX_FORCE_N), ("inj-dur", MAX_DURATION_S)):
+        tag = re.search(rf'<input id="{slider}"[^>]*>', html)
+        assert tag is not None, slider
+        assert float(re.search(r'max="([^"]+)"', tag.group(0)).group(1)) == limit, tag.group(0)
+
+
 def test_inject_publishes_the_agreed_wire_message(stack):
     url, _, commands = stack
     r, key, msg = _post_command(url, commands, "inject", {
