@@ -235,3 +235,12 @@ def map_levels(fn, levels: tuple[float, ...], args: tuple, *, jobs: int, progres
         if bar is not None:
             bar.close()
     return done
+
+
+def check_levels(levels: tuple[float, ...]) -> None:
+    """--levels: one or more distinct error levels >= 0, or ConfigError."""
+    if not levels or not all(np.isfinite(lv) and lv >= 0 for lv in levels):
+        raise ConfigError(f"--levels must be one or more error levels >= 0 [% of the sensor "
+                          f"range], got {list(levels)}")
+    if len(set(levels)) != len(levels):
+        raise ConfigError(f"--levels lists a level twice: {list(levels)}")

@@ -37,6 +37,7 @@ from .common import (
     RULE_LABELS,
     RULES,
     calibrated_config,
+    check_levels,
     force_only,
     force_only_wrench,
     free_motion,
@@ -171,11 +172,7 @@ def _scored(t: np.ndarray, ratio: np.ndarray, iv: list[tuple[float, float]],
 def _check_options(levels: tuple[float, ...], scenario, duration_s: float | None,
                    gain: float | None) -> None:
     """The options' errors before any simulation (a level takes minutes)."""
-    if not levels or not all(np.isfinite(lv) and lv >= 0 for lv in levels):
-        raise ConfigError(f"--levels must be one or more error levels >= 0 [% of the sensor "
-                          f"range], got {list(levels)}")
-    if len(set(levels)) != len(levels):
-        raise ConfigError(f"--levels lists a level twice: {list(levels)}")
+    check_levels(levels)
     if duration_s is not None and not (np.isfinite(duration_s) and duration_s > 0):
         raise ConfigError(f"--duration must be a positive number of seconds, got {duration_s:g}")
     if gain is not None:

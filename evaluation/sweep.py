@@ -45,6 +45,7 @@ from detector.replay import TrajectoryTerms, replay
 
 from .common import (
     MARGIN,
+    check_levels,
     force_only_wrench,
     map_levels,
     model_for,
@@ -279,11 +280,17 @@ def sweep(out: str | Path = "sweep_out", levels=LEVELS, seeds: int = 20,
           heldout_min: float = 30.0, jobs: int = 2, progress: bool = True,
           figures: bool = True, fa_per_hour: float = FA_TARGET) -> dict:
     """Run every level in `jobs` processes; write sweep.json, sweep.md and the figure."""
+    levels = tuple(float(x) for x in levels)
+    check_levels(levels)  # before any simulation (a level takes minutes)
+    if int(seeds) != seeds or seeds < 1:
+        raise ConfigError(f"--seeds must be a whole number >= 1, got {seeds}")
+    if not (np.isfinite(heldout_min) and heldout_min > 0):
+        raise ConfigError(f"--heldout-min must be a positive number of minutes, got "
+                          f"{heldout_min:g}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     rdir = simulate(out)
-    levels = tuple(float(x) for x in levels)
     args = (str(rdir), int(seeds), float(heldout_min), float(fa_per_hour))
 
     def write(done: dict) -> dict:

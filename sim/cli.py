@@ -18,7 +18,6 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from detector.decision import check_model
-    from detector.errors import ConfigError
 
     from .engine import scenario_robot
     from .runner import prepared, run_scenario
@@ -28,11 +27,7 @@ def _run(args: argparse.Namespace) -> int:
     # what a detector will say of this robot (idle joints, the end-effector frame, massless
     # links), said before the run rather than when its recording is analyzed
     check_model(scenario_robot(sc)[1])
-    out = Path(args.out)
-    try:  # before the run, not after it
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {args.out}: cannot make its folder ({exc.strerror})") from None
+    _check_out(args.out)  # before the run, not after it
     bar = tqdm(total=sc.n_steps, unit="step", desc=sc.name, mininterval=0.3,
                disable=args.quiet)
 
@@ -68,6 +63,46 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_out(text: str) -> Path:
+    """The file `--out` names (`.npz` added), its folder made and writable, or ConfigError."""
+    from detector.errors import ConfigError, InputError
+
+    from .recording import Recording
+
+    if not text.strip():
+        raise ConfigError("--out is empty: give a file such as run.npz")
+    if Path(text).is_dir():
+        raise ConfigError(f"--out {text}: is a folder; give a file in it, e.g. "
+                          f"{Path(text) / 'run.npz'}")
+    try:
+        out = Recording.npz_path(text)
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except InputError as exc:
+        raise ConfigError(f"--out: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"--out {text}: cannot make its folder ({exc.strerror})") from None
+    existed = out.exists()
+    try:  # opened for appending: an existing file stays as it is until the run is saved
+        with out.open("ab"):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"--out {text}: cannot write {out} ({exc.strerror})") from None
+    if not existed:
+        out.unlink()
+    return out
+
+
+def _seed(text: str) -> int:
+    """--seed: a whole number >= 0 (NumPy's seeds)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {n}")
+    return n
+
+
 #: `sim run` warns above this tracking error [deg]: collisions push the arm off its path
 #: by a degree or two, an unstable or saturated controller by tens
 TRACKING_WARN_DEG = 10.0
@@ -96,7 +131,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse._SubParsersActi
     r.add_argument("--scenario", default="paper",
                    help="shipped name, a .toml/.yaml path, or random:SEED (sim.generator)")
     r.add_argument("--out", required=True, help="output .npz path")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (>= 0)")
     r.add_argument("--robot", default=None, help="override the robot (preset or URDF path)")
     r.add_argument("--ee-frame", default=None,
                    help="end-effector frame of a --robot URDF (a preset's is known)")

@@ -79,14 +79,17 @@ class WrenchProfile:
 
     @classmethod
     def table(cls, path: str | Path, interp: str = "linear") -> WrenchProfile:
-        """A CSV file with a header and columns t, fx, fy, fz, mx, my, mz (SI units)."""
+        """A CSV file of columns t, fx, fy, fz, mx, my, mz (SI units), one row per time; a
+        first row that is not all numbers is its header (names are not checked)."""
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"wrench.file not found: {path}")
         with path.open(newline="") as f:
             rows = [r for r in csv.reader(f) if r and not r[0].startswith("#")]
+        if rows and not all(_is_number(x) for x in rows[0]):
+            rows = rows[1:]  # the header
         try:
-            data = np.array([[float(x) for x in r] for r in rows[1:]])
+            data = np.array([[float(x) for x in r] for r in rows])
         except ValueError as exc:
             raise ConfigError(f"wrench.file {path}: {exc}") from exc
         if data.ndim != 2 or data.shape[1] != 7:
@@ -100,6 +103,14 @@ class WrenchProfile:
         prof = cls.piecewise(data[:, 0], data[:, 1:], interp)
         prof.kind = "table"
         return prof
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _six(x: Any, name: str) -> np.ndarray:

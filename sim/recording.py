@@ -80,11 +80,17 @@ class Recording:
         return np.abs(self.q_des - self.q_true)
 
     # I/O ------------------------------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
+    @staticmethod
+    def npz_path(path: str | Path) -> Path:
+        """Where `save(path)` writes: `path` with `.npz` added unless it ends so. InputError
+        for a path with no file name."""
         path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_suffix(path.suffix + ".npz") if path.suffix else \
-                path.with_suffix(".npz")
+        if not path.name or path.name in (".", ".."):
+            raise InputError(f"{str(path)!r} names no file: give one such as run.npz")
+        return path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
+
+    def save(self, path: str | Path) -> Path:
+        path = self.npz_path(path)
         arrays = {name: getattr(self, name) for name in ARRAYS}
         np.savez_compressed(path, metadata=np.array(json.dumps(self.metadata)), **arrays)
         return path

@@ -157,7 +157,14 @@ def test_reproduce_and_evaluate_reject_bad_options_before_simulating(tmp_path) -
                     ({"duration_s": float("nan")}, r"--duration must be a positive number")):
         with pytest.raises(ConfigError, match=msg):
             evaluate(tmp_path / "e", **{"runs": 1, "jobs": 1, "progress": False, **kw})
-    assert not (tmp_path / "r").exists() and not (tmp_path / "e").exists()
+    from evaluation.sweep import sweep  # its levels were not checked: -1 ran for minutes
+
+    for kw, msg in (({"levels": (-1.0,)}, r"--levels must be"),
+                    ({"seeds": 0}, r"--seeds must be a whole number >= 1, got 0"),
+                    ({"heldout_min": 0.0}, r"--heldout-min must be a positive number")):
+        with pytest.raises(ConfigError, match=msg):
+            sweep(tmp_path / "s", **{"levels": (0.0,), "jobs": 1, "progress": False, **kw})
+    assert not any((tmp_path / d).exists() for d in ("r", "e", "s"))
     cli = importlib.import_module("server.cli")
     assert cli.main(["evaluate", "--runs", "1", "--duration", "0", "--out",
                      str(tmp_path / "e3")]) == 2

@@ -176,6 +176,8 @@ def test_wrench_profiles(tmp_path):
     csv = tmp_path / "w.csv"
     csv.write_text("t,fx,fy,fz,mx,my,mz\n0,0,0,0,0,0,0\n2,2,4,6,8,10,12\n")
     np.testing.assert_allclose(WrenchProfile.table(csv)(1.0), [1, 2, 3, 4, 5, 6])
+    csv.write_text("0,10,0,0,0,0,0\n1,20,0,0,0,0,0\n")  # no header: every row is data
+    np.testing.assert_allclose(WrenchProfile.table(csv)(0.0), [10, 0, 0, 0, 0, 0])
     csv.write_text("t,fx,fy,fz,mx,my,mz\n0,0,0,0,0,0,0\n2,2,4,nan,8,10,12\n")  # NaN out
     with pytest.raises(ConfigError, match=r"data row 2, column fz: nan is not a finite"):
         WrenchProfile.table(csv)
@@ -328,6 +330,18 @@ def test_cli_list_and_run(tmp_path, capsys):
     assert cli.main(["sim", "run", "--scenario", str(path), "--out",
                      str(out_npz / "r.npz"), "-q"]) == 2
     assert "cannot make its folder" in capsys.readouterr().err
+    # an --out with no file, a folder, or a place that cannot be written: said before the
+    # run (they gave a traceback or an error only once the run was over); a seed < 0 too
+    stamp = out_npz.stat().st_mtime_ns
+    for out, said in (("", "--out is empty"), (str(tmp_path), "is a folder; give a file"),
+                      ("/proc/nullguard/r.npz", "cannot make its folder"),
+                      ("/proc/r.npz", "cannot write /proc/r.npz")):
+        assert cli.main(["sim", "run", "--scenario", str(path), "--out", out, "-q"]) == 2
+        assert said in capsys.readouterr().err, out
+    with pytest.raises(SystemExit):
+        cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "--seed", "-1"])
+    assert "--seed: must be 0 or more" in capsys.readouterr().err
+    assert out_npz.stat().st_mtime_ns == stamp  # the checks leave an existing file as it was
     # six waypoint values for the iiwa's seven joints: the joints named, and the lock
     path.write_text('duration_s = 0.05\n[trajectory]\nwaypoints = [[0,0,0,0,0,0]]\n')
     assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q"]) == 2
