@@ -238,7 +238,7 @@ def markdown_table(summary: dict) -> str:
         f"Scenario `{summary['scenario']}`, test seed {summary['seed']}, calibration seed "
         f"{summary['calibration_seed']}. ✓ = detected (delay from collision start), "
         "✗ = missed (peak statistic / threshold in the window, < 1), ✗ masked = missed because an "
-        "earlier (false) alarm was still active. Thresholds: maximum over the calibration "
+        "earlier alarm (a false one, or an earlier collision's) was still active. Thresholds: maximum over the calibration "
         "run × 1.25. False alarms: alarms starting outside [start, end + "
         f"{GRACE_S * 1e3:.0f} ms] of every collision; in alarm: share of the collision-free "
         "time spent in alarm."]
@@ -250,7 +250,8 @@ def markdown_table(summary: dict) -> str:
         cols = [f"C{i + 1} {_axis(c['force'])} @ {c['start']:g} s"
                 for i, c in enumerate(lv["collisions"])]
         lines += [f"### Error {lv['error_percent']:g} % of the sensor range", "",
-                  "| Rule | calibrated on | " + " | ".join(cols) + " | false alarms | in alarm |",
+                  "| Rule | calibrated on | " + "".join(f"{c} | " for c in cols)
+                  + "false alarms | in alarm |",
                   "|---|---|" + "---|" * len(cols) + "---|---|"]
         for rule in (*RULES, "force_on_full_wrench"):
             for cal in CALIBRATIONS:
@@ -260,9 +261,8 @@ def markdown_table(summary: dict) -> str:
                     name += " (F_e without moments)"
                 cal_name = {"task": "task (F_e)", "free": "free motion"}[cal]
                 cells = [_cell(r, i) for i in range(len(cols))]
-                lines.append(f"| {name} | {cal_name} | " + " | ".join(cells)
-                             + f" | {r['false_alarms']} | "
-                             f"{100 * r['alarm_time_share']:.0f} % |")
+                lines.append(f"| {name} | {cal_name} | " + "".join(f"{c} | " for c in cells)
+                             + f"{r['false_alarms']} | {100 * r['alarm_time_share']:.0f} % |")
         lines.append("")
     return "\n".join(lines)
 

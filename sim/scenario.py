@@ -334,9 +334,12 @@ def load_scenario(name_or_path: str | Path, robot: str | None = None,
             raise ConfigError(f"unknown scenario {name_or_path!r}; shipped: {list_scenarios()}")
     if not path.is_file():
         raise ConfigError(f"scenario file not found: {path}")
+    if path.suffix.lower() not in (".toml", ".yaml", ".yml"):
+        raise ConfigError(f"scenario {path.name}: a scenario file is TOML (.toml) or YAML "
+                          f"(.yaml, .yml), not {path.suffix or 'a file without an extension'}")
     text = path.read_text()
     try:
-        if path.suffix in (".yaml", ".yml"):
+        if path.suffix.lower() in (".yaml", ".yml"):
             import yaml
 
             data = yaml.safe_load(text)

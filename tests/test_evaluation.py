@@ -136,6 +136,13 @@ def test_reproduce_scores_in_run_collisions_and_marks_the_rest() -> None:
                    "calibrations": {c: {"rules": rules} for c in ("task", "free")}}]}
     md = markdown_table(summary)
     assert "| ✓ 1 ms | n/a |" in md and "n/a = not in the run (cropped to 1 s)" in md
+    # every row has the header's cells, with collisions and without (a scenario with none
+    # gave a 5-cell header over a 4-cell separator)
+    for collisions in (summary["levels"][0]["collisions"], []):
+        rows = [line for line in markdown_table({**summary, "levels": [
+            {**summary["levels"][0], "collisions": collisions}]}).splitlines()
+            if line.startswith("|")]
+        assert len({line.count("|") for line in rows}) == 1, rows
 
 
 def test_reproduce_and_evaluate_reject_bad_options_before_simulating(tmp_path) -> None:

@@ -152,6 +152,13 @@ def test_wrong_field_in_a_file_names_file_and_field(tmp_path):
         load_scenario(yml)
     yml.write_text("duration_s: 1.0\ntrajectory:\n  waypoints: [[0, 0, 0, 0, 0, 0, 0]]\n")
     assert load_scenario(yml).duration_s == 1.0
+    # another extension is named, not parsed as TOML ("Invalid statement" for a JSON file)
+    for name in ("real.json", "notes.txt", "scenario"):
+        other = tmp_path / name
+        other.write_text('{"duration_s": 1.0}')
+        with pytest.raises(ConfigError, match=rf"scenario {name}: a scenario file is TOML "
+                                              r"\(\.toml\) or YAML"):
+            load_scenario(other)
 
 
 def test_unknown_link_is_named():
