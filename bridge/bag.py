@@ -75,7 +75,10 @@ def storage_of(path: Path) -> str:
         return "rosbag2"
     if path.suffix == ".mcap":
         return "mcap"
-    raise InputError(f"{path}: not a recording (expected a rosbag2 directory, .db3 or .mcap)")
+    if path.suffix == ".npz":
+        return "npz"
+    raise InputError(f"{path}: not a recording (expected a rosbag2 directory, .db3, .mcap, or "
+                     "a nullguard sim run .npz)")
 
 
 def _pick_topic(available: dict[str, str], topic: str | None, path: Path) -> str:
@@ -240,6 +243,8 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
     progress(k, total) is called every 1000 messages (total 0 when unknown)."""
     path = Path(path)
     storage = storage_of(path)
+    if storage == "npz":
+        return _recording_stream(path, joint_map, topic)
     if storage == "mcap" and path.is_dir():
         path = sorted(path.glob("*.mcap"))[0]
     if storage == "rosbag2":
@@ -294,6 +299,24 @@ def read_joint_states(path: str | Path, joint_map: JointMap, topic: str | None =
     return JointStream(path, kind, chosen, joint_map.model_joints, stamps, q[keep], dq[keep],
                        tau[keep], first_names, int(np.count_nonzero(header == 0)),
                        other_devices=other, notes=notes)
+
+
+def _recording_stream(path: Path, joint_map: JointMap, topic: str | None) -> JointStream:
+    """The sensor readings of a `nullguard sim run` recording (q, q̇, τ_m, with its sensor
+    error), stamped by its simulated time `t` (from 0) and mapped as a JointState of its
+    joints would be."""
+    from sim.recording import Recording
+
+    if topic is not None:
+        raise InputError(f"{path}: a nullguard recording has no topics (--topic {topic})")
+    rec = Recording.load(path)
+    names = tuple(rec.joint_names)
+    perm = joint_map.index(names)  # InputError naming the model's joints it lacks
+    t_ns = np.round(rec.t * 1e9).astype(np.int64)
+    q, dq, tau = rec.q[:, perm], rec.dq[:, perm], joint_map.effort_sign * rec.tau_m[:, perm]
+    _check_finite(path, "recording", joint_map.model_joints, t_ns, q, dq, tau)
+    return JointStream(path, "npz", "recording", joint_map.model_joints, t_ns, q, dq, tau,
+                       names)
 
 
 #: at most this share of messages without a header stamp is dropped (the others keep their

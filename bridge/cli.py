@@ -193,7 +193,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         subparsers, "play", _play, "replay a recording as a live robot (state + info, fresh "
         "stamps)", settings=robot, description="Publish a nullguard MCAP or a ROS 2 bag / MCAP with JointState as "
         "<prefix>/robot/<id>/state (stamps shifted to now, spacing kept) and answer info.")
-    p.add_argument("file", type=Path, help="nullguard .mcap, rosbag2 directory or .mcap")
+    p.add_argument("file", type=Path, help="nullguard .mcap, rosbag2 directory, .mcap or a "
+                   "sim run .npz (with --robot)")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
     p.add_argument("--loop", action="store_true", help="start over at the end")
     p.add_argument("--topic", help="JointState topic of a ROS 2 recording")
@@ -218,11 +219,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_model_arguments(p)
 
     p = settings_mod.add_command(
-        subparsers, "analyze", _analyze, "offline detection over a rosbag2 directory or an MCAP "
-        "file", description="Run the detector over the sensor_msgs/msg/JointState messages of a "
-        "recording (rosbag2 with sqlite3 or mcap storage, or an MCAP file; effort = measured "
-        "joint torque) and report every contact / collision event in the bag's time.")
-    p.add_argument("bag", type=Path, help="rosbag2 directory, .db3 or .mcap file")
+        subparsers, "analyze", _analyze, "offline detection over a rosbag2 directory, an MCAP "
+        "file or a sim run .npz", description="Run the detector over the "
+        "sensor_msgs/msg/JointState messages of a recording (rosbag2 with sqlite3 or mcap "
+        "storage, or an MCAP file; effort = measured joint torque), or over the sensor readings "
+        "of a `nullguard sim run` recording (.npz, timed by its simulated time), and report "
+        "every contact / collision event in the recording's time.")
+    p.add_argument("bag", type=Path, help="rosbag2 directory, .db3 or .mcap file, or a "
+                   "nullguard sim run .npz")
     add_model_arguments(p, required=False)  # a nullguard MCAP's info names it
     p.add_argument("--topic", help="JointState topic (default: /joint_states, or the only "
                    "JointState topic)")

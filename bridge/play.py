@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from detector import DetectorConfig, RobotModel, timing, wire
-from detector.errors import InputError, WireError
+from detector.errors import InputError, NullguardError, WireError
 from detector.ros2 import JointMap
 from detector.settings import Settings
 from detector.transport import open_session
@@ -119,6 +119,8 @@ def recorded_model(path: Path, salvage: bool = False) -> RobotModel | None:
     recorded description does not load."""
     from detector.resolve import model_of_info
 
+    if storage_of(path) == "npz":  # a `nullguard sim run` recording names its robot
+        return _simulated_model(path)
     if storage_of(path) != "mcap" or not path.is_file():
         return None
     for _schema, channel, msg in iter_mcap(path, salvage):
@@ -130,6 +132,23 @@ def recorded_model(path: Path, salvage: bool = False) -> RobotModel | None:
             continue
         return model_of_info(info)
     return None
+
+
+def _simulated_model(path: Path) -> RobotModel | None:
+    """The model of the robot a `nullguard sim run` recording simulated: its preset, or its
+    URDF where the recording says it is (None if that file is not on this machine)."""
+    from sim.recording import Recording
+
+    meta = Recording.load(path).metadata
+    urdf, ee, robot = meta.get("urdf"), meta.get("ee_frame"), meta.get("robot")
+    if urdf and ee and Path(urdf).is_file():
+        model = RobotModel.from_urdf(urdf, ee, tuple(meta.get("locked_joints") or ()))
+        model.name = str(robot or model.name)
+        return model
+    try:  # recorded on another machine: the preset of that name, if it is one
+        return RobotModel.preset(str(robot))
+    except NullguardError:
+        return None
 
 
 def check_joints(path: Path, track: Track, model: RobotModel,
@@ -160,7 +179,8 @@ def load_track(path: str | Path, model: RobotModel | None, topic: str | None = N
                 check_joints(path, track, model, locked_joints)
             return track
     if model is None:
-        raise InputError(f"{path} is a ROS 2 recording: give the robot (--robot / --urdf)")
+        raise InputError(f"{path}: give the robot (--robot / --urdf); only a nullguard MCAP "
+                         "names its own")
     js = read_joint_states(path, JointMap(model.joint_names, effort_sign, joint_prefix), topic,
                            salvage)
     return Track(js.t_ns * 1e-9, np.arange(len(js.t_ns)), model.joint_names, js.q, js.dq,

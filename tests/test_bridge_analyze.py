@@ -346,6 +346,26 @@ def test_cli_writes_table_json_figure(tmp_path, bags, reference, capsys):
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
+def test_a_sim_run_recording_is_analyzed_as_its_arrays(tmp_path, rec, reference, iiwa, capsys):
+    """A `nullguard sim run` .npz: its sensor readings, timed by its simulated time, give the
+    events of detector.replay on the same arrays; the robot is the one it simulated."""
+    path = rec.save(tmp_path / "run.npz")
+    an = analyze(path, iiwa, calibration=CAL)
+    assert an.stream.storage == "npz" and len(an.regular.segments) == 1
+    got = an.result.events
+    assert [(e.level, e.edge, e.rule) for e in got] == [
+        (e.level, e.edge, e.rule) for e in reference]
+    np.testing.assert_allclose([e.stamp for e in got], [e.stamp for e in reference], atol=1e-9)
+    out = tmp_path / "out"
+    assert main(["analyze", str(path), "--calibrate", "0:5.5", "--quiet", "--out",
+                 str(out)]) == 0  # no --robot: the recording names it
+    text = capsys.readouterr().out
+    assert "robot iiwa from the recording" in text and "collision start" in text
+    assert len((out / "events.csv").read_text().splitlines()) == len(reference) + 1
+    err = _one_line_error(capsys, ["analyze", str(path), "--topic", "/joint_states"])
+    assert "a nullguard recording has no topics" in err
+
+
 def _one_line_error(capsys, argv) -> str:
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
