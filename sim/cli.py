@@ -111,12 +111,14 @@ TRACKING_WARN_MM = 20.0
 
 
 def _list(args: argparse.Namespace) -> int:
-    from .scenario import list_scenarios, load_scenario
+    from .scenario import list_scenarios, load_scenario, scenario_dir
 
     for name in list_scenarios():
         sc = load_scenario(name)
         print(f"{name:14s} {sc.duration_s:6.1f} s  {sc.robot.name:6s} "
               f"{len(sc.collisions)} collisions  {sc.description}")
+    print(f"(the files are in {scenario_dir()}: copy one to write your own, docs/scenarios.md "
+          "has every field)")
     return 0
 
 

@@ -8,51 +8,7 @@ and every collision starts at or before its last step and lasts at least one ste
 it applies). Per-joint values take one number or one per joint (checked against the robot's
 joint count when the simulation is built).
 
-File format (every table but `trajectory` is optional; units SI, angles per `units`)::
-
-    name = "paper"              # identifier
-    description = "..."
-    duration_s = 12.0           # simulated time [s]
-    dt = 0.001                  # step [s]
-
-    [robot]                     # a preset ('iiwa', 'panda') or a URDF path + ee_frame
-    name = "iiwa"               # or urdf = "arm.urdf" (relative to this file); ee_frame = "tool0";
-                                # locked_joints = ["finger_joint"] (held at 0)
-
-    [trajectory]
-    kind = "joint"              # or "cartesian"
-    units = "deg"               # joint angles in 'deg' or 'rad' (prismatic: metres)
-    waypoints = [[...7...], ...]# joint: (K, n); cartesian: (K, 3) world EE positions [m]
-    start = [...]               # cartesian only: the joint configuration at t = 0
-    orientation = "keep"        # cartesian only: 'keep' the start orientation or 'free'
-    relative = false            # cartesian only: positions relative to the start EE position
-    segment_s = 2.0             # time per segment [s] (or `times = [...]`, (K,), from 0)
-    via = "stop"                # 'stop' at each waypoint or 'smooth'
-
-    [wrench]                    # F_e ON the robot at the EE frame origin, world axes
-    kind = "sinusoid"           # none | constant | sinusoid | piecewise | table
-    amplitude = [50, 50, 50, 10, 10, 10]; period = [5, 3, 2, 5, 3, 2]; phase = 0; offset = 0
-    # (period [s] > 0 on every axis of non-zero amplitude; 6 values or one for all)
-    # constant: wrench = [6]; piecewise: times = [K], values = [[6]...], interp = "linear";
-    # table: file = "wrench.csv" (relative to the scenario file), interp = "linear"
-
-    [[collisions]]              # any number
-    link = "lbr_iiwa_link_3"; point = [0, 0, 0.1]; force = [50, 0, 0]
-    start = 6.0; duration = 0.2; shape = "rect"   # rect | ramp | half_sine
-                                # start ≤ the last step, (duration_s/dt − 1)·dt; duration ≥ dt
-                                # (≥ 2 dt for ramp / half_sine: they start at 0)
-
-    [sensors]                   # see sim.sensors for the exact error model
-    error_percent = 0.0; error_dist = "uniform"; error_bandwidth_hz = 0.0  # 0 = white
-    torque_range = [176, 176, 110, 110, 110, 40, 40]
-    tau_bias = 0.0; tau_noise_std = 0.0; tau_quantum = 0.0
-    encoder_quantum = 0.0; velocity_noise_std = 0.0
-
-    [mismatch]                  # simulated arm vs the detector's model; zero by default
-    mass_scale = 0.0; inertia_scale = 0.0; friction_viscous = 0.0; friction_coulomb = 0.0
-
-    [controller]
-    omega = 250.0; integral = true   # see sim.controller
+The file format, with an example and every field: docs/scenarios.md (its example is tested).
 """
 
 from __future__ import annotations
