@@ -224,6 +224,25 @@ def _format(exc: ValidationError, source: str) -> str:
     return f"scenario {source}: " + "; ".join(f"{k}: {v}" if k else v for k, v in lines.items())
 
 
+def _unique_keys_loader():
+    """PyYAML's safe loader, refusing a key given twice in one mapping (it keeps the last one
+    silently; TOML refuses them)."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        def construct_mapping(self, node, deep=False):
+            seen = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                if key in seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"the key {key!r} is given twice", key_node.start_mark)
+                seen.add(key)
+            return super().construct_mapping(node, deep)
+
+    return Loader
+
+
 def parse_scenario(data: dict, source: str = "<dict>", base_dir: str | None = None) -> Scenario:
     """Validate a scenario dict; ConfigError names every wrong field."""
     if not isinstance(data, dict):
@@ -298,11 +317,12 @@ def load_scenario(name_or_path: str | Path, robot: str | None = None,
         if path.suffix.lower() in (".yaml", ".yml"):
             import yaml
 
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=_unique_keys_loader())
         else:
             data = tomllib.loads(text)
     except (tomllib.TOMLDecodeError, ValueError) as exc:
         raise ConfigError(f"scenario {path.name}: cannot parse: {exc}") from exc
-    except Exception as exc:  # yaml.YAMLError
-        raise ConfigError(f"scenario {path.name}: cannot parse: {exc}") from exc
+    except Exception as exc:  # yaml.YAMLError: several lines (what, where, the line itself)
+        raise ConfigError(f"scenario {path.name}: cannot parse: {' '.join(str(exc).split())}"
+                          ) from exc
     return parse_scenario(data, source=path.name, base_dir=str(path.parent.resolve()))

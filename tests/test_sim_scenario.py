@@ -152,6 +152,11 @@ def test_wrong_field_in_a_file_names_file_and_field(tmp_path):
         load_scenario(yml)
     yml.write_text("duration_s: 1.0\ntrajectory:\n  waypoints: [[0, 0, 0, 0, 0, 0, 0]]\n")
     assert load_scenario(yml).duration_s == 1.0
+    yml.write_text("duration_s: 5.0\ntrajectory:\n  waypoints: [[0, 0, 0, 0, 0, 0, 0]]\n"
+                   "duration_s: 1.0\n")  # the last one won, silently
+    with pytest.raises(ConfigError, match=r"bad\.yaml: cannot parse: .*'duration_s' is given "
+                                          r"twice.*line 4"):
+        load_scenario(yml)
     # another extension is named, not parsed as TOML ("Invalid statement" for a JSON file)
     for name in ("real.json", "notes.txt", "scenario"):
         other = tmp_path / name
