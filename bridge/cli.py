@@ -135,13 +135,17 @@ def _ros2_bridge(args: argparse.Namespace) -> int:
 def _record(args: argparse.Namespace) -> int:
     from detector.cli import stop_on_signals
 
-    from .record import Recorder
+    from .record import MIN_FREE_BYTES, Recorder
 
     out = Path(args.out)
     bag = None if args.no_ros2_bag else out.with_name(out.stem + "_ros2")
     rec = Recorder(settings_mod.from_args(args), out, bag)
     with stop_on_signals() as stop:
-        st = rec.run(stop, args.duration, progress=not args.quiet)
+        st = rec.run(stop, args.duration, progress=not args.quiet,
+                     min_free_bytes=MIN_FREE_BYTES)
+    if rec.ended == "disk":
+        print(f"nullguard: warning: stopped: less than {MIN_FREE_BYTES / 2**20:.0f} MiB free "
+              f"on the disk of {out}", file=sys.stderr)
     print(f"wrote {out} ({st.bytes / 1e6:.2f} MB): {st.messages} messages "
           f"{dict(sorted(st.by_topic.items()))}, {st.joint_states} JointState"
           + (f"; rosbag2 {bag}" if bag else ""))

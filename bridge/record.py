@@ -54,6 +54,11 @@ def kind_of(topic: str) -> str | None:
     return topic if topic in wire.MESSAGES else None
 
 
+#: a recorder stops while its disk still has this much free [bytes]: room for the MCAP's
+#: summary, so the file stays complete, and for the rest of the machine
+MIN_FREE_BYTES = 200 * 2**20
+
+
 @dataclass
 class RecordStats:
     messages: int = 0
@@ -78,6 +83,8 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self.ready = threading.Event()  # set once subscribed (its liveliness token is, too)
+        #: why `run` ended: stopped, duration, size (max_bytes) or disk (min_free_bytes)
+        self.ended: str | None = None
 
     # MCAP ---------------------------------------------------------------------------------
     def _channel(self, topic: str) -> int:
@@ -140,7 +147,14 @@ class Recorder:
 
     # lifecycle ------------------------------------------------------------------------------
     def run(self, stop: threading.Event, duration: float | None = None,
-            progress: bool = True) -> RecordStats:
+            progress: bool = True, max_bytes: int | None = None,
+            min_free_bytes: int | None = None) -> RecordStats:
+        """Record until `stop` is set, `duration` [s] has passed, the file has reached
+        `max_bytes`, or its disk has less than `min_free_bytes` free (checked at each flush,
+        about once a second); `self.ended` says which. The file is a complete MCAP in every
+        case."""
+        import shutil
+
         import zenoh
         from mcap.writer import CompressionType, Writer
 
@@ -179,10 +193,12 @@ class Recorder:
         next_flush = next_show = t0 + self.flush_s
         pending = set(QUERIED)
         head = len(self.keys.robot(self.robot_id, ""))
+        self.ended = "stopped"
         try:
             while not stop.is_set():
                 now = time.monotonic()
                 if duration is not None and now - t0 >= duration:
+                    self.ended = "duration"
                     break
                 if pending:
                     pending = {q for q in pending if not self._query(session, q)}
@@ -194,6 +210,13 @@ class Recorder:
                     w.flush()  # close the chunk, flush the file: a crash loses ≤ flush_s
                     next_flush = now + self.flush_s
                     self.stats.bytes = f.tell()
+                    if max_bytes is not None and self.stats.bytes >= max_bytes:
+                        self.ended = "size"
+                        break
+                    if min_free_bytes is not None and \
+                            shutil.disk_usage(self.out.parent).free < min_free_bytes:
+                        self.ended = "disk"  # stopped while the summary still fits
+                        break
                 if progress and now >= next_show:
                     next_show = now + 1.0
                     self._show(now - t0, end="\r" if sys.stderr.isatty() else "\n")

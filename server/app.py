@@ -69,6 +69,10 @@ class DashboardOptions:
     click_to_push: bool = True
     #: where the Record button's MCAP files go (server/recording.py)
     record_dir: Path = Path(tempfile.gettempdir()) / "nullguard-recordings"
+    #: a recording started from the page ends by itself after this long [s] or this size
+    #: [bytes] (and when its disk is nearly full: bridge.record.MIN_FREE_BYTES)
+    record_max_s: float = 3600.0
+    record_max_bytes: int = 2 * 2**30
 
 
 async def _fetch_infos(app: FastAPI) -> None:
@@ -159,7 +163,8 @@ def create_app(options: DashboardOptions) -> FastAPI:
         app.state.scene = None
         app.state.detectability = LiveDetectability(hub)
         app.state.monitor_tokens = MonitorTokens(session, options.prefix)
-        app.state.recordings = Recordings(session, options.prefix, options.record_dir)
+        app.state.recordings = Recordings(session, options.prefix, options.record_dir,
+                                          options.record_max_s, options.record_max_bytes)
         app.state.monitor_watch = MonitorWatch(hub, app.state.monitor_tokens, session,
                                                options.prefix)
         scene = None

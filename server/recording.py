@@ -2,16 +2,22 @@
 
     POST   /api/robots/{id}/recording   start (token)        → {"name", "started"}
     DELETE /api/robots/{id}/recording   stop (token)         → {"name", "bytes", "messages"}
-    GET    /api/robots/{id}/recording   this robot's running recording (404: none)
+    GET    /api/robots/{id}/recording   this robot's running recording, or the last one if
+                                        it ended by itself
     GET    /api/recordings              the MCAP files in the recordings folder
     GET    /api/recordings/{name}       download one (409 while it is being written)
+    DELETE /api/recordings/{name}       delete one (token; 409 while it is being written)
 
 The recorder (`bridge.record.Recorder`) runs on the dashboard's own Zenoh session in a
-thread of its own; files go to `DashboardOptions.record_dir` (no rosbag2 copy here).
+thread of its own; files go to `DashboardOptions.record_dir` (no rosbag2 copy here). A
+recording ends by itself after `record_max_s` or at `record_max_bytes`, and when its disk
+has less than `bridge.record.MIN_FREE_BYTES` free: a forgotten Record button does not fill
+the disk, and the file stays a complete MCAP.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from dataclasses import dataclass
@@ -27,6 +33,7 @@ from .schemas import (
     NO_ROBOT,
     TOO_BIG,
     UNAUTHORIZED,
+    RecordingDeleted,
     RecordingFile,
     RecordingStarted,
     RecordingStatus,
@@ -36,6 +43,7 @@ from .schemas import (
 )
 from .security import require_token
 
+log = logging.getLogger("nullguard.recording")
 router = APIRouter(prefix="/api", tags=["recording"])
 _NAME = r"^[A-Za-z0-9_.-]+\.mcap$"
 STOP_WAIT_S = 5.0
@@ -52,16 +60,19 @@ class _Running:
 class Recordings:
     """At most one running recorder per robot, writing into `folder`."""
 
-    def __init__(self, session: Any, prefix: str, folder: Path):
+    def __init__(self, session: Any, prefix: str, folder: Path, max_s: float = 3600.0,
+                 max_bytes: int = 2 * 2**30):
         self.session, self.prefix, self.folder = session, prefix, Path(folder)
+        self.max_s, self.max_bytes = float(max_s), int(max_bytes)
         self._running: dict[str, _Running] = {}
+        self._ended: dict[str, dict[str, Any]] = {}  # robot → its last self-ended recording
         #: file name → its recorder's thread, alive until the file is complete (a stopped
         #: recorder still writes what it had received, then the MCAP summary)
         self._writers: dict[str, threading.Thread] = {}
         self._lock = threading.Lock()
 
     def start(self, robot_id: str) -> dict[str, Any]:
-        from bridge.record import Recorder
+        from bridge.record import MIN_FREE_BYTES, Recorder
         from detector.settings import RobotSettings
 
         with self._lock:
@@ -76,22 +87,37 @@ class Recordings:
             settings = RobotSettings.load(prefix=self.prefix, robot_id=robot_id)
             rec = Recorder(settings, self.folder / name, None, session=self.session)
             stop = threading.Event()
-            th = threading.Thread(target=rec.run, args=(stop,), kwargs={"progress": False},
-                                  name=f"record-{robot_id}", daemon=True)
+            th = threading.Thread(target=rec.run, args=(stop, self.max_s), kwargs={
+                "progress": False, "max_bytes": self.max_bytes,
+                "min_free_bytes": MIN_FREE_BYTES}, name=f"record-{robot_id}", daemon=True)
             th.start()
             self._running[robot_id] = _Running(rec, th, stop, time.time())
             self._writers[name] = th
+            self._ended.pop(robot_id, None)
         rec.ready.wait(5.0)
+        log.info("robot %s: recording to %s (ends by itself after %g s or %.0f MB)", robot_id,
+                 self.folder / name, self.max_s, self.max_bytes / 1e6)
         return {"name": name, "started": True}
 
     def status(self, robot_id: str) -> dict[str, Any]:
-        run = self._running.get(robot_id)
+        with self._lock:
+            run = self._running.get(robot_id)
+            if run is not None and not run.thread.is_alive():  # it ended by itself
+                del self._running[robot_id]
+                st = run.recorder.stats
+                self._ended[robot_id] = {"name": run.recorder.out.name, "bytes": st.bytes,
+                                         "messages": st.messages,
+                                         "reason": run.recorder.ended or "duration"}
+                log.info("robot %s: recording %s ended by itself (%s)", robot_id,
+                         run.recorder.out.name, self._ended[robot_id]["reason"])
+                run = None
         if run is None:
-            return {"recording": False}
+            return {"recording": False, "ended": self._ended.get(robot_id)}
         st = run.recorder.stats
         return {"recording": True, "name": run.recorder.out.name,
                 "elapsed_s": round(time.time() - run.started, 1), "messages": st.messages,
-                "bytes": run.recorder.out.stat().st_size if run.recorder.out.exists() else 0}
+                "bytes": run.recorder.out.stat().st_size if run.recorder.out.exists() else 0,
+                "max_s": self.max_s, "max_bytes": self.max_bytes}
 
     def stop(self, robot_id: str) -> dict[str, Any]:
         with self._lock:
@@ -112,6 +138,19 @@ class Recordings:
     def stop_all(self) -> None:
         for robot_id in list(self._running):
             self.stop(robot_id)
+
+    def delete(self, name: str) -> dict[str, Any]:
+        path = self.folder / name
+        with self._lock:
+            if not path.is_file():
+                raise HTTPException(404, detail=f"no recording {name!r}")
+            if self.writing(name):
+                raise HTTPException(409, detail=f"{name!r} is still being recorded: stop it "
+                                                "first")
+            size = path.stat().st_size
+            path.unlink()
+        log.info("deleted recording %s (%d bytes)", path, size)
+        return {"name": name, "bytes": size}
 
     def files(self) -> list[dict[str, Any]]:
         if not self.folder.is_dir():
@@ -170,3 +209,13 @@ def download_recording(request: Request,
     if rec.writing(name):  # its size changes while it is sent
         raise HTTPException(409, detail=f"{name!r} is still being recorded")
     return FileResponse(path, media_type="application/octet-stream", filename=name)
+
+
+@router.delete("/recordings/{name}", dependencies=[Depends(require_token)],
+               response_model=RecordingDeleted, responses={
+                   **UNAUTHORIZED, 404: error("no such recording"),
+                   409: error("this recording is still being written (stop it first)")})
+def delete_recording(request: Request, name: str = PathParam(
+        pattern=_NAME, examples=["arm0-20260101-120000.mcap"])) -> dict[str, Any]:
+    """Delete a finished recording from the recordings folder."""
+    return _recordings(request).delete(name)

@@ -431,6 +431,15 @@ class RecordingStopped(BaseModel):
     messages: int
 
 
+class RecordingEnded(BaseModel):
+    name: str
+    reason: Literal["duration", "size", "disk"] = Field(
+        description="it ran for the dashboard's longest recording, reached its largest size, "
+        "or its disk was nearly full")
+    bytes: int
+    messages: int
+
+
 class RecordingStatus(BaseModel):
     recording: bool = Field(description="whether a recording of this robot runs; the other "
                             "fields are those of the running one (null when none runs)")
@@ -438,6 +447,15 @@ class RecordingStatus(BaseModel):
     elapsed_s: float | None = None
     messages: int | None = None
     bytes: int | None = None
+    max_s: float | None = Field(None, description="when it will end by itself [s of elapsed_s]")
+    max_bytes: int | None = Field(None, description="the size at which it will end by itself")
+    ended: RecordingEnded | None = Field(None, description="the last recording of this robot, "
+                                         "if it ended by itself (complete, downloadable)")
+
+
+class RecordingDeleted(BaseModel):
+    name: str
+    bytes: int
 
 
 class RecordingFile(BaseModel):

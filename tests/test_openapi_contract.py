@@ -84,8 +84,9 @@ def test_schemathesis_all_checks_pass(stack):
                            "--header", f"Authorization: Bearer {TOKEN}")
     assert result["operations"]["tested"] == result["operations"]["selected"] >= 28
     assert all(p["status"] == "success" for p in result["phases"].values()), result["phases"]
-    # it reached the real robot with the token: a recording of arm0 was started (and stopped)
-    assert httpx.get(f"{st.url}/api/recordings").json(), "no recording was made"
+    # it reached the real robot with the token: a recording of arm0 was started (and stopped;
+    # maybe deleted since, by DELETE /api/recordings/{name})
+    assert "robot arm0: recording to" in st.log("serve"), "no recording was made"
 
 
 def test_document_states_auth_only_with_a_token():

@@ -53,13 +53,21 @@ def test_record_stop_download(tmp_path):
             assert done["name"] == name and done["bytes"] > 0
             assert httpx.get(url).json() == {"recording": False, "name": None,
                                              "elapsed_s": None, "messages": None,
-                                             "bytes": None}
+                                             "bytes": None, "max_s": None,
+                                             "max_bytes": None, "ended": None}
             assert httpx.delete(url, headers=auth).status_code == 404
             assert [f["name"] for f in httpx.get(f"{server.url}/api/recordings").json()] == [name]
             download = f"{server.url}/api/recordings/{name}"
             wait_until(lambda: httpx.get(download).status_code == 200, 15)  # 409: finishing
             data = httpx.get(download).content
             assert httpx.get(f"{server.url}/api/recordings/..%2Fx.mcap").status_code == 404
+            # a finished recording is deleted with the token (there was no way to)
+            assert httpx.delete(download).status_code == 401
+            gone = httpx.delete(download, headers=auth)
+            assert gone.status_code == 200 and gone.json() == {"name": name,
+                                                               "bytes": len(data)}
+            assert httpx.get(f"{server.url}/api/recordings").json() == []
+            assert httpx.delete(download, headers=auth).status_code == 404
         finally:
             robot.close()
             session.close()
@@ -72,3 +80,41 @@ def test_record_stop_download(tmp_path):
     assert len(topics["/arm0/joint_states"]) == 500
     assert len(topics["/nullguard/robot/arm0/alert"]) == 1
     assert len(topics["/nullguard/robot/arm0/info"]) == 1
+
+
+def test_a_recording_ends_by_itself_at_its_cap_and_stays_complete(tmp_path):
+    """A Record button left on ends at the dashboard's cap (here 1.5 s; the default is an
+    hour, 2 GiB, or a nearly full disk): the status says why, and the file is a complete MCAP
+    that downloads; it cannot be deleted while it is written."""
+    _, dashboard, listen = fresh_dashboard(record_dir=tmp_path, record_max_s=1.5)
+    with dashboard as server:
+        url = f"{server.url}/api/robots/arm0/recording"
+        session = zenoh.open(explicit_config(connect=[listen]))
+        robot = SyntheticRobot(session)
+        try:
+            first = Summarizer()
+            first.add(wire.convert(index_message(0, time.time()), wire.Index))
+            robot.pubs["summary"].put(wire.encode(first.flush()))
+            wait_until(lambda: httpx.get(f"{server.url}/api/robots").json() != [], 10)
+            r = httpx.post(url, timeout=30)
+            assert r.status_code == 200, r.text
+            name = r.json()["name"]
+            running = httpx.get(url).json()
+            assert running["recording"] is True and running["max_s"] == 1.5
+            assert httpx.delete(f"{server.url}/api/recordings/{name}").status_code == 409
+            t0 = time.time()
+            for k in range(200):
+                robot.sample(t0 + k * 1e-3)
+            wait_until(lambda: httpx.get(url).json()["recording"] is False, 20)
+            ended = httpx.get(url).json()["ended"]
+            assert ended["name"] == name and ended["reason"] == "duration", ended
+            assert ended["messages"] >= 200
+            download = f"{server.url}/api/recordings/{name}"
+            wait_until(lambda: httpx.get(download).status_code == 200, 15)
+            data = httpx.get(download).content
+        finally:
+            robot.close()
+            session.close()
+    states = [m for _s, ch, m in make_reader(io.BytesIO(data)).iter_messages()
+              if ch.topic == "/nullguard/robot/arm0/state"]
+    assert len(states) == 200  # the summary at its end read back: a complete file

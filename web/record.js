@@ -26,11 +26,24 @@
     if (!r.ok) throw new Error(body.detail || r.statusText);
     return body;
   }
+  const WHY = { duration: "its longest", size: "its largest size", disk: "a nearly full disk" };
+  function offer(file) {
+    link.href = `/api/recordings/${encodeURIComponent(file.name)}`;
+    link.download = file.name;
+    link.textContent = `download ${file.name} (${(file.bytes / 1e6).toFixed(1)} MB)`;
+    link.hidden = false;
+  }
   function show(s) {
+    const was = recording;
     recording = !!s.recording;
     btn.textContent = recording ? "■ Stop" : "● Rec";
     btn.classList.toggle("active", recording);
-    info.textContent = recording ? `${s.elapsed_s.toFixed(0)} s · ${(s.bytes / 1e6).toFixed(1)} MB` : "";
+    const cap = s.max_s ? ` of ${(s.max_s / 60).toFixed(0)} min` : "";
+    info.textContent = recording ? `${s.elapsed_s.toFixed(0)} s${cap} · ${(s.bytes / 1e6).toFixed(1)} MB` : "";
+    if (was && !recording && s.ended) {  // the server ended it: the recording is complete
+      offer(s.ended);
+      info.textContent = `ended at ${WHY[s.ended.reason] || s.ended.reason}`;
+    }
   }
   btn.addEventListener("click", async () => {
     if (!robot()) return;
@@ -39,10 +52,7 @@
       else {
         const done = await call("DELETE");
         show({ recording: false });
-        link.href = `/api/recordings/${encodeURIComponent(done.name)}`;
-        link.download = done.name;
-        link.textContent = `download ${done.name} (${(done.bytes / 1e6).toFixed(1)} MB)`;
-        link.hidden = false;
+        offer(done);
       }
     } catch (e) { info.textContent = `recording: ${e.message}`; }
   });
