@@ -31,6 +31,7 @@ import dataclasses
 import difflib
 import os
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
@@ -53,6 +54,21 @@ def endpoint(port: int, host: str = LOOPBACK, scheme: str = "tcp") -> str:
 def split_list(text: str | None) -> list[str]:
     """'tcp/a:1, tcp/b:2' → ['tcp/a:1', 'tcp/b:2'] (empty string → [])."""
     return [e.strip() for e in (text or "").split(",") if e.strip()]
+
+
+def whole_number(minimum: int) -> Callable[[str], int]:
+    """An argparse `type`: a whole number ≥ `minimum` (worker counts, seeds, run counts)."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+        if n < minimum:
+            raise argparse.ArgumentTypeError(f"must be {minimum} or more, got {n}")
+        return n
+
+    parse.__name__ = f"whole number >= {minimum}"  # argparse names the type in its errors
+    return parse
 
 
 def _items(value: Any) -> Any:

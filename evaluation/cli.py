@@ -8,17 +8,7 @@ import time
 from pathlib import Path
 
 from detector.errors import ConfigError
-
-
-def _jobs(text: str) -> int:
-    """--jobs: a whole number of worker processes ≥ 1."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be 1 or more, got {n}")
-    return n
+from detector.settings import whole_number
 
 
 def _levels(text: str) -> tuple[float, ...]:
@@ -76,8 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--levels", type=_levels, default=LEVELS,
                    help="error levels in %% of the sensor range, comma-separated (0,5,10)")
     p.add_argument("--scenario", default="paper", help="scenario name or .toml path")
-    p.add_argument("--seed", type=int, default=0, help="noise seed of the test runs")
-    p.add_argument("--jobs", type=_jobs, default=default_jobs(), help="worker processes (1 or more)")
+    p.add_argument("--seed", type=whole_number(0), default=0, help="noise seed of the test runs")
+    p.add_argument("--jobs", type=whole_number(1), default=default_jobs(), help="worker processes (1 or more)")
     p.add_argument("--duration", type=float, default=None,
                    help="crop the scenario to this many seconds")
     p.add_argument("--gain", type=float, default=None,
@@ -90,9 +80,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "processes, one JSON "
         "per run (resumable), then aggregate into campaign.json and PNG figures.")
     p.add_argument("--out", default="evaluate_out", help="output directory")
-    p.add_argument("--runs", type=int, default=240, help="number of random scenarios")
-    p.add_argument("--seed", type=int, default=0, help="campaign seed")
-    p.add_argument("--jobs", type=_jobs, default=default_jobs(), help="worker processes (1 or more)")
+    p.add_argument("--runs", type=whole_number(1), default=240, help="number of random scenarios")
+    p.add_argument("--seed", type=whole_number(0), default=0, help="campaign seed")
+    p.add_argument("--jobs", type=whole_number(1), default=default_jobs(), help="worker processes (1 or more)")
     p.add_argument("--duration", type=float, default=4.0, help="seconds per scenario")
     p.add_argument("--robot", action="append", default=None,
                    metavar="PRESET|URDF:EE_FRAME[:LOCKED]",
@@ -106,7 +96,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sweep", action="store_true",
                    help="instead of the campaign: P(detect) per paper collision against the "
                    "error level over many noise seeds, every rule, held-out false alarms/h")
-    p.add_argument("--seeds", type=int, default=20, help="--sweep: noise seeds per level")
+    p.add_argument("--seeds", type=whole_number(1), default=20,
+                   help="--sweep: noise seeds per level")
     p.add_argument("--levels", type=_levels, default=(0.0, 0.5, 1.0, 2.0, 5.0, 10.0),
                    help="--sweep: error levels in %% of the sensor range, comma-separated")
     p.add_argument("--heldout-min", type=float, default=30.0,

@@ -92,17 +92,6 @@ def _check_out(text: str) -> Path:
     return out
 
 
-def _seed(text: str) -> int:
-    """--seed: a whole number >= 0 (NumPy's seeds)."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {n}")
-    return n
-
-
 #: `sim run` warns above this tracking error [deg]: collisions push the arm off its path
 #: by a degree or two, an unstable or saturated controller by tens
 TRACKING_WARN_DEG = 10.0
@@ -129,16 +118,17 @@ def register(subparsers: argparse._SubParsersAction) -> argparse._SubParsersActi
     sim_sub = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     p.set_defaults(func=lambda _a: p.print_help() or 0)
 
+    from detector.settings import split_list, whole_number
+
     r = sim_sub.add_parser("run", help="run a scenario offline and save a .npz recording")
     r.add_argument("--scenario", default="paper",
                    help="shipped name, a .toml/.yaml path, or random:SEED (sim.generator)")
     r.add_argument("--out", required=True, help="output .npz path")
-    r.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (>= 0)")
+    r.add_argument("--seed", type=whole_number(0), default=0,
+                   help="seed of the sensor noise (>= 0)")
     r.add_argument("--robot", default=None, help="override the robot (preset or URDF path)")
     r.add_argument("--ee-frame", default=None,
                    help="end-effector frame of a --robot URDF (a preset's is known)")
-    from detector.settings import split_list
-
     r.add_argument("--locked-joints", action="extend", type=split_list, default=None,
                    metavar="JOINTS",
                    help="URDF joints to hold at 0, e.g. a gripper's (repeat or separate by "
