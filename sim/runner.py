@@ -19,9 +19,11 @@ def prepared(scenario: Scenario | str | Path, robot: str | None = None,
         scenario, robot=robot, ee_frame=ee_frame, locked_joints=locked_joints or ())  # random:SEED
     if robot is not None:
         sc = sc.with_changes(robot=robot_section(robot, ee_frame, locked_joints or ()))
-    elif locked_joints is not None:
-        sc = sc.with_changes(robot=robot_section(sc.robot.urdf or sc.robot.name,
-                                                 sc.robot.ee_frame, locked_joints))
+    elif locked_joints is not None or ee_frame is not None:  # the scenario's robot, changed
+        rc = sc.robot
+        sc = sc.with_changes(robot=robot_section(
+            rc.urdf or rc.name, ee_frame or rc.ee_frame,
+            rc.locked_joints if locked_joints is None else locked_joints))
     if error_percent is not None:
         sc = sc.with_changes(sensors=sc.sensors.model_copy(update={"error_percent":
                                                                      float(error_percent)}))

@@ -367,6 +367,13 @@ def test_cli_list_and_run(tmp_path, capsys):
     rec = Recording.load(out_npz)
     assert rec.joint_names == [f"lbr_iiwa_joint_{i}" for i in range(1, 7)]
     assert rec.metadata["locked_joints"] == ["lbr_iiwa_joint_7"]
+    # --ee-frame without --robot: the scenario's robot with that frame (it was ignored)
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q",
+                     "--locked-joints", "lbr_iiwa_joint_7", "--ee-frame", "lbr_iiwa_link_6"]) == 0
+    assert Recording.load(out_npz).metadata["ee_frame"] == "lbr_iiwa_link_6"
+    assert cli.main(["sim", "run", "--scenario", str(path), "--out", str(out_npz), "-q",
+                     "--ee-frame", "nothere"]) == 2
+    assert "unknown frame 'nothere'" in capsys.readouterr().err
     assert "warning" not in capsys.readouterr().err
     # a joint's name as the end-effector frame: PyBullet's links are listed
     from detector.robots import robot_spec
