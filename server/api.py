@@ -110,7 +110,13 @@ async def ensure_info(hub: ZenohHub, feed: RobotFeed, timeout_s: float = 2.0) ->
 
 # -- reads -----------------------------------------------------------------------------------
 #: the 200 of a CSV export
-CSV = {"description": "CSV, one header row (NaN: empty cell)",
+CSV = {"description": "CSV, one header row (NaN: empty cell). Columns and units: stamp [s, "
+                      "Unix epoch], score (dimensionless), threshold (on the score), cond (of "
+                      "the task Jacobian), null_dim, contact and collision (0 / 1), sequential "
+                      "(dimensionless), latency_e2e_s [s], received [s, Unix epoch: when the "
+                      "dashboard got it], then tau_ext_1.. and N_1.. [Nm] per joint in model "
+                      "order and s_1.. [Nm] per null-space dimension; /history.csv gives each "
+                      "column's _min and _max over its bucket",
        "content": {"text/csv": {"schema": {"type": "string"}}}}
 
 
