@@ -105,9 +105,10 @@ class Recordings:
             if run is not None and not run.thread.is_alive():  # it ended by itself
                 del self._running[robot_id]
                 st = run.recorder.stats
+                reason = run.recorder.ended  # "stopped" here: its thread failed
                 self._ended[robot_id] = {"name": run.recorder.out.name, "bytes": st.bytes,
-                                         "messages": st.messages,
-                                         "reason": run.recorder.ended or "duration"}
+                                         "messages": st.messages, "reason": reason if reason
+                                         in ("duration", "size", "disk") else "error"}
                 log.info("robot %s: recording %s ended by itself (%s)", robot_id,
                          run.recorder.out.name, self._ended[robot_id]["reason"])
                 run = None

@@ -433,9 +433,9 @@ class RecordingStopped(BaseModel):
 
 class RecordingEnded(BaseModel):
     name: str
-    reason: Literal["duration", "size", "disk"] = Field(
+    reason: Literal["duration", "size", "disk", "error"] = Field(
         description="it ran for the dashboard's longest recording, reached its largest size, "
-        "or its disk was nearly full")
+        "its disk was nearly full, or it failed (the dashboard's log says why)")
     bytes: int
     messages: int
 
