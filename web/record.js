@@ -26,7 +26,8 @@
     if (!r.ok) throw new Error(body.detail || r.statusText);
     return body;
   }
-  const WHY = { duration: "its longest", size: "its largest size", disk: "a nearly full disk" };
+  const WHY = { duration: "its longest", size: "its largest size", disk: "a nearly full disk",
+    error: "an error (the dashboard's log says which)" };
   function offer(file) {
     link.href = `/api/recordings/${encodeURIComponent(file.name)}`;
     link.download = file.name;
