@@ -305,6 +305,7 @@ def calibrate(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray,
     margin, or, with `false_alarms_per_hour`, the whitened rules' thresholds give that many
     false collision alarms per hour under the fitted noise model."""
     config = config or DetectorConfig()
+    t, q, dq, tau_m = (np.asarray(a, dtype=float) for a in (t, q, dq, tau_m))  # lists too
     if not 0.0 <= false_alarm_rate < 1.0:
         raise InputError(f"false_alarm_rate must be in [0, 1), got {false_alarm_rate!r}")
     if not margin >= 1.0:

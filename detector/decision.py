@@ -118,9 +118,12 @@ class DetectorConfig:
         for name in ("dt", "rcond", "score_threshold", "max_gap_s", "cusum_threshold",
                      "glr_threshold"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+            if not (_real(v) and np.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
-        if not (isinstance(self.cusum_drift, int | float) and np.isfinite(self.cusum_drift)
+        if self.rcond >= 1:  # every pivot would count as lost rank: no projection at all
+            raise ConfigError(f"rcond must be below 1 (a relative singular-value cut-off), got "
+                              f"{self.rcond!r}")
+        if not (_real(self.cusum_drift) and np.isfinite(self.cusum_drift)
                 and self.cusum_drift >= 0):
             raise ConfigError(f"cusum_drift must be a number ≥ 0, got {self.cusum_drift!r}")
         wins = np.asarray(self.glr_windows_s, dtype=float)
@@ -139,23 +142,29 @@ class DetectorConfig:
                      "innovation_std"):
             if getattr(self, name) is None:
                 continue
-            v = np.asarray(getattr(self, name), dtype=float)
+            raw = getattr(self, name)
+            if not (_real(raw) or (isinstance(raw, list | tuple | np.ndarray)
+                    and all(_real(x) for x in np.ravel(np.asarray(raw, dtype=object))))):
+                raise ConfigError(f"{name} must be a number or a list of numbers, got {raw!r}")
+            v = np.asarray(raw, dtype=float)
             if v.ndim > 1 or v.size == 0 or not np.all(np.isfinite(v)) or np.any(v <= 0):
                 raise ConfigError(f"{name} must be positive (one value or one per joint), "
                                   f"got {getattr(self, name)!r}")
             if v.ndim == 1:  # normalize lists to tuples so the config stays hashable
                 object.__setattr__(self, name, tuple(float(x) for x in v))
-        if not 0 < self.contact_ratio <= 1:
+        if not (_real(self.contact_ratio) and 0 < self.contact_ratio <= 1):
             raise ConfigError(f"contact_ratio must be in (0, 1], got {self.contact_ratio!r}")
-        if not (isinstance(self.contact_hold_s, int | float) and 0 <= self.contact_hold_s
+        if not (_real(self.contact_hold_s) and 0 <= self.contact_hold_s
                 < math.inf):
             raise ConfigError(f"contact_hold_s must be a number of seconds ≥ 0, got "
                               f"{self.contact_hold_s!r}")
-        if not 0 < self.release_ratio <= 1:
+        if not (_real(self.release_ratio) and 0 < self.release_ratio <= 1):
             raise ConfigError(f"release_ratio must be in (0, 1], got {self.release_ratio!r}")
-        if not (isinstance(self.debounce, int) and self.debounce >= 1):
+        if not (isinstance(self.debounce, int) and not isinstance(self.debounce, bool)
+                and self.debounce >= 1):
             raise ConfigError(f"debounce must be an integer ≥ 1, got {self.debounce!r}")
-        if self.auto_reset_s is not None and not self.auto_reset_s > 0:
+        if self.auto_reset_s is not None and not (_real(self.auto_reset_s)
+                                                  and self.auto_reset_s > 0):
             raise ConfigError(f"auto_reset_s must be positive or None, got {self.auto_reset_s!r}")
         if np.max(np.asarray(self.gain)) * self.dt >= 1.0:
             raise ConfigError(f"gain × dt must stay below 1 (gain {self.gain!r} 1/s, dt "
@@ -237,13 +246,19 @@ class DetectionResult(NamedTuple):
         return self.rule if self.ratio > 1.0 else None
 
 
+def _real(v: Any) -> bool:
+    """A real number of the config: int or float (NumPy's too), not a bool or a string."""
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
+
+
 def _vec(x: Any) -> np.ndarray:
     return x if isinstance(x, np.ndarray) and x.dtype == np.float64 else np.asarray(x, float)
 
 
 def _per_joint(v: Scalar, n: int, name: str) -> np.ndarray:
-    a = np.broadcast_to(np.asarray(v, dtype=float), (n,)) if np.ndim(v) == 0 \
-        else np.asarray(v, dtype=float)
+    """One value per joint: a number or a list of one value is every joint's."""
+    a = np.asarray(v, dtype=float)
+    a = np.broadcast_to(a.ravel(), (n,)) if a.size == 1 else a
     if a.shape != (n,):
         raise ConfigError(f"{name} has {a.size} values for a {n}-joint robot")
     return np.array(a)
@@ -264,6 +279,9 @@ class Detector:
         """Apply a new configuration; thresholds change at once, the observer keeps running
         unless its gain or step changed. A config that does not fit the model raises
         ConfigError and changes nothing (everything is checked before anything is set)."""
+        if not isinstance(config, DetectorConfig):
+            raise ConfigError(f"config must be a DetectorConfig, got a {type(config).__name__}"
+                              " (from a dict: DetectorConfig.from_dict(d))")
         n = self.model.n
         old = getattr(self, "config", None)
         rows = list(task_rows(config.task_dims))

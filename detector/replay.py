@@ -8,6 +8,7 @@ returns the rules' ratio traces, which `tests/test_sequential.py` checks equal `
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -15,10 +16,12 @@ import numpy as np
 
 from ._kernels import detector_run
 from .decision import BASE_RULES, CUSUM_CAP, Detector, DetectorConfig, Event, kernel_params
-from .errors import InputError
+from .errors import ConfigError, InputError
 from .model import RobotModel
 from .nullspace import task_rows
 from .observer import MomentumObserver
+
+log = logging.getLogger("nullguard.replay")
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,34 @@ def _arrays(model: RobotModel, t, q, dq, tau_m) -> tuple[np.ndarray, ...]:
     return t, q, dq, tau_m
 
 
+def check_times(t: np.ndarray, config: DetectorConfig) -> None:
+    """InputError if most steps of `t` would restart the observer (not in (0, max_gap_s]:
+    times in ms, sample numbers, reversed); ConfigError if the median step makes `config`'s
+    gain overshoot. A warning if `config.dt` is not that step (the GLR windows and the noise
+    model assume dt)."""
+    if t.ndim != 1 or not np.all(np.isfinite(t)):
+        raise InputError(f"t must be a vector of finite stamps [s], got shape {t.shape}"
+                         + ("" if t.ndim != 1 else " with NaN / inf"))
+    if len(t) < 3:
+        return
+    steps = np.diff(t)
+    h = float(np.median(steps))
+    bad = int(np.count_nonzero((steps <= 0) | (steps > config.max_gap_s)))
+    if bad > 0.5 * len(steps):
+        raise InputError(f"t: {bad} of its {len(steps)} steps are not in (0, max_gap_s = "
+                         f"{config.max_gap_s:g} s] (median step {h:g}): the observer would "
+                         "restart at nearly every sample. t must be the stamps in seconds, "
+                         "increasing")
+    gain = float(np.max(np.asarray(config.gain)))
+    if gain * h >= 1.0:
+        raise ConfigError(f"the samples are {h * 1e3:.3g} ms apart (median), at which gain "
+                          f"{gain:g} 1/s overshoots (gain × step = {gain * h:.2f} ≥ 1): give a "
+                          f"DetectorConfig with dt = {h:g} and a gain below {1 / h:.0f} 1/s")
+    if abs(h / config.dt - 1.0) > 0.25:
+        log.warning("the samples are %.3g ms apart (median), the config's dt is %.3g ms: the "
+                    "GLR windows and the noise model assume dt", h * 1e3, config.dt * 1e3)
+
+
 def replay(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
            config: DetectorConfig | None = None, contact_task: np.ndarray | None = None,
            progress: bool = False) -> Replay:
@@ -69,6 +100,7 @@ def replay(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_
         raise InputError(f"tau_m must have shape ({len(t)}, {model.n}), got {tau_m.shape}")
     T, n = len(t), model.n
     det = Detector(model, config)
+    check_times(t, det.config)
     out = {k: np.zeros((T, n)) for k in ("tau_ext", "N")}
     s = np.full((T, n), np.nan)
     score, cond, ratio, seq = np.zeros(T), np.zeros(T), np.zeros(T), np.zeros(T)
@@ -118,6 +150,7 @@ def replay_stats(model: RobotModel, t: np.ndarray, q: np.ndarray, dq: np.ndarray
     config's task_dims) saves computing the dynamics again."""
     config = config or DetectorConfig()
     t, q, dq, tau_m = _arrays(model, t, q, dq, tau_m)
+    check_times(t, config)
     if terms is None:
         terms = TrajectoryTerms(model, q, dq, config.task_dims)
     elif terms.task_dims != config.task_dims or terms.M.shape[0] != len(t):

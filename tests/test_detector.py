@@ -217,6 +217,20 @@ def test_config_validation(iiwa: RobotModel) -> None:
     cfg = DetectorConfig(noise_std=[0.1] * 7, task_dims=[0, 1, 2])
     assert DetectorConfig.from_dict(cfg.to_dict()) == cfg
     assert hash(cfg)
+    # an rcond ≥ 1 took every pivot for lost rank (no projection: 7 null dimensions); wrong
+    # types gave Python's or NumPy's own errors; a dict was an AttributeError
+    for kw, msg in (({"rcond": 2.0}, "rcond must be below 1"),
+                    ({"contact_ratio": "0.5"}, "contact_ratio"),
+                    ({"auto_reset_s": "1"}, "auto_reset_s"),
+                    ({"gain": "800"}, "gain must be a number"),
+                    ({"noise_std": [0.1, "x"]}, "noise_std must be a number"),
+                    ({"debounce": True}, "debounce")):
+        with pytest.raises(ConfigError, match=msg):
+            DetectorConfig(**kw)
+    with pytest.raises(ConfigError, match="config must be a DetectorConfig, got a dict"):
+        Detector(iiwa, {"rule": "residual"})
+    # a list of one value is every joint's, as in the wire's thresholds
+    assert Detector(iiwa, DetectorConfig(row_threshold=[0.2]))._params[2].tolist() == [0.2] * 7
 
 
 def test_force_only_task_gives_larger_null_space(iiwa: RobotModel) -> None:
@@ -301,6 +315,27 @@ def test_replay_equals_step_loop(iiwa: RobotModel) -> None:
     assert rep.ratio_of("score").shape == (500,)
     with pytest.raises(InputError, match="shape"):
         replay(iiwa, t, q[:10], dq, tau)
+
+
+def test_replay_and_calibrate_refuse_stamps_that_are_not_seconds(iiwa: RobotModel, caplog
+                                                                ) -> None:
+    """Stamps in ms, sample numbers or reversed restarted the observer at every sample and
+    gave no detection and no error; a slower stream than the gain allows overflowed with a
+    message that blamed the samples."""
+    t, q, dq, tau = _moving(iiwa, 400)
+    for bad in (t * 1e3, np.arange(len(t), dtype=float), t[::-1], np.zeros_like(t)):
+        for run in (replay, calibrate):
+            with pytest.raises(InputError, match=r"steps are not in \(0, max_gap_s"):
+                run(iiwa, bad, q, dq, tau)
+    with pytest.raises(ConfigError, match=r"4 ms apart .* gain 800 1/s overshoots .* dt = "
+                                          r"0\.004 and a gain below 250"):
+        replay(iiwa, t[::4], q[::4], dq[::4], tau[::4])
+    with caplog.at_level("WARNING", logger="nullguard.replay"):
+        replay(iiwa, t[::2], q[::2], dq[::2], tau[::2], DetectorConfig(gain=400.0))
+    assert "2 ms apart (median), the config's dt is 1 ms" in caplog.text
+    # lists are arrays to calibrate too, as they are to replay (an AttributeError before)
+    listed = calibrate(iiwa, t.tolist(), q.tolist(), dq.tolist(), tau.tolist())
+    assert listed == calibrate(iiwa, t, q, dq, tau)
 
 
 def test_calibrate_fits_noise_and_sets_thresholds(iiwa: RobotModel) -> None:
