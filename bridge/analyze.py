@@ -175,11 +175,35 @@ def _jumps(model: RobotModel, stream: JointStream) -> str | None:
 
 
 def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> DetectorConfig:
-    """`base` with the recording's step, a stable gain for it and the gap limit."""
-    gain = base.gain
-    if float(np.max(np.asarray(gain))) * nominal_dt > 0.8:
-        gain = 0.8 / nominal_dt
+    """`base` with the recording's step, a stable gain for it (each joint's at most
+    `GAIN_STEP` / step: `gain_note` says so) and the gap limit."""
+    gain = np.asarray(base.gain, dtype=float)
+    cap = GAIN_STEP / nominal_dt
+    if float(np.max(gain)) > cap * (1 + 1e-6):  # (a step of 1.0000001 ms changes nothing)
+        low = np.minimum(gain, cap)
+        gain = float(low) if low.ndim == 0 else tuple(float(x) for x in low)
+    else:
+        gain = base.gain
     return dataclasses.replace(base, dt=float(nominal_dt), gain=gain, max_gap_s=float(max_gap))
+
+
+#: `fit_config` keeps gain × step at most this (below 1, where the observer overshoots, with
+#: room for the jitter of a recording's steps)
+GAIN_STEP = 0.8
+
+
+def gain_note(asked: DetectorConfig, used: DetectorConfig) -> str | None:
+    """What `fit_config` did to the gain, if anything."""
+    if np.array_equal(np.asarray(asked.gain, float), np.asarray(used.gain, float)):
+        return None
+
+    def text(gain: float | tuple[float, ...]) -> str:
+        g = np.asarray(gain, dtype=float)
+        return f"{g:.4g}" if g.ndim == 0 else "[" + ", ".join(f"{x:.4g}" for x in g) + "]"
+
+    return (f"gain {text(asked.gain)} 1/s lowered to {text(used.gain)} 1/s: at the "
+            f"recording's step of {used.dt * 1e3:.3g} ms, gain × step stays at most "
+            f"{GAIN_STEP:g} (the observer overshoots at 1)")
 
 
 def _open_peak(rep: Replay, level: str) -> tuple[float, float]:
@@ -264,12 +288,18 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
     base = config or DetectorConfig()
     release = "config"
     if latch:
+        if base.auto_reset_s is not None:
+            note(f"--latch: the config's auto_reset_s = {base.auto_reset_s:g} s is not used "
+                 "(a collision stays until the recording ends)")
         base, release = dataclasses.replace(base, auto_reset_s=None), "latch"
     elif base.auto_reset_s is None:
         base, release = dataclasses.replace(base, auto_reset_s=AUTO_RESET_S), "default"
     d = np.diff(t_rel)  # in order of arrival: a restart's interleaved stamps would mislead
     nominal = float(np.median(d[d > 0])) if np.any(d > 0) else base.dt
     gap = float(max_gap) if max_gap is not None else max(base.max_gap_s, 5.0 * nominal)
+    if config is not None and max_gap is None and gap > config.max_gap_s:
+        note(f"the config's max_gap_s = {config.max_gap_s:g} s is under 5 of the recording's "
+             f"steps ({nominal * 1e3:.3g} ms): {gap:g} s is used (--max-gap sets it)")
     reg = regularize(t_rel, stream.q, stream.dq, stream.tau_m, max_gap=gap, strategy=timing,
                      angles=model.continuous)
     if reg.dropped > 0.1 * len(stream.t_ns):
@@ -277,6 +307,8 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
              "were dropped: do two publishers share the topic (two arms with the same joint "
              "names)?")
     cfg = fit_config(base, reg.nominal_dt, gap)
+    if (said := gain_note(base, cfg)) is not None and config is not None:
+        note(said)  # (the default gain lowered for a slow stream is the summary's to say)
     if calibration is not None:
         a, b = calibration
         span = (reg.t >= a) & (reg.t < b)
@@ -298,6 +330,15 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
                  "maximum sit low, and false alarms follow; calibrate on a few seconds of the "
                  "robot's usual motion (--calibrate FROM:TO)")
     rep = replay_parts(model, reg, cfg, progress=progress)
+    if release != "latch" and len(rep.collision) and rep.collision[-1]:
+        since = next((e for e in reversed(rep.events)
+                      if e.level == "collision" and e.edge == "start"), None)
+        note("a collision alarm is still on at the end of the recording" + (
+            f" (since {since.stamp:.3f} s, rule {since.rule})" if since else "") + ": its "
+             f"ratio never stayed below {cfg.release_ratio:g} of its threshold for "
+             f"auto_reset_s = {cfg.auto_reset_s:g} s, so a later collision in it is not "
+             "reported apart; if that is noise near the threshold, calibrate on a longer "
+             "span of the usual motion (--calibrate FROM:TO) or raise the rule's threshold")
     if calibration is not None:
         found = transients(reg.t[span], rep.score[span], (a, b))  # the samples calibrated on
         if found:

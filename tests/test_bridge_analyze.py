@@ -196,8 +196,10 @@ def test_joint_order_extra_joints_and_effort_sign(tmp_path, rec, reference, iiwa
     assert an.stream.notes == []  # nothing implausible
     # the sign forgotten: analyzed all the same, with a hint
     notes = analyze(bag, iiwa, calibration=CAL).report()["notes"]
-    assert len(notes) == 1 and "the effort looks sign-flipped" in notes[0], notes
+    assert "the effort looks sign-flipped" in notes[0], notes
     assert "(--effort-sign -1)" in notes[0]
+    # and its consequence: an alarm that never ends
+    assert len(notes) == 2 and "still on at the end of the recording" in notes[1], notes
 
 
 def test_positions_beyond_the_urdf_limits_are_pointed_out(tmp_path, rec, iiwa, caplog):
@@ -364,6 +366,30 @@ def test_a_sim_run_recording_is_analyzed_as_its_arrays(tmp_path, rec, reference,
     assert len((out / "events.csv").read_text().splitlines()) == len(reference) + 1
     err = _one_line_error(capsys, ["analyze", str(path), "--topic", "/joint_states"])
     assert "a nullguard recording has no topics" in err
+
+
+def test_what_analyze_changes_of_the_config_is_said(tmp_path, rec, iiwa):
+    """The gain lowered for the recording's step (per joint, only where it must be), a
+    max_gap_s raised to 5 steps, an auto_reset_s that --latch drops, and a collision alarm
+    still on at the end (it hides any later collision): each said in a note. They were
+    silent, and a per-joint gain became one value."""
+    path = rec.save(tmp_path / "run.npz")
+    cfg = DetectorConfig(gain=(100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 950.0),
+                         max_gap_s=0.0005, auto_reset_s=0.2)
+    an = analyze(path, iiwa, config=cfg, calibration=None, latch=True)
+    assert an.config.gain == pytest.approx((100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 800.0))
+    notes = " | ".join(an.stream.notes)
+    assert "gain [100, 200, 300, 400, 500, 600, 950] 1/s lowered to [100, 200, 300, 400, " \
+        "500, 600, 800] 1/s" in notes
+    assert "max_gap_s = 0.0005 s is under 5 of the recording's steps (1 ms): 0.005 s" in notes
+    assert "--latch: the config's auto_reset_s = 0.2 s is not used" in notes
+    assert "still on at the end" not in notes  # latched: every collision stays, as asked
+    # the residual rule takes the end-effector wrench for a collision that never ends
+    an = analyze(path, iiwa, config=DetectorConfig(rule="residual"), calibration=None)
+    assert an.result.collision[-1]
+    assert any("a collision alarm is still on at the end of the recording (since "
+               in n and "rule residual" in n for n in an.stream.notes), an.stream.notes
+    assert not any("lowered to" in n for n in an.stream.notes)  # 800 at 1 kHz: unchanged
 
 
 def _one_line_error(capsys, argv) -> str:
