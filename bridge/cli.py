@@ -77,8 +77,7 @@ def _analyze(args: argparse.Namespace) -> int:
             raise ConfigError("give the robot: --robot iiwa | --urdf FILE --ee-frame NAME (the "
                               "recording holds no nullguard info to take it from)")
         print(f"robot {model.name} from the recording's info (ee {model.ee_frame})")
-    base = settings_mod.parse_detector_config(args.detector_config) \
-        if args.detector_config else None
+    base = settings_mod.given_detector_config(args.detector_config)
     if args.out:
         check_out(Path(args.out))
     an = analyze(args.bag, model, args.topic, args.effort_sign,
@@ -242,7 +241,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "noise and the thresholds on (default 0:3, the first three seconds)")
     p.add_argument("--no-calibrate", action="store_true",
                    help="keep the thresholds of --detector-config (or the defaults)")
-    p.add_argument("--detector-config", help="DetectorConfig fields as JSON or a JSON file")
+    p.add_argument("--detector-config", help="DetectorConfig fields as JSON or a JSON file "
+                   "(env NULLGUARD_DETECTOR_CONFIG, or one field per variable: "
+                   "NULLGUARD_DETECTOR_CONFIG__<FIELD>)")
     p.add_argument("--latch", action="store_true", help="hold a collision to the end of its "
                    "part, as the live detector holds it until an operator clears it (default: "
                    "release it after the config's auto_reset_s, else 0.3 s, so that every "

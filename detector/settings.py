@@ -257,6 +257,17 @@ class DetectorConfigSettings(Settings):
         "NULLGUARD_DETECTOR_CONFIG__<FIELD>)")
 
 
+def given_detector_config(text: str | None) -> DetectorConfig | None:
+    """The DetectorConfig of a `--detector-config` flag's `text`, else of the environment
+    (NULLGUARD_DETECTOR_CONFIG, NULLGUARD_DETECTOR_CONFIG__<FIELD>), else None (none given);
+    ConfigError naming the bad field. For commands whose other flags are no Settings."""
+    if text:
+        return parse_detector_config(text)
+    if any(k.startswith("NULLGUARD_DETECTOR_CONFIG") for k in os.environ):
+        return DetectorConfigSettings.load().detector_config
+    return None
+
+
 class SimSettings(RobotSettings, ModelSettings):
     """`nullguard sim serve`."""
 

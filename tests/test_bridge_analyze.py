@@ -392,6 +392,22 @@ def test_what_analyze_changes_of_the_config_is_said(tmp_path, rec, iiwa):
     assert not any("lowered to" in n for n in an.stream.notes)  # 800 at 1 kHz: unchanged
 
 
+def test_the_detector_config_comes_from_the_environment_too(tmp_path, rec, capsys,
+                                                            monkeypatch):
+    """NULLGUARD_DETECTOR_CONFIG[__FIELD], as every other command takes it (analyze ignored
+    it, bad values and all)."""
+    path = rec.save(tmp_path / "run.npz")
+    monkeypatch.setenv("NULLGUARD_DETECTOR_CONFIG__RULE", "rows")
+    assert main(["analyze", str(path), "--calibrate", "0:5.5", "--quiet"]) == 0
+    assert "rule rows," in capsys.readouterr().out
+    monkeypatch.setenv("NULLGUARD_DETECTOR_CONFIG__GAIN", "abc")
+    assert "detector_config.gain" in _one_line_error(capsys, ["analyze", str(path)])
+    # the flag goes first
+    assert main(["analyze", str(path), "--calibrate", "0:5.5", "--quiet", "--detector-config",
+                 '{"rule": "residual"}']) == 0
+    assert "rule residual," in capsys.readouterr().out
+
+
 def _one_line_error(capsys, argv) -> str:
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
