@@ -30,6 +30,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -192,16 +193,30 @@ def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> Detec
 GAIN_STEP = 0.8
 
 
+def numbers(value: Any) -> str:
+    """A number or a per-joint list for people: 800 for 799.9999999999993 (0.8 / dt)."""
+    if isinstance(value, list | tuple | np.ndarray):
+        return "[" + ", ".join(f"{float(v):.6g}" for v in value) + "]"
+    return f"{float(value):.6g}"
+
+
+def thresholds_text(cfg: DetectorConfig) -> str:
+    """The thresholds of the rule in charge of `cfg` (the summary line of an analysis)."""
+    parts = {"score": f"score threshold {cfg.score_threshold:.3f}",
+             "rows": f"row thresholds {numbers(cfg.row_threshold)} Nm",
+             "residual": f"residual thresholds {numbers(cfg.residual_threshold)} Nm",
+             "cusum": f"cusum threshold {cfg.cusum_threshold:.3f}",
+             "glr": f"glr threshold {cfg.glr_threshold:.3f}"}
+    uses = {"switching": ("score", "residual"), "combined": ("score", cfg.sequential_rule)}
+    return ", ".join(parts[r] for r in uses.get(cfg.rule, (cfg.rule,)))
+
+
 def gain_note(asked: DetectorConfig, used: DetectorConfig) -> str | None:
     """What `fit_config` did to the gain, if anything."""
     if np.array_equal(np.asarray(asked.gain, float), np.asarray(used.gain, float)):
         return None
 
-    def text(gain: float | tuple[float, ...]) -> str:
-        g = np.asarray(gain, dtype=float)
-        return f"{g:.4g}" if g.ndim == 0 else "[" + ", ".join(f"{x:.4g}" for x in g) + "]"
-
-    return (f"gain {text(asked.gain)} 1/s lowered to {text(used.gain)} 1/s: at the "
+    return (f"gain {numbers(asked.gain)} 1/s lowered to {numbers(used.gain)} 1/s: at the "
             f"recording's step of {used.dt * 1e3:.3g} ms, gain × step stays at most "
             f"{GAIN_STEP:g} (the observer overshoots at 1)")
 

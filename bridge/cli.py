@@ -9,13 +9,6 @@ from pathlib import Path
 from detector import settings as settings_mod
 
 
-def _g(value) -> str:
-    """A gain for people: 800 for 799.9999999999993 (0.8 / dt), per joint if it is a list."""
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(f"{float(v):.6g}" for v in value) + "]"
-    return f"{float(value):.6g}"
-
-
 def add_model_arguments(p: argparse.ArgumentParser, required: bool = True) -> None:
     g = p.add_argument_group("robot model")
     g.add_argument("--robot", help="robot preset (iiwa, panda)")
@@ -64,7 +57,7 @@ def _span(text: str) -> tuple[float, float]:
 
 
 def _analyze(args: argparse.Namespace) -> int:
-    from .analyze import analyze, check_out, events_table, write_outputs
+    from .analyze import analyze, check_out, events_table, numbers, thresholds_text, write_outputs
 
     model, _ = model_from_args(args)
     if model is None:  # a nullguard recording names its robot (its info, URDF by content)
@@ -100,8 +93,8 @@ def _analyze(args: argparse.Namespace) -> int:
               "of arrival, with a fresh detector (open alerts end with rule 'restart')")
     cal = (f"calibrated on {an.calibration[0]:g}–{an.calibration[1]:g} s"
            if an.calibration else "thresholds as configured (no calibration)")
-    print(f"{cal}; rule {an.config.rule}, score threshold {an.config.score_threshold:.3f}, "
-          f"gain {_g(an.config.gain)} 1/s, effort sign {args.effort_sign:+g}")
+    print(f"{cal}; rule {an.config.rule}, {thresholds_text(an.config)}, "
+          f"gain {numbers(an.config.gain)} 1/s, effort sign {args.effort_sign:+g}")
     ns = an.report()["null_space"]
     dims = f"{ns['dim_min']}" if ns["dim_min"] == ns["dim_max"] else \
         f"{ns['dim_min']}–{ns['dim_max']}"

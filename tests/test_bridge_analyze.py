@@ -399,7 +399,7 @@ def test_the_detector_config_comes_from_the_environment_too(tmp_path, rec, capsy
     path = rec.save(tmp_path / "run.npz")
     monkeypatch.setenv("NULLGUARD_DETECTOR_CONFIG__RULE", "rows")
     assert main(["analyze", str(path), "--calibrate", "0:5.5", "--quiet"]) == 0
-    assert "rule rows," in capsys.readouterr().out
+    assert "rule rows, row thresholds [" in capsys.readouterr().out  # the rule's own
     monkeypatch.setenv("NULLGUARD_DETECTOR_CONFIG__GAIN", "abc")
     assert "detector_config.gain" in _one_line_error(capsys, ["analyze", str(path)])
     # the flag goes first
