@@ -68,6 +68,8 @@ class TrajectoryConfig(_Strict):
             expected = len(self.waypoints) + (self.kind == "cartesian")
             if len(self.times) != expected:
                 raise ValueError(f"times needs {expected} entries, one per waypoint")
+            if any(b <= a for a, b in zip(self.times, self.times[1:], strict=False)):
+                raise ValueError(f"times must increase strictly, got {self.times}")
         return self
 
 

@@ -157,6 +157,11 @@ def test_wrong_field_in_a_file_names_file_and_field(tmp_path):
     with pytest.raises(ConfigError, match=r"bad\.yaml: cannot parse: .*'duration_s' is given "
                                           r"twice.*line 4"):
         load_scenario(yml)
+    # times out of order: named with their field (the trajectory's own message had none)
+    path.write_text('duration_s = 1.0\n[trajectory]\nwaypoints = [[0,0,0,0,0,0,0],'
+                    '[0,0,0,0,0,0,0]]\ntimes = [0.5, 0.5]\n')
+    with pytest.raises(ConfigError, match=r"bad\.toml: trajectory: times must increase"):
+        load_scenario(path)
     # another extension is named, not parsed as TOML ("Invalid statement" for a JSON file)
     for name in ("real.json", "notes.txt", "scenario"):
         other = tmp_path / name
