@@ -338,6 +338,9 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
                              f"long): {exc}; calibrate on another span (--calibrate FROM:TO) "
                              "or keep the configured thresholds (--no-calibrate)") from None
         calibration = (a, min(b, float(reg.t[-1])))  # the span used, on the analysis axis
+        if b > reg.t[-1]:
+            note(f"the calibration span {a:g}–{b:g} s runs past the recording's end: "
+                 f"calibrated on {a:g}–{reg.t[-1]:.3f} s")
         covered = float(reg.t[span][-1] - reg.t[span][0])
         if covered < CALIBRATION_MIN_S:
             note(f"the calibration span {a:g}–{b:g} s covers only {covered:.3f} s "

@@ -169,6 +169,8 @@ class DetectorConfig:
         if np.max(np.asarray(self.gain)) * self.dt >= 1.0:
             raise ConfigError(f"gain × dt must stay below 1 (gain {self.gain!r} 1/s, dt "
                               f"{self.dt} s): the discrete observer would overshoot")
+        if not isinstance(self.contact_task, bool | np.bool_):  # "no" would be True
+            raise ConfigError(f"contact_task must be true or false, got {self.contact_task!r}")
         if isinstance(self.task_dims, list):
             object.__setattr__(self, "task_dims", tuple(self.task_dims))
         try:

@@ -40,7 +40,8 @@ def task_rows(task_dims: TaskDims = None) -> tuple[int, ...]:
             if d not in AXES:
                 raise InputError(f"unknown task axis {d!r}; axes are {AXES}")
             rows.append(AXES.index(d))
-        elif isinstance(d, int | np.integer) and 0 <= int(d) < 6:
+        elif isinstance(d, int | np.integer) and not isinstance(d, bool | np.bool_) \
+                and 0 <= int(d) < 6:  # (True is 1 to Python: no axis)
             rows.append(int(d))
         else:
             raise InputError(f"task axis index must be in 0..5, got {d!r}")

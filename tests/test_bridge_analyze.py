@@ -384,6 +384,10 @@ def test_what_analyze_changes_of_the_config_is_said(tmp_path, rec, iiwa):
     assert "max_gap_s = 0.0005 s is under 5 of the recording's steps (1 ms): 0.005 s" in notes
     assert "--latch: the config's auto_reset_s = 0.2 s is not used" in notes
     assert "still on at the end" not in notes  # latched: every collision stays, as asked
+    clipped = analyze(path, iiwa, calibration=(0.0, 30.0))  # past the end: said
+    assert clipped.calibration == (0.0, pytest.approx(8.499))
+    assert any("the calibration span 0–30 s runs past the recording's end: calibrated on "
+               "0–8.499 s" in n for n in clipped.stream.notes), clipped.stream.notes
     # the residual rule takes the end-effector wrench for a collision that never ends
     an = analyze(path, iiwa, config=DetectorConfig(rule="residual"), calibration=None)
     assert an.result.collision[-1]

@@ -224,7 +224,10 @@ def test_config_validation(iiwa: RobotModel) -> None:
                     ({"auto_reset_s": "1"}, "auto_reset_s"),
                     ({"gain": "800"}, "gain must be a number"),
                     ({"noise_std": [0.1, "x"]}, "noise_std must be a number"),
-                    ({"debounce": True}, "debounce")):
+                    ({"debounce": True}, "debounce"),
+                    ({"contact_task": "no"}, "contact_task must be true or false"),
+                    ({"task_dims": [True, False]}, r"task_dims: task axis index must be in "
+                                                   r"0\.\.5, got True")):
         with pytest.raises(ConfigError, match=msg):
             DetectorConfig(**kw)
     with pytest.raises(ConfigError, match="config must be a DetectorConfig, got a dict"):
