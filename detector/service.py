@@ -57,6 +57,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import msgspec
@@ -779,7 +780,9 @@ class DetectorService:
                  robot_id, model.name, result.source, model.n, model.ee_frame, len(pending))
         if result.warning:
             log.warning("robot %s: %s", robot_id, result.warning)
-        if self.settings.robot and result.source == "info":
+        given = self.settings.robot
+        if given and result.source == "info" and model.name not in (given, Path(given).stem):
+            # (the same robot, as `nullguard demo --robot panda` gives both: nothing to say)
             log.warning("robot %s answers info with its own model (%s): --robot %s is not used "
                         "for it (it is for robots that publish no info)", robot_id, model.name,
                         self.settings.robot)

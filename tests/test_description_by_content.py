@@ -85,6 +85,20 @@ def test_detector_and_dashboard_build_a_robot_whose_urdf_path_is_gone(tmp_path):
             assert len(r.json()["fractions"]) == len(r.json()["links"]) > 0
             assert "robot cell7 answers info with its own model (cell7_arm): --robot iiwa " \
                 "is not used" in svc.log(), svc.log()[-3000:]
+            # a robot whose info is the --robot given (`nullguard demo --robot panda` gives
+            # both): nothing to say (every panda or URDF demo warned)
+            same = RobotPublisher(session, "nullguard", "arm9", iiwa,
+                                  info=info_for(iiwa, iiwa.urdf_path, robot="iiwa"))
+            try:
+                q9, t9 = 0.5 * (iiwa.lower + iiwa.upper), time.time()
+                for k in range(300):
+                    same.publish(t9 + k * 1e-3, k, q9, np.zeros(iiwa.n), iiwa.gravity(q9))
+                    time.sleep(1e-3)
+                wait_until(lambda: "robot arm9: detector ready (iiwa from info" in svc.log(),
+                           30, 0.2, what="arm9's detector")
+            finally:
+                same.close()
+            assert "robot arm9 answers info" not in svc.log(), svc.log()[-3000:]
     finally:
         if robot is not None:
             robot.close()
