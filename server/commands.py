@@ -120,16 +120,21 @@ def plan_ports(settings: Any, with_3d: bool) -> tuple[DemoPorts, list[str]]:
 
     from .ports import describe_holder, free_ports, port_free
 
+    def choose(flag: str, holder: str) -> str:  # "or" after a way to stop the holder
+        return f"; {'or ' if ': stop' in holder else ''}choose another with {flag}"
+
     if not port_free(settings.port, settings.host):
-        raise ConfigError(f"the dashboard port {settings.port} is taken by "
-                          f"{describe_holder(settings.port)}; or choose another with --port")
+        held = describe_holder(settings.port)
+        raise ConfigError(f"the dashboard port {settings.port} is taken by {held}"
+                          + choose("--port", held))
     spare = [p for p in free_ports(5) if p != settings.port]
     notes: list[str] = []
     viser = settings.viser_port if with_3d else None
     if viser is not None and not port_free(viser, settings.host):
-        taken = f"the 3D view's port {viser} is taken by {describe_holder(viser)}"
+        held = describe_holder(viser)
+        taken = f"the 3D view's port {viser} is taken by {held}"
         if "viser_port" in settings.model_fields_set:
-            raise ConfigError(f"{taken}; or choose another with --viser-port")
+            raise ConfigError(taken + choose("--viser-port", held))
         viser = spare.pop()
         notes.append(f"{taken}; this demo's 3D view uses port {viser}")
     zenoh = None

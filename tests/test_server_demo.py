@@ -319,6 +319,14 @@ def test_port_holder_is_named(tmp_path):
         h = holder(port)
         assert h is not None and h.pid == os.getpid()
         assert f"pid {os.getpid()}" in describe_holder(port)
+        # a holder that is no nullguard service: no "; or" without a first way out
+        from detector.errors import ConfigError
+        from detector.settings import DemoSettings
+        from server.commands import plan_ports
+
+        with pytest.raises(ConfigError, match=rf"port {port} is taken by pid {os.getpid()} "
+                                              r"\(.*\); choose another with --port$"):
+            plan_ports(DemoSettings.load(port=port), False)
     assert port_free(port)
     assert holder(port) is None
 
