@@ -178,13 +178,10 @@ def _jumps(model: RobotModel, stream: JointStream) -> str | None:
 def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> DetectorConfig:
     """`base` with the recording's step, a stable gain for it (each joint's at most
     `GAIN_STEP` / step: `gain_note` says so) and the gap limit."""
-    gain = np.asarray(base.gain, dtype=float)
-    cap = GAIN_STEP / nominal_dt
+    gain, cap = base.gain, GAIN_STEP / nominal_dt
     if float(np.max(gain)) > cap * (1 + 1e-6):  # (a step of 1.0000001 ms changes nothing)
-        low = np.minimum(gain, cap)
+        low = np.minimum(np.asarray(gain, dtype=float), cap)
         gain = float(low) if low.ndim == 0 else tuple(float(x) for x in low)
-    else:
-        gain = base.gain
     return dataclasses.replace(base, dt=float(nominal_dt), gain=gain, max_gap_s=float(max_gap))
 
 
@@ -215,7 +212,6 @@ def gain_note(asked: DetectorConfig, used: DetectorConfig) -> str | None:
     """What `fit_config` did to the gain, if anything."""
     if np.array_equal(np.asarray(asked.gain, float), np.asarray(used.gain, float)):
         return None
-
     return (f"gain {numbers(asked.gain)} 1/s lowered to {numbers(used.gain)} 1/s: at the "
             f"recording's step of {used.dt * 1e3:.3g} ms, gain × step stays at most "
             f"{GAIN_STEP:g} (the observer overshoots at 1)")

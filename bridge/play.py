@@ -139,7 +139,7 @@ def _simulated_model(path: Path) -> RobotModel | None:
     URDF where the recording says it is (None if that file is not on this machine)."""
     from sim.recording import Recording
 
-    meta = Recording.load(path).metadata
+    meta = Recording.load_metadata(path)
     urdf, ee, robot = meta.get("urdf"), meta.get("ee_frame"), meta.get("robot")
     if urdf and ee and Path(urdf).is_file():
         model = RobotModel.from_urdf(urdf, ee, tuple(meta.get("locked_joints") or ()))

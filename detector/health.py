@@ -100,8 +100,10 @@ class StreamHealth(Rejects):
             if self._below >= ADOPT_AFTER:
                 self.min_e2e, self._below, self._below_min = self._below_min, 0, math.inf
         else:
-            self._below, self._below_min = 0, math.inf
-            self.min_e2e = min(self.min_e2e, e2e)
+            if self._below:
+                self._below, self._below_min = 0, math.inf
+            if e2e < self.min_e2e:
+                self.min_e2e = e2e
         lag = e2e - self.min_e2e
         if not self.lagging and lag > self.lag_after:
             self.lagging = True

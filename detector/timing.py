@@ -80,16 +80,6 @@ class Regular:
                 for a, b in itertools.pairwise(self.segments) if b.restart]
 
     @property
-    def runs(self) -> list[slice]:
-        """The samples of each part (between restarts), in order of arrival."""
-        bounds, k = [0], 0
-        for s in self.segments:
-            if s.restart:
-                bounds.append(k)
-            k += s.n
-        return [slice(a, b) for a, b in itertools.pairwise([*bounds, k])]
-
-    @property
     def pieces(self) -> list[tuple[Segment, slice]]:
         """Each gap-free segment with its samples, in order of arrival."""
         out, k = [], 0
@@ -97,6 +87,14 @@ class Regular:
             out.append((s, slice(k, k + s.n)))
             k += s.n
         return out
+
+    @property
+    def runs(self) -> list[slice]:
+        """The samples of each part (between restarts), in order of arrival."""
+        pieces = self.pieces
+        starts = [0] + [run.start for seg, run in pieces if seg.restart]
+        end = pieces[-1][1].stop if pieces else 0
+        return [slice(a, b) for a, b in itertools.pairwise([*starts, end])]
 
     @property
     def duration(self) -> float:

@@ -97,16 +97,13 @@ class Recording:
 
     @classmethod
     def load(cls, path: str | Path) -> Recording:
-        path = Path(path)
-        if not path.is_file():
-            raise InputError(f"recording not found: {path}")
-        with np.load(path, allow_pickle=False) as z:
-            missing = [n for n in (*ARRAYS, "metadata") if n not in z.files]
-            if missing:
-                raise InputError(f"{path} is not a nullguard recording: missing {missing}")
-            arrays = {n: z[n] for n in ARRAYS}
-            meta = json.loads(str(z["metadata"]))
+        arrays, meta = _read(path, ARRAYS)
         return cls(**arrays, metadata=meta)
+
+    @staticmethod
+    def load_metadata(path: str | Path) -> dict:
+        """A recording's metadata alone (its arrays are not read)."""
+        return _read(path, ())[1]
 
     @classmethod
     def from_samples(cls, samples: list, metadata: dict) -> Recording:
@@ -116,3 +113,16 @@ class Recording:
             arrays[name] = np.array([getattr(s, name) for s in samples])
         arrays["active"] = arrays["active"].astype(np.int64)
         return cls(**arrays, metadata=metadata)
+
+
+def _read(path: str | Path, names: tuple[str, ...]) -> tuple[dict[str, np.ndarray], dict]:
+    """The arrays `names` and the metadata of the recording at `path` (an .npz member is
+    decompressed only when read); InputError if it is none."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"recording not found: {path}")
+    with np.load(path, allow_pickle=False) as z:
+        missing = [n for n in (*ARRAYS, "metadata") if n not in z.files]
+        if missing:
+            raise InputError(f"{path} is not a nullguard recording: missing {missing}")
+        return {n: z[n] for n in names}, json.loads(str(z["metadata"]))
