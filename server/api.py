@@ -337,16 +337,25 @@ def _send(request: Request, robot_id: str, body: _Body) -> CommandAck:
                            None if newest is None else newest.threshold)
     if misfits:  # valid for some robot (its schema's), not for this one: a conflict
         raise HTTPException(409, detail="; ".join(f"{name}: {why}" for name, why in misfits))
-    command = body.to_wire()
+    command, client = body.to_wire(), rest_client(request)
+    with feed.lock:
+        after = feed.audit_count
     try:
-        key = _hub(request).publish_command(robot_id, command, client=rest_client(request))
+        key = _hub(request).publish_command(robot_id, command, client=client)
     except Unheard as exc:
         raise HTTPException(503, detail=str(exc)) from exc
     if isinstance(command, wire.Scenario):
-        feed = _feed(request, robot_id)
         with feed.lock:
             feed.info = None  # names the old scenario: asked again within a second
-    return CommandAck(key=key, command=msgspec.to_builtins(command))
+    sent = msgspec.json.decode(wire.encode(command))
+    # the service that acts on it answers with its audit: refused (a scenario file it cannot
+    # read, ...) is a 409 with its reason, not a 200 the page would take for done
+    name = type(command).KIND.removeprefix("cmd/")  # type: ignore[attr-defined]
+    audit = feed.wait_audit(after, name, client, sent, body.AUDIT_WAIT_S)
+    if audit is not None and audit.get("error"):
+        raise HTTPException(409, detail=f"{audit.get('service')} refused it: {audit['error']}")
+    return CommandAck(key=key, command=sent, applied=None if audit is None else True,
+                      audit=audit)
 
 
 def _control(body_cls: type[_Body]) -> None:

@@ -174,6 +174,9 @@ class RobotFeed:
     last_seen: float = 0.0
     seen_at: dict[str, float] = field(default_factory=dict)  # kind → monotonic of its newest
 
+    def __post_init__(self) -> None:
+        self._audited = threading.Condition(self.lock)  # notified by each audit received
+
     def _touch(self, kind: str, count: int = 1) -> None:
         self.received[kind] = self.received.get(kind, 0) + count
         self.seen_at[kind] = now = time.monotonic()
@@ -430,12 +433,29 @@ class RobotFeed:
             self.audit_count += 1
             entry = self._entry(msg, self.audit_count)
             self.audits.append(entry)
+            self._audited.notify_all()
             if (msg.get("command") == "detector/clear" and not msg.get("error")
                     and (msg.get("before") or {}).get("collision")
                     and not (msg.get("after") or {}).get("collision")):
                 self.cleared_by = entry
                 self._name_clearer()
             self._touch("audit")
+
+    def wait_audit(self, after: int, command: str, client: str | None, body: Any,
+                   timeout: float) -> dict[str, Any] | None:
+        """The first audit after ordinal `after` of `command` ("<service>/<verb>") with this
+        body, sent for `client`: the service's answer to a command we published; None if
+        none arrives within `timeout` [s]."""
+        deadline = time.monotonic() + timeout
+        with self._audited:
+            while True:
+                hit = next((a for a in self.audits if a["n"] > after
+                            and a.get("command") == command and a.get("client") == client
+                            and a.get("body") == body), None)
+                left = deadline - time.monotonic()
+                if hit is not None or left <= 0.0:
+                    return hit
+                self._audited.wait(left)
 
     def _name_clearer(self) -> None:
         """The collision end of a `clear` says who cleared it (its audit, which arrives on

@@ -62,6 +62,9 @@ class _Body(BaseModel):
     model_config = ConfigDict(extra="forbid")
     #: the wire command this body builds (its verb is the endpoint's path)
     COMMAND: ClassVar[type[wire.Part]]
+    #: how long the endpoint waits for the audit of its command [s]: the service that acts on
+    #: it (a nullguard sim, a detector) answers within a step of its loop
+    AUDIT_WAIT_S: ClassVar[float] = 2.0
 
     def to_wire(self) -> wire.Part:
         return self.COMMAND(**self.model_dump(exclude_none=True))
@@ -152,6 +155,7 @@ class ScenarioBody(_Body):
     """Load and play a scenario (`nullguard sim list`)."""
 
     COMMAND = wire.Scenario
+    AUDIT_WAIT_S = 11.0  # the sim answers once it has loaded it (it waits up to 10 s)
     name: Annotated[str, Field(min_length=1, max_length=64,
                                pattern=r"^(?:[A-Za-z0-9_.\-]+|random:[0-9]{1,9})$")] = Field(
         examples=["paper", "random:4"],
@@ -164,8 +168,8 @@ class ScenarioBody(_Body):
                 ) -> list[tuple[str, str]]:
         """A name that is no shipped scenario, no random:SEED and no scenario file, or a shipped
         scenario written for another robot (links it pushes that this robot has not, or
-        another number of joints): the simulator refuses them, after a 200 here. A file only
-        the simulator can read, or random:SEED (made for the robot), it judges."""
+        another number of joints). A file only the simulator can read, or random:SEED (made
+        for the robot), it judges: its refusal comes back in its audit (a 409 too)."""
         from sim.scenario import list_scenarios, load_scenario
 
         shipped = list_scenarios()
@@ -259,6 +263,12 @@ class CommandAck(BaseModel):
 
     key: str = Field(description="<prefix>/robot/<id>/cmd/<service>/<verb>")
     command: dict[str, Any] = Field(description="the wire command as sent (docs/wire.md)")
+    applied: bool | None = Field(description="true: the service that acts on it (the "
+                                 "simulator, the robot's active detector) applied it, as its "
+                                 "audit says; null: no audit came back in time (a refusal is "
+                                 "a 409)")
+    audit: dict[str, Any] | None = Field(description="that audit (docs/wire.md, \"audit\"), "
+                                         "or null")
 
 
 # -- responses of the reads ------------------------------------------------------------------
@@ -473,7 +483,9 @@ TOO_BIG = {413: error("the body is over 64 KiB (a command is well under 1 KiB): 
                       "before it is read (server.security.BodyGuard)")}
 BAD_JSON = {400: error("the body is not JSON text (e.g. not UTF-8)"), **TOO_BIG}
 #: a control whose body is valid but does not fit the robot (its schema is every robot's)
-MISFIT = {409: error("the command does not fit this robot: a link it does not have, or a "
-                     "per-joint list of neither 1 nor as many values as it has joints")}
+MISFIT = {409: error("the command does not fit this robot (a link it does not have, a "
+                     "per-joint list of neither 1 nor as many values as it has joints), or the "
+                     "service that acts on it refused it, as its audit says (a scenario file "
+                     "the simulator cannot read)")}
 UNAUTHORIZED = {401: error("the dashboard was started with a token and the request does "
                            "not carry it (Authorization: Bearer, or X-Nullguard-Token)")}

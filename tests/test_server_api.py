@@ -19,7 +19,7 @@ import zenoh
 
 from detector import wire
 from detector.errors import ConfigError
-from detector.transport import explicit_config
+from detector.transport import Keys, command_of, explicit_config
 from server.app import DashboardOptions, create_app
 from server.hub import Unheard, ZenohHub
 from server.security import check_bind
@@ -32,6 +32,9 @@ from server.testing import (
 )
 
 TOKEN = "s3cret-token-for-tests"
+
+
+REFUSED = "refused-by-the-sim.toml"
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +59,13 @@ def stack(zenoh_port):
         def on_cmd(sample: zenoh.Sample) -> None:
             with lock:
                 commands.append((str(sample.key_expr), sample.payload.to_bytes()))
+            # answer as the sim and the detector do, with the command's audit; a scenario
+            # file named REFUSED is one the sim cannot read
+            cmd = command_of(Keys(), sample, authenticated=False)
+            assert cmd is not None
+            refused = cmd.name == "sim/scenario" and REFUSED in cmd.payload.decode()
+            session.put("nullguard/robot/arm0/audit", wire.encode(cmd.audit(
+                cmd.name.partition("/")[0], {}, {}, "no such file" if refused else None)))
 
         sub = session.declare_subscriber("nullguard/robot/arm0/cmd/**", on_cmd)
         # what a sim and a detector of arm0 declare after their command subscribers: the
@@ -297,8 +307,11 @@ def test_a_command_nobody_would_receive_is_a_503_not_sent(stack):
         assert not [k for k in got if "/cmd/" in k]  # nothing was published
         token = robot.session.liveliness().declare_token("nullguard/service/sim/arm1")
         try:
+            t0 = time.monotonic()
             r = httpx.post(f"{url}/api/robots/arm1/cmd/inject", json=push)
-            assert r.status_code == 200, r.text
+            # sent; no audit comes back (nothing acts on arm1's commands): not known applied
+            assert r.status_code == 200 and r.json()["applied"] is None, r.text
+            assert r.json()["audit"] is None and time.monotonic() - t0 >= 2.0
             wait_until(lambda: any(k.endswith("/cmd/sim/inject") for k in got), 5)
         finally:
             token.undeclare()
@@ -357,6 +370,23 @@ def test_a_span_of_nan_seconds_is_said_to_be_no_number(stack):
     for path in ("traces", "traces.csv", "history.csv"):
         r = httpx.get(f"{url}/api/robots/arm0/{path}", params={"seconds": "nan"})
         assert r.status_code == 422 and "finite number" in r.text, (path, r.text)
+
+
+def test_a_command_says_it_was_applied_or_why_its_service_refused_it(stack):
+    """The endpoint waits for its command's audit: applied, with the audit; refused by the
+    service (a scenario file the sim cannot read, which only the sim can judge) is a 409
+    with the service's reason. It was a 200 either way."""
+    url, _, commands = stack
+    r, _, _ = _post_command(url, commands, "error", {"percent": 2})
+    ack = r.json()
+    assert ack["applied"] is True and ack["audit"]["command"] == "sim/error", ack
+    assert ack["audit"]["body"] == ack["command"] and ack["audit"]["client"].startswith("rest ")
+    before = len(commands)
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/scenario", json={"name": REFUSED})
+    assert r.status_code == 409 and r.json()["detail"] == "sim refused it: no such file", r.text
+    assert len(commands) == before + 1  # sent: the sim said no
+    r = httpx.post(f"{url}/api/robots/arm0/cmd/scenario", json={"name": "other.toml"})
+    assert r.status_code == 200 and r.json()["applied"] is True, r.text
 
 
 def test_an_unknown_scenario_is_a_409_naming_the_shipped_ones(stack):

@@ -381,8 +381,13 @@ def test_a_detector_that_dies_is_started_again_and_detects(tmp_path):
         assert demo.proc.poll() is None
         before = len(demo.collisions("arm0"))
         r = httpx.post(f"{demo.url}api/robots/arm0/cmd/inject", json=PUSH, timeout=15)
-        assert r.status_code == 200, r.text
+        assert r.status_code == 200 and r.json()["applied"] is True, r.text  # its audit
         wait_until(lambda: len(demo.collisions("arm0")) > before, 30)
+        # a scenario file the sim cannot read: its refusal is the answer (it was a 200)
+        r = httpx.post(f"{demo.url}api/robots/arm0/cmd/scenario", json={"name": "gone.toml"},
+                       timeout=30)
+        assert r.status_code == 409, r.text
+        assert r.json()["detail"] == "sim refused it: scenario file not found: gone.toml"
     finally:
         demo.proc.send_signal(signal.SIGINT)
         try:

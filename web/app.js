@@ -834,7 +834,8 @@ async function command(verb, body) {
     toast(`${verb}: ${detail || r.status}`, true);
     return null;
   }
-  toast(`${verb} → ${out.key}`, false);
+  // applied: its service's audit says so; null: sent, no audit came back in time
+  toast(`${verb} ${out.applied ? "applied" : "sent (no answer yet)"} → ${out.key}`, false);
   return out;
 }
 
