@@ -273,7 +273,7 @@ class SimSettings(RobotSettings, ModelSettings):
 
     scenario: str | None = Field(None, description="scenario to play: a shipped name, a .toml "
                                  "/ .yaml file, or random:SEED (one that fits any robot; "
-                                 "default paper)")
+                                 "default paper, random:0 for a --robot other than the iiwa)")
     rate: float = Field(1.0, gt=0, description="real-time factor (1.0 = real time)")
     loop: bool = Field(True, description="restart the scenario when it ends (--no-loop: the "
                        "arm stays at its end pose and its state keeps flowing; --max-steps "

@@ -213,6 +213,16 @@ def _urdf_folders(settings: Any) -> list[str]:
     return [str(d) for d in urdf_folders(Path(urdf).resolve())]
 
 
+def _preflight(settings: Any) -> None:
+    """The demo's robot and scenario built as its sim builds them, and its detector config
+    on that robot: their errors at once, before any service starts (a scenario of another
+    robot failed the sim a few seconds into the run, its reason among the services' logs)."""
+    from detector import Detector
+    from sim.serve import check_scenario
+
+    Detector(check_scenario(settings), settings.detector_config)
+
+
 def fresh_credentials(settings: Any) -> str:
     """A new credentials directory for one demo run (0700, keys 0600, no CA key kept: no
     one can add an identity to this run); its path only ever goes into the environment."""
@@ -296,6 +306,7 @@ def _demo(args: argparse.Namespace) -> int:
     settings = from_args(args)
     check_bind(settings.host, settings.token)
     ports = _plan_and_say(settings, args.no_3d)  # before anything starts
+    _preflight(settings)
     base = _base_env(settings)
     own_credentials = None
     if settings.credentials is None:  # the bus of this run: mutual TLS + the access policy

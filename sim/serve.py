@@ -35,6 +35,7 @@ import numpy as np
 
 from detector import wire
 from detector.errors import NullguardError, WireError
+from detector.model import RobotModel
 from detector.resolve import info_for
 from detector.settings import SimSettings, add_command, from_args
 from detector.summary import TruthSummarizer
@@ -45,21 +46,56 @@ log = logging.getLogger("nullguard.sim.serve")
 CHECKPOINT_S = 10.0  # longest wait for the loop to apply a command (a scenario load)
 
 
+#: the scenario without --scenario; for a --robot other than its own, random:0 (made for it)
+DEFAULT_SCENARIO, OTHER_ROBOT_SCENARIO = "paper", "random:0"
+
+
 def _scenario(settings: SimSettings):
     from .scenario import load_scenario, robot_section
 
     # random:SEED is made for the robot given, a preset or a URDF (its links, its limits)
     locked = tuple(settings.locked_joints)
-    sc = load_scenario(settings.scenario or "paper", robot=settings.robot or None,
-                       ee_frame=settings.ee_frame, locked_joints=locked)
+    name = settings.scenario or DEFAULT_SCENARIO
+    sc = load_scenario(name, robot=settings.robot or None, ee_frame=settings.ee_frame,
+                       locked_joints=locked)
     if settings.robot:
         own = sc.robot
         sc = sc.with_changes(robot=robot_section(settings.robot, settings.ee_frame, locked))
-        if (own.name, own.urdf) != (sc.robot.name, sc.robot.urdf) and sc.collisions:
-            log.warning("scenario %s was written for robot %r; --robot %s replaces it (its "
-                        "collisions must name links of %s)", sc.name, own.name,
-                        settings.robot, sc.robot.name)
+        if (own.name, own.urdf) != (sc.robot.name, sc.robot.urdf):
+            if settings.scenario is None and not _fits(sc):  # the paper's are the iiwa's
+                log.info("no --scenario: playing %s, made for %s (%s is %s's)",
+                         OTHER_ROBOT_SCENARIO, sc.robot.name, name, own.name)
+                return _scenario(settings.model_copy(update={"scenario": OTHER_ROBOT_SCENARIO}))
+            if sc.collisions:
+                log.warning("scenario %s was written for robot %r; --robot %s replaces it "
+                            "(its collisions must name links of %s)", sc.name, own.name,
+                            settings.robot, sc.robot.name)
     return sc
+
+
+def _fits(sc: Any) -> bool:
+    """Whether the scenario's moves and pushes fit its robot: its trajectory within the
+    joint limits, its collisions on links the robot has."""
+    from .engine import build_trajectory, scenario_robot
+
+    _spec, model = scenario_robot(sc)
+    try:
+        build_trajectory(sc, model)
+    except NullguardError:
+        return False
+    return {c.link for c in sc.collisions} <= set(model.link_names)
+
+
+def check_scenario(settings: SimSettings) -> RobotModel:
+    """What `nullguard sim serve` with these settings would play, built as it builds it (the
+    robot, the scenario, its trajectory within the joint limits, its links), and closed
+    again: ConfigError / ModelError as the sim would give at its start. Returns the robot's
+    model."""
+    from .engine import Simulation
+
+    sim = Simulation(_scenario(settings))
+    sim.robot.close()
+    return sim.model
 
 
 #: what each of the simulator's commands (`wire.COMMANDS` under sim/) does to the LiveSim

@@ -422,3 +422,18 @@ def test_a_service_that_keeps_failing_stops_the_demo(tmp_path):
         wait_until(lambda: not any(_alive(p) for p in demo.services), 10)
     finally:
         demo.cleanup()
+
+
+def test_a_scenario_that_does_not_fit_the_robot_stops_the_demo_before_it_starts(tmp_path):
+    """`demo --robot panda --scenario paper` (the iiwa's moves): the demo built its robot and
+    scenario only in its sim, which failed a few seconds into the run, its reason among the
+    three services' logs. Now the demo says why at once and starts nothing."""
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "server.cli", "demo", "--robot", "panda",
+                          "--scenario", "paper", "--port", str(free_ports(1)[0])],
+                         cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr  # a usage error, as the sim's
+    assert "nullguard: error: scenario paper: trajectory.waypoints[0][3] = 0.087 rad is " \
+        "outside the limits of panda_joint4" in out.stderr
+    assert "zenoh" not in out.stderr and "credentials" not in out.stderr  # nothing started
+    assert time.monotonic() - t0 < 30

@@ -522,6 +522,29 @@ def test_a_robot_override_of_a_scenario_written_for_another_robot_is_said(caplog
     assert "was written for robot" not in caplog.text
 
 
+def test_without_a_scenario_another_robot_plays_one_made_for_it(tmp_path, caplog):
+    """`sim serve --robot panda` (and `demo --robot panda`) played the iiwa's paper scenario,
+    outside the panda's limits: the sim failed a few seconds into the demo. Without
+    --scenario, a robot the paper scenario does not fit plays random:0, made for it; the
+    iiwa given by its URDF path still plays the paper scenario."""
+    from detector.settings import SimSettings
+    from sim.serve import _scenario, check_scenario
+
+    with caplog.at_level("INFO", logger="nullguard.sim.serve"):
+        sc = _scenario(SimSettings.load(robot="panda"))
+    assert sc == _scenario(SimSettings.load(robot="panda", scenario="random:0"))
+    assert {c.link for c in sc.collisions} <= set(RobotModel.preset("panda").link_names)
+    assert "no --scenario: playing random:0, made for panda (paper is iiwa's)" in caplog.text
+    assert check_scenario(SimSettings.load(robot="panda")).name == "panda"
+    urdf = tmp_path / "iiwa.urdf"
+    urdf.write_text(iiwa_urdf_text())
+    own = _scenario(SimSettings.load(robot=str(urdf), ee_frame="lbr_iiwa_link_7"))
+    assert own.name == "paper" and own.robot.urdf == str(urdf.resolve())
+    with pytest.raises(ConfigError, match=r"waypoints\[0\]\[3\] = 0.087 rad is outside the "
+                                          r"limits of panda_joint4"):
+        check_scenario(SimSettings.load(robot="panda", scenario="paper"))
+
+
 def test_random_scenario_of_a_urdf_without_effort_limits_says_so(tmp_path):
     """random:SEED scales its forces to the joints' ratings: a URDF without them (effort
     0) is refused naming the joints (it divided by zero and asked for a scenario setting
