@@ -30,6 +30,9 @@ from .buffers import RobotFeed
 from .schemas import Fleet
 
 fleet_router = APIRouter(prefix="/api", tags=["fleet"])
+#: a robot's newest index older than this [s] (its summaries come at 40 Hz) shows no score,
+#: contact or latency: the last values of a detector that died are not its robot's now
+INDEX_STALE_S = 1.0
 
 
 class MonitorTokens:
@@ -99,14 +102,19 @@ def fleet_row(robot_id: str, feed: RobotFeed | None, monitors: list[str], now: f
                            "monitors": monitors, "monitored": monitored[0],
                            "monitor_reason": monitored[1], "contact": None, "collision": None,
                            "score": None, "threshold": None, "latency_s": None,
-                           "latency_p99_s": None, "alerts": 0, "age_s": None}
+                           "latency_p99_s": None, "alerts": 0, "age_s": None,
+                           "index_age_s": None}
     if feed is None:
         return row
     with feed.lock:
         last = feed.last_index or {}
-        flags = last.get("flags") or {}
         info = feed.info or {}
         status = feed.status or {}
+        seen = max(feed.seen_at.get("index", 0.0), feed.seen_at.get("summary", 0.0))
+        index_age = now - seen if seen else None
+        if index_age is None or index_age > INDEX_STALE_S:
+            last = {"threshold": last.get("threshold")}  # a dead detector's score is no score
+        flags = last.get("flags") or {}
         row.update(
             name=info.get("robot") or (feed.detector_info or {}).get("robot"),
             contact=flags.get("contact"),
@@ -114,7 +122,8 @@ def fleet_row(robot_id: str, feed: RobotFeed | None, monitors: list[str], now: f
             score=last.get("score"), threshold=(last.get("threshold") or {}).get("score"),
             latency_s=(last.get("latency") or {}).get("e2e_s"),
             latency_p99_s=status.get("latency_p99_s"), alerts=feed.alert_count,
-            age_s=round(now - feed.last_seen, 3) if feed.last_seen else None)
+            age_s=round(now - feed.last_seen, 3) if feed.last_seen else None,
+            index_age_s=None if index_age is None else round(index_age, 3))
     return row
 
 

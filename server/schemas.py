@@ -412,14 +412,19 @@ class FleetRow(BaseModel):
     monitored: bool = Field(description="a detector is watching it now (false: NOT MONITORED, "
                             "as in /api/robots/{id}/status)")
     monitor_reason: str | None = Field(description="why it is not monitored (null: it is)")
-    contact: bool | None
-    collision: bool | None
-    score: float | None
+    contact: bool | None = Field(description="the newest index's contact flag (null: no index "
+                                 "for 1 s)")
+    collision: bool | None = Field(description="a collision alert without its end, or the "
+                                   "newest index's collision flag")
+    score: float | None = Field(description="the newest index's score (null: no index for "
+                                "1 s: a dead detector's last value is not shown)")
     threshold: float | None
-    latency_s: float | None
+    latency_s: float | None = Field(description="the newest index's stamp → index latency [s] "
+                                    "(null as score)")
     latency_p99_s: float | None
     alerts: int
-    age_s: float | None
+    age_s: float | None = Field(description="since the newest sample of any kind [s]")
+    index_age_s: float | None = Field(description="since the newest index or summary [s]")
 
 
 class Fleet(BaseModel):

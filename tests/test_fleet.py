@@ -23,6 +23,7 @@ N = 50
 UNMONITORED = {"arm48", "arm49"}
 COLLIDING = "arm7"
 HUNG = "arm47"  # its detector's token lives, but no index or summary comes: state only
+QUIET: set[str] = set()  # robots whose index stops from a moment of a test on
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
 
@@ -49,8 +50,8 @@ def fleet():
         def stream() -> None:
             while not stop.is_set():
                 for r in robots:
-                    r.sample(collision=r.base.endswith("/" + COLLIDING),
-                             index=not r.base.endswith("/" + HUNG))
+                    rid = r.base.rsplit("/", 1)[1]
+                    r.sample(collision=rid == COLLIDING, index=rid != HUNG and rid not in QUIET)
                 time.sleep(0.05)
 
         thread = threading.Thread(target=stream, daemon=True)
@@ -199,3 +200,26 @@ def test_fleet_page_in_chromium(fleet):
         finally:
             browser.close()
     assert polls >= 2 and not errors, errors
+
+
+def test_a_robot_whose_index_stops_shows_no_score(fleet):
+    """The row kept the last score of a detector that had died (its index gone, the state
+    still flowing), as if it were the robot's now: after 1 s without an index its score,
+    contact and latency are null, its threshold stays, and `index_age_s` says since when."""
+    from server.fleet import INDEX_STALE_S
+
+    base, _, _ = fleet
+    row = next(r for r in _rows(base) if r["id"] == "arm9")
+    assert row["score"] is not None and row["index_age_s"] < INDEX_STALE_S
+    QUIET.add("arm9")
+    try:
+        wait_until(lambda: next(r for r in _rows(base) if r["id"] == "arm9")["score"] is None,
+                   5)
+        row = next(r for r in _rows(base) if r["id"] == "arm9")
+        assert row["contact"] is None and row["latency_s"] is None
+        assert row["threshold"] == 3.0 and row["index_age_s"] > INDEX_STALE_S
+        assert row["age_s"] < INDEX_STALE_S  # its state still comes
+    finally:
+        QUIET.discard("arm9")
+    wait_until(lambda: next(r for r in _rows(base) if r["id"] == "arm9")["score"] is not None,
+               5)
