@@ -386,8 +386,9 @@ class RobotFeed:
         """Min / max of every column over [start, end] in at most `points` bins: from the
         full-rate ring where it reaches back to `start` and is current, else from the
         decimated history (with the full-rate rows newer than it). Returns columns, stamps
-        (first of each bin), (B, W) `min` / `max` arrays and the source ('raw' or 'history',
-        with its resolution [s]); None before any sample. Caller holds the lock."""
+        (first of each bin), (B, W) `min` / `max` arrays, the source ('raw' or 'history',
+        with its resolution [s]) and whether its rows were binned to `points`; None before
+        any sample. Caller holds the lock."""
         if self.layout is None or self.index is None or self.history is None:
             return None
         raw, hist = self._raw_span(), self._hist_span()
@@ -411,7 +412,7 @@ class RobotFeed:
         if binned:
             res = max(res, (end - start) / points)
         return {"columns": self.layout.columns(), "t": t, "min": lo, "max": hi,
-                "source": source, "resolution_s": res}
+                "source": source, "resolution_s": res, "binned": bool(binned)}
 
     def _entry(self, msg: dict[str, Any], n: int) -> dict[str, Any]:
         """A message as kept: with its ordinal `n`, the robot and when it was received."""

@@ -20,7 +20,6 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 
 from .api import CSV, NOT_YET, _feed, csv_response, not_yet
-from .buffers import BUCKET_S
 from .schemas import NO_ROBOT, HistoryWindow, RobotId
 
 #: start < end is a relation of two parameters, which JSON Schema cannot state: said in the
@@ -78,23 +77,27 @@ def robot_history(request: Request, robot_id: RobotId,
 @router.get("/robots/{robot_id}/history.csv", response_class=Response,
             responses={200: CSV, **NO_ROBOT, **NOT_YET}, description=(
                 "The span as CSV: every sample (1 kHz) where the full-rate ring holds it, "
-                "otherwise one row per history bucket with each column's `_min` and `_max`. "
+                "otherwise one row per history bucket with each column's `_min` and `_max`; "
+                "with `points`, at most that many rows, each the `_min` and `_max` of a bin. "
                 + SPAN_RULE))
 def robot_history_csv(request: Request, robot_id: RobotId,
                       start: float | None = Start, end: float | None = End,
-                      seconds: float = Query(60.0, gt=0, le=3600, allow_inf_nan=False)) -> Response:
+                      seconds: float = Query(60.0, gt=0, le=3600, allow_inf_nan=False),
+                      points: int | None = Query(None, ge=10, le=600_000, description=(
+                          "at most this many rows (bins); default: every sample or bucket"))
+                      ) -> Response:
     feed = _feed(request, robot_id)
     with feed.lock:
         start, end, _ = _span(feed, start, end, seconds)
-        env = feed.envelopes(start, end, 10**8)
+        env = feed.envelopes(start, end, points or 10**8)
     assert env is not None
     cols = env["columns"]
-    if env["source"] == "raw":
+    if env["source"] == "raw" and not env["binned"]:
         header, rows = cols, env["min"]
     else:
         header = ["stamp"] + [f"{c}_{m}" for c in cols[1:] for m in ("min", "max")]
         rows = np.empty((env["t"].shape[0], 2 * len(cols) - 1))
         rows[:, 0] = env["t"]
         rows[:, 1::2], rows[:, 2::2] = env["min"][:, 1:], env["max"][:, 1:]
-    kind = "samples" if env["source"] == "raw" else f"{1e3 * BUCKET_S:g}ms_envelopes"
+    kind = "samples" if header is cols else f"{1e3 * env['resolution_s']:.4g}ms_envelopes"
     return csv_response(header, rows, f"nullguard_{robot_id}_{start:.3f}-{end:.3f}_{kind}.csv")

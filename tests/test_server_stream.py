@@ -9,6 +9,8 @@ decimation and that no alert is lost.
 from __future__ import annotations
 
 import asyncio
+import csv as csv_module
+import io
 import json
 import os
 import signal
@@ -143,6 +145,14 @@ def test_stream_rate_envelopes_and_every_alert(full_rate: bool):
         # every sample, or every 25 ms bucket with each column's min and max
         assert csv[0].startswith("stamp,score," if full_rate else "stamp,score_min,score_max,")
         assert len(csv) > (2500 if full_rate else 100)
+        # at most `points` rows (it was ignored): bins with each column's min and max, the
+        # spikes in them, and the file named by its resolution
+        r = httpx.get(f"{server.url}/api/robots/arm0/history.csv",
+                      params={"start": hist["t"][0], "end": hist["t"][-1], "points": 50})
+        binned = list(csv_module.DictReader(io.StringIO(r.text)))
+        assert 20 <= len(binned) <= 50 and "score_min" in binned[0]
+        assert sum(float(row["N_1_max"]) > 4.9 for row in binned) >= 8
+        assert "ms_envelopes.csv" in r.headers["content-disposition"]
 
         # the 3D view: Viser serves its client and the scene loaded this robot's URDF
         assert httpx.get(f"http://127.0.0.1:{vport}/").status_code == 200
