@@ -35,7 +35,13 @@ from typing import Any
 import numpy as np
 
 from detector import DetectorConfig, Event, Replay, RobotModel, calibrate, replay
-from detector.calibration import TRANSIENT_FACTOR, TRANSIENT_MIN_S, TRANSIENT_QUANTILE, transients
+from detector.calibration import (
+    SIGMA_FLOOR,
+    TRANSIENT_FACTOR,
+    TRANSIENT_MIN_S,
+    TRANSIENT_QUANTILE,
+    transients,
+)
 from detector.errors import ConfigError, InputError
 from detector.ros2 import JointMap
 from detector.timing import Regular, regularize
@@ -337,6 +343,16 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
         if b > reg.t[-1]:
             note(f"the calibration span {a:g}–{b:g} s runs past the recording's end: "
                  f"calibrated on {a:g}–{reg.t[-1]:.3f} s")
+        floored = sum(1 for sigma in np.broadcast_to(cfg.noise_std, (model.n,))
+                      if sigma <= SIGMA_FLOOR)
+        if 2 * floored > model.n:
+            note(f"the torque readings look noise-free: the noise σ of {floored} of {model.n} "
+                 f"joints is at its {SIGMA_FLOOR * 1e3:g} mNm floor (a simulation at 0 % "
+                 "sensor error?). The score then measures the model's error, which changes "
+                 f"with the motion: thresholds set on {calibration[0]:g}–{calibration[1]:g} s "
+                 "may not hold for the other motions. Calibrate on a span that covers them "
+                 "(--calibrate FROM:TO), or give thresholds (--no-calibrate "
+                 "--detector-config)")
         covered = float(reg.t[span][-1] - reg.t[span][0])
         if covered < CALIBRATION_MIN_S:
             note(f"the calibration span {a:g}–{b:g} s covers only {covered:.3f} s "

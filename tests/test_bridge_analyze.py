@@ -396,6 +396,21 @@ def test_what_analyze_changes_of_the_config_is_said(tmp_path, rec, iiwa):
     assert not any("lowered to" in n for n in an.stream.notes)  # 800 at 1 kHz: unchanged
 
 
+def test_noise_free_readings_are_said_to_make_thresholds_of_the_model_error(tmp_path, rec,
+                                                                            iiwa):
+    """At 0 % sensor error (`sim run`'s default) the calibrated σ sits at its floor and the
+    score measures the model's error, which grows with other motions: the default 0–3 s
+    calibration then gave a false collision at 3.16 s of the paper run without a word."""
+    an = analyze(rec.save(tmp_path / "run.npz"), iiwa, calibration=(0.0, 3.0))
+    assert any("the torque readings look noise-free: the noise σ of 5 of 7 joints is at its "
+               "1 mNm floor" in n and "thresholds set on 0–3 s may not hold" in n
+               for n in an.stream.notes), an.stream.notes
+    noisy = dataclasses.replace(rec, tau_m=rec.tau_m + np.random.default_rng(0).normal(
+        0.0, 0.05, rec.tau_m.shape))
+    an = analyze(noisy.save(tmp_path / "noisy.npz"), iiwa, calibration=(0.0, 3.0))
+    assert not any("noise-free" in n for n in an.stream.notes), an.stream.notes
+
+
 def test_the_detector_config_comes_from_the_environment_too(tmp_path, rec, capsys,
                                                             monkeypatch):
     """NULLGUARD_DETECTOR_CONFIG[__FIELD], as every other command takes it (analyze ignored
