@@ -14,12 +14,14 @@ process sends anything to anyone, but its peers drop what the policy refuses):
     robot-<id>       <prefix>/robot/<id>/state, truth, truth_summary, audit; queryable
                      <id>/info; token <prefix>/service/sim/<id>
     detectors        <prefix>/robot/*/index, alert, status, audit; queryables */info/detector,
-                     */lease/* (handover requests);
-                     tokens <prefix>/service/detector, <prefix>/robot/*/monitor/*
+                     */lease/* (handover requests), and queries of them (only a detector
+                     may ask another for a robot); tokens <prefix>/service/detector,
+                     <prefix>/robot/*/monitor/*
     dashboards       <prefix>/robot/*/event (monitor_lost / monitor_restored)
     recorders        token <prefix>/service/recorder/<id> (`nullguard record`, the dashboard)
     routers          everything (a router enforces this same policy on its own ingress)
-    anyone else      subscribe, query, liveliness queries: read only (`reader` for tools)
+    anyone else      subscribe, liveliness queries, queries of */info and */info/detector:
+                     read only (`reader` for tools)
 
 Credentials live in one directory (`nullguard certs DIR` makes a development set):
 `ca.pem`, `policy.json` (the roles above: which names are commanders, detectors, ...,
@@ -39,8 +41,7 @@ from .errors import ConfigError
 #: every Zenoh message kind an access rule can name (zenoh 1.x)
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
-READ_MESSAGES = ("declare_subscriber", "query", "liveliness_query",
-                 "declare_liveliness_subscriber")
+READ_MESSAGES = ("declare_subscriber", "liveliness_query", "declare_liveliness_subscriber")
 POLICY_FILE = "policy.json"
 CA_FILE = "ca.pem"
 
@@ -106,7 +107,10 @@ def access_control(policy: Policy, prefix: str) -> dict[str, Any]:
         subjects.append({"id": sid, "cert_common_names": list(names)})
         policies.append({"id": f"{sid} may", "subjects": [sid], "rules": list(rule_ids)})
 
+    # queries only of the robots' descriptions: a query is a request a queryable acts on,
+    # and the detectors' handover queryable (`*/lease/*`) hands a robot over to whoever asks
     everyone = [rule("read", READ_MESSAGES, ["**"]),
+                rule("ask", ("query",), [f"{p}/*/info", f"{p}/*/info/detector"]),
                 rule("send", ALL_MESSAGES, ["**"], ("egress",))]
     policies.append({"id": "anyone may", "subjects": ["anyone"], "rules": everyone})
     for name in policy.commanders:  # each one under its own name only: the key says who
@@ -118,6 +122,7 @@ def access_control(policy: Policy, prefix: str) -> dict[str, Any]:
                                            ("index", "summary", "alert", "status", "audit")]),
           rule("detector serves", ("declare_queryable", "reply"),
                [f"{p}/*/info/detector", f"{p}/*/lease/*"]),
+          rule("detector asks", ("query",), [f"{p}/*/lease/*"]),
           rule("detector tokens", ("liveliness_token",),
                [f"{prefix}/service/detector", f"{p}/*/monitor/*"]))
     grant("dashboards", policy.dashboards, rule("dashboard puts", ("put",), [f"{p}/*/event"]))

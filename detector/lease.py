@@ -47,6 +47,10 @@ from functools import lru_cache
 from .errors import ConfigError
 
 LEVELS = ("contact", "collision")
+#: a detector that asked for a robot must show its monitor token within this [s], or the
+#: request is taken for a false one (a detector that died at once, or a peer that is none):
+#: its claim is dropped as if its token had gone, and a range handed to it is taken back
+PROOF_S = 2.0
 
 
 def elect(alive: Iterable[str]) -> str | None:
@@ -95,11 +99,15 @@ class Lease:
         # active alone (started at the same moment); `recheck` makes us, if the lowest id,
         # ask the others (again), as a newcomer would
         self.recheck = False
+        self.tokens: set[str] = set()  # the others whose token we have seen and not lost
+        self.claims: dict[str, float] = {}  # asked without a token: id → when [s]
 
     # token and session events ------------------------------------------------------------
     def update(self, detector_id: str, alive: bool) -> None:
         """A token of `detector_id` appeared (alive) or disappeared."""
+        self.claims.pop(detector_id, None)
         if alive:
+            self.tokens.add(detector_id)
             self.gone.discard(detector_id)
             if detector_id != self.me:
                 self.fresh = False  # the others' tokens reach us: our view is not empty
@@ -108,6 +116,7 @@ class Lease:
                     self.recheck = True  # it may have gone active alone; not asked yet
             self.alive.add(detector_id)
         else:
+            self.tokens.discard(detector_id)
             self.alive.discard(detector_id)
             if detector_id != self.me:
                 self.gone.add(detector_id)
@@ -138,7 +147,18 @@ class Lease:
         self.next = self._retry = None  # where the stream is: known from the next sample
         self.abandoned = self.recheck = False
         self.alive &= {self.me}
+        self.tokens.clear()
+        self.claims.clear()
         self.holder = elect(self.alive)
+
+    def expire(self, now: float) -> list[str]:
+        """Drop the claims of detectors that asked at least PROOF_S ago and whose token never
+        came, as if their token had gone (a range handed to one of them is taken back by
+        the takeover rules); returns their ids."""
+        late = [d for d, t in self.claims.items() if now - t >= PROOF_S]
+        for detector_id in late:
+            self.update(detector_id, False)
+        return late
 
     def reconnect(self) -> None:
         self.connected = True
@@ -223,15 +243,18 @@ class Lease:
         self.abandoned = False
         return self.asking
 
-    def on_ask(self, joiner: str, seq: int) -> Answer:
-        """Another detector asks to publish from `seq`. If we have a range and the joiner is
-        the lower id, we hand over at `until` (the caller replies once it has published
-        `until - 1`); a higher id is told we keep it."""
+    def on_ask(self, joiner: str, seq: int, now: float = 0.0) -> Answer:
+        """Another detector asks to publish from `seq` (at time `now` [s]). If we have a
+        range and the joiner is the lower id, we hand over at `until` (the caller replies
+        once it has published `until - 1`); a higher id is told we keep it."""
         if joiner in self.gone:
             # its token went after it asked (the request overtook the news), or it restarted
             # and its new token is not in yet: no handover to it now; a live one asks again
             return Answer(self.me, self.active)
-        self.alive.add(joiner)  # its request proves it is alive (its token may lag)
+        # its request says it is alive (its token may lag): taken for PROOF_S (`expire`)
+        if joiner not in self.tokens:
+            self.claims.setdefault(joiner, now)
+        self.alive.add(joiner)
         self.holder = elect(self.alive)
         if self.asking is not None and joiner < self.me:
             self.abandoned = True

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -41,7 +42,7 @@ import msgspec
 
 from . import wire
 from .errors import WireError
-from .lease import Answer, Lease, Shard
+from .lease import PROOF_S, Answer, Lease, Shard
 from .transport import Keys
 
 log = logging.getLogger("nullguard.detect")
@@ -162,6 +163,11 @@ class Monitors:
         self.answer_due()
         answered = self._poll_asks()
         for robot_id, lease in self.leases.items():
+            for detector_id in lease.expire(now) if lease.claims else ():
+                log.warning("robot %s: %s asked for it and shows no monitor token after "
+                            "%.0f s: its request is not taken (a detector that died, or a "
+                            "peer that is none); %s should be active", robot_id, detector_id,
+                            PROOF_S, lease.holder)
             if robot_id in self._tokens and lease.wants():
                 self._ask(robot_id, lease)
         return snapshots, self._poll_alerts(), answered
@@ -235,7 +241,7 @@ class Monitors:
             if lease is None or robot_id not in self._tokens or req.detector == self.me:
                 query.drop()  # not a robot of ours: no answer
                 continue
-            answer = lease.on_ask(req.detector, req.seq)
+            answer = lease.on_ask(req.detector, req.seq, time.monotonic())
             log.info("robot %s: %s asks from seq %d; %s", robot_id, req.detector, req.seq,
                      f"handing over at seq {answer.until}" if answer.until is not None
                      else "keeping it" if answer.active else "standby")

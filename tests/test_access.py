@@ -194,6 +194,35 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
             assert drain(audits, wire.Audit) == [], f"{what}: a refused command was audited"
         assert det.alive() and sim.alive()
 
+        # a handover request ("hand arm0 over to detector 0") is a detector's to make: the
+        # reader's and a robot's are refused by the policy (the reader's switched the
+        # detector to standby for good); a detector identity's for an id that never shows
+        # a monitor token is taken back after lease.PROOF_S
+        ask = json.dumps({"detector": "0", "seq": 0})
+        for name in ("reader", "robot-arm0"):
+            s = _session(creds, name, det_port, sim_port)
+            try:
+                time.sleep(1.0)
+                got_replies = [r for r in s.get(KEYS.lease(RID, "*"), payload=ask, timeout=2.0)
+                               if r.ok is not None]
+            finally:
+                s.close()
+            assert got_replies == [], f"{name}: a handover request was answered"
+        assert "asks from seq" not in det.log()
+        s = _session(creds, "detector", det_port, sim_port)
+        try:
+            time.sleep(1.0)
+            got_replies = [r for r in s.get(KEYS.lease(RID, "*"), payload=ask, timeout=5.0)
+                           if r.ok is not None]
+        finally:
+            s.close()
+        assert len(got_replies) == 1 and "0 asks from seq 0; handing over" in det.log()
+        wait_until(lambda: "0 asked for it and shows no monitor token" in det.log(), 10,
+                   what="the false handover taken back")
+        drain(index, wire.Index)
+        resumed = wait_until(lambda: drain(index, wire.Index), 5, what="index samples again")
+        assert all(i.flags.collision for i in resumed), "the latch was lost in the handover"
+
         # the dashboard's identity can do all of it, each command audited once
         dash.put(_cmd("detector/thresholds", "dashboard"), json.dumps({"score": 7.5}),
                  attachment=b"rest 127.0.0.1:5555 (token)")

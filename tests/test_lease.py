@@ -186,6 +186,39 @@ def test_a_request_read_after_its_senders_token_went_hands_nothing_over():
     assert b.on_ask("a", 30).until == 30 and not b.publishes(30)
 
 
+def test_a_request_without_a_token_is_taken_back_after_the_proof_time():
+    """A handover request is only a claim until its sender's monitor token comes: one whose
+    token never comes (a peer that is no detector, one that died at once) made the active
+    detector a standby for good. After PROOF_S it is dropped as if its token had gone: the
+    range handed to it is taken back (before or after `until`); a joiner whose token comes
+    in time is handed over as usual."""
+    from detector.lease import PROOF_S
+
+    b = _fed(Lease("arm0", "b", H), 10)
+    b.declare()
+    answer = b.on_ask("0", 30, now=100.0)  # before seq 30: b still publishes up to 29
+    assert answer.until == 30 and b.claims == {"0": 100.0} and b.holder == "0"
+    assert b.expire(100.0 + PROOF_S / 2) == [] and not b.publishes(30)
+    assert b.expire(100.0 + PROOF_S) == ["0"]
+    assert b.until is None and b.publishes(30) and b.holder == "b" and "0" in b.gone
+    assert b.on_ask("0", 40, now=103.0).until is None  # its next request: nothing
+
+    c = _fed(Lease("arm0", "c", H), 10)
+    c.declare()
+    assert c.on_ask("0", 20, now=0.0).until == 20
+    for seq in range(10, 40):  # past until: c is a standby of "0", which never publishes
+        c.seen(seq, 1e-3 * seq)
+    assert not c.active and not c.wants()
+    assert c.expire(PROOF_S) == ["0"] and c.holder == "c"
+    assert c.wants() is False and c.publishes(40)  # alone: it takes the robot back at once
+
+    d = _fed(Lease("arm0", "d", H), 10)
+    d.declare()
+    d.on_ask("a", 30, now=0.0)
+    d.update("a", True)  # its token follows its request
+    assert d.claims == {} and d.expire(10 * PROOF_S) == [] and d.to == "a"
+
+
 def test_a_silent_watcher_is_asked_again():
     a = _fed(Lease("arm0", "a", H), 10)
     a.update("b", True)
