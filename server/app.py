@@ -37,7 +37,7 @@ from .hub import FULL_RATE_ROBOTS, ZenohHub
 from .monitoring import MonitorWatch
 from .recording import Recordings
 from .recording import router as recordings_router
-from .security import BodyGuard, check_bind
+from .security import BodyGuard, check_bind, is_loopback
 from .stream import Broadcaster
 
 log = logging.getLogger(__name__)
@@ -210,7 +210,7 @@ def create_app(options: DashboardOptions) -> FastAPI:
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(405, _method_not_allowed)
     app.state.token = options.token
-    app.add_middleware(BodyGuard, token=options.token)
+    app.add_middleware(BodyGuard, token=options.token, loopback=is_loopback(options.host))
     app.state.viser_port = options.viser_port
     app.include_router(router)
     app.include_router(history)

@@ -14,6 +14,7 @@ import hmac
 import ipaddress
 import json
 from typing import Any
+from urllib.parse import urlsplit
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
@@ -91,21 +92,78 @@ def is_control(path: str) -> bool:
         parts[3] == "cmd" or (parts[3] == "recording" and len(parts) == 4))
 
 
-class BodyGuard:
-    """ASGI middleware in front of the API, before any body is read: a control request
-    without the token is a 401, and a body over `MAX_BODY_BYTES` a 413 (one 8 MB body took
-    the server's event loop for 5 s, REST and the live stream with it, and its 422 echoed it
-    back). A body without Content-Length is read up to the limit first, then handed on."""
+#: the names a dashboard bound to loopback answers to (a browser's Host header for it)
+LOOPBACK_NAMES = frozenset({"127.0.0.1", "localhost", "::1", "ip6-localhost"})
+CROSS_SITE = "cross-site request refused: this dashboard takes commands only from its own page"
 
-    def __init__(self, app: Any, token: str | None, max_body: int = MAX_BODY_BYTES) -> None:
+
+def _hostname(netloc: str) -> str | None:
+    """The host of a Host header or an Origin's netloc ('[::1]:8000' → '::1')."""
+    try:
+        return urlsplit("//" + netloc).hostname
+    except ValueError:
+        return None
+
+
+def browser_refusal(headers: dict[str, str], loopback: bool, token: str | None,
+                    unsafe: bool = True) -> str | None:
+    """Why a request a browser may have sent for another site is refused, or None.
+
+    - Bound to loopback, the dashboard answers only to loopback names: a page of another
+      site whose name resolves to 127.0.0.1 (DNS rebinding) sends its own name as Host.
+    - Without a token (loopback only, `check_bind`), anyone on this machine may command,
+      and a browser on it is "on this machine" for every site it visits: a page of another
+      origin can send a command without reading the answer (a bodiless POST needs no CORS
+      preflight). So an `unsafe` request (not GET / HEAD / OPTIONS, or a WebSocket) that a
+      browser marks as cross-origin (`Origin` not this host, `Sec-Fetch-Site` cross-site or
+      same-site) is refused. With a token, another page cannot send it (a header CORS would
+      have to allow)."""
+    host = headers.get("host", "")
+    if loopback and _hostname(host) not in LOOPBACK_NAMES:
+        return f"unknown host {host!r}: this dashboard answers to {sorted(LOOPBACK_NAMES)}"
+    if token or not unsafe:
+        return None
+    origin = headers.get("origin")
+    if origin is not None and (origin == "null" or urlsplit(origin).netloc.lower()
+                               != host.lower()):
+        return CROSS_SITE
+    if headers.get("sec-fetch-site") in ("cross-site", "same-site"):
+        return CROSS_SITE
+    return None
+
+
+class BodyGuard:
+    """ASGI middleware in front of the API, before any body is read: a request a browser
+    sent for another site is a 403 (`browser_refusal`; a WebSocket is closed), a control
+    request without the token is a 401, and a body over `MAX_BODY_BYTES` a 413 (one 8 MB
+    body took the server's event loop for 5 s, REST and the live stream with it, and its
+    422 echoed it back). A body without Content-Length is read up to the limit first, then
+    handed on."""
+
+    def __init__(self, app: Any, token: str | None, max_body: int = MAX_BODY_BYTES,
+                 loopback: bool = True) -> None:
         self.app, self.token, self.max_body = app, token, max_body
+        self.loopback = loopback
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH"):
+        kind = scope["type"]
+        if kind not in ("http", "websocket"):
             await self.app(scope, receive, send)
             return
         headers = {k.decode("latin-1").lower(): v.decode("latin-1")
                    for k, v in scope.get("headers", [])}
+        unsafe = kind == "websocket" or scope["method"] not in ("GET", "HEAD", "OPTIONS")
+        why = browser_refusal(headers, self.loopback, self.token, unsafe)
+        if why is not None:
+            if kind == "websocket":
+                await receive()  # websocket.connect
+                await send({"type": "websocket.close", "code": 1008, "reason": why[:120]})
+            else:
+                await _reply(send, 403, why)
+            return
+        if kind != "http" or scope["method"] not in ("POST", "PUT", "PATCH"):
+            await self.app(scope, receive, send)
+            return
         scheme, _, bearer = headers.get("authorization", "").partition(" ")
         if self.token and is_control(scope["path"]) and not token_given(
                 self.token, headers.get("x-nullguard-token"),

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import threading
 import time
@@ -389,6 +390,46 @@ def test_a_command_says_it_was_applied_or_why_its_service_refused_it(stack):
     assert r.status_code == 200 and r.json()["applied"] is True, r.text
 
 
+def test_a_page_of_another_site_cannot_command_a_dashboard_without_a_token(stack):
+    """Without a token (loopback only) anyone on this machine may command, and a browser
+    here is "on this machine" for every site it visits: a page of evil.example released a
+    latch with a bodiless POST (no CORS preflight), and a name of its own resolving to
+    127.0.0.1 (DNS rebinding) was answered. Now a request a browser marks as cross-origin
+    is a 403, as is any request for a host name that is not loopback's, and such a
+    WebSocket is closed; the dashboard's own page (same origin) and tools without a browser
+    (no Origin) are served."""
+    import asyncio
+
+    import websockets
+
+    from server.security import CROSS_SITE
+
+    url, _, commands = stack
+    clear = f"{url}/api/robots/arm0/cmd/clear"
+    before = len(commands)
+    for headers in ({"Origin": "http://evil.example"}, {"Origin": "null"},
+                    {"Sec-Fetch-Site": "cross-site", "Content-Type": "text/plain"}):
+        r = httpx.post(clear, headers=headers)
+        assert r.status_code == 403 and r.json()["detail"] == CROSS_SITE, (headers, r.text)
+    r = httpx.get(f"{url}/api/robots", headers={"Host": "evil.example:8000"})
+    assert r.status_code == 403 and "unknown host 'evil.example:8000'" in r.text, r.text
+    time.sleep(0.1)
+    assert len(commands) == before  # nothing was sent
+    own = url.removeprefix("http://")
+    r = httpx.post(clear, headers={"Origin": url, "Sec-Fetch-Site": "same-origin"})
+    assert r.status_code == 200 and len(commands) == before + 1, r.text
+    assert httpx.get(f"{url}/api/robots", headers={"Host": f"localhost:{own.split(':')[1]}"}
+                     ).status_code == 200
+
+    async def socket(origin: str) -> str:
+        async with websockets.connect(f"ws://{own}/ws", origin=origin) as ws:
+            return json.loads(await ws.recv())["type"]
+
+    assert asyncio.run(socket(url)) == "hello"
+    with pytest.raises(websockets.exceptions.InvalidStatus):
+        asyncio.run(socket("http://evil.example"))
+
+
 def test_an_unknown_scenario_is_a_409_naming_the_shipped_ones(stack):
     url, _, _ = stack
     r = httpx.post(f"{url}/api/robots/arm0/cmd/scenario", json={"name": "nope"})
@@ -423,6 +464,11 @@ def test_token_is_enforced_on_controls_only():
             assert ok.status_code == 200
             ok = httpx.post(url, json={"percent": 1}, headers={"X-Nullguard-Token": TOKEN})
             assert ok.status_code == 200
+            # with the token, another origin (a proxy's name) is no cross-site risk: a page
+            # of another site cannot add the header
+            ok = httpx.post(url, json={"percent": 1}, headers={
+                "X-Nullguard-Token": TOKEN, "Origin": "https://robots.example"})
+            assert ok.status_code == 200, ok.text
             # reads stay open, and the page learns that controls need the token
             assert httpx.get(f"{server.url}/api/robots").status_code == 200
             assert httpx.get(f"{server.url}/api/config").json()["auth_required"] is True
