@@ -42,6 +42,7 @@ from detector.calibration import (
     TRANSIENT_QUANTILE,
     transients,
 )
+from detector.decision import GAIN_STEP, fit_config
 from detector.errors import ConfigError, InputError
 from detector.ros2 import JointMap
 from detector.timing import Regular, regularize
@@ -179,21 +180,6 @@ def _jumps(model: RobotModel, stream: JointStream) -> str | None:
             f"{float(miss.max()):.3f}): do two publishers share the topic with the same "
             "joint names (two arms, their stamps interleaved), or do the positions and "
             "velocities come from different sources?")
-
-
-def fit_config(base: DetectorConfig, nominal_dt: float, max_gap: float) -> DetectorConfig:
-    """`base` with the recording's step, a stable gain for it (each joint's at most
-    `GAIN_STEP` / step: `gain_note` says so) and the gap limit."""
-    gain, cap = base.gain, GAIN_STEP / nominal_dt
-    if float(np.max(gain)) > cap * (1 + 1e-6):  # (a step of 1.0000001 ms changes nothing)
-        low = np.minimum(np.asarray(gain, dtype=float), cap)
-        gain = float(low) if low.ndim == 0 else tuple(float(x) for x in low)
-    return dataclasses.replace(base, dt=float(nominal_dt), gain=gain, max_gap_s=float(max_gap))
-
-
-#: `fit_config` keeps gain × step at most this (below 1, where the observer overshoots, with
-#: room for the jitter of a recording's steps)
-GAIN_STEP = 0.8
 
 
 def numbers(value: Any) -> str:

@@ -34,6 +34,7 @@ and ``collision`` (hard: ρ > 1 for `debounce` samples; latched until `reset()` 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import asdict, dataclass
@@ -301,6 +302,9 @@ class Detector:
         assert observer is not None
         params = kernel_params(config, observer.K)  # per-joint values of the wrong size raise
         self.config, self.observer, self._params = config, observer, params
+        # a longer step makes the observer's update |1 − K h| > 1: it diverges
+        self._h_stable = 2.0 / float(np.max(observer.K))
+        self._long_steps = 0  # consecutive steps longer than that
         self._rows, self._all_rows = rows, rows == list(range(6))
         self._wins = config.window_samples()
         self._cap = CUSUM_CAP * config.cusum_threshold
@@ -393,6 +397,17 @@ class Detector:
             h = stamp - last
             if not 0.0 < h <= cfg.max_gap_s:  # time went back or a gap: physics restarts
                 init = True
+            elif h <= self._h_stable:
+                self._long_steps = 0
+            else:
+                self._long_steps += 1
+            if self._long_steps == 3:  # three in a row: the rate, not a lost sample or two
+                self._long_steps += 1
+                log.warning("%s: samples %.3g ms apart, at which gain × step = %.2f ≥ 2: "
+                            "the observer diverges if the samples keep coming this far "
+                            "apart; give a DetectorConfig with dt %.3g and a gain below "
+                            "%.0f 1/s (detector.decision.fit_config(config, step))",
+                            model.name, h * 1e3, 2.0 * h / self._h_stable, h, 1.0 / h)
         M, C, g, J = model.terms(q, dq)
         out = np.empty(self._out_size)
         k, score, rows, res, _rank, cond, cu, glr = detector_step(
@@ -478,6 +493,23 @@ class Detector:
             else:
                 self._below_since = None
         return tuple(events)
+
+
+#: `fit_config` keeps gain × step at most this (below 1, where the observer overshoots, with
+#: room for the jitter of a stream's steps)
+GAIN_STEP = 0.8
+
+
+def fit_config(base: DetectorConfig, step: float, max_gap: float | None = None
+               ) -> DetectorConfig:
+    """`base` for samples `step` [s] apart: dt = step, a stable gain (each joint's at most
+    `GAIN_STEP` / step) and the gap limit (`max_gap`; None: base's, raised to 5 steps)."""
+    gain, cap = base.gain, GAIN_STEP / step
+    if float(np.max(gain)) > cap * (1 + 1e-6):  # (a step of 1.0000001 ms changes nothing)
+        low = np.minimum(np.asarray(gain, dtype=float), cap)
+        gain = float(low) if low.ndim == 0 else tuple(float(x) for x in low)
+    gap = max(base.max_gap_s, 5.0 * step) if max_gap is None else max_gap
+    return dataclasses.replace(base, dt=float(step), gain=gain, max_gap_s=float(gap))
 
 
 def kernel_params(config: DetectorConfig, K: np.ndarray) -> np.ndarray:

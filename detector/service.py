@@ -64,7 +64,7 @@ import msgspec
 import numpy as np
 
 from . import wire
-from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels
+from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels, fit_config
 from .errors import NullguardError, WireError
 from .health import StreamHealth
 from .lease import Lease, Shard, Told, state_before, takeover_edges
@@ -81,6 +81,10 @@ log = logging.getLogger("nullguard.detect")
 
 RING_CAPACITY = 20000  # samples buffered between Zenoh and the worker (2 s of 10 robots)
 PENDING_CAPACITY = 5000  # samples kept per robot while its model is being resolved
+#: the sample step of a robot is measured on its first RATE_SAMPLES samples (steps up to
+#: RATE_MAX_STEP_S [s]); a median step more than RATE_TOLERANCE off the config's dt, or one
+#: at which its gain overshoots, fits the config to it (`DetectorService._fit_rate`)
+RATE_SAMPLES, RATE_MAX_STEP_S, RATE_TOLERANCE = 50, 0.5, 0.25
 HOLD_CAPACITY = 5000  # outputs kept per robot while a handover request is answered
 RETRY_INFO_S = 5.0
 SUMMARY_IDLE_S = 4 * BUCKET_S  # a bucket no sample reached for this long is published
@@ -149,6 +153,9 @@ class RobotStream:
     # alerts of the detector we handed over to, for seqs after our range that we have not
     # reached yet: mirrored once we step down (dropping them lost a latch to carry later)
     deferred: deque = field(default_factory=lambda: deque(maxlen=HOLD_CAPACITY))
+    # the stream's step, measured on its first RATE_SAMPLES samples (`_fit_rate`)
+    steps: list[float] = field(default_factory=list)
+    rate_left: int = 0  # samples still to measure (0: done)
 
 
 #: what a command changed: before, after, why it was refused (None: applied)
@@ -494,6 +501,8 @@ class DetectorService:
                               "the model's names (nullguard ros2-bridge / play / analyze "
                               "--joint-prefix map them)" if prefixes else ""))
             return None
+        if st.rate_left:
+            det = self._fit_rate(st, det, msg.stamp)
         check = st.guard.check(msg.seq, msg.stamp, det.config.max_gap_s)
         verdict = check.verdict
         events: list[Event] = []
@@ -537,6 +546,39 @@ class DetectorService:
         st.contact, st.collision = res.contact, res.collision
         events.extend(res.events)
         return st, msg, t_recv, res, compute, events, q
+
+    def _fit_rate(self, st: RobotStream, det: Detector, stamp: float) -> Detector:
+        """The detector config fitted to the robot's sample step, as `nullguard analyze`
+        fits it (`decision.fit_config`): a config made for 1 kHz diverged at its third
+        sample on a 250 Hz stream (gain × step = 3.2), raised a collision that stayed
+        latched, and missed the real one. At once when a step makes the gain overshoot,
+        then on the median of the first RATE_SAMPLES steps; said in the log."""
+        last = st.guard.last_stamp
+        if last is not None and 0.0 < stamp - last <= RATE_MAX_STEP_S:
+            st.steps.append(stamp - last)
+        st.rate_left -= 1
+        if not st.steps:
+            return det
+        cfg = det.config
+        step = float(np.median(st.steps))
+        # every step so far too long for the gain: before the observer diverges (one long
+        # step of a 1 kHz stream's jitter is no reason)
+        overshoot = min(st.steps) * float(np.max(cfg.gain)) >= 1.0
+        if not (overshoot or (st.rate_left == 0 and abs(step / cfg.dt - 1.0) > RATE_TOLERANCE)):
+            return det
+        fitted = fit_config(cfg, step)
+        if fitted == cfg:
+            return det
+        det.configure(fitted)
+        st.threshold = None
+        log.warning("robot %s: samples %.3g ms apart (%.4g Hz): the detector config is for dt "
+                    "%.3g ms%s; using dt %.3g ms, gain %s 1/s, max_gap_s %.3g s (a "
+                    "--detector-config with this dt and gain keeps it)", st.robot_id,
+                    step * 1e3, 1.0 / step, cfg.dt * 1e3,
+                    f", at which its gain overshoots (gain × step {np.max(cfg.gain) * step:.2f})"
+                    if overshoot else "", step * 1e3, _gain_text(fitted.gain),
+                    fitted.max_gap_s)
+        return det
 
     def _publish(self, st: RobotStream, msg: wire.State, t_recv: float, res: DetectionResult,
                  compute: float, events: list[Event], q: np.ndarray) -> None:
@@ -769,6 +811,7 @@ class DetectorService:
         model = result.model
         try:
             st.detector = Detector(model, self.config)
+            st.steps, st.rate_left = [], RATE_SAMPLES
         except NullguardError as exc:
             self._refuse(st, f"detector config does not fit {model.name}: {exc}", pending)
             return
@@ -976,6 +1019,11 @@ def _permutation(names: tuple[str, ...], model_names: tuple[str, ...],
         return None
     where = {n: i for i, n in enumerate(names)}
     return np.array([where[n] for n in model_names])
+
+
+def _gain_text(gain: Any) -> str:
+    g = np.atleast_1d(np.asarray(gain, float))
+    return f"{g[0]:.4g}" if np.all(g == g[0]) else "[" + ", ".join(f"{x:.4g}" for x in g) + "]"
 
 
 def _threshold(det: Detector | None) -> wire.Threshold:

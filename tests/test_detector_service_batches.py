@@ -460,3 +460,56 @@ def test_a_detector_with_a_joint_prefix_takes_the_model_joints_under_it() -> Non
         svc.stop()
     finally:
         session.close()
+
+
+def test_a_stream_slower_than_the_config_gets_a_config_fitted_to_its_step(caplog) -> None:
+    """A 250 Hz robot under the default config (dt 1 ms, gain 800 1/s: gain × step 3.2):
+    the observer diverged, a collision was raised at the third sample and stayed latched,
+    samples were refused as overflow and the real collision was never announced. The
+    service fits the config to the stream's step as `nullguard analyze` does (dt 4 ms, gain
+    0.8 / step), says so, and finds the one collision, in its window."""
+    model = RobotModel.preset("iiwa")
+    T, dt = 1500, 4e-3  # 6 s
+    tr = Trajectory(model, T, dt=dt, seed=4, collisions=[(3.0, 3.3, "lbr_iiwa_link_4",
+                                                          (0, 80, 0))])
+    stamp0 = 1.7e9
+    session = zenoh.open(explicit_config())
+    try:
+        svc = DetectorService(DetectorSettings.load(prefix="tr", info_timeout=0.2),
+                              session=session)
+        alerts = session.declare_subscriber("tr/robot/*/alert", zenoh.handlers.FifoChannel(100))
+        key = "tr/robot/slow/state"
+        with caplog.at_level("WARNING", logger="nullguard.detect"):
+            _first_sample_resolved(svc, key, tr.state(0, stamp0).to_json(), "slow")
+            for k in range(1, T):
+                svc._on_batch([(key, tr.state(k, stamp0).to_json())], time.time())
+        st = svc.streams["slow"]
+        got = wait_until(lambda: list(iter(alerts.try_recv, None)), 5, what="alerts")
+        time.sleep(0.2)
+        got += list(iter(alerts.try_recv, None))
+        alerts.undeclare()
+        svc.stop()
+    finally:
+        session.close()
+    cfg = st.detector.config
+    assert cfg.dt == pytest.approx(dt, rel=1e-4) and cfg.gain == pytest.approx(0.8 / dt, rel=1e-4)
+    assert "samples 4 ms apart (250 Hz): the detector config is for dt 1 ms, at which its " \
+        "gain overshoots (gain × step 3.20); using dt 4 ms, gain 200 1/s" in caplog.text
+    assert st.health.invalid == 0  # no sample refused (they overflowed)
+    starts = [wire.Alert.from_json(s.payload.to_bytes()) for s in got]
+    collisions = [a for a in starts if a.level == "collision" and a.edge == "start"]
+    assert len(collisions) == 1 and stamp0 + 3.0 <= collisions[0].stamp < stamp0 + 3.3, starts
+
+
+def test_the_library_says_when_the_samples_come_too_far_apart_for_its_gain(caplog) -> None:
+    """`Detector.step` at 250 Hz under a 1 kHz config diverged without a word before its
+    overflow errors: it says once why, and what to give."""
+    model = RobotModel.preset("iiwa")
+    tr = Trajectory(model, 20, dt=4e-3, seed=4)
+    det = Detector(model)
+    with caplog.at_level("WARNING", logger="nullguard.detector"):
+        for k in range(8):  # three long steps in a row: said once
+            det.step(tr.t[k], tr.q[k], tr.dq[k], tr.tau[k])
+    assert caplog.text.count("samples 4 ms apart, at which gain × step = 3.20 ≥ 2: the "
+                             "observer diverges") == 1
+    assert "a gain below 250 1/s" in caplog.text
