@@ -85,9 +85,20 @@ def _listen(args: argparse.Namespace) -> int:
                 for t in topics]
         tokens = session.liveliness().declare_subscriber(
             keys.monitor(robot, "*"), zenoh.handlers.FifoChannel(256), history=True)
+        # a token is not a monitor: its robot's state against its detector's summaries
+        flows = {t: session.declare_subscriber(keys.robot(robot, t),
+                                               zenoh.handlers.RingChannel(256))
+                 for t in ("state", "summary")}
+        silence = Silence()
         lonely_at = time.monotonic() + LONELY_S  # when to say that nobody is reachable
         try:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                now = time.monotonic()
+                for topic, sub in flows.items():
+                    for sample in iter(sub.try_recv, None):
+                        silence.seen(keys.parse(sample.key_expr)[0], topic, now)
+                for line in silence.check(watching, now):
+                    print(line, flush=True)
                 if lonely_at and time.monotonic() > lonely_at:
                     lonely_at = 0.0
                     if not (list(session.info.peers_zid()) or list(session.info.routers_zid())):
@@ -125,7 +136,7 @@ def _listen(args: argparse.Namespace) -> int:
                 if not got:
                     time.sleep(0.002)
         finally:
-            for sub in (*subs, tokens):
+            for sub in (*subs, tokens, *flows.values()):
                 sub.undeclare()
             session.close()
     return 0
@@ -168,6 +179,46 @@ def _on_token(alive: set[str], robot_id: str, detector_id: str, put: bool) -> st
 
 #: `listen` says after this long [s] that no Zenoh peer or router is reachable
 LONELY_S = 3.0
+#: a robot whose state flows (a sample this recent [s]) and whose detector, though it holds
+#: the monitor token, published no summary (40 Hz) for SILENT_S [s] is not monitored
+STATE_FRESH_S, SILENT_S = 0.5, 1.0
+
+
+class Silence:
+    """Monitor tokens without monitoring, for `listen`: a detector whose token lives but
+    whose worker hangs (or that stands by for a detector that never takes over) publishes
+    nothing, and its token alone said "monitored". `seen` records each robot's newest
+    `state` and `summary`; `check` returns the lines to print when a watched robot's state
+    flows without summaries for SILENT_S, and when they come again."""
+
+    def __init__(self) -> None:
+        self.at: dict[tuple[str, str], float] = {}  # (robot, topic) → monotonic [s]
+        self.since: dict[str, float] = {}  # robot → when its token(s) came
+        self.silent: set[str] = set()  # robots said NOT MONITORED for silence
+
+    def seen(self, robot_id: str, topic: str, now: float) -> None:
+        self.at[(robot_id, topic)] = now
+
+    def check(self, watching: dict[str, set[str]], now: float) -> list[str]:
+        lines = []
+        for robot_id, detectors in watching.items():
+            if not detectors:
+                self.since.pop(robot_id, None)
+                self.silent.discard(robot_id)
+                continue
+            since = self.since.setdefault(robot_id, now)
+            flowing = now - self.at.get((robot_id, "state"), -1e9) < STATE_FRESH_S
+            quiet = now - max(self.at.get((robot_id, "summary"), -1e9), since)
+            who = ", ".join(sorted(detectors))
+            if robot_id not in self.silent and flowing and quiet > SILENT_S:
+                self.silent.add(robot_id)
+                lines.append(f"{robot_id} NOT MONITORED: its state flows but detector {who} "
+                             f"(holding its monitor token) has published nothing for "
+                             f"{quiet:.1f} s")
+            elif robot_id in self.silent and quiet < SILENT_S:
+                self.silent.discard(robot_id)
+                lines.append(f"{robot_id} monitored again by {who} (its index flows)")
+        return lines
 
 
 def _lonely(s: Any) -> str:

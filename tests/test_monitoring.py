@@ -235,6 +235,56 @@ def test_listen_says_a_refusal_once_and_not_while_another_detector_watches():
     assert _on_status(seen, None, RID, status(ready=True)) is None and not seen
 
 
+def test_listen_tells_a_token_without_summaries_from_a_monitor():
+    """`listen` judged by the monitor token alone: a detector holding it but publishing
+    nothing (a hung worker; a standby for a detector that never took over) was "monitored".
+    While the robot's state flows, SILENT_S without its summaries is NOT MONITORED; they
+    come again: monitored again; a paused robot (no state) is not flagged."""
+    from detector.cli import SILENT_S, Silence
+
+    s, watching = Silence(), {RID: {"det-a"}}
+    assert s.check(watching, 0.0) == []
+    for t in (0.2, 0.6, 1.0):  # state only
+        s.seen(RID, "state", t)
+        assert s.check(watching, t) == []
+    s.seen(RID, "state", 1.1)
+    (line,) = s.check(watching, SILENT_S + 0.15)
+    assert line == (f"{RID} NOT MONITORED: its state flows but detector det-a (holding its "
+                    "monitor token) has published nothing for 1.1 s")
+    assert s.check(watching, 1.2) == []  # said once
+    s.seen(RID, "summary", 1.3)
+    assert s.check(watching, 1.3) == [f"{RID} monitored again by det-a (its index flows)"]
+    assert s.check(watching, 5.0) == []  # paused robot: no state, nothing said
+    watching[RID] = set()  # the token went: that is _on_token's line
+    assert s.check(watching, 6.0) == []
+
+
+def test_listen_says_not_monitored_for_a_token_that_publishes_nothing(tmp_path):
+    """A real sim and `nullguard listen`; a monitor token of a "detector" that publishes
+    nothing: listen says it is monitored, then that it is not."""
+    zs, zt = free_port(), free_port()
+    sim = Service(["sim", "serve", "--scenario", "free_motion", "--zenoh-listen", endpoint(zs),
+                   "--zenoh-connect", "", "--no-zenoh-multicast"], tmp_path / "sim.log")
+    session = zenoh.open(explicit_config(listen=[endpoint(zt)], connect=[endpoint(zs)]))
+    listen = Service(["listen", "--zenoh-connect", f"{endpoint(zs)},{endpoint(zt)}",
+                      "--no-zenoh-multicast"], tmp_path / "listen.log")
+    token = None
+    try:
+        state = session.declare_subscriber(Keys().state(RID), zenoh.handlers.RingChannel(1))
+        wait_until(lambda: state.try_recv() is not None, 120, step=0.25)
+        state.undeclare()
+        token = session.liveliness().declare_token(Keys().monitor(RID, "mute"))
+        wait_until(lambda: f"{RID} monitored by mute" in listen.log(), 20)
+        wait_until(lambda: f"{RID} NOT MONITORED: its state flows but detector mute" in
+                   listen.log(), 10)
+    finally:
+        if token is not None:
+            token.undeclare()
+        session.close()
+        listen.stop()
+        sim.stop()
+
+
 def test_a_robot_its_detector_refuses_is_said_not_monitored(tmp_path):
     """A detector config that does not fit the robot (two noise values for the iiwa's seven
     joints) leaves the robot without a detector and without a monitor token: `nullguard
