@@ -16,7 +16,8 @@ A recorded restart (the stamps going back by more than the detector's gap limit,
 a driver restart) splits the track into parts, played in recorded order: each part gets
 fresh stamps of its own, starting now but never before the last stamp sent, and `seq`
 from 0 (unless its recorded seq goes back already), so the detector meets the restart as
-it met it live. Shorter steps back are sent as recorded (the detector discards them).
+it met it live. Within a part, a ROS 2 recording's messages are sent in stamp order and
+a repeated stamp once, as `nullguard analyze` reads them (a nullguard recording's as recorded).
 
 With a model given (--robot / --urdf), play answers `info` for that model: the recorded
 joints must be its joints (any order, its locked joints allowed), else `load_track`
@@ -183,8 +184,20 @@ def load_track(path: str | Path, model: RobotModel | None, topic: str | None = N
                          "names its own")
     js = read_joint_states(path, JointMap(model.joint_names, effort_sign, joint_prefix), topic,
                            salvage)
-    return Track(js.t_ns * 1e-9, np.arange(len(js.t_ns)), model.joint_names, js.q, js.dq,
-                 js.tau_m)
+    # as `analyze` reads it: each part in stamp order, a repeated stamp once (the detector
+    # discarded every sample whose stamp was not after the last one's, and integrated
+    # over the longer steps that left: 3000 of 8000 samples of a bag whose driver sent
+    # neighbours swapped, and a false collision)
+    t = js.t_ns * 1e-9
+    orders, repeated = timing.stamp_order(t, RESTART_BACK_S)
+    idx = np.concatenate(orders) if orders else np.arange(0)
+    moved = int(np.count_nonzero(np.diff(idx) < 0))
+    if moved or repeated:
+        log.warning("%s: its stamps step back %d times within a part: its messages are "
+                    "sent in stamp order; %d that repeat a stamp are not sent (as nullguard "
+                    "analyze reads them)", path, moved, repeated)
+    return Track(t[idx], np.arange(len(idx)), model.joint_names, js.q[idx], js.dq[idx],
+                 js.tau_m[idx])
 
 
 class Player:

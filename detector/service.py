@@ -507,6 +507,7 @@ class DetectorService:
         verdict = check.verdict
         events: list[Event] = []
         if verdict is Verdict.STAMP:
+            st.guard.refused(msg.seq)
             self._invalid(st, "stamp", f"stamp {msg.stamp!r} not after "
                           f"{st.guard.last_stamp!r} at seq {msg.seq}")
             return None
@@ -538,6 +539,7 @@ class DetectorService:
         try:
             res = det.step(msg.stamp, q, dq, tau)
         except NullguardError as exc:
+            st.guard.refused(msg.seq)
             self._invalid(st, "model", str(exc))
             return None
         compute = time.perf_counter() - t0

@@ -129,6 +129,20 @@ def parts(t: np.ndarray, back_s: float) -> list[slice]:
     return [slice(a, b) for a, b in itertools.pairwise([0, *cuts, len(t)])]
 
 
+def stamp_order(t: np.ndarray, back_s: float) -> tuple[list[np.ndarray], int]:
+    """Each part of `t` (`parts`) as the indices of its samples in stamp order (a stable
+    sort: a driver that stamps in one thread and publishes in another sends some out of
+    order), a repeated stamp's later samples left out; and how many were left out."""
+    orders, dropped = [], 0
+    for part in parts(t, back_s):
+        idx = part.start + np.argsort(t[part], kind="stable")
+        keep = np.ones(len(idx), bool)
+        keep[1:] = np.diff(t[idx]) > 0
+        dropped += int(len(idx) - keep.sum())
+        orders.append(idx[keep])
+    return orders, dropped
+
+
 def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
                max_gap: float | None = None, jitter_tol: float = 0.05,
                strategy: str = "auto", angles: np.ndarray | None = None) -> Regular:
@@ -153,14 +167,10 @@ def regularize(t: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_m: np.ndarray,
     max_gap = float(max_gap)
     if not max_gap > 0:
         raise InputError(f"max_gap must be a positive number of seconds, got {max_gap:g}")
-    runs = []  # (stamps, [q, dq, tau_m]) of each part, sorted, without repeated stamps
-    for part in parts(t, max_gap):
-        order = np.argsort(t[part], kind="stable")
-        ts = t[part][order]
-        keep = np.ones(len(ts), bool)
-        keep[1:] = np.diff(ts) > 0
-        dropped += int(len(ts) - keep.sum())
-        runs.append((ts[keep], [arr[part][order][keep] for arr in arrays]))
+    orders, repeated = stamp_order(t, max_gap)
+    dropped += repeated
+    # (stamps, [q, dq, tau_m]) of each part, sorted, without repeated stamps
+    runs = [(t[idx], [arr[idx] for arr in arrays]) for idx in orders]
     if sum(len(ts) for ts, _ in runs) < 3:
         raise InputError(f"only {sum(len(ts) for ts, _ in runs)} samples with distinct "
                          "stamps: nothing to analyze")

@@ -193,7 +193,8 @@ def test_joint_order_extra_joints_and_effort_sign(tmp_path, rec, reference, iiwa
                     effort_sign=-1.0)
     an = analyze(bag, iiwa, calibration=CAL, effort_sign=-1.0)
     assert_same_events(an, reference)
-    assert an.stream.notes == []  # nothing implausible
+    # nothing implausible (the paper run at 0 % error is noise-free, which is said)
+    assert [n for n in an.stream.notes if "look noise-free" not in n] == []
     # the sign forgotten: analyzed all the same, with a hint
     notes = analyze(bag, iiwa, calibration=CAL).report()["notes"]
     assert "the effort looks sign-flipped" in notes[0], notes

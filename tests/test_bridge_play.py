@@ -100,6 +100,31 @@ def test_a_recorded_restart_is_played_part_by_part_with_increasing_stamps(tmp_pa
     assert not any(v.gap or v.dropped for v in verdicts)
 
 
+def test_a_bag_with_neighbours_swapped_is_played_in_stamp_order(tmp_path, iiwa, caplog):
+    """A driver that stamps in one thread and publishes in another logs some neighbours
+    swapped (stamps 1 ms back), and repeats a message now and then: play sent them as
+    logged, the detector discarded every other sample (3000 of 8000) and raised a false
+    collision, while `analyze` sorted them. play now reads a bag as analyze does: each part
+    in stamp order, a repeated stamp once, and says so."""
+    rng = np.random.default_rng(1)
+    n = 300
+    rel = np.arange(n) * 1_000_000
+    order = np.arange(n)
+    order[100:200] = order[100:200].reshape(-1, 2)[:, ::-1].ravel()  # pairs swapped
+    order = np.insert(order, 250, order[249])  # one message logged twice
+    q, dq, tau = rng.normal(size=(3, n, iiwa.n))
+    bag = write_bag(tmp_path / "swapped", iiwa.joint_names, BASE_NS + rel[order],
+                    BASE_NS + np.arange(len(order)) * 1_000_000 + 150_000, q[order],
+                    dq[order], tau[order])
+    with caplog.at_level("WARNING", logger="nullguard.play"):
+        track = load_track(bag, iiwa)
+    assert "its stamps step back 50 times within a part: its messages are sent in stamp " \
+        "order; 1 that repeat a stamp are not sent" in caplog.text
+    np.testing.assert_array_equal(track.stamp, (BASE_NS + rel) * 1e-9)
+    np.testing.assert_array_equal(track.tau_m, tau)
+    np.testing.assert_array_equal(track.seq, np.arange(n))
+
+
 def _record_panda(out, n=40):
     """A nullguard recording of a Panda's state, made by the real Recorder."""
     panda = RobotModel.preset("panda")

@@ -24,6 +24,8 @@ def _run(samples, max_gap_s=0.05):
         out.append(check)
         if check.verdict in (Verdict.NEXT, Verdict.RESTART):
             guard.accept(seq, stamp)
+        elif check.verdict is Verdict.STAMP:  # received, not processed (as the service)
+            guard.refused(seq)
     return out
 
 
@@ -34,7 +36,23 @@ def test_every_verdict():
         Verdict.NEXT, Verdict.NEXT, Verdict.DUPLICATE, Verdict.NEXT, Verdict.OUT_OF_ORDER,
         Verdict.STAMP, Verdict.NEXT, Verdict.RESTART, Verdict.NEXT, Verdict.STAMP]
     assert got[3] == Check(Verdict.NEXT, dropped=3, gap=False)
-    assert got[6] == Check(Verdict.NEXT, dropped=1, gap=True)  # seq 6 was rejected; 0.195 s
+    # seq 6 was received (and refused for its stamp): none missing; 0.195 s: a gap
+    assert got[6] == Check(Verdict.NEXT, dropped=0, gap=True)
+
+
+def test_a_refused_sample_is_no_dropped_one():
+    """`dropped` counts the seqs never received: every sample refused for its stamp (or by
+    the detector) was counted dropped too, a different number each run (434 of a stream
+    where every seq arrived). A seq that comes after one refused above it is no loss."""
+    guard = StreamGuard()
+    guard.accept(10, 1.0)
+    for seq, stamp in ((11, 0.9), (12, 0.95)):  # stamps back: refused
+        assert guard.check(seq, stamp, 0.05).verdict is Verdict.STAMP
+        guard.refused(seq)
+    assert guard.check(13, 1.003, 0.05) == Check(Verdict.NEXT)  # 11, 12 came
+    assert guard.check(15, 1.005, 0.05) == Check(Verdict.NEXT, dropped=2)  # 13, 14 did not
+    guard.refused(20)  # refused by the detector
+    assert guard.check(18, 1.008, 0.05) == Check(Verdict.NEXT)  # late, below 20: no loss
 
 
 def test_seq_back_with_a_later_stamp_is_a_restart_even_without_zero():
