@@ -45,7 +45,7 @@ from detector.calibration import (
 from detector.decision import GAIN_STEP, fit_config
 from detector.errors import ConfigError, InputError
 from detector.ros2 import JointMap
-from detector.timing import Regular, regularize
+from detector.timing import Regular, regularize, stamp_order
 
 from .bag import JointStream, read_joint_states
 
@@ -121,14 +121,17 @@ JUMP_RAD, JUMP_SHARE = 0.05, 0.05
 
 
 def plausibility(model: RobotModel, stream: JointStream, effort_sign: float = 1.0,
-                 samples: int = 1000, config: DetectorConfig | None = None) -> list[str]:
+                 span: tuple[float, float] = (0.0, 3.0),
+                 config: DetectorConfig | None = None) -> list[str]:
     """What looks wrong about a recording for this model, as notes (the analysis goes on:
     these are hints, not proofs): positions beyond the URDF limits (degrees for radians, the
     recording of another robot), and an effort whose sign flipped explains the motion far
     better (a driver that reports the torque with the other sign: --effort-sign), and
     positions that jump between messages as their velocities do not say (two arms with the
-    same joint names on one topic, their stamps interleaved). `config`: the analysis's
-    detector settings (its task axes: a 6-DOF arm has a null space only for fewer than 6)."""
+    same joint names on one topic, their stamps interleaved). The sign is judged on `span`
+    [s after the first stamp] (the calibration span: collision-free). `config`: the
+    analysis's detector settings (its task axes: a 6-DOF arm has a null space only for
+    fewer than 6)."""
     notes = []
     q = stream.q
     jump = _jumps(model, stream)
@@ -142,21 +145,28 @@ def plausibility(model: RobotModel, stream: JointStream, effort_sign: float = 1.
         notes.append(f"{model.joint_names[j]} reaches {q[k, j]:.3f} {unit}, outside its URDF "
                      f"limits [{model.lower[j]:.3f}, {model.upper[j]:.3f}]: are the positions "
                      f"in {'metres' if unit == 'm' else 'radians'}, and of this robot?")
-    # the null-space index over the first second or so, with the effort as given and with
-    # its sign flipped: collision-free, the right sign leaves noise, the wrong one −2 P τ
-    m = min(len(q), samples)
-    t = (stream.t_ns[:m] - stream.t_ns[0]) * 1e-9
-    steps = np.diff(t)
-    if m >= 100 and np.all(steps > 0):
-        cfg = fit_config(config or DetectorConfig(), float(np.median(steps)), float(steps.max()) + 1.0)
-        size = [float(np.median(np.abs(replay(model, t, q[:m], stream.dq[:m],
-                                              sign * stream.tau_m[:m], cfg).N[m // 10:])
+    # the null-space index over the (collision-free) span, with the effort as given and
+    # with its sign flipped: the right sign leaves noise, the wrong one −2 P τ. Over the
+    # first 1000 messages both signs looked alike on an arm that starts in a pose where
+    # gravity is nearly in the range of Jᵀ; over 3 s they differed 10×
+    t_all = (stream.t_ns - stream.t_ns[0]) * 1e-9
+    first = stamp_order(t_all, DetectorConfig.max_gap_s)[0]
+    idx = first[0] if first else np.arange(0)
+    idx = idx[(t_all[idx] >= span[0]) & (t_all[idx] < span[1])]
+    m, t = len(idx), t_all[idx]
+    if m >= 100:
+        steps = np.diff(t)
+        cfg = fit_config(config or DetectorConfig(), float(np.median(steps)),
+                         float(steps.max()) + 1.0)
+        size = [float(np.median(np.abs(replay(model, t, q[idx], stream.dq[idx],
+                                              sign * stream.tau_m[idx], cfg).N[m // 10:])
                                 .max(axis=1))) for sign in (1.0, -1.0)]
         if size[1] < 0.25 * size[0]:
-            notes.append(f"the effort looks sign-flipped: the null-space index of the first "
-                         f"{t[-1]:.1f} s is {size[0]:.2f} Nm as recorded, {size[1]:.2f} Nm "
-                         "with the other sign: does the driver report the joint torque with "
-                         f"the other sign? (--effort-sign {-effort_sign:+g})")
+            notes.append(f"the effort looks sign-flipped: the null-space index over "
+                         f"{t[0]:.3g}–{t[-1]:.3g} s is {size[0]:.2f} Nm as recorded, "
+                         f"{size[1]:.2f} Nm with the other sign: does the driver report the "
+                         "joint torque with the other sign? "
+                         f"(--effort-sign {-effort_sign:+g})")
     return notes
 
 
@@ -285,7 +295,8 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
         log.warning("%s: %s", path, text)
         stream.notes.append(text)
 
-    for text in plausibility(model, stream, effort_sign, config=config):
+    for text in plausibility(model, stream, effort_sign, calibration or (0.0, 3.0),
+                             config=config):
         note(text)
     t_rel = (stream.t_ns - stream.t_ns[0]) * 1e-9
     base = config or DetectorConfig()

@@ -201,6 +201,10 @@ def test_joint_order_extra_joints_and_effort_sign(tmp_path, rec, reference, iiwa
     assert "(--effort-sign -1)" in notes[0]
     # and its consequence: an alarm that never ends
     assert len(notes) == 2 and "still on at the end of the recording" in notes[1], notes
+    # judged on the calibration span (the first 1000 messages missed it on an arm whose
+    # first second looked alike with both signs)
+    notes = analyze(bag, iiwa, calibration=(1.0, 4.0)).report()["notes"]
+    assert "the null-space index over 1–4 s is" in notes[0], notes
 
 
 def test_positions_beyond_the_urdf_limits_are_pointed_out(tmp_path, rec, iiwa, caplog):
