@@ -166,7 +166,7 @@ def _play(args: argparse.Namespace) -> int:
     print(f"playing {args.file}: {len(track.stamp)} samples, {track.duration:.3f} s, rate "
           f"{args.rate:g}" + (", looping" if args.loop else "") + restarts, flush=True)
     with stop_on_signals() as stop:
-        n = player.run(stop)
+        n = player.run(stop, args.wait_detector)
     print(f"published {n} state samples in {player.passes} pass(es)")
     return 0
 
@@ -193,6 +193,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "sim run .npz (with --robot)")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
     p.add_argument("--loop", action="store_true", help="start over at the end")
+    p.add_argument("--wait-detector", type=float, default=10.0, metavar="S",
+                   help="wait up to S seconds for a detector on the bus before the first "
+                   "sample (default 10; 0: start at once)")
     p.add_argument("--topic", help="JointState topic of a ROS 2 recording")
     add_effort_sign(p)
     p.add_argument("--salvage", action="store_true", help="play the readable part of a "

@@ -40,7 +40,7 @@ from detector import DetectorConfig, RobotModel, timing, wire
 from detector.errors import InputError, NullguardError, WireError
 from detector.ros2 import JointMap
 from detector.settings import Settings
-from detector.transport import open_session
+from detector.transport import Keys, alive, open_session
 
 from .bag import iter_mcap, read_joint_states, storage_of
 from .producer import RobotPublisher
@@ -217,10 +217,25 @@ class Player:
         self.published = 0
         self.passes = 0
 
-    def run(self, stop: threading.Event) -> int:
+    def run(self, stop: threading.Event, wait_detector: float = 0.0) -> int:
+        """Publish the track (again and again with `loop`) until `stop`; first wait up to
+        `wait_detector` [s] for a detector on the bus (its `service/detector` token), as
+        `sim serve --wait-detector` does: a detector whose link to play came up seconds
+        after the start (Zenoh's reconnect back-off) missed them, and no count said so."""
         tr = self.track
         own = self._session is None
         session = open_session(self.settings, None) if own else self._session
+        if wait_detector > 0:
+            keys = Keys(self.settings.prefix)
+            deadline = time.monotonic() + wait_detector
+            while not stop.is_set() and time.monotonic() < deadline:
+                if alive(session, keys.service("detector"), min(2.0, wait_detector)):
+                    break
+                stop.wait(0.1)
+            else:
+                if not stop.is_set():
+                    log.warning("no detector seen after %g s (--wait-detector); playing anyway",
+                                wait_detector)
         info = tr.info
         if self.model is not None:
             from .producer import info_of

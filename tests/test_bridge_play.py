@@ -125,6 +125,43 @@ def test_a_bag_with_neighbours_swapped_is_played_in_stamp_order(tmp_path, iiwa, 
     np.testing.assert_array_equal(track.seq, np.arange(n))
 
 
+def test_play_waits_for_a_detector_before_its_first_sample(tmp_path, iiwa):
+    """A detector whose link to play came up seconds after play began (Zenoh's reconnect
+    back-off) missed the recording's start, and every count said nothing was lost: play
+    waits for a detector on the bus (`--wait-detector`, default 10 s) first."""
+    rng = np.random.default_rng(2)
+    n = 50
+    q, dq, tau = rng.normal(size=(3, n, iiwa.n))
+    rel = np.arange(n) * 1_000_000
+    track = load_track(write_bag(tmp_path / "w", iiwa.joint_names, BASE_NS + rel,
+                                 BASE_NS + rel, q, dq, tau), iiwa)
+    keys = Keys(f"wait{free_port()}")
+    session = zenoh.open(explicit_config())
+    got: list[float] = []
+    sub = session.declare_subscriber(keys.state("*"), lambda s: got.append(time.monotonic()))
+    player = Player(RobotSettings.load(prefix=keys.prefix), track, iiwa, session=session)
+    done: list[int] = []
+    thread = threading.Thread(target=lambda: done.append(player.run(threading.Event(), 10.0)))
+    token = None
+    try:
+        thread.start()
+        time.sleep(1.5)
+        assert not got and thread.is_alive()  # waiting
+        at = time.monotonic()
+        token = session.liveliness().declare_token(keys.service("detector"))
+        thread.join(15)
+        assert done == [n]
+        deadline = time.monotonic() + 5
+        while len(got) < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(got) == n and got[0] >= at
+    finally:
+        if token is not None:
+            token.undeclare()
+        sub.undeclare()
+        session.close()
+
+
 def _record_panda(out, n=40):
     """A nullguard recording of a Panda's state, made by the real Recorder."""
     panda = RobotModel.preset("panda")
