@@ -31,12 +31,16 @@ which name publishes which robot) and `<name>.pem` / `<name>.key` per identity.
 from __future__ import annotations
 
 import json
+import logging
+import os
 from pathlib import Path
 from typing import Any
 
 import msgspec
 
 from .errors import ConfigError
+
+log = logging.getLogger("nullguard.access")
 
 #: every Zenoh message kind an access rule can name (zenoh 1.x)
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
@@ -157,6 +161,11 @@ class Credentials:
             if not path.is_file():
                 raise ConfigError(f"credentials: {path} missing (identity {identity!r}; "
                                   f"`nullguard certs {self.dir}` makes a development set)")
+        mode = self.key.stat().st_mode & 0o777
+        if mode & 0o077 and os.name == "posix":  # as ssh says of a key others can read
+            log.warning("credentials: %s can be read by others (mode %03o): anyone who can "
+                        "read it can act as %r on the bus; chmod 600 it", self.key, mode,
+                        identity)
 
     @property
     def ca(self) -> Path:

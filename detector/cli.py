@@ -251,9 +251,19 @@ def _certs(args: argparse.Namespace) -> int:
 
     from .access import Credentials, Policy, router_config
     from .certs import issue
+    from .errors import ConfigError
 
     out = Path(args.dir)
     robots = settings_mod.split_list(args.robots)
+    for rid in robots:  # before anything is written: one key chunk each
+        try:
+            settings_mod.robot_id(rid)
+        except ValueError as exc:
+            raise ConfigError(f"--robots: {exc}") from None
+    if (out / "ca.pem").exists() and not args.force:
+        raise ConfigError(f"{out} holds a CA already (ca.pem): a new one would make every "
+                          "certificate issued from it useless; choose another directory, or "
+                          "give --force to replace them all")
     policy = Policy.for_robots(robots)
     if args.operator is False:
         policy = Policy(commanders=("dashboard",), robots=policy.robots)
@@ -309,7 +319,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "certificate names (e.g. router), besides localhost, 127.0.0.1, ::1")
     p.add_argument("--operator", action=argparse.BooleanOptionalAction, default=True,
                    help="an operator identity that may command (scripts)")
-    p.add_argument("--days", type=int, default=30, help="validity [days]")
+    p.add_argument("--days", type=settings_mod.whole_number(1), default=30,
+                   help="validity [days], at least 1")
+    p.add_argument("--force", action="store_true", help="replace the CA and every identity "
+                   "of a directory that holds a set already")
     p.add_argument("--keep-ca-key", action="store_true", help="also write ca.key (to issue "
                    "more certificates later)")
     p.add_argument("--router-listen", default="tls/0.0.0.0:7447",

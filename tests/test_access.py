@@ -66,6 +66,45 @@ def creds(tmp_path_factory):
     return out
 
 
+def test_certs_refuses_bad_input_before_it_writes_anything(tmp_path, capsys):
+    """`--days -5` was a traceback and `--days 0` a set already expired; a robot id that is
+    no key chunk left half a set (`arm/0`) or an identity that publishes every robot
+    (`a$*`); a second run over a set replaced its CA, which every certificate deployed
+    from it needs, without a word."""
+    from server.cli import main
+
+    for argv, says in ((["--days", "0"], "argument --days: must be 1 or more, got 0"),
+                       (["--days", "-5"], "argument --days: must be 1 or more, got -5")):
+        with pytest.raises(SystemExit) as exit_:  # argparse's usage error
+            main(["certs", str(tmp_path / "x"), *argv])
+        assert exit_.value.code == 2 and says in capsys.readouterr().err, argv
+    for bad in ("arm/0", "arm0,a$*"):
+        assert main(["certs", str(tmp_path / "x"), "--robots", bad]) == 2
+        assert "robot id must be one key chunk" in capsys.readouterr().err, bad
+    assert not (tmp_path / "x").exists()  # nothing written
+    assert main(["certs", str(tmp_path / "set")]) == 0
+    ca = (tmp_path / "set" / "ca.pem").read_bytes()
+    assert main(["certs", str(tmp_path / "set")]) == 2
+    assert "holds a CA already (ca.pem)" in capsys.readouterr().err
+    assert (tmp_path / "set" / "ca.pem").read_bytes() == ca
+    assert main(["certs", str(tmp_path / "set"), "--force"]) == 0
+    assert (tmp_path / "set" / "ca.pem").read_bytes() != ca
+
+
+def test_a_key_others_can_read_is_said(tmp_path, caplog):
+    from server.cli import main
+
+    assert main(["certs", str(tmp_path / "set")]) == 0
+    with caplog.at_level("WARNING", logger="nullguard.access"):
+        Credentials(tmp_path / "set", "reader")
+    assert "can be read by others" not in caplog.text  # 0600, as certs writes it
+    (tmp_path / "set" / "reader.key").chmod(0o644)
+    with caplog.at_level("WARNING", logger="nullguard.access"):
+        Credentials(tmp_path / "set", "reader")
+    assert "reader.key can be read by others (mode 644): anyone who can read it can act as " \
+        "'reader' on the bus; chmod 600 it" in caplog.text
+
+
 def _session(creds, name: str | None, *ports: int, scheme: str = "tls"):
     cred = Credentials(creds, name) if name else None
     return zenoh.open(explicit_config(connect=[endpoint(p, scheme=scheme) for p in ports],
