@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -186,6 +187,8 @@ def open_session(settings: Settings, service: str | None = None):
     """Open a Zenoh session for `service`; close it (`session.close()`) before exiting."""
     import zenoh
 
+    if os.environ.get("RUST_LOG"):  # Zenoh's own log (what its access control refused)
+        zenoh.try_init_log_from_env()
     conf = zenoh_config(settings, service)
     log.info("zenoh %s mode, listen %s, connect %s", settings.zenoh_mode,
              settings.listen_endpoints(service) or "-", settings.connect_endpoints(service) or "-")

@@ -91,6 +91,17 @@ def test_certs_refuses_bad_input_before_it_writes_anything(tmp_path, capsys):
     assert (tmp_path / "set" / "ca.pem").read_bytes() != ca
 
 
+def test_rust_log_turns_on_zenohs_own_log(tmp_path):
+    """docs/wire.md says where a refusal of the access policy shows: Zenoh's log at trace
+    level, `RUST_LOG=zenoh::net::routing::interceptor::access_control=trace`. No service
+    turned Zenoh's log on, so RUST_LOG did nothing."""
+    env = {**os.environ, "RUST_LOG": "zenoh=info"}
+    out = subprocess.run([sys.executable, "-m", "server.cli", "listen", "--duration", "1",
+                          "--zenoh-connect", "", "--no-zenoh-multicast"], env=env, cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "zenoh::net::runtime" in out.stdout + out.stderr, out.stderr
+
+
 def test_a_key_others_can_read_is_said(tmp_path, caplog):
     from server.cli import main
 
