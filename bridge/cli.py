@@ -145,6 +145,11 @@ def _record(args: argparse.Namespace) -> int:
         print(f"nullguard: warning: {out} holds no messages: nothing was published under "
               f"{rec.keys.robot(rec.robot_id, '**')} while it recorded (is the robot running, "
               "with this --prefix, --robot-id and Zenoh endpoint?)", file=sys.stderr)
+    elif not st.by_topic.get("state"):
+        print(f"nullguard: warning: {out} holds no `state` of the robot, only "
+              f"{sorted(st.by_topic)}: `analyze` and `play` need its state (is the robot's "
+              "publisher on this Zenoh bus, or does only its detector reach it?)",
+              file=sys.stderr)
     return 0
 
 

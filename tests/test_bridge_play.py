@@ -222,3 +222,34 @@ def test_record_rejects_non_positive_durations_and_warns_when_empty(tmp_path, ca
     assert text.err.startswith("nullguard: warning: ") and "holds no messages" in text.err
     err = _one_line_error(capsys, ["play", str(out)])
     assert str(out) in err and "holds no messages" in err and "ROS 2" not in err, err
+
+
+def test_record_warns_when_it_got_no_state_of_the_robot(tmp_path, capsys):
+    """Only the detector's output reached it (alerts): the recording is of no use to
+    analyze or play, and record said nothing (exit 0)."""
+    from server.testing import SyntheticRobot
+
+    port = free_port()
+    prefix = f"nostate{port}"
+    session = zenoh.open(explicit_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    robot = SyntheticRobot(session, prefix=prefix)
+    stop = threading.Event()
+
+    def alerts() -> None:
+        while not stop.wait(0.05):
+            robot.alert("start")
+
+    thread = threading.Thread(target=alerts)
+    thread.start()
+    try:
+        out = tmp_path / "r.mcap"
+        assert main(["record", "--out", str(out), "--no-ros2-bag", "--quiet", "--prefix",
+                     prefix, "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--zenoh-listen", "",
+                     "--duration", "1.5"]) == 0
+    finally:
+        stop.set()
+        thread.join()
+        robot.close()
+        session.close()
+    err = capsys.readouterr().err
+    assert "holds no `state` of the robot, only ['alert'" in err, err
