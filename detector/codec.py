@@ -159,7 +159,11 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview | str) -> M:
     except msgspec.ValidationError as exc:
         raise _invalid(cls, exc) from None
     except msgspec.DecodeError as exc:
-        raise WireError(f"{_kind(cls)}: {exc}", _malformed(payload, str(exc))) from None
+        reason = _malformed(payload, str(exc))
+        text = str(exc) if reason != "nonfinite" else (  # not msgspec's "invalid character"
+            f"{exc}: a NaN / Infinity value, which JSON cannot carry (a reading that is no "
+            "number)")
+        raise WireError(f"{_kind(cls)}: {text}", reason) from None
     finally:
         _LOCAL.mode = None
 

@@ -67,6 +67,9 @@ BAD = [
     (b'{"stamp": 1.0,', "json", "truncated"),
     (b"[1, 2, 3]", "schema", "Expected `object`"),
     (json.dumps(_state(stamp=float("nan"))).encode(), "nonfinite", "malformed"),
+    # said for what it is (it read "invalid character" alone)
+    (json.dumps(_state(position=[0.0, float("nan"), 0.0])).encode(), "nonfinite",
+     "a NaN / Infinity value, which JSON cannot carry"),
     (json.dumps(_state(position=[0.0, float("inf"), 0.0])).encode(), "nonfinite", "malformed"),
     (json.dumps(_state(position=[0.0, float("-inf"), 0.0])).encode(), "nonfinite", "malformed"),
     (json.dumps(_state()).replace("0.5", "1e999").encode(), "nonfinite", "out of range"),
