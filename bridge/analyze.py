@@ -366,6 +366,12 @@ def analyze(path: str | Path, model: RobotModel, topic: str | None = None,
              f"auto_reset_s = {cfg.auto_reset_s:g} s, so a later collision in it is not "
              "reported apart; if that is noise near the threshold, calibrate on a longer "
              "span of the usual motion (--calibrate FROM:TO) or raise the rule's threshold")
+    if len(rep.contact) and rep.contact[-1] and not rep.collision[-1]:
+        since = next((e for e in reversed(rep.events)
+                      if e.level == "contact" and e.edge == "start"), None)
+        note("a contact is still on at the end of the recording" + (
+            f" (since {since.stamp:.3f} s)" if since else "") + ": its start has no end "
+             "edge in events.csv")
     if calibration is not None:
         found = transients(reg.t[span], rep.score[span], (a, b))  # the samples calibrated on
         if found:

@@ -416,6 +416,21 @@ def test_noise_free_readings_are_said_to_make_thresholds_of_the_model_error(tmp_
     assert not any("noise-free" in n for n in an.stream.notes), an.stream.notes
 
 
+def test_a_contact_still_on_at_the_end_is_said(tmp_path, rec, iiwa):
+    """An open collision at the end had a note; an open contact, whose start has no end
+    edge either, had none."""
+    path = rec.save(tmp_path / "run.npz")
+    cfg = DetectorConfig(contact_ratio=1e-9, score_threshold=1e6)  # contact all along
+    an = analyze(path, iiwa, config=cfg, calibration=None)
+    assert an.result.contact[-1] and not an.result.collision[-1]
+    assert any(n.startswith("a contact is still on at the end of the recording (since ")
+               for n in an.stream.notes), an.stream.notes
+    quiet = analyze(path, iiwa, config=DetectorConfig(score_threshold=1e6,
+                                                      contact_ratio=0.99), calibration=None)
+    assert not quiet.result.contact[-1]
+    assert not any("a contact is still on" in n for n in quiet.stream.notes)
+
+
 def test_the_detector_config_comes_from_the_environment_too(tmp_path, rec, capsys,
                                                             monkeypatch):
     """NULLGUARD_DETECTOR_CONFIG[__FIELD], as every other command takes it (analyze ignored
