@@ -156,9 +156,12 @@ def _record(args: argparse.Namespace) -> int:
 def _play(args: argparse.Namespace) -> int:
     from detector.cli import stop_on_signals
 
-    from .play import Player, load_track
+    from .bag import storage_of
+    from .play import Player, load_track, recorded_model
 
     model, spec = model_from_args(args)
+    if model is None and storage_of(Path(args.file)) == "npz":
+        model = recorded_model(Path(args.file))  # a sim run names its robot, as analyze reads
     locked = spec.locked_joints if spec is not None else ()
     track = load_track(args.file, model, args.topic, args.effort_sign, args.salvage, locked,
                        args.joint_prefix)
@@ -237,11 +240,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="folder for events.csv, analysis.json, "
                    "analysis.png")
     add_effort_sign(p)
-    p.add_argument("--calibrate", type=_span, default=(0.0, 3.0), metavar="FROM:TO",
-                   help="collision-free span [s after the first stamp] to calibrate the "
-                   "noise and the thresholds on (default 0:3, the first three seconds)")
-    p.add_argument("--no-calibrate", action="store_true",
-                   help="keep the thresholds of --detector-config (or the defaults)")
+    cal = p.add_mutually_exclusive_group()  # a span and no span: one of them was ignored
+    cal.add_argument("--calibrate", type=_span, default=(0.0, 3.0), metavar="FROM:TO",
+                     help="collision-free span [s after the first stamp] to calibrate the "
+                     "noise and the thresholds on (default 0:3, the first three seconds)")
+    cal.add_argument("--no-calibrate", action="store_true",
+                     help="keep the thresholds of --detector-config (or the defaults)")
     p.add_argument("--detector-config", help="DetectorConfig fields as JSON or a JSON file "
                    "(env NULLGUARD_DETECTOR_CONFIG, or one field per variable: "
                    "NULLGUARD_DETECTOR_CONFIG__<FIELD>)")

@@ -162,6 +162,22 @@ def test_play_waits_for_a_detector_before_its_first_sample(tmp_path, iiwa):
         session.close()
 
 
+def test_play_takes_the_robot_of_a_sim_run_recording(tmp_path, capsys):
+    """A `nullguard sim run` .npz names its robot (analyze reads it); play said that only a
+    nullguard MCAP does, and wanted --robot."""
+    import dataclasses
+
+    from sim import run_scenario
+    from sim.recording import ARRAYS
+
+    full = run_scenario("free_motion", seed=0)
+    short = dataclasses.replace(full, **{a: getattr(full, a)[:300].copy() for a in ARRAYS})
+    path = short.save(tmp_path / "run.npz")
+    assert main(["play", str(path), "--wait-detector", "0", "--rate", "10", "--zenoh-connect",
+                 "", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"]) == 0
+    assert "published 300 state samples" in capsys.readouterr().out
+
+
 def _record_panda(out, n=40):
     """A nullguard recording of a Panda's state, made by the real Recorder."""
     panda = RobotModel.preset("panda")
