@@ -248,25 +248,20 @@ def test_commands_and_fake_state_need_an_identity(creds, tmp_path):
         # reader's and a robot's are refused by the policy (the reader's switched the
         # detector to standby for good); a detector identity's for an id that never shows
         # a monitor token is taken back after lease.PROOF_S
-        ask = json.dumps({"detector": "0", "seq": 0})
-        for name in ("reader", "robot-arm0"):
+        def ask_as(name: str, timeout: float) -> list:
             s = _session(creds, name, det_port, sim_port)
             try:
-                time.sleep(1.0)
-                got_replies = [r for r in s.get(KEYS.lease(RID, "*"), payload=ask, timeout=2.0)
-                               if r.ok is not None]
+                time.sleep(1.0)  # links up, declarations exchanged
+                return [r for r in s.get(KEYS.lease(RID, "*"), payload=json.dumps(
+                    {"detector": "0", "seq": 0}), timeout=timeout) if r.ok is not None]
             finally:
                 s.close()
-            assert got_replies == [], f"{name}: a handover request was answered"
+
+        for name in ("reader", "robot-arm0"):
+            assert ask_as(name, 2.0) == [], f"{name}: a handover request was answered"
         assert "asks from seq" not in det.log()
-        s = _session(creds, "detector", det_port, sim_port)
-        try:
-            time.sleep(1.0)
-            got_replies = [r for r in s.get(KEYS.lease(RID, "*"), payload=ask, timeout=5.0)
-                           if r.ok is not None]
-        finally:
-            s.close()
-        assert len(got_replies) == 1 and "0 asks from seq 0; handing over" in det.log()
+        assert len(ask_as("detector", 5.0)) == 1
+        assert "0 asks from seq 0; handing over" in det.log()
         wait_until(lambda: "0 asked for it and shows no monitor token" in det.log(), 10,
                    what="the false handover taken back")
         drain(index, wire.Index)
