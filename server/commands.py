@@ -63,6 +63,14 @@ def dashboard_url(host: str, port: int) -> str:
     return f"http://{shown}:{port}/"
 
 
+def _say_a_token_flag(args: argparse.Namespace) -> None:
+    """A token given as --token is in the process's command line, which every user of the
+    machine can read (`ps`); the environment is not."""
+    if getattr(args, "token", None):
+        log.warning("the dashboard token given as --token can be read by every user of this "
+                    "machine (ps, /proc/<pid>/cmdline): give it as NULLGUARD_TOKEN")
+
+
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -74,6 +82,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     watch_parent()  # stop as on SIGTERM when a supervisor (`nullguard demo`) ends
     settings = from_args(args)
+    _say_a_token_flag(args)
     options = DashboardOptions(
         open_session=lambda: transport.open_session(settings, "dashboard"),
         prefix=settings.prefix, host=settings.host, token=settings.token,
@@ -304,6 +313,7 @@ def _demo(args: argparse.Namespace) -> int:
     from .security import check_bind
 
     settings = from_args(args)
+    _say_a_token_flag(args)
     check_bind(settings.host, settings.token)
     ports = _plan_and_say(settings, args.no_3d)  # before anything starts
     _preflight(settings)

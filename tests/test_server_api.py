@@ -565,3 +565,16 @@ def test_links_a_collision_can_be_injected_on_are_those_a_joint_moves():
             '</robot>')
     assert urdf_links(urdf) == ["l1", "l2", "tool", "tip"]
     assert urdf_links("not xml") == []
+
+
+def test_a_token_on_the_command_line_is_said_to_be_readable_by_every_user(caplog):
+    import argparse
+
+    from server.commands import _say_a_token_flag
+
+    with caplog.at_level("WARNING", logger="server.commands"):
+        _say_a_token_flag(argparse.Namespace(token=None))  # NULLGUARD_TOKEN, or none
+        assert caplog.text == ""
+        _say_a_token_flag(argparse.Namespace(token="t" * 12))
+    assert "--token can be read by every user of this machine (ps, /proc/<pid>/cmdline): " \
+        "give it as NULLGUARD_TOKEN" in caplog.text
