@@ -67,6 +67,7 @@ from . import wire
 from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels, fit_config
 from .errors import NullguardError, WireError
 from .health import StreamHealth
+from .latches import LatchStore
 from .lease import Lease, Shard, Told, state_before, takeover_edges
 from .model import RobotModel
 from .monitor import Monitors
@@ -187,6 +188,9 @@ class DetectorService:
         self._own_session = session is None
         self.session = session if session is not None else open_session(settings, "detector")
         self.config = config or settings.detector_config
+        # the collisions latched here, in a file: a latch survives a restart (detector.latches)
+        self.latches = LatchStore(settings.state_dir, settings.prefix) \
+            if settings.state_dir is not None else None
         self.detector_id = settings.detector_id or default_detector_id()
         self.monitors = Monitors(self.session, self.keys, self.shard, self.detector_id,
                                  settings.handover, self._told_of)
@@ -347,6 +351,10 @@ class DetectorService:
                            peak_score=float(ev.peak_score))
         st.told.on_alert(ev.level, ev.edge)
         self._send(self._pub(st.robot_id, "alert"), wire.encode(alert))
+        if ev.level == "collision" and self.latches is not None:
+            self.latches.latched(st.robot_id, {
+                "seq": seq, "stamp": ev.stamp, "rule": rule, "peak_score": alert.peak_score,
+                "detector": self.detector_id} if ev.edge == "start" else None)
         log.info("robot %s: %s %s at %s (rule %s, peak score %.2f)", st.robot_id, ev.level,
                  ev.edge, clock_text(ev.stamp), rule, ev.peak_score)
 
@@ -818,6 +826,13 @@ class DetectorService:
             self._refuse(st, f"detector config does not fit {model.name}: {exc}", pending)
             return
         st.health.refused = None
+        held = self.latches.get(robot_id) if self.latches is not None else None
+        if held is not None:  # latched before a restart: the bus was told, nobody released it
+            st.told.collision = True
+            log.warning("robot %s: the collision latched at seq %s (stamp %s, rule %s) before "
+                        "this detector restarted is held until it is cleared "
+                        "(cmd/detector/clear; %s)", robot_id, held.get("seq"),
+                        held.get("stamp"), held.get("rule"), self.latches.path)
         st.model, st.source, st.ignored = model, result.source, frozenset(result.locked_joints)
         st.index_pub = self._pub(robot_id, "index")
         st.summary_pub = self._pub(robot_id, "summary")

@@ -299,6 +299,9 @@ class DetectorSettings(ModelSettings, DetectorConfigSettings):
     detector_id: str | None = Field(
         None, description="this detector's id in the monitor tokens; of the detectors "
         "watching a robot the lowest id is active (default: <hostname>-<pid>)")
+    state_dir: Path | None = Field(
+        None, description="a folder where the detector keeps the collisions it latched, so "
+        "that a latch survives its restart (default: none kept)")
     joint_prefix: str = Field(
         "", description="states may name the model's joints with this prefix (e.g. left_: "
         "left_joint1 is the model's joint1); names equal to the model's are taken as well")
