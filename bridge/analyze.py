@@ -30,7 +30,6 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -42,7 +41,7 @@ from detector.calibration import (
     TRANSIENT_QUANTILE,
     transients,
 )
-from detector.decision import GAIN_STEP, fit_config
+from detector.decision import GAIN_STEP, fit_config, numbers
 from detector.errors import ConfigError, InputError
 from detector.ros2 import JointMap
 from detector.timing import Regular, regularize, stamp_order
@@ -190,13 +189,6 @@ def _jumps(model: RobotModel, stream: JointStream) -> str | None:
             f"{float(miss.max()):.3f}): do two publishers share the topic with the same "
             "joint names (two arms, their stamps interleaved), or do the positions and "
             "velocities come from different sources?")
-
-
-def numbers(value: Any) -> str:
-    """A number or a per-joint list for people: 800 for 799.9999999999993 (0.8 / dt)."""
-    if isinstance(value, list | tuple | np.ndarray):
-        return "[" + ", ".join(f"{float(v):.6g}" for v in value) + "]"
-    return f"{float(value):.6g}"
 
 
 def thresholds_text(cfg: DetectorConfig) -> str:

@@ -397,17 +397,16 @@ class Detector:
             h = stamp - last
             if not 0.0 < h <= cfg.max_gap_s:  # time went back or a gap: physics restarts
                 init = True
-            elif h <= self._h_stable:
+            elif h > self._h_stable:
+                self._long_steps += 1
+                if self._long_steps == 3:  # three in a row: the rate, not a lost sample
+                    log.warning("%s: samples %.3g ms apart, at which gain × step = %.2f "
+                                "≥ 2: the observer diverges if the samples keep coming this "
+                                "far apart; give a DetectorConfig with dt %.3g and a gain "
+                                "below %.0f 1/s (detector.decision.fit_config(config, step))",
+                                model.name, h * 1e3, 2.0 * h / self._h_stable, h, 1.0 / h)
+            elif self._long_steps:
                 self._long_steps = 0
-            else:
-                self._long_steps += 1
-            if self._long_steps == 3:  # three in a row: the rate, not a lost sample or two
-                self._long_steps += 1
-                log.warning("%s: samples %.3g ms apart, at which gain × step = %.2f ≥ 2: "
-                            "the observer diverges if the samples keep coming this far "
-                            "apart; give a DetectorConfig with dt %.3g and a gain below "
-                            "%.0f 1/s (detector.decision.fit_config(config, step))",
-                            model.name, h * 1e3, 2.0 * h / self._h_stable, h, 1.0 / h)
         M, C, g, J = model.terms(q, dq)
         out = np.empty(self._out_size)
         k, score, rows, res, _rank, cond, cu, glr = detector_step(
@@ -510,6 +509,13 @@ def fit_config(base: DetectorConfig, step: float, max_gap: float | None = None
         gain = float(low) if low.ndim == 0 else tuple(float(x) for x in low)
     gap = max(base.max_gap_s, 5.0 * step) if max_gap is None else max_gap
     return dataclasses.replace(base, dt=float(step), gain=gain, max_gap_s=float(gap))
+
+
+def numbers(value: Any, digits: int = 6) -> str:
+    """A number or a per-joint list for people: 800 for 799.9999999999993 (0.8 / dt)."""
+    if isinstance(value, list | tuple | np.ndarray):
+        return "[" + ", ".join(f"{float(v):.{digits}g}" for v in value) + "]"
+    return f"{float(value):.{digits}g}"
 
 
 def kernel_params(config: DetectorConfig, K: np.ndarray) -> np.ndarray:

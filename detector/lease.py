@@ -99,15 +99,13 @@ class Lease:
         # active alone (started at the same moment); `recheck` makes us, if the lowest id,
         # ask the others (again), as a newcomer would
         self.recheck = False
-        self.tokens: set[str] = set()  # the others whose token we have seen and not lost
-        self.claims: dict[str, float] = {}  # asked without a token: id → when [s]
+        self.claims: dict[str, float] = {}  # alive by their request alone: id → when [s]
 
     # token and session events ------------------------------------------------------------
     def update(self, detector_id: str, alive: bool) -> None:
         """A token of `detector_id` appeared (alive) or disappeared."""
         self.claims.pop(detector_id, None)
         if alive:
-            self.tokens.add(detector_id)
             self.gone.discard(detector_id)
             if detector_id != self.me:
                 self.fresh = False  # the others' tokens reach us: our view is not empty
@@ -116,7 +114,6 @@ class Lease:
                     self.recheck = True  # it may have gone active alone; not asked yet
             self.alive.add(detector_id)
         else:
-            self.tokens.discard(detector_id)
             self.alive.discard(detector_id)
             if detector_id != self.me:
                 self.gone.add(detector_id)
@@ -147,7 +144,6 @@ class Lease:
         self.next = self._retry = None  # where the stream is: known from the next sample
         self.abandoned = self.recheck = False
         self.alive &= {self.me}
-        self.tokens.clear()
         self.claims.clear()
         self.holder = elect(self.alive)
 
@@ -252,8 +248,8 @@ class Lease:
             # and its new token is not in yet: no handover to it now; a live one asks again
             return Answer(self.me, self.active)
         # its request says it is alive (its token may lag): taken for PROOF_S (`expire`)
-        if joiner not in self.tokens:
-            self.claims.setdefault(joiner, now)
+        if joiner not in self.alive:
+            self.claims[joiner] = now
         self.alive.add(joiner)
         self.holder = elect(self.alive)
         if self.asking is not None and joiner < self.me:

@@ -64,7 +64,15 @@ import msgspec
 import numpy as np
 
 from . import wire
-from .decision import DetectionResult, Detector, DetectorConfig, Event, compile_kernels, fit_config
+from .decision import (
+    DetectionResult,
+    Detector,
+    DetectorConfig,
+    Event,
+    compile_kernels,
+    fit_config,
+    numbers,
+)
 from .errors import NullguardError, WireError
 from .health import StreamHealth
 from .latches import LatchStore
@@ -570,11 +578,13 @@ class DetectorService:
         if not st.steps:
             return det
         cfg = det.config
-        step = float(np.median(st.steps))
         # every step so far too long for the gain: before the observer diverges (one long
         # step of a 1 kHz stream's jitter is no reason)
         overshoot = min(st.steps) * float(np.max(cfg.gain)) >= 1.0
-        if not (overshoot or (st.rate_left == 0 and abs(step / cfg.dt - 1.0) > RATE_TOLERANCE)):
+        if not overshoot and st.rate_left:
+            return det
+        step = float(np.median(st.steps))
+        if not overshoot and abs(step / cfg.dt - 1.0) <= RATE_TOLERANCE:
             return det
         fitted = fit_config(cfg, step)
         if fitted == cfg:
@@ -586,7 +596,7 @@ class DetectorService:
                     "--detector-config with this dt and gain keeps it)", st.robot_id,
                     step * 1e3, 1.0 / step, cfg.dt * 1e3,
                     f", at which its gain overshoots (gain × step {np.max(cfg.gain) * step:.2f})"
-                    if overshoot else "", step * 1e3, _gain_text(fitted.gain),
+                    if overshoot else "", step * 1e3, numbers(fitted.gain, 4),
                     fitted.max_gap_s)
         return det
 
@@ -1036,11 +1046,6 @@ def _permutation(names: tuple[str, ...], model_names: tuple[str, ...],
         return None
     where = {n: i for i, n in enumerate(names)}
     return np.array([where[n] for n in model_names])
-
-
-def _gain_text(gain: Any) -> str:
-    g = np.atleast_1d(np.asarray(gain, float))
-    return f"{g[0]:.4g}" if np.all(g == g[0]) else "[" + ", ".join(f"{x:.4g}" for x in g) + "]"
 
 
 def _threshold(det: Detector | None) -> wire.Threshold:

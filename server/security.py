@@ -92,8 +92,6 @@ def is_control(path: str) -> bool:
         parts[3] == "cmd" or (parts[3] == "recording" and len(parts) == 4))
 
 
-#: the names a dashboard bound to loopback answers to (a browser's Host header for it)
-LOOPBACK_NAMES = frozenset({"127.0.0.1", "localhost", "::1", "ip6-localhost"})
 CROSS_SITE = "cross-site request refused: this dashboard takes commands only from its own page"
 
 
@@ -119,8 +117,9 @@ def browser_refusal(headers: dict[str, str], loopback: bool, token: str | None,
       same-site) is refused. With a token, another page cannot send it (a header CORS would
       have to allow)."""
     host = headers.get("host", "")
-    if loopback and _hostname(host) not in LOOPBACK_NAMES:
-        return f"unknown host {host!r}: this dashboard answers to {sorted(LOOPBACK_NAMES)}"
+    if loopback and not is_loopback(_hostname(host) or ""):
+        return f"unknown host {host!r}: this dashboard answers to loopback names only " \
+            "(localhost, 127.0.0.1, ::1)"
     if token or not unsafe:
         return None
     origin = headers.get("origin")
